@@ -1,0 +1,1 @@
+"""Closed-loop experiments, scenarios, metrics, plots and the command line."""

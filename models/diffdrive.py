@@ -1,0 +1,166 @@
+"""The differential-drive robot (seed sec. 2.4.2, Examples 2.9 and 2.10).
+
+Coordinates q = [x, y, phi], inputs u = [tau_r, tau_l], pseudo-velocities
+v = [v, omega] (forward speed of the axle midpoint and yaw rate). The mass
+centre lies d ahead of the axle midpoint. Two coordinate choices:
+
+- ``"mass"``: (x, y) is the mass centre (xc, yc) (Example 2.9, eq. 2.70);
+- ``"geometric"``: (x, y) is the axle midpoint (Example 2.10).
+
+With d = 0 both give eq. 2.68. All three forms are built by the general
+builder :func:`models.lagrange.reduce_lagrangian` from the Lagrangian
+L = m/2 |pc'|^2 + J/2 phi'^2 (eq. 2.63), the wheel-force map E and the
+kinematic matrix S; no equation of motion is written by hand here.
+
+On eq. 2.71 (the geometric-centre model as printed): it is garbled in the seed.
+The builder gives the same pseudo-acceleration equations as eq. 2.70,
+
+    v' = d omega^2 + (tau_r + tau_l) / (m r)
+    omega' = (-m d omega v + L (tau_r - tau_l) / (2 r)) / (m d^2 + J),
+
+which is what physics demands: v and omega are the same physical quantities
+(speed of the axle midpoint, yaw rate) whichever point the coordinates
+describe, so their dynamics cannot depend on that choice. The printed 2.71
+instead has terms in cos(2 phi) and sin(2 phi) (and drops the forward-force
+term), which would make the robot's acceleration depend on its absolute
+heading on a flat floor. ``tests/test_diffdrive.py`` evaluates the printed
+form and shows it violates this invariance while the derived one satisfies it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import casadi as ca
+import numpy as np
+
+from .lagrange import ReducedModel, reduce_lagrangian
+
+COORDINATES = ("mass", "geometric")
+
+
+@dataclass(frozen=True)
+class DiffDriveParams:
+    """Physical parameters of a differential-drive robot (defaults: Example 2.11).
+
+    Attributes
+    ----------
+    m : float
+        Mass in kg (> 0).
+    J : float
+        Yaw moment of inertia about the mass centre in kg m^2 (> 0).
+    L : float
+        Track width, the distance between the wheels, in m (> 0).
+    r : float
+        Wheel radius in m (> 0).
+    d : float
+        Distance of the mass centre ahead of the axle midpoint in m (finite).
+    """
+
+    m: float = 0.75
+    J: float = 0.001
+    L: float = 0.075
+    r: float = 0.024
+    d: float = 0.01
+
+    def __post_init__(self) -> None:
+        names = {"m": "mass", "J": "inertia", "L": "track width", "r": "wheel radius", "d": "offset"}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+                raise ValueError(f"DiffDriveParams.{f.name} ({names[f.name]}) must be a number; got {value!r}")
+            if not math.isfinite(value):
+                raise ValueError(f"DiffDriveParams.{f.name} ({names[f.name]}) must be finite; got {value!r}")
+            if f.name != "d" and value <= 0:
+                raise ValueError(
+                    f"DiffDriveParams.{f.name} ({names[f.name]}) must be positive; got {value!r}"
+                )
+            object.__setattr__(self, f.name, float(value))
+
+
+@dataclass(frozen=True)
+class DiffDrive(ReducedModel):
+    """Reduced model of the differential drive, with its parameters and coordinates.
+
+    Besides the :class:`ReducedModel` functions it carries maps between the
+    model's state and the state of the axle midpoint (the flat output):
+    ``state_from_axle`` ``(x_axle) -> x`` and ``axle_from_state`` ``(x) -> x_axle``
+    (both on [x, y, phi, v, omega]), and ``wheel_speeds`` ``(x) -> [w_r, w_l]``
+    in rad/s.
+    """
+
+    params: DiffDriveParams = DiffDriveParams()
+    coordinates: str = "mass"
+    state_from_axle: ca.Function | None = None
+    axle_from_state: ca.Function | None = None
+    wheel_speeds: ca.Function | None = None
+
+
+def diff_drive(params: DiffDriveParams | None = None, coordinates: str = "mass") -> DiffDrive:
+    """Differential-drive model in mass-centre or geometric-centre coordinates.
+
+    Parameters
+    ----------
+    params : DiffDriveParams, optional
+        Robot parameters (default: Example 2.11).
+    coordinates : {"mass", "geometric"}
+        Which point (x, y) describes: the mass centre (eq. 2.70) or the axle
+        midpoint (Example 2.10). With ``params.d == 0`` both give eq. 2.68.
+
+    Returns
+    -------
+    DiffDrive
+    """
+    params = DiffDriveParams() if params is None else params
+    if not isinstance(params, DiffDriveParams):
+        raise ValueError(f"params must be a DiffDriveParams; got {type(params).__name__}")
+    if coordinates not in COORDINATES:
+        raise ValueError(f"coordinates={coordinates!r}: expected one of {COORDINATES}")
+    m, J, L, r, d = params.m, params.J, params.L, params.r, params.d
+
+    q = ca.SX.sym("q", 3)
+    dq = ca.SX.sym("dq", 3)
+    phi = q[2]
+    c, s = ca.cos(phi), ca.sin(phi)
+    if coordinates == "mass":
+        mass_centre_velocity = dq[:2]
+        S = ca.vertcat(ca.horzcat(c, -d * s), ca.horzcat(s, d * c), ca.horzcat(0, 1))  # Example 2.9
+        A = ca.horzcat(-s, c, -d)  # Example 2.9
+    else:
+        mass_centre_velocity = dq[:2] + d * dq[2] * ca.vertcat(-s, c)
+        S = ca.vertcat(ca.horzcat(c, 0), ca.horzcat(s, 0), ca.horzcat(0, 1))  # eq. 2.59
+        A = ca.horzcat(-s, c, 0)  # eq. 2.60
+    lagrangian = 0.5 * m * ca.sumsqr(mass_centre_velocity) + 0.5 * J * dq[2] ** 2  # eq. 2.63
+    # Wheel forces tau/r along the heading act at the wheel contacts; their virtual
+    # work gives E (Example 2.9): the offset d drops out of the yaw row.
+    E = ca.vertcat(ca.horzcat(c, c), ca.horzcat(s, s), ca.horzcat(L / 2, -L / 2)) / r
+    base = reduce_lagrangian(
+        q,
+        dq,
+        E,
+        lagrangian=lagrangian,
+        kinematics=S,
+        constraints=A,
+        name=f"diff_drive_{coordinates}",
+        state_labels=("x", "y", "phi", "v", "omega"),
+        input_labels=("tau_r", "tau_l"),
+    )
+
+    xa = ca.SX.sym("x_axle", 5)
+    e = ca.vertcat(ca.cos(xa[2]), ca.sin(xa[2]))
+    shift = d if coordinates == "mass" else 0.0  # model point = axle point + shift * e
+    state_from_axle = ca.vertcat(xa[:2] + shift * e, xa[2:])
+    xs = ca.SX.sym("x", 5)
+    es = ca.vertcat(ca.cos(xs[2]), ca.sin(xs[2]))
+    axle_from_state = ca.vertcat(xs[:2] - shift * es, xs[2:])
+    wheel = ca.vertcat(xs[3] + xs[4] * L / 2, xs[3] - xs[4] * L / 2) / r
+
+    return DiffDrive(
+        **{f.name: getattr(base, f.name) for f in fields(ReducedModel)},
+        params=params,
+        coordinates=coordinates,
+        state_from_axle=ca.Function("state_from_axle", [xa], [state_from_axle], ["x_axle"], ["x"]),
+        axle_from_state=ca.Function("axle_from_state", [xs], [axle_from_state], ["x"], ["x_axle"]),
+        wheel_speeds=ca.Function("wheel_speeds", [xs], [wheel], ["x"], ["wheel_speeds"]),
+    )

@@ -1,0 +1,230 @@
+"""Flat-output references for the axle midpoint of a differential drive.
+
+The axle midpoint p(t) = (x_r, y_r) is the flat output of the differential
+drive: from p and its first three derivatives (by CasADi AD, never by hand)
+come the heading, the pseudo-velocities and their rates (seed Listing 2.3,
+lines 10-14):
+
+    phi_r = atan2(y', x'),   v_r = |p'|,   omega_r = (x' y'' - y' x'') / v_r^2,
+    v_r' = (x' x'' + y' y'') / v_r,
+    omega_r' = (x' y''' - y' x''') / v_r^2 - 2 omega_r v_r' / v_r.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import casadi as ca
+import numpy as np
+
+#: Order of the entries of :attr:`Reference.flat`.
+FLAT_LABELS = ("x", "y", "phi", "v", "omega", "dv", "domega")
+
+
+@dataclass(frozen=True)
+class Reference:
+    """A smooth planar path of the axle midpoint as a function of time.
+
+    Attributes
+    ----------
+    name : str
+        Label.
+    position : casadi.Function
+        ``t -> p(t)`` (2).
+    flat : casadi.Function
+        ``t -> [x, y, phi, v, omega, dv, domega]`` (7), phi in (-pi, pi]
+        (see :data:`FLAT_LABELS`).
+    period : float or None
+        Period in s when the path is periodic (informational).
+    """
+
+    name: str
+    position: ca.Function
+    flat: ca.Function
+    period: float | None = None
+
+    def time_scaled(self, factor: float) -> "Reference":
+        """The same path traversed ``factor`` times faster: p_new(t) = p(factor t)."""
+        factor = _positive("factor", factor)
+        return reference_from_expression(
+            lambda s: self.position(factor * s),
+            name=f"{self.name}_x{factor:g}",
+            period=None if self.period is None else self.period / factor,
+        )
+
+    def sample(self, times: np.ndarray) -> np.ndarray:
+        """Flat quantities at ``times`` (shape (len, 7)) with the heading unwrapped.
+
+        The heading is made continuous along time from t = 0 (where it lies in
+        (-pi, pi]), whatever the order or spacing of ``times``.
+        """
+        times = _times("times", times)
+        flat = _eval_rows(self.flat, times)
+        flat[:, 2] = self._continuous_heading(times, flat[:, 2])
+        return flat
+
+    def _continuous_heading(self, times: np.ndarray, wrapped: np.ndarray) -> np.ndarray:
+        lo, hi = min(0.0, float(times.min())), max(0.0, float(times.max()))
+        step = 0.01
+        while True:
+            grid = np.arange(lo, hi + step, step)
+            heading = _eval_rows(self.flat, grid)[:, 2]
+            jumps = np.angle(np.exp(1j * np.diff(heading)))
+            if jumps.size == 0 or np.abs(jumps).max() < 0.5 or step < 1e-5:
+                break
+            step /= 4
+        i0 = int(np.argmin(np.abs(grid)))
+        unwrapped = np.concatenate([[0.0], np.cumsum(jumps)]) + heading[0]
+        unwrapped -= unwrapped[i0] - heading[i0]
+        guess = np.interp(times, grid, unwrapped)
+        return wrapped + 2 * np.pi * np.round((guess - wrapped) / (2 * np.pi))
+
+
+def reference_from_expression(
+    position: Callable[[ca.SX], ca.SX], name: str = "custom", period: float | None = None
+) -> Reference:
+    """Reference from a smooth CasADi expression of time.
+
+    Parameters
+    ----------
+    position : callable
+        ``position(t)`` returns the 2-vector (x(t), y(t)) for a CasADi symbol t,
+        built from CasADi operations (sin, cos, polynomials, ...). Its
+        derivatives are taken by AD.
+    name : str
+        Label.
+    period : float, optional
+        Period in s, if periodic.
+
+    Returns
+    -------
+    Reference
+    """
+    t = ca.SX.sym("t")
+    p = position(t)
+    if isinstance(p, (list, tuple)):
+        p = ca.vertcat(*p)
+    p = ca.SX(p)
+    if p.shape not in ((2, 1), (1, 2)):
+        raise ValueError(f"position(t) must return 2 components (x, y); got shape {p.shape}")
+    p = ca.reshape(p, 2, 1)
+    dp = ca.jacobian(p, t)
+    ddp = ca.jacobian(dp, t)
+    dddp = ca.jacobian(ddp, t)
+    flat = ca.vertcat(p, flat_from_derivatives(dp, ddp, dddp))
+    return Reference(
+        name=name,
+        position=ca.Function("position", [t], [p], ["t"], ["p"]),
+        flat=ca.Function("flat", [t], [flat], ["t"], ["flat"]),
+        period=period,
+    )
+
+
+def flat_from_derivatives(dp: ca.SX, ddp: ca.SX, dddp: ca.SX) -> ca.SX:
+    """[phi, v, omega, dv, domega] from p', p'', p''' (Listing 2.3, lines 10-14)."""
+    dx, dy = dp[0], dp[1]
+    ddx, ddy = ddp[0], ddp[1]
+    dddx, dddy = dddp[0], dddp[1]
+    speed_sq = dx**2 + dy**2
+    v = ca.sqrt(speed_sq)
+    omega = (dx * ddy - dy * ddx) / speed_sq
+    dv = (dx * ddx + dy * ddy) / v
+    domega = (dx * dddy - dy * dddx) / speed_sq - 2 * omega * dv / v
+    return ca.vertcat(ca.atan2(dy, dx), v, omega, dv, domega)
+
+
+def figure_eight(
+    center: Sequence[float] = (1.1, 0.9), amplitude: float = 0.7, period: float = 30.0
+) -> Reference:
+    """The seed's figure-eight (Example 2.11), a scaled lemniscate of Gerono.
+
+    x_r = cx + a sin(2 pi t / T),  y_r = cy + a sin(4 pi t / T).
+    """
+    cx, cy = _point("center", center)
+    a, T = _positive("amplitude", amplitude), _positive("period", period)
+    w = 2 * math.pi / T
+    return reference_from_expression(
+        lambda t: ca.vertcat(cx + a * ca.sin(w * t), cy + a * ca.sin(2 * w * t)),
+        name="figure_eight",
+        period=T,
+    )
+
+
+def lemniscate_bernoulli(
+    center: Sequence[float] = (1.1, 0.9), half_width: float = 0.7, period: float = 30.0
+) -> Reference:
+    """Lemniscate of Bernoulli, x = cx + a cos s / (1 + sin^2 s), y = cy + a sin s cos s / (1 + sin^2 s).
+
+    With s = 2 pi t / T + pi/2 the robot starts at the crossing point heading
+    diagonally; the speed never vanishes.
+    """
+    cx, cy = _point("center", center)
+    a, T = _positive("half_width", half_width), _positive("period", period)
+    w = 2 * math.pi / T
+
+    def position(t: ca.SX) -> ca.SX:
+        s = w * t + math.pi / 2
+        den = 1 + ca.sin(s) ** 2
+        return ca.vertcat(cx + a * ca.cos(s) / den, cy + a * ca.sin(s) * ca.cos(s) / den)
+
+    return reference_from_expression(position, name="lemniscate_bernoulli", period=T)
+
+
+def circle(center: Sequence[float] = (1.1, 0.9), radius: float = 0.5, period: float = 30.0) -> Reference:
+    """Circle traversed counter-clockwise, starting at angle 0."""
+    cx, cy = _point("center", center)
+    R, T = _positive("radius", radius), _positive("period", period)
+    w = 2 * math.pi / T
+    return reference_from_expression(
+        lambda t: ca.vertcat(cx + R * ca.cos(w * t), cy + R * ca.sin(w * t)), name="circle", period=T
+    )
+
+
+def straight_line(
+    start: Sequence[float] = (0.0, 0.0), heading: float = 0.0, speed: float = 0.1
+) -> Reference:
+    """Straight line from ``start`` at constant ``speed`` (m/s) along ``heading`` (rad)."""
+    x0, y0 = _point("start", start)
+    if not math.isfinite(heading):
+        raise ValueError(f"heading must be finite; got {heading!r}")
+    vs = _positive("speed", speed)
+    c, s = math.cos(heading), math.sin(heading)
+    return reference_from_expression(
+        lambda t: ca.vertcat(x0 + vs * c * t, y0 + vs * s * t), name="straight_line"
+    )
+
+
+REFERENCES: dict[str, Callable[..., Reference]] = {
+    "figure_eight": figure_eight,
+    "lemniscate_bernoulli": lemniscate_bernoulli,
+    "circle": circle,
+    "straight_line": straight_line,
+}
+
+
+def _eval_rows(f: ca.Function, times: np.ndarray) -> np.ndarray:
+    return np.asarray(f.map(times.size)(times.reshape(1, -1))).T
+
+
+def _times(name: str, times: np.ndarray) -> np.ndarray:
+    arr = np.atleast_1d(np.asarray(times, dtype=float))
+    if arr.ndim != 1:
+        raise ValueError(f"{name} must be a scalar or a 1-D array of times; got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite; got NaN or inf")
+    return arr
+
+
+def _positive(name: str, value: float) -> float:
+    if not isinstance(value, (int, float, np.floating, np.integer)) or not math.isfinite(value) or value <= 0:
+        raise ValueError(f"{name} must be a positive finite number; got {value!r}")
+    return float(value)
+
+
+def _point(name: str, value: Sequence[float]) -> tuple[float, float]:
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != (2,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be two finite numbers (x, y); got {value!r}")
+    return float(arr[0]), float(arr[1])
