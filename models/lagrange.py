@@ -240,6 +240,7 @@ def reduce_lagrangian(
     V_red = ca.mtimes([S.T, M, Sdot_v]) + ca.mtimes(S.T, at_v(coriolis + other))
     E_red = ca.mtimes(S.T, input_map)
 
+    M_red, V_red, E_red = _drop_ignorable_coordinates([M_red, V_red, E_red], q, v)
     vdot_fwd = ca.solve(M_red, ca.mtimes(E_red, u) - V_red)  # eq. 2.55
     xdot = ca.vertcat(dq_of_v, vdot_fwd)  # eq. 2.57
     xlab = tuple(state_labels) or tuple(f"q{i}" for i in range(n)) + tuple(f"v{i}" for i in range(nv))
@@ -307,3 +308,35 @@ def _check_annihilates(A: ca.SX, S: ca.SX, q: ca.SX) -> None:
         residual = np.abs(np.asarray(f(rng.uniform(-3.0, 3.0, q.shape[0])))).max()
         if residual > 1e-9:
             raise ValueError(f"constraints (A) and kinematics (S) do not satisfy A S = 0 (residual {residual:.3g})")
+
+
+def _drop_ignorable_coordinates(exprs: list[ca.SX], q: ca.SX, v: ca.SX) -> list[ca.SX]:
+    """Remove coordinates on which the reduced dynamics do not depend.
+
+    For a symmetric system (the robot's position and heading on a flat floor)
+    M~, V~ and E~ depend on q only through terms such as cos^2 + sin^2 that
+    CasADi cannot simplify. A coordinate whose perturbation changes none of
+    them (checked numerically at random points, to 1e-12 relative) is set to
+    zero in them, which folds those terms into constants and makes the
+    model, and every derivative of it, cheaper to evaluate. The values are
+    unchanged.
+    """
+    f = ca.Function("reduced", [q, v], exprs)
+    rng = np.random.default_rng(3)
+    points = [(rng.uniform(-3, 3, q.shape[0]), rng.uniform(-3, 3, v.shape[0])) for _ in range(8)]
+    base = [[np.asarray(o) for o in f(qq, vv)] for qq, vv in points]
+    ignorable = []
+    for i in range(q.shape[0]):
+        same = True
+        for (qq, vv), ref in zip(points, base):
+            q2 = qq.copy()
+            q2[i] += rng.uniform(0.5, 2.5)
+            for a, b in zip(ref, (np.asarray(o) for o in f(q2, vv))):
+                if np.abs(a - b).max() > 1e-12 * (1 + np.abs(a).max()):
+                    same = False
+        if same:
+            ignorable.append(i)
+    if not ignorable:
+        return exprs
+    zero = ca.SX.zeros(len(ignorable))
+    return [ca.substitute(e, q[ignorable], zero) for e in exprs]

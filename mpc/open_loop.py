@@ -1,0 +1,45 @@
+"""Open-loop control: the inverse-dynamics feedforward only (the seed's Example 2.11)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from models.diffdrive import DiffDrive
+from models.feedforward import zoh_feedforward
+from models.reference import Reference
+
+from .base import NU, NX, MPCConfig, Status, StepResult, check_state
+
+
+class OpenLoop:
+    """Feedforward torques along the reference, ignoring the measured state.
+
+    Parameters
+    ----------
+    model : DiffDrive
+    reference : Reference
+    config : MPCConfig, optional
+        Only ``dt``, ``reference_mode`` and ``feedforward_rule`` are used
+        (the held-sample torque over [t, t + dt)). The torque is not bounded
+        here: a plant with a torque limit saturates it and says so.
+    """
+
+    name = "open_loop"
+
+    def __init__(self, model: DiffDrive, reference: Reference, config: MPCConfig | None = None) -> None:
+        self.config = MPCConfig() if config is None else config
+        self._ff = zoh_feedforward(model, reference, self.config.dt, self.config.reference_mode,
+                                   self.config.feedforward_rule)
+
+    def reset(self) -> None:
+        """Nothing to forget."""
+
+    def step(self, x: np.ndarray, t: float) -> StepResult:
+        """Feedforward torque for [t, t + dt); ``x`` is checked but not used."""
+        start = time.perf_counter()
+        x, t = check_state(x, t)
+        u = np.asarray(self._ff(t)).ravel()
+        return StepResult(u=u, status=Status.OPEN_LOOP, solve_time=time.perf_counter() - start, iterations=0,
+                          x_pred=x.reshape(1, NX), u_pred=u.reshape(1, NU), cost=float("nan"), t=t)

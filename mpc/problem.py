@@ -1,0 +1,173 @@
+"""The tracking problem shared by every MPC: one discretisation, one cost, one set of constraints.
+
+Both the NMPC (:mod:`mpc.nonlinear`) and the linearised MPC (:mod:`mpc.linear`)
+take everything from a :class:`TrackingProblem`, so that any difference between
+them comes from the method, not from two hand-written copies of the model.
+
+- prediction model: ``F(x, u)``, :func:`models.discrete_map` of the model with
+  the configured integrator (RK4 by default), and its Jacobians;
+- reference over the horizon: ``horizon_reference(t) -> (X_ref, U_ff)``, states
+  at t + k dt (k = 0..N) in the model's coordinates, heading unwrapped along
+  the horizon, and held-sample feedforward torques (k = 0..N-1), zero when
+  feedforward is off;
+- cost: sum_k |x_k - x_ref,k|_Q^2 + |u_k - u_ff,k|_R^2 + |x_N - x_ref,N|_P^2,
+  written as least squares (``stage_residual``, ``terminal_residual``) so a
+  Gauss-Newton Hessian is exact for it;
+- constraints: |u| <= torque_limit, |wheel speeds| <= wheel_speed_limit
+  (linear in the state: ``wheel_matrix @ x``) and soft state bounds.
+
+Inputs are scaled: decision variables are s = u / u_scale with
+u_scale = torque_limit (or the peak feedforward torque when unbounded), so
+that solver tolerances mean something at torques of 1e-3 N m.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from models.diffdrive import DiffDrive
+from models.feedforward import feedforward_function, sample_reference, zoh_feedforward
+from models.integrate import discrete_map
+from models.reference import Reference
+
+from .base import NU, NX, MPCConfig
+
+TWO_PI = 2.0 * np.pi
+
+
+def wrap_angle(a):
+    """Angle wrapped to (-pi, pi], numerically or symbolically."""
+    if isinstance(a, (ca.SX, ca.MX, ca.DM)):
+        return ca.atan2(ca.sin(a), ca.cos(a))
+    return np.angle(np.exp(1j * np.asarray(a)))
+
+
+class TrackingProblem:
+    """Discretisation, reference, cost and constraints of the tracking MPC.
+
+    Parameters
+    ----------
+    model : DiffDrive
+        The controller's model (``models.diff_drive``).
+    reference : Reference
+        Axle-midpoint path (``models.figure_eight()``, ...).
+    config : MPCConfig
+    """
+
+    def __init__(self, model: DiffDrive, reference: Reference, config: MPCConfig) -> None:
+        if not isinstance(model, DiffDrive):
+            raise ValueError(f"model must be a DiffDrive from models.diff_drive; got {type(model).__name__}")
+        if not isinstance(reference, Reference):
+            raise ValueError(f"reference must be a models.Reference; got {type(reference).__name__}")
+        if not isinstance(config, MPCConfig):
+            raise ValueError(f"config must be an MPCConfig; got {type(config).__name__}")
+        self.model, self.reference, self.config = model, reference, config
+        N, dt = config.horizon, config.dt
+        self.F = discrete_map(model, dt, config.integrator, config.integrator_steps)
+        x, u = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
+        xn = self.F(x, u)
+        self.jacobians = ca.Function("jacobians", [x, u], [ca.jacobian(xn, x), ca.jacobian(xn, u)],
+                                     ["x", "u"], ["A", "B"])
+
+        p = model.params
+        self.wheel_matrix = np.array([[0, 0, 0, 1 / p.r, p.L / (2 * p.r)], [0, 0, 0, 1 / p.r, -p.L / (2 * p.r)]])
+        peak_ff = float(np.abs(sample_reference(model, reference, np.linspace(0, 60, 601)).torque).max())
+        self.u_scale = float(config.torque_limit) if np.isfinite(config.torque_limit) else max(peak_ff, 1e-6)
+        self.s_bound = float(config.torque_limit) / self.u_scale  # bound on scaled inputs (inf allowed)
+
+        # Reference over the horizon, one CasADi Function of the start time.
+        t = ca.SX.sym("t")
+        ff_state = feedforward_function(model, reference, config.reference_mode)
+        ff_torque = zoh_feedforward(model, reference, dt, config.reference_mode, config.feedforward_rule)
+        states = [ff_state(t + k * dt)[0] for k in range(N + 1)]
+        heading = [states[0][2]]
+        for k in range(N):
+            heading.append(heading[-1] + wrap_angle(states[k + 1][2] - states[k][2]))
+        X_ref = ca.horzcat(*[ca.vertcat(s[:2], h, s[3:]) for s, h in zip(states, heading)])
+        if config.feedforward:
+            U_ff = ca.horzcat(*[ff_torque(t + k * dt) for k in range(N)])
+        else:
+            U_ff = ca.SX.zeros(NU, N)
+        self.horizon_reference = ca.Function("horizon_reference", [t], [X_ref, U_ff], ["t"], ["X_ref", "U_ff"])
+
+        # Weights (terminal: Riccati solution of the linearisation at t = 0, rotated with the heading).
+        self.Q, self.R = np.asarray(config.Q), np.asarray(config.R)
+        X0, U0 = (np.asarray(a) for a in self.horizon_reference(0.0))
+        self._heading_at_riccati = float(X0[2, 0])
+        if config.Q_terminal is None:
+            self._P0 = riccati_terminal_weight(self.jacobians, X0[:, 0], U0[:, 0], self.Q, self.R)
+        else:
+            self._P0 = np.asarray(config.Q_terminal)
+        self._fixed_terminal = config.Q_terminal is not None
+
+        # Least-squares residuals: cost = |r|^2.
+        xr, uff, s = ca.SX.sym("x_ref", NX), ca.SX.sym("u_ff", NU), ca.SX.sym("s", NU)
+        self._q_sqrt = _sqrt_psd(self.Q)
+        r_stage = ca.vertcat(ca.mtimes(self._q_sqrt, x - xr),
+                             ca.mtimes(_sqrt_psd(self.R), self.u_scale * s - uff))
+        self.stage_residual = ca.Function("stage_residual", [x, s, xr, uff], [r_stage],
+                                          ["x", "s", "x_ref", "u_ff"], ["r"])
+        phi_end = ca.SX.sym("phi_end")
+        self.terminal_weight = ca.Function("terminal_weight", [phi_end], [self._terminal_expr(phi_end)],
+                                           ["phi_end"], ["P"])
+
+    def _terminal_expr(self, phi_end):
+        """Terminal weight rotated from the Riccati point to heading ``phi_end``."""
+        if self._fixed_terminal:
+            return ca.DM(self._P0)
+        a = phi_end - self._heading_at_riccati
+        c, s = ca.cos(a), ca.sin(a)
+        T = ca.SX.eye(NX)
+        T[0, 0], T[0, 1], T[1, 0], T[1, 1] = c, -s, s, c
+        return ca.mtimes([T, ca.DM(self._P0), T.T])
+
+    def terminal_residual(self, x, x_ref):
+        """Residual r with |r|^2 = |x - x_ref|_P^2 at the horizon's end (symbolic)."""
+        L0 = _sqrt_psd(self._P0)
+        if self._fixed_terminal:
+            return ca.mtimes(L0, x - x_ref)
+        a = x_ref[2] - self._heading_at_riccati
+        c, s = ca.cos(a), ca.sin(a)
+        e = x - x_ref
+        e_rot = ca.vertcat(c * e[0] + s * e[1], -s * e[0] + c * e[1], e[2:])  # T^T e
+        return ca.mtimes(L0, e_rot)
+
+    def terminal_matrix(self, phi_end: float) -> np.ndarray:
+        """Numeric terminal weight P at reference heading ``phi_end``."""
+        return np.asarray(self.terminal_weight(phi_end))
+
+    def align_heading(self, x: np.ndarray, phi_ref: float) -> tuple[np.ndarray, float]:
+        """Copy of ``x`` with its heading moved by a multiple of 2 pi next to ``phi_ref``; and the shift."""
+        shift = TWO_PI * np.round((phi_ref - x[2]) / TWO_PI)
+        out = x.copy()
+        out[2] += shift
+        return out, float(shift)
+
+
+def riccati_terminal_weight(jacobians: ca.Function, x: np.ndarray, u: np.ndarray,
+                            Q: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Solution P of the discrete algebraic Riccati equation of the linearisation at (x, u).
+
+    Uses ``control.dare``; raises a ValueError that suggests ``Q_terminal``
+    when the pair is not stabilisable / detectable.
+    """
+    import control
+
+    A, B = (np.asarray(m) for m in jacobians(x, u))
+    try:
+        P, _, _ = control.dare(A, B, Q, R)
+    except Exception as err:  # python-control raises several types here
+        raise ValueError(
+            f"the discrete Riccati equation of the linearisation has no stabilising solution ({err}); "
+            "give MPCConfig.Q_terminal explicitly"
+        ) from err
+    P = 0.5 * (P + P.T)
+    return P
+
+
+def _sqrt_psd(W: np.ndarray) -> np.ndarray:
+    """L with L^T L = W for a symmetric PSD W (eigen-decomposition, robust to singular W)."""
+    w, V = np.linalg.eigh(np.asarray(W, dtype=float))
+    w = np.clip(w, 0.0, None)
+    return (V * np.sqrt(w)).T
