@@ -72,6 +72,8 @@ SOLVER_OPTIONS: dict[str, dict[str, tuple[type, Any, str]]] = {
     },
 }
 RTI_QP_SOLVERS = ("qrqp", "osqp", "hpipm", "daqp")
+#: KKT tolerance with which an RTI QP counts as solved (scaled variables).
+RTI_KKT_TOL = 1e-6
 
 
 def validate_options(solver: str, options: Mapping[str, Any] | None) -> dict[str, Any]:
@@ -180,7 +182,6 @@ class NonlinearMPC:
         pr, c, lay = self.problem, self.config, self.layout
         N = c.horizon
         w = ca.SX.sym("w", lay.nw)
-        x_meas = ca.SX.sym("x_meas", NX)
         X_ref, U_ff = ca.SX.sym("X_ref", NX, N + 1), ca.SX.sym("U_ff", NU, N)
         X = [w[self._xi[k]] for k in range(N + 1)]
         S = [w[self._si[k]] for k in range(N)]
@@ -194,11 +195,13 @@ class NonlinearMPC:
             ubg.extend(np.broadcast_to(hi, expr.shape[0]))
             equality.extend([eq] * expr.shape[0])
 
-        add(X[0] - x_meas, 0.0, 0.0, True)
+        # Row order, stage by stage: gap_k, then the path constraints of stage k
+        # (the layout hpipm and fatrop detect). x_0 is fixed through its bounds.
         slack_cost = 0
         C = ca.DM(pr.wheel_matrix)
         wlim = c.wheel_speed_limit
         for k in range(N):
+            add(X[k + 1] - pr.F(X[k], pr.u_scale * S[k]), 0.0, 0.0, True)
             if k > 0 and np.isfinite(wlim):
                 add(ca.mtimes(C, X[k]), -wlim, wlim, False)
             if lay.nslack:
@@ -209,14 +212,12 @@ class NonlinearMPC:
                         add(X[k][i] - E[k][j], -np.inf, self._soft_hi[i], False)
                 slack_cost += c.soft_penalty * (ca.sumsqr(E[k]) + ca.sum1(E[k]))
             residuals.append(pr.stage_residual(X[k], S[k], X_ref[:, k], U_ff[:, k]))
-            add(X[k + 1] - pr.F(X[k], pr.u_scale * S[k]), 0.0, 0.0, True)
         if np.isfinite(wlim):
             add(ca.mtimes(C, X[N]), -wlim, wlim, False)
         residuals.append(pr.terminal_residual(X[N], X_ref[:, N]))
 
         r = ca.vertcat(*residuals)
-        self._w, self._p = w, ca.vertcat(x_meas, ca.vec(X_ref), ca.vec(U_ff))
-        self._ref_p = ca.vertcat(ca.vec(X_ref), ca.vec(U_ff))
+        self._w, self._p = w, ca.vertcat(ca.vec(X_ref), ca.vec(U_ff))
         self._r, self._g = r, ca.vertcat(*g)
         self._slack_cost = slack_cost
         self._f = ca.sumsqr(r) + slack_cost
@@ -278,16 +279,21 @@ class NonlinearMPC:
                 "error_on_fail": False})
 
     def _build_rti(self) -> None:
-        """Preparation Function (shift + Gauss-Newton linearisation) and the QP (feedback)."""
+        """Preparation Function (shift + Gauss-Newton linearisation) and feedback Function (the QP).
+
+        QP in dw = w - w_lin:  min 1/2 dw' H dw + q' dw  s.t.  lbg <= g(w_lin) + J_g dw <= ubg,
+        lbw <= w_lin + dw <= ubw, with H = 2 J_r' J_r (Gauss-Newton, exact for the
+        least-squares cost) plus the slack penalty. The measured state enters only
+        the bounds of dx_0, so everything but the QP is prepared before it arrives.
+        """
         lay = self.layout
         w_prev, t, cold = ca.SX.sym("w_prev", lay.nw), ca.SX.sym("t"), ca.SX.sym("cold")
         X_ref, U_ff = self.problem.horizon_reference(t)
         wbar = self._guess(w_prev, X_ref, U_ff, cold)
-        # Jacobians w.r.t. the linearisation point: differentiate at a symbolic point, then substitute.
         wl = ca.SX.sym("w_lin", lay.nw)
-        ref = ca.SX.sym("ref", self._ref_p.shape[0])
-        r_l = ca.substitute(self._r, ca.vertcat(self._w, self._ref_p), ca.vertcat(wl, ref))
-        g_l = ca.substitute(self._g, ca.vertcat(self._w, self._p), ca.vertcat(wl, ca.SX.zeros(NX), ref))
+        ref = ca.SX.sym("ref", self._p.shape[0])
+        r_l = ca.substitute(self._r, ca.vertcat(self._w, self._p), ca.vertcat(wl, ref))
+        g_l = ca.substitute(self._g, ca.vertcat(self._w, self._p), ca.vertcat(wl, ref))
         fs_l = ca.substitute(self._slack_cost, self._w, wl) if self.layout.nslack else ca.SX(0)
         Jr, Jg = ca.jacobian(r_l, wl), ca.jacobian(g_l, wl)
         H = 2 * ca.mtimes(Jr.T, Jr)
@@ -297,11 +303,21 @@ class NonlinearMPC:
             H, q = H + Hs, q + qs
         lin = ca.Function("lin", [wl, ref], [H, q, Jg, g_l, ca.sumsqr(r_l) + fs_l])
         Hb, qb, Ab, gb, fb = lin(wbar, ca.vertcat(ca.vec(X_ref), ca.vec(U_ff)))
-        # x_meas enters only the first NX rows of g (x_0 - x_meas), i.e. the QP's bounds.
-        self._prep = ca.Function("rti_prep", [w_prev, t, cold], [wbar, Hb, qb, Ab, gb, fb],
-                                 ["w_prev", "t", "cold"], ["w_lin", "H", "q", "A", "g", "cost_lin"])
-        self._H_sp = ca.Function("h", [w_prev, t, cold], [Hb]).sparsity_out(0)
-        self._A_sp = ca.Function("a", [w_prev, t, cold], [Ab]).sparsity_out(0)
+        phi_ref0 = X_ref[2, 0]
+        # With no state constraints the only inequalities are the input bounds: the
+        # equality-constrained QP is solved by a Riccati recursion in the preparation
+        # phase, as dw = M e0 + m in the error e0 = x_measured - x_lin,0. When that
+        # solution satisfies the bounds it is the QP's optimum (convex QP); else the
+        # feedback phase falls back to the general QP solver.
+        self._riccati = not self.layout.nslack and not np.isfinite(self.config.wheel_speed_limit)
+        M, m = self._riccati_solution(Hb, qb, Ab, gb) if self._riccati else (ca.SX.zeros(lay.nw, NX),
+                                                                              ca.SX.zeros(lay.nw))
+        self._prep = ca.Function("rti_prep", [w_prev, t, cold], [wbar, Hb, qb, Ab, gb, fb, phi_ref0, M, m],
+                                 ["w_prev", "t", "cold"],
+                                 ["w_lin", "H", "q", "A", "g", "cost_lin", "phi_ref0", "M", "m"])
+        self._H_sp, self._A_sp = Hb.sparsity(), Ab.sparsity()
+        self._H_rows, self._H_cols = (np.array(v) for v in self._H_sp.get_triplet())
+
         qp_name = self.options["qp_solver"]
         qp_opts: dict[str, Any] = {"error_on_fail": False}
         if qp_name == "qrqp":
@@ -310,11 +326,78 @@ class NonlinearMPC:
             qp_opts.update({"osqp": {"verbose": False, "eps_abs": 1e-9, "eps_rel": 1e-9, "polish": True,
                                      "max_iter": self.options["max_qp_iter"]}, "warm_start_primal": True})
         elif qp_name == "hpipm":
-            qp_opts.update({"hpipm": {"mode": "speed_abs", "iter_max": self.options["max_qp_iter"]}})
+            qp_opts.update({"hpipm": {"mode": "balance", "iter_max": self.options["max_qp_iter"]}})
         self._qp = ca.conic("rti_qp", qp_name, {"h": self._H_sp, "a": self._A_sp}, qp_opts)
+
+        # Feedback: bounds from the measurement, the QP, and the new iterate, in one MX Function.
+        m_w = ca.MX.sym("w_lin", lay.nw)
+        m_H, m_A = ca.MX.sym("H", self._H_sp), ca.MX.sym("A", self._A_sp)
+        m_q, m_g = ca.MX.sym("q", lay.nw), ca.MX.sym("g", self._lbg.size)
+        m_x = ca.MX.sym("x_meas", NX)
+        m_lx, m_la = ca.MX.sym("lam_x", lay.nw), ca.MX.sym("lam_a", self._lbg.size)
+        lbw, ubw = ca.MX(ca.DM(self._lbw)), ca.MX(ca.DM(self._ubw))
+        lo = ca.vertcat(m_x - m_w[:NX], (lbw - m_w)[NX:])
+        hi = ca.vertcat(m_x - m_w[:NX], (ubw - m_w)[NX:])
+        lba, uba = ca.DM(self._lbg) - m_g, ca.DM(self._ubg) - m_g
+        sol = self._qp(h=m_H, g=m_q, a=m_A, lba=lba, uba=uba, lbx=lo, ubx=hi, lam_x0=m_lx, lam_a0=m_la)
+        # The QP's own stats are not reachable from inside a Function: check its KKT conditions here.
+        dw, Adw = sol["x"], ca.mtimes(m_A, sol["x"])
+        primal = ca.mmax(ca.vertcat(ca.fmax(0, lba - Adw), ca.fmax(0, Adw - uba),
+                                    ca.fmax(0, lo - dw), ca.fmax(0, dw - hi)))
+        dual = ca.norm_inf(ca.mtimes(m_H, dw) + m_q + ca.mtimes(m_A.T, sol["lam_a"]) + sol["lam_x"])
+        self._feedback = ca.Function(
+            "rti_feedback", [m_w, m_H, m_q, m_A, m_g, m_x, m_lx, m_la],
+            [m_w + dw, sol["cost"], sol["lam_x"], sol["lam_a"], primal, dual],
+            ["w_lin", "H", "q", "A", "g", "x_meas", "lam_x0", "lam_a0"],
+            ["w", "cost", "lam_x", "lam_a", "primal_residual", "dual_residual"])
         if self.options["codegen"]:
             self._prep = compile_function(self._prep)
         self._prep_buf = _Buffered(self._prep)
+        self._feedback_buf = _Buffered(self._feedback)
+
+    def _riccati_solution(self, H: ca.SX, q: ca.SX, A: ca.SX, g: ca.SX) -> tuple[ca.SX, ca.SX]:
+        """Riccati recursion for the equality-constrained RTI QP; returns (M, m) with dw = M e0 + m.
+
+        The stage blocks are sliced out of the same H, q, J_g and g(w_lin) that the
+        general QP receives. Gap rows k: x_{k+1} - F(x_k, u_k), so
+        dx_{k+1} = A_k dx_k + B_k du_k + c_k with A_k = -dg/dx_k, B_k = -dg/du_k, c_k = -g_k.
+        """
+        N = self.config.horizon
+        xi, si = self._xi, self._si
+        rows = [np.arange(k * NX, (k + 1) * NX) for k in range(N)]
+        Ak = [-A[rows[k], xi[k]] for k in range(N)]
+        Bk = [-A[rows[k], si[k]] for k in range(N)]
+        ck = [-g[rows[k]] for k in range(N)]
+        P, p = H[xi[N], xi[N]], q[xi[N]]
+        gains = [None] * N
+        for k in reversed(range(N)):
+            Pc_p = ca.mtimes(P, ck[k]) + p
+            Qxx = H[xi[k], xi[k]] + ca.mtimes([Ak[k].T, P, Ak[k]])
+            Quu = H[si[k], si[k]] + ca.mtimes([Bk[k].T, P, Bk[k]])
+            Qux = H[si[k], xi[k]] + ca.mtimes([Bk[k].T, P, Ak[k]])
+            qx = q[xi[k]] + ca.mtimes(Ak[k].T, Pc_p)
+            qu = q[si[k]] + ca.mtimes(Bk[k].T, Pc_p)
+            sol = ca.mtimes(_inv_small(Quu), ca.horzcat(Qux, qu))
+            K, kff = -sol[:, :NX], -sol[:, NX]
+            gains[k] = (K, kff)
+            P = Qxx + ca.mtimes(Qux.T, K)
+            P = 0.5 * (P + P.T)
+            p = qx + ca.mtimes(Qux.T, kff)
+        # Forward sweep, affine in e0: carry [dx | 1] as a 5 x 6 matrix.
+        dx = ca.horzcat(ca.SX.eye(NX), ca.SX.zeros(NX, 1))
+        dw = [None] * self.layout.nw
+        for k in range(N):
+            K, kff = gains[k]
+            du = ca.mtimes(K, dx) + ca.horzcat(ca.SX.zeros(NU, NX), kff)
+            for j, i in enumerate(xi[k]):
+                dw[i] = dx[j, :]
+            for j, i in enumerate(si[k]):
+                dw[i] = du[j, :]
+            dx = ca.mtimes(Ak[k], dx) + ca.mtimes(Bk[k], du) + ca.horzcat(ca.SX.zeros(NX, NX), ck[k])
+        for j, i in enumerate(xi[N]):
+            dw[i] = dx[j, :]
+        D = ca.vertcat(*dw)
+        return ca.densify(D[:, :NX]), ca.densify(D[:, NX])
 
     # ------------------------------------------------------------------ stepping
     def reset(self) -> None:
@@ -352,7 +435,9 @@ class NonlinearMPC:
         t_start = time.perf_counter()
         x, t = check_state(x, t)
         if self.solver == "rti":
-            phi_ref0 = float(self.problem.reference.flat(t)[2])
+            if self._prepared is None or self._prepared[0] != t:
+                self.prepare(t)
+            phi_ref0 = float(self._prepared[2][6][0])
         else:
             self._ref_now = tuple(np.asarray(a) for a in self.problem.horizon_reference(t))
             phi_ref0 = float(self._ref_now[0][2, 0])
@@ -369,27 +454,23 @@ class NonlinearMPC:
             self.failures += 1
             if self.on_failure == "raise":
                 raise SolverFailure(f"{self.name} failed at t={t:.4f} s: {message}")
-            x_pred, u_pred = self._fallback_plan(t)
+            # w is the guess: the shifted previous plan, or reference and feedforward when cold.
+            x_pred, u_pred = w[self._xi].copy(), w[self._si] * self.problem.u_scale
             self._cold = True
         x_pred[:, 2] -= shift
         return StepResult(u=u_pred[0].copy(), status=status, solve_time=time.perf_counter() - t_start,
                           iterations=int(iters), x_pred=x_pred, u_pred=u_pred, cost=float(cost), t=t,
                           message=str(message), failures=self.failures)
 
-    def _fallback_plan(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """Shifted previous plan when it exists for t, else the feedforward (clipped to the bounds)."""
-        pr = self.problem
-        X_ref, U_ff = pr.horizon_reference(t)
-        w = np.asarray(self._guess(self._w_prev, X_ref, U_ff, self._is_cold(t))).ravel()
-        return w[self._xi].copy(), w[self._si] * pr.u_scale
-
     def _full_step(self, x: np.ndarray, t: float):
         cold = self._is_cold(t)
         X_ref, U_ff = self._ref_now
         w0 = np.asarray(self._guess(self._w_prev, X_ref, U_ff, cold)).ravel()
         w0[:NX] = x
-        p = np.r_[x, X_ref.ravel(order="F"), U_ff.ravel(order="F")]
-        args = dict(x0=w0, p=p, lbx=self._lbw, ubx=self._ubw, lbg=self._lbg, ubg=self._ubg)
+        p = np.r_[X_ref.ravel(order="F"), U_ff.ravel(order="F")]
+        lbw, ubw = self._lbw.copy(), self._ubw.copy()
+        lbw[:NX] = ubw[:NX] = x
+        args = dict(x0=w0, p=p, lbx=lbw, ubx=ubw, lbg=self._lbg, ubg=self._ubg)
         warm = self.options.get("warm_start") and not cold
         if warm:
             args.update(lam_x0=self._lam_x, lam_g0=self._lam_g)
@@ -400,9 +481,11 @@ class NonlinearMPC:
         stats = self._solver.stats()
         w = np.asarray(sol["x"]).ravel()
         status = self._classify(stats, w)
-        if status.ok:
-            self._lam_x, self._lam_g = np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel()
-        return w, stats.get("iter_count", 0), stats.get("return_status", ""), status, float(sol["f"])
+        iters, message = stats.get("iter_count", 0), stats.get("return_status", "")
+        if not status.ok:
+            return w0, iters, message, status, np.nan
+        self._lam_x, self._lam_g = np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel()
+        return w, iters, message, status, float(sol["f"])
 
     def _classify(self, stats: Mapping[str, Any], w: np.ndarray) -> Status:
         ret = str(stats.get("return_status", ""))
@@ -422,36 +505,39 @@ class NonlinearMPC:
         return bool(np.all(np.abs(s) <= self.problem.s_bound + tol))
 
     def _rti_step(self, x: np.ndarray, t: float):
-        if self._prepared is None or self._prepared[0] != t:
-            self.prepare(t)
-        _, cold, (wbar, H, q, A, g, f_lin) = self._prepared
+        _, cold, (wbar, H, q, A, g, f_lin, _phi, M, m) = self._prepared
         self._prepared = None
-        lba, uba = self._lbg - g, self._ubg - g
-        lba[:NX] = uba[:NX] = x - wbar[:NX]  # x_0 + dx_0 = x_measured
-        try:
-            sol = self._qp(h=self._H_csc(H), g=q, a=self._A_csc(A), lba=lba, uba=uba,
-                           lbx=self._lbw - wbar, ubx=self._ubw - wbar,
-                           lam_x0=self._lam_qp_x, lam_a0=self._lam_qp_a)
-        except RuntimeError as err:
-            return wbar, 0, f"exception: {err}", Status.FAILED_FALLBACK, np.nan
-        stats = self._qp.stats()
-        dw = np.asarray(sol["x"]).ravel()
-        w = wbar + dw
-        if stats.get("success", False) and np.all(np.isfinite(w)):
+        if self._riccati:
+            dw = M.reshape(NX, -1).T @ (x - wbar[:NX]) + m  # column-major nonzeros of M
+            s = wbar[self._si] + dw[self._si]
+            if np.all(np.isfinite(dw)) and np.all(np.abs(s) <= self.problem.s_bound):
+                cost = float(f_lin[0]) + 0.5 * float(np.sum(H * dw[self._H_rows] * dw[self._H_cols])) + q @ dw
+                return wbar + dw, 1, "Riccati solution, input bounds inactive", Status.SOLVED, cost
+        w, cost, lam_x, lam_a, primal, dual = self._feedback_buf(
+            wbar, H, q, A, g, x, self._lam_qp_x, self._lam_qp_a)
+        finite = bool(np.all(np.isfinite(w)) and np.isfinite(primal[0]) and np.isfinite(dual[0]))
+        tol = RTI_KKT_TOL * (1.0 + float(np.abs(q).max()))
+        message = f"QP KKT residuals: primal {primal[0]:.2e}, dual {dual[0]:.2e}"
+        if finite and primal[0] <= RTI_KKT_TOL and dual[0] <= tol:
             status = Status.SOLVED
-            self._lam_qp_x = _shift_stagewise(np.asarray(sol["lam_x"]).ravel(), self.layout)
-            self._lam_qp_a = np.asarray(sol["lam_a"]).ravel()
+            self._lam_qp_x = _shift_stagewise(lam_x, self.layout)
+            self._lam_qp_a = lam_a
+        elif finite and dual[0] <= tol:
+            status = Status.INFEASIBLE_FALLBACK
         else:
-            ret = str(stats.get("return_status", ""))
-            status = Status.INFEASIBLE_FALLBACK if "nfeas" in ret else Status.FAILED_FALLBACK
-        cost = f_lin + float(np.asarray(sol["cost"])) if np.all(np.isfinite(w)) else np.nan
-        return w, stats.get("iter_count", 0), stats.get("return_status", ""), status, cost
+            status = Status.FAILED_FALLBACK
+        if not status.ok:
+            return wbar.copy(), 1, message, status, np.nan
+        return w.copy(), 1, message, status, float(f_lin[0] + cost[0])
 
-    def _H_csc(self, H):
-        return ca.DM(self._H_sp, H)
-
-    def _A_csc(self, A):
-        return ca.DM(self._A_sp, A)
+def _inv_small(A: ca.SX) -> ca.SX:
+    """Explicit inverse of a symbolic 1 x 1 or 2 x 2 matrix (cheaper than a symbolic QR)."""
+    if A.shape == (1, 1):
+        return 1 / A
+    if A.shape == (2, 2):
+        det = A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]
+        return ca.vertcat(ca.horzcat(A[1, 1], -A[0, 1]), ca.horzcat(-A[1, 0], A[0, 0])) / det
+    return ca.inv(A)
 
 
 def _shift_stagewise(v: np.ndarray, layout: _Layout) -> np.ndarray:
@@ -476,10 +562,11 @@ class _Buffered:
             self._buf.set_res(i, memoryview(r))
 
     def __call__(self, *args) -> tuple[np.ndarray, ...]:
+        """Outputs as views of the buffers: valid until the next call (copy what you keep)."""
         for dst, src in zip(self._args, args):
             dst[...] = src
         self._trigger()
-        return tuple(r.copy() for r in self._res)
+        return tuple(self._res)
 
 
 def cache_dir() -> Path:
