@@ -48,7 +48,7 @@ FAILURE_POLICIES = ("fallback", "raise")
 SOLVER_OPTIONS: dict[str, dict[str, tuple[type, Any, str]]] = {
     "ipopt": {
         "max_iter": (int, 100, "iteration cap"),
-        "tol": (float, 1e-8, "IPOPT's convergence tolerance"),
+        "tol": (float, 1e-6, "IPOPT's convergence tolerance"),
         "acceptable_tol": (float, 1e-5, "tolerance for 'solved to acceptable level'"),
         "mu_init": (float, 1e-3, "initial barrier parameter (small: warm start)"),
         "warm_start": (bool, True, "warm_start_init_point with the previous multipliers"),
@@ -56,9 +56,9 @@ SOLVER_OPTIONS: dict[str, dict[str, tuple[type, Any, str]]] = {
     },
     "fatrop": {
         "max_iter": (int, 100, "iteration cap"),
-        "tol": (float, 1e-8, "fatrop's convergence tolerance"),
+        "tol": (float, 1e-6, "fatrop's convergence tolerance"),
         "mu_init": (float, 1e-3, "initial barrier parameter"),
-        "warm_start": (bool, True, "warm start from the previous multipliers"),
+        "warm_start": (bool, True, "pass the previous multipliers"),
         "jit": (bool, False, "compile the NLP functions with CasADi's JIT"),
     },
     "sqp": {
@@ -72,6 +72,8 @@ SOLVER_OPTIONS: dict[str, dict[str, tuple[type, Any, str]]] = {
     },
 }
 RTI_QP_SOLVERS = ("qrqp", "osqp", "hpipm", "daqp")
+#: Relative excess over the torque bound taken as solver round-off (see NonlinearMPC._honour_bounds).
+BOUND_ROUNDOFF = 1e-8
 #: KKT tolerance with which an RTI QP counts as solved (scaled variables).
 RTI_KKT_TOL = 1e-6
 
@@ -229,6 +231,7 @@ class NonlinearMPC:
             lbw[k * lay.stage + NX + NU + np.arange(lay.nslack)] = 0.0
         self._lbw, self._ubw = lbw, ubw
         self.cost_function = ca.Function("cost", [w, self._p], [self._f])
+        self._g_function = ca.Function("constraints", [w, self._p], [self._g])
 
     def _build_guess(self) -> None:
         """guess(w_prev, t, cold) -> linearisation point / initial guess (one Function)."""
@@ -266,8 +269,6 @@ class NonlinearMPC:
             self._solver = ca.nlpsol("nmpc", "ipopt", nlp, {**common, "ipopt": ipopt})
         elif solver == "fatrop":
             fat = {"print_level": 0, "max_iter": o["max_iter"], "tol": o["tol"], "mu_init": o["mu_init"]}
-            if o["warm_start"]:
-                fat.update({"warm_start_init_point": True})
             self._solver = ca.nlpsol("nmpc", "fatrop", nlp, {**common, "structure_detection": "auto",
                                                             "equality": self._equality, "fatrop": fat,
                                                             "debug": False})
@@ -310,13 +311,11 @@ class NonlinearMPC:
         # solution satisfies the bounds it is the QP's optimum (convex QP); else the
         # feedback phase falls back to the general QP solver.
         self._riccati = not self.layout.nslack and not np.isfinite(self.config.wheel_speed_limit)
-        M, m = self._riccati_solution(Hb, qb, Ab, gb) if self._riccati else (ca.SX.zeros(lay.nw, NX),
-                                                                              ca.SX.zeros(lay.nw))
-        self._prep = ca.Function("rti_prep", [w_prev, t, cold], [wbar, Hb, qb, Ab, gb, fb, phi_ref0, M, m],
+        gains = self._riccati_gains(Hb, qb, Ab, gb) if self._riccati else ca.SX.zeros(1)
+        self._prep = ca.Function("rti_prep", [w_prev, t, cold], [wbar, Hb, qb, Ab, gb, fb, phi_ref0, gains],
                                  ["w_prev", "t", "cold"],
-                                 ["w_lin", "H", "q", "A", "g", "cost_lin", "phi_ref0", "M", "m"])
+                                 ["w_lin", "H", "q", "A", "g", "cost_lin", "phi_ref0", "gains"])
         self._H_sp, self._A_sp = Hb.sparsity(), Ab.sparsity()
-        self._H_rows, self._H_cols = (np.array(v) for v in self._H_sp.get_triplet())
 
         qp_name = self.options["qp_solver"]
         qp_opts: dict[str, Any] = {"error_on_fail": False}
@@ -334,29 +333,35 @@ class NonlinearMPC:
         m_H, m_A = ca.MX.sym("H", self._H_sp), ca.MX.sym("A", self._A_sp)
         m_q, m_g = ca.MX.sym("q", lay.nw), ca.MX.sym("g", self._lbg.size)
         m_x = ca.MX.sym("x_meas", NX)
-        m_lx, m_la = ca.MX.sym("lam_x", lay.nw), ca.MX.sym("lam_a", self._lbg.size)
         lbw, ubw = ca.MX(ca.DM(self._lbw)), ca.MX(ca.DM(self._ubw))
         lo = ca.vertcat(m_x - m_w[:NX], (lbw - m_w)[NX:])
         hi = ca.vertcat(m_x - m_w[:NX], (ubw - m_w)[NX:])
         lba, uba = ca.DM(self._lbg) - m_g, ca.DM(self._ubg) - m_g
-        sol = self._qp(h=m_H, g=m_q, a=m_A, lba=lba, uba=uba, lbx=lo, ubx=hi, lam_x0=m_lx, lam_a0=m_la)
+        # No dual warm start: qrqp embedded in a Function failed with shifted multipliers in
+        # tests (it succeeds with the same multipliers called directly); cold duals are robust.
+        sol = self._qp(h=m_H, g=m_q, a=m_A, lba=lba, uba=uba, lbx=lo, ubx=hi)
         # The QP's own stats are not reachable from inside a Function: check its KKT conditions here.
         dw, Adw = sol["x"], ca.mtimes(m_A, sol["x"])
         primal = ca.mmax(ca.vertcat(ca.fmax(0, lba - Adw), ca.fmax(0, Adw - uba),
                                     ca.fmax(0, lo - dw), ca.fmax(0, dw - hi)))
         dual = ca.norm_inf(ca.mtimes(m_H, dw) + m_q + ca.mtimes(m_A.T, sol["lam_a"]) + sol["lam_x"])
         self._feedback = ca.Function(
-            "rti_feedback", [m_w, m_H, m_q, m_A, m_g, m_x, m_lx, m_la],
-            [m_w + dw, sol["cost"], sol["lam_x"], sol["lam_a"], primal, dual],
-            ["w_lin", "H", "q", "A", "g", "x_meas", "lam_x0", "lam_a0"],
-            ["w", "cost", "lam_x", "lam_a", "primal_residual", "dual_residual"])
+            "rti_feedback", [m_w, m_H, m_q, m_A, m_g, m_x],
+            [m_w + dw, sol["cost"], primal, dual],
+            ["w_lin", "H", "q", "A", "g", "x_meas"],
+            ["w", "cost", "primal_residual", "dual_residual"])
+        self._sweep = self._build_sweep() if self._riccati else None
         if self.options["codegen"]:
             self._prep = compile_function(self._prep)
+            self._sweep = compile_function(self._sweep) if self._riccati else None
         self._prep_buf = _Buffered(self._prep)
         self._feedback_buf = _Buffered(self._feedback)
+        self._sweep_buf = _Buffered(self._sweep) if self._riccati else None
 
-    def _riccati_solution(self, H: ca.SX, q: ca.SX, A: ca.SX, g: ca.SX) -> tuple[ca.SX, ca.SX]:
-        """Riccati recursion for the equality-constrained RTI QP; returns (M, m) with dw = M e0 + m.
+    def _riccati_gains(self, H: ca.SX, q: ca.SX, A: ca.SX, g: ca.SX) -> ca.SX:
+        """Riccati recursion for the equality-constrained RTI QP: per stage (K, k, A, B, c), flattened.
+
+        The feedback is du_k = K_k dx_k + k_k along dx_{k+1} = A_k dx_k + B_k du_k + c_k.
 
         The stage blocks are sliced out of the same H, q, J_g and g(w_lin) that the
         general QP receives. Gap rows k: x_{k+1} - F(x_k, u_k), so
@@ -383,21 +388,47 @@ class NonlinearMPC:
             P = Qxx + ca.mtimes(Qux.T, K)
             P = 0.5 * (P + P.T)
             p = qx + ca.mtimes(Qux.T, kff)
-        # Forward sweep, affine in e0: carry [dx | 1] as a 5 x 6 matrix.
-        dx = ca.horzcat(ca.SX.eye(NX), ca.SX.zeros(NX, 1))
-        dw = [None] * self.layout.nw
+        return ca.densify(ca.vertcat(*[ca.vertcat(ca.vec(ca.densify(gains[k][0])), ca.densify(gains[k][1]),
+                                                  ca.vec(ca.densify(Ak[k])), ca.vec(ca.densify(Bk[k])),
+                                                  ca.densify(ck[k])) for k in range(N)]))
+
+    def _build_sweep(self) -> ca.Function:
+        """Feedback phase of the Riccati path: forward sweep from the measured state.
+
+        ``(gains, x_meas, w_lin, H, q, cost_lin) -> (w, max |s|, cost)``.
+        """
+        N, lay = self.config.horizon, self.layout
+        per = NU * NX + NU + NX * NX + NX * NU + NX
+        G, x_meas = ca.SX.sym("gains", per * N), ca.SX.sym("x_meas", NX)
+        wl, q, f_lin = ca.SX.sym("w_lin", lay.nw), ca.SX.sym("q", lay.nw), ca.SX.sym("cost_lin")
+        H = ca.SX.sym("H", self._H_sp)
+        dx = x_meas - wl[:NX]
+        dw = [None] * lay.nw
         for k in range(N):
-            K, kff = gains[k]
-            du = ca.mtimes(K, dx) + ca.horzcat(ca.SX.zeros(NU, NX), kff)
-            for j, i in enumerate(xi[k]):
-                dw[i] = dx[j, :]
-            for j, i in enumerate(si[k]):
-                dw[i] = du[j, :]
-            dx = ca.mtimes(Ak[k], dx) + ca.mtimes(Bk[k], du) + ca.horzcat(ca.SX.zeros(NX, NX), ck[k])
-        for j, i in enumerate(xi[N]):
-            dw[i] = dx[j, :]
-        D = ca.vertcat(*dw)
-        return ca.densify(D[:, :NX]), ca.densify(D[:, NX])
+            o = k * per
+            K = ca.reshape(G[o:o + NU * NX], NU, NX)
+            o += NU * NX
+            kff = G[o:o + NU]
+            o += NU
+            A = ca.reshape(G[o:o + NX * NX], NX, NX)
+            o += NX * NX
+            B = ca.reshape(G[o:o + NX * NU], NX, NU)
+            o += NX * NU
+            c = G[o:o + NX]
+            du = ca.mtimes(K, dx) + kff
+            for j, i in enumerate(self._xi[k]):
+                dw[i] = dx[j]
+            for j, i in enumerate(self._si[k]):
+                dw[i] = du[j]
+            dx = ca.mtimes(A, dx) + ca.mtimes(B, du) + c
+        for j, i in enumerate(self._xi[N]):
+            dw[i] = dx[j]
+        dw = ca.vertcat(*dw)
+        w = wl + dw
+        s_max = ca.mmax(ca.fabs(w[self._si.ravel()]))
+        cost = f_lin + 0.5 * ca.mtimes([dw.T, H, dw]) + ca.dot(q, dw)
+        return ca.Function("rti_sweep", [G, x_meas, wl, H, q, f_lin], [w, s_max, cost],
+                           ["gains", "x_meas", "w_lin", "H", "q", "cost_lin"], ["w", "s_max", "cost"])
 
     # ------------------------------------------------------------------ stepping
     def reset(self) -> None:
@@ -408,8 +439,6 @@ class NonlinearMPC:
         self._t_prev: float | None = None
         self._cold = True
         self._prepared: tuple[float, tuple] | None = None
-        self._lam_qp_x = np.zeros(self.layout.nw)
-        self._lam_qp_a = np.zeros(self._lbg.size)
         self.failures = 0
 
     def _is_cold(self, t: float) -> float:
@@ -447,6 +476,8 @@ class NonlinearMPC:
         else:
             w, iters, message, status, cost = self._full_step(x_al, t)
         if status.ok:
+            w, status, message = self._honour_bounds(w, status, message)
+        if status.ok:
             self._w_prev, self._t_prev, self._cold = w, t, False
             u_pred = w[self._si] * self.problem.u_scale
             x_pred = w[self._xi].copy()
@@ -480,14 +511,27 @@ class NonlinearMPC:
             return w0, 0, f"exception: {err}", Status.FAILED_FALLBACK, np.nan
         stats = self._solver.stats()
         w = np.asarray(sol["x"]).ravel()
-        status = self._classify(stats, w)
+        status = self._classify(stats, w, p, x)
         iters, message = stats.get("iter_count", 0), stats.get("return_status", "")
         if not status.ok:
             return w0, iters, message, status, np.nan
         self._lam_x, self._lam_g = np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel()
         return w, iters, message, status, float(sol["f"])
 
-    def _classify(self, stats: Mapping[str, Any], w: np.ndarray) -> Status:
+    def _honour_bounds(self, w: np.ndarray, status: Status, message: str) -> tuple[np.ndarray, Status, str]:
+        """Inputs beyond the torque bound by solver round-off (<= 1e-8 relative) are put on the bound,
+        and the message says so (as IPOPT's honor_original_bounds does); larger excesses are failures."""
+        bound = self.problem.s_bound
+        excess = float(np.abs(w[self._si]).max()) - bound
+        if excess <= 0:
+            return w, status, message
+        if excess <= BOUND_ROUNDOFF * bound:
+            w = w.copy()
+            w[self._si] = np.clip(w[self._si], -bound, bound)
+            return w, status, f"{message}; inputs within {excess * self.problem.u_scale:.1e} N m of the bound put on it"
+        return w, Status.FAILED_FALLBACK, f"{message}; inputs exceed the bound by {excess * self.problem.u_scale:.3g} N m"
+
+    def _classify(self, stats: Mapping[str, Any], w: np.ndarray, p: np.ndarray, x: np.ndarray) -> Status:
         ret = str(stats.get("return_status", ""))
         if "nfeasib" in ret:
             return Status.INFEASIBLE_FALLBACK
@@ -496,32 +540,30 @@ class NonlinearMPC:
         if stats.get("success", False):
             return Status.SOLVED
         if ret in ("Solved_To_Acceptable_Level", "Maximum_Iterations_Exceeded", "Search_Direction_Becomes_Too_Small",
-                   "Maximum_Iterations_Reached", "1", "max_iter") and self._feasible(w):
+                   "Maximum_Iterations_Reached", "1", "max_iter") and self._feasible(w, p, x):
             return Status.SOLVED_INEXACT
         return Status.FAILED_FALLBACK
 
-    def _feasible(self, w: np.ndarray, tol: float = 1e-6) -> bool:
-        s = w[self._si]
-        return bool(np.all(np.abs(s) <= self.problem.s_bound + tol))
+    def _feasible(self, w: np.ndarray, p: np.ndarray, x: np.ndarray, tol: float = 1e-6) -> bool:
+        """Input bounds, x_0 = x and every constraint (gaps, path) hold to ``tol``."""
+        if np.any(np.abs(w[self._si]) > self.problem.s_bound) or np.abs(w[:NX] - x).max() > tol:
+            return False
+        g = np.asarray(self._g_function(w, p)).ravel()
+        return bool(np.all(g >= self._lbg - tol) and np.all(g <= self._ubg + tol))
 
     def _rti_step(self, x: np.ndarray, t: float):
-        _, cold, (wbar, H, q, A, g, f_lin, _phi, M, m) = self._prepared
+        _, cold, (wbar, H, q, A, g, f_lin, _phi, gains) = self._prepared
         self._prepared = None
         if self._riccati:
-            dw = M.reshape(NX, -1).T @ (x - wbar[:NX]) + m  # column-major nonzeros of M
-            s = wbar[self._si] + dw[self._si]
-            if np.all(np.isfinite(dw)) and np.all(np.abs(s) <= self.problem.s_bound):
-                cost = float(f_lin[0]) + 0.5 * float(np.sum(H * dw[self._H_rows] * dw[self._H_cols])) + q @ dw
-                return wbar + dw, 1, "Riccati solution, input bounds inactive", Status.SOLVED, cost
-        w, cost, lam_x, lam_a, primal, dual = self._feedback_buf(
-            wbar, H, q, A, g, x, self._lam_qp_x, self._lam_qp_a)
+            w, s_max, cost = self._sweep_buf(gains, x, wbar, H, q, f_lin)
+            if s_max[0] <= self.problem.s_bound and np.isfinite(cost[0]):  # NaN fails both
+                return w.copy(), 1, "Riccati solution, input bounds inactive", Status.SOLVED, float(cost[0])
+        w, cost, primal, dual = self._feedback_buf(wbar, H, q, A, g, x)
         finite = bool(np.all(np.isfinite(w)) and np.isfinite(primal[0]) and np.isfinite(dual[0]))
         tol = RTI_KKT_TOL * (1.0 + float(np.abs(q).max()))
         message = f"QP KKT residuals: primal {primal[0]:.2e}, dual {dual[0]:.2e}"
         if finite and primal[0] <= RTI_KKT_TOL and dual[0] <= tol:
             status = Status.SOLVED
-            self._lam_qp_x = _shift_stagewise(lam_x, self.layout)
-            self._lam_qp_a = lam_a
         elif finite and dual[0] <= tol:
             status = Status.INFEASIBLE_FALLBACK
         else:
@@ -538,14 +580,6 @@ def _inv_small(A: ca.SX) -> ca.SX:
         det = A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]
         return ca.vertcat(ca.horzcat(A[1, 1], -A[0, 1]), ca.horzcat(-A[1, 0], A[0, 0])) / det
     return ca.inv(A)
-
-
-def _shift_stagewise(v: np.ndarray, layout: _Layout) -> np.ndarray:
-    """Shift a stage-wise vector by one stage (multipliers of simple bounds)."""
-    out = v.copy()
-    st = layout.stage
-    out[: (layout.N - 1) * st] = v[st: layout.N * st]
-    return out
 
 
 class _Buffered:

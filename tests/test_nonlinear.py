@@ -1,0 +1,263 @@
+"""Nonlinear MPC: independent LTV answer, feedforward, bounds, failure policy, solvers agreeing."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from models import Plant, diff_drive, figure_eight, sample_reference, zoh_feedforward
+from mpc import MPCConfig, NonlinearMPC, SolverFailure, Status
+from mpc.nonlinear import SOLVERS
+
+MODEL = diff_drive()
+REF = figure_eight()
+CFG = MPCConfig()
+OFFSET = np.array([0.05, -0.05, 0.2, 0.0, 0.0])
+
+
+def reference_state(t: float) -> np.ndarray:
+    return sample_reference(MODEL, REF, [t]).state[0]
+
+
+def ltv_first_input(ctrl: NonlinearMPC, x0: np.ndarray, t: float) -> np.ndarray:
+    """Unconstrained LTV optimum along (x_ref, u_ff) by dense least squares, written here independently."""
+    pr, N = ctrl.problem, ctrl.config.horizon
+    X_ref, U_ff = (np.asarray(a) for a in pr.horizon_reference(t))
+    X_ref[2] += 2 * np.pi * np.round((x0[2] - X_ref[2, 0]) / (2 * np.pi))
+    nx, nu = 5, 2
+    # dx_k = Phi_k dx_0 + sum_j G_kj du_j + d_k (d: accumulated defects of the reference)
+    Phi, G, d = [np.eye(nx)], [np.zeros((nx, nu * N))], [np.zeros(nx)]
+    for k in range(N):
+        A, B = (np.asarray(m) for m in pr.jacobians(X_ref[:, k], U_ff[:, k]))
+        defect = np.asarray(pr.F(X_ref[:, k], U_ff[:, k])).ravel() - X_ref[:, k + 1]
+        Gk = A @ G[-1]
+        Gk[:, nu * k: nu * (k + 1)] += B
+        Phi.append(A @ Phi[-1])
+        G.append(Gk)
+        d.append(A @ d[-1] + defect)
+    dx0 = x0 - X_ref[:, 0]
+    P = pr.terminal_matrix(X_ref[2, N])
+    rows, rhs = [], []
+    for k in range(N + 1):
+        W = _sqrt(P if k == N else pr.Q)
+        rows.append(W @ G[k])
+        rhs.append(-W @ (Phi[k] @ dx0 + d[k]))
+    Rs = _sqrt(pr.R)
+    for k in range(N):
+        sel = np.zeros((nu, nu * N))
+        sel[:, nu * k: nu * (k + 1)] = np.eye(nu)
+        rows.append(Rs @ sel)
+        rhs.append(np.zeros(nu))
+    du = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)[0]
+    return U_ff[:, 0] + du[:nu]
+
+
+def _sqrt(W):
+    w, V = np.linalg.eigh(W)
+    return (V * np.sqrt(np.clip(w, 0, None))).T
+
+
+@pytest.mark.parametrize("solver,rtol", [("ipopt", 2e-3), ("rti", 1e-8)])
+def test_first_input_matches_unconstrained_ltv_optimum(solver, rtol):
+    """RTI's first QP is linearised at (x_ref, u_ff): it is the LTV problem, so they agree to round-off.
+    IPOPT solves the nonlinear problem: it agrees to second order in the 1e-4 initial error."""
+    cfg = dataclasses.replace(CFG, torque_limit=np.inf)
+    options = {"tol": 1e-10} if solver == "ipopt" else {}
+    ctrl = NonlinearMPC(MODEL, REF, cfg, solver=solver, options=options)
+    t = 4.0
+    x0 = reference_state(t) + 1e-4 * np.array([1.0, -0.5, 2.0, 0.3, -1.0])
+    u = ctrl.step(x0, t).u
+    u_ltv = ltv_first_input(ctrl, x0, t)
+    u_ff = np.asarray(zoh_feedforward(MODEL, REF, cfg.dt)(t)).ravel()
+    np.testing.assert_allclose(u - u_ff, u_ltv - u_ff, rtol=rtol, atol=1e-14)
+    assert np.abs(u - u_ff).max() > 1e-6  # the check is not vacuous
+
+
+def test_on_reference_torques_stay_near_feedforward():
+    """Exact reference, nominal plant, start on the reference: corrections < 1 % of the peak feedforward."""
+    ctrl = NonlinearMPC(MODEL, REF, CFG, solver="rti")
+    plant = Plant(MODEL, CFG.dt)
+    ff = zoh_feedforward(MODEL, REF, CFG.dt)
+    peak = np.abs(sample_reference(MODEL, REF, np.arange(910) * CFG.dt).torque).max()
+    x = reference_state(0.0)
+    worst = 0.0
+    for k in range(300):
+        t = k * CFG.dt
+        r = ctrl.step(x, t)
+        assert r.status is Status.SOLVED
+        worst = max(worst, np.abs(r.u - np.asarray(ff(t)).ravel()).max())
+        x = plant.step(x, r.u)
+    assert worst < 0.01 * peak
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_solvers_agree_and_respect_bounds_under_saturation(solver):
+    cfg = dataclasses.replace(CFG, torque_limit=1.0e-3, horizon=10)
+    ctrl = NonlinearMPC(MODEL, REF, cfg, solver=solver)
+    plant = Plant(MODEL, cfg.dt)
+    x = reference_state(0.0) + OFFSET
+    us, statuses = [], []
+    for k in range(60):
+        r = ctrl.step(x, k * cfg.dt)
+        assert r.x_pred.shape == (11, 5) and r.u_pred.shape == (10, 2)
+        us.append(r.u)
+        statuses.append(r.status)
+        x = plant.step(x, r.u)
+    us = np.array(us)
+    assert np.abs(us).max() <= 1.0e-3  # exactly, nothing beyond the bound
+    assert np.isclose(np.abs(us).max(), 1.0e-3, rtol=1e-6)  # the bound was active
+    assert all(s.ok for s in statuses)
+    ref_ctrl = NonlinearMPC(MODEL, REF, cfg, solver="ipopt", options={"tol": 1e-9})
+    u0 = ref_ctrl.step(reference_state(0.0) + OFFSET, 0.0).u
+    u0_solver = NonlinearMPC(MODEL, REF, cfg, solver=solver).step(reference_state(0.0) + OFFSET, 0.0).u
+    if solver != "rti":  # a full solve converges to the same optimum
+        np.testing.assert_allclose(u0_solver, u0, atol=1e-7)
+
+
+def test_rti_closed_loop_cost_close_to_full_solve():
+    """RTI's closed-loop cost within 5 % of IPOPT's (2 s from the offset start)."""
+    costs = {}
+    for solver in ("ipopt", "rti"):
+        ctrl = NonlinearMPC(MODEL, REF, CFG, solver=solver)
+        plant = Plant(MODEL, CFG.dt)
+        x = reference_state(0.0) + OFFSET
+        total = 0.0
+        for k in range(60):
+            t = k * CFG.dt
+            r = ctrl.step(x, t)
+            e = x - reference_state(t)
+            e[2] = np.angle(np.exp(1j * e[2]))
+            du = r.u - np.asarray(zoh_feedforward(MODEL, REF, CFG.dt)(t)).ravel()
+            total += e @ CFG.Q @ e + du @ CFG.R @ du
+            x = plant.step(x, r.u)
+        costs[solver] = total
+    assert abs(costs["rti"] - costs["ipopt"]) <= 0.05 * costs["ipopt"]
+
+
+def test_heading_in_any_branch_gives_the_same_input():
+    x = reference_state(2.0) + OFFSET
+    a = NonlinearMPC(MODEL, REF, CFG, solver="ipopt").step(x, 2.0)
+    x2 = x.copy()
+    x2[2] += 4 * np.pi
+    b = NonlinearMPC(MODEL, REF, CFG, solver="ipopt").step(x2, 2.0)
+    np.testing.assert_allclose(b.u, a.u, atol=1e-9)
+    np.testing.assert_allclose(b.x_pred[:, 2] - 4 * np.pi, a.x_pred[:, 2], atol=1e-7)
+    assert b.x_pred[0, 2] == pytest.approx(x2[2])
+
+
+def test_iteration_cap_zero_falls_back_and_loop_finishes():
+    ctrl = NonlinearMPC(MODEL, REF, CFG, solver="ipopt", options={"max_iter": 0})
+    ff = zoh_feedforward(MODEL, REF, CFG.dt)
+    plant = Plant(MODEL, CFG.dt)
+    x = reference_state(0.0) + OFFSET
+    for k in range(5):
+        r = ctrl.step(x, k * CFG.dt)
+        assert r.status is Status.FAILED_FALLBACK
+        assert r.failures == k + 1
+        np.testing.assert_allclose(r.u, np.clip(np.asarray(ff(k * CFG.dt)).ravel(), -CFG.torque_limit,
+                                                CFG.torque_limit))
+        x = plant.step(x, r.u)
+    with pytest.raises(SolverFailure, match="nmpc-ipopt failed"):
+        NonlinearMPC(MODEL, REF, CFG, solver="ipopt", options={"max_iter": 0},
+                     on_failure="raise").step(reference_state(0.0) + OFFSET, 0.0)
+
+
+def test_fallback_uses_shifted_previous_plan():
+    ctrl = NonlinearMPC(MODEL, REF, CFG, solver="ipopt")
+    x = reference_state(0.0) + OFFSET
+    first = ctrl.step(x, 0.0)
+    ctrl.options["max_iter"] = 0
+    ctrl._build_full_solver()
+    second = ctrl.step(x, CFG.dt)
+    assert second.status is Status.FAILED_FALLBACK
+    np.testing.assert_allclose(second.u, first.u_pred[1])
+
+
+def test_rti_qp_failure_falls_back():
+    """QP iteration cap 0 with an active bound: the Riccati path is refused, the QP fails, fallback."""
+    cfg = dataclasses.replace(CFG, torque_limit=2e-4)
+    ctrl = NonlinearMPC(MODEL, REF, cfg, solver="rti", options={"max_qp_iter": 0})
+    r = ctrl.step(reference_state(0.0) + OFFSET, 0.0)
+    assert r.status in (Status.FAILED_FALLBACK, Status.INFEASIBLE_FALLBACK)
+    assert np.abs(r.u).max() <= 2e-4
+
+
+def test_bad_inputs_rejected_before_the_solver():
+    ctrl = NonlinearMPC(MODEL, REF, CFG, solver="rti")
+    with pytest.raises(ValueError, match="x must be finite"):
+        ctrl.step([0, 0, np.nan, 0, 0], 0.0)
+    with pytest.raises(ValueError, match="x must have 5 entries"):
+        ctrl.step([0, 0, 0], 0.0)
+    with pytest.raises(ValueError, match="t must be a finite"):
+        ctrl.step(np.zeros(5), float("nan"))
+    with pytest.raises(ValueError, match=r"unknown option\(s\) \['maxiter'\].*allowed"):
+        NonlinearMPC(MODEL, REF, CFG, solver="ipopt", options={"maxiter": 3})
+    with pytest.raises(ValueError, match=r"solver='snopt'"):
+        NonlinearMPC(MODEL, REF, CFG, solver="snopt")
+    with pytest.raises(ValueError, match="option 'tol' of solver 'ipopt' must be"):
+        NonlinearMPC(MODEL, REF, CFG, solver="ipopt", options={"tol": "small"})
+    with pytest.raises(ValueError, match="on_failure"):
+        NonlinearMPC(MODEL, REF, CFG, on_failure="ignore")
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    ({"horizon": 0}, "horizon"),
+    ({"dt": -0.1}, "dt"),
+    ({"Q": np.ones((4, 4))}, "Q must be 5 x 5"),
+    ({"Q": -np.eye(5)}, "positive semidefinite"),
+    ({"R": np.zeros((2, 2))}, "R must be positive definite"),
+    ({"R": np.array([[1.0, 2.0], [0.0, 1.0]])}, "symmetric"),
+    ({"Q_terminal": np.full((5, 5), np.nan)}, "finite"),
+    ({"torque_limit": 0.0}, "torque_limit"),
+    ({"state_upper": [1, 2, 3]}, "state_upper"),
+    ({"integrator": "rk45"}, "integrator"),
+    ({"feedforward_rule": "end"}, "feedforward_rule"),
+])
+def test_config_validation(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        MPCConfig(**kwargs)
+
+
+def test_feedforward_switch_and_reset():
+    off = NonlinearMPC(MODEL, REF, dataclasses.replace(CFG, feedforward=False), solver="ipopt")
+    X_ref, U_ff = (np.asarray(a) for a in off.problem.horizon_reference(1.0))
+    assert np.all(U_ff == 0)
+    on = NonlinearMPC(MODEL, REF, CFG, solver="ipopt")
+    x = reference_state(1.0)
+    assert np.abs(on.step(x, 1.0).u - off.step(x, 1.0).u).max() > 1e-5  # feedforward changes the answer
+    first = on.step(x, 1.0 + CFG.dt)
+    on.reset()
+    assert on.failures == 0 and on._cold
+
+
+def test_wheel_speed_and_soft_state_bounds():
+    samples = sample_reference(MODEL, REF, np.arange(910) * CFG.dt)
+    need = np.array([np.abs(np.asarray(MODEL.wheel_speeds(s)).ravel()).max() for s in samples.state])
+    # where the needed wheel speed grows fastest over a horizon; the limit halfway up
+    k = int(np.argmax(need[10:] - need[:-10]))
+    wheel_limit = 0.5 * (need[k] + need[k + 10])
+    v_limit = samples.state[k: k + 11, 3].max() - 0.002
+    cfg = dataclasses.replace(CFG, wheel_speed_limit=wheel_limit, horizon=10,
+                              state_upper=[np.inf, np.inf, np.inf, v_limit, np.inf])
+    x = samples.state[k]
+    for solver in ("ipopt", "rti"):  # rti: the general QP path (state constraints present)
+        ctrl = NonlinearMPC(MODEL, REF, cfg, solver=solver)
+        r = ctrl.step(x, samples.t[k])
+        assert r.status.ok, r.message
+        speeds = np.array([np.asarray(MODEL.wheel_speeds(xk)).ravel() for xk in r.x_pred[1:]])
+        assert np.abs(speeds).max() <= wheel_limit + 1e-6
+        assert np.abs(speeds).max() >= wheel_limit - 1e-3  # the limit is active
+        assert r.x_pred[:, 3].max() <= v_limit + 1e-4  # soft bound nearly met (large penalty)
+    assert not ctrl._riccati
+
+
+@pytest.mark.slow
+def test_codegen_matches_interpreted():
+    cfg = dataclasses.replace(CFG, horizon=5)
+    plain = NonlinearMPC(MODEL, REF, cfg, solver="rti")
+    compiled = NonlinearMPC(MODEL, REF, cfg, solver="rti", options={"codegen": True})
+    x = reference_state(0.5) + OFFSET
+    for k in range(3):
+        a, b = plain.step(x, 0.5 + k * cfg.dt), compiled.step(x, 0.5 + k * cfg.dt)
+        np.testing.assert_allclose(b.u, a.u, rtol=1e-10, atol=1e-15)
+        np.testing.assert_allclose(b.x_pred, a.x_pred, rtol=1e-10, atol=1e-12)
