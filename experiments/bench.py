@@ -1,0 +1,159 @@
+"""Benchmark: per-step controller time and tracking for every solver and horizon.
+
+``python -m experiments bench`` runs the closed loop on the figure-eight from
+the reference start offset by (+0.05 m, -0.05 m, +0.2 rad), on the nominal
+CVODES plant, for each controller variant and horizon N, and prints per-step
+controller time (median, p95, max), iterations, failures, the RMS position
+error after the first 2 s and the closed-loop cost (relative to IPOPT's at
+the same N). It writes the table as JSON. Times are wall-clock seconds inside
+``step`` measured in one process; quote medians and ratios from one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from models import diff_drive, figure_eight
+from mpc import MPCConfig, NonlinearMPC
+
+from .metrics import compute_metrics
+from .runner import run_closed_loop, sample_count, start_state
+
+#: Variant name -> (constructor kind, solver, options).
+VARIANTS = {
+    "ipopt": ("nmpc", "ipopt", {}),
+    "fatrop": ("nmpc", "fatrop", {}),
+    "sqp": ("nmpc", "sqp", {}),
+    "rti": ("nmpc", "rti", {}),
+    "rti-codegen": ("nmpc", "rti", {"codegen": True}),
+    "lmpc": ("lmpc", None, {}),
+}
+OFFSET = (0.05, -0.05, 0.2)
+
+
+def make_variant(name: str, config: MPCConfig):
+    """Controller of benchmark variant ``name`` on the nominal model and the figure-eight."""
+    kind, solver, options = VARIANTS[name]
+    model, reference = diff_drive(), figure_eight()
+    if kind == "lmpc":
+        from mpc.linear import LinearMPC
+
+        return LinearMPC(model, reference, config)
+    return NonlinearMPC(model, reference, config, solver=solver, options=options)
+
+
+def closed_loop_cost(record, config: MPCConfig) -> float:
+    """Sum over the run of |x - x_ref|_Q^2 + |u - u_ff|_R^2 (heading error wrapped)."""
+    e = np.array(record.state[:-1] - record.reference_state[:-1])
+    e[:, 2] = np.angle(np.exp(1j * e[:, 2]))
+    du = record.u_command - record.u_feedforward
+    return float(np.einsum("ki,ij,kj->", e, config.Q, e) + np.einsum("ki,ij,kj->", du, config.R, du))
+
+
+def run_benchmark(variants: list[str], horizons: list[int], duration: float = 30.0,
+                  progress=None) -> list[dict]:
+    """One closed-loop run per (variant, N); returns one record per run."""
+    model, reference = diff_drive(), figure_eight()
+    rows = []
+    for N in horizons:
+        config = MPCConfig(horizon=N)
+        steps = sample_count(duration, config.dt)
+        x0 = start_state(model, reference, OFFSET)
+        for name in variants:
+            t_build = time.perf_counter()
+            ctrl = make_variant(name, config)
+            build_s = time.perf_counter() - t_build
+            rec = run_closed_loop(ctrl, model, reference, steps, config.dt, x0=x0,
+                                  torque_limit=config.torque_limit, controller_label=name)
+            m = compute_metrics(rec)
+            ms = 1e3 * np.asarray(rec.solve_time)
+            rows.append({
+                "variant": name, "horizon": N, "steps": rec.steps,
+                "median_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95)),
+                "max_ms": float(ms.max()), "iterations_median": float(np.median(rec.iterations)),
+                "failures": rec.failures, "rms_position_error_after_2s_m": m.rms_position_error_after_2s_m,
+                "max_abs_torque_nm": m.max_abs_torque_nm, "closed_loop_cost": closed_loop_cost(rec, config),
+                "build_s": build_s,
+            })
+            if progress is not None:
+                progress(rows[-1])
+    for row in rows:
+        base = [r for r in rows if r["variant"] == "ipopt" and r["horizon"] == row["horizon"]]
+        row["cost_vs_ipopt"] = row["closed_loop_cost"] / base[0]["closed_loop_cost"] if base else float("nan")
+    for row in rows:
+        n20 = [r for r in rows if r["variant"] == row["variant"] and r["horizon"] == 20]
+        row["median_vs_N20"] = row["median_ms"] / n20[0]["median_ms"] if n20 else float("nan")
+    return rows
+
+
+def format_rows(rows: list[dict]) -> str:
+    """Fixed-width table of the benchmark records."""
+    head = (f"{'variant':<12}{'N':>4}{'median ms':>11}{'p95 ms':>9}{'max ms':>9}{'iters':>7}{'fail':>6}"
+            f"{'rms>2s mm':>11}{'cost/ipopt':>12}{'med/N20':>9}")
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        lines.append(f"{r['variant']:<12}{r['horizon']:>4}{r['median_ms']:>11.3f}{r['p95_ms']:>9.3f}"
+                     f"{r['max_ms']:>9.3f}{r['iterations_median']:>7.1f}{r['failures']:>6d}"
+                     f"{1e3 * r['rms_position_error_after_2s_m']:>11.4f}{r['cost_vs_ipopt']:>12.4f}"
+                     f"{r['median_vs_N20']:>9.2f}")
+    return "\n".join(lines)
+
+
+def _list(kind, choices=None):
+    def parse(text: str):
+        items = [kind(s) for s in text.split(",") if s.strip()]
+        if choices is not None:
+            bad = [s for s in items if s not in choices]
+            if bad:
+                raise argparse.ArgumentTypeError(f"unknown {bad}; valid: {', '.join(choices)}")
+        return items
+    return parse
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of the ``bench`` subcommand."""
+    parser.add_argument("--variants", type=_list(str, tuple(VARIANTS)), default=list(VARIANTS),
+                        help=f"comma-separated, from {', '.join(VARIANTS)} (default: all)")
+    parser.add_argument("--horizons", type=_list(int), default=[10, 20, 40, 80],
+                        help="comma-separated horizons N (default: 10,20,40,80)")
+    parser.add_argument("--duration", type=float, default=30.0, help="simulated seconds per run (default 30)")
+    parser.add_argument("--out", default="results", help="output folder for bench.json (default: results/)")
+    parser.add_argument("--quiet", action="store_true", help="print nothing")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the benchmark from parsed arguments; returns the exit code."""
+    if not args.duration > 0:
+        print(f"--duration must be positive; got {args.duration}", file=sys.stderr)
+        return 2
+    if any(n < 1 for n in args.horizons):
+        print(f"--horizons must be positive integers; got {args.horizons}", file=sys.stderr)
+        return 2
+
+    def progress(row):
+        if not args.quiet:
+            print(f"  {row['variant']:<12} N={row['horizon']:<3} median {row['median_ms']:.3f} ms",
+                  file=sys.stderr, flush=True)
+
+    rows = run_benchmark(args.variants, args.horizons, args.duration, progress)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "bench.json"
+    path.write_text(json.dumps(rows, indent=2))
+    if not args.quiet:
+        print(format_rows(rows))
+        print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    parser = argparse.ArgumentParser(description=__doc__)
+    add_arguments(parser)
+    sys.exit(run(parser.parse_args()))
+
