@@ -1,11 +1,154 @@
-"""Command line: ``python -m experiments <command>`` (alias ``wmr-mpc``)."""
+"""Command line: ``python -m experiments <command>`` (alias ``wmr-mpc``).
+
+Commands:
+
+- ``compare``: open loop, NMPC and linearised MPC on the scenarios; a table and
+  ``summary.json``, ``summary.csv``, trajectories and figures in ``--out``;
+- ``track``: one controller on one scenario, the same outputs;
+- ``openloop``: the textbook's open-loop experiment (Example 2.11);
+- ``bench``: solver timings (when ``experiments.bench`` is installed).
+"""
 
 from __future__ import annotations
 
 import argparse
+import importlib
+import math
 import sys
+import time
 from pathlib import Path
-from typing import Sequence
+from typing import Sequence, TextIO
+
+_PROG = "python -m experiments"
+
+
+class UsageError(Exception):
+    """A bad name or file given on the command line (exit code 2)."""
+
+
+class ProgressBar:
+    """A one-line progress bar on ``stream``, shown only once a run takes longer than ``delay`` seconds.
+
+    Called as ``bar(done, total)`` (the runner's progress callback).
+    """
+
+    def __init__(self, label: str, stream: TextIO | None = None, delay: float = 1.5, width: int = 30) -> None:
+        self.label, self.stream, self.delay, self.width = label, stream or sys.stderr, delay, width
+        self._start = time.perf_counter()
+        self._last = -math.inf
+        self.shown = False
+
+    def __call__(self, done: int, total: int) -> None:
+        now = time.perf_counter()
+        elapsed = now - self._start
+        finished = done >= total
+        if elapsed < self.delay and not self.shown:
+            return
+        if not finished and now - self._last < 0.1:
+            return
+        self._last = now
+        filled = int(self.width * done / max(total, 1))
+        bar = "#" * filled + "-" * (self.width - filled)
+        self.stream.write(f"\r{self.label:<24} [{bar}] {done:>5}/{total} {elapsed:6.1f} s")
+        if finished:
+            self.stream.write("\n")
+        self.stream.flush()
+        self.shown = True
+
+
+def _positive_seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds; got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive number of seconds; got {text!r}")
+    return value
+
+
+def _name_list(text: str) -> list[str]:
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise argparse.ArgumentTypeError("expected one or more comma-separated names")
+    return list(dict.fromkeys(names))
+
+
+def _scenarios(args: argparse.Namespace, names: Sequence[str] | None):
+    """Scenarios named ``names`` (None: all built-in ones, or the file's with --config)."""
+    from dataclasses import replace
+
+    from .config import ConfigError, load_scenarios
+    from .scenarios import SCENARIOS
+
+    known = dict(SCENARIOS)
+    if args.config is not None:
+        try:
+            from_file = load_scenarios(args.config)
+        except ConfigError as err:
+            raise UsageError(str(err)) from None
+        known.update(from_file)
+        if names is None:
+            names = list(from_file)
+    names = list(SCENARIOS) if names is None else names
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise UsageError(f"unknown scenario(s) {', '.join(map(repr, unknown))}; valid: {', '.join(known)}")
+    chosen = [known[n] for n in names]
+    if args.seed is not None:
+        chosen = [replace(s, seed=args.seed) for s in chosen]
+    return chosen
+
+
+def _controllers(names: Sequence[str] | None) -> list[str]:
+    from .scenarios import CONTROLLERS, available_controllers
+
+    available = available_controllers()
+    if names is None:
+        return list(available)
+    unknown = [n for n in names if n not in CONTROLLERS]
+    if unknown:
+        raise UsageError(f"unknown controller(s) {', '.join(map(repr, unknown))}; valid: {', '.join(CONTROLLERS)}")
+    missing = [n for n in names if n not in available]
+    if missing:
+        raise UsageError(f"controller(s) {', '.join(missing)} not available: mpc.linear does not import yet")
+    return list(names)
+
+
+def _run(args: argparse.Namespace, scenario_names: Sequence[str] | None,
+         controller_names: Sequence[str] | None) -> int:
+    from .compare import format_table, run_comparison, write_outputs
+    from .scenarios import CONTROLLERS
+
+    scenarios = _scenarios(args, scenario_names)
+    controllers = _controllers(controller_names)
+    if not args.quiet and controller_names is None and len(controllers) < len(CONTROLLERS):
+        print("note: lmpc skipped (mpc.linear does not import yet)", file=sys.stderr)
+    say = (lambda *a: None) if args.quiet else print
+
+    def report(run) -> None:
+        m = run.metrics
+        say(f"{run.record.scenario}/{run.record.controller}: RMS error after 2 s "
+            f"{1e3 * m.rms_position_error_after_2s_m:.3g} mm, median solve {m.solve_time_median_ms:.3g} ms, "
+            f"failures {m.failures} ({run.build_time_s + run.run_time_s:.1f} s)")
+
+    start = time.perf_counter()
+    runs = run_comparison(scenarios, controllers, nmpc_solver=args.nmpc_solver, duration=args.duration,
+                          store_predictions=args.animate,
+                          progress=None if args.quiet else (lambda label: ProgressBar(label)), on_run=report)
+    elapsed = time.perf_counter() - start
+    files = write_outputs(runs, Path(args.out), animate=args.animate)
+    say("")
+    say(format_table([run.summary() for run in runs]))
+    say(f"\n{len(runs)} run(s) in {elapsed:.1f} s; wrote {len(files)} files to {args.out}")
+    return 0
+
+
+def _compare(args: argparse.Namespace) -> int:
+    return _run(args, args.scenarios, args.controllers)
+
+
+def _track(args: argparse.Namespace) -> int:
+    return _run(args, [args.scenario], [args.controller])
 
 
 def _openloop(args: argparse.Namespace) -> int:
@@ -26,24 +169,72 @@ def _openloop(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_run_options(p: argparse.ArgumentParser) -> None:
+    from mpc.nonlinear import SOLVERS
+
+    p.add_argument("--config", type=Path, metavar="FILE",
+                   help="TOML file of scenarios (see experiments/config.py); adds them to the built-in ones")
+    p.add_argument("--nmpc-solver", choices=SOLVERS, default="ipopt", help="solver of nmpc (default: ipopt)")
+    p.add_argument("--duration", type=_positive_seconds, metavar="SECONDS",
+                   help="simulate this long instead of the scenario's duration")
+    p.add_argument("--seed", type=int, help="seed for disturbances and noise (default: the scenario's)")
+    p.add_argument("--out", default="results", help="output folder (default: results/)")
+    p.add_argument("--animate", action="store_true", help="also write a GIF per run")
+    p.add_argument("--quiet", action="store_true", help="print nothing (no table, no progress bar)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the CLI."""
     from .openloop import OPENLOOP_MODES
+    from .scenarios import CONTROLLERS, SCENARIOS
 
-    parser = argparse.ArgumentParser(prog="python -m experiments", description=__doc__)
+    parser = argparse.ArgumentParser(prog=_PROG, description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("compare", help="compare controllers on scenarios (the main job)",
+                       description="Run the controllers on the scenarios; print a table and write results.")
+    p.add_argument("--scenarios", type=_name_list, metavar="A,B",
+                   help=f"comma-separated scenarios (default: all): {', '.join(SCENARIOS)}")
+    p.add_argument("--controllers", type=_name_list, metavar="A,B",
+                   help=f"comma-separated controllers (default: all): {', '.join(CONTROLLERS)}")
+    _add_run_options(p)
+    p.set_defaults(func=_compare, parser=p)
+
+    p = sub.add_parser("track", help="one controller on one scenario",
+                       description="Run one controller on one scenario; print its metrics and write results.")
+    p.add_argument("--controller", required=True, choices=CONTROLLERS)
+    p.add_argument("--scenario", required=True, metavar="NAME",
+                   help=f"a scenario: {', '.join(SCENARIOS)} (or one from --config)")
+    _add_run_options(p)
+    p.set_defaults(func=_track, parser=p)
+
     p = sub.add_parser("openloop", help="the textbook's open-loop experiment (Example 2.11)")
     p.add_argument("--mode", choices=OPENLOOP_MODES, default="book")
     p.add_argument("--out", default="results", help="output folder (default: results/)")
     p.add_argument("--quiet", action="store_true", help="print nothing")
-    p.set_defaults(func=_openloop)
+    p.set_defaults(func=_openloop, parser=p)
+
+    try:
+        bench = importlib.import_module("experiments.bench")
+    except ModuleNotFoundError as err:
+        if err.name != "experiments.bench":
+            raise
+    else:
+        p = sub.add_parser("bench", help="solver timings")
+        bench.add_arguments(p)
+        p.set_defaults(func=bench.run, parser=p)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns the process exit code."""
+    """Entry point; returns the process exit code (2 for bad names or files)."""
     args = build_parser().parse_args(argv)
-    return args.func(args)
+    try:
+        return args.func(args)
+    except UsageError as err:
+        args.parser.error(str(err))  # exits with status 2
+        return 2  # pragma: no cover
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,0 +1,212 @@
+"""Compare controllers on scenarios: run them, summarise, write tables, trajectories and figures.
+
+Files written by :func:`write_outputs` into the output folder:
+
+- ``summary.json`` (a list of records, one per run, keys :data:`SUMMARY_KEYS`
+  then extras) and ``summary.csv`` (the same rows);
+- ``<scenario>_<controller>.csv``: the trajectory of each run
+  (:data:`TRAJECTORY_HEADER`, one row per sample; inputs empty on the last);
+- per scenario: ``<scenario>_paths.png``, ``<scenario>_position_error.png``,
+  ``<scenario>_torques.png``; for all runs: ``solve_times.png``;
+- with animations: ``<scenario>_<controller>.gif``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from .animate import animate_run
+from .metrics import Metrics, compute_metrics, heading_error, position_error
+from .plots import plot_paths, plot_position_error, plot_solve_times, plot_torques
+from .runner import ClosedLoopRecord, ProgressCallback
+from .scenarios import Scenario, make_controller, run_scenario
+
+SUMMARY_KEYS = (
+    "controller", "scenario", "rms_position_error_m", "max_position_error_m", "final_position_error_m",
+    "rms_position_error_after_2s_m", "rms_heading_error_rad", "control_effort", "max_abs_torque_nm",
+    "bound_violations", "solve_time_median_ms", "solve_time_p95_ms", "solve_time_max_ms", "failures", "steps",
+)
+TRAJECTORY_HEADER = (
+    "t", "x_ref", "y_ref", "phi_ref", "x", "y", "phi", "v", "omega", "position_error", "heading_error",
+    "x_meas", "y_meas", "phi_meas", "v_meas", "omega_meas", "tau_r_cmd", "tau_l_cmd", "tau_r", "tau_l",
+    "dist_r", "dist_l", "clipped", "status", "solve_time_ms", "iterations",
+)
+
+
+@dataclass(frozen=True)
+class Run:
+    """One finished run: its record, metrics and the setting it came from.
+
+    Attributes
+    ----------
+    scenario : Scenario
+    record : ClosedLoopRecord
+    metrics : Metrics
+    controller_class : str
+        The controller's own name (e.g. ``nmpc-ipopt``).
+    build_time_s, run_time_s : float
+        Wall-clock seconds to build the controller and to run the loop.
+    """
+
+    scenario: Scenario
+    record: ClosedLoopRecord
+    metrics: Metrics
+    controller_class: str
+    build_time_s: float
+    run_time_s: float
+
+    def summary(self) -> dict[str, object]:
+        """The summary row: :data:`SUMMARY_KEYS` first, then extras."""
+        m = self.metrics.as_dict()
+        row: dict[str, object] = {"controller": self.record.controller, "scenario": self.record.scenario}
+        row.update({k: m[k] for k in SUMMARY_KEYS[2:]})
+        row.update({k: v for k, v in m.items() if k not in row})
+        row.update({"controller_class": self.controller_class, "dt_s": self.record.dt,
+                    "duration_s": self.record.steps * self.record.dt, "torque_limit_nm": self.record.torque_limit,
+                    "torque_bound_nm": self.record.torque_bound, "seed": self.record.seed,
+                    "build_time_s": self.build_time_s, "run_time_s": self.run_time_s})
+        return row
+
+
+def run_comparison(
+    scenarios: Sequence[Scenario],
+    controllers: Sequence[str],
+    *,
+    nmpc_solver: str = "ipopt",
+    duration: float | None = None,
+    store_predictions: bool = False,
+    progress: Callable[[str], ProgressCallback | None] | None = None,
+    on_run: Callable[[Run], None] | None = None,
+) -> list[Run]:
+    """Run every controller on every scenario (scenario-major order).
+
+    Parameters
+    ----------
+    progress : callable, optional
+        ``progress(label)`` returns the progress callback of the run labelled
+        ``"<scenario>/<controller>"`` (or None).
+    on_run : callable, optional
+        Called with each finished :class:`Run`.
+    """
+    runs = []
+    for scenario in scenarios:
+        for name in controllers:
+            start = time.perf_counter()
+            controller = make_controller(name, scenario.controller_model(), scenario.path(),
+                                         scenario.mpc_config(), nmpc_solver)
+            built = time.perf_counter()
+            record = run_scenario(scenario, controller, duration=duration, store_predictions=store_predictions,
+                                  label=name,
+                                  progress=None if progress is None else progress(f"{scenario.name}/{name}"))
+            run = Run(scenario, record, compute_metrics(record), str(getattr(controller, "name", name)),
+                      built - start, time.perf_counter() - built)
+            runs.append(run)
+            if on_run is not None:
+                on_run(run)
+    return runs
+
+
+def write_outputs(runs: Sequence[Run], out_dir: Path, animate: bool = False) -> list[Path]:
+    """Write summaries, trajectories and figures of ``runs`` (see the module docstring)."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows = [run.summary() for run in runs]
+    files = [write_summary_json(rows, out_dir / "summary.json"), write_summary_csv(rows, out_dir / "summary.csv")]
+    for run in runs:
+        files.append(write_trajectory(run.record, out_dir / f"{run.record.scenario}_{run.record.controller}.csv"))
+    for scenario in dict.fromkeys(run.record.scenario for run in runs):
+        records = [run.record for run in runs if run.record.scenario == scenario]
+        files.append(plot_paths(records, out_dir / f"{scenario}_paths.png"))
+        files.append(plot_position_error(records, out_dir / f"{scenario}_position_error.png"))
+        files.append(plot_torques(records, out_dir / f"{scenario}_torques.png"))
+    files.append(plot_solve_times([run.record for run in runs], out_dir / "solve_times.png"))
+    if animate:
+        for run in runs:
+            files.append(animate_run(run.record, run.scenario.controller_model(),
+                                     out_dir / f"{run.record.scenario}_{run.record.controller}.gif"))
+    return files
+
+
+def _json_value(value: object) -> object:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def write_summary_json(rows: Sequence[dict[str, object]], path: Path) -> Path:
+    """``rows`` as a JSON list; NaN and inf (e.g. "no torque limit") become null."""
+    path = Path(path)
+    path.write_text(json.dumps([{k: _json_value(v) for k, v in row.items()} for row in rows], indent=2) + "\n")
+    return path
+
+
+def write_summary_csv(rows: Sequence[dict[str, object]], path: Path) -> Path:
+    """``rows`` as CSV, columns in the order of the first row."""
+    path = Path(path)
+    with path.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]) if rows else list(SUMMARY_KEYS))
+        writer.writeheader()
+        writer.writerows(rows)
+    return path
+
+
+def write_trajectory(record: ClosedLoopRecord, path: Path) -> Path:
+    """The run sample by sample (:data:`TRAJECTORY_HEADER`); positions are axle-midpoint ones."""
+    pos, head = position_error(record), heading_error(record)
+    path = Path(path)
+    with path.open("w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(TRAJECTORY_HEADER)
+        for k in range(record.t.size):
+            row = [f"{record.t[k]:.6f}", *_g(record.reference_axle[k, :3]), *_g(record.axle[k]),
+                   f"{pos[k]:.9g}", f"{head[k]:.9g}"]
+            if k < record.steps:
+                row += [*_g(record.measured[k]), *_g(record.u_command[k]), *_g(record.u_applied[k]),
+                        *_g(record.disturbance[k]), int(record.clipped[k]), record.status[k].value,
+                        f"{1e3 * record.solve_time[k]:.6g}", int(record.iterations[k])]
+            else:
+                row += [""] * (len(TRAJECTORY_HEADER) - len(row))
+            writer.writerow(row)
+    return path
+
+
+def _g(values: np.ndarray) -> list[str]:
+    return [f"{v:.12g}" for v in values]
+
+
+def format_table(rows: Sequence[dict[str, object]]) -> str:
+    """A plain-text (markdown) table of summary rows, errors in mm and torques in mN m."""
+    columns = [
+        ("scenario", "scenario", "{}"), ("controller", "controller", "{}"),
+        ("RMS err [mm]", "rms_position_error_m", "mm"), ("RMS err >2s [mm]", "rms_position_error_after_2s_m", "mm"),
+        ("max err [mm]", "max_position_error_m", "mm"), ("final err [mm]", "final_position_error_m", "mm"),
+        ("RMS heading [rad]", "rms_heading_error_rad", "{:.3g}"), ("effort [N²m²s]", "control_effort", "{:.3g}"),
+        ("max |u| [mN m]", "max_abs_torque_nm", "mNm"), ("bound viol.", "bound_violations", "{}"),
+        ("clipped", "clipped_samples", "{}"), ("solve med [ms]", "solve_time_median_ms", "{:.3g}"),
+        ("p95 [ms]", "solve_time_p95_ms", "{:.3g}"), ("max [ms]", "solve_time_max_ms", "{:.3g}"),
+        ("failures", "failures", "{}"), ("steps", "steps", "{}"),
+    ]
+
+    def cell(value: object, fmt: str) -> str:
+        if isinstance(value, float) and math.isnan(value):
+            return "-"
+        if fmt == "mm":
+            return f"{1e3 * value:.3g}"
+        if fmt == "mNm":
+            return f"{1e3 * value:.3g}"
+        return fmt.format(value)
+
+    table = [[title for title, _, _ in columns]]
+    table += [[cell(row.get(key, float("nan")), fmt) for _, key, fmt in columns] for row in rows]
+    widths = [max(len(r[i]) for r in table) for i in range(len(columns))]
+    lines = ["| " + " | ".join(c.ljust(w) for c, w in zip(r, widths)) + " |" for r in table]
+    lines.insert(1, "|" + "|".join("-" * (w + 2) for w in widths) + "|")
+    return "\n".join(lines)

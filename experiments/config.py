@@ -1,0 +1,139 @@
+"""Scenarios written in TOML (``--config FILE``).
+
+Each top-level table is one scenario, named by its key; every key is
+optional and unknown keys are rejected with the list of valid ones::
+
+    [wide_offset]
+    base = "offset"                 # start from a built-in (or earlier) scenario
+    description = "larger initial offset"
+    initial_offset = [0.2, -0.1, 0.5]
+    duration = 20.0
+
+    [wide_offset.plant]             # the simulated robot; omitted keys: the model's
+    m = 0.9
+
+    [wide_offset.mpc]               # MPCConfig fields except dt
+    horizon = 30
+
+Scalar keys are the fields of :class:`experiments.scenarios.Scenario`
+(:data:`SCENARIO_KEYS`); ``model`` and ``plant`` take the fields of
+:class:`models.DiffDriveParams`, ``mpc`` those of :class:`mpc.MPCConfig` but
+``dt`` (the scenario's ``dt`` is everyone's sample time), and
+``reference_options`` the keyword arguments of the named reference.
+"""
+
+from __future__ import annotations
+
+from dataclasses import fields, replace
+from pathlib import Path
+from typing import Any, Mapping
+
+from models.diffdrive import DiffDriveParams
+from mpc.base import MPCConfig
+
+from .scenarios import SCENARIOS, Scenario
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python < 3.11
+    import tomli as tomllib
+
+#: Keys a scenario table may have.
+SCENARIO_KEYS = ("base",) + tuple(f.name for f in fields(Scenario) if f.name != "name")
+PARAMS_KEYS = tuple(f.name for f in fields(DiffDriveParams))
+MPC_KEYS = tuple(f.name for f in fields(MPCConfig) if f.name != "dt")
+
+
+class ConfigError(ValueError):
+    """A scenario file that cannot be used; the message says where and why."""
+
+
+def load_scenarios(path: str | Path, known: Mapping[str, Scenario] | None = None) -> dict[str, Scenario]:
+    """Scenarios defined in the TOML file ``path``, in file order.
+
+    Parameters
+    ----------
+    path : str or Path
+    known : mapping, optional
+        Scenarios ``base`` may name (default: the built-in :data:`SCENARIOS`).
+
+    Raises
+    ------
+    ConfigError
+        Unreadable file, bad TOML, unknown keys (the message lists the valid
+        ones), unknown base, or values the dataclasses reject.
+    """
+    path = Path(path)
+    try:
+        with path.open("rb") as fh:
+            data = tomllib.load(fh)
+    except OSError as err:
+        raise ConfigError(f"cannot read scenario file {path}: {err}") from err
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path} is not valid TOML: {err}") from err
+    known = dict(SCENARIOS if known is None else known)
+    out: dict[str, Scenario] = {}
+    if not data:
+        raise ConfigError(f"{path} defines no scenario; write one table per scenario, e.g. [my_run]")
+    for name, table in data.items():
+        where = f"scenario {name!r} in {path}"
+        if not isinstance(table, dict):
+            raise ConfigError(f"{path}: top-level key {name!r} must be a table [{name}] describing a scenario")
+        if name in SCENARIOS:
+            raise ConfigError(f"{where}: the name is built in; choose another (base = {name!r} derives from it)")
+        try:
+            out[name] = scenario_from_table(name, table, {**known, **out})
+        except ConfigError as err:
+            raise ConfigError(f"{where}: {err}") from None
+        except (ValueError, TypeError) as err:
+            raise ConfigError(f"{where}: {err}") from err
+    return out
+
+
+def scenario_from_table(name: str, table: Mapping[str, Any], known: Mapping[str, Scenario]) -> Scenario:
+    """One scenario from a parsed TOML table (see the module docstring)."""
+    _check_keys("key", table, SCENARIO_KEYS)
+    table = dict(table)
+    base_name = table.pop("base", None)
+    if base_name is None:
+        base = Scenario(name)
+    elif base_name in known:
+        base = known[base_name]
+    else:
+        raise ConfigError(f"base = {base_name!r} is not a known scenario; valid: {sorted(known)}")
+    mpc_table = table.pop("mpc", None)
+    model_table = table.pop("model", None)
+    plant_table = table.pop("plant", None)
+    changes: dict[str, Any] = {"name": name, **table}
+    if "reference" in table and "reference_options" not in table:
+        changes["reference_options"] = {}
+    model = base.model
+    if model_table is not None:
+        _check_keys("model key", _table("model", model_table), PARAMS_KEYS)
+        model = replace(base.model, **model_table)
+        changes["model"] = model
+    if plant_table is not None:
+        _check_keys("plant key", _table("plant", plant_table), PARAMS_KEYS)
+        changes["plant"] = replace(model if base.plant is None else base.plant, **plant_table)
+    if base.mpc is not None:
+        changes["mpc"] = replace(base.mpc, dt=changes.get("dt", base.dt))
+    scenario = replace(base, **changes)
+    if mpc_table is not None:
+        if "dt" in _table("mpc", mpc_table):
+            raise ConfigError("mpc.dt is not a key: set dt at the top level of the scenario (one sample time "
+                              "for controllers and plant)")
+        _check_keys("mpc key", mpc_table, MPC_KEYS)
+        scenario = replace(scenario, mpc=replace(scenario.mpc_config(), **mpc_table))
+    return scenario
+
+
+def _table(key: str, value: Any) -> Mapping[str, Any]:
+    if not isinstance(value, dict):
+        raise ConfigError(f"{key} must be a table ([name.{key}] or {key} = {{...}}); got {value!r}")
+    return value
+
+
+def _check_keys(what: str, table: Mapping[str, Any], valid: tuple[str, ...]) -> None:
+    unknown = sorted(set(table) - set(valid))
+    if unknown:
+        raise ConfigError(f"unknown {what}(s) {unknown}; valid: {', '.join(valid)}")

@@ -1,0 +1,121 @@
+"""Figures of merit of a closed-loop run.
+
+Position error is the distance between the plant's axle midpoint and the
+axle-midpoint reference, ``|p_axle(t_k) - p_ref(t_k)|`` in m, at every sample
+t_0 .. t_K: the axle midpoint is the point the reference describes (the flat
+output), whatever coordinates the controller or the plant use. Heading error
+is ``phi(t_k) - phi_ref(t_k)`` wrapped to [-pi, pi).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from .runner import ClosedLoopRecord
+
+#: Relative tolerance on the torque bound: solvers may overshoot a bound by
+#: their own tolerance (IPOPT relaxes bounds by 1e-8 relative).
+BOUND_TOLERANCE = 1e-6
+
+
+@dataclass(frozen=True)
+class Metrics:
+    """Metrics of one run (units in the names).
+
+    Attributes
+    ----------
+    rms_position_error_m, max_position_error_m, final_position_error_m : float
+        Over all samples t_0 .. t_K.
+    rms_position_error_after_2s_m, max_position_error_after_2s_m : float
+        Over the samples with t_k >= 2 s (the transient excluded).
+    rms_heading_error_rad, rms_heading_error_after_2s_rad : float
+        Wrapped heading error.
+    control_effort : float
+        Integral of |u|^2 dt of the commanded torques in N^2 m^2 s (exact for
+        torques held over each sample).
+    max_abs_torque_nm : float
+        Largest |commanded torque| on either wheel.
+    bound_violations : int
+        Samples where a commanded torque exceeds the record's ``torque_bound``
+        by more than :data:`BOUND_TOLERANCE` (relative).
+    clipped_samples : int
+        Samples where the plant's actuator clipped the command.
+    solve_time_median_ms, solve_time_p95_ms, solve_time_max_ms : float
+        Wall-clock time of the controller's ``step`` calls.
+    failures : int
+        Steps whose status is not ok (solver fallbacks).
+    steps : int
+        Number of samples K.
+    """
+
+    rms_position_error_m: float
+    max_position_error_m: float
+    final_position_error_m: float
+    rms_position_error_after_2s_m: float
+    max_position_error_after_2s_m: float
+    rms_heading_error_rad: float
+    rms_heading_error_after_2s_rad: float
+    control_effort: float
+    max_abs_torque_nm: float
+    bound_violations: int
+    clipped_samples: int
+    solve_time_median_ms: float
+    solve_time_p95_ms: float
+    solve_time_max_ms: float
+    failures: int
+    steps: int
+
+    def as_dict(self) -> dict[str, float | int]:
+        """The metrics as a plain dict (JSON-ready)."""
+        return asdict(self)
+
+
+def wrap_angle(angle: np.ndarray) -> np.ndarray:
+    """Angles wrapped to [-pi, pi)."""
+    return (np.asarray(angle, dtype=float) + np.pi) % (2 * np.pi) - np.pi
+
+
+def position_error(record: ClosedLoopRecord) -> np.ndarray:
+    """Axle-midpoint position error (K + 1,) in m."""
+    return np.hypot(*(record.axle[:, :2] - record.reference_axle[:, :2]).T)
+
+
+def heading_error(record: ClosedLoopRecord) -> np.ndarray:
+    """Heading error (K + 1,) in rad, wrapped to [-pi, pi)."""
+    return wrap_angle(record.axle[:, 2] - record.reference_axle[:, 2])
+
+
+def compute_metrics(record: ClosedLoopRecord, settle_time: float = 2.0) -> Metrics:
+    """Metrics of ``record``; ``settle_time`` (s) starts the "after 2 s" window.
+
+    A window with no samples (a run shorter than ``settle_time``) gives NaN.
+    """
+    pos, head = position_error(record), heading_error(record)
+    late = record.t >= settle_time - 1e-9 * record.dt
+    u = np.asarray(record.u_command)
+    solve_ms = 1e3 * np.asarray(record.solve_time)
+    bound = record.torque_bound * (1 + BOUND_TOLERANCE)
+    return Metrics(
+        rms_position_error_m=_rms(pos),
+        max_position_error_m=float(pos.max()),
+        final_position_error_m=float(pos[-1]),
+        rms_position_error_after_2s_m=_rms(pos[late]),
+        max_position_error_after_2s_m=float(pos[late].max()) if late.any() else float("nan"),
+        rms_heading_error_rad=_rms(head),
+        rms_heading_error_after_2s_rad=_rms(head[late]),
+        control_effort=float(np.sum(u**2) * record.dt),
+        max_abs_torque_nm=float(np.abs(u).max()),
+        bound_violations=int(np.count_nonzero(np.any(np.abs(u) > bound, axis=1))),
+        clipped_samples=record.clipped_samples,
+        solve_time_median_ms=float(np.median(solve_ms)),
+        solve_time_p95_ms=float(np.percentile(solve_ms, 95)),
+        solve_time_max_ms=float(solve_ms.max()),
+        failures=record.failures,
+        steps=record.steps,
+    )
+
+
+def _rms(values: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(values)))) if values.size else float("nan")

@@ -1,0 +1,144 @@
+"""Figures of closed-loop runs (matplotlib, Agg backend; each function writes one PNG)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from .metrics import position_error
+from .runner import ClosedLoopRecord
+
+_COLOURS = {"open_loop": "C7", "nmpc": "C0", "lmpc": "C1"}
+#: Floor of log-scale error plots in m (an exact start has zero error).
+ERROR_FLOOR = 1e-9
+
+
+def colour(controller: str, index: int = 0) -> str:
+    """A fixed colour per controller name (others cycle from C2)."""
+    return _COLOURS.get(controller, f"C{2 + index % 8}")
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _width(index: int) -> float:
+    """Line widths decreasing with the run's index, so that coinciding curves stay visible."""
+    return max(0.8, 2.4 - 0.6 * index)
+
+
+def _title(records: Sequence[ClosedLoopRecord], what: str) -> str:
+    scenarios = sorted({r.scenario for r in records if r.scenario})
+    return f"{what}: {', '.join(scenarios)}" if scenarios else what
+
+
+def plot_paths(records: Sequence[ClosedLoopRecord], path: Path) -> Path:
+    """Axle-midpoint paths of ``records`` over the (dashed) reference of the first."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6, 5.5))
+    ref = records[0].reference_axle
+    lo, hi = ref[:, :2].min(axis=0), ref[:, :2].max(axis=0)
+    margin = 0.25 * (hi - lo).max() + 0.05
+    lo, hi = lo - margin, hi + margin
+    ax.plot(ref[:, 0], ref[:, 1], "k--", lw=1.2, label="reference", zorder=3)
+    for i, rec in enumerate(records):
+        c = colour(rec.controller, i)
+        leaves = bool(np.any((rec.axle[:, :2] < lo) | (rec.axle[:, :2] > hi)))
+        label = rec.controller + (" (leaves the plot)" if leaves else "")
+        ax.plot(rec.axle[:, 0], rec.axle[:, 1], "-", color=c, lw=_width(i), label=label)
+        ax.plot(*rec.axle[0, :2], "o", color=c, ms=5)
+    ax.plot(*ref[0, :2], "kx", ms=7, label="reference start")
+    ax.set(xlabel="x [m]", ylabel="y [m]", xlim=(lo[0], hi[0]), ylim=(lo[1], hi[1]), aspect="equal",
+           title=_title(records, "Axle-midpoint path (dots: start)"))
+    ax.legend(loc="best", fontsize=8)
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def plot_position_error(records: Sequence[ClosedLoopRecord], path: Path) -> Path:
+    """Axle-midpoint position error over time, log scale."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 3.8))
+    for i, rec in enumerate(records):
+        ax.semilogy(rec.t, np.maximum(position_error(rec), ERROR_FLOOR), color=colour(rec.controller, i),
+                    lw=_width(i), label=rec.controller)
+    ax.axvline(2.0, color="k", lw=0.8, ls=":", label="t = 2 s (metrics 'after 2 s')")
+    ax.set(xlabel="t [s]", ylabel="position error [m]", title=_title(records, "Axle-midpoint position error"))
+    ax.legend(loc="best", fontsize=8)
+    ax.grid(alpha=0.3, which="both")
+    return _save(fig, path)
+
+
+def plot_torques(records: Sequence[ClosedLoopRecord], path: Path) -> Path:
+    """Commanded wheel torques (held over each sample), feedforward and torque bounds."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
+    bounds = sorted({b for r in records for b in (r.torque_bound, r.torque_limit) if math.isfinite(b)})
+    for wheel, ax in enumerate(axes):
+        ff = records[0].u_feedforward[:, wheel]
+        ax.step(records[0].t[:-1], 1e3 * ff, where="post", color="k", lw=0.8, ls=":", label="feedforward")
+        for i, rec in enumerate(records):
+            label = rec.controller + (f" ({rec.clipped_samples} samples clipped)" if rec.clipped_samples else "")
+            ax.step(rec.t[:-1], 1e3 * rec.u_command[:, wheel], where="post", color=colour(rec.controller, i),
+                    lw=_width(i) * 0.8, label=label)
+        for b in bounds:
+            kind = "actuator limit" if any(b == r.torque_limit for r in records) else "controller bound"
+            for sign in (1, -1):
+                ax.axhline(sign * 1e3 * b, color="r", lw=1.0, ls="--",
+                           label=f"{kind} ±{1e3 * b:g} mN m" if sign == 1 else None)
+        ax.set_ylabel(["right", "left"][wheel] + r" wheel $\tau$ [mN m]")
+        ax.grid(alpha=0.3)
+    axes[0].set_title(_title(records, "Commanded wheel torques"))
+    axes[0].legend(loc="upper right", fontsize=7, ncol=2)
+    axes[1].set_xlabel("t [s]")
+    return _save(fig, path)
+
+
+def plot_solve_times(records: Sequence[ClosedLoopRecord], path: Path) -> Path:
+    """Distributions of per-step solve times (box: quartiles, whiskers: 5th-95th percentile)."""
+    plt = _pyplot()
+    scenarios = list(dict.fromkeys(r.scenario for r in records))
+    controllers = list(dict.fromkeys(r.controller for r in records))
+    width = 0.8 / len(controllers)
+    fig, ax = plt.subplots(figsize=(min(12.0, max(6.0, 1.4 * len(scenarios) + 1.5)), 4))
+    for j, ctrl in enumerate(controllers):
+        data, pos = [], []
+        for i, scen in enumerate(scenarios):
+            for rec in records:
+                if rec.scenario == scen and rec.controller == ctrl:
+                    data.append(np.maximum(1e3 * rec.solve_time, 1e-4))
+                    pos.append(i + (j - (len(controllers) - 1) / 2) * width)
+        if not data:
+            continue
+        box = ax.boxplot(data, positions=pos, widths=0.9 * width, whis=(5, 95), showfliers=True, patch_artist=True,
+                         flierprops={"markersize": 2, "alpha": 0.4}, medianprops={"color": "k"},
+                         manage_ticks=False)
+        for patch in box["boxes"]:
+            patch.set_facecolor(colour(ctrl, j))
+            patch.set_alpha(0.7)
+        ax.plot([], [], "s", color=colour(ctrl, j), label=ctrl)
+    ax.set_yscale("log")
+    ax.set_xticks(range(len(scenarios)), scenarios)
+    ax.set(ylabel="solve time per step [ms]", title="Controller solve times (whiskers: 5th-95th percentile)")
+    ax.legend(loc="best", fontsize=8)
+    ax.grid(alpha=0.3, axis="y", which="both")
+    return _save(fig, path)
+
+
+def _save(fig, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,317 @@
+"""Named closed-loop scenarios and the controllers they are run with.
+
+A :class:`Scenario` is a frozen description of one experiment: reference,
+sample time and duration, the controller's model and the plant's (possibly
+different) parameters, initial offset, actuator limit, disturbances,
+measurement noise and the seed. The built-in ones (:data:`SCENARIOS`):
+
+- ``nominal``: plant = model, start on the reference;
+- ``offset``: start offset by (+0.05 m, -0.05 m, +0.2 rad);
+- ``mismatch``: plant m and J x 1.2 and d = 0.015 m (a shifted load, as in
+  Example 2.10), controller nominal, offset start;
+- ``disturbance``: a step of 20 % of the peak feedforward torque on the right
+  wheel for 10 s <= t < 15 s plus white torque noise (5 % of the peak), offset start;
+- ``noise``: measurement noise (2 mm on position, 0.01 rad on heading, 1 % on
+  speeds), offset start;
+- ``saturation``: actuator limit 1.0e-3 N m (below the peak feedforward of
+  1.26e-3 N m); the controllers get the same bound; offset start.
+
+Scenarios can also be written in TOML (:func:`load_scenarios`, keys in
+:data:`SCENARIO_KEYS`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+import numpy as np
+
+from models.diffdrive import COORDINATES, DiffDrive, DiffDriveParams, diff_drive
+from models.feedforward import sample_reference
+from models.integrate import PLANT_METHODS
+from models.reference import REFERENCES, Reference
+from mpc.base import Controller, MPCConfig
+
+from .runner import (
+    ClosedLoopRecord,
+    MeasurementNoise,
+    ProgressCallback,
+    TorqueDisturbance,
+    run_closed_loop,
+    sample_count,
+    start_state,
+)
+
+#: Controller names accepted by :func:`make_controller` (and the CLI).
+CONTROLLERS = ("open_loop", "nmpc", "lmpc")
+
+OFFSET = (0.05, -0.05, 0.2)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One closed-loop experiment.
+
+    Attributes
+    ----------
+    name : str
+        Label (used in file names).
+    description : str
+    reference : str or Reference
+        Axle-midpoint path: a name of :data:`models.REFERENCES` (built with
+        ``reference_options``) or a :class:`models.Reference`.
+    reference_options : dict
+        Keyword arguments of the named reference (e.g. ``{"radius": 0.4}``).
+    dt : float
+        Sample time in s (controllers and plant).
+    duration : float
+        Length of the run in s (30 s at 0.033 s: 909 samples).
+    coordinates : {"mass", "geometric"}
+        Coordinates of the controller's model.
+    model : DiffDriveParams
+        Parameters the controllers know.
+    plant : DiffDriveParams or None
+        Parameters of the simulated robot (None: the same as ``model``).
+    plant_method : {"cvodes", "rk4", "euler"}
+        Plant integrator.
+    initial_offset : (dx, dy, dphi)
+        Offset of the initial axle-midpoint pose from the reference, m, m, rad.
+    torque_limit : float
+        Actuator limit in N m (inf: none). When finite the controllers get the
+        same bound unless ``mpc`` says otherwise.
+    disturbance_step : (float, float)
+        Step torque on [right, left] wheel as a fraction of the peak
+        feedforward torque, active for ``disturbance_window``.
+    disturbance_window : (float, float)
+        Start and stop of the step in s.
+    disturbance_noise : float
+        Standard deviation of white wheel-torque noise as a fraction of the
+        peak feedforward torque.
+    noise_position, noise_heading : float
+        Measurement noise standard deviations in m and rad.
+    noise_speed : float
+        Measurement noise on v and omega, relative to their values.
+    seed : int
+    mpc : MPCConfig or None
+        The controllers' configuration (None: ``MPCConfig(dt=dt)`` with
+        ``torque_limit`` when finite). Its ``dt`` must equal ``dt``.
+    """
+
+    name: str
+    description: str = ""
+    reference: str | Reference = "figure_eight"
+    reference_options: dict[str, Any] = field(default_factory=dict)
+    dt: float = 0.033
+    duration: float = 30.0
+    coordinates: str = "mass"
+    model: DiffDriveParams = DiffDriveParams()
+    plant: DiffDriveParams | None = None
+    plant_method: str = "cvodes"
+    initial_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    torque_limit: float = math.inf
+    disturbance_step: tuple[float, float] = (0.0, 0.0)
+    disturbance_window: tuple[float, float] = (0.0, 0.0)
+    disturbance_noise: float = 0.0
+    noise_position: float = 0.0
+    noise_heading: float = 0.0
+    noise_speed: float = 0.0
+    seed: int = 0
+    mpc: MPCConfig | None = None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name or not self.name.replace("_", "").replace("-", "").isalnum():
+            raise ValueError(f"Scenario.name must be a non-empty word (letters, digits, _ or -); got {self.name!r}")
+        if isinstance(self.reference, str) and self.reference not in REFERENCES:
+            raise ValueError(f"Scenario.reference={self.reference!r}: expected one of {sorted(REFERENCES)} "
+                             "or a models.Reference")
+        if not isinstance(self.reference, (str, Reference)):
+            raise ValueError(f"Scenario.reference must be a name or a models.Reference; got {self.reference!r}")
+        sample_count(self.duration, self.dt)  # validates both
+        if self.coordinates not in COORDINATES:
+            raise ValueError(f"Scenario.coordinates={self.coordinates!r}: expected one of {COORDINATES}")
+        for name in ("model", "plant"):
+            value = getattr(self, name)
+            if not (isinstance(value, DiffDriveParams) or (name == "plant" and value is None)):
+                raise ValueError(f"Scenario.{name} must be a DiffDriveParams; got {value!r}")
+        if self.plant_method not in PLANT_METHODS:
+            raise ValueError(f"Scenario.plant_method={self.plant_method!r}: expected one of {PLANT_METHODS}")
+        object.__setattr__(self, "initial_offset", _floats("initial_offset", self.initial_offset, 3))
+        object.__setattr__(self, "disturbance_step", _floats("disturbance_step", self.disturbance_step, 2))
+        object.__setattr__(self, "disturbance_window", _floats("disturbance_window", self.disturbance_window, 2))
+        if not (isinstance(self.torque_limit, (int, float)) and self.torque_limit > 0):
+            raise ValueError(f"Scenario.torque_limit must be a positive number in N m (inf: none); "
+                             f"got {self.torque_limit!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
+            raise ValueError(f"Scenario.seed must be an integer; got {self.seed!r}")
+        if self.mpc is not None:
+            if not isinstance(self.mpc, MPCConfig):
+                raise ValueError(f"Scenario.mpc must be an MPCConfig or None; got {type(self.mpc).__name__}")
+            if self.mpc.dt != self.dt:
+                raise ValueError(f"Scenario.mpc.dt={self.mpc.dt!r} differs from Scenario.dt={self.dt!r}")
+        # the noise models validate their own numbers
+        self.torque_disturbance(1.0)
+        self.measurement_noise()
+
+    # ------------------------------------------------------------ derived objects
+    def path(self) -> Reference:
+        """The reference as a :class:`models.Reference`."""
+        if isinstance(self.reference, Reference):
+            return self.reference
+        try:
+            return REFERENCES[self.reference](**self.reference_options)
+        except TypeError as err:
+            raise ValueError(f"reference_options {dict(self.reference_options)} do not fit "
+                             f"reference {self.reference!r}: {err}") from err
+
+    def controller_model(self) -> DiffDrive:
+        """The model the controllers are built on."""
+        return diff_drive(self.model, self.coordinates)
+
+    def plant_model(self) -> DiffDrive:
+        """The simulated robot (its own parameters)."""
+        return diff_drive(self.model if self.plant is None else self.plant, self.coordinates)
+
+    def mpc_config(self) -> MPCConfig:
+        """The controllers' configuration."""
+        if self.mpc is not None:
+            return self.mpc
+        if math.isfinite(self.torque_limit):
+            return MPCConfig(dt=self.dt, torque_limit=self.torque_limit)
+        return MPCConfig(dt=self.dt)
+
+    def steps(self, duration: float | None = None) -> int:
+        """Number of samples for ``duration`` (default: the scenario's)."""
+        return sample_count(self.duration if duration is None else duration, self.dt)
+
+    def peak_feedforward(self) -> float:
+        """Largest |feedforward torque| in N m along the reference over the scenario's duration."""
+        times = np.arange(self.steps() + 1) * self.dt
+        return float(np.abs(sample_reference(self.controller_model(), self.path(), times).torque).max())
+
+    def torque_disturbance(self, peak_torque: float) -> TorqueDisturbance | None:
+        """The wheel-torque disturbance for a peak feedforward torque (None when there is none)."""
+        start, stop = self.disturbance_window
+        dist = TorqueDisturbance(step=(peak_torque * self.disturbance_step[0], peak_torque * self.disturbance_step[1]),
+                                 start=start, stop=stop, noise_std=peak_torque * self.disturbance_noise)
+        return None if dist == TorqueDisturbance(start=start, stop=stop) else dist
+
+    def measurement_noise(self) -> MeasurementNoise | None:
+        """The measurement noise (None when there is none)."""
+        noise = MeasurementNoise(self.noise_position, self.noise_heading, self.noise_speed)
+        return None if noise == MeasurementNoise() else noise
+
+
+def _floats(name: str, value: Any, n: int) -> tuple[float, ...]:
+    arr = np.asarray(value, dtype=float) if not isinstance(value, str) else np.array([])
+    if arr.shape != (n,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"Scenario.{name} must be {n} finite numbers; got {value!r}")
+    return tuple(float(v) for v in arr)
+
+
+SCENARIOS: dict[str, Scenario] = {
+    s.name: s
+    for s in (
+        Scenario("nominal", "plant = model, start on the reference"),
+        Scenario("offset", "start offset by (+0.05 m, -0.05 m, +0.2 rad)", initial_offset=OFFSET),
+        Scenario("mismatch", "plant m and J x 1.2, d = 0.015 m; offset start", initial_offset=OFFSET,
+                 plant=DiffDriveParams(m=0.75 * 1.2, J=0.001 * 1.2, d=0.015)),
+        Scenario("disturbance", "20 % peak-torque step on the right wheel for 10-15 s + white torque noise; "
+                 "offset start", initial_offset=OFFSET, disturbance_step=(0.2, 0.0),
+                 disturbance_window=(10.0, 15.0), disturbance_noise=0.05),
+        Scenario("noise", "measurement noise 2 mm, 0.01 rad, 1 % on speeds; offset start", initial_offset=OFFSET,
+                 noise_position=2e-3, noise_heading=0.01, noise_speed=0.01),
+        Scenario("saturation", "torque limit 1.0e-3 N m (peak feedforward 1.26e-3 N m); offset start",
+                 initial_offset=OFFSET, torque_limit=1.0e-3),
+    )
+}
+
+
+def make_controller(name: str, model: DiffDrive, reference: Reference, config: MPCConfig,
+                    nmpc_solver: str = "ipopt") -> Controller:
+    """Build the controller called ``name`` (one of :data:`CONTROLLERS`).
+
+    ``lmpc`` (``mpc.linear.LinearMPC``) is imported only when asked for.
+    """
+    if name == "open_loop":
+        from mpc.open_loop import OpenLoop
+
+        return OpenLoop(model, reference, config)
+    if name == "nmpc":
+        from mpc.nonlinear import NonlinearMPC
+
+        return NonlinearMPC(model, reference, config, solver=nmpc_solver)
+    if name == "lmpc":
+        from mpc.linear import LinearMPC
+
+        return LinearMPC(model, reference, config)
+    raise ValueError(f"controller={name!r}: expected one of {CONTROLLERS}")
+
+
+def available_controllers() -> tuple[str, ...]:
+    """The names of :data:`CONTROLLERS` whose module imports (``lmpc`` may not exist yet)."""
+    try:
+        import mpc.linear  # noqa: F401
+    except ImportError:
+        return tuple(c for c in CONTROLLERS if c != "lmpc")
+    return CONTROLLERS
+
+
+def run_scenario(
+    scenario: Scenario,
+    controller: str | Controller,
+    *,
+    nmpc_solver: str = "ipopt",
+    duration: float | None = None,
+    store_predictions: bool = False,
+    label: str | None = None,
+    progress: ProgressCallback | None = None,
+) -> ClosedLoopRecord:
+    """Run one controller on one scenario.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    controller : str or Controller
+        A name of :data:`CONTROLLERS` (built on the scenario's model, reference
+        and :meth:`Scenario.mpc_config`) or a ready controller.
+    nmpc_solver : str
+        Solver of ``nmpc`` (:data:`mpc.nonlinear.SOLVERS`).
+    duration : float, optional
+        Shorter (or longer) run than the scenario's, in s.
+    store_predictions : bool
+        Keep each step's predicted states (for animations).
+    label : str, optional
+        Controller label in the record (default: the name given, or the
+        controller's ``name``).
+    progress : callable, optional
+        ``progress(done, total)``.
+    """
+    reference = scenario.path()
+    model = scenario.controller_model()
+    config = scenario.mpc_config()
+    if isinstance(controller, str):
+        label = controller if label is None else label
+        controller = make_controller(controller, model, reference, config, nmpc_solver)
+    elif label is None:
+        label = str(getattr(controller, "name", type(controller).__name__))
+    plant_model = scenario.plant_model()
+    return run_closed_loop(
+        controller, plant_model, reference, scenario.steps(duration), scenario.dt,
+        controller_model=model, x0=start_state(plant_model, reference, scenario.initial_offset),
+        plant_method=scenario.plant_method, torque_limit=scenario.torque_limit, torque_bound=config.torque_limit,
+        disturbance=scenario.torque_disturbance(scenario.peak_feedforward()), noise=scenario.measurement_noise(),
+        seed=scenario.seed, reference_mode=config.reference_mode, store_predictions=store_predictions,
+        controller_label=label, scenario_label=scenario.name, progress=progress,
+    )
+
+
+def with_overrides(scenario: Scenario, **changes: Any) -> Scenario:
+    """``dataclasses.replace`` that keeps ``mpc.dt`` in step with a changed ``dt``."""
+    if "dt" in changes and scenario.mpc is not None and "mpc" not in changes:
+        changes["mpc"] = replace(scenario.mpc, dt=changes["dt"])
+    return replace(scenario, **changes)
+
+
+SCENARIO_FIELDS = tuple(f.name for f in fields(Scenario))
