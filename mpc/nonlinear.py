@@ -256,6 +256,15 @@ class NonlinearMPC:
 
     def _build_full_solver(self) -> None:
         o, solver = self.options, self.solver
+        # Reference, parameters and initial guess of a step in one Function call.
+        w_prev, t, cold = ca.SX.sym("w_prev", self.layout.nw), ca.SX.sym("t"), ca.SX.sym("cold")
+        X_ref, U_ff = self.problem.horizon_reference(t)
+        self._full_prep = ca.Function(
+            "full_prep", [w_prev, t, cold],
+            [ca.vertcat(ca.vec(X_ref), ca.vec(U_ff)), self._guess(w_prev, X_ref, U_ff, cold), X_ref[2, 0]],
+            ["w_prev", "t", "cold"], ["p", "w0", "phi_ref0"])
+        self._full_prep_buf = _Buffered(self._full_prep)
+        self._zero_x, self._zero_g = np.zeros(self.layout.nw), np.zeros(self._lbg.size)
         nlp = {"x": self._w, "p": self._p, "f": self._f, "g": self._g}
         common = {"expand": True, "print_time": False}
         if o.get("jit"):
@@ -278,6 +287,9 @@ class NonlinearMPC:
                 "print_header": False, "print_iteration": False, "print_status": False,
                 "qpsol_options": {"print_iter": False, "print_header": False, "error_on_fail": False},
                 "error_on_fail": False})
+        self._solver_buf = _Buffered(self._solver)
+        self._solver_in = [self._solver.name_in(i) for i in range(self._solver.n_in())]
+        self._solver_out = [self._solver.name_out(i) for i in range(self._solver.n_out())]
 
     def _build_rti(self) -> None:
         """Preparation Function (shift + Gauss-Newton linearisation) and feedback Function (the QP).
@@ -451,9 +463,11 @@ class NonlinearMPC:
         if self.solver != "rti":
             raise ValueError("prepare() is the preparation phase of solver='rti'")
         _, t = check_state(np.zeros(NX), t)
+        self._prepare(t)
+
+    def _prepare(self, t: float) -> None:
         cold = self._is_cold(t)
-        outs = self._prep_buf(self._w_prev, t, cold)
-        self._prepared = (t, cold, outs)
+        self._prepared = (t, cold, self._prep_buf(self._w_prev, t, cold))
 
     def step(self, x: np.ndarray, t: float) -> StepResult:
         """Torques to hold over [t, t + dt) for the measured state ``x``.
@@ -465,16 +479,17 @@ class NonlinearMPC:
         x, t = check_state(x, t)
         if self.solver == "rti":
             if self._prepared is None or self._prepared[0] != t:
-                self.prepare(t)
+                self._prepare(t)
             phi_ref0 = float(self._prepared[2][6][0])
         else:
-            self._ref_now = tuple(np.asarray(a) for a in self.problem.horizon_reference(t))
-            phi_ref0 = float(self._ref_now[0][2, 0])
+            cold = self._is_cold(t)
+            p, w0, phi = self._full_prep_buf(self._w_prev, t, cold)
+            phi_ref0 = float(phi[0])
         x_al, shift = self.problem.align_heading(x, phi_ref0)
         if self.solver == "rti":
             w, iters, message, status, cost = self._rti_step(x_al, t)
         else:
-            w, iters, message, status, cost = self._full_step(x_al, t)
+            w, iters, message, status, cost = self._full_step(x_al, p, w0.copy(), cold)
         if status.ok:
             w, status, message = self._honour_bounds(w, status, message)
         if status.ok:
@@ -493,30 +508,27 @@ class NonlinearMPC:
                           iterations=int(iters), x_pred=x_pred, u_pred=u_pred, cost=float(cost), t=t,
                           message=str(message), failures=self.failures)
 
-    def _full_step(self, x: np.ndarray, t: float):
-        cold = self._is_cold(t)
-        X_ref, U_ff = self._ref_now
-        w0 = np.asarray(self._guess(self._w_prev, X_ref, U_ff, cold)).ravel()
+    def _full_step(self, x: np.ndarray, p: np.ndarray, w0: np.ndarray, cold: float):
+        """One full solve from guess ``w0``; returns (w, iterations, message, status, cost)."""
         w0[:NX] = x
-        p = np.r_[X_ref.ravel(order="F"), U_ff.ravel(order="F")]
         lbw, ubw = self._lbw.copy(), self._ubw.copy()
         lbw[:NX] = ubw[:NX] = x
-        args = dict(x0=w0, p=p, lbx=lbw, ubx=ubw, lbg=self._lbg, ubg=self._ubg)
         warm = self.options.get("warm_start") and not cold
-        if warm:
-            args.update(lam_x0=self._lam_x, lam_g0=self._lam_g)
+        lam_x, lam_g = (self._lam_x, self._lam_g) if warm else (self._zero_x, self._zero_g)
+        args = {"x0": w0, "p": p, "lbx": lbw, "ubx": ubw, "lbg": self._lbg, "ubg": self._ubg,
+                "lam_x0": lam_x, "lam_g0": lam_g}
         try:
-            sol = self._solver(**args)
+            out = dict(zip(self._solver_out, self._solver_buf(*(args[n] for n in self._solver_in))))
+            stats = self._solver_buf.stats()
         except RuntimeError as err:  # a failing callback, NaN in a function
             return w0, 0, f"exception: {err}", Status.FAILED_FALLBACK, np.nan
-        stats = self._solver.stats()
-        w = np.asarray(sol["x"]).ravel()
+        w = out["x"].copy()
         status = self._classify(stats, w, p, x)
         iters, message = stats.get("iter_count", 0), stats.get("return_status", "")
         if not status.ok:
             return w0, iters, message, status, np.nan
-        self._lam_x, self._lam_g = np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel()
-        return w, iters, message, status, float(sol["f"])
+        self._lam_x, self._lam_g = out["lam_x"].copy(), out["lam_g"].copy()
+        return w, iters, message, status, float(out["f"][0])
 
     def _honour_bounds(self, w: np.ndarray, status: Status, message: str) -> tuple[np.ndarray, Status, str]:
         """Inputs beyond the torque bound by solver round-off (<= 1e-8 relative) are put on the bound,
@@ -601,6 +613,10 @@ class _Buffered:
             dst[...] = src
         self._trigger()
         return tuple(self._res)
+
+    def stats(self) -> dict:
+        """Statistics of the last buffered call (``Function.stats`` does not see buffered calls)."""
+        return self._buf.stats()
 
 
 def cache_dir() -> Path:
