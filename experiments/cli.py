@@ -173,7 +173,8 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     from mpc.nonlinear import SOLVERS
 
     p.add_argument("--config", type=Path, metavar="FILE",
-                   help="TOML file of scenarios (see experiments/config.py); adds them to the built-in ones")
+                   help="TOML file of scenarios (keys: see experiments/config.py); they join the built-in "
+                        "ones and are the default selection")
     p.add_argument("--nmpc-solver", choices=SOLVERS, default="ipopt", help="solver of nmpc (default: ipopt)")
     p.add_argument("--duration", type=_positive_seconds, metavar="SECONDS",
                    help="simulate this long instead of the scenario's duration")

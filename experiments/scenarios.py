@@ -23,7 +23,7 @@ Scenarios can also be written in TOML (:func:`load_scenarios`, keys in
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -128,6 +128,9 @@ class Scenario:
                              "or a models.Reference")
         if not isinstance(self.reference, (str, Reference)):
             raise ValueError(f"Scenario.reference must be a name or a models.Reference; got {self.reference!r}")
+        if not isinstance(self.reference_options, dict):
+            raise ValueError(f"Scenario.reference_options must be a dict of keyword arguments; "
+                             f"got {self.reference_options!r}")
         sample_count(self.duration, self.dt)  # validates both
         if self.coordinates not in COORDINATES:
             raise ValueError(f"Scenario.coordinates={self.coordinates!r}: expected one of {COORDINATES}")
@@ -305,13 +308,3 @@ def run_scenario(
         seed=scenario.seed, reference_mode=config.reference_mode, store_predictions=store_predictions,
         controller_label=label, scenario_label=scenario.name, progress=progress,
     )
-
-
-def with_overrides(scenario: Scenario, **changes: Any) -> Scenario:
-    """``dataclasses.replace`` that keeps ``mpc.dt`` in step with a changed ``dt``."""
-    if "dt" in changes and scenario.mpc is not None and "mpc" not in changes:
-        changes["mpc"] = replace(scenario.mpc, dt=changes["dt"])
-    return replace(scenario, **changes)
-
-
-SCENARIO_FIELDS = tuple(f.name for f in fields(Scenario))

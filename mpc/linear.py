@@ -5,36 +5,39 @@ is expanded to first order along the reference and its feedforward
 (x_ref,k, u_ff,k), k = 0..N-1 (DESIGN.md sec. 3):
 
     e_{k+1} = A_k e_k + B_k du_k + c_k,
-    A_k, B_k = dF/dx, dF/du at (x_ref,k, u_ff,k)  (``problem.jacobians``),
-    c_k = F(x_ref,k, u_ff,k) - x_ref,k+1          (the defect),
+    A_k, B_k = dF/dx, dF/du at (x_ref,k, u_ff,k)   (``problem.jacobians``),
+    c_k = F(x_ref,k, u_ff,k) - x_ref,k+1           (the defect),
 
 with e = x - x_ref and u = u_ff + du, so the prediction is the first-order
 expansion of exactly the NMPC's discrete map. Cost and constraints are the
 NMPC's: sum_k |e_k|_Q^2 + |du_k|_R^2 + |e_N|_P^2 with P the Riccati terminal
 weight rotated to the horizon end's reference heading, |u_k| <= torque_limit,
 optional wheel-speed bounds on x_1..x_N and soft state bounds on x_0..x_{N-1}
-with slacks costing soft_penalty (slack^2 + slack).
+whose slacks cost soft_penalty (slack^2 + slack).
 
-The QP (sparse, states and inputs as decision variables, stage-wise) is built
-once; a step only updates numbers (``l``, ``u`` and the values of A and of
-the terminal block of P) with the sparsity fixed, and warm starts OSQP from
-the previous solution shifted by one sample. Scaled variables, so that
-OSQP's absolute tolerances mean something at torques of 1e-3 N m:
+The QP is sparse (states and inputs are decision variables, stage by stage),
+built once and set up once; a step only updates numbers with the sparsity
+fixed (``l``, ``u``, the values of the constraint matrix and of the terminal
+block of the cost) and warm starts OSQP from the previous solution shifted by
+one sample. Variables are scaled so that OSQP's tolerances mean something at
+torques of 1e-3 N m:
 
-    e_k = D z_k (D: :func:`state_scale`),   du_k = u_scale ds_k,   slack = D_ii sigma.
+    du_k = u_scale ds_k,   e_k = D z_k  (D: :func:`state_scale`),   slack_i = D_i sigma_i.
 
 Everything a step needs from the model and the reference comes from one
-CasADi Function call evaluated through ``Function.buffer()``: on a cold step
-the data of all N stages (a Function of t mapped over the horizon); on a step
-at t_prev + dt only the new last stage, since stage k at t is stage k + 1 at
-t - dt (the window of stage data is shifted in place).
+CasADi Function call evaluated through ``Function.buffer()``. The data of a
+stage depend only on its time t + k dt, so on a step at t_prev + dt the data
+of stages 1..N-1 of the previous step are shifted in place and the call
+evaluates only the new last stage (and the shifted warm start); on any other
+step (the first, after :meth:`LinearMPC.reset`, a jump in time) it evaluates
+the whole horizon (a stage Function mapped over the N sample times).
 """
 
 from __future__ import annotations
 
 import math
 import time
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Mapping
 
 import casadi as ca
 import numpy as np
@@ -48,25 +51,40 @@ from .base import NU, NX, MPCConfig, SolverFailure, Status, StepResult, check_st
 from .nonlinear import FAILURE_POLICIES, _Buffered
 from .problem import TrackingProblem, wrap_angle
 
+if TYPE_CHECKING:  # pragma: no cover
+    import control
+
 # Typed options: name -> (type, default, help).
 OSQP_OPTIONS: dict[str, tuple[type, Any, str]] = {
-    "eps_abs": (float, 1e-4, "OSQP's absolute tolerance (in the scaled variables)"),
+    "eps_abs": (float, 1e-4, "OSQP's absolute tolerance, in the scaled variables"),
     "eps_rel": (float, 1e-4, "OSQP's relative tolerance"),
     "max_iter": (int, 4000, "ADMM iteration cap (>= 1)"),
     "check_termination": (int, 5, "check the termination criteria every this many iterations (0: never)"),
     "polish": (bool, False, "polish the ADMM solution (an extra active-set solve)"),
     "warm_start": (bool, True, "warm start from the shifted previous solution"),
+    "adaptive_rho_interval": (int, 5, "iterations between adaptations of the ADMM step rho (0: OSQP's choice)"),
+    "scaling": (int, 2, "Ruiz equilibration passes at set-up and on every matrix update (>= 1)"),
 }
 
-# OSQP statuses by name (osqp.SolverStatus members are OSQP_<NAME>).
-_SOLVED = {"OSQP_SOLVED"}
-_INEXACT = {"OSQP_SOLVED_INACCURATE", "OSQP_MAX_ITER_REACHED"}
-_INFEASIBLE = {"OSQP_PRIMAL_INFEASIBLE", "OSQP_PRIMAL_INFEASIBLE_INACCURATE",
-               "OSQP_DUAL_INFEASIBLE", "OSQP_DUAL_INFEASIBLE_INACCURATE"}
+# OSQP statuses by name (members of osqp.SolverStatus).
+_SOLVED = frozenset({"OSQP_SOLVED"})
+_INEXACT = frozenset({"OSQP_SOLVED_INACCURATE", "OSQP_MAX_ITER_REACHED"})
+_INFEASIBLE = frozenset({"OSQP_PRIMAL_INFEASIBLE", "OSQP_PRIMAL_INFEASIBLE_INACCURATE",
+                         "OSQP_DUAL_INFEASIBLE", "OSQP_DUAL_INFEASIBLE_INACCURATE"})
+_STATUS_NAMES = {int(s): s.name for s in osqp.SolverStatus}
 
 
 def validate_options(options: Mapping[str, Any] | None) -> dict[str, Any]:
-    """Options of :class:`LinearMPC` with defaults filled in; unknown keys or wrong types raise ValueError."""
+    """Options of :class:`LinearMPC` with defaults filled in.
+
+    Raises
+    ------
+    ValueError
+        On an unknown key (the message lists the allowed ones) or a value of
+        the wrong type or range.
+    """
+    if options is not None and not isinstance(options, Mapping):
+        raise ValueError(f"options must be a mapping of option names to values; got {type(options).__name__}")
     options = dict(options or {})
     unknown = sorted(set(options) - set(OSQP_OPTIONS))
     if unknown:
@@ -74,41 +92,41 @@ def validate_options(options: Mapping[str, Any] | None) -> dict[str, Any]:
     out = {}
     for key, (typ, default, _) in OSQP_OPTIONS.items():
         value = options.get(key, default)
-        if typ is float and isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+        if typ is float:
+            ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+            if not (ok and math.isfinite(value) and value > 0):
+                raise ValueError(f"option {key!r} of LinearMPC must be a positive finite number; got {value!r}")
             value = float(value)
-        if typ is int:
-            low = 1 if key == "max_iter" else 0
+        elif typ is int:
+            low = 1 if key in ("max_iter", "scaling") else 0
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-                raise ValueError(f"option {key!r} of LinearMPC must be an int >= {low}; got {value!r}")
+                raise ValueError(f"option {key!r} of LinearMPC must be an integer >= {low}; got {value!r}")
             value = int(value)
         elif not isinstance(value, typ):
             raise ValueError(f"option {key!r} of LinearMPC must be {typ.__name__}; got {value!r}")
-        if typ is float and not (math.isfinite(value) and value > 0):
-            raise ValueError(f"option {key!r} of LinearMPC must be a positive finite number; got {value!r}")
         out[key] = value
     return out
 
 
 def state_scale(problem: TrackingProblem) -> np.ndarray:
-    """Units D of the state error in the QP (e = D z).
+    """Units D of the state error in the QP (e = D z), shape (5,).
 
     One unit of z_i is the change of state i over one sample caused by one
-    unit of scaled input (u_scale on both wheels, sum and difference), at the
-    reference's first point: the prediction's own resolution, so that
-    OSQP's absolute tolerance on the dynamics rows is as fine on the states as
-    it is on the torques. Positions use the norm over (x, y), so the scale
-    does not depend on the heading.
+    unit of scaled input (u_scale N m on a wheel), from the Jacobian B at the
+    reference's first point: the prediction's own resolution, so that an
+    absolute tolerance on the dynamics rows is as fine on the states as it is
+    on the torques. Positions use the norm over (x, y), so that the unit does
+    not depend on the heading.
     """
     X0, U0 = (np.asarray(a) for a in problem.horizon_reference(0.0))
-    _, B = (np.asarray(m) for m in problem.jacobians(X0[:, 0], U0[:, 0]))
+    B = np.asarray(problem.jacobians(X0[:, 0], U0[:, 0])[1])
     reach = np.abs(B).max(axis=1) * problem.u_scale
-    reach[:2] = np.hypot(*np.abs(B[:2])).max() * problem.u_scale
-    floor = 1e-6 * max(float(reach.max()), 1e-12)
-    return np.maximum(reach, floor)
+    reach[:2] = np.hypot(B[0], B[1]).max() * problem.u_scale
+    return np.maximum(reach, 1e-9 * max(float(reach.max()), 1e-300))
 
 
 class LinearMPC:
-    """Linearised tracking MPC (LTV along the reference, OSQP).
+    """Linearised tracking MPC: LTV model along the reference, sparse QP solved by OSQP.
 
     Parameters
     ----------
@@ -124,6 +142,13 @@ class LinearMPC:
         On a failed solve: return the next input of the shifted previous plan
         (else the feedforward, clipped to the torque bounds) with status
         FAILED_FALLBACK / INFEASIBLE_FALLBACK, or raise :class:`SolverFailure`.
+
+    Attributes
+    ----------
+    problem : TrackingProblem
+        The shared discretisation, reference, cost and constraints.
+    scale : ndarray (5,)
+        Units of the state error in the QP (:func:`state_scale`).
     """
 
     name = "lmpc"
@@ -150,12 +175,13 @@ class LinearMPC:
 
     # ------------------------------------------------------------------ building
     def _build_layout(self) -> None:
-        """Stage-wise variables [z_k, ds_k, sigma_k], k < N, then z_N; rows [x_0 = x_meas; stage blocks]."""
-        c, pr = self.config, self.problem
+        """Variables [z_k, ds_k, sigma_k] for k < N, then z_N; rows [z_0 = z_measured; N stage blocks]."""
+        c = self.config
         lo = np.full(NX, -np.inf) if c.state_lower is None else np.asarray(c.state_lower, float)
         hi = np.full(NX, np.inf) if c.state_upper is None else np.asarray(c.state_upper, float)
         self._soft_lo, self._soft_hi = lo, hi
         self._soft_idx = [i for i in range(NX) if np.isfinite(lo[i]) or np.isfinite(hi[i])]
+        # one row per finite side: (state, slack, side) with side -1: z + sigma >= lo, +1: z - sigma <= hi
         self._soft_rows = [(i, j, side) for j, i in enumerate(self._soft_idx)
                            for side, b in ((-1, lo[i]), (1, hi[i])) if np.isfinite(b)]
         N, ns = c.horizon, len(self._soft_idx)
@@ -170,29 +196,31 @@ class LinearMPC:
         k = np.arange(N)[:, None]
         self._xi = np.vstack([k * self._sv + np.arange(NX), N * self._sv + np.arange(NX)])  # (N+1, NX)
         self._si = k * self._sv + NX + np.arange(NU)                                        # (N, NU)
-        self._ei = k * self._sv + NX + NU + np.arange(ns)                                   # (N, ns)
-        self._ds_rows = (NX + k * self._rps + NX + np.arange(NU)) if self._has_torque else None
+        first = NX + NU * self._has_torque + NU * self._has_wheel
+        self._ds_rows = NX + k * self._rps + NX + np.arange(NU) if self._has_torque else None
+        heading_rows = [first + r for r, (i, _, _) in enumerate(self._soft_rows) if i == 2]
+        self._heading_rows = NX + k * self._rps + np.array(heading_rows) if heading_rows else None
 
     def _build_data_functions(self) -> None:
-        """Stage data as CasADi Functions: ``window(t)`` (all N stages) and ``tail(t)`` (the last one)."""
+        """``window(t)``: data of all N stages; ``tail(t, w, y)``: the new last stage and the shifted warm start."""
         pr, c, N, dt = self.problem, self.config, self.config.horizon, self.config.dt
-        D = self.scale
+        D, sv, rps = self.scale, self._sv, self._rps
         tau = ca.SX.sym("tau")
-        X, U = pr.horizon_reference(tau)              # the shared reference; only columns 0, 1 are used
+        X, U = pr.horizon_reference(tau)              # the shared reference; columns 0 and 1 are used
         xr, xr_next, uff = X[:, 0], X[:, 1], U[:, 0]
         A, B = pr.jacobians(xr, uff)                  # the NMPC's Jacobians of F
         defect = pr.F(xr, uff) - xr_next              # c_k
         A_sp, B_sp = pr.jacobians.sparsity_out(0), pr.jacobians.sparsity_out(1)
         if A.sparsity() != A_sp or B.sparsity() != B_sp:  # pragma: no cover - CasADi invariant
             raise RuntimeError("unexpected sparsity of the Jacobians")
-        # Scaled dynamics z_{k+1} - A^ z_k - B^ ds_k = c^ with A^ = D^-1 A D, B^ = D^-1 B u_scale, c^ = D^-1 c.
+        # Scaled dynamics rows z_{k+1} - A^ z_k - B^ ds_k = c^: A^ = D^-1 A D, B^ = D^-1 B u_scale, c^ = D^-1 c.
         A_hat = A * ca.DM(D[None, :] / D[:, None])
         B_hat = B * ca.DM(np.outer(1.0 / D, np.full(NU, pr.u_scale)))
         lo, hi = [defect / D], [defect / D]
-        if self._has_torque:
+        if self._has_torque:                          # |u_ff + u_scale ds| <= torque_limit
             lo.append(-pr.s_bound - uff / pr.u_scale)
             hi.append(pr.s_bound - uff / pr.u_scale)
-        if self._has_wheel:
+        if self._has_wheel:                           # |wheel_matrix (x_ref + D z)| <= limit, on x_{k+1}
             w_ref = ca.mtimes(ca.DM(pr.wheel_matrix), xr_next)
             lo.append(-c.wheel_speed_limit - w_ref)
             hi.append(c.wheel_speed_limit - w_ref)
@@ -203,60 +231,73 @@ class LinearMPC:
             hi.append(np.inf if side < 0 else b)
         lo.append(ca.DM.zeros(self._ns))
         hi.append(ca.DM.inf(self._ns))
-        dh = wrap_angle(xr_next[2] - xr[2])
-        parts = [ca.vertcat(*lo), ca.vertcat(*hi), -A_hat.nz[:], -B_hat.nz[:], xr, uff, dh]
-        sizes = np.cumsum([0] + [p.shape[0] for p in parts])
-        self._lo_sl, self._hi_sl, self._a_sl, self._b_sl, self._xr_sl, self._uff_sl, self._dh_sl = (
-            slice(a, b) for a, b in zip(sizes[:-1], sizes[1:]))
+        big = osqp.constant("OSQP_INFTY")             # OSQP's infinity; bounds are passed unclipped
+        lo, hi = (ca.fmin(ca.fmax(ca.vertcat(*b), -big), big) for b in (lo, hi))
+        dh = wrap_angle(xr_next[2] - xr[2])           # heading increment (the reference is unwrapped)
+        parts = [lo, hi, -A_hat.nz[:], -B_hat.nz[:], xr, uff, dh]
+        ends = np.cumsum([0] + [p.shape[0] for p in parts])
+        (self._lo_sl, self._hi_sl, self._a_sl, self._b_sl,
+         self._xr_sl, self._uff_sl, self._dh_sl) = (slice(a, b) for a, b in zip(ends[:-1], ends[1:]))
         stage = ca.Function("lmpc_stage", [tau], [ca.vertcat(*parts)])
+        self._nstage = int(ends[-1])
         self._A_sp, self._B_sp = A_sp, B_sp
-        self._a_rc = tuple(np.asarray(v) for v in A_sp.get_triplet())
-        self._b_rc = tuple(np.asarray(v) for v in B_sp.get_triplet())
-        self._tail_mode = True
 
-        # Terminal data at t + N dt: reference state and the scaled terminal block 2 D P D (upper triangle).
+        # Terminal data at t + N dt: reference state and the scaled weight 2 D P D (upper triangle, CSC order).
         xN = pr.horizon_reference(tau)[0][:, 0]
-        PN = pr.terminal_weight(xN[2])
-        PN_hat = 2 * PN * ca.DM(np.outer(D, D))
+        PN_hat = 2 * pr.terminal_weight(xN[2]) * ca.DM(np.outer(D, D))
         iu, ju = np.triu_indices(NX)
-        order = np.lexsort((iu, ju))                  # CSC order of a dense upper triangle
+        order = np.lexsort((iu, ju))
         self._triu = (iu[order], ju[order])
         p_vals = ca.vertcat(*[PN_hat[int(i), int(j)] for i, j in zip(*self._triu)])
         terminal = ca.Function("lmpc_terminal", [tau], [ca.vertcat(xN, p_vals)])
 
         t = ca.SX.sym("t")
-        taus = t + dt * ca.DM(np.arange(N)).T
-        window = ca.Function("lmpc_window", [t], [stage.map(N)(taus), terminal(t + N * dt)])
-        tail = ca.Function("lmpc_tail", [t], [stage(t + (N - 1) * dt), terminal(t + N * dt)])
+        window = ca.Function("lmpc_window", [t], [stage.map(N)(t + dt * ca.DM(np.arange(N)).T),
+                                                  terminal(t + N * dt)])
+
+        # Shifted warm start: stage k <- stage k + 1; the new last input holds the old one (clipped to
+        # its bounds), the new z_N follows the new last stage's dynamics, and the multiplier of that
+        # stage's dynamics rows is -P^ z_N (stationarity in z_N).
+        w_prev, y_prev = ca.SX.sym("w_prev", self._nw), ca.SX.sym("y_prev", self._nrows)
+        new, term = stage(t + (N - 1) * dt), terminal(t + N * dt)
+        z_last = w_prev[N * sv:]
+        ds_last = w_prev[(N - 1) * sv + NX:(N - 1) * sv + NX + NU]
+        if self._has_torque:
+            ds_last = ca.fmin(ca.fmax(ds_last, new[self._lo_sl][NX:NX + NU]), new[self._hi_sl][NX:NX + NU])
+        A_new = ca.SX(A_sp, -new[self._a_sl])
+        B_new = ca.SX(B_sp, -new[self._b_sl])
+        z_end = ca.mtimes(A_new, z_last) + ca.mtimes(B_new, ds_last) + new[self._lo_sl][:NX]
+        P_end = ca.SX.zeros(NX, NX)
+        for m, (i, j) in enumerate(zip(*self._triu)):
+            P_end[int(i), int(j)] = P_end[int(j), int(i)] = term[NX + m]
+        w0 = ca.vertcat(w_prev[sv:], ds_last, w_prev[(N - 1) * sv + NX + NU:N * sv], z_end)
+        y0 = ca.vertcat(y_prev[NX:2 * NX], y_prev[NX + rps:], -ca.mtimes(P_end, z_end), ca.SX.zeros(rps - NX))
+        tail = ca.Function("lmpc_tail", [t, w_prev, y_prev], [new, term, w0, y0])
         self._window, self._tail = _Buffered(window), _Buffered(tail)
-        self._nstage = stage.nnz_out(0)
 
     def _build_qp(self) -> None:
         """Sparsity, constant values and update index maps of the QP; OSQP set up once."""
         pr, c, N = self.problem, self.config, self.config.horizon
         D, sv, rps = self.scale, self._sv, self._rps
-        rows, cols, vals, src = [], [], [], []   # src: -1 constant, else flat index into stage data (k, entry)
+        rows, cols, vals, src = [], [], [], []   # src: -1 constant, else flat index into the stage data (N, nstage)
 
-        def put(r, cc, v, s=-1):
-            rows.append(r)
-            cols.append(cc)
-            vals.append(v)
-            src.append(s)
+        def put(r: int, col: int, v: float, s: int = -1) -> None:
+            rows.append(r), cols.append(col), vals.append(v), src.append(s)
 
         for i in range(NX):
             put(i, i, 1.0)                            # z_0 = z_measured
-        a_r, a_c = (np.asarray(v) for v in self._A_sp.get_triplet())
-        b_r, b_c = (np.asarray(v) for v in self._B_sp.get_triplet())
+        a_r, a_c = self._A_sp.get_triplet()
+        b_r, b_c = self._B_sp.get_triplet()
         W = pr.wheel_matrix * D[None, :]
         for k in range(N):
             r0, zk, zk1, dsk, ek = NX + k * rps, k * sv, (k + 1) * sv, k * sv + NX, k * sv + NX + NU
             base = k * self._nstage
             for i in range(NX):
                 put(r0 + i, zk1 + i, 1.0)
-            for j, (r, cc) in enumerate(zip(a_r, a_c)):
-                put(r0 + r, zk + cc, 0.0, base + self._a_sl.start + j)
-            for j, (r, cc) in enumerate(zip(b_r, b_c)):
-                put(r0 + r, dsk + cc, 0.0, base + self._b_sl.start + j)
+            for j, (r, col) in enumerate(zip(a_r, a_c)):
+                put(r0 + r, zk + col, 0.0, base + self._a_sl.start + j)
+            for j, (r, col) in enumerate(zip(b_r, b_c)):
+                put(r0 + r, dsk + col, 0.0, base + self._b_sl.start + j)
             r = r0 + NX
             if self._has_torque:
                 for i in range(NU):
@@ -268,26 +309,21 @@ class LinearMPC:
                         if W[i, j] != 0:
                             put(r + i, zk1 + j, W[i, j])
                 r += NU
-            for i, j, side in self._soft_rows:        # z_i + sigma >= lo^, z_i - sigma <= hi^
+            for i, j, side in self._soft_rows:
                 put(r, zk + i, 1.0)
                 put(r, ek + j, -float(side))
                 r += 1
             for j in range(self._ns):
                 put(r + j, ek + j, 1.0)
-        n = len(rows)
-        marker = sparse.coo_matrix((np.arange(1, n + 1, dtype=float), (rows, cols)),
-                                   shape=(self._nrows, self._nw)).tocsc()
-        perm = marker.data.astype(np.int64) - 1       # CSC slot -> triplet
-        if perm.size != n:  # pragma: no cover - duplicates would be summed
-            raise RuntimeError("duplicate entries in the QP constraint matrix")
+        A_csc, perm = _csc_with_permutation(rows, cols, (self._nrows, self._nw))
         src = np.asarray(src)[perm]
         self._Ax = np.asarray(vals, float)[perm]
-        dyn = np.flatnonzero(src >= 0)
-        self._ax_pos, self._ax_src = dyn, src[dyn]
-        A_csc = sparse.csc_matrix((self._Ax.copy(), marker.indices, marker.indptr), shape=marker.shape)
+        self._ax_pos = np.flatnonzero(src >= 0)
+        self._ax_src = src[self._ax_pos]
+        A_csc.data[:] = self._Ax
 
-        # Cost: 1/2 w'Pw + q'w (P upper triangle); the terminal block is updated with the heading.
-        prow, pcol, pval, pdyn = [], [], [], []
+        # Cost 1/2 w'Pw + q'w, P upper triangular. z_N is last, so its block is the last entries of Px.
+        prow, pcol, pval = [], [], []
         Qh = 2 * np.asarray(pr.Q) * np.outer(D, D)
         Rh = 2 * np.asarray(pr.R) * pr.u_scale ** 2
         q = np.zeros(self._nw)
@@ -295,28 +331,23 @@ class LinearMPC:
             zk, dsk, ek = k * sv, k * sv + NX, k * sv + NX + NU
             for i, j in zip(*np.triu_indices(NX)):
                 if Qh[i, j] != 0:
-                    prow.append(zk + i), pcol.append(zk + j), pval.append(Qh[i, j]), pdyn.append(-1)
+                    prow.append(zk + i), pcol.append(zk + j), pval.append(Qh[i, j])
             for i, j in zip(*np.triu_indices(NU)):
                 if Rh[i, j] != 0:
-                    prow.append(dsk + i), pcol.append(dsk + j), pval.append(Rh[i, j]), pdyn.append(-1)
-            for j, i in enumerate(self._soft_idx):  # soft_penalty (e^2 + e), e = D_ii sigma
+                    prow.append(dsk + i), pcol.append(dsk + j), pval.append(Rh[i, j])
+            for j, i in enumerate(self._soft_idx):  # soft_penalty (e^2 + e) with e = D_i sigma
                 prow.append(ek + j), pcol.append(ek + j), pval.append(2 * c.soft_penalty * D[i] ** 2)
-                pdyn.append(-1)
                 q[ek + j] = c.soft_penalty * D[i]
-        zN = N * sv
-        for m, (i, j) in enumerate(zip(*self._triu)):
-            prow.append(zN + i), pcol.append(zN + j), pval.append(0.0), pdyn.append(m)
-        n = len(prow)
-        pmark = sparse.coo_matrix((np.arange(1, n + 1, dtype=float), (prow, pcol)),
-                                  shape=(self._nw, self._nw)).tocsc()
-        pperm = pmark.data.astype(np.int64) - 1
-        pdyn = np.asarray(pdyn)[pperm]
+        n_term = len(self._triu[0])
+        for i, j in zip(*self._triu):
+            prow.append(N * sv + i), pcol.append(N * sv + j), pval.append(1.0)
+        P_csc, pperm = _csc_with_permutation(prow, pcol, (self._nw, self._nw))
+        if not np.array_equal(pperm[-n_term:], np.arange(len(prow) - n_term, len(prow))):  # pragma: no cover
+            raise RuntimeError("terminal block is not the tail of P's nonzeros")
         self._Px = np.asarray(pval, float)[pperm]
-        pslot = np.flatnonzero(pdyn >= 0)
-        self._px_pos, self._px_src = pslot, pdyn[pslot]
-        self._Px[self._px_pos] = self._tail(0.0)[1][NX:][self._px_src]
-        P_csc = sparse.csc_matrix((self._Px.copy(), pmark.indices, pmark.indptr), shape=pmark.shape)
-        self._q = q
+        self._Px[-n_term:] = self._tail(0.0, np.zeros(self._nw), np.zeros(self._nrows))[1][NX:]
+        P_csc.data[:] = self._Px
+        self._n_term = n_term
         self._fixed_P = c.Q_terminal is not None
 
         self._l, self._u = np.zeros(self._nrows), np.zeros(self._nrows)
@@ -326,16 +357,17 @@ class LinearMPC:
         self._osqp = osqp.OSQP()
         self._osqp.setup(P_csc, q, A_csc, self._l, self._u, verbose=False, eps_abs=o["eps_abs"],
                          eps_rel=o["eps_rel"], max_iter=o["max_iter"], check_termination=o["check_termination"],
-                         polishing=o["polish"], warm_starting=o["warm_start"], adaptive_rho=True)
-        self._status_names = {int(s): s.name for s in osqp.SolverStatus}
+                         polishing=o["polish"], warm_starting=o["warm_start"], adaptive_rho=True,
+                         adaptive_rho_interval=o["adaptive_rho_interval"], scaling=o["scaling"])
+        self._qp = _OSQPCalls(self._osqp)
 
     # ------------------------------------------------------------------ public helpers
-    def linearisation(self, t: float) -> "control.StateSpace":  # noqa: F821
+    def linearisation(self, t: float) -> "control.StateSpace":
         """Error dynamics e_{k+1} = A e_k + B du_k at time ``t`` as a discrete ``control.StateSpace``.
 
-        A, B are the Jacobians of the shared discrete map at the reference state
-        and the held feedforward of [t, t + dt) (torques in N m, unscaled);
-        C = I, D = 0, dt = config.dt.
+        A and B are the Jacobians of the shared discrete map at the reference
+        state x_ref(t) and the held feedforward of [t, t + dt) (torques in N m,
+        unscaled); C = I, D = 0, dt = ``config.dt``.
         """
         import control
 
@@ -343,13 +375,14 @@ class LinearMPC:
         X, U = (np.asarray(a) for a in self.problem.horizon_reference(t))
         A, B = (np.asarray(m) for m in self.problem.jacobians(X[:, 0], U[:, 0]))
         return control.ss(A, B, np.eye(NX), np.zeros((NX, NU)), self.config.dt,
-                          states=["x", "y", "phi", "v", "omega"], inputs=["tau_r", "tau_l"])
+                          states=["x", "y", "phi", "v", "omega"], inputs=["tau_r", "tau_l"],
+                          outputs=["x", "y", "phi", "v", "omega"], name=f"{self.name}_error_dynamics")
 
     # ------------------------------------------------------------------ stepping
     def reset(self) -> None:
-        """Forget the warm start (next step starts from reference and feedforward) and the failure count."""
-        self._w_prev: np.ndarray | None = None
-        self._y_prev: np.ndarray | None = None
+        """Forget the warm start (the next step starts from reference and feedforward) and the failure count."""
+        self._w_prev = np.zeros(self._nw)
+        self._y_prev = np.zeros(self._nrows)
         self._t_plan: float | None = None
         self._t_data: float | None = None
         self._stage = np.zeros((self.config.horizon, self._nstage))
@@ -357,27 +390,8 @@ class LinearMPC:
         self.failures = 0
 
     def _follows(self, t_prev: float | None, t: float) -> bool:
-        """True when ``t`` is one sample after ``t_prev``."""
-        return t_prev is not None and abs((t - t_prev) - self.config.dt) < 1e-9
-
-    def _update_data(self, t: float) -> None:
-        """Stage data of the horizon at t: shift in the new last stage when t follows the last call."""
-        if self._follows(self._t_data, t):
-            new_stage, self._terminal = self._tail(t)
-            self._stage[:-1] = self._stage[1:]
-            self._stage[-1] = new_stage
-        else:
-            stages, self._terminal = self._window(t)
-            self._stage[...] = stages.reshape(self.config.horizon, self._nstage)
-        self._t_data = t
-
-    def _reference_window(self) -> tuple[np.ndarray, np.ndarray]:
-        """X_ref (N+1, NX) with the heading unwrapped along the horizon, and U_ff (N, NU)."""
-        X = np.empty((self.config.horizon + 1, NX))
-        X[:-1] = self._stage[:, self._xr_sl]
-        X[-1] = self._terminal[:NX]
-        X[1:, 2] = X[0, 2] + np.cumsum(self._stage[:, self._dh_sl.start])
-        return X, self._stage[:, self._uff_sl]
+        """True when ``t`` is one sample after ``t_prev`` (to 1 ns)."""
+        return t_prev is not None and abs(t - t_prev - self.config.dt) < 1e-9
 
     def step(self, x: np.ndarray, t: float) -> StepResult:
         """Torques to hold over [t, t + dt) for the measured state ``x``.
@@ -388,33 +402,49 @@ class LinearMPC:
         """
         t_start = time.perf_counter()
         x, t = check_state(x, t)
-        self._update_data(t)
-        X_ref, U_ff = self._reference_window()
-        x_al, shift = self.problem.align_heading(x, float(X_ref[0, 2]))
+        st = self._stage
+        warm = False
+        if self._follows(self._t_data, t):
+            new, self._terminal, w0, y0 = self._tail(t, self._w_prev, self._y_prev)
+            st[:-1] = st[1:]
+            st[-1] = new
+            warm = self._follows(self._t_plan, t)
+        else:
+            stages, self._terminal = self._window(t)
+            st[...] = stages.reshape(st.shape)
+        self._t_data = t
+        X_ref = np.empty((self.config.horizon + 1, NX))
+        X_ref[:-1] = st[:, self._xr_sl]
+        X_ref[-1] = self._terminal[:NX]
+        X_ref[1:, 2] = X_ref[0, 2] + np.cumsum(st[:, self._dh_sl.start])
+        x_al, shift = self.problem.align_heading(x, X_ref[0, 2])
         z0 = (x_al - X_ref[0]) / self.scale
 
-        st = self._stage
         self._l_stage[...] = st[:, self._lo_sl]
         self._u_stage[...] = st[:, self._hi_sl]
         self._l[:NX] = self._u[:NX] = z0
+        if self._heading_rows is not None:            # soft heading bounds in the unwrapped branch
+            lift = (X_ref[:-1, 2] - st[:, self._xr_sl.start + 2])[:, None] / self.scale[2]
+            self._l[self._heading_rows] -= lift
+            self._u[self._heading_rows] -= lift
         self._Ax[self._ax_pos] = st.ravel()[self._ax_src]
-        if self._fixed_P:
-            self._osqp.update(l=self._l, u=self._u, Ax=self._Ax)
+        if not self._fixed_P:
+            self._Px[-self._n_term:] = self._terminal[NX:]
+        error = self._qp.update(self._l, self._u, self._Ax, None if self._fixed_P else self._Px)
+        if not warm:
+            w0, y0 = self._cold_guess()
+        w0[:NX] = z0
+        if error:
+            w, y, iterations, message, status = w0, y0, 0, f"OSQP update error {error}", Status.FAILED_FALLBACK
         else:
-            self._Px[self._px_pos] = self._terminal[NX:][self._px_src]
-            self._osqp.update(l=self._l, u=self._u, Ax=self._Ax, Px=self._Px)
-
-        warm = self._follows(self._t_plan, t)
-        w0, y0 = self._initial_guess(z0, warm)
-        if self.options["warm_start"]:
-            self._osqp.warm_start(x=w0, y=y0)
-        res = self._osqp.solve(raise_error=False)
-        w = res.x
-        status = self._classify(res.info.status_val, w)
-        message = self._status_names.get(int(res.info.status_val), str(res.info.status))
+            if self.options["warm_start"]:
+                self._qp.warm_start(w0, y0)
+            w, y, info = self._qp.solve()
+            iterations, message = int(info.iter), _STATUS_NAMES.get(int(info.status_val), str(info.status))
+            status = self._classify(message, w)
         if status.ok:
-            self._w_prev, self._y_prev, self._t_plan = w.copy(), res.y.copy(), t
-            plan, cost = w, float(res.info.obj_val)
+            self._w_prev, self._y_prev, self._t_plan = w, y, t
+            plan, cost = w, float(info.obj_val)
         else:
             self.failures += 1
             if self.on_failure == "raise":
@@ -423,39 +453,21 @@ class LinearMPC:
             plan, cost = w0, math.nan
         x_pred = X_ref + plan[self._xi] * self.scale
         x_pred[:, 2] -= shift
-        u_pred = U_ff + plan[self._si] * self.problem.u_scale
+        u_pred = st[:, self._uff_sl] + plan[self._si] * self.problem.u_scale
         return StepResult(u=u_pred[0].copy(), status=status, solve_time=time.perf_counter() - t_start,
-                          iterations=int(res.info.iter), x_pred=x_pred, u_pred=u_pred, cost=cost, t=t,
+                          iterations=iterations, x_pred=x_pred, u_pred=u_pred, cost=cost, t=t,
                           message=message, failures=self.failures)
 
-    def _initial_guess(self, z0: np.ndarray, warm: bool) -> tuple[np.ndarray, np.ndarray]:
-        """Previous solution shifted by one stage (tail: feedforward, last state held), else zero deviation."""
-        sv, rps = self._sv, self._rps
+    def _cold_guess(self) -> tuple[np.ndarray, np.ndarray]:
+        """Zero deviation from the reference and the feedforward clipped to the torque bounds; zero multipliers."""
         w = np.zeros(self._nw)
-        y = np.zeros(self._nrows)
-        if warm and self._w_prev is not None:
-            w[:-sv] = self._w_prev[sv:]
-            w[-sv:-NX] = self._w_prev[-sv:-NX]         # hold the last input (and slack) deviation
-            y[:NX] = self._y_prev[NX:2 * NX]          # multiplier of x_1's dynamics pins the new x_0
-            y[NX:-rps] = self._y_prev[NX + rps:]
-            if self._tail_mode:
-                last = self._stage[-1]
-                A = np.zeros((NX, NX)); A[self._a_rc] = -last[self._a_sl]
-                B = np.zeros((NX, NU)); B[self._b_rc] = -last[self._b_sl]
-                zN = A @ w[-sv - NX:-sv] + B @ w[-sv:-sv + NU] + last[self._lo_sl.start:self._lo_sl.start + NX]
-                w[-NX:] = zN
-                PN = np.zeros((NX, NX)); PN[self._triu] = self._terminal[NX:]; PN[self._triu[::-1]] = self._terminal[NX:]
-                y[-rps:-rps + NX] = -PN @ zN
-            else:
-                w[-NX:] = w[-sv - NX:-sv]
-        if self._has_torque:                           # feedforward clipped to the torque bounds
-            ds = w[self._si]
-            w[self._si] = np.clip(ds, self._l[self._ds_rows], self._u[self._ds_rows])
-        w[:NX] = z0
-        return w, y
+        if self._has_torque:
+            rows = self._ds_rows
+            w[self._si] = np.clip(0.0, self._l[rows], self._u[rows])
+        return w, np.zeros(self._nrows)
 
-    def _classify(self, status_val: int, w: np.ndarray) -> Status:
-        name = self._status_names.get(int(status_val), "")
+    def _classify(self, name: str, w: np.ndarray) -> Status:
+        """Shared Status of an OSQP status name and solution."""
         if name in _INFEASIBLE:
             return Status.INFEASIBLE_FALLBACK
         if not np.all(np.isfinite(w)):
@@ -467,7 +479,7 @@ class LinearMPC:
         return Status.FAILED_FALLBACK
 
     def _respects_torque_bounds(self, w: np.ndarray) -> bool:
-        """Torques within their bounds to OSQP's primal tolerance (ten times, as for 'solved inaccurate')."""
+        """Scaled torques inside their bounds to ten times OSQP's tolerance (its 'inaccurate' level)."""
         if not self._has_torque:
             return True
         o = self.options
@@ -475,3 +487,61 @@ class LinearMPC:
         lo, hi = self._l[self._ds_rows], self._u[self._ds_rows]
         tol = 10 * (o["eps_abs"] + o["eps_rel"] * max(1.0, float(np.abs(ds).max())))
         return bool(np.all(ds >= lo - tol) and np.all(ds <= hi + tol))
+
+
+class _OSQPCalls:
+    """The per-step OSQP calls: update numbers, warm start, solve.
+
+    Set up goes through the public ``osqp.OSQP`` interface. The per-step calls
+    go to the compiled solver object behind it (``OSQP._solver``, osqp 1.x)
+    when it is there: the public wrappers spend about 35 us a step in Python
+    (clipping bounds, caches for derivatives, building namespaces of the
+    results), a quarter of the step's budget. Bounds passed here must
+    already lie within +-OSQP_INFTY. Without that object (another osqp
+    version), the public methods are used.
+    """
+
+    _NEEDED = ("update_data_vec", "update_data_mat", "warm_start", "solve", "info", "solution")
+
+    def __init__(self, solver: osqp.OSQP, direct: bool = True) -> None:
+        self.solver = solver
+        ext = getattr(solver, "_solver", None)
+        self.direct = direct and ext is not None and all(hasattr(ext, n) for n in self._NEEDED)
+        self._ext = ext if self.direct else None
+
+    def update(self, l: np.ndarray, u: np.ndarray, Ax: np.ndarray, Px: np.ndarray | None) -> int:
+        """New bounds and matrix values (same sparsity); nonzero: OSQP's error code."""
+        if self._ext is None:
+            if Px is None:
+                self.solver.update(l=l, u=u, Ax=Ax)
+            else:
+                self.solver.update(l=l, u=u, Ax=Ax, Px=Px)
+            return 0
+        return self._ext.update_data_vec(None, l, u) or self._ext.update_data_mat(Px, None, Ax, None)
+
+    def warm_start(self, x: np.ndarray, y: np.ndarray) -> None:
+        """Primal and dual starting point of the next solve."""
+        if self._ext is None:
+            self.solver.warm_start(x=x, y=y)
+        else:
+            self._ext.warm_start(x, y)
+
+    def solve(self) -> tuple[np.ndarray, np.ndarray, Any]:
+        """Solve; primal x, dual y and OSQP's info (status_val, iter, obj_val, ...)."""
+        if self._ext is None:
+            res = self.solver.solve(raise_error=False)
+            return res.x, res.y, res.info
+        self._ext.solve()
+        sol = self._ext.solution
+        return sol.x, sol.y, self._ext.info
+
+
+def _csc_with_permutation(rows: list[int], cols: list[int], shape: tuple[int, int]):
+    """CSC pattern of the triplets and, for each CSC slot, the index of its triplet."""
+    n = len(rows)
+    marker = sparse.coo_matrix((np.arange(1, n + 1, dtype=float), (rows, cols)), shape=shape).tocsc()
+    marker.sort_indices()
+    perm = marker.data.astype(np.int64) - 1
+    if perm.size != n:  # pragma: no cover - duplicates would have been summed
+        raise RuntimeError("duplicate entries in a QP matrix")
+    return sparse.csc_matrix((np.zeros(n), marker.indices, marker.indptr), shape=shape), perm

@@ -73,9 +73,10 @@ def test_first_input_matches_unconstrained_ltv_optimum(solver, rtol):
     assert np.abs(u - u_ff).max() > 1e-6  # the check is not vacuous
 
 
-def test_on_reference_torques_stay_near_feedforward():
+@pytest.mark.parametrize("solver", ["ipopt", "rti"])
+def test_on_reference_torques_stay_near_feedforward(solver):
     """Exact reference, nominal plant, start on the reference: corrections < 1 % of the peak feedforward."""
-    ctrl = NonlinearMPC(MODEL, REF, CFG, solver="rti")
+    ctrl = NonlinearMPC(MODEL, REF, CFG, solver=solver)
     plant = Plant(MODEL, CFG.dt)
     ff = zoh_feedforward(MODEL, REF, CFG.dt)
     peak = np.abs(sample_reference(MODEL, REF, np.arange(910) * CFG.dt).torque).max()
