@@ -15,7 +15,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from models.feedforward import FEEDFORWARD_MODES, ZOH_RULES
-from models.integrate import METHODS
+from models.integrate import METHODS, check_vector
 
 NX, NU = 5, 2
 
@@ -237,12 +237,7 @@ def _weight(name: str, value: np.ndarray, n: int, definite: bool) -> np.ndarray:
 
 def check_state(x: np.ndarray, t: float, nx: int = NX) -> tuple[np.ndarray, float]:
     """Validate a measured state and time before any solver is called."""
-    arr = np.asarray(x, dtype=float)
-    if arr.shape not in ((nx,), (nx, 1)):
-        raise ValueError(f"x must have {nx} entries [x, y, phi, v, omega]; got shape {arr.shape}")
-    arr = arr.reshape(nx)
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"x must be finite; got {arr}")
+    arr = check_vector("x", x, nx)
     if isinstance(t, bool) or not isinstance(t, (int, float, np.floating, np.integer)) or not math.isfinite(t):
         raise ValueError(f"t must be a finite number of seconds; got {t!r}")
     return arr, float(t)
