@@ -6,13 +6,12 @@ Commands:
   ``summary.json``, ``summary.csv``, trajectories and figures in ``--out``;
 - ``track``: one controller on one scenario, the same outputs;
 - ``openloop``: the textbook's open-loop experiment (Example 2.11);
-- ``bench``: solver timings (when ``experiments.bench`` is installed).
+- ``bench``: per-step solver timings for every solver and horizon.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import math
 import sys
 import time
@@ -100,29 +99,21 @@ def _scenarios(args: argparse.Namespace, names: Sequence[str] | None):
 
 
 def _controllers(names: Sequence[str] | None) -> list[str]:
-    from .scenarios import CONTROLLERS, available_controllers
+    from .scenarios import CONTROLLERS
 
-    available = available_controllers()
     if names is None:
-        return list(available)
+        return list(CONTROLLERS)
     unknown = [n for n in names if n not in CONTROLLERS]
     if unknown:
         raise UsageError(f"unknown controller(s) {', '.join(map(repr, unknown))}; valid: {', '.join(CONTROLLERS)}")
-    missing = [n for n in names if n not in available]
-    if missing:
-        raise UsageError(f"controller(s) {', '.join(missing)} not available: mpc.linear does not import yet")
     return list(names)
 
 
 def _run(args: argparse.Namespace, scenario_names: Sequence[str] | None,
          controller_names: Sequence[str] | None) -> int:
     from .compare import format_table, run_comparison, write_outputs
-    from .scenarios import CONTROLLERS
-
     scenarios = _scenarios(args, scenario_names)
     controllers = _controllers(controller_names)
-    if not args.quiet and controller_names is None and len(controllers) < len(CONTROLLERS):
-        print("note: lmpc skipped (mpc.linear does not import yet)", file=sys.stderr)
     say = (lambda *a: None) if args.quiet else print
 
     def report(run) -> None:
@@ -216,15 +207,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="print nothing")
     p.set_defaults(func=_openloop, parser=p)
 
-    try:
-        bench = importlib.import_module("experiments.bench")
-    except ModuleNotFoundError as err:
-        if err.name != "experiments.bench":
-            raise
-    else:
-        p = sub.add_parser("bench", help="solver timings")
-        bench.add_arguments(p)
-        p.set_defaults(func=bench.run, parser=p)
+    from . import bench
+
+    p = sub.add_parser("bench", help="per-step solver timings for every solver and horizon",
+                       description=bench.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    bench.add_arguments(p)
+    p.set_defaults(func=bench.run, parser=p)
     return parser
 
 

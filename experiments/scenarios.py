@@ -32,7 +32,7 @@ from models.diffdrive import COORDINATES, DiffDrive, DiffDriveParams, diff_drive
 from models.feedforward import sample_reference
 from models.integrate import PLANT_METHODS
 from models.reference import REFERENCES, Reference
-from mpc.base import Controller, MPCConfig
+from mpc import Controller, LinearMPC, MPCConfig, NonlinearMPC, OpenLoop
 
 from .runner import (
     ClosedLoopRecord,
@@ -233,32 +233,14 @@ SCENARIOS: dict[str, Scenario] = {
 
 def make_controller(name: str, model: DiffDrive, reference: Reference, config: MPCConfig,
                     nmpc_solver: str = "ipopt") -> Controller:
-    """Build the controller called ``name`` (one of :data:`CONTROLLERS`).
-
-    ``lmpc`` (``mpc.linear.LinearMPC``) is imported only when asked for.
-    """
+    """Build the controller called ``name`` (one of :data:`CONTROLLERS`)."""
     if name == "open_loop":
-        from mpc.open_loop import OpenLoop
-
         return OpenLoop(model, reference, config)
     if name == "nmpc":
-        from mpc.nonlinear import NonlinearMPC
-
         return NonlinearMPC(model, reference, config, solver=nmpc_solver)
     if name == "lmpc":
-        from mpc.linear import LinearMPC
-
         return LinearMPC(model, reference, config)
     raise ValueError(f"controller={name!r}: expected one of {CONTROLLERS}")
-
-
-def available_controllers() -> tuple[str, ...]:
-    """The names of :data:`CONTROLLERS` whose module imports (``lmpc`` may not exist yet)."""
-    try:
-        import mpc.linear  # noqa: F401
-    except ImportError:
-        return tuple(c for c in CONTROLLERS if c != "lmpc")
-    return CONTROLLERS
 
 
 def run_scenario(

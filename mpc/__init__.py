@@ -5,14 +5,17 @@ returns a frozen :class:`StepResult`, ``reset()`` forgets the warm start.
 """
 
 from .base import Controller, MPCConfig, SolverFailure, Status, StepResult
+from .linear import OSQP_OPTIONS, LinearMPC
 from .nonlinear import SOLVER_OPTIONS, SOLVERS, NonlinearMPC
 from .open_loop import OpenLoop
 from .problem import TrackingProblem
 
 __all__ = [
+    "OSQP_OPTIONS",
     "SOLVERS",
     "SOLVER_OPTIONS",
     "Controller",
+    "LinearMPC",
     "MPCConfig",
     "NonlinearMPC",
     "OpenLoop",

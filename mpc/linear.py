@@ -22,7 +22,7 @@ block of the cost) and warm starts OSQP from the previous solution shifted by
 one sample. Variables are scaled so that OSQP's tolerances mean something at
 torques of 1e-3 N m:
 
-    du_k = u_scale ds_k,   e_k = D z_k  (D: :func:`state_scale`),   slack_i = D_i sigma_i.
+    du_k = u_scale ds_k,   e_k = D z_k  (D: :func:`state_scale`),   slack = sigma / sqrt(2 soft_penalty).
 
 Everything a step needs from the model and the reference comes from one
 CasADi Function call evaluated through ``Function.buffer()``. The data of a
@@ -45,6 +45,7 @@ import osqp
 import scipy.sparse as sparse
 
 from models.diffdrive import DiffDrive
+from models.integrate import discrete_map
 from models.reference import Reference
 
 from .base import NU, NX, MPCConfig, SolverFailure, Status, StepResult, check_state
@@ -62,9 +63,12 @@ OSQP_OPTIONS: dict[str, tuple[type, Any, str]] = {
     "check_termination": (int, 5, "check the termination criteria every this many iterations (0: never)"),
     "polish": (bool, False, "polish the ADMM solution (an extra active-set solve)"),
     "warm_start": (bool, True, "warm start from the shifted previous solution"),
-    "adaptive_rho_interval": (int, 5, "iterations between adaptations of the ADMM step rho (0: OSQP's choice)"),
+    "adaptive_rho_interval": (int, 0, "iterations between adaptations of the ADMM step rho; 0: OSQP's choice "
+                                      "(osqp 1.x: 4 x check_termination)"),
     "scaling": (int, 2, "Ruiz equilibration passes at set-up and on every matrix update (>= 1)"),
 }
+# scaling: OSQP's default is 10 passes; the QP's variables are scaled here already, and at N = 20 the
+# ten passes add about 40 us to every step's matrix update for the same ADMM iteration counts.
 
 # OSQP statuses by name (members of osqp.SolverStatus).
 _SOLVED = frozenset({"OSQP_SOLVED"})
@@ -72,6 +76,7 @@ _INEXACT = frozenset({"OSQP_SOLVED_INACCURATE", "OSQP_MAX_ITER_REACHED"})
 _INFEASIBLE = frozenset({"OSQP_PRIMAL_INFEASIBLE", "OSQP_PRIMAL_INFEASIBLE_INACCURATE",
                          "OSQP_DUAL_INFEASIBLE", "OSQP_DUAL_INFEASIBLE_INACCURATE"})
 _STATUS_NAMES = {int(s): s.name for s in osqp.SolverStatus}
+_INFTY = float(osqp.constant("OSQP_INFTY"))
 
 
 def validate_options(options: Mapping[str, Any] | None) -> dict[str, Any]:
@@ -108,21 +113,31 @@ def validate_options(options: Mapping[str, Any] | None) -> dict[str, Any]:
     return out
 
 
-def state_scale(problem: TrackingProblem) -> np.ndarray:
+def state_scale(problem: TrackingProblem, samples: float = 10.0) -> np.ndarray:
     """Units D of the state error in the QP (e = D z), shape (5,).
 
-    One unit of z_i is the change of state i over one sample caused by one
-    unit of scaled input (u_scale N m on a wheel), from the Jacobian B at the
-    reference's first point: the prediction's own resolution, so that an
-    absolute tolerance on the dynamics rows is as fine on the states as it is
-    on the torques. Positions use the norm over (x, y), so that the unit does
-    not depend on the heading.
+    D_i is ``samples`` times the change of state i over one sample caused by
+    one unit of scaled input (u_scale N m on a wheel), from the input Jacobian
+    of one RK4 step at the reference's first point (RK4 whatever the
+    prediction's integrator: one explicit Euler step does not move the
+    positions and the heading at all). Positions use the norm over (x, y), so
+    that the unit does not depend on the heading. With the defaults
+    (u_scale = 5e-3 N m, dt = 0.033 s) that is 1.6 mm, 0.04 rad, 0.09 m/s and
+    2.3 rad/s: an absolute tolerance of 1e-4 on the dynamics rows is then
+    0.16 um, far below the tracking errors that matter. The factor 10 was
+    chosen by measurement on the figure-eight from the offset start (909
+    steps, mean ADMM iterations): nominal 7.3 / 7.6 / 12.9 and with
+    torque_limit = 1e-3 N m 107 / 31 / 40 for 1 / 10 / 100 samples. With 1 the
+    scaled errors of a large transient reach hundreds of units, which slows
+    ADMM and loosens OSQP's relative tolerance.
     """
     X0, U0 = (np.asarray(a) for a in problem.horizon_reference(0.0))
-    B = np.asarray(problem.jacobians(X0[:, 0], U0[:, 0])[1])
+    step = discrete_map(problem.model, problem.config.dt, "rk4", 1)
+    x, u = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
+    B = np.asarray(ca.Function("B", [x, u], [ca.jacobian(step(x, u), u)])(X0[:, 0], U0[:, 0]))
     reach = np.abs(B).max(axis=1) * problem.u_scale
     reach[:2] = np.hypot(B[0], B[1]).max() * problem.u_scale
-    return np.maximum(reach, 1e-9 * max(float(reach.max()), 1e-300))
+    return samples * np.maximum(reach, 1e-9 * max(float(reach.max()), 1e-300))
 
 
 class LinearMPC:
@@ -181,7 +196,7 @@ class LinearMPC:
         hi = np.full(NX, np.inf) if c.state_upper is None else np.asarray(c.state_upper, float)
         self._soft_lo, self._soft_hi = lo, hi
         self._soft_idx = [i for i in range(NX) if np.isfinite(lo[i]) or np.isfinite(hi[i])]
-        # one row per finite side: (state, slack, side) with side -1: z + sigma >= lo, +1: z - sigma <= hi
+        # one row per finite side: (state i, slack j, side), side -1: x_i + slack_j >= lo_i, +1: x_i - slack_j <= hi_i
         self._soft_rows = [(i, j, side) for j, i in enumerate(self._soft_idx)
                            for side, b in ((-1, lo[i]), (1, hi[i])) if np.isfinite(b)]
         N, ns = c.horizon, len(self._soft_idx)
@@ -199,6 +214,14 @@ class LinearMPC:
         first = NX + NU * self._has_torque + NU * self._has_wheel
         self._ds_rows = NX + k * self._rps + NX + np.arange(NU) if self._has_torque else None
         heading_rows = [first + r for r, (i, _, _) in enumerate(self._soft_rows) if i == 2]
+        self._soft_rows0 = NX + first + np.arange(len(self._soft_rows))  # stage 0's soft rows
+        self._soft_ij = np.array(self._soft_idx, dtype=int)
+        # slack = unit * sigma with unit = 1 / sqrt(2 soft_penalty): sigma's curvature in the QP is 1.
+        # (Measured on the figure-eight: with 1 / soft_penalty, which makes sigma's linear cost 1, the
+        # slack's coefficient in its rows falls below OSQP's infeasibility tolerance and OSQP reports
+        # feasible QPs as primal infeasible as soon as a slack is needed; with the state's own unit D_i
+        # the loop needs about three times more ADMM iterations.)
+        self._slack_unit = np.full(ns, 1.0 / math.sqrt(2.0 * c.soft_penalty))
         self._heading_rows = NX + k * self._rps + np.array(heading_rows) if heading_rows else None
 
     def _build_data_functions(self) -> None:
@@ -231,8 +254,7 @@ class LinearMPC:
             hi.append(np.inf if side < 0 else b)
         lo.append(ca.DM.zeros(self._ns))
         hi.append(ca.DM.inf(self._ns))
-        big = osqp.constant("OSQP_INFTY")             # OSQP's infinity; bounds are passed unclipped
-        lo, hi = (ca.fmin(ca.fmax(ca.vertcat(*b), -big), big) for b in (lo, hi))
+        lo, hi = (ca.fmin(ca.fmax(ca.vertcat(*b), -_INFTY), _INFTY) for b in (lo, hi))  # OSQP's infinity
         dh = wrap_angle(xr_next[2] - xr[2])           # heading increment (the reference is unwrapped)
         parts = [lo, hi, -A_hat.nz[:], -B_hat.nz[:], xr, uff, dh]
         ends = np.cumsum([0] + [p.shape[0] for p in parts])
@@ -309,9 +331,9 @@ class LinearMPC:
                         if W[i, j] != 0:
                             put(r + i, zk1 + j, W[i, j])
                 r += NU
-            for i, j, side in self._soft_rows:
+            for i, j, side in self._soft_rows:      # x_i + slack >= lo, x_i - slack <= hi, scaled by D_i
                 put(r, zk + i, 1.0)
-                put(r, ek + j, -float(side))
+                put(r, ek + j, -float(side) * self._slack_unit[j] / D[i])
                 r += 1
             for j in range(self._ns):
                 put(r + j, ek + j, 1.0)
@@ -335,9 +357,10 @@ class LinearMPC:
             for i, j in zip(*np.triu_indices(NU)):
                 if Rh[i, j] != 0:
                     prow.append(dsk + i), pcol.append(dsk + j), pval.append(Rh[i, j])
-            for j, i in enumerate(self._soft_idx):  # soft_penalty (e^2 + e) with e = D_i sigma
-                prow.append(ek + j), pcol.append(ek + j), pval.append(2 * c.soft_penalty * D[i] ** 2)
-                q[ek + j] = c.soft_penalty * D[i]
+            for j in range(self._ns):               # soft_penalty (e^2 + e) with e = unit sigma
+                unit = self._slack_unit[j]
+                prow.append(ek + j), pcol.append(ek + j), pval.append(2 * c.soft_penalty * unit ** 2)
+                q[ek + j] = c.soft_penalty * unit
         n_term = len(self._triu[0])
         for i, j in zip(*self._triu):
             prow.append(N * sv + i), pcol.append(N * sv + j), pval.append(1.0)
@@ -423,10 +446,18 @@ class LinearMPC:
         self._l_stage[...] = st[:, self._lo_sl]
         self._u_stage[...] = st[:, self._hi_sl]
         self._l[:NX] = self._u[:NX] = z0
-        if self._heading_rows is not None:            # soft heading bounds in the unwrapped branch
-            lift = (X_ref[:-1, 2] - st[:, self._xr_sl.start + 2])[:, None] / self.scale[2]
-            self._l[self._heading_rows] -= lift
-            self._u[self._heading_rows] -= lift
+        cost0 = 0.0
+        if self._ns:
+            if self._heading_rows is not None:        # soft heading bounds in the unwrapped branch
+                lift = (X_ref[:-1, 2] - st[:, self._xr_sl.start + 2])[:, None] / self.scale[2]
+                self._l[self._heading_rows] -= lift
+                self._u[self._heading_rows] -= lift
+            # x_0 is measured: its slack is fixed, so its rows are left free and its cost added
+            self._l[self._soft_rows0], self._u[self._soft_rows0] = -_INFTY, _INFTY
+            x_soft = x_al[self._soft_ij]
+            slack0 = np.maximum(0.0, np.maximum(self._soft_lo[self._soft_ij] - x_soft,
+                                                x_soft - self._soft_hi[self._soft_ij]))
+            cost0 = self.config.soft_penalty * float(np.sum(slack0 ** 2 + slack0))
         self._Ax[self._ax_pos] = st.ravel()[self._ax_src]
         if not self._fixed_P:
             self._Px[-self._n_term:] = self._terminal[NX:]
@@ -444,7 +475,7 @@ class LinearMPC:
             status = self._classify(message, w)
         if status.ok:
             self._w_prev, self._y_prev, self._t_plan = w, y, t
-            plan, cost = w, float(info.obj_val)
+            plan, cost = w, float(info.obj_val) + cost0
         else:
             self.failures += 1
             if self.on_failure == "raise":
@@ -454,9 +485,26 @@ class LinearMPC:
         x_pred = X_ref + plan[self._xi] * self.scale
         x_pred[:, 2] -= shift
         u_pred = st[:, self._uff_sl] + plan[self._si] * self.problem.u_scale
+        if self._has_torque:
+            u_pred, message = self._honour_torque_bound(u_pred, message)
         return StepResult(u=u_pred[0].copy(), status=status, solve_time=time.perf_counter() - t_start,
                           iterations=iterations, x_pred=x_pred, u_pred=u_pred, cost=cost, t=t,
                           message=message, failures=self.failures)
+
+    def _honour_torque_bound(self, u_pred: np.ndarray, message: str) -> tuple[np.ndarray, str]:
+        """Torques beyond the bound by the solver's tolerance are put on it, and the message says by how much.
+
+        ADMM meets the torque rows to OSQP's primal residual (eps_abs + eps_rel
+        times the largest scaled constraint value), so an active bound can be
+        exceeded by about 1e-6 N m; the returned torques respect it exactly
+        (as the NMPC does with IPOPT's bound relaxation).
+        """
+        limit = self.config.torque_limit
+        excess = float(np.abs(u_pred).max()) - limit
+        if not excess > 0:
+            return u_pred, message
+        return (np.clip(u_pred, -limit, limit),
+                f"{message}; inputs within {excess:.1e} N m of the bound put on it")
 
     def _cold_guess(self) -> tuple[np.ndarray, np.ndarray]:
         """Zero deviation from the reference and the feedforward clipped to the torque bounds; zero multipliers."""
@@ -536,7 +584,8 @@ class _OSQPCalls:
         return sol.x, sol.y, self._ext.info
 
 
-def _csc_with_permutation(rows: list[int], cols: list[int], shape: tuple[int, int]):
+def _csc_with_permutation(rows: list[int], cols: list[int],
+                          shape: tuple[int, int]) -> tuple[sparse.csc_matrix, np.ndarray]:
     """CSC pattern of the triplets and, for each CSC slot, the index of its triplet."""
     n = len(rows)
     marker = sparse.coo_matrix((np.arange(1, n + 1, dtype=float), (rows, cols)), shape=shape).tocsc()

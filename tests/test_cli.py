@@ -1,7 +1,6 @@
 """The command line end to end, on short runs, and the TOML scenario files."""
 
 import csv
-import importlib.util
 import io
 import json
 import math
@@ -13,7 +12,7 @@ from PIL import Image
 from experiments.cli import ProgressBar, build_parser, main
 from experiments.compare import SUMMARY_KEYS, TRAJECTORY_HEADER
 from experiments.config import SCENARIO_KEYS, ConfigError, load_scenarios
-from experiments.scenarios import CONTROLLERS, SCENARIOS, available_controllers
+from experiments.scenarios import CONTROLLERS, SCENARIOS
 
 REQUIRED_KEYS = {
     "controller", "scenario", "rms_position_error_m", "max_position_error_m", "final_position_error_m",
@@ -32,7 +31,7 @@ def compare_run(tmp_path_factory):
 def test_compare_writes_summaries_trajectories_and_figures(compare_run):
     code, out = compare_run
     assert code == 0
-    controllers = available_controllers()
+    controllers = CONTROLLERS
     rows = json.loads((out / "summary.json").read_text())
     assert [(r["scenario"], r["controller"]) for r in rows] == [
         (s, c) for s in ("offset", "saturation") for c in controllers]
@@ -171,9 +170,7 @@ def test_progress_bar_appears_only_for_long_runs():
     assert text.startswith("\rslow") and text.endswith("10/10    0.0 s\n") and "#" * 30 in text
 
 
-def test_bench_is_registered_exactly_when_its_module_exists():
+def test_all_commands_are_registered():
     sub = next(a for a in build_parser()._actions if a.dest == "command")
-    has_bench = importlib.util.find_spec("experiments.bench") is not None
-    assert ("bench" in sub.choices) == has_bench
-    assert {"compare", "track", "openloop"} <= set(sub.choices)
+    assert set(sub.choices) == {"compare", "track", "openloop", "bench"}
     assert set(CONTROLLERS) == {"open_loop", "nmpc", "lmpc"}
