@@ -10,7 +10,7 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import Any, Mapping, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -233,6 +233,44 @@ def _weight(name: str, value: np.ndarray, n: int, definite: bool) -> np.ndarray:
         raise ValueError(f"MPCConfig.{name} must be positive semidefinite; smallest eigenvalue {eig.min():.3g}")
     arr.setflags(write=False)
     return arr
+
+
+#: A typed option specification: name -> (type, default, help).
+OptionSpec = Mapping[str, tuple[type, Any, str]]
+
+
+def validate_typed_options(spec: OptionSpec, options: Mapping[str, Any] | None, owner: str,
+                           minimum: Mapping[str, int] | None = None) -> dict[str, Any]:
+    """``options`` checked against ``spec`` with defaults filled in.
+
+    Unknown keys raise a ValueError listing the allowed ones; floats must be
+    positive and finite, ints integers >= ``minimum.get(key, 0)``, others of
+    their type. ``owner`` names the solver in the messages.
+    """
+    if options is not None and not isinstance(options, Mapping):
+        raise ValueError(f"options must be a mapping of option names to values; got {type(options).__name__}")
+    options = dict(options or {})
+    unknown = sorted(set(options) - set(spec))
+    if unknown:
+        raise ValueError(f"unknown option(s) {unknown} for {owner}; allowed: {sorted(spec)}")
+    minimum = minimum or {}
+    out = {}
+    for key, (typ, default, _) in spec.items():
+        value = options.get(key, default)
+        if typ is float:
+            ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+            if not (ok and math.isfinite(value) and value > 0):
+                raise ValueError(f"option {key!r} of {owner} must be a positive finite number; got {value!r}")
+            value = float(value)
+        elif typ is int:
+            low = minimum.get(key, 0)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+                raise ValueError(f"option {key!r} of {owner} must be an integer >= {low}; got {value!r}")
+            value = int(value)
+        elif not isinstance(value, typ):
+            raise ValueError(f"option {key!r} of {owner} must be {typ.__name__}; got {value!r}")
+        out[key] = value
+    return out
 
 
 def check_state(x: np.ndarray, t: float, nx: int = NX) -> tuple[np.ndarray, float]:

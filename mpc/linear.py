@@ -48,7 +48,7 @@ from models.diffdrive import DiffDrive
 from models.integrate import discrete_map
 from models.reference import Reference
 
-from .base import NU, NX, MPCConfig, SolverFailure, Status, StepResult, check_state
+from .base import NU, NX, MPCConfig, SolverFailure, Status, StepResult, check_state, validate_typed_options
 from .nonlinear import FAILURE_POLICIES, _Buffered
 from .problem import TrackingProblem, wrap_angle
 
@@ -88,29 +88,7 @@ def validate_options(options: Mapping[str, Any] | None) -> dict[str, Any]:
         On an unknown key (the message lists the allowed ones) or a value of
         the wrong type or range.
     """
-    if options is not None and not isinstance(options, Mapping):
-        raise ValueError(f"options must be a mapping of option names to values; got {type(options).__name__}")
-    options = dict(options or {})
-    unknown = sorted(set(options) - set(OSQP_OPTIONS))
-    if unknown:
-        raise ValueError(f"unknown option(s) {unknown} for LinearMPC; allowed: {sorted(OSQP_OPTIONS)}")
-    out = {}
-    for key, (typ, default, _) in OSQP_OPTIONS.items():
-        value = options.get(key, default)
-        if typ is float:
-            ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
-            if not (ok and math.isfinite(value) and value > 0):
-                raise ValueError(f"option {key!r} of LinearMPC must be a positive finite number; got {value!r}")
-            value = float(value)
-        elif typ is int:
-            low = 1 if key in ("max_iter", "scaling") else 0
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-                raise ValueError(f"option {key!r} of LinearMPC must be an integer >= {low}; got {value!r}")
-            value = int(value)
-        elif not isinstance(value, typ):
-            raise ValueError(f"option {key!r} of LinearMPC must be {typ.__name__}; got {value!r}")
-        out[key] = value
-    return out
+    return validate_typed_options(OSQP_OPTIONS, options, "LinearMPC", minimum={"max_iter": 1, "scaling": 1})
 
 
 def state_scale(problem: TrackingProblem, samples: float = 10.0) -> np.ndarray:

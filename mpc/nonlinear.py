@@ -38,7 +38,7 @@ import numpy as np
 from models.diffdrive import DiffDrive
 from models.reference import Reference
 
-from .base import NU, NX, MPCConfig, SolverFailure, Status, StepResult, check_state
+from .base import NU, NX, MPCConfig, SolverFailure, Status, StepResult, check_state, validate_typed_options
 from .problem import TWO_PI, TrackingProblem
 
 SOLVERS = ("ipopt", "fatrop", "sqp", "rti")
@@ -82,23 +82,7 @@ def validate_options(solver: str, options: Mapping[str, Any] | None) -> dict[str
     """Options for ``solver`` with defaults filled in; unknown keys or wrong types raise."""
     if solver not in SOLVERS:
         raise ValueError(f"solver={solver!r}: expected one of {SOLVERS}")
-    spec = SOLVER_OPTIONS[solver]
-    options = dict(options or {})
-    unknown = sorted(set(options) - set(spec))
-    if unknown:
-        raise ValueError(f"unknown option(s) {unknown} for solver {solver!r}; allowed: {sorted(spec)}")
-    out = {}
-    for key, (typ, default, _) in spec.items():
-        value = options.get(key, default)
-        if typ is float and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
-        if typ is int and (isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0):
-            raise ValueError(f"option {key!r} of solver {solver!r} must be a non-negative int; got {value!r}")
-        if not isinstance(value, typ):
-            raise ValueError(f"option {key!r} of solver {solver!r} must be {typ.__name__}; got {value!r}")
-        if typ is float and not (np.isfinite(value) and value > 0):
-            raise ValueError(f"option {key!r} of solver {solver!r} must be a positive number; got {value!r}")
-        out[key] = value
+    out = validate_typed_options(SOLVER_OPTIONS[solver], options, f"solver {solver!r}")
     if solver == "rti" and out["qp_solver"] not in RTI_QP_SOLVERS:
         raise ValueError(f"option 'qp_solver'={out['qp_solver']!r}: expected one of {RTI_QP_SOLVERS}")
     return out
