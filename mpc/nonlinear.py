@@ -255,7 +255,8 @@ class NonlinearMPC:
             common.update({"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"], "verbose": False}})
         if solver == "ipopt":
             ipopt = {"print_level": 0, "max_iter": o["max_iter"], "tol": o["tol"],
-                     "acceptable_tol": o["acceptable_tol"], "mu_init": o["mu_init"], "sb": "yes"}
+                     "acceptable_tol": o["acceptable_tol"], "mu_init": o["mu_init"], "sb": "yes",
+                     "bound_relax_factor": 0.0}  # bounds (torque, slack >= 0) hold exactly
             if o["warm_start"]:
                 ipopt.update({"warm_start_init_point": "yes", "warm_start_bound_push": 1e-9,
                               "warm_start_mult_bound_push": 1e-9, "warm_start_slack_bound_push": 1e-9})
