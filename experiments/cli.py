@@ -125,7 +125,7 @@ def _run(args: argparse.Namespace, scenario_names: Sequence[str] | None,
     start = time.perf_counter()
     runs = run_comparison(scenarios, controllers, nmpc_solver=args.nmpc_solver, duration=args.duration,
                           store_predictions=args.animate,
-                          progress=None if args.quiet else (lambda label: ProgressBar(label)), on_run=report)
+                          progress=None if args.quiet or not sys.stderr.isatty() else ProgressBar, on_run=report)
     elapsed = time.perf_counter() - start
     files = write_outputs(runs, Path(args.out), animate=args.animate)
     say("")
