@@ -253,7 +253,9 @@ def test_wheel_speed_and_soft_state_bounds():
 
 
 @pytest.mark.slow
-def test_codegen_matches_interpreted():
+def test_codegen_matches_interpreted(tmp_path, monkeypatch):
+    """Compiled into a fresh cache folder (so the compiler really runs), then loaded from it."""
+    monkeypatch.setenv("WMR_MPC_CACHE", str(tmp_path))
     cfg = dataclasses.replace(CFG, horizon=5)
     plain = NonlinearMPC(MODEL, REF, cfg, solver="rti")
     compiled = NonlinearMPC(MODEL, REF, cfg, solver="rti", options={"codegen": True})
@@ -262,3 +264,6 @@ def test_codegen_matches_interpreted():
         a, b = plain.step(x, 0.5 + k * cfg.dt), compiled.step(x, 0.5 + k * cfg.dt)
         np.testing.assert_allclose(b.u, a.u, rtol=1e-10, atol=1e-15)
         np.testing.assert_allclose(b.x_pred, a.x_pred, rtol=1e-10, atol=1e-12)
+    assert len(list(tmp_path.glob("*.so"))) == 2  # preparation and feedback sweep
+    again = NonlinearMPC(MODEL, REF, cfg, solver="rti", options={"codegen": True})  # from the cache
+    np.testing.assert_allclose(again.step(x, 0.5).u, plain.step(x, 0.5).u, rtol=1e-10, atol=1e-15)
