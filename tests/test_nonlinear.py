@@ -5,7 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from models import Plant, diff_drive, figure_eight, sample_reference, zoh_feedforward
+from models import Plant, circle, diff_drive, figure_eight, sample_reference, zoh_feedforward
 from mpc import MPCConfig, NonlinearMPC, SolverFailure, Status
 from mpc.nonlinear import SOLVERS
 
@@ -267,3 +267,16 @@ def test_codegen_matches_interpreted(tmp_path, monkeypatch):
     assert len(list(tmp_path.glob("*.so"))) == 2  # preparation and feedback sweep
     again = NonlinearMPC(MODEL, REF, cfg, solver="rti", options={"codegen": True})  # from the cache
     np.testing.assert_allclose(again.step(x, 0.5).u, plain.step(x, 0.5).u, rtol=1e-10, atol=1e-15)
+
+
+@pytest.mark.parametrize("coordinates", ["geometric", "mass"])
+def test_tracks_a_circle_in_either_coordinates(coordinates):
+    """Another reference and the geometric-centre model: from the offset start, 0.1 mm after 2 s."""
+    from experiments.metrics import compute_metrics
+    from experiments.runner import run_closed_loop, start_state
+
+    model, ref = diff_drive(coordinates=coordinates), circle()
+    ctrl = NonlinearMPC(model, ref, CFG, solver="rti")
+    rec = run_closed_loop(ctrl, model, ref, 200, CFG.dt, x0=start_state(model, ref, tuple(OFFSET[:3])))
+    assert rec.failures == 0
+    assert compute_metrics(rec).rms_position_error_after_2s_m < 1e-4
