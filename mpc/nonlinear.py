@@ -348,12 +348,24 @@ class NonlinearMPC:
             ["w_lin", "H", "q", "A", "g", "x_meas"],
             ["w", "cost", "primal_residual", "dual_residual"])
         self._sweep = self._build_sweep() if self._riccati else None
+        # A step that was not prepared beforehand: preparation, heading alignment and
+        # sweep in one call (one pass of CasADi's virtual machine, no Python in between).
+        self._whole = None
+        if self._riccati:
+            x_meas = ca.SX.sym("x_meas", NX)
+            outs = self._prep(w_prev, t, cold)
+            shift = TWO_PI * ca.floor((outs[6] - x_meas[2]) / TWO_PI + 0.5)
+            x_al = x_meas + ca.vertcat(0, 0, shift, 0, 0)
+            w, s_max, cost = self._sweep(outs[7], x_al, outs[0], outs[1], outs[2], outs[5])
+            self._whole = ca.Function("rti_step", [w_prev, t, cold, x_meas], [*outs, x_al, w, s_max, cost])
         if self.options["codegen"]:
             self._prep = compile_function(self._prep)
             self._sweep = compile_function(self._sweep) if self._riccati else None
+            self._whole = compile_function(self._whole) if self._riccati else None
         self._prep_buf = _Buffered(self._prep)
         self._feedback_buf = _Buffered(self._feedback)
         self._sweep_buf = _Buffered(self._sweep) if self._riccati else None
+        self._whole_buf = _Buffered(self._whole) if self._riccati else None
 
     def _riccati_gains(self, H: ca.SX, q: ca.SX, A: ca.SX, g: ca.SX) -> ca.SX:
         """Riccati recursion for the equality-constrained RTI QP: per stage (K, k, A, B, c), flattened.
@@ -373,17 +385,17 @@ class NonlinearMPC:
         P, p = H[xi[N], xi[N]], q[xi[N]]
         gains = [None] * N
         for k in reversed(range(N)):
+            PA, PB = ca.mtimes(P, Ak[k]), ca.mtimes(P, Bk[k])  # shared products
             Pc_p = ca.mtimes(P, ck[k]) + p
-            Qxx = H[xi[k], xi[k]] + ca.mtimes([Ak[k].T, P, Ak[k]])
-            Quu = H[si[k], si[k]] + ca.mtimes([Bk[k].T, P, Bk[k]])
-            Qux = H[si[k], xi[k]] + ca.mtimes([Bk[k].T, P, Ak[k]])
+            Qxx = H[xi[k], xi[k]] + ca.mtimes(Ak[k].T, PA)
+            Quu = H[si[k], si[k]] + ca.mtimes(Bk[k].T, PB)
+            Qux = H[si[k], xi[k]] + ca.mtimes(Bk[k].T, PA)
             qx = q[xi[k]] + ca.mtimes(Ak[k].T, Pc_p)
             qu = q[si[k]] + ca.mtimes(Bk[k].T, Pc_p)
             sol = ca.mtimes(_inv_small(Quu), ca.horzcat(Qux, qu))
             K, kff = -sol[:, :NX], -sol[:, NX]
             gains[k] = (K, kff)
-            P = Qxx + ca.mtimes(Qux.T, K)
-            P = 0.5 * (P + P.T)
+            P = _symmetric_from_upper(Qxx + ca.mtimes(Qux.T, K))
             p = qx + ca.mtimes(Qux.T, kff)
         return ca.densify(ca.vertcat(*[ca.vertcat(ca.vec(ca.densify(gains[k][0])), ca.densify(gains[k][1]),
                                                   ca.vec(ca.densify(Ak[k])), ca.vec(ca.densify(Bk[k])),
@@ -462,18 +474,22 @@ class NonlinearMPC:
         """
         t_start = time.perf_counter()
         x, t = check_state(x, t)
+        swept = None
         if self.solver == "rti":
-            if self._prepared is None or self._prepared[0] != t:
-                self._prepare(t)
-            phi_ref0 = float(self._prepared[2][6][0])
+            if self._whole is not None and (self._prepared is None or self._prepared[0] != t):
+                cold = self._is_cold(t)
+                outs = self._whole_buf(self._w_prev, t, cold, x)
+                self._prepared, x_al, swept = (t, cold, outs[:8]), outs[8], outs[9:]
+                shift = float(x_al[2] - x[2])
+            else:
+                if self._prepared is None or self._prepared[0] != t:
+                    self._prepare(t)
+                x_al, shift = self.problem.align_heading(x, float(self._prepared[2][6][0]))
+            w, iters, message, status, cost = self._rti_step(x_al, swept)
         else:
             cold = self._is_cold(t)
             p, w0, phi = self._full_prep_buf(self._w_prev, t, cold)
-            phi_ref0 = float(phi[0])
-        x_al, shift = self.problem.align_heading(x, phi_ref0)
-        if self.solver == "rti":
-            w, iters, message, status, cost = self._rti_step(x_al, t)
-        else:
+            x_al, shift = self.problem.align_heading(x, float(phi[0]))
             w, iters, message, status, cost = self._full_step(x_al, p, w0.copy(), cold)
         if status.ok:
             w, status, message = self._honour_bounds(w, status, message)
@@ -548,11 +564,12 @@ class NonlinearMPC:
         g = np.asarray(self._g_function(w, p)).ravel()
         return bool(np.all(g >= self._lbg - tol) and np.all(g <= self._ubg + tol))
 
-    def _rti_step(self, x: np.ndarray, t: float):
+    def _rti_step(self, x: np.ndarray, swept: tuple | None):
+        """Feedback phase: the Riccati sweep (``swept``: already done) or the general QP."""
         _, cold, (wbar, H, q, A, g, f_lin, _phi, gains) = self._prepared
         self._prepared = None
         if self._riccati:
-            w, s_max, cost = self._sweep_buf(gains, x, wbar, H, q, f_lin)
+            w, s_max, cost = self._sweep_buf(gains, x, wbar, H, q, f_lin) if swept is None else swept
             if s_max[0] <= self.problem.s_bound and np.isfinite(cost[0]):  # NaN fails both
                 return w.copy(), 1, "Riccati solution, input bounds inactive", Status.SOLVED, float(cost[0])
         w, cost, primal, dual = self._feedback_buf(wbar, H, q, A, g, x)
@@ -568,6 +585,12 @@ class NonlinearMPC:
         if not status.ok:
             return wbar.copy(), 1, message, status, np.nan
         return w.copy(), 1, message, status, float(f_lin[0] + cost[0])
+
+def _symmetric_from_upper(M: ca.SX) -> ca.SX:
+    """The symmetric matrix with the upper triangle of ``M`` (removes round-off asymmetry, no arithmetic)."""
+    n = M.shape[0]
+    return ca.vertcat(*[ca.horzcat(*[M[min(i, j), max(i, j)] for j in range(n)]) for i in range(n)])
+
 
 def _inv_small(A: ca.SX) -> ca.SX:
     """Explicit inverse of a symbolic 1 x 1 or 2 x 2 matrix (cheaper than a symbolic QR)."""

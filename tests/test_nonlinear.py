@@ -264,7 +264,7 @@ def test_codegen_matches_interpreted(tmp_path, monkeypatch):
         a, b = plain.step(x, 0.5 + k * cfg.dt), compiled.step(x, 0.5 + k * cfg.dt)
         np.testing.assert_allclose(b.u, a.u, rtol=1e-10, atol=1e-15)
         np.testing.assert_allclose(b.x_pred, a.x_pred, rtol=1e-10, atol=1e-12)
-    assert len(list(tmp_path.glob("*.so"))) == 2  # preparation and feedback sweep
+    assert len(list(tmp_path.glob("*.so"))) == 3  # preparation, feedback sweep, both in one
     again = NonlinearMPC(MODEL, REF, cfg, solver="rti", options={"codegen": True})  # from the cache
     np.testing.assert_allclose(again.step(x, 0.5).u, plain.step(x, 0.5).u, rtol=1e-10, atol=1e-15)
 
@@ -280,3 +280,20 @@ def test_tracks_a_circle_in_either_coordinates(coordinates):
     rec = run_closed_loop(ctrl, model, ref, 200, CFG.dt, x0=start_state(model, ref, tuple(OFFSET[:3])))
     assert rec.failures == 0
     assert compute_metrics(rec).rms_position_error_after_2s_m < 1e-4
+
+
+def test_rti_prepare_then_feedback_equals_one_call_step():
+    """Preparation ahead of the measurement (prepare(t), then step) gives the same plan as a plain step."""
+    plain = NonlinearMPC(MODEL, REF, CFG, solver="rti")
+    split = NonlinearMPC(MODEL, REF, CFG, solver="rti")
+    plant = Plant(MODEL, CFG.dt)
+    x = reference_state(0.0) + OFFSET
+    for k in range(20):
+        t = k * CFG.dt
+        split.prepare(t)
+        a, b = plain.step(x, t), split.step(x, t)
+        np.testing.assert_allclose(b.u, a.u, rtol=1e-12, atol=1e-16)
+        np.testing.assert_allclose(b.x_pred, a.x_pred, rtol=1e-12, atol=1e-14)
+        x = plant.step(x, a.u)
+    with pytest.raises(ValueError, match="preparation phase of solver='rti'"):
+        NonlinearMPC(MODEL, REF, CFG, solver="ipopt").prepare(0.0)
