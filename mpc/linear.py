@@ -49,7 +49,7 @@ from models.integrate import discrete_map
 from models.reference import Reference
 
 from .base import NU, NX, MPCConfig, SolverFailure, Status, StepResult, check_state, validate_typed_options
-from .nonlinear import FAILURE_POLICIES, _Buffered
+from .nonlinear import FAILURE_POLICIES, WARM_START_JITTER, _Buffered
 from .problem import TrackingProblem, wrap_angle
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -390,9 +390,9 @@ class LinearMPC:
         self._terminal = np.zeros(NX + len(self._triu[0]))
         self.failures = 0
 
-    def _follows(self, t_prev: float | None, t: float) -> bool:
-        """True when ``t`` is one sample after ``t_prev`` (to 1 ns)."""
-        return t_prev is not None and abs(t - t_prev - self.config.dt) < 1e-9
+    def _follows(self, t_prev: float | None, t: float, jitter: float = 1e-9) -> bool:
+        """True when ``t`` is one sample after ``t_prev`` (to ``jitter`` seconds)."""
+        return t_prev is not None and abs(t - t_prev - self.config.dt) < jitter
 
     def step(self, x: np.ndarray, t: float) -> StepResult:
         """Torques to hold over [t, t + dt) for the measured state ``x``.
@@ -405,14 +405,18 @@ class LinearMPC:
         x, t = check_state(x, t)
         st = self._stage
         warm = False
+        # Stage data are shifted only for exactly the next sample (they are functions of the
+        # sample times); the plan is shifted for the next sample up to a quarter sample of jitter.
+        warm = self._follows(self._t_plan, t, WARM_START_JITTER * self.config.dt)
         if self._follows(self._t_data, t):
             new, self._terminal, w0, y0 = self._tail(t, self._w_prev, self._y_prev)
             st[:-1] = st[1:]
             st[-1] = new
-            warm = self._follows(self._t_plan, t)
         else:
             stages, self._terminal = self._window(t)
             st[...] = stages.reshape(st.shape)
+            if warm:
+                _, _, w0, y0 = self._tail(t, self._w_prev, self._y_prev)
         self._t_data = t
         X_ref = np.empty((self.config.horizon + 1, NX))
         X_ref[:-1] = st[:, self._xr_sl]
@@ -451,6 +455,11 @@ class LinearMPC:
             w, y, info = self._qp.solve()
             iterations, message = int(info.iter), _STATUS_NAMES.get(int(info.status_val), str(info.status))
             status = self._classify(message, w)
+        if status.ok and self._has_torque:
+            u_plan = st[:, self._uff_sl] + w[self._si] * self.problem.u_scale
+            excess = float(np.abs(u_plan).max()) - self.config.torque_limit
+            if excess > self._torque_tolerance(w):
+                status, message = Status.FAILED_FALLBACK, f"{message}; inputs exceed the bound by {excess:.3g} N m"
         if status.ok:
             self._w_prev, self._y_prev, self._t_plan = w, y, t
             plan, cost = w, float(info.obj_val) + cost0
@@ -458,7 +467,9 @@ class LinearMPC:
             self.failures += 1
             if self.on_failure == "raise":
                 raise SolverFailure(f"{self.name} failed at t={t:.4f} s: {message}")
-            self._t_plan = None
+            # The fallback (shifted previous plan, else the clipped feedforward) becomes the stored
+            # plan, so consecutive failures keep walking along the last good plan.
+            self._w_prev, self._y_prev, self._t_plan = w0, y0, t
             plan, cost = w0, math.nan
         x_pred = X_ref + plan[self._xi] * self.scale
         x_pred[:, 2] -= shift
@@ -504,14 +515,21 @@ class LinearMPC:
             return Status.SOLVED_INEXACT
         return Status.FAILED_FALLBACK
 
+    def _scaled_tolerance(self, w: np.ndarray) -> float:
+        """OSQP's stopping tolerance on the scaled rows at solution ``w``: eps_abs + eps_rel max(1, |w|)."""
+        o = self.options
+        return o["eps_abs"] + o["eps_rel"] * max(1.0, float(np.abs(w).max()))
+
+    def _torque_tolerance(self, w: np.ndarray) -> float:
+        """:meth:`_scaled_tolerance` in N m (6 % margin for rounding): larger excesses are failures."""
+        return 1.06 * self._scaled_tolerance(w) * self.problem.u_scale
+
     def _respects_torque_bounds(self, w: np.ndarray) -> bool:
         """Scaled torques inside their bounds to ten times OSQP's tolerance (its 'inaccurate' level)."""
         if not self._has_torque:
             return True
-        o = self.options
-        ds = w[self._si]
+        ds, tol = w[self._si], 10 * self._scaled_tolerance(w)
         lo, hi = self._l[self._ds_rows], self._u[self._ds_rows]
-        tol = 10 * (o["eps_abs"] + o["eps_rel"] * max(1.0, float(np.abs(ds).max())))
         return bool(np.all(ds >= lo - tol) and np.all(ds <= hi + tol))
 
 

@@ -72,6 +72,11 @@ SOLVER_OPTIONS: dict[str, dict[str, tuple[type, Any, str]]] = {
     },
 }
 RTI_QP_SOLVERS = ("qrqp", "osqp", "hpipm", "daqp")
+#: Solver return statuses that mean "stopped early"; used when the iterate is feasible.
+INEXACT_RETURNS = frozenset({"Solved_To_Acceptable_Level", "Maximum_Iterations_Exceeded",
+                             "Search_Direction_Becomes_Too_Small", "Maximum_Iterations_Reached", "max_iter"})
+#: Clock jitter, as a fraction of dt, up to which a step still counts as the next sample (warm start).
+WARM_START_JITTER = 0.25
 #: Relative excess over the torque bound taken as solver round-off (see NonlinearMPC._honour_bounds).
 BOUND_ROUNDOFF = 1e-8
 #: KKT tolerance with which an RTI QP counts as solved (scaled variables).
@@ -451,9 +456,13 @@ class NonlinearMPC:
         self.failures = 0
 
     def _is_cold(self, t: float) -> float:
+        """0 when ``t`` is one sample after the stored plan (to a quarter sample of clock jitter), else 1.
+
+        The reference is always evaluated at ``t`` itself; only the guess is shifted.
+        """
         if self._cold or self._t_prev is None:
             return 1.0
-        return 0.0 if abs((t - self._t_prev) - self.config.dt) < 1e-9 + 1e-6 * self.config.dt else 1.0
+        return 0.0 if abs((t - self._t_prev) - self.config.dt) < WARM_START_JITTER * self.config.dt else 1.0
 
     def prepare(self, t: float) -> None:
         """RTI preparation phase for time ``t``: shift and linearise before the measurement arrives."""
@@ -502,8 +511,10 @@ class NonlinearMPC:
             if self.on_failure == "raise":
                 raise SolverFailure(f"{self.name} failed at t={t:.4f} s: {message}")
             # w is the guess: the shifted previous plan, or reference and feedforward when cold.
+            # It becomes the stored plan, so consecutive failures keep walking along the last
+            # good plan (its tail is the feedforward) instead of dropping to a cold start.
             x_pred, u_pred = w[self._xi].copy(), w[self._si] * self.problem.u_scale
-            self._cold = True
+            self._w_prev, self._t_prev = w, t
         x_pred[:, 2] -= shift
         return StepResult(u=u_pred[0].copy(), status=status, solve_time=time.perf_counter() - t_start,
                           iterations=int(iters), x_pred=x_pred, u_pred=u_pred, cost=float(cost), t=t,
@@ -550,10 +561,10 @@ class NonlinearMPC:
             return Status.INFEASIBLE_FALLBACK
         if not np.all(np.isfinite(w)):
             return Status.FAILED_FALLBACK
-        if stats.get("success", False):
+        if ret in ("Solve_Succeeded", "0", "Solve_Succeeded_Restored") or (
+                stats.get("success", False) and ret not in INEXACT_RETURNS):
             return Status.SOLVED
-        if ret in ("Solved_To_Acceptable_Level", "Maximum_Iterations_Exceeded", "Search_Direction_Becomes_Too_Small",
-                   "Maximum_Iterations_Reached", "1", "max_iter") and self._feasible(w, p, x):
+        if ret in INEXACT_RETURNS and self._feasible(w, p, x):
             return Status.SOLVED_INEXACT
         return Status.FAILED_FALLBACK
 
@@ -576,12 +587,8 @@ class NonlinearMPC:
         finite = bool(np.all(np.isfinite(w)) and np.isfinite(primal[0]) and np.isfinite(dual[0]))
         tol = RTI_KKT_TOL * (1.0 + float(np.abs(q).max()))
         message = f"QP KKT residuals: primal {primal[0]:.2e}, dual {dual[0]:.2e}"
-        if finite and primal[0] <= RTI_KKT_TOL and dual[0] <= tol:
-            status = Status.SOLVED
-        elif finite and dual[0] <= tol:
-            status = Status.INFEASIBLE_FALLBACK
-        else:
-            status = Status.FAILED_FALLBACK
+        # The embedded QP cannot certify infeasibility to us, so a failed KKT check is a failure.
+        status = Status.SOLVED if finite and primal[0] <= RTI_KKT_TOL and dual[0] <= tol else Status.FAILED_FALLBACK
         if not status.ok:
             return wbar.copy(), 1, message, status, np.nan
         return w.copy(), 1, message, status, float(f_lin[0] + cost[0])

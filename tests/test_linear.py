@@ -256,6 +256,12 @@ def test_infeasible_request_falls_back_to_shifted_plan(model, reference, wheel_l
     np.testing.assert_allclose(res.u, first.u_pred[1], rtol=0, atol=1e-15)
     np.testing.assert_allclose(res.x_pred[0], fast, rtol=0, atol=1e-12)
     assert not res.status.ok
+    # a second failure in a row keeps walking along the last good plan
+    fast2 = X[:, 2].copy()
+    fast2[3] = 0.6
+    again = ctrl.step(fast2, t + 2 * DT)
+    assert again.status is Status.INFEASIBLE_FALLBACK and again.failures == 2
+    np.testing.assert_allclose(again.u, first.u_pred[2], rtol=0, atol=1e-15)
 
 
 def test_infeasible_first_step_falls_back_to_clipped_feedforward(model, reference, wheel_limited):

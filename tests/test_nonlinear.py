@@ -163,15 +163,41 @@ def test_iteration_cap_zero_falls_back_and_loop_finishes():
                      on_failure="raise").step(reference_state(0.0) + OFFSET, 0.0)
 
 
-def test_fallback_uses_shifted_previous_plan():
+def test_consecutive_failures_walk_along_the_last_good_plan():
     ctrl = NonlinearMPC(MODEL, REF, CFG, solver="ipopt")
     x = reference_state(0.0) + OFFSET
     first = ctrl.step(x, 0.0)
+    assert first.status is Status.SOLVED
     ctrl.options["max_iter"] = 0
     ctrl._build_full_solver()
-    second = ctrl.step(x, CFG.dt)
-    assert second.status is Status.FAILED_FALLBACK
-    np.testing.assert_allclose(second.u, first.u_pred[1])
+    for k in (1, 2, 3):
+        r = ctrl.step(x, k * CFG.dt)
+        assert r.status is Status.FAILED_FALLBACK and r.failures == k
+        np.testing.assert_allclose(r.u, first.u_pred[k], rtol=1e-12)
+    assert np.abs(first.u_pred[3] - first.u_pred[-1]).max() > 1e-4  # not the feedforward tail
+
+
+def test_clock_jitter_keeps_the_warm_start():
+    exact = NonlinearMPC(MODEL, REF, CFG, solver="ipopt")
+    jittery = NonlinearMPC(MODEL, REF, CFG, solver="ipopt")
+    plant = Plant(MODEL, CFG.dt)
+    x = reference_state(0.0) + OFFSET
+    iters = {"exact": [], "jittery": []}
+    for k in range(6):
+        a = exact.step(x, k * CFG.dt)
+        b = jittery.step(x, k * CFG.dt + (1e-6 if k % 2 else -1e-6))
+        iters["exact"].append(a.iterations)
+        iters["jittery"].append(b.iterations)
+        x = plant.step(x, a.u)
+    assert sum(iters["jittery"][1:]) <= sum(iters["exact"][1:]) + 2
+    assert iters["exact"][0] > 2 * max(iters["exact"][1:])  # warm starts really are cheaper
+
+
+def test_acceptable_level_is_reported_inexact():
+    ctrl = NonlinearMPC(MODEL, REF, CFG, solver="ipopt", options={"tol": 1e-300, "max_iter": 60})
+    r = ctrl.step(reference_state(0.0) + OFFSET, 0.0)
+    assert r.message == "Solved_To_Acceptable_Level"
+    assert r.status is Status.SOLVED_INEXACT and r.status.ok
 
 
 def test_rti_qp_failure_falls_back():
@@ -179,8 +205,9 @@ def test_rti_qp_failure_falls_back():
     cfg = dataclasses.replace(CFG, torque_limit=2e-4)
     ctrl = NonlinearMPC(MODEL, REF, cfg, solver="rti", options={"max_qp_iter": 0})
     r = ctrl.step(reference_state(0.0) + OFFSET, 0.0)
-    assert r.status in (Status.FAILED_FALLBACK, Status.INFEASIBLE_FALLBACK)
-    assert np.abs(r.u).max() <= 2e-4
+    assert r.status is Status.FAILED_FALLBACK
+    u_ff = np.asarray(zoh_feedforward(MODEL, REF, cfg.dt)(0.0)).ravel()
+    np.testing.assert_allclose(r.u, np.clip(u_ff, -2e-4, 2e-4), rtol=1e-12)  # cold: clipped feedforward
 
 
 def test_bad_inputs_rejected_before_the_solver():
@@ -226,9 +253,12 @@ def test_feedforward_switch_and_reset():
     on = NonlinearMPC(MODEL, REF, CFG, solver="ipopt")
     x = reference_state(1.0)
     assert np.abs(on.step(x, 1.0).u - off.step(x, 1.0).u).max() > 1e-5  # feedforward changes the answer
-    first = on.step(x, 1.0 + CFG.dt)
+    on.step(x, 1.0 + CFG.dt)
     on.reset()
-    assert on.failures == 0 and on._cold
+    after_reset = on.step(x + OFFSET, 5.0)
+    fresh = NonlinearMPC(MODEL, REF, CFG, solver="ipopt").step(x + OFFSET, 5.0)
+    np.testing.assert_allclose(after_reset.u, fresh.u, rtol=1e-10)
+    assert after_reset.iterations == fresh.iterations and after_reset.failures == 0
 
 
 def test_wheel_speed_and_soft_state_bounds():
