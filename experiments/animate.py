@@ -55,9 +55,6 @@ def animate_run(record: ClosedLoopRecord, model: DiffDrive, path: Path, frames: 
     fps : int
     dpi : int
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.animation import FuncAnimation, PillowWriter
 

@@ -24,6 +24,7 @@ from mpc import MPCConfig, NonlinearMPC
 
 from .metrics import compute_metrics
 from .runner import run_closed_loop, sample_count, start_state
+from .scenarios import OFFSET
 
 #: Variant name -> (constructor kind, solver, options).
 VARIANTS = {
@@ -34,7 +35,6 @@ VARIANTS = {
     "rti-codegen": ("nmpc", "rti", {"codegen": True}),
     "lmpc": ("lmpc", None, {}),
 }
-OFFSET = (0.05, -0.05, 0.2)
 
 
 def make_variant(name: str, config: MPCConfig):

@@ -99,9 +99,6 @@ def run_openloop(mode: str = "book", params: DiffDriveParams | None = None, ts: 
 
 def write_openloop(run: OpenLoopRun, out_dir: Path) -> list[Path]:
     """Write ``openloop_<mode>.csv`` and the two figures (seed Figs. 2.20 and 2.21)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     out_dir = Path(out_dir)

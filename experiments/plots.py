@@ -22,9 +22,6 @@ def colour(controller: str, index: int = 0) -> str:
 
 
 def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     return plt

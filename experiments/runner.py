@@ -303,6 +303,10 @@ def run_closed_loop(
         raise ValueError(f"torque_limit must be a positive number in N m (inf: none); got {torque_limit!r}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
         raise ValueError(f"seed must be an integer; got {seed!r}")
+    config_dt = getattr(getattr(controller, "config", None), "dt", None)
+    if config_dt is not None and abs(config_dt - dt) > 1e-12 * max(1.0, dt):
+        raise ValueError(f"dt={dt!r} differs from the controller's config.dt={config_dt!r}: "
+                         "the controller holds each torque over its own sample time")
     controller_model = plant_model if controller_model is None else controller_model
     plant = Plant(plant_model, dt, method=plant_method)
     times = np.arange(steps + 1) * float(dt)

@@ -157,4 +157,8 @@ def sample_reference(
     if zoh_dt is not None:
         torque = np.asarray(zoh_feedforward(model, reference, zoh_dt, mode, zoh_rule).map(times.size)(
             times.reshape(1, -1))).T
+    bad = ~np.all(np.isfinite(torque), axis=1) | ~np.all(np.isfinite(state), axis=1)
+    if bad.any():
+        raise ValueError(f"reference {reference.name!r} has no finite heading or torque at t={float(times[bad][0])!r}: "
+                         "its speed must not vanish (the flat-output map divides by it)")
     return ReferenceSamples(t=times, state=state, vdot=vdot, torque=torque, axle=axle)

@@ -53,7 +53,7 @@ def discrete_map(model: ReducedModel, dt: float, method: str = "rk4", steps: int
     if method not in METHODS:
         raise ValueError(f"method={method!r}: expected one of {METHODS}")
     _check_dt(dt)
-    if not isinstance(steps, (int, np.integer)) or steps < 1:
+    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
         raise ValueError(f"steps must be a positive integer; got {steps!r}")
     x = ca.SX.sym("x", model.nx)
     u = ca.SX.sym("u", model.nu)
@@ -88,6 +88,8 @@ class Plant:
         if method not in PLANT_METHODS:
             raise ValueError(f"method={method!r}: expected one of {PLANT_METHODS}")
         self.model, self.dt, self.method = model, _check_dt(dt), method
+        if not (isinstance(tol, (int, float, np.floating)) and np.isfinite(tol) and 0 < tol < 1):
+            raise ValueError(f"tol must be a number in (0, 1); got {tol!r}")
         if method == "cvodes":
             x = ca.SX.sym("x", model.nx)
             u = ca.SX.sym("u", model.nu)
@@ -139,7 +141,9 @@ def simulate_continuous(
     ndarray (K, nx)
     """
     times = np.asarray(times, dtype=float)
-    if times.ndim != 1 or times.size < 2 or np.any(np.diff(times) <= 0):
+    if not (isinstance(tol, (int, float, np.floating)) and np.isfinite(tol) and 0 < tol < 1):
+        raise ValueError(f"tol must be a number in (0, 1); got {tol!r}")
+    if times.ndim != 1 or times.size < 2 or not np.all(np.isfinite(times)) or np.any(np.diff(times) <= 0):
         raise ValueError("times must be an increasing 1-D array with at least two entries")
     x0 = check_vector("x0", x0, model.nx)
     x = ca.SX.sym("x", model.nx)

@@ -50,6 +50,9 @@ class ReducedModel:
     kinematics, constraints : casadi.Function
         ``q -> S`` (n x (n-m)) and ``q -> A`` (m x n).
     state_labels, input_labels : tuple of str
+    ignorable_coordinates : tuple of int
+        Coordinates q_i found not to enter M~, V~, E~ (and folded out of them,
+        see ``drop_ignorable`` of :func:`reduce_lagrangian`).
     """
 
     name: str
@@ -66,22 +69,12 @@ class ReducedModel:
     constraints: ca.Function
     state_labels: tuple[str, ...] = field(default=())
     input_labels: tuple[str, ...] = field(default=())
+    ignorable_coordinates: tuple[int, ...] = field(default=())
 
     @property
     def nx(self) -> int:
         """Number of states, nq + nv."""
         return self.nq + self.nv
-
-    def constraint_residual(self, x: np.ndarray) -> np.ndarray:
-        """Residual A(q) S(q) v of the velocity constraints at states ``x`` (rows of nx)."""
-        x = np.atleast_2d(np.asarray(x, dtype=float))
-        return np.array(
-            [
-                (np.asarray(self.constraints(r[: self.nq])) @ np.asarray(self.kinematics(r[: self.nq]))
-                 @ r[self.nq :])
-                for r in x
-            ]
-        )
 
 
 def null_space_from_constraints(
@@ -150,6 +143,7 @@ def reduce_lagrangian(
     name: str = "reduced_model",
     state_labels: Sequence[str] = (),
     input_labels: Sequence[str] = (),
+    drop_ignorable: bool = True,
 ) -> ReducedModel:
     """Build the reduced model (seed eqs. 2.54-2.58) of a constrained Lagrangian system.
 
@@ -179,6 +173,12 @@ def reduce_lagrangian(
         With ``constraints``: which q' are the pseudo-velocities.
     name, state_labels, input_labels
         Labels carried by the model.
+    drop_ignorable : bool
+        Detect coordinates on which M~, V~, E~ do not depend (numerically, at
+        random points) and set them to zero in those expressions, which folds
+        terms like cos^2 + sin^2 into constants (2.5x cheaper for the robot).
+        The result is checked against the original at other random points;
+        the dropped indices are reported in ``ignorable_coordinates``.
 
     Returns
     -------
@@ -240,7 +240,9 @@ def reduce_lagrangian(
     V_red = ca.mtimes([S.T, M, Sdot_v]) + ca.mtimes(S.T, at_v(coriolis + other))
     E_red = ca.mtimes(S.T, input_map)
 
-    M_red, V_red, E_red = _drop_ignorable_coordinates([M_red, V_red, E_red], q, v)
+    ignorable: tuple[int, ...] = ()
+    if drop_ignorable:
+        (M_red, V_red, E_red), ignorable = _drop_ignorable_coordinates([M_red, V_red, E_red], q, v)
     vdot_fwd = ca.solve(M_red, ca.mtimes(E_red, u) - V_red)  # eq. 2.55
     xdot = ca.vertcat(dq_of_v, vdot_fwd)  # eq. 2.57
     xlab = tuple(state_labels) or tuple(f"q{i}" for i in range(n)) + tuple(f"v{i}" for i in range(nv))
@@ -268,6 +270,7 @@ def reduce_lagrangian(
         constraints=ca.Function("constraints", [q], [A], ["q"], ["A"]),
         state_labels=xlab,
         input_labels=ulab,
+        ignorable_coordinates=ignorable,
     )
 
 
@@ -310,7 +313,7 @@ def _check_annihilates(A: ca.SX, S: ca.SX, q: ca.SX) -> None:
             raise ValueError(f"constraints (A) and kinematics (S) do not satisfy A S = 0 (residual {residual:.3g})")
 
 
-def _drop_ignorable_coordinates(exprs: list[ca.SX], q: ca.SX, v: ca.SX) -> list[ca.SX]:
+def _drop_ignorable_coordinates(exprs: list[ca.SX], q: ca.SX, v: ca.SX) -> tuple[list[ca.SX], tuple[int, ...]]:
     """Remove coordinates on which the reduced dynamics do not depend.
 
     For a symmetric system (the robot's position and heading on a flat floor)
@@ -318,25 +321,36 @@ def _drop_ignorable_coordinates(exprs: list[ca.SX], q: ca.SX, v: ca.SX) -> list[
     CasADi cannot simplify. A coordinate whose perturbation changes none of
     them (checked numerically at random points, to 1e-12 relative) is set to
     zero in them, which folds those terms into constants and makes the
-    model, and every derivative of it, cheaper to evaluate. The values are
-    unchanged.
+    model, and every derivative of it, cheaper to evaluate. The simplified
+    expressions are then compared with the originals at fresh random points;
+    if they differ, the originals are kept.
     """
     f = ca.Function("reduced", [q, v], exprs)
     rng = np.random.default_rng(3)
-    points = [(rng.uniform(-3, 3, q.shape[0]), rng.uniform(-3, 3, v.shape[0])) for _ in range(8)]
-    base = [[np.asarray(o) for o in f(qq, vv)] for qq, vv in points]
+
+    def points(n):
+        return [(rng.uniform(-3, 3, q.shape[0]), rng.uniform(-3, 3, v.shape[0])) for _ in range(n)]
+
+    def close(a, b):
+        return np.abs(a - b).max() <= 1e-12 * (1 + np.abs(a).max())
+
+    sample = points(8)
+    base = [[np.asarray(o) for o in f(qq, vv)] for qq, vv in sample]
     ignorable = []
     for i in range(q.shape[0]):
         same = True
-        for (qq, vv), ref in zip(points, base):
+        for (qq, vv), ref in zip(sample, base):
             q2 = qq.copy()
             q2[i] += rng.uniform(0.5, 2.5)
-            for a, b in zip(ref, (np.asarray(o) for o in f(q2, vv))):
-                if np.abs(a - b).max() > 1e-12 * (1 + np.abs(a).max()):
-                    same = False
+            same = same and all(close(a, np.asarray(b)) for a, b in zip(ref, f(q2, vv)))
         if same:
             ignorable.append(i)
     if not ignorable:
-        return exprs
+        return exprs, ()
     zero = ca.SX.zeros(len(ignorable))
-    return [ca.substitute(e, q[ignorable], zero) for e in exprs]
+    reduced = [ca.substitute(e, q[ignorable], zero) for e in exprs]
+    g = ca.Function("reduced_simplified", [q, v], reduced)
+    for qq, vv in points(8):
+        if not all(close(np.asarray(a), np.asarray(b)) for a, b in zip(f(qq, vv), g(qq, vv))):
+            return exprs, ()
+    return reduced, tuple(ignorable)

@@ -210,8 +210,8 @@ def _eval_rows(f: ca.Function, times: np.ndarray) -> np.ndarray:
 
 def _times(name: str, times: np.ndarray) -> np.ndarray:
     arr = np.atleast_1d(np.asarray(times, dtype=float))
-    if arr.ndim != 1:
-        raise ValueError(f"{name} must be a scalar or a 1-D array of times; got shape {arr.shape}")
+    if arr.ndim != 1 or arr.size == 0:
+        raise ValueError(f"{name} must be a scalar or a non-empty 1-D array of times; got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{name} must be finite; got NaN or inf")
     return arr

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any, Mapping, Protocol, runtime_checkable
 
 import numpy as np
@@ -109,7 +109,7 @@ def _default_r() -> np.ndarray:
     return np.diag([1e5, 1e5])
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class MPCConfig:
     """Tracking problem shared by the NMPC and the linearised MPC.
 
@@ -192,7 +192,8 @@ class MPCConfig:
                 raise ValueError("MPCConfig.state_lower must not exceed state_upper")
         if self.integrator not in METHODS:
             raise ValueError(f"MPCConfig.integrator={self.integrator!r}: expected one of {METHODS}")
-        if not isinstance(self.integrator_steps, (int, np.integer)) or self.integrator_steps < 1:
+        if isinstance(self.integrator_steps, bool) or not isinstance(self.integrator_steps, (int, np.integer)) \
+                or self.integrator_steps < 1:
             raise ValueError(f"MPCConfig.integrator_steps must be a positive integer; got {self.integrator_steps!r}")
         if not isinstance(self.feedforward, bool):
             raise ValueError(f"MPCConfig.feedforward must be True or False; got {self.feedforward!r}")
@@ -200,6 +201,17 @@ class MPCConfig:
             raise ValueError(f"MPCConfig.feedforward_rule={self.feedforward_rule!r}: expected one of {ZOH_RULES}")
         if self.reference_mode not in FEEDFORWARD_MODES:
             raise ValueError(f"MPCConfig.reference_mode={self.reference_mode!r}: expected one of {FEEDFORWARD_MODES}")
+
+    def _key(self) -> tuple:
+        return tuple(v.tobytes() + str(v.shape).encode() if isinstance(v, np.ndarray) else v
+                     for v in (getattr(self, f.name) for f in fields(self)))
+
+    def __eq__(self, other: object) -> bool:
+        """Field-wise equality (arrays compared by value)."""
+        return isinstance(other, MPCConfig) and self._key() == other._key()
+
+    def __hash__(self) -> int:
+        return hash(self._key())
 
     @property
     def has_soft_bounds(self) -> bool:

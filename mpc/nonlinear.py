@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import platform
 import subprocess
 import time
 from dataclasses import dataclass
@@ -641,25 +642,30 @@ def cache_dir() -> Path:
     return Path(root)
 
 
-def compile_function(f: ca.Function, flags: tuple[str, ...] = ("-O2", "-march=native")) -> ca.Function:
+def compile_function(f: ca.Function, flags: tuple[str, ...] = ("-O2",)) -> ca.Function:
     """C code of ``f``, compiled once into the cache folder and loaded with ``casadi.external``.
 
-    The cache key is a hash of the Function's serialisation and the flags, so a
-    changed problem never loads stale code.
+    The cache key is a hash of the Function's serialisation, the flags and the
+    machine's architecture, so a changed problem never loads stale code. The
+    flags are portable (no ``-march=native``): a shared cache cannot hand a
+    machine code for another CPU.
     """
-    key = hashlib.sha256((f.serialize() + " ".join(flags)).encode()).hexdigest()[:16]
+    key = hashlib.sha256((f.serialize() + " ".join(flags) + platform.machine()).encode()).hexdigest()[:16]
     folder = cache_dir()
     folder.mkdir(parents=True, exist_ok=True)
     name = f"{f.name()}_{key}"
     lib = folder / f"{name}.so"
     if not lib.exists():
-        src = folder / f"{name}.c"
         gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
         gen.add(f)
         tmp = gen.generate(str(folder) + os.sep)
         tmp_lib = folder / f"{name}.{os.getpid()}.so"
-        subprocess.run(["gcc", *flags, "-fPIC", "-shared", str(tmp), "-o", str(tmp_lib), "-lm"],
-                       check=True, capture_output=True)
+        try:
+            subprocess.run(["gcc", *flags, "-fPIC", "-shared", str(tmp), "-o", str(tmp_lib), "-lm"],
+                           check=True, capture_output=True)
+        except (OSError, subprocess.CalledProcessError) as err:
+            detail = getattr(err, "stderr", b"") or b""
+            raise RuntimeError(f"codegen=True needs a working C compiler (gcc) to build {tmp}: {err} "
+                               f"{detail.decode(errors='replace')[:500]}") from err
         os.replace(tmp_lib, lib)
-        del src
     return ca.external(f.name(), str(lib))

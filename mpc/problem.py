@@ -70,8 +70,8 @@ class TrackingProblem:
         self.jacobians = ca.Function("jacobians", [x, u], [ca.jacobian(xn, x), ca.jacobian(xn, u)],
                                      ["x", "u"], ["A", "B"])
 
-        p = model.params
-        self.wheel_matrix = np.array([[0, 0, 0, 1 / p.r, p.L / (2 * p.r)], [0, 0, 0, 1 / p.r, -p.L / (2 * p.r)]])
+        self.wheel_matrix = np.asarray(ca.Function("W", [x], [ca.jacobian(model.wheel_speeds(x), x)])(
+            np.zeros(NX)))  # wheel speeds are linear in the state: wheel_speeds(x) = W x
         peak_ff = float(np.abs(sample_reference(model, reference, np.linspace(0, 60, 601)).torque).max())
         self.u_scale = float(config.torque_limit) if np.isfinite(config.torque_limit) else max(peak_ff, 1e-6)
         self.s_bound = float(config.torque_limit) / self.u_scale  # bound on scaled inputs (inf allowed)

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from models import DiffDriveParams, Plant, diff_drive
+from models import DiffDriveParams, Plant, diff_drive, simulate_continuous
 from tests.closed_forms import forward_2_68, forward_2_70, inverse_2_69, inverse_example_2_11
 
 P = DiffDriveParams()
@@ -93,7 +93,7 @@ def test_printed_2_71_reading_is_heading_dependent():
 
 
 def test_same_torques_same_motion_in_both_coordinates():
-    """30 s on CVODES: mass centre - axle midpoint = d (cos phi, sin phi) to 1e-8; constraint holds."""
+    """30 s on CVODES: mass centre - axle midpoint = d (cos phi, sin phi) to 1e-8."""
     dt, steps = 0.033, 909
     t = np.arange(steps) * dt
     u = 1e-3 * np.c_[np.sin(0.7 * t) + 0.3, 0.8 * np.cos(0.5 * t) + 0.2]
@@ -105,8 +105,29 @@ def test_same_torques_same_motion_in_both_coordinates():
     expected = P.d * np.c_[np.cos(xg[:, 2]), np.sin(xg[:, 2])]
     assert np.abs(offset - expected).max() < 1e-8
     assert np.abs(xg[:, :2] - xg[0, :2]).max() > 0.1  # it really moved
-    for model, xs in ((MASS, xm), (GEOM, xg)):
-        assert np.abs(model.constraint_residual(xs)).max() < 1e-9
+
+
+@pytest.mark.parametrize("model,offset", [(MASS, P.d), (GEOM, 0.0)])
+def test_simulated_paths_satisfy_the_nonholonomic_constraint(model, offset):
+    """A(q) q' = 0 along a CVODES path, with q' by finite differences of the simulated positions.
+
+    A is the seed's (eq. 2.60, Example 2.9), typed here: -x' sin + y' cos - d phi' = 0 for the mass
+    centre, d = 0 for the axle midpoint. The other point's constraint is violated (the check bites).
+    """
+    t = ca.SX.sym("t")
+    u = ca.Function("u", [t], [1e-3 * ca.vertcat(ca.sin(0.7 * t) + 0.3, 0.8 * ca.cos(0.5 * t) + 0.2)])
+    h = 0.01
+    times = np.arange(0.0, 3.0 + 1e-9, h)
+    x0 = np.asarray(model.state_from_axle([0.3, -0.2, 0.4, 0.05, 0.1])).ravel()
+    q = simulate_continuous(model, x0, u, times)[:, :3]
+    dq = (q[:-4] - 8 * q[1:-3] + 8 * q[3:-1] - q[4:]) / (12 * h)  # 4th-order central differences
+    phi = q[2:-2, 2]
+
+    def residual(d):
+        return -np.sin(phi) * dq[:, 0] + np.cos(phi) * dq[:, 1] - d * dq[:, 2]
+
+    assert np.abs(residual(offset)).max() < 1e-9
+    assert np.abs(residual(P.d - offset)).max() > 1e-4  # the constraint of the other point does not hold
 
 
 def test_axle_maps_are_inverse_and_wheel_speeds():

@@ -45,3 +45,10 @@ def test_bad_inputs():
         discrete_map(MODEL, -0.1)
     with pytest.raises(ValueError, match="steps must be a positive integer"):
         discrete_map(MODEL, 0.1, steps=0)
+
+
+def test_bad_tolerance_rejected():
+    with pytest.raises(ValueError, match="tol must be a number in"):
+        Plant(MODEL, 0.033, tol=-1.0)
+    with pytest.raises(ValueError, match="tol must be a number in"):
+        Plant(MODEL, 0.033, tol=float("nan"))

@@ -126,3 +126,21 @@ def test_builder_rejects_bad_arguments():
     with pytest.raises(ValueError, match="velocity_indices"):
         reduce_lagrangian(q, dq, S, lagrangian=lag, constraints=ca.horzcat(ca.sin(q[2]), -ca.cos(q[2]), 0),
                           velocity_indices=[0])
+
+
+def test_ignorable_coordinates_are_reported_and_optional():
+    """The knife edge's x, y do not enter M~, V~, E~ (theta does, through gravity); folding them
+    out changes no value; drop_ignorable=False keeps the raw expressions."""
+    model = knife_edge()
+    assert model.ignorable_coordinates == (0, 1)
+    q = ca.SX.sym("q", 3)
+    dq = ca.SX.sym("dq", 3)
+    S = ca.vertcat(ca.horzcat(ca.cos(q[2]), 0), ca.horzcat(ca.sin(q[2]), 0), ca.horzcat(0, 1))
+    lag = 0.5 * M_ * (dq[0] ** 2 + dq[1] ** 2) + 0.5 * J_ * dq[2] ** 2 + M_ * G_SIN_ALPHA * q[0]
+    raw = reduce_lagrangian(q, dq, S, lagrangian=lag, kinematics=S, drop_ignorable=False,
+                            dissipation=0.5 * C_ * (dq[0] ** 2 + dq[1] ** 2))
+    assert raw.ignorable_coordinates == ()
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        x, u = rng.uniform(-3, 3, 5), rng.uniform(-3, 3, 2)
+        np.testing.assert_allclose(np.asarray(model.forward(x, u)), np.asarray(raw.forward(x, u)), atol=1e-13)

@@ -121,7 +121,7 @@ def test_bad_reference_arguments():
         sample_reference(MASS, figure_eight(), T, mode="fancy")
     with pytest.raises(ValueError, match="times must be finite"):
         sample_reference(MASS, figure_eight(), [0.0, np.nan])
-    with pytest.raises(ValueError, match="times must be a scalar or a 1-D"):
+    with pytest.raises(ValueError, match="times must be a scalar or a non-empty 1-D"):
         figure_eight().sample(np.zeros((2, 2)))
     with pytest.raises(ValueError, match=r"rule='end'"):
         zoh_feedforward(MASS, figure_eight(), 0.033, rule="end")
@@ -129,3 +129,11 @@ def test_bad_reference_arguments():
         figure_eight(amplitude=-1)
     with pytest.raises(ValueError, match="center"):
         circle(center=(0, 0, 0))
+
+
+def test_reference_whose_speed_vanishes_is_rejected():
+    stop_and_go = reference_from_expression(lambda t: ca.vertcat(0.05 * t**2, 0), name="stop_and_go")
+    with pytest.raises(ValueError, match="stop_and_go.*t=0.0.*speed must not vanish"):
+        sample_reference(MASS, stop_and_go, [0.0, 1.0])
+    with pytest.raises(ValueError, match="non-empty"):
+        sample_reference(MASS, figure_eight(), [])
