@@ -29,7 +29,7 @@ from .diffdrive import DiffDrive
 from .reference import Reference, _times
 
 FEEDFORWARD_MODES = ("book", "exact")
-ZOH_RULES = ("average", "midpoint")
+ZOH_RULES = ("midpoint", "average", "start")
 
 # 4-point Gauss-Legendre nodes and weights on [0, 1].
 _GL_NODES = 0.5 + 0.5 * np.array([-0.8611363115940526, -0.3399810435848563, 0.3399810435848563, 0.8611363115940526])
@@ -99,9 +99,10 @@ def zoh_feedforward(
 
     Parameters
     ----------
-    rule : {"midpoint", "average"}
-        The continuous-time torque at t + dt/2 (default) or its mean over the
-        interval (4-point Gauss-Legendre). Measured on the figure-eight with
+    rule : {"midpoint", "average", "start"}
+        The continuous-time torque at t + dt/2 (default), its mean over the
+        interval (4-point Gauss-Legendre), or its value at t (what Listing 2.3
+        does; first-order accurate only). Measured on the figure-eight with
         dt = 0.033 s, open loop on the CVODES plant over 30 s, the maximum
         position error is 7.5e-5 m with the midpoint rule, 2.7e-4 m with the
         average and 1.0e-2 m with the torque sampled at t.
@@ -115,6 +116,8 @@ def zoh_feedforward(
     t = ca.SX.sym("t")
     if rule == "midpoint":
         u = ff(t + 0.5 * dt)[2]
+    elif rule == "start":
+        u = ff(t)[2]
     else:
         u = sum(w * ff(t + s * dt)[2] for s, w in zip(_GL_NODES, _GL_WEIGHTS))
     return ca.Function(f"zoh_feedforward_{rule}", [t], [u], ["t"], ["u_ff"])
@@ -141,7 +144,7 @@ def sample_reference(
     zoh_dt : float, optional
         When given, ``torque`` is the held-sample feedforward of
         :func:`zoh_feedforward` over [t_k, t_k + zoh_dt).
-    zoh_rule : {"midpoint", "average"}
+    zoh_rule : {"midpoint", "average", "start"}
 
     Returns
     -------

@@ -144,8 +144,9 @@ class MPCConfig:
     feedforward : bool
         Use the inverse-dynamics feedforward in the cost (R acts on u - u_ff)
         and in the warm start. False: u_ff = 0 in both.
-    feedforward_rule : {"midpoint", "average"}
-        Held-sample feedforward rule (models.zoh_feedforward).
+    feedforward_rule : {"midpoint", "average", "start"}
+        Held-sample feedforward rule (models.zoh_feedforward); "start" is the
+        book's torque sampled at t.
     reference_mode : {"exact", "book"}
         How the reference state is formed (models.feedforward).
     """

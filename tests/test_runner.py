@@ -9,7 +9,7 @@ from experiments.openloop import run_openloop
 from experiments.runner import MeasurementNoise, TorqueDisturbance, run_closed_loop, sample_count, start_state
 from experiments.scenarios import SCENARIOS, run_scenario
 from models import DiffDriveParams, Plant, diff_drive, figure_eight, sample_reference
-from mpc.base import NU, NX, Status, StepResult
+from mpc.base import NU, NX, MPCConfig, Status, StepResult
 from mpc.open_loop import OpenLoop
 
 DT = 0.033
@@ -42,11 +42,13 @@ def model():
 
 
 def test_reproduces_the_book_open_loop_experiment(model):
+    """The open-loop controller with the book's settings: book reference, torques sampled at t_k, Euler."""
     book = run_openloop("book")
-    samples = sample_reference(model, figure_eight(), book.t, mode="book")  # torques sampled at t_k, as printed
+    samples = sample_reference(model, figure_eight(), book.t, mode="book")
     q0 = np.r_[samples.state[0, :3], samples.axle[0, 3], samples.axle[1, 4]]  # Listing 2.3, line 16 (wRef(2))
-    record = run_closed_loop(Scripted(samples.torque), model, figure_eight(), book.t.size - 1, DT, x0=q0,
-                             plant_method="euler")
+    ctrl = OpenLoop(model, figure_eight(), MPCConfig(dt=DT, reference_mode="book", feedforward_rule="start"))
+    record = run_closed_loop(ctrl, model, figure_eight(), book.t.size - 1, DT, x0=q0, plant_method="euler")
+    np.testing.assert_allclose(record.u_command, book.torque[:-1], rtol=0, atol=1e-18)
     np.testing.assert_array_equal(record.t, book.t)
     np.testing.assert_allclose(record.state[:, :2], book.state[:, :2], rtol=0, atol=1e-12)
     heading_gap = np.angle(np.exp(1j * (record.state[:, 2] - book.state[:, 2])))  # the book wraps every step
