@@ -58,7 +58,8 @@ class StepResult:
     solve_time : float
         Wall-clock seconds spent inside ``step``.
     iterations : int
-        Solver iterations (QP iterations for RTI; 0 for open loop).
+        Solver iterations (1 for RTI: one QP per step; ADMM iterations for the
+        LMPC; 0 for open loop).
     x_pred : ndarray (N + 1, nx)
         Predicted states, in the model's coordinates, with the heading in the
         branch of the measured state.
