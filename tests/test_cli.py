@@ -60,8 +60,10 @@ def test_compare_saturation_open_loop_is_clipped_and_the_mpcs_respect_the_bound(
     open_loop = rows[("saturation", "open_loop")]
     assert open_loop["clipped_samples"] > 0 and open_loop["bound_violations"] == open_loop["clipped_samples"]
     assert open_loop["max_abs_torque_nm"] > 1e-3
-    assert rows[("saturation", "nmpc")]["bound_violations"] == 0
-    assert rows[("saturation", "nmpc")]["max_abs_torque_nm"] <= 1e-3 * (1 + 1e-6)
+    for mpc_name in ("nmpc", "lmpc"):
+        assert rows[("saturation", mpc_name)]["bound_violations"] == 0
+        assert rows[("saturation", mpc_name)]["max_abs_torque_nm"] <= 1e-3
+        assert rows[("saturation", mpc_name)]["failures"] == 0
     assert rows[("offset", "open_loop")]["clipped_samples"] == 0
 
 
