@@ -550,11 +550,12 @@ class NonlinearMPC:
         excess = float(np.abs(w[self._si]).max()) - bound
         if excess <= 0:
             return w, status, message
+        excess_nm = excess * self.problem.u_scale
         if excess <= BOUND_ROUNDOFF * bound:
             w = w.copy()
             w[self._si] = np.clip(w[self._si], -bound, bound)
-            return w, status, f"{message}; inputs within {excess * self.problem.u_scale:.1e} N m of the bound put on it"
-        return w, Status.FAILED_FALLBACK, f"{message}; inputs exceed the bound by {excess * self.problem.u_scale:.3g} N m"
+            return w, status, f"{message}; inputs within {excess_nm:.1e} N m of the bound put on it"
+        return w, Status.FAILED_FALLBACK, f"{message}; inputs exceed the bound by {excess_nm:.3g} N m"
 
     def _classify(self, stats: Mapping[str, Any], w: np.ndarray, p: np.ndarray, x: np.ndarray) -> Status:
         ret = str(stats.get("return_status", ""))
@@ -562,7 +563,7 @@ class NonlinearMPC:
             return Status.INFEASIBLE_FALLBACK
         if not np.all(np.isfinite(w)):
             return Status.FAILED_FALLBACK
-        if ret in ("Solve_Succeeded", "0", "Solve_Succeeded_Restored") or (
+        if ret in ("Solve_Succeeded", "0") or (
                 stats.get("success", False) and ret not in INEXACT_RETURNS):
             return Status.SOLVED
         if ret in INEXACT_RETURNS and self._feasible(w, p, x):
@@ -593,6 +594,7 @@ class NonlinearMPC:
         if not status.ok:
             return wbar.copy(), 1, message, status, np.nan
         return w.copy(), 1, message, status, float(f_lin[0] + cost[0])
+
 
 def _symmetric_from_upper(M: ca.SX) -> ca.SX:
     """The symmetric matrix with the upper triangle of ``M`` (removes round-off asymmetry, no arithmetic)."""

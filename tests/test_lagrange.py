@@ -90,12 +90,10 @@ def test_null_space_from_constraints_gives_same_motion():
     x_s = np.array([0.0, 0.0, th0, s0, w0])
     x_a = np.array([0.0, 0.0, th0, s0 * np.cos(th0), w0])  # pseudo-velocities (x', theta')
     # inputs in generalised-force terms are the same E = S (hand); by_a has E = S too.
-    f_s = lambda x, u: by_s.forward(x, u)
-    f_a = lambda x, u: by_a.forward(x, u)
     u = np.array([0.2, 0.01])
     for _ in range(200):
-        x_s = np.asarray(rk4_step(f_s, x_s, u, 0.005)).ravel()
-        x_a = np.asarray(rk4_step(f_a, x_a, u, 0.005)).ravel()
+        x_s = np.asarray(rk4_step(by_s.forward, x_s, u, 0.005)).ravel()
+        x_a = np.asarray(rk4_step(by_a.forward, x_a, u, 0.005)).ravel()
     np.testing.assert_allclose(x_a[:3], x_s[:3], atol=1e-9)
 
 
