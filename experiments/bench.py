@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from models import diff_drive, figure_eight
-from mpc import MPCConfig, NonlinearMPC
+from mpc import MPCConfig, NonlinearMPC, TrackingProblem
 
 from .metrics import compute_metrics
 from .runner import run_closed_loop, sample_count, start_state
@@ -49,11 +49,18 @@ def make_variant(name: str, config: MPCConfig):
 
 
 def closed_loop_cost(record, config: MPCConfig) -> float:
-    """Sum over the run of |x - x_ref|_Q^2 + |u - u_ff|_R^2 (heading error wrapped)."""
-    e = np.array(record.state[:-1] - record.reference_state[:-1])
-    e[:, 2] = np.angle(np.exp(1j * e[:, 2]))
-    du = record.u_command - record.u_feedforward
-    return float(np.einsum("ki,ij,kj->", e, config.Q, e) + np.einsum("ki,ij,kj->", du, config.R, du))
+    """Sum over the run of the MPCs' own stage cost |x - x_ref|_Q^2 + |u - u_ff|_R^2.
+
+    Evaluated with :attr:`mpc.TrackingProblem.stage_residual` (the same definition the
+    controllers optimise), the heading of x moved into the branch of x_ref.
+    """
+    problem = TrackingProblem(diff_drive(), figure_eight(), config)
+    x = np.array(record.state[:-1])
+    x_ref = np.asarray(record.reference_state[:-1])
+    x[:, 2] -= 2 * np.pi * np.round((x[:, 2] - x_ref[:, 2]) / (2 * np.pi))
+    r = problem.stage_residual.map(record.steps)(x.T, (record.u_command / problem.u_scale).T, x_ref.T,
+                                                 np.asarray(record.u_feedforward).T)
+    return float(np.sum(np.square(np.asarray(r))))
 
 
 def run_benchmark(variants: list[str], horizons: list[int], duration: float = 30.0,
