@@ -13,6 +13,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from mpc.problem import wrap_angle
+
 from .runner import ClosedLoopRecord
 
 #: Relative tolerance on the torque bound: solvers may overshoot a bound by
@@ -70,11 +72,6 @@ class Metrics:
     def as_dict(self) -> dict[str, float | int]:
         """The metrics as a plain dict (JSON-ready)."""
         return asdict(self)
-
-
-def wrap_angle(angle: np.ndarray) -> np.ndarray:
-    """Angles wrapped to [-pi, pi)."""
-    return (np.asarray(angle, dtype=float) + np.pi) % (2 * np.pi) - np.pi
 
 
 def position_error(record: ClosedLoopRecord) -> np.ndarray:

@@ -37,10 +37,13 @@ TWO_PI = 2.0 * np.pi
 
 
 def wrap_angle(a):
-    """Angle wrapped to (-pi, pi], numerically or symbolically."""
+    """Angle wrapped to [-pi, pi) for numbers (the metrics' convention), smoothly by atan2 for symbols.
+
+    The symbolic form, atan2(sin a, cos a), lies in (-pi, pi]; the two differ only at a = pi + 2 k pi.
+    """
     if isinstance(a, (ca.SX, ca.MX, ca.DM)):
         return ca.atan2(ca.sin(a), ca.cos(a))
-    return np.angle(np.exp(1j * np.asarray(a)))
+    return (np.asarray(a, dtype=float) + np.pi) % (2 * np.pi) - np.pi
 
 
 class TrackingProblem:
