@@ -66,20 +66,36 @@ class Reference:
         return flat
 
     def _continuous_heading(self, times: np.ndarray, wrapped: np.ndarray) -> np.ndarray:
-        lo, hi = min(0.0, float(times.min())), max(0.0, float(times.max()))
+        """Heading continuous from t = 0: unwrapped along a grid fine enough that no step exceeds 0.5 rad.
+
+        For a periodic path the grid covers one period only and the heading gains its winding
+        (2 pi times the number of turns per period) every period, so the cost does not grow with t.
+        """
+        if self.period is not None:
+            lo, hi = 0.0, float(self.period)
+        else:
+            lo, hi = min(0.0, float(times.min())), max(0.0, float(times.max()))
+        grid, unwrapped = self._unwrapped_grid(lo, hi)
+        if self.period is not None:
+            turns = np.round((unwrapped[-1] - unwrapped[0]) / (2 * np.pi))
+            k = np.floor(times / self.period)
+            guess = np.interp(times - k * self.period, grid, unwrapped) + 2 * np.pi * turns * k
+        else:
+            guess = np.interp(times, grid, unwrapped)
+        return wrapped + 2 * np.pi * np.round((guess - wrapped) / (2 * np.pi))
+
+    def _unwrapped_grid(self, lo: float, hi: float) -> tuple[np.ndarray, np.ndarray]:
         step = 0.01
         while True:
-            grid = np.arange(lo, hi + step, step)
+            grid = np.append(np.arange(lo, hi, step), hi)
             heading = _eval_rows(self.flat, grid)[:, 2]
             jumps = np.angle(np.exp(1j * np.diff(heading)))
             if jumps.size == 0 or np.abs(jumps).max() < 0.5 or step < 1e-5:
                 break
             step /= 4
-        i0 = int(np.argmin(np.abs(grid)))
         unwrapped = np.concatenate([[0.0], np.cumsum(jumps)]) + heading[0]
-        unwrapped -= unwrapped[i0] - heading[i0]
-        guess = np.interp(times, grid, unwrapped)
-        return wrapped + 2 * np.pi * np.round((guess - wrapped) / (2 * np.pi))
+        i0 = int(np.argmin(np.abs(grid)))
+        return grid, unwrapped - (unwrapped[i0] - heading[i0])
 
 
 def reference_from_expression(

@@ -137,3 +137,22 @@ def test_reference_whose_speed_vanishes_is_rejected():
         sample_reference(MASS, stop_and_go, [0.0, 1.0])
     with pytest.raises(ValueError, match="non-empty"):
         sample_reference(MASS, figure_eight(), [])
+
+
+def test_periodic_unwrap_equals_the_long_unwrap():
+    """A periodic path unwraps over one period plus its winding; the same path without a period
+    unwraps along the whole time axis: the headings agree, including many periods later."""
+    import math
+
+    w = 2 * math.pi / 30
+    def eight(t):
+        return ca.vertcat(1.1 + 0.7 * ca.sin(w * t), 0.9 + 0.7 * ca.sin(2 * w * t))
+
+    def ring(t):
+        return ca.vertcat(1.1 + 0.5 * ca.cos(w * t), 0.9 + 0.5 * ca.sin(w * t))
+
+    for periodic, shape in ((figure_eight(), eight), (circle(), ring)):
+        plain = reference_from_expression(shape)
+        times = np.array([-12.0, 0.0, 7.3, 29.99, 30.0, 31.0, 95.2, 600.5])
+        np.testing.assert_allclose(periodic.sample(times)[:, 2], plain.sample(times)[:, 2], atol=1e-12)
+    assert circle().sample([600.0])[0, 2] == pytest.approx(np.pi / 2 + 20 * 2 * np.pi)  # 20 turns
