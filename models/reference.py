@@ -112,7 +112,8 @@ def reference_from_expression(
     name : str
         Label.
     period : float, optional
-        Period in s, if periodic.
+        Period in s, if periodic (checked: p(t + period) = p(t)); headings are
+        then unwrapped over one period.
 
     Returns
     -------
@@ -130,9 +131,16 @@ def reference_from_expression(
     ddp = ca.jacobian(dp, t)
     dddp = ca.jacobian(ddp, t)
     flat = ca.vertcat(p, flat_from_derivatives(dp, ddp, dddp))
+    position_f = ca.Function("position", [t], [p], ["t"], ["p"])
+    if period is not None:
+        period = _positive("period", period)
+        probe = np.linspace(0.0, period, 7)
+        gap = max(float(np.abs(np.asarray(position_f(s + period)) - np.asarray(position_f(s))).max()) for s in probe)
+        if gap > 1e-9 * (1.0 + float(np.abs(np.asarray(position_f(0.0))).max())):
+            raise ValueError(f"period={period!r} s is not a period of the path: p(t + period) - p(t) reaches {gap:.3g}")
     return Reference(
         name=name,
-        position=ca.Function("position", [t], [p], ["t"], ["p"]),
+        position=position_f,
         flat=ca.Function("flat", [t], [flat], ["t"], ["flat"]),
         period=period,
     )

@@ -156,3 +156,6 @@ def test_periodic_unwrap_equals_the_long_unwrap():
         times = np.array([-12.0, 0.0, 7.3, 29.99, 30.0, 31.0, 95.2, 600.5])
         np.testing.assert_allclose(periodic.sample(times)[:, 2], plain.sample(times)[:, 2], atol=1e-12)
     assert circle().sample([600.0])[0, 2] == pytest.approx(np.pi / 2 + 20 * 2 * np.pi)  # 20 turns
+
+    with pytest.raises(ValueError, match="is not a period of the path"):
+        reference_from_expression(ring, period=20.0)
