@@ -127,8 +127,9 @@ class MPCConfig:
         Weight on u - u_ff in (N m)^-2 (symmetric positive definite).
     Q_terminal : array (5, 5) or None
         Weight on the final state error. None: the solution of the discrete
-        Riccati equation (``control.dare``) of the linearisation along the
-        reference, computed once and rotated with the reference heading.
+        Riccati equation (``control.dare``) of the linearisation at the
+        horizon's end (tabulated along one period of a periodic reference;
+        see :class:`mpc.problem.TrackingProblem`).
     torque_limit : float
         Symmetric per-wheel bound |tau| <= torque_limit in N m (> 0, may be inf).
     wheel_speed_limit : float

@@ -244,7 +244,7 @@ class LinearMPC:
 
         # Terminal data at t + N dt: reference state and the scaled weight 2 D P D (upper triangle, CSC order).
         xN = pr.horizon_reference(tau)[0][:, 0]
-        PN_hat = 2 * pr.terminal_weight(xN[2]) * ca.DM(np.outer(D, D))
+        PN_hat = 2 * pr.terminal_weight(tau, xN[2]) * ca.DM(np.outer(D, D))
         iu, ju = np.triu_indices(NX)
         order = np.lexsort((iu, ju))
         self._triu = (iu[order], ju[order])

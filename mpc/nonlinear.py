@@ -175,6 +175,7 @@ class NonlinearMPC:
         N = c.horizon
         w = ca.SX.sym("w", lay.nw)
         X_ref, U_ff = ca.SX.sym("X_ref", NX, N + 1), ca.SX.sym("U_ff", NU, N)
+        t = ca.SX.sym("t")
         X = [w[self._xi[k]] for k in range(N + 1)]
         S = [w[self._si[k]] for k in range(N)]
         E = [w[k * lay.stage + NX + NU + np.arange(lay.nslack)] for k in range(N)] if lay.nslack else []
@@ -206,10 +207,10 @@ class NonlinearMPC:
             residuals.append(pr.stage_residual(X[k], S[k], X_ref[:, k], U_ff[:, k]))
         if np.isfinite(wlim):
             add(ca.mtimes(C, X[N]), -wlim, wlim, False)
-        residuals.append(pr.terminal_residual(X[N], X_ref[:, N]))
+        residuals.append(pr.terminal_residual(X[N], X_ref[:, N], t + N * c.dt))
 
         r = ca.vertcat(*residuals)
-        self._w, self._p = w, ca.vertcat(ca.vec(X_ref), ca.vec(U_ff))
+        self._w, self._p = w, ca.vertcat(ca.vec(X_ref), ca.vec(U_ff), t)
         self._r, self._g = r, ca.vertcat(*g)
         self._slack_cost = slack_cost
         self._f = ca.sumsqr(r) + slack_cost
@@ -251,7 +252,7 @@ class NonlinearMPC:
         X_ref, U_ff = self.problem.horizon_reference(t)
         self._full_prep = ca.Function(
             "full_prep", [w_prev, t, cold],
-            [ca.vertcat(ca.vec(X_ref), ca.vec(U_ff)), self._guess(w_prev, X_ref, U_ff, cold), X_ref[2, 0]],
+            [ca.vertcat(ca.vec(X_ref), ca.vec(U_ff), t), self._guess(w_prev, X_ref, U_ff, cold), X_ref[2, 0]],
             ["w_prev", "t", "cold"], ["p", "w0", "phi_ref0"])
         self._full_prep_buf = _Buffered(self._full_prep)
         self._zero_x, self._zero_g = np.zeros(self.layout.nw), np.zeros(self._lbg.size)
@@ -306,7 +307,7 @@ class NonlinearMPC:
             Hs, qs = ca.hessian(fs_l, wl)
             H, q = H + Hs, q + qs
         lin = ca.Function("lin", [wl, ref], [H, q, Jg, g_l, ca.sumsqr(r_l) + fs_l])
-        Hb, qb, Ab, gb, fb = lin(wbar, ca.vertcat(ca.vec(X_ref), ca.vec(U_ff)))
+        Hb, qb, Ab, gb, fb = lin(wbar, ca.vertcat(ca.vec(X_ref), ca.vec(U_ff), t))
         phi_ref0 = X_ref[2, 0]
         # With no state constraints the only inequalities are the input bounds: the
         # equality-constrained QP is solved by a Riccati recursion in the preparation

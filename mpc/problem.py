@@ -12,7 +12,8 @@ them comes from the method, not from two hand-written copies of the model.
   feedforward is off;
 - cost: sum_k |x_k - x_ref,k|_Q^2 + |u_k - u_ff,k|_R^2 + |x_N - x_ref,N|_P^2,
   written as least squares (``stage_residual``, ``terminal_residual``) so a
-  Gauss-Newton Hessian is exact for it;
+  Gauss-Newton Hessian is exact for it; P is the Riccati solution of the
+  linearisation at the horizon's end (``terminal_weight``);
 - constraints: |u| <= torque_limit, |wheel speeds| <= wheel_speed_limit
   (linear in the state: ``wheel_matrix @ x``) and soft state bounds.
 
@@ -34,6 +35,8 @@ from models.reference import Reference
 from .base import NU, NX, MPCConfig
 
 TWO_PI = 2.0 * np.pi
+#: Spacing in s of the table of terminal weights along a periodic reference.
+TERMINAL_GRID_STEP = 0.25
 
 
 def wrap_angle(a):
@@ -94,15 +97,19 @@ class TrackingProblem:
             U_ff = ca.SX.zeros(NU, N)
         self.horizon_reference = ca.Function("horizon_reference", [t], [X_ref, U_ff], ["t"], ["X_ref", "U_ff"])
 
-        # Weights (terminal: Riccati solution of the linearisation at t = 0, rotated with the heading).
+        # Weights. Terminal: see _terminal_factor.
         self.Q, self.R = np.asarray(config.Q), np.asarray(config.R)
-        X0, U0 = (np.asarray(a) for a in self.horizon_reference(0.0))
-        self._heading_at_riccati = float(X0[2, 0])
-        if config.Q_terminal is None:
-            self._P0 = riccati_terminal_weight(self.jacobians, X0[:, 0], U0[:, 0], self.Q, self.R)
+        self._terminal_mode, self._build_terminal = "fixed", None
+        if config.Q_terminal is not None:
+            self._L_fixed = _sqrt_psd(np.asarray(config.Q_terminal))
+        elif reference.period is not None:
+            self._terminal_mode = "table"
+            self._build_terminal_table(float(reference.period))
         else:
-            self._P0 = np.asarray(config.Q_terminal)
-        self._fixed_terminal = config.Q_terminal is not None
+            self._terminal_mode = "rotated"
+            X0, U0 = (np.asarray(a) for a in self.horizon_reference(0.0))
+            self._heading0 = float(X0[2, 0])
+            self._L0 = _upper_factor(riccati_terminal_weight(self.jacobians, X0[:, 0], U0[:, 0], self.Q, self.R))
 
         # Least-squares residuals: cost = |r|^2.
         xr, uff, s = ca.SX.sym("x_ref", NX), ca.SX.sym("u_ff", NU), ca.SX.sym("s", NU)
@@ -111,34 +118,56 @@ class TrackingProblem:
                              ca.mtimes(_sqrt_psd(self.R), self.u_scale * s - uff))
         self.stage_residual = ca.Function("stage_residual", [x, s, xr, uff], [r_stage],
                                           ["x", "s", "x_ref", "u_ff"], ["r"])
-        phi_end = ca.SX.sym("phi_end")
-        self.terminal_weight = ca.Function("terminal_weight", [phi_end], [self._terminal_expr(phi_end)],
-                                           ["phi_end"], ["P"])
+        t_end, phi_end = ca.SX.sym("t_end"), ca.SX.sym("phi_end")
+        L = self._terminal_factor(t_end, phi_end)
+        self.terminal_weight = ca.Function("terminal_weight", [t_end, phi_end], [ca.mtimes(L.T, L)],
+                                           ["t_end", "phi_end"], ["P"])
 
-    def _terminal_expr(self, phi_end):
-        """Terminal weight rotated from the Riccati point to heading ``phi_end``."""
-        if self._fixed_terminal:
-            return ca.DM(self._P0)
-        a = phi_end - self._heading_at_riccati
+    def _build_terminal_table(self, period: float) -> None:
+        """DARE solutions of the linearisation along one period of the reference, as an interpolant.
+
+        At grid times t_i (spacing <= TERMINAL_GRID_STEP) the discrete Riccati equation of
+        (A, B) = jacobians(x_ref(t_i), u_ff(t_i)) is solved with ``control.dare``; the upper
+        factors L_i (P_i = L_i' L_i) are interpolated linearly in t modulo the period.
+        """
+        m = max(4, int(np.ceil(period / TERMINAL_GRID_STEP)))
+        grid = np.linspace(0.0, period, m + 1)
+        factors = []
+        for t_i in grid:
+            X, U = (np.asarray(a) for a in self.horizon_reference(t_i))
+            P = riccati_terminal_weight(self.jacobians, X[:, 0], U[:, 0], self.Q, self.R)
+            factors.append(_upper_factor(P).ravel(order="F"))
+        self._period = period
+        self._factor_table = ca.interpolant("terminal_factor", "linear", [grid], np.array(factors).ravel())
+
+    def _terminal_factor(self, t_end, phi_end):
+        """Upper factor L of the terminal weight P = L' L at the horizon's end (symbolic).
+
+        - ``Q_terminal`` given: its factor;
+        - periodic reference: the DARE solution of the linearisation at t_end, interpolated
+          from a table along one period (:meth:`_build_terminal_table`);
+        - otherwise: the DARE solution at t = 0, rotated to the reference heading phi_end
+          (exact for the heading, the model being rotation invariant; an approximation for
+          the path's speed and curvature).
+        """
+        if self._terminal_mode == "fixed":
+            return ca.SX(ca.DM(self._L_fixed))
+        if self._terminal_mode == "table":
+            tau = t_end - self._period * ca.floor(t_end / self._period)
+            return ca.reshape(self._factor_table(tau), NX, NX)
+        a = phi_end - self._heading0
         c, s = ca.cos(a), ca.sin(a)
         T = ca.SX.eye(NX)
         T[0, 0], T[0, 1], T[1, 0], T[1, 1] = c, -s, s, c
-        return ca.mtimes([T, ca.DM(self._P0), T.T])
+        return ca.mtimes(ca.DM(self._L0), T.T)  # P = T P0 T'
 
-    def terminal_residual(self, x, x_ref):
-        """Residual r with |r|^2 = |x - x_ref|_P^2 at the horizon's end (symbolic)."""
-        L0 = _sqrt_psd(self._P0)
-        if self._fixed_terminal:
-            return ca.mtimes(L0, x - x_ref)
-        a = x_ref[2] - self._heading_at_riccati
-        c, s = ca.cos(a), ca.sin(a)
-        e = x - x_ref
-        e_rot = ca.vertcat(c * e[0] + s * e[1], -s * e[0] + c * e[1], e[2:])  # T^T e
-        return ca.mtimes(L0, e_rot)
+    def terminal_residual(self, x, x_ref, t_end):
+        """Residual r with |r|^2 = |x - x_ref|_P^2 at the horizon's end t_end (symbolic)."""
+        return ca.mtimes(self._terminal_factor(t_end, x_ref[2]), x - x_ref)
 
-    def terminal_matrix(self, phi_end: float) -> np.ndarray:
-        """Numeric terminal weight P at reference heading ``phi_end``."""
-        return np.asarray(self.terminal_weight(phi_end))
+    def terminal_matrix(self, t_end: float, phi_end: float) -> np.ndarray:
+        """Numeric terminal weight P at the horizon's end t_end, reference heading ``phi_end``."""
+        return np.asarray(self.terminal_weight(t_end, phi_end))
 
     def align_heading(self, x: np.ndarray, phi_ref: float) -> tuple[np.ndarray, float]:
         """Copy of ``x`` with its heading moved by a multiple of 2 pi next to ``phi_ref``; and the shift."""
@@ -167,6 +196,11 @@ def riccati_terminal_weight(jacobians: ca.Function, x: np.ndarray, u: np.ndarray
         ) from err
     P = 0.5 * (P + P.T)
     return P
+
+
+def _upper_factor(P: np.ndarray) -> np.ndarray:
+    """Upper-triangular L with L' L = P for a symmetric positive definite P (Cholesky)."""
+    return np.linalg.cholesky(P).T
 
 
 def _sqrt_psd(W: np.ndarray) -> np.ndarray:

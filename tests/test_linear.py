@@ -53,7 +53,7 @@ def riccati_first_input(problem, config, t, x0):
     """
     X, U = horizon(problem, t)
     N = config.horizon
-    S, s = problem.terminal_matrix(X[2, N]), np.zeros(5)
+    S, s = problem.terminal_matrix(t + N * config.dt, X[2, N]), np.zeros(5)
     for k in reversed(range(N)):
         A, B = (np.asarray(m) for m in problem.jacobians(X[:, k], U[:, k]))
         c = np.asarray(problem.F(X[:, k], U[:, k])).ravel() - X[:, k + 1]

@@ -36,7 +36,7 @@ def ltv_first_input(ctrl: NonlinearMPC, x0: np.ndarray, t: float) -> np.ndarray:
         G.append(Gk)
         d.append(A @ d[-1] + defect)
     dx0 = x0 - X_ref[:, 0]
-    P = pr.terminal_matrix(X_ref[2, N])
+    P = pr.terminal_matrix(t + N * ctrl.config.dt, X_ref[2, N])
     rows, rhs = [], []
     for k in range(N + 1):
         W = _sqrt(P if k == N else pr.Q)
