@@ -169,11 +169,9 @@ class LinearMPC:
     # ------------------------------------------------------------------ building
     def _build_layout(self) -> None:
         """Variables [z_k, ds_k, sigma_k] for k < N, then z_N; rows [z_0 = z_measured; N stage blocks]."""
-        c = self.config
-        lo = np.full(NX, -np.inf) if c.state_lower is None else np.asarray(c.state_lower, float)
-        hi = np.full(NX, np.inf) if c.state_upper is None else np.asarray(c.state_upper, float)
-        self._soft_lo, self._soft_hi = lo, hi
-        self._soft_idx = [i for i in range(NX) if np.isfinite(lo[i]) or np.isfinite(hi[i])]
+        c, pr = self.config, self.problem
+        lo, hi = pr.soft_lower, pr.soft_upper
+        self._soft_lo, self._soft_hi, self._soft_idx = lo, hi, pr.soft_indices
         # one row per finite side: (state i, slack j, side), side -1: x_i + slack_j >= lo_i, +1: x_i - slack_j <= hi_i
         self._soft_rows = [(i, j, side) for j, i in enumerate(self._soft_idx)
                            for side, b in ((-1, lo[i]), (1, hi[i])) if np.isfinite(b)]

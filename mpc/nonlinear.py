@@ -151,7 +151,8 @@ class NonlinearMPC:
         self.problem = TrackingProblem(model, reference, config)
         self.config, self.solver, self.on_failure = config, solver, on_failure
         self.name = f"nmpc-{solver}"
-        self._soft_lo, self._soft_hi = self._soft_bounds()
+        pr = self.problem
+        self._soft_lo, self._soft_hi, self._soft_idx = pr.soft_lower, pr.soft_upper, pr.soft_indices
         self.layout = _Layout(config.horizon, len(self._soft_idx))
         self._xi, self._si = self.layout.x_index(), self.layout.s_index()
         self._build_nlp()
@@ -163,13 +164,6 @@ class NonlinearMPC:
         self.reset()
 
     # ------------------------------------------------------------------ building
-    def _soft_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        c = self.config
-        lo = np.full(NX, -np.inf) if c.state_lower is None else np.asarray(c.state_lower)
-        hi = np.full(NX, np.inf) if c.state_upper is None else np.asarray(c.state_upper)
-        self._soft_idx = [i for i in range(NX) if np.isfinite(lo[i]) or np.isfinite(hi[i])]
-        return lo, hi
-
     def _build_nlp(self) -> None:
         pr, c, lay = self.problem, self.config, self.layout
         N = c.horizon
@@ -221,11 +215,15 @@ class NonlinearMPC:
         for k in range(N):
             lbw[k * lay.stage + NX + NU + np.arange(lay.nslack)] = 0.0
         self._lbw, self._ubw = lbw, ubw
-        self.cost_function = ca.Function("cost", [w, self._p], [self._f])
         self._g_function = ca.Function("constraints", [w, self._p], [self._g])
 
     def _build_guess(self) -> None:
-        """guess(w_prev, t, cold) -> linearisation point / initial guess (one Function)."""
+        """guess(w_prev, X_ref, U_ff, cold) -> initial guess / linearisation point (one Function).
+
+        cold = 1: the reference states and the feedforward (inside the bounds); cold = 0: the
+        previous solution shifted by one sample, the feedforward appended, the heading moved
+        into the branch of the new reference.
+        """
         pr, lay, N = self.problem, self.layout, self.config.horizon
         w_prev, cold = ca.SX.sym("w_prev", lay.nw), ca.SX.sym("cold")
         X_ref, U_ff = ca.SX.sym("X_ref", NX, N + 1), ca.SX.sym("U_ff", NU, N)

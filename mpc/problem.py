@@ -15,7 +15,8 @@ them comes from the method, not from two hand-written copies of the model.
   Gauss-Newton Hessian is exact for it; P is the Riccati solution of the
   linearisation at the horizon's end (``terminal_weight``);
 - constraints: |u| <= torque_limit, |wheel speeds| <= wheel_speed_limit
-  (linear in the state: ``wheel_matrix @ x``) and soft state bounds.
+  (linear in the state: ``wheel_matrix @ x``) and soft state bounds
+  (``soft_lower``, ``soft_upper``, ``soft_indices``).
 
 Inputs are scaled: decision variables are s = u / u_scale with
 u_scale = torque_limit (or the peak feedforward torque when unbounded), so
@@ -78,8 +79,11 @@ class TrackingProblem:
 
         self.wheel_matrix = np.asarray(ca.Function("W", [x], [ca.jacobian(model.wheel_speeds(x), x)])(
             np.zeros(NX)))  # wheel speeds are linear in the state: wheel_speeds(x) = W x
-        peak_ff = float(np.abs(sample_reference(model, reference, np.linspace(0, 60, 601)).torque).max())
-        self.u_scale = float(config.torque_limit) if np.isfinite(config.torque_limit) else max(peak_ff, 1e-6)
+        if np.isfinite(config.torque_limit):
+            self.u_scale = float(config.torque_limit)
+        else:  # unbounded torques: scale by the peak feedforward
+            peak_ff = float(np.abs(sample_reference(model, reference, np.linspace(0, 60, 601)).torque).max())
+            self.u_scale = max(peak_ff, 1e-6)
         self.s_bound = float(config.torque_limit) / self.u_scale  # bound on scaled inputs (inf allowed)
 
         # Reference over the horizon, one CasADi Function of the start time.
@@ -97,9 +101,15 @@ class TrackingProblem:
             U_ff = ca.SX.zeros(NU, N)
         self.horizon_reference = ca.Function("horizon_reference", [t], [X_ref, U_ff], ["t"], ["X_ref", "U_ff"])
 
+        # Soft state bounds: (+-inf for none) and the states that have one.
+        self.soft_lower = np.full(NX, -np.inf) if config.state_lower is None else np.asarray(config.state_lower)
+        self.soft_upper = np.full(NX, np.inf) if config.state_upper is None else np.asarray(config.state_upper)
+        self.soft_indices = [i for i in range(NX)
+                             if np.isfinite(self.soft_lower[i]) or np.isfinite(self.soft_upper[i])]
+
         # Weights. Terminal: see _terminal_factor.
         self.Q, self.R = np.asarray(config.Q), np.asarray(config.R)
-        self._terminal_mode, self._build_terminal = "fixed", None
+        self._terminal_mode = "fixed"
         if config.Q_terminal is not None:
             self._L_fixed = _sqrt_psd(np.asarray(config.Q_terminal))
         elif reference.period is not None:
@@ -113,8 +123,7 @@ class TrackingProblem:
 
         # Least-squares residuals: cost = |r|^2.
         xr, uff, s = ca.SX.sym("x_ref", NX), ca.SX.sym("u_ff", NU), ca.SX.sym("s", NU)
-        self._q_sqrt = _sqrt_psd(self.Q)
-        r_stage = ca.vertcat(ca.mtimes(self._q_sqrt, x - xr),
+        r_stage = ca.vertcat(ca.mtimes(_sqrt_psd(self.Q), x - xr),
                              ca.mtimes(_sqrt_psd(self.R), self.u_scale * s - uff))
         self.stage_residual = ca.Function("stage_residual", [x, s, xr, uff], [r_stage],
                                           ["x", "s", "x_ref", "u_ff"], ["r"])
