@@ -1,9 +1,9 @@
-"""Physics: constrained Lagrangian models, the differential drive, references, integrators.
+"""Physics: constrained Lagrangian models, the robot interface, the differential drive, references, integrators.
 
 ``models`` imports casadi and numpy only, never a solver.
 """
 
-from .diffdrive import COORDINATES, DiffDrive, DiffDriveParams, diff_drive
+from .diffdrive import COORDINATES, DiffDrive, DiffDriveParams, diff_drive, diff_drive_flatness
 from .feedforward import (
     FEEDFORWARD_MODES,
     ZOH_RULES,
@@ -23,10 +23,13 @@ from .reference import (
     lemniscate_bernoulli,
     reference_from_expression,
     straight_line,
+    tangent_kinematics,
 )
+from .robot import ControlledModel, Robot, make_robot
 
 __all__ = [
     "COORDINATES",
+    "ControlledModel",
     "FEEDFORWARD_MODES",
     "FLAT_LABELS",
     "METHODS",
@@ -39,17 +42,21 @@ __all__ = [
     "ReducedModel",
     "Reference",
     "ReferenceSamples",
+    "Robot",
     "circle",
     "diff_drive",
+    "diff_drive_flatness",
     "discrete_map",
     "feedforward_function",
     "figure_eight",
     "lemniscate_bernoulli",
+    "make_robot",
     "null_space_from_constraints",
     "reduce_lagrangian",
     "reference_from_expression",
     "sample_reference",
     "simulate_continuous",
     "straight_line",
+    "tangent_kinematics",
     "zoh_feedforward",
 ]

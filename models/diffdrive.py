@@ -35,7 +35,9 @@ from dataclasses import dataclass, fields
 import casadi as ca
 import numpy as np
 
-from .lagrange import ReducedModel, reduce_lagrangian
+from .lagrange import reduce_lagrangian
+from .reference import tangent_kinematics
+from .robot import Robot, make_robot
 
 COORDINATES = ("mass", "geometric")
 
@@ -80,21 +82,41 @@ class DiffDriveParams:
 
 
 @dataclass(frozen=True)
-class DiffDrive(ReducedModel):
+class DiffDrive(Robot):
     """Reduced model of the differential drive, with its parameters and coordinates.
 
-    Besides the :class:`ReducedModel` functions it carries maps between the
-    model's state and the state of the axle midpoint (the flat output):
-    ``state_from_axle`` ``(x_axle) -> x`` and ``axle_from_state`` ``(x) -> x_axle``
-    (both on [x, y, phi, v, omega]), and ``wheel_speeds`` ``(x) -> [w_r, w_l]``
-    in rad/s.
+    A :class:`models.Robot` whose output point is the axle midpoint (the flat
+    output): ``output_from_state`` ``(x) -> x_axle`` and ``state_from_output``
+    ``(x_axle) -> x`` map between the model's state and the axle midpoint's
+    [x, y, phi, v, omega]; ``axle_from_state`` and ``state_from_axle`` are the
+    same Functions under the robot's own names. ``wheel_speeds``
+    ``(x) -> [w_r, w_l]`` in rad/s. The heading (state 2) is the only angle;
+    the dynamics are invariant under rotations of the floor.
     """
 
     params: DiffDriveParams = DiffDriveParams()
     coordinates: str = "mass"
     state_from_axle: ca.Function | None = None
     axle_from_state: ca.Function | None = None
-    wheel_speeds: ca.Function | None = None
+
+
+#: Default weights on [x, y, phi, v, omega] errors (m, rad, m/s, rad/s) and on u - u_ff (N m),
+#: and the default torque bound in N m (four times the figure-eight's peak feedforward).
+DEFAULT_Q = (1e4, 1e4, 1e1, 1e0, 1e-2)
+DEFAULT_R = (1e5, 1e5)
+DEFAULT_TORQUE_LIMIT = 5e-3
+
+
+def diff_drive_flatness(D: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """The differential drive's flatness map: axle-midpoint state and [v', omega'] from D = [p, p', p'', p'''].
+
+    The axle midpoint is the flat output: its heading is the path's tangent,
+    v the path speed, omega the tangent's turn rate (Listing 2.3, lines
+    10-14). Usable by any robot with the differential drive's kinematics (on
+    an incline, with friction, ...): ``make_robot(..., flatness=diff_drive_flatness, flat_order=3)``.
+    """
+    tangent = tangent_kinematics(D[:, 1], D[:, 2], D[:, 3])  # phi, v, omega, v', omega'
+    return ca.vertcat(D[:, 0], tangent[:3]), tangent[3:5]
 
 
 def diff_drive(params: DiffDriveParams | None = None, coordinates: str = "mass") -> DiffDrive:
@@ -156,11 +178,12 @@ def diff_drive(params: DiffDriveParams | None = None, coordinates: str = "mass")
     axle_from_state = ca.vertcat(xs[:2] - shift * es, xs[2:])
     wheel = ca.vertcat(xs[3] + xs[4] * L / 2, xs[3] - xs[4] * L / 2) / r
 
-    return DiffDrive(
-        **{f.name: getattr(base, f.name) for f in fields(ReducedModel)},
-        params=params,
-        coordinates=coordinates,
-        state_from_axle=ca.Function("state_from_axle", [xa], [state_from_axle], ["x_axle"], ["x"]),
-        axle_from_state=ca.Function("axle_from_state", [xs], [axle_from_state], ["x"], ["x_axle"]),
+    to_state = ca.Function("state_from_axle", [xa], [state_from_axle], ["x_axle"], ["x"])
+    to_axle = ca.Function("axle_from_state", [xs], [axle_from_state], ["x"], ["x_axle"])
+    return make_robot(
+        base, flatness=diff_drive_flatness, flat_order=3, angle_indices=(2,), output_from_state=to_axle,
+        state_from_output=to_state, rotation_invariant=True, output_name="axle midpoint",
+        default_Q=DEFAULT_Q, default_R=DEFAULT_R, default_torque_limit=DEFAULT_TORQUE_LIMIT,
         wheel_speeds=ca.Function("wheel_speeds", [xs], [wheel], ["x"], ["wheel_speeds"]),
-    )
+        cls=DiffDrive, params=params, coordinates=coordinates, state_from_axle=to_state, axle_from_state=to_axle,
+    )  # type: ignore[return-value]

@@ -1,21 +1,26 @@
-"""Reference states and inverse-dynamics feedforward torques (seed eq. 2.56, Example 2.11).
+"""Reference states and inverse-dynamics feedforward torques (seed eq. 2.56, Example 2.11), for any robot.
 
-Two modes:
+The robot's flatness map (:attr:`models.Robot.flat_output`) turns the path of
+its output point and the path's derivatives (to the order the robot needs,
+by AD) into the output state and the pseudo-accelerations; the inverse model
+u = E~^-1 (M~ v' + V~) then gives the torques. Two modes:
 
-- ``"book"``: what Listing 2.3 computes. The axle-midpoint reference
-  [x_r, y_r, phi_r, v_r, omega_r] is taken as the model's state as it stands
-  (in mass-centre coordinates the robot is then asked to put its mass centre
-  on the axle-midpoint path, which it cannot do exactly).
 - ``"exact"``: the consistent reference. The reference state is the model
-  state of a robot whose axle midpoint follows the path
-  (mass centre = axle midpoint + d (cos phi, sin phi)); driving the nominal
-  model with these torques from the reference initial state reproduces the
-  reference up to integration error.
+  state of a robot whose output point follows the path (for the
+  differential drive in mass-centre coordinates: mass centre = axle midpoint
+  + d (cos phi, sin phi)); driving the nominal model with these torques from
+  the reference initial state reproduces the reference up to integration
+  error.
+- ``"book"``: what Listing 2.3 computes: the output-point reference is taken
+  as the model's state as it stands (in mass-centre coordinates the robot is
+  then asked to put its mass centre on the axle-midpoint path, which it
+  cannot do exactly). For a robot whose coordinates describe the output
+  point both modes agree.
 
-In both modes the torques are the inverse model u = E~^-1 (M~ v' + V~) along the
-reference state. For a controller that holds each torque over a sample of
-length dt, :func:`zoh_feedforward` gives the torque at the interval's midpoint
-(default) or its average over the interval (Gauss-Legendre quadrature).
+For a controller that holds each torque over a sample of length dt,
+:func:`zoh_feedforward` gives the torque at the interval's midpoint (default),
+its average over the interval (Gauss-Legendre quadrature) or its value at the
+start.
 """
 
 from __future__ import annotations
@@ -25,8 +30,8 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from .diffdrive import DiffDrive
 from .reference import Reference, _times
+from .robot import Robot, check_controlled
 
 FEEDFORWARD_MODES = ("book", "exact")
 ZOH_RULES = ("midpoint", "average", "start")
@@ -43,49 +48,56 @@ class ReferenceSamples:
     Attributes
     ----------
     t : ndarray (K,)
-    state : ndarray (K, 5)
-        Reference state [x, y, phi, v, omega] in the model's coordinates
-        (heading unwrapped, continuous).
-    vdot : ndarray (K, 2)
-        Reference pseudo-accelerations [v', omega'].
-    torque : ndarray (K, 2)
-        Feedforward torques [tau_r, tau_l] in N m (held-sample variant when
-        sampled with ``zoh_dt``).
-    axle : ndarray (K, 5)
-        Axle-midpoint reference [x_r, y_r, phi_r, v_r, omega_r].
+    state : ndarray (K, nx)
+        Reference state in the model's coordinates (heading unwrapped, continuous).
+    vdot : ndarray (K, nv)
+        Reference pseudo-accelerations.
+    torque : ndarray (K, nu)
+        Feedforward inputs (held-sample variant when sampled with ``zoh_dt``).
+    output : ndarray (K, nx)
+        Output-point reference state (for the differential drive the axle
+        midpoint's [x_r, y_r, phi_r, v_r, omega_r]); ``axle`` is the same array.
     """
 
     t: np.ndarray
     state: np.ndarray
     vdot: np.ndarray
     torque: np.ndarray
-    axle: np.ndarray
+    output: np.ndarray
+
+    @property
+    def axle(self) -> np.ndarray:
+        """The output-point reference (the differential drive's axle midpoint)."""
+        return self.output
 
 
-def _check(model: DiffDrive, reference: Reference, mode: str) -> None:
-    if not isinstance(model, DiffDrive):
-        raise ValueError(f"model must be a DiffDrive (from models.diff_drive); got {type(model).__name__}")
+def _check(model: Robot, reference: Reference, mode: str) -> Robot:
+    model = check_controlled(model)
     if not isinstance(reference, Reference):
-        raise ValueError(f"reference must be a models.Reference; got {type(reference).__name__}")
+        raise TypeError(f"reference must be a models.Reference; got {type(reference).__name__}")
     if mode not in FEEDFORWARD_MODES:
         raise ValueError(f"mode={mode!r}: expected one of {FEEDFORWARD_MODES}")
+    return model
 
 
-def feedforward_function(model: DiffDrive, reference: Reference, mode: str = "exact") -> ca.Function:
+def _flat(model: Robot, reference: Reference, t: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """Output state and pseudo-accelerations along the reference at symbolic time t."""
+    return model.flat_output(reference.derivatives(model.flat_order)(t))
+
+
+def feedforward_function(model: Robot, reference: Reference, mode: str = "exact") -> ca.Function:
     """Symbolic reference and feedforward as one CasADi Function of time.
 
     Returns
     -------
     casadi.Function
-        ``t -> (x_ref (5), vdot_ref (2), u_ff (2))``; the heading of ``x_ref``
-        lies in (-pi, pi] (callers unwrap it along their own time grids).
+        ``t -> (x_ref (nx), vdot_ref (nv), u_ff (nu))``; the heading of
+        ``x_ref`` lies in (-pi, pi] (callers unwrap it along their own time grids).
     """
-    _check(model, reference, mode)
+    model = _check(model, reference, mode)
     t = ca.SX.sym("t")
-    flat = reference.flat(t)
-    axle = flat[:5]
-    vdot = flat[5:7]
-    state = model.state_from_axle(axle) if mode == "exact" else axle
+    output, vdot = _flat(model, reference, t)
+    state = model.state_from_output(output) if mode == "exact" else output
     torque = model.inverse(state, vdot)  # eq. 2.56
     return ca.Function(
         f"feedforward_{mode}", [t], [state, vdot, torque], ["t"], ["x_ref", "vdot_ref", "u_ff"]
@@ -93,7 +105,7 @@ def feedforward_function(model: DiffDrive, reference: Reference, mode: str = "ex
 
 
 def zoh_feedforward(
-    model: DiffDrive, reference: Reference, dt: float, mode: str = "exact", rule: str = "midpoint"
+    model: Robot, reference: Reference, dt: float, mode: str = "exact", rule: str = "midpoint"
 ) -> ca.Function:
     """Feedforward torque to hold over [t, t + dt): ``t -> u``.
 
@@ -124,7 +136,7 @@ def zoh_feedforward(
 
 
 def sample_reference(
-    model: DiffDrive,
+    model: Robot,
     reference: Reference,
     times: np.ndarray,
     mode: str = "exact",
@@ -135,10 +147,10 @@ def sample_reference(
 
     Parameters
     ----------
-    model : DiffDrive
-        Gives the coordinates of the reference state and the inverse model.
+    model : Robot
+        Gives the coordinates of the reference state, the flatness map and the inverse model.
     reference : Reference
-        Axle-midpoint path.
+        Path of the robot's output point.
     times : array_like (K,)
     mode : {"book", "exact"}
     zoh_dt : float, optional
@@ -150,18 +162,21 @@ def sample_reference(
     -------
     ReferenceSamples
     """
-    _check(model, reference, mode)
+    model = _check(model, reference, mode)
     times = _times("times", times)
-    flat = reference.sample(times)
-    axle, vdot = flat[:, :5], flat[:, 5:7]
-    ff = feedforward_function(model, reference, mode).map(times.size)
-    state, _, torque = (np.asarray(a).T for a in ff(times.reshape(1, -1)))
-    state[:, 2] = axle[:, 2]  # continuous heading
+    heading = reference.sample(times)[:, 2]  # the path's tangent, continuous in t
+    t = ca.SX.sym("t")
+    output, vdot = _flat(model, reference, t)
+    ff = feedforward_function(model, reference, mode)
+    both = ca.Function("sampled", [t], [output, vdot, *ff(t)]).map(times.size)
+    output, vdot, state, _, torque = (np.asarray(a).T for a in both(times.reshape(1, -1)))
+    output[:, model.heading_index] = heading
+    state[:, model.heading_index] = heading  # the model's heading is the output point's
     if zoh_dt is not None:
         torque = np.asarray(zoh_feedforward(model, reference, zoh_dt, mode, zoh_rule).map(times.size)(
             times.reshape(1, -1))).T
     bad = ~np.all(np.isfinite(torque), axis=1) | ~np.all(np.isfinite(state), axis=1)
     if bad.any():
         raise ValueError(f"reference {reference.name!r} has no finite heading or torque at t={float(times[bad][0])!r}: "
-                         "its speed must not vanish (the flat-output map divides by it)")
-    return ReferenceSamples(t=times, state=state, vdot=vdot, torque=torque, axle=axle)
+                         "its speed must not vanish (the flatness map divides by it)")
+    return ReferenceSamples(t=times, state=state, vdot=vdot, torque=torque, output=output)

@@ -51,8 +51,10 @@ class ReducedModel:
         ``q -> S`` (n x (n-m)) and ``q -> A`` (m x n).
     state_labels, input_labels : tuple of str
     ignorable_coordinates : tuple of int
-        Coordinates q_i found not to enter M~, V~, E~ (and folded out of them,
-        see ``drop_ignorable`` of :func:`reduce_lagrangian`).
+        Coordinates q_i found to enter none of M~, V~, E~ (and folded out of
+        all three, see ``drop_ignorable`` of :func:`reduce_lagrangian`; a
+        coordinate that enters only some of them is folded out of the others
+        but not listed here).
     """
 
     name: str
@@ -77,6 +79,43 @@ class ReducedModel:
         return self.nq + self.nv
 
 
+#: Largest condition number (see :func:`constraint_block_condition`) accepted for the automatic
+#: choice of pseudo-velocities at every sample configuration.
+CONDITION_LIMIT = 1e8
+
+
+def constraint_block_condition(a_val: np.ndarray, dependent: Sequence[int]) -> float:
+    """How badly ``A q' = 0`` determines the dependent velocities at one configuration.
+
+    With the rows of A scaled to unit length, ``||A||_2 / sigma_min(A[:, dependent])``
+    (inf if the block is singular or A has a zero row). It is at least the
+    block's own condition number and, unlike that, also bounds the size of the
+    resulting kinematic entries S_dep = -A_dep^-1 A_ind (so a 1 x 1 block
+    cos(phi) near phi = pi/2 counts as ill-conditioned).
+    """
+    norms = np.linalg.norm(a_val, axis=1)
+    if not np.all(np.isfinite(a_val)) or np.any(norms == 0):
+        return float("inf")
+    rows = a_val / norms[:, None]
+    smin = np.linalg.svd(rows[:, list(dependent)], compute_uv=False).min()
+    return float(np.linalg.norm(rows, 2) / smin) if smin > 0 else float("inf")
+
+
+def sample_configurations(n: int, seed: int = 0) -> list[np.ndarray]:
+    """16 configurations spread over [-pi, pi]^n, the special angles included.
+
+    Four with every coordinate at 0, pi/2, pi, -pi/2; four Latin-square
+    mixtures of those angles (q_i = angle[(i + k) mod 4]); eight uniform at
+    random (seeded).
+    """
+    angles = (0.0, 0.5 * np.pi, np.pi, -0.5 * np.pi)
+    points = [np.full(n, a) for a in angles]
+    points += [np.array([angles[(i + k) % 4] for i in range(n)]) for k in range(4)]
+    rng = np.random.default_rng(seed)
+    points += [rng.uniform(-np.pi, np.pi, n) for _ in range(8)]
+    return points
+
+
 def null_space_from_constraints(
     A: ca.SX, q: ca.SX, velocity_indices: Sequence[int] | None = None
 ) -> ca.SX:
@@ -92,27 +131,29 @@ def null_space_from_constraints(
     q : casadi.SX
         Generalised coordinates (n).
     velocity_indices : sequence of int, optional
-        n - m indices of the independent velocities. By default the first set
-        (in lexicographic order) whose complementary block of A is
-        well-conditioned at a random configuration is taken.
+        n - m indices of the independent velocities. By default the choice
+        whose dependent block of A is best conditioned in the worst case over
+        :func:`sample_configurations` (condition number as in
+        :func:`constraint_block_condition`, configurations where A is not
+        finite skipped) is taken, provided that worst case is below
+        :data:`CONDITION_LIMIT`.
+
+    Raises
+    ------
+    ValueError
+        If ``velocity_indices`` is not n - m distinct indices, or (automatic
+        choice) if every choice is ill-conditioned somewhere: then no single
+        set of coordinate velocities can serve as pseudo-velocities
+        everywhere (a car's, a skate's), and S must be given
+        (``kinematics=`` of :func:`reduce_lagrangian`) or the choice made
+        explicitly (``velocity_indices=``).
     """
     m, n = A.shape
     if velocity_indices is None:
-        from itertools import combinations
-
-        a_num = ca.Function("A", [q], [A])
-        rng = np.random.default_rng(0)
-        q_test = rng.uniform(-1.0, 1.0, q.shape[0])
-        a_val = np.asarray(a_num(q_test))
-        for cand in combinations(range(n), n - m):
-            dep = [i for i in range(n) if i not in cand]
-            if np.linalg.cond(a_val[:, dep]) < 1e8:
-                velocity_indices = cand
-                break
-        else:
-            raise ValueError("A(q) has no well-conditioned m x m block: are its rows independent?")
+        velocity_indices = _automatic_velocity_indices(A, q)
     velocity_indices = list(velocity_indices)
-    if len(velocity_indices) != n - m or len(set(velocity_indices)) != n - m:
+    if (len(velocity_indices) != n - m or len(set(velocity_indices)) != n - m
+            or not all(isinstance(i, (int, np.integer)) and 0 <= i < n for i in velocity_indices)):
         raise ValueError(
             f"velocity_indices={velocity_indices!r}: expected {n - m} distinct indices in 0..{n - 1}"
         )
@@ -126,6 +167,37 @@ def null_space_from_constraints(
     for j, i in enumerate(dep):
         S[i, :] = s_dep[j, :]
     return S
+
+
+def _automatic_velocity_indices(A: ca.SX, q: ca.SX) -> tuple[int, ...]:
+    """The velocity indices whose dependent block of A is best conditioned at all sample points."""
+    from itertools import combinations
+
+    m, n = A.shape
+    a_num = ca.Function("A", [q], [A])
+    values = [(qq, np.asarray(a_num(qq))) for qq in sample_configurations(q.shape[0])]
+    values = [(qq, a) for qq, a in values if np.all(np.isfinite(a))]
+    if not values:
+        raise ValueError("A(q) is not finite at any sample configuration; give velocity_indices= or kinematics=")
+    best = None  # (worst condition, candidate, configuration of the worst)
+    for cand in combinations(range(n), n - m):
+        dep = [i for i in range(n) if i not in cand]
+        worst, where = max(((constraint_block_condition(a, dep), qq) for qq, a in values), key=lambda p: p[0])
+        if best is None or worst < best[0]:
+            best = (worst, cand, where)
+    worst, cand, where = best
+    if worst < CONDITION_LIMIT:
+        return cand
+    names = [str(q[i]) for i in range(n)]
+    dep = [names[i] for i in range(n) if i not in cand]
+    raise ValueError(
+        f"the automatic choice of pseudo-velocities is ill-conditioned: for every choice of {n - m} of the "
+        f"velocities of ({', '.join(names)}), solving A(q) q' = 0 for the others is (nearly) singular at some "
+        f"configuration; the best choice, ({', '.join(names[i] for i in cand)}) solving for ({', '.join(dep)}), "
+        f"reaches condition number {worst:.3g} at q = {np.array2string(where, precision=3)} "
+        f"(limit {CONDITION_LIMIT:.0e}). Give the kinematics explicitly (kinematics=S) or choose "
+        "velocity_indices= (valid where its block of A is invertible); if A's rows are dependent, no choice works."
+    )
 
 
 def reduce_lagrangian(
@@ -170,15 +242,21 @@ def reduce_lagrangian(
     gravity : casadi.SX, optional
         G(q), n, generalised gravity forces not already in the Lagrangian.
     velocity_indices : sequence of int, optional
-        With ``constraints``: which q' are the pseudo-velocities.
+        With ``constraints`` alone: which q' are the pseudo-velocities (see
+        :func:`null_space_from_constraints`; by default chosen automatically,
+        and a ValueError if no choice is well-conditioned everywhere).
     name, state_labels, input_labels
         Labels carried by the model.
     drop_ignorable : bool
-        Detect coordinates on which M~, V~, E~ do not depend (numerically, at
-        random points) and set them to zero in those expressions, which folds
-        terms like cos^2 + sin^2 into constants (2.5x cheaper for the robot).
-        The result is checked against the original at other random points;
-        the dropped indices are reported in ``ignorable_coordinates``.
+        For each of M~, E~ and the velocity and position parts of V~, detect
+        the coordinates it does not depend on (numerically, at random points)
+        and set them to zero in that expression only, which folds terms like
+        cos^2 + sin^2 into constants (2.5x cheaper for the differential drive;
+        on an incline, where gravity makes V~ depend on the heading, 113 -> 49
+        instructions instead of none saved). Each simplified expression is
+        checked against its original at other random points (the original is
+        kept if they differ); the coordinates folded out of all of M~, V~, E~
+        are reported in ``ignorable_coordinates``.
 
     Returns
     -------
@@ -191,6 +269,9 @@ def reduce_lagrangian(
         raise ValueError("give exactly one of lagrangian= and mass_matrix=")
     if kinematics is None and constraints is None:
         raise ValueError("give kinematics= (S), constraints= (A), or both")
+    if kinematics is not None and velocity_indices is not None:
+        raise ValueError(f"velocity_indices={velocity_indices!r} is only used with constraints= alone; "
+                         "with kinematics= the pseudo-velocities are those of S")
     if input_map.shape[0] != n:
         raise ValueError(f"input_map must have {n} rows (one per coordinate); got shape {input_map.shape}")
 
@@ -242,7 +323,7 @@ def reduce_lagrangian(
 
     ignorable: tuple[int, ...] = ()
     if drop_ignorable:
-        (M_red, V_red, E_red), ignorable = _drop_ignorable_coordinates([M_red, V_red, E_red], q, v)
+        M_red, V_red, E_red, ignorable = _fold_ignorable_coordinates(M_red, V_red, E_red, q, v)
     vdot_fwd = ca.solve(M_red, ca.mtimes(E_red, u) - V_red)  # eq. 2.55
     xdot = ca.vertcat(dq_of_v, vdot_fwd)  # eq. 2.57
     xlab = tuple(state_labels) or tuple(f"q{i}" for i in range(n)) + tuple(f"v{i}" for i in range(nv))
@@ -313,44 +394,83 @@ def _check_annihilates(A: ca.SX, S: ca.SX, q: ca.SX) -> None:
             raise ValueError(f"constraints (A) and kinematics (S) do not satisfy A S = 0 (residual {residual:.3g})")
 
 
-def _drop_ignorable_coordinates(exprs: list[ca.SX], q: ca.SX, v: ca.SX) -> tuple[list[ca.SX], tuple[int, ...]]:
-    """Remove coordinates on which the reduced dynamics do not depend.
+def _fold_ignorable_coordinates(
+    M_red: ca.SX, V_red: ca.SX, E_red: ca.SX, q: ca.SX, v: ca.SX
+) -> tuple[ca.SX, ca.SX, ca.SX, tuple[int, ...]]:
+    """M~, V~, E~ with the coordinates each does not depend on folded out, and those ignorable in all three.
+
+    V~ is also split into its velocity part V~(q, v) - V~(q, 0) (Coriolis,
+    centrifugal, damping) and its position part V~(q, 0) (gravity, potential
+    forces): on an incline the heading enters the second only, so it can
+    still be folded out of the first. The split is used when it folds out
+    more coordinates than V~ taken whole.
+    """
+    V_pos = ca.substitute(V_red, v, ca.SX.zeros(v.shape[0]))
+    V_vel = V_red - V_pos
+    (M_red, V_whole, E_red, V_vel, V_pos), folded = _drop_ignorable_coordinates(
+        [M_red, V_red, E_red, V_vel, V_pos], q, v)
+    V_red = V_vel + V_pos if set(folded[3]) > set(folded[1]) else V_whole
+    ignorable = tuple(i for i in range(q.shape[0]) if all(i in f for f in folded[:3]))
+    return M_red, V_red, E_red, ignorable
+
+
+def _drop_ignorable_coordinates(
+    exprs: list[ca.SX], q: ca.SX, v: ca.SX
+) -> tuple[list[ca.SX], list[tuple[int, ...]]]:
+    """Fold out of each expression the coordinates it does not depend on.
 
     For a symmetric system (the robot's position and heading on a flat floor)
     M~, V~ and E~ depend on q only through terms such as cos^2 + sin^2 that
-    CasADi cannot simplify. A coordinate whose perturbation changes none of
-    them (checked numerically at random points, to 1e-12 relative) is set to
-    zero in them, which folds those terms into constants and makes the
-    model, and every derivative of it, cheaper to evaluate. The simplified
-    expressions are then compared with the originals at fresh random points;
-    if they differ, the originals are kept.
-    """
-    f = ca.Function("reduced", [q, v], exprs)
-    rng = np.random.default_rng(3)
+    CasADi cannot simplify. Each expression is treated on its own: a
+    coordinate whose perturbation does not change it (checked numerically
+    at random points, to 1e-12 relative) is set to zero in that expression
+    only, which folds those terms into constants and makes the model, and
+    every derivative of it, cheaper to evaluate; a heading that enters
+    only through gravity (a robot on an incline) is still folded out of M~
+    and E~. Each simplified expression is then compared with its original at
+    fresh random points and the original is kept if they differ.
 
-    def points(n):
-        return [(rng.uniform(-3, 3, q.shape[0]), rng.uniform(-3, 3, v.shape[0])) for _ in range(n)]
+    Returns
+    -------
+    exprs : list of casadi.SX
+        The (simplified) expressions, in order.
+    folded : list of tuple of int
+        Per expression, the coordinates folded out of it.
+    """
+    rng = np.random.default_rng(3)
+    nq = q.shape[0]
+
+    def points(count):
+        return [(rng.uniform(-3, 3, nq), rng.uniform(-3, 3, v.shape[0])) for _ in range(count)]
 
     def close(a, b):
+        a, b = np.asarray(a), np.asarray(b)
         return np.abs(a - b).max() <= 1e-12 * (1 + np.abs(a).max())
 
     sample = points(8)
-    base = [[np.asarray(o) for o in f(qq, vv)] for qq, vv in sample]
-    ignorable = []
-    for i in range(q.shape[0]):
-        same = True
-        for (qq, vv), ref in zip(sample, base):
-            q2 = qq.copy()
-            q2[i] += rng.uniform(0.5, 2.5)
-            same = same and all(close(a, np.asarray(b)) for a, b in zip(ref, f(q2, vv)))
-        if same:
-            ignorable.append(i)
-    if not ignorable:
-        return exprs, ()
-    zero = ca.SX.zeros(len(ignorable))
-    reduced = [ca.substitute(e, q[ignorable], zero) for e in exprs]
-    g = ca.Function("reduced_simplified", [q, v], reduced)
-    for qq, vv in points(8):
-        if not all(close(np.asarray(a), np.asarray(b)) for a, b in zip(f(qq, vv), g(qq, vv))):
-            return exprs, ()
-    return reduced, tuple(ignorable)
+    out: list[ca.SX] = []
+    folded: list[tuple[int, ...]] = []
+    for expr in exprs:
+        f = ca.Function("expr", [q, v], [expr])
+        base = [f(qq, vv) for qq, vv in sample]
+        ignorable = []
+        for i in range(nq):
+            if not ca.depends_on(expr, q[i]):
+                ignorable.append(i)
+                continue
+            same = True
+            for (qq, vv), ref in zip(sample, base):
+                q2 = qq.copy()
+                q2[i] += rng.uniform(0.5, 2.5)
+                same = same and close(ref, f(q2, vv))
+            if same:
+                ignorable.append(i)
+        simplified = ca.substitute(expr, q[ignorable], ca.SX.zeros(len(ignorable))) if ignorable else expr
+        g = ca.Function("expr_simplified", [q, v], [simplified])
+        if all(close(f(qq, vv), g(qq, vv)) for qq, vv in points(8)):
+            out.append(simplified)
+            folded.append(tuple(ignorable))
+        else:
+            out.append(expr)
+            folded.append(())
+    return out, folded

@@ -1,13 +1,20 @@
-"""Flat-output references for the axle midpoint of a differential drive.
+"""References: smooth planar paths p(t) of a robot's output point, robot-agnostic.
 
-The axle midpoint p(t) = (x_r, y_r) is the flat output of the differential
-drive: from p and its first three derivatives (by CasADi AD, never by hand)
-come the heading, the pseudo-velocities and their rates (seed Listing 2.3,
-lines 10-14):
+A :class:`Reference` is a path in t given as a CasADi expression; its time
+derivatives to any order come by AD (:meth:`Reference.derivatives`), never by
+hand. What a robot makes of them (its state, pseudo-accelerations and torques)
+is the robot's flatness map (``models.Robot.flat_output``).
 
-    phi_r = atan2(y', x'),   v_r = |p'|,   omega_r = (x' y'' - y' x'') / v_r^2,
-    v_r' = (x' x'' + y' y'') / v_r,
-    omega_r' = (x' y''' - y' x''') / v_r^2 - 2 omega_r v_r' / v_r.
+The reference also gives the path's tangent kinematics, which are geometry of
+the path, not of a robot (seed Listing 2.3, lines 10-14, where they are the
+differential drive's flat quantities), with D1, D2, D3 the first three
+derivatives of p:
+
+    heading = atan2(D1_y, D1_x),   speed = |D1|,   turn rate = (D1 x D2) / speed^2,
+    d speed/dt = (D1 . D2) / speed,
+    d turn rate/dt = (D1 x D3) / speed^2 - 2 turn rate (d speed/dt) / speed.
+
+:meth:`Reference.sample` returns them with the heading made continuous along t.
 """
 
 from __future__ import annotations
@@ -19,13 +26,13 @@ from typing import Callable, Sequence
 import casadi as ca
 import numpy as np
 
-#: Order of the entries of :attr:`Reference.flat`.
+#: Order of the entries of :attr:`Reference.flat` (the path's tangent kinematics).
 FLAT_LABELS = ("x", "y", "phi", "v", "omega", "dv", "domega")
 
 
 @dataclass(frozen=True)
 class Reference:
-    """A smooth planar path of the axle midpoint as a function of time.
+    """A smooth planar path of a robot's output point as a function of time.
 
     Attributes
     ----------
@@ -34,8 +41,9 @@ class Reference:
     position : casadi.Function
         ``t -> p(t)`` (2).
     flat : casadi.Function
-        ``t -> [x, y, phi, v, omega, dv, domega]`` (7), phi in (-pi, pi]
-        (see :data:`FLAT_LABELS`).
+        ``t -> [x, y, heading, speed, turn rate, d speed/dt, d turn rate/dt]``
+        (7): the path's tangent kinematics, heading in (-pi, pi] (see
+        :data:`FLAT_LABELS`).
     period : float or None
         Period in s when the path is periodic (informational).
     """
@@ -53,6 +61,16 @@ class Reference:
             name=f"{self.name}_x{factor:g}",
             period=None if self.period is None else self.period / factor,
         )
+
+    def derivatives(self, order: int) -> ca.Function:
+        """``t -> D = [p, p', ..., p^(order)]`` (2 x (order + 1)), by AD to any order."""
+        if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or order < 0:
+            raise ValueError(f"order must be a non-negative integer; got {order!r}")
+        t = ca.SX.sym("t")
+        columns = [self.position(t)]
+        for _ in range(int(order)):
+            columns.append(ca.jacobian(columns[-1], t))
+        return ca.Function(f"{self.name}_derivatives_{order}", [t], [ca.horzcat(*columns)], ["t"], ["D"])
 
     def sample(self, times: np.ndarray) -> np.ndarray:
         """Flat quantities at ``times`` (shape (len, 7)) with the heading unwrapped.
@@ -130,7 +148,7 @@ def reference_from_expression(
     dp = ca.jacobian(p, t)
     ddp = ca.jacobian(dp, t)
     dddp = ca.jacobian(ddp, t)
-    flat = ca.vertcat(p, flat_from_derivatives(dp, ddp, dddp))
+    flat = ca.vertcat(p, tangent_kinematics(dp, ddp, dddp))
     position_f = ca.Function("position", [t], [p], ["t"], ["p"])
     if period is not None:
         period = _positive("period", period)
@@ -146,8 +164,8 @@ def reference_from_expression(
     )
 
 
-def flat_from_derivatives(dp: ca.SX, ddp: ca.SX, dddp: ca.SX) -> ca.SX:
-    """[phi, v, omega, dv, domega] from p', p'', p''' (Listing 2.3, lines 10-14)."""
+def tangent_kinematics(dp: ca.SX, ddp: ca.SX, dddp: ca.SX) -> ca.SX:
+    """[heading, speed, turn rate and the rates of the last two] of a path from p', p'', p'''."""
     dx, dy = dp[0], dp[1]
     ddx, ddy = ddp[0], ddp[1]
     dddx, dddy = dddp[0], dddp[1]

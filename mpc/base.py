@@ -3,21 +3,25 @@
 A controller is built once and stepped many times: ``ctrl.step(x, t)`` takes
 the measured state and the current time (no hidden clock) and returns a frozen
 :class:`StepResult`; ``ctrl.reset()`` forgets the warm start.
+
+:class:`MPCConfig` holds no sizes: weights and bounds are checked against the
+model they are used with by :meth:`MPCConfig.resolved` (Q is nx x nx, R is
+nu x nu), and what is not given comes from the robot (its default weights and
+torque limits are in its own units).
 """
 
 from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass, field, fields
-from typing import Any, Mapping, Protocol, runtime_checkable
+from dataclasses import dataclass, fields, replace
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
 from models.feedforward import FEEDFORWARD_MODES, ZOH_RULES
 from models.integrate import METHODS, check_vector
-
-NX, NU = 5, 2
+from models.robot import Robot, check_controlled, square_weight, torque_limits
 
 
 class Status(enum.Enum):
@@ -53,7 +57,7 @@ class StepResult:
     Attributes
     ----------
     u : ndarray (nu,)
-        Torques [tau_r, tau_l] in N m to hold over [t, t + dt).
+        Inputs (torques, N m) to hold over [t, t + dt).
     status : Status
     solve_time : float
         Wall-clock seconds spent inside ``step``.
@@ -61,7 +65,7 @@ class StepResult:
         Solver iterations (1 for RTI: one QP per step; ADMM iterations for the
         LMPC; 0 for open loop).
     x_pred : ndarray (N + 1, nx)
-        Predicted states, in the model's coordinates, with the heading in the
+        Predicted states, in the model's coordinates, with the angles in the
         branch of the measured state.
     u_pred : ndarray (N, nu)
         Predicted inputs; ``u_pred[0]`` is ``u`` unless a fallback was taken.
@@ -102,17 +106,12 @@ class Controller(Protocol):
         ...
 
 
-def _default_q() -> np.ndarray:
-    return np.diag([1e4, 1e4, 1e1, 1e0, 1e-2])
-
-
-def _default_r() -> np.ndarray:
-    return np.diag([1e5, 1e5])
-
-
 @dataclass(frozen=True, eq=False)
 class MPCConfig:
     """Tracking problem shared by the NMPC and the linearised MPC.
+
+    Sizes are not fixed here: :meth:`resolved` checks every weight and bound
+    against the model (and fills in what is None from the robot's defaults).
 
     Attributes
     ----------
@@ -120,21 +119,25 @@ class MPCConfig:
         Number of intervals N (>= 1).
     dt : float
         Sample time in s; each torque is held over one sample.
-    Q : array (5, 5)
-        Weight on the state error [x, y, phi, v, omega] (symmetric PSD; the
-        heading error is taken in the branch of the reference).
-    R : array (2, 2)
-        Weight on u - u_ff in (N m)^-2 (symmetric positive definite).
-    Q_terminal : array (5, 5) or None
+    Q : array (nx, nx) or (nx,), optional
+        Weight on the state error (symmetric PSD; angle errors are taken in the
+        branch of the reference). None: the robot's ``default_Q`` (for the
+        differential drive diag(1e4, 1e4, 10, 1, 0.01) on [x, y, phi, v, omega]).
+    R : array (nu, nu) or (nu,), optional
+        Weight on u - u_ff (symmetric positive definite). None: the robot's
+        ``default_R`` (diag(1e5, 1e5) in (N m)^-2 for the differential drive).
+    Q_terminal : array (nx, nx) or None
         Weight on the final state error. None: the solution of the discrete
         Riccati equation (``control.dare``) of the linearisation at the
-        horizon's end (tabulated along one period of a periodic reference;
-        see :class:`mpc.problem.TrackingProblem`).
-    torque_limit : float
-        Symmetric per-wheel bound |tau| <= torque_limit in N m (> 0, may be inf).
+        horizon's end (see :class:`mpc.problem.TrackingProblem`).
+    torque_limit : float, sequence of nu floats, or None
+        Bounds |u_i| <= limit_i (> 0, inf for none), one for all inputs or one
+        per input. None: the robot's ``default_torque_limit`` (5e-3 N m per
+        wheel for the differential drive).
     wheel_speed_limit : float
-        Optional bound on |wheel angular speed| in rad/s (inf: none).
-    state_lower, state_upper : array (5,) or None
+        Optional bound on |wheel angular speed| in rad/s (inf: none), for
+        robots that declare ``wheel_speeds``.
+    state_lower, state_upper : array (nx,) or None
         Optional soft bounds on the predicted states (NaN-free; +-inf for none),
         enforced with slack variables penalised by ``soft_penalty``.
     soft_penalty : float
@@ -155,10 +158,10 @@ class MPCConfig:
 
     horizon: int = 20
     dt: float = 0.033
-    Q: np.ndarray = field(default_factory=_default_q)
-    R: np.ndarray = field(default_factory=_default_r)
+    Q: np.ndarray | None = None
+    R: np.ndarray | None = None
     Q_terminal: np.ndarray | None = None
-    torque_limit: float = 5e-3
+    torque_limit: Any = None
     wheel_speed_limit: float = math.inf
     state_lower: np.ndarray | None = None
     state_upper: np.ndarray | None = None
@@ -174,23 +177,29 @@ class MPCConfig:
             raise ValueError(f"MPCConfig.horizon must be a positive integer; got {self.horizon!r}")
         object.__setattr__(self, "horizon", int(self.horizon))
         _positive_number("dt", self.dt)
-        object.__setattr__(self, "Q", _weight("Q", self.Q, NX, definite=False))
-        object.__setattr__(self, "R", _weight("R", self.R, NU, definite=True))
-        if self.Q_terminal is not None:
-            object.__setattr__(self, "Q_terminal", _weight("Q_terminal", self.Q_terminal, NX, definite=False))
-        _positive_number("torque_limit", self.torque_limit, allow_inf=True)
+        for name, definite in (("Q", False), ("R", True), ("Q_terminal", False)):
+            value = getattr(self, name)
+            if value is not None:
+                object.__setattr__(self, name, _square(f"MPCConfig.{name}", value, definite))
+        if self.torque_limit is not None:
+            scalar = np.ndim(self.torque_limit) == 0
+            limit = torque_limits("MPCConfig.torque_limit", self.torque_limit, 1 if scalar else np.size(self.torque_limit))
+            object.__setattr__(self, "torque_limit", float(limit[0]) if scalar else limit)
         _positive_number("wheel_speed_limit", self.wheel_speed_limit, allow_inf=True)
         _positive_number("soft_penalty", self.soft_penalty)
-        for name, sign in (("state_lower", -1.0), ("state_upper", 1.0)):
+        for name in ("state_lower", "state_upper"):
             value = getattr(self, name)
             if value is None:
                 continue
             arr = np.array(value, dtype=float)
-            if arr.shape != (NX,) or np.isnan(arr).any():
-                raise ValueError(f"MPCConfig.{name} must be {NX} numbers (+-inf for none, no NaN); got {value!r}")
+            if arr.ndim != 1 or np.isnan(arr).any():
+                raise ValueError(f"MPCConfig.{name} must be one number per state (+-inf for none, no NaN); "
+                                 f"got {value!r}")
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
         if self.state_lower is not None and self.state_upper is not None:
+            if self.state_lower.shape != self.state_upper.shape:
+                raise ValueError("MPCConfig.state_lower and state_upper must have the same length")
             if np.any(self.state_lower > self.state_upper):
                 raise ValueError("MPCConfig.state_lower must not exceed state_upper")
         if self.integrator not in METHODS:
@@ -204,6 +213,47 @@ class MPCConfig:
             raise ValueError(f"MPCConfig.feedforward_rule={self.feedforward_rule!r}: expected one of {ZOH_RULES}")
         if self.reference_mode not in FEEDFORWARD_MODES:
             raise ValueError(f"MPCConfig.reference_mode={self.reference_mode!r}: expected one of {FEEDFORWARD_MODES}")
+
+    def resolved(self, model: Robot) -> MPCConfig:
+        """This configuration for ``model``: sizes checked, defaults taken from the robot.
+
+        Q, R default to the robot's ``default_Q`` / ``default_R``, the torque
+        limit to its ``default_torque_limit`` (unbounded when it has none); the
+        torque limit becomes one value per input.
+
+        Raises
+        ------
+        ValueError
+            A weight or bound whose size does not fit the model (the message
+            names the field and the model's sizes), or weights the robot has
+            no defaults for.
+        """
+        model = check_controlled(model)
+        nx, nu = model.nx, model.nu
+        where = f"for model {model.name!r} (nx = {nx}, nu = {nu})"
+        Q = self.Q if self.Q is not None else model.default_Q
+        R = self.R if self.R is not None else model.default_R
+        for name, value, n in (("Q", Q, nx), ("R", R, nu), ("Q_terminal", self.Q_terminal, nx)):
+            if value is None and name != "Q_terminal":
+                raise ValueError(f"MPCConfig.{name} is needed {where}: the model declares no default_{name}")
+            if value is not None and np.shape(value) != (n, n):
+                raise ValueError(f"MPCConfig.{name} must be {n} x {n} {where}; got shape {np.shape(value)}")
+        limit = self.torque_limit if self.torque_limit is not None else model.default_torque_limit
+        limit = np.asarray(math.inf if limit is None else limit, dtype=float)
+        if limit.ndim == 0:
+            limit = np.full(nu, float(limit))
+        if limit.shape != (nu,):
+            raise ValueError(f"MPCConfig.torque_limit must be one number or {nu} (one per input) {where}; "
+                             f"got {limit.size}")
+        limit = torque_limits("MPCConfig.torque_limit", limit, nu)
+        for name in ("state_lower", "state_upper"):
+            value = getattr(self, name)
+            if value is not None and value.shape != (nx,):
+                raise ValueError(f"MPCConfig.{name} must have {nx} entries {where}; got {value.shape[0]}")
+        if math.isfinite(self.wheel_speed_limit) and getattr(model, "wheel_speeds", None) is None:
+            raise ValueError(f"MPCConfig.wheel_speed_limit is finite but model {model.name!r} declares no "
+                             "wheel_speeds")
+        return replace(self, Q=Q, R=R, torque_limit=limit)
 
     def _key(self) -> tuple:
         return tuple(v.tobytes() + str(v.shape).encode() if isinstance(v, np.ndarray) else v
@@ -223,72 +273,23 @@ class MPCConfig:
 
 
 def _positive_number(name: str, value: float, allow_inf: bool = False) -> None:
-    ok = isinstance(value, (int, float, np.floating, np.integer)) and not isinstance(value, bool)
-    ok = ok and not math.isnan(value) and value > 0 and (allow_inf or math.isfinite(value))
-    if not ok:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise TypeError(f"MPCConfig.{name} must be a number; got {value!r}")
+    if math.isnan(value) or value <= 0 or not (allow_inf or math.isfinite(value)):
         kind = "positive number (inf allowed)" if allow_inf else "positive finite number"
         raise ValueError(f"MPCConfig.{name} must be a {kind}; got {value!r}")
 
 
-def _weight(name: str, value: np.ndarray, n: int, definite: bool) -> np.ndarray:
-    arr = np.array(value, dtype=float)
-    if arr.shape == (n,):
-        arr = np.diag(arr)
-    if arr.shape != (n, n):
-        raise ValueError(f"MPCConfig.{name} must be {n} x {n} (or its diagonal of {n}); got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"MPCConfig.{name} must be finite")
-    if not np.allclose(arr, arr.T, rtol=1e-12, atol=0):
-        raise ValueError(f"MPCConfig.{name} must be symmetric")
-    eig = np.linalg.eigvalsh(arr)
-    scale = max(1.0, float(np.abs(eig).max()))
-    if definite and eig.min() <= 1e-12 * scale:
-        raise ValueError(f"MPCConfig.{name} must be positive definite; smallest eigenvalue {eig.min():.3g}")
-    if eig.min() < -1e-12 * scale:
-        raise ValueError(f"MPCConfig.{name} must be positive semidefinite; smallest eigenvalue {eig.min():.3g}")
-    arr.setflags(write=False)
-    return arr
+def _square(name: str, value: Any, definite: bool) -> np.ndarray:
+    """A symmetric PSD (PD) weight of whatever size it has (a vector is its diagonal)."""
+    shape = np.shape(value)
+    n = shape[0] if len(shape) in (1, 2) and shape else 0
+    if n == 0 or (len(shape) == 2 and shape[1] != n):
+        raise ValueError(f"{name} must be a square matrix (or its diagonal); got shape {shape}")
+    return square_weight(name, value, n, definite)
 
 
-#: A typed option specification: name -> (type, default, help).
-OptionSpec = Mapping[str, tuple[type, Any, str]]
-
-
-def validate_typed_options(spec: OptionSpec, options: Mapping[str, Any] | None, owner: str,
-                           minimum: Mapping[str, int] | None = None) -> dict[str, Any]:
-    """``options`` checked against ``spec`` with defaults filled in.
-
-    Unknown keys raise a ValueError listing the allowed ones; floats must be
-    positive and finite, ints integers >= ``minimum.get(key, 0)``, others of
-    their type. ``owner`` names the solver in the messages.
-    """
-    if options is not None and not isinstance(options, Mapping):
-        raise ValueError(f"options must be a mapping of option names to values; got {type(options).__name__}")
-    options = dict(options or {})
-    unknown = sorted(set(options) - set(spec))
-    if unknown:
-        raise ValueError(f"unknown option(s) {unknown} for {owner}; allowed: {sorted(spec)}")
-    minimum = minimum or {}
-    out = {}
-    for key, (typ, default, _) in spec.items():
-        value = options.get(key, default)
-        if typ is float:
-            ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
-            if not (ok and math.isfinite(value) and value > 0):
-                raise ValueError(f"option {key!r} of {owner} must be a positive finite number; got {value!r}")
-            value = float(value)
-        elif typ is int:
-            low = minimum.get(key, 0)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-                raise ValueError(f"option {key!r} of {owner} must be an integer >= {low}; got {value!r}")
-            value = int(value)
-        elif not isinstance(value, typ):
-            raise ValueError(f"option {key!r} of {owner} must be {typ.__name__}; got {value!r}")
-        out[key] = value
-    return out
-
-
-def check_state(x: np.ndarray, t: float, nx: int = NX) -> tuple[np.ndarray, float]:
+def check_state(x: np.ndarray, t: float, nx: int) -> tuple[np.ndarray, float]:
     """Validate a measured state and time before any solver is called."""
     arr = check_vector("x", x, nx)
     if isinstance(t, bool) or not isinstance(t, (int, float, np.floating, np.integer)) or not math.isfinite(t):

@@ -44,58 +44,45 @@ import numpy as np
 import osqp
 import scipy.sparse as sparse
 
-from models.diffdrive import DiffDrive
 from models.integrate import discrete_map
 from models.reference import Reference
+from models.robot import Robot
 
-from .base import NU, NX, MPCConfig, SolverFailure, Status, StepResult, check_state, validate_typed_options
-from .nonlinear import FAILURE_POLICIES, WARM_START_JITTER, _Buffered
+from .base import MPCConfig, Status, check_state
+from .casadi_tools import Buffered
+from .controller import Backend, MPCController, Outcome
+from .options import Option, OptionTable
 from .problem import TrackingProblem, wrap_angle
 
 if TYPE_CHECKING:  # pragma: no cover
     import control
 
-# Typed options: name -> (type, default, help).
-OSQP_OPTIONS: dict[str, tuple[type, Any, str]] = {
-    "eps_abs": (float, 1e-4, "OSQP's absolute tolerance, in the scaled variables"),
-    "eps_rel": (float, 1e-4, "OSQP's relative tolerance"),
-    "max_iter": (int, 4000, "ADMM iteration cap (>= 1)"),
-    "check_termination": (int, 5, "check the termination criteria every this many iterations (0: never)"),
-    "polish": (bool, False, "polish the ADMM solution (an extra active-set solve)"),
-    "warm_start": (bool, True, "warm start from the shifted previous solution"),
-    "adaptive_rho_interval": (int, 0, "iterations between adaptations of the ADMM step rho; 0: OSQP's choice "
-                                      "(osqp 1.x: 4 x check_termination)"),
-    "scaling": (int, 2, "Ruiz equilibration passes at set-up and on every matrix update (>= 1)"),
-}
+#: Declared options of :class:`LinearMPC` (targets: the keyword arguments of ``osqp.OSQP.setup``).
+OSQP_OPTIONS = OptionTable(
+    eps_abs=Option(float, 1e-4, "OSQP's absolute tolerance, in the scaled variables", target="eps_abs"),
+    eps_rel=Option(float, 1e-4, "OSQP's relative tolerance", target="eps_rel"),
+    max_iter=Option(int, 4000, "ADMM iteration cap (>= 1)", target="max_iter", minimum=1),
+    check_termination=Option(int, 5, "check the termination criteria every this many iterations (0: never)",
+                             target="check_termination"),
+    polish=Option(bool, False, "polish the ADMM solution (an extra active-set solve)", target="polishing"),
+    warm_start=Option(bool, True, "warm start from the shifted previous solution", target="warm_starting"),
+    adaptive_rho_interval=Option(int, 0, "iterations between adaptations of the ADMM step rho; 0: OSQP's "
+                                 "choice (osqp 1.x: 4 x check_termination)", target="adaptive_rho_interval"),
+    scaling=Option(int, 2, "Ruiz equilibration passes at set-up and on every matrix update (>= 1)",
+                   target="scaling", minimum=1),
+)
 # scaling: OSQP's default is 10 passes; the QP's variables are scaled here already, and at N = 20 the
 # ten passes add about 40 us to every step's matrix update for the same ADMM iteration counts.
 
-# OSQP statuses by name (members of osqp.SolverStatus).
-_SOLVED = frozenset({"OSQP_SOLVED"})
-_INEXACT = frozenset({"OSQP_SOLVED_INACCURATE", "OSQP_MAX_ITER_REACHED"})
-_INFEASIBLE = frozenset({"OSQP_PRIMAL_INFEASIBLE", "OSQP_PRIMAL_INFEASIBLE_INACCURATE",
-                         "OSQP_DUAL_INFEASIBLE", "OSQP_DUAL_INFEASIBLE_INACCURATE"})
 _STATUS_NAMES = {int(s): s.name for s in osqp.SolverStatus}
 _INFTY = float(osqp.constant("OSQP_INFTY"))
 
 
-def validate_options(options: Mapping[str, Any] | None) -> dict[str, Any]:
-    """Options of :class:`LinearMPC` with defaults filled in.
-
-    Raises
-    ------
-    ValueError
-        On an unknown key (the message lists the allowed ones) or a value of
-        the wrong type or range.
-    """
-    return validate_typed_options(OSQP_OPTIONS, options, "LinearMPC", minimum={"max_iter": 1, "scaling": 1})
-
-
 def state_scale(problem: TrackingProblem, samples: float = 10.0) -> np.ndarray:
-    """Units D of the state error in the QP (e = D z), shape (5,).
+    """Units D of the state error in the QP (e = D z), shape (nx,).
 
     D_i is ``samples`` times the change of state i over one sample caused by
-    one unit of scaled input (u_scale N m on a wheel), from the input Jacobian
+    one unit of scaled input (u_scale_j on input j), from the input Jacobian
     of one RK4 step at the reference's first point (RK4 whatever the
     prediction's integrator: one explicit Euler step does not move the
     positions and the heading at all). Positions use the norm over (x, y), so
@@ -111,56 +98,40 @@ def state_scale(problem: TrackingProblem, samples: float = 10.0) -> np.ndarray:
     """
     X0, U0 = (np.asarray(a) for a in problem.horizon_reference(0.0))
     step = discrete_map(problem.model, problem.config.dt, "rk4", 1)
-    x, u = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
+    x, u = ca.SX.sym("x", problem.nx), ca.SX.sym("u", problem.nu)
     B = np.asarray(ca.Function("B", [x, u], [ca.jacobian(step(x, u), u)])(X0[:, 0], U0[:, 0]))
-    reach = np.abs(B).max(axis=1) * problem.u_scale
-    reach[:2] = np.hypot(B[0], B[1]).max() * problem.u_scale
+    reach = (np.abs(B) * problem.u_scale).max(axis=1)
+    i, j = problem.model.position_indices
+    reach[[i, j]] = (np.hypot(B[i], B[j]) * problem.u_scale).max()
     return samples * np.maximum(reach, 1e-9 * max(float(reach.max()), 1e-300))
 
 
-class LinearMPC:
-    """Linearised tracking MPC: LTV model along the reference, sparse QP solved by OSQP.
-
-    Parameters
-    ----------
-    model : DiffDrive
-        Controller model, e.g. ``diff_drive(DiffDriveParams())``.
-    reference : Reference
-        Axle-midpoint path, e.g. ``figure_eight()``.
-    config : MPCConfig, optional
-        Horizon, weights and constraints, shared with the NMPC.
-    options : mapping, optional
-        Solver options, see :data:`OSQP_OPTIONS`; unknown keys raise.
-    on_failure : {"fallback", "raise"}
-        On a failed solve: return the next input of the shifted previous plan
-        (else the feedforward, clipped to the torque bounds) with status
-        FAILED_FALLBACK / INFEASIBLE_FALLBACK, or raise :class:`SolverFailure`.
+class OSQPBackend(Backend):
+    """The LTV QP of the module docstring, set up once in OSQP and updated in place every step.
 
     Attributes
     ----------
-    problem : TrackingProblem
-        The shared discretisation, reference, cost and constraints.
-    scale : ndarray (5,)
+    scale : ndarray (nx,)
         Units of the state error in the QP (:func:`state_scale`).
     """
 
-    name = "lmpc"
+    options = OSQP_OPTIONS
+    #: OSQP statuses by name (members of osqp.SolverStatus); SOLVED_INEXACT ones only with bounds respected.
+    status_map: dict[str, Status] = {
+        "OSQP_SOLVED": Status.SOLVED,
+        "OSQP_SOLVED_INACCURATE": Status.SOLVED_INEXACT,
+        "OSQP_MAX_ITER_REACHED": Status.SOLVED_INEXACT,
+        **{name: Status.INFEASIBLE_FALLBACK for name in (
+            "OSQP_PRIMAL_INFEASIBLE", "OSQP_PRIMAL_INFEASIBLE_INACCURATE",
+            "OSQP_DUAL_INFEASIBLE", "OSQP_DUAL_INFEASIBLE_INACCURATE")},
+    }
 
-    def __init__(
-        self,
-        model: DiffDrive,
-        reference: Reference,
-        config: MPCConfig | None = None,
-        options: Mapping[str, Any] | None = None,
-        on_failure: str = "fallback",
-    ) -> None:
-        config = MPCConfig() if config is None else config
-        self.options = validate_options(options)
-        if on_failure not in FAILURE_POLICIES:
-            raise ValueError(f"on_failure={on_failure!r}: expected one of {FAILURE_POLICIES}")
-        self.problem = TrackingProblem(model, reference, config)
-        self.config, self.on_failure = config, on_failure
-        self.scale = state_scale(self.problem)
+    def __init__(self, problem: TrackingProblem, values: Mapping[str, Any]) -> None:
+        super().__init__(problem, values)
+        self.config = problem.config
+        self._nx, self._nu = problem.nx, problem.nu
+        self._angles = problem.angle_indices
+        self.scale = state_scale(problem)
         self._build_layout()
         self._build_data_functions()
         self._build_qp()
@@ -169,6 +140,7 @@ class LinearMPC:
     # ------------------------------------------------------------------ building
     def _build_layout(self) -> None:
         """Variables [z_k, ds_k, sigma_k] for k < N, then z_N; rows [z_0 = z_measured; N stage blocks]."""
+        nx, nu = self._nx, self._nu
         c, pr = self.config, self.problem
         lo, hi = pr.soft_lower, pr.soft_upper
         self._soft_lo, self._soft_hi, self._soft_idx = lo, hi, pr.soft_indices
@@ -177,20 +149,20 @@ class LinearMPC:
                            for side, b in ((-1, lo[i]), (1, hi[i])) if np.isfinite(b)]
         N, ns = c.horizon, len(self._soft_idx)
         self._ns = ns
-        self._sv = NX + NU + ns                        # variables per stage
-        self._nw = N * self._sv + NX
-        self._has_torque = math.isfinite(c.torque_limit)
-        self._has_wheel = math.isfinite(c.wheel_speed_limit)
+        self._sv = nx + nu + ns                        # variables per stage
+        self._nw = N * self._sv + nx
+        self._has_torque = bool(np.any(np.isfinite(pr.torque_limit)))
+        self._has_wheel = math.isfinite(c.wheel_speed_limit) and pr.wheel_matrix is not None
         # rows per stage: dynamics, torque bounds, wheel speeds of x_{k+1}, soft bounds, slack >= 0
-        self._rps = NX + NU * self._has_torque + NU * self._has_wheel + len(self._soft_rows) + ns
-        self._nrows = NX + N * self._rps
+        self._rps = nx + nu * self._has_torque + nu * self._has_wheel + len(self._soft_rows) + ns
+        self._nrows = nx + N * self._rps
         k = np.arange(N)[:, None]
-        self._xi = np.vstack([k * self._sv + np.arange(NX), N * self._sv + np.arange(NX)])  # (N+1, NX)
-        self._si = k * self._sv + NX + np.arange(NU)                                        # (N, NU)
-        first = NX + NU * self._has_torque + NU * self._has_wheel
-        self._ds_rows = NX + k * self._rps + NX + np.arange(NU) if self._has_torque else None
-        heading_rows = [first + r for r, (i, _, _) in enumerate(self._soft_rows) if i == 2]
-        self._soft_rows0 = NX + first + np.arange(len(self._soft_rows))  # stage 0's soft rows
+        self._xi = np.vstack([k * self._sv + np.arange(nx), N * self._sv + np.arange(nx)])  # (N+1, nx)
+        self._si = k * self._sv + nx + np.arange(nu)                                        # (N, nu)
+        first = nx + nu * self._has_torque + nu * self._has_wheel
+        self._ds_rows = nx + k * self._rps + nx + np.arange(nu) if self._has_torque else None
+        angle_rows = [(first + r, i) for r, (i, _, _) in enumerate(self._soft_rows) if i in pr.angle_indices]
+        self._soft_rows0 = nx + first + np.arange(len(self._soft_rows))  # stage 0's soft rows
         self._soft_ij = np.array(self._soft_idx, dtype=int)
         # slack = unit * sigma with unit = 1 / sqrt(2 soft_penalty): sigma's curvature in the QP is 1.
         # (Measured on the figure-eight: with 1 / soft_penalty, which makes sigma's linear cost 1, the
@@ -198,10 +170,13 @@ class LinearMPC:
         # feasible QPs as primal infeasible as soon as a slack is needed; with the state's own unit D_i
         # the loop needs about three times more ADMM iterations.)
         self._slack_unit = np.full(ns, 1.0 / math.sqrt(2.0 * c.soft_penalty))
-        self._heading_rows = NX + k * self._rps + np.array(heading_rows) if heading_rows else None
+        # soft bounds on angles: rows moved into the unwrapped branch of the reference every step
+        self._angle_rows = nx + k * self._rps + np.array([r for r, _ in angle_rows]) if angle_rows else None
+        self._angle_row_states = np.array([i for _, i in angle_rows], dtype=int)
 
     def _build_data_functions(self) -> None:
         """``window(t)``: data of all N stages; ``tail(t, w, y)``: the new last stage and the shifted warm start."""
+        nx, nu = self._nx, self._nu
         pr, c, N, dt = self.problem, self.config, self.config.horizon, self.config.dt
         D, sv, rps = self.scale, self._sv, self._rps
         tau = ca.SX.sym("tau")
@@ -214,11 +189,11 @@ class LinearMPC:
             raise RuntimeError("unexpected sparsity of the Jacobians")
         # Scaled dynamics rows z_{k+1} - A^ z_k - B^ ds_k = c^: A^ = D^-1 A D, B^ = D^-1 B u_scale, c^ = D^-1 c.
         A_hat = A * ca.DM(D[None, :] / D[:, None])
-        B_hat = B * ca.DM(np.outer(1.0 / D, np.full(NU, pr.u_scale)))
+        B_hat = B * ca.DM(np.outer(1.0 / D, pr.u_scale))
         lo, hi = [defect / D], [defect / D]
         if self._has_torque:                          # |u_ff + u_scale ds| <= torque_limit
-            lo.append(-pr.s_bound - uff / pr.u_scale)
-            hi.append(pr.s_bound - uff / pr.u_scale)
+            lo.append(ca.DM(-pr.s_bound) - uff / ca.DM(pr.u_scale))
+            hi.append(ca.DM(pr.s_bound) - uff / ca.DM(pr.u_scale))
         if self._has_wheel:                           # |wheel_matrix (x_ref + D z)| <= limit, on x_{k+1}
             w_ref = ca.mtimes(ca.DM(pr.wheel_matrix), xr_next)
             lo.append(-c.wheel_speed_limit - w_ref)
@@ -231,7 +206,8 @@ class LinearMPC:
         lo.append(ca.DM.zeros(self._ns))
         hi.append(ca.DM.inf(self._ns))
         lo, hi = (ca.fmin(ca.fmax(ca.vertcat(*b), -_INFTY), _INFTY) for b in (lo, hi))  # OSQP's infinity
-        dh = wrap_angle(xr_next[2] - xr[2])           # heading increment (the reference is unwrapped)
+        angles = [int(i) for i in pr.angle_indices]
+        dh = wrap_angle(xr_next[angles] - xr[angles])  # angle increments (the reference is unwrapped)
         parts = [lo, hi, -A_hat.nz[:], -B_hat.nz[:], xr, uff, dh]
         ends = np.cumsum([0] + [p.shape[0] for p in parts])
         (self._lo_sl, self._hi_sl, self._a_sl, self._b_sl,
@@ -242,8 +218,8 @@ class LinearMPC:
 
         # Terminal data at t + N dt: reference state and the scaled weight 2 D P D (upper triangle, CSC order).
         xN = pr.horizon_reference(tau)[0][:, 0]
-        PN_hat = 2 * pr.terminal_weight(tau, xN[2]) * ca.DM(np.outer(D, D))
-        iu, ju = np.triu_indices(NX)
+        PN_hat = 2 * pr.terminal_weight(tau, xN[pr.model.heading_index]) * ca.DM(np.outer(D, D))
+        iu, ju = np.triu_indices(nx)
         order = np.lexsort((iu, ju))
         self._triu = (iu[order], ju[order])
         p_vals = ca.vertcat(*[PN_hat[int(i), int(j)] for i, j in zip(*self._triu)])
@@ -259,22 +235,23 @@ class LinearMPC:
         w_prev, y_prev = ca.SX.sym("w_prev", self._nw), ca.SX.sym("y_prev", self._nrows)
         new, term = stage(t + (N - 1) * dt), terminal(t + N * dt)
         z_last = w_prev[N * sv:]
-        ds_last = w_prev[(N - 1) * sv + NX:(N - 1) * sv + NX + NU]
+        ds_last = w_prev[(N - 1) * sv + nx:(N - 1) * sv + nx + nu]
         if self._has_torque:
-            ds_last = ca.fmin(ca.fmax(ds_last, new[self._lo_sl][NX:NX + NU]), new[self._hi_sl][NX:NX + NU])
+            ds_last = ca.fmin(ca.fmax(ds_last, new[self._lo_sl][nx:nx + nu]), new[self._hi_sl][nx:nx + nu])
         A_new = ca.SX(A_sp, -new[self._a_sl])
         B_new = ca.SX(B_sp, -new[self._b_sl])
-        z_end = ca.mtimes(A_new, z_last) + ca.mtimes(B_new, ds_last) + new[self._lo_sl][:NX]
-        P_end = ca.SX.zeros(NX, NX)
+        z_end = ca.mtimes(A_new, z_last) + ca.mtimes(B_new, ds_last) + new[self._lo_sl][:nx]
+        P_end = ca.SX.zeros(nx, nx)
         for m, (i, j) in enumerate(zip(*self._triu)):
-            P_end[int(i), int(j)] = P_end[int(j), int(i)] = term[NX + m]
-        w0 = ca.vertcat(w_prev[sv:], ds_last, w_prev[(N - 1) * sv + NX + NU:N * sv], z_end)
-        y0 = ca.vertcat(y_prev[NX:2 * NX], y_prev[NX + rps:], -ca.mtimes(P_end, z_end), ca.SX.zeros(rps - NX))
+            P_end[int(i), int(j)] = P_end[int(j), int(i)] = term[nx + m]
+        w0 = ca.vertcat(w_prev[sv:], ds_last, w_prev[(N - 1) * sv + nx + nu:N * sv], z_end)
+        y0 = ca.vertcat(y_prev[nx:2 * nx], y_prev[nx + rps:], -ca.mtimes(P_end, z_end), ca.SX.zeros(rps - nx))
         tail = ca.Function("lmpc_tail", [t, w_prev, y_prev], [new, term, w0, y0])
-        self._window, self._tail = _Buffered(window), _Buffered(tail)
+        self._window, self._tail = Buffered(window), Buffered(tail)
 
     def _build_qp(self) -> None:
         """Sparsity, constant values and update index maps of the QP; OSQP set up once."""
+        nx, nu = self._nx, self._nu
         pr, c, N = self.problem, self.config, self.config.horizon
         D, sv, rps = self.scale, self._sv, self._rps
         rows, cols, vals, src = [], [], [], []   # src: -1 constant, else flat index into the stage data (N, nstage)
@@ -282,31 +259,31 @@ class LinearMPC:
         def put(r: int, col: int, v: float, s: int = -1) -> None:
             rows.append(r), cols.append(col), vals.append(v), src.append(s)
 
-        for i in range(NX):
+        for i in range(nx):
             put(i, i, 1.0)                            # z_0 = z_measured
         a_r, a_c = self._A_sp.get_triplet()
         b_r, b_c = self._B_sp.get_triplet()
-        W = pr.wheel_matrix * D[None, :]
+        W = pr.wheel_matrix * D[None, :] if self._has_wheel else None
         for k in range(N):
-            r0, zk, zk1, dsk, ek = NX + k * rps, k * sv, (k + 1) * sv, k * sv + NX, k * sv + NX + NU
+            r0, zk, zk1, dsk, ek = nx + k * rps, k * sv, (k + 1) * sv, k * sv + nx, k * sv + nx + nu
             base = k * self._nstage
-            for i in range(NX):
+            for i in range(nx):
                 put(r0 + i, zk1 + i, 1.0)
             for j, (r, col) in enumerate(zip(a_r, a_c)):
                 put(r0 + r, zk + col, 0.0, base + self._a_sl.start + j)
             for j, (r, col) in enumerate(zip(b_r, b_c)):
                 put(r0 + r, dsk + col, 0.0, base + self._b_sl.start + j)
-            r = r0 + NX
+            r = r0 + nx
             if self._has_torque:
-                for i in range(NU):
+                for i in range(nu):
                     put(r + i, dsk + i, 1.0)
-                r += NU
+                r += nu
             if self._has_wheel:
-                for i in range(NU):
-                    for j in range(NX):
+                for i in range(nu):
+                    for j in range(nx):
                         if W[i, j] != 0:
                             put(r + i, zk1 + j, W[i, j])
-                r += NU
+                r += nu
             for i, j, side in self._soft_rows:      # x_i + slack >= lo, x_i - slack <= hi, scaled by D_i
                 put(r, zk + i, 1.0)
                 put(r, ek + j, -float(side) * self._slack_unit[j] / D[i])
@@ -323,14 +300,14 @@ class LinearMPC:
         # Cost 1/2 w'Pw + q'w, P upper triangular. z_N is last, so its block is the last entries of Px.
         prow, pcol, pval = [], [], []
         Qh = 2 * np.asarray(pr.Q) * np.outer(D, D)
-        Rh = 2 * np.asarray(pr.R) * pr.u_scale ** 2
+        Rh = 2 * np.asarray(pr.R) * np.outer(pr.u_scale, pr.u_scale)
         q = np.zeros(self._nw)
         for k in range(N):
-            zk, dsk, ek = k * sv, k * sv + NX, k * sv + NX + NU
-            for i, j in zip(*np.triu_indices(NX)):
+            zk, dsk, ek = k * sv, k * sv + nx, k * sv + nx + nu
+            for i, j in zip(*np.triu_indices(nx)):
                 if Qh[i, j] != 0:
                     prow.append(zk + i), pcol.append(zk + j), pval.append(Qh[i, j])
-            for i, j in zip(*np.triu_indices(NU)):
+            for i, j in zip(*np.triu_indices(nu)):
                 if Rh[i, j] != 0:
                     prow.append(dsk + i), pcol.append(dsk + j), pval.append(Rh[i, j])
             for j in range(self._ns):               # soft_penalty (e^2 + e) with e = unit sigma
@@ -344,68 +321,41 @@ class LinearMPC:
         if not np.array_equal(pperm[-n_term:], np.arange(len(prow) - n_term, len(prow))):  # pragma: no cover
             raise RuntimeError("terminal block is not the tail of P's nonzeros")
         self._Px = np.asarray(pval, float)[pperm]
-        self._Px[-n_term:] = self._tail(0.0, np.zeros(self._nw), np.zeros(self._nrows))[1][NX:]
+        self._Px[-n_term:] = self._tail(0.0, np.zeros(self._nw), np.zeros(self._nrows))[1][nx:]
         P_csc.data[:] = self._Px
         self._n_term = n_term
         self._fixed_P = c.Q_terminal is not None
 
         self._l, self._u = np.zeros(self._nrows), np.zeros(self._nrows)
-        self._l_stage = self._l[NX:].reshape(N, rps)
-        self._u_stage = self._u[NX:].reshape(N, rps)
-        o = self.options
+        self._l_stage = self._l[nx:].reshape(N, rps)
+        self._u_stage = self._u[nx:].reshape(N, rps)
+        self.solver_options = {"verbose": False, "adaptive_rho": True,
+                               **self.options.solver_options(self.values, "osqp")}
         self._osqp = osqp.OSQP()
-        self._osqp.setup(P_csc, q, A_csc, self._l, self._u, verbose=False, eps_abs=o["eps_abs"],
-                         eps_rel=o["eps_rel"], max_iter=o["max_iter"], check_termination=o["check_termination"],
-                         polishing=o["polish"], warm_starting=o["warm_start"], adaptive_rho=True,
-                         adaptive_rho_interval=o["adaptive_rho_interval"], scaling=o["scaling"])
+        self._osqp.setup(P_csc, q, A_csc, self._l, self._u, **self.solver_options)
         self._qp = _OSQPCalls(self._osqp)
-
-    # ------------------------------------------------------------------ public helpers
-    def linearisation(self, t: float) -> "control.StateSpace":
-        """Error dynamics e_{k+1} = A e_k + B du_k at time ``t`` as a discrete ``control.StateSpace``.
-
-        A and B are the Jacobians of the shared discrete map at the reference
-        state x_ref(t) and the held feedforward of [t, t + dt) (torques in N m,
-        unscaled); C = I, D = 0, dt = ``config.dt``.
-        """
-        import control
-
-        _, t = check_state(np.zeros(NX), t)
-        X, U = (np.asarray(a) for a in self.problem.horizon_reference(t))
-        A, B = (np.asarray(m) for m in self.problem.jacobians(X[:, 0], U[:, 0]))
-        return control.ss(A, B, np.eye(NX), np.zeros((NX, NU)), self.config.dt,
-                          states=["x", "y", "phi", "v", "omega"], inputs=["tau_r", "tau_l"],
-                          outputs=["x", "y", "phi", "v", "omega"], name=f"{self.name}_error_dynamics")
 
     # ------------------------------------------------------------------ stepping
     def reset(self) -> None:
-        """Forget the warm start (the next step starts from reference and feedforward) and the failure count."""
+        """Forget the warm start (the next step starts from reference and feedforward)."""
         self._w_prev = np.zeros(self._nw)
         self._y_prev = np.zeros(self._nrows)
-        self._t_plan: float | None = None
         self._t_data: float | None = None
         self._stage = np.zeros((self.config.horizon, self._nstage))
-        self._terminal = np.zeros(NX + len(self._triu[0]))
-        self.failures = 0
+        self._terminal = np.zeros(self._nx + len(self._triu[0]))
+        self._X_ref = np.zeros((self.config.horizon + 1, self._nx))
+        self._u_ff = np.zeros((self.config.horizon, self._nu))
 
     def _follows(self, t_prev: float | None, t: float, jitter: float = 1e-9) -> bool:
         """True when ``t`` is one sample after ``t_prev`` (to ``jitter`` seconds)."""
         return t_prev is not None and abs(t - t_prev - self.config.dt) < jitter
 
-    def step(self, x: np.ndarray, t: float) -> StepResult:
-        """Torques to hold over [t, t + dt) for the measured state ``x``.
-
-        ``x`` may carry its heading in any 2 pi branch; it is aligned with the
-        horizon's first reference heading and the plan is reported back in
-        the branch of ``x``.
-        """
-        t_start = time.perf_counter()
-        x, t = check_state(x, t)
+    def solve(self, x: np.ndarray, t: float, warm: bool) -> Outcome:
+        """Update the QP's numbers for (x, t), warm start it and solve it."""
+        nx = self._nx
         st = self._stage
-        warm = False
         # Stage data are shifted only for exactly the next sample (they are functions of the
-        # sample times); the plan is shifted for the next sample up to a quarter sample of jitter.
-        warm = self._follows(self._t_plan, t, WARM_START_JITTER * self.config.dt)
+        # sample times); the plan is shifted for the next sample up to the skeleton's clock jitter.
         if self._follows(self._t_data, t):
             new, self._terminal, w0, y0 = self._tail(t, self._w_prev, self._y_prev)
             st[:-1] = st[1:]
@@ -416,22 +366,25 @@ class LinearMPC:
             if warm:
                 _, _, w0, y0 = self._tail(t, self._w_prev, self._y_prev)
         self._t_data = t
-        X_ref = np.empty((self.config.horizon + 1, NX))
+        X_ref = self._X_ref
         X_ref[:-1] = st[:, self._xr_sl]
-        X_ref[-1] = self._terminal[:NX]
-        X_ref[1:, 2] = X_ref[0, 2] + np.cumsum(st[:, self._dh_sl.start])
-        x_al, shift = self.problem.align_heading(x, X_ref[0, 2])
+        X_ref[-1] = self._terminal[:nx]
+        angles = self._angles
+        X_ref[1:, angles] = X_ref[0, angles] + np.cumsum(st[:, self._dh_sl], axis=0)
+        self._u_ff = st[:, self._uff_sl]
+        x_al, shift = self.problem.align_angles(x, X_ref[0, angles])
         z0 = (x_al - X_ref[0]) / self.scale
 
         self._l_stage[...] = st[:, self._lo_sl]
         self._u_stage[...] = st[:, self._hi_sl]
-        self._l[:NX] = self._u[:NX] = z0
+        self._l[:nx] = self._u[:nx] = z0
         cost0 = 0.0
         if self._ns:
-            if self._heading_rows is not None:        # soft heading bounds in the unwrapped branch
-                lift = (X_ref[:-1, 2] - st[:, self._xr_sl.start + 2])[:, None] / self.scale[2]
-                self._l[self._heading_rows] -= lift
-                self._u[self._heading_rows] -= lift
+            if self._angle_rows is not None:          # soft angle bounds in the unwrapped branch
+                ia = self._angle_row_states
+                lift = (X_ref[:-1, ia] - st[:, self._xr_sl.start + ia]) / self.scale[ia]
+                self._l[self._angle_rows] -= lift
+                self._u[self._angle_rows] -= lift
             # x_0 is measured: its slack is fixed, so its rows are left free and its cost added
             self._l[self._soft_rows0], self._u[self._soft_rows0] = -_INFTY, _INFTY
             x_soft = x_al[self._soft_ij]
@@ -440,58 +393,33 @@ class LinearMPC:
             cost0 = self.config.soft_penalty * float(np.sum(slack0 ** 2 + slack0))
         self._Ax[self._ax_pos] = st.ravel()[self._ax_src]
         if not self._fixed_P:
-            self._Px[-self._n_term:] = self._terminal[NX:]
+            self._Px[-self._n_term:] = self._terminal[nx:]
         error = self._qp.update(self._l, self._u, self._Ax, None if self._fixed_P else self._Px)
         if not warm:
             w0, y0 = self._cold_guess()
-        w0[:NX] = z0
+        w0[:nx] = z0
+        guess = (w0, y0)
         if error:
-            w, y, iterations, message, status = w0, y0, 0, f"OSQP update error {error}", Status.FAILED_FALLBACK
-        else:
-            if self.options["warm_start"]:
-                self._qp.warm_start(w0, y0)
-            w, y, info = self._qp.solve()
-            iterations, message = int(info.iter), _STATUS_NAMES.get(int(info.status_val), str(info.status))
-            status = self._classify(message, w)
-        if status.ok and self._has_torque:
-            u_plan = st[:, self._uff_sl] + w[self._si] * self.problem.u_scale
-            excess = float(np.abs(u_plan).max()) - self.config.torque_limit
-            if excess > self._torque_tolerance(w):
-                status, message = Status.FAILED_FALLBACK, f"{message}; inputs exceed the bound by {excess:.3g} N m"
-        if status.ok:
-            self._w_prev, self._y_prev, self._t_plan = w, y, t
-            plan, cost = w, float(info.obj_val) + cost0
-        else:
-            self.failures += 1
-            if self.on_failure == "raise":
-                raise SolverFailure(f"{self.name} failed at t={t:.4f} s: {message}")
-            # The fallback (shifted previous plan, else the clipped feedforward) becomes the stored
-            # plan, so consecutive failures keep walking along the last good plan.
-            self._w_prev, self._y_prev, self._t_plan = w0, y0, t
-            plan, cost = w0, math.nan
-        x_pred = X_ref + plan[self._xi] * self.scale
-        x_pred[:, 2] -= shift
-        u_pred = st[:, self._uff_sl] + plan[self._si] * self.problem.u_scale
-        if self._has_torque:
-            u_pred, message = self._honour_torque_bound(u_pred, message)
-        return StepResult(u=u_pred[0].copy(), status=status, solve_time=time.perf_counter() - t_start,
-                          iterations=iterations, x_pred=x_pred, u_pred=u_pred, cost=cost, t=t,
-                          message=message, failures=self.failures)
+            return Outcome(Status.FAILED_FALLBACK, 0, f"OSQP update error {error}", math.nan, guess, guess, shift)
+        if self.values["warm_start"]:
+            self._qp.warm_start(w0, y0)
+        w, y, info = self._qp.solve()
+        message = _STATUS_NAMES.get(int(info.status_val), str(info.status))
+        status = self._classify(message, w)
+        return Outcome(status, int(info.iter), message, float(info.obj_val) + cost0, (w, y), guess, shift)
 
-    def _honour_torque_bound(self, u_pred: np.ndarray, message: str) -> tuple[np.ndarray, str]:
-        """Torques beyond the bound by the solver's tolerance are put on it, and the message says by how much.
+    def keep(self, plan: Any) -> None:
+        """Store the plan (and its multipliers) to shift on the next step."""
+        self._w_prev, self._y_prev = plan
 
-        ADMM meets the torque rows to OSQP's primal residual (eps_abs + eps_rel
-        times the largest scaled constraint value), so an active bound can be
-        exceeded by about 1e-6 N m; the returned torques respect it exactly
-        (as the NMPC does with IPOPT's bound relaxation).
-        """
-        limit = self.config.torque_limit
-        excess = float(np.abs(u_pred).max()) - limit
-        if not excess > 0:
-            return u_pred, message
-        return (np.clip(u_pred, -limit, limit),
-                f"{message}; inputs within {excess:.1e} N m of the bound put on it")
+    def unpack(self, plan: Any) -> tuple[np.ndarray, np.ndarray]:
+        """States and inputs of a plan of the last solve (deviations added to the reference and feedforward)."""
+        w = plan[0]
+        return self._X_ref + w[self._xi] * self.scale, self._u_ff + w[self._si] * self.problem.u_scale
+
+    def bound_tolerance(self, plan: Any) -> np.ndarray:
+        """OSQP's stopping tolerance on the torque rows, in N m (6 % margin for rounding)."""
+        return 1.06 * self._scaled_tolerance(plan[0]) * self.problem.u_scale
 
     def _cold_guess(self) -> tuple[np.ndarray, np.ndarray]:
         """Zero deviation from the reference and the feedforward clipped to the torque bounds; zero multipliers."""
@@ -502,25 +430,20 @@ class LinearMPC:
         return w, np.zeros(self._nrows)
 
     def _classify(self, name: str, w: np.ndarray) -> Status:
-        """Shared Status of an OSQP status name and solution."""
-        if name in _INFEASIBLE:
-            return Status.INFEASIBLE_FALLBACK
+        """Shared Status of an OSQP status name and solution (:attr:`status_map`)."""
+        status = self.status_map.get(name, Status.FAILED_FALLBACK)
+        if status is Status.INFEASIBLE_FALLBACK:
+            return status
         if not np.all(np.isfinite(w)):
             return Status.FAILED_FALLBACK
-        if name in _SOLVED:
-            return Status.SOLVED
-        if name in _INEXACT and self._respects_torque_bounds(w):
-            return Status.SOLVED_INEXACT
-        return Status.FAILED_FALLBACK
+        if status is Status.SOLVED_INEXACT and not self._respects_torque_bounds(w):
+            return Status.FAILED_FALLBACK
+        return status
 
     def _scaled_tolerance(self, w: np.ndarray) -> float:
         """OSQP's stopping tolerance on the scaled rows at solution ``w``: eps_abs + eps_rel max(1, |w|)."""
-        o = self.options
+        o = self.values
         return o["eps_abs"] + o["eps_rel"] * max(1.0, float(np.abs(w).max()))
-
-    def _torque_tolerance(self, w: np.ndarray) -> float:
-        """:meth:`_scaled_tolerance` in N m (6 % margin for rounding): larger excesses are failures."""
-        return 1.06 * self._scaled_tolerance(w) * self.problem.u_scale
 
     def _respects_torque_bounds(self, w: np.ndarray) -> bool:
         """Scaled torques inside their bounds to ten times OSQP's tolerance (its 'inaccurate' level)."""
@@ -529,6 +452,58 @@ class LinearMPC:
         ds, tol = w[self._si], 10 * self._scaled_tolerance(w)
         lo, hi = self._l[self._ds_rows], self._u[self._ds_rows]
         return bool(np.all(ds >= lo - tol) and np.all(ds <= hi + tol))
+
+
+class LinearMPC(MPCController):
+    """Linearised tracking MPC: LTV model along the reference, sparse QP solved by OSQP.
+
+    Parameters
+    ----------
+    model : Robot
+        Controller model, e.g. ``diff_drive()`` or ``car_like()``.
+    reference : Reference
+        Path of the robot's output point, e.g. ``figure_eight()``.
+    config : MPCConfig, optional
+        Horizon, weights and constraints, shared with the NMPC.
+    options : mapping, optional
+        Solver options, see :data:`OSQP_OPTIONS`; unknown keys raise.
+    on_failure : {"fallback", "raise"}
+        On a failed solve: return the next input of the shifted previous plan
+        (else the feedforward, clipped to the torque bounds) with status
+        FAILED_FALLBACK / INFEASIBLE_FALLBACK, or raise :class:`mpc.SolverFailure`.
+
+    Attributes
+    ----------
+    problem : TrackingProblem
+        The shared discretisation, reference, cost and constraints.
+    scale : ndarray (nx,)
+        Units of the state error in the QP (:func:`state_scale`).
+    """
+
+    name = "lmpc"
+
+    def __init__(self, model: Robot, reference: Reference, config: MPCConfig | None = None,
+                 options: Mapping[str, Any] | None = None, on_failure: str = "fallback") -> None:
+        super().__init__(OSQPBackend, model, reference, config, options, on_failure, owner="LinearMPC")
+        self.scale = self.backend.scale
+
+    def linearisation(self, t: float) -> control.StateSpace:
+        """Error dynamics e_{k+1} = A e_k + B du_k at time ``t`` as a discrete ``control.StateSpace``.
+
+        A and B are the Jacobians of the shared discrete map at the reference
+        state x_ref(t) and the held feedforward of [t, t + dt) (inputs in their
+        own units, unscaled); C = I, D = 0, dt = ``config.dt``; signals named
+        by the model's labels.
+        """
+        import control
+
+        pr = self.problem
+        _, t = check_state(np.zeros(pr.nx), t, pr.nx)
+        X, U = (np.asarray(a) for a in pr.horizon_reference(t))
+        A, B = (np.asarray(m) for m in pr.jacobians(X[:, 0], U[:, 0]))
+        states, inputs = list(pr.model.state_labels), list(pr.model.input_labels)
+        return control.ss(A, B, np.eye(pr.nx), np.zeros((pr.nx, pr.nu)), self.config.dt,
+                          states=states, inputs=inputs, outputs=states, name=f"{self.name}_error_dynamics")
 
 
 class _OSQPCalls:

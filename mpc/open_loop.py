@@ -6,11 +6,11 @@ import time
 
 import numpy as np
 
-from models.diffdrive import DiffDrive
 from models.feedforward import zoh_feedforward
 from models.reference import Reference
+from models.robot import Robot, check_controlled
 
-from .base import NU, NX, MPCConfig, Status, StepResult, check_state
+from .base import MPCConfig, Status, StepResult, check_state
 
 
 class OpenLoop:
@@ -18,7 +18,7 @@ class OpenLoop:
 
     Parameters
     ----------
-    model : DiffDrive
+    model : Robot
     reference : Reference
     config : MPCConfig, optional
         Only ``dt``, ``reference_mode`` and ``feedforward_rule`` are used
@@ -28,7 +28,8 @@ class OpenLoop:
 
     name = "open_loop"
 
-    def __init__(self, model: DiffDrive, reference: Reference, config: MPCConfig | None = None) -> None:
+    def __init__(self, model: Robot, reference: Reference, config: MPCConfig | None = None) -> None:
+        self.model = check_controlled(model)
         self.config = MPCConfig() if config is None else config
         self._ff = zoh_feedforward(model, reference, self.config.dt, self.config.reference_mode,
                                    self.config.feedforward_rule)
@@ -39,7 +40,7 @@ class OpenLoop:
     def step(self, x: np.ndarray, t: float) -> StepResult:
         """Feedforward torque for [t, t + dt); ``x`` is checked but not used."""
         start = time.perf_counter()
-        x, t = check_state(x, t)
+        x, t = check_state(x, t, self.model.nx)
         u = np.asarray(self._ff(t)).ravel()
         return StepResult(u=u, status=Status.OPEN_LOOP, solve_time=time.perf_counter() - start, iterations=0,
-                          x_pred=x.reshape(1, NX), u_pred=u.reshape(1, NU), cost=float("nan"), t=t)
+                          x_pred=x.reshape(1, -1), u_pred=u.reshape(1, -1), cost=float("nan"), t=t)

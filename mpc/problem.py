@@ -1,26 +1,27 @@
 """The tracking problem shared by every MPC: one discretisation, one cost, one set of constraints.
 
-Both the NMPC (:mod:`mpc.nonlinear`) and the linearised MPC (:mod:`mpc.linear`)
-take everything from a :class:`TrackingProblem`, so that any difference between
+Every MPC backend (:mod:`mpc.nlp`, :mod:`mpc.rti`, :mod:`mpc.linear`) takes
+everything from a :class:`TrackingProblem`, so that any difference between
 them comes from the method, not from two hand-written copies of the model.
+Its sizes are the model's (nx states, nu inputs).
 
 - prediction model: ``F(x, u)``, :func:`models.discrete_map` of the model with
   the configured integrator (RK4 by default), and its Jacobians;
 - reference over the horizon: ``horizon_reference(t) -> (X_ref, U_ff)``, states
-  at t + k dt (k = 0..N) in the model's coordinates, heading unwrapped along
+  at t + k dt (k = 0..N) in the model's coordinates, angles unwrapped along
   the horizon, and held-sample feedforward torques (k = 0..N-1), zero when
   feedforward is off;
 - cost: sum_k |x_k - x_ref,k|_Q^2 + |u_k - u_ff,k|_R^2 + |x_N - x_ref,N|_P^2,
   written as least squares (``stage_residual``, ``terminal_residual``) so a
   Gauss-Newton Hessian is exact for it; P is the Riccati solution of the
   linearisation at the horizon's end (``terminal_weight``);
-- constraints: |u| <= torque_limit, |wheel speeds| <= wheel_speed_limit
-  (linear in the state: ``wheel_matrix @ x``) and soft state bounds
-  (``soft_lower``, ``soft_upper``, ``soft_indices``).
+- constraints: |u_i| <= torque_limit_i, |wheel speeds| <= wheel_speed_limit
+  for robots with wheel speeds (linear in the state: ``wheel_matrix @ x``)
+  and soft state bounds (``soft_lower``, ``soft_upper``, ``soft_indices``).
 
 Inputs are scaled: decision variables are s = u / u_scale with
-u_scale = torque_limit (or the peak feedforward torque when unbounded), so
-that solver tolerances mean something at torques of 1e-3 N m.
+u_scale_i = torque_limit_i (or input i's peak feedforward when unbounded),
+so that solver tolerances mean something at torques of 1e-3 N m.
 """
 
 from __future__ import annotations
@@ -28,16 +29,19 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from models.diffdrive import DiffDrive
 from models.feedforward import feedforward_function, sample_reference, zoh_feedforward
 from models.integrate import discrete_map
 from models.reference import Reference
+from models.robot import Robot, check_controlled
 
-from .base import NU, NX, MPCConfig
+from .base import MPCConfig
 
 TWO_PI = 2.0 * np.pi
-#: Spacing in s of the table of terminal weights along a periodic reference.
+#: Spacing in s of the table of terminal weights along a reference.
 TERMINAL_GRID_STEP = 0.25
+#: Span in s of the terminal-weight table of a non-periodic reference on a model that is not
+#: rotation invariant; later horizon ends use the table's last entry.
+TERMINAL_TABLE_SPAN = 60.0
 
 
 def wrap_angle(a):
@@ -55,56 +59,77 @@ class TrackingProblem:
 
     Parameters
     ----------
-    model : DiffDrive
-        The controller's model (``models.diff_drive``).
+    model : Robot
+        The controller's model (``models.diff_drive()``, ``models.car_like()``,
+        or any ``models.make_robot`` model).
     reference : Reference
-        Axle-midpoint path (``models.figure_eight()``, ...).
+        Path of the robot's output point (``models.figure_eight()``, ...).
     config : MPCConfig
+        Resolved against the model (:meth:`MPCConfig.resolved`); the result is
+        ``self.config``.
+
+    Attributes
+    ----------
+    nx, nu : int
+        The model's sizes.
+    angle_indices : ndarray of int
+        The model's angle states (aligned with the reference's branch).
+    torque_limit, u_scale, s_bound : ndarray (nu,)
+        Bounds in N m, input units and bounds on the scaled inputs (inf allowed).
     """
 
-    def __init__(self, model: DiffDrive, reference: Reference, config: MPCConfig) -> None:
-        if not isinstance(model, DiffDrive):
-            raise ValueError(f"model must be a DiffDrive from models.diff_drive; got {type(model).__name__}")
+    def __init__(self, model: Robot, reference: Reference, config: MPCConfig) -> None:
+        model = check_controlled(model)
         if not isinstance(reference, Reference):
-            raise ValueError(f"reference must be a models.Reference; got {type(reference).__name__}")
+            raise TypeError(f"reference must be a models.Reference; got {type(reference).__name__}")
         if not isinstance(config, MPCConfig):
-            raise ValueError(f"config must be an MPCConfig; got {type(config).__name__}")
+            raise TypeError(f"config must be an MPCConfig; got {type(config).__name__}")
+        config = config.resolved(model)
         self.model, self.reference, self.config = model, reference, config
+        nx, nu = self.nx, self.nu = model.nx, model.nu
+        self.angle_indices = np.array(model.angle_indices, dtype=int)
         N, dt = config.horizon, config.dt
         self.F = discrete_map(model, dt, config.integrator, config.integrator_steps)
-        x, u = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
+        x, u = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
         xn = self.F(x, u)
         self.jacobians = ca.Function("jacobians", [x, u], [ca.jacobian(xn, x), ca.jacobian(xn, u)],
                                      ["x", "u"], ["A", "B"])
 
-        self.wheel_matrix = np.asarray(ca.Function("W", [x], [ca.jacobian(model.wheel_speeds(x), x)])(
-            np.zeros(NX)))  # wheel speeds are linear in the state: wheel_speeds(x) = W x
-        if np.isfinite(config.torque_limit):
-            self.u_scale = float(config.torque_limit)
-        else:  # unbounded torques: scale by the peak feedforward
-            peak_ff = float(np.abs(sample_reference(model, reference, np.linspace(0, 60, 601)).torque).max())
-            self.u_scale = max(peak_ff, 1e-6)
-        self.s_bound = float(config.torque_limit) / self.u_scale  # bound on scaled inputs (inf allowed)
+        self.wheel_matrix = None  # wheel speeds are linear in the state: wheel_speeds(x) = W x
+        if model.wheel_speeds is not None:
+            self.wheel_matrix = np.asarray(ca.Function("W", [x], [ca.jacobian(model.wheel_speeds(x), x)])(
+                np.zeros(nx)))
+        self.torque_limit = np.asarray(config.torque_limit, dtype=float)
+        self.u_scale = self.torque_limit.copy()
+        if not np.all(np.isfinite(self.torque_limit)):  # unbounded inputs: scaled by their peak feedforward
+            peak_ff = np.abs(sample_reference(model, reference, np.linspace(0, 60, 601)).torque).max(axis=0)
+            free = ~np.isfinite(self.torque_limit)
+            self.u_scale[free] = np.maximum(peak_ff[free], 1e-6)
+        self.s_bound = self.torque_limit / self.u_scale  # bound on scaled inputs (inf allowed)
+        self.bounded_inputs = bool(np.all(np.isfinite(self.s_bound)))
 
         # Reference over the horizon, one CasADi Function of the start time.
         t = ca.SX.sym("t")
         ff_state = feedforward_function(model, reference, config.reference_mode)
         ff_torque = zoh_feedforward(model, reference, dt, config.reference_mode, config.feedforward_rule)
         states = [ff_state(t + k * dt)[0] for k in range(N + 1)]
-        heading = [states[0][2]]
-        for k in range(N):
-            heading.append(heading[-1] + wrap_angle(states[k + 1][2] - states[k][2]))
-        X_ref = ca.horzcat(*[ca.vertcat(s[:2], h, s[3:]) for s, h in zip(states, heading)])
+        columns = [states[0]]
+        for k in range(N):  # angles continuous along the horizon
+            nxt = ca.SX(states[k + 1])
+            for i in self.angle_indices:
+                nxt[int(i)] = columns[-1][int(i)] + wrap_angle(states[k + 1][int(i)] - states[k][int(i)])
+            columns.append(nxt)
+        X_ref = ca.horzcat(*columns)
         if config.feedforward:
             U_ff = ca.horzcat(*[ff_torque(t + k * dt) for k in range(N)])
         else:
-            U_ff = ca.SX.zeros(NU, N)
+            U_ff = ca.SX.zeros(nu, N)
         self.horizon_reference = ca.Function("horizon_reference", [t], [X_ref, U_ff], ["t"], ["X_ref", "U_ff"])
 
         # Soft state bounds: (+-inf for none) and the states that have one.
-        self.soft_lower = np.full(NX, -np.inf) if config.state_lower is None else np.asarray(config.state_lower)
-        self.soft_upper = np.full(NX, np.inf) if config.state_upper is None else np.asarray(config.state_upper)
-        self.soft_indices = [i for i in range(NX)
+        self.soft_lower = np.full(nx, -np.inf) if config.state_lower is None else np.asarray(config.state_lower)
+        self.soft_upper = np.full(nx, np.inf) if config.state_upper is None else np.asarray(config.state_upper)
+        self.soft_indices = [i for i in range(nx)
                              if np.isfinite(self.soft_lower[i]) or np.isfinite(self.soft_upper[i])]
 
         # Weights. Terminal: see _terminal_factor.
@@ -114,17 +139,20 @@ class TrackingProblem:
             self._L_fixed = _sqrt_psd(np.asarray(config.Q_terminal))
         elif reference.period is not None:
             self._terminal_mode = "table"
-            self._build_terminal_table(float(reference.period))
-        else:
+            self._build_terminal_table(float(reference.period), periodic=True)
+        elif model.rotation_invariant:
             self._terminal_mode = "rotated"
             X0, U0 = (np.asarray(a) for a in self.horizon_reference(0.0))
-            self._heading0 = float(X0[2, 0])
+            self._heading0 = float(X0[model.heading_index, 0])
             self._L0 = _upper_factor(riccati_terminal_weight(self.jacobians, X0[:, 0], U0[:, 0], self.Q, self.R))
+        else:
+            self._terminal_mode = "table"
+            self._build_terminal_table(TERMINAL_TABLE_SPAN, periodic=False)
 
         # Least-squares residuals: cost = |r|^2.
-        xr, uff, s = ca.SX.sym("x_ref", NX), ca.SX.sym("u_ff", NU), ca.SX.sym("s", NU)
+        xr, uff, s = ca.SX.sym("x_ref", nx), ca.SX.sym("u_ff", nu), ca.SX.sym("s", nu)
         r_stage = ca.vertcat(ca.mtimes(_sqrt_psd(self.Q), x - xr),
-                             ca.mtimes(_sqrt_psd(self.R), self.u_scale * s - uff))
+                             ca.mtimes(_sqrt_psd(self.R), ca.DM(self.u_scale) * s - uff))
         self.stage_residual = ca.Function("stage_residual", [x, s, xr, uff], [r_stage],
                                           ["x", "s", "x_ref", "u_ff"], ["r"])
         t_end, phi_end = ca.SX.sym("t_end"), ca.SX.sym("phi_end")
@@ -132,21 +160,22 @@ class TrackingProblem:
         self.terminal_weight = ca.Function("terminal_weight", [t_end, phi_end], [ca.mtimes(L.T, L)],
                                            ["t_end", "phi_end"], ["P"])
 
-    def _build_terminal_table(self, period: float) -> None:
-        """DARE solutions of the linearisation along one period of the reference, as an interpolant.
+    def _build_terminal_table(self, span: float, periodic: bool) -> None:
+        """DARE solutions of the linearisation along the reference, as an interpolant.
 
-        At grid times t_i (spacing <= TERMINAL_GRID_STEP) the discrete Riccati equation of
-        (A, B) = jacobians(x_ref(t_i), u_ff(t_i)) is solved with ``control.dare``; the upper
-        factors L_i (P_i = L_i' L_i) are interpolated linearly in t modulo the period.
+        At grid times t_i (spacing <= TERMINAL_GRID_STEP) over [0, span] the discrete Riccati
+        equation of (A, B) = jacobians(x_ref(t_i), u_ff(t_i)) is solved with ``control.dare``;
+        the upper factors L_i (P_i = L_i' L_i) are interpolated linearly in t (modulo the
+        period of a periodic reference; held at the last entry beyond the span otherwise).
         """
-        m = max(4, int(np.ceil(period / TERMINAL_GRID_STEP)))
-        grid = np.linspace(0.0, period, m + 1)
+        m = max(4, int(np.ceil(span / TERMINAL_GRID_STEP)))
+        grid = np.linspace(0.0, span, m + 1)
         factors = []
         for t_i in grid:
             X, U = (np.asarray(a) for a in self.horizon_reference(t_i))
-            P = riccati_terminal_weight(self.jacobians, X[:, 0], U[:, 0], self.Q, self.R)
+            P = riccati_terminal_weight(self.jacobians, X[:, 0], U[:, 0], self.Q, self.R, t=float(t_i))
             factors.append(_upper_factor(P).ravel(order="F"))
-        self._period = period
+        self._span, self._periodic = span, periodic
         self._factor_table = ca.interpolant("terminal_factor", "linear", [grid], np.array(factors).ravel())
 
     def _terminal_factor(self, t_end, phi_end):
@@ -155,52 +184,80 @@ class TrackingProblem:
         - ``Q_terminal`` given: its factor;
         - periodic reference: the DARE solution of the linearisation at t_end, interpolated
           from a table along one period (:meth:`_build_terminal_table`);
-        - otherwise: the DARE solution at t = 0, rotated to the reference heading phi_end
-          (exact for the heading, the model being rotation invariant; an approximation for
-          the path's speed and curvature).
+        - otherwise, for a model invariant under rotations: the DARE solution at t = 0,
+          rotated to the reference heading phi_end (exact for the heading; an approximation
+          for the path's speed and curvature, exact when they are constant);
+        - otherwise: the table along the first TERMINAL_TABLE_SPAN seconds.
         """
+        nx = self.nx
         if self._terminal_mode == "fixed":
             return ca.SX(ca.DM(self._L_fixed))
         if self._terminal_mode == "table":
-            tau = t_end - self._period * ca.floor(t_end / self._period)
-            return ca.reshape(self._factor_table(tau), NX, NX)
+            if self._periodic:
+                tau = t_end - self._span * ca.floor(t_end / self._span)
+            else:
+                tau = ca.fmin(ca.fmax(t_end, 0.0), self._span)
+            return ca.reshape(self._factor_table(tau), nx, nx)
         a = phi_end - self._heading0
         c, s = ca.cos(a), ca.sin(a)
-        T = ca.SX.eye(NX)
-        T[0, 0], T[0, 1], T[1, 0], T[1, 1] = c, -s, s, c
+        i, j = self.model.position_indices
+        T = ca.SX.eye(nx)
+        T[i, i], T[i, j], T[j, i], T[j, j] = c, -s, s, c
         return ca.mtimes(ca.DM(self._L0), T.T)  # P = T P0 T'
 
     def terminal_residual(self, x, x_ref, t_end):
         """Residual r with |r|^2 = |x - x_ref|_P^2 at the horizon's end t_end (symbolic)."""
-        return ca.mtimes(self._terminal_factor(t_end, x_ref[2]), x - x_ref)
+        return ca.mtimes(self._terminal_factor(t_end, x_ref[self.model.heading_index]), x - x_ref)
 
     def terminal_matrix(self, t_end: float, phi_end: float) -> np.ndarray:
         """Numeric terminal weight P at the horizon's end t_end, reference heading ``phi_end``."""
         return np.asarray(self.terminal_weight(t_end, phi_end))
 
+    def align_angles(self, x: np.ndarray, reference_angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Copy of ``x`` with its angles moved by multiples of 2 pi next to ``reference_angles``; and the shifts."""
+        idx = self.angle_indices
+        shift = TWO_PI * np.round((np.asarray(reference_angles) - x[idx]) / TWO_PI)
+        out = x.copy()
+        out[idx] += shift
+        return out, shift
+
     def align_heading(self, x: np.ndarray, phi_ref: float) -> tuple[np.ndarray, float]:
         """Copy of ``x`` with its heading moved by a multiple of 2 pi next to ``phi_ref``; and the shift."""
-        shift = TWO_PI * np.round((phi_ref - x[2]) / TWO_PI)
+        h = self.model.heading_index
+        shift = TWO_PI * np.round((phi_ref - x[h]) / TWO_PI)
         out = x.copy()
-        out[2] += shift
+        out[h] += shift
         return out, float(shift)
+
+    def branch_shift(self, reference_angles: ca.SX, angles: ca.SX) -> ca.SX:
+        """Symbolic nx-vector moving the angle states ``angles`` into the branch of ``reference_angles``."""
+        shift = ca.SX.zeros(self.nx)
+        for j, i in enumerate(self.angle_indices):
+            shift[int(i)] = TWO_PI * ca.floor((reference_angles[j] - angles[j]) / TWO_PI + 0.5)
+        return shift
 
 
 def riccati_terminal_weight(jacobians: ca.Function, x: np.ndarray, u: np.ndarray,
-                            Q: np.ndarray, R: np.ndarray) -> np.ndarray:
+                            Q: np.ndarray, R: np.ndarray, t: float | None = None) -> np.ndarray:
     """Solution P of the discrete algebraic Riccati equation of the linearisation at (x, u).
 
-    Uses ``control.dare``; raises a ValueError that suggests ``Q_terminal``
-    when the pair is not stabilisable / detectable.
+    Uses ``control.dare``. Raises a ValueError naming the cause: a reference
+    state or feedforward that is not finite (a reference whose speed
+    vanishes), else a pair that is not stabilisable / detectable (then
+    ``MPCConfig.Q_terminal`` can be given).
     """
     import control
 
+    when = "" if t is None else f" at t={t!r}"
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u))):
+        raise ValueError(f"the reference has no finite state or feedforward{when} (does its speed vanish?); "
+                         "the terminal weight needs one")
     A, B = (np.asarray(m) for m in jacobians(x, u))
     try:
         P, _, _ = control.dare(A, B, Q, R)
     except Exception as err:  # python-control raises several types here
         raise ValueError(
-            f"the discrete Riccati equation of the linearisation has no stabilising solution ({err}); "
+            f"the discrete Riccati equation of the linearisation{when} has no stabilising solution ({err}); "
             "give MPCConfig.Q_terminal explicitly"
         ) from err
     P = 0.5 * (P + P.T)

@@ -1,0 +1,79 @@
+"""General CasADi helpers: buffered calls and compiled code with its on-disk cache."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import platform
+import subprocess
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+
+class Buffered:
+    """Evaluate a CasADi Function through ``Function.buffer()`` (no copies, ~0.1 us overhead).
+
+    ``f(*args)`` copies the arguments into fixed numpy buffers, evaluates, and
+    returns the outputs as views of the output buffers: valid until the next
+    call (copy what you keep).
+    """
+
+    def __init__(self, f: ca.Function) -> None:
+        self.f = f
+        self._buf, self._trigger = f.buffer()
+        self._args = [np.zeros(f.nnz_in(i)) for i in range(f.n_in())]
+        self._res = [np.zeros(f.nnz_out(i)) for i in range(f.n_out())]
+        for i, a in enumerate(self._args):
+            self._buf.set_arg(i, memoryview(a))
+        for i, r in enumerate(self._res):
+            self._buf.set_res(i, memoryview(r))
+
+    def __call__(self, *args: object) -> tuple[np.ndarray, ...]:
+        """Outputs as views of the buffers: valid until the next call (copy what you keep)."""
+        for dst, src in zip(self._args, args):
+            dst[...] = src
+        self._trigger()
+        return tuple(self._res)
+
+    def stats(self) -> dict:
+        """Statistics of the last buffered call (``Function.stats`` does not see buffered calls)."""
+        return self._buf.stats()
+
+
+def cache_dir() -> Path:
+    """Folder for compiled code: $WMR_MPC_CACHE, else $XDG_CACHE_HOME/wmr-mpc, else ~/.cache/wmr-mpc."""
+    root = os.environ.get("WMR_MPC_CACHE") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "wmr-mpc")
+    return Path(root)
+
+
+def compile_function(f: ca.Function, flags: tuple[str, ...] = ("-O2",)) -> ca.Function:
+    """C code of ``f``, compiled once into the cache folder and loaded with ``casadi.external``.
+
+    The cache key is a hash of the Function's serialisation, the flags and the
+    machine's architecture, so a changed problem never loads stale code. The
+    flags are portable (no ``-march=native``): a shared cache cannot hand a
+    machine code for another CPU. The library is built under a temporary name
+    and renamed into place, so concurrent builds never load a half-written file.
+    """
+    key = hashlib.sha256((f.serialize() + " ".join(flags) + platform.machine()).encode()).hexdigest()[:16]
+    folder = cache_dir()
+    folder.mkdir(parents=True, exist_ok=True)
+    name = f"{f.name()}_{key}"
+    lib = folder / f"{name}.so"
+    if not lib.exists():
+        gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+        gen.add(f)
+        tmp = gen.generate(str(folder) + os.sep)
+        tmp_lib = folder / f"{name}.{os.getpid()}.so"
+        try:
+            subprocess.run(["gcc", *flags, "-fPIC", "-shared", str(tmp), "-o", str(tmp_lib), "-lm"],
+                           check=True, capture_output=True)
+        except (OSError, subprocess.CalledProcessError) as err:
+            detail = getattr(err, "stderr", b"") or b""
+            raise RuntimeError(f"codegen=True needs a working C compiler (gcc) to build {tmp}: {err} "
+                               f"{detail.decode(errors='replace')[:500]}") from err
+        os.replace(tmp_lib, lib)
+    return ca.external(f.name(), str(lib))

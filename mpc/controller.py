@@ -1,0 +1,236 @@
+"""One controller skeleton for every MPC; solver backends plug in behind it.
+
+:class:`MPCController` owns the contract of a step, once for every backend:
+
+1. the state check (size from the model, finite) and the time check;
+2. the warm-start clock: a step counts as the next sample of the stored plan
+   when t is one dt after the last step, to :data:`WARM_START_JITTER` of a
+   sample (the reference is always evaluated at t itself);
+3. the backend's solve (angle alignment to the reference's branch happens
+   there, where the reference is evaluated, and the shift comes back);
+4. bound honouring: inputs beyond their bound by no more than the backend's
+   own tolerance are put on the bound and the message says so; larger
+   excesses are failures;
+5. the failure policy: a failed solve returns the next input of the shifted
+   previous plan (the backend's guess, whose tail is the feedforward, inside
+   the bounds), counts the failure and keeps that guess as the plan, so that
+   consecutive failures walk along the last good plan; ``on_failure="raise"``
+   raises :class:`mpc.base.SolverFailure`;
+6. the :class:`mpc.base.StepResult`, with the plan reported in the angle
+   branch of the measured state.
+
+A :class:`Backend` builds its solver from a :class:`mpc.problem.TrackingProblem`
+and implements ``solve`` (and, for the real-time iteration, ``prepare``); it
+declares its options (:class:`mpc.options.OptionTable`) and its status map.
+"""
+
+from __future__ import annotations
+
+import time
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Any, ClassVar, Mapping
+
+import numpy as np
+
+from models.reference import Reference
+from models.robot import Robot
+
+from .base import MPCConfig, SolverFailure, Status, StepResult, check_state
+from .options import OptionTable
+from .problem import TrackingProblem
+
+FAILURE_POLICIES = ("fallback", "raise")
+#: Clock jitter, as a fraction of dt, up to which a step still counts as the next sample (warm start).
+WARM_START_JITTER = 0.25
+
+
+@dataclass(slots=True)
+class Outcome:
+    """What a backend's solve returns to the skeleton.
+
+    Attributes
+    ----------
+    status : Status
+    iterations : int
+    message : str
+    cost : float
+    plan : Any
+        The solution in the backend's own form (kept as the warm start when accepted).
+    guess : Any
+        The fallback in the backend's own form: the previous plan shifted by one
+        sample (the feedforward when cold), inside the input bounds.
+    shift : ndarray or float
+        What was added to the measured state's angles to align them with the reference.
+    """
+
+    status: Status
+    iterations: int
+    message: str
+    cost: float
+    plan: Any
+    guess: Any
+    shift: Any
+
+
+class Backend(ABC):
+    """A solver behind :class:`MPCController`.
+
+    Class attributes
+    ----------------
+    options : OptionTable
+        Declared options (shared entries declared once; unknown keys and wrong
+        types rejected).
+    supports_prepare : bool
+        True when the backend has a preparation phase (:meth:`prepare`).
+
+    Instance attributes (every instance has all of them)
+    ----------------------------------------------------
+    problem : TrackingProblem
+    values : dict
+        The validated options.
+    solver_options : dict
+        Exactly what was handed to the underlying solver (for inspection).
+    """
+
+    options: ClassVar[OptionTable]
+    supports_prepare: ClassVar[bool] = False
+
+    def __init__(self, problem: TrackingProblem, values: Mapping[str, Any]) -> None:
+        self.problem = problem
+        self.values = dict(values)
+        self.solver_options: dict[str, Any] = {}
+
+    @abstractmethod
+    def reset(self) -> None:
+        """Forget the warm start (plan, multipliers)."""
+
+    @abstractmethod
+    def solve(self, x: np.ndarray, t: float, warm: bool) -> Outcome:
+        """Solve from measured state ``x`` at time ``t``; ``warm``: ``t`` follows the stored plan by one sample."""
+
+    @abstractmethod
+    def keep(self, plan: Any) -> None:
+        """Store ``plan`` (a solution or a guess of :meth:`solve`) as the plan to shift on the next step."""
+
+    @abstractmethod
+    def unpack(self, plan: Any) -> tuple[np.ndarray, np.ndarray]:
+        """``(x_pred (N + 1, nx), u_pred (N, nu))`` of a plan; fresh arrays."""
+
+    def bound_tolerance(self, plan: Any) -> np.ndarray:
+        """Largest excess over the input bounds (per input, in input units) taken as solver round-off."""
+        return 1e-8 * self.problem.torque_limit
+
+    def prepare(self, t: float, warm: bool) -> None:
+        """Preparation phase for time ``t`` (only backends with ``supports_prepare``)."""
+        raise NotImplementedError
+
+
+class MPCController:
+    """The step skeleton shared by :class:`mpc.NonlinearMPC` and :class:`mpc.LinearMPC`.
+
+    Parameters
+    ----------
+    backend_class : type of Backend
+    model : Robot
+    reference : Reference
+    config : MPCConfig, optional
+    options : mapping, optional
+        Options of the backend (its ``options`` table).
+    on_failure : {"fallback", "raise"}
+    owner : str
+        How option errors name the controller.
+
+    Attributes
+    ----------
+    name : str
+    problem : TrackingProblem
+    config : MPCConfig
+        The configuration resolved against the model (sizes checked, defaults filled in).
+    backend : Backend
+    options : dict
+        The validated options.
+    on_failure : str
+    failures : int
+        Failed solves since construction or the last :meth:`reset`.
+    """
+
+    name = "mpc"
+
+    def __init__(self, backend_class: type[Backend], model: Robot, reference: Reference,
+                 config: MPCConfig | None = None, options: Mapping[str, Any] | None = None,
+                 on_failure: str = "fallback", owner: str = "the controller") -> None:
+        config = MPCConfig() if config is None else config
+        values = backend_class.options.validate(options, owner)
+        if on_failure not in FAILURE_POLICIES:
+            raise ValueError(f"on_failure={on_failure!r}: expected one of {FAILURE_POLICIES}")
+        self.problem = TrackingProblem(model, reference, config)
+        self.config, self.on_failure, self.options = self.problem.config, on_failure, values
+        self.backend = backend_class(self.problem, values)
+        self._angles = self.problem.angle_indices
+        self._limit = self.problem.torque_limit
+        self._bounded = bool(np.any(np.isfinite(self._limit)))
+        self.failures = 0
+        self._t_prev: float | None = None
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the warm start (the next step starts from reference and feedforward) and the failure count."""
+        self.backend.reset()
+        self._t_prev = None
+        self.failures = 0
+
+    def _warm(self, t: float) -> bool:
+        """True when ``t`` is one sample after the stored plan (to a quarter sample of clock jitter)."""
+        return self._t_prev is not None and \
+            abs((t - self._t_prev) - self.config.dt) < WARM_START_JITTER * self.config.dt
+
+    def prepare(self, t: float) -> None:
+        """Preparation phase for time ``t`` before the measurement arrives (real-time iteration only)."""
+        if not self.backend.supports_prepare:
+            raise ValueError(f"prepare() is the preparation phase of the real-time iteration (solver='rti'); "
+                             f"{self.name} has none")
+        _, t = check_state(np.zeros(self.problem.nx), t, self.problem.nx)
+        self.backend.prepare(t, self._warm(t))
+
+    def step(self, x: np.ndarray, t: float) -> StepResult:
+        """Inputs to hold over [t, t + dt) for the measured state ``x``.
+
+        ``x`` may carry its angles in any 2 pi branch; the plan is unwrapped
+        against the reference and reported back in the branch of ``x``.
+        """
+        t_start = time.perf_counter()
+        x, t = check_state(x, t, self.problem.nx)
+        backend = self.backend
+        out = backend.solve(x, t, self._warm(t))
+        status, message = out.status, out.message
+        excess = 0.0
+        if status.ok:
+            x_pred, u_pred = backend.unpack(out.plan)
+            if self._bounded:
+                over = np.abs(u_pred) - self._limit
+                excess = float(over.max())
+                if excess > 0 and np.any(over.max(axis=0) > backend.bound_tolerance(out.plan)):
+                    status = Status.FAILED_FALLBACK
+                    message = f"{message}; inputs exceed the bound by {excess:.3g}"
+        if status.ok:
+            backend.keep(out.plan)
+            cost = out.cost
+        else:
+            self.failures += 1
+            if self.on_failure == "raise":
+                raise SolverFailure(f"{self.name} failed at t={t:.4f} s: {message}")
+            # The guess (shifted previous plan, else the feedforward) becomes the stored plan, so
+            # consecutive failures keep walking along the last good plan (its tail is the feedforward).
+            backend.keep(out.guess)
+            x_pred, u_pred = backend.unpack(out.guess)
+            cost = float("nan")
+            excess = float((np.abs(u_pred) - self._limit).max()) if self._bounded else 0.0
+        self._t_prev = t
+        if excess > 0:  # within the backend's tolerance (checked above): round-off, put on the bound
+            u_pred = np.clip(u_pred, -self._limit, self._limit)
+            message = f"{message}; inputs within {excess:.1e} of the bound put on it"
+        x_pred[:, self._angles] -= out.shift
+        return StepResult(u=u_pred[0].copy(), status=status, solve_time=time.perf_counter() - t_start,
+                          iterations=int(out.iterations), x_pred=x_pred, u_pred=u_pred, cost=float(cost), t=t,
+                          message=str(message), failures=self.failures)

@@ -1,0 +1,277 @@
+"""The real-time iteration backend: one Gauss-Newton QP per step, linearised at the shifted previous plan.
+
+Preparation (before the measurement): shift the previous plan, linearise the
+NLP of :class:`mpc.transcription.MultipleShooting` there (Gauss-Newton
+Hessian, exact for the least-squares cost) and, when the only inequalities are
+input bounds, factorise the QP by a Riccati recursion. Feedback (with the
+measurement): a forward sweep from the measured state; when its inputs leave
+their bounds (or state constraints exist), the general QP (CasADi ``conic``:
+qrqp, osqp, hpipm or daqp). :meth:`RTIBackend.prepare` runs the preparation
+alone; a step that was not prepared runs preparation, angle alignment and
+sweep in one call.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import casadi as ca
+import numpy as np
+
+from .base import Status
+from .casadi_tools import Buffered, compile_function
+from .controller import Backend, Outcome
+from .options import Option, OptionTable, merge_options
+from .problem import TrackingProblem
+from .transcription import MultipleShooting
+
+RTI_QP_SOLVERS = ("qrqp", "osqp", "hpipm", "daqp")
+#: KKT tolerance with which an RTI QP counts as solved (scaled variables).
+RTI_KKT_TOL = 1e-6
+
+#: Fixed options of each QP plugin (merged with the declared ones).
+_QP_PLUGIN_OPTIONS: dict[str, dict[str, Any]] = {
+    "qrqp": {"print_iter": False, "print_header": False},
+    "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-9, "eps_rel": 1e-9, "polish": True},
+             "warm_start_primal": True},
+    "hpipm": {"hpipm": {"mode": "balance"}},
+    "daqp": {},
+}
+
+
+class RTIBackend(Backend):
+    """Real-time iteration (see the module docstring)."""
+
+    options = OptionTable(
+        qp_solver=Option(str, "qrqp", "CasADi conic plugin for the QP when a bound is active or state "
+                         "constraints exist", choices=RTI_QP_SOLVERS),
+        max_qp_iter=Option(int, 1000, "iteration cap of the QP solver", minimum=1,
+                           target={"qrqp": "max_iter", "osqp": "osqp.max_iter", "hpipm": "hpipm.iter_max",
+                                   "daqp": "daqp.iter_limit"}),
+        codegen=Option(bool, False, "compile the preparation and feedback Functions to C (cached on disk)"),
+    )
+    supports_prepare = True
+
+    def __init__(self, problem: TrackingProblem, values: Mapping[str, Any]) -> None:
+        super().__init__(problem, values)
+        ms = self.transcription = MultipleShooting(problem)
+        lay, nx = ms.layout, problem.nx
+        self._nx, self._angles = nx, problem.angle_indices
+        angles = [int(i) for i in problem.angle_indices]
+        w_prev, t, cold = ca.SX.sym("w_prev", lay.nw), ca.SX.sym("t"), ca.SX.sym("cold")
+        X_ref, U_ff = problem.horizon_reference(t)
+        wbar = ms.guess(w_prev, X_ref, U_ff, cold)
+        wl = ca.SX.sym("w_lin", lay.nw)
+        ref = ca.SX.sym("ref", ms.p.shape[0])
+        r_l = ca.substitute(ms.r, ca.vertcat(ms.w, ms.p), ca.vertcat(wl, ref))
+        g_l = ca.substitute(ms.g, ca.vertcat(ms.w, ms.p), ca.vertcat(wl, ref))
+        fs_l = ca.substitute(ms.slack_cost, ms.w, wl) if lay.nslack else ca.SX(0)
+        Jr, Jg = ca.jacobian(r_l, wl), ca.jacobian(g_l, wl)
+        H = 2 * ca.mtimes(Jr.T, Jr)
+        q = 2 * ca.mtimes(Jr.T, r_l)
+        if lay.nslack:
+            Hs, qs = ca.hessian(fs_l, wl)
+            H, q = H + Hs, q + qs
+        lin = ca.Function("lin", [wl, ref], [H, q, Jg, g_l, ca.sumsqr(r_l) + fs_l])
+        Hb, qb, Ab, gb, fb = lin(wbar, ca.vertcat(ca.vec(X_ref), ca.vec(U_ff), t))
+        ref_angles = X_ref[angles, 0]
+        # With no state constraints the only inequalities are the input bounds: the
+        # equality-constrained QP is solved by a Riccati recursion in the preparation
+        # phase, as dw = M e0 + m in the error e0 = x_measured - x_lin,0. When that
+        # solution satisfies the bounds it is the QP's optimum (convex QP); else the
+        # feedback phase falls back to the general QP solver.
+        self.riccati = not lay.nslack and not np.isfinite(problem.config.wheel_speed_limit)
+        gains = self._riccati_gains(Hb, qb, Ab, gb) if self.riccati else ca.SX.zeros(1)
+        prep = ca.Function("rti_prep", [w_prev, t, cold], [wbar, Hb, qb, Ab, gb, fb, ref_angles, gains],
+                           ["w_prev", "t", "cold"],
+                           ["w_lin", "H", "q", "A", "g", "cost_lin", "reference_angles", "gains"])
+        self._H_sp, self._A_sp = Hb.sparsity(), Ab.sparsity()
+
+        qp_name = self.values["qp_solver"]
+        self.solver_options = merge_options({"error_on_fail": False}, _QP_PLUGIN_OPTIONS[qp_name],
+                                            self.options.solver_options(self.values, qp_name))
+        self._qp = ca.conic("rti_qp", qp_name, {"h": self._H_sp, "a": self._A_sp}, self.solver_options)
+
+        # Feedback: bounds from the measurement, the QP, and the new iterate, in one MX Function.
+        m_w = ca.MX.sym("w_lin", lay.nw)
+        m_H, m_A = ca.MX.sym("H", self._H_sp), ca.MX.sym("A", self._A_sp)
+        m_q, m_g = ca.MX.sym("q", lay.nw), ca.MX.sym("g", ms.lbg.size)
+        m_x = ca.MX.sym("x_meas", nx)
+        lbw, ubw = ca.MX(ca.DM(ms.lbw)), ca.MX(ca.DM(ms.ubw))
+        lo = ca.vertcat(m_x - m_w[:nx], (lbw - m_w)[nx:])
+        hi = ca.vertcat(m_x - m_w[:nx], (ubw - m_w)[nx:])
+        lba, uba = ca.DM(ms.lbg) - m_g, ca.DM(ms.ubg) - m_g
+        # No dual warm start: qrqp embedded in a Function failed with shifted multipliers in
+        # tests (it succeeds with the same multipliers called directly); cold duals are robust.
+        sol = self._qp(h=m_H, g=m_q, a=m_A, lba=lba, uba=uba, lbx=lo, ubx=hi)
+        # The QP's own stats are not reachable from inside a Function: check its KKT conditions here.
+        dw, Adw = sol["x"], ca.mtimes(m_A, sol["x"])
+        primal = ca.mmax(ca.vertcat(ca.fmax(0, lba - Adw), ca.fmax(0, Adw - uba),
+                                    ca.fmax(0, lo - dw), ca.fmax(0, dw - hi)))
+        dual = ca.norm_inf(ca.mtimes(m_H, dw) + m_q + ca.mtimes(m_A.T, sol["lam_a"]) + sol["lam_x"])
+        feedback = ca.Function("rti_feedback", [m_w, m_H, m_q, m_A, m_g, m_x],
+                               [m_w + dw, sol["cost"], primal, dual],
+                               ["w_lin", "H", "q", "A", "g", "x_meas"],
+                               ["w", "cost", "primal_residual", "dual_residual"])
+        sweep = self._build_sweep() if self.riccati else None
+        # A step that was not prepared beforehand: preparation, angle alignment and
+        # sweep in one call (one pass of CasADi's virtual machine, no Python in between).
+        whole = None
+        if self.riccati:
+            x_meas = ca.SX.sym("x_meas", nx)
+            outs = prep(w_prev, t, cold)
+            x_al = x_meas + problem.branch_shift(outs[6], x_meas[angles])
+            w, s_max, cost = sweep(outs[7], x_al, outs[0], outs[1], outs[2], outs[5])
+            whole = ca.Function("rti_step", [w_prev, t, cold, x_meas], [*outs, x_al, w, s_max, cost])
+        if self.values["codegen"]:
+            prep = compile_function(prep)
+            sweep = compile_function(sweep) if sweep is not None else None
+            whole = compile_function(whole) if whole is not None else None
+        self._prep = Buffered(prep)
+        self._feedback = Buffered(feedback)
+        self._sweep = Buffered(sweep) if sweep is not None else None
+        self._whole = Buffered(whole) if whole is not None else None
+        self.reset()
+
+    def _riccati_gains(self, H: ca.SX, q: ca.SX, A: ca.SX, g: ca.SX) -> ca.SX:
+        """Riccati recursion for the equality-constrained RTI QP: per stage (K, k, A, B, c), flattened.
+
+        The feedback is du_k = K_k dx_k + k_k along dx_{k+1} = A_k dx_k + B_k du_k + c_k.
+
+        The stage blocks are sliced out of the same H, q, J_g and g(w_lin) that the
+        general QP receives. Gap rows k: x_{k+1} - F(x_k, u_k), so
+        dx_{k+1} = A_k dx_k + B_k du_k + c_k with A_k = -dg/dx_k, B_k = -dg/du_k, c_k = -g_k.
+        """
+        ms = self.transcription
+        N, nx = ms.layout.N, ms.layout.nx
+        xi, si = ms.xi, ms.si
+        rows = [np.arange(k * nx, (k + 1) * nx) for k in range(N)]
+        Ak = [-A[rows[k], xi[k]] for k in range(N)]
+        Bk = [-A[rows[k], si[k]] for k in range(N)]
+        ck = [-g[rows[k]] for k in range(N)]
+        P, p = H[xi[N], xi[N]], q[xi[N]]
+        gains: list[tuple[ca.SX, ca.SX]] = []
+        for k in reversed(range(N)):
+            PA, PB = ca.mtimes(P, Ak[k]), ca.mtimes(P, Bk[k])  # shared products
+            Pc_p = ca.mtimes(P, ck[k]) + p
+            Qxx = H[xi[k], xi[k]] + ca.mtimes(Ak[k].T, PA)
+            Quu = H[si[k], si[k]] + ca.mtimes(Bk[k].T, PB)
+            Qux = H[si[k], xi[k]] + ca.mtimes(Bk[k].T, PA)
+            qx = q[xi[k]] + ca.mtimes(Ak[k].T, Pc_p)
+            qu = q[si[k]] + ca.mtimes(Bk[k].T, Pc_p)
+            sol = ca.mtimes(_inv_small(Quu), ca.horzcat(Qux, qu))
+            K, kff = -sol[:, :nx], -sol[:, nx]
+            gains.append((K, kff))
+            P = _symmetric_from_upper(Qxx + ca.mtimes(Qux.T, K))
+            p = qx + ca.mtimes(Qux.T, kff)
+        gains.reverse()
+        return ca.densify(ca.vertcat(*[ca.vertcat(ca.vec(ca.densify(gains[k][0])), ca.densify(gains[k][1]),
+                                                  ca.vec(ca.densify(Ak[k])), ca.vec(ca.densify(Bk[k])),
+                                                  ca.densify(ck[k])) for k in range(N)]))
+
+    def _build_sweep(self) -> ca.Function:
+        """Feedback phase of the Riccati path: forward sweep from the measured state.
+
+        ``(gains, x_meas, w_lin, H, q, cost_lin) -> (w, bound ratio, cost)``; the bound ratio is
+        max_i |s_i| / s_bound_i over the plan (<= 1: the sweep respects the input bounds).
+        """
+        ms, pr = self.transcription, self.problem
+        lay = ms.layout
+        N, nx, nu = lay.N, lay.nx, lay.nu
+        per = nu * nx + nu + nx * nx + nx * nu + nx
+        G, x_meas = ca.SX.sym("gains", per * N), ca.SX.sym("x_meas", nx)
+        wl, q, f_lin = ca.SX.sym("w_lin", lay.nw), ca.SX.sym("q", lay.nw), ca.SX.sym("cost_lin")
+        H = ca.SX.sym("H", self._H_sp)
+        dx = x_meas - wl[:nx]
+        dw: list[Any] = [None] * lay.nw
+        for k in range(N):
+            o = k * per
+            K = ca.reshape(G[o:o + nu * nx], nu, nx)
+            o += nu * nx
+            kff = G[o:o + nu]
+            o += nu
+            A = ca.reshape(G[o:o + nx * nx], nx, nx)
+            o += nx * nx
+            B = ca.reshape(G[o:o + nx * nu], nx, nu)
+            o += nx * nu
+            c = G[o:o + nx]
+            du = ca.mtimes(K, dx) + kff
+            for j, i in enumerate(ms.xi[k]):
+                dw[i] = dx[j]
+            for j, i in enumerate(ms.si[k]):
+                dw[i] = du[j]
+            dx = ca.mtimes(A, dx) + ca.mtimes(B, du) + c
+        for j, i in enumerate(ms.xi[N]):
+            dw[i] = dx[j]
+        dw_v = ca.vertcat(*dw)
+        w = wl + dw_v
+        s_abs = ca.fabs(w[ms.si.ravel()])
+        if not np.all(pr.s_bound == 1.0):  # per-input bounds in scaled units (1 / inf = 0: unbounded)
+            s_abs = s_abs * ca.DM(np.tile(1.0 / pr.s_bound, N))
+        ratio = ca.mmax(s_abs)
+        cost = f_lin + 0.5 * ca.mtimes([dw_v.T, H, dw_v]) + ca.dot(q, dw_v)
+        return ca.Function("rti_sweep", [G, x_meas, wl, H, q, f_lin], [w, ratio, cost],
+                           ["gains", "x_meas", "w_lin", "H", "q", "cost_lin"], ["w", "bound_ratio", "cost"])
+
+    # ------------------------------------------------------------------ stepping
+    def reset(self) -> None:
+        """Forget the previous plan and any prepared step."""
+        self._w_prev = np.zeros(self.transcription.layout.nw)
+        self._prepared: tuple[float, tuple] | None = None
+
+    def prepare(self, t: float, warm: bool) -> None:
+        """Shift and linearise for time ``t`` (and factorise, on the Riccati path)."""
+        self._prepared = (t, self._prep(self._w_prev, t, 0.0 if warm else 1.0))
+
+    def solve(self, x: np.ndarray, t: float, warm: bool) -> Outcome:
+        """Feedback phase from measured state ``x`` (running the preparation first when it was not)."""
+        swept = None
+        if self._whole is not None and (self._prepared is None or self._prepared[0] != t):
+            outs = self._whole(self._w_prev, t, 0.0 if warm else 1.0, x)
+            prepared, x_al, swept = outs[:8], outs[8], outs[9:]
+            shift = x_al[self._angles] - x[self._angles]
+        else:
+            if self._prepared is None or self._prepared[0] != t:
+                self.prepare(t, warm)
+            prepared = self._prepared[1]
+            x_al, shift = self.problem.align_angles(x, prepared[6])
+        self._prepared = None
+        wbar, H, q, A, g, f_lin, _angles, gains = prepared
+        if self._sweep is not None:
+            w, ratio, cost = self._sweep(gains, x_al, wbar, H, q, f_lin) if swept is None else swept
+            if ratio[0] <= 1.0 and np.isfinite(cost[0]):  # NaN fails both
+                return Outcome(Status.SOLVED, 1, "Riccati solution, input bounds inactive", float(cost[0]),
+                               w.copy(), wbar.copy(), shift)
+        w, cost, primal, dual = self._feedback(wbar, H, q, A, g, x_al)
+        finite = bool(np.all(np.isfinite(w)) and np.isfinite(primal[0]) and np.isfinite(dual[0]))
+        tol = RTI_KKT_TOL * (1.0 + float(np.abs(q).max()))
+        message = f"QP KKT residuals: primal {primal[0]:.2e}, dual {dual[0]:.2e}"
+        # The embedded QP cannot certify infeasibility to us, so a failed KKT check is a failure.
+        if not (finite and primal[0] <= RTI_KKT_TOL and dual[0] <= tol):
+            guess = wbar.copy()
+            return Outcome(Status.FAILED_FALLBACK, 1, message, np.nan, guess, guess, shift)
+        return Outcome(Status.SOLVED, 1, message, float(f_lin[0] + cost[0]), w.copy(), wbar.copy(), shift)
+
+    def keep(self, plan: Any) -> None:
+        """Store the plan to shift on the next step."""
+        self._w_prev = plan
+
+    def unpack(self, plan: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Predicted states and inputs of a plan."""
+        return self.transcription.unpack(plan)
+
+
+def _symmetric_from_upper(M: ca.SX) -> ca.SX:
+    """The symmetric matrix with the upper triangle of ``M`` (removes round-off asymmetry, no arithmetic)."""
+    n = M.shape[0]
+    return ca.vertcat(*[ca.horzcat(*[M[min(i, j), max(i, j)] for j in range(n)]) for i in range(n)])
+
+
+def _inv_small(A: ca.SX) -> ca.SX:
+    """Explicit inverse of a symbolic 1 x 1 or 2 x 2 matrix (cheaper than a symbolic QR)."""
+    if A.shape == (1, 1):
+        return 1 / A
+    if A.shape == (2, 2):
+        det = A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]
+        return ca.vertcat(ca.horzcat(A[1, 1], -A[0, 1]), ca.horzcat(-A[1, 0], A[0, 0])) / det
+    return ca.inv(A)

@@ -1,0 +1,170 @@
+"""Multiple shooting of the tracking problem: the NLP that the NLP and RTI backends share.
+
+Decision variables, stage by stage (the order structure-exploiting solvers
+need): w = [x_0, s_0, (slack_0), x_1, s_1, ..., x_N], with s = u / u_scale.
+Constraints: x_0 = x_measured (through its bounds), the gaps
+x_{k+1} - F(x_k, u_k) = 0 with the shared discrete map F, wheel-speed bounds
+on x_1..x_N, soft state bounds on x_0..x_{N-1}; |s| <= torque_limit / u_scale
+as simple bounds. The cost and the reference come from
+:class:`mpc.problem.TrackingProblem`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from .problem import TrackingProblem
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Index maps of the stage-wise decision vector."""
+
+    N: int
+    nx: int
+    nu: int
+    nslack: int
+
+    @property
+    def stage(self) -> int:
+        """Variables per stage: x_k, s_k and the slacks."""
+        return self.nx + self.nu + self.nslack
+
+    @property
+    def nw(self) -> int:
+        """Number of decision variables."""
+        return self.N * self.stage + self.nx
+
+    def x_index(self) -> np.ndarray:
+        """(N + 1, nx) positions of the states in w."""
+        return np.array([[k * self.stage + i for i in range(self.nx)] for k in range(self.N + 1)])
+
+    def s_index(self) -> np.ndarray:
+        """(N, nu) positions of the scaled inputs in w."""
+        return np.array([[k * self.stage + self.nx + i for i in range(self.nu)] for k in range(self.N)])
+
+    def slack_index(self, k: int) -> np.ndarray:
+        """Positions of stage k's slacks in w."""
+        return k * self.stage + self.nx + self.nu + np.arange(self.nslack)
+
+
+class MultipleShooting:
+    """The NLP min f(w, p) s.t. lbg <= g(w, p) <= ubg, lbw <= w <= ubw of a :class:`TrackingProblem`.
+
+    Attributes
+    ----------
+    layout : Layout
+    xi, si : ndarray
+        State and scaled-input positions in w (:meth:`Layout.x_index`, :meth:`Layout.s_index`).
+    w, p : casadi.SX
+        Decision variables and parameters p = [vec(X_ref), vec(U_ff), t].
+    r : casadi.SX
+        Least-squares residual (cost = |r|^2 + slack cost).
+    g, lbg, ubg, equality
+        Constraints (stage by stage: gap, then path constraints), their bounds
+        and which rows are equalities.
+    slack_cost, f : casadi.SX
+    lbw, ubw : ndarray
+        Simple bounds (x_0's are set to the measurement per step).
+    g_function : casadi.Function
+        ``(w, p) -> g``.
+    guess : casadi.Function
+        ``(w_prev, X_ref, U_ff, cold) -> w0``: cold = 1 gives the reference states and the
+        feedforward inside the bounds; cold = 0 the previous solution shifted by one sample
+        with the feedforward appended, the angles moved into the new reference's branch.
+    """
+
+    def __init__(self, problem: TrackingProblem) -> None:
+        self.problem = pr = problem
+        c = pr.config
+        N, nx, nu = c.horizon, pr.nx, pr.nu
+        lay = self.layout = Layout(N, nx, nu, len(pr.soft_indices))
+        self.xi, self.si = lay.x_index(), lay.s_index()
+        u_scale = ca.DM(pr.u_scale)
+        w = ca.SX.sym("w", lay.nw)
+        X_ref, U_ff = ca.SX.sym("X_ref", nx, N + 1), ca.SX.sym("U_ff", nu, N)
+        t = ca.SX.sym("t")
+        X = [w[self.xi[k]] for k in range(N + 1)]
+        S = [w[self.si[k]] for k in range(N)]
+        E = [w[lay.slack_index(k)] for k in range(N)] if lay.nslack else []
+
+        residuals, g, lbg, ubg, equality = [], [], [], [], []
+
+        def add(expr, lo, hi, eq):
+            g.append(expr)
+            lbg.extend(np.broadcast_to(lo, expr.shape[0]))
+            ubg.extend(np.broadcast_to(hi, expr.shape[0]))
+            equality.extend([eq] * expr.shape[0])
+
+        # Row order, stage by stage: gap_k, then the path constraints of stage k
+        # (the layout hpipm and fatrop detect). x_0 is fixed through its bounds.
+        slack_cost = 0
+        wlim = c.wheel_speed_limit
+        C = None if pr.wheel_matrix is None else ca.DM(pr.wheel_matrix)
+        lo_soft, hi_soft = pr.soft_lower, pr.soft_upper
+        for k in range(N):
+            add(X[k + 1] - pr.F(X[k], u_scale * S[k]), 0.0, 0.0, True)
+            if k > 0 and np.isfinite(wlim):
+                add(ca.mtimes(C, X[k]), -wlim, wlim, False)
+            if lay.nslack:
+                for j, i in enumerate(pr.soft_indices):
+                    if np.isfinite(lo_soft[i]):
+                        add(X[k][i] + E[k][j], lo_soft[i], np.inf, False)
+                    if np.isfinite(hi_soft[i]):
+                        add(X[k][i] - E[k][j], -np.inf, hi_soft[i], False)
+                slack_cost += c.soft_penalty * (ca.sumsqr(E[k]) + ca.sum1(E[k]))
+            residuals.append(pr.stage_residual(X[k], S[k], X_ref[:, k], U_ff[:, k]))
+        if np.isfinite(wlim):
+            add(ca.mtimes(C, X[N]), -wlim, wlim, False)
+        residuals.append(pr.terminal_residual(X[N], X_ref[:, N], t + N * c.dt))
+
+        self.w, self.p = w, ca.vertcat(ca.vec(X_ref), ca.vec(U_ff), t)
+        self.r, self.g = ca.vertcat(*residuals), ca.vertcat(*g)
+        self.slack_cost = slack_cost
+        self.f = ca.sumsqr(self.r) + slack_cost
+        self.lbg, self.ubg = np.array(lbg, float), np.array(ubg, float)
+        self.equality = equality
+        lbw, ubw = np.full(lay.nw, -np.inf), np.full(lay.nw, np.inf)
+        lbw[self.si], ubw[self.si] = -pr.s_bound, pr.s_bound
+        for k in range(N):
+            lbw[lay.slack_index(k)] = 0.0
+        self.lbw, self.ubw = lbw, ubw
+        self.g_function = ca.Function("constraints", [w, self.p], [self.g])
+        self.guess = self._build_guess()
+
+    def _build_guess(self) -> ca.Function:
+        pr, lay = self.problem, self.layout
+        N, nx, nu = lay.N, lay.nx, lay.nu
+        w_prev, cold = ca.SX.sym("w_prev", lay.nw), ca.SX.sym("cold")
+        X_ref, U_ff = ca.SX.sym("X_ref", nx, N + 1), ca.SX.sym("U_ff", nu, N)
+        scale, bound = ca.repmat(ca.DM(pr.u_scale), 1, N), ca.repmat(ca.DM(pr.s_bound), 1, N)
+        s_ff = ca.fmin(ca.fmax(U_ff / scale, -bound), bound)  # guess inside the bounds
+        Xp = [w_prev[self.xi[k]] for k in range(N + 1)]
+        Sp = [w_prev[self.si[k]] for k in range(N)]
+        X_shift = Xp[1:] + [pr.F(Xp[N], ca.DM(pr.u_scale) * s_ff[:, N - 1])]
+        S_shift = Sp[1:] + [s_ff[:, N - 1]]
+        angles = [int(i) for i in pr.angle_indices]
+        branch = pr.branch_shift(X_ref[angles, 0], X_shift[0][angles])
+        parts = []
+        for k in range(N + 1):
+            parts.append(ca.if_else(cold, X_ref[:, k], X_shift[k] + branch))
+            if k < N:
+                parts.append(ca.if_else(cold, s_ff[:, k], S_shift[k]))
+                if lay.nslack:
+                    parts.append(ca.SX.zeros(lay.nslack))
+        return ca.Function("guess", [w_prev, X_ref, U_ff, cold], [ca.vertcat(*parts)])
+
+    def feasible(self, w: np.ndarray, p: np.ndarray, x: np.ndarray, tol: float = 1e-6) -> bool:
+        """Input bounds, x_0 = x and every constraint (gaps, path) hold to ``tol``."""
+        nx = self.layout.nx
+        if np.any(np.abs(w[self.si]) > self.problem.s_bound) or np.abs(w[:nx] - x).max() > tol:
+            return False
+        g = np.asarray(self.g_function(w, p)).ravel()
+        return bool(np.all(g >= self.lbg - tol) and np.all(g <= self.ubg + tol))
+
+    def unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(x_pred (N + 1, nx), u_pred (N, nu))`` of a decision vector (fresh arrays, inputs unscaled)."""
+        return w[self.xi], w[self.si] * self.problem.u_scale
