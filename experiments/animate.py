@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from models.diffdrive import DiffDrive
+from models.robot import Robot
 
 from .plots import colour
 from .runner import ClosedLoopRecord
@@ -40,16 +40,23 @@ def robot_outline(pose: np.ndarray, track: float, wheel_radius: float) -> dict[s
     }
 
 
-def animate_run(record: ClosedLoopRecord, model: DiffDrive, path: Path, frames: int = 60, fps: int = 10,
+def robot_size(model: Robot) -> tuple[float, float]:
+    """Drawing size of a robot: (track width or wheelbase, wheel radius) in m from its parameters."""
+    params = getattr(model, "params", None)
+    size = getattr(params, "L", None) or getattr(params, "wheelbase", None) or 0.05
+    return float(size), float(getattr(params, "r", None) or 0.2 * size)
+
+
+def animate_run(record: ClosedLoopRecord, model: Robot, path: Path, frames: int = 60, fps: int = 10,
                 dpi: int = 64) -> Path:
     """Write a GIF of ``record`` to ``path`` (matplotlib PillowWriter).
 
     Parameters
     ----------
     record : ClosedLoopRecord
-    model : DiffDrive
+    model : Robot
         The controller's model (its size draws the robot and its
-        ``axle_from_state`` maps the predictions).
+        ``output_from_state`` maps the predictions to the output point).
     frames : int
         Number of frames; the run is subsampled evenly to keep the file small.
     fps : int
@@ -61,8 +68,8 @@ def animate_run(record: ClosedLoopRecord, model: DiffDrive, path: Path, frames: 
     if frames < 2:
         raise ValueError(f"frames must be at least 2; got {frames!r}")
     indices = np.unique(np.linspace(0, record.t.size - 1, frames).round().astype(int))
-    p = model.params
-    ref, axle = record.reference_axle, record.axle
+    size, wheel_radius = robot_size(model)
+    ref, axle = record.reference_output, record.output
     fig, ax = plt.subplots(figsize=(5.2, 5.6))
     ax.plot(ref[:, 0], ref[:, 1], "k--", lw=1, label="reference")
     trail, = ax.plot([], [], "-", color=colour(record.controller), lw=1.2, label=f"{record.controller} path")
@@ -80,10 +87,10 @@ def animate_run(record: ClosedLoopRecord, model: DiffDrive, path: Path, frames: 
     fig.subplots_adjust(left=0.14, right=0.97, top=0.94, bottom=0.2)
     title = ax.set_title("")
     has_predictions = record.predictions is not None and record.predictions[0].shape[0] > 1
-    to_axle = model.axle_from_state
+    to_axle = model.output_from_state
 
     def draw(k: int):
-        outline = robot_outline(axle[k], p.L, p.r)
+        outline = robot_outline(axle[k], size, wheel_radius)
         body.set_data(*outline["body"].T)
         heading.set_data(*outline["heading"].T)
         wheels[0].set_data(*outline["right_wheel"].T)

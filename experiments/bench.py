@@ -20,44 +20,24 @@ from pathlib import Path
 import numpy as np
 
 from models import diff_drive, figure_eight
-from mpc import MPCConfig, NonlinearMPC, TrackingProblem
+from mpc import MPCConfig, TrackingProblem
+from mpc.registry import VARIANTS, make_variant
 
 from .metrics import compute_metrics
-from .runner import run_closed_loop, sample_count, start_state
+from .runner import ClosedLoopRecord, run_closed_loop, sample_count, start_state
 from .scenarios import OFFSET
 
-#: Variant name -> (constructor kind, solver, options).
-VARIANTS = {
-    "ipopt": ("nmpc", "ipopt", {}),
-    "fatrop": ("nmpc", "fatrop", {}),
-    "sqp": ("nmpc", "sqp", {}),
-    "rti": ("nmpc", "rti", {}),
-    "rti-codegen": ("nmpc", "rti", {"codegen": True}),
-    "lmpc": ("lmpc", None, {}),
-}
 
-
-def make_variant(name: str, config: MPCConfig):
-    """Controller of benchmark variant ``name`` on the nominal model and the figure-eight."""
-    kind, solver, options = VARIANTS[name]
-    model, reference = diff_drive(), figure_eight()
-    if kind == "lmpc":
-        from mpc.linear import LinearMPC
-
-        return LinearMPC(model, reference, config)
-    return NonlinearMPC(model, reference, config, solver=solver, options=options)
-
-
-def closed_loop_cost(record, config: MPCConfig) -> float:
+def closed_loop_cost(record: ClosedLoopRecord, problem: TrackingProblem) -> float:
     """Sum over the run of the MPCs' own stage cost |x - x_ref|_Q^2 + |u - u_ff|_R^2.
 
     Evaluated with :attr:`mpc.TrackingProblem.stage_residual` (the same definition the
-    controllers optimise), the heading of x moved into the branch of x_ref.
+    controllers optimise), the angles of x moved into the branch of x_ref.
     """
-    problem = TrackingProblem(diff_drive(), figure_eight(), config)
     x = np.array(record.state[:-1])
     x_ref = np.asarray(record.reference_state[:-1])
-    x[:, 2] -= 2 * np.pi * np.round((x[:, 2] - x_ref[:, 2]) / (2 * np.pi))
+    a = problem.angle_indices
+    x[:, a] -= 2 * np.pi * np.round((x[:, a] - x_ref[:, a]) / (2 * np.pi))
     r = problem.stage_residual.map(record.steps)(x.T, (record.u_command / problem.u_scale).T, x_ref.T,
                                                  np.asarray(record.u_feedforward).T)
     return float(np.sum(np.square(np.asarray(r))))
@@ -70,14 +50,15 @@ def run_benchmark(variants: list[str], horizons: list[int], duration: float = 30
     rows = []
     for N in horizons:
         config = MPCConfig(horizon=N)
+        problem = TrackingProblem(model, reference, config)  # the cost every variant is scored with
         steps = sample_count(duration, config.dt)
         x0 = start_state(model, reference, OFFSET)
         for name in variants:
             t_build = time.perf_counter()
-            ctrl = make_variant(name, config)
+            ctrl = make_variant(name, model, reference, config)
             build_s = time.perf_counter() - t_build
             rec = run_closed_loop(ctrl, model, reference, steps, config.dt, x0=x0,
-                                  torque_limit=config.torque_limit, controller_label=name)
+                                  torque_limit=problem.torque_limit, controller_label=name)
             m = compute_metrics(rec)
             ms = 1e3 * np.asarray(rec.solve_time)
             rows.append({
@@ -85,7 +66,7 @@ def run_benchmark(variants: list[str], horizons: list[int], duration: float = 30
                 "median_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95)),
                 "max_ms": float(ms.max()), "iterations_median": float(np.median(rec.iterations)),
                 "failures": rec.failures, "rms_position_error_after_2s_m": m.rms_position_error_after_2s_m,
-                "max_abs_torque_nm": m.max_abs_torque_nm, "closed_loop_cost": closed_loop_cost(rec, config),
+                "max_abs_torque_nm": m.max_abs_torque_nm, "closed_loop_cost": closed_loop_cost(rec, problem),
                 "build_s": build_s,
             })
             if progress is not None:

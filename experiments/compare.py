@@ -23,22 +23,39 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from mpc.registry import make_controller
+
 from .animate import animate_run
 from .metrics import Metrics, compute_metrics, heading_error, position_error
 from .plots import plot_paths, plot_position_error, plot_solve_times, plot_torques
 from .runner import ClosedLoopRecord, ProgressCallback
-from .scenarios import Scenario, make_controller, run_scenario
+from .scenarios import Scenario, run_scenario
 
 SUMMARY_KEYS = (
     "controller", "scenario", "rms_position_error_m", "max_position_error_m", "final_position_error_m",
     "rms_position_error_after_2s_m", "rms_heading_error_rad", "control_effort", "max_abs_torque_nm",
     "bound_violations", "solve_time_median_ms", "solve_time_p95_ms", "solve_time_max_ms", "failures", "steps",
 )
+#: Columns of a trajectory CSV of the differential drive (:func:`trajectory_header` for any robot).
 TRAJECTORY_HEADER = (
     "t", "x_ref", "y_ref", "phi_ref", "x", "y", "phi", "v", "omega", "position_error", "heading_error",
     "x_meas", "y_meas", "phi_meas", "v_meas", "omega_meas", "tau_r_cmd", "tau_l_cmd", "tau_r", "tau_l",
-    "dist_r", "dist_l", "clipped", "status", "solve_time_ms", "iterations",
+    "dist_tau_r", "dist_tau_l", "clipped", "status", "solve_time_ms", "iterations",
 )
+
+
+def trajectory_header(record: ClosedLoopRecord) -> tuple[str, ...]:
+    """Columns of the trajectory CSV of ``record``, from its robot's labels.
+
+    Reference pose (x, y, heading of the output point), the output state, the
+    errors, the measured state (controller coordinates), commanded and applied
+    inputs, disturbances, then the step's status and cost.
+    """
+    states, inputs = record.state_labels, record.input_labels
+    pose = [states[i] for i in (*record.position_indices, record.heading_index)]
+    return ("t", *[f"{s}_ref" for s in pose], *states, "position_error", "heading_error",
+            *[f"{s}_meas" for s in states], *[f"{u}_cmd" for u in inputs], *inputs,
+            *[f"dist_{u}" for u in inputs], "clipped", "status", "solve_time_ms", "iterations")
 
 
 @dataclass(frozen=True)
@@ -70,10 +87,17 @@ class Run:
         row.update({k: m[k] for k in SUMMARY_KEYS[2:]})
         row.update({k: v for k, v in m.items() if k not in row})
         row.update({"controller_class": self.controller_class, "dt_s": self.record.dt,
-                    "duration_s": self.record.steps * self.record.dt, "torque_limit_nm": self.record.torque_limit,
-                    "torque_bound_nm": self.record.torque_bound, "seed": self.record.seed,
+                    "duration_s": self.record.steps * self.record.dt,
+                    "torque_limit_nm": _per_input(self.record.torque_limit),
+                    "torque_bound_nm": _per_input(self.record.torque_bound), "seed": self.record.seed,
                     "build_time_s": self.build_time_s, "run_time_s": self.run_time_s})
         return row
+
+
+def _per_input(values: np.ndarray) -> float | list[float]:
+    """One number when every input has the same value, else one per input."""
+    values = np.asarray(values, dtype=float)
+    return float(values[0]) if np.all(values == values[0]) else [float(v) for v in values]
 
 
 def run_comparison(
@@ -101,7 +125,7 @@ def run_comparison(
         for name in controllers:
             start = time.perf_counter()
             controller = make_controller(name, scenario.controller_model(), scenario.path(),
-                                         scenario.mpc_config(), nmpc_solver)
+                                         scenario.mpc_config(), solver=nmpc_solver if name == "nmpc" else None)
             built = time.perf_counter()
             record = run_scenario(scenario, controller, duration=duration, store_predictions=store_predictions,
                                   label=name,
@@ -159,21 +183,23 @@ def write_summary_csv(rows: Sequence[dict[str, object]], path: Path) -> Path:
 
 
 def write_trajectory(record: ClosedLoopRecord, path: Path) -> Path:
-    """The run sample by sample (:data:`TRAJECTORY_HEADER`); positions are axle-midpoint ones."""
+    """The run sample by sample (:func:`trajectory_header`); positions are the output point's."""
     pos, head = position_error(record), heading_error(record)
+    header = trajectory_header(record)
+    pose = [*record.position_indices, record.heading_index]
     path = Path(path)
     with path.open("w", newline="") as fh:
         writer = csv.writer(fh)
-        writer.writerow(TRAJECTORY_HEADER)
+        writer.writerow(header)
         for k in range(record.t.size):
-            row = [f"{record.t[k]:.6f}", *_g(record.reference_axle[k, :3]), *_g(record.axle[k]),
+            row = [f"{record.t[k]:.6f}", *_g(record.reference_output[k, pose]), *_g(record.output[k]),
                    f"{pos[k]:.9g}", f"{head[k]:.9g}"]
             if k < record.steps:
                 row += [*_g(record.measured[k]), *_g(record.u_command[k]), *_g(record.u_applied[k]),
                         *_g(record.disturbance[k]), int(record.clipped[k]), record.status[k].value,
                         f"{1e3 * record.solve_time[k]:.6g}", int(record.iterations[k])]
             else:
-                row += [""] * (len(TRAJECTORY_HEADER) - len(row))
+                row += [""] * (len(header) - len(row))
             writer.writerow(row)
     return path
 

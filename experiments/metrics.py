@@ -1,10 +1,12 @@
 """Figures of merit of a closed-loop run.
 
-Position error is the distance between the plant's axle midpoint and the
-axle-midpoint reference, ``|p_axle(t_k) - p_ref(t_k)|`` in m, at every sample
-t_0 .. t_K: the axle midpoint is the point the reference describes (the flat
-output), whatever coordinates the controller or the plant use. Heading error
-is ``phi(t_k) - phi_ref(t_k)`` wrapped to [-pi, pi).
+Position error is the distance between the plant's output point (the axle
+midpoint of a differential drive, the rear-axle midpoint of a car) and the
+reference, ``|p(t_k) - p_ref(t_k)|`` in m, at every sample t_0 .. t_K: the
+output point is the point the reference describes (the flat output), whatever
+coordinates the controller or the plant use. Heading error is
+``phi(t_k) - phi_ref(t_k)`` wrapped to [-pi, pi). The indices of position and
+heading come from the robot (recorded in the run).
 """
 
 from __future__ import annotations
@@ -38,10 +40,10 @@ class Metrics:
         Integral of |u|^2 dt of the commanded torques in N^2 m^2 s (exact for
         torques held over each sample).
     max_abs_torque_nm : float
-        Largest |commanded torque| on either wheel.
+        Largest |commanded input| over all inputs.
     bound_violations : int
-        Samples where a commanded torque exceeds the record's ``torque_bound``
-        by more than :data:`BOUND_TOLERANCE` (relative).
+        Samples where a commanded input exceeds its ``torque_bound`` by more
+        than :data:`BOUND_TOLERANCE` (relative).
     clipped_samples : int
         Samples where the plant's actuator clipped the command.
     solve_time_median_ms, solve_time_p95_ms, solve_time_max_ms : float
@@ -75,13 +77,15 @@ class Metrics:
 
 
 def position_error(record: ClosedLoopRecord) -> np.ndarray:
-    """Axle-midpoint position error (K + 1,) in m."""
-    return np.hypot(*(record.axle[:, :2] - record.reference_axle[:, :2]).T)
+    """Output-point position error (K + 1,) in m."""
+    idx = list(record.position_indices)
+    return np.hypot(*(record.output[:, idx] - record.reference_output[:, idx]).T)
 
 
 def heading_error(record: ClosedLoopRecord) -> np.ndarray:
     """Heading error (K + 1,) in rad, wrapped to [-pi, pi)."""
-    return wrap_angle(record.axle[:, 2] - record.reference_axle[:, 2])
+    h = record.heading_index
+    return wrap_angle(record.output[:, h] - record.reference_output[:, h])
 
 
 def compute_metrics(record: ClosedLoopRecord, settle_time: float = 2.0) -> Metrics:

@@ -37,66 +37,78 @@ def _title(records: Sequence[ClosedLoopRecord], what: str) -> str:
     return f"{what}: {', '.join(scenarios)}" if scenarios else what
 
 
-def plot_paths(records: Sequence[ClosedLoopRecord], path: Path) -> Path:
-    """Axle-midpoint paths of ``records`` over the (dashed) reference of the first."""
+def plot_paths(records: Sequence[ClosedLoopRecord], path: Path, output_name: str = "Axle-midpoint") -> Path:
+    """Output-point paths of ``records`` over the (dashed) reference of the first.
+
+    ``output_name`` names the point in the title (the differential drive's axle midpoint by default).
+    """
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6, 5.5))
-    ref = records[0].reference_axle
+    ref = records[0].reference_positions
     lo, hi = ref[:, :2].min(axis=0), ref[:, :2].max(axis=0)
     margin = 0.25 * (hi - lo).max() + 0.05
     lo, hi = lo - margin, hi + margin
     ax.plot(ref[:, 0], ref[:, 1], "k--", lw=1.2, label="reference", zorder=3)
     for i, rec in enumerate(records):
         c = colour(rec.controller, i)
-        leaves = bool(np.any((rec.axle[:, :2] < lo) | (rec.axle[:, :2] > hi)))
+        xy = rec.positions
+        leaves = bool(np.any((xy < lo) | (xy > hi)))
         label = rec.controller + (" (leaves the plot)" if leaves else "")
-        ax.plot(rec.axle[:, 0], rec.axle[:, 1], "-", color=c, lw=_width(i), label=label)
-        ax.plot(*rec.axle[0, :2], "o", color=c, ms=5)
+        ax.plot(xy[:, 0], xy[:, 1], "-", color=c, lw=_width(i), label=label)
+        ax.plot(*xy[0], "o", color=c, ms=5)
     ax.plot(*ref[0, :2], "kx", ms=7, label="reference start")
     ax.set(xlabel="x [m]", ylabel="y [m]", xlim=(lo[0], hi[0]), ylim=(lo[1], hi[1]), aspect="equal",
-           title=_title(records, "Axle-midpoint path (dots: start)"))
+           title=_title(records, f"{output_name} path (dots: start)"))
     ax.legend(loc="best", fontsize=8)
     ax.grid(alpha=0.3)
     return _save(fig, path)
 
 
-def plot_position_error(records: Sequence[ClosedLoopRecord], path: Path) -> Path:
-    """Axle-midpoint position error over time, log scale."""
+def plot_position_error(records: Sequence[ClosedLoopRecord], path: Path, output_name: str = "Axle-midpoint") -> Path:
+    """Output-point position error over time, log scale."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 3.8))
     for i, rec in enumerate(records):
         ax.semilogy(rec.t, np.maximum(position_error(rec), ERROR_FLOOR), color=colour(rec.controller, i),
                     lw=_width(i), label=rec.controller)
     ax.axvline(2.0, color="k", lw=0.8, ls=":", label="t = 2 s (metrics 'after 2 s')")
-    ax.set(xlabel="t [s]", ylabel="position error [m]", title=_title(records, "Axle-midpoint position error"))
+    ax.set(xlabel="t [s]", ylabel="position error [m]", title=_title(records, f"{output_name} position error"))
     ax.legend(loc="best", fontsize=8)
     ax.grid(alpha=0.3, which="both")
     return _save(fig, path)
 
 
 def plot_torques(records: Sequence[ClosedLoopRecord], path: Path) -> Path:
-    """Commanded wheel torques (held over each sample), feedforward and torque bounds."""
+    """Commanded inputs (held over each sample), one panel per input, with the feedforward and the bounds."""
     plt = _pyplot()
-    fig, axes = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
-    bounds = sorted({b for r in records for b in (r.torque_bound, r.torque_limit) if math.isfinite(b)})
-    for wheel, ax in enumerate(axes):
-        ff = records[0].u_feedforward[:, wheel]
+    labels = records[0].input_labels or tuple(f"u{i}" for i in range(records[0].u_command.shape[1]))
+    fig, axes = plt.subplots(len(labels), 1, figsize=(8, 2.75 * len(labels)), sharex=True, squeeze=False)
+    for j, ax in enumerate(axes[:, 0]):
+        ff = records[0].u_feedforward[:, j]
         ax.step(records[0].t[:-1], 1e3 * ff, where="post", color="k", lw=0.8, ls=":", label="feedforward")
         for i, rec in enumerate(records):
             label = rec.controller + (f" ({rec.clipped_samples} samples clipped)" if rec.clipped_samples else "")
-            ax.step(rec.t[:-1], 1e3 * rec.u_command[:, wheel], where="post", color=colour(rec.controller, i),
+            ax.step(rec.t[:-1], 1e3 * rec.u_command[:, j], where="post", color=colour(rec.controller, i),
                     lw=_width(i) * 0.8, label=label)
+        bounds = sorted({float(b[j]) for r in records for b in (r.torque_bound, r.torque_limit)
+                         if math.isfinite(b[j])})
         for b in bounds:
-            kind = "actuator limit" if any(b == r.torque_limit for r in records) else "controller bound"
+            kind = "actuator limit" if any(b == r.torque_limit[j] for r in records) else "controller bound"
             for sign in (1, -1):
                 ax.axhline(sign * 1e3 * b, color="r", lw=1.0, ls="--",
                            label=f"{kind} ±{1e3 * b:g} mN m" if sign == 1 else None)
-        ax.set_ylabel(["right", "left"][wheel] + r" wheel $\tau$ [mN m]")
+        ax.set_ylabel(_input_label(labels[j]))
         ax.grid(alpha=0.3)
-    axes[0].set_title(_title(records, "Commanded wheel torques"))
-    axes[0].legend(loc="upper right", fontsize=7, ncol=2)
-    axes[1].set_xlabel("t [s]")
+        ax.legend(loc="upper right", fontsize=7, ncol=2)
+    axes[0, 0].set_title(_title(records, "Commanded inputs"))
+    axes[-1, 0].set_xlabel("t [s]")
     return _save(fig, path)
+
+
+def _input_label(name: str) -> str:
+    """Axis label of an input: the wheels' torques by their side, others by name."""
+    wheels = {"tau_r": r"right wheel $\tau$", "tau_l": r"left wheel $\tau$"}
+    return f"{wheels.get(name, name)} [mN m]"
 
 
 def plot_solve_times(records: Sequence[ClosedLoopRecord], path: Path) -> Path:

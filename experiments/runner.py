@@ -2,16 +2,17 @@
 
 One sample k (t_k = k dt, k = 0..K-1):
 
-1. measure: the plant state x_k is mapped to the pose of its axle midpoint
-   (``plant_model.axle_from_state``), measurement noise is added to that pose
-   and speeds, and the result is mapped into the controller model's
-   coordinates (``controller_model.state_from_axle``). A plant whose mass
+1. measure: the plant state x_k is mapped to the state of its output point
+   (``plant_model.output_from_state``: the axle midpoint of a differential
+   drive, the rear-axle midpoint of a car), measurement noise is added to
+   that output state, and the result is mapped into the controller model's
+   coordinates (``controller_model.state_from_output``). A plant whose mass
    centre sits elsewhere (another d) is therefore measured through the axle
    midpoint, as a real pose sensor would;
 2. ``controller.step(y_k, t_k)`` returns the commanded torque (an exception
    raised by the controller propagates: nothing is swallowed);
-3. the actuator clips the command to the plant's torque limit (counted), a
-   wheel-torque disturbance is added, and the plant integrates one sample
+3. the actuator clips the command to the plant's torque limit (counted), an
+   input-torque disturbance is added, and the plant integrates one sample
    with that torque held (:class:`models.Plant`, CVODES by default).
 
 Random numbers (disturbance noise, measurement noise) are drawn up front from
@@ -27,11 +28,11 @@ from typing import Callable
 
 import numpy as np
 
-from models.diffdrive import DiffDrive
 from models.feedforward import sample_reference
 from models.integrate import Plant, check_vector
 from models.reference import Reference
-from mpc.base import NU, NX, Controller, Status
+from models.robot import Robot, check_controlled, torque_limits
+from mpc.base import Controller, Status
 
 #: Relative tolerance of the clip count: a command above the limit by less than
 #: this (a solver's own bound tolerance, e.g. IPOPT's 1e-8) is clipped but not counted.
@@ -43,29 +44,30 @@ ProgressCallback = Callable[[int, int], None]
 
 @dataclass(frozen=True)
 class TorqueDisturbance:
-    """Wheel-torque disturbance added to the applied torque (after the actuator limit).
+    """Input-torque disturbance added to the applied torque (after the actuator limit).
 
     Attributes
     ----------
     step : tuple of float
-        Constant torque [tau_r, tau_l] in N m added while ``start <= t < stop``.
+        Constant torque per input (e.g. [tau_r, tau_l] in N m) added while
+        ``start <= t < stop``; empty: none.
     start, stop : float
         Window of the step in s.
     noise_std : float
-        Standard deviation in N m of white torque noise on each wheel, drawn
-        once per sample and held over it (0: none).
+        Standard deviation of white torque noise on each input, drawn once
+        per sample and held over it (0: none).
     """
 
-    step: tuple[float, float] = (0.0, 0.0)
+    step: tuple[float, ...] = ()
     start: float = 0.0
     stop: float = 0.0
     noise_std: float = 0.0
 
     def __post_init__(self) -> None:
         step = np.asarray(self.step, dtype=float)
-        if step.shape != (NU,) or not np.all(np.isfinite(step)):
-            raise ValueError(f"TorqueDisturbance.step must be two finite torques in N m; got {self.step!r}")
-        object.__setattr__(self, "step", (float(step[0]), float(step[1])))
+        if step.ndim != 1 or not np.all(np.isfinite(step)):
+            raise ValueError(f"TorqueDisturbance.step must be finite torques, one per input; got {self.step!r}")
+        object.__setattr__(self, "step", tuple(float(v) for v in step))
         for name in ("start", "stop"):
             if not math.isfinite(getattr(self, name)):
                 raise ValueError(f"TorqueDisturbance.{name} must be finite; got {getattr(self, name)!r}")
@@ -73,28 +75,31 @@ class TorqueDisturbance:
             raise ValueError(f"TorqueDisturbance window must have start <= stop; got ({self.start}, {self.stop})")
         _non_negative("TorqueDisturbance.noise_std", self.noise_std)
 
-    def sample(self, times: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """Disturbance torques (K, 2) held over [t_k, t_k + dt) for ``times`` (K,)."""
+    def sample(self, times: np.ndarray, rng: np.random.Generator, nu: int) -> np.ndarray:
+        """Disturbance torques (K, nu) held over [t_k, t_k + dt) for ``times`` (K,)."""
+        if self.step and len(self.step) != nu:
+            raise ValueError(f"TorqueDisturbance.step has {len(self.step)} entries for a model with {nu} inputs")
         times = np.asarray(times, dtype=float)
         on = (times >= self.start) & (times < self.stop)
-        out = np.outer(on, self.step)
-        noise = rng.standard_normal((times.size, NU))
+        out = np.outer(on, self.step if self.step else np.zeros(nu))
+        noise = rng.standard_normal((times.size, nu))
         return out + self.noise_std * noise
 
 
 @dataclass(frozen=True)
 class MeasurementNoise:
-    """White Gaussian noise on the measured axle-midpoint pose and speeds.
+    """White Gaussian noise on the measured output state (pose and speeds of the output point).
 
     Attributes
     ----------
     position_std : float
-        Standard deviation in m of the noise on x and y.
+        Standard deviation in m of the noise on the output point's x and y.
     heading_std : float
-        Standard deviation in rad of the noise on the heading.
+        Standard deviation in rad of the noise on the other coordinates (the
+        heading; for a car also the steering angle).
     speed_relative_std : float
-        Standard deviation of the noise on v and omega relative to their true
-        values (0.01: 1 % of the current speed and yaw rate).
+        Standard deviation of the noise on the pseudo-velocities relative to
+        their true values (0.01: 1 % of the current speed and yaw rate).
     """
 
     position_std: float = 0.0
@@ -105,12 +110,12 @@ class MeasurementNoise:
         for name in ("position_std", "heading_std", "speed_relative_std"):
             _non_negative(f"MeasurementNoise.{name}", getattr(self, name))
 
-    def apply(self, axle_state: np.ndarray, standard_normal: np.ndarray) -> np.ndarray:
-        """Noisy copy of ``axle_state`` (5,) given five standard normal draws."""
-        scale = np.array([self.position_std, self.position_std, self.heading_std,
-                          self.speed_relative_std * abs(axle_state[3]),
-                          self.speed_relative_std * abs(axle_state[4])])
-        return axle_state + scale * standard_normal
+    def apply(self, output_state: np.ndarray, standard_normal: np.ndarray, model: Robot) -> np.ndarray:
+        """Noisy copy of ``output_state`` (nx,) of ``model`` given nx standard normal draws."""
+        scale = np.full(model.nx, self.heading_std)
+        scale[list(model.position_indices)] = self.position_std
+        scale[model.nq:] = self.speed_relative_std * np.abs(output_state[model.nq:])
+        return output_state + scale * standard_normal
 
 
 @dataclass(frozen=True)
@@ -129,40 +134,47 @@ class ClosedLoopRecord:
         Sample time in s.
     t : ndarray (K + 1,)
         t_k = k dt.
-    state : ndarray (K + 1, 5)
+    state : ndarray (K + 1, nx)
         Plant states in the plant model's coordinates.
-    axle : ndarray (K + 1, 5)
-        Plant axle-midpoint states [x, y, phi, v, omega] (heading continuous).
-    reference_axle : ndarray (K + 1, 5)
-        Axle-midpoint reference [x_r, y_r, phi_r, v_r, omega_r] (heading continuous).
-    reference_state : ndarray (K + 1, 5)
+    output : ndarray (K + 1, nx)
+        Plant output-point states (the differential drive's axle midpoint
+        [x, y, phi, v, omega]), heading continuous; also ``axle``.
+    reference_output : ndarray (K + 1, nx)
+        Output-point reference (heading continuous); also ``reference_axle``.
+    reference_state : ndarray (K + 1, nx)
         Reference state in the controller model's coordinates.
-    measured : ndarray (K, 5)
+    measured : ndarray (K, nx)
         What the controller was given, in its model's coordinates.
-    u_command : ndarray (K, 2)
-        Torques returned by the controller in N m.
-    u_applied : ndarray (K, 2)
-        Torques after the actuator limit (before the disturbance) in N m.
-    disturbance : ndarray (K, 2)
-        Disturbance torques added at the wheels in N m.
-    u_feedforward : ndarray (K, 2)
+    u_command : ndarray (K, nu)
+        Inputs returned by the controller (N m).
+    u_applied : ndarray (K, nu)
+        Inputs after the actuator limit (before the disturbance).
+    disturbance : ndarray (K, nu)
+        Disturbance torques added to the inputs.
+    u_feedforward : ndarray (K, nu)
         Held-sample feedforward of the controller model along the reference.
     clipped : ndarray (K,) of bool
-        Samples where the actuator clipped at least one wheel (by more than
+        Samples where the actuator clipped at least one input (by more than
         :data:`CLIP_TOLERANCE` of the limit).
     status : tuple of Status (K,)
     solve_time : ndarray (K,)
         Wall-clock seconds of each ``step`` call.
     iterations : ndarray (K,) of int
     cost : ndarray (K,)
-    torque_limit : float
-        The plant's actuator limit in N m (inf: none).
-    torque_bound : float
-        The bound the commanded torques are checked against (the controllers'
-        configured limit).
+    torque_limit : ndarray (nu,)
+        The plant's actuator limits (inf: none).
+    torque_bound : ndarray (nu,)
+        The bounds the commanded inputs are checked against (the controllers'
+        configured limits).
     predictions : tuple of ndarray or None
         ``x_pred`` of every step (controller coordinates) when requested.
     seed : int
+    position_indices : tuple of int
+        Where the output point's (x, y) sit in ``output``.
+    heading_index : int
+        Where its heading sits.
+    input_labels, state_labels : tuple of str
+        Names of the inputs and states (the plant model's).
     """
 
     controller: str
@@ -170,8 +182,8 @@ class ClosedLoopRecord:
     dt: float
     t: np.ndarray
     state: np.ndarray
-    axle: np.ndarray
-    reference_axle: np.ndarray
+    output: np.ndarray
+    reference_output: np.ndarray
     reference_state: np.ndarray
     measured: np.ndarray
     u_command: np.ndarray
@@ -183,10 +195,34 @@ class ClosedLoopRecord:
     solve_time: np.ndarray
     iterations: np.ndarray
     cost: np.ndarray
-    torque_limit: float
-    torque_bound: float
+    torque_limit: np.ndarray
+    torque_bound: np.ndarray
     predictions: tuple[np.ndarray, ...] | None = None
     seed: int = 0
+    position_indices: tuple[int, int] = (0, 1)
+    heading_index: int = 2
+    input_labels: tuple[str, ...] = ()
+    state_labels: tuple[str, ...] = ()
+
+    @property
+    def positions(self) -> np.ndarray:
+        """(K + 1, 2) output-point positions."""
+        return self.output[:, list(self.position_indices)]
+
+    @property
+    def reference_positions(self) -> np.ndarray:
+        """(K + 1, 2) reference positions."""
+        return self.reference_output[:, list(self.position_indices)]
+
+    @property
+    def axle(self) -> np.ndarray:
+        """The output-point states (the differential drive's axle midpoint)."""
+        return self.output
+
+    @property
+    def reference_axle(self) -> np.ndarray:
+        """The output-point reference (the differential drive's axle midpoint)."""
+        return self.reference_output
 
     @property
     def steps(self) -> int:
@@ -204,20 +240,22 @@ class ClosedLoopRecord:
         return sum(not s.ok for s in self.status)
 
 
-def start_state(model: DiffDrive, reference: Reference, offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
+def start_state(model: Robot, reference: Reference, offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
                 t0: float = 0.0) -> np.ndarray:
-    """State of ``model`` whose axle midpoint is on the reference at ``t0``, shifted by ``offset``.
+    """State of ``model`` whose output point is on the reference at ``t0``, its pose shifted by ``offset``.
 
     Parameters
     ----------
     offset : (dx, dy, dphi)
-        Offset of the axle-midpoint pose in m, m, rad (world frame); the speeds
-        are the reference speeds.
+        Offset of the output point's pose (for the differential drive the axle
+        midpoint, not the mass centre) in m, m, rad (world frame); the other
+        states are the reference's.
     """
+    model = check_controlled(model)
     offset_arr = check_vector("offset", offset, 3)
-    axle = reference.sample([t0])[0, :NX].copy()
-    axle[:3] += offset_arr
-    return np.asarray(model.state_from_axle(axle)).ravel()
+    output = sample_reference(model, reference, [t0]).output[0].copy()
+    output[[*model.position_indices, model.heading_index]] += offset_arr
+    return np.asarray(model.state_from_output(output)).ravel()
 
 
 def sample_count(duration: float, dt: float) -> int:
@@ -232,16 +270,16 @@ def sample_count(duration: float, dt: float) -> int:
 
 def run_closed_loop(
     controller: Controller,
-    plant_model: DiffDrive,
+    plant_model: Robot,
     reference: Reference,
     steps: int,
     dt: float,
     *,
-    controller_model: DiffDrive | None = None,
+    controller_model: Robot | None = None,
     x0: np.ndarray | None = None,
     plant_method: str = "cvodes",
-    torque_limit: float = math.inf,
-    torque_bound: float | None = None,
+    torque_limit: float | np.ndarray = math.inf,
+    torque_bound: float | np.ndarray | None = None,
     disturbance: TorqueDisturbance | None = None,
     noise: MeasurementNoise | None = None,
     seed: int = 0,
@@ -258,25 +296,26 @@ def run_closed_loop(
     ----------
     controller : Controller
         Anything with ``step(x, t) -> StepResult`` and ``reset()``.
-    plant_model : DiffDrive
+    plant_model : Robot
         The plant: the model with its own (possibly wrong) parameters.
     reference : Reference
-        Axle-midpoint reference.
+        Path of the output point.
     steps : int
         Number of samples K (>= 1); t_k = k dt.
     dt : float
-        Sample time in s; each commanded torque is held over one sample.
-    controller_model : DiffDrive, optional
-        Coordinates the controller measures in (default: ``plant_model``).
-    x0 : array (5,), optional
-        Initial plant state (default: axle midpoint on the reference at t = 0,
+        Sample time in s; each commanded input is held over one sample.
+    controller_model : Robot, optional
+        Coordinates the controller measures in (default: ``plant_model``); the
+        same robot (sizes) as the plant.
+    x0 : array (nx,), optional
+        Initial plant state (default: output point on the reference at t = 0,
         :func:`start_state`).
     plant_method : {"cvodes", "rk4", "euler"}
         Integrator of :class:`models.Plant`.
-    torque_limit : float
-        Actuator limit in N m: applied torques are clipped to +-torque_limit.
-    torque_bound : float, optional
-        Bound recorded for the metrics' violation count (default: ``torque_limit``).
+    torque_limit : float or array (nu,)
+        Actuator limits: applied inputs are clipped to +-torque_limit (inf: none).
+    torque_bound : float or array (nu,), optional
+        Bounds recorded for the metrics' violation count (default: ``torque_limit``).
     disturbance : TorqueDisturbance, optional
     noise : MeasurementNoise, optional
     seed : int
@@ -297,30 +336,36 @@ def run_closed_loop(
     -------
     ClosedLoopRecord
     """
+    plant_model = check_controlled(plant_model, "plant_model")
+    controller_model = plant_model if controller_model is None else check_controlled(controller_model,
+                                                                                     "controller_model")
+    nx, nu = plant_model.nx, plant_model.nu
+    if (controller_model.nx, controller_model.nu) != (nx, nu):
+        raise ValueError(f"controller_model {controller_model.name!r} (nx = {controller_model.nx}, nu = "
+                         f"{controller_model.nu}) is not the plant's robot {plant_model.name!r} (nx = {nx}, nu = {nu})")
     if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
         raise ValueError(f"steps must be a positive integer; got {steps!r}")
-    if not (isinstance(torque_limit, (int, float)) and not math.isnan(torque_limit) and torque_limit > 0):
-        raise ValueError(f"torque_limit must be a positive number in N m (inf: none); got {torque_limit!r}")
+    limit = torque_limits("torque_limit", torque_limit, nu)
+    bound = limit if torque_bound is None else torque_limits("torque_bound", torque_bound, nu)
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
         raise ValueError(f"seed must be an integer; got {seed!r}")
     config_dt = getattr(getattr(controller, "config", None), "dt", None)
     if config_dt is not None and abs(config_dt - dt) > 1e-12 * max(1.0, dt):
         raise ValueError(f"dt={dt!r} differs from the controller's config.dt={config_dt!r}: "
                          "the controller holds each torque over its own sample time")
-    controller_model = plant_model if controller_model is None else controller_model
     plant = Plant(plant_model, dt, method=plant_method)
     times = np.arange(steps + 1) * float(dt)
-    x = start_state(plant_model, reference) if x0 is None else check_vector("x0", x0, NX)
+    x = start_state(plant_model, reference) if x0 is None else check_vector("x0", x0, nx)
 
     disturbance_rng, noise_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(2))
-    disturbances = (np.zeros((steps, NU)) if disturbance is None
-                    else disturbance.sample(times[:-1], disturbance_rng))
-    noise_draws = noise_rng.standard_normal((steps, NX))
+    disturbances = (np.zeros((steps, nu)) if disturbance is None
+                    else disturbance.sample(times[:-1], disturbance_rng, nu))
+    noise_draws = noise_rng.standard_normal((steps, nx))
 
-    states = np.empty((steps + 1, NX))
-    measured = np.empty((steps, NX))
-    u_command = np.empty((steps, NU))
-    u_applied = np.empty((steps, NU))
+    states = np.empty((steps + 1, nx))
+    measured = np.empty((steps, nx))
+    u_command = np.empty((steps, nu))
+    u_applied = np.empty((steps, nu))
     solve_time, cost = np.empty(steps), np.empty(steps)
     iterations = np.empty(steps, dtype=int)
     statuses: list[Status] = []
@@ -328,15 +373,16 @@ def run_closed_loop(
     states[0] = x
     if reset:
         controller.reset()
+    to_output, from_output = plant_model.output_from_state, controller_model.state_from_output
     for k in range(steps):
-        axle = np.asarray(plant_model.axle_from_state(x)).ravel()
+        output = np.asarray(to_output(x)).ravel()
         if noise is not None:
-            axle = noise.apply(axle, noise_draws[k])
-        y = np.asarray(controller_model.state_from_axle(axle)).ravel()
+            output = noise.apply(output, noise_draws[k], plant_model)
+        y = np.asarray(from_output(output)).ravel()
         result = controller.step(y, float(times[k]))
-        u = np.asarray(result.u, dtype=float).reshape(NU)
+        u = np.asarray(result.u, dtype=float).reshape(nu)
         measured[k], u_command[k] = y, u
-        u_applied[k] = np.clip(u, -torque_limit, torque_limit)
+        u_applied[k] = np.clip(u, -limit, limit)
         statuses.append(result.status)
         solve_time[k], iterations[k], cost[k] = result.solve_time, result.iterations, result.cost
         if store_predictions:
@@ -346,17 +392,19 @@ def run_closed_loop(
         if progress is not None:
             progress(k + 1, steps)
 
-    axle_states = np.asarray(plant_model.axle_from_state.map(steps + 1)(states.T)).T
+    outputs = np.asarray(to_output.map(steps + 1)(states.T)).T
     ref = sample_reference(controller_model, reference, times, mode=reference_mode, zoh_dt=float(dt))
-    clipped = np.any(np.abs(u_command) > torque_limit * (1 + CLIP_TOLERANCE), axis=1)
+    clipped = np.any(np.abs(u_command) > limit * (1 + CLIP_TOLERANCE), axis=1)
     record = ClosedLoopRecord(
         controller=controller_label if controller_label is not None else str(getattr(controller, "name", "")),
-        scenario=scenario_label, dt=float(dt), t=times, state=states, axle=axle_states,
-        reference_axle=ref.axle, reference_state=ref.state, measured=measured, u_command=u_command,
+        scenario=scenario_label, dt=float(dt), t=times, state=states, output=outputs,
+        reference_output=ref.output, reference_state=ref.state, measured=measured, u_command=u_command,
         u_applied=u_applied, disturbance=disturbances, u_feedforward=ref.torque[:-1], clipped=clipped,
         status=tuple(statuses), solve_time=solve_time, iterations=iterations, cost=cost,
-        torque_limit=float(torque_limit), torque_bound=float(torque_limit if torque_bound is None else torque_bound),
+        torque_limit=np.array(limit), torque_bound=np.array(bound),
         predictions=tuple(predictions) if store_predictions else None, seed=int(seed),
+        position_indices=plant_model.position_indices, heading_index=plant_model.heading_index,
+        input_labels=plant_model.input_labels, state_labels=plant_model.state_labels,
     )
     for value in vars(record).values():
         if isinstance(value, np.ndarray):

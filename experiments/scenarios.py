@@ -32,7 +32,9 @@ from models.diffdrive import COORDINATES, DiffDrive, DiffDriveParams, diff_drive
 from models.feedforward import sample_reference
 from models.integrate import PLANT_METHODS
 from models.reference import REFERENCES, Reference
-from mpc import Controller, LinearMPC, MPCConfig, NonlinearMPC, OpenLoop
+from mpc import Controller, MPCConfig
+from mpc.registry import CONTROLLERS as REGISTRY
+from mpc.registry import make_controller
 
 from .runner import (
     ClosedLoopRecord,
@@ -44,8 +46,8 @@ from .runner import (
     start_state,
 )
 
-#: Controller names accepted by :func:`make_controller` (and the CLI).
-CONTROLLERS = ("open_loop", "nmpc", "lmpc")
+#: Controller names of the registry (:data:`mpc.registry.CONTROLLERS`), accepted by the CLI.
+CONTROLLERS = tuple(REGISTRY)
 
 OFFSET = (0.05, -0.05, 0.2)
 
@@ -81,9 +83,9 @@ class Scenario:
     torque_limit : float
         Actuator limit in N m (inf: none). When finite the controllers get the
         same bound unless ``mpc`` says otherwise.
-    disturbance_step : (float, float)
-        Step torque on [right, left] wheel as a fraction of the peak
-        feedforward torque, active for ``disturbance_window``.
+    disturbance_step : tuple of float
+        Step torque on each input ([right, left] wheel) as a fraction of the
+        peak feedforward torque, active for ``disturbance_window``.
     disturbance_window : (float, float)
         Start and stop of the step in s.
     disturbance_noise : float
@@ -111,7 +113,7 @@ class Scenario:
     plant_method: str = "cvodes"
     initial_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
     torque_limit: float = math.inf
-    disturbance_step: tuple[float, float] = (0.0, 0.0)
+    disturbance_step: tuple[float, ...] = (0.0, 0.0)
     disturbance_window: tuple[float, float] = (0.0, 0.0)
     disturbance_noise: float = 0.0
     noise_position: float = 0.0
@@ -141,7 +143,8 @@ class Scenario:
         if self.plant_method not in PLANT_METHODS:
             raise ValueError(f"Scenario.plant_method={self.plant_method!r}: expected one of {PLANT_METHODS}")
         object.__setattr__(self, "initial_offset", _floats("initial_offset", self.initial_offset, 3))
-        object.__setattr__(self, "disturbance_step", _floats("disturbance_step", self.disturbance_step, 2))
+        object.__setattr__(self, "disturbance_step", _floats("disturbance_step", self.disturbance_step,
+                                                             len(np.atleast_1d(self.disturbance_step))))
         object.__setattr__(self, "disturbance_window", _floats("disturbance_window", self.disturbance_window, 2))
         if not (isinstance(self.torque_limit, (int, float)) and self.torque_limit > 0):
             raise ValueError(f"Scenario.torque_limit must be a positive number in N m (inf: none); "
@@ -196,9 +199,10 @@ class Scenario:
     def torque_disturbance(self, peak_torque: float) -> TorqueDisturbance | None:
         """The wheel-torque disturbance for a peak feedforward torque (None when there is none)."""
         start, stop = self.disturbance_window
-        dist = TorqueDisturbance(step=(peak_torque * self.disturbance_step[0], peak_torque * self.disturbance_step[1]),
+        dist = TorqueDisturbance(step=tuple(peak_torque * s for s in self.disturbance_step),
                                  start=start, stop=stop, noise_std=peak_torque * self.disturbance_noise)
-        return None if dist == TorqueDisturbance(start=start, stop=stop) else dist
+        quiet = not any(dist.step) and dist.noise_std == 0
+        return None if quiet else dist
 
     def measurement_noise(self) -> MeasurementNoise | None:
         """The measurement noise (None when there is none)."""
@@ -229,18 +233,6 @@ SCENARIOS: dict[str, Scenario] = {
                  initial_offset=OFFSET, torque_limit=1.0e-3),
     )
 }
-
-
-def make_controller(name: str, model: DiffDrive, reference: Reference, config: MPCConfig,
-                    nmpc_solver: str = "ipopt") -> Controller:
-    """Build the controller called ``name`` (one of :data:`CONTROLLERS`)."""
-    if name == "open_loop":
-        return OpenLoop(model, reference, config)
-    if name == "nmpc":
-        return NonlinearMPC(model, reference, config, solver=nmpc_solver)
-    if name == "lmpc":
-        return LinearMPC(model, reference, config)
-    raise ValueError(f"controller={name!r}: expected one of {CONTROLLERS}")
 
 
 def run_scenario(
@@ -278,7 +270,8 @@ def run_scenario(
     config = scenario.mpc_config()
     if isinstance(controller, str):
         label = controller if label is None else label
-        controller = make_controller(controller, model, reference, config, nmpc_solver)
+        controller = make_controller(controller, model, reference, config,
+                                     solver=nmpc_solver if controller == "nmpc" else None)
     elif label is None:
         label = str(getattr(controller, "name", type(controller).__name__))
     plant_model = scenario.plant_model()

@@ -95,7 +95,7 @@ class CarParams:
             value = getattr(self, f.name)
             label = f"CarParams.{f.name} ({names[f.name]})"
             if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-                raise ValueError(f"{label} must be a number; got {value!r}")
+                raise ValueError(f"{label} must be a number; got {value!r}")  # noqa: TRY004 (as DiffDriveParams)
             if not math.isfinite(value):
                 raise ValueError(f"{label} must be finite; got {value!r}")
             if f.name == "steering_damping" and value < 0:
@@ -149,7 +149,7 @@ def car_mechanics(params: CarParams | None = None) -> CarMechanics:
     """Lagrangian, input map, dissipation, constraints and kinematics of the car (see the module docstring)."""
     params = CarParams() if params is None else params
     if not isinstance(params, CarParams):
-        raise ValueError(f"params must be a CarParams; got {type(params).__name__}")
+        raise TypeError(f"params must be a CarParams; got {type(params).__name__}")
     m, J, Js, l, b, r, c = (params.m, params.J, params.Js, params.wheelbase, params.b, params.r,
                             params.steering_damping)
     q = ca.vertcat(*(ca.SX.sym(name) for name in ("x", "y", "phi", "delta")))
@@ -225,7 +225,7 @@ def car_like(params: CarParams | None = None) -> CarLike:
     """
     params = CarParams() if params is None else params
     if not isinstance(params, CarParams):
-        raise ValueError(f"params must be a CarParams; got {type(params).__name__}")
+        raise TypeError(f"params must be a CarParams; got {type(params).__name__}")
     mech = car_mechanics(params)
     base = reduce_lagrangian(
         mech.q,
@@ -251,5 +251,5 @@ def car_like(params: CarParams | None = None) -> CarLike:
     )  # type: ignore[return-value]
 
 
-__all__ = ["CarLike", "CarMechanics", "CarParams", "DEFAULT_MAX_STEER", "DEFAULT_Q", "DEFAULT_R",
-           "DEFAULT_TORQUE_LIMIT", "car_flatness", "car_like", "car_mechanics", "time_derivative"]
+__all__ = ["DEFAULT_MAX_STEER", "DEFAULT_Q", "DEFAULT_R", "DEFAULT_TORQUE_LIMIT", "CarLike", "CarMechanics",
+           "CarParams", "car_flatness", "car_like", "car_mechanics", "time_derivative"]

@@ -17,8 +17,8 @@ Everything is derived by CasADi's algorithmic differentiation from a Lagrangian
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
 
 import casadi as ca
 import numpy as np
@@ -174,6 +174,8 @@ def _automatic_velocity_indices(A: ca.SX, q: ca.SX) -> tuple[int, ...]:
     from itertools import combinations
 
     m, n = A.shape
+    if m == 0:
+        return tuple(range(n))
     a_num = ca.Function("A", [q], [A])
     values = [(qq, np.asarray(a_num(qq))) for qq in sample_configurations(q.shape[0])]
     values = [(qq, a) for qq, a in values if np.all(np.isfinite(a))]

@@ -132,7 +132,7 @@ class Robot(ReducedModel):
 def identity_map(nx: int, name: str) -> ca.Function:
     """``x -> x`` on nx states (the output state of a robot whose coordinates describe the output point)."""
     x = ca.SX.sym("x", nx)
-    return ca.Function(name, [x], [x], ["x"], ["x"])
+    return ca.Function(name, [x], [x], ["x"], ["x_out"])
 
 
 def make_robot(

@@ -188,7 +188,7 @@ class MPCController:
     def prepare(self, t: float) -> None:
         """Preparation phase for time ``t`` before the measurement arrives (real-time iteration only)."""
         if not self.backend.supports_prepare:
-            raise ValueError(f"prepare() is the preparation phase of the real-time iteration (solver='rti'); "
+            raise ValueError(f"prepare() is the preparation phase of solver='rti' (the real-time iteration); "
                              f"{self.name} has none")
         _, t = check_state(np.zeros(self.problem.nx), t, self.problem.nx)
         self.backend.prepare(t, self._warm(t))
@@ -212,7 +212,7 @@ class MPCController:
                 excess = float(over.max())
                 if excess > 0 and np.any(over.max(axis=0) > backend.bound_tolerance(out.plan)):
                     status = Status.FAILED_FALLBACK
-                    message = f"{message}; inputs exceed the bound by {excess:.3g}"
+                    message = f"{message}; inputs exceed the bound by {excess:.3g} N m"
         if status.ok:
             backend.keep(out.plan)
             cost = out.cost
@@ -229,7 +229,7 @@ class MPCController:
         self._t_prev = t
         if excess > 0:  # within the backend's tolerance (checked above): round-off, put on the bound
             u_pred = np.clip(u_pred, -self._limit, self._limit)
-            message = f"{message}; inputs within {excess:.1e} of the bound put on it"
+            message = f"{message}; inputs within {excess:.1e} N m of the bound put on it"
         x_pred[:, self._angles] -= out.shift
         return StepResult(u=u_pred[0].copy(), status=status, solve_time=time.perf_counter() - t_start,
                           iterations=int(out.iterations), x_pred=x_pred, u_pred=u_pred, cost=float(cost), t=t,

@@ -27,7 +27,7 @@ from .transcription import MultipleShooting
 
 #: Options every NLP solver takes (declared once; targets per plugin).
 NLP_OPTIONS = OptionTable(
-    max_iter=Option(int, 100, "iteration cap", minimum=1,
+    max_iter=Option(int, 100, "iteration cap (0: evaluate the start only)",
                     target={"ipopt": "ipopt.max_iter", "fatrop": "fatrop.max_iter", "sqpmethod": "max_iter"}),
     tol=Option(float, 1e-6, "convergence tolerance",
                target={"ipopt": "ipopt.tol", "fatrop": "fatrop.tol", "sqpmethod": ("tol_pr", "tol_du")}),

@@ -102,9 +102,9 @@ class OptionTable(Mapping[str, Option]):
         options = dict(options or {})
         unknown = sorted(set(options) - set(self._entries))
         if unknown:
-            hints = [f"{k!r} (did you mean {', '.join(map(repr, close))}?)" if close else repr(k)
-                     for k in unknown for close in [difflib.get_close_matches(k, list(self._entries), n=2)]]
-            raise ValueError(f"unknown option(s) {', '.join(hints)} for {owner}; allowed: {sorted(self._entries)}")
+            close = {k: difflib.get_close_matches(k, list(self._entries), n=2) for k in unknown}
+            hints = "".join(f" ({k!r}: did you mean {' or '.join(map(repr, c))}?)" for k, c in close.items() if c)
+            raise ValueError(f"unknown option(s) {unknown} for {owner}{hints}; allowed: {sorted(self._entries)}")
         return {key: _check(key, opt, options.get(key, opt.default), owner) for key, opt in self._entries.items()}
 
     def solver_options(self, values: Mapping[str, Any], plugin: str) -> dict[str, Any]:

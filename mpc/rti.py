@@ -45,7 +45,7 @@ class RTIBackend(Backend):
     options = OptionTable(
         qp_solver=Option(str, "qrqp", "CasADi conic plugin for the QP when a bound is active or state "
                          "constraints exist", choices=RTI_QP_SOLVERS),
-        max_qp_iter=Option(int, 1000, "iteration cap of the QP solver", minimum=1,
+        max_qp_iter=Option(int, 1000, "iteration cap of the QP solver",
                            target={"qrqp": "max_iter", "osqp": "osqp.max_iter", "hpipm": "hpipm.iter_max",
                                    "daqp": "daqp.iter_limit"}),
         codegen=Option(bool, False, "compile the preparation and feedback Functions to C (cached on disk)"),

@@ -285,7 +285,7 @@ def test_offset_and_damping_ranges():
                          ("steering_damping", float("inf"))):
         with pytest.raises(ValueError, match=rf"CarParams\.{field}\b"):
             CarParams(**{field: value})
-    with pytest.raises(ValueError, match="params"):
+    with pytest.raises(TypeError, match="params must be a CarParams"):
         car_like({"m": 1.0})
     with pytest.raises(dataclasses.FrozenInstanceError):
         DEFAULT.m = 2.0

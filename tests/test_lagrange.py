@@ -205,14 +205,14 @@ def test_car_with_explicit_velocity_indices_moves_like_the_car_with_s():
     by_a = reduce_lagrangian(mech.q, mech.dq, mech.input_map, lagrangian=mech.lagrangian,
                              dissipation=mech.dissipation, constraints=mech.constraints, velocity_indices=(0, 3))
     car = car_like()
-    x_s = np.array([0.1, 0.2, 0.3, 0.25, 0.2, 0.1])
+    x_s = np.array([0.1, 0.2, 0.3, 0.25, 0.1, 0.1])
     x_a = np.r_[x_s[:4], x_s[4] * np.cos(x_s[2]), x_s[5]]  # pseudo-velocities (x', delta')
     u = np.array([1e-3, 1e-5])
     for _ in range(200):
         x_s = np.asarray(rk4_step(car.forward, x_s, u, 0.005)).ravel()
         x_a = np.asarray(rk4_step(by_a.forward, x_a, u, 0.005)).ravel()
     np.testing.assert_allclose(x_a[:4], x_s[:4], atol=1e-9)
-    assert abs(x_s[2] - 0.3) > 0.05  # it turned
+    assert 0.5 < x_s[2] < 1.2  # it turned, and stayed clear of phi = pi/2 where x' cannot be a pseudo-velocity
 
 
 def diff_drive_from_constraints(params, coordinates):

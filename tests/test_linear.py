@@ -221,7 +221,7 @@ def test_active_torque_bounds_hold_to_osqp_tolerance(model, reference):
             err[:, 2] = wrap_angle(err[:, 2])
             ds = (res.u_pred - U.T) / pr.u_scale
             largest = max(np.abs(err / ctrl.scale).max(), np.abs(ds).max())
-            ratios.append(float(found.group(1)) / (pr.u_scale * (eps_abs + eps_rel * largest)))
+            ratios.append(float(found.group(1)) / (pr.u_scale[0] * (eps_abs + eps_rel * largest)))
     assert active > 50  # the bound is really active (the feedforward alone exceeds it)
     assert len(ratios) > 10 and max(ratios) <= 1.0 + 0.06  # the message rounds to 2 digits
 
@@ -320,7 +320,7 @@ def test_unknown_option_lists_the_allowed_ones(model, reference):
 
 @pytest.mark.parametrize("options, match", [
     ({"eps_abs": -1.0}, "'eps_abs'.*positive"),
-    ({"eps_rel": "small"}, "'eps_rel'.*positive"),
+    ({"eps_rel": "small"}, "'eps_rel'.*number"),
     ({"max_iter": 0}, "'max_iter'.*>= 1"),
     ({"check_termination": 2.5}, "'check_termination'.*integer"),
     ({"polish": 1}, "'polish'.*bool"),
@@ -331,10 +331,10 @@ def test_bad_option_values_are_rejected(model, reference, options, match):
 
 
 def test_every_option_is_documented_and_defaults_follow_the_design():
-    for name, (typ, default, text) in OSQP_OPTIONS.items():
-        assert isinstance(default, typ) and text
-    assert OSQP_OPTIONS["eps_abs"][1] == OSQP_OPTIONS["eps_rel"][1] == 1e-4
-    assert OSQP_OPTIONS["check_termination"][1] == 5 and OSQP_OPTIONS["polish"][1] is False
+    for name, opt in OSQP_OPTIONS.items():
+        assert isinstance(opt.default, opt.type) and opt.help
+    assert OSQP_OPTIONS["eps_abs"].default == OSQP_OPTIONS["eps_rel"].default == 1e-4
+    assert OSQP_OPTIONS["check_termination"].default == 5 and OSQP_OPTIONS["polish"].default is False
 
 
 def test_bad_failure_policy_is_rejected(model, reference):
@@ -359,8 +359,8 @@ def test_linearisation_is_a_discrete_state_space_of_the_jacobians(default_ctrl):
 def test_direct_osqp_calls_match_the_public_interface(model, reference):
     cfg = MPCConfig(dt=DT, torque_limit=1e-3)
     direct, public = LinearMPC(model, reference, cfg), LinearMPC(model, reference, cfg)
-    public._qp = _OSQPCalls(public._osqp, direct=False)
-    assert not public._qp.direct
+    public.backend._qp = _OSQPCalls(public.backend._osqp, direct=False)
+    assert not public.backend._qp.direct
     X, _ = horizon(direct.problem, 0.0)
     x = X[:, 0] + OFFSET
     plant = Plant(model, DT)

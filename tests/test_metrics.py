@@ -24,7 +24,7 @@ def make_record(K=50, error=None, heading_offset=0.0, u=None, solve_time=None, s
     axle[:, 2] += heading_offset
     zeros = np.zeros((K, 2))
     return ClosedLoopRecord(
-        controller="test", scenario="hand", dt=DT, t=t, state=axle, axle=axle, reference_axle=ref,
+        controller="test", scenario="hand", dt=DT, t=t, state=axle, output=axle, reference_output=ref,
         reference_state=ref, measured=axle[:-1], u_command=zeros if u is None else np.asarray(u, float),
         u_applied=zeros, disturbance=zeros, u_feedforward=zeros,
         clipped=np.zeros(K, bool) if clipped is None else clipped,

@@ -129,7 +129,7 @@ def test_rti_closed_loop_cost_close_to_full_solve():
             e = x - reference_state(t)
             e[2] = np.angle(np.exp(1j * e[2]))
             du = r.u - np.asarray(zoh_feedforward(MODEL, REF, CFG.dt)(t)).ravel()
-            total += e @ CFG.Q @ e + du @ CFG.R @ du
+            total += e @ ctrl.problem.Q @ e + du @ ctrl.problem.R @ du
             x = plant.step(x, r.u)
         costs[solver] = total
     assert abs(costs["rti"] - costs["ipopt"]) <= 0.05 * costs["ipopt"]
@@ -155,8 +155,8 @@ def test_iteration_cap_zero_falls_back_and_loop_finishes():
         r = ctrl.step(x, k * CFG.dt)
         assert r.status is Status.FAILED_FALLBACK
         assert r.failures == k + 1
-        np.testing.assert_allclose(r.u, np.clip(np.asarray(ff(k * CFG.dt)).ravel(), -CFG.torque_limit,
-                                                CFG.torque_limit))
+        np.testing.assert_allclose(r.u, np.clip(np.asarray(ff(k * CFG.dt)).ravel(), -ctrl.problem.torque_limit,
+                                                ctrl.problem.torque_limit))
         x = plant.step(x, r.u)
     with pytest.raises(SolverFailure, match="nmpc-ipopt failed"):
         NonlinearMPC(MODEL, REF, CFG, solver="ipopt", options={"max_iter": 0},
@@ -168,8 +168,9 @@ def test_consecutive_failures_walk_along_the_last_good_plan():
     x = reference_state(0.0) + OFFSET
     first = ctrl.step(x, 0.0)
     assert first.status is Status.SOLVED
-    ctrl.options["max_iter"] = 0
-    ctrl._build_full_solver()
+    failing = type(ctrl.backend)(ctrl.problem, {**ctrl.options, "max_iter": 0})  # same problem, capped solver
+    failing.keep((ctrl.backend._w_prev, None, None))
+    ctrl.backend = failing
     for k in (1, 2, 3):
         r = ctrl.step(x, k * CFG.dt)
         assert r.status is Status.FAILED_FALLBACK and r.failures == k
@@ -242,8 +243,9 @@ def test_bad_inputs_rejected_before_the_solver():
     ({"feedforward_rule": "end"}, "feedforward_rule"),
 ])
 def test_config_validation(kwargs, match):
+    """Bad values raise at construction, sizes that do not fit the model when resolved against it."""
     with pytest.raises(ValueError, match=match):
-        MPCConfig(**kwargs)
+        MPCConfig(**kwargs).resolved(MODEL)
 
 
 def test_feedforward_switch_and_reset():
@@ -279,7 +281,7 @@ def test_wheel_speed_and_soft_state_bounds():
         assert np.abs(speeds).max() <= wheel_limit + 1e-6
         assert np.abs(speeds).max() >= wheel_limit - 1e-3  # the limit is active
         assert r.x_pred[:, 3].max() <= v_limit + 1e-4  # soft bound nearly met (large penalty)
-    assert not ctrl._riccati
+    assert not ctrl.backend.riccati
 
 
 @pytest.mark.slow

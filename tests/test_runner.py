@@ -9,7 +9,9 @@ from experiments.openloop import run_openloop
 from experiments.runner import MeasurementNoise, TorqueDisturbance, run_closed_loop, sample_count, start_state
 from experiments.scenarios import SCENARIOS, run_scenario
 from models import DiffDriveParams, Plant, diff_drive, figure_eight, sample_reference
-from mpc.base import NU, NX, MPCConfig, Status, StepResult
+from mpc.base import MPCConfig, Status, StepResult
+
+NX, NU = 5, 2  # the differential drive's sizes
 from mpc.open_loop import OpenLoop
 
 DT = 0.033
@@ -104,7 +106,7 @@ def test_the_actuator_clips_and_counts(model):
     record = run_closed_loop(Scripted([command]), model, figure_eight(), 10, DT, torque_limit=1e-3)
     np.testing.assert_array_equal(record.u_command, np.tile(command, (10, 1)))
     np.testing.assert_array_equal(record.u_applied, np.tile([1e-3, -0.5e-3], (10, 1)))
-    assert record.clipped_samples == 10 and record.torque_bound == 1e-3
+    assert record.clipped_samples == 10 and np.all(record.torque_bound == 1e-3)
     expected = Plant(model, DT).simulate(record.state[0], record.u_applied)
     np.testing.assert_allclose(record.state, expected, rtol=0, atol=1e-13)
 
