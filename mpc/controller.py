@@ -167,9 +167,12 @@ class MPCController:
         self.problem = TrackingProblem(model, reference, config)
         self.config, self.on_failure, self.options = self.problem.config, on_failure, values
         self.backend = backend_class(self.problem, values)
-        self._angles = self.problem.angle_indices
+        angles = self.problem.angle_indices
+        self._angles = int(angles[0]) if angles.size == 1 else angles  # an int indexes faster
         self._limit = self.problem.torque_limit
         self._bounded = bool(np.any(np.isfinite(self._limit)))
+        # one bound for every input: compare with a scalar (the hot path of every step)
+        self._uniform_limit = float(self._limit[0]) if np.all(self._limit == self._limit[0]) else None
         self.failures = 0
         self._t_prev: float | None = None
         self.reset()
@@ -184,6 +187,12 @@ class MPCController:
         """True when ``t`` is one sample after the stored plan (to a quarter sample of clock jitter)."""
         return self._t_prev is not None and \
             abs((t - self._t_prev) - self.config.dt) < WARM_START_JITTER * self.config.dt
+
+    def _excess(self, u_pred: np.ndarray) -> float:
+        """Largest excess of |u_pred| over its bound (<= 0: inside)."""
+        if self._uniform_limit is not None:
+            return float(np.abs(u_pred).max()) - self._uniform_limit
+        return float((np.abs(u_pred) - self._limit).max())
 
     def prepare(self, t: float) -> None:
         """Preparation phase for time ``t`` before the measurement arrives (real-time iteration only)."""
@@ -208,9 +217,9 @@ class MPCController:
         if status.ok:
             x_pred, u_pred = backend.unpack(out.plan)
             if self._bounded:
-                over = np.abs(u_pred) - self._limit
-                excess = float(over.max())
-                if excess > 0 and np.any(over.max(axis=0) > backend.bound_tolerance(out.plan)):
+                excess = self._excess(u_pred)
+                if excess > 0 and np.any(np.abs(u_pred).max(axis=0) - self._limit
+                                         > backend.bound_tolerance(out.plan)):
                     status = Status.FAILED_FALLBACK
                     message = f"{message}; inputs exceed the bound by {excess:.3g} N m"
         if status.ok:
@@ -225,7 +234,7 @@ class MPCController:
             backend.keep(out.guess)
             x_pred, u_pred = backend.unpack(out.guess)
             cost = float("nan")
-            excess = float((np.abs(u_pred) - self._limit).max()) if self._bounded else 0.0
+            excess = self._excess(u_pred) if self._bounded else 0.0
         self._t_prev = t
         if excess > 0:  # within the backend's tolerance (checked above): round-off, put on the bound
             u_pred = np.clip(u_pred, -self._limit, self._limit)

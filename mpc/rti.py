@@ -122,7 +122,8 @@ class RTIBackend(Backend):
             outs = prep(w_prev, t, cold)
             x_al = x_meas + problem.branch_shift(outs[6], x_meas[angles])
             w, s_max, cost = sweep(outs[7], x_al, outs[0], outs[1], outs[2], outs[5])
-            whole = ca.Function("rti_step", [w_prev, t, cold, x_meas], [*outs, x_al, w, s_max, cost])
+            whole = ca.Function("rti_step", [w_prev, t, cold, x_meas],
+                                [*outs, x_al[angles] - x_meas[angles], x_al, w, s_max, cost])
         if self.values["codegen"]:
             prep = compile_function(prep)
             sweep = compile_function(sweep) if sweep is not None else None
@@ -228,8 +229,7 @@ class RTIBackend(Backend):
         swept = None
         if self._whole is not None and (self._prepared is None or self._prepared[0] != t):
             outs = self._whole(self._w_prev, t, 0.0 if warm else 1.0, x)
-            prepared, x_al, swept = outs[:8], outs[8], outs[9:]
-            shift = x_al[self._angles] - x[self._angles]
+            prepared, shift, x_al, swept = outs[:8], outs[8], outs[9], outs[10:]
         else:
             if self._prepared is None or self._prepared[0] != t:
                 self.prepare(t, warm)
@@ -241,20 +241,19 @@ class RTIBackend(Backend):
             w, ratio, cost = self._sweep(gains, x_al, wbar, H, q, f_lin) if swept is None else swept
             if ratio[0] <= 1.0 and np.isfinite(cost[0]):  # NaN fails both
                 return Outcome(Status.SOLVED, 1, "Riccati solution, input bounds inactive", float(cost[0]),
-                               w.copy(), wbar.copy(), shift)
+                               w, wbar, shift)
         w, cost, primal, dual = self._feedback(wbar, H, q, A, g, x_al)
         finite = bool(np.all(np.isfinite(w)) and np.isfinite(primal[0]) and np.isfinite(dual[0]))
         tol = RTI_KKT_TOL * (1.0 + float(np.abs(q).max()))
         message = f"QP KKT residuals: primal {primal[0]:.2e}, dual {dual[0]:.2e}"
         # The embedded QP cannot certify infeasibility to us, so a failed KKT check is a failure.
         if not (finite and primal[0] <= RTI_KKT_TOL and dual[0] <= tol):
-            guess = wbar.copy()
-            return Outcome(Status.FAILED_FALLBACK, 1, message, np.nan, guess, guess, shift)
-        return Outcome(Status.SOLVED, 1, message, float(f_lin[0] + cost[0]), w.copy(), wbar.copy(), shift)
+            return Outcome(Status.FAILED_FALLBACK, 1, message, np.nan, wbar, wbar, shift)
+        return Outcome(Status.SOLVED, 1, message, float(f_lin[0] + cost[0]), w, wbar, shift)
 
     def keep(self, plan: Any) -> None:
-        """Store the plan to shift on the next step."""
-        self._w_prev = plan
+        """Store (a copy of) the plan to shift on the next step; plans of :meth:`solve` are buffer views."""
+        self._w_prev = plan.copy()
 
     def unpack(self, plan: Any) -> tuple[np.ndarray, np.ndarray]:
         """Predicted states and inputs of a plan."""
