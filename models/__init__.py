@@ -1,8 +1,10 @@
-"""Physics: constrained Lagrangian models, the robot interface, the differential drive, references, integrators.
+"""Physics: constrained Lagrangian models, the robot interface, the differential drive and the car, references,
+integrators.
 
 ``models`` imports casadi and numpy only, never a solver.
 """
 
+from .car import CarLike, CarParams, car_like
 from .diffdrive import COORDINATES, DiffDrive, DiffDriveParams, diff_drive, diff_drive_flatness
 from .feedforward import (
     FEEDFORWARD_MODES,
@@ -29,6 +31,8 @@ from .robot import ControlledModel, Robot, make_robot
 
 __all__ = [
     "COORDINATES",
+    "CarLike",
+    "CarParams",
     "ControlledModel",
     "FEEDFORWARD_MODES",
     "FLAT_LABELS",
@@ -43,6 +47,7 @@ __all__ = [
     "Reference",
     "ReferenceSamples",
     "Robot",
+    "car_like",
     "circle",
     "diff_drive",
     "diff_drive_flatness",

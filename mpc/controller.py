@@ -89,6 +89,8 @@ class Backend(ABC):
     problem : TrackingProblem
     values : dict
         The validated options.
+    solver : object
+        The underlying solver (a CasADi ``nlpsol`` or ``conic`` Function, an ``osqp.OSQP``).
     solver_options : dict
         Exactly what was handed to the underlying solver (for inspection).
     """
@@ -99,6 +101,7 @@ class Backend(ABC):
     def __init__(self, problem: TrackingProblem, values: Mapping[str, Any]) -> None:
         self.problem = problem
         self.values = dict(values)
+        self.solver: Any = None
         self.solver_options: dict[str, Any] = {}
 
     @abstractmethod

@@ -331,9 +331,9 @@ class OSQPBackend(Backend):
         self._u_stage = self._u[nx:].reshape(N, rps)
         self.solver_options = {"verbose": False, "adaptive_rho": True,
                                **self.options.solver_options(self.values, "osqp")}
-        self._osqp = osqp.OSQP()
-        self._osqp.setup(P_csc, q, A_csc, self._l, self._u, **self.solver_options)
-        self._qp = _OSQPCalls(self._osqp)
+        self.solver = osqp.OSQP()
+        self.solver.setup(P_csc, q, A_csc, self._l, self._u, **self.solver_options)
+        self._qp = _OSQPCalls(self.solver)
 
     # ------------------------------------------------------------------ stepping
     def reset(self) -> None:

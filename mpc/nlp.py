@@ -77,10 +77,10 @@ class NLPBackend(Backend):
         if self.values.get("jit"):
             opts.update({"compiler": "shell", "jit_options": {"flags": ["-O2"], "verbose": False}})
         self.solver_options = opts
-        self._solver = ca.nlpsol("nmpc", self.plugin, nlp, opts)
-        self._call = Buffered(self._solver)
-        self._names_in = [self._solver.name_in(i) for i in range(self._solver.n_in())]
-        self._names_out = [self._solver.name_out(i) for i in range(self._solver.n_out())]
+        self.solver = ca.nlpsol("nmpc", self.plugin, nlp, opts)
+        self._call = Buffered(self.solver)
+        self._names_in = [self.solver.name_in(i) for i in range(self.solver.n_in())]
+        self._names_out = [self.solver.name_out(i) for i in range(self.solver.n_out())]
         self.reset()
 
     def plugin_options(self) -> dict[str, Any]:

@@ -90,7 +90,7 @@ class RTIBackend(Backend):
         qp_name = self.values["qp_solver"]
         self.solver_options = merge_options({"error_on_fail": False}, _QP_PLUGIN_OPTIONS[qp_name],
                                             self.options.solver_options(self.values, qp_name))
-        self._qp = ca.conic("rti_qp", qp_name, {"h": self._H_sp, "a": self._A_sp}, self.solver_options)
+        self.solver = ca.conic("rti_qp", qp_name, {"h": self._H_sp, "a": self._A_sp}, self.solver_options)
 
         # Feedback: bounds from the measurement, the QP, and the new iterate, in one MX Function.
         m_w = ca.MX.sym("w_lin", lay.nw)
@@ -103,7 +103,7 @@ class RTIBackend(Backend):
         lba, uba = ca.DM(ms.lbg) - m_g, ca.DM(ms.ubg) - m_g
         # No dual warm start: qrqp embedded in a Function failed with shifted multipliers in
         # tests (it succeeds with the same multipliers called directly); cold duals are robust.
-        sol = self._qp(h=m_H, g=m_q, a=m_A, lba=lba, uba=uba, lbx=lo, ubx=hi)
+        sol = self.solver(h=m_H, g=m_q, a=m_A, lba=lba, uba=uba, lbx=lo, ubx=hi)
         # The QP's own stats are not reachable from inside a Function: check its KKT conditions here.
         dw, Adw = sol["x"], ca.mtimes(m_A, sol["x"])
         primal = ca.mmax(ca.vertcat(ca.fmax(0, lba - Adw), ca.fmax(0, Adw - uba),

@@ -359,7 +359,7 @@ def test_linearisation_is_a_discrete_state_space_of_the_jacobians(default_ctrl):
 def test_direct_osqp_calls_match_the_public_interface(model, reference):
     cfg = MPCConfig(dt=DT, torque_limit=1e-3)
     direct, public = LinearMPC(model, reference, cfg), LinearMPC(model, reference, cfg)
-    public.backend._qp = _OSQPCalls(public.backend._osqp, direct=False)
+    public.backend._qp = _OSQPCalls(public.backend.solver, direct=False)
     assert not public.backend._qp.direct
     X, _ = horizon(direct.problem, 0.0)
     x = X[:, 0] + OFFSET
