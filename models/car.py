@@ -241,12 +241,9 @@ def car_like(params: CarParams | None = None) -> CarLike:
     )
     wheelbase = params.wheelbase
     # The output point is the rear-axle midpoint, the model's own (x, y): both output maps are the identity.
-    xs = ca.SX.sym("x", base.nx)
-    output_from_state = ca.Function("output_from_state", [xs], [xs], ["x"], ["x_out"])
-    state_from_output = ca.Function("state_from_output", [xs], [xs], ["x_out"], ["x"])
     return make_robot(
         base, flatness=lambda D: car_flatness(D, wheelbase), flat_order=4, angle_indices=(2,),
-        output_from_state=output_from_state, state_from_output=state_from_output, rotation_invariant=True, output_name="rear-axle midpoint", default_Q=DEFAULT_Q, default_R=DEFAULT_R,
+        rotation_invariant=True, output_name="rear-axle midpoint", default_Q=DEFAULT_Q, default_R=DEFAULT_R,
         default_torque_limit=DEFAULT_TORQUE_LIMIT, cls=CarLike, params=params, max_steer=DEFAULT_MAX_STEER,
     )  # type: ignore[return-value]
 

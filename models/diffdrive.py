@@ -81,7 +81,7 @@ class DiffDriveParams:
             object.__setattr__(self, f.name, float(value))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class DiffDrive(Robot):
     """Reduced model of the differential drive, with its parameters and coordinates.
 
@@ -96,8 +96,8 @@ class DiffDrive(Robot):
 
     params: DiffDriveParams = DiffDriveParams()
     coordinates: str = "mass"
-    state_from_axle: ca.Function | None = None
-    axle_from_state: ca.Function | None = None
+    state_from_axle: ca.Function
+    axle_from_state: ca.Function
 
 
 #: Default weights on [x, y, phi, v, omega] errors (m, rad, m/s, rad/s) and on u - u_ff (N m),

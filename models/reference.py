@@ -53,7 +53,7 @@ class Reference:
     flat: ca.Function
     period: float | None = None
 
-    def time_scaled(self, factor: float) -> "Reference":
+    def time_scaled(self, factor: float) -> Reference:
         """The same path traversed ``factor`` times faster: p_new(t) = p(factor t)."""
         factor = _positive("factor", factor)
         return reference_from_expression(

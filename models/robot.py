@@ -30,6 +30,8 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 from typing import Callable, Protocol, Sequence, runtime_checkable
 
+from numpy.typing import ArrayLike
+
 import casadi as ca
 import numpy as np
 
@@ -92,7 +94,7 @@ class ControlledModel(Protocol):
     rotation_invariant: bool
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class Robot(ReducedModel):
     """A :class:`ReducedModel` with what a controller needs to know (see :class:`ControlledModel`).
 
@@ -114,13 +116,13 @@ class Robot(ReducedModel):
         wheel-speed limit.
     """
 
-    angle_indices: tuple[int, ...] = ()
+    angle_indices: tuple[int, ...]
     position_indices: tuple[int, int] = (0, 1)
     heading_index: int = 2
-    output_from_state: ca.Function | None = None
-    state_from_output: ca.Function | None = None
-    flat_order: int = 0
-    flat_output: ca.Function | None = None
+    output_from_state: ca.Function
+    state_from_output: ca.Function
+    flat_order: int
+    flat_output: ca.Function
     rotation_invariant: bool = False
     output_name: str = "output point"
     default_Q: np.ndarray | None = None
@@ -147,9 +149,9 @@ def make_robot(
     heading_index: int = 2,
     rotation_invariant: bool = False,
     output_name: str = "output point",
-    default_Q: np.ndarray | None = None,
-    default_R: np.ndarray | None = None,
-    default_torque_limit: float | Sequence[float] | None = None,
+    default_Q: ArrayLike | None = None,
+    default_R: ArrayLike | None = None,
+    default_torque_limit: ArrayLike | None = None,
     wheel_speeds: ca.Function | None = None,
     cls: type[Robot] = Robot,
     **extra: object,
@@ -246,7 +248,7 @@ def make_robot(
 
 def check_controlled(model: object, what: str = "model") -> Robot:
     """Return ``model`` if it implements :class:`ControlledModel`, else raise a TypeError saying what is missing."""
-    if isinstance(model, Robot) and model.flat_output is not None and model.output_from_state is not None:
+    if isinstance(model, Robot):
         return model
     if isinstance(model, ReducedModel):
         raise TypeError(f"{what} {model.name!r} is a ReducedModel without robot knowledge (output point, angles, "

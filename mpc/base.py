@@ -183,7 +183,8 @@ class MPCConfig:
                 object.__setattr__(self, name, _square(f"MPCConfig.{name}", value, definite))
         if self.torque_limit is not None:
             scalar = np.ndim(self.torque_limit) == 0
-            limit = torque_limits("MPCConfig.torque_limit", self.torque_limit, 1 if scalar else np.size(self.torque_limit))
+            limit = torque_limits("MPCConfig.torque_limit", self.torque_limit,
+                                  1 if scalar else np.size(self.torque_limit))
             object.__setattr__(self, "torque_limit", float(limit[0]) if scalar else limit)
         _positive_number("wheel_speed_limit", self.wheel_speed_limit, allow_inf=True)
         _positive_number("soft_penalty", self.soft_penalty)

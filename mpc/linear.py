@@ -36,7 +36,6 @@ the whole horizon (a stage Function mapped over the N sample times).
 from __future__ import annotations
 
 import math
-import time
 from typing import TYPE_CHECKING, Any, Mapping
 
 import casadi as ca

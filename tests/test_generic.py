@@ -22,7 +22,7 @@ from models import (
     sample_reference,
     straight_line,
 )
-from mpc import LinearMPC, MPCConfig, NonlinearMPC, OpenLoop, TrackingProblem, make_controller
+from mpc import MPCConfig, NonlinearMPC, OpenLoop, TrackingProblem, make_controller
 from mpc.problem import riccati_terminal_weight
 
 CAR = car_like()

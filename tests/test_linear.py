@@ -20,7 +20,7 @@ from mpc.nonlinear import NonlinearMPC
 from mpc.problem import wrap_angle
 
 DT = 0.033
-OFFSET = np.array([0.05, -0.05, 0.2, 0.0, 0.0])  # the offset start of DESIGN.md sec. 3
+OFFSET = np.array([0.05, -0.05, 0.2, 0.0, 0.0])  # the offset start of the scenarios
 TIGHT = {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 200_000, "polish": True}
 
 
@@ -331,7 +331,7 @@ def test_bad_option_values_are_rejected(model, reference, options, match):
 
 
 def test_every_option_is_documented_and_defaults_follow_the_design():
-    for name, opt in OSQP_OPTIONS.items():
+    for opt in OSQP_OPTIONS.values():
         assert isinstance(opt.default, opt.type) and opt.help
     assert OSQP_OPTIONS["eps_abs"].default == OSQP_OPTIONS["eps_rel"].default == 1e-4
     assert OSQP_OPTIONS["check_termination"].default == 5 and OSQP_OPTIONS["polish"].default is False
@@ -378,7 +378,7 @@ def test_tracks_the_figure_eight_on_the_nominal_plant(model, reference):
     times, states, results, x_ref = closed_loop(ctrl, model, reference)
     error = np.hypot(*(states[:, :2] - x_ref[:, :2]).T)
     rms = np.sqrt(np.mean(error[times >= 2.0] ** 2))
-    assert rms <= 1e-4  # 0.1 mm; the DESIGN target
+    assert rms <= 1e-4  # 0.1 mm
     assert error[0] == pytest.approx(np.hypot(0.05, 0.05))
     assert all(r.status is Status.SOLVED for r in results)
     first = results[0]

@@ -10,10 +10,9 @@ from experiments.runner import MeasurementNoise, TorqueDisturbance, run_closed_l
 from experiments.scenarios import SCENARIOS, run_scenario
 from models import DiffDriveParams, Plant, diff_drive, figure_eight, sample_reference
 from mpc.base import MPCConfig, Status, StepResult
-
-NX, NU = 5, 2  # the differential drive's sizes
 from mpc.open_loop import OpenLoop
 
+NX, NU = 5, 2  # the differential drive's sizes
 DT = 0.033
 
 
