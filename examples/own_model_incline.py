@@ -16,7 +16,6 @@ Run: python examples/own_model_incline.py
 from __future__ import annotations
 
 import casadi as ca
-import numpy as np
 
 from experiments.metrics import compute_metrics
 from experiments.runner import run_closed_loop, start_state

@@ -86,7 +86,8 @@ def animate_run(record: ClosedLoopRecord, model: Robot, path: Path, frames: int 
     ax.grid(alpha=0.3)
     fig.subplots_adjust(left=0.14, right=0.97, top=0.94, bottom=0.2)
     title = ax.set_title("")
-    has_predictions = record.predictions is not None and record.predictions[0].shape[0] > 1
+    predictions = record.predictions
+    has_predictions = predictions is not None and predictions[0].shape[0] > 1
     to_axle = model.output_from_state
 
     def draw(k: int):
@@ -97,8 +98,8 @@ def animate_run(record: ClosedLoopRecord, model: Robot, path: Path, frames: int 
         wheels[1].set_data(*outline["left_wheel"].T)
         trail.set_data(axle[: k + 1, 0], axle[: k + 1, 1])
         target.set_data([ref[k, 0]], [ref[k, 1]])
-        if has_predictions and k < len(record.predictions):
-            xp = record.predictions[k]
+        if has_predictions and predictions is not None and k < len(predictions):
+            xp = predictions[k]
             xy = np.asarray(to_axle.map(xp.shape[0])(xp.T)).T[:, :2]
             pred.set_data(xy[:, 0], xy[:, 1])
         title.set_text(f"{record.scenario} / {record.controller}: t = {record.t[k]:5.2f} s")

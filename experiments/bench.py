@@ -16,6 +16,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -47,7 +48,7 @@ def run_benchmark(variants: list[str], horizons: list[int], duration: float = 30
                   progress=None) -> list[dict]:
     """One closed-loop run per (variant, N); returns one record per run."""
     model, reference = diff_drive(), figure_eight()
-    rows = []
+    rows: list[dict[str, Any]] = []
     for N in horizons:
         config = MPCConfig(horizon=N)
         problem = TrackingProblem(model, reference, config)  # the cost every variant is scored with

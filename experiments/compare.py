@@ -19,7 +19,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -192,8 +192,8 @@ def write_trajectory(record: ClosedLoopRecord, path: Path) -> Path:
         writer = csv.writer(fh)
         writer.writerow(header)
         for k in range(record.t.size):
-            row = [f"{record.t[k]:.6f}", *_g(record.reference_output[k, pose]), *_g(record.output[k]),
-                   f"{pos[k]:.9g}", f"{head[k]:.9g}"]
+            row: list[str | int] = [f"{record.t[k]:.6f}", *_g(record.reference_output[k, pose]),
+                                    *_g(record.output[k]), f"{pos[k]:.9g}", f"{head[k]:.9g}"]
             if k < record.steps:
                 row += [*_g(record.measured[k]), *_g(record.u_command[k]), *_g(record.u_applied[k]),
                         *_g(record.disturbance[k]), int(record.clipped[k]), record.status[k].value,
@@ -221,7 +221,7 @@ def format_table(rows: Sequence[dict[str, object]]) -> str:
         ("failures", "failures", "{}"), ("steps", "steps", "{}"),
     ]
 
-    def cell(value: object, fmt: str) -> str:
+    def cell(value: Any, fmt: str) -> str:
         if isinstance(value, float) and math.isnan(value):
             return "-"
         if fmt == "mm":

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .reference import Reference, _times
 from .robot import Robot, check_controlled
@@ -82,7 +83,8 @@ def _check(model: Robot, reference: Reference, mode: str) -> Robot:
 
 def _flat(model: Robot, reference: Reference, t: ca.SX) -> tuple[ca.SX, ca.SX]:
     """Output state and pseudo-accelerations along the reference at symbolic time t."""
-    return model.flat_output(reference.derivatives(model.flat_order)(t))
+    output, vdot = model.flat_output(reference.derivatives(model.flat_order)(t))
+    return output, vdot
 
 
 def feedforward_function(model: Robot, reference: Reference, mode: str = "exact") -> ca.Function:
@@ -98,7 +100,11 @@ def feedforward_function(model: Robot, reference: Reference, mode: str = "exact"
     t = ca.SX.sym("t")
     output, vdot = _flat(model, reference, t)
     state = model.state_from_output(output) if mode == "exact" else output
-    torque = model.inverse(state, vdot)  # eq. 2.56
+    inverse = model.inverse
+    if inverse is None:  # make_robot refuses such a model; a Robot built by hand may lack it
+        raise TypeError(f"model {model.name!r} has no inverse model: a feedforward needs one input per "
+                        "pseudo-velocity")
+    torque = inverse(state, vdot)  # eq. 2.56
     return ca.Function(
         f"feedforward_{mode}", [t], [state, vdot, torque], ["t"], ["x_ref", "vdot_ref", "u_ff"]
     )
@@ -138,7 +144,7 @@ def zoh_feedforward(
 def sample_reference(
     model: Robot,
     reference: Reference,
-    times: np.ndarray,
+    times: ArrayLike,
     mode: str = "exact",
     zoh_dt: float | None = None,
     zoh_rule: str = "midpoint",

@@ -14,6 +14,7 @@ from typing import Callable
 
 import casadi as ca
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .lagrange import ReducedModel
 
@@ -161,7 +162,7 @@ def simulate_continuous(
     return np.vstack([x0, xf])
 
 
-def check_vector(name: str, value: np.ndarray, size: int) -> np.ndarray:
+def check_vector(name: str, value: ArrayLike, size: int) -> np.ndarray:
     """Return ``value`` as a float vector of length ``size`` or raise a ValueError naming it."""
     arr = np.asarray(value, dtype=float)
     if arr.shape not in ((size,), (size, 1)):

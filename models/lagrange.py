@@ -181,21 +181,22 @@ def _automatic_velocity_indices(A: ca.SX, q: ca.SX) -> tuple[int, ...]:
     values = [(qq, a) for qq, a in values if np.all(np.isfinite(a))]
     if not values:
         raise ValueError("A(q) is not finite at any sample configuration; give velocity_indices= or kinematics=")
-    best = None  # (worst condition, candidate, configuration of the worst)
+    best: tuple[float, tuple[int, ...], np.ndarray] | None = None  # (worst condition, candidate, its worst q)
     for cand in combinations(range(n), n - m):
         dep = [i for i in range(n) if i not in cand]
         worst, where = max(((constraint_block_condition(a, dep), qq) for qq, a in values), key=lambda p: p[0])
         if best is None or worst < best[0]:
             best = (worst, cand, where)
+    assert best is not None  # combinations(range(n), n - m) yields at least one candidate
     worst, cand, where = best
     if worst < CONDITION_LIMIT:
         return cand
     names = [str(q[i]) for i in range(n)]
-    dep = [names[i] for i in range(n) if i not in cand]
+    dep_names = [names[i] for i in range(n) if i not in cand]
     raise ValueError(
         f"the automatic choice of pseudo-velocities is ill-conditioned: for every choice of {n - m} of the "
         f"velocities of ({', '.join(names)}), solving A(q) q' = 0 for the others is (nearly) singular at some "
-        f"configuration; the best choice, ({', '.join(names[i] for i in cand)}) solving for ({', '.join(dep)}), "
+        f"configuration; the best choice, ({', '.join(names[i] for i in cand)}) solving for ({', '.join(dep_names)}), "
         f"reaches condition number {worst:.3g} at q = {np.array2string(where, precision=3)} "
         f"(limit {CONDITION_LIMIT:.0e}). Give the kinematics explicitly (kinematics=S) or choose "
         "velocity_indices= (valid where its block of A is invertible); if A's rows are dependent, no choice works."
@@ -278,6 +279,7 @@ def reduce_lagrangian(
         raise ValueError(f"input_map must have {n} rows (one per coordinate); got shape {input_map.shape}")
 
     if lagrangian is None:
+        assert mass_matrix is not None  # exactly one of the two is given (checked above)
         if mass_matrix.shape != (n, n):
             raise ValueError(f"mass_matrix must be {n} x {n}; got {mass_matrix.shape}")
         lagrangian = 0.5 * ca.mtimes([dq.T, mass_matrix, dq])
@@ -298,6 +300,7 @@ def reduce_lagrangian(
     if kinematics is not None and kinematics.shape[0] != n:
         raise ValueError(f"kinematics (S) must have {n} rows; got shape {kinematics.shape}")
     if kinematics is None:
+        assert constraints is not None  # at least one of the two is given (checked above)
         A = constraints
         S = null_space_from_constraints(A, q, velocity_indices)
     elif constraints is None:
@@ -375,11 +378,11 @@ def _left_null_space_rows(S: ca.SX, q: ca.SX) -> ca.SX:
             break
     else:
         raise ValueError("kinematics (S) does not have full column rank")
-    ind = list(ind)
-    dep = [i for i in range(n) if i not in ind]
-    coeff = ca.mtimes(S[dep, :], ca.inv(S[ind, :]))  # q'_dep = coeff q'_ind
+    independent = list(ind)
+    dep = [i for i in range(n) if i not in independent]
+    coeff = ca.mtimes(S[dep, :], ca.inv(S[independent, :]))  # q'_dep = coeff q'_ind
     A = ca.SX.zeros(n - k, n)
-    for j, i in enumerate(ind):
+    for j, i in enumerate(independent):
         A[:, i] = -coeff[:, j]
     for j, i in enumerate(dep):
         A[j, i] = 1

@@ -25,6 +25,7 @@ from typing import Callable, Sequence
 
 import casadi as ca
 import numpy as np
+from numpy.typing import ArrayLike
 
 #: Order of the entries of :attr:`Reference.flat` (the path's tangent kinematics).
 FLAT_LABELS = ("x", "y", "phi", "v", "omega", "dv", "domega")
@@ -72,7 +73,7 @@ class Reference:
             columns.append(ca.jacobian(columns[-1], t))
         return ca.Function(f"{self.name}_derivatives_{order}", [t], [ca.horzcat(*columns)], ["t"], ["D"])
 
-    def sample(self, times: np.ndarray) -> np.ndarray:
+    def sample(self, times: ArrayLike) -> np.ndarray:
         """Flat quantities at ``times`` (shape (len, 7)) with the heading unwrapped.
 
         The heading is made continuous along time from t = 0 (where it lies in
@@ -250,7 +251,7 @@ def _eval_rows(f: ca.Function, times: np.ndarray) -> np.ndarray:
     return np.asarray(f.map(times.size)(times.reshape(1, -1))).T
 
 
-def _times(name: str, times: np.ndarray) -> np.ndarray:
+def _times(name: str, times: ArrayLike) -> np.ndarray:
     arr = np.atleast_1d(np.asarray(times, dtype=float))
     if arr.ndim != 1 or arr.size == 0:
         raise ValueError(f"{name} must be a scalar or a non-empty 1-D array of times; got shape {arr.shape}")

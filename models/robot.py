@@ -28,12 +28,11 @@ frozen dataclass that implements it, and :func:`make_robot` turns any
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
-from typing import Callable, Protocol, Sequence, runtime_checkable
-
-from numpy.typing import ArrayLike
+from typing import Any, Callable, Protocol, Sequence, runtime_checkable
 
 import casadi as ca
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .lagrange import ReducedModel
 
@@ -154,7 +153,7 @@ def make_robot(
     default_torque_limit: ArrayLike | None = None,
     wheel_speeds: ca.Function | None = None,
     cls: type[Robot] = Robot,
-    **extra: object,
+    **extra: Any,
 ) -> Robot:
     """Make ``model`` controllable by declaring what the controllers need to know.
 

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import casadi as ca
 import numpy as np
+from numpy.typing import ArrayLike
 
 
 class Buffered:
@@ -25,12 +26,14 @@ class Buffered:
         self._buf, self._trigger = f.buffer()
         self._args = [np.zeros(f.nnz_in(i)) for i in range(f.n_in())]
         self._res = [np.zeros(f.nnz_out(i)) for i in range(f.n_out())]
+        # casadi's stubs want a size argument the runtime does not take, and numpy's stubs give
+        # ndarray no __buffer__ before Python 3.12: both are wrong about these calls.
         for i, a in enumerate(self._args):
-            self._buf.set_arg(i, memoryview(a))
+            self._buf.set_arg(i, memoryview(a))  # type: ignore[call-arg, arg-type]
         for i, r in enumerate(self._res):
-            self._buf.set_res(i, memoryview(r))
+            self._buf.set_res(i, memoryview(r))  # type: ignore[call-arg, arg-type]
 
-    def __call__(self, *args: object) -> tuple[np.ndarray, ...]:
+    def __call__(self, *args: ArrayLike) -> tuple[np.ndarray, ...]:
         """Outputs as views of the buffers: valid until the next call (copy what you keep)."""
         for dst, src in zip(self._args, args):
             dst[...] = src

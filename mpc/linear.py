@@ -189,22 +189,23 @@ class OSQPBackend(Backend):
         # Scaled dynamics rows z_{k+1} - A^ z_k - B^ ds_k = c^: A^ = D^-1 A D, B^ = D^-1 B u_scale, c^ = D^-1 c.
         A_hat = A * ca.DM(D[None, :] / D[:, None])
         B_hat = B * ca.DM(np.outer(1.0 / D, pr.u_scale))
-        lo, hi = [defect / D], [defect / D]
+        lo_parts: list[Any] = [defect / D]           # SX, DM and float blocks
+        hi_parts: list[Any] = [defect / D]
         if self._has_torque:                          # |u_ff + u_scale ds| <= torque_limit
-            lo.append(ca.DM(-pr.s_bound) - uff / ca.DM(pr.u_scale))
-            hi.append(ca.DM(pr.s_bound) - uff / ca.DM(pr.u_scale))
-        if self._has_wheel:                           # |wheel_matrix (x_ref + D z)| <= limit, on x_{k+1}
+            lo_parts.append(ca.DM(-pr.s_bound) - uff / ca.DM(pr.u_scale))
+            hi_parts.append(ca.DM(pr.s_bound) - uff / ca.DM(pr.u_scale))
+        if self._has_wheel and pr.wheel_matrix is not None:  # |wheel_matrix (x_ref + D z)| <= limit, on x_{k+1}
             w_ref = ca.mtimes(ca.DM(pr.wheel_matrix), xr_next)
-            lo.append(-c.wheel_speed_limit - w_ref)
-            hi.append(c.wheel_speed_limit - w_ref)
+            lo_parts.append(-c.wheel_speed_limit - w_ref)
+            hi_parts.append(c.wheel_speed_limit - w_ref)
         for i, _, side in self._soft_rows:
             bound = (self._soft_lo if side < 0 else self._soft_hi)[i]
             b = (bound - xr[i]) / D[i]
-            lo.append(b if side < 0 else -np.inf)
-            hi.append(np.inf if side < 0 else b)
-        lo.append(ca.DM.zeros(self._ns))
-        hi.append(ca.DM.inf(self._ns))
-        lo, hi = (ca.fmin(ca.fmax(ca.vertcat(*b), -_INFTY), _INFTY) for b in (lo, hi))  # OSQP's infinity
+            lo_parts.append(b if side < 0 else -np.inf)
+            hi_parts.append(np.inf if side < 0 else b)
+        lo_parts.append(ca.DM.zeros(self._ns))
+        hi_parts.append(ca.DM.inf(self._ns))
+        lo, hi = (ca.fmin(ca.fmax(ca.vertcat(*b), -_INFTY), _INFTY) for b in (lo_parts, hi_parts))  # OSQP's infinity
         angles = [int(i) for i in pr.angle_indices]
         dh = wrap_angle(xr_next[angles] - xr[angles])  # angle increments (the reference is unwrapped)
         parts = [lo, hi, -A_hat.nz[:], -B_hat.nz[:], xr, uff, dh]
@@ -256,7 +257,10 @@ class OSQPBackend(Backend):
         rows, cols, vals, src = [], [], [], []   # src: -1 constant, else flat index into the stage data (N, nstage)
 
         def put(r: int, col: int, v: float, s: int = -1) -> None:
-            rows.append(r), cols.append(col), vals.append(v), src.append(s)
+            rows.append(r)
+            cols.append(col)
+            vals.append(v)
+            src.append(s)
 
         for i in range(nx):
             put(i, i, 1.0)                            # z_0 = z_measured
@@ -277,7 +281,7 @@ class OSQPBackend(Backend):
                 for i in range(nu):
                     put(r + i, dsk + i, 1.0)
                 r += nu
-            if self._has_wheel:
+            if W is not None:                         # the wheel-speed rows (self._has_wheel)
                 for i in range(nu):
                     for j in range(nx):
                         if W[i, j] != 0:
@@ -303,19 +307,27 @@ class OSQPBackend(Backend):
         q = np.zeros(self._nw)
         for k in range(N):
             zk, dsk, ek = k * sv, k * sv + nx, k * sv + nx + nu
-            for i, j in zip(*np.triu_indices(nx)):
-                if Qh[i, j] != 0:
-                    prow.append(zk + i), pcol.append(zk + j), pval.append(Qh[i, j])
-            for i, j in zip(*np.triu_indices(nu)):
-                if Rh[i, j] != 0:
-                    prow.append(dsk + i), pcol.append(dsk + j), pval.append(Rh[i, j])
+            for ii, jj in zip(*np.triu_indices(nx)):
+                if Qh[ii, jj] != 0:
+                    prow.append(zk + ii)
+                    pcol.append(zk + jj)
+                    pval.append(Qh[ii, jj])
+            for ii, jj in zip(*np.triu_indices(nu)):
+                if Rh[ii, jj] != 0:
+                    prow.append(dsk + ii)
+                    pcol.append(dsk + jj)
+                    pval.append(Rh[ii, jj])
             for j in range(self._ns):               # soft_penalty (e^2 + e) with e = unit sigma
                 unit = self._slack_unit[j]
-                prow.append(ek + j), pcol.append(ek + j), pval.append(2 * c.soft_penalty * unit ** 2)
+                prow.append(ek + j)
+                pcol.append(ek + j)
+                pval.append(2 * c.soft_penalty * unit ** 2)
                 q[ek + j] = c.soft_penalty * unit
         n_term = len(self._triu[0])
         for i, j in zip(*self._triu):
-            prow.append(N * sv + i), pcol.append(N * sv + j), pval.append(1.0)
+            prow.append(N * sv + i)
+            pcol.append(N * sv + j)
+            pval.append(1.0)
         P_csc, pperm = _csc_with_permutation(prow, pcol, (self._nw, self._nw))
         if not np.array_equal(pperm[-n_term:], np.arange(len(prow) - n_term, len(prow))):  # pragma: no cover
             raise RuntimeError("terminal block is not the tail of P's nonzeros")
@@ -480,6 +492,7 @@ class LinearMPC(MPCController):
     """
 
     name = "lmpc"
+    backend: OSQPBackend
 
     def __init__(self, model: Robot, reference: Reference, config: MPCConfig | None = None,
                  options: Mapping[str, Any] | None = None, on_failure: str = "fallback") -> None:

@@ -117,7 +117,7 @@ class RTIBackend(Backend):
         # A step that was not prepared beforehand: preparation, angle alignment and
         # sweep in one call (one pass of CasADi's virtual machine, no Python in between).
         whole = None
-        if self.riccati:
+        if sweep is not None:  # the Riccati path
             x_meas = ca.SX.sym("x_meas", nx)
             outs = prep(w_prev, t, cold)
             x_al = x_meas + problem.branch_shift(outs[6], x_meas[angles])
@@ -233,7 +233,7 @@ class RTIBackend(Backend):
         else:
             if self._prepared is None or self._prepared[0] != t:
                 self.prepare(t, warm)
-            prepared = self._prepared[1]
+            prepared = self._prepared[1]  # type: ignore[index]  # prepare() has just set it
             x_al, shift = self.problem.align_angles(x, prepared[6])
         self._prepared = None
         wbar, H, q, A, g, f_lin, _angles, gains = prepared

@@ -101,13 +101,13 @@ class MultipleShooting:
 
         # Row order, stage by stage: gap_k, then the path constraints of stage k
         # (the layout hpipm and fatrop detect). x_0 is fixed through its bounds.
-        slack_cost = 0
+        slack_cost: ca.SX | float = 0
         wlim = c.wheel_speed_limit
         C = None if pr.wheel_matrix is None else ca.DM(pr.wheel_matrix)
         lo_soft, hi_soft = pr.soft_lower, pr.soft_upper
         for k in range(N):
             add(X[k + 1] - pr.F(X[k], u_scale * S[k]), 0.0, 0.0, True)
-            if k > 0 and np.isfinite(wlim):
+            if k > 0 and C is not None and np.isfinite(wlim):  # a finite limit has C (MPCConfig.resolved)
                 add(ca.mtimes(C, X[k]), -wlim, wlim, False)
             if lay.nslack:
                 for j, i in enumerate(pr.soft_indices):
@@ -117,7 +117,7 @@ class MultipleShooting:
                         add(X[k][i] - E[k][j], -np.inf, hi_soft[i], False)
                 slack_cost += c.soft_penalty * (ca.sumsqr(E[k]) + ca.sum1(E[k]))
             residuals.append(pr.stage_residual(X[k], S[k], X_ref[:, k], U_ff[:, k]))
-        if np.isfinite(wlim):
+        if C is not None and np.isfinite(wlim):
             add(ca.mtimes(C, X[N]), -wlim, wlim, False)
         residuals.append(pr.terminal_residual(X[N], X_ref[:, N], t + N * c.dt))
 
