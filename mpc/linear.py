@@ -2,7 +2,7 @@
 
 The NMPC's prediction model ``x_{k+1} = F(x_k, u_k)`` (:class:`mpc.problem.TrackingProblem`)
 is expanded to first order along the reference and its feedforward
-(x_ref,k, u_ff,k), k = 0..N-1 (DESIGN.md sec. 3):
+(x_ref,k, u_ff,k), k = 0..N-1:
 
     e_{k+1} = A_k e_k + B_k du_k + c_k,
     A_k, B_k = dF/dx, dF/du at (x_ref,k, u_ff,k)   (``problem.jacobians``),
