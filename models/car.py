@@ -211,13 +211,22 @@ def car_flatness(D: ca.SX, wheelbase: float) -> tuple[ca.SX, ca.SX]:
     return state, vdot
 
 
-def car_like(params: CarParams | None = None) -> CarLike:
+def steering_limits(delta: float) -> tuple[float, ...]:
+    """A state-limit vector that bounds only the steering angle (state 3) at ``delta``."""
+    free = math.copysign(math.inf, delta)
+    return (free, free, free, delta, free, free)
+
+
+def car_like(params: CarParams | None = None, max_steer: float = DEFAULT_MAX_STEER) -> CarLike:
     """Rear-wheel-drive car (bicycle model) with state [x, y, phi, delta, v, delta'] and inputs [tau_drive, tau_steer].
 
     Parameters
     ----------
     params : CarParams, optional
         Car parameters (default: the small car of the module docstring).
+    max_steer : float
+        Steering limit |delta| <= max_steer in rad (in (0, pi/2)); every MPC
+        enforces it (``state_lower`` / ``state_upper`` of the robot).
 
     Returns
     -------
@@ -226,6 +235,8 @@ def car_like(params: CarParams | None = None) -> CarLike:
     params = CarParams() if params is None else params
     if not isinstance(params, CarParams):
         raise TypeError(f"params must be a CarParams; got {type(params).__name__}")
+    if isinstance(max_steer, bool) or not isinstance(max_steer, (int, float)) or not 0 < max_steer < math.pi / 2:
+        raise ValueError(f"max_steer must be an angle in (0, pi/2) rad; got {max_steer!r}")
     mech = car_mechanics(params)
     base = reduce_lagrangian(
         mech.q,
@@ -244,7 +255,8 @@ def car_like(params: CarParams | None = None) -> CarLike:
     return make_robot(
         base, flatness=lambda D: car_flatness(D, wheelbase), flat_order=4, angle_indices=(2,),
         rotation_invariant=True, output_name="rear-axle midpoint", default_Q=DEFAULT_Q, default_R=DEFAULT_R,
-        default_torque_limit=DEFAULT_TORQUE_LIMIT, cls=CarLike, params=params, max_steer=DEFAULT_MAX_STEER,
+        default_torque_limit=DEFAULT_TORQUE_LIMIT, cls=CarLike, params=params, max_steer=float(max_steer),
+        state_lower=steering_limits(-max_steer), state_upper=steering_limits(max_steer),
     )  # type: ignore[return-value]
 
 

@@ -113,6 +113,10 @@ class Robot(ReducedModel):
     wheel_speeds : casadi.Function or None
         ``x -> wheel angular speeds`` (linear in x), where the robot has a
         wheel-speed limit.
+    state_lower, state_upper : ndarray (nx,) or None
+        Limits the robot itself imposes on its states (a car's steering
+        angle), +-inf for none; every MPC enforces them as soft bounds with
+        an exact penalty, together with ``MPCConfig.state_lower`` / ``state_upper``.
     """
 
     angle_indices: tuple[int, ...]
@@ -128,6 +132,8 @@ class Robot(ReducedModel):
     default_R: np.ndarray | None = None
     default_torque_limit: np.ndarray | None = None
     wheel_speeds: ca.Function | None = None
+    state_lower: np.ndarray | None = None
+    state_upper: np.ndarray | None = None
 
 
 def identity_map(nx: int, name: str) -> ca.Function:
@@ -152,6 +158,8 @@ def make_robot(
     default_R: ArrayLike | None = None,
     default_torque_limit: ArrayLike | None = None,
     wheel_speeds: ca.Function | None = None,
+    state_lower: ArrayLike | None = None,
+    state_upper: ArrayLike | None = None,
     cls: type[Robot] = Robot,
     **extra: Any,
 ) -> Robot:
@@ -187,6 +195,8 @@ def make_robot(
         A bound for every input or one per input (None: unbounded).
     wheel_speeds : casadi.Function, optional
         ``x -> wheel speeds``, linear in x.
+    state_lower, state_upper : array (nx,), optional
+        The robot's own state limits (+-inf for none), e.g. a steering angle.
     cls : type
         A subclass of :class:`Robot` to build (``extra`` are its own fields).
 
@@ -238,11 +248,25 @@ def make_robot(
                                                                     default_torque_limit, model.nu)
     if wheel_speeds is not None and (wheel_speeds.n_in() != 1 or wheel_speeds.nnz_in(0) != nx):
         raise ValueError(f"wheel_speeds must be a CasADi Function of the state ({nx})")
+    lower = None if state_lower is None else _bound("state_lower", state_lower, nx, -1.0)
+    upper = None if state_upper is None else _bound("state_upper", state_upper, nx, 1.0)
+    if lower is not None and upper is not None and np.any(lower >= upper):
+        raise ValueError("state_lower must lie below state_upper")
     base = {f.name: getattr(model, f.name) for f in fields(ReducedModel)}
     return cls(**base, angle_indices=angles, position_indices=(positions[0], positions[1]), heading_index=heading,
                output_from_state=out_map, state_from_output=in_map, flat_order=int(flat_order),
                flat_output=flat_fn, rotation_invariant=bool(rotation_invariant), output_name=output_name,
-               default_Q=Q, default_R=R, default_torque_limit=limit, wheel_speeds=wheel_speeds, **extra)
+               default_Q=Q, default_R=R, default_torque_limit=limit, wheel_speeds=wheel_speeds,
+               state_lower=lower, state_upper=upper, **extra)
+
+
+def _bound(name: str, value: ArrayLike, n: int, side: float) -> np.ndarray:
+    """A read-only (n,) vector of state limits without NaN (``side`` * inf: none)."""
+    arr = np.array(value, dtype=float)
+    if arr.shape != (n,) or np.isnan(arr).any() or np.any(arr == -side * np.inf):
+        raise ValueError(f"{name} must be {n} numbers ({'+' if side > 0 else '-'}inf for none); got {value!r}")
+    arr.setflags(write=False)
+    return arr
 
 
 def check_controlled(model: object, what: str = "model") -> Robot:

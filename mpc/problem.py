@@ -126,9 +126,19 @@ class TrackingProblem:
             U_ff = ca.SX.zeros(nu, N)
         self.horizon_reference = ca.Function("horizon_reference", [t], [X_ref, U_ff], ["t"], ["X_ref", "U_ff"])
 
-        # Soft state bounds: (+-inf for none) and the states that have one.
-        self.soft_lower = np.full(nx, -np.inf) if config.state_lower is None else np.asarray(config.state_lower)
-        self.soft_upper = np.full(nx, np.inf) if config.state_upper is None else np.asarray(config.state_upper)
+        # Soft state bounds (+-inf for none): the configuration's and the robot's own, the tighter of
+        # the two; and the states that have one.
+        self.soft_lower = np.full(nx, -np.inf)
+        self.soft_upper = np.full(nx, np.inf)
+        for lower in (config.state_lower, model.state_lower):
+            if lower is not None:
+                self.soft_lower = np.maximum(self.soft_lower, lower)
+        for upper in (config.state_upper, model.state_upper):
+            if upper is not None:
+                self.soft_upper = np.minimum(self.soft_upper, upper)
+        if np.any(self.soft_lower > self.soft_upper):
+            raise ValueError(f"the state bounds of MPCConfig and of model {model.name!r} leave no feasible state: "
+                             f"lower {self.soft_lower}, upper {self.soft_upper}")
         self.soft_indices = [i for i in range(nx)
                              if np.isfinite(self.soft_lower[i]) or np.isfinite(self.soft_upper[i])]
 

@@ -75,13 +75,13 @@ class RTIBackend(Backend):
         lin = ca.Function("lin", [wl, ref], [H, q, Jg, g_l, ca.sumsqr(r_l) + fs_l])
         Hb, qb, Ab, gb, fb = lin(wbar, ca.vertcat(ca.vec(X_ref), ca.vec(U_ff), t))
         ref_angles = X_ref[angles, 0]
-        # With no state constraints the only inequalities are the input bounds: the
-        # equality-constrained QP is solved by a Riccati recursion in the preparation
+        # The QP without its inequalities (input bounds, wheel-speed rows, soft state rows
+        # with their slacks at zero) is solved by a Riccati recursion in the preparation
         # phase, as dw = M e0 + m in the error e0 = x_measured - x_lin,0. When that
-        # solution satisfies the bounds it is the QP's optimum (convex QP); else the
-        # feedback phase falls back to the general QP solver.
-        self.riccati = not lay.nslack and not np.isfinite(problem.config.wheel_speed_limit)
-        gains = self._riccati_gains(Hb, qb, Ab, gb) if self.riccati else ca.SX.zeros(1)
+        # solution satisfies every inequality it is the QP's optimum (convex QP; zero
+        # slacks cost nothing); else the feedback phase solves the general QP.
+        self.riccati = True
+        gains = self._riccati_gains(Hb, qb, Ab, gb)
         prep = ca.Function("rti_prep", [w_prev, t, cold], [wbar, Hb, qb, Ab, gb, fb, ref_angles, gains],
                            ["w_prev", "t", "cold"],
                            ["w_lin", "H", "q", "A", "g", "cost_lin", "reference_angles", "gains"])
@@ -121,7 +121,7 @@ class RTIBackend(Backend):
             x_meas = ca.SX.sym("x_meas", nx)
             outs = prep(w_prev, t, cold)
             x_al = x_meas + problem.branch_shift(outs[6], x_meas[angles])
-            w, s_max, cost = sweep(outs[7], x_al, outs[0], outs[1], outs[2], outs[5])
+            w, s_max, cost = sweep(outs[7], x_al, outs[0], outs[1], outs[2], outs[5], outs[3], outs[4])
             whole = ca.Function("rti_step", [w_prev, t, cold, x_meas],
                                 [*outs, x_al[angles] - x_meas[angles], x_al, w, s_max, cost])
         if self.values["codegen"]:
@@ -146,7 +146,7 @@ class RTIBackend(Backend):
         ms = self.transcription
         N, nx = ms.layout.N, ms.layout.nx
         xi, si = ms.xi, ms.si
-        rows = [np.arange(k * nx, (k + 1) * nx) for k in range(N)]
+        rows = list(ms.gap_rows)
         Ak = [-A[rows[k], xi[k]] for k in range(N)]
         Bk = [-A[rows[k], si[k]] for k in range(N)]
         ck = [-g[rows[k]] for k in range(N)]
@@ -173,8 +173,10 @@ class RTIBackend(Backend):
     def _build_sweep(self) -> ca.Function:
         """Feedback phase of the Riccati path: forward sweep from the measured state.
 
-        ``(gains, x_meas, w_lin, H, q, cost_lin) -> (w, bound ratio, cost)``; the bound ratio is
-        max_i |s_i| / s_bound_i over the plan (<= 1: the sweep respects the input bounds).
+        ``(gains, x_meas, w_lin, H, q, cost_lin, A, g) -> (w, excess, cost)``; the excess is the
+        largest violation of an inequality the recursion ignored: max_i |s_i| / s_bound_i - 1 over
+        the inputs and the linearised path constraints g(w_lin) + A dw outside [lbg, ubg] (<= 0:
+        the sweep is the QP's solution). Slack variables are zero on this path.
         """
         ms, pr = self.transcription, self.problem
         lay = ms.layout
@@ -183,8 +185,9 @@ class RTIBackend(Backend):
         G, x_meas = ca.SX.sym("gains", per * N), ca.SX.sym("x_meas", nx)
         wl, q, f_lin = ca.SX.sym("w_lin", lay.nw), ca.SX.sym("q", lay.nw), ca.SX.sym("cost_lin")
         H = ca.SX.sym("H", self._H_sp)
+        A_g, g_lin = ca.SX.sym("A", self._A_sp), ca.SX.sym("g", ms.lbg.size)
         dx = x_meas - wl[:nx]
-        dw: list[Any] = [None] * lay.nw
+        dw: list[Any] = [-wl[i] for i in range(lay.nw)]  # slacks at zero; states and inputs below
         for k in range(N):
             o = k * per
             K = ca.reshape(G[o:o + nu * nx], nu, nx)
@@ -209,10 +212,18 @@ class RTIBackend(Backend):
         s_abs = ca.fabs(w[ms.si.ravel()])
         if not np.all(pr.s_bound == 1.0):  # per-input bounds in scaled units (1 / inf = 0: unbounded)
             s_abs = s_abs * ca.DM(np.tile(1.0 / pr.s_bound, N))
-        ratio = ca.mmax(s_abs)
+        excess = ca.mmax(s_abs) - 1.0
+        rows = [i for i, eq in enumerate(ms.equality) if not eq]
+        if rows:  # path constraints (wheel speeds, soft state bounds) of the linearised QP
+            g_rows = g_lin[rows] + ca.mtimes(A_g[rows, :], dw_v)
+            lo, hi = ms.lbg[rows], ms.ubg[rows]
+            parts = [g_rows[j] - hi[j] if np.isfinite(hi[j]) else None for j in range(len(rows))]
+            parts += [lo[j] - g_rows[j] if np.isfinite(lo[j]) else None for j in range(len(rows))]
+            excess = ca.fmax(excess, ca.mmax(ca.vertcat(*[p for p in parts if p is not None])))
         cost = f_lin + 0.5 * ca.mtimes([dw_v.T, H, dw_v]) + ca.dot(q, dw_v)
-        return ca.Function("rti_sweep", [G, x_meas, wl, H, q, f_lin], [w, ratio, cost],
-                           ["gains", "x_meas", "w_lin", "H", "q", "cost_lin"], ["w", "bound_ratio", "cost"])
+        return ca.Function("rti_sweep", [G, x_meas, wl, H, q, f_lin, A_g, g_lin], [w, excess, cost],
+                           ["gains", "x_meas", "w_lin", "H", "q", "cost_lin", "A", "g"],
+                           ["w", "excess", "cost"])
 
     # ------------------------------------------------------------------ stepping
     def reset(self) -> None:
@@ -238,9 +249,9 @@ class RTIBackend(Backend):
         self._prepared = None
         wbar, H, q, A, g, f_lin, _angles, gains = prepared
         if self._sweep is not None:
-            w, ratio, cost = self._sweep(gains, x_al, wbar, H, q, f_lin) if swept is None else swept
-            if ratio[0] <= 1.0 and np.isfinite(cost[0]):  # NaN fails both
-                return Outcome(Status.SOLVED, 1, "Riccati solution, input bounds inactive", float(cost[0]),
+            w, excess, cost = self._sweep(gains, x_al, wbar, H, q, f_lin, A, g) if swept is None else swept
+            if excess[0] <= 0.0 and np.isfinite(cost[0]):  # NaN fails both
+                return Outcome(Status.SOLVED, 1, "Riccati solution, inequalities inactive", float(cost[0]),
                                w, wbar, shift)
         w, cost, primal, dual = self._feedback(wbar, H, q, A, g, x_al)
         finite = bool(np.all(np.isfinite(w)) and np.isfinite(primal[0]) and np.isfinite(dual[0]))

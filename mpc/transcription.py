@@ -66,6 +66,8 @@ class MultipleShooting:
     g, lbg, ubg, equality
         Constraints (stage by stage: gap, then path constraints), their bounds
         and which rows are equalities.
+    gap_rows : ndarray (N, nx)
+        The rows of g that hold the gaps x_{k+1} - F(x_k, u_k).
     slack_cost, f : casadi.SX
     lbw, ubw : ndarray
         Simple bounds (x_0's are set to the measurement per step).
@@ -105,7 +107,9 @@ class MultipleShooting:
         wlim = c.wheel_speed_limit
         C = None if pr.wheel_matrix is None else ca.DM(pr.wheel_matrix)
         lo_soft, hi_soft = pr.soft_lower, pr.soft_upper
+        gap_rows = []
         for k in range(N):
+            gap_rows.append(np.arange(len(lbg), len(lbg) + nx))
             add(X[k + 1] - pr.F(X[k], u_scale * S[k]), 0.0, 0.0, True)
             if k > 0 and C is not None and np.isfinite(wlim):  # a finite limit has C (MPCConfig.resolved)
                 add(ca.mtimes(C, X[k]), -wlim, wlim, False)
@@ -127,6 +131,7 @@ class MultipleShooting:
         self.f = ca.sumsqr(self.r) + slack_cost
         self.lbg, self.ubg = np.array(lbg, float), np.array(ubg, float)
         self.equality = equality
+        self.gap_rows = np.array(gap_rows)
         lbw, ubw = np.full(lay.nw, -np.inf), np.full(lay.nw, np.inf)
         lbw[self.si], ubw[self.si] = -pr.s_bound, pr.s_bound
         for k in range(N):

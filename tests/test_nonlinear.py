@@ -273,7 +273,7 @@ def test_wheel_speed_and_soft_state_bounds():
     cfg = dataclasses.replace(CFG, wheel_speed_limit=wheel_limit, horizon=10,
                               state_upper=[np.inf, np.inf, np.inf, v_limit, np.inf])
     x = samples.state[k]
-    for solver in ("ipopt", "rti"):  # rti: the general QP path (state constraints present)
+    for solver in ("ipopt", "rti"):  # rti: the general QP path (the constraints are active)
         ctrl = NonlinearMPC(MODEL, REF, cfg, solver=solver)
         r = ctrl.step(x, samples.t[k])
         assert r.status.ok, r.message
@@ -281,7 +281,21 @@ def test_wheel_speed_and_soft_state_bounds():
         assert np.abs(speeds).max() <= wheel_limit + 1e-6
         assert np.abs(speeds).max() >= wheel_limit - 1e-3  # the limit is active
         assert r.x_pred[:, 3].max() <= v_limit + 1e-4  # soft bound nearly met (large penalty)
-    assert not ctrl.backend.riccati
+    assert r.message.startswith("QP KKT")
+
+
+def test_rti_takes_the_riccati_path_when_the_constraints_are_inactive():
+    """Wheel-speed and soft state bounds that the plan does not touch: the Riccati sweep is the QP's optimum."""
+    loose = dataclasses.replace(CFG, wheel_speed_limit=1e3, state_upper=[np.inf, np.inf, np.inf, 10.0, np.inf])
+    x = reference_state(3.0) + 0.2 * OFFSET
+    fast = NonlinearMPC(MODEL, REF, loose, solver="rti").step(x, 3.0)
+    plain = NonlinearMPC(MODEL, REF, CFG, solver="rti").step(x, 3.0)
+    assert fast.message.startswith("Riccati solution") and fast.status is Status.SOLVED
+    np.testing.assert_allclose(fast.u, plain.u, rtol=1e-9, atol=1e-15)
+    # an active torque bound sends the same problem to the general QP
+    tight = dataclasses.replace(CFG, wheel_speed_limit=1e3, torque_limit=1e-3)
+    qp = NonlinearMPC(MODEL, REF, tight, solver="rti", options={"qp_solver": "daqp"}).step(x + OFFSET, 3.0)
+    assert qp.message.startswith("QP KKT") and qp.status is Status.SOLVED, qp.message
 
 
 @pytest.mark.slow
