@@ -73,11 +73,11 @@ def _name_list(text: str) -> list[str]:
 
 
 def _scenarios(args: argparse.Namespace, names: Sequence[str] | None):
-    """Scenarios named ``names`` (None: all built-in ones, or the file's with --config)."""
+    """Scenarios named ``names`` (None: the built-in ones of ``--robot``, or the file's with --config)."""
     from dataclasses import replace
 
     from .config import ConfigError, load_scenarios
-    from .scenarios import SCENARIOS
+    from .scenarios import SCENARIOS, scenarios_of
 
     known = dict(SCENARIOS)
     if args.config is not None:
@@ -88,7 +88,7 @@ def _scenarios(args: argparse.Namespace, names: Sequence[str] | None):
         known.update(from_file)
         if names is None:
             names = list(from_file)
-    names = list(SCENARIOS) if names is None else names
+    names = list(scenarios_of(args.robot)) if names is None else names
     unknown = [n for n in names if n not in known]
     if unknown:
         raise UsageError(f"unknown scenario(s) {', '.join(map(repr, unknown))}; valid: {', '.join(known)}")
@@ -163,10 +163,14 @@ def _openloop(args: argparse.Namespace) -> int:
 def _add_run_options(p: argparse.ArgumentParser) -> None:
     from mpc.nonlinear import SOLVERS
 
+    from .scenarios import ROBOTS
+
     p.add_argument("--config", type=Path, metavar="FILE",
                    help="TOML file of scenarios (keys: see experiments/config.py); they join the built-in "
                         "ones and are the default selection")
     p.add_argument("--nmpc-solver", choices=SOLVERS, default="ipopt", help="solver of nmpc (default: ipopt)")
+    p.add_argument("--robot", choices=tuple(ROBOTS), default="diff_drive",
+                   help="whose built-in scenarios run by default (default: diff_drive; car: the car_* scenarios)")
     p.add_argument("--duration", type=_positive_seconds, metavar="SECONDS",
                    help="simulate this long instead of the scenario's duration")
     p.add_argument("--seed", type=int, help="seed for disturbances and noise (default: the scenario's)")
@@ -187,7 +191,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("compare", help="compare controllers on scenarios (the main job)",
                        description="Run the controllers on the scenarios; print a table and write results.")
     p.add_argument("--scenarios", type=_name_list, metavar="A,B",
-                   help=f"comma-separated scenarios (default: all): {', '.join(SCENARIOS)}")
+                   help=f"comma-separated scenarios (default: all of --robot): {', '.join(SCENARIOS)}")
     p.add_argument("--controllers", type=_name_list, metavar="A,B",
                    help=f"comma-separated controllers (default: all): {', '.join(CONTROLLERS)}")
     _add_run_options(p)

@@ -27,7 +27,7 @@ from mpc.registry import make_controller
 
 from .animate import animate_run
 from .metrics import Metrics, compute_metrics, heading_error, position_error
-from .plots import plot_paths, plot_position_error, plot_solve_times, plot_torques
+from .plots import plot_limited_states, plot_paths, plot_position_error, plot_solve_times, plot_torques
 from .runner import ClosedLoopRecord, ProgressCallback
 from .scenarios import Scenario, run_scenario
 
@@ -148,9 +148,13 @@ def write_outputs(runs: Sequence[Run], out_dir: Path, animate: bool = False) -> 
         files.append(write_trajectory(run.record, out_dir / f"{run.record.scenario}_{run.record.controller}.csv"))
     for scenario in dict.fromkeys(run.record.scenario for run in runs):
         records = [run.record for run in runs if run.record.scenario == scenario]
-        files.append(plot_paths(records, out_dir / f"{scenario}_paths.png"))
-        files.append(plot_position_error(records, out_dir / f"{scenario}_position_error.png"))
+        point = records[0].output_name[:1].upper() + records[0].output_name[1:]
+        files.append(plot_paths(records, out_dir / f"{scenario}_paths.png", point))
+        files.append(plot_position_error(records, out_dir / f"{scenario}_position_error.png", point))
         files.append(plot_torques(records, out_dir / f"{scenario}_torques.png"))
+        limited = plot_limited_states(records, out_dir / f"{scenario}_limited_states.png")
+        if limited is not None:
+            files.append(limited)
     files.append(plot_solve_times([run.record for run in runs], out_dir / "solve_times.png"))
     if animate:
         for run in runs:

@@ -16,10 +16,14 @@ optional and unknown keys are rejected with the list of valid ones::
     horizon = 30
 
 Scalar keys are the fields of :class:`experiments.scenarios.Scenario`
-(:data:`SCENARIO_KEYS`); ``model`` and ``plant`` take the fields of
-:class:`models.DiffDriveParams`, ``mpc`` those of :class:`mpc.MPCConfig` but
-``dt`` (the scenario's ``dt`` is everyone's sample time), and
-``reference_options`` the keyword arguments of the named reference.
+(:data:`SCENARIO_KEYS`); ``robot`` names the robot (``"diff_drive"``, the
+default, or ``"car"``), and ``model`` and ``plant`` take the fields of that
+robot's parameters (:class:`models.DiffDriveParams` or
+:class:`models.CarParams`; other keys are rejected), ``mpc`` those of
+:class:`mpc.MPCConfig` but ``dt`` (the scenario's ``dt`` is everyone's sample
+time), and ``reference_options`` the keyword arguments of the named reference.
+A scenario whose ``robot`` differs from its base's starts from that robot's
+default parameters.
 """
 
 from __future__ import annotations
@@ -28,10 +32,9 @@ from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any, Mapping
 
-from models.diffdrive import DiffDriveParams
 from mpc.base import MPCConfig
 
-from .scenarios import SCENARIOS, Scenario
+from .scenarios import ROBOTS, SCENARIOS, Scenario
 
 try:
     import tomllib
@@ -40,7 +43,8 @@ except ModuleNotFoundError:  # Python < 3.11
 
 #: Keys a scenario table may have.
 SCENARIO_KEYS = ("base",) + tuple(f.name for f in fields(Scenario) if f.name != "name")
-PARAMS_KEYS = tuple(f.name for f in fields(DiffDriveParams))
+#: Keys of ``[name.model]`` / ``[name.plant]`` per robot.
+PARAMS_KEYS = {name: tuple(f.name for f in fields(kind.params)) for name, kind in ROBOTS.items()}
 MPC_KEYS = tuple(f.name for f in fields(MPCConfig) if f.name != "dt")
 
 
@@ -107,15 +111,24 @@ def scenario_from_table(name: str, table: Mapping[str, Any], known: Mapping[str,
     changes: dict[str, Any] = {"name": name, **table}
     if "reference" in table and "reference_options" not in table:
         changes["reference_options"] = {}
-    model = base.model
+    robot = table.get("robot", base.robot)
+    if robot not in ROBOTS:
+        raise ConfigError(f"robot = {robot!r} is not a robot; valid: {', '.join(ROBOTS)}")
+    base_model, base_plant = base.model, base.plant
+    if robot != base.robot:  # another robot: its defaults, not the base's parameters
+        base_model, base_plant = ROBOTS[robot].params(), None
+        changes.update(model=base_model, plant=None, coordinates=table.get("coordinates"))
+        if base.mpc is not None and "mpc" not in table:
+            changes["mpc"] = None
+    model = base_model
     if model_table is not None:
-        _check_keys("model key", _table("model", model_table), PARAMS_KEYS)
-        model = replace(base.model, **model_table)
+        _check_keys("model key", _table("model", model_table), PARAMS_KEYS[robot], f" for robot {robot!r}")
+        model = replace(base_model, **model_table)
         changes["model"] = model
     if plant_table is not None:
-        _check_keys("plant key", _table("plant", plant_table), PARAMS_KEYS)
-        changes["plant"] = replace(model if base.plant is None else base.plant, **plant_table)
-    if base.mpc is not None:
+        _check_keys("plant key", _table("plant", plant_table), PARAMS_KEYS[robot], f" for robot {robot!r}")
+        changes["plant"] = replace(model if base_plant is None else base_plant, **plant_table)
+    if base.mpc is not None and changes.get("mpc", base.mpc) is not None:
         changes["mpc"] = replace(base.mpc, dt=changes.get("dt", base.dt))
     scenario = replace(base, **changes)
     if mpc_table is not None:
@@ -133,7 +146,7 @@ def _table(key: str, value: Any) -> Mapping[str, Any]:
     return value
 
 
-def _check_keys(what: str, table: Mapping[str, Any], valid: tuple[str, ...]) -> None:
+def _check_keys(what: str, table: Mapping[str, Any], valid: tuple[str, ...], where: str = "") -> None:
     unknown = sorted(set(table) - set(valid))
     if unknown:
-        raise ConfigError(f"unknown {what}(s) {unknown}; valid: {', '.join(valid)}")
+        raise ConfigError(f"unknown {what}(s) {unknown}{where}; valid: {', '.join(valid)}")

@@ -50,6 +50,11 @@ class Metrics:
         Wall-clock time of the controller's ``step`` calls.
     failures : int
         Steps whose status is not ok (solver fallbacks).
+    state_limit_violations : int
+        Samples where a plant state lies outside the robot's own limits (a
+        car's steering angle) by more than :data:`BOUND_TOLERANCE` (relative).
+    max_state_limit_ratio : float
+        Largest |state| / limit over the limited states (NaN: no limits).
     steps : int
         Number of samples K.
     """
@@ -70,6 +75,8 @@ class Metrics:
     solve_time_max_ms: float
     failures: int
     steps: int
+    state_limit_violations: int = 0
+    max_state_limit_ratio: float = float("nan")
 
     def as_dict(self) -> dict[str, float | int]:
         """The metrics as a plain dict (JSON-ready)."""
@@ -98,6 +105,7 @@ def compute_metrics(record: ClosedLoopRecord, settle_time: float = 2.0) -> Metri
     u = np.asarray(record.u_command)
     solve_ms = 1e3 * np.asarray(record.solve_time)
     bound = record.torque_bound * (1 + BOUND_TOLERANCE)
+    limit_violations, limit_ratio = _state_limits(record)
     return Metrics(
         rms_position_error_m=_rms(pos),
         max_position_error_m=float(pos.max()),
@@ -114,8 +122,26 @@ def compute_metrics(record: ClosedLoopRecord, settle_time: float = 2.0) -> Metri
         solve_time_p95_ms=float(np.percentile(solve_ms, 95)),
         solve_time_max_ms=float(solve_ms.max()),
         failures=record.failures,
+        state_limit_violations=limit_violations,
+        max_state_limit_ratio=limit_ratio,
         steps=record.steps,
     )
+
+
+def _state_limits(record: ClosedLoopRecord) -> tuple[int, float]:
+    """Violations of the robot's own state limits and the largest state / limit ratio."""
+    x = np.asarray(record.state)
+    lo = np.full(x.shape[1], -np.inf) if record.state_lower is None else np.asarray(record.state_lower)
+    hi = np.full(x.shape[1], np.inf) if record.state_upper is None else np.asarray(record.state_upper)
+    limited = np.isfinite(lo) | np.isfinite(hi)
+    if not limited.any():
+        return 0, float("nan")
+    scale = np.where(np.isfinite(hi), np.abs(hi), np.abs(lo))[limited]
+    over = np.any((x[:, limited] < lo[limited] - BOUND_TOLERANCE * scale)
+                  | (x[:, limited] > hi[limited] + BOUND_TOLERANCE * scale), axis=1)
+    ratio = np.maximum(np.where(np.isfinite(hi[limited]), x[:, limited] / np.abs(hi[limited]), 0.0),
+                       np.where(np.isfinite(lo[limited]), -x[:, limited] / np.abs(lo[limited]), 0.0))
+    return int(np.count_nonzero(over)), float(ratio.max())
 
 
 def _rms(values: np.ndarray) -> float:

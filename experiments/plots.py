@@ -111,6 +111,32 @@ def _input_label(name: str) -> str:
     return f"{wheels.get(name, name)} [mN m]"
 
 
+def plot_limited_states(records: Sequence[ClosedLoopRecord], path: Path) -> Path | None:
+    """The states the robot limits itself (a car's steering angle) over time, with their limits (None: no limits)."""
+    first = records[0]
+    if first.state_lower is None and first.state_upper is None:
+        return None
+    lo = np.full(first.state.shape[1], -np.inf) if first.state_lower is None else np.asarray(first.state_lower)
+    hi = np.full(first.state.shape[1], np.inf) if first.state_upper is None else np.asarray(first.state_upper)
+    limited = [i for i in range(lo.size) if np.isfinite(lo[i]) or np.isfinite(hi[i])]
+    plt = _pyplot()
+    fig, axes = plt.subplots(len(limited), 1, figsize=(8, 3.2 * len(limited)), sharex=True, squeeze=False)
+    for ax, i in zip(axes[:, 0], limited):
+        ax.plot(first.t, first.reference_state[:, i], "k:", lw=0.9, label="reference")
+        for j, rec in enumerate(records):
+            ax.plot(rec.t, rec.state[:, i], color=colour(rec.controller, j), lw=_width(j) * 0.8, label=rec.controller)
+        for b in (lo[i], hi[i]):
+            if np.isfinite(b):
+                ax.axhline(b, color="r", lw=1.0, ls="--", label="limit" if b == hi[i] else None)
+        name = first.state_labels[i] if first.state_labels else f"x{i}"
+        ax.set_ylabel(f"{name} [rad]" if name in ("delta", "phi") else name)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper right", fontsize=7, ncol=2)
+    axes[0, 0].set_title(_title(records, "Limited states (plant) and their limits"))
+    axes[-1, 0].set_xlabel("t [s]")
+    return _save(fig, path)
+
+
 def plot_solve_times(records: Sequence[ClosedLoopRecord], path: Path) -> Path:
     """Distributions of per-step solve times (box: quartiles, whiskers: 5th-95th percentile)."""
     plt = _pyplot()

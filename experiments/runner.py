@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from models.feedforward import sample_reference
 from models.integrate import Plant, check_vector
@@ -53,15 +54,15 @@ class TorqueDisturbance:
         ``start <= t < stop``; empty: none.
     start, stop : float
         Window of the step in s.
-    noise_std : float
-        Standard deviation of white torque noise on each input, drawn once
-        per sample and held over it (0: none).
+    noise_std : float or tuple of float
+        Standard deviation of white torque noise, one for every input or one
+        per input, drawn once per sample and held over it (0: none).
     """
 
     step: tuple[float, ...] = ()
     start: float = 0.0
     stop: float = 0.0
-    noise_std: float = 0.0
+    noise_std: float | tuple[float, ...] = 0.0
 
     def __post_init__(self) -> None:
         step = np.asarray(self.step, dtype=float)
@@ -73,17 +74,23 @@ class TorqueDisturbance:
                 raise ValueError(f"TorqueDisturbance.{name} must be finite; got {getattr(self, name)!r}")
         if self.stop < self.start:
             raise ValueError(f"TorqueDisturbance window must have start <= stop; got ({self.start}, {self.stop})")
-        _non_negative("TorqueDisturbance.noise_std", self.noise_std)
+        std = np.asarray(self.noise_std, dtype=float)
+        if std.ndim > 1 or not np.all(np.isfinite(std)) or np.any(std < 0):
+            raise ValueError(f"TorqueDisturbance.noise_std must be non-negative finite numbers; got {self.noise_std!r}")
+        object.__setattr__(self, "noise_std", float(std) if std.ndim == 0 else tuple(float(v) for v in std))
 
     def sample(self, times: np.ndarray, rng: np.random.Generator, nu: int) -> np.ndarray:
         """Disturbance torques (K, nu) held over [t_k, t_k + dt) for ``times`` (K,)."""
         if self.step and len(self.step) != nu:
             raise ValueError(f"TorqueDisturbance.step has {len(self.step)} entries for a model with {nu} inputs")
+        std = np.asarray(self.noise_std, dtype=float)
+        if std.ndim == 1 and std.size != nu:
+            raise ValueError(f"TorqueDisturbance.noise_std has {std.size} entries for a model with {nu} inputs")
         times = np.asarray(times, dtype=float)
         on = (times >= self.start) & (times < self.stop)
         out = np.outer(on, self.step if self.step else np.zeros(nu))
         noise = rng.standard_normal((times.size, nu))
-        return out + self.noise_std * noise
+        return out + std * noise
 
 
 @dataclass(frozen=True)
@@ -175,6 +182,11 @@ class ClosedLoopRecord:
         Where its heading sits.
     input_labels, state_labels : tuple of str
         Names of the inputs and states (the plant model's).
+    state_lower, state_upper : ndarray (nx,) or None
+        The plant robot's own state limits (a car's steering angle), checked
+        by the metrics.
+    output_name : str
+        What the output point is ("axle midpoint", "rear-axle midpoint").
     """
 
     controller: str
@@ -203,6 +215,9 @@ class ClosedLoopRecord:
     heading_index: int = 2
     input_labels: tuple[str, ...] = ()
     state_labels: tuple[str, ...] = ()
+    state_lower: np.ndarray | None = None
+    state_upper: np.ndarray | None = None
+    output_name: str = "axle midpoint"
 
     @property
     def positions(self) -> np.ndarray:
@@ -278,8 +293,8 @@ def run_closed_loop(
     controller_model: Robot | None = None,
     x0: np.ndarray | None = None,
     plant_method: str = "cvodes",
-    torque_limit: float | np.ndarray = math.inf,
-    torque_bound: float | np.ndarray | None = None,
+    torque_limit: ArrayLike = math.inf,
+    torque_bound: ArrayLike | None = None,
     disturbance: TorqueDisturbance | None = None,
     noise: MeasurementNoise | None = None,
     seed: int = 0,
@@ -405,6 +420,8 @@ def run_closed_loop(
         predictions=tuple(predictions) if store_predictions else None, seed=int(seed),
         position_indices=plant_model.position_indices, heading_index=plant_model.heading_index,
         input_labels=plant_model.input_labels, state_labels=plant_model.state_labels,
+        state_lower=plant_model.state_lower, state_upper=plant_model.state_upper,
+        output_name=plant_model.output_name,
     )
     for value in vars(record).values():
         if isinstance(value, np.ndarray):

@@ -1,9 +1,10 @@
 """Named closed-loop scenarios and the controllers they are run with.
 
-A :class:`Scenario` is a frozen description of one experiment: reference,
-sample time and duration, the controller's model and the plant's (possibly
-different) parameters, initial offset, actuator limit, disturbances,
-measurement noise and the seed. The built-in ones (:data:`SCENARIOS`):
+A :class:`Scenario` is a frozen description of one experiment: the robot
+(:data:`ROBOTS`: ``diff_drive`` or ``car``), reference, sample time and
+duration, the controller's model and the plant's (possibly different)
+parameters, initial offset, actuator limit, disturbances, measurement noise
+and the seed. The built-in ones (:data:`SCENARIOS`), for the differential drive:
 
 - ``nominal``: plant = model, start on the reference;
 - ``offset``: start offset by (+0.05 m, -0.05 m, +0.2 rad);
@@ -14,7 +15,16 @@ measurement noise and the seed. The built-in ones (:data:`SCENARIOS`):
 - ``noise``: measurement noise (2 mm on position, 0.01 rad on heading, 1 % on
   speeds), offset start;
 - ``saturation``: actuator limit 1.0e-3 N m (below the peak feedforward of
-  1.26e-3 N m); the controllers get the same bound; offset start.
+  1.26e-3 N m); the controllers get the same bound; offset start;
+
+and for the car (``robot="car"``):
+
+- ``car_nominal``: plant = model, start on the reference;
+- ``car_offset``: rear-axle pose offset by (+0.05 m, -0.05 m, +0.2 rad);
+- ``car_mismatch``: plant m and J x 1.2 and the mass centre b = 0.035 m
+  instead of 0.025 m, offset start;
+- ``car_saturation``: drive-torque limit 1.4e-3 N m (the reference needs
+  1.61e-3 N m; steering 2.5e-4 N m as the car's default), offset start.
 
 Scenarios can also be written in TOML (:func:`load_scenarios`, keys in
 :data:`SCENARIO_KEYS`).
@@ -24,14 +34,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
-from models.diffdrive import COORDINATES, DiffDrive, DiffDriveParams, diff_drive
+from models.car import CarParams, car_like
+from models.diffdrive import COORDINATES, DiffDriveParams, diff_drive
 from models.feedforward import sample_reference
 from models.integrate import PLANT_METHODS
 from models.reference import REFERENCES, Reference
+from models.robot import Robot, torque_limits
 from mpc import Controller, MPCConfig
 from mpc.registry import CONTROLLERS as REGISTRY
 from mpc.registry import make_controller
@@ -53,6 +65,32 @@ OFFSET = (0.05, -0.05, 0.2)
 
 
 @dataclass(frozen=True)
+class RobotKind:
+    """A robot the scenarios can name: its parameter class and how to build it.
+
+    Attributes
+    ----------
+    params : type
+        The frozen parameter dataclass (its fields are the TOML ``[name.plant]`` keys).
+    build : callable
+        ``build(params, coordinates) -> Robot``.
+    coordinates : tuple of str
+        Coordinate choices (the first is the default); empty: the robot has one.
+    """
+
+    params: type
+    build: Callable[[Any, str | None], Robot]
+    coordinates: tuple[str, ...] = ()
+
+
+#: Robots by name (the ``robot`` of a scenario).
+ROBOTS: dict[str, RobotKind] = {
+    "diff_drive": RobotKind(DiffDriveParams, lambda p, c: diff_drive(p, c or COORDINATES[0]), COORDINATES),
+    "car": RobotKind(CarParams, lambda p, c: car_like(p)),
+}
+
+
+@dataclass(frozen=True)
 class Scenario:
     """One closed-loop experiment.
 
@@ -61,36 +99,41 @@ class Scenario:
     name : str
         Label (used in file names).
     description : str
+    robot : str
+        A key of :data:`ROBOTS` (``"diff_drive"`` or ``"car"``).
     reference : str or Reference
-        Axle-midpoint path: a name of :data:`models.REFERENCES` (built with
-        ``reference_options``) or a :class:`models.Reference`.
+        Path of the robot's output point: a name of :data:`models.REFERENCES`
+        (built with ``reference_options``) or a :class:`models.Reference`.
     reference_options : dict
         Keyword arguments of the named reference (e.g. ``{"radius": 0.4}``).
     dt : float
         Sample time in s (controllers and plant).
     duration : float
         Length of the run in s (30 s at 0.033 s: 909 samples).
-    coordinates : {"mass", "geometric"}
-        Coordinates of the controller's model.
-    model : DiffDriveParams
-        Parameters the controllers know.
-    plant : DiffDriveParams or None
+    coordinates : str or None
+        Coordinates of the controller's model, for robots that have a choice
+        (the differential drive: "mass" (default) or "geometric").
+    model : DiffDriveParams, CarParams or None
+        Parameters the controllers know (None: the robot's defaults).
+    plant : same type or None
         Parameters of the simulated robot (None: the same as ``model``).
     plant_method : {"cvodes", "rk4", "euler"}
         Plant integrator.
     initial_offset : (dx, dy, dphi)
-        Offset of the initial axle-midpoint pose from the reference, m, m, rad.
-    torque_limit : float
-        Actuator limit in N m (inf: none). When finite the controllers get the
-        same bound unless ``mpc`` says otherwise.
+        Offset of the initial pose of the output point (axle midpoint,
+        rear-axle midpoint) from the reference, m, m, rad.
+    torque_limit : float or tuple of float
+        Actuator limit in N m, one for all inputs or one per input (inf:
+        none). When finite the controllers get the same bound unless ``mpc``
+        says otherwise.
     disturbance_step : tuple of float
-        Step torque on each input ([right, left] wheel) as a fraction of the
-        peak feedforward torque, active for ``disturbance_window``.
+        Step torque on each input ([right, left] wheel) as a fraction of that
+        input's peak feedforward torque, active for ``disturbance_window``.
     disturbance_window : (float, float)
         Start and stop of the step in s.
     disturbance_noise : float
-        Standard deviation of white wheel-torque noise as a fraction of the
-        peak feedforward torque.
+        Standard deviation of white torque noise on each input as a fraction
+        of that input's peak feedforward torque.
     noise_position, noise_heading : float
         Measurement noise standard deviations in m and rad.
     noise_speed : float
@@ -103,16 +146,17 @@ class Scenario:
 
     name: str
     description: str = ""
+    robot: str = "diff_drive"
     reference: str | Reference = "figure_eight"
     reference_options: dict[str, Any] = field(default_factory=dict)
     dt: float = 0.033
     duration: float = 30.0
-    coordinates: str = "mass"
-    model: DiffDriveParams = DiffDriveParams()
-    plant: DiffDriveParams | None = None
+    coordinates: str | None = None
+    model: Any = None
+    plant: Any = None
     plant_method: str = "cvodes"
     initial_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    torque_limit: float = math.inf
+    torque_limit: float | tuple[float, ...] = math.inf
     disturbance_step: tuple[float, ...] = (0.0, 0.0)
     disturbance_window: tuple[float, float] = (0.0, 0.0)
     disturbance_noise: float = 0.0
@@ -134,21 +178,28 @@ class Scenario:
             raise ValueError(f"Scenario.reference_options must be a dict of keyword arguments; "
                              f"got {self.reference_options!r}")
         sample_count(self.duration, self.dt)  # validates both
-        if self.coordinates not in COORDINATES:
-            raise ValueError(f"Scenario.coordinates={self.coordinates!r}: expected one of {COORDINATES}")
+        if self.robot not in ROBOTS:
+            raise ValueError(f"Scenario.robot={self.robot!r}: expected one of {tuple(ROBOTS)}")
+        kind = ROBOTS[self.robot]
+        if self.coordinates is not None and self.coordinates not in kind.coordinates:
+            choices = kind.coordinates or f"none (the {self.robot} has one set of coordinates)"
+            raise ValueError(f"Scenario.coordinates={self.coordinates!r}: expected one of {choices}")
+        if self.model is None:
+            object.__setattr__(self, "model", kind.params())
         for name in ("model", "plant"):
             value = getattr(self, name)
-            if not (isinstance(value, DiffDriveParams) or (name == "plant" and value is None)):
-                raise ValueError(f"Scenario.{name} must be a DiffDriveParams; got {value!r}")
+            if not (isinstance(value, kind.params) or (name == "plant" and value is None)):
+                raise ValueError(f"Scenario.{name} must be a {kind.params.__name__} for robot {self.robot!r}; "
+                                 f"got {value!r}")
         if self.plant_method not in PLANT_METHODS:
             raise ValueError(f"Scenario.plant_method={self.plant_method!r}: expected one of {PLANT_METHODS}")
         object.__setattr__(self, "initial_offset", _floats("initial_offset", self.initial_offset, 3))
         object.__setattr__(self, "disturbance_step", _floats("disturbance_step", self.disturbance_step,
                                                              len(np.atleast_1d(self.disturbance_step))))
         object.__setattr__(self, "disturbance_window", _floats("disturbance_window", self.disturbance_window, 2))
-        if not (isinstance(self.torque_limit, (int, float)) and self.torque_limit > 0):
-            raise ValueError(f"Scenario.torque_limit must be a positive number in N m (inf: none); "
-                             f"got {self.torque_limit!r}")
+        limit = torque_limits("Scenario.torque_limit", self.torque_limit, np.size(self.torque_limit))
+        object.__setattr__(self, "torque_limit",
+                           float(limit[0]) if np.ndim(self.torque_limit) == 0 else tuple(float(v) for v in limit))
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise ValueError(f"Scenario.seed must be an integer; got {self.seed!r}")
         if self.mpc is not None:
@@ -157,7 +208,7 @@ class Scenario:
             if self.mpc.dt != self.dt:
                 raise ValueError(f"Scenario.mpc.dt={self.mpc.dt!r} differs from Scenario.dt={self.dt!r}")
         # the noise models validate their own numbers
-        self.torque_disturbance(1.0)
+        self.torque_disturbance(np.ones(len(self.disturbance_step)))
         self.measurement_noise()
 
     # ------------------------------------------------------------ derived objects
@@ -171,19 +222,19 @@ class Scenario:
             raise ValueError(f"reference_options {dict(self.reference_options)} do not fit "
                              f"reference {self.reference!r}: {err}") from err
 
-    def controller_model(self) -> DiffDrive:
+    def controller_model(self) -> Robot:
         """The model the controllers are built on."""
-        return diff_drive(self.model, self.coordinates)
+        return ROBOTS[self.robot].build(self.model, self.coordinates)
 
-    def plant_model(self) -> DiffDrive:
+    def plant_model(self) -> Robot:
         """The simulated robot (its own parameters)."""
-        return diff_drive(self.model if self.plant is None else self.plant, self.coordinates)
+        return ROBOTS[self.robot].build(self.model if self.plant is None else self.plant, self.coordinates)
 
     def mpc_config(self) -> MPCConfig:
         """The controllers' configuration."""
         if self.mpc is not None:
             return self.mpc
-        if math.isfinite(self.torque_limit):
+        if np.all(np.isfinite(self.torque_limit)):
             return MPCConfig(dt=self.dt, torque_limit=self.torque_limit)
         return MPCConfig(dt=self.dt)
 
@@ -191,18 +242,22 @@ class Scenario:
         """Number of samples for ``duration`` (default: the scenario's)."""
         return sample_count(self.duration if duration is None else duration, self.dt)
 
-    def peak_feedforward(self) -> float:
-        """Largest |feedforward torque| in N m along the reference over the scenario's duration."""
+    def peak_feedforward(self) -> np.ndarray:
+        """Largest |feedforward torque| of each input in N m along the reference over the scenario's duration."""
         times = np.arange(self.steps() + 1) * self.dt
-        return float(np.abs(sample_reference(self.controller_model(), self.path(), times).torque).max())
+        return np.abs(sample_reference(self.controller_model(), self.path(), times).torque).max(axis=0)
 
-    def torque_disturbance(self, peak_torque: float) -> TorqueDisturbance | None:
-        """The wheel-torque disturbance for a peak feedforward torque (None when there is none)."""
+    def torque_disturbance(self, peak_torque: np.ndarray) -> TorqueDisturbance | None:
+        """The input-torque disturbance for each input's peak feedforward torque (None when there is none)."""
         start, stop = self.disturbance_window
-        dist = TorqueDisturbance(step=tuple(peak_torque * s for s in self.disturbance_step),
-                                 start=start, stop=stop, noise_std=peak_torque * self.disturbance_noise)
-        quiet = not any(dist.step) and dist.noise_std == 0
-        return None if quiet else dist
+        peak = np.asarray(peak_torque, dtype=float)
+        if len(self.disturbance_step) != peak.size:
+            raise ValueError(f"Scenario.disturbance_step has {len(self.disturbance_step)} entries; the robot "
+                             f"{self.robot!r} has {peak.size} inputs")
+        if not any(self.disturbance_step) and self.disturbance_noise == 0:
+            return None
+        return TorqueDisturbance(step=tuple(peak * np.asarray(self.disturbance_step)), start=start, stop=stop,
+                                 noise_std=tuple(peak * self.disturbance_noise))
 
     def measurement_noise(self) -> MeasurementNoise | None:
         """The measurement noise (None when there is none)."""
@@ -231,8 +286,22 @@ SCENARIOS: dict[str, Scenario] = {
                  noise_position=2e-3, noise_heading=0.01, noise_speed=0.01),
         Scenario("saturation", "torque limit 1.0e-3 N m (peak feedforward 1.26e-3 N m); offset start",
                  initial_offset=OFFSET, torque_limit=1.0e-3),
+        Scenario("car_nominal", "car: plant = model, start on the reference", robot="car"),
+        Scenario("car_offset", "car: rear-axle pose offset by (+0.05 m, -0.05 m, +0.2 rad)", robot="car",
+                 initial_offset=OFFSET),
+        Scenario("car_mismatch", "car: plant m and J x 1.2, mass centre b = 0.035 m (0.025); offset start",
+                 robot="car", initial_offset=OFFSET, plant=CarParams(m=0.75 * 1.2, J=0.001 * 1.2, b=0.035)),
+        Scenario("car_saturation", "car: drive torque limit 1.4e-3 N m (peak feedforward 1.61e-3 N m); "
+                 "offset start", robot="car", initial_offset=OFFSET, torque_limit=(1.4e-3, 2.5e-4)),
     )
 }
+
+
+def scenarios_of(robot: str) -> dict[str, Scenario]:
+    """The built-in scenarios of ``robot`` (a key of :data:`ROBOTS`)."""
+    if robot not in ROBOTS:
+        raise ValueError(f"robot={robot!r}: expected one of {tuple(ROBOTS)}")
+    return {name: s for name, s in SCENARIOS.items() if s.robot == robot}
 
 
 def run_scenario(
@@ -272,14 +341,28 @@ def run_scenario(
         label = controller if label is None else label
         controller = make_controller(controller, model, reference, config,
                                      solver=nmpc_solver if controller == "nmpc" else None)
-    elif label is None:
-        label = str(getattr(controller, "name", type(controller).__name__))
+    else:
+        check_robot(controller, model, scenario)
+        if label is None:
+            label = str(getattr(controller, "name", type(controller).__name__))
     plant_model = scenario.plant_model()
     return run_closed_loop(
         controller, plant_model, reference, scenario.steps(duration), scenario.dt,
         controller_model=model, x0=start_state(plant_model, reference, scenario.initial_offset),
-        plant_method=scenario.plant_method, torque_limit=scenario.torque_limit, torque_bound=config.torque_limit,
+        plant_method=scenario.plant_method, torque_limit=scenario.torque_limit,
+        torque_bound=config.resolved(model).torque_limit,
         disturbance=scenario.torque_disturbance(scenario.peak_feedforward()), noise=scenario.measurement_noise(),
         seed=scenario.seed, reference_mode=config.reference_mode, store_predictions=store_predictions,
         controller_label=label, scenario_label=scenario.name, progress=progress,
     )
+
+
+def check_robot(controller: Controller, model: Robot, scenario: Scenario) -> None:
+    """Raise a ValueError unless ``controller`` was built on the scenario's robot (its kind and sizes)."""
+    own = getattr(controller, "model", None)
+    if own is None:
+        return  # a controller of your own that does not say its model: trusted
+    if type(own) is not type(model) or (own.nx, own.nu) != (model.nx, model.nu):
+        raise ValueError(f"the controller {getattr(controller, 'name', '')!r} is built on {type(own).__name__} "
+                         f"{own.name!r} (nx = {own.nx}, nu = {own.nu}); scenario {scenario.name!r} runs the "
+                         f"{scenario.robot!r} robot ({type(model).__name__}, nx = {model.nx}, nu = {model.nu})")

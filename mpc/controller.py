@@ -148,6 +148,8 @@ class MPCController:
     ----------
     name : str
     problem : TrackingProblem
+    model : Robot
+        The controller's model (``problem.model``).
     config : MPCConfig
         The configuration resolved against the model (sizes checked, defaults filled in).
     backend : Backend
@@ -168,6 +170,7 @@ class MPCController:
         if on_failure not in FAILURE_POLICIES:
             raise ValueError(f"on_failure={on_failure!r}: expected one of {FAILURE_POLICIES}")
         self.problem = TrackingProblem(model, reference, config)
+        self.model = self.problem.model
         self.config, self.on_failure, self.options = self.problem.config, on_failure, values
         self.backend = backend_class(self.problem, values)
         angles = self.problem.angle_indices
