@@ -26,8 +26,14 @@ from .problem import TrackingProblem
 from .transcription import MultipleShooting
 
 RTI_QP_SOLVERS = ("qrqp", "osqp", "hpipm", "daqp")
+BOUNDED_QP_METHODS = ("auto", "condensed", "sparse")
+#: Longest horizon for which "auto" condenses (the condensed QP's cost grows as N^2, the sparse one's as N).
+CONDENSE_MAX_HORIZON = 30
 #: KKT tolerance with which an RTI QP counts as solved (scaled variables).
 RTI_KKT_TOL = 1e-6
+#: DAQP's exit flags (daqp.dev): 1 optimal, 2 soft optimal; -1 infeasible, -2 cycling, -3 unbounded,
+#: -4 iteration limit, -5 non-convex, -6 initial working set overdetermined.
+DAQP_STATUS: dict[int, Status] = {1: Status.SOLVED, 2: Status.SOLVED, -1: Status.INFEASIBLE_FALLBACK}
 
 #: Fixed options of each QP plugin (merged with the declared ones).
 _QP_PLUGIN_OPTIONS: dict[str, dict[str, Any]] = {
@@ -43,11 +49,14 @@ class RTIBackend(Backend):
     """Real-time iteration (see the module docstring)."""
 
     options = OptionTable(
-        qp_solver=Option(str, "qrqp", "CasADi conic plugin for the QP when a bound is active or state "
-                         "constraints exist", choices=RTI_QP_SOLVERS),
-        max_qp_iter=Option(int, 1000, "iteration cap of the QP solver",
+        bounded_qp=Option(str, "auto", "how a QP whose only inequalities are input bounds is solved: "
+                          "'condensed' (onto the N nu inputs, dense, by DAQP, warm started), 'sparse' "
+                          "(qp_solver), or 'auto' (condensed up to N = 30)", choices=BOUNDED_QP_METHODS),
+        qp_solver=Option(str, "hpipm", "CasADi conic plugin for the sparse QP (path constraints active, or "
+                         "bounded_qp='sparse')", choices=RTI_QP_SOLVERS),
+        max_qp_iter=Option(int, 1000, "iteration cap of the QP solvers",
                            target={"qrqp": "max_iter", "osqp": "osqp.max_iter", "hpipm": "hpipm.iter_max",
-                                   "daqp": "daqp.iter_limit"}),
+                                   "daqp": "daqp.iter_limit", "condensed": "condensed.iter_limit"}),
         codegen=Option(bool, False, "compile the preparation and feedback Functions to C (cached on disk)"),
     )
     supports_prepare = True
@@ -88,9 +97,11 @@ class RTIBackend(Backend):
         self._H_sp, self._A_sp = Hb.sparsity(), Ab.sparsity()
 
         qp_name = self.values["qp_solver"]
-        self.solver_options = merge_options({"error_on_fail": False}, _QP_PLUGIN_OPTIONS[qp_name],
-                                            self.options.solver_options(self.values, qp_name))
-        self.solver = ca.conic("rti_qp", qp_name, {"h": self._H_sp, "a": self._A_sp}, self.solver_options)
+        conic_options = merge_options({"error_on_fail": False}, _QP_PLUGIN_OPTIONS[qp_name],
+                                      self.options.solver_options(self.values, qp_name))
+        self.solver = ca.conic("rti_qp", qp_name, {"h": self._H_sp, "a": self._A_sp}, conic_options)
+        # the condensed input-bound QP (DAQP's settings under "condensed")
+        self.solver_options = {**conic_options, **self.options.solver_options(self.values, "condensed")}
 
         # Feedback: bounds from the measurement, the QP, and the new iterate, in one MX Function.
         m_w = ca.MX.sym("w_lin", lay.nw)
@@ -113,7 +124,16 @@ class RTIBackend(Backend):
                                [m_w + dw, sol["cost"], primal, dual],
                                ["w_lin", "H", "q", "A", "g", "x_meas"],
                                ["w", "cost", "primal_residual", "dual_residual"])
+        self._gains_size = int(gains.numel())
         sweep = self._build_sweep() if self.riccati else None
+        # The condensed QP holds the input bounds only: it serves problems without path constraints.
+        path_rows = not all(ms.equality)
+        condense = rollout = None
+        method = self.values["bounded_qp"]
+        if method == "auto":
+            method = "condensed" if lay.N <= CONDENSE_MAX_HORIZON else "sparse"
+        if method == "condensed" and not path_rows:
+            condense, rollout = self._build_condensing()
         # A step that was not prepared beforehand: preparation, angle alignment and
         # sweep in one call (one pass of CasADi's virtual machine, no Python in between).
         whole = None
@@ -128,10 +148,17 @@ class RTIBackend(Backend):
             prep = compile_function(prep)
             sweep = compile_function(sweep) if sweep is not None else None
             whole = compile_function(whole) if whole is not None else None
+            condense = compile_function(condense) if condense is not None else None
+            rollout = compile_function(rollout) if rollout is not None else None
         self._prep = Buffered(prep)
         self._feedback = Buffered(feedback)
         self._sweep = Buffered(sweep) if sweep is not None else None
         self._whole = Buffered(whole) if whole is not None else None
+        self._condense = Buffered(condense) if condense is not None else None
+        self._rollout = Buffered(rollout) if rollout is not None else None
+        n = lay.N * lay.nu
+        self._daqp_empty = (np.zeros((0, n)), np.zeros(n, dtype=np.int32))
+        self._daqp: Any = None  # the DAQP workspace, set up on the first condensed QP (warm started after)
         self.reset()
 
     def _riccati_gains(self, H: ca.SX, q: ca.SX, A: ca.SX, g: ca.SX) -> ca.SX:
@@ -169,6 +196,102 @@ class RTIBackend(Backend):
         return ca.densify(ca.vertcat(*[ca.vertcat(ca.vec(ca.densify(gains[k][0])), ca.densify(gains[k][1]),
                                                   ca.vec(ca.densify(Ak[k])), ca.vec(ca.densify(Bk[k])),
                                                   ca.densify(ck[k])) for k in range(N)]))
+
+    def _stage_blocks(self, G: ca.SX) -> list[tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]]:
+        """Per stage (K, k, A, B, c) unpacked from the flattened gains vector of :meth:`_riccati_gains`."""
+        lay = self.transcription.layout
+        nx, nu = lay.nx, lay.nu
+        per = nu * nx + nu + nx * nx + nx * nu + nx
+        blocks = []
+        for k in range(lay.N):
+            o = k * per
+            K = ca.reshape(G[o:o + nu * nx], nu, nx)
+            o += nu * nx
+            kff = G[o:o + nu]
+            o += nu
+            A = ca.reshape(G[o:o + nx * nx], nx, nx)
+            o += nx * nx
+            B = ca.reshape(G[o:o + nx * nu], nx, nu)
+            o += nx * nu
+            blocks.append((K, kff, A, B, G[o:o + nx]))
+        return blocks
+
+    def _build_condensing(self) -> tuple[ca.Function, ca.Function]:
+        """The input-bounded QP condensed onto the input deviations du (N nu variables), and its rollout.
+
+        ``condense(gains, H, q, x_meas, w_lin) -> (Hc, gc, lo, hi)``: min 1/2 du' Hc du + gc' du with
+        lo <= du <= hi, from dx_{k+1} = A_k dx_k + B_k du_k + c_k, dx_0 = x_meas - x_lin,0 (O(N^2 nx nu
+        (nx + nu)), see the comments); ``rollout(gains, x_meas, w_lin, du, H, q, cost_lin) -> (w, cost)``.
+        """
+        ms, pr = self.transcription, self.problem
+        lay = ms.layout
+        N, nx, nu = lay.N, lay.nx, lay.nu
+        n = N * nu
+        G, x_meas = ca.SX.sym("gains", self._gains_size), ca.SX.sym("x_meas", nx)
+        wl, q = ca.SX.sym("w_lin", lay.nw), ca.SX.sym("q", lay.nw)
+        H = ca.SX.sym("H", self._H_sp)
+        blocks = self._stage_blocks(G)
+        xi, si = ms.xi, ms.si
+        Qk = [H[xi[k], xi[k]] for k in range(N + 1)]
+        Rk = [H[si[k], si[k]] for k in range(N)]
+        Sk = [H[si[k], xi[k]] for k in range(N)]
+        qx = [q[xi[k]] for k in range(N + 1)]
+        qu = [q[si[k]] for k in range(N)]
+        # free response (du = 0) and its costate: the gradient at du = 0
+        dx0 = [x_meas - wl[:nx]]
+        for k in range(N):
+            _, _, A, _, c = blocks[k]
+            dx0.append(ca.mtimes(A, dx0[k]) + c)
+        lam = ca.mtimes(Qk[N], dx0[N]) + qx[N]
+        grad: list[Any] = [None] * N
+        for k in reversed(range(N)):
+            _, _, A, B, _ = blocks[k]
+            grad[k] = qu[k] + ca.mtimes(Sk[k], dx0[k]) + ca.mtimes(B.T, lam)
+            lam = ca.mtimes(Qk[k], dx0[k]) + qx[k] + ca.mtimes(A.T, lam)
+        # M_k = Q_k + A_k' M_{k+1} A_k (the state weight seen from stage k); with G_{i,j} the response of
+        # dx_i to du_j (G_{j+1,j} = B_j, G_{i+1,j} = A_i G_{i,j}):
+        # Hc_jj = R_j + B_j' M_{j+1} B_j,  Hc_ij = (M_{i+1} B_i)' G_{i+1,j} + S_i G_{i,j}  (i > j).
+        M = Qk[N]
+        Y: list[Any] = [None] * N
+        for k in reversed(range(N)):
+            A, B = blocks[k][2], blocks[k][3]
+            Y[k] = ca.mtimes(M, B)
+            M = _symmetric_from_upper(Qk[k] + ca.mtimes([A.T, M, A]))
+        Hc = ca.SX.zeros(n, n)
+        for j in range(N):
+            B = blocks[j][3]
+            diag = Rk[j] + ca.mtimes(B.T, Y[j])
+            Hc[j * nu:(j + 1) * nu, j * nu:(j + 1) * nu] = _symmetric_from_upper(diag)
+            resp = B  # G_{j+1,j}
+            for i in range(j + 1, N):
+                block = ca.mtimes(Sk[i], resp)
+                resp = ca.mtimes(blocks[i][2], resp)  # G_{i+1,j}
+                block = block + ca.mtimes(Y[i].T, resp)
+                Hc[i * nu:(i + 1) * nu, j * nu:(j + 1) * nu] = block
+                Hc[j * nu:(j + 1) * nu, i * nu:(i + 1) * nu] = block.T
+        s_lin = wl[si.ravel()]
+        bound = ca.DM(np.tile(pr.s_bound, N))
+        condense = ca.Function("rti_condense", [G, H, q, x_meas, wl],
+                               [ca.densify(Hc), ca.vertcat(*grad), -bound - s_lin, bound - s_lin],
+                               ["gains", "H", "q", "x_meas", "w_lin"], ["Hc", "gc", "lo", "hi"])
+        du, f_lin = ca.SX.sym("du", n), ca.SX.sym("cost_lin")
+        dw: list[Any] = [-wl[i] for i in range(lay.nw)]  # slacks at zero
+        dx = x_meas - wl[:nx]
+        for k in range(N):
+            _, _, A, B, c = blocks[k]
+            duk = du[k * nu:(k + 1) * nu]
+            for jj, i in enumerate(xi[k]):
+                dw[i] = dx[jj]
+            for jj, i in enumerate(si[k]):
+                dw[i] = duk[jj]
+            dx = ca.mtimes(A, dx) + ca.mtimes(B, duk) + c
+        for jj, i in enumerate(xi[N]):
+            dw[i] = dx[jj]
+        dw_v = ca.vertcat(*dw)
+        cost = f_lin + 0.5 * ca.mtimes([dw_v.T, H, dw_v]) + ca.dot(q, dw_v)
+        rollout = ca.Function("rti_rollout", [G, x_meas, wl, du, H, q, f_lin], [wl + dw_v, cost],
+                              ["gains", "x_meas", "w_lin", "du", "H", "q", "cost_lin"], ["w", "cost"])
+        return condense, rollout
 
     def _build_sweep(self) -> ca.Function:
         """Feedback phase of the Riccati path: forward sweep from the measured state.
@@ -253,6 +376,8 @@ class RTIBackend(Backend):
             if excess[0] <= 0.0 and np.isfinite(cost[0]):  # NaN fails both
                 return Outcome(Status.SOLVED, 1, "Riccati solution, inequalities inactive", float(cost[0]),
                                w, wbar, shift)
+        if self._condense is not None:
+            return self._solve_condensed(gains, x_al, wbar, H, q, f_lin, shift)
         w, cost, primal, dual = self._feedback(wbar, H, q, A, g, x_al)
         finite = bool(np.all(np.isfinite(w)) and np.isfinite(primal[0]) and np.isfinite(dual[0]))
         tol = RTI_KKT_TOL * (1.0 + float(np.abs(q).max()))
@@ -261,6 +386,35 @@ class RTIBackend(Backend):
         if not (finite and primal[0] <= RTI_KKT_TOL and dual[0] <= tol):
             return Outcome(Status.FAILED_FALLBACK, 1, message, np.nan, wbar, wbar, shift)
         return Outcome(Status.SOLVED, 1, message, float(f_lin[0] + cost[0]), w, wbar, shift)
+
+    def _solve_condensed(self, gains: np.ndarray, x_al: np.ndarray, wbar: np.ndarray, H: np.ndarray,
+                         q: np.ndarray, f_lin: np.ndarray, shift: np.ndarray) -> Outcome:
+        """The input-bounded QP condensed onto the inputs, solved by DAQP (warm: its last working set)."""
+        Hc, gc, lo, hi = self._condense(gains, H, q, x_al, wbar)
+        n = gc.size
+        Hm = Hc.reshape(n, n)
+        try:
+            if self._daqp is None:
+                import daqp
+
+                self._daqp = daqp.Model()
+                self._daqp.setup(Hm, gc, self._daqp_empty[0], hi, lo, self._daqp_empty[1])
+                self._daqp.settings = {"iter_limit": self.values["max_qp_iter"]}
+            else:
+                self._daqp.update(H=Hm, f=gc, bupper=hi, blower=lo)
+            du, _, flag, info = self._daqp.solve()
+        except Exception as err:  # a singular or non-finite Hessian
+            self._daqp = None
+            return Outcome(Status.FAILED_FALLBACK, 1, f"DAQP raised {type(err).__name__}: {err}", np.nan,
+                           wbar, wbar, shift)
+        iterations = int(info.get("iterations", 1))
+        message = f"condensed QP (DAQP exit flag {flag}, {iterations} iterations)"
+        status = DAQP_STATUS.get(int(flag), Status.FAILED_FALLBACK)
+        if not status.ok or not np.all(np.isfinite(du)):
+            self._daqp = None  # forget a working set that failed
+            return Outcome(Status.FAILED_FALLBACK, iterations, message, np.nan, wbar, wbar, shift)
+        w, cost = self._rollout(gains, x_al, wbar, np.clip(du, lo, hi), H, q, f_lin)
+        return Outcome(status, iterations, message, float(cost[0]), w, wbar, shift)
 
     def keep(self, plan: Any) -> None:
         """Store (a copy of) the plan to shift on the next step; plans of :meth:`solve` are buffer views."""

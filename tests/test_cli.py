@@ -132,7 +132,8 @@ def test_config_file_scenarios_run_and_derive_from_built_ins(tmp_path):
 @pytest.mark.parametrize("text, message", [
     ('[x]\nbase = "offset"\nhorizon = 10\n', "unknown key(s) ['horizon']; valid: base, description"),
     ('[x]\n[x.plant]\nmass = 1.0\n', "unknown plant key(s) ['mass'] for robot 'diff_drive'; valid: m, J, L, r, d"),
-    ('[x]\nrobot = "car"\n[x.plant]\nL = 0.1\n', "unknown plant key(s) ['L'] for robot 'car'; valid: m, J, Js, wheelbase"),
+    ('[x]\nrobot = "car"\n[x.plant]\nL = 0.1\n',
+     "unknown plant key(s) ['L'] for robot 'car'; valid: m, J, Js, wheelbase"),
     ('[x]\nrobot = "tank"\n', "robot = 'tank' is not a robot; valid: diff_drive, car"),
     ('[x]\nrobot = "car"\ncoordinates = "geometric"\n', "has one set of coordinates"),
     ('[x]\n[x.mpc]\ndt = 0.01\n', "set dt at the top level"),

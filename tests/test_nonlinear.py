@@ -302,15 +302,19 @@ def test_rti_takes_the_riccati_path_when_the_constraints_are_inactive():
 def test_codegen_matches_interpreted(tmp_path, monkeypatch):
     """Compiled into a fresh cache folder (so the compiler really runs), then loaded from it."""
     monkeypatch.setenv("WMR_MPC_CACHE", str(tmp_path))
-    cfg = dataclasses.replace(CFG, horizon=5)
+    cfg = dataclasses.replace(CFG, horizon=5, torque_limit=1e-3)  # the bound is active: the condensed QP runs too
     plain = NonlinearMPC(MODEL, REF, cfg, solver="rti")
     compiled = NonlinearMPC(MODEL, REF, cfg, solver="rti", options={"codegen": True})
     x = reference_state(0.5) + OFFSET
+    messages = set()
     for k in range(3):
         a, b = plain.step(x, 0.5 + k * cfg.dt), compiled.step(x, 0.5 + k * cfg.dt)
         np.testing.assert_allclose(b.u, a.u, rtol=1e-10, atol=1e-15)
         np.testing.assert_allclose(b.x_pred, a.x_pred, rtol=1e-10, atol=1e-12)
-    assert len(list(tmp_path.glob("*.so"))) == 3  # preparation, feedback sweep, both in one
+        messages.add(a.message.split(" (")[0])
+    assert "condensed QP" in messages
+    # preparation, feedback sweep, both in one, condensing and rollout of the bounded QP
+    assert len(list(tmp_path.glob("*.so"))) == 5
     again = NonlinearMPC(MODEL, REF, cfg, solver="rti", options={"codegen": True})  # from the cache
     np.testing.assert_allclose(again.step(x, 0.5).u, plain.step(x, 0.5).u, rtol=1e-10, atol=1e-15)
 

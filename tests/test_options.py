@@ -26,6 +26,7 @@ LIBRARY_OPTIONS = {
     ("ipopt", "warm_start"): "test_warm_start_reaches_ipopt_and_fatrop",
     ("fatrop", "warm_start"): "test_warm_start_reaches_ipopt_and_fatrop",
     ("rti", "qp_solver"): "test_qp_solver_is_the_conic_plugin",
+    ("rti", "bounded_qp"): "test_the_qp_iteration_cap_acts_on_every_qp_solver",
     ("rti", "codegen"): "tests/test_nonlinear.py::test_codegen_matches_interpreted",
 }
 
@@ -33,7 +34,7 @@ LIBRARY_OPTIONS = {
 def plugins(name, backend):
     """The solver plugins a backend drives (their names as in the option targets)."""
     if backend is RTIBackend:
-        return RTI_QP_SOLVERS
+        return (*RTI_QP_SOLVERS, "condensed")
     return (getattr(backend, "plugin", "osqp"),)
 
 
@@ -90,7 +91,8 @@ def test_every_option_reaches_its_solver_or_is_acted_on_by_the_library(name):
         assert targeted == list(plugins(name, backend)), (name, key, targeted)
         value = other_value(opt)
         for plugin in targeted:
-            values = {key: value, **({"qp_solver": plugin} if backend is RTIBackend else {})}
+            chosen = {"qp_solver": plugin} if plugin in RTI_QP_SOLVERS else {}
+            values = {key: value, **(chosen if backend is RTIBackend else {})}
             built = backend(PROBLEM, backend.options.validate(values, name))
             for path in opt.targets_for(plugin):
                 assert nested_get(built.solver_options, path) == value, (name, key, plugin, path)
@@ -117,13 +119,16 @@ def test_warm_start_reaches_ipopt_and_fatrop():
     assert iterations[True] <= iterations[False]
 
 
-@pytest.mark.parametrize("plugin", RTI_QP_SOLVERS)
+@pytest.mark.parametrize("plugin", [*RTI_QP_SOLVERS, "condensed"])
 def test_the_qp_iteration_cap_acts_on_every_qp_solver(plugin):
     """With an active torque bound the RTI solves its QP: a cap of one iteration fails it, the default does not."""
     cfg = MPCConfig(horizon=10, torque_limit=1e-3)
     x = np.asarray(MODEL.state_from_axle(REF.sample([0.0])[0, :5])).ravel() + [0.05, -0.05, 0.2, 0, 0]
-    capped = NonlinearMPC(MODEL, REF, cfg, solver="rti", options={"qp_solver": plugin, "max_qp_iter": 1})
+    which = {"bounded_qp": "condensed"} if plugin == "condensed" else {"bounded_qp": "sparse", "qp_solver": plugin}
+    capped = NonlinearMPC(MODEL, REF, cfg, solver="rti", options={**which, "max_qp_iter": 1})
     # (osqp at its 1e-9 tolerances needs about 2000 ADMM iterations here, beyond the default cap of 1000)
-    free = NonlinearMPC(MODEL, REF, cfg, solver="rti", options={"qp_solver": plugin, "max_qp_iter": 10000})
-    assert free.step(x, 0.0).status is Status.SOLVED
+    free = NonlinearMPC(MODEL, REF, cfg, solver="rti", options={**which, "max_qp_iter": 10000})
+    solved = free.step(x, 0.0)
+    assert solved.status is Status.SOLVED
+    assert ("condensed QP" in solved.message) == (plugin == "condensed")
     assert capped.step(x, 0.0).status is Status.FAILED_FALLBACK
