@@ -390,7 +390,9 @@ class RTIBackend(Backend):
     def _solve_condensed(self, gains: np.ndarray, x_al: np.ndarray, wbar: np.ndarray, H: np.ndarray,
                          q: np.ndarray, f_lin: np.ndarray, shift: np.ndarray) -> Outcome:
         """The input-bounded QP condensed onto the inputs, solved by DAQP (warm: its last working set)."""
-        Hc, gc, lo, hi = self._condense(gains, H, q, x_al, wbar)
+        condense, rollout = self._condense, self._rollout
+        assert condense is not None and rollout is not None  # built whenever this path is taken
+        Hc, gc, lo, hi = condense(gains, H, q, x_al, wbar)
         n = gc.size
         Hm = Hc.reshape(n, n)
         try:
@@ -413,7 +415,7 @@ class RTIBackend(Backend):
         if not status.ok or not np.all(np.isfinite(du)):
             self._daqp = None  # forget a working set that failed
             return Outcome(Status.FAILED_FALLBACK, iterations, message, np.nan, wbar, wbar, shift)
-        w, cost = self._rollout(gains, x_al, wbar, np.clip(du, lo, hi), H, q, f_lin)
+        w, cost = rollout(gains, x_al, wbar, np.clip(du, lo, hi), H, q, f_lin)
         return Outcome(status, iterations, message, float(cost[0]), w, wbar, shift)
 
     def keep(self, plan: Any) -> None:
