@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from models import diff_drive, figure_eight
+from models import figure_eight
 from mpc import MPCConfig, TrackingProblem
 from mpc.registry import VARIANTS, make_variant
 
@@ -45,9 +45,12 @@ def closed_loop_cost(record: ClosedLoopRecord, problem: TrackingProblem) -> floa
 
 
 def run_benchmark(variants: list[str], horizons: list[int], duration: float = 30.0,
-                  progress=None) -> list[dict]:
-    """One closed-loop run per (variant, N); returns one record per run."""
-    model, reference = diff_drive(), figure_eight()
+                  progress=None, robot: str = "diff_drive") -> list[dict]:
+    """One closed-loop run per (variant, N) on ``robot`` (a key of experiments.scenarios.ROBOTS)."""
+    from .scenarios import ROBOTS
+
+    kind = ROBOTS[robot]
+    model, reference = kind.build(kind.params(), None), figure_eight()
     rows: list[dict[str, Any]] = []
     for N in horizons:
         config = MPCConfig(horizon=N)
@@ -112,6 +115,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--horizons", type=_list(int), default=[10, 20, 40, 80],
                         help="comma-separated horizons N (default: 10,20,40,80)")
     parser.add_argument("--duration", type=float, default=30.0, help="simulated seconds per run (default 30)")
+    parser.add_argument("--robot", choices=("diff_drive", "car"), default="diff_drive",
+                        help="the robot (default: diff_drive; car: the rear-wheel-drive car, its default weights)")
     parser.add_argument("--out", default="results", help="output folder for bench.json (default: results/)")
     parser.add_argument("--quiet", action="store_true", help="print nothing")
 
@@ -130,10 +135,10 @@ def run(args: argparse.Namespace) -> int:
             print(f"  {row['variant']:<12} N={row['horizon']:<3} median {row['median_ms']:.3f} ms",
                   file=sys.stderr, flush=True)
 
-    rows = run_benchmark(args.variants, args.horizons, args.duration, progress)
+    rows = run_benchmark(args.variants, args.horizons, args.duration, progress, robot=args.robot)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    path = out / "bench.json"
+    path = out / ("bench.json" if args.robot == "diff_drive" else f"bench_{args.robot}.json")
     path.write_text(json.dumps(rows, indent=2))
     if not args.quiet:
         print(format_rows(rows))

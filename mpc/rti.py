@@ -52,7 +52,7 @@ class RTIBackend(Backend):
         bounded_qp=Option(str, "auto", "how a QP whose only inequalities are input bounds is solved: "
                           "'condensed' (onto the N nu inputs, dense, by DAQP, warm started), 'sparse' "
                           "(qp_solver), or 'auto' (condensed up to N = 30)", choices=BOUNDED_QP_METHODS),
-        qp_solver=Option(str, "hpipm", "CasADi conic plugin for the sparse QP (path constraints active, or "
+        qp_solver=Option(str, "qrqp", "CasADi conic plugin for the sparse QP (path constraints active, or "
                          "bounded_qp='sparse')", choices=RTI_QP_SOLVERS),
         max_qp_iter=Option(int, 1000, "iteration cap of the QP solvers",
                            target={"qrqp": "max_iter", "osqp": "osqp.max_iter", "hpipm": "hpipm.iter_max",
