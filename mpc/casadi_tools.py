@@ -59,24 +59,51 @@ def compile_function(f: ca.Function, flags: tuple[str, ...] = ("-O2",)) -> ca.Fu
     machine's architecture, so a changed problem never loads stale code. The
     flags are portable (no ``-march=native``): a shared cache cannot hand a
     machine code for another CPU. The library is built under a temporary name
-    and renamed into place, so concurrent builds never load a half-written file.
+    and renamed into place, so concurrent builds never load a half-written
+    file; a SHA-256 of the built library is kept beside it and checked before
+    every load, so a damaged (truncated, emptied, overwritten) library is
+    rebuilt instead of crashing the process.
     """
     key = hashlib.sha256((f.serialize() + " ".join(flags) + platform.machine()).encode()).hexdigest()[:16]
     folder = cache_dir()
     folder.mkdir(parents=True, exist_ok=True)
     name = f"{f.name()}_{key}"
-    lib = folder / f"{name}.so"
-    if not lib.exists():
-        gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-        gen.add(f)
-        tmp = gen.generate(str(folder) + os.sep)
-        tmp_lib = folder / f"{name}.{os.getpid()}.so"
-        try:
-            subprocess.run(["gcc", *flags, "-fPIC", "-shared", str(tmp), "-o", str(tmp_lib), "-lm"],
-                           check=True, capture_output=True)
-        except (OSError, subprocess.CalledProcessError) as err:
-            detail = getattr(err, "stderr", b"") or b""
-            raise RuntimeError(f"codegen=True needs a working C compiler (gcc) to build {tmp}: {err} "
-                               f"{detail.decode(errors='replace')[:500]}") from err
-        os.replace(tmp_lib, lib)
-    return ca.external(f.name(), str(lib))
+    lib, digest = folder / f"{name}.so", folder / f"{name}.so.sha256"
+    if not _intact(lib, digest):
+        _build(f, folder, name, lib, digest, flags)
+    try:
+        return ca.external(f.name(), str(lib))
+    except RuntimeError:  # intact but not loadable (another libc, ...): build it here once more
+        _build(f, folder, name, lib, digest, flags)
+        return ca.external(f.name(), str(lib))
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _intact(lib: Path, digest: Path) -> bool:
+    """True when the library exists and matches the checksum written when it was built."""
+    try:
+        return lib.stat().st_size > 0 and digest.read_text().strip() == _sha256(lib)
+    except OSError:
+        return False
+
+
+def _build(f: ca.Function, folder: Path, name: str, lib: Path, digest: Path, flags: tuple[str, ...]) -> None:
+    """Generate, compile under temporary names, then rename the library and its checksum into place."""
+    gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+    gen.add(f)
+    tmp = gen.generate(str(folder) + os.sep)
+    tmp_lib = folder / f"{name}.{os.getpid()}.so"
+    try:
+        subprocess.run(["gcc", *flags, "-fPIC", "-shared", str(tmp), "-o", str(tmp_lib), "-lm"],
+                       check=True, capture_output=True)
+    except (OSError, subprocess.CalledProcessError) as err:
+        detail = getattr(err, "stderr", b"") or b""
+        raise RuntimeError(f"codegen=True needs a working C compiler (gcc) to build {tmp}: {err} "
+                           f"{detail.decode(errors='replace')[:500]}") from err
+    tmp_digest = folder / f"{name}.{os.getpid()}.sha256"
+    tmp_digest.write_text(_sha256(tmp_lib) + "\n")
+    os.replace(tmp_lib, lib)
+    os.replace(tmp_digest, digest)

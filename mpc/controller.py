@@ -19,6 +19,12 @@
 6. the :class:`mpc.base.StepResult`, with the plan reported in the angle
    branch of the measured state.
 
+Thread safety: a controller serialises its calls (``step``, ``prepare``,
+``reset`` take one lock), so one controller stepped from two threads gives
+each call a whole step; two controllers run in parallel. Controllers cannot be
+pickled (their compiled solvers live in this process): rebuild them from their
+configuration in another process.
+
 A :class:`Backend` builds its solver from a :class:`mpc.problem.TrackingProblem`
 and implements ``solve`` (and, for the real-time iteration, ``prepare``); it
 declares its options (:class:`mpc.options.OptionTable`) and its status map.
@@ -26,6 +32,7 @@ declares its options (:class:`mpc.options.OptionTable`) and its status map.
 
 from __future__ import annotations
 
+import threading
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
@@ -181,13 +188,22 @@ class MPCController:
         self._uniform_limit = float(self._limit[0]) if np.all(self._limit == self._limit[0]) else None
         self.failures = 0
         self._t_prev: float | None = None
+        # One step at a time: the solvers and their buffers are not re-entrant (IPOPT crashed, OSQP
+        # returned wrong inputs when one controller was stepped from two threads); concurrent calls wait.
+        self._lock = threading.Lock()
         self.reset()
+
+    def __getstate__(self) -> dict:
+        raise TypeError(f"{type(self).__name__} holds compiled solvers and cannot be pickled; rebuild it in the "
+                        "other process from its model, reference, config and options "
+                        "(mpc.registry.make_controller)")
 
     def reset(self) -> None:
         """Forget the warm start (the next step starts from reference and feedforward) and the failure count."""
-        self.backend.reset()
-        self._t_prev = None
-        self.failures = 0
+        with self._lock:
+            self.backend.reset()
+            self._t_prev = None
+            self.failures = 0
 
     def _warm(self, t: float) -> bool:
         """True when ``t`` is one sample after the stored plan (to a quarter sample of clock jitter)."""
@@ -206,7 +222,8 @@ class MPCController:
             raise ValueError(f"prepare() is the preparation phase of solver='rti' (the real-time iteration); "
                              f"{self.name} has none")
         _, t = check_state(np.zeros(self.problem.nx), t, self.problem.nx)
-        self.backend.prepare(t, self._warm(t))
+        with self._lock:
+            self.backend.prepare(t, self._warm(t))
 
     def step(self, x: np.ndarray, t: float) -> StepResult:
         """Inputs to hold over [t, t + dt) for the measured state ``x``.
@@ -214,6 +231,10 @@ class MPCController:
         ``x`` may carry its angles in any 2 pi branch; the plan is unwrapped
         against the reference and reported back in the branch of ``x``.
         """
+        with self._lock:
+            return self._step(x, t)
+
+    def _step(self, x: np.ndarray, t: float) -> StepResult:
         t_start = time.perf_counter()
         x, t = check_state(x, t, self.problem.nx)
         backend = self.backend

@@ -22,7 +22,7 @@ from models import (
     sample_reference,
     straight_line,
 )
-from mpc import MPCConfig, NonlinearMPC, OpenLoop, TrackingProblem, make_controller
+from mpc import LinearMPC, MPCConfig, NonlinearMPC, OpenLoop, TrackingProblem, make_controller
 from mpc.problem import riccati_terminal_weight
 
 CAR = car_like()
@@ -158,3 +158,33 @@ def test_a_model_of_your_own_is_controlled_on_its_plant():
         x = plant.step(x, ctrl.step(x, k * cfg.dt).u)
     ref = sample_reference(robot, REF, [100 * cfg.dt]).state[0]
     assert np.hypot(*(x[:2] - ref[:2])) < 1e-4
+
+
+def test_one_controller_stepped_from_two_threads_serialises_its_steps():
+    """Each thread gets whole steps: the same inputs as the same calls made one after the other
+    (to OSQP's tolerance for the LMPC, whose ADMM step size adapts with the history of its solves)."""
+    import pickle
+    import threading
+
+    for make in (lambda: NonlinearMPC(CAR, REF, CFG, solver="ipopt"), lambda: LinearMPC(CAR, REF, CFG)):
+        shared, alone = make(), make()
+        states = [start_state(CAR, REF, (0.01 * k, 0.0, 0.0), t0=0.1 * k) for k in range(40)]
+        expected = {}
+        for k in range(40):  # cold steps (times jump): each depends on its own (x, t) only
+            expected[k] = alone.step(states[k], 0.1 * k + 10 * (k % 2)).u
+        results: dict[int, np.ndarray] = {}
+        threads = [threading.Thread(target=_step_all, args=(shared, states, range(i, 40, 2), results))
+                   for i in (0, 1)]
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join()
+        for k in range(40):
+            np.testing.assert_allclose(results[k], expected[k], rtol=0, atol=1e-5)  # limits 6.5, 0.25 mN m
+        with pytest.raises(TypeError, match="cannot be pickled"):
+            pickle.dumps(shared)
+
+
+def _step_all(ctrl, states, ks, results):
+    for k in ks:
+        results[k] = ctrl.step(states[k], 0.1 * k + 10 * (k % 2)).u

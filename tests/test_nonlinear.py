@@ -1,6 +1,7 @@
 """Nonlinear MPC: independent LTV answer, feedforward, bounds, failure policy, solvers agreeing."""
 
 import dataclasses
+import os
 
 import numpy as np
 import pytest
@@ -317,6 +318,27 @@ def test_codegen_matches_interpreted(tmp_path, monkeypatch):
     assert len(list(tmp_path.glob("*.so"))) == 5
     again = NonlinearMPC(MODEL, REF, cfg, solver="rti", options={"codegen": True})  # from the cache
     np.testing.assert_allclose(again.step(x, 0.5).u, plain.step(x, 0.5).u, rtol=1e-10, atol=1e-15)
+    # A damaged cache (truncated, garbage, empty library) is rebuilt, not loaded (that was SIGBUS). The
+    # damage is done under new names (fresh inodes: the libraries stay mapped in this process) and a fresh
+    # process loads the cache.
+    import subprocess
+    import sys
+
+    libs = sorted(tmp_path.glob("*.so"))
+    data = libs[0].read_bytes()
+    for lib, content in zip(libs, (data[: len(data) // 3], b"not a shared library", b"")):
+        damaged = lib.with_suffix(".damaged")
+        damaged.write_bytes(content)
+        damaged.replace(lib)
+    child = (
+        "import numpy as np; from models import diff_drive, figure_eight; from mpc import MPCConfig, NonlinearMPC;"
+        f"c = NonlinearMPC(diff_drive(), figure_eight(), MPCConfig(horizon=5, torque_limit=1e-3), solver='rti',"
+        f" options={{'codegen': True}}); print(repr(c.step(np.array({list(x)!r}), 0.5).u.tolist()))")
+    done = subprocess.run([sys.executable, "-c", child], capture_output=True, text=True, timeout=600,
+                          env={**os.environ, "WMR_MPC_CACHE": str(tmp_path)})
+    assert done.returncode == 0, done.stderr[-2000:]
+    np.testing.assert_allclose(eval(done.stdout.strip()), plain.step(x, 0.5).u, rtol=1e-10, atol=1e-15)
+    assert libs[0].read_bytes() == data and len(list(tmp_path.glob("*.so"))) == 5
 
 
 @pytest.mark.parametrize("coordinates", ["geometric", "mass"])
