@@ -56,6 +56,8 @@ class NLPBackend(Backend):
 
     plugin: ClassVar[str]
     status_map: ClassVar[Mapping[str, Status]]
+    #: Readable words for return statuses that are bare codes (fatrop's "0", "1").
+    status_words: ClassVar[Mapping[str, str]] = {}
 
     def __init__(self, problem: TrackingProblem, values: Mapping[str, Any]) -> None:
         super().__init__(problem, values)
@@ -114,6 +116,8 @@ class NLPBackend(Backend):
         w = out["x"].copy()
         status = self.classify(stats, w, p, x)
         iters, message = int(stats.get("iter_count", 0)), str(stats.get("return_status", ""))
+        if message in self.status_words:
+            message = f"{self.plugin} return code {message}: {self.status_words[message]}"
         if not status.ok:
             return Outcome(status, iters, message, np.nan, guess, guess, shift)
         plan = (w, out["lam_x"].copy(), out["lam_g"].copy())
@@ -177,6 +181,7 @@ class FatropBackend(NLPBackend):
     plugin = "fatrop"
     options = _INTERIOR_POINT
     status_map = {"0": Status.SOLVED}
+    status_words = {"0": "solved", "1": "stopped before convergence (iteration cap or a failed step)"}
 
     def plugin_options(self) -> dict[str, Any]:
         return {"structure_detection": "auto", "equality": self.transcription.equality,

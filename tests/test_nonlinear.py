@@ -369,3 +369,12 @@ def test_rti_prepare_then_feedback_equals_one_call_step():
         x = plant.step(x, a.u)
     with pytest.raises(ValueError, match="preparation phase of solver='rti'"):
         NonlinearMPC(MODEL, REF, CFG, solver="ipopt").prepare(0.0)
+
+
+def test_fatrop_messages_say_what_its_return_codes_mean():
+    x = reference_state(0.0) + OFFSET
+    solved = NonlinearMPC(MODEL, REF, CFG, solver="fatrop").step(x, 0.0)
+    capped = NonlinearMPC(MODEL, REF, CFG, solver="fatrop", options={"max_iter": 1}).step(x, 0.0)
+    assert solved.message.startswith("fatrop return code 0: solved") and solved.status is Status.SOLVED
+    assert capped.message.startswith("fatrop return code 1: stopped before convergence")
+    assert capped.status is Status.FAILED_FALLBACK
