@@ -376,9 +376,17 @@ class RTIBackend(Backend):
             if excess[0] <= 0.0 and np.isfinite(cost[0]):  # NaN fails both
                 return Outcome(Status.SOLVED, 1, "Riccati solution, inequalities inactive", float(cost[0]),
                                w, wbar, shift)
+        if not (np.isfinite(q).all() and np.isfinite(H).all() and np.isfinite(A).all() and np.isfinite(g).all()):
+            # (a QP solver given NaN raises and prints its matrices; the reference or the plan is not finite)
+            return Outcome(Status.FAILED_FALLBACK, 0, "non-finite QP data (reference or linearisation)", np.nan,
+                           wbar, wbar, shift)
         if self._condense is not None:
             return self._solve_condensed(gains, x_al, wbar, H, q, f_lin, shift)
-        w, cost, primal, dual = self._feedback(wbar, H, q, A, g, x_al)
+        try:
+            w, cost, primal, dual = self._feedback(wbar, H, q, A, g, x_al)
+        except RuntimeError as err:  # the QP plugin refused its data
+            return Outcome(Status.FAILED_FALLBACK, 1, f"QP solver raised: {str(err)[-300:]}", np.nan, wbar, wbar,
+                           shift)
         finite = bool(np.all(np.isfinite(w)) and np.isfinite(primal[0]) and np.isfinite(dual[0]))
         tol = RTI_KKT_TOL * (1.0 + float(np.abs(q).max()))
         message = f"QP KKT residuals: primal {primal[0]:.2e}, dual {dual[0]:.2e}"
