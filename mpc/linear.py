@@ -74,6 +74,8 @@ OSQP_OPTIONS = OptionTable(
 # ten passes add about 40 us to every step's matrix update for the same ADMM iteration counts.
 
 _STATUS_NAMES = {int(s): s.name for s in osqp.SolverStatus}
+#: The plan of a step whose QP data are not finite: the last plan, shifted (see OSQPBackend.unpack).
+_SHIFT_LAST_PLAN = ("shift-last-plan",)
 _INFTY = float(osqp.constant("OSQP_INFTY"))
 
 
@@ -342,8 +344,14 @@ class OSQPBackend(Backend):
         self._u_stage = self._u[nx:].reshape(N, rps)
         self.solver_options = {"verbose": False, "adaptive_rho": True,
                                **self.options.solver_options(self.values, "osqp")}
+        self._templates = (P_csc, q, A_csc)
+        self._setup_osqp()
+
+    def _setup_osqp(self) -> None:
+        """(Re)create the OSQP workspace from the QP's templates (after OSQP was given bad numbers)."""
+        P_csc, q, A_csc = self._templates
         self.solver = osqp.OSQP()
-        self.solver.setup(P_csc, q, A_csc, self._l, self._u, **self.solver_options)
+        self.solver.setup(P_csc, q, A_csc, np.zeros(self._nrows), np.zeros(self._nrows), **self.solver_options)
         self._qp = _OSQPCalls(self.solver)
 
     # ------------------------------------------------------------------ stepping
@@ -356,6 +364,7 @@ class OSQPBackend(Backend):
         self._terminal = np.zeros(self._nx + len(self._triu[0]))
         self._X_ref = np.zeros((self.config.horizon + 1, self._nx))
         self._u_ff = np.zeros((self.config.horizon, self._nu))
+        self._last_plan = (self._X_ref.copy(), self._u_ff.copy())
 
     def _follows(self, t_prev: float | None, t: float, jitter: float = 1e-9) -> bool:
         """True when ``t`` is one sample after ``t_prev`` (to ``jitter`` seconds)."""
@@ -405,13 +414,21 @@ class OSQPBackend(Backend):
         self._Ax[self._ax_pos] = st.ravel()[self._ax_src]
         if not self._fixed_P:
             self._Px[-self._n_term:] = self._terminal[nx:]
-        error = self._qp.update(self._l, self._u, self._Ax, None if self._fixed_P else self._Px)
-        if not warm:
+        finite = bool(np.isfinite(st).all() and np.isfinite(self._terminal).all() and np.isfinite(z0).all())
+        if not finite:  # never hand OSQP NaN: its factorisation stays broken for every later step
+            self._t_data = None  # the stage data are evaluated afresh next step
+            last = _SHIFT_LAST_PLAN  # the fallback: the last plan in absolute terms, shifted by one sample
+            return Outcome(Status.FAILED_FALLBACK, 0, "non-finite QP data (reference or feedforward)", math.nan,
+                           last, last, shift)
+        if not warm or not (np.isfinite(w0).all() and np.isfinite(y0).all()):
             w0, y0 = self._cold_guess()
         w0[:nx] = z0
         guess = (w0, y0)
+        error = self._qp.update(self._l, self._u, self._Ax, None if self._fixed_P else self._Px)
         if error:
-            return Outcome(Status.FAILED_FALLBACK, 0, f"OSQP update error {error}", math.nan, guess, guess, shift)
+            self._setup_osqp()
+            return Outcome(Status.FAILED_FALLBACK, 0, f"OSQP update error {error} (solver set up afresh)", math.nan,
+                           guess, guess, shift)
         if self.values["warm_start"]:
             self._qp.warm_start(w0, y0)
         w, y, info = self._qp.solve()
@@ -421,12 +438,21 @@ class OSQPBackend(Backend):
 
     def keep(self, plan: Any) -> None:
         """Store the plan (and its multipliers) to shift on the next step."""
+        if plan is _SHIFT_LAST_PLAN:  # deviations from a non-finite reference mean nothing: start cold
+            self._w_prev, self._y_prev = np.zeros(self._nw), np.zeros(self._nrows)
+            return
         self._w_prev, self._y_prev = plan
 
     def unpack(self, plan: Any) -> tuple[np.ndarray, np.ndarray]:
         """States and inputs of a plan of the last solve (deviations added to the reference and feedforward)."""
+        if plan is _SHIFT_LAST_PLAN:
+            x, u = self._last_plan
+            self._last_plan = (np.vstack([x[1:], x[-1:]]), np.vstack([u[1:], u[-1:]]))
+            return self._last_plan[0].copy(), self._last_plan[1].copy()
         w = plan[0]
-        return self._X_ref + w[self._xi] * self.scale, self._u_ff + w[self._si] * self.problem.u_scale
+        x, u = self._X_ref + w[self._xi] * self.scale, self._u_ff + w[self._si] * self.problem.u_scale
+        self._last_plan = (x, u)
+        return x.copy(), u.copy()
 
     def bound_tolerance(self, plan: Any) -> np.ndarray:
         """OSQP's stopping tolerance on the torque rows, in N m (6 % margin for rounding)."""

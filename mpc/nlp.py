@@ -56,6 +56,8 @@ class NLPBackend(Backend):
 
     plugin: ClassVar[str]
     status_map: ClassVar[Mapping[str, Status]]
+    #: Rebuild the solver after a failure with non-finite numbers (solvers that keep state between calls).
+    rebuild_after_nan: ClassVar[bool] = False
     #: Readable words for return statuses that are bare codes (fatrop's "0", "1").
     status_words: ClassVar[Mapping[str, str]] = {}
 
@@ -79,8 +81,8 @@ class NLPBackend(Backend):
         if self.values.get("jit"):
             opts.update({"compiler": "shell", "jit_options": {"flags": ["-O2"], "verbose": False}})
         self.solver_options = opts
-        self.solver = ca.nlpsol("nmpc", self.plugin, nlp, opts)
-        self._call = Buffered(self.solver)
+        self._nlp = nlp
+        self._make_solver()
         self._names_in = [self.solver.name_in(i) for i in range(self.solver.n_in())]
         self._names_out = [self.solver.name_out(i) for i in range(self.solver.n_out())]
         self.reset()
@@ -89,8 +91,16 @@ class NLPBackend(Backend):
         """The plugin's fixed options (merged into the declared ones)."""
         return {}
 
+    def _make_solver(self) -> None:
+        """(Re)build the nlpsol and its buffered call."""
+        self.solver = ca.nlpsol("nmpc", self.plugin, self._nlp, self.solver_options)
+        self._call = Buffered(self.solver)
+        self._poisoned = False
+
     def reset(self) -> None:
-        """Forget the previous solution and multipliers."""
+        """Forget the previous solution and multipliers (and a solver left poisoned by non-finite numbers)."""
+        if self._poisoned:
+            self._make_solver()
         self._w_prev = np.zeros(self.transcription.layout.nw)
         self._lam_x, self._lam_g = self._zero_x.copy(), self._zero_g.copy()
 
@@ -98,6 +108,8 @@ class NLPBackend(Backend):
         """One full solve from the shifted previous solution (or the reference when cold)."""
         ms, nx = self.transcription, self._nx
         p, w0, ref_angles = self._prep(self._w_prev, t, 0.0 if warm else 1.0)
+        if self._poisoned and np.all(np.isfinite(p)):
+            self._make_solver()
         x, shift = self.problem.align_angles(x, ref_angles)
         w0 = w0.copy()
         w0[:nx] = x
@@ -115,6 +127,10 @@ class NLPBackend(Backend):
             return Outcome(Status.FAILED_FALLBACK, 0, f"exception: {err}", np.nan, guess, guess, shift)
         w = out["x"].copy()
         status = self.classify(stats, w, p, x)
+        if not status.ok and self.rebuild_after_nan and not (np.all(np.isfinite(w)) and np.all(np.isfinite(p))):
+            # fatrop keeps state between calls: after non-finite numbers every later solve failed (also
+            # after reset); the solver is rebuilt before the next solve with finite numbers
+            self._poisoned = True
         iters, message = int(stats.get("iter_count", 0)), str(stats.get("return_status", ""))
         if message in self.status_words:
             message = f"{self.plugin} return code {message}: {self.status_words[message]}"
@@ -182,6 +198,7 @@ class FatropBackend(NLPBackend):
     options = _INTERIOR_POINT
     status_map = {"0": Status.SOLVED}
     status_words = {"0": "solved", "1": "stopped before convergence (iteration cap or a failed step)"}
+    rebuild_after_nan = True
 
     def plugin_options(self) -> dict[str, Any]:
         return {"structure_detection": "auto", "equality": self.transcription.equality,
