@@ -6,7 +6,8 @@ Commands:
   ``summary.json``, ``summary.csv``, trajectories and figures in ``--out``;
 - ``track``: one controller on one scenario, the same outputs;
 - ``openloop``: the textbook's open-loop experiment (Example 2.11);
-- ``bench``: per-step solver timings for every solver and horizon.
+- ``bench``: per-step solver timings for every solver and horizon;
+- ``campaign``: Monte-Carlo campaigns on Dask (robustness statistics over sampled scenarios).
 """
 
 from __future__ import annotations
@@ -217,6 +218,13 @@ def build_parser() -> argparse.ArgumentParser:
                        description=bench.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     bench.add_arguments(p)
     p.set_defaults(func=bench.run, parser=p)
+
+    from . import campaign
+
+    p = sub.add_parser("campaign", help="Monte-Carlo campaign on Dask: robustness statistics over sampled scenarios",
+                       description=campaign.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    campaign.add_arguments(p)
+    p.set_defaults(func=campaign.run, parser=p)
     return parser
 
 

@@ -293,6 +293,7 @@ def run_closed_loop(
     controller_model: Robot | None = None,
     x0: np.ndarray | None = None,
     plant_method: str = "cvodes",
+    plant_steps: int = 1,
     torque_limit: ArrayLike = math.inf,
     torque_bound: ArrayLike | None = None,
     disturbance: TorqueDisturbance | None = None,
@@ -327,6 +328,9 @@ def run_closed_loop(
         :func:`start_state`).
     plant_method : {"cvodes", "rk4", "euler"}
         Integrator of :class:`models.Plant`.
+    plant_steps : int
+        Substeps per sample of the explicit plant methods (RK4 with 8 matches CVODES at 1e-12 to
+        below 1e-4 of every reported metric, at a third of its cost; see the campaigns).
     torque_limit : float or array (nu,)
         Actuator limits: applied inputs are clipped to +-torque_limit (inf: none).
     torque_bound : float or array (nu,), optional
@@ -368,7 +372,7 @@ def run_closed_loop(
     if config_dt is not None and abs(config_dt - dt) > 1e-12 * max(1.0, dt):
         raise ValueError(f"dt={dt!r} differs from the controller's config.dt={config_dt!r}: "
                          "the controller holds each torque over its own sample time")
-    plant = Plant(plant_model, dt, method=plant_method)
+    plant = Plant(plant_model, dt, method=plant_method, steps=plant_steps)
     times = np.arange(steps + 1) * float(dt)
     x = start_state(plant_model, reference) if x0 is None else check_vector("x0", x0, nx)
 

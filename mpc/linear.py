@@ -353,10 +353,12 @@ class OSQPBackend(Backend):
         self.solver = osqp.OSQP()
         self.solver.setup(P_csc, q, A_csc, np.zeros(self._nrows), np.zeros(self._nrows), **self.solver_options)
         self._qp = _OSQPCalls(self.solver)
+        self._rho0 = float(self.solver.settings.rho)
 
     # ------------------------------------------------------------------ stepping
     def reset(self) -> None:
-        """Forget the warm start (the next step starts from reference and feedforward)."""
+        """Forget the warm start (the next step starts from reference and feedforward) and OSQP's adapted rho."""
+        self.solver.update_settings(rho=self._rho0)
         self._w_prev = np.zeros(self._nw)
         self._y_prev = np.zeros(self._nrows)
         self._t_data: float | None = None

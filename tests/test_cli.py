@@ -178,5 +178,5 @@ def test_progress_bar_appears_only_for_long_runs():
 
 def test_all_commands_are_registered():
     sub = next(a for a in build_parser()._actions if a.dest == "command")
-    assert set(sub.choices) == {"compare", "track", "openloop", "bench"}
+    assert set(sub.choices) == {"compare", "track", "openloop", "bench", "campaign"}
     assert set(CONTROLLERS) == {"open_loop", "nmpc", "lmpc"}

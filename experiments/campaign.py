@@ -1,0 +1,131 @@
+"""Monte-Carlo campaigns: robustness statistics over robot parameters, starts, noise and disturbances, on Dask.
+
+``python -m experiments campaign CONFIG.toml`` (or ``--example mismatch``) draws
+``samples`` variations of a base scenario (:mod:`experiments.campaign_spec`),
+runs every controller on each of them as one Dask task per (sample,
+controller) on a local cluster (one worker process per core) or on an existing
+one (``--scheduler tcp://host:8786``) (:mod:`experiments.campaign_run`), and
+writes the table, the summary per controller and the figures
+(:mod:`experiments.campaign_results`) into ``--out``. An interrupted campaign
+keeps its finished rows; ``--resume`` runs only the missing ones.
+
+The pieces, for scripts::
+
+    from experiments.campaign import load_campaign, run_campaign
+    spec = load_campaign("experiments/campaigns/mismatch.toml").with_samples(20)
+    result = run_campaign(spec, "results/campaign_mismatch", workers=2)
+    result.summary            # one row per controller
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from .campaign_results import CampaignError, format_summary, read_results, summarise
+from .campaign_run import CampaignResult, dask_client, run_campaign, run_sample, run_task
+from .campaign_sampling import DISTRIBUTIONS, sampled_keys
+from .campaign_spec import (
+    CampaignSpec,
+    PlantChoice,
+    campaign_from_table,
+    default_plant,
+    load_campaign,
+)
+from .config import ConfigError
+
+__all__ = [
+    "DISTRIBUTIONS", "EXAMPLES", "CampaignError", "CampaignResult", "CampaignSpec", "PlantChoice",
+    "campaign_from_table", "dask_client", "default_plant", "example_path", "format_summary", "load_campaign",
+    "read_results", "run_campaign", "run_sample", "run_task", "sampled_keys", "summarise",
+]
+
+_FOLDER = Path(__file__).parent / "campaigns"
+#: Built-in example campaigns (``--example NAME``): name -> TOML file.
+EXAMPLES = {path.stem: path for path in sorted(_FOLDER.glob("*.toml"))}
+
+
+def example_path(name: str) -> Path:
+    """The TOML file of the built-in example campaign ``name``."""
+    if name not in EXAMPLES:
+        raise ConfigError(f"unknown example campaign {name!r}; valid: {', '.join(EXAMPLES)}")
+    return EXAMPLES[name]
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer; got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer; got {text!r}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds; got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"expected a positive number of seconds; got {text!r}")
+    return value
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``python -m experiments campaign``."""
+    parser.add_argument("config", nargs="?", type=Path, metavar="CONFIG.toml",
+                        help="campaign file (keys: see experiments/campaign_spec.py)")
+    parser.add_argument("--example", choices=tuple(EXAMPLES),
+                        help="run a built-in example campaign instead of CONFIG.toml")
+    parser.add_argument("--samples", type=_positive_int, metavar="N", help="number of samples (default: the file's)")
+    parser.add_argument("--workers", type=_positive_int, metavar="K",
+                        help="worker processes of the local Dask cluster (default: one per core)")
+    parser.add_argument("--scheduler", metavar="ADDRESS",
+                        help="run on an existing Dask cluster (e.g. tcp://10.0.0.5:8786) instead of a local one")
+    parser.add_argument("--timeout", type=_positive_float, default=10.0, metavar="SECONDS",
+                        help="how long to wait for the scheduler and its first worker (default: 10)")
+    parser.add_argument("--out", type=Path, metavar="DIR", help="output folder (default: results/campaign_<name>)")
+    parser.add_argument("--resume", action="store_true",
+                        help="keep the rows already in --out and run only the missing (sample, controller) pairs")
+    parser.add_argument("--quiet", action="store_true", help="print nothing (no progress bar, no table)")
+
+
+def run(args: argparse.Namespace) -> int:
+    """``python -m experiments campaign``: returns the exit code (2 for bad input, 130 when interrupted)."""
+    from .cli import UsageError
+
+    if (args.config is None) == (args.example is None):
+        raise UsageError("give a campaign file CONFIG.toml or --example NAME (one of them)")
+    try:
+        spec = load_campaign(args.config if args.example is None else example_path(args.example))
+    except ConfigError as err:
+        raise UsageError(str(err)) from None
+    if args.samples is not None:
+        spec = spec.with_samples(args.samples)
+    out = args.out if args.out is not None else Path("results") / f"campaign_{spec.name}"
+    say = (lambda *a: None) if args.quiet else print
+    where = f"the Dask scheduler at {args.scheduler}" if args.scheduler else \
+        f"a local Dask cluster ({f'{args.workers} worker(s)' if args.workers else 'one worker per core'})"
+    say(f"campaign {spec.name}: {spec.samples} samples x {len(spec.controllers)} controllers "
+        f"({', '.join(spec.controller_names)}) on scenario {spec.base_scenario!r}, plant {spec.plant.label}, "
+        f"on {where}; results in {out}")
+    try:
+        result = run_campaign(spec, out, workers=args.workers, scheduler=args.scheduler, resume=args.resume,
+                              progress=not args.quiet, timeout=args.timeout)
+    except CampaignError as err:
+        raise UsageError(str(err)) from None
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: the finished rows are in {out}; run again with --resume to complete them",
+              file=sys.stderr)
+        return 130
+    say("")
+    say(format_summary(result.summary))
+    failed = [r for r in result.rows if r["status"] != "ok"]
+    if failed:
+        say(f"\n{len(failed)} run(s) did not finish, e.g. sample {failed[0]['sample']} / {failed[0]['controller']}: "
+            f"{failed[0]['status']}: {failed[0]['error']}")
+    say(f"\n{result.ran} run(s) in {result.elapsed_s:.1f} s ({len(result.rows)} rows in the table); "
+        f"wrote {len(result.files)} files to {out}")
+    return 0

@@ -1,0 +1,409 @@
+"""Running a campaign on Dask: one task per (sample, controller), one row of metrics back per task.
+
+A task is plain data: the campaign as JSON, the sample index and the
+controller's name (:func:`run_task`). The worker draws the sample (the same
+draw as anywhere else: :meth:`CampaignSpec.draw`), builds the scenario, takes
+the controller from its own cache or builds it (construction costs 0.2-0.5 s,
+several seconds the first time in a process), runs the closed loop and sends
+back one row (:mod:`experiments.campaign_results`); no trajectory crosses the
+wire unless ``keep_records`` asks for it.
+
+Failures: a run that raises becomes a row with ``status = "error"`` and the
+exception's message; a task whose worker dies is rescheduled by Dask on
+another worker (up to the scheduler's ``distributed.scheduler.allowed-failures``,
+3 by default) and after that becomes a row with ``status = "lost"``; other
+exceptions of a task are retried ``spec.retries`` times. The campaign goes on
+either way. Rows are written as they arrive, so an interrupted campaign keeps
+what it finished and ``resume=True`` runs only what is missing.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import pickle
+import sys
+import threading
+import time
+from collections import OrderedDict
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import numpy as np
+import osqp
+
+from mpc.registry import make_controller
+
+from .campaign_results import (
+    CampaignError,
+    ResultsTable,
+    failed_row,
+    summarise,
+    write_figures,
+    write_summary,
+)
+from .campaign_spec import CampaignSpec, campaign_from_plain
+from .metrics import compute_metrics
+from .runner import ClosedLoopRecord, run_closed_loop, start_state
+from .scenarios import Scenario
+
+#: Settings (keys) whose idle controllers a worker process keeps (least recently used dropped).
+CACHE_SIZE = 8
+
+
+# ------------------------------------------------------------------------------------------ worker side
+@dataclass
+class _Prepared:
+    """A controller and what its runs share (model, reference, bounds, feedforward peak), built once."""
+
+    controller: Any
+    model: Any
+    reference: Any
+    config: Any
+    torque_bound: np.ndarray
+    initial_rho: float | None
+    peak_feedforward: dict[int, np.ndarray] = field(default_factory=dict)
+
+
+#: Idle controllers by key, per worker process; a task takes one out and puts it back, so that
+#: threads of one worker never share a controller.
+_idle: OrderedDict[bytes, list[_Prepared]] = OrderedDict()
+_lock = threading.Lock()
+
+
+@lru_cache(maxsize=8)
+def _spec(spec_json: str) -> CampaignSpec:
+    import json
+
+    return campaign_from_plain(json.loads(spec_json))
+
+
+def _key(spec: CampaignSpec, name: str, scenario: Scenario) -> bytes:
+    """What the controller of ``name`` depends on: its settings, the robot, its model, reference and config."""
+    choice = next(c for c in spec.controllers if c.name == name)
+    return pickle.dumps((choice.plain(), scenario.robot, scenario.coordinates, scenario.model, scenario.reference,
+                         sorted(scenario.reference_options.items()), scenario.dt, scenario.mpc_config()))
+
+
+def _checkout(spec: CampaignSpec, name: str, scenario: Scenario) -> tuple[bytes, _Prepared, float]:
+    """An idle controller of ``name`` for ``scenario`` (built when there is none) and the seconds spent building."""
+    key = _key(spec, name, scenario)
+    with _lock:
+        idle = _idle.get(key)
+        if idle:
+            _idle.move_to_end(key)
+            return key, idle.pop(), 0.0
+    start = time.perf_counter()
+    choice = next(c for c in spec.controllers if c.name == name)
+    model, reference, config = scenario.controller_model(), scenario.path(), scenario.mpc_config()
+    controller = make_controller(name, model, reference, config, solver=choice.solver, options=choice.options)
+    solver = getattr(getattr(controller, "backend", None), "solver", None)
+    rho = float(solver.settings.rho) if isinstance(solver, osqp.OSQP) else None
+    prepared = _Prepared(controller, model, reference, config, config.resolved(model).torque_limit, rho)
+    return key, prepared, time.perf_counter() - start
+
+
+def _checkin(key: bytes, prepared: _Prepared) -> None:
+    with _lock:
+        _idle.setdefault(key, []).append(prepared)
+        _idle.move_to_end(key)
+        while len(_idle) > CACHE_SIZE:
+            _idle.popitem(last=False)
+
+
+def _reset(prepared: _Prepared) -> None:
+    """Forget the previous run: ``reset()``, and OSQP's adapted step size, which ``LinearMPC.reset()`` keeps.
+
+    OSQP adapts rho during a run (``adaptive_rho``); a reused LMPC whose rho is not restored gives
+    torques up to 1e-5 N m away from a fresh one's, so its rows would depend on the tasks its worker
+    ran before. Restored here until ``mpc.linear.OSQPBackend.reset`` does it; what OSQP keeps besides
+    leaves about 1e-12 N m (metrics repeat to about 1e-10).
+    """
+    prepared.controller.reset()
+    if prepared.initial_rho is not None:
+        prepared.controller.backend.solver.update_settings(rho=prepared.initial_rho)
+
+
+def _worker_name() -> str:
+    try:
+        from distributed import get_worker
+
+        return str(get_worker().name)
+    except (ImportError, ValueError):
+        return f"local-{os.getpid()}"
+
+
+def run_sample(spec: CampaignSpec, sample: int, name: str) -> tuple[dict[str, Any], ClosedLoopRecord]:
+    """Run controller ``name`` on sample ``sample`` of ``spec`` in this process; the row and the record.
+
+    The closed loop is :func:`experiments.scenarios.run_scenario`'s (the same arguments), with the
+    controller, its model and the reference's feedforward peak taken from the worker's cache and the
+    campaign's plant.
+    """
+    values = spec.draw(sample)
+    scenario = spec.scenario_for(values)
+    start = time.perf_counter()
+    key, prepared, build_s = _checkout(spec, name, scenario)
+    try:
+        steps = scenario.steps()
+        if steps not in prepared.peak_feedforward:
+            prepared.peak_feedforward[steps] = scenario.peak_feedforward()
+        plant_model = scenario.plant_model()
+        _reset(prepared)
+        record = run_closed_loop(
+            prepared.controller, plant_model, prepared.reference, steps, scenario.dt,
+            controller_model=prepared.model, x0=start_state(plant_model, prepared.reference, scenario.initial_offset),
+            plant_method=spec.plant.method, torque_limit=scenario.torque_limit, torque_bound=prepared.torque_bound,
+            disturbance=scenario.torque_disturbance(prepared.peak_feedforward[steps]),
+            noise=scenario.measurement_noise(), seed=scenario.seed, reference_mode=prepared.config.reference_mode,
+            controller_label=name, scenario_label=scenario.name, **spec.plant.runner_options(),
+        )
+    finally:
+        _checkin(key, prepared)
+    metrics = compute_metrics(record).as_dict()
+    success = (metrics["failures"] == 0 and math.isfinite(metrics["rms_position_error_after_2s_m"])
+               and metrics["rms_position_error_after_2s_m"] <= spec.success_rms_error_m)
+    row = {"sample": sample, "controller": name, "status": "ok", "error": "", "success": bool(success),
+           **spec.row_values(values), **metrics,
+           "solve_time_mean_ms": float(1e3 * np.mean(record.solve_time)),
+           "run_time_s": time.perf_counter() - start, "build_time_s": build_s, "worker": _worker_name(),
+           "plant": spec.plant.label}
+    return row, record
+
+
+def run_task(spec_json: str, sample: int, controller: str, keep_record: bool = False) -> dict[str, Any]:
+    """One task (runs in a Dask worker): ``{"row": row, "record": record or None}``.
+
+    A run that raises gives a failed row (``status = "error"``) with the exception's message.
+    """
+    spec = _spec(spec_json)
+    start = time.perf_counter()
+    try:
+        row, record = run_sample(spec, sample, controller)
+    except Exception as err:  # noqa: BLE001 - any failure of a run is a row of the table
+        row = failed_row(spec, sample, controller, "error", f"{type(err).__name__}: {err}")
+        row.update(run_time_s=time.perf_counter() - start, worker=_worker_name())
+        return {"row": row, "record": None}
+    return {"row": row, "record": record if keep_record else None}
+
+
+def _warm_up() -> int:
+    """Import what the tasks need (run once per worker when connecting); the worker's pid."""
+    import control  # noqa: F401
+    import scipy.linalg  # noqa: F401
+
+    import experiments.campaign_run  # noqa: F401
+
+    return os.getpid()
+
+
+def prepare_worker(spec_json: str, threads: int = 1) -> float:
+    """Build the campaign's controllers for its base scenario in this worker (``threads`` of each); seconds spent.
+
+    Submitted to every worker before the tasks, so that they build their controllers at the same
+    time rather than in their first tasks; a worker that joins later builds them in its first tasks.
+    """
+    spec = _spec(spec_json)
+    start = time.perf_counter()
+    for name in spec.controller_names:
+        built = [_checkout(spec, name, spec.scenario) for _ in range(threads)]
+        for key, prepared, _ in built:
+            _checkin(key, prepared)
+    return time.perf_counter() - start
+
+
+# ------------------------------------------------------------------------------------------ client side
+@contextmanager
+def dask_client(workers: int | None = None, scheduler: str | None = None,
+                timeout: float = 10.0) -> Iterator[Any]:
+    """A Dask client: on a new ``LocalCluster`` (one single-threaded worker process per core, or
+    ``workers``), or connected to the scheduler at ``scheduler`` (``tcp://host:port``).
+
+    Raises
+    ------
+    CampaignError
+        The scheduler cannot be reached within ``timeout`` seconds, it has no workers, or its
+        workers cannot import this library.
+    """
+    from distributed import Client, LocalCluster
+
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise CampaignError(f"workers must be a positive integer; got {workers!r}")
+    cluster = None
+    if scheduler is not None:
+        if workers is not None:
+            raise CampaignError("workers applies to the local cluster; a scheduler brings its own workers")
+        try:
+            client = Client(scheduler, timeout=timeout, set_as_default=False)
+        except (OSError, TimeoutError, ValueError) as err:
+            raise CampaignError(f"cannot reach the Dask scheduler at {scheduler!r} within {timeout:g} s: "
+                                f"{type(err).__name__}: {err}") from None
+    else:
+        cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1, processes=True,
+                               dashboard_address=":0", silence_logs=logging.ERROR)
+        client = Client(cluster, set_as_default=False)
+    try:
+        try:
+            client.wait_for_workers(1, timeout=timeout)
+        except TimeoutError:
+            raise CampaignError(f"the Dask scheduler at {client.scheduler.address} has no workers "
+                                f"(waited {timeout:g} s)") from None
+        try:
+            client.run(_warm_up)
+        except Exception as err:  # noqa: BLE001 - whatever the workers raise while importing
+            raise CampaignError(f"the Dask workers cannot import wmr-mpc ({type(err).__name__}: {err}); "
+                                "install it in the workers' environment") from None
+        yield client
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+@dataclass(frozen=True)
+class CampaignResult:
+    """A finished (or resumed) campaign.
+
+    Attributes
+    ----------
+    spec : CampaignSpec
+    out_dir : Path
+    rows : list of dict
+        The table, one row per (sample, controller), sorted.
+    summary : list of dict
+        One row per controller (:func:`experiments.campaign_results.summarise`).
+    files : list of Path
+    ran : int
+        Tasks run by this call (the others were in the folder already).
+    elapsed_s : float
+        Wall clock from the first submission to the last row.
+    records : dict
+        ``(sample, controller) -> ClosedLoopRecord`` when ``keep_records``.
+    """
+
+    spec: CampaignSpec
+    out_dir: Path
+    rows: list[dict[str, Any]]
+    summary: list[dict[str, Any]]
+    files: list[Path]
+    ran: int
+    elapsed_s: float
+    records: dict[tuple[int, str], ClosedLoopRecord] = field(default_factory=dict)
+
+
+def run_campaign(
+    spec: CampaignSpec,
+    out_dir: str | Path,
+    *,
+    client: Any = None,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    resume: bool = False,
+    progress: bool = False,
+    keep_records: bool = False,
+    figures: bool = True,
+    on_row: Callable[[dict[str, Any]], None] | None = None,
+    timeout: float = 10.0,
+) -> CampaignResult:
+    """Run ``spec`` on Dask and write its table, summary and figures into ``out_dir``.
+
+    Parameters
+    ----------
+    client : distributed.Client, optional
+        Use this client (else one is made: ``scheduler`` or a new LocalCluster of ``workers``).
+    resume : bool
+        Keep the rows already in ``out_dir`` (same campaign, any number of samples) and run only the
+        missing (sample, controller) pairs; without it, ``out_dir`` must hold no results.
+    progress : bool
+        A progress bar over tasks (tqdm) on stderr.
+    keep_records : bool
+        Also bring the trajectories back (``CampaignResult.records``).
+    on_row : callable, optional
+        Called with every row as it arrives (after it is written).
+    """
+    if scheduler is not None and workers is not None:
+        raise CampaignError("workers applies to the local cluster; a scheduler brings its own workers")
+    out = Path(out_dir)
+    table = ResultsTable(out, spec, resume=resume)
+    records: dict[tuple[int, str], ClosedLoopRecord] = {}
+    todo = [(i, c) for i in range(spec.samples) for c in spec.controller_names if (i, c) not in table.done]
+    tasks = []
+    for i, c in todo:  # samples the scenario rejects (a negative mass) are rows without a task
+        try:
+            spec.scenario_for(spec.draw(i))
+        except ValueError as err:
+            table.append(failed_row(spec, i, c, "invalid", str(err)))
+        else:
+            tasks.append((i, c))
+    start = time.perf_counter()
+    try:
+        if tasks:
+            if client is None:
+                with dask_client(workers, scheduler, timeout) as own:
+                    _submit_all(own, spec, tasks, table, records, keep_records, progress, on_row)
+            else:
+                _submit_all(client, spec, tasks, table, records, keep_records, progress, on_row)
+    finally:
+        table.close()
+    elapsed = time.perf_counter() - start
+    rows = table.rows()
+    summary = summarise(spec, rows)
+    files = [table.parquet_path, table.csv_path, *write_summary(summary, out)]
+    if figures:
+        files += write_figures(spec, rows, out)
+    return CampaignResult(spec, out, rows, summary, files, len(tasks), elapsed, records)
+
+
+def _submit_all(client: Any, spec: CampaignSpec, tasks: list[tuple[int, str]], table: ResultsTable,
+                records: dict[tuple[int, str], ClosedLoopRecord], keep_records: bool, progress: bool,
+                on_row: Callable[[dict[str, Any]], None] | None) -> None:
+    from distributed import as_completed
+    from tqdm import tqdm
+
+    spec_json = spec.json()
+    prefix = f"wmr-campaign-{spec.fingerprint()}"
+    window = max(32, 4 * sum(client.nthreads().values()))
+    pending = iter(tasks)
+    owner: dict[str, tuple[int, str]] = {}
+
+    def submit(task: tuple[int, str]) -> Any:
+        i, c = task
+        future = client.submit(run_task, spec_json, i, c, keep_records, key=f"{prefix}-{i}-{c}", pure=False,
+                               retries=spec.retries)
+        owner[future.key] = task
+        return future
+
+    # every worker builds the controllers first, all at once (a task pinned to it), then runs tasks
+    preparing = [client.submit(prepare_worker, spec_json, threads, workers=[address], allow_other_workers=False,
+                               pure=False, key=f"{prefix}-prepare-{address}") for address, threads in
+                 client.nthreads().items()]
+    first = [submit(t) for _, t in zip(range(window), pending)]
+    bar = tqdm(total=len(tasks), desc=f"campaign {spec.name}", unit="run", disable=not progress, file=sys.stderr,
+               dynamic_ncols=True)
+    try:
+        completed = as_completed(first, loop=client.loop)
+        for future in completed:
+            i, c = owner.pop(future.key)
+            if future.status == "finished":
+                result = future.result()
+                row = result["row"]
+                if result["record"] is not None:
+                    records[(i, c)] = result["record"]
+            else:
+                err = future.exception()
+                row = failed_row(spec, i, c, "lost", f"{type(err).__name__}: {err}")
+            future.release()
+            table.append(row)
+            bar.update(1)
+            if on_row is not None:
+                on_row(row)
+            nxt = next(pending, None)
+            if nxt is not None:
+                completed.add(submit(nxt))
+    finally:
+        bar.close()
+        client.cancel(preparing)
