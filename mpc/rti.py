@@ -311,17 +311,7 @@ class RTIBackend(Backend):
         A_g, g_lin = ca.SX.sym("A", self._A_sp), ca.SX.sym("g", ms.lbg.size)
         dx = x_meas - wl[:nx]
         dw: list[Any] = [-wl[i] for i in range(lay.nw)]  # slacks at zero; states and inputs below
-        for k in range(N):
-            o = k * per
-            K = ca.reshape(G[o:o + nu * nx], nu, nx)
-            o += nu * nx
-            kff = G[o:o + nu]
-            o += nu
-            A = ca.reshape(G[o:o + nx * nx], nx, nx)
-            o += nx * nx
-            B = ca.reshape(G[o:o + nx * nu], nx, nu)
-            o += nx * nu
-            c = G[o:o + nx]
+        for k, (K, kff, A, B, c) in enumerate(self._stage_blocks(G)):
             du = ca.mtimes(K, dx) + kff
             for j, i in enumerate(ms.xi[k]):
                 dw[i] = dx[j]
