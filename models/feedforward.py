@@ -31,7 +31,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .reference import Reference, _times
+from .reference import Reference, check_times
 from .robot import Robot, check_controlled
 
 FEEDFORWARD_MODES = ("book", "exact")
@@ -169,7 +169,7 @@ def sample_reference(
     ReferenceSamples
     """
     model = _check(model, reference, mode)
-    times = _times("times", times)
+    times = check_times("times", times)
     heading = reference.sample(times)[:, 2]  # the path's tangent, continuous in t
     t = ca.SX.sym("t")
     output, vdot = _flat(model, reference, t)

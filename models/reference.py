@@ -79,7 +79,7 @@ class Reference:
         The heading is made continuous along time from t = 0 (where it lies in
         (-pi, pi]), whatever the order or spacing of ``times``.
         """
-        times = _times("times", times)
+        times = check_times("times", times)
         flat = _eval_rows(self.flat, times)
         flat[:, 2] = self._continuous_heading(times, flat[:, 2])
         return flat
@@ -251,7 +251,8 @@ def _eval_rows(f: ca.Function, times: np.ndarray) -> np.ndarray:
     return np.asarray(f.map(times.size)(times.reshape(1, -1))).T
 
 
-def _times(name: str, times: ArrayLike) -> np.ndarray:
+def check_times(name: str, times: ArrayLike) -> np.ndarray:
+    """``times`` as a non-empty 1-D float array of finite times, or a ValueError naming ``name``."""
     arr = np.atleast_1d(np.asarray(times, dtype=float))
     if arr.ndim != 1 or arr.size == 0:
         raise ValueError(f"{name} must be a scalar or a non-empty 1-D array of times; got shape {arr.shape}")
