@@ -68,10 +68,10 @@ def test_compare_robot_car_writes_the_same_files_plus_the_steering_angle(tmp_pat
 
 
 def test_default_compare_stays_the_differential_drive(tmp_path):
-    from experiments.cli import _scenarios, build_parser
-
-    args = build_parser().parse_args(["compare"])
-    assert [s.name for s in _scenarios(args, None)] == list(scenarios_of("diff_drive"))
+    assert main(["compare", "--duration", "0.1", "--controllers", "open_loop", "--out", str(tmp_path),
+                 "--quiet"]) == 0
+    rows = json.loads((tmp_path / "summary.json").read_text())
+    assert [r["scenario"] for r in rows] == list(scenarios_of("diff_drive"))
 
 
 @pytest.mark.slow
