@@ -61,14 +61,9 @@ from mpc.linear import OSQP_OPTIONS
 from mpc.nonlinear import SOLVER_OPTIONS
 
 from .campaign_sampling import Parameter, check_keys, flatten_parameters, parameter_from_table
-from .config import ConfigError, scenario_from_table
+from .config import ConfigError, read_toml, scenario_from_table
 from .runner import run_closed_loop
 from .scenarios import CONTROLLERS, SCENARIOS, Scenario
-
-try:
-    import tomllib
-except ModuleNotFoundError:  # Python < 3.11
-    import tomli as tomllib
 
 #: Keys of a campaign file.
 CAMPAIGN_KEYS = ("name", "description", "scenario", "scenario_file", "controllers", "controller", "samples", "seed",
@@ -278,13 +273,7 @@ def load_campaign(path: str | Path) -> CampaignSpec:
         distributions, unknown controllers or values the scenario rejects.
     """
     path = Path(path)
-    try:
-        with path.open("rb") as fh:
-            data = tomllib.load(fh)
-    except OSError as err:
-        raise ConfigError(f"cannot read campaign file {path}: {err}") from err
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{path} is not valid TOML: {err}") from err
+    data = read_toml(path, "campaign file")
     try:
         return campaign_from_table(data, path.parent)
     except ConfigError as err:
@@ -299,13 +288,7 @@ def campaign_from_table(data: Mapping[str, Any], base_dir: Path | None = None) -
         scenario_file = Path(_typed("scenario_file", data["scenario_file"], str))
         if not scenario_file.is_absolute() and base_dir is not None:
             scenario_file = base_dir / scenario_file
-        try:
-            with scenario_file.open("rb") as fh:
-                file_tables = tomllib.load(fh)
-        except OSError as err:
-            raise ConfigError(f"cannot read scenario_file {scenario_file}: {err}") from err
-        except tomllib.TOMLDecodeError as err:
-            raise ConfigError(f"scenario_file {scenario_file} is not valid TOML: {err}") from err
+        file_tables = read_toml(scenario_file, "scenario_file", label="scenario_file ")
     if "scenario" not in data:
         raise ConfigError(f"scenario is required: a scenario name ({', '.join(SCENARIOS)} or one of scenario_file) "
                           "or a table [scenario] with base = ... and the fields to change")

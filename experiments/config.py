@@ -68,13 +68,7 @@ def load_scenarios(path: str | Path, known: Mapping[str, Scenario] | None = None
         ones), unknown base, or values the dataclasses reject.
     """
     path = Path(path)
-    try:
-        with path.open("rb") as fh:
-            data = tomllib.load(fh)
-    except OSError as err:
-        raise ConfigError(f"cannot read scenario file {path}: {err}") from err
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{path} is not valid TOML: {err}") from err
+    data = read_toml(path, "scenario file")
     known = dict(SCENARIOS if known is None else known)
     out: dict[str, Scenario] = {}
     if not data:
@@ -92,6 +86,20 @@ def load_scenarios(path: str | Path, known: Mapping[str, Scenario] | None = None
         except (ValueError, TypeError) as err:
             raise ConfigError(f"{where}: {err}") from err
     return out
+
+
+def read_toml(path: Path, what: str, label: str = "") -> dict[str, Any]:
+    """The parsed TOML file ``path``.
+
+    Raises a ConfigError "cannot read <what> <path>" or "<label><path> is not valid TOML".
+    """
+    try:
+        with Path(path).open("rb") as fh:
+            return tomllib.load(fh)
+    except OSError as err:
+        raise ConfigError(f"cannot read {what} {path}: {err}") from err
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{label}{path} is not valid TOML: {err}") from err
 
 
 def scenario_from_table(name: str, table: Mapping[str, Any], known: Mapping[str, Scenario]) -> Scenario:

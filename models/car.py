@@ -40,13 +40,12 @@ Measured on the book's figure-eight (``models.figure_eight()``, one lap of
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import casadi as ca
-import numpy as np
 
 from .lagrange import reduce_lagrangian
-from .robot import Robot, make_robot
+from .robot import Robot, check_parameters, make_robot
 
 #: Steering limit |delta| <= DEFAULT_MAX_STEER in rad.
 DEFAULT_MAX_STEER = 0.6
@@ -89,20 +88,10 @@ class CarParams:
     steering_damping: float = 1e-4
 
     def __post_init__(self) -> None:
-        names = {"m": "mass", "J": "yaw inertia", "Js": "steering inertia", "wheelbase": "wheelbase",
-                 "b": "mass-centre offset", "r": "wheel radius", "steering_damping": "steering damping"}
-        for f in fields(self):
-            value = getattr(self, f.name)
-            label = f"CarParams.{f.name} ({names[f.name]})"
-            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-                raise ValueError(f"{label} must be a number; got {value!r}")  # noqa: TRY004 (as DiffDriveParams)
-            if not math.isfinite(value):
-                raise ValueError(f"{label} must be finite; got {value!r}")
-            if f.name == "steering_damping" and value < 0:
-                raise ValueError(f"{label} must be non-negative; got {value!r}")
-            if f.name not in ("b", "steering_damping") and value <= 0:
-                raise ValueError(f"{label} must be positive; got {value!r}")
-            object.__setattr__(self, f.name, float(value))
+        check_parameters(self, {"m": "mass", "J": "yaw inertia", "Js": "steering inertia",
+                                "wheelbase": "wheelbase", "b": "mass-centre offset", "r": "wheel radius",
+                                "steering_damping": "steering damping"},
+                         signed=("b",), non_negative=("steering_damping",))
 
 
 @dataclass(frozen=True)

@@ -29,15 +29,13 @@ form and shows it violates this invariance while the derived one satisfies it.
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import casadi as ca
-import numpy as np
 
 from .lagrange import reduce_lagrangian
 from .reference import tangent_kinematics
-from .robot import Robot, make_robot
+from .robot import Robot, check_parameters, make_robot
 
 COORDINATES = ("mass", "geometric")
 
@@ -67,18 +65,8 @@ class DiffDriveParams:
     d: float = 0.01
 
     def __post_init__(self) -> None:
-        names = {"m": "mass", "J": "inertia", "L": "track width", "r": "wheel radius", "d": "offset"}
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-                raise ValueError(f"DiffDriveParams.{f.name} ({names[f.name]}) must be a number; got {value!r}")
-            if not math.isfinite(value):
-                raise ValueError(f"DiffDriveParams.{f.name} ({names[f.name]}) must be finite; got {value!r}")
-            if f.name != "d" and value <= 0:
-                raise ValueError(
-                    f"DiffDriveParams.{f.name} ({names[f.name]}) must be positive; got {value!r}"
-                )
-            object.__setattr__(self, f.name, float(value))
+        check_parameters(self, {"m": "mass", "J": "inertia", "L": "track width", "r": "wheel radius",
+                                "d": "offset"}, signed=("d",))
 
 
 @dataclass(frozen=True, kw_only=True)

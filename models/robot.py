@@ -280,6 +280,28 @@ def check_controlled(model: object, what: str = "model") -> Robot:
     raise TypeError(f"{what} must be a models.Robot (e.g. models.diff_drive()); got {type(model).__name__}")
 
 
+def check_parameters(params: object, names: dict[str, str], signed: tuple[str, ...] = (),
+                     non_negative: tuple[str, ...] = ()) -> None:
+    """Validate and float the fields of a frozen parameter dataclass, with errors naming the field.
+
+    Every field must be a finite number; positive unless listed in ``signed`` (any sign) or
+    ``non_negative`` (>= 0). ``names`` gives each field's meaning for the messages.
+    """
+    cls = type(params).__name__
+    for f in fields(params):  # type: ignore[arg-type]
+        value = getattr(params, f.name)
+        label = f"{cls}.{f.name} ({names[f.name]})"
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+            raise ValueError(f"{label} must be a number; got {value!r}")
+        if not np.isfinite(value):
+            raise ValueError(f"{label} must be finite; got {value!r}")
+        if f.name in non_negative and value < 0:
+            raise ValueError(f"{label} must be non-negative; got {value!r}")
+        if f.name not in signed and f.name not in non_negative and value <= 0:
+            raise ValueError(f"{label} must be positive; got {value!r}")
+        object.__setattr__(params, f.name, float(value))
+
+
 def square_weight(name: str, value: object, n: int, definite: bool) -> np.ndarray:
     """``value`` as a read-only symmetric n x n PSD (PD if ``definite``) matrix, or a ValueError naming ``name``.
 

@@ -231,14 +231,6 @@ class TrackingProblem:
         out[idx] += shift
         return out, shift
 
-    def align_heading(self, x: np.ndarray, phi_ref: float) -> tuple[np.ndarray, float]:
-        """Copy of ``x`` with its heading moved by a multiple of 2 pi next to ``phi_ref``; and the shift."""
-        h = self.model.heading_index
-        shift = TWO_PI * np.round((phi_ref - x[h]) / TWO_PI)
-        out = x.copy()
-        out[h] += shift
-        return out, float(shift)
-
     def branch_shift(self, reference_angles: ca.SX, angles: ca.SX) -> ca.SX:
         """Symbolic nx-vector moving the angle states ``angles`` into the branch of ``reference_angles``."""
         shift = ca.SX.zeros(self.nx)

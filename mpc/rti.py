@@ -303,9 +303,8 @@ class RTIBackend(Backend):
         """
         ms, pr = self.transcription, self.problem
         lay = ms.layout
-        N, nx, nu = lay.N, lay.nx, lay.nu
-        per = nu * nx + nu + nx * nx + nx * nu + nx
-        G, x_meas = ca.SX.sym("gains", per * N), ca.SX.sym("x_meas", nx)
+        N, nx = lay.N, lay.nx
+        G, x_meas = ca.SX.sym("gains", self._gains_size), ca.SX.sym("x_meas", nx)
         wl, q, f_lin = ca.SX.sym("w_lin", lay.nw), ca.SX.sym("q", lay.nw), ca.SX.sym("cost_lin")
         H = ca.SX.sym("H", self._H_sp)
         A_g, g_lin = ca.SX.sym("A", self._A_sp), ca.SX.sym("g", ms.lbg.size)
