@@ -28,13 +28,16 @@ from .reference import (
     tangent_kinematics,
 )
 from .robot import ControlledModel, Robot, make_robot
+from .sensors import CombinedSensor, FullStateSensor, Measurement, PoseSensor, Sensor, WheelEncoders, combine
 
 __all__ = [
     "COORDINATES",
     "CarLike",
     "CarParams",
+    "CombinedSensor",
     "ControlledModel",
     "FEEDFORWARD_MODES",
+    "FullStateSensor",
     "FLAT_LABELS",
     "METHODS",
     "PLANT_METHODS",
@@ -42,13 +45,18 @@ __all__ = [
     "ZOH_RULES",
     "DiffDrive",
     "DiffDriveParams",
+    "Measurement",
     "Plant",
+    "PoseSensor",
     "ReducedModel",
     "Reference",
     "ReferenceSamples",
     "Robot",
+    "Sensor",
+    "WheelEncoders",
     "car_like",
     "circle",
+    "combine",
     "diff_drive",
     "diff_drive_flatness",
     "discrete_map",

@@ -1,0 +1,327 @@
+"""Sensors: what a robot's state looks like through a pose sensor, wheel encoders, or a full-state measurement.
+
+A sensor spec (:class:`FullStateSensor`, :class:`PoseSensor`,
+:class:`WheelEncoders`, :class:`CombinedSensor`) is a small frozen dataclass
+that knows nothing about a model. ``sensor.on(model)`` binds it to one and
+returns a :class:`Measurement`:
+
+- ``h``: the measurement model ``x (nx) -> y (ny)``, a CasADi Function built
+  from SX, so estimators can call it on symbols and differentiate it;
+- ``covariance``: ``x -> R`` (ny x ny, diagonal), the noise covariance the
+  estimators assume;
+- ``measure(x, normals)``: the noisy (and quantised) measurement of a true
+  state, given ny standard normal draws, so a run repeats exactly from the
+  numbers drawn for it.
+
+Physics only: no estimator lives here (they are in :mod:`mpc.estimation`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable, Protocol, runtime_checkable
+
+import casadi as ca
+import numpy as np
+from numpy.typing import ArrayLike
+
+from .integrate import check_vector
+from .robot import Robot, check_controlled, check_parameters
+
+#: ``noise(y_true, normals) -> y_measured``: how a bound sensor corrupts the true measurement (ny,) given ny
+#: standard normal draws.
+NoiseModel = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True, eq=False)
+class Measurement:
+    """A sensor bound to a model (made by ``sensor.on(model)``).
+
+    Attributes
+    ----------
+    name : str
+        What is measured ("pose", "wheel encoders", ...).
+    model_name : str
+        The model it was bound to.
+    nx, ny : int
+        Sizes of the state and of the measurement.
+    labels : tuple of str (ny,)
+        What each row of y is.
+    angle_rows : tuple of int
+        Rows of y that are angles (estimators wrap their innovations to [-pi, pi)).
+    h : casadi.Function
+        ``x (nx) -> y (ny)``, the noise-free measurement model (SX: callable on symbols).
+    covariance : casadi.Function
+        ``x (nx) -> R (ny x ny)``, dense and diagonal: the measurement noise covariance the estimators use.
+    noise : callable
+        ``noise(y_true, normals) -> y``: the corruption :meth:`measure` applies.
+    """
+
+    name: str
+    model_name: str
+    nx: int
+    ny: int
+    labels: tuple[str, ...]
+    angle_rows: tuple[int, ...]
+    h: ca.Function
+    covariance: ca.Function
+    noise: NoiseModel
+
+    def measure(self, x: ArrayLike, normals: ArrayLike) -> np.ndarray:
+        """The measurement (ny,) of true state ``x`` (nx,) given ``normals``, ny standard normal draws.
+
+        Raises
+        ------
+        ValueError
+            When ``x`` or ``normals`` has the wrong size or is not finite.
+        """
+        x = check_vector("x", x, self.nx)
+        normals = check_vector("normals", normals, self.ny)
+        y_true = np.asarray(self.h(x)).ravel()
+        return self.noise(y_true, normals)
+
+
+@runtime_checkable
+class Sensor(Protocol):
+    """A sensor spec: ``on(model)`` binds it to a model."""
+
+    def on(self, model: Robot) -> Measurement:
+        """This sensor on ``model``."""
+        ...
+
+
+def _diagonal_function(name: str, x: ca.SX, variances: ca.SX) -> ca.Function:
+    return ca.Function(name, [x], [ca.densify(ca.diag(variances))], ["x"], ["R"])
+
+
+@dataclass(frozen=True)
+class FullStateSensor:
+    """The whole output state (``model.output_from_state(x)``, nx rows) with the runner's measurement noise.
+
+    The noise is exactly that of ``experiments.runner.MeasurementNoise.apply``:
+    the output point's position rows get ``position_std``, the other coordinate
+    rows (index < nq: the heading, a car's steering angle) ``heading_std``, the
+    pseudo-velocity rows (index >= nq) ``speed_relative_std`` times the
+    absolute true value.
+
+    Attributes
+    ----------
+    position_std : float
+        Standard deviation in m on the output point's x and y (>= 0).
+    heading_std : float
+        Standard deviation in rad on the other coordinates (>= 0).
+    speed_relative_std : float
+        Standard deviation of the pseudo-velocity noise relative to the true value (>= 0).
+    speed_floor : float
+        The smallest |pseudo-velocity| the *covariance* uses (> 0), in each
+        row's own units (m/s, rad/s): the covariance of row i is
+        ``(speed_relative_std * max(|y_i|, speed_floor))**2``. The noise is
+        relative, so near a standstill its true variance tends to 0; an
+        estimator given a zero variance would trust that row without limit.
+        The default 0.01 (1 cm/s, 0.01 rad/s) is a few percent of the
+        figure-eight's speeds (v up to 0.33 m/s); it changes only what the
+        estimators assume, never :meth:`Measurement.measure`.
+    """
+
+    position_std: float = 0.0
+    heading_std: float = 0.0
+    speed_relative_std: float = 0.0
+    speed_floor: float = 0.01
+
+    def __post_init__(self) -> None:
+        check_parameters(self, {"position_std": "position noise std", "heading_std": "heading noise std",
+                                "speed_relative_std": "relative speed noise std",
+                                "speed_floor": "covariance floor of |speed|"},
+                         non_negative=("position_std", "heading_std", "speed_relative_std"))
+
+    def on(self, model: Robot) -> Measurement:
+        """This sensor on ``model``: y = ``model.output_from_state(x)``, angle rows ``model.angle_indices``."""
+        model = check_controlled(model)
+        nx, nq = model.nx, model.nq
+        positions = list(model.position_indices)
+        x = ca.SX.sym("x", nx)
+        y = model.output_from_state(x)
+        std = [self.heading_std] * nq + [0.0] * (nx - nq)
+        for i in positions:
+            std[i] = self.position_std
+        variances = ca.vertcat(*[std[i] ** 2 for i in range(nq)],
+                               *[(self.speed_relative_std * ca.fmax(ca.fabs(y[i]), self.speed_floor)) ** 2
+                                 for i in range(nq, nx)])
+        position_std, heading_std, relative_std = self.position_std, self.heading_std, self.speed_relative_std
+
+        def noise(y_true: np.ndarray, normals: np.ndarray) -> np.ndarray:
+            # the same operations as MeasurementNoise.apply, in the same order (bit-for-bit equal)
+            scale = np.full(nx, heading_std)
+            scale[positions] = position_std
+            scale[nq:] = relative_std * np.abs(y_true[nq:])
+            return y_true + scale * normals
+
+        return Measurement(
+            name="full state", model_name=model.name, nx=nx, ny=nx, labels=tuple(model.state_labels),
+            angle_rows=tuple(model.angle_indices),
+            h=ca.Function("h_full_state", [x], [y], ["x"], ["y"]),
+            covariance=_diagonal_function("R_full_state", x, variances), noise=noise)
+
+
+@dataclass(frozen=True)
+class PoseSensor:
+    """The output point's position and heading (x, y, phi), with white Gaussian noise.
+
+    For the differential drive the output point is the axle midpoint. Rows:
+    the ``position_indices`` and ``heading_index`` entries of
+    ``model.output_from_state(x)``; the heading row is an angle.
+
+    Attributes
+    ----------
+    position_std : float
+        Standard deviation in m on x and y (>= 0).
+    heading_std : float
+        Standard deviation in rad on the heading (>= 0).
+    """
+
+    position_std: float
+    heading_std: float
+
+    def __post_init__(self) -> None:
+        check_parameters(self, {"position_std": "position noise std", "heading_std": "heading noise std"},
+                         non_negative=("position_std", "heading_std"))
+
+    def on(self, model: Robot) -> Measurement:
+        """This sensor on ``model``."""
+        model = check_controlled(model)
+        rows = [*model.position_indices, model.heading_index]
+        x = ca.SX.sym("x", model.nx)
+        y = model.output_from_state(x)[rows]
+        std = np.array([self.position_std, self.position_std, self.heading_std])
+        variances = ca.SX(ca.DM(std**2))
+
+        def noise(y_true: np.ndarray, normals: np.ndarray) -> np.ndarray:
+            return y_true + std * normals
+
+        return Measurement(
+            name="pose", model_name=model.name, nx=model.nx, ny=3,
+            labels=tuple(model.state_labels[i] for i in rows), angle_rows=(2,),
+            h=ca.Function("h_pose", [x], [y], ["x"], ["y"]),
+            covariance=_diagonal_function("R_pose", x, variances), noise=noise)
+
+
+@dataclass(frozen=True)
+class WheelEncoders:
+    """Wheel speeds from incremental encoders: quantised, no other noise.
+
+    An encoder counts increments of its wheel's angle, q = 2 pi / cpr each.
+    As a function of the state the measurement is modelled as the wheel speed
+    w (``model.wheel_speeds(x)``) taken constant over one sample of ``dt``,
+    so the count over the sample is round(w dt / q) and
+
+        y = q round(w dt / q) / dt.
+
+    This is an approximation: a real count difference depends on the speed's
+    variation over the sample and on where within an increment the wheel
+    started (the error of a count difference is up to one increment, not a
+    half). The estimators treat the quantisation error as white uniform
+    noise of width q / dt: covariance ``(q / dt)**2 / 12`` per wheel, with
+    ``h`` the unquantised wheel speeds.
+
+    Attributes
+    ----------
+    counts_per_revolution : float
+        Encoder increments per wheel revolution (> 0).
+    dt : float
+        Counting window (sample time) in s (> 0).
+    """
+
+    counts_per_revolution: float
+    dt: float
+
+    def __post_init__(self) -> None:
+        check_parameters(self, {"counts_per_revolution": "encoder increments per revolution",
+                                "dt": "counting window in s"})
+
+    @property
+    def speed_resolution(self) -> float:
+        """q / dt in rad/s: the step between measurable wheel speeds."""
+        return 2 * math.pi / self.counts_per_revolution / self.dt
+
+    def on(self, model: Robot) -> Measurement:
+        """This sensor on ``model``, which must declare ``wheel_speeds``.
+
+        Raises
+        ------
+        ValueError
+            When the model declares no ``wheel_speeds``.
+        """
+        model = check_controlled(model)
+        if model.wheel_speeds is None:
+            raise ValueError(f"WheelEncoders need a model that declares wheel_speeds; model {model.name!r} "
+                             "declares none")
+        x = ca.SX.sym("x", model.nx)
+        w = ca.SX(model.wheel_speeds(x))
+        nw = w.numel()
+        q, dt = 2 * math.pi / self.counts_per_revolution, self.dt
+        variances = ca.SX(ca.DM.ones(nw) * (q / dt) ** 2 / 12)
+
+        def noise(y_true: np.ndarray, normals: np.ndarray) -> np.ndarray:
+            return q * np.round(y_true * dt / q) / dt
+
+        return Measurement(
+            name="wheel encoders", model_name=model.name, nx=model.nx, ny=nw,
+            labels=tuple(f"wheel_speed_{i}" for i in range(nw)), angle_rows=(),
+            h=ca.Function("h_wheel_speeds", [x], [w], ["x"], ["y"]),
+            covariance=_diagonal_function("R_wheel_encoders", x, variances), noise=noise)
+
+
+@dataclass(frozen=True)
+class CombinedSensor:
+    """Several sensors read at the same instant: measurements, labels and angle rows stacked in order.
+
+    The covariance is block diagonal (the sensors' noises are independent);
+    ``measure`` hands each sensor its own slice of the normal draws.
+
+    Attributes
+    ----------
+    sensors : tuple of sensor specs
+        At least one; each has ``on(model)``.
+    """
+
+    sensors: tuple[Sensor, ...]
+
+    def __post_init__(self) -> None:
+        sensors = tuple(self.sensors) if isinstance(self.sensors, (list, tuple)) else None
+        if not sensors:
+            raise ValueError(f"CombinedSensor.sensors must be a non-empty sequence of sensors; got {self.sensors!r}")
+        for s in sensors:
+            if not isinstance(s, Sensor):
+                raise ValueError(f"CombinedSensor.sensors must be sensors (with on(model)); got {s!r}")
+        object.__setattr__(self, "sensors", sensors)
+
+    def on(self, model: Robot) -> Measurement:
+        """The stacked measurement of every sensor on ``model``."""
+        model = check_controlled(model)
+        parts = [s.on(model) for s in self.sensors]
+        x = ca.SX.sym("x", model.nx)
+        offsets = np.cumsum([0] + [p.ny for p in parts])
+        ny = int(offsets[-1])
+        y = ca.vertcat(*[p.h(x) for p in parts])
+        R = ca.diagcat(*[p.covariance(x) for p in parts])
+        angle_rows = tuple(int(o) + r for p, o in zip(parts, offsets) for r in p.angle_rows)
+
+        def noise(y_true: np.ndarray, normals: np.ndarray) -> np.ndarray:
+            return np.concatenate([p.noise(y_true[a:b], normals[a:b])
+                                   for p, a, b in zip(parts, offsets[:-1], offsets[1:])])
+
+        return Measurement(
+            name=" + ".join(p.name for p in parts), model_name=model.name, nx=model.nx, ny=ny,
+            labels=tuple(label for p in parts for label in p.labels), angle_rows=angle_rows,
+            h=ca.Function("h_combined", [x], [y], ["x"], ["y"]),
+            covariance=ca.Function("R_combined", [x], [ca.densify(R)], ["x"], ["R"]), noise=noise)
+
+
+def combine(*sensors: Sensor) -> CombinedSensor:
+    """``CombinedSensor(sensors)``: e.g. ``combine(PoseSensor(2e-3, 0.01), WheelEncoders(1024, 0.033))``."""
+    return CombinedSensor(tuple(sensors))
+
+
+__all__ = ["CombinedSensor", "FullStateSensor", "Measurement", "NoiseModel", "PoseSensor", "Sensor",
+           "WheelEncoders", "combine"]
