@@ -97,8 +97,8 @@ class Controller(Protocol):
 
     name: str
 
-    def step(self, x: np.ndarray, t: float) -> StepResult:
-        """Input to hold over [t, t + dt) for measured state ``x``."""
+    def step(self, x: np.ndarray, t: float, disturbance: np.ndarray | None = None) -> StepResult:
+        """Input to hold over [t, t + dt) for measured state ``x`` (and an input-disturbance estimate)."""
         ...
 
     def reset(self) -> None:

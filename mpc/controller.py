@@ -19,6 +19,15 @@
 6. the :class:`mpc.base.StepResult`, with the plan reported in the angle
    branch of the measured state.
 
+Offset-free tracking: ``step(x, t, disturbance=d)`` takes an estimate of an
+input disturbance d (one per input, N m; the plant feels u + d, e.g. from
+:mod:`mpc.estimation`). The prediction becomes x+ = F(x, u + d) and the
+feedforward target u_ff - d. Written in the torque the plant feels, v = u + d,
+that is the nominal problem with the input bounds moved to
+-limit + d <= v <= limit + d: every backend solves for v with its bounds moved
+by d (nothing else changes, so the warm start stays valid while d changes),
+and the skeleton returns u = v - d (the plan's inputs too).
+
 Thread safety: a controller serialises its calls (``step``, ``prepare``,
 ``reset`` take one lock), so one controller stepped from two threads gives
 each call a whole step; two controllers run in parallel. Controllers cannot be
@@ -40,6 +49,7 @@ from typing import Any, ClassVar, Mapping
 
 import numpy as np
 
+from models.integrate import check_vector
 from models.reference import Reference
 from models.robot import Robot
 
@@ -116,8 +126,12 @@ class Backend(ABC):
         """Forget the warm start (plan, multipliers)."""
 
     @abstractmethod
-    def solve(self, x: np.ndarray, t: float, warm: bool) -> Outcome:
-        """Solve from measured state ``x`` at time ``t``; ``warm``: ``t`` follows the stored plan by one sample."""
+    def solve(self, x: np.ndarray, t: float, warm: bool, offset: np.ndarray | None = None) -> Outcome:
+        """Solve from measured state ``x`` at time ``t``; ``warm``: ``t`` follows the stored plan by one sample.
+
+        ``offset`` (nu,): the input disturbance in scaled input units (d / u_scale), by which the
+        bounds on the scaled inputs move (the module docstring); None: no disturbance.
+        """
 
     @abstractmethod
     def keep(self, plan: Any) -> None:
@@ -225,24 +239,32 @@ class MPCController:
         with self._lock:
             self.backend.prepare(t, self._warm(t))
 
-    def step(self, x: np.ndarray, t: float) -> StepResult:
-        """Inputs to hold over [t, t + dt) for the measured state ``x``.
+    def step(self, x: np.ndarray, t: float, disturbance: np.ndarray | None = None) -> StepResult:
+        """Inputs to hold over [t, t + dt) for the measured (or estimated) state ``x``.
 
         ``x`` may carry its angles in any 2 pi branch; the plan is unwrapped
         against the reference and reported back in the branch of ``x``.
+        ``disturbance``: an estimate of the input disturbance d (nu, N m; the
+        plant feels u + d), used for offset-free tracking (module docstring).
         """
         with self._lock:
-            return self._step(x, t)
+            return self._step(x, t, disturbance)
 
-    def _step(self, x: np.ndarray, t: float) -> StepResult:
+    def _step(self, x: np.ndarray, t: float, disturbance: np.ndarray | None = None) -> StepResult:
         t_start = time.perf_counter()
         x, t = check_state(x, t, self.problem.nx)
+        d = offset = None
+        if disturbance is not None:
+            d = check_vector("disturbance", disturbance, self.problem.nu)
+            offset = d / self.problem.u_scale
         backend = self.backend
-        out = backend.solve(x, t, self._warm(t))
+        out = backend.solve(x, t, self._warm(t), offset)
         status, message = out.status, out.message
         excess = 0.0
         if status.ok:
             x_pred, u_pred = backend.unpack(out.plan)
+            if d is not None:  # the plan holds the torque the plant feels, v = u + d
+                u_pred -= d
             if self._bounded:
                 excess = self._excess(u_pred)
                 if excess > 0 and np.any(np.abs(u_pred).max(axis=0) - self._limit
@@ -260,6 +282,8 @@ class MPCController:
             # consecutive failures keep walking along the last good plan (its tail is the feedforward).
             backend.keep(out.guess)
             x_pred, u_pred = backend.unpack(out.guess)
+            if d is not None:
+                u_pred -= d
             cost = float("nan")
             excess = self._excess(u_pred) if self._bounded else 0.0
         self._t_prev = t

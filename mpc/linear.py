@@ -372,7 +372,7 @@ class OSQPBackend(Backend):
         """True when ``t`` is one sample after ``t_prev`` (to ``jitter`` seconds)."""
         return t_prev is not None and abs(t - t_prev - self.config.dt) < jitter
 
-    def solve(self, x: np.ndarray, t: float, warm: bool) -> Outcome:
+    def solve(self, x: np.ndarray, t: float, warm: bool, offset: np.ndarray | None = None) -> Outcome:
         """Update the QP's numbers for (x, t), warm start it and solve it."""
         nx = self._nx
         st = self._stage
@@ -399,6 +399,9 @@ class OSQPBackend(Backend):
 
         self._l_stage[...] = st[:, self._lo_sl]
         self._u_stage[...] = st[:, self._hi_sl]
+        if offset is not None and self._has_torque:  # bounds on the torque the plant feels, v = u + d
+            self._l[self._ds_rows] += offset
+            self._u[self._ds_rows] += offset
         self._l[:nx] = self._u[:nx] = z0
         cost0 = 0.0
         if self._ns:

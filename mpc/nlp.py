@@ -104,7 +104,7 @@ class NLPBackend(Backend):
         self._w_prev = np.zeros(self.transcription.layout.nw)
         self._lam_x, self._lam_g = self._zero_x.copy(), self._zero_g.copy()
 
-    def solve(self, x: np.ndarray, t: float, warm: bool) -> Outcome:
+    def solve(self, x: np.ndarray, t: float, warm: bool, offset: np.ndarray | None = None) -> Outcome:
         """One full solve from the shifted previous solution (or the reference when cold)."""
         ms, nx = self.transcription, self._nx
         p, w0, ref_angles = self._prep(self._w_prev, t, 0.0 if warm else 1.0)
@@ -115,6 +115,11 @@ class NLPBackend(Backend):
         w0[:nx] = x
         lbw, ubw = ms.lbw.copy(), ms.ubw.copy()
         lbw[:nx] = ubw[:nx] = x
+        if offset is not None:  # bounds on the torque the plant feels, v = u + d
+            si = ms.si
+            lbw[si] += offset
+            ubw[si] += offset
+            w0[si] = np.clip(w0[si], lbw[si], ubw[si])
         use_duals = warm and self.values.get("warm_start", False)
         lam_x, lam_g = (self._lam_x, self._lam_g) if use_duals else (self._zero_x, self._zero_g)
         args = {"x0": w0, "p": p, "lbx": lbw, "ubx": ubw, "lbg": ms.lbg, "ubg": ms.ubg,
@@ -126,7 +131,7 @@ class NLPBackend(Backend):
         except RuntimeError as err:  # a failing callback, NaN in a function
             return Outcome(Status.FAILED_FALLBACK, 0, f"exception: {err}", np.nan, guess, guess, shift)
         w = out["x"].copy()
-        status = self.classify(stats, w, p, x)
+        status = self.classify(stats, w, p, x, offset)
         if not status.ok and self.rebuild_after_nan and not (np.all(np.isfinite(w)) and np.all(np.isfinite(p))):
             # fatrop keeps state between calls: after non-finite numbers every later solve failed (also
             # after reset); the solver is rebuilt before the next solve with finite numbers
@@ -139,7 +144,8 @@ class NLPBackend(Backend):
         plan = (w, out["lam_x"].copy(), out["lam_g"].copy())
         return Outcome(status, iters, message, float(out["f"][0]), plan, guess, shift)
 
-    def classify(self, stats: Mapping[str, Any], w: np.ndarray, p: np.ndarray, x: np.ndarray) -> Status:
+    def classify(self, stats: Mapping[str, Any], w: np.ndarray, p: np.ndarray, x: np.ndarray,
+                 offset: np.ndarray | None = None) -> Status:
         """The :class:`Status` of a solve from the solver's statistics (see ``status_map``)."""
         ret = str(stats.get("return_status", ""))
         status = self.status_map.get(ret)
@@ -151,7 +157,7 @@ class NLPBackend(Backend):
             return Status.FAILED_FALLBACK
         if status is None:
             return Status.SOLVED if stats.get("success", False) else Status.FAILED_FALLBACK
-        if status is Status.SOLVED_INEXACT and not self.transcription.feasible(w, p, x):
+        if status is Status.SOLVED_INEXACT and not self.transcription.feasible(w, p, x, offset=offset):
             return Status.FAILED_FALLBACK
         return status
 

@@ -7,6 +7,7 @@ import time
 import numpy as np
 
 from models.feedforward import zoh_feedforward
+from models.integrate import check_vector
 from models.reference import Reference
 from models.robot import Robot, check_controlled
 
@@ -37,10 +38,16 @@ class OpenLoop:
     def reset(self) -> None:
         """Nothing to forget."""
 
-    def step(self, x: np.ndarray, t: float) -> StepResult:
-        """Feedforward torque for [t, t + dt); ``x`` is checked but not used."""
+    def step(self, x: np.ndarray, t: float, disturbance: np.ndarray | None = None) -> StepResult:
+        """Feedforward torque for [t, t + dt); ``x`` is checked but not used.
+
+        ``disturbance``: an estimate of the input disturbance d (the plant feels u + d);
+        the torque is then u_ff - d, the MPCs' feedforward target.
+        """
         start = time.perf_counter()
         x, t = check_state(x, t, self.model.nx)
         u = np.asarray(self._ff(t)).ravel()
+        if disturbance is not None:
+            u = u - check_vector("disturbance", disturbance, self.model.nu)
         return StepResult(u=u, status=Status.OPEN_LOOP, solve_time=time.perf_counter() - start, iterations=0,
                           x_pred=x.reshape(1, -1), u_pred=u.reshape(1, -1), cost=float("nan"), t=t)

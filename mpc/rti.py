@@ -107,8 +107,13 @@ class RTIBackend(Backend):
         m_w = ca.MX.sym("w_lin", lay.nw)
         m_H, m_A = ca.MX.sym("H", self._H_sp), ca.MX.sym("A", self._A_sp)
         m_q, m_g = ca.MX.sym("q", lay.nw), ca.MX.sym("g", ms.lbg.size)
-        m_x = ca.MX.sym("x_meas", nx)
-        lbw, ubw = ca.MX(ca.DM(ms.lbw)), ca.MX(ca.DM(ms.ubw))
+        m_x, m_off = ca.MX.sym("x_meas", nx), ca.MX.sym("s_off", problem.nu)
+        # the input bounds move by the scaled disturbance (mpc.controller: offset-free tracking)
+        place = np.zeros((lay.nw, problem.nu))
+        for k in range(lay.N):
+            place[ms.si[k], np.arange(problem.nu)] = 1.0
+        moved = ca.mtimes(ca.DM(place), m_off)
+        lbw, ubw = ca.MX(ca.DM(ms.lbw)) + moved, ca.MX(ca.DM(ms.ubw)) + moved
         lo = ca.vertcat(m_x - m_w[:nx], (lbw - m_w)[nx:])
         hi = ca.vertcat(m_x - m_w[:nx], (ubw - m_w)[nx:])
         lba, uba = ca.DM(ms.lbg) - m_g, ca.DM(ms.ubg) - m_g
@@ -120,9 +125,9 @@ class RTIBackend(Backend):
         primal = ca.mmax(ca.vertcat(ca.fmax(0, lba - Adw), ca.fmax(0, Adw - uba),
                                     ca.fmax(0, lo - dw), ca.fmax(0, dw - hi)))
         dual = ca.norm_inf(ca.mtimes(m_H, dw) + m_q + ca.mtimes(m_A.T, sol["lam_a"]) + sol["lam_x"])
-        feedback = ca.Function("rti_feedback", [m_w, m_H, m_q, m_A, m_g, m_x],
+        feedback = ca.Function("rti_feedback", [m_w, m_H, m_q, m_A, m_g, m_x, m_off],
                                [m_w + dw, sol["cost"], primal, dual],
-                               ["w_lin", "H", "q", "A", "g", "x_meas"],
+                               ["w_lin", "H", "q", "A", "g", "x_meas", "s_off"],
                                ["w", "cost", "primal_residual", "dual_residual"])
         self._gains_size = int(gains.numel())
         sweep = self._build_sweep() if self.riccati else None
@@ -138,11 +143,11 @@ class RTIBackend(Backend):
         # sweep in one call (one pass of CasADi's virtual machine, no Python in between).
         whole = None
         if sweep is not None:  # the Riccati path
-            x_meas = ca.SX.sym("x_meas", nx)
+            x_meas, s_off = ca.SX.sym("x_meas", nx), ca.SX.sym("s_off", problem.nu)
             outs = prep(w_prev, t, cold)
             x_al = x_meas + problem.branch_shift(outs[6], x_meas[angles])
-            w, s_max, cost = sweep(outs[7], x_al, outs[0], outs[1], outs[2], outs[5], outs[3], outs[4])
-            whole = ca.Function("rti_step", [w_prev, t, cold, x_meas],
+            w, s_max, cost = sweep(outs[7], x_al, outs[0], outs[1], outs[2], outs[5], outs[3], outs[4], s_off)
+            whole = ca.Function("rti_step", [w_prev, t, cold, x_meas, s_off],
                                 [*outs, x_al[angles] - x_meas[angles], x_al, w, s_max, cost])
         if self.values["codegen"]:
             prep = compile_function(prep)
@@ -157,6 +162,7 @@ class RTIBackend(Backend):
         self._condense = Buffered(condense) if condense is not None else None
         self._rollout = Buffered(rollout) if rollout is not None else None
         n = lay.N * lay.nu
+        self._no_offset = np.zeros(problem.nu)
         self._daqp_empty = (np.zeros((0, n)), np.zeros(n, dtype=np.int32))
         self._daqp: Any = None  # the DAQP workspace, set up on the first condensed QP (warm started after)
         self.reset()
@@ -296,8 +302,8 @@ class RTIBackend(Backend):
     def _build_sweep(self) -> ca.Function:
         """Feedback phase of the Riccati path: forward sweep from the measured state.
 
-        ``(gains, x_meas, w_lin, H, q, cost_lin, A, g) -> (w, excess, cost)``; the excess is the
-        largest violation of an inequality the recursion ignored: max_i |s_i| / s_bound_i - 1 over
+        ``(gains, x_meas, w_lin, H, q, cost_lin, A, g, s_off) -> (w, excess, cost)``; the excess is the
+        largest violation of an inequality the recursion ignored: max_i |s_i - s_off_i| / s_bound_i - 1 over
         the inputs and the linearised path constraints g(w_lin) + A dw outside [lbg, ubg] (<= 0:
         the sweep is the QP's solution). Slack variables are zero on this path.
         """
@@ -308,6 +314,7 @@ class RTIBackend(Backend):
         wl, q, f_lin = ca.SX.sym("w_lin", lay.nw), ca.SX.sym("q", lay.nw), ca.SX.sym("cost_lin")
         H = ca.SX.sym("H", self._H_sp)
         A_g, g_lin = ca.SX.sym("A", self._A_sp), ca.SX.sym("g", ms.lbg.size)
+        s_off = ca.SX.sym("s_off", lay.nu)  # input bounds moved by a disturbance (scaled)
         dx = x_meas - wl[:nx]
         dw: list[Any] = [-wl[i] for i in range(lay.nw)]  # slacks at zero; states and inputs below
         for k, (K, kff, A, B, c) in enumerate(self._stage_blocks(G)):
@@ -321,7 +328,7 @@ class RTIBackend(Backend):
             dw[i] = dx[j]
         dw_v = ca.vertcat(*dw)
         w = wl + dw_v
-        s_abs = ca.fabs(w[ms.si.ravel()])
+        s_abs = ca.fabs(w[ms.si.ravel()] - ca.repmat(s_off, N, 1))
         if not np.all(pr.s_bound == 1.0):  # per-input bounds in scaled units (1 / inf = 0: unbounded)
             s_abs = s_abs * ca.DM(np.tile(1.0 / pr.s_bound, N))
         excess = ca.mmax(s_abs) - 1.0
@@ -333,8 +340,8 @@ class RTIBackend(Backend):
             parts += [lo[j] - g_rows[j] if np.isfinite(lo[j]) else None for j in range(len(rows))]
             excess = ca.fmax(excess, ca.mmax(ca.vertcat(*[p for p in parts if p is not None])))
         cost = f_lin + 0.5 * ca.mtimes([dw_v.T, H, dw_v]) + ca.dot(q, dw_v)
-        return ca.Function("rti_sweep", [G, x_meas, wl, H, q, f_lin, A_g, g_lin], [w, excess, cost],
-                           ["gains", "x_meas", "w_lin", "H", "q", "cost_lin", "A", "g"],
+        return ca.Function("rti_sweep", [G, x_meas, wl, H, q, f_lin, A_g, g_lin, s_off], [w, excess, cost],
+                           ["gains", "x_meas", "w_lin", "H", "q", "cost_lin", "A", "g", "s_off"],
                            ["w", "excess", "cost"])
 
     # ------------------------------------------------------------------ stepping
@@ -347,11 +354,12 @@ class RTIBackend(Backend):
         """Shift and linearise for time ``t`` (and factorise, on the Riccati path)."""
         self._prepared = (t, self._prep(self._w_prev, t, 0.0 if warm else 1.0))
 
-    def solve(self, x: np.ndarray, t: float, warm: bool) -> Outcome:
+    def solve(self, x: np.ndarray, t: float, warm: bool, offset: np.ndarray | None = None) -> Outcome:
         """Feedback phase from measured state ``x`` (running the preparation first when it was not)."""
         swept = None
+        off = self._no_offset if offset is None else offset
         if self._whole is not None and (self._prepared is None or self._prepared[0] != t):
-            outs = self._whole(self._w_prev, t, 0.0 if warm else 1.0, x)
+            outs = self._whole(self._w_prev, t, 0.0 if warm else 1.0, x, off)
             prepared, shift, x_al, swept = outs[:8], outs[8], outs[9], outs[10:]
         else:
             if self._prepared is None or self._prepared[0] != t:
@@ -361,7 +369,7 @@ class RTIBackend(Backend):
         self._prepared = None
         wbar, H, q, A, g, f_lin, _angles, gains = prepared
         if self._sweep is not None:
-            w, excess, cost = self._sweep(gains, x_al, wbar, H, q, f_lin, A, g) if swept is None else swept
+            w, excess, cost = self._sweep(gains, x_al, wbar, H, q, f_lin, A, g, off) if swept is None else swept
             if excess[0] <= 0.0 and np.isfinite(cost[0]):  # NaN fails both
                 return Outcome(Status.SOLVED, 1, "Riccati solution, inequalities inactive", float(cost[0]),
                                w, wbar, shift)
@@ -370,9 +378,9 @@ class RTIBackend(Backend):
             return Outcome(Status.FAILED_FALLBACK, 0, "non-finite QP data (reference or linearisation)", np.nan,
                            wbar, wbar, shift)
         if self._condense is not None:
-            return self._solve_condensed(gains, x_al, wbar, H, q, f_lin, shift)
+            return self._solve_condensed(gains, x_al, wbar, H, q, f_lin, shift, offset)
         try:
-            w, cost, primal, dual = self._feedback(wbar, H, q, A, g, x_al)
+            w, cost, primal, dual = self._feedback(wbar, H, q, A, g, x_al, off)
         except RuntimeError as err:  # the QP plugin refused its data
             return Outcome(Status.FAILED_FALLBACK, 1, f"QP solver raised: {str(err)[-300:]}", np.nan, wbar, wbar,
                            shift)
@@ -385,11 +393,15 @@ class RTIBackend(Backend):
         return Outcome(Status.SOLVED, 1, message, float(f_lin[0] + cost[0]), w, wbar, shift)
 
     def _solve_condensed(self, gains: np.ndarray, x_al: np.ndarray, wbar: np.ndarray, H: np.ndarray,
-                         q: np.ndarray, f_lin: np.ndarray, shift: np.ndarray) -> Outcome:
+                         q: np.ndarray, f_lin: np.ndarray, shift: np.ndarray,
+                         offset: np.ndarray | None = None) -> Outcome:
         """The input-bounded QP condensed onto the inputs, solved by DAQP (warm: its last working set)."""
         condense, rollout = self._condense, self._rollout
         assert condense is not None and rollout is not None  # built whenever this path is taken
         Hc, gc, lo, hi = condense(gains, H, q, x_al, wbar)
+        if offset is not None:  # bounds on the torque the plant feels (fresh arrays: the views stay intact)
+            moved = np.tile(offset, self.transcription.layout.N)
+            lo, hi = lo + moved, hi + moved
         n = gc.size
         Hm = Hc.reshape(n, n)
         try:

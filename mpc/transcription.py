@@ -162,10 +162,13 @@ class MultipleShooting:
                     parts.append(ca.SX.zeros(lay.nslack))
         return ca.Function("guess", [w_prev, X_ref, U_ff, cold], [ca.vertcat(*parts)])
 
-    def feasible(self, w: np.ndarray, p: np.ndarray, x: np.ndarray, tol: float = 1e-6) -> bool:
-        """Input bounds, x_0 = x and every constraint (gaps, path) hold to ``tol``."""
+    def feasible(self, w: np.ndarray, p: np.ndarray, x: np.ndarray, tol: float = 1e-6,
+                 offset: np.ndarray | None = None) -> bool:
+        """Input bounds (moved by ``offset``, see :meth:`mpc.controller.Backend.solve`), x_0 = x and every
+        constraint (gaps, path) hold to ``tol``."""
         nx = self.layout.nx
-        if np.any(np.abs(w[self.si]) > self.problem.s_bound) or np.abs(w[:nx] - x).max() > tol:
+        s = w[self.si] if offset is None else w[self.si] - offset
+        if np.any(np.abs(s) > self.problem.s_bound) or np.abs(w[:nx] - x).max() > tol:
             return False
         g = np.asarray(self.g_function(w, p)).ravel()
         return bool(np.all(g >= self.lbg - tol) and np.all(g <= self.ubg + tol))
