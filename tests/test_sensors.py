@@ -6,7 +6,6 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from experiments.runner import MeasurementNoise
 from models import (
     CombinedSensor,
     FullStateSensor,
@@ -16,6 +15,16 @@ from models import (
     combine,
     diff_drive,
 )
+
+
+def measurement_noise_apply(output_state, standard_normal, model, position_std, heading_std, speed_relative_std):
+    """``experiments.runner.MeasurementNoise.apply`` as it was before the runner switched to the sensors
+    (commit cc0c695), copied here so that the comparison does not depend on the runner's current code."""
+    scale = np.full(model.nx, heading_std)
+    scale[list(model.position_indices)] = position_std
+    scale[model.nq:] = speed_relative_std * np.abs(output_state[model.nq:])
+    return output_state + scale * standard_normal
+
 
 DIFF = diff_drive()
 CAR = car_like()
@@ -34,10 +43,9 @@ def states(model, n=20):
 def test_full_state_equals_measurement_noise_bit_for_bit(model):
     stds = dict(position_std=2e-3, heading_std=0.01, speed_relative_std=0.05)
     measurement = FullStateSensor(**stds).on(model)
-    noise = MeasurementNoise(**stds)
     for x in states(model):
         z = RNG.standard_normal(model.nx)
-        expected = noise.apply(np.asarray(model.output_from_state(x)).ravel(), z, model)
+        expected = measurement_noise_apply(np.asarray(model.output_from_state(x)).ravel(), z, model, **stds)
         got = measurement.measure(x, z)
         assert got.dtype == expected.dtype and np.array_equal(got, expected)
 
