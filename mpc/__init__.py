@@ -8,6 +8,7 @@ backends behind it; :mod:`mpc.registry` builds any of them by name.
 
 from .base import Controller, MPCConfig, SolverFailure, Status, StepResult
 from .controller import Backend, MPCController, Outcome
+from .estimation import Estimate, ExtendedKalmanFilter, NoiseSettings, default_noise
 from .linear import OSQP_OPTIONS, LinearMPC
 from .nonlinear import SOLVER_OPTIONS, SOLVERS, NonlinearMPC
 from .open_loop import OpenLoop
@@ -23,9 +24,12 @@ __all__ = [
     "VARIANTS",
     "Backend",
     "Controller",
+    "Estimate",
+    "ExtendedKalmanFilter",
     "LinearMPC",
     "MPCConfig",
     "MPCController",
+    "NoiseSettings",
     "NonlinearMPC",
     "OpenLoop",
     "Option",
@@ -35,6 +39,7 @@ __all__ = [
     "Status",
     "StepResult",
     "TrackingProblem",
+    "default_noise",
     "make_controller",
     "make_variant",
 ]
