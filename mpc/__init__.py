@@ -8,7 +8,7 @@ backends behind it; :mod:`mpc.registry` builds any of them by name.
 
 from .base import Controller, MPCConfig, SolverFailure, Status, StepResult
 from .controller import Backend, MPCController, Outcome
-from .estimation import Estimate, ExtendedKalmanFilter, NoiseSettings, default_noise
+from .estimation import Estimate, ExtendedKalmanFilter, MovingHorizonEstimator, NoiseSettings, default_noise
 from .linear import OSQP_OPTIONS, LinearMPC
 from .nonlinear import SOLVER_OPTIONS, SOLVERS, NonlinearMPC
 from .open_loop import OpenLoop
@@ -29,6 +29,7 @@ __all__ = [
     "LinearMPC",
     "MPCConfig",
     "MPCController",
+    "MovingHorizonEstimator",
     "NoiseSettings",
     "NonlinearMPC",
     "OpenLoop",

@@ -26,7 +26,7 @@ from models import (
     sample_reference,
 )
 from mpc.base import MPCConfig
-from mpc.estimation import ExtendedKalmanFilter, default_noise
+from mpc.estimation import ExtendedKalmanFilter, MovingHorizonEstimator, default_noise
 from mpc.open_loop import OpenLoop
 
 DT = 0.033
@@ -161,7 +161,7 @@ def test_nees_on_its_own_model_lies_in_the_chi_square_band():
     assert low <= nees.mean() <= high
 
 
-@pytest.mark.parametrize("cls", [ExtendedKalmanFilter])
+@pytest.mark.parametrize("cls", [ExtendedKalmanFilter, MovingHorizonEstimator])
 def test_constant_torque_offset_is_found(cls, offset_run):
     """Tolerance: the filter's posterior std of d is ~9e-5 N m; errors decorrelate in ~20 samples (0.6 s), so
     the 5 s average has std ~3e-5 N m, and 1e-4 N m (10 % of the larger offset) is about 3 of them."""
@@ -175,10 +175,63 @@ def test_constant_torque_offset_is_found(cls, offset_run):
     assert np.all(np.abs(d - OFFSET_TORQUE) <= 4 * std)
 
 
-@pytest.mark.parametrize("cls", [ExtendedKalmanFilter])
+def test_mhe_is_as_good_as_the_ekf(offset_run):
+    """The MHE uses the EKF's model and its covariance for the arrival cost, so on this nearly linear problem the
+    two agree closely; the MHE is not better (measured: equal to 1e-4 relative). It must not be worse."""
+    times, torques, states, ys, x0 = offset_run
+    ekf = run(ExtendedKalmanFilter(MODEL, POSE, DT, x0=x0), times, torques, ys)
+    mhe = run(MovingHorizonEstimator(MODEL, POSE, DT, x0=x0, horizon=20), times, torques, ys)
+    assert all("window fills" in e.message for e in mhe[:19])
+    assert all(e.message.startswith("MHE: 1 Gauss-Newton") for e in mhe[19:])
+
+    def rms(estimates):
+        err = np.array([e.x[:2] for e in estimates]) - states[:, :2]
+        return math.sqrt(np.mean(np.sum(err[30:] ** 2, axis=1)))
+
+    assert rms(mhe) <= 1.01 * rms(ekf)
+    assert rms(ekf) < 1.5e-3  # below the 2 mm sensor noise
+
+
+def test_mhe_disturbance_bounds_hold_with_kkt(offset_run):
+    """Bound 8e-4 N m below the 1e-3 N m offset of the right wheel: the bounded QP decides the step."""
+    times, torques, _, ys, x0 = offset_run
+    bound = 8e-4
+    mhe = MovingHorizonEstimator(MODEL, POSE, DT, x0=x0, horizon=10, disturbance_bound=bound)
+    estimates = run(mhe, times[:200], torques, ys)
+    d = np.array([e.d for e in estimates[9:]])
+    assert np.all(np.abs(d) <= bound * (1 + 1e-9))
+    assert any("disturbance bounds active" in e.message for e in estimates)
+    assert np.mean(d[-50:, 0]) > 0.95 * bound  # pressed against the bound, not clipped elsewhere
+
+    # KKT of the bounded step at the current window, checked here (DAQP solved a reduced QP)
+    M, nz = mhe.horizon, mhe.nz
+    Z = mhe._Z.ravel().copy()
+    Z[5::nz] = np.clip(Z[5::nz] + 3e-4, -bound, bound)  # a guess whose plain step leaves the bounds
+    S0 = np.linalg.inv(np.linalg.cholesky(mhe._P_bar[0])).ravel(order="F")
+    _, _, _, H_nz, g = (np.array(a) for a in mhe._window(Z, mhe._Y.ravel(), mhe._W.ravel(), mhe._U.ravel(),
+                                                          mhe._z_bar[0], S0))
+    step, flag, _ = mhe._bounded_step(Z, H_nz, g)
+    assert flag == 1
+    rows, cols = (np.array(a) for a in mhe._window.f.sparsity_out(3).get_triplet())
+    H = np.zeros((M * nz, M * nz))
+    H[rows, cols] = H_nz
+    grad = H @ step + g
+    new = Z + step
+    mask = mhe._d_mask
+    scale = np.abs(g).max()
+    assert np.all(np.abs(new[mask]) <= bound * (1 + 1e-9))
+    assert np.all(np.abs(grad[~mask]) <= 1e-8 * scale)  # free states: stationary
+    at_upper, at_lower = new >= bound * (1 - 1e-9), new <= -bound * (1 - 1e-9)
+    inside = mask & ~at_upper & ~at_lower
+    assert np.all(np.abs(grad[inside]) <= 1e-6 * scale)
+    assert np.all(grad[mask & at_upper] <= 1e-6 * scale) and np.all(grad[mask & at_lower] >= -1e-6 * scale)
+    assert np.any(mask & (at_upper | at_lower))
+
+
+@pytest.mark.parametrize("cls", [ExtendedKalmanFilter, MovingHorizonEstimator])
 def test_nan_measurement_is_skipped(cls, offset_run):
     times, torques, _, ys, x0 = offset_run
-    est = cls(MODEL, POSE, DT, x0=x0)
+    est = cls(MODEL, POSE, DT, x0=x0, **({"horizon": 5} if cls is MovingHorizonEstimator else {}))
     first = est.update([np.nan, 0.0, 0.0], None, times[0])
     assert not first.updated and "skipped" in first.message and np.all(np.isnan(first.innovation))
     np.testing.assert_array_equal(first.x, x0)
@@ -205,6 +258,18 @@ def test_nan_measurement_is_skipped(cls, offset_run):
         previous = e
 
 
+def test_mhe_falls_back_to_the_ekf_on_a_non_finite_step(offset_run):
+    """A reading of 1e300 overflows the window's cost: the step is not finite, the EKF's estimate is returned."""
+    times, torques, _, ys, x0 = offset_run
+    mhe = MovingHorizonEstimator(MODEL, POSE, DT, x0=x0, horizon=3)
+    run(mhe, times[:4], torques, ys)
+    y = ys[4].copy()
+    y[0] = 1e300
+    e = mhe.update(y, torques[3], times[4])
+    assert e.message.startswith("MHE step not finite") and "EKF's estimate" in e.message
+    np.testing.assert_array_equal(e.x, mhe.ekf._z[:5])  # the filter alongside holds what was returned
+
+
 def test_bad_inputs_raise():
     x0 = np.zeros(5)
     with pytest.raises(ValueError, match="x0 must have 5 entries"):
@@ -229,6 +294,10 @@ def test_bad_inputs_raise():
         ExtendedKalmanFilter(MODEL, POSE, DT, x0=x0, integrator="rk45")
     with pytest.raises(ValueError, match="dt must be a positive"):
         ExtendedKalmanFilter(MODEL, POSE, -DT, x0=x0)
+    with pytest.raises(ValueError, match="horizon must be an integer >= 2"):
+        MovingHorizonEstimator(MODEL, POSE, DT, x0=x0, horizon=1)
+    with pytest.raises(ValueError, match="disturbance_bound must be positive"):
+        MovingHorizonEstimator(MODEL, POSE, DT, x0=x0, disturbance_bound=[1e-3, -1e-3])
     ekf = ExtendedKalmanFilter(MODEL, POSE, DT, x0=x0)
     with pytest.raises(ValueError, match=r"y must have 3 entries \(x, y, phi\)"):
         ekf.update(np.zeros(5), None, 0.0)
@@ -263,8 +332,10 @@ def test_for_controller_takes_the_controllers_discretisation():
     config = MPCConfig(dt=0.05, integrator="euler", integrator_steps=2)
     controller = OpenLoop(MODEL, figure_eight(), config)
     ekf = ExtendedKalmanFilter.for_controller(controller, POSE, x0=np.zeros(5))
-    assert ekf.dt == 0.05
-    assert ekf.step_map.name() == "euler_2"
+    mhe = MovingHorizonEstimator.for_controller(controller, POSE, x0=np.zeros(5), horizon=4)
+    for est in (ekf, mhe):
+        assert est.dt == 0.05
+    assert ekf.step_map.name() == "euler_2" and mhe.ekf.step_map.name() == "euler_2"
 
 
 def test_car_without_disturbance_model():
@@ -272,14 +343,16 @@ def test_car_without_disturbance_model():
     sensor = FullStateSensor(1e-3, 1e-2, 0.05)
     x0 = np.array([0.0, 0.0, 0.1, 0.05, 0.2, 0.0])
     ekf = ExtendedKalmanFilter(car, sensor, DT, x0=x0, disturbance=False)
+    mhe = MovingHorizonEstimator(car, sensor, DT, x0=x0, disturbance=False, horizon=3)
     u = np.array([1e-3, 0.0])
     F = discrete_map(car, DT)
     x, meas = x0, sensor.on(car)
     rng = np.random.default_rng(2)
     for k in range(6):
         y = meas.measure(x, rng.standard_normal(6))
-        for est in (ekf,):
+        for est in (ekf, mhe):
             e = est.update(y, None if k == 0 else u, k * DT)
             assert e.P.shape == (6, 6) and e.d.shape == (2,) and not e.d.any()
             assert np.all(np.abs(e.x - x) < 0.05)
         x = np.asarray(F(x, u)).ravel()
+    assert e.message.startswith("MHE")
