@@ -159,7 +159,8 @@ def run_sample(spec: CampaignSpec, sample: int, name: str) -> tuple[dict[str, An
             controller_model=prepared.model, x0=start_state(plant_model, prepared.reference, scenario.initial_offset),
             plant_method=spec.plant.method, torque_limit=scenario.torque_limit, torque_bound=prepared.torque_bound,
             disturbance=scenario.torque_disturbance(prepared.peak_feedforward[steps]),
-            noise=scenario.measurement_noise(), seed=scenario.seed, reference_mode=prepared.config.reference_mode,
+            sensor=scenario.sensor_spec(), estimator=scenario.make_estimator(), estimator_label=scenario.estimator,
+            seed=scenario.seed, reference_mode=prepared.config.reference_mode,
             controller_label=name, scenario_label=scenario.name, **spec.plant.runner_options(),
         )
     finally:

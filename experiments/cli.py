@@ -115,6 +115,12 @@ def _run(args: argparse.Namespace, scenario_names: Sequence[str] | None,
     from .compare import format_table, run_comparison, write_outputs
     scenarios = _scenarios(args, scenario_names)
     controllers = _controllers(controller_names)
+    if args.estimator == "none" and [c for c in controllers if c != "open_loop"]:
+        blind = [s.name for s in scenarios if s.sensor != "full"]
+        if blind:
+            raise UsageError(f"scenario(s) {', '.join(blind)} measure only part of the state (sensor "
+                             f"{', '.join(sorted({s.sensor for s in scenarios if s.sensor != 'full'}))}); the "
+                             "MPCs need a state estimate: use --estimator ekf or mhe (or leave it out)")
     say = (lambda *a: None) if args.quiet else print
 
     def report(run) -> None:
@@ -125,7 +131,7 @@ def _run(args: argparse.Namespace, scenario_names: Sequence[str] | None,
 
     start = time.perf_counter()
     runs = run_comparison(scenarios, controllers, nmpc_solver=args.nmpc_solver, duration=args.duration,
-                          store_predictions=args.animate,
+                          store_predictions=args.animate, estimator=args.estimator,
                           progress=None if args.quiet or not sys.stderr.isatty() else ProgressBar, on_run=report)
     elapsed = time.perf_counter() - start
     files = write_outputs(runs, Path(args.out), animate=args.animate)
@@ -164,7 +170,7 @@ def _openloop(args: argparse.Namespace) -> int:
 def _add_run_options(p: argparse.ArgumentParser) -> None:
     from mpc.nonlinear import SOLVERS
 
-    from .scenarios import ROBOTS
+    from .scenarios import ESTIMATORS, ROBOTS
 
     p.add_argument("--config", type=Path, metavar="FILE",
                    help="TOML file of scenarios (keys: see experiments/config.py); they join the built-in "
@@ -175,6 +181,9 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=_positive_seconds, metavar="SECONDS",
                    help="simulate this long instead of the scenario's duration")
     p.add_argument("--seed", type=int, help="seed for disturbances and noise (default: the scenario's)")
+    p.add_argument("--estimator", choices=ESTIMATORS,
+                   help="estimator between sensor and controller for every run (default: each scenario's own, "
+                        "and compare adds the rows of its compare_estimators, e.g. nmpc+ekf)")
     p.add_argument("--out", default="results", help="output folder (default: results/)")
     p.add_argument("--animate", action="store_true", help="also write a GIF per run")
     p.add_argument("--quiet", action="store_true", help="print nothing (no table, no progress bar)")

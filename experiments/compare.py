@@ -7,7 +7,8 @@ Files written by :func:`write_outputs` into the output folder:
 - ``<scenario>_<controller>.csv``: the trajectory of each run
   (:data:`TRAJECTORY_HEADER`, one row per sample; inputs empty on the last);
 - per scenario: ``<scenario>_paths.png``, ``<scenario>_position_error.png``,
-  ``<scenario>_torques.png``; for all runs: ``solve_times.png``;
+  ``<scenario>_torques.png``, with estimators ``<scenario>_estimates.png`` (estimated against
+  true state and disturbance); for all runs: ``solve_times.png``;
 - with animations: ``<scenario>_<controller>.gif``.
 """
 
@@ -27,7 +28,14 @@ from mpc.registry import make_controller
 
 from .animate import animate_run
 from .metrics import Metrics, compute_metrics, heading_error, position_error
-from .plots import plot_limited_states, plot_paths, plot_position_error, plot_solve_times, plot_torques
+from .plots import (
+    plot_estimates,
+    plot_limited_states,
+    plot_paths,
+    plot_position_error,
+    plot_solve_times,
+    plot_torques,
+)
 from .runner import ClosedLoopRecord, ProgressCallback
 from .scenarios import Scenario, run_scenario
 
@@ -48,14 +56,22 @@ def trajectory_header(record: ClosedLoopRecord) -> tuple[str, ...]:
     """Columns of the trajectory CSV of ``record``, from its robot's labels.
 
     Reference pose (x, y, heading of the output point), the output state, the
-    errors, the measured state (controller coordinates), commanded and applied
-    inputs, disturbances, then the step's status and cost.
+    errors, the state given to the controller (``_meas``, controller
+    coordinates: the estimate when an estimator ran), commanded and applied
+    inputs, disturbances, the step's status, solve time and iterations; with
+    an estimator also the estimate of the output state (``_est``, comparable
+    with the output state), the disturbance estimate, whether the measurement
+    was skipped, and the estimator's time.
     """
     states, inputs = record.state_labels, record.input_labels
     pose = [states[i] for i in (*record.position_indices, record.heading_index)]
+    estimated: tuple[str, ...] = ()
+    if record.estimate_output is not None:
+        estimated = (*[f"{s}_est" for s in states], *[f"dist_{u}_est" for u in inputs], "estimate_skipped",
+                     "estimator_time_ms")
     return ("t", *[f"{s}_ref" for s in pose], *states, "position_error", "heading_error",
             *[f"{s}_meas" for s in states], *[f"{u}_cmd" for u in inputs], *inputs,
-            *[f"dist_{u}" for u in inputs], "clipped", "status", "solve_time_ms", "iterations")
+            *[f"dist_{u}" for u in inputs], "clipped", "status", "solve_time_ms", "iterations", *estimated)
 
 
 @dataclass(frozen=True)
@@ -107,6 +123,7 @@ def run_comparison(
     nmpc_solver: str = "ipopt",
     duration: float | None = None,
     store_predictions: bool = False,
+    estimator: str | None = None,
     progress: Callable[[str], ProgressCallback | None] | None = None,
     on_run: Callable[[Run], None] | None = None,
 ) -> list[Run]:
@@ -114,6 +131,12 @@ def run_comparison(
 
     Parameters
     ----------
+    estimator : str, optional
+        One of :data:`experiments.scenarios.ESTIMATORS` for every run. None:
+        each scenario's own estimator, and for the controllers that use the
+        state also the scenario's ``compare_estimators`` (rows labelled
+        ``<controller>+<estimator>``). Open loop, which does not use the
+        state, runs without one.
     progress : callable, optional
         ``progress(label)`` returns the progress callback of the run labelled
         ``"<scenario>/<controller>"`` (or None).
@@ -123,18 +146,26 @@ def run_comparison(
     runs = []
     for scenario in scenarios:
         for name in controllers:
-            start = time.perf_counter()
-            controller = make_controller(name, scenario.controller_model(), scenario.path(),
-                                         scenario.mpc_config(), solver=nmpc_solver if name == "nmpc" else None)
-            built = time.perf_counter()
-            record = run_scenario(scenario, controller, duration=duration, store_predictions=store_predictions,
-                                  label=name,
-                                  progress=None if progress is None else progress(f"{scenario.name}/{name}"))
-            run = Run(scenario, record, compute_metrics(record), str(getattr(controller, "name", name)),
-                      built - start, time.perf_counter() - built)
-            runs.append(run)
-            if on_run is not None:
-                on_run(run)
+            kinds: tuple[str, ...] = (estimator,) if estimator is not None else \
+                tuple(dict.fromkeys((scenario.estimator, *scenario.compare_estimators)))
+            for kind in kinds:
+                start = time.perf_counter()
+                controller = make_controller(name, scenario.controller_model(), scenario.path(),
+                                             scenario.mpc_config(), solver=nmpc_solver if name == "nmpc" else None)
+                if not getattr(controller, "needs_state", True):  # open loop runs once, without estimator
+                    if kind != kinds[0]:
+                        continue
+                    kind = "none"
+                label = name if kind == "none" else f"{name}+{kind}"
+                built = time.perf_counter()
+                record = run_scenario(scenario, controller, duration=duration, store_predictions=store_predictions,
+                                      label=label, estimator=kind,
+                                      progress=None if progress is None else progress(f"{scenario.name}/{label}"))
+                run = Run(scenario, record, compute_metrics(record), str(getattr(controller, "name", name)),
+                          built - start, time.perf_counter() - built)
+                runs.append(run)
+                if on_run is not None:
+                    on_run(run)
     return runs
 
 
@@ -155,6 +186,9 @@ def write_outputs(runs: Sequence[Run], out_dir: Path, animate: bool = False) -> 
         limited = plot_limited_states(records, out_dir / f"{scenario}_limited_states.png")
         if limited is not None:
             files.append(limited)
+        estimates = plot_estimates(records, out_dir / f"{scenario}_estimates.png")
+        if estimates is not None:
+            files.append(estimates)
     files.append(plot_solve_times([run.record for run in runs], out_dir / "solve_times.png"))
     if animate:
         for run in runs:
@@ -202,6 +236,11 @@ def write_trajectory(record: ClosedLoopRecord, path: Path) -> Path:
                 row += [*_g(record.measured[k]), *_g(record.u_command[k]), *_g(record.u_applied[k]),
                         *_g(record.disturbance[k]), int(record.clipped[k]), record.status[k].value,
                         f"{1e3 * record.solve_time[k]:.6g}", int(record.iterations[k])]
+                if record.estimate_output is not None:
+                    assert record.disturbance_estimate is not None and record.estimate_skipped is not None \
+                        and record.estimator_time is not None  # set together
+                    row += [*_g(record.estimate_output[k]), *_g(record.disturbance_estimate[k]),
+                            int(record.estimate_skipped[k]), f"{1e3 * record.estimator_time[k]:.6g}"]
             else:
                 row += [""] * (len(header) - len(row))
             writer.writerow(row)

@@ -57,6 +57,12 @@ class Metrics:
         Largest |state| / limit over the limited states (NaN: no limits).
     steps : int
         Number of samples K.
+    rms_estimate_position_error_after_2s_m : float
+        RMS distance between the estimated and the true output point for t_k >= 2 s (NaN: no estimator).
+    estimator_time_median_ms, estimator_time_p95_ms, estimator_time_max_ms : float
+        Wall-clock time of the estimator's updates (NaN: no estimator).
+    skipped_measurements : int
+        Measurements the estimator skipped (not finite).
     """
 
     rms_position_error_m: float
@@ -77,6 +83,11 @@ class Metrics:
     steps: int
     state_limit_violations: int = 0
     max_state_limit_ratio: float = float("nan")
+    rms_estimate_position_error_after_2s_m: float = float("nan")
+    estimator_time_median_ms: float = float("nan")
+    estimator_time_p95_ms: float = float("nan")
+    estimator_time_max_ms: float = float("nan")
+    skipped_measurements: int = 0
 
     def as_dict(self) -> dict[str, float | int]:
         """The metrics as a plain dict (JSON-ready)."""
@@ -106,6 +117,16 @@ def compute_metrics(record: ClosedLoopRecord, settle_time: float = 2.0) -> Metri
     solve_ms = 1e3 * np.asarray(record.solve_time)
     bound = record.torque_bound * (1 + BOUND_TOLERANCE)
     limit_violations, limit_ratio = _state_limits(record)
+    estimation: dict[str, float | int] = {}
+    if record.estimate_output is not None and record.estimator_time is not None:
+        idx = list(record.position_indices)
+        est_err = np.hypot(*(record.estimate_output[:, idx] - record.output[:-1, idx]).T)
+        est_ms = 1e3 * np.asarray(record.estimator_time)
+        estimation = {"rms_estimate_position_error_after_2s_m": _rms(est_err[late[:-1]]),
+                      "estimator_time_median_ms": float(np.median(est_ms)),
+                      "estimator_time_p95_ms": float(np.percentile(est_ms, 95)),
+                      "estimator_time_max_ms": float(est_ms.max()),
+                      "skipped_measurements": int(np.count_nonzero(np.asarray(record.estimate_skipped)))}
     return Metrics(
         rms_position_error_m=_rms(pos),
         max_position_error_m=float(pos.max()),
@@ -125,6 +146,7 @@ def compute_metrics(record: ClosedLoopRecord, settle_time: float = 2.0) -> Metri
         state_limit_violations=limit_violations,
         max_state_limit_ratio=limit_ratio,
         steps=record.steps,
+        **estimation,  # type: ignore[arg-type]
     )
 
 

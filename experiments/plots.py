@@ -11,7 +11,8 @@ import numpy as np
 from .metrics import position_error
 from .runner import ClosedLoopRecord
 
-_COLOURS = {"open_loop": "C7", "nmpc": "C0", "lmpc": "C1"}
+_COLOURS = {"open_loop": "C7", "nmpc": "C0", "lmpc": "C1", "nmpc+ekf": "C2", "lmpc+ekf": "C3", "nmpc+mhe": "C4",
+            "lmpc+mhe": "C5"}
 #: Floor of log-scale error plots in m (an exact start has zero error).
 ERROR_FLOOR = 1e-9
 
@@ -134,6 +135,64 @@ def plot_limited_states(records: Sequence[ClosedLoopRecord], path: Path) -> Path
         ax.legend(loc="upper right", fontsize=7, ncol=2)
     axes[0, 0].set_title(_title(records, "Limited states (plant) and their limits"))
     axes[-1, 0].set_xlabel("t [s]")
+    return _save(fig, path)
+
+
+def plot_estimates(records: Sequence[ClosedLoopRecord], path: Path) -> Path | None:
+    """Estimated against true state and input disturbance of the runs that had an estimator (None: none had).
+
+    Panels: the estimate's output-point position error and heading error, each
+    pseudo-velocity (true: black), and each input's disturbance estimate with
+    the torque actually added to the plant (black; a model error is not a torque,
+    so under a parameter mismatch there is no true curve to match).
+    """
+    runs = [r for r in records if r.estimate_output is not None]
+    if not runs:
+        return None
+    first = runs[0]
+    nx, nu = first.output.shape[1], first.u_command.shape[1]
+    labels = first.state_labels or tuple(f"x{i}" for i in range(nx))
+    pose = [*first.position_indices, first.heading_index]
+    speeds = [i for i in range(nx) if i not in pose and labels[i] in ("v", "omega")] or \
+        [i for i in range(nx) if i not in pose]
+    cells = [("position", 0), ("heading", 0), *[("state", i) for i in speeds], *[("input", j) for j in range(nu)]]
+    plt = _pyplot()
+    rows = (len(cells) + 1) // 2
+    fig, axes = plt.subplots(rows, 2, figsize=(11, 2.6 * rows), sharex=True, squeeze=False)
+    t = first.t[:-1]
+    estimates = [(rec, np.asarray(rec.estimate_output), np.asarray(rec.disturbance_estimate)) for rec in runs]
+    for ax, (kind, k) in zip(axes.ravel(), cells):
+        for i, (rec, est, dist) in enumerate(estimates):
+            c, label = colour(rec.controller, i), rec.controller
+            if kind == "position":
+                err = est[:, pose[:2]] - rec.output[:-1, pose[:2]]
+                ax.semilogy(t, np.maximum(1e3 * np.hypot(err[:, 0], err[:, 1]), 1e-6), color=c, lw=0.8, label=label)
+            elif kind == "heading":
+                err = est[:, pose[2]] - rec.output[:-1, pose[2]]
+                ax.plot(t, np.degrees((err + np.pi) % (2 * np.pi) - np.pi), color=c, lw=0.8, label=label)
+            elif kind == "state":
+                ax.plot(t, est[:, k], color=c, lw=0.8, label=label)
+            else:
+                ax.plot(t, 1e3 * dist[:, k], color=c, lw=0.9, label=f"{label} estimate")
+        if kind == "position":
+            ax.set_ylabel("position estimate\nerror [mm]")
+        elif kind == "heading":
+            ax.set_ylabel("heading estimate\nerror [deg]")
+        elif kind == "state":
+            ax.plot(t, first.output[:-1, k], "k", lw=1.6, label="true (plant)", zorder=1)
+            ax.set_ylabel(f"{labels[k]} ({first.output_name})")
+        else:
+            ax.step(t, 1e3 * first.disturbance[:, k], "k", where="post", lw=1.2, label="torque added to the plant",
+                    zorder=1)
+            names = first.input_labels or tuple(f"u{m}" for m in range(nu))
+            ax.set_ylabel(f"disturbance on\n{_input_label(names[k])}")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(loc="upper right", fontsize=6)
+    for ax in axes.ravel()[len(cells):]:
+        ax.set_visible(False)
+    for ax in axes[-1]:
+        ax.set_xlabel("t [s]")
+    fig.suptitle(_title(runs, f"Estimated against true state and disturbance ({first.sensor} sensor)"))
     return _save(fig, path)
 
 

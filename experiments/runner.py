@@ -2,16 +2,24 @@
 
 One sample k (t_k = k dt, k = 0..K-1):
 
-1. measure: the plant state x_k is mapped to the state of its output point
-   (``plant_model.output_from_state``: the axle midpoint of a differential
-   drive, the rear-axle midpoint of a car), measurement noise is added to
-   that output state, and the result is mapped into the controller model's
-   coordinates (``controller_model.state_from_output``). A plant whose mass
-   centre sits elsewhere (another d) is therefore measured through the axle
-   midpoint, as a real pose sensor would;
-2. ``controller.step(y_k, t_k)`` returns the commanded torque (an exception
+1. measure: the sensor (:mod:`models.sensors`, bound to the plant model)
+   measures the plant state x_k; every sensor sees the robot through its
+   output point (``plant_model.output_from_state``: the axle midpoint of a
+   differential drive, the rear-axle midpoint of a car), so a plant whose mass
+   centre sits elsewhere (another d) is measured as a real sensor would. The
+   default is the full output state (:class:`models.FullStateSensor`, noise
+   from ``noise``);
+2. estimate: without an estimator the measured output state is mapped into
+   the controller model's coordinates (``controller_model.state_from_output``);
+   with one (:mod:`mpc.estimation`), ``estimator.update(y_k, u_{k-1}, t_k)``
+   gives the state estimate and the input-disturbance estimate d_k, and the
+   controller gets both (``step(x_hat, t_k, disturbance=d_k)``: offset-free
+   tracking). A sensor that does not measure the whole state needs an
+   estimator (a ValueError says so), except for a controller that declares
+   ``needs_state = False`` (open loop), which is given the reference state;
+3. ``controller.step`` returns the commanded torque (an exception
    raised by the controller propagates: nothing is swallowed);
-3. the actuator clips the command to the plant's torque limit (counted), an
+4. the actuator clips the command to the plant's torque limit (counted), an
    input-torque disturbance is added, and the plant integrates one sample
    with that torque held (:class:`models.Plant`, CVODES by default).
 
@@ -24,7 +32,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -33,6 +41,7 @@ from models.feedforward import sample_reference
 from models.integrate import Plant, check_vector
 from models.reference import Reference
 from models.robot import Robot, check_controlled, torque_limits
+from models.sensors import FullStateSensor, Sensor
 from mpc.base import Controller, Status
 
 #: Relative tolerance of the clip count: a command above the limit by less than
@@ -93,36 +102,9 @@ class TorqueDisturbance:
         return out + std * noise
 
 
-@dataclass(frozen=True)
-class MeasurementNoise:
-    """White Gaussian noise on the measured output state (pose and speeds of the output point).
-
-    Attributes
-    ----------
-    position_std : float
-        Standard deviation in m of the noise on the output point's x and y.
-    heading_std : float
-        Standard deviation in rad of the noise on the other coordinates (the
-        heading; for a car also the steering angle).
-    speed_relative_std : float
-        Standard deviation of the noise on the pseudo-velocities relative to
-        their true values (0.01: 1 % of the current speed and yaw rate).
-    """
-
-    position_std: float = 0.0
-    heading_std: float = 0.0
-    speed_relative_std: float = 0.0
-
-    def __post_init__(self) -> None:
-        for name in ("position_std", "heading_std", "speed_relative_std"):
-            _non_negative(f"MeasurementNoise.{name}", getattr(self, name))
-
-    def apply(self, output_state: np.ndarray, standard_normal: np.ndarray, model: Robot) -> np.ndarray:
-        """Noisy copy of ``output_state`` (nx,) of ``model`` given nx standard normal draws."""
-        scale = np.full(model.nx, self.heading_std)
-        scale[list(model.position_indices)] = self.position_std
-        scale[model.nq:] = self.speed_relative_std * np.abs(output_state[model.nq:])
-        return output_state + scale * standard_normal
+#: The full-state measurement noise of earlier versions: :class:`models.FullStateSensor` (same fields,
+#: same numbers).
+MeasurementNoise = FullStateSensor
 
 
 @dataclass(frozen=True)
@@ -151,7 +133,21 @@ class ClosedLoopRecord:
     reference_state : ndarray (K + 1, nx)
         Reference state in the controller model's coordinates.
     measured : ndarray (K, nx)
-        What the controller was given, in its model's coordinates.
+        The state the controller was given, in its model's coordinates (the
+        estimate when an estimator ran).
+    measurement : ndarray (K, ny) or None
+        What the sensor returned (``measurement_labels``; ``sensor`` says what it is).
+    estimate_output : ndarray (K, nx) or None
+        The estimate mapped to the output point (``controller_model.output_from_state``),
+        comparable with ``output``; None without an estimator.
+    disturbance_estimate : ndarray (K, nu) or None
+        The estimator's input-disturbance estimate given to the controller.
+    estimate_std : ndarray (K, nz) or None
+        Square roots of the diagonal of the estimator's covariance (states, then disturbances).
+    estimate_skipped : ndarray (K,) of bool or None
+        Samples whose measurement the estimator skipped (not finite).
+    estimator_time : ndarray (K,) or None
+        Wall-clock seconds of each estimator update.
     u_command : ndarray (K, nu)
         Inputs returned by the controller (N m).
     u_applied : ndarray (K, nu)
@@ -218,6 +214,15 @@ class ClosedLoopRecord:
     state_lower: np.ndarray | None = None
     state_upper: np.ndarray | None = None
     output_name: str = "axle midpoint"
+    measurement: np.ndarray | None = None
+    measurement_labels: tuple[str, ...] = ()
+    sensor: str = "full state"
+    estimator: str = "none"
+    estimate_output: np.ndarray | None = None
+    disturbance_estimate: np.ndarray | None = None
+    estimate_std: np.ndarray | None = None
+    estimate_skipped: np.ndarray | None = None
+    estimator_time: np.ndarray | None = None
 
     @property
     def positions(self) -> np.ndarray:
@@ -298,6 +303,9 @@ def run_closed_loop(
     torque_bound: ArrayLike | None = None,
     disturbance: TorqueDisturbance | None = None,
     noise: MeasurementNoise | None = None,
+    sensor: Sensor | None = None,
+    estimator: Any = None,
+    estimator_label: str | None = None,
     seed: int = 0,
     reference_mode: str = "exact",
     store_predictions: bool = False,
@@ -337,6 +345,18 @@ def run_closed_loop(
         Bounds recorded for the metrics' violation count (default: ``torque_limit``).
     disturbance : TorqueDisturbance, optional
     noise : MeasurementNoise, optional
+        Noise of the default full-state sensor (``FullStateSensor``); not with ``sensor``.
+    sensor : Sensor, optional
+        What is measured (:mod:`models.sensors`; default: the full output
+        state, with ``noise``). Bound to the plant model here.
+    estimator : optional
+        An estimator of :mod:`mpc.estimation` (``update(y, u_prev, t)``,
+        ``reset(x0)``) on the controller's model and this sensor; with
+        ``reset`` it is reset to the reference state at t = 0 (it does not
+        know the start offset). Its disturbance estimate is passed to the
+        controller.
+    estimator_label : str, optional
+        Name of the estimator in the record (default: its ``name``).
     seed : int
         Seed of the random numbers of ``disturbance`` and ``noise``.
     reference_mode : {"exact", "book"}
@@ -372,6 +392,18 @@ def run_closed_loop(
     if config_dt is not None and abs(config_dt - dt) > 1e-12 * max(1.0, dt):
         raise ValueError(f"dt={dt!r} differs from the controller's config.dt={config_dt!r}: "
                          "the controller holds each torque over its own sample time")
+    if noise is not None and sensor is not None:
+        raise ValueError("give the measurement noise either as noise= (full-state sensor) or in sensor=, not both")
+    if sensor is None:
+        sensor = noise if noise is not None else FullStateSensor()
+    meas = sensor.on(plant_model)
+    full_state = isinstance(sensor, FullStateSensor)
+    needs_state = bool(getattr(controller, "needs_state", True))
+    if estimator is None and not full_state and needs_state:
+        raise ValueError(f"the sensor measures only {meas.name} ({', '.join(meas.labels)}); "
+                         f"{getattr(controller, 'name', 'the controller')!r} needs the whole state: give an "
+                         "estimator (mpc.ExtendedKalmanFilter or mpc.MovingHorizonEstimator; in a scenario "
+                         "estimator = 'ekf' or 'mhe')")
     plant = Plant(plant_model, dt, method=plant_method, steps=plant_steps)
     times = np.arange(steps + 1) * float(dt)
     x = start_state(plant_model, reference) if x0 is None else check_vector("x0", x0, nx)
@@ -379,28 +411,39 @@ def run_closed_loop(
     disturbance_rng, noise_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(2))
     disturbances = (np.zeros((steps, nu)) if disturbance is None
                     else disturbance.sample(times[:-1], disturbance_rng, nu))
-    noise_draws = noise_rng.standard_normal((steps, nx))
+    noise_draws = noise_rng.standard_normal((steps, meas.ny))
+    ref = sample_reference(controller_model, reference, times, mode=reference_mode, zoh_dt=float(dt))
 
     states = np.empty((steps + 1, nx))
     measured = np.empty((steps, nx))
+    measurements = np.empty((steps, meas.ny))
     u_command = np.empty((steps, nu))
     u_applied = np.empty((steps, nu))
     solve_time, cost = np.empty(steps), np.empty(steps)
     iterations = np.empty(steps, dtype=int)
     statuses: list[Status] = []
     predictions: list[np.ndarray] = []
+    estimates: list[Any] = []
     states[0] = x
     if reset:
         controller.reset()
-    to_output, from_output = plant_model.output_from_state, controller_model.state_from_output
+        if estimator is not None:
+            estimator.reset(ref.state[0])
+    from_output = controller_model.state_from_output
     for k in range(steps):
-        output = np.asarray(to_output(x)).ravel()
-        if noise is not None:
-            output = noise.apply(output, noise_draws[k], plant_model)
-        y = np.asarray(from_output(output)).ravel()
-        result = controller.step(y, float(times[k]))
+        t_k = float(times[k])
+        y = meas.measure(x, noise_draws[k])
+        measurements[k] = y
+        if estimator is not None:
+            est = estimator.update(y, u_applied[k - 1] if k > 0 else None, t_k)
+            estimates.append(est)
+            x_c = est.x
+            result = controller.step(x_c, t_k, disturbance=est.d)
+        else:
+            x_c = np.asarray(from_output(y)).ravel() if full_state else ref.state[k]
+            result = controller.step(x_c, t_k)
         u = np.asarray(result.u, dtype=float).reshape(nu)
-        measured[k], u_command[k] = y, u
+        measured[k], u_command[k] = x_c, u
         u_applied[k] = np.clip(u, -limit, limit)
         statuses.append(result.status)
         solve_time[k], iterations[k], cost[k] = result.solve_time, result.iterations, result.cost
@@ -411,13 +454,25 @@ def run_closed_loop(
         if progress is not None:
             progress(k + 1, steps)
 
+    estimated: dict[str, Any] = {}
+    if estimator is not None:
+        x_hat = np.array([e.x for e in estimates])
+        estimated = {
+            "estimator": estimator_label or str(getattr(estimator, "name", type(estimator).__name__)),
+            "estimate_output": np.asarray(controller_model.output_from_state.map(steps)(x_hat.T)).T,
+            "disturbance_estimate": np.array([e.d for e in estimates]),
+            "estimate_std": np.sqrt(np.maximum(np.array([np.diag(e.P) for e in estimates]), 0.0)),
+            "estimate_skipped": np.array([not e.updated for e in estimates]),
+            "estimator_time": np.array([e.solve_time for e in estimates]),
+        }
+    to_output = plant_model.output_from_state
     outputs = np.asarray(to_output.map(steps + 1)(states.T)).T
-    ref = sample_reference(controller_model, reference, times, mode=reference_mode, zoh_dt=float(dt))
     clipped = np.any(np.abs(u_command) > limit * (1 + CLIP_TOLERANCE), axis=1)
     record = ClosedLoopRecord(
         controller=controller_label if controller_label is not None else str(getattr(controller, "name", "")),
         scenario=scenario_label, dt=float(dt), t=times, state=states, output=outputs,
-        reference_output=ref.output, reference_state=ref.state, measured=measured, u_command=u_command,
+        reference_output=ref.output, reference_state=ref.state, measured=measured, measurement=measurements,
+        u_command=u_command,
         u_applied=u_applied, disturbance=disturbances, u_feedforward=ref.torque[:-1], clipped=clipped,
         status=tuple(statuses), solve_time=solve_time, iterations=iterations, cost=cost,
         torque_limit=np.array(limit), torque_bound=np.array(bound),
@@ -425,7 +480,7 @@ def run_closed_loop(
         position_indices=plant_model.position_indices, heading_index=plant_model.heading_index,
         input_labels=plant_model.input_labels, state_labels=plant_model.state_labels,
         state_lower=plant_model.state_lower, state_upper=plant_model.state_upper,
-        output_name=plant_model.output_name,
+        output_name=plant_model.output_name, measurement_labels=meas.labels, sensor=meas.name, **estimated,
     )
     for value in vars(record).values():
         if isinstance(value, np.ndarray):

@@ -14,6 +14,9 @@ and the seed. The built-in ones (:data:`SCENARIOS`), for the differential drive:
   wheel for 10 s <= t < 15 s plus white torque noise (5 % of the peak), offset start;
 - ``noise``: measurement noise (2 mm on position, 0.01 rad on heading, 1 % on
   speeds), offset start;
+- ``pose_noise``: only the axle midpoint's pose is measured (2 mm, 0.01 rad):
+  the controllers need a state estimate (the scenario's estimator is the EKF;
+  run without one it says so), offset start;
 - ``saturation``: actuator limit 1.0e-3 N m (below the peak feedforward of
   1.26e-3 N m); the controllers get the same bound; offset start;
 
@@ -26,12 +29,22 @@ and for the car (``robot="car"``):
 - ``car_saturation``: drive-torque limit 1.4e-3 N m (the reference needs
   1.61e-3 N m; steering 2.5e-4 N m as the car's default), offset start.
 
+Sensing and estimation: ``sensor`` names what is measured (:data:`SENSORS`:
+the full output state, the pose, wheel encoders, or pose and encoders) with
+the ``noise_*`` standard deviations, ``estimator`` the estimator between
+sensor and controller (:data:`ESTIMATORS`), ``estimator_options`` its keyword
+arguments (noise settings, ``horizon`` of the MHE), and ``compare_estimators``
+the estimators the default comparison adds as rows (``nmpc+ekf``) for the
+MPCs: the built-in ``mismatch``, ``disturbance`` and ``noise`` add the EKF,
+``pose_noise`` the MHE.
+
 Scenarios can also be written in TOML (:func:`load_scenarios`, keys in
 :data:`SCENARIO_KEYS`).
 """
 
 from __future__ import annotations
 
+import inspect
 import math
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -44,13 +57,14 @@ from models.feedforward import sample_reference
 from models.integrate import PLANT_METHODS
 from models.reference import REFERENCES, Reference
 from models.robot import Robot, torque_limits
+from models.sensors import FullStateSensor, PoseSensor, Sensor, WheelEncoders, combine
 from mpc import Controller, MPCConfig
+from mpc.estimation import ExtendedKalmanFilter, MovingHorizonEstimator
 from mpc.registry import CONTROLLERS as REGISTRY
 from mpc.registry import make_controller
 
 from .runner import (
     ClosedLoopRecord,
-    MeasurementNoise,
     ProgressCallback,
     TorqueDisturbance,
     run_closed_loop,
@@ -62,6 +76,17 @@ from .runner import (
 CONTROLLERS = tuple(REGISTRY)
 
 OFFSET = (0.05, -0.05, 0.2)
+#: What a scenario's sensor can measure (``Scenario.sensor``).
+SENSORS = ("full", "pose", "encoders", "pose+encoders")
+#: Estimators between sensor and controller (``Scenario.estimator``).
+ESTIMATORS = ("none", "ekf", "mhe")
+#: Keys of ``Scenario.estimator_options``: the keyword arguments of the estimators (``horizon``:
+#: the MHE's only) but those the scenario sets itself.
+ESTIMATOR_OPTIONS = tuple(name for name in inspect.signature(MovingHorizonEstimator).parameters
+                          if name not in ("model", "sensor", "dt", "x0", "integrator", "integrator_steps"))
+#: Noise an estimator assumes for an exact full-state sensor (position m, heading rad, relative speed):
+#: a Kalman filter needs a positive measurement covariance.
+ASSUMED_EXACT_NOISE = (1e-4, 1e-3, 1e-3)
 
 
 @dataclass(frozen=True)
@@ -137,7 +162,26 @@ class Scenario:
     noise_position, noise_heading : float
         Measurement noise standard deviations in m and rad.
     noise_speed : float
-        Measurement noise on v and omega, relative to their values.
+        Measurement noise on v and omega, relative to their values (full-state sensor).
+    sensor : str
+        What is measured, one of :data:`SENSORS`: ``"full"`` (the output
+        point's whole state: pose and speeds), ``"pose"`` (its x, y and
+        heading), ``"encoders"`` (wheel speeds from encoder counts over a
+        sample) or ``"pose+encoders"``. Every sensor but ``"full"`` needs an
+        estimator.
+    encoder_counts : int
+        Encoder counts per wheel revolution.
+    estimator : str
+        One of :data:`ESTIMATORS`: ``"none"`` (the controller gets the
+        measured state), ``"ekf"`` or ``"mhe"`` (:mod:`mpc.estimation`, on
+        the controller's model, with an input-disturbance estimate passed to
+        the controller: offset-free tracking).
+    estimator_options : dict
+        Keyword arguments of the estimator (e.g. ``process_std``,
+        ``disturbance_std``, ``horizon`` for the MHE).
+    compare_estimators : tuple of str
+        Estimators the default comparison runs the MPCs with besides
+        ``estimator`` (rows ``nmpc+ekf``).
     seed : int
     mpc : MPCConfig or None
         The controllers' configuration (None: ``MPCConfig(dt=dt)`` with
@@ -163,6 +207,11 @@ class Scenario:
     noise_position: float = 0.0
     noise_heading: float = 0.0
     noise_speed: float = 0.0
+    sensor: str = "full"
+    encoder_counts: int = 2048
+    estimator: str = "none"
+    estimator_options: dict[str, Any] = field(default_factory=dict)
+    compare_estimators: tuple[str, ...] = ()
     seed: int = 0
     mpc: MPCConfig | None = None
 
@@ -207,9 +256,27 @@ class Scenario:
                 raise ValueError(f"Scenario.mpc must be an MPCConfig or None; got {type(self.mpc).__name__}")
             if self.mpc.dt != self.dt:
                 raise ValueError(f"Scenario.mpc.dt={self.mpc.dt!r} differs from Scenario.dt={self.dt!r}")
+        if self.sensor not in SENSORS:
+            raise ValueError(f"Scenario.sensor={self.sensor!r}: expected one of {SENSORS}")
+        if isinstance(self.encoder_counts, bool) or not isinstance(self.encoder_counts, int) \
+                or self.encoder_counts < 1:
+            raise ValueError(f"Scenario.encoder_counts must be a positive integer; got {self.encoder_counts!r}")
+        if isinstance(self.compare_estimators, str):
+            raise ValueError(f"Scenario.compare_estimators must be a list of names; got {self.compare_estimators!r}")
+        object.__setattr__(self, "compare_estimators", tuple(self.compare_estimators))
+        for name in (self.estimator, *self.compare_estimators):
+            if name not in ESTIMATORS:
+                raise ValueError(f"Scenario estimator {name!r}: expected one of {ESTIMATORS}")
+        if not isinstance(self.estimator_options, dict):
+            raise ValueError(f"Scenario.estimator_options must be a dict of keyword arguments; "
+                             f"got {self.estimator_options!r}")
+        unknown = sorted(set(self.estimator_options) - set(ESTIMATOR_OPTIONS))
+        if unknown:
+            raise ValueError(f"Scenario.estimator_options: unknown key(s) {unknown}; valid: "
+                             f"{', '.join(ESTIMATOR_OPTIONS)}")
         # the noise models validate their own numbers
         self.torque_disturbance(np.ones(len(self.disturbance_step)))
-        self.measurement_noise()
+        self.sensor_spec()
 
     # ------------------------------------------------------------ derived objects
     def path(self) -> Reference:
@@ -259,10 +326,35 @@ class Scenario:
         return TorqueDisturbance(step=tuple(peak * np.asarray(self.disturbance_step)), start=start, stop=stop,
                                  noise_std=tuple(peak * self.disturbance_noise))
 
-    def measurement_noise(self) -> MeasurementNoise | None:
-        """The measurement noise (None when there is none)."""
-        noise = MeasurementNoise(self.noise_position, self.noise_heading, self.noise_speed)
-        return None if noise == MeasurementNoise() else noise
+    def sensor_spec(self) -> Sensor:
+        """The sensor (:mod:`models.sensors`) with the scenario's noise."""
+        if self.sensor == "full":
+            return FullStateSensor(self.noise_position, self.noise_heading, self.noise_speed)
+        pose = PoseSensor(self.noise_position, self.noise_heading)
+        if self.sensor == "pose":
+            return pose
+        encoders = WheelEncoders(self.encoder_counts, self.dt)
+        return encoders if self.sensor == "encoders" else combine(pose, encoders)
+
+    def make_estimator(self, kind: str | None = None) -> Any:
+        """A fresh estimator ``kind`` (default: the scenario's) on the controller's model, or None for "none"."""
+        kind = self.estimator if kind is None else kind
+        if kind not in ESTIMATORS:
+            raise ValueError(f"estimator {kind!r}: expected one of {ESTIMATORS}")
+        if kind == "none":
+            return None
+        model, config = self.controller_model(), self.mpc_config()
+        x0 = sample_reference(model, self.path(), [0.0]).state[0]
+        cls = ExtendedKalmanFilter if kind == "ekf" else MovingHorizonEstimator
+        options = dict(self.estimator_options)
+        if kind == "ekf":  # the MHE's own settings
+            for name in set(options) - set(inspect.signature(ExtendedKalmanFilter).parameters):
+                options.pop(name)
+        sensor = self.sensor_spec()
+        if sensor == FullStateSensor():  # exact measurements: the estimator still needs a noise model
+            sensor = FullStateSensor(*ASSUMED_EXACT_NOISE)
+        return cls(model, sensor, self.dt, x0=x0, integrator=config.integrator,
+                   integrator_steps=config.integrator_steps, **options)
 
 
 def _floats(name: str, value: Any, n: int) -> tuple[float, ...]:
@@ -272,18 +364,26 @@ def _floats(name: str, value: Any, n: int) -> tuple[float, ...]:
     return tuple(float(v) for v in arr)
 
 
+#: Estimator options of the scenarios whose plant is the model: no disturbance is estimated (with one, the
+#: disturbance, seen only through the noisy pose, shakes the robot: see the README).
+EXACT_MODEL = {"disturbance": False}
+
 SCENARIOS: dict[str, Scenario] = {
     s.name: s
     for s in (
         Scenario("nominal", "plant = model, start on the reference"),
         Scenario("offset", "start offset by (+0.05 m, -0.05 m, +0.2 rad)", initial_offset=OFFSET),
         Scenario("mismatch", "plant m and J x 1.2, d = 0.015 m; offset start", initial_offset=OFFSET,
-                 plant=DiffDriveParams(m=0.75 * 1.2, J=0.001 * 1.2, d=0.015)),
+                 plant=DiffDriveParams(m=0.75 * 1.2, J=0.001 * 1.2, d=0.015), compare_estimators=("ekf",)),
         Scenario("disturbance", "20 % peak-torque step on the right wheel for 10-15 s + white torque noise; "
                  "offset start", initial_offset=OFFSET, disturbance_step=(0.2, 0.0),
-                 disturbance_window=(10.0, 15.0), disturbance_noise=0.05),
+                 disturbance_window=(10.0, 15.0), disturbance_noise=0.05, compare_estimators=("ekf",)),
         Scenario("noise", "measurement noise 2 mm, 0.01 rad, 1 % on speeds; offset start", initial_offset=OFFSET,
-                 noise_position=2e-3, noise_heading=0.01, noise_speed=0.01),
+                 noise_position=2e-3, noise_heading=0.01, noise_speed=0.01, compare_estimators=("ekf",),
+                 estimator_options=EXACT_MODEL),
+        Scenario("pose_noise", "only the axle-midpoint pose is measured, 2 mm and 0.01 rad noise; EKF; "
+                 "offset start", initial_offset=OFFSET, sensor="pose", noise_position=2e-3, noise_heading=0.01,
+                 estimator="ekf", compare_estimators=("mhe",), estimator_options=EXACT_MODEL),
         Scenario("saturation", "torque limit 1.0e-3 N m (peak feedforward 1.26e-3 N m); offset start",
                  initial_offset=OFFSET, torque_limit=1.0e-3),
         Scenario("car_nominal", "car: plant = model, start on the reference", robot="car"),
@@ -313,6 +413,7 @@ def run_scenario(
     store_predictions: bool = False,
     label: str | None = None,
     progress: ProgressCallback | None = None,
+    estimator: str | None = None,
 ) -> ClosedLoopRecord:
     """Run one controller on one scenario.
 
@@ -333,6 +434,10 @@ def run_scenario(
         controller's ``name``).
     progress : callable, optional
         ``progress(done, total)``.
+    estimator : str, optional
+        One of :data:`ESTIMATORS` instead of the scenario's own. A controller
+        that does not use the state (``needs_state = False``: open loop) runs
+        without one.
     """
     reference = scenario.path()
     model = scenario.controller_model()
@@ -346,12 +451,16 @@ def run_scenario(
         if label is None:
             label = str(getattr(controller, "name", type(controller).__name__))
     plant_model = scenario.plant_model()
+    kind = scenario.estimator if estimator is None else estimator
+    if not getattr(controller, "needs_state", True):
+        kind = "none"  # open loop: nothing to estimate for
     return run_closed_loop(
         controller, plant_model, reference, scenario.steps(duration), scenario.dt,
         controller_model=model, x0=start_state(plant_model, reference, scenario.initial_offset),
         plant_method=scenario.plant_method, torque_limit=scenario.torque_limit,
         torque_bound=config.resolved(model).torque_limit,
-        disturbance=scenario.torque_disturbance(scenario.peak_feedforward()), noise=scenario.measurement_noise(),
+        disturbance=scenario.torque_disturbance(scenario.peak_feedforward()), sensor=scenario.sensor_spec(),
+        estimator=scenario.make_estimator(kind), estimator_label=kind,
         seed=scenario.seed, reference_mode=config.reference_mode, store_predictions=store_predictions,
         controller_label=label, scenario_label=scenario.name, progress=progress,
     )

@@ -26,15 +26,23 @@ of y (no hidden clock: it must be one sample after the previous update's).
 
 Default noise (:func:`default_noise`), per sample, from the model's scales:
 
-- process noise on the coordinates: 1e-4 m on the position rows (1 % of the
-  figure-eight's largest travel per sample, 0.33 m/s x 0.033 s = 1.1 cm),
-  1e-3 rad on the other coordinates (the heading: 1e-4 m over the robot's
-  0.1 m size);
-- process noise on the pseudo-velocities: what white torque noise of 2 % of
-  the default torque limit (1e-4 N m for the diff drive's 5e-3 N m) held over
-  a sample does to them, dt |B sigma| with B = df/du at rest: 2.6e-4 m/s on v
-  and 6.8e-3 rad/s on omega for the diff drive at dt = 0.033 s (a tenth and a
-  fifth of the figure-eight's largest change per sample);
+- process noise on the coordinates: 1e-6 m on the position rows, 1e-5 rad
+  on the other coordinates. The kinematics (the nonholonomic constraints
+  integrated by RK4) are exact to far below that; what a model gets wrong
+  enters through the forces, that is through the pseudo-velocities and the
+  disturbance;
+- process noise on the pseudo-velocities: what white torque noise of 0.02 %
+  of the default torque limit (1e-6 N m for the diff drive's 5e-3 N m) held
+  over a sample does to them, dt |B sigma| with B = df/du at rest: 2.6e-6 m/s
+  on v and 6.8e-5 rad/s on omega for the diff drive at dt = 0.033 s: the
+  model is taken as right, its errors are left to the disturbance;
+- why so small: measured on the figure-eight with the RTI (30 s, seed 0),
+  the tracking error after 2 s of ``pose_noise`` (pose only, 2 mm, 0.01 rad)
+  with an EKF without disturbance model is 0.78 mm with 1e-4 m, 1e-3 rad and
+  2 % torque noise, 0.55 mm with 1e-6 m, 1e-5 rad and 0.2 %, and 0.36 mm with
+  the defaults; ``noise`` (full state, 2 mm, 0.01 rad, 1 %): 0.59, 0.41 and
+  0.27 mm; the offset-free rows of ``mismatch`` and ``disturbance`` (with the
+  disturbance model) stay within 0.07 mm;
 - the disturbance's random walk: 0.4 % of the torque limit per sample
   (2e-5 N m for the diff drive). Chosen on the figure-eight with the pose
   sensor (2 mm, 0.01 rad) and a step of (1e-3, -5e-4) N m on the plant
@@ -70,10 +78,10 @@ from models.sensors import Measurement, Sensor
 from .casadi_tools import Buffered
 
 #: Default process noise std per sample on the position rows (m) and on the other coordinates (rad).
-DEFAULT_POSITION_STD = 1e-4
-DEFAULT_ANGLE_STD = 1e-3
+DEFAULT_POSITION_STD = 1e-6
+DEFAULT_ANGLE_STD = 1e-5
 #: White torque noise, as a fraction of the default torque limit, that sets the pseudo-velocities' process noise.
-DEFAULT_TORQUE_NOISE_FRACTION = 0.02
+DEFAULT_TORQUE_NOISE_FRACTION = 2e-4
 #: The disturbance's random-walk std per sample as a fraction of the default torque limit.
 DEFAULT_DISTURBANCE_FRACTION = 0.004
 #: Initial std: positions (m), other coordinates (rad), the pseudo-velocities' horizon at full torque (s),

@@ -28,6 +28,8 @@ class OpenLoop:
     """
 
     name = "open_loop"
+    #: The measured state is not used (a closed loop may give it no state measurement).
+    needs_state = False
 
     def __init__(self, model: Robot, reference: Reference, config: MPCConfig | None = None) -> None:
         self.model = check_controlled(model)

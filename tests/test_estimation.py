@@ -318,11 +318,11 @@ def test_bad_inputs_raise():
 
 
 def test_default_noise_of_the_diff_drive():
-    """The documented numbers: 1e-4 m, 1e-3 rad, dt |B| 1e-4 N m on v and omega, 2e-5 N m per sample on d."""
+    """The documented numbers: 1e-6 m, 1e-5 rad, dt |B| 1e-6 N m on v and omega, 2e-5 N m per sample on d."""
     noise = default_noise(MODEL, DT)
     p = MODEL.params
     b_v, b_w = 1 / (p.m * p.r), p.L / (2 * p.r * (p.m * p.d**2 + p.J))  # v', omega' per N m (one wheel)
-    expected = [1e-4, 1e-4, 1e-3, DT * b_v * 1e-4 * math.sqrt(2), DT * b_w * 1e-4 * math.sqrt(2)]
+    expected = [1e-6, 1e-6, 1e-5, DT * b_v * 1e-6 * math.sqrt(2), DT * b_w * 1e-6 * math.sqrt(2)]
     np.testing.assert_allclose(np.sqrt(np.diag(noise.process_covariance)), expected, rtol=1e-9)
     np.testing.assert_allclose(np.sqrt(np.diag(noise.disturbance_covariance)), [2e-5, 2e-5], rtol=1e-12)
     assert noise.initial_covariance.shape == (7, 7)
