@@ -88,3 +88,18 @@ def test_readme_run_blocks_run(tmp_path, monkeypatch, capsys):
         run(code, f"{README}:{RUN}#{i}")
     assert capsys.readouterr().out.strip()
     assert (tmp_path / "results" / "my_paths.png").exists()
+
+
+def test_readme_scenario_file_loads_and_runs(tmp_path):
+    from experiments.config import load_scenarios
+    from experiments.scenarios import run_scenario
+
+    text = README.read_text()
+    block = text.split("```toml\n", 1)[1].split("```", 1)[0]
+    path = tmp_path / "my_scenarios.toml"
+    path.write_text(block)
+    scenario = load_scenarios(path)["heavy_circle"]
+    assert scenario.sensor == "pose+encoders" and scenario.estimator == "mhe"
+    assert scenario.make_estimator().horizon == 15
+    record = run_scenario(scenario, "lmpc", duration=1.0)
+    assert record.estimator == "mhe" and record.measurement.shape == (30, 5) and record.failures == 0
