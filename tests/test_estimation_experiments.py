@@ -11,6 +11,7 @@ import pytest
 from experiments.cli import main
 from experiments.compare import run_comparison, trajectory_header, write_outputs
 from experiments.config import ConfigError, load_scenarios
+from experiments.metrics import compute_metrics
 from experiments.runner import run_closed_loop, start_state
 from experiments.scenarios import SCENARIOS, Scenario, run_scenario
 from models import PoseSensor, diff_drive, figure_eight
@@ -135,3 +136,13 @@ def test_cli_estimator_flag_runs_every_row_with_it(tmp_path):
                  "1", "--out", str(tmp_path), "--quiet"]) == 0
     rows = json.loads((tmp_path / "summary.json").read_text())
     assert [r["controller"] for r in rows] == ["lmpc+mhe"]
+
+
+def test_the_car_gets_its_offset_free_action_too():
+    """Sizes from the model: a 6-state, 2-input car, its steering limit held, its mismatch removed."""
+    scenario = replace(SCENARIOS["car_mismatch"], duration=SHORT)
+    blind, ekf = (run_scenario(scenario, "lmpc", estimator=kind) for kind in ("none", "ekf"))
+    assert ekf.estimate_output.shape[1] == 6 and ekf.disturbance_estimate.shape[1] == 2
+    e_blind, e_ekf = (compute_metrics(r) for r in (blind, ekf))
+    assert e_ekf.rms_position_error_after_2s_m < 0.3 * e_blind.rms_position_error_after_2s_m
+    assert e_ekf.failures == 0 and e_ekf.state_limit_violations == 0
