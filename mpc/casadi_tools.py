@@ -5,8 +5,11 @@ from __future__ import annotations
 import hashlib
 import os
 import platform
+import queue
 import subprocess
+import threading
 from pathlib import Path
+from typing import Any, Callable
 
 import casadi as ca
 import numpy as np
@@ -43,6 +46,58 @@ class Buffered:
     def stats(self) -> dict:
         """Statistics of the last buffered call (``Function.stats`` does not see buffered calls)."""
         return self._buf.stats()
+
+
+class SolverTimeout(RuntimeError):
+    """A call did not return within its deadline (:class:`Deadline`)."""
+
+
+class Deadline:
+    """Calls run in a daemon worker thread, waited for at most ``timeout`` seconds each.
+
+    For solvers that cannot bound their own time (fatrop has neither a wall-clock
+    limit nor an iteration callback, and was seen to loop inside one iteration).
+    CasADi releases the GIL inside its calls, so the wait is real. A call that
+    does not return in time raises :class:`SolverTimeout`; its thread is
+    abandoned (a C loop cannot be interrupted: it keeps one core busy until
+    the process ends) and the next call gets a fresh worker. The caller must
+    not reuse what the abandoned call holds (rebuild the solver). Cost: about
+    6 us a call (median; 25 us p95) on the 2-core test machine.
+    """
+
+    def __init__(self) -> None:
+        self._start()
+
+    def _start(self) -> None:
+        self._requests: queue.SimpleQueue = queue.SimpleQueue()
+        self._done = threading.Event()
+        self._result: tuple[bool, Any] = (False, None)
+        threading.Thread(target=self._serve, args=(self._requests, self._done), daemon=True,
+                         name="wmr-mpc-deadline").start()
+
+    def _serve(self, requests: queue.SimpleQueue, done: threading.Event) -> None:
+        while True:
+            fn, args = requests.get()
+            try:
+                result: tuple[bool, Any] = (True, fn(*args))
+            except BaseException as err:  # handed to the caller's thread
+                result = (False, err)
+            if requests is not self._requests:  # abandoned while running: nobody waits for it
+                return
+            self._result = result
+            done.set()
+
+    def __call__(self, fn: Callable[..., Any], args: tuple, timeout: float) -> Any:
+        """``fn(*args)`` in the worker; raises SolverTimeout after ``timeout`` s (and abandons the worker)."""
+        self._done.clear()
+        self._requests.put((fn, args))
+        if not self._done.wait(timeout):
+            self._start()  # the old worker is left to its call
+            raise SolverTimeout(f"no return within {timeout:g} s")
+        ok, value = self._result
+        if not ok:
+            raise value
+        return value
 
 
 def cache_dir() -> Path:

@@ -19,7 +19,7 @@ import casadi as ca
 import numpy as np
 
 from .base import Status
-from .casadi_tools import Buffered
+from .casadi_tools import Buffered, Deadline, SolverTimeout
 from .controller import Backend, Outcome
 from .options import Option, OptionTable, merge_options
 from .problem import TrackingProblem
@@ -32,6 +32,8 @@ NLP_OPTIONS = OptionTable(
     tol=Option(float, 1e-6, "convergence tolerance",
                target={"ipopt": "ipopt.tol", "fatrop": "fatrop.tol", "sqpmethod": ("tol_pr", "tol_du")}),
 )
+#: Default wall-clock bound of one solve in s (a 30 Hz MPC step takes milliseconds).
+MAX_WALL_TIME = 5.0
 _INTERIOR_POINT = NLP_OPTIONS.extend(
     mu_init=Option(float, 1e-3, "initial barrier parameter (small: warm start)",
                    target={"ipopt": "ipopt.mu_init", "fatrop": "fatrop.mu_init"}),
@@ -60,6 +62,9 @@ class NLPBackend(Backend):
     rebuild_after_nan: ClassVar[bool] = False
     #: Readable words for return statuses that are bare codes (fatrop's "0", "1").
     status_words: ClassVar[Mapping[str, str]] = {}
+    #: Run each solve under a :class:`mpc.casadi_tools.Deadline` of option ``max_wall_time`` (solvers
+    #: that cannot bound their own time).
+    needs_deadline: ClassVar[bool] = False
 
     def __init__(self, problem: TrackingProblem, values: Mapping[str, Any]) -> None:
         super().__init__(problem, values)
@@ -82,6 +87,7 @@ class NLPBackend(Backend):
             opts.update({"compiler": "shell", "jit_options": {"flags": ["-O2"], "verbose": False}})
         self.solver_options = opts
         self._nlp = nlp
+        self._deadline = Deadline() if self.needs_deadline else None
         self._make_solver()
         self._names_in = [self.solver.name_in(i) for i in range(self.solver.n_in())]
         self._names_out = [self.solver.name_out(i) for i in range(self.solver.n_out())]
@@ -125,9 +131,21 @@ class NLPBackend(Backend):
         args = {"x0": w0, "p": p, "lbx": lbw, "ubx": ubw, "lbg": ms.lbg, "ubg": ms.ubg,
                 "lam_x0": lam_x, "lam_g0": lam_g}
         guess = (w0, None, None)
+        inputs = tuple(args[n] for n in self._names_in)
         try:
-            out = dict(zip(self._names_out, self._call(*(args[n] for n in self._names_in))))
+            if self._deadline is None:
+                values = self._call(*inputs)
+            else:
+                values = self._deadline(self._call, inputs, self.values["max_wall_time"])
+            out = dict(zip(self._names_out, values))
             stats = self._call.stats()
+        except SolverTimeout as err:
+            self._make_solver()  # the abandoned call still holds the old one
+            self._lam_x, self._lam_g = self._zero_x.copy(), self._zero_g.copy()
+            return Outcome(Status.FAILED_FALLBACK, 0,
+                           f"{self.plugin}: {err} (max_wall_time); the solve was abandoned and the solver rebuilt "
+                           f"({self.plugin} cannot be interrupted: the abandoned call keeps a core busy)",
+                           np.nan, guess, guess, shift)
         except RuntimeError as err:  # a failing callback, NaN in a function
             return Outcome(Status.FAILED_FALLBACK, 0, f"exception: {err}", np.nan, guess, guess, shift)
         w = out["x"].copy()
@@ -180,9 +198,12 @@ class IpoptBackend(NLPBackend):
     options = _INTERIOR_POINT.extend(
         acceptable_tol=Option(float, 1e-5, "tolerance for 'solved to acceptable level'",
                               target="ipopt.acceptable_tol"),
+        max_wall_time=Option(float, MAX_WALL_TIME, "wall-clock bound of one solve in s (a failure when hit)",
+                             target="ipopt.max_wall_time"),
     )
     status_map = {
         "Solve_Succeeded": Status.SOLVED,
+        "Maximum_WallTime_Exceeded": Status.FAILED_FALLBACK,
         "Solved_To_Acceptable_Level": Status.SOLVED_INEXACT,
         "Maximum_Iterations_Exceeded": Status.SOLVED_INEXACT,
         "Search_Direction_Becomes_Too_Small": Status.SOLVED_INEXACT,
@@ -201,7 +222,11 @@ class FatropBackend(NLPBackend):
     """fatrop (structure-exploiting interior point)."""
 
     plugin = "fatrop"
-    options = _INTERIOR_POINT
+    options = _INTERIOR_POINT.extend(
+        max_wall_time=Option(float, MAX_WALL_TIME, "wall-clock bound of one solve in s (fatrop has none: the "
+                             "solve runs in a worker thread and is abandoned when it is hit, a failure)"),
+    )
+    needs_deadline = True
     status_map = {"0": Status.SOLVED}
     status_words = {"0": "solved", "1": "stopped before convergence (iteration cap or a failed step)"}
     rebuild_after_nan = True

@@ -28,6 +28,7 @@ LIBRARY_OPTIONS = {
     ("rti", "qp_solver"): "test_qp_solver_is_the_conic_plugin",
     ("rti", "bounded_qp"): "test_the_qp_iteration_cap_acts_on_every_qp_solver",
     ("rti", "codegen"): "tests/test_nonlinear.py::test_codegen_matches_interpreted",
+    ("fatrop", "max_wall_time"): "tests/test_reliability.py::test_fatrop_cannot_hang_a_step",
 }
 
 

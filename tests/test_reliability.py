@@ -52,3 +52,28 @@ def test_reset_after_the_cusp_restores_a_fresh_fatrop():
     a, b = poisoned.step(x, 6.0), fresh.step(x, 6.0)
     np.testing.assert_array_equal(a.u, b.u)
     assert a.iterations == b.iterations and a.status.ok
+
+
+def test_fatrop_cannot_hang_a_step():
+    """dt = 5 s: fatrop loops inside its 12th iteration and never returned (360 s); now max_wall_time bounds it."""
+    import threading
+    import time
+
+    from experiments.runner import start_state
+    from models import figure_eight
+
+    ref = figure_eight()
+    ctrl = NonlinearMPC(MODEL, ref, MPCConfig(dt=5.0), solver="fatrop", options={"max_wall_time": 1.0})
+    x = start_state(MODEL, ref)
+    results = []
+    worker = threading.Thread(target=lambda: results.extend(ctrl.step(x, 0.0) for _ in range(2)), daemon=True)
+    start = time.perf_counter()
+    worker.start()
+    worker.join(30.0)
+    assert not worker.is_alive(), "the step did not return"
+    assert time.perf_counter() - start < 10.0
+    first = results[0]
+    assert not first.status.ok and "max_wall_time" in first.message and "rebuilt" in first.message
+    assert results[1].t == 0.0 and not results[1].status.ok  # the rebuilt solver answers the next call too
+    # IPOPT bounds itself (its max_wall_time) and fails cleanly on the same problem
+    assert not NonlinearMPC(MODEL, ref, MPCConfig(dt=5.0), solver="ipopt").step(x, 0.0).status.ok
