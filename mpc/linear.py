@@ -69,11 +69,19 @@ OSQP_OPTIONS = OptionTable(
                                  "choice (osqp 1.x: 4 x check_termination)", target="adaptive_rho_interval"),
     scaling=Option(int, 2, "Ruiz equilibration passes at set-up and on every matrix update (>= 1)",
                    target="scaling", minimum=1),
+    max_linearisation_error=Option(float, 10.0, "largest one-step error of the LTV prediction against the "
+                                   "model's, in units of the state scale (state_scale), before a step is a "
+                                   "failure (the state has left the linearisation's region)"),
+    max_state_error=Option(float, 300.0, "largest error of the measured state against the reference, in units "
+                           "of the state scale, before a step is a failure (diff drive: 0.48 m, 27 m/s)"),
 )
 # scaling: OSQP's default is 10 passes; the QP's variables are scaled here already, and at N = 20 the
 # ten passes add about 40 us to every step's matrix update for the same ADMM iteration counts.
 
 _STATUS_NAMES = {int(s): s.name for s in osqp.SolverStatus}
+#: Largest torque excess over a bound, as a fraction of it, that is taken as OSQP's round-off (clipped and
+#: reported); a larger one is a failure.
+MAX_BOUND_EXCESS = 0.01
 #: The plan of a step whose QP data are not finite: the last plan, shifted (see OSQPBackend.unpack).
 _SHIFT_LAST_PLAN = ("shift-last-plan",)
 _INFTY = float(osqp.constant("OSQP_INFTY"))
@@ -250,6 +258,7 @@ class OSQPBackend(Backend):
         y0 = ca.vertcat(y_prev[nx:2 * nx], y_prev[nx + rps:], -ca.mtimes(P_end, z_end), ca.SX.zeros(rps - nx))
         tail = ca.Function("lmpc_tail", [t, w_prev, y_prev], [new, term, w0, y0])
         self._window, self._tail = Buffered(window), Buffered(tail)
+        self._one_step = Buffered(pr.F)  # the model's own prediction, for the divergence check
 
     def _build_qp(self) -> None:
         """Sparsity, constant values and update index maps of the QP; OSQP set up once."""
@@ -439,6 +448,21 @@ class OSQPBackend(Backend):
         w, y, info = self._qp.solve()
         message = _STATUS_NAMES.get(int(info.status_val), str(info.status))
         status = self._classify(message, w)
+        if status.ok:  # divergence checks: the state against the reference, the LTV model's first step
+            v0 = self._u_ff[0] + w[self._si[0]] * self.problem.u_scale
+            x1 = self._one_step(x_al, v0)[0]
+            error = float(np.max(np.abs(x1 - X_ref[1] - w[self._xi[1]] * self.scale) / self.scale))
+            far = float(np.abs(z0).max())
+            if not far <= self.values["max_state_error"]:
+                status = Status.FAILED_FALLBACK
+                message = (f"{message}, but the state is {far:.3g} state-scale units from the reference "
+                           f"(max_state_error {self.values['max_state_error']:g}): the linearisation along it "
+                           "does not hold there")
+            elif not error <= self.values["max_linearisation_error"]:
+                status = Status.FAILED_FALLBACK
+                message = (f"{message}, but the state has left the linearisation's region: the LTV one-step "
+                           f"prediction is {error:.3g} state-scale units off the model's "
+                           f"(max_linearisation_error {self.values['max_linearisation_error']:g})")
         return Outcome(status, int(info.iter), message, float(info.obj_val) + cost0, (w, y), guess, shift)
 
     def keep(self, plan: Any) -> None:
@@ -483,15 +507,20 @@ class OSQPBackend(Backend):
         return status
 
     def _scaled_tolerance(self, w: np.ndarray) -> float:
-        """OSQP's stopping tolerance on the scaled rows at solution ``w``: eps_abs + eps_rel max(1, |w|)."""
+        """OSQP's stopping tolerance on the scaled rows at solution ``w``, at most :data:`MAX_BOUND_EXCESS`.
+
+        OSQP's own is eps_abs + eps_rel max(1, |w|): relative to the largest row, so with a state
+        error of thousands of units (a robot metres off the path) it called a torque excess of 600
+        times the bound round-off; the cap (in scaled torque units, 1 % of the bound) keeps it round-off.
+        """
         o = self.values
-        return o["eps_abs"] + o["eps_rel"] * max(1.0, float(np.abs(w).max()))
+        return min(o["eps_abs"] + o["eps_rel"] * max(1.0, float(np.abs(w).max())), MAX_BOUND_EXCESS)
 
     def _respects_torque_bounds(self, w: np.ndarray) -> bool:
         """Scaled torques inside their bounds to ten times OSQP's tolerance (its 'inaccurate' level)."""
         if not self._has_torque:
             return True
-        ds, tol = w[self._si], 10 * self._scaled_tolerance(w)
+        ds, tol = w[self._si], min(10 * self._scaled_tolerance(w), MAX_BOUND_EXCESS)
         lo, hi = self._l[self._ds_rows], self._u[self._ds_rows]
         return bool(np.all(ds >= lo - tol) and np.all(ds <= hi + tol))
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from models import diff_drive, reference_from_expression, sample_reference
-from mpc import LinearMPC, MPCConfig, NonlinearMPC
+from mpc import LinearMPC, MPCConfig, NonlinearMPC, Status
 
 MODEL = diff_drive()
 CUSP = reference_from_expression(lambda t: ca.vertcat(1.1 + 0.05 * (t - 3.3) ** 3, 0.9 + 0.1 * (t - 3.3) ** 3),
@@ -77,3 +77,45 @@ def test_fatrop_cannot_hang_a_step():
     assert results[1].t == 0.0 and not results[1].status.ok  # the rebuilt solver answers the next call too
     # IPOPT bounds itself (its max_wall_time) and fails cleanly on the same problem
     assert not NonlinearMPC(MODEL, ref, MPCConfig(dt=5.0), solver="ipopt").step(x, 0.0).status.ok
+
+
+def test_the_lmpc_flags_a_state_that_has_left_its_linearisation():
+    """A reference five times faster than the robot can follow: the LMPC said SOLVED on 300 of 300 steps while
+    the robot ended 12 m off, and called a torque excess of 600 times the bound round-off."""
+    from experiments.runner import run_closed_loop
+    from models import figure_eight
+
+    fast = figure_eight().time_scaled(5)
+    record = run_closed_loop(LinearMPC(MODEL, fast), MODEL, fast, 300, DT, plant_method="rk4", plant_steps=4)
+    error = np.hypot(*(record.output[:-1, :2] - record.reference_output[:-1, :2]).T)
+    far = error > 0.5  # m, on a path 1.4 m wide
+    assert far.sum() > 100
+    assert not any(record.status[k].ok for k in np.flatnonzero(far))
+    assert Status.FAILED_FALLBACK in set(record.status)
+    ctrl = LinearMPC(MODEL, fast)  # the two checks, by their messages
+    ahead = sample_reference(MODEL, fast, [0.0]).state[0]
+    ahead[2] += 1.5  # heading 1.5 rad off: the LTV model's first step is far from the model's
+    assert "linearisation's region" in ctrl.step(ahead, 0.0).message
+    ctrl.reset()
+    ahead = sample_reference(MODEL, fast, [0.0]).state[0]
+    ahead[:2] += 1.0
+    assert "from the reference (max_state_error" in ctrl.step(ahead, 0.0).message
+    assert np.abs(record.u_command).max() <= 5e-3 * (1 + 1e-9)  # never beyond the bound, fallback or not
+    # on the figure-eight at its own speed, from the usual offset, nothing is flagged
+    ref = figure_eight()
+    from experiments.runner import start_state
+    normal = run_closed_loop(LinearMPC(MODEL, ref), MODEL, ref, 300, DT, x0=start_state(MODEL, ref, (0.05, -0.05, 0.2)))
+    assert normal.failures == 0
+
+
+def test_an_lmpc_torque_excess_beyond_one_percent_of_the_bound_is_a_failure():
+    """With the divergence check off, steps whose torques OSQP leaves far beyond the bound fail (not 'round-off')."""
+    from models import figure_eight
+
+    fast = figure_eight().time_scaled(5)
+    ctrl = LinearMPC(MODEL, fast, options={"max_linearisation_error": 1e12})
+    x = sample_reference(MODEL, fast, [0.0]).state[0]
+    x[:2] += 3.0  # metres off: OSQP's relative tolerance grows with the state error
+    result = ctrl.step(x, 0.0)
+    assert "put on it" not in result.message or float(result.message.split("within ")[1].split(" N m")[0]) <= 5e-5
+    assert np.abs(result.u).max() <= 5e-3
