@@ -451,17 +451,17 @@ class OSQPBackend(Backend):
         if status.ok:  # divergence checks: the state against the reference, the LTV model's first step
             v0 = self._u_ff[0] + w[self._si[0]] * self.problem.u_scale
             x1 = self._one_step(x_al, v0)[0]
-            error = float(np.max(np.abs(x1 - X_ref[1] - w[self._xi[1]] * self.scale) / self.scale))
+            off = float(np.max(np.abs(x1 - X_ref[1] - w[self._xi[1]] * self.scale) / self.scale))
             far = float(np.abs(z0).max())
             if not far <= self.values["max_state_error"]:
                 status = Status.FAILED_FALLBACK
                 message = (f"{message}, but the state is {far:.3g} state-scale units from the reference "
                            f"(max_state_error {self.values['max_state_error']:g}): the linearisation along it "
                            "does not hold there")
-            elif not error <= self.values["max_linearisation_error"]:
+            elif not off <= self.values["max_linearisation_error"]:
                 status = Status.FAILED_FALLBACK
                 message = (f"{message}, but the state has left the linearisation's region: the LTV one-step "
-                           f"prediction is {error:.3g} state-scale units off the model's "
+                           f"prediction is {off:.3g} state-scale units off the model's "
                            f"(max_linearisation_error {self.values['max_linearisation_error']:g})")
         return Outcome(status, int(info.iter), message, float(info.obj_val) + cost0, (w, y), guess, shift)
 
