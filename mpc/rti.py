@@ -52,8 +52,9 @@ class RTIBackend(Backend):
         bounded_qp=Option(str, "auto", "how a QP whose only inequalities are input bounds is solved: "
                           "'condensed' (onto the N nu inputs, dense, by DAQP, warm started), 'sparse' "
                           "(qp_solver), or 'auto' (condensed up to N = 30)", choices=BOUNDED_QP_METHODS),
-        qp_solver=Option(str, "qrqp", "CasADi conic plugin for the sparse QP (path constraints active, or "
-                         "bounded_qp='sparse')", choices=RTI_QP_SOLVERS),
+        qp_solver=Option(str, "auto", "CasADi conic plugin for the sparse QP (path constraints active, or "
+                         "bounded_qp='sparse'); 'auto': daqp with soft state bounds, else hpipm",
+                         choices=("auto", *RTI_QP_SOLVERS)),
         max_qp_iter=Option(int, 1000, "iteration cap of the QP solvers",
                            target={"qrqp": "max_iter", "osqp": "osqp.max_iter", "hpipm": "hpipm.iter_max",
                                    "daqp": "daqp.iter_limit", "condensed": "condensed.iter_limit"}),
@@ -97,6 +98,14 @@ class RTIBackend(Backend):
         self._H_sp, self._A_sp = Hb.sparsity(), Ab.sparsity()
 
         qp_name = self.values["qp_solver"]
+        if qp_name == "auto":
+            # Measured (figure-eight, state_upper x <= 1.5, 300 steps): qrqp failed its KKT check on 212,
+            # hpipm and daqp on none; with the car's soft steering bounds hpipm fails its dual check and
+            # qrqp 13 steps of car_saturation, daqp none. Without soft bounds hpipm is the fastest that
+            # never failed (saturation: qrqp 10 failures; N = 40: hpipm 0.87 ms, qrqp 2.6 ms median).
+            qp_name = "daqp" if lay.nslack else "hpipm"
+        #: The conic plugin of the sparse QP (``qp_solver`` with "auto" resolved).
+        self.qp_solver = qp_name
         conic_options = merge_options({"error_on_fail": False}, _QP_PLUGIN_OPTIONS[qp_name],
                                       self.options.solver_options(self.values, qp_name))
         self.solver = ca.conic("rti_qp", qp_name, {"h": self._H_sp, "a": self._A_sp}, conic_options)

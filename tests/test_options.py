@@ -106,7 +106,11 @@ def test_every_option_reaches_its_solver_or_is_acted_on_by_the_library(name):
 def test_qp_solver_is_the_conic_plugin():
     for plugin in RTI_QP_SOLVERS:
         built = RTIBackend(PROBLEM, RTIBackend.options.validate({"qp_solver": plugin}, "rti"))
-        assert built.solver.class_name().lower().startswith(plugin)
+        assert built.solver.class_name().lower().startswith(plugin) and built.qp_solver == plugin
+    auto = RTIBackend(PROBLEM, RTIBackend.options.validate({}, "rti"))
+    assert auto.qp_solver == "hpipm" and auto.solver.class_name().lower().startswith("hpipm")
+    soft = TrackingProblem(MODEL, REF, MPCConfig(horizon=5, state_upper=[1.5, np.inf, np.inf, np.inf, np.inf]))
+    assert RTIBackend(soft, RTIBackend.options.validate({}, "rti")).qp_solver == "daqp"
 
 
 def test_warm_start_reaches_ipopt_and_fatrop():

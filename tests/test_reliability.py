@@ -119,3 +119,17 @@ def test_an_lmpc_torque_excess_beyond_one_percent_of_the_bound_is_a_failure():
     result = ctrl.step(x, 0.0)
     assert "put on it" not in result.message or float(result.message.split("within ")[1].split(" N m")[0]) <= 5e-5
     assert np.abs(result.u).max() <= 5e-3
+
+
+def test_rti_with_an_active_soft_state_bound_does_not_fail():
+    """state_upper x <= 1.5 on the figure-eight: the RTI's qrqp QP failed 232 of 300 steps (primal 5e-1)."""
+    from experiments.runner import run_closed_loop
+    from models import figure_eight
+
+    ref = figure_eight()
+    config = MPCConfig(state_upper=[1.5, np.inf, np.inf, np.inf, np.inf])
+    ctrl = NonlinearMPC(MODEL, ref, config, solver="rti")
+    record = run_closed_loop(ctrl, MODEL, ref, 300, DT, plant_method="rk4", plant_steps=4)
+    assert record.failures == 0
+    assert record.state[:, 0].max() <= 1.5 + 1e-5  # the bound is active and held (soft, exact penalty)
+    assert record.state[:, 0].max() > 1.5 - 1e-3
