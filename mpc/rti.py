@@ -34,6 +34,8 @@ RTI_KKT_TOL = 1e-6
 #: DAQP's exit flags (daqp.dev): 1 optimal, 2 soft optimal; -1 infeasible, -2 cycling, -3 unbounded,
 #: -4 iteration limit, -5 non-convex, -6 initial working set overdetermined.
 DAQP_STATUS: dict[int, Status] = {1: Status.SOLVED, 2: Status.SOLVED, -1: Status.INFEASIBLE_FALLBACK}
+DAQP_WORDS = {1: "optimal", 2: "soft optimal", -1: "infeasible", -2: "cycling", -3: "unbounded",
+              -4: "iteration limit", -5: "non-convex", -6: "initial working set overdetermined"}
 
 #: Fixed options of each QP plugin (merged with the declared ones).
 _QP_PLUGIN_OPTIONS: dict[str, dict[str, Any]] = {
@@ -428,7 +430,8 @@ class RTIBackend(Backend):
             return Outcome(Status.FAILED_FALLBACK, 1, f"DAQP raised {type(err).__name__}: {err}", np.nan,
                            wbar, wbar, shift)
         iterations = int(info.get("iterations", 1))
-        message = f"condensed QP (DAQP exit flag {flag}, {iterations} iterations)"
+        word = DAQP_WORDS.get(int(flag), "unknown")
+        message = f"condensed QP (DAQP exit flag {flag}: {word}, {iterations} iterations)"
         status = DAQP_STATUS.get(int(flag), Status.FAILED_FALLBACK)
         if not status.ok or not np.all(np.isfinite(du)):
             self._daqp = None  # forget a working set that failed

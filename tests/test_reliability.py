@@ -133,3 +133,17 @@ def test_rti_with_an_active_soft_state_bound_does_not_fail():
     assert record.failures == 0
     assert record.state[:, 0].max() <= 1.5 + 1e-5  # the bound is active and held (soft, exact penalty)
     assert record.state[:, 0].max() > 1.5 - 1e-3
+
+
+def test_a_failed_rti_step_at_an_absurd_state_says_why():
+    """x = 1e300 reported 'primal 0.00e+00, dual 0.00e+00'; the failure now names the QP's verdict."""
+    from experiments.runner import start_state
+    from models import figure_eight
+
+    ref = figure_eight()
+    x = start_state(MODEL, ref)
+    x[0] = 1e300
+    result = NonlinearMPC(MODEL, ref, solver="rti").step(x, 0.0)
+    assert not result.status.ok
+    assert "infeasible" in result.message or "non-finite" in result.message
+    assert "primal 0.00e+00, dual 0.00e+00" not in result.message
