@@ -8,22 +8,111 @@ Commands:
 - ``openloop``: the textbook's open-loop experiment (Example 2.11);
 - ``bench``: per-step solver timings for every solver and horizon;
 - ``campaign``: Monte-Carlo campaigns on Dask (robustness statistics over sampled scenarios).
+
+``compare`` and ``track`` check everything they can before the first run (scenario files and their
+references evaluated at t = 0, at most :data:`MAX_SAMPLES_PER_RUN` samples per run, an output folder
+that can be created and written); a problem is one ``error:`` line and exit code 2. Their files are
+written atomically, with the folder marked ``INCOMPLETE`` while they are (see
+:mod:`experiments.compare`). Ctrl-C (SIGINT) is one ``interrupted:`` line on stderr saying what the
+output folder holds, and exit code 130.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import signal
 import sys
+import tempfile
 import time
 from pathlib import Path
-from typing import Sequence, TextIO
+from types import FrameType, TracebackType
+from typing import TYPE_CHECKING, Any, Callable, Sequence, TextIO
+
+if TYPE_CHECKING:  # the CLI imports the experiments lazily (fast --help)
+    from .compare import Run
+    from .scenarios import Scenario
 
 _PROG = "python -m experiments"
+#: Most samples one run of ``compare`` / ``track`` may have (duration / dt): about 9 hours at 33 ms.
+#: A run's record holds about 0.5 kB a sample (0.5 GB here) and its CSV about as much on disk.
+MAX_SAMPLES_PER_RUN = 1_000_000
+#: Exit code after Ctrl-C (128 + SIGINT, as a shell reports it).
+INTERRUPTED_EXIT_CODE = 130
 
 
 class UsageError(Exception):
     """A bad name or file given on the command line (exit code 2)."""
+
+
+class Interrupted(Exception):
+    """Ctrl-C during a command; the message says what its output folder holds (exit code 130)."""
+
+
+def caused_by_interrupt(err: BaseException) -> bool:
+    """Whether ``err`` is a KeyboardInterrupt or was raised while handling one (its cause or context chain).
+
+    CasADi turns a KeyboardInterrupt raised in a numpy conversion or in a solver's callback into
+    ``SystemError: ... returned a result with an exception set``, the interrupt as its cause.
+    """
+    seen: set[int] = set()
+    current: BaseException | None = err
+    while current is not None and id(current) not in seen:
+        if isinstance(current, KeyboardInterrupt):
+            return True
+        seen.add(id(current))
+        current = current.__cause__ or current.__context__
+    return False
+
+
+class InterruptWatch:
+    """Ctrl-C (SIGINT) within a ``with`` block, remembered even when a library swallows the KeyboardInterrupt.
+
+    The handler sets :attr:`requested` and raises KeyboardInterrupt as Python's own does, but while
+    :attr:`deferring` (set during a run's loop) only the flag is set on the first Ctrl-C and
+    :meth:`check`, called after every sample, raises it: the interrupt then never lands inside
+    CasADi, which turns it into other errors (``SystemError: ... returned a result with an
+    exception set``; CVODES' "the right-hand side routine failed", with its own lines on stderr) or
+    into a solver's ordinary failure. A second Ctrl-C raises at once. Installed only in the main
+    thread and only over Python's default handler (a process that ignores SIGINT keeps ignoring
+    it); the previous handler is restored on leaving the block.
+    """
+
+    def __init__(self) -> None:
+        self.requested = False
+        self.deferring = False
+        self._previous: Any = None
+        self._installed = False
+
+    def __enter__(self) -> InterruptWatch:
+        try:
+            if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+                self._previous = signal.signal(signal.SIGINT, self._handle)
+                self._installed = True
+        except ValueError:  # not the main thread: no handler, the cause chain still tells
+            pass
+        return self
+
+    def __exit__(self, kind: type[BaseException] | None, err: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        if self._installed:
+            signal.signal(signal.SIGINT, self._previous)
+            self._installed = False
+
+    def _handle(self, signum: int, frame: FrameType | None) -> None:
+        again, self.requested = self.requested, True
+        if self.deferring and not again:
+            return  # check() raises it after this sample
+        raise KeyboardInterrupt
+
+    def check(self) -> None:
+        """Raise KeyboardInterrupt if Ctrl-C came since the block began."""
+        if self.requested:
+            raise KeyboardInterrupt
+
+    def explains(self, err: BaseException) -> bool:
+        """Whether ``err`` comes from Ctrl-C: an interrupt in its chain, or any error after a SIGINT."""
+        return self.requested or caused_by_interrupt(err)
 
 
 class ProgressBar:
@@ -37,6 +126,7 @@ class ProgressBar:
         self._start = time.perf_counter()
         self._last = -math.inf
         self.shown = False
+        self.open = False  # a line is on the stream without its newline
 
     def __call__(self, done: int, total: int) -> None:
         now = time.perf_counter()
@@ -53,7 +143,7 @@ class ProgressBar:
         if finished:
             self.stream.write("\n")
         self.stream.flush()
-        self.shown = True
+        self.shown, self.open = True, not finished
 
 
 def _positive_seconds(text: str) -> float:
@@ -110,9 +200,40 @@ def _controllers(names: Sequence[str] | None) -> list[str]:
     return list(names)
 
 
+def check_runs(scenarios: Sequence[Scenario], duration: float | None = None,
+               max_samples: int = MAX_SAMPLES_PER_RUN) -> None:
+    """Raise a UsageError naming the scenario unless each can run: its reference builds and is finite at
+    t = 0, and a run has at most ``max_samples`` samples (``duration``: instead of the scenario's).
+    """
+    for scenario in scenarios:
+        seconds = scenario.duration if duration is None else duration
+        try:
+            steps = scenario.steps(duration)
+            scenario.path()  # builds the reference from reference_options and evaluates it at t = 0
+        except ValueError as err:
+            raise UsageError(f"scenario {scenario.name!r}: {err}") from None
+        if steps > max_samples:
+            where = "--duration" if duration is not None else "its duration"
+            raise UsageError(f"scenario {scenario.name!r}: duration = {seconds:g} s ({where}) at dt = "
+                             f"{scenario.dt:g} s is {steps:,} samples per run, more than the {max_samples:,} a run "
+                             "may have (MAX_SAMPLES_PER_RUN); shorten the duration or lengthen dt")
+
+
+def check_output_folder(out: Path) -> None:
+    """Create ``out`` (with its parents) and write and remove a probe file in it, or raise a UsageError."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".write-probe-") as probe:
+            probe.write(b"probe")
+            probe.flush()
+    except OSError as err:
+        raise UsageError(f"--out {str(out)!r}: cannot create or write the output folder: "
+                         f"{err.strerror or err}") from None
+
+
 def _run(args: argparse.Namespace, scenario_names: Sequence[str] | None,
          controller_names: Sequence[str] | None) -> int:
-    from .compare import format_table, run_comparison, write_outputs
+    from .compare import INCOMPLETE_MARKER, format_table, run_comparison, write_outputs
     scenarios = _scenarios(args, scenario_names)
     controllers = _controllers(controller_names)
     if args.estimator == "none" and [c for c in controllers if c != "open_loop"]:
@@ -121,23 +242,73 @@ def _run(args: argparse.Namespace, scenario_names: Sequence[str] | None,
             raise UsageError(f"scenario(s) {', '.join(blind)} measure only part of the state (sensor "
                              f"{', '.join(sorted({s.sensor for s in scenarios if s.sensor != 'full'}))}); the "
                              "MPCs need a state estimate: use --estimator ekf or mhe (or leave it out)")
+    check_runs(scenarios, args.duration)
+    out = Path(args.out)
+    check_output_folder(out)
     say = (lambda *a: None) if args.quiet else print
+    show_bars = not args.quiet and sys.stderr.isatty()
+    finished: list[Run] = []
+    bars: list[ProgressBar] = []
 
-    def report(run) -> None:
-        m = run.metrics
-        say(f"{run.record.scenario}/{run.record.controller}: RMS error after 2 s "
-            f"{1e3 * m.rms_position_error_after_2s_m:.3g} mm, median solve {m.solve_time_median_ms:.3g} ms, "
-            f"failures {m.failures} ({run.build_time_s + run.run_time_s:.1f} s)")
+    with InterruptWatch() as watch:
+        def progress(label: str) -> Callable[[int, int], None]:  # called as a run starts (controller built)
+            bar = ProgressBar(label) if show_bars else None
+            if bar is not None:
+                bars.append(bar)
+            watch.deferring = True  # Ctrl-C ends the run after the current sample
 
-    start = time.perf_counter()
-    runs = run_comparison(scenarios, controllers, nmpc_solver=args.nmpc_solver, duration=args.duration,
-                          store_predictions=args.animate, estimator=args.estimator,
-                          progress=None if args.quiet or not sys.stderr.isatty() else ProgressBar, on_run=report)
-    elapsed = time.perf_counter() - start
-    files = write_outputs(runs, Path(args.out), animate=args.animate)
-    say("")
-    say(format_table([run.summary() for run in runs]))
-    say(f"\n{len(runs)} run(s) in {elapsed:.1f} s; wrote {len(files)} files to {args.out}")
+            def step(done: int, total: int) -> None:
+                watch.check()
+                watch.deferring = done < total
+                if bar is not None:
+                    bar(done, total)
+            return step
+
+        def report(run: Run) -> None:
+            watch.deferring = False
+            watch.check()
+            finished.append(run)
+            m = run.metrics
+            say(f"{run.record.scenario}/{run.record.controller}: RMS error after 2 s "
+                f"{1e3 * m.rms_position_error_after_2s_m:.3g} mm, median solve {m.solve_time_median_ms:.3g} ms, "
+                f"failures {m.failures} ({run.build_time_s + run.run_time_s:.1f} s)")
+
+        def interrupted(err: BaseException, what: str) -> Interrupted | None:
+            if not watch.explains(err):
+                return None
+            if any(bar.open for bar in bars):
+                sys.stderr.write("\n")  # end the progress bar's line
+            return Interrupted(what)
+
+        start = time.perf_counter()
+        try:
+            runs = run_comparison(scenarios, controllers, nmpc_solver=args.nmpc_solver, duration=args.duration,
+                                  store_predictions=args.animate, estimator=args.estimator,
+                                  progress=progress, on_run=report)
+            watch.check()
+        except BaseException as err:
+            stop = interrupted(err, f"during the runs ({len(finished)} finished): nothing written, {out} "
+                                    "keeps its previous results")
+            if stop is None:
+                raise
+            raise stop from None
+        elapsed = time.perf_counter() - start
+        try:
+            files = write_outputs(runs, out, animate=args.animate)  # a swallowed Ctrl-C here: all written
+        except BaseException as err:
+            marked = (out / INCOMPLETE_MARKER).exists()
+            stop = interrupted(err, f"while writing: the results in {out} are incomplete (marked by "
+                                    f"{out / INCOMPLETE_MARKER})" if marked else
+                               f"before writing: nothing written, {out} keeps its previous results")
+            if stop is None:
+                raise
+            raise stop from None
+        watch.deferring = True  # a Ctrl-C from here on only ends the command once it has printed
+        say("")
+        say(format_table([run.summary() for run in runs]))
+        say(f"\n{len(runs)} run(s) in {elapsed:.1f} s; wrote {len(files)} files to {args.out}")
+        if watch.requested:
+            raise Interrupted(f"after writing: the results in {out} are complete")
     return 0
 
 
@@ -179,12 +350,14 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", choices=tuple(ROBOTS), default="diff_drive",
                    help="whose built-in scenarios run by default (default: diff_drive; car: the car_* scenarios)")
     p.add_argument("--duration", type=_positive_seconds, metavar="SECONDS",
-                   help="simulate this long instead of the scenario's duration")
+                   help="simulate this long instead of the scenario's duration (at most "
+                        f"{MAX_SAMPLES_PER_RUN:,} samples of the scenario's dt)")
     p.add_argument("--seed", type=int, help="seed for disturbances and noise (default: the scenario's)")
     p.add_argument("--estimator", choices=ESTIMATORS,
                    help="estimator between sensor and controller for every run (default: each scenario's own, "
                         "and compare adds the rows of its compare_estimators, e.g. nmpc+ekf)")
-    p.add_argument("--out", default="results", help="output folder (default: results/)")
+    p.add_argument("--out", default="results", help="output folder (default: results/); manifest.json, "
+                                                     "written last, lists the run's files")
     p.add_argument("--animate", action="store_true", help="also write a GIF per run")
     p.add_argument("--quiet", action="store_true", help="print nothing (no table, no progress bar)")
 
@@ -238,7 +411,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns the process exit code (2 for bad names or files)."""
+    """Entry point; returns the process exit code (2 for bad names or files, 130 after Ctrl-C)."""
     args = build_parser().parse_args(argv)
     import matplotlib
 
@@ -248,6 +421,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UsageError as err:
         args.parser.error(str(err))  # exits with status 2
         return 2  # pragma: no cover
+    except Interrupted as err:
+        print(f"interrupted: {err}", file=sys.stderr)
+        return INTERRUPTED_EXIT_CODE
+    except Exception as err:  # CasADi's SystemError around a KeyboardInterrupt, in any command
+        if not caused_by_interrupt(err):
+            raise
+        print(f"interrupted ({type(err).__name__} around a KeyboardInterrupt)", file=sys.stderr)
+        return INTERRUPTED_EXIT_CODE
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return INTERRUPTED_EXIT_CODE
 
 
 if __name__ == "__main__":  # pragma: no cover

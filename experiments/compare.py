@@ -9,7 +9,19 @@ Files written by :func:`write_outputs` into the output folder:
 - per scenario: ``<scenario>_paths.png``, ``<scenario>_position_error.png``,
   ``<scenario>_torques.png``, with estimators ``<scenario>_estimates.png`` (estimated against
   true state and disturbance); for all runs: ``solve_times.png``;
-- with animations: ``<scenario>_<controller>.gif``.
+- with animations: ``<scenario>_<controller>.gif``;
+- ``manifest.json`` (:data:`MANIFEST`), written last: ``{"files": [...], "runs": [...],
+  "written": ...}``, the names of this run's files above (summaries first, as :func:`write_outputs`
+  returns them), its runs (``<scenario>/<controller>``) and when it was written (UTC).
+
+Every file is written atomically: to a temporary name in the folder (``.<name>.partial-<pid>.<ext>``),
+then renamed onto its final name (``os.replace``), so no file is ever half written. The marker
+``INCOMPLETE`` (:data:`INCOMPLETE_MARKER`, naming the run) is written first and removed last; the
+previous manifest is removed after it; trajectories and figures follow, then the summaries and the new
+manifest. An interrupted write thus leaves the previous complete set or a folder marked incomplete: the
+folder holds a complete run exactly when ``manifest.json`` is there and ``INCOMPLETE`` is not, and the
+manifest lists that run's files (files of earlier runs with other names are left alone). Atomic
+against an interruption, not against a power cut (no fsync).
 """
 
 from __future__ import annotations
@@ -17,10 +29,14 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
+from datetime import datetime, timezone
+from functools import partial
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
@@ -50,6 +66,10 @@ TRAJECTORY_HEADER = (
     "x_meas", "y_meas", "phi_meas", "v_meas", "omega_meas", "tau_r_cmd", "tau_l_cmd", "tau_r", "tau_l",
     "dist_tau_r", "dist_tau_l", "clipped", "status", "solve_time_ms", "iterations",
 )
+#: Marker file in an output folder while :func:`write_outputs` writes it (removed when done).
+INCOMPLETE_MARKER = "INCOMPLETE"
+#: The list of files of the run in an output folder, written last by :func:`write_outputs`.
+MANIFEST = "manifest.json"
 
 
 def trajectory_header(record: ClosedLoopRecord) -> tuple[str, ...]:
@@ -170,31 +190,74 @@ def run_comparison(
 
 
 def write_outputs(runs: Sequence[Run], out_dir: Path, animate: bool = False) -> list[Path]:
-    """Write summaries, trajectories and figures of ``runs`` (see the module docstring)."""
+    """Write summaries, trajectories and figures of ``runs``, each file atomically (module docstring).
+
+    Returns the files of the run, summaries first (the ones :data:`MANIFEST` lists; not the manifest).
+    """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    rows = [run.summary() for run in runs]
-    files = [write_summary_json(rows, out_dir / "summary.json"), write_summary_csv(rows, out_dir / "summary.csv")]
+    labels = [f"{run.record.scenario}/{run.record.controller}" for run in runs]
+    marker, manifest = out_dir / INCOMPLETE_MARKER, out_dir / MANIFEST
+    written = _now()
+    with atomic_path(marker) as tmp:
+        tmp.write_text(f"incomplete: experiments.compare.write_outputs (process {os.getpid()}) began writing "
+                       f"this folder at {written} and has not finished; runs: {', '.join(labels)}. If this file "
+                       f"stays, the writing was interrupted: the files here may mix this run and an earlier "
+                       f"one (the summaries and {MANIFEST} are written last).\n")
+    manifest.unlink(missing_ok=True)  # it lists the previous run's files, which are being replaced
+    files: list[Path] = []
+
+    def figure(plot: Callable[..., Path | None], path: Path) -> None:
+        with atomic_path(path) as tmp:
+            if plot(path=tmp) is None:  # nothing to draw (e.g. no estimator): no file
+                return
+        files.append(path)
+
     for run in runs:
         files.append(write_trajectory(run.record, out_dir / f"{run.record.scenario}_{run.record.controller}.csv"))
     for scenario in dict.fromkeys(run.record.scenario for run in runs):
         records = [run.record for run in runs if run.record.scenario == scenario]
         point = records[0].output_name[:1].upper() + records[0].output_name[1:]
-        files.append(plot_paths(records, out_dir / f"{scenario}_paths.png", point))
-        files.append(plot_position_error(records, out_dir / f"{scenario}_position_error.png", point))
-        files.append(plot_torques(records, out_dir / f"{scenario}_torques.png"))
-        limited = plot_limited_states(records, out_dir / f"{scenario}_limited_states.png")
-        if limited is not None:
-            files.append(limited)
-        estimates = plot_estimates(records, out_dir / f"{scenario}_estimates.png")
-        if estimates is not None:
-            files.append(estimates)
-    files.append(plot_solve_times([run.record for run in runs], out_dir / "solve_times.png"))
+        figure(partial(plot_paths, records, output_name=point), out_dir / f"{scenario}_paths.png")
+        figure(partial(plot_position_error, records, output_name=point), out_dir / f"{scenario}_position_error.png")
+        figure(partial(plot_torques, records), out_dir / f"{scenario}_torques.png")
+        figure(partial(plot_limited_states, records), out_dir / f"{scenario}_limited_states.png")
+        figure(partial(plot_estimates, records), out_dir / f"{scenario}_estimates.png")
+    figure(partial(plot_solve_times, [run.record for run in runs]), out_dir / "solve_times.png")
     if animate:
         for run in runs:
-            files.append(animate_run(run.record, run.scenario.controller_model(),
-                                     out_dir / f"{run.record.scenario}_{run.record.controller}.gif"))
+            figure(partial(animate_run, run.record, run.scenario.controller_model()),
+                   out_dir / f"{run.record.scenario}_{run.record.controller}.gif")
+    rows = [run.summary() for run in runs]
+    summaries = [write_summary_csv(rows, out_dir / "summary.csv"), write_summary_json(rows, out_dir / "summary.json")]
+    files = summaries[::-1] + files
+    with atomic_path(manifest) as tmp:
+        tmp.write_text(json.dumps({"files": [f.name for f in files], "runs": labels, "written": written},
+                                  indent=2) + "\n")
+    marker.unlink()
     return files
+
+
+@contextmanager
+def atomic_path(path: Path) -> Iterator[Path]:
+    """A temporary path beside ``path`` to write to; renamed onto ``path`` when the block ends without error.
+
+    The temporary name keeps the extension (matplotlib and Pillow choose the format by it) and is
+    removed if the block raises (also on KeyboardInterrupt) or writes nothing. The rename is
+    ``os.replace``: atomic, so ``path`` is either its old file or the new, complete one.
+    """
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.partial-{os.getpid()}{path.suffix}")
+    try:
+        yield tmp
+        if tmp.exists():
+            os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
 
 
 def _json_value(value: object) -> object:
@@ -204,16 +267,17 @@ def _json_value(value: object) -> object:
 
 
 def write_summary_json(rows: Sequence[dict[str, object]], path: Path) -> Path:
-    """``rows`` as a JSON list; NaN and inf (e.g. "no torque limit") become null."""
+    """``rows`` as a JSON list, written atomically; NaN and inf (e.g. "no torque limit") become null."""
     path = Path(path)
-    path.write_text(json.dumps([{k: _json_value(v) for k, v in row.items()} for row in rows], indent=2) + "\n")
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps([{k: _json_value(v) for k, v in row.items()} for row in rows], indent=2) + "\n")
     return path
 
 
 def write_summary_csv(rows: Sequence[dict[str, object]], path: Path) -> Path:
-    """``rows`` as CSV, columns in the order of the first row."""
+    """``rows`` as CSV, columns in the order of the first row (written atomically)."""
     path = Path(path)
-    with path.open("w", newline="") as fh:
+    with atomic_path(path) as tmp, tmp.open("w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=list(rows[0]) if rows else list(SUMMARY_KEYS))
         writer.writeheader()
         writer.writerows(rows)
@@ -221,12 +285,12 @@ def write_summary_csv(rows: Sequence[dict[str, object]], path: Path) -> Path:
 
 
 def write_trajectory(record: ClosedLoopRecord, path: Path) -> Path:
-    """The run sample by sample (:func:`trajectory_header`); positions are the output point's."""
+    """The run sample by sample (:func:`trajectory_header`), written atomically; positions are the output point's."""
     pos, head = position_error(record), heading_error(record)
     header = trajectory_header(record)
     pose = [*record.position_indices, record.heading_index]
     path = Path(path)
-    with path.open("w", newline="") as fh:
+    with atomic_path(path) as tmp, tmp.open("w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(header)
         for k in range(record.t.size):

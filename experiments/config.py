@@ -64,8 +64,10 @@ def load_scenarios(path: str | Path, known: Mapping[str, Scenario] | None = None
     Raises
     ------
     ConfigError
-        Unreadable file, bad TOML, unknown keys (the message lists the valid
-        ones), unknown base, or values the dataclasses reject.
+        Unreadable or non-UTF-8 file, bad TOML, unknown keys (the message lists
+        the valid ones), unknown base, values the dataclasses reject, or
+        ``reference_options`` the reference rejects (each scenario's reference
+        is built and evaluated at t = 0).
     """
     path = Path(path)
     data = read_toml(path, "scenario file")
@@ -80,7 +82,9 @@ def load_scenarios(path: str | Path, known: Mapping[str, Scenario] | None = None
         if name in SCENARIOS:
             raise ConfigError(f"{where}: the name is built in; choose another (base = {name!r} derives from it)")
         try:
-            out[name] = scenario_from_table(name, table, {**known, **out})
+            scenario = scenario_from_table(name, table, {**known, **out})
+            scenario.path()  # builds the reference and evaluates it at t = 0: bad reference_options fail here
+            out[name] = scenario
         except ConfigError as err:
             raise ConfigError(f"{where}: {err}") from None
         except (ValueError, TypeError) as err:
@@ -91,7 +95,8 @@ def load_scenarios(path: str | Path, known: Mapping[str, Scenario] | None = None
 def read_toml(path: Path, what: str, label: str = "") -> dict[str, Any]:
     """The parsed TOML file ``path``.
 
-    Raises a ConfigError "cannot read <what> <path>" or "<label><path> is not valid TOML".
+    Raises a ConfigError "cannot read <what> <path>" or "<label><path> is not valid TOML" (also for
+    a file that is not UTF-8 text, which TOML requires).
     """
     try:
         with Path(path).open("rb") as fh:
@@ -100,6 +105,9 @@ def read_toml(path: Path, what: str, label: str = "") -> dict[str, Any]:
         raise ConfigError(f"cannot read {what} {path}: {err}") from err
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{label}{path} is not valid TOML: {err}") from err
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{label}{path} is not valid TOML: it is not UTF-8 text (byte {err.object[err.start]:#04x} "
+                          f"at offset {err.start}: {err.reason})") from err
 
 
 def scenario_from_table(name: str, table: Mapping[str, Any], known: Mapping[str, Scenario]) -> Scenario:

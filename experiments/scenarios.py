@@ -226,7 +226,23 @@ class Scenario:
         if not isinstance(self.reference_options, dict):
             raise ValueError(f"Scenario.reference_options must be a dict of keyword arguments; "
                              f"got {self.reference_options!r}")
-        sample_count(self.duration, self.dt)  # validates both
+        if isinstance(self.reference, Reference):
+            if self.reference_options:
+                raise ValueError(f"Scenario.reference_options={self.reference_options!r} apply to a named "
+                                 "reference; this reference is a models.Reference, built already")
+        else:  # the names the reference takes (its values are checked by path(), which builds it)
+            parameters = inspect.signature(REFERENCES[self.reference]).parameters
+            if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()):
+                unknown = sorted(set(self.reference_options) - set(parameters))
+                if unknown:
+                    raise ValueError(f"Scenario.reference_options: unknown key(s) {unknown} for reference "
+                                     f"{self.reference!r}; valid: {', '.join(parameters)}")
+        for key in ("duration", "dt"):
+            value = getattr(self, key)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+                    or not (math.isfinite(value) and value > 0):
+                raise ValueError(f"Scenario.{key} must be a positive number of seconds; got {value!r}")
+        sample_count(self.duration, self.dt)  # at least one sample
         if self.robot not in ROBOTS:
             raise ValueError(f"Scenario.robot={self.robot!r}: expected one of {tuple(ROBOTS)}")
         kind = ROBOTS[self.robot]
@@ -283,11 +299,17 @@ class Scenario:
         """The reference as a :class:`models.Reference`."""
         if isinstance(self.reference, Reference):
             return self.reference
-        try:
-            return REFERENCES[self.reference](**self.reference_options)
-        except TypeError as err:
+        try:  # built and evaluated at t = 0, so that a bad value is an error here, not in a run
+            reference = REFERENCES[self.reference](**self.reference_options)
+            start = reference.sample([0.0])
+        except (TypeError, ValueError) as err:
             raise ValueError(f"reference_options {dict(self.reference_options)} do not fit "
                              f"reference {self.reference!r}: {err}") from err
+        if not np.all(np.isfinite(start)):
+            raise ValueError(f"reference_options {dict(self.reference_options)} do not fit reference "
+                             f"{self.reference!r}: at t = 0 its tangent kinematics {start[0]} are not all finite "
+                             "(does the path stand still there?)")
+        return reference
 
     def controller_model(self) -> Robot:
         """The model the controllers are built on."""
