@@ -77,7 +77,11 @@ class Reference:
         """Flat quantities at ``times`` (shape (len, 7)) with the heading unwrapped.
 
         The heading is made continuous along time from t = 0 (where it lies in
-        (-pi, pi]), whatever the order or spacing of ``times``.
+        (-pi, pi]), whatever the order or spacing of ``times``. Where the path's
+        speed is exactly zero (a cusp or a stop) the tangent is undefined: the
+        heading there is atan2(0, 0) = 0 plus the turns made so far, the turn
+        rate and its rate are NaN (:func:`models.sample_reference` refuses such
+        instants), and the heading on either side is unaffected.
         """
         times = check_times("times", times)
         flat = _eval_rows(self.flat, times)
@@ -104,17 +108,36 @@ class Reference:
         return wrapped + 2 * np.pi * np.round((guess - wrapped) / (2 * np.pi))
 
     def _unwrapped_grid(self, lo: float, hi: float) -> tuple[np.ndarray, np.ndarray]:
-        step = 0.01
+        """Grid on [lo, hi] and the heading unwrapped along it (equal to the wrapped one nearest t = 0).
+
+        The grid has steps of _HEADING_STEP s; an interval across which the heading moves by
+        _HEADING_JUMP rad or more is split in four, again and again, down to _HEADING_FINEST s. Only
+        those intervals are split: a jump that no refinement removes (the tangent flipping at a cusp,
+        where the speed is zero) costs a few dozen evaluations, not a grid of step _HEADING_FINEST
+        over all of [lo, hi].
+        """
+        grid = np.append(np.arange(lo, hi, _HEADING_STEP), hi)
+        heading = _eval_rows(self.flat, grid)[:, 2]
         while True:
-            grid = np.append(np.arange(lo, hi, step), hi)
-            heading = _eval_rows(self.flat, grid)[:, 2]
             jumps = np.angle(np.exp(1j * np.diff(heading)))
-            if jumps.size == 0 or np.abs(jumps).max() < 0.5 or step < 1e-5:
+            widths = np.diff(grid)
+            split = np.flatnonzero((np.abs(jumps) >= _HEADING_JUMP) & (widths >= _HEADING_FINEST))
+            if split.size == 0:
                 break
-            step /= 4
+            inner = (grid[split, None] + widths[split, None] * np.array([0.25, 0.5, 0.75])).ravel()
+            at = np.repeat(split + 1, 3)
+            grid = np.insert(grid, at, inner)
+            heading = np.insert(heading, at, _eval_rows(self.flat, inner)[:, 2])
         unwrapped = np.concatenate([[0.0], np.cumsum(jumps)]) + heading[0]
         i0 = int(np.argmin(np.abs(grid)))
         return grid, unwrapped - (unwrapped[i0] - heading[i0])
+
+
+#: Heading unwrapping (:meth:`Reference.sample`): step of the grid in s, the largest heading change
+#: accepted across one of its intervals in rad, and the narrowest interval it splits in s.
+_HEADING_STEP = 0.01
+_HEADING_JUMP = 0.5
+_HEADING_FINEST = 1e-5
 
 
 def reference_from_expression(
