@@ -12,7 +12,7 @@ import numpy as np
 
 from models.robot import Robot
 
-from .plots import colour
+from .plots import colour, draw_obstacles
 from .runner import ClosedLoopRecord
 
 
@@ -86,6 +86,10 @@ def animate_run(record: ClosedLoopRecord, model: Robot, path: Path, frames: int 
     ax.grid(alpha=0.3)
     fig.subplots_adjust(left=0.14, right=0.97, top=0.94, bottom=0.2)
     title = ax.set_title("")
+    static = [ob for ob in record.obstacles if not callable(getattr(ob, "center", None))]
+    moving = [ob for ob in record.obstacles if callable(getattr(ob, "center", None))]
+    draw_obstacles(ax, static)
+    drawn: list = []
     predictions = record.predictions
     has_predictions = predictions is not None and predictions[0].shape[0] > 1
     to_axle = model.output_from_state
@@ -102,6 +106,9 @@ def animate_run(record: ClosedLoopRecord, model: Robot, path: Path, frames: int 
             xp = predictions[k]
             xy = np.asarray(to_axle.map(xp.shape[0])(xp.T)).T[:, :2]
             pred.set_data(xy[:, 0], xy[:, 1])
+        for artist in drawn:
+            artist.remove()
+        drawn[:] = draw_obstacles(ax, moving, t=float(record.t[k]))
         title.set_text(f"{record.scenario} / {record.controller}: t = {record.t[k]:5.2f} s")
         return body, heading, trail, pred, target, *wheels, title
 

@@ -22,6 +22,15 @@ from .runner import ClosedLoopRecord
 #: Relative tolerance on the torque bound: solvers may overshoot a bound by
 #: their own tolerance (IPOPT relaxes bounds by 1e-8 relative).
 BOUND_TOLERANCE = 1e-6
+#: A sample is a collision when the clearance to an obstacle is below -COLLISION_TOLERANCE (m): the
+#: constraints are soft with an exact penalty, which the solvers meet to about 1e-9 m.
+COLLISION_TOLERANCE = 1e-6
+#: The obstacle window of the error metric: from OBSTACLE_LEAD (s) before the first sample where the
+#: reference comes within OBSTACLE_MARGIN (m) of touching an obstacle (an MPC sees it a horizon ahead)
+#: to OBSTACLE_RECOVERY (s) after the last.
+OBSTACLE_MARGIN = 0.1
+OBSTACLE_LEAD = 1.0
+OBSTACLE_RECOVERY = 3.0
 
 
 @dataclass(frozen=True)
@@ -63,6 +72,13 @@ class Metrics:
         Wall-clock time of the estimator's updates (NaN: no estimator).
     skipped_measurements : int
         Measurements the estimator skipped (not finite).
+    min_clearance_m : float
+        Smallest distance of the robot's edge to an obstacle's edge or a wall (NaN: no obstacles).
+    collisions : int
+        Samples with a clearance below -:data:`COLLISION_TOLERANCE`.
+    rms_position_error_outside_obstacles_m : float
+        RMS position error for t_k >= 2 s outside the obstacles' windows (:func:`obstacle_window`;
+        NaN: no obstacles).
     """
 
     rms_position_error_m: float
@@ -88,6 +104,9 @@ class Metrics:
     estimator_time_p95_ms: float = float("nan")
     estimator_time_max_ms: float = float("nan")
     skipped_measurements: int = 0
+    min_clearance_m: float = float("nan")
+    collisions: int = 0
+    rms_position_error_outside_obstacles_m: float = float("nan")
 
     def as_dict(self) -> dict[str, float | int]:
         """The metrics as a plain dict (JSON-ready)."""
@@ -127,6 +146,8 @@ def compute_metrics(record: ClosedLoopRecord, settle_time: float = 2.0) -> Metri
                       "estimator_time_p95_ms": float(np.percentile(est_ms, 95)),
                       "estimator_time_max_ms": float(est_ms.max()),
                       "skipped_measurements": int(np.count_nonzero(np.asarray(record.estimate_skipped)))}
+    if record.obstacles:
+        estimation.update(_obstacle_metrics(record, pos, late))
     return Metrics(
         rms_position_error_m=_rms(pos),
         max_position_error_m=float(pos.max()),
@@ -148,6 +169,32 @@ def compute_metrics(record: ClosedLoopRecord, settle_time: float = 2.0) -> Metri
         steps=record.steps,
         **estimation,  # type: ignore[arg-type]
     )
+
+
+def clearance(record: ClosedLoopRecord) -> np.ndarray:
+    """(K + 1,) smallest clearance in m to the record's obstacles at each sample (inf: none)."""
+    out = np.full(record.t.size, np.inf)
+    for obstacle in record.obstacles:
+        out = np.minimum(out, obstacle.clearance(record.positions, record.t))
+    return out
+
+
+def obstacle_window(record: ClosedLoopRecord) -> np.ndarray:
+    """(K + 1,) True inside an obstacle's window (:data:`OBSTACLE_LEAD`, :data:`OBSTACLE_MARGIN`,
+    :data:`OBSTACLE_RECOVERY`)."""
+    window = np.zeros(record.t.size, dtype=bool)
+    for obstacle in record.obstacles:
+        near = np.flatnonzero(obstacle.clearance(record.reference_positions, record.t) < OBSTACLE_MARGIN)
+        if near.size:
+            window |= (record.t >= record.t[near[0]] - OBSTACLE_LEAD) & \
+                (record.t <= record.t[near[-1]] + OBSTACLE_RECOVERY)
+    return window
+
+
+def _obstacle_metrics(record: ClosedLoopRecord, pos: np.ndarray, late: np.ndarray) -> dict[str, float | int]:
+    c = clearance(record)
+    return {"min_clearance_m": float(c.min()), "collisions": int(np.count_nonzero(c < -COLLISION_TOLERANCE)),
+            "rms_position_error_outside_obstacles_m": _rms(pos[late & ~obstacle_window(record)])}
 
 
 def _state_limits(record: ClosedLoopRecord) -> tuple[int, float]:

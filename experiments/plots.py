@@ -38,6 +38,43 @@ def _title(records: Sequence[ClosedLoopRecord], what: str) -> str:
     return f"{what}: {', '.join(scenarios)}" if scenarios else what
 
 
+def draw_obstacles(ax, obstacles: Sequence, t: float | None = None, times: np.ndarray | None = None) -> list:
+    """Draw ``obstacles`` (``mpc.CircleObstacle``, ``mpc.HalfPlane``) on ``ax``; the artists drawn.
+
+    A disc is filled grey with its radius grown by the robot's radius dashed; a moving one is
+    drawn at time ``t`` (default: its start) with its centre's path over ``times``. A wall is a
+    solid line, the line the robot's output point must stay behind dashed.
+    """
+    from matplotlib.patches import Circle
+
+    artists: list = []
+    for i, ob in enumerate(obstacles):
+        label = "obstacle" if i == 0 else None
+        if hasattr(ob, "radius"):
+            centre = ob.center_at([0.0 if t is None else t])[0]
+            artists.append(ax.add_patch(Circle(centre, ob.radius, color="0.55", alpha=0.8, zorder=4, label=label)))
+            if ob.robot_radius > 0:
+                artists.append(ax.add_patch(Circle(centre, ob.radius + ob.robot_radius, fill=False, ls="--",
+                                                   color="0.35", lw=0.9, zorder=4,
+                                                   label="+ robot radius" if i == 0 else None)))
+            if callable(ob.center) and times is not None:
+                track = ob.center_at(times)
+                artists += ax.plot(track[:, 0], track[:, 1], ":", color="0.35", lw=0.8)
+        else:
+            n, b = np.asarray(ob.normal), ob.offset
+            lo, hi = ax.get_xlim(), ax.get_ylim()
+            span = np.linspace(-10, 10, 2)
+            base = n * b
+            direction = np.array([-n[1], n[0]])
+            for shift, style in ((0.0, "-"), (ob.robot_radius, "--")):
+                line = (base - shift * n)[None, :] + span[:, None] * direction[None, :]
+                artists += ax.plot(line[:, 0], line[:, 1], style, color="0.3", lw=1.2 if shift == 0 else 0.8,
+                                   label=("wall" if i == 0 else None) if shift == 0 else None)
+            ax.set_xlim(lo)
+            ax.set_ylim(hi)
+    return artists
+
+
 def plot_paths(records: Sequence[ClosedLoopRecord], path: Path, output_name: str = "Axle-midpoint") -> Path:
     """Output-point paths of ``records`` over the (dashed) reference of the first.
 
@@ -60,6 +97,7 @@ def plot_paths(records: Sequence[ClosedLoopRecord], path: Path, output_name: str
     ax.plot(*ref[0, :2], "kx", ms=7, label="reference start")
     ax.set(xlabel="x [m]", ylabel="y [m]", xlim=(lo[0], hi[0]), ylim=(lo[1], hi[1]), aspect="equal",
            title=_title(records, f"{output_name} path (dots: start)"))
+    draw_obstacles(ax, records[0].obstacles, times=records[0].t)
     ax.legend(loc="best", fontsize=8)
     ax.grid(alpha=0.3)
     return _save(fig, path)

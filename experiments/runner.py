@@ -148,6 +148,9 @@ class ClosedLoopRecord:
         Samples whose measurement the estimator skipped (not finite).
     estimator_time : ndarray (K,) or None
         Wall-clock seconds of each estimator update.
+    obstacles : tuple
+        The controller's constraints that have a clearance (``mpc.CircleObstacle``,
+        ``mpc.HalfPlane``: ``config.constraints``), for the metrics and the figures.
     u_command : ndarray (K, nu)
         Inputs returned by the controller (N m).
     u_applied : ndarray (K, nu)
@@ -223,6 +226,7 @@ class ClosedLoopRecord:
     estimate_std: np.ndarray | None = None
     estimate_skipped: np.ndarray | None = None
     estimator_time: np.ndarray | None = None
+    obstacles: tuple = ()
 
     @property
     def positions(self) -> np.ndarray:
@@ -481,6 +485,8 @@ def run_closed_loop(
         input_labels=plant_model.input_labels, state_labels=plant_model.state_labels,
         state_lower=plant_model.state_lower, state_upper=plant_model.state_upper,
         output_name=plant_model.output_name, measurement_labels=meas.labels, sensor=meas.name, **estimated,
+        obstacles=tuple(c for c in getattr(getattr(controller, "config", None), "constraints", ())
+                        if hasattr(c, "clearance")),
     )
     for value in vars(record).values():
         if isinstance(value, np.ndarray):

@@ -19,6 +19,9 @@ and the seed. The built-in ones (:data:`SCENARIOS`), for the differential drive:
   run without one it says so), offset start;
 - ``saturation``: actuator limit 1.0e-3 N m (below the peak feedforward of
   1.26e-3 N m); the controllers get the same bound; offset start;
+- ``obstacle``: a disc of 5 cm radius, grown by a robot radius of 5 cm, its
+  centre 3 cm beside the path at t = 8 s: every MPC goes around it and
+  rejoins the reference; offset start;
 
 and for the car (``robot="car"``):
 
@@ -46,7 +49,7 @@ from __future__ import annotations
 
 import inspect
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Callable
 
 import numpy as np
@@ -55,10 +58,10 @@ from models.car import CarParams, car_like
 from models.diffdrive import COORDINATES, DiffDriveParams, diff_drive
 from models.feedforward import sample_reference
 from models.integrate import PLANT_METHODS
-from models.reference import REFERENCES, Reference
+from models.reference import REFERENCES, Reference, figure_eight
 from models.robot import Robot, torque_limits
 from models.sensors import FullStateSensor, PoseSensor, Sensor, WheelEncoders, combine
-from mpc import Controller, MPCConfig
+from mpc import CircleObstacle, Controller, HalfPlane, MPCConfig
 from mpc.estimation import ExtendedKalmanFilter, MovingHorizonEstimator
 from mpc.registry import CONTROLLERS as REGISTRY
 from mpc.registry import make_controller
@@ -182,6 +185,12 @@ class Scenario:
     compare_estimators : tuple of str
         Estimators the default comparison runs the MPCs with besides
         ``estimator`` (rows ``nmpc+ekf``).
+    obstacles : tuple
+        Obstacles and walls every MPC must respect (``mpc.CircleObstacle``,
+        ``mpc.HalfPlane``, or their keyword arguments as dicts: ``center``,
+        ``radius``, ``robot_radius`` for a disc; ``normal``, ``offset``,
+        ``robot_radius`` for a wall); added to the controllers'
+        ``MPCConfig.constraints`` and scored by the metrics.
     seed : int
     mpc : MPCConfig or None
         The controllers' configuration (None: ``MPCConfig(dt=dt)`` with
@@ -212,6 +221,7 @@ class Scenario:
     estimator: str = "none"
     estimator_options: dict[str, Any] = field(default_factory=dict)
     compare_estimators: tuple[str, ...] = ()
+    obstacles: tuple = ()
     seed: int = 0
     mpc: MPCConfig | None = None
 
@@ -280,6 +290,7 @@ class Scenario:
         if isinstance(self.compare_estimators, str):
             raise ValueError(f"Scenario.compare_estimators must be a list of names; got {self.compare_estimators!r}")
         object.__setattr__(self, "compare_estimators", tuple(self.compare_estimators))
+        object.__setattr__(self, "obstacles", tuple(_obstacle(o) for o in self.obstacles))
         for name in (self.estimator, *self.compare_estimators):
             if name not in ESTIMATORS:
                 raise ValueError(f"Scenario estimator {name!r}: expected one of {ESTIMATORS}")
@@ -320,12 +331,16 @@ class Scenario:
         return ROBOTS[self.robot].build(self.model if self.plant is None else self.plant, self.coordinates)
 
     def mpc_config(self) -> MPCConfig:
-        """The controllers' configuration."""
+        """The controllers' configuration (with the scenario's obstacles among its constraints)."""
         if self.mpc is not None:
-            return self.mpc
-        if np.all(np.isfinite(self.torque_limit)):
-            return MPCConfig(dt=self.dt, torque_limit=self.torque_limit)
-        return MPCConfig(dt=self.dt)
+            config = self.mpc
+        elif np.all(np.isfinite(self.torque_limit)):
+            config = MPCConfig(dt=self.dt, torque_limit=self.torque_limit)
+        else:
+            config = MPCConfig(dt=self.dt)
+        if self.obstacles:
+            config = replace(config, constraints=(*config.constraints, *self.obstacles))
+        return config
 
     def steps(self, duration: float | None = None) -> int:
         """Number of samples for ``duration`` (default: the scenario's)."""
@@ -379,6 +394,31 @@ class Scenario:
                    integrator_steps=config.integrator_steps, **options)
 
 
+def _obstacle(value: Any) -> CircleObstacle | HalfPlane:
+    """An obstacle from an object or the keyword arguments of one (a TOML table)."""
+    if isinstance(value, (CircleObstacle, HalfPlane)):
+        return value
+    if isinstance(value, dict):
+        kind = CircleObstacle if "center" in value else HalfPlane if "normal" in value else None
+        if kind is None:
+            raise ValueError(f"Scenario.obstacles: {value!r} is neither a disc (center, radius, robot_radius) nor "
+                             "a wall (normal, offset, robot_radius)")
+        try:
+            return kind(**value)
+        except TypeError as err:
+            raise ValueError(f"Scenario.obstacles: {value!r}: {err}") from None
+    raise ValueError(f"Scenario.obstacles must hold mpc.CircleObstacle / mpc.HalfPlane or their keyword "
+                     f"arguments; got {value!r}")
+
+
+def disc_beside_the_path(reference: Reference, t: float, lateral: float, radius: float,
+                         robot_radius: float) -> CircleObstacle:
+    """A disc whose centre is ``lateral`` m to the left of the reference's point at ``t`` (its tangent's normal)."""
+    s = reference.sample([t])[0]
+    centre = s[:2] + lateral * np.array([-np.sin(s[2]), np.cos(s[2])])
+    return CircleObstacle(center=(float(centre[0]), float(centre[1])), radius=radius, robot_radius=robot_radius)
+
+
 def _floats(name: str, value: Any, n: int) -> tuple[float, ...]:
     arr = np.asarray(value, dtype=float) if not isinstance(value, str) else np.array([])
     if arr.shape != (n,) or not np.all(np.isfinite(arr)):
@@ -408,6 +448,9 @@ SCENARIOS: dict[str, Scenario] = {
                  estimator="ekf", compare_estimators=("mhe",), estimator_options=EXACT_MODEL),
         Scenario("saturation", "torque limit 1.0e-3 N m (peak feedforward 1.26e-3 N m); offset start",
                  initial_offset=OFFSET, torque_limit=1.0e-3),
+        Scenario("obstacle", "a disc of 5 cm (plus 5 cm of robot radius) 3 cm beside the path at t = 8 s; "
+                 "offset start", initial_offset=OFFSET,
+                 obstacles=(disc_beside_the_path(figure_eight(), 8.0, 0.03, 0.05, 0.05),)),
         Scenario("car_nominal", "car: plant = model, start on the reference", robot="car"),
         Scenario("car_offset", "car: rear-axle pose offset by (+0.05 m, -0.05 m, +0.2 rad)", robot="car",
                  initial_offset=OFFSET),

@@ -7,6 +7,7 @@ backends behind it; :mod:`mpc.registry` builds any of them by name.
 """
 
 from .base import Controller, MPCConfig, SolverFailure, Status, StepResult
+from .constraints import CircleObstacle, HalfPlane, PathConstraint
 from .controller import Backend, MPCController, Outcome
 from .estimation import Estimate, ExtendedKalmanFilter, MovingHorizonEstimator, NoiseSettings, default_noise
 from .linear import OSQP_OPTIONS, LinearMPC
@@ -23,9 +24,11 @@ __all__ = [
     "SOLVER_OPTIONS",
     "VARIANTS",
     "Backend",
+    "CircleObstacle",
     "Controller",
     "Estimate",
     "ExtendedKalmanFilter",
+    "HalfPlane",
     "LinearMPC",
     "MPCConfig",
     "MPCController",
@@ -36,6 +39,7 @@ __all__ = [
     "Option",
     "OptionTable",
     "Outcome",
+    "PathConstraint",
     "SolverFailure",
     "Status",
     "StepResult",

@@ -23,6 +23,8 @@ from models.feedforward import FEEDFORWARD_MODES, ZOH_RULES
 from models.integrate import METHODS, check_vector
 from models.robot import Robot, check_controlled, square_weight, torque_limits
 
+from .constraints import CONSTRAINT_TYPES
+
 
 class Status(enum.Enum):
     """What the controller did on a step."""
@@ -154,6 +156,10 @@ class MPCConfig:
         book's torque sampled at t.
     reference_mode : {"exact", "book"}
         How the reference state is formed (models.feedforward).
+    constraints : tuple
+        General constraints h(x, u, t) <= 0 (:mod:`mpc.constraints`: ``PathConstraint``,
+        ``CircleObstacle``, ``HalfPlane``) on every predicted state, soft with the exact
+        penalty ``soft_penalty``.
     """
 
     horizon: int = 20
@@ -171,6 +177,7 @@ class MPCConfig:
     feedforward: bool = True
     feedforward_rule: str = "midpoint"
     reference_mode: str = "exact"
+    constraints: tuple = ()
 
     def __post_init__(self) -> None:
         if isinstance(self.horizon, bool) or not isinstance(self.horizon, (int, np.integer)) or self.horizon < 1:
@@ -214,6 +221,18 @@ class MPCConfig:
             raise ValueError(f"MPCConfig.feedforward_rule={self.feedforward_rule!r}: expected one of {ZOH_RULES}")
         if self.reference_mode not in FEEDFORWARD_MODES:
             raise ValueError(f"MPCConfig.reference_mode={self.reference_mode!r}: expected one of {FEEDFORWARD_MODES}")
+        if isinstance(self.constraints, CONSTRAINT_TYPES):
+            object.__setattr__(self, "constraints", (self.constraints,))
+        try:
+            constraints = tuple(self.constraints)
+        except TypeError:
+            raise ValueError(f"MPCConfig.constraints must be a sequence of constraints; got {self.constraints!r}") \
+                from None
+        for c in constraints:
+            if not isinstance(c, CONSTRAINT_TYPES):
+                raise ValueError(f"MPCConfig.constraints: {c!r} is not a PathConstraint, CircleObstacle or "
+                                 "HalfPlane (mpc.constraints)")
+        object.__setattr__(self, "constraints", constraints)
 
     def resolved(self, model: Robot) -> MPCConfig:
         """This configuration for ``model``: sizes checked, defaults taken from the robot.

@@ -69,9 +69,10 @@ OSQP_OPTIONS = OptionTable(
                                  "choice (osqp 1.x: 4 x check_termination)", target="adaptive_rho_interval"),
     scaling=Option(int, 2, "Ruiz equilibration passes at set-up and on every matrix update (>= 1)",
                    target="scaling", minimum=1),
-    max_linearisation_error=Option(float, 10.0, "largest one-step error of the LTV prediction against the "
-                                   "model's, in units of the state scale (state_scale), before a step is a "
-                                   "failure (the state has left the linearisation's region)"),
+    max_linearisation_error=Option(float, 10.0, "largest error of the first step's expansion along the "
+                                   "reference against the model's own step from the measured state, in units of "
+                                   "the state scale (state_scale), before a step is a failure (the state has left "
+                                   "the linearisation's region)"),
     max_state_error=Option(float, 300.0, "largest error of the measured state against the reference, in units "
                            "of the state scale, before a step is a failure (diff drive: 0.48 m, 27 m/s)"),
 )
@@ -156,18 +157,22 @@ class OSQPBackend(Backend):
         # one row per finite side: (state i, slack j, side), side -1: x_i + slack_j >= lo_i, +1: x_i - slack_j <= hi_i
         self._soft_rows = [(i, j, side) for j, i in enumerate(self._soft_idx)
                            for side, b in ((-1, lo[i]), (1, hi[i])) if np.isfinite(b)]
-        N, ns = c.horizon, len(self._soft_idx)
-        self._ns = ns
-        self._sv = nx + nu + ns                        # variables per stage
+        N, ns, mc = c.horizon, len(self._soft_idx), pr.n_constraints
+        self._ns, self._mc = ns, mc
+        self._sv = nx + nu + ns + mc                   # variables per stage (general constraints' slacks last)
         self._nw = N * self._sv + nx
         self._has_torque = bool(np.any(np.isfinite(pr.torque_limit)))
         self._has_wheel = math.isfinite(c.wheel_speed_limit) and pr.wheel_matrix is not None
-        # rows per stage: dynamics, torque bounds, wheel speeds of x_{k+1}, soft bounds, slack >= 0
-        self._rps = nx + nu * self._has_torque + nu * self._has_wheel + len(self._soft_rows) + ns
+        # rows per stage: dynamics, torque bounds, wheel speeds of x_{k+1}, soft bounds, slack >= 0, general
+        # constraints (stage k >= 1: on x_k, u_k; stage 0's rows: on the terminal state), their slacks >= 0
+        self._rps = nx + nu * self._has_torque + nu * self._has_wheel + len(self._soft_rows) + ns + 2 * mc
         self._nrows = nx + N * self._rps
         k = np.arange(N)[:, None]
         self._xi = np.vstack([k * self._sv + np.arange(nx), N * self._sv + np.arange(nx)])  # (N+1, nx)
         self._si = k * self._sv + nx + np.arange(nu)                                        # (N, nu)
+        self._gi = k * self._sv + nx + nu + ns + np.arange(mc)                              # (N, mc) slacks
+        # the general rows of each stage (N, mc) in the row vector
+        self._g_rows = nx + k * self._rps + (self._rps - 2 * mc) + np.arange(mc)
         first = nx + nu * self._has_torque + nu * self._has_wheel
         self._ds_rows = nx + k * self._rps + nx + np.arange(nu) if self._has_torque else None
         angle_rows = [(first + r, i) for r, (i, _, _) in enumerate(self._soft_rows) if i in pr.angle_indices]
@@ -179,6 +184,7 @@ class OSQPBackend(Backend):
         # feasible QPs as primal infeasible as soon as a slack is needed; with the state's own unit D_i
         # the loop needs about three times more ADMM iterations.)
         self._slack_unit = np.full(ns, 1.0 / math.sqrt(2.0 * c.soft_penalty))
+        self._g_unit = 1.0 / math.sqrt(2.0 * c.soft_penalty)  # the general constraints' slacks (their rows in m)
         # soft bounds on angles: rows moved into the unwrapped branch of the reference every step
         self._angle_rows = nx + k * self._rps + np.array([r for r, _ in angle_rows]) if angle_rows else None
         self._angle_row_states = np.array([i for _, i in angle_rows], dtype=int)
@@ -215,6 +221,9 @@ class OSQPBackend(Backend):
             hi_parts.append(np.inf if side < 0 else b)
         lo_parts.append(ca.DM.zeros(self._ns))
         hi_parts.append(ca.DM.inf(self._ns))
+        if self._mc:  # general rows (upper bound set every step from the linearisation) and their slacks >= 0
+            lo_parts += [-ca.DM.inf(self._mc), ca.DM.zeros(self._mc)]
+            hi_parts += [ca.DM.zeros(self._mc), ca.DM.inf(self._mc)]
         lo, hi = (ca.fmin(ca.fmax(ca.vertcat(*b), -_INFTY), _INFTY) for b in (lo_parts, hi_parts))  # OSQP's infinity
         angles = [int(i) for i in pr.angle_indices]
         dh = wrap_angle(xr_next[angles] - xr[angles])  # angle increments (the reference is unwrapped)
@@ -258,7 +267,21 @@ class OSQPBackend(Backend):
         y0 = ca.vertcat(y_prev[nx:2 * nx], y_prev[nx + rps:], -ca.mtimes(P_end, z_end), ca.SX.zeros(rps - nx))
         tail = ca.Function("lmpc_tail", [t, w_prev, y_prev], [new, term, w0, y0])
         self._window, self._tail = Buffered(window), Buffered(tail)
-        self._one_step = Buffered(pr.F)  # the model's own prediction, for the divergence check
+        # divergence check: the model's first step from the measured state against its expansion at the reference
+        xm, vm, xr0, uf0 = (ca.SX.sym(n, m) for n, m in (("x", nx), ("v", nu), ("x_ref", nx), ("u_ff", nu)))
+        A0, B0 = pr.jacobians(xr0, uf0)
+        expansion = pr.F(xr0, uf0) + ca.mtimes(A0, xm - xr0) + ca.mtimes(B0, vm - uf0)
+        self._linearisation_error = Buffered(ca.Function(
+            "linearisation_error", [xm, vm, xr0, uf0], [(pr.F(xm, vm) - expansion) / ca.DM(D)]))
+        self._constraint_lin = None
+        if self._mc:  # h and its Jacobians at the N points of the shifted plan, scaled to the QP's units
+            xs, us_, ts = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("t")
+            assert pr.path_constraints is not None  # n_constraints > 0
+            h = pr.path_constraints(xs, us_, ts)
+            lin = ca.Function("constraint_lin", [xs, us_, ts],
+                              [h, ca.densify(ca.jacobian(h, xs) * ca.DM(D[None, :])),
+                               ca.densify(ca.jacobian(h, us_) * ca.DM(pr.u_scale[None, :]))])
+            self._constraint_lin = Buffered(lin.map(N))
 
     def _build_qp(self) -> None:
         """Sparsity, constant values and update index maps of the QP; OSQP set up once."""
@@ -266,12 +289,14 @@ class OSQPBackend(Backend):
         pr, c, N = self.problem, self.config, self.config.horizon
         D, sv, rps = self.scale, self._sv, self._rps
         rows, cols, vals, src = [], [], [], []   # src: -1 constant, else flat index into the stage data (N, nstage)
+        jsrc: list[int] = []                     # -1, else flat index into the constraint Jacobians (N, mc, nx + nu)
 
-        def put(r: int, col: int, v: float, s: int = -1) -> None:
+        def put(r: int, col: int, v: float, s: int = -1, j: int = -1) -> None:
             rows.append(r)
             cols.append(col)
             vals.append(v)
             src.append(s)
+            jsrc.append(j)
 
         for i in range(nx):
             put(i, i, 1.0)                            # z_0 = z_measured
@@ -304,7 +329,21 @@ class OSQPBackend(Backend):
                 r += 1
             for j in range(self._ns):
                 put(r + j, ek + j, 1.0)
+            r += self._ns
+            mc = self._mc
+            if mc:  # stage k >= 1: h(x_k, u_k); stage 0: the terminal state (z_N, ds_{N-1})
+                zc, dsc = (zk, dsk) if k > 0 else (N * sv, (N - 1) * sv + nx)
+                for i in range(mc):
+                    for j in range(nx):
+                        put(r + i, zc + j, 0.0, j=(k * mc + i) * (nx + nu) + j)
+                    for j in range(nu):
+                        put(r + i, dsc + j, 0.0, j=(k * mc + i) * (nx + nu) + nx + j)
+                    put(r + i, self._gi[k, i], -self._g_unit)
+                    put(r + mc + i, self._gi[k, i], 1.0)
         A_csc, perm = _csc_with_permutation(rows, cols, (self._nrows, self._nw))
+        jsrc_arr = np.asarray(jsrc)[perm]
+        self._jx_pos = np.flatnonzero(jsrc_arr >= 0)
+        self._jx_src = jsrc_arr[self._jx_pos]
         src = np.asarray(src)[perm]
         self._Ax = np.asarray(vals, float)[perm]
         self._ax_pos = np.flatnonzero(src >= 0)
@@ -334,6 +373,11 @@ class OSQPBackend(Backend):
                 pcol.append(ek + j)
                 pval.append(2 * c.soft_penalty * unit ** 2)
                 q[ek + j] = c.soft_penalty * unit
+            for j in self._gi[k]:                    # the same for the general constraints' slacks
+                prow.append(int(j))
+                pcol.append(int(j))
+                pval.append(2 * c.soft_penalty * self._g_unit ** 2)
+                q[int(j)] = c.soft_penalty * self._g_unit
         n_term = len(self._triu[0])
         for i, j in zip(*self._triu):
             prow.append(N * sv + i)
@@ -438,6 +482,9 @@ class OSQPBackend(Backend):
             w0, y0 = self._cold_guess()
         w0[:nx] = z0
         guess = (w0, y0)
+        if self._constraint_lin is not None and not self._linearise_constraints(t, w0, X_ref):
+            return Outcome(Status.FAILED_FALLBACK, 0, "non-finite constraint linearisation at the shifted plan",
+                           math.nan, guess, guess, shift)
         error = self._qp.update(self._l, self._u, self._Ax, None if self._fixed_P else self._Px)
         if error:
             self._setup_osqp()
@@ -450,8 +497,7 @@ class OSQPBackend(Backend):
         status = self._classify(message, w)
         if status.ok:  # divergence checks: the state against the reference, the LTV model's first step
             v0 = self._u_ff[0] + w[self._si[0]] * self.problem.u_scale
-            x1 = self._one_step(x_al, v0)[0]
-            off = float(np.max(np.abs(x1 - X_ref[1] - w[self._xi[1]] * self.scale) / self.scale))
+            off = float(np.abs(self._linearisation_error(x_al, v0, X_ref[0], self._u_ff[0])[0]).max())
             far = float(np.abs(z0).max())
             if not far <= self.values["max_state_error"]:
                 status = Status.FAILED_FALLBACK
@@ -464,6 +510,34 @@ class OSQPBackend(Backend):
                            f"prediction is {off:.3g} state-scale units off the model's "
                            f"(max_linearisation_error {self.values['max_linearisation_error']:g})")
         return Outcome(status, int(info.iter), message, float(info.obj_val) + cost0, (w, y), guess, shift)
+
+    def _linearise_constraints(self, t: float, w0: np.ndarray, X_ref: np.ndarray) -> bool:
+        """The general rows, linearised at the shifted plan w0 (the reference may run through an obstacle).
+
+        Row: J_x D z + J_u u_scale ds - unit e <= -h + J_x D z_bar + J_u u_scale ds_bar at the plan's
+        (z_bar, ds_bar): stage k >= 1 at (x_k, u_k, t + k dt), stage 0's rows at the terminal state
+        (x_N, u_{N-1}, t + N dt). False when the data are not finite (nothing is handed to OSQP).
+        """
+        N, nx, nu, mc = self.config.horizon, self._nx, self._nu, self._mc
+        Z, S = w0[self._xi], w0[self._si]                      # (N + 1, nx), (N, nu)
+        X = X_ref + Z * self.scale
+        U = self._u_ff + S * self.problem.u_scale
+        order = np.r_[N, 1:N]                                  # stage 0 holds the terminal rows
+        xs, zs = X[order], Z[order]
+        us, ss = U[np.r_[N - 1, 1:N]], S[np.r_[N - 1, 1:N]]
+        ts = t + self.config.dt * order
+        assert self._constraint_lin is not None  # built whenever there are general rows
+        h, Jx, Ju = self._constraint_lin(xs.ravel(), us.ravel(), ts)  # column-major (nx, N) blocks
+        h = h.reshape(N, mc)                                   # mapped outputs: column-major blocks
+        Jx = Jx.reshape(N, nx, mc).transpose(0, 2, 1)          # (N, mc, nx)
+        Ju = Ju.reshape(N, nu, mc).transpose(0, 2, 1)          # (N, mc, nu)
+        rhs = -h + np.einsum("kij,kj->ki", Jx, zs) + np.einsum("kij,kj->ki", Ju, ss)
+        J = np.concatenate([Jx, Ju], axis=2)
+        if not (np.isfinite(rhs).all() and np.isfinite(J).all()):
+            return False
+        self._Ax[self._jx_pos] = J.ravel()[self._jx_src]
+        self._u[self._g_rows] = np.minimum(rhs, _INFTY)
+        return True
 
     def keep(self, plan: Any) -> None:
         """Store the plan (and its multipliers) to shift on the next step."""

@@ -16,8 +16,10 @@ Its sizes are the model's (nx states, nu inputs).
   Gauss-Newton Hessian is exact for it; P is the Riccati solution of the
   linearisation at the horizon's end (``terminal_weight``);
 - constraints: |u_i| <= torque_limit_i, |wheel speeds| <= wheel_speed_limit
-  for robots with wheel speeds (linear in the state: ``wheel_matrix @ x``)
-  and soft state bounds (``soft_lower``, ``soft_upper``, ``soft_indices``).
+  for robots with wheel speeds (linear in the state: ``wheel_matrix @ x``),
+  soft state bounds (``soft_lower``, ``soft_upper``, ``soft_indices``) and
+  soft general constraints h(x, u, t) <= 0 (``path_constraints``,
+  ``n_constraints`` rows; :mod:`mpc.constraints`).
 
 Inputs are scaled: decision variables are s = u / u_scale with
 u_scale_i = torque_limit_i (or input i's peak feedforward when unbounded),
@@ -35,6 +37,7 @@ from models.reference import Reference
 from models.robot import Robot, check_controlled
 
 from .base import MPCConfig
+from .constraints import stacked
 
 TWO_PI = 2.0 * np.pi
 #: Spacing in s of the table of terminal weights along a reference.
@@ -141,6 +144,8 @@ class TrackingProblem:
                              f"lower {self.soft_lower}, upper {self.soft_upper}")
         self.soft_indices = [i for i in range(nx)
                              if np.isfinite(self.soft_lower[i]) or np.isfinite(self.soft_upper[i])]
+        # General constraints h(x, u, t) <= 0 (mpc.constraints), all rows in one Function (None: none).
+        self.path_constraints, self.n_constraints = stacked(config.constraints, model)
 
         # Weights. Terminal: see _terminal_factor.
         self.Q, self.R = np.asarray(config.Q), np.asarray(config.R)

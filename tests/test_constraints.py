@@ -1,0 +1,125 @@
+"""General constraints h(x, u, t) <= 0: the specs against closed forms, and every MPC going around a disc."""
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from experiments.runner import run_closed_loop
+from models import diff_drive, figure_eight
+from mpc import LinearMPC, MPCConfig, NonlinearMPC
+from mpc.constraints import CircleObstacle, HalfPlane, PathConstraint
+
+MODEL, REF = diff_drive(), figure_eight()
+DT = 0.033
+
+
+def axle(x):
+    return np.asarray(MODEL.axle_from_state(x)).ravel()[:2]
+
+
+def test_circle_obstacle_is_its_radius_minus_the_distance_of_the_output_point():
+    obstacle = CircleObstacle(center=(1.0, 0.5), radius=0.05, robot_radius=0.02)
+    x = np.array([1.1, 0.6, 0.7, 0.2, 0.1])  # mass-centre coordinates: the axle midpoint is elsewhere
+    h = float(obstacle.on(MODEL)(x, np.zeros(2), 0.0))
+    # (the distance is smoothed, sqrt(d^2 + 1e-12): 1e-11 at d = 6 cm)
+    assert h == pytest.approx(0.07 - np.hypot(*(axle(x) - [1.0, 0.5])), abs=1e-10)
+    assert obstacle.clearance(axle(x)[None, :], [0.0])[0] == pytest.approx(-h, abs=1e-10)
+
+
+def test_a_moving_obstacle_follows_its_centre_function():
+    obstacle = CircleObstacle(center=lambda t: (1.0 + 0.1 * t, 0.5), radius=0.05)
+    x = np.array([1.3, 0.5, 0.0, 0.0, 0.0])
+    for t in (0.0, 2.0, 3.0):
+        h = float(obstacle.on(MODEL)(x, np.zeros(2), t))
+        assert h == pytest.approx(0.05 - np.hypot(*(axle(x) - [1.0 + 0.1 * t, 0.5])), abs=1e-10)
+    np.testing.assert_allclose(obstacle.center_at([0.0, 2.0]), [[1.0, 0.5], [1.2, 0.5]])
+
+
+def test_half_plane_is_the_signed_distance_to_the_wall():
+    wall = HalfPlane(normal=(0.0, 2.0), offset=3.0, robot_radius=0.1)  # y <= 1.5 - 0.1
+    x = np.array([1.0, 1.2, 0.0, 0.0, 0.0])
+    h = float(wall.on(MODEL)(x, np.zeros(2), 0.0))
+    assert h == pytest.approx(axle(x)[1] - 1.5 + 0.1, abs=1e-12)
+    assert wall.clearance(axle(x)[None, :], [0.0])[0] == pytest.approx(-h, abs=1e-12)
+
+
+def test_a_path_constraint_takes_any_expression_and_bad_specs_are_refused():
+    fast = PathConstraint(lambda x, u, t: ca.vertcat(x[3] - 0.25, u[0] - u[1]), name="speed")
+    assert fast.on(MODEL).numel_out(0) == 2
+    with pytest.raises(ValueError, match="no rows"):
+        PathConstraint(lambda x, u, t: ca.SX(0, 1)).on(MODEL)
+    with pytest.raises(ValueError, match="other than"):
+        PathConstraint(lambda x, u, t: x[0] - ca.SX.sym("q")).on(MODEL)
+    with pytest.raises(TypeError, match="callable"):
+        PathConstraint(3.0)
+    with pytest.raises(ValueError, match="radius must be a positive"):
+        CircleObstacle((0.0, 0.0), radius=0.0)
+    with pytest.raises(ValueError, match="center must be two finite"):
+        CircleObstacle((0.0, np.nan), radius=0.1)
+    with pytest.raises(ValueError, match="not both zero"):
+        HalfPlane((0.0, 0.0), 1.0)
+    with pytest.raises(ValueError, match="is not a PathConstraint"):
+        MPCConfig(constraints=("wall",))
+    assert MPCConfig(constraints=CircleObstacle((0.0, 0.0), 0.1)).constraints[0].radius == 0.1
+
+
+def disc_on_the_path(t=8.0, lateral=0.03):
+    """A disc of 5 cm plus a robot radius of 5 cm, its centre 3 cm beside the path at t."""
+    s = REF.sample([t])[0]
+    centre = s[:2] + lateral * np.array([-np.sin(s[2]), np.cos(s[2])])
+    return CircleObstacle(center=tuple(centre), radius=0.05, robot_radius=0.05)
+
+
+@pytest.mark.parametrize("make, collision_tol", [
+    (lambda c: NonlinearMPC(MODEL, REF, c, solver="ipopt"), 1e-6),
+    (lambda c: NonlinearMPC(MODEL, REF, c, solver="fatrop"), 1e-6),
+    (lambda c: NonlinearMPC(MODEL, REF, c, solver="rti"), 1e-6),
+    (lambda c: LinearMPC(MODEL, REF, c), 2e-3),  # linearised along the reference: see the README
+], ids=["ipopt", "fatrop", "rti", "lmpc"])
+def test_every_mpc_goes_around_a_disc_on_the_path_and_rejoins(make, collision_tol):
+    obstacle = disc_on_the_path()
+    steps = int(11.0 / DT)
+    blind = run_closed_loop(make(MPCConfig()), MODEL, REF, steps, DT, plant_method="rk4", plant_steps=4)
+    record = run_closed_loop(make(MPCConfig(constraints=(obstacle,))), MODEL, REF, steps, DT,
+                             plant_method="rk4", plant_steps=4)
+    assert obstacle.clearance(blind.positions, blind.t).min() < -0.05  # without it: straight through
+    clearance = obstacle.clearance(record.positions, record.t)
+    assert clearance.min() > -collision_tol and record.failures == 0
+    error = np.hypot(*(record.positions - record.reference_positions).T)
+    assert error.max() > 0.03           # it went around
+    assert error[-1] < 1e-4             # and is back on the path 2 s after the disc
+
+
+def test_the_obstacle_scenario_scores_clearance_and_collisions(tmp_path):
+    """The built-in scenario through the comparison: metrics, and the obstacle drawn in the paths figure."""
+    from dataclasses import replace
+
+    from experiments.compare import run_comparison, write_outputs
+    from experiments.metrics import clearance
+    from experiments.scenarios import SCENARIOS
+
+    scenario = replace(SCENARIOS["obstacle"], duration=12.0)
+    runs = {r.record.controller: r for r in run_comparison([scenario], ["open_loop", "nmpc"], nmpc_solver="rti")}
+    blind, rti = runs["open_loop"].metrics, runs["nmpc"].metrics
+    assert blind.collisions > 0 and blind.min_clearance_m < 0  # open loop (from the offset) hits it
+    assert rti.collisions == 0 and rti.failures == 0 and rti.min_clearance_m > -1e-6
+    assert rti.min_clearance_m == pytest.approx(clearance(runs["nmpc"].record).min())
+    assert rti.rms_position_error_outside_obstacles_m < 5e-5  # back on the path outside the obstacle's window
+    assert np.isnan(runs["nmpc"].metrics.rms_estimate_position_error_after_2s_m)
+    files = write_outputs(list(runs.values()), tmp_path)
+    assert tmp_path / "obstacle_paths.png" in files
+
+
+def test_obstacles_from_a_scenario_file(tmp_path):
+    from experiments.config import ConfigError, load_scenarios
+
+    path = tmp_path / "obs.toml"
+    path.write_text('[slalom]\nbase = "offset"\nobstacles = [{center = [1.8, 0.75], radius = 0.04}, '
+                    '{normal = [0.0, 1.0], offset = 1.7, robot_radius = 0.02}]\n')
+    scenario = load_scenarios(path)["slalom"]
+    disc, wall = scenario.mpc_config().constraints
+    assert isinstance(disc, CircleObstacle) and disc.center == (1.8, 0.75) and disc.robot_radius == 0.0
+    assert isinstance(wall, HalfPlane) and wall.offset == 1.7
+    path.write_text('[bad]\nobstacles = [{radius = 0.04}]\n')
+    with pytest.raises(ConfigError, match="neither a disc"):
+        load_scenarios(path)
