@@ -282,6 +282,23 @@ class OSQPBackend(Backend):
                               [h, ca.densify(ca.jacobian(h, xs) * ca.DM(D[None, :])),
                                ca.densify(ca.jacobian(h, us_) * ca.DM(pr.u_scale[None, :]))])
             self._constraint_lin = Buffered(lin.map(N))
+            # The plan's inputs rolled out twice from the measured state: through the model (where the
+            # rows are linearised) and through this step's LTV model (what the QP predicts for them).
+            # The rows then constrain the model's trajectory to first order in the QP's deviation from
+            # the plan, not the LTV one, which drifts by about a millimetre on a 7 cm detour.
+            x0s, z0s = ca.SX.sym("x0", nx), ca.SX.sym("z0", nx)
+            V, DS = ca.SX.sym("V", nu, N), ca.SX.sym("DS", nu, N)
+            ST = ca.SX.sym("ST", self._nstage, N)
+            xk, zk, X_nl, Z_ltv = x0s, z0s, [x0s], [z0s]
+            for k in range(N):
+                xk = pr.F(xk, V[:, k])
+                A_k = ca.SX(A_sp, -ST[self._a_sl, k])
+                B_k = ca.SX(B_sp, -ST[self._b_sl, k])
+                zk = ca.mtimes(A_k, zk) + ca.mtimes(B_k, DS[:, k]) + ST[self._lo_sl, k][:nx]
+                X_nl.append(xk)
+                Z_ltv.append(zk)
+            self._plan_rollouts = Buffered(ca.Function("plan_rollouts", [x0s, V, z0s, DS, ST],
+                                                       [ca.horzcat(*X_nl), ca.horzcat(*Z_ltv)]))
 
     def _build_qp(self) -> None:
         """Sparsity, constant values and update index maps of the QP; OSQP set up once."""
@@ -482,7 +499,7 @@ class OSQPBackend(Backend):
             w0, y0 = self._cold_guess()
         w0[:nx] = z0
         guess = (w0, y0)
-        if self._constraint_lin is not None and not self._linearise_constraints(t, w0, X_ref):
+        if self._constraint_lin is not None and not self._linearise_constraints(t, w0, x_al):
             return Outcome(Status.FAILED_FALLBACK, 0, "non-finite constraint linearisation at the shifted plan",
                            math.nan, guess, guess, shift)
         error = self._qp.update(self._l, self._u, self._Ax, None if self._fixed_P else self._Px)
@@ -511,17 +528,20 @@ class OSQPBackend(Backend):
                            f"(max_linearisation_error {self.values['max_linearisation_error']:g})")
         return Outcome(status, int(info.iter), message, float(info.obj_val) + cost0, (w, y), guess, shift)
 
-    def _linearise_constraints(self, t: float, w0: np.ndarray, X_ref: np.ndarray) -> bool:
-        """The general rows, linearised at the shifted plan w0 (the reference may run through an obstacle).
+    def _linearise_constraints(self, t: float, w0: np.ndarray, x_al: np.ndarray) -> bool:
+        """The general rows, linearised along the shifted plan w0 (the reference may run through an obstacle).
 
-        Row: J_x D z + J_u u_scale ds - unit e <= -h + J_x D z_bar + J_u u_scale ds_bar at the plan's
-        (z_bar, ds_bar): stage k >= 1 at (x_k, u_k, t + k dt), stage 0's rows at the terminal state
-        (x_N, u_{N-1}, t + N dt). False when the data are not finite (nothing is handed to OSQP).
+        The plan's inputs (ds_bar) are rolled out from the measured state through the model (x_bar, where
+        h and its Jacobians are taken) and through the QP's LTV model (z_bar). Row:
+        J_x D z + J_u u_scale ds - unit e <= -h(x_bar) + J_x D z_bar + J_u u_scale ds_bar: stage k >= 1
+        at (x_k, u_k, t + k dt), stage 0's rows at the terminal state (x_N, u_{N-1}, t + N dt). False
+        when the data are not finite (nothing is handed to OSQP).
         """
         N, nx, nu, mc = self.config.horizon, self._nx, self._nu, self._mc
-        Z, S = w0[self._xi], w0[self._si]                      # (N + 1, nx), (N, nu)
-        X = X_ref + Z * self.scale
+        S = w0[self._si]                                       # (N, nu)
         U = self._u_ff + S * self.problem.u_scale
+        X_nl, Z_ltv = self._plan_rollouts(x_al, U.ravel(), w0[:nx], S.ravel(), self._stage.ravel())
+        X, Z = X_nl.reshape(N + 1, nx), Z_ltv.reshape(N + 1, nx)  # column-major (nx, N + 1) = row-major (N + 1, nx)
         order = np.r_[N, 1:N]                                  # stage 0 holds the terminal rows
         xs, zs = X[order], Z[order]
         us, ss = U[np.r_[N - 1, 1:N]], S[np.r_[N - 1, 1:N]]

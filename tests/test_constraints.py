@@ -74,7 +74,7 @@ def disc_on_the_path(t=8.0, lateral=0.03):
     (lambda c: NonlinearMPC(MODEL, REF, c, solver="ipopt"), 1e-6),
     (lambda c: NonlinearMPC(MODEL, REF, c, solver="fatrop"), 1e-6),
     (lambda c: NonlinearMPC(MODEL, REF, c, solver="rti"), 1e-6),
-    (lambda c: LinearMPC(MODEL, REF, c), 2e-3),  # linearised along the reference: see the README
+    (lambda c: LinearMPC(MODEL, REF, c), 1e-6),
 ], ids=["ipopt", "fatrop", "rti", "lmpc"])
 def test_every_mpc_goes_around_a_disc_on_the_path_and_rejoins(make, collision_tol):
     obstacle = disc_on_the_path()
