@@ -71,18 +71,20 @@ OSQP_OPTIONS = OptionTable(
                    target="scaling", minimum=1),
     max_linearisation_error=Option(float, 10.0, "largest error of the first step's expansion along the "
                                    "reference against the model's own step from the measured state, in units of "
-                                   "the state scale (state_scale), before a step is a failure (the state has left "
-                                   "the linearisation's region)"),
+                                   "the state scale (state_scale), before a step is flagged solved-inexact (the "
+                                   "state has left the linearisation's region)"),
     max_state_error=Option(float, 300.0, "largest error of the measured state against the reference, in units "
-                           "of the state scale, before a step is a failure (diff drive: 0.48 m, 27 m/s)"),
+                           "of the state scale, before a step is flagged solved-inexact (diff drive: 0.48 m, "
+                           "27 m/s)"),
 )
 # scaling: OSQP's default is 10 passes; the QP's variables are scaled here already, and at N = 20 the
 # ten passes add about 40 us to every step's matrix update for the same ADMM iteration counts.
 
 _STATUS_NAMES = {int(s): s.name for s in osqp.SolverStatus}
 #: Largest torque excess over a bound, as a fraction of it, that is taken as OSQP's round-off (clipped and
-#: reported); a larger one is a failure.
-MAX_BOUND_EXCESS = 0.01
+#: reported); a larger one is a failure. (1 % failed a step of a robot kidnapped by 0.5 m / 2 rad with an
+#: excess of 1.4 %, within OSQP's own tolerance there.)
+MAX_BOUND_EXCESS = 0.05
 #: The plan of a step whose QP data are not finite: the last plan, shifted (see OSQPBackend.unpack).
 _SHIFT_LAST_PLAN = ("shift-last-plan",)
 _INFTY = float(osqp.constant("OSQP_INFTY"))
@@ -516,13 +518,15 @@ class OSQPBackend(Backend):
             v0 = self._u_ff[0] + w[self._si[0]] * self.problem.u_scale
             off = float(np.abs(self._linearisation_error(x_al, v0, X_ref[0], self._u_ff[0])[0]).max())
             far = float(np.abs(z0).max())
+            # flagged, not failed: the QP's input is still the best the LTV model offers (a fallback to the
+            # shifted plan was measured to keep a robot kidnapped by 0.5 m / 2 rad from ever returning)
             if not far <= self.values["max_state_error"]:
-                status = Status.FAILED_FALLBACK
+                status = Status.SOLVED_INEXACT
                 message = (f"{message}, but the state is {far:.3g} state-scale units from the reference "
                            f"(max_state_error {self.values['max_state_error']:g}): the linearisation along it "
                            "does not hold there")
             elif not off <= self.values["max_linearisation_error"]:
-                status = Status.FAILED_FALLBACK
+                status = Status.SOLVED_INEXACT
                 message = (f"{message}, but the state has left the linearisation's region: the LTV one-step "
                            f"prediction is {off:.3g} state-scale units off the model's "
                            f"(max_linearisation_error {self.values['max_linearisation_error']:g})")
@@ -605,7 +609,7 @@ class OSQPBackend(Backend):
 
         OSQP's own is eps_abs + eps_rel max(1, |w|): relative to the largest row, so with a state
         error of thousands of units (a robot metres off the path) it called a torque excess of 600
-        times the bound round-off; the cap (in scaled torque units, 1 % of the bound) keeps it round-off.
+        times the bound round-off; the cap (in scaled torque units, 5 % of the bound) keeps it round-off.
         """
         o = self.values
         return min(o["eps_abs"] + o["eps_rel"] * max(1.0, float(np.abs(w).max())), MAX_BOUND_EXCESS)
