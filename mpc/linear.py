@@ -513,6 +513,8 @@ class OSQPBackend(Backend):
             self._qp.warm_start(w0, y0)
         w, y, info = self._qp.solve()
         message = _STATUS_NAMES.get(int(info.status_val), str(info.status))
+        if message == "OSQP_SIGINT":  # OSQP caught a Ctrl-C during its solve: hand it back to the caller
+            raise KeyboardInterrupt("interrupted inside OSQP's solve")
         status = self._classify(message, w)
         if status.ok:  # divergence checks: the state against the reference, the LTV model's first step
             v0 = self._u_ff[0] + w[self._si[0]] * self.problem.u_scale

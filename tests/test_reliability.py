@@ -175,3 +175,26 @@ def test_a_robot_kidnapped_by_half_a_metre_and_two_radians_comes_back(make):
         errors.append(np.hypot(*(np.asarray(MODEL.axle_from_state(x)).ravel()[:2] - ref.sample([(k + 1) * DT])[0, :2])))
     assert failures == 0
     assert max(errors[jump:jump + 5]) > 0.4 and max(errors[-30:]) < 1e-3
+
+
+def test_a_ctrl_c_taken_by_osqp_is_handed_back_as_keyboard_interrupt(monkeypatch):
+    """OSQP installs its own SIGINT handler during a solve; a Ctrl-C it takes became an ordinary failure."""
+    import osqp
+
+    from experiments.runner import start_state
+    from models import figure_eight
+
+    ref = figure_eight()
+    ctrl = LinearMPC(MODEL, ref)
+    calls = ctrl.backend._qp
+    real = calls.solve
+
+    def interrupted():
+        w, y, info = real()
+        fake = type("Info", (), {"status_val": int(osqp.SolverStatus.OSQP_SIGINT), "status": "interrupted",
+                                 "iter": info.iter, "obj_val": info.obj_val})
+        return w, y, fake
+
+    monkeypatch.setattr(calls, "solve", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        ctrl.step(start_state(MODEL, ref), 0.0)
