@@ -87,7 +87,7 @@ class NLPBackend(Backend):
             opts.update({"compiler": "shell", "jit_options": {"flags": ["-O2"], "verbose": False}})
         self.solver_options = opts
         self._nlp = nlp
-        self._deadline = Deadline() if self.needs_deadline else None
+        self._deadline = Deadline() if self.needs_deadline and self.values.get("deadline", True) else None
         self._make_solver()
         self._names_in = [self.solver.name_in(i) for i in range(self.solver.n_in())]
         self._names_out = [self.solver.name_out(i) for i in range(self.solver.n_out())]
@@ -225,6 +225,9 @@ class FatropBackend(NLPBackend):
     options = _INTERIOR_POINT.extend(
         max_wall_time=Option(float, MAX_WALL_TIME, "wall-clock bound of one solve in s (fatrop has none: the "
                              "solve runs in a worker thread and is abandoned when it is hit, a failure)"),
+        deadline=Option(bool, True, "run each solve under max_wall_time in a worker thread; False: call fatrop "
+                        "directly, unbounded (it can hang), about 10-20 % faster a step (the worker runs on "
+                        "another core)"),
     )
     needs_deadline = True
     status_map = {"0": Status.SOLVED}

@@ -75,6 +75,9 @@ def test_fatrop_cannot_hang_a_step():
     first = results[0]
     assert not first.status.ok and "max_wall_time" in first.message and "rebuilt" in first.message
     assert results[1].t == 0.0 and not results[1].status.ok  # the rebuilt solver answers the next call too
+    assert ctrl.backend._deadline is not None
+    direct = NonlinearMPC(MODEL, ref, solver="fatrop", options={"deadline": False})
+    assert direct.backend._deadline is None and direct.step(x, 0.0).status.ok  # the opt-out calls it directly
     # IPOPT bounds itself (its max_wall_time) and fails cleanly on the same problem
     assert not NonlinearMPC(MODEL, ref, MPCConfig(dt=5.0), solver="ipopt").step(x, 0.0).status.ok
 
