@@ -346,7 +346,8 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, metavar="FILE",
                    help="TOML file of scenarios (keys: see experiments/config.py); they join the built-in "
                         "ones and are the default selection")
-    p.add_argument("--nmpc-solver", choices=SOLVERS, default="ipopt", help="solver of nmpc (default: ipopt)")
+    p.add_argument("--nmpc-solver", choices=SOLVERS, default="rti",
+                   help="solver of nmpc (default: rti, the real-time iteration; ipopt, fatrop, sqp: full solves)")
     p.add_argument("--robot", choices=tuple(ROBOTS), default="diff_drive",
                    help="whose built-in scenarios run by default (default: diff_drive; car: the car_* scenarios)")
     p.add_argument("--duration", type=_positive_seconds, metavar="SECONDS",

@@ -23,8 +23,9 @@ from .runner import ClosedLoopRecord
 #: their own tolerance (IPOPT relaxes bounds by 1e-8 relative).
 BOUND_TOLERANCE = 1e-6
 #: A sample is a collision when the clearance to an obstacle is below -COLLISION_TOLERANCE (m): the
-#: constraints are soft with an exact penalty, which the solvers meet to about 1e-9 m.
-COLLISION_TOLERANCE = 1e-6
+#: constraints are soft with an exact penalty, met by the NLP solvers to about 1e-9 m, by the RTI to
+#: about 1e-6 m and by the LMPC (first order along its plan) to about 1e-5 m.
+COLLISION_TOLERANCE = 1e-5
 #: The obstacle window of the error metric: from OBSTACLE_LEAD (s) before the first sample where the
 #: reference comes within OBSTACLE_MARGIN (m) of touching an obstacle (an MPC sees it a horizon ahead)
 #: to OBSTACLE_RECOVERY (s) after the last.

@@ -281,8 +281,8 @@ class OSQPBackend(Backend):
             assert pr.path_constraints is not None  # n_constraints > 0
             h = pr.path_constraints(xs, us_, ts)
             lin = ca.Function("constraint_lin", [xs, us_, ts],
-                              [h, ca.densify(ca.jacobian(h, xs) * ca.DM(D[None, :])),
-                               ca.densify(ca.jacobian(h, us_) * ca.DM(pr.u_scale[None, :]))])
+                              [h, ca.densify(ca.mtimes(ca.jacobian(h, xs), ca.diag(ca.DM(D)))),
+                               ca.densify(ca.mtimes(ca.jacobian(h, us_), ca.diag(ca.DM(pr.u_scale))))])
             self._constraint_lin = Buffered(lin.map(N))
             # The plan's inputs rolled out twice from the measured state: through the model (where the
             # rows are linearised) and through this step's LTV model (what the QP predicts for them).

@@ -80,7 +80,7 @@ def test_track_prints_a_table_and_animates(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "| offset" in out and "nmpc" in out and "RMS err [mm]" in out
     rows = json.loads((tmp_path / "summary.json").read_text())
-    assert len(rows) == 1 and rows[0]["controller"] == "nmpc" and rows[0]["controller_class"] == "nmpc-ipopt"
+    assert len(rows) == 1 and rows[0]["controller"] == "nmpc" and rows[0]["controller_class"] == "nmpc-rti"
     gif = Image.open(tmp_path / "offset_nmpc.gif")
     assert gif.n_frames > 10
     assert (tmp_path / "offset_nmpc.gif").stat().st_size < 2_000_000

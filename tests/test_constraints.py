@@ -74,7 +74,7 @@ def disc_on_the_path(t=8.0, lateral=0.03):
     (lambda c: NonlinearMPC(MODEL, REF, c, solver="ipopt"), 1e-6),
     (lambda c: NonlinearMPC(MODEL, REF, c, solver="fatrop"), 1e-6),
     (lambda c: NonlinearMPC(MODEL, REF, c, solver="rti"), 1e-6),
-    (lambda c: LinearMPC(MODEL, REF, c), 1e-6),
+    (lambda c: LinearMPC(MODEL, REF, c), 1e-5),
 ], ids=["ipopt", "fatrop", "rti", "lmpc"])
 def test_every_mpc_goes_around_a_disc_on_the_path_and_rejoins(make, collision_tol):
     obstacle = disc_on_the_path()
@@ -123,3 +123,17 @@ def test_obstacles_from_a_scenario_file(tmp_path):
     path.write_text('[bad]\nobstacles = [{radius = 0.04}]\n')
     with pytest.raises(ConfigError, match="neither a disc"):
         load_scenarios(path)
+
+
+@pytest.mark.parametrize("solver", ["rti", "lmpc"])
+def test_a_disc_and_a_wall_together(solver):
+    """Two constraint objects (two rows per stage): both respected; the wall cuts the top of the figure-eight."""
+    from experiments.metrics import compute_metrics
+
+    wall = HalfPlane(normal=(0.0, 1.0), offset=1.58)  # the path peaks at y = 1.6 m
+    config = MPCConfig(constraints=(disc_on_the_path(), wall))
+    ctrl = LinearMPC(MODEL, REF, config) if solver == "lmpc" else NonlinearMPC(MODEL, REF, config, solver=solver)
+    record = run_closed_loop(ctrl, MODEL, REF, 400, DT, plant_method="rk4", plant_steps=4)
+    metrics = compute_metrics(record)
+    assert metrics.collisions == 0 and metrics.failures == 0
+    assert record.positions[:, 1].max() <= 1.58 + 1e-5 < REF.sample(np.linspace(0, 30, 601))[:, 1].max()
