@@ -61,6 +61,10 @@ class RTIBackend(Backend):
                            target={"qrqp": "max_iter", "osqp": "osqp.max_iter", "hpipm": "hpipm.iter_max",
                                    "daqp": "daqp.iter_limit", "condensed": "condensed.iter_limit"}),
         codegen=Option(bool, False, "compile the preparation and feedback Functions to C (cached on disk)"),
+        reinit_distance=Option(float, 0.5, "largest distance (max over the states, in their units) of the "
+                               "measurement from the shifted plan's first state, or of a gap x_{k+1} - F(x_k, u_k) "
+                               "of that plan, before the plan is rebuilt by rolling its inputs out from the "
+                               "measurement (a kidnapped robot, a diverging plan)"),
     )
     supports_prepare = True
 
@@ -153,14 +157,19 @@ class RTIBackend(Backend):
         # A step that was not prepared beforehand: preparation, angle alignment and
         # sweep in one call (one pass of CasADi's virtual machine, no Python in between).
         whole = None
+        self._gap_index = np.asarray(ms.gap_rows).ravel()
         if sweep is not None:  # the Riccati path
             x_meas, s_off = ca.SX.sym("x_meas", nx), ca.SX.sym("s_off", problem.nu)
             outs = prep(w_prev, t, cold)
             x_al = x_meas + problem.branch_shift(outs[6], x_meas[angles])
             w, s_max, cost = sweep(outs[7], x_al, outs[0], outs[1], outs[2], outs[5], outs[3], outs[4], s_off)
+            gaps = outs[4][self._gap_index]  # the shifted plan's own gaps x_{k+1} - F(x_k, u_k)
+            jump = ca.mmax(ca.fabs(ca.vertcat(x_al - outs[0][:nx], gaps)))  # ... and the measurement's
             whole = ca.Function("rti_step", [w_prev, t, cold, x_meas, s_off],
-                                [*outs, x_al[angles] - x_meas[angles], x_al, w, s_max, cost])
+                                [*outs, x_al[angles] - x_meas[angles], x_al, w, s_max, cost, jump])
+        replan = self._build_replan()
         if self.values["codegen"]:
+            replan = compile_function(replan)
             prep = compile_function(prep)
             sweep = compile_function(sweep) if sweep is not None else None
             whole = compile_function(whole) if whole is not None else None
@@ -172,6 +181,7 @@ class RTIBackend(Backend):
         self._whole = Buffered(whole) if whole is not None else None
         self._condense = Buffered(condense) if condense is not None else None
         self._rollout = Buffered(rollout) if rollout is not None else None
+        self._replan = Buffered(replan)
         n = lay.N * lay.nu
         self._no_offset = np.zeros(problem.nu)
         self._daqp_empty = (np.zeros((0, n)), np.zeros(n, dtype=np.int32))
@@ -310,6 +320,26 @@ class RTIBackend(Backend):
                               ["gains", "x_meas", "w_lin", "du", "H", "q", "cost_lin"], ["w", "cost"])
         return condense, rollout
 
+    def _build_replan(self) -> ca.Function:
+        """``(w_prev, x_start) -> w``: the plan with its inputs rolled out through F from ``x_start`` at stage 1.
+
+        After the shift by one sample the guess then starts at the measurement and has no gaps: the
+        linearisation point of a robot moved far from its plan (kidnapped by 7 m, the full Gauss-Newton
+        steps from the old plan alternated between the input bounds and never returned; from the
+        rolled-out plan the robot was back within 1 mm in 24 s).
+        """
+        ms, pr = self.transcription, self.problem
+        N = ms.layout.N
+        w_prev, x_start = ca.SX.sym("w_prev", ms.layout.nw), ca.SX.sym("x_start", pr.nx)
+        w = ca.SX(w_prev)
+        xk = x_start
+        for k in range(1, N + 1):
+            for j, i in enumerate(ms.xi[k]):
+                w[int(i)] = xk[j]
+            if k < N:
+                xk = pr.F(xk, ca.DM(pr.u_scale) * w_prev[ms.si[k]])
+        return ca.Function("rti_replan", [w_prev, x_start], [w], ["w_prev", "x_start"], ["w"])
+
     def _build_sweep(self) -> ca.Function:
         """Feedback phase of the Riccati path: forward sweep from the measured state.
 
@@ -358,6 +388,7 @@ class RTIBackend(Backend):
     # ------------------------------------------------------------------ stepping
     def reset(self) -> None:
         """Forget the previous plan and any prepared step."""
+        self._replanned: float | None = None
         self._w_prev = np.zeros(self.transcription.layout.nw)
         self._prepared: tuple[float, tuple] | None = None
 
@@ -367,16 +398,37 @@ class RTIBackend(Backend):
 
     def solve(self, x: np.ndarray, t: float, warm: bool, offset: np.ndarray | None = None) -> Outcome:
         """Feedback phase from measured state ``x`` (running the preparation first when it was not)."""
+        replanned = None
+        out = self._solve(x, t, warm, offset)
+        if self._replanned is not None:
+            replanned, self._replanned = self._replanned, None
+            out.message = f"{out.message}; plan rebuilt from the measurement ({replanned:.3g} off the shifted plan)"
+        return out
+
+    def _solve(self, x: np.ndarray, t: float, warm: bool, offset: np.ndarray | None) -> Outcome:
         swept = None
         off = self._no_offset if offset is None else offset
+        limit = self.values["reinit_distance"]
         if self._whole is not None and (self._prepared is None or self._prepared[0] != t):
             outs = self._whole(self._w_prev, t, 0.0 if warm else 1.0, x, off)
-            prepared, shift, x_al, swept = outs[:8], outs[8], outs[9], outs[10:]
+            if warm and not outs[13][0] <= limit:  # far from the plan (NaN too): rebuild it from the measurement
+                self._replanned = float(outs[13][0])
+                self._w_prev = self._replan(self._w_prev, outs[9])[0].copy()
+                outs = self._whole(self._w_prev, t, 0.0, x, off)
+            prepared, shift, x_al, swept = outs[:8], outs[8], outs[9], outs[10:13]
         else:
             if self._prepared is None or self._prepared[0] != t:
                 self.prepare(t, warm)
             prepared = self._prepared[1]  # type: ignore[index]  # prepare() has just set it
             x_al, shift = self.problem.align_angles(x, prepared[6])
+            jump = max(float(np.abs(x_al - prepared[0][:self._nx]).max()),
+                       float(np.abs(prepared[4][self._gap_index]).max()))
+            if warm and not jump <= limit:
+                self._replanned = jump
+                self._w_prev = self._replan(self._w_prev, x_al)[0].copy()
+                self.prepare(t, warm)
+                prepared = self._prepared[1]  # type: ignore[index]
+                x_al, shift = self.problem.align_angles(x, prepared[6])
         self._prepared = None
         wbar, H, q, A, g, f_lin, _angles, gains = prepared
         if self._sweep is not None:

@@ -314,8 +314,8 @@ def test_codegen_matches_interpreted(tmp_path, monkeypatch):
         np.testing.assert_allclose(b.x_pred, a.x_pred, rtol=1e-10, atol=1e-12)
         messages.add(a.message.split(" (")[0])
     assert "condensed QP" in messages
-    # preparation, feedback sweep, both in one, condensing and rollout of the bounded QP
-    assert len(list(tmp_path.glob("*.so"))) == 5
+    # preparation, feedback sweep, both in one, condensing and rollout of the bounded QP, the replan
+    assert len(list(tmp_path.glob("*.so"))) == 6
     again = NonlinearMPC(MODEL, REF, cfg, solver="rti", options={"codegen": True})  # from the cache
     np.testing.assert_allclose(again.step(x, 0.5).u, plain.step(x, 0.5).u, rtol=1e-10, atol=1e-15)
     # A damaged cache (truncated, garbage, empty library) is rebuilt, not loaded (that was SIGBUS). The
@@ -338,7 +338,7 @@ def test_codegen_matches_interpreted(tmp_path, monkeypatch):
                           env={**os.environ, "WMR_MPC_CACHE": str(tmp_path)})
     assert done.returncode == 0, done.stderr[-2000:]
     np.testing.assert_allclose(eval(done.stdout.strip()), plain.step(x, 0.5).u, rtol=1e-10, atol=1e-15)
-    assert libs[0].read_bytes() == data and len(list(tmp_path.glob("*.so"))) == 5
+    assert libs[0].read_bytes() == data and len(list(tmp_path.glob("*.so"))) == 6
 
 
 @pytest.mark.parametrize("coordinates", ["geometric", "mass"])

@@ -30,6 +30,7 @@ LIBRARY_OPTIONS = {
     ("rti", "codegen"): "tests/test_nonlinear.py::test_codegen_matches_interpreted",
     ("fatrop", "max_wall_time"): "tests/test_reliability.py::test_fatrop_cannot_hang_a_step",
     ("fatrop", "deadline"): "tests/test_reliability.py::test_fatrop_cannot_hang_a_step",
+    ("rti", "reinit_distance"): "tests/test_reliability.py::test_the_rti_comes_back_from_seven_metres",
     ("lmpc", "max_linearisation_error"): "tests/test_reliability.py::test_the_lmpc_flags_a_state_that_has_left_"
                                          "its_linearisation",
     ("lmpc", "max_state_error"): "tests/test_reliability.py::test_the_lmpc_flags_a_state_that_has_left_"

@@ -1,5 +1,7 @@
 """Faults that must not poison a controller: a reference with a cusp (speed exactly zero at t = 3.3 s)."""
 
+import math
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -201,3 +203,37 @@ def test_a_ctrl_c_taken_by_osqp_is_handed_back_as_keyboard_interrupt(monkeypatch
     monkeypatch.setattr(calls, "solve", interrupted)
     with pytest.raises(KeyboardInterrupt):
         ctrl.step(start_state(MODEL, ref), 0.0)
+
+
+@pytest.mark.parametrize("codegen", [False, True])
+def test_the_rti_comes_back_from_seven_metres(codegen):
+    """Moved 7 m mid-run: the full Gauss-Newton steps from the old plan alternated between the torque bounds
+    (1425 failed steps, 29 m off after 60 s); the plan rebuilt from the measurement brings it back."""
+    from experiments.runner import start_state
+    from models import Plant, figure_eight
+
+    ref = figure_eight()
+    ctrl = NonlinearMPC(MODEL, ref, solver="rti", options={"codegen": codegen})
+    plant = Plant(MODEL, DT, method="rk4", steps=2)
+    x, jump, failures, rebuilt, error = start_state(MODEL, ref), 300, 0, 0, math.inf
+    for k in range(jump + int(40.0 / DT)):
+        if k == jump:
+            axle = np.asarray(MODEL.axle_from_state(x)).ravel()
+            axle[0] += 7.0
+            x = np.asarray(MODEL.state_from_axle(axle)).ravel()
+        result = ctrl.step(x, k * DT)
+        failures += not result.status.ok
+        rebuilt += "plan rebuilt" in result.message
+        x = plant.step(x, result.u)
+    error = np.hypot(*(np.asarray(MODEL.axle_from_state(x)).ravel()[:2] - ref.sample([(k + 1) * DT])[0, :2]))
+    assert failures == 0 and rebuilt >= 1
+    assert error < 1e-3
+    # a reinit distance beyond the jump keeps the old behaviour: it does not come back
+    stubborn = NonlinearMPC(MODEL, ref, solver="rti", options={"reinit_distance": 100.0})
+    x = start_state(MODEL, ref)
+    for k in range(jump + 30):
+        if k == jump:
+            x = x + np.array([7.0, 0, 0, 0, 0])
+        result = stubborn.step(x, k * DT)
+        x = plant.step(x, result.u)
+    assert "plan rebuilt" not in result.message
