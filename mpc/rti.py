@@ -387,8 +387,9 @@ class RTIBackend(Backend):
 
     # ------------------------------------------------------------------ stepping
     def reset(self) -> None:
-        """Forget the previous plan and any prepared step."""
+        """Forget the previous plan, any prepared step and DAQP's working set."""
         self._replanned: float | None = None
+        self._daqp = None
         self._w_prev = np.zeros(self.transcription.layout.nw)
         self._prepared: tuple[float, tuple] | None = None
 

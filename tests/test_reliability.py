@@ -237,3 +237,35 @@ def test_the_rti_comes_back_from_seven_metres(codegen):
         result = stubborn.step(x, k * DT)
         x = plant.step(x, result.u)
     assert "plan rebuilt" not in result.message
+
+
+@pytest.mark.parametrize("make", [
+    lambda ref: NonlinearMPC(MODEL, ref, solver="ipopt"),
+    lambda ref: NonlinearMPC(MODEL, ref, solver="fatrop"),
+    lambda ref: NonlinearMPC(MODEL, ref, solver="sqp"),
+    lambda ref: NonlinearMPC(MODEL, ref, solver="rti"),
+    lambda ref: NonlinearMPC(MODEL, ref, MPCConfig(torque_limit=1e-3), solver="rti"),  # the DAQP working set
+    lambda ref: LinearMPC(MODEL, ref),
+], ids=["ipopt", "fatrop", "sqp", "rti", "rti-bounded", "lmpc"])
+def test_reset_gives_the_freshly_built_controller_bit_for_bit(make):
+    """After 60 steps from an offset, reset() and the same 30 steps again: identical to a new controller's."""
+    from experiments.runner import start_state
+    from models import Plant, figure_eight
+
+    ref = figure_eight()
+    plant = Plant(MODEL, DT, method="rk4", steps=2)
+
+    def run(ctrl, steps):
+        x, out = start_state(MODEL, ref, (0.05, -0.05, 0.2)), []
+        for k in range(steps):
+            r = ctrl.step(x, k * DT)
+            out.append((r.u.copy(), r.iterations, r.status))
+            x = plant.step(x, r.u)
+        return out
+
+    used = make(ref)
+    run(used, 60)
+    used.reset()
+    again, fresh = run(used, 30), run(make(ref), 30)
+    for (ua, ia, sa), (ub, ib, sb) in zip(again, fresh):
+        assert np.array_equal(ua, ub) and ia == ib and sa is sb
