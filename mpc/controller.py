@@ -230,6 +230,15 @@ class MPCController:
             return float(np.abs(u_pred).max()) - self._uniform_limit
         return float((np.abs(u_pred) - self._limit).max())
 
+    def _wheel_speed_report(self, x_pred: np.ndarray) -> str:
+        """What a fallback plan does to a wheel-speed limit (a hard constraint): '' when it keeps it."""
+        W, limit = self.problem.wheel_matrix, self.config.wheel_speed_limit
+        if W is None or not np.isfinite(limit):
+            return ""
+        over = float(np.abs(x_pred @ W.T).max()) - limit  # the measured state (row 0) and the fallback's plan
+        return "" if over <= 0 else (f"; the wheel speeds (measured, or of the fallback plan) exceed "
+                                     f"wheel_speed_limit by {over:.3g} rad/s: the fallback cannot keep the limit")
+
     def prepare(self, t: float) -> None:
         """Preparation phase for time ``t`` before the measurement arrives (real-time iteration only)."""
         if not self.backend.supports_prepare:
@@ -286,6 +295,7 @@ class MPCController:
                 u_pred -= d
             cost = float("nan")
             excess = self._excess(u_pred) if self._bounded else 0.0
+            message = f"{message}{self._wheel_speed_report(x_pred)}"
         self._t_prev = t
         if excess > 0:  # within the backend's tolerance (checked above): round-off, put on the bound
             u_pred = np.clip(u_pred, -self._limit, self._limit)

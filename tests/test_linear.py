@@ -253,6 +253,9 @@ def test_infeasible_request_falls_back_to_shifted_plan(model, reference, wheel_l
     res = ctrl.step(fast, t + DT)
     assert res.status is Status.INFEASIBLE_FALLBACK
     assert "INFEASIBLE" in res.message and res.failures == 1 and math.isnan(res.cost)
+    # the fallback cannot keep the limit either, and says so (the limit is a hard constraint)
+    over = np.abs(res.x_pred @ ctrl.problem.wheel_matrix.T).max() - 20.0
+    assert over > 4.0 and f"exceed wheel_speed_limit by {over:.3g} rad/s" in res.message
     np.testing.assert_allclose(res.u, first.u_pred[1], rtol=0, atol=1e-15)
     np.testing.assert_allclose(res.x_pred[0], fast, rtol=0, atol=1e-12)
     assert not res.status.ok
