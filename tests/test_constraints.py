@@ -137,3 +137,23 @@ def test_a_disc_and_a_wall_together(solver):
     metrics = compute_metrics(record)
     assert metrics.collisions == 0 and metrics.failures == 0
     assert record.positions[:, 1].max() <= 1.58 + 1e-5 < REF.sample(np.linspace(0, 30, 601))[:, 1].max()
+
+
+@pytest.mark.parametrize("solver", ["rti", "lmpc"])
+def test_a_disc_moving_across_the_path_is_avoided(solver):
+    """Centre moving at 5 cm/s across the path: the MPCs see where it will be along their horizon."""
+    from experiments.metrics import compute_metrics
+
+    p = REF.sample([8.0])[0, :2]
+    moving = CircleObstacle(center=lambda t: (p[0] + 0.02, p[1] - 0.05 * (t - 8.0)), radius=0.04, robot_radius=0.04)
+    static_at_8s = CircleObstacle(center=(p[0] + 0.02, p[1]), radius=0.04, robot_radius=0.04)
+    config = MPCConfig(constraints=(moving,))
+    ctrl = LinearMPC(MODEL, REF, config) if solver == "lmpc" else NonlinearMPC(MODEL, REF, config, solver=solver)
+    record = run_closed_loop(ctrl, MODEL, REF, 450, DT, plant_method="rk4", plant_steps=4)
+    metrics = compute_metrics(record)
+    assert metrics.collisions == 0 and metrics.failures == 0 and metrics.min_clearance_m > -1e-5
+    # the reference itself runs into the moving disc, and the robot avoided it where it was, not where it is at 8 s
+    assert moving.clearance(record.reference_positions, record.t).min() < -0.03
+    assert metrics.max_position_error_m > 0.03
+    assert not np.allclose(moving.clearance(record.positions, record.t),
+                           static_at_8s.clearance(record.positions, record.t))
