@@ -29,6 +29,8 @@ RTI_QP_SOLVERS = ("qrqp", "osqp", "hpipm", "daqp")
 BOUNDED_QP_METHODS = ("auto", "condensed", "sparse")
 #: Longest horizon for which "auto" condenses (the condensed QP's cost grows as N^2, the sparse one's as N).
 CONDENSE_MAX_HORIZON = 30
+#: Options of the RTI's SX Functions: common-subexpression elimination (3-5 % fewer VM instructions).
+CSE = {"cse": True}
 #: KKT tolerance with which an RTI QP counts as solved (scaled variables).
 RTI_KKT_TOL = 1e-6
 #: DAQP's exit flags (daqp.dev): 1 optimal, 2 soft optimal; -1 infeasible, -2 cycling, -3 unbounded,
@@ -100,7 +102,7 @@ class RTIBackend(Backend):
         gains = self._riccati_gains(Hb, qb, Ab, gb)
         prep = ca.Function("rti_prep", [w_prev, t, cold], [wbar, Hb, qb, Ab, gb, fb, ref_angles, gains],
                            ["w_prev", "t", "cold"],
-                           ["w_lin", "H", "q", "A", "g", "cost_lin", "reference_angles", "gains"])
+                           ["w_lin", "H", "q", "A", "g", "cost_lin", "reference_angles", "gains"], CSE)
         self._H_sp, self._A_sp = Hb.sparsity(), Ab.sparsity()
 
         qp_name = self.values["qp_solver"]
@@ -166,7 +168,7 @@ class RTIBackend(Backend):
             gaps = outs[4][self._gap_index]  # the shifted plan's own gaps x_{k+1} - F(x_k, u_k)
             jump = ca.mmax(ca.fabs(ca.vertcat(x_al - outs[0][:nx], gaps)))  # ... and the measurement's
             whole = ca.Function("rti_step", [w_prev, t, cold, x_meas, s_off],
-                                [*outs, x_al[angles] - x_meas[angles], x_al, w, s_max, cost, jump])
+                                [*outs, x_al[angles] - x_meas[angles], x_al, w, s_max, cost, jump], CSE)
         replan = self._build_replan()
         if self.values["codegen"]:
             replan = compile_function(replan)
@@ -300,7 +302,7 @@ class RTIBackend(Backend):
         bound = ca.DM(np.tile(pr.s_bound, N))
         condense = ca.Function("rti_condense", [G, H, q, x_meas, wl],
                                [ca.densify(Hc), ca.vertcat(*grad), -bound - s_lin, bound - s_lin],
-                               ["gains", "H", "q", "x_meas", "w_lin"], ["Hc", "gc", "lo", "hi"])
+                               ["gains", "H", "q", "x_meas", "w_lin"], ["Hc", "gc", "lo", "hi"], CSE)
         du, f_lin = ca.SX.sym("du", n), ca.SX.sym("cost_lin")
         dw: list[Any] = [-wl[i] for i in range(lay.nw)]  # slacks at zero
         dx = x_meas - wl[:nx]
@@ -383,7 +385,7 @@ class RTIBackend(Backend):
         cost = f_lin + 0.5 * ca.mtimes([dw_v.T, H, dw_v]) + ca.dot(q, dw_v)
         return ca.Function("rti_sweep", [G, x_meas, wl, H, q, f_lin, A_g, g_lin, s_off], [w, excess, cost],
                            ["gains", "x_meas", "w_lin", "H", "q", "cost_lin", "A", "g", "s_off"],
-                           ["w", "excess", "cost"])
+                           ["w", "excess", "cost"], CSE)
 
     # ------------------------------------------------------------------ stepping
     def reset(self) -> None:
