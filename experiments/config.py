@@ -45,7 +45,7 @@ except ModuleNotFoundError:  # Python < 3.11
 SCENARIO_KEYS = ("base",) + tuple(f.name for f in fields(Scenario) if f.name != "name")
 #: Keys of ``[name.model]`` / ``[name.plant]`` per robot.
 PARAMS_KEYS = {name: tuple(f.name for f in fields(kind.params)) for name, kind in ROBOTS.items()}
-MPC_KEYS = tuple(f.name for f in fields(MPCConfig) if f.name != "dt")
+MPC_KEYS = tuple(f.name for f in fields(MPCConfig) if f.name not in ("dt", "constraints"))  # obstacles: top level
 
 
 class ConfigError(ValueError):
@@ -152,7 +152,7 @@ def scenario_from_table(name: str, table: Mapping[str, Any], known: Mapping[str,
             raise ConfigError("mpc.dt is not a key: set dt at the top level of the scenario (one sample time "
                               "for controllers and plant)")
         _check_keys("mpc key", mpc_table, MPC_KEYS)
-        scenario = replace(scenario, mpc=replace(scenario.mpc_config(), **mpc_table))
+        scenario = replace(scenario, mpc=replace(scenario.base_mpc_config(), **mpc_table))
     return scenario
 
 

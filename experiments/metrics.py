@@ -186,9 +186,10 @@ def obstacle_window(record: ClosedLoopRecord) -> np.ndarray:
     window = np.zeros(record.t.size, dtype=bool)
     for obstacle in record.obstacles:
         near = np.flatnonzero(obstacle.clearance(record.reference_positions, record.t) < OBSTACLE_MARGIN)
-        if near.size:
-            window |= (record.t >= record.t[near[0]] - OBSTACLE_LEAD) & \
-                (record.t <= record.t[near[-1]] + OBSTACLE_RECOVERY)
+        for run in np.split(near, np.flatnonzero(np.diff(near) > 1) + 1):  # one window per pass
+            if run.size:
+                window |= (record.t >= record.t[run[0]] - OBSTACLE_LEAD) & \
+                    (record.t <= record.t[run[-1]] + OBSTACLE_RECOVERY)
     return window
 
 

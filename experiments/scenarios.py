@@ -304,6 +304,8 @@ class Scenario:
         # the noise models validate their own numbers
         self.torque_disturbance(np.ones(len(self.disturbance_step)))
         self.sensor_spec()
+        if "encoders" in self.sensor and ROBOTS[self.robot].build(self.model, self.coordinates).wheel_speeds is None:
+            raise ValueError(f"Scenario.sensor={self.sensor!r} needs wheel speeds; robot {self.robot!r} declares none")
 
     # ------------------------------------------------------------ derived objects
     def path(self) -> Reference:
@@ -330,14 +332,17 @@ class Scenario:
         """The simulated robot (its own parameters)."""
         return ROBOTS[self.robot].build(self.model if self.plant is None else self.plant, self.coordinates)
 
-    def mpc_config(self) -> MPCConfig:
-        """The controllers' configuration (with the scenario's obstacles among its constraints)."""
+    def base_mpc_config(self) -> MPCConfig:
+        """The controllers' configuration without the scenario's obstacles (``mpc``, or the default)."""
         if self.mpc is not None:
-            config = self.mpc
-        elif np.all(np.isfinite(self.torque_limit)):
-            config = MPCConfig(dt=self.dt, torque_limit=self.torque_limit)
-        else:
-            config = MPCConfig(dt=self.dt)
+            return self.mpc
+        if np.all(np.isfinite(self.torque_limit)):
+            return MPCConfig(dt=self.dt, torque_limit=self.torque_limit)
+        return MPCConfig(dt=self.dt)
+
+    def mpc_config(self) -> MPCConfig:
+        """The controllers' configuration, the scenario's obstacles added to its constraints."""
+        config = self.base_mpc_config()
         if self.obstacles:
             config = replace(config, constraints=(*config.constraints, *self.obstacles))
         return config
@@ -363,11 +368,19 @@ class Scenario:
         return TorqueDisturbance(step=tuple(peak * np.asarray(self.disturbance_step)), start=start, stop=stop,
                                  noise_std=tuple(peak * self.disturbance_noise))
 
-    def sensor_spec(self) -> Sensor:
-        """The sensor (:mod:`models.sensors`) with the scenario's noise."""
+    def sensor_spec(self, assumed: bool = False) -> Sensor:
+        """The sensor (:mod:`models.sensors`) with the scenario's noise.
+
+        ``assumed``: the sensor as an estimator models it: a channel without noise (an exact
+        measurement) gets :data:`ASSUMED_EXACT_NOISE` (a Kalman filter needs a positive covariance).
+        """
+        position, heading, speed = self.noise_position, self.noise_heading, self.noise_speed
+        if assumed:
+            position, heading, speed = (v if v > 0 else a for v, a in zip((position, heading, speed),
+                                                                           ASSUMED_EXACT_NOISE))
         if self.sensor == "full":
-            return FullStateSensor(self.noise_position, self.noise_heading, self.noise_speed)
-        pose = PoseSensor(self.noise_position, self.noise_heading)
+            return FullStateSensor(position, heading, speed)
+        pose = PoseSensor(position, heading)
         if self.sensor == "pose":
             return pose
         encoders = WheelEncoders(self.encoder_counts, self.dt)
@@ -387,9 +400,7 @@ class Scenario:
         if kind == "ekf":  # the MHE's own settings
             for name in set(options) - set(inspect.signature(ExtendedKalmanFilter).parameters):
                 options.pop(name)
-        sensor = self.sensor_spec()
-        if sensor == FullStateSensor():  # exact measurements: the estimator still needs a noise model
-            sensor = FullStateSensor(*ASSUMED_EXACT_NOISE)
+        sensor = self.sensor_spec(assumed=True)
         return cls(model, sensor, self.dt, x0=x0, integrator=config.integrator,
                    integrator_steps=config.integrator_steps, **options)
 

@@ -2,8 +2,10 @@
 
 A constraint spec knows nothing about a model; ``spec.on(model)`` builds the
 CasADi Function ``(x, u, t) -> h`` (m rows) for it. Every MPC imposes the rows
-on each predicted state x_k (k = 1..N-1) with the input u_k applied there, at
-its time t + k dt, and on the terminal state x_N (with u_{N-1}). They are soft with
+at each stage k = 0..N-1 on (x_k, u_k) at its time t + k dt (at k = 0 the state
+is the measured one, so the rows bound the input that is applied), and on the
+terminal state x_N (with u_{N-1}). With a disturbance estimate d the u in h is
+the torque the plant feels, u + d (``MPCController.step``). They are soft with
 an exact penalty: each row gets a slack e >= 0 costing
 ``MPCConfig.soft_penalty`` (e^2 + e), large enough that the rows hold whenever
 they can, so the QP or NLP is always feasible (the torque bounds stay hard).

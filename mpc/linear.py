@@ -166,15 +166,17 @@ class OSQPBackend(Backend):
         self._has_torque = bool(np.any(np.isfinite(pr.torque_limit)))
         self._has_wheel = math.isfinite(c.wheel_speed_limit) and pr.wheel_matrix is not None
         # rows per stage: dynamics, torque bounds, wheel speeds of x_{k+1}, soft bounds, slack >= 0, general
-        # constraints (stage k >= 1: on x_k, u_k; stage 0's rows: on the terminal state), their slacks >= 0
-        self._rps = nx + nu * self._has_torque + nu * self._has_wheel + len(self._soft_rows) + ns + 2 * mc
+        # constraints on (x_k, u_k), their slacks >= 0, and the terminal state's general rows (only the last
+        # stage's are used, with its slacks; the others are free rows without entries)
+        self._rps = nx + nu * self._has_torque + nu * self._has_wheel + len(self._soft_rows) + ns + 3 * mc
         self._nrows = nx + N * self._rps
         k = np.arange(N)[:, None]
         self._xi = np.vstack([k * self._sv + np.arange(nx), N * self._sv + np.arange(nx)])  # (N+1, nx)
         self._si = k * self._sv + nx + np.arange(nu)                                        # (N, nu)
         self._gi = k * self._sv + nx + nu + ns + np.arange(mc)                              # (N, mc) slacks
-        # the general rows of each stage (N, mc) in the row vector
-        self._g_rows = nx + k * self._rps + (self._rps - 2 * mc) + np.arange(mc)
+        # the general rows of each stage (N, mc) and of the terminal state (mc,) in the row vector
+        self._g_rows = nx + k * self._rps + (self._rps - 3 * mc) + np.arange(mc)
+        self._t_rows = nx + (N - 1) * self._rps + (self._rps - mc) + np.arange(mc)
         first = nx + nu * self._has_torque + nu * self._has_wheel
         self._ds_rows = nx + k * self._rps + nx + np.arange(nu) if self._has_torque else None
         angle_rows = [(first + r, i) for r, (i, _, _) in enumerate(self._soft_rows) if i in pr.angle_indices]
@@ -223,9 +225,9 @@ class OSQPBackend(Backend):
             hi_parts.append(np.inf if side < 0 else b)
         lo_parts.append(ca.DM.zeros(self._ns))
         hi_parts.append(ca.DM.inf(self._ns))
-        if self._mc:  # general rows (upper bound set every step from the linearisation) and their slacks >= 0
-            lo_parts += [-ca.DM.inf(self._mc), ca.DM.zeros(self._mc)]
-            hi_parts += [ca.DM.zeros(self._mc), ca.DM.inf(self._mc)]
+        if self._mc:  # general rows (upper bounds set every step from the linearisation), slacks >= 0, terminal
+            lo_parts += [-ca.DM.inf(self._mc), ca.DM.zeros(self._mc), -ca.DM.inf(self._mc)]
+            hi_parts += [ca.DM.zeros(self._mc), ca.DM.inf(self._mc), ca.DM.inf(self._mc)]
         lo, hi = (ca.fmin(ca.fmax(ca.vertcat(*b), -_INFTY), _INFTY) for b in (lo_parts, hi_parts))  # OSQP's infinity
         angles = [int(i) for i in pr.angle_indices]
         dh = wrap_angle(xr_next[angles] - xr[angles])  # angle increments (the reference is unwrapped)
@@ -283,7 +285,7 @@ class OSQPBackend(Backend):
             lin = ca.Function("constraint_lin", [xs, us_, ts],
                               [h, ca.densify(ca.mtimes(ca.jacobian(h, xs), ca.diag(ca.DM(D)))),
                                ca.densify(ca.mtimes(ca.jacobian(h, us_), ca.diag(ca.DM(pr.u_scale))))])
-            self._constraint_lin = Buffered(lin.map(N))
+            self._constraint_lin = Buffered(lin.map(N + 1))
             # The plan's inputs rolled out twice from the measured state: through the model (where the
             # rows are linearised) and through this step's LTV model (what the QP predicts for them).
             # The rows then constrain the model's trajectory to first order in the QP's deviation from
@@ -350,14 +352,16 @@ class OSQPBackend(Backend):
                 put(r + j, ek + j, 1.0)
             r += self._ns
             mc = self._mc
-            if mc:  # stage k >= 1: h(x_k, u_k); stage 0: the terminal state (z_N, ds_{N-1})
-                zc, dsc = (zk, dsk) if k > 0 else (N * sv, (N - 1) * sv + nx)
+            if mc:  # h(x_k, u_k) (z_0 is fixed: at k = 0 the rows bound u_0); the last stage: also h(x_N, u_{N-1})
+                blocks = [(0, zk, dsk, k)] + ([(2 * mc, N * sv, dsk, N)] if k == N - 1 else [])
+                for offset, zc, dsc, point in blocks:
+                    for i in range(mc):
+                        for j in range(nx):
+                            put(r + offset + i, zc + j, 0.0, j=(point * mc + i) * (nx + nu) + j)
+                        for j in range(nu):
+                            put(r + offset + i, dsc + j, 0.0, j=(point * mc + i) * (nx + nu) + nx + j)
+                        put(r + offset + i, self._gi[k, i], -self._g_unit)
                 for i in range(mc):
-                    for j in range(nx):
-                        put(r + i, zc + j, 0.0, j=(k * mc + i) * (nx + nu) + j)
-                    for j in range(nu):
-                        put(r + i, dsc + j, 0.0, j=(k * mc + i) * (nx + nu) + nx + j)
-                    put(r + i, self._gi[k, i], -self._g_unit)
                     put(r + mc + i, self._gi[k, i], 1.0)
         A_csc, perm = _csc_with_permutation(rows, cols, (self._nrows, self._nw))
         jsrc_arr = np.asarray(jsrc)[perm]
@@ -539,30 +543,30 @@ class OSQPBackend(Backend):
 
         The plan's inputs (ds_bar) are rolled out from the measured state through the model (x_bar, where
         h and its Jacobians are taken) and through the QP's LTV model (z_bar). Row:
-        J_x D z + J_u u_scale ds - unit e <= -h(x_bar) + J_x D z_bar + J_u u_scale ds_bar: stage k >= 1
-        at (x_k, u_k, t + k dt), stage 0's rows at the terminal state (x_N, u_{N-1}, t + N dt). False
-        when the data are not finite (nothing is handed to OSQP).
+        J_x D z + J_u u_scale ds - unit e <= -h(x_bar) + J_x D z_bar + J_u u_scale ds_bar: stage k at
+        (x_k, u_k, t + k dt) (x_0 is the measurement), and the terminal rows at (x_N, u_{N-1}, t + N dt)
+        with the last stage's slacks. False when the data are not finite (nothing is handed to OSQP).
         """
         N, nx, nu, mc = self.config.horizon, self._nx, self._nu, self._mc
         S = w0[self._si]                                       # (N, nu)
         U = self._u_ff + S * self.problem.u_scale
         X_nl, Z_ltv = self._plan_rollouts(x_al, U.ravel(), w0[:nx], S.ravel(), self._stage.ravel())
         X, Z = X_nl.reshape(N + 1, nx), Z_ltv.reshape(N + 1, nx)  # column-major (nx, N + 1) = row-major (N + 1, nx)
-        order = np.r_[N, 1:N]                                  # stage 0 holds the terminal rows
-        xs, zs = X[order], Z[order]
-        us, ss = U[np.r_[N - 1, 1:N]], S[np.r_[N - 1, 1:N]]
-        ts = t + self.config.dt * order
+        last = np.r_[0:N, N - 1]                               # points 0..N-1: the stages; N: the terminal state
+        us, ss = U[last], S[last]
+        ts = t + self.config.dt * np.arange(N + 1)
         assert self._constraint_lin is not None  # built whenever there are general rows
-        h, Jx, Ju = self._constraint_lin(xs.ravel(), us.ravel(), ts)  # column-major (nx, N) blocks
-        h = h.reshape(N, mc)                                   # mapped outputs: column-major blocks
-        Jx = Jx.reshape(N, nx, mc).transpose(0, 2, 1)          # (N, mc, nx)
-        Ju = Ju.reshape(N, nu, mc).transpose(0, 2, 1)          # (N, mc, nu)
-        rhs = -h + np.einsum("kij,kj->ki", Jx, zs) + np.einsum("kij,kj->ki", Ju, ss)
+        h, Jx, Ju = self._constraint_lin(X.ravel(), us.ravel(), ts)  # column-major (nx, N + 1) blocks
+        h = h.reshape(N + 1, mc)                               # mapped outputs: column-major blocks
+        Jx = Jx.reshape(N + 1, nx, mc).transpose(0, 2, 1)      # (N + 1, mc, nx)
+        Ju = Ju.reshape(N + 1, nu, mc).transpose(0, 2, 1)      # (N + 1, mc, nu)
+        rhs = -h + np.einsum("kij,kj->ki", Jx, Z) + np.einsum("kij,kj->ki", Ju, ss)
         J = np.concatenate([Jx, Ju], axis=2)
         if not (np.isfinite(rhs).all() and np.isfinite(J).all()):
             return False
         self._Ax[self._jx_pos] = J.ravel()[self._jx_src]
-        self._u[self._g_rows] = np.minimum(rhs, _INFTY)
+        self._u[self._g_rows] = np.minimum(rhs[:N], _INFTY)
+        self._u[self._t_rows] = np.minimum(rhs[N], _INFTY)
         return True
 
     def keep(self, plan: Any) -> None:

@@ -5,8 +5,9 @@ need): w = [x_0, s_0, (slack_0), x_1, s_1, ..., x_N], with s = u / u_scale.
 Constraints: x_0 = x_measured (through its bounds), the gaps
 x_{k+1} - F(x_k, u_k) = 0 with the shared discrete map F, wheel-speed bounds
 on x_1..x_N, soft state bounds on x_0..x_{N-1}, soft general constraints
-h(x_k, u_k, t_k) <= e_k on x_1..x_{N-1} and h(F(x_{N-1}, u_{N-1}), u_{N-1}, t_N)
-<= e_{N-1} on the terminal state (stage k's slacks after the state bounds';
+h(x_k, u_k, t_k) <= e_k for k = 0..N-1 (at k = 0 only u_0 is free: the input
+that is applied) and h(F(x_{N-1}, u_{N-1}), u_{N-1}, t_N) <= e_{N-1} on the
+terminal state (stage k's slacks after the state bounds';
 every row in the variables of its own stage, the layout fatrop detects);
 |s| <= torque_limit / u_scale as simple bounds. The cost and the reference come from
 :class:`mpc.problem.TrackingProblem`.
@@ -117,7 +118,7 @@ class MultipleShooting:
             add(X[k + 1] - pr.F(X[k], u_scale * S[k]), 0.0, 0.0, True)
             if k > 0 and C is not None and np.isfinite(wlim):  # a finite limit has C (MPCConfig.resolved)
                 add(ca.mtimes(C, X[k]), -wlim, wlim, False)
-            if pr.path_constraints is not None and k > 0:  # h(x_k, u_k, t_k) <= e_k, in stage k's variables
+            if pr.path_constraints is not None:  # h(x_k, u_k, t_k) <= e_k, in stage k's variables (x_0 fixed)
                 e = E[k][n_soft:]
                 add(pr.path_constraints(X[k], u_scale * S[k], t + k * c.dt) - e, -np.inf, 0.0, False)
                 if k == N - 1:  # the terminal state, as F(x_{N-1}, u_{N-1}) (its slack shared)

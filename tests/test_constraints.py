@@ -157,3 +157,44 @@ def test_a_disc_moving_across_the_path_is_avoided(solver):
     assert metrics.max_position_error_m > 0.03
     assert not np.allclose(moving.clearance(record.positions, record.t),
                            static_at_8s.clearance(record.positions, record.t))
+
+
+@pytest.mark.parametrize("solver", ["ipopt", "rti", "lmpc"])
+def test_an_input_constraint_bounds_the_input_that_is_applied(solver):
+    """u_r <= cap as a PathConstraint: the rows started at stage 1, so the applied u_0 was twice the cap."""
+    from experiments.runner import start_state
+
+    x = start_state(MODEL, REF, (0.01, -0.01, 0.05))
+    free = NonlinearMPC(MODEL, REF, MPCConfig(torque_limit=np.inf), solver="ipopt").step(x, 0.0)
+    cap = 0.5 * free.u[0]
+    config = MPCConfig(torque_limit=np.inf, constraints=(PathConstraint(lambda x, u, t: u[0] - cap),))
+    ctrl = LinearMPC(MODEL, REF, config) if solver == "lmpc" else NonlinearMPC(MODEL, REF, config, solver=solver)
+    result = ctrl.step(x, 0.0)
+    assert result.status.ok
+    assert result.u[0] <= cap * (1 + 1e-4) and result.u_pred[:, 0].max() <= cap * (1 + 1e-4)
+    assert result.u[0] >= cap * (1 - 1e-3)  # the bound is active on the applied input
+
+
+def test_a_scenario_file_does_not_double_its_obstacles(tmp_path):
+    """An [x.mpc] table stored the obstacles in the config, and mpc_config() added them again."""
+    from experiments.config import load_scenarios
+
+    path = tmp_path / "obs.toml"
+    path.write_text('[a]\nbase = "obstacle"\n[a.mpc]\nhorizon = 10\n\n[b]\nbase = "a"\nobstacles = []\n')
+    scenarios = load_scenarios(path)
+    assert len(scenarios["a"].mpc_config().constraints) == 1 and scenarios["a"].mpc_config().horizon == 10
+    assert scenarios["b"].mpc_config().constraints == () and scenarios["b"].mpc_config().horizon == 10
+
+
+def test_the_obstacle_window_is_one_window_per_pass():
+    """A wall the reference touches twice: the samples between the two passes are scored, not excluded."""
+    from experiments.metrics import OBSTACLE_RECOVERY, obstacle_window
+
+    wall = HalfPlane(normal=(0.0, 1.0), offset=1.58)
+    record = run_closed_loop(NonlinearMPC(MODEL, REF, MPCConfig(constraints=(wall,)), solver="rti"), MODEL, REF,
+                             int(30.0 / DT), DT, plant_method="rk4", plant_steps=2)
+    window = obstacle_window(record)
+    edges = np.flatnonzero(np.diff(window.astype(int)))
+    assert edges.size == 4  # two passes (the figure-eight's two tops), two windows
+    between = record.t[edges[1] + 1:edges[2] + 1]
+    assert between.size > 0 and between[-1] - between[0] > OBSTACLE_RECOVERY

@@ -146,3 +146,14 @@ def test_the_car_gets_its_offset_free_action_too():
     e_blind, e_ekf = (compute_metrics(r) for r in (blind, ekf))
     assert e_ekf.rms_position_error_after_2s_m < 0.3 * e_blind.rms_position_error_after_2s_m
     assert e_ekf.failures == 0 and e_ekf.state_limit_violations == 0
+
+
+def test_exact_channels_get_an_assumed_noise_and_encoders_need_wheels():
+    """A pose sensor without noise (or a full one with noise on positions only) broke make_estimator at run
+    time; encoders on the car were accepted until the run."""
+    for changes in ({"sensor": "pose"}, {"noise_position": 2e-3}, {"sensor": "pose+encoders"}):
+        scenario = replace(SCENARIOS["offset"], estimator="ekf", **changes)
+        R = np.asarray(scenario.make_estimator().measurement.covariance(np.array([1.1, 0.9, 0.3, 0.3, 0.1])))
+        assert np.all(np.diag(R) > 0)
+    with pytest.raises(ValueError, match="needs wheel speeds; robot 'car' declares none"):
+        replace(SCENARIOS["car_offset"], sensor="encoders", estimator="ekf")
