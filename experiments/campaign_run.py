@@ -28,7 +28,7 @@ import threading
 import time
 from collections import OrderedDict
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from pathlib import Path
 from typing import Any, Callable, Iterator
@@ -85,8 +85,18 @@ def _spec(spec_json: str) -> CampaignSpec:
 def _key(spec: CampaignSpec, name: str, scenario: Scenario) -> bytes:
     """What the controller of ``name`` depends on: its settings, the robot, its model, reference and config."""
     choice = next(c for c in spec.controllers if c.name == name)
+    config = scenario.mpc_config()
     return pickle.dumps((choice.plain(), scenario.robot, scenario.coordinates, scenario.model, scenario.reference,
-                         sorted(scenario.reference_options.items()), scenario.dt, scenario.mpc_config()))
+                         sorted(scenario.reference_options.items()), scenario.dt, replace(config, constraints=()),
+                         tuple(_constraint_key(c) for c in config.constraints)))
+
+
+def _constraint_key(constraint: object) -> object:
+    """A constraint in a cache key: its pickle, or its identity when it holds a function (a moving disc)."""
+    try:
+        return pickle.dumps(constraint)
+    except (pickle.PicklingError, AttributeError, TypeError):
+        return ("object", id(constraint))
 
 
 def _checkout(spec: CampaignSpec, name: str, scenario: Scenario) -> tuple[bytes, _Prepared, float]:
