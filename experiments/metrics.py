@@ -137,18 +137,18 @@ def compute_metrics(record: ClosedLoopRecord, settle_time: float = 2.0) -> Metri
     solve_ms = 1e3 * np.asarray(record.solve_time)
     bound = record.torque_bound * (1 + BOUND_TOLERANCE)
     limit_violations, limit_ratio = _state_limits(record)
-    estimation: dict[str, float | int] = {}
+    optional: dict[str, float | int] = {}  # the estimation and the obstacle metrics, where they apply
     if record.estimate_output is not None and record.estimator_time is not None:
         idx = list(record.position_indices)
         est_err = np.hypot(*(record.estimate_output[:, idx] - record.output[:-1, idx]).T)
         est_ms = 1e3 * np.asarray(record.estimator_time)
-        estimation = {"rms_estimate_position_error_after_2s_m": _rms(est_err[late[:-1]]),
+        optional = {"rms_estimate_position_error_after_2s_m": _rms(est_err[late[:-1]]),
                       "estimator_time_median_ms": float(np.median(est_ms)),
                       "estimator_time_p95_ms": float(np.percentile(est_ms, 95)),
                       "estimator_time_max_ms": float(est_ms.max()),
                       "skipped_measurements": int(np.count_nonzero(np.asarray(record.estimate_skipped)))}
     if record.obstacles:
-        estimation.update(_obstacle_metrics(record, pos, late))
+        optional.update(_obstacle_metrics(record, pos, late))
     return Metrics(
         rms_position_error_m=_rms(pos),
         max_position_error_m=float(pos.max()),
@@ -168,7 +168,7 @@ def compute_metrics(record: ClosedLoopRecord, settle_time: float = 2.0) -> Metri
         state_limit_violations=limit_violations,
         max_state_limit_ratio=limit_ratio,
         steps=record.steps,
-        **estimation,  # type: ignore[arg-type]
+        **optional,  # type: ignore[arg-type]
     )
 
 

@@ -33,8 +33,7 @@ CONDENSE_MAX_HORIZON = 30
 CSE = {"cse": True}
 #: KKT tolerance with which an RTI QP counts as solved (scaled variables).
 RTI_KKT_TOL = 1e-6
-#: DAQP's exit flags (daqp.dev): 1 optimal, 2 soft optimal; -1 infeasible, -2 cycling, -3 unbounded,
-#: -4 iteration limit, -5 non-convex, -6 initial working set overdetermined.
+#: DAQP's exit flags (daqp.dev, in words in DAQP_WORDS) as statuses: other flags are failures.
 DAQP_STATUS: dict[int, Status] = {1: Status.SOLVED, 2: Status.SOLVED, -1: Status.INFEASIBLE_FALLBACK}
 DAQP_WORDS = {1: "optimal", 2: "soft optimal", -1: "infeasible", -2: "cycling", -3: "unbounded",
               -4: "iteration limit", -5: "non-convex", -6: "initial working set overdetermined"}
@@ -390,7 +389,6 @@ class RTIBackend(Backend):
     # ------------------------------------------------------------------ stepping
     def reset(self) -> None:
         """Forget the previous plan, any prepared step and DAQP's working set."""
-        self._replanned: float | None = None
         self._daqp = None
         self._w_prev = np.zeros(self.transcription.layout.nw)
         self._prepared: tuple[float, tuple] | None = None
@@ -401,38 +399,44 @@ class RTIBackend(Backend):
 
     def solve(self, x: np.ndarray, t: float, warm: bool, offset: np.ndarray | None = None) -> Outcome:
         """Feedback phase from measured state ``x`` (running the preparation first when it was not)."""
-        replanned = None
-        out = self._solve(x, t, warm, offset)
-        if self._replanned is not None:
-            replanned, self._replanned = self._replanned, None
+        off = self._no_offset if offset is None else offset
+        prepared, shift, x_al, swept, replanned = self._linearisation(x, t, warm, off)
+        out = self._feedback_phase(prepared, shift, x_al, swept, off, offset)
+        if replanned is not None:
             out.message = f"{out.message}; plan rebuilt from the measurement ({replanned:.3g} off the shifted plan)"
         return out
 
-    def _solve(self, x: np.ndarray, t: float, warm: bool, offset: np.ndarray | None) -> Outcome:
-        swept = None
-        off = self._no_offset if offset is None else offset
-        limit = self.values["reinit_distance"]
+    def _linearisation(self, x: np.ndarray, t: float, warm: bool, off: np.ndarray) -> tuple:
+        """The prepared QP for ``x`` at ``t`` (prepared now unless :meth:`prepare` did), the angle shift, the
+        aligned measurement, the fused sweep's outputs (None unless fused) and the distance that made the
+        plan be rebuilt from the measurement (None: it was not)."""
+        limit, replanned = self.values["reinit_distance"], None
         if self._whole is not None and (self._prepared is None or self._prepared[0] != t):
             outs = self._whole(self._w_prev, t, 0.0 if warm else 1.0, x, off)
             if warm and not outs[13][0] <= limit:  # far from the plan (NaN too): rebuild it from the measurement
-                self._replanned = float(outs[13][0])
+                replanned = float(outs[13][0])
                 self._w_prev = self._replan(self._w_prev, outs[9])[0].copy()
                 outs = self._whole(self._w_prev, t, 0.0, x, off)
-            prepared, shift, x_al, swept = outs[:8], outs[8], outs[9], outs[10:13]
-        else:
-            if self._prepared is None or self._prepared[0] != t:
-                self.prepare(t, warm)
-            prepared = self._prepared[1]  # type: ignore[index]  # prepare() has just set it
+            self._prepared = None
+            return outs[:8], outs[8], outs[9], outs[10:13], replanned
+        if self._prepared is None or self._prepared[0] != t:
+            self.prepare(t, warm)
+        prepared = self._prepared[1]  # type: ignore[index]  # prepare() has just set it
+        x_al, shift = self.problem.align_angles(x, prepared[6])
+        jump = max(float(np.abs(x_al - prepared[0][:self._nx]).max()),
+                   float(np.abs(prepared[4][self._gap_index]).max()))
+        if warm and not jump <= limit:
+            replanned = jump
+            self._w_prev = self._replan(self._w_prev, x_al)[0].copy()
+            self.prepare(t, warm)
+            prepared = self._prepared[1]  # type: ignore[index]
             x_al, shift = self.problem.align_angles(x, prepared[6])
-            jump = max(float(np.abs(x_al - prepared[0][:self._nx]).max()),
-                       float(np.abs(prepared[4][self._gap_index]).max()))
-            if warm and not jump <= limit:
-                self._replanned = jump
-                self._w_prev = self._replan(self._w_prev, x_al)[0].copy()
-                self.prepare(t, warm)
-                prepared = self._prepared[1]  # type: ignore[index]
-                x_al, shift = self.problem.align_angles(x, prepared[6])
         self._prepared = None
+        return prepared, shift, x_al, None, replanned
+
+    def _feedback_phase(self, prepared: tuple, shift: Any, x_al: np.ndarray, swept: Any, off: np.ndarray,
+                        offset: np.ndarray | None) -> Outcome:
+        """The sweep, else the bounded QP (condensed or sparse), of a prepared step."""
         wbar, H, q, A, g, f_lin, _angles, gains = prepared
         if self._sweep is not None:
             w, excess, cost = self._sweep(gains, x_al, wbar, H, q, f_lin, A, g, off) if swept is None else swept
