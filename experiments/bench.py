@@ -13,10 +13,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -84,17 +85,31 @@ def run_benchmark(variants: list[str], horizons: list[int], duration: float = 30
     return rows
 
 
+def fixed_width_table(columns: Sequence[tuple[str, str, Callable[[dict], Any]]], rows: Sequence[dict]) -> str:
+    """A fixed-width table: per column a title, a format spec starting with its alignment and width
+    (``"<12"``, ``">11.3f"``) and the row's value; the titles take the alignment and width."""
+    layout = [(title, spec, re.match(r"[<>^]?\d+", spec).group(), value)  # type: ignore[union-attr]
+              for title, spec, value in columns]
+    head = "".join(f"{title:{width}}" for title, _, width, _ in layout)
+    lines = [head, "-" * len(head)]
+    lines += ["".join(f"{value(r):{spec}}" for _, spec, _, value in layout) for r in rows]
+    return "\n".join(lines)
+
+
+#: Columns of :func:`format_rows`.
+BENCH_COLUMNS: tuple[tuple[str, str, Callable[[dict], Any]], ...] = (
+    ("variant", "<12", lambda r: r["variant"]), ("N", ">4", lambda r: r["horizon"]),
+    ("median ms", ">11.3f", lambda r: r["median_ms"]), ("p95 ms", ">9.3f", lambda r: r["p95_ms"]),
+    ("max ms", ">9.3f", lambda r: r["max_ms"]), ("iters", ">7.1f", lambda r: r["iterations_median"]),
+    ("fail", ">6d", lambda r: r["failures"]),
+    ("rms>2s mm", ">11.4f", lambda r: 1e3 * r["rms_position_error_after_2s_m"]),
+    ("cost/ipopt", ">12.4f", lambda r: r["cost_vs_ipopt"]), ("med/N20", ">9.2f", lambda r: r["median_vs_N20"]),
+)
+
+
 def format_rows(rows: list[dict]) -> str:
     """Fixed-width table of the benchmark records."""
-    head = (f"{'variant':<12}{'N':>4}{'median ms':>11}{'p95 ms':>9}{'max ms':>9}{'iters':>7}{'fail':>6}"
-            f"{'rms>2s mm':>11}{'cost/ipopt':>12}{'med/N20':>9}")
-    lines = [head, "-" * len(head)]
-    for r in rows:
-        lines.append(f"{r['variant']:<12}{r['horizon']:>4}{r['median_ms']:>11.3f}{r['p95_ms']:>9.3f}"
-                     f"{r['max_ms']:>9.3f}{r['iterations_median']:>7.1f}{r['failures']:>6d}"
-                     f"{1e3 * r['rms_position_error_after_2s_m']:>11.4f}{r['cost_vs_ipopt']:>12.4f}"
-                     f"{r['median_vs_N20']:>9.2f}")
-    return "\n".join(lines)
+    return fixed_width_table(BENCH_COLUMNS, rows)
 
 
 def _list(kind, choices=None):

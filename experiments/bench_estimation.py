@@ -27,6 +27,8 @@ from mpc import MPCConfig
 from mpc.estimation import Estimate, ExtendedKalmanFilter, MovingHorizonEstimator
 from mpc.registry import CONTROLLERS, make_controller
 
+from .bench import fixed_width_table
+
 #: The disturbance of the run: a step on [10 s, 20 s) and white noise held over each sample (N m).
 STEP_TORQUE = (1e-3, -5e-4)
 STEP_WINDOW = (10.0, 20.0)
@@ -93,14 +95,13 @@ def run_benchmark(duration: float = 30.0, horizon: int = 20, controller: str = "
 
 def format_table(rows: list[dict[str, Any]]) -> str:
     """The rows as a fixed-width table."""
-    head = (f"{'estimator':<16}{'median ms':>10}{'p95 ms':>9}{'max ms':>9}{'pos mm':>9}{'head mrad':>10}"
-            f"{'d mNm':>8}{'QP':>5}{'fallb.':>7}")
-    lines = [head, "-" * len(head)]
-    for r in rows:
-        lines.append(f"{r['estimator']:<16}{r['median_ms']:>10.4f}{r['p95_ms']:>9.4f}{r['max_ms']:>9.3f}"
-                     f"{r['rms_position_mm']:>9.3f}{r['rms_heading_mrad']:>10.2f}{r['rms_disturbance_mNm']:>8.4f}"
-                     f"{r['bounded_qp_samples']:>5d}{r['fallback_samples']:>7d}")
-    return "\n".join(lines)
+    return fixed_width_table((
+        ("estimator", "<16", lambda r: r["estimator"]), ("median ms", ">10.4f", lambda r: r["median_ms"]),
+        ("p95 ms", ">9.4f", lambda r: r["p95_ms"]), ("max ms", ">9.3f", lambda r: r["max_ms"]),
+        ("pos mm", ">9.3f", lambda r: r["rms_position_mm"]), ("head mrad", ">10.2f", lambda r: r["rms_heading_mrad"]),
+        ("d mNm", ">8.4f", lambda r: r["rms_disturbance_mNm"]), ("QP", ">5d", lambda r: r["bounded_qp_samples"]),
+        ("fallb.", ">7d", lambda r: r["fallback_samples"]),
+    ), rows)
 
 
 def main(argv: list[str] | None = None) -> int:
