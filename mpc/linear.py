@@ -271,12 +271,20 @@ class OSQPBackend(Backend):
         y0 = ca.vertcat(y_prev[nx:2 * nx], y_prev[nx + rps:], -ca.mtimes(P_end, z_end), ca.SX.zeros(rps - nx))
         tail = ca.Function("lmpc_tail", [t, w_prev, y_prev], [new, term, w0, y0])
         self._window, self._tail = Buffered(window), Buffered(tail)
-        # divergence check: the model's first step from the measured state against its expansion at the reference
-        xm, vm, xr0, uf0 = (ca.SX.sym(n, m) for n, m in (("x", nx), ("v", nu), ("x_ref", nx), ("u_ff", nu)))
-        A0, B0 = pr.jacobians(xr0, uf0)
-        expansion = pr.F(xr0, uf0) + ca.mtimes(A0, xm - xr0) + ca.mtimes(B0, vm - uf0)
-        self._linearisation_error = Buffered(ca.Function(
-            "linearisation_error", [xm, vm, xr0, uf0], [(pr.F(xm, vm) - expansion) / ca.DM(D)]))
+        # divergence checks, in one call: the measured state's distance from the reference, and the model's
+        # first step from it against the QP's own expansion of that step (stage 0's scaled LTV data: the
+        # expansion at the reference, x_ref,1 + D (A^ z_0 + B^ ds_0 + c^)), both in units of the state scale D
+        xm, ds0, xr0, xr1 = (ca.SX.sym(n, m) for n, m in (("x", nx), ("ds", nu), ("x_ref", nx), ("x_ref1", nx)))
+        st0 = ca.SX.sym("stage0", self._nstage)
+        z0 = (xm - xr0) / ca.DM(D)
+        ltv = (ca.mtimes(ca.SX(A_sp, -st0[self._a_sl]), z0) + ca.mtimes(ca.SX(B_sp, -st0[self._b_sl]), ds0)
+               + st0[self._lo_sl][:nx])
+        vm = st0[self._uff_sl] + ca.DM(pr.u_scale) * ds0
+        self._divergence = Buffered(ca.Function(
+            "divergence", [xm, ds0, xr0, xr1, st0],
+            [ca.mmax(ca.fabs(z0)), ca.mmax(ca.fabs((pr.F(xm, vm) - xr1) / ca.DM(D) - ltv))],
+            ["x", "ds", "x_ref", "x_ref1", "stage0"], ["state_error", "linearisation_error"]))
+        self._ds0 = slice(nx, nx + nu)  # stage 0's scaled inputs in w
         self._constraint_lin = None
         if self._mc:  # h and its Jacobians at the N points of the shifted plan, scaled to the QP's units
             xs, us_, ts = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("t")
@@ -521,9 +529,8 @@ class OSQPBackend(Backend):
             raise KeyboardInterrupt("interrupted inside OSQP's solve")
         status = self._classify(message, w)
         if status.ok:  # divergence checks: the state against the reference, the LTV model's first step
-            v0 = self._u_ff[0] + w[self._si[0]] * self.problem.u_scale
-            off = float(np.abs(self._linearisation_error(x_al, v0, X_ref[0], self._u_ff[0])[0]).max())
-            far = float(np.abs(z0).max())
+            far_, off_ = self._divergence(x_al, w[self._ds0], X_ref[0], X_ref[1], st[0])
+            far, off = float(far_[0]), float(off_[0])
             # flagged, not failed: the QP's input is still the best the LTV model offers (a fallback to the
             # shifted plan was measured to keep a robot kidnapped by 0.5 m / 2 rad from ever returning)
             if not far <= self.values["max_state_error"]:
