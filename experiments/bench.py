@@ -5,7 +5,9 @@ the reference start offset by (+0.05 m, -0.05 m, +0.2 rad), on the nominal
 CVODES plant, for each controller variant and horizon N, and prints per-step
 controller time (median, p95, max), iterations, failures, the RMS position
 error after the first 2 s and the closed-loop cost (relative to IPOPT's at
-the same N). It writes the table as JSON. Times are wall-clock seconds inside
+the same N). ``--torque-limit 1e-3`` benchmarks the ``saturation`` case (the
+bound below what the reference needs, active on about half of the steps). It
+writes the table as JSON. Times are wall-clock seconds inside
 ``step`` measured in one process; quote medians and ratios from one run.
 """
 
@@ -46,15 +48,19 @@ def closed_loop_cost(record: ClosedLoopRecord, problem: TrackingProblem) -> floa
 
 
 def run_benchmark(variants: list[str], horizons: list[int], duration: float = 30.0,
-                  progress=None, robot: str = "diff_drive") -> list[dict]:
-    """One closed-loop run per (variant, N) on ``robot`` (a key of experiments.scenarios.ROBOTS)."""
+                  progress=None, robot: str = "diff_drive", torque_limit: float | None = None) -> list[dict]:
+    """One closed-loop run per (variant, N) on ``robot`` (a key of experiments.scenarios.ROBOTS).
+
+    ``torque_limit`` (N m, every input; None: the robot's default) is the controllers' bound and the
+    plant's actuator limit: 1e-3 is the ``saturation`` scenario's, where the bound is active.
+    """
     from .scenarios import ROBOTS
 
     kind = ROBOTS[robot]
     model, reference = kind.build(kind.params(), None), figure_eight()
     rows: list[dict[str, Any]] = []
     for N in horizons:
-        config = MPCConfig(horizon=N)
+        config = MPCConfig(horizon=N, torque_limit=torque_limit)
         problem = TrackingProblem(model, reference, config)  # the cost every variant is scored with
         steps = sample_count(duration, config.dt)
         x0 = start_state(model, reference, OFFSET)
@@ -132,6 +138,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, default=30.0, help="simulated seconds per run (default 30)")
     parser.add_argument("--robot", choices=("diff_drive", "car"), default="diff_drive",
                         help="the robot (default: diff_drive; car: the rear-wheel-drive car, its default weights)")
+    parser.add_argument("--torque-limit", type=float, default=None,
+                        help="torque bound of every input in N m, for the controllers and the plant (default: "
+                             "the robot's; 1e-3: the saturation scenario's, below what the reference needs)")
     parser.add_argument("--out", default="results", help="output folder for bench.json (default: results/)")
     parser.add_argument("--quiet", action="store_true", help="print nothing")
 
@@ -140,6 +149,9 @@ def run(args: argparse.Namespace) -> int:
     """Run the benchmark from parsed arguments; returns the exit code."""
     if not args.duration > 0:
         print(f"--duration must be positive; got {args.duration}", file=sys.stderr)
+        return 2
+    if args.torque_limit is not None and not args.torque_limit > 0:
+        print(f"--torque-limit must be positive; got {args.torque_limit}", file=sys.stderr)
         return 2
     if any(n < 1 for n in args.horizons):
         print(f"--horizons must be positive integers; got {args.horizons}", file=sys.stderr)
@@ -150,10 +162,12 @@ def run(args: argparse.Namespace) -> int:
             print(f"  {row['variant']:<12} N={row['horizon']:<3} median {row['median_ms']:.3f} ms",
                   file=sys.stderr, flush=True)
 
-    rows = run_benchmark(args.variants, args.horizons, args.duration, progress, robot=args.robot)
+    rows = run_benchmark(args.variants, args.horizons, args.duration, progress, robot=args.robot,
+                         torque_limit=args.torque_limit)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    path = out / ("bench.json" if args.robot == "diff_drive" else f"bench_{args.robot}.json")
+    stem = "bench" if args.robot == "diff_drive" else f"bench_{args.robot}"
+    path = out / (f"{stem}.json" if args.torque_limit is None else f"{stem}_limit_{args.torque_limit:g}.json")
     path.write_text(json.dumps(rows, indent=2))
     if not args.quiet:
         print(format_rows(rows))
