@@ -2,13 +2,19 @@
 
 Preparation (before the measurement): shift the previous plan, linearise the
 NLP of :class:`mpc.transcription.MultipleShooting` there (Gauss-Newton
-Hessian, exact for the least-squares cost) and, when the only inequalities are
-input bounds, factorise the QP by a Riccati recursion. Feedback (with the
-measurement): a forward sweep from the measured state; when its inputs leave
-their bounds (or state constraints exist), the general QP (CasADi ``conic``:
-qrqp, osqp, hpipm or daqp). :meth:`RTIBackend.prepare` runs the preparation
-alone; a step that was not prepared runs preparation, angle alignment and
-sweep in one call.
+Hessian, exact for the least-squares cost) and factorise the QP without its
+inequalities by a Riccati recursion. Feedback (with the measurement): a
+forward sweep from the measured state. When its inputs leave their bounds and
+there are no path constraints, the active-set Riccati method: the recursion
+with the inputs of an active set clamped on their bounds, the set updated
+from the primal and dual signs (started from the previous plan's set, shifted
+by one stage), until it does not change: the bounded QP's optimum, in one to
+a few O(N) passes. Otherwise (path constraints, or a set that has not settled
+after ``active_set_iter`` passes) the bounded QP goes to DAQP on the condensed
+QP or to a CasADi ``conic`` plugin (qrqp, osqp, hpipm, daqp) on the sparse
+one. :meth:`RTIBackend.prepare` runs the preparation alone; a step that was
+not prepared runs preparation, angle alignment and sweep (or the first clamped
+pass) in one call.
 """
 
 from __future__ import annotations
@@ -31,6 +37,8 @@ BOUNDED_QP_METHODS = ("auto", "condensed", "sparse")
 CONDENSE_MAX_HORIZON = 30
 #: Options of the RTI's SX Functions: common-subexpression elimination (3-5 % fewer VM instructions).
 CSE = {"cse": True}
+#: A clamped input leaves its bound when its multiplier is below -ACTIVE_SET_DUAL_TOL (scaled cost gradient).
+ACTIVE_SET_DUAL_TOL = 1e-10
 #: KKT tolerance with which an RTI QP counts as solved (scaled variables).
 RTI_KKT_TOL = 1e-6
 #: DAQP's exit flags (daqp.dev, in words in DAQP_WORDS) as statuses: other flags are failures.
@@ -52,8 +60,9 @@ class RTIBackend(Backend):
     """Real-time iteration (see the module docstring)."""
 
     options = OptionTable(
-        bounded_qp=Option(str, "auto", "how a QP whose only inequalities are input bounds is solved: "
-                          "'condensed' (onto the N nu inputs, dense, by DAQP, warm started), 'sparse' "
+        bounded_qp=Option(str, "auto", "how a QP whose only inequalities are input bounds is solved "
+                          "when the active-set Riccati method has not settled (active_set_iter): 'condensed' (onto the "
+                          "N nu inputs, dense, by DAQP, warm started), 'sparse' "
                           "(qp_solver), or 'auto' (condensed up to N = 30)", choices=BOUNDED_QP_METHODS),
         qp_solver=Option(str, "auto", "CasADi conic plugin for the sparse QP (path constraints active, or "
                          "bounded_qp='sparse'); 'auto': daqp with soft state bounds, else hpipm",
@@ -61,6 +70,9 @@ class RTIBackend(Backend):
         max_qp_iter=Option(int, 1000, "iteration cap of the QP solvers",
                            target={"qrqp": "max_iter", "osqp": "osqp.max_iter", "hpipm": "hpipm.iter_max",
                                    "daqp": "daqp.iter_limit", "condensed": "condensed.iter_limit"}),
+        active_set_iter=Option(int, 10, "passes of the active-set Riccati method (inputs clamped on their bounds, "
+                               "the set updated from the primal and dual signs) before an input-bounded QP goes "
+                               "to bounded_qp; 0: straight to bounded_qp"),
         codegen=Option(bool, False, "compile the preparation and feedback Functions to C (cached on disk)"),
         reinit_distance=Option(float, 0.5, "largest distance (max over the states, in their units) of the "
                                "measurement from the shifted plan's first state, or of a gap x_{k+1} - F(x_k, u_k) "
@@ -155,31 +167,47 @@ class RTIBackend(Backend):
             method = "condensed" if lay.N <= CONDENSE_MAX_HORIZON else "sparse"
         if method == "condensed" and not path_rows:
             condense, rollout = self._build_condensing()
+        # Active input bounds without path constraints: the active-set Riccati method first.
+        active_set = (not path_rows and self.values["active_set_iter"] > 0
+                      and bool(np.any(np.isfinite(problem.s_bound))))
+        resolve = self._build_resolve() if active_set else None
         # A step that was not prepared beforehand: preparation, angle alignment and
-        # sweep in one call (one pass of CasADi's virtual machine, no Python in between).
-        whole = None
+        # sweep in one call (one pass of CasADi's virtual machine, no Python in between);
+        # with inputs on their bounds in the shifted plan, the clamped recursion instead.
+        whole = whole_clamped = None
         self._gap_index = np.asarray(ms.gap_rows).ravel()
         if sweep is not None:  # the Riccati path
             x_meas, s_off = ca.SX.sym("x_meas", nx), ca.SX.sym("s_off", problem.nu)
             outs = prep(w_prev, t, cold)
             x_al = x_meas + problem.branch_shift(outs[6], x_meas[angles])
-            w, s_max, cost = sweep(outs[7], x_al, outs[0], outs[1], outs[2], outs[5], outs[3], outs[4], s_off)
+            w, s_max, cost, act = sweep(outs[7], x_al, outs[0], outs[1], outs[2], outs[5], outs[3], outs[4], s_off)
             gaps = outs[4][self._gap_index]  # the shifted plan's own gaps x_{k+1} - F(x_k, u_k)
             jump = ca.mmax(ca.fabs(ca.vertcat(x_al - outs[0][:nx], gaps)))  # ... and the measurement's
+            shift = x_al[angles] - x_meas[angles]
             whole = ca.Function("rti_step", [w_prev, t, cold, x_meas, s_off],
-                                [*outs, x_al[angles] - x_meas[angles], x_al, w, s_max, cost, jump], CSE)
+                                [*outs, shift, x_al, w, s_max, cost, jump, act], CSE)
+            if resolve is not None:
+                act_in = ca.SX.sym("act", lay.N * lay.nu)
+                Gc, w, changes, cost, act = self._active_set_step(outs[1], outs[2], self._dynamics(outs[3], outs[4]),
+                                                                  act_in, x_al, outs[0], outs[5], s_off)
+                whole_clamped = ca.Function("rti_step_clamped", [w_prev, t, cold, x_meas, s_off, act_in],
+                                            [*outs[:7], Gc, shift, x_al, w, changes, cost, jump, act], CSE)
         replan = self._build_replan()
         if self.values["codegen"]:
             replan = compile_function(replan)
             prep = compile_function(prep)
             sweep = compile_function(sweep) if sweep is not None else None
             whole = compile_function(whole) if whole is not None else None
+            whole_clamped = compile_function(whole_clamped) if whole_clamped is not None else None
+            resolve = compile_function(resolve) if resolve is not None else None
             condense = compile_function(condense) if condense is not None else None
             rollout = compile_function(rollout) if rollout is not None else None
         self._prep = Buffered(prep)
         self._feedback = Buffered(feedback)
         self._sweep = Buffered(sweep) if sweep is not None else None
         self._whole = Buffered(whole) if whole is not None else None
+        self._whole_clamped = Buffered(whole_clamped) if whole_clamped is not None else None
+        self._resolve = Buffered(resolve) if resolve is not None else None
         self._condense = Buffered(condense) if condense is not None else None
         self._rollout = Buffered(rollout) if rollout is not None else None
         self._replan = Buffered(replan)
@@ -198,32 +226,72 @@ class RTIBackend(Backend):
         general QP receives. Gap rows k: x_{k+1} - F(x_k, u_k), so
         dx_{k+1} = A_k dx_k + B_k du_k + c_k with A_k = -dg/dx_k, B_k = -dg/du_k, c_k = -g_k.
         """
+        return self._backward(H, q, self._dynamics(A, g))
+
+    def _backward(self, H: ca.SX, q: ca.SX, dynamics: list, clamp: tuple | None = None) -> ca.SX:
+        """The backward Riccati pass over the stage dynamics [(A_k, B_k, c_k)], as a flattened gains vector.
+
+        ``clamp = (act, lo, hi)`` holds the inputs with act_i = +1 (-1) on their upper (lower)
+        deviation bound hi_i (lo_i): with m the clamped mask, D = I - diag(m) and v the clamp
+        values, the stage's input is du = -(D Z D) (Quu_, Qux_ dx + qu_ + Quu_ m v) + m v with
+        Z = (D Quu_ D + diag(m))^-1 (block diagonal, the identity on the clamped inputs); the
+        cost-to-go keeps the unclamped form P = Qxx_ + Qux_' K, p = qx_ + Qux_' k (the
+        clamped rows of K are zero and the free rows of Quu_ du + Qux_ dx + qu_ vanish). The
+        clamped gains vector appends (Quu_, Qux_, qu_) per stage after the N stage blocks: the
+        forward sweep needs them for the clamped inputs' multipliers.
+        """
         ms = self.transcription
         N, nx = ms.layout.N, ms.layout.nx
         xi, si = ms.xi, ms.si
-        rows = list(ms.gap_rows)
-        Ak = [-A[rows[k], xi[k]] for k in range(N)]
-        Bk = [-A[rows[k], si[k]] for k in range(N)]
-        ck = [-g[rows[k]] for k in range(N)]
         P, p = H[xi[N], xi[N]], q[xi[N]]
         gains: list[tuple[ca.SX, ca.SX]] = []
+        extras: list[ca.SX] = []
         for k in reversed(range(N)):
-            PA, PB = ca.mtimes(P, Ak[k]), ca.mtimes(P, Bk[k])  # shared products
-            Pc_p = ca.mtimes(P, ck[k]) + p
-            Qxx = H[xi[k], xi[k]] + ca.mtimes(Ak[k].T, PA)
-            Quu = H[si[k], si[k]] + ca.mtimes(Bk[k].T, PB)
-            Qux = H[si[k], xi[k]] + ca.mtimes(Bk[k].T, PA)
-            qx = q[xi[k]] + ca.mtimes(Ak[k].T, Pc_p)
-            qu = q[si[k]] + ca.mtimes(Bk[k].T, Pc_p)
-            sol = ca.mtimes(_inv_small(Quu), ca.horzcat(Qux, qu))
-            K, kff = -sol[:, :nx], -sol[:, nx]
+            Ak, Bk, ck = dynamics[k]
+            PA, PB = ca.mtimes(P, Ak), ca.mtimes(P, Bk)  # shared products
+            Pc_p = ca.mtimes(P, ck) + p
+            Qxx = H[xi[k], xi[k]] + ca.mtimes(Ak.T, PA)
+            Quu = H[si[k], si[k]] + ca.mtimes(Bk.T, PB)
+            Qux = H[si[k], xi[k]] + ca.mtimes(Bk.T, PA)
+            qx = q[xi[k]] + ca.mtimes(Ak.T, Pc_p)
+            qu = q[si[k]] + ca.mtimes(Bk.T, Pc_p)
+            if clamp is None:
+                sol = ca.mtimes(_inv_small(Quu), ca.horzcat(Qux, qu))
+                K, kff = -sol[:, :nx], -sol[:, nx]
+            else:
+                m, v = self._clamped(clamp, k)
+                free = 1 - m
+                Z = _inv_small(Quu * ca.mtimes(free, free.T) + ca.diag(m))
+                ZD = Z - ca.diag(m)  # D Z D
+                mv = m * v
+                sol = ca.mtimes(ZD, ca.horzcat(Qux, qu + ca.mtimes(Quu, mv)))
+                K, kff = -sol[:, :nx], mv - sol[:, nx]
+                extras.append(ca.vertcat(ca.vec(_symmetric_from_upper(Quu)), ca.vec(Qux), qu))
             gains.append((K, kff))
             P = _symmetric_from_upper(Qxx + ca.mtimes(Qux.T, K))
             p = qx + ca.mtimes(Qux.T, kff)
         gains.reverse()
-        return ca.densify(ca.vertcat(*[ca.vertcat(ca.vec(ca.densify(gains[k][0])), ca.densify(gains[k][1]),
-                                                  ca.vec(ca.densify(Ak[k])), ca.vec(ca.densify(Bk[k])),
-                                                  ca.densify(ck[k])) for k in range(N)]))
+        extras.reverse()
+        blocks = [ca.vertcat(ca.vec(ca.densify(gains[k][0])), ca.densify(gains[k][1]),
+                             *[ca.vec(ca.densify(M)) for M in dynamics[k]]) for k in range(N)]
+        return ca.densify(ca.vertcat(*blocks, *[ca.densify(e) for e in extras]))
+
+    def _deviation_bounds(self, wl: ca.SX, s_off: ca.SX) -> tuple[ca.SX, ca.SX]:
+        """Bounds lo, hi (N nu) of the input deviations du = s - s_lin, moved by the scaled disturbance;
+        the unbounded inputs get 0 (they are never clamped, see :meth:`_clamped`)."""
+        ms, pr = self.transcription, self.problem
+        N = ms.layout.N
+        bound = ca.DM(np.tile(np.where(np.isfinite(pr.s_bound), pr.s_bound, 0.0), N))
+        s_lin = wl[ms.si.ravel()] - ca.repmat(s_off, N, 1)
+        return -bound - s_lin, bound - s_lin
+
+    def _clamped(self, clamp: tuple, k: int) -> tuple[ca.SX, ca.SX]:
+        """Mask m (1: on a bound) and clamp values v of stage ``k``'s inputs from ``clamp = (act, lo, hi)``."""
+        act, lo, hi = clamp
+        nu = self.transcription.layout.nu
+        a = act[k * nu:(k + 1) * nu] * ca.DM(np.isfinite(self.problem.s_bound).astype(float))
+        up, down = a > 0, a < 0
+        return up + down, up * hi[k * nu:(k + 1) * nu] + down * lo[k * nu:(k + 1) * nu]
 
     def _stage_blocks(self, G: ca.SX) -> list[tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]]:
         """Per stage (K, k, A, B, c) unpacked from the flattened gains vector of :meth:`_riccati_gains`."""
@@ -341,13 +409,89 @@ class RTIBackend(Backend):
                 xk = pr.F(xk, ca.DM(pr.u_scale) * w_prev[ms.si[k]])
         return ca.Function("rti_replan", [w_prev, x_start], [w], ["w_prev", "x_start"], ["w"])
 
+    def _forward(self, G: ca.SX, x_meas: ca.SX, wl: ca.SX,
+                 clamp: tuple | None = None) -> tuple[ca.SX, ca.SX | None]:
+        """The forward sweep from ``x_meas`` with the gains ``G``: dw (slacks at zero) and, for clamped gains
+        (``clamp = (act, lo, hi)`` of :meth:`_backward`), the next active set.
+
+        The next active set is the primal-dual active-set rule: a free input beyond a bound goes on
+        it; a clamped input leaves its bound when its multiplier has the wrong sign (the gradient
+        Quu_ du + Qux_ dx + qu_ of the stage's cost-to-go pushes it inside by more than
+        :data:`ACTIVE_SET_DUAL_TOL`). When the set does not change, the sweep satisfies the bounds
+        and its multipliers are non-negative: it is the bounded QP's optimum.
+        """
+        ms = self.transcription
+        lay = ms.layout
+        N, nx, nu = lay.N, lay.nx, lay.nu
+        per = nu * nx + nu + nx * nx + nx * nu + nx  # a stage block of the gains vector
+        extra = nu * nu + nu * nx + nu  # (Quu_, Qux_, qu_) of a stage, after the N blocks
+        dx = x_meas - wl[:nx]
+        dw: list[Any] = [-wl[i] for i in range(lay.nw)]  # slacks at zero; states and inputs below
+        acts = []
+        for k, (K, kff, A, B, c) in enumerate(self._stage_blocks(G)):
+            du = ca.mtimes(K, dx) + kff
+            if clamp is not None:
+                act, lo, hi = clamp
+                o = N * per + k * extra
+                Quu = ca.reshape(G[o:o + nu * nu], nu, nu)
+                Qux = ca.reshape(G[o + nu * nu:o + nu * nu + nu * nx], nu, nx)
+                grad = ca.mtimes(Quu, du) + ca.mtimes(Qux, dx) + G[o + nu * nu + nu * nx:o + extra]
+                m, _ = self._clamped(clamp, k)
+                a = act[k * nu:(k + 1) * nu]
+                up, down = a > 0, a < 0
+                stays = up * (grad <= ACTIVE_SET_DUAL_TOL) - down * (grad >= -ACTIVE_SET_DUAL_TOL)
+                leaves = (du > hi[k * nu:(k + 1) * nu]) - (du < lo[k * nu:(k + 1) * nu])
+                bounded = ca.DM(np.isfinite(self.problem.s_bound).astype(float))
+                acts.append(bounded * (stays + (1 - m) * leaves))
+            for j, i in enumerate(ms.xi[k]):
+                dw[i] = dx[j]
+            for j, i in enumerate(ms.si[k]):
+                dw[i] = du[j]
+            dx = ca.mtimes(A, dx) + ca.mtimes(B, du) + c
+        for j, i in enumerate(ms.xi[N]):
+            dw[i] = dx[j]
+        return ca.vertcat(*dw), (ca.vertcat(*acts) if clamp is not None else None)
+
+    def _dynamics(self, A: ca.SX, g: ca.SX) -> list[tuple[ca.SX, ca.SX, ca.SX]]:
+        """Stage dynamics (A_k, B_k, c_k) of the linearised gap rows (see :meth:`_riccati_gains`)."""
+        ms = self.transcription
+        rows = list(ms.gap_rows)
+        return [(-A[rows[k], ms.xi[k]], -A[rows[k], ms.si[k]], -g[rows[k]]) for k in range(ms.layout.N)]
+
+    def _active_set_step(self, H: ca.SX, q: ca.SX, dynamics: list, act: ca.SX, x_meas: ca.SX, wl: ca.SX,
+                         f_lin: ca.SX, s_off: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]:
+        """One pass of the active-set Riccati method: (clamped gains, w, changes, cost, next active set)."""
+        lo, hi = self._deviation_bounds(wl, s_off)
+        G = self._backward(H, q, dynamics, (act, lo, hi))
+        dw, act_next = self._forward(G, x_meas, wl, (act, lo, hi))
+        m = ca.vertcat(*[self._clamped((act, lo, hi), k)[0] for k in range(self.transcription.layout.N)])
+        changes = ca.sum1(ca.fabs(act_next - m * act))
+        cost = f_lin + 0.5 * ca.mtimes([dw.T, H, dw]) + ca.dot(q, dw)
+        return G, wl + dw, changes, cost, act_next
+
+    def _build_resolve(self) -> ca.Function:
+        """``(act, gains, H, q, x_meas, w_lin, cost_lin, s_off) -> (w, changes, cost, act_next)``: one pass of
+        the active-set Riccati method on a prepared QP (its dynamics from ``gains``)."""
+        ms = self.transcription
+        lay = ms.layout
+        act = ca.SX.sym("act", lay.N * lay.nu)
+        G, x_meas = ca.SX.sym("gains", self._gains_size), ca.SX.sym("x_meas", lay.nx)
+        wl, q, f_lin = ca.SX.sym("w_lin", lay.nw), ca.SX.sym("q", lay.nw), ca.SX.sym("cost_lin")
+        H, s_off = ca.SX.sym("H", self._H_sp), ca.SX.sym("s_off", lay.nu)
+        dynamics = [(A, B, c) for _, _, A, B, c in self._stage_blocks(G)]
+        _, w, changes, cost, act_next = self._active_set_step(H, q, dynamics, act, x_meas, wl, f_lin, s_off)
+        return ca.Function("rti_active_set", [act, G, H, q, x_meas, wl, f_lin, s_off], [w, changes, cost, act_next],
+                           ["act", "gains", "H", "q", "x_meas", "w_lin", "cost_lin", "s_off"],
+                           ["w", "changes", "cost", "act_next"], CSE)
+
     def _build_sweep(self) -> ca.Function:
         """Feedback phase of the Riccati path: forward sweep from the measured state.
 
-        ``(gains, x_meas, w_lin, H, q, cost_lin, A, g, s_off) -> (w, excess, cost)``; the excess is the
+        ``(gains, x_meas, w_lin, H, q, cost_lin, A, g, s_off) -> (w, excess, cost, act)``; the excess is the
         largest violation of an inequality the recursion ignored: max_i |s_i - s_off_i| / s_bound_i - 1 over
         the inputs and the linearised path constraints g(w_lin) + A dw outside [lbg, ubg] (<= 0:
-        the sweep is the QP's solution). Slack variables are zero on this path.
+        the sweep is the QP's solution); ``act`` marks the inputs beyond their upper (+1) or lower (-1)
+        bound, the first active set of the active-set Riccati method. Slack variables are zero on this path.
         """
         ms, pr = self.transcription, self.problem
         lay = ms.layout
@@ -357,20 +501,12 @@ class RTIBackend(Backend):
         H = ca.SX.sym("H", self._H_sp)
         A_g, g_lin = ca.SX.sym("A", self._A_sp), ca.SX.sym("g", ms.lbg.size)
         s_off = ca.SX.sym("s_off", lay.nu)  # input bounds moved by a disturbance (scaled)
-        dx = x_meas - wl[:nx]
-        dw: list[Any] = [-wl[i] for i in range(lay.nw)]  # slacks at zero; states and inputs below
-        for k, (K, kff, A, B, c) in enumerate(self._stage_blocks(G)):
-            du = ca.mtimes(K, dx) + kff
-            for j, i in enumerate(ms.xi[k]):
-                dw[i] = dx[j]
-            for j, i in enumerate(ms.si[k]):
-                dw[i] = du[j]
-            dx = ca.mtimes(A, dx) + ca.mtimes(B, du) + c
-        for j, i in enumerate(ms.xi[N]):
-            dw[i] = dx[j]
-        dw_v = ca.vertcat(*dw)
+        dw_v, _ = self._forward(G, x_meas, wl)
         w = wl + dw_v
-        s_abs = ca.fabs(w[ms.si.ravel()] - ca.repmat(s_off, N, 1))
+        s_moved = w[ms.si.ravel()] - ca.repmat(s_off, N, 1)
+        bound = ca.DM(np.tile(pr.s_bound, N))
+        act = (s_moved > bound) - (s_moved < -bound)  # never for an unbounded input (inf)
+        s_abs = ca.fabs(s_moved)
         if not np.all(pr.s_bound == 1.0):  # per-input bounds in scaled units (1 / inf = 0: unbounded)
             s_abs = s_abs * ca.DM(np.tile(1.0 / pr.s_bound, N))
         excess = ca.mmax(s_abs) - 1.0
@@ -382,15 +518,17 @@ class RTIBackend(Backend):
             parts += [lo[j] - g_rows[j] if np.isfinite(lo[j]) else None for j in range(len(rows))]
             excess = ca.fmax(excess, ca.mmax(ca.vertcat(*[p for p in parts if p is not None])))
         cost = f_lin + 0.5 * ca.mtimes([dw_v.T, H, dw_v]) + ca.dot(q, dw_v)
-        return ca.Function("rti_sweep", [G, x_meas, wl, H, q, f_lin, A_g, g_lin, s_off], [w, excess, cost],
+        return ca.Function("rti_sweep", [G, x_meas, wl, H, q, f_lin, A_g, g_lin, s_off], [w, excess, cost, act],
                            ["gains", "x_meas", "w_lin", "H", "q", "cost_lin", "A", "g", "s_off"],
-                           ["w", "excess", "cost"], CSE)
+                           ["w", "excess", "cost", "act"], CSE)
 
     # ------------------------------------------------------------------ stepping
     def reset(self) -> None:
-        """Forget the previous plan, any prepared step and DAQP's working set."""
+        """Forget the previous plan and its active set, any prepared step and DAQP's working set."""
         self._daqp = None
         self._w_prev = np.zeros(self.transcription.layout.nw)
+        self._act = np.zeros(self.transcription.layout.N * self.problem.nu)
+        self._pending: tuple[Any, np.ndarray] | None = None  # (plan, its active set) until keep()
         self._prepared: tuple[float, tuple] | None = None
 
     def prepare(self, t: float, warm: bool) -> None:
@@ -400,25 +538,41 @@ class RTIBackend(Backend):
     def solve(self, x: np.ndarray, t: float, warm: bool, offset: np.ndarray | None = None) -> Outcome:
         """Feedback phase from measured state ``x`` (running the preparation first when it was not)."""
         off = self._no_offset if offset is None else offset
-        prepared, shift, x_al, swept, replanned = self._linearisation(x, t, warm, off)
-        out = self._feedback_phase(prepared, shift, x_al, swept, off, offset)
+        self._pending = None
+        act = self._shifted_active_set() if warm else None
+        prepared, shift, x_al, swept, replanned = self._linearisation(x, t, warm, off, act)
+        out = self._feedback_phase(prepared, shift, x_al, swept, off, offset, act)
         if replanned is not None:
             out.message = f"{out.message}; plan rebuilt from the measurement ({replanned:.3g} off the shifted plan)"
         return out
 
-    def _linearisation(self, x: np.ndarray, t: float, warm: bool, off: np.ndarray) -> tuple:
+    def _shifted_active_set(self) -> np.ndarray | None:
+        """The kept plan's active set shifted by one stage (the last stage's repeated); None: no input on a
+        bound, or no active-set Riccati method."""
+        if self._resolve is None or not self._act.any():
+            return None
+        nu = self.problem.nu
+        return np.concatenate([self._act[nu:], self._act[-nu:]])
+
+    def _linearisation(self, x: np.ndarray, t: float, warm: bool, off: np.ndarray,
+                       act: np.ndarray | None) -> tuple:
         """The prepared QP for ``x`` at ``t`` (prepared now unless :meth:`prepare` did), the angle shift, the
-        aligned measurement, the fused sweep's outputs (None unless fused) and the distance that made the
-        plan be rebuilt from the measurement (None: it was not)."""
+        aligned measurement, the fused sweep's outputs (None unless fused: (w, excess or changes, cost, active
+        set, clamped)) and the distance that made the plan be rebuilt from the measurement (None: it was not).
+
+        With inputs on their bounds in the shifted plan (``act``), the fused step runs the clamped
+        recursion of the active-set Riccati method with that set."""
         limit, replanned = self.values["reinit_distance"], None
         if self._whole is not None and (self._prepared is None or self._prepared[0] != t):
-            outs = self._whole(self._w_prev, t, 0.0 if warm else 1.0, x, off)
+            fused, args = ((self._whole, ()) if act is None or self._whole_clamped is None
+                           else (self._whole_clamped, (act,)))
+            outs = fused(self._w_prev, t, 0.0 if warm else 1.0, x, off, *args)
             if warm and not outs[13][0] <= limit:  # far from the plan (NaN too): rebuild it from the measurement
                 replanned = float(outs[13][0])
                 self._w_prev = self._replan(self._w_prev, outs[9])[0].copy()
-                outs = self._whole(self._w_prev, t, 0.0, x, off)
+                outs = fused(self._w_prev, t, 0.0, x, off, *args)
             self._prepared = None
-            return outs[:8], outs[8], outs[9], outs[10:13], replanned
+            return outs[:8], outs[8], outs[9], (outs[10], outs[11], outs[12], outs[14], bool(args)), replanned
         if self._prepared is None or self._prepared[0] != t:
             self.prepare(t, warm)
         prepared = self._prepared[1]  # type: ignore[index]  # prepare() has just set it
@@ -435,20 +589,59 @@ class RTIBackend(Backend):
         return prepared, shift, x_al, None, replanned
 
     def _feedback_phase(self, prepared: tuple, shift: Any, x_al: np.ndarray, swept: Any, off: np.ndarray,
-                        offset: np.ndarray | None) -> Outcome:
-        """The sweep, else the bounded QP (condensed or sparse), of a prepared step."""
+                        offset: np.ndarray | None, act: np.ndarray | None = None) -> Outcome:
+        """The sweep, else the active-set Riccati passes, else the bounded QP (condensed or sparse)."""
         wbar, H, q, A, g, f_lin, _angles, gains = prepared
+        note = ""
         if self._sweep is not None:
-            w, excess, cost = self._sweep(gains, x_al, wbar, H, q, f_lin, A, g, off) if swept is None else swept
-            if excess[0] <= 0.0 and np.isfinite(cost[0]):  # NaN fails both
-                return Outcome(Status.SOLVED, 1, "Riccati solution, inequalities inactive", float(cost[0]),
-                               w, wbar, shift)
+            if swept is None:  # a prepared step: the sweep with its gains, or the clamped pass
+                if act is not None and self._resolve is not None:
+                    swept = (*self._resolve(act, gains[:self._gains_size], H, q, x_al, wbar, f_lin, off), True)
+                else:
+                    swept = (*self._sweep(gains, x_al, wbar, H, q, f_lin, A, g, off), False)
+            w, check, cost, act_next, clamped = swept
+            if (check[0] == 0.0 if clamped else check[0] <= 0.0) and np.isfinite(cost[0]):  # NaN fails both
+                if not clamped:
+                    return Outcome(Status.SOLVED, 1, "Riccati solution, inequalities inactive", float(cost[0]),
+                                   w, wbar, shift)
+                return self._settled(w, act_next, 1, cost, wbar, shift)
+            if self._resolve is not None and np.isfinite(cost[0]):
+                passes, limit = 1, self.values["active_set_iter"]
+                act = act_next.copy()  # (a view of the buffer the next pass writes)
+                while passes < limit:
+                    w, changes, cost, act_next = self._resolve(act, gains[:self._gains_size], H, q, x_al, wbar,
+                                                               f_lin, off)
+                    passes += 1
+                    if changes[0] == 0.0 and np.isfinite(cost[0]):
+                        return self._settled(w, act_next, passes, cost, wbar, shift)
+                    act = act_next.copy()
+                note = f"active set not settled in {passes} Riccati passes; "
         if not (np.isfinite(q).all() and np.isfinite(H).all() and np.isfinite(A).all() and np.isfinite(g).all()):
             # (a QP solver given NaN raises and prints its matrices; the reference or the plan is not finite)
             return Outcome(Status.FAILED_FALLBACK, 0, "non-finite QP data (reference or linearisation)", np.nan,
                            wbar, wbar, shift)
         if self._condense is not None:
-            return self._solve_condensed(gains, x_al, wbar, H, q, f_lin, shift, offset)
+            out = self._solve_condensed(gains[:self._gains_size], x_al, wbar, H, q, f_lin, shift, offset)
+        else:
+            out = self._solve_sparse(wbar, H, q, A, g, f_lin, x_al, off, shift)
+        out.message = note + out.message
+        if out.status.ok and self._resolve is not None:  # the next step's first active set
+            s = out.plan[self.transcription.si.ravel()] - np.tile(off, self.transcription.layout.N)
+            bound = np.tile(self.problem.s_bound, self.transcription.layout.N) * (1 - 1e-9)
+            self._pending = (out.plan, (s >= bound).astype(float) - (s <= -bound))
+        return out
+
+    def _settled(self, w: np.ndarray, act: np.ndarray, passes: int, cost: np.ndarray, wbar: np.ndarray,
+                 shift: Any) -> Outcome:
+        """The solution of an active-set Riccati pass whose active set did not change."""
+        self._pending = (w, act.copy())
+        clamped = int(np.count_nonzero(act))
+        return Outcome(Status.SOLVED, passes, f"active-set Riccati: {clamped} inputs on their bounds "
+                       f"({passes} pass{'es' if passes > 1 else ''})", float(cost[0]), w, wbar, shift)
+
+    def _solve_sparse(self, wbar: np.ndarray, H: np.ndarray, q: np.ndarray, A: np.ndarray, g: np.ndarray,
+                      f_lin: np.ndarray, x_al: np.ndarray, off: np.ndarray, shift: Any) -> Outcome:
+        """The general QP (CasADi conic plugin ``qp_solver``), its KKT conditions checked."""
         try:
             w, cost, primal, dual = self._feedback(wbar, H, q, A, g, x_al, off)
         except RuntimeError as err:  # the QP plugin refused its data
@@ -499,8 +692,11 @@ class RTIBackend(Backend):
         return Outcome(status, iterations, message, float(cost[0]), w, wbar, shift)
 
     def keep(self, plan: Any) -> None:
-        """Store (a copy of) the plan to shift on the next step; plans of :meth:`solve` are buffer views."""
+        """Store (a copy of) the plan to shift on the next step; plans of :meth:`solve` are buffer views.
+        The active set of the step's solution goes with it (none with a fallback guess)."""
         self._w_prev = plan.copy()
+        pending, self._pending = self._pending, None
+        self._act = pending[1] if pending is not None and pending[0] is plan else np.zeros_like(self._act)
 
     def unpack(self, plan: Any) -> tuple[np.ndarray, np.ndarray]:
         """Predicted states and inputs of a plan."""

@@ -303,19 +303,22 @@ def test_rti_takes_the_riccati_path_when_the_constraints_are_inactive():
 def test_codegen_matches_interpreted(tmp_path, monkeypatch):
     """Compiled into a fresh cache folder (so the compiler really runs), then loaded from it."""
     monkeypatch.setenv("WMR_MPC_CACHE", str(tmp_path))
-    cfg = dataclasses.replace(CFG, horizon=5, torque_limit=1e-3)  # the bound is active: the condensed QP runs too
-    plain = NonlinearMPC(MODEL, REF, cfg, solver="rti")
-    compiled = NonlinearMPC(MODEL, REF, cfg, solver="rti", options={"codegen": True})
-    x = reference_state(0.5) + OFFSET
+    cfg = dataclasses.replace(CFG, horizon=5, torque_limit=1e-3)  # the bound is active: the bounded QP runs too
     messages = set()
-    for k in range(3):
-        a, b = plain.step(x, 0.5 + k * cfg.dt), compiled.step(x, 0.5 + k * cfg.dt)
-        np.testing.assert_allclose(b.u, a.u, rtol=1e-10, atol=1e-15)
-        np.testing.assert_allclose(b.x_pred, a.x_pred, rtol=1e-10, atol=1e-12)
-        messages.add(a.message.split(" (")[0])
-    assert "condensed QP" in messages
-    # preparation, feedback sweep, both in one, condensing and rollout of the bounded QP, the replan
-    assert len(list(tmp_path.glob("*.so"))) == 6
+    for options in ({}, {"active_set_iter": 0}):  # the active-set Riccati method, the condensed QP
+        plain = NonlinearMPC(MODEL, REF, cfg, solver="rti", options=options)
+        compiled = NonlinearMPC(MODEL, REF, cfg, solver="rti", options={**options, "codegen": True})
+        x = reference_state(0.5) + OFFSET
+        for k in range(3):
+            a, b = plain.step(x, 0.5 + k * cfg.dt), compiled.step(x, 0.5 + k * cfg.dt)
+            np.testing.assert_allclose(b.u, a.u, rtol=1e-10, atol=1e-15)
+            np.testing.assert_allclose(b.x_pred, a.x_pred, rtol=1e-10, atol=1e-12)
+            assert a.message == b.message
+            messages.add(a.message.split(":")[0].split(" (")[0])
+    assert {"condensed QP", "active-set Riccati"} <= messages, messages
+    # preparation, feedback sweep, both in one (and its clamped twin), the active-set pass, condensing and
+    # rollout of the bounded QP, the replan
+    assert len(list(tmp_path.glob("*.so"))) == 8
     again = NonlinearMPC(MODEL, REF, cfg, solver="rti", options={"codegen": True})  # from the cache
     np.testing.assert_allclose(again.step(x, 0.5).u, plain.step(x, 0.5).u, rtol=1e-10, atol=1e-15)
     # A damaged cache (truncated, garbage, empty library) is rebuilt, not loaded (that was SIGBUS). The
@@ -338,7 +341,7 @@ def test_codegen_matches_interpreted(tmp_path, monkeypatch):
                           env={**os.environ, "WMR_MPC_CACHE": str(tmp_path)})
     assert done.returncode == 0, done.stderr[-2000:]
     np.testing.assert_allclose(eval(done.stdout.strip()), plain.step(x, 0.5).u, rtol=1e-10, atol=1e-15)
-    assert libs[0].read_bytes() == data and len(list(tmp_path.glob("*.so"))) == 6
+    assert libs[0].read_bytes() == data and len(list(tmp_path.glob("*.so"))) == 8
 
 
 @pytest.mark.parametrize("coordinates", ["geometric", "mass"])

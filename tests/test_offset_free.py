@@ -26,7 +26,9 @@ MAKERS = {
     "fatrop": lambda c: NonlinearMPC(MODEL, REF, c, solver="fatrop"),
     "sqp": lambda c: NonlinearMPC(MODEL, REF, c, solver="sqp"),
     "rti": lambda c: NonlinearMPC(MODEL, REF, c, solver="rti"),
-    "rti-sparse": lambda c: NonlinearMPC(MODEL, REF, c, solver="rti", options={"bounded_qp": "sparse"}),
+    "rti-condensed": lambda c: NonlinearMPC(MODEL, REF, c, solver="rti", options={"active_set_iter": 0}),
+    "rti-sparse": lambda c: NonlinearMPC(MODEL, REF, c, solver="rti",
+                                         options={"bounded_qp": "sparse", "active_set_iter": 0}),
     "lmpc": lambda c: LinearMPC(MODEL, REF, c),
 }
 
@@ -62,11 +64,15 @@ def test_with_active_bounds_the_nlp_solvers_agree_with_ipopt(name):
     np.testing.assert_allclose(result.u_pred, reference.u_pred, rtol=0, atol=1e-8)
 
 
-def test_with_active_bounds_the_condensed_and_the_sparse_rti_qp_agree():
+def test_with_active_bounds_the_three_rti_qp_methods_agree():
+    """The active-set Riccati method, the condensed QP (DAQP) and the sparse QP (hpipm): one optimum."""
     config = MPCConfig(torque_limit=LIMIT)
-    condensed = MAKERS["rti"](config).step(X0, 0.0, disturbance=D)
+    riccati = MAKERS["rti"](config).step(X0, 0.0, disturbance=D)
+    condensed = MAKERS["rti-condensed"](config).step(X0, 0.0, disturbance=D)
     sparse = MAKERS["rti-sparse"](config).step(X0, 0.0, disturbance=D)
+    assert "active-set Riccati" in riccati.message
     assert "condensed" in condensed.message and "KKT" in sparse.message
+    np.testing.assert_allclose(riccati.u_pred, condensed.u_pred, rtol=0, atol=1e-12)
     np.testing.assert_allclose(condensed.u_pred, sparse.u_pred, rtol=0, atol=1e-10)
 
 

@@ -28,6 +28,8 @@ LIBRARY_OPTIONS = {
     ("rti", "qp_solver"): "test_qp_solver_is_the_conic_plugin",
     ("rti", "bounded_qp"): "test_the_qp_iteration_cap_acts_on_every_qp_solver",
     ("rti", "codegen"): "tests/test_nonlinear.py::test_codegen_matches_interpreted",
+    ("rti", "active_set_iter"): "tests/test_active_set.py::test_an_active_set_that_does_not_settle_goes_to_the_"
+                                "bounded_qp",
     ("fatrop", "max_wall_time"): "tests/test_reliability.py::test_fatrop_cannot_hang_a_step",
     ("fatrop", "deadline"): "tests/test_reliability.py::test_fatrop_cannot_hang_a_step",
     ("rti", "reinit_distance"): "tests/test_reliability.py::test_the_rti_comes_back_from_seven_metres",
@@ -135,7 +137,8 @@ def test_the_qp_iteration_cap_acts_on_every_qp_solver(plugin):
     """With an active torque bound the RTI solves its QP: a cap of one iteration fails it, the default does not."""
     cfg = MPCConfig(horizon=10, torque_limit=1e-3)
     x = np.asarray(MODEL.state_from_axle(REF.sample([0.0])[0, :5])).ravel() + [0.05, -0.05, 0.2, 0, 0]
-    which = {"bounded_qp": "condensed"} if plugin == "condensed" else {"bounded_qp": "sparse", "qp_solver": plugin}
+    which = ({"bounded_qp": "condensed"} if plugin == "condensed" else {"bounded_qp": "sparse", "qp_solver": plugin})
+    which["active_set_iter"] = 0  # straight to the QP solver
     capped = NonlinearMPC(MODEL, REF, cfg, solver="rti", options={**which, "max_qp_iter": 1})
     # (osqp at its 1e-9 tolerances needs about 2000 ADMM iterations here, beyond the default cap of 1000)
     free = NonlinearMPC(MODEL, REF, cfg, solver="rti", options={**which, "max_qp_iter": 10000})
