@@ -464,6 +464,7 @@ class RTIBackend(Backend):
         lo, hi = self._deviation_bounds(wl, s_off)
         G = self._backward(H, q, dynamics, (act, lo, hi))
         dw, act_next = self._forward(G, x_meas, wl, (act, lo, hi))
+        assert act_next is not None  # (clamped gains give the next set)
         m = ca.vertcat(*[self._clamped((act, lo, hi), k)[0] for k in range(self.transcription.layout.N)])
         changes = ca.sum1(ca.fabs(act_next - m * act))
         cost = f_lin + 0.5 * ca.mtimes([dw.T, H, dw]) + ca.dot(q, dw)
