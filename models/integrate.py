@@ -14,6 +14,7 @@
 
 from __future__ import annotations
 
+import math
 import numbers
 from typing import Callable
 
@@ -247,6 +248,9 @@ def check_vector(name: str, value: ArrayLike, size: int) -> np.ndarray:
     part: nothing is truncated), strings (even numeric ones), booleans (a
     state or input is never a truth value), None and other objects, NaN and inf.
     """
+    if type(value) is np.ndarray and value.dtype is _FLOAT and value.shape == (size,) \
+            and math.isfinite(value @ value):  # the hot path of every step: a finite float vector (NaN, inf: below)
+        return value
     arr = np.asarray(value)
     if arr.dtype.kind not in "fiu":
         arr = _real_array(name, value, arr)
@@ -258,6 +262,9 @@ def check_vector(name: str, value: ArrayLike, size: int) -> np.ndarray:
     if not np.isfinite(arr).all():
         raise ValueError(f"{name} must be finite; got {arr}")
     return arr
+
+
+_FLOAT = np.dtype(float)
 
 
 def _real_array(name: str, value: ArrayLike, arr: np.ndarray) -> np.ndarray:

@@ -19,6 +19,7 @@ pass) in one call.
 
 from __future__ import annotations
 
+import math
 from typing import Any, Mapping
 
 import casadi as ca
@@ -528,7 +529,7 @@ class RTIBackend(Backend):
         """Forget the previous plan and its active set, any prepared step and DAQP's working set."""
         self._daqp = None
         self._w_prev = np.zeros(self.transcription.layout.nw)
-        self._act = np.zeros(self.transcription.layout.N * self.problem.nu)
+        self._act = self._no_act = np.zeros(self.transcription.layout.N * self.problem.nu)  # (never written)
         self._pending: tuple[Any, np.ndarray] | None = None  # (plan, its active set) until keep()
         self._prepared: tuple[float, tuple] | None = None
 
@@ -550,7 +551,7 @@ class RTIBackend(Backend):
     def _shifted_active_set(self) -> np.ndarray | None:
         """The kept plan's active set shifted by one stage (the last stage's repeated); None: no input on a
         bound, or no active-set Riccati method."""
-        if self._resolve is None or not self._act.any():
+        if self._act is self._no_act:
             return None
         nu = self.problem.nu
         return np.concatenate([self._act[nu:], self._act[-nu:]])
@@ -601,7 +602,7 @@ class RTIBackend(Backend):
                 else:
                     swept = (*self._sweep(gains, x_al, wbar, H, q, f_lin, A, g, off), False)
             w, check, cost, act_next, clamped = swept
-            if (check[0] == 0.0 if clamped else check[0] <= 0.0) and np.isfinite(cost[0]):  # NaN fails both
+            if (check[0] == 0.0 if clamped else check[0] <= 0.0) and math.isfinite(cost[0]):  # NaN fails both
                 if not clamped:
                     return Outcome(Status.SOLVED, 1, "Riccati solution, inequalities inactive", float(cost[0]),
                                    w, wbar, shift)
@@ -697,7 +698,7 @@ class RTIBackend(Backend):
         The active set of the step's solution goes with it (none with a fallback guess)."""
         self._w_prev = plan.copy()
         pending, self._pending = self._pending, None
-        self._act = pending[1] if pending is not None and pending[0] is plan else np.zeros_like(self._act)
+        self._act = pending[1] if pending is not None and pending[0] is plan and pending[1].any() else self._no_act
 
     def unpack(self, plan: Any) -> tuple[np.ndarray, np.ndarray]:
         """Predicted states and inputs of a plan."""
