@@ -31,6 +31,27 @@ of stages 1..N-1 of the previous step are shifted in place and the call
 evaluates only the new last stage (and the shifted warm start); on any other
 step (the first, after :meth:`LinearMPC.reset`, a jump in time) it evaluates
 the whole horizon (a stage Function mapped over the N sample times).
+
+Far from the reference the expansion along it does not hold (a robot
+kidnapped 7 m away never came back). A step whose measured state is more
+than ``max_state_error`` from the reference, or whose first step's expansion
+is more than ``max_linearisation_error`` off the model's own step, is solved
+again with its dynamics rows expanded along the model's rollout of the
+shifted previous plan from the measured state instead (the real-time
+iteration's point of linearisation, single-shooting style):
+
+    x_bar,0 = x,  x_bar,k+1 = F(x_bar,k, u_bar,k),  u_bar: the shifted plan's inputs,
+    e_{k+1} = A_k e_k + B_k du_k + c_k,  A_k, B_k at (x_bar,k, u_bar,k),
+    c_k = (x_bar,k+1 - x_ref,k+1) - A_k (x_bar,k - x_ref,k) - B_k (u_bar,k - u_ff,k),
+
+in the same variables (deviations from the reference and feedforward), with
+the same cost, bounds and sparsity; only numbers change (A's values, the
+dynamics rows' bounds, and for that solve the linear cost, since OSQP solves
+for the step from the rollout). The following steps linearise along the
+rollout of their shifted plan too, until a solution's first step is back in
+the reference expansion's region; then they return to the reference. Option
+``far_linearisation="reference"`` keeps the expansion along the reference
+and flags such steps ``solved-inexact`` instead.
 """
 
 from __future__ import annotations
@@ -71,11 +92,18 @@ OSQP_OPTIONS = OptionTable(
                    target="scaling", minimum=1),
     max_linearisation_error=Option(float, 10.0, "largest error of the first step's expansion along the "
                                    "reference against the model's own step from the measured state, in units of "
-                                   "the state scale (state_scale), before a step is flagged solved-inexact (the "
-                                   "state has left the linearisation's region)"),
+                                   "the state scale (state_scale), before the state is taken to have left the "
+                                   "linearisation's region (see far_linearisation)"),
     max_state_error=Option(float, 300.0, "largest error of the measured state against the reference, in units "
-                           "of the state scale, before a step is flagged solved-inexact (diff drive: 0.48 m, "
-                           "27 m/s)"),
+                           "of the state scale, before the linearisation along the reference is taken not to "
+                           "hold (diff drive: 0.48 m, 27 m/s; see far_linearisation)"),
+    far_linearisation=Option(str, "rollout", "what a step linearises along once the state has left the reference "
+                             "expansion's region (max_state_error, max_linearisation_error): 'rollout', the "
+                             "model's rollout of the shifted plan from the measured state (the step solved "
+                             "again; status solved unless that expansion's own first step is "
+                             "max_linearisation_error off; the message says so; the next steps too, until a "
+                             "solution is back in the region), or 'reference' (the step flagged "
+                             "solved-inexact)", choices=("rollout", "reference")),
 )
 # scaling: OSQP's default is 10 passes; the QP's variables are scaled here already, and at N = 20 the
 # ten passes add about 40 us to every step's matrix update for the same ADMM iteration counts.
@@ -193,6 +221,12 @@ class OSQPBackend(Backend):
         self._angle_rows = nx + k * self._rps + np.array([r for r, _ in angle_rows]) if angle_rows else None
         self._angle_row_states = np.array([i for _, i in angle_rows], dtype=int)
 
+    def _scaled_jacobians(self, x: Any, u: Any) -> tuple[Any, Any]:
+        """The Jacobians of F at (x, u) in the QP's scaled variables: A^ = D^-1 A D, B^ = D^-1 B u_scale."""
+        D = self.scale
+        A, B = self.problem.jacobians(x, u)
+        return A * ca.DM(D[None, :] / D[:, None]), B * ca.DM(np.outer(1.0 / D, self.problem.u_scale))
+
     def _build_data_functions(self) -> None:
         """``window(t)``: data of all N stages; ``tail(t, w, y)``: the new last stage and the shifted warm start."""
         nx, nu = self._nx, self._nu
@@ -201,14 +235,12 @@ class OSQPBackend(Backend):
         tau = ca.SX.sym("tau")
         X, U = pr.horizon_reference(tau)              # the shared reference; columns 0 and 1 are used
         xr, xr_next, uff = X[:, 0], X[:, 1], U[:, 0]
-        A, B = pr.jacobians(xr, uff)                  # the NMPC's Jacobians of F
+        A_hat, B_hat = self._scaled_jacobians(xr, uff)  # the NMPC's Jacobians of F, scaled
         defect = pr.F(xr, uff) - xr_next              # c_k
         A_sp, B_sp = pr.jacobians.sparsity_out(0), pr.jacobians.sparsity_out(1)
-        if A.sparsity() != A_sp or B.sparsity() != B_sp:  # pragma: no cover - CasADi invariant
+        if A_hat.sparsity() != A_sp or B_hat.sparsity() != B_sp:  # pragma: no cover - CasADi invariant
             raise RuntimeError("unexpected sparsity of the Jacobians")
-        # Scaled dynamics rows z_{k+1} - A^ z_k - B^ ds_k = c^: A^ = D^-1 A D, B^ = D^-1 B u_scale, c^ = D^-1 c.
-        A_hat = A * ca.DM(D[None, :] / D[:, None])
-        B_hat = B * ca.DM(np.outer(1.0 / D, pr.u_scale))
+        # Scaled dynamics rows z_{k+1} - A^ z_k - B^ ds_k = c^ with c^ = D^-1 c.
         lo_parts: list[Any] = [defect / D]           # SX, DM and float blocks
         hi_parts: list[Any] = [defect / D]
         if self._has_torque:                          # |u_ff + u_scale ds| <= torque_limit
@@ -311,6 +343,41 @@ class OSQPBackend(Backend):
                 Z_ltv.append(zk)
             self._plan_rollouts = Buffered(ca.Function("plan_rollouts", [x0s, V, z0s, DS, ST],
                                                        [ca.horzcat(*X_nl), ca.horzcat(*Z_ltv)]))
+        self._rollout_linearisation = Buffered(self._build_rollout_linearisation())
+
+    def _build_rollout_linearisation(self) -> ca.Function:
+        """``(x, ds, x_ref, u_ff) -> (dynamics, X, Z)``: the dynamics rows linearised along the plan's rollout.
+
+        The plan's scaled inputs ds (nu, N) are rolled out through F from the measured state x (aligned
+        to the reference), x_bar,k+1 = F(x_bar,k, u_bar,k) with u_bar = u_ff + u_scale ds, and F is
+        expanded there, in the QP's variables (z = D^-1 (x - x_ref)):
+
+            z_{k+1} = A^_k z_k + B^_k ds_k + c^_k,   A^_k, B^_k at (x_bar,k, u_bar,k),
+            c^_k = z_bar,k+1 - A^_k z_bar,k - B^_k ds_bar,k,
+
+        the reference's expansion with its point moved (at x_bar = x_ref, u_bar = u_ff it is that one).
+        ``dynamics`` (nA + nB + nx, N): per stage -A^ and -B^ (nonzeros, as in the stage data) and c^;
+        X, Z (nx, N + 1): the rollout in absolute and in scaled units (the LTV model of these rows
+        reproduces it exactly).
+        """
+        nx, nu, N = self._nx, self._nu, self.config.horizon
+        pr, D = self.problem, ca.DM(self.scale)
+        x0, DS = ca.SX.sym("x", nx), ca.SX.sym("ds", nu, N)
+        XR, UFF = ca.SX.sym("x_ref", nx, N + 1), ca.SX.sym("u_ff", nu, N)
+        xk, zk, X, Z, rows = x0, (x0 - XR[:, 0]) / D, [x0], [(x0 - XR[:, 0]) / D], []
+        for k in range(N):
+            uk = UFF[:, k] + ca.DM(pr.u_scale) * DS[:, k]
+            A_hat, B_hat = self._scaled_jacobians(xk, uk)
+            xk = pr.F(xk, uk)
+            z_next = (xk - XR[:, k + 1]) / D
+            rows.append(ca.vertcat(-A_hat.nz[:], -B_hat.nz[:],
+                                   z_next - ca.mtimes(A_hat, zk) - ca.mtimes(B_hat, DS[:, k])))
+            zk = z_next
+            X.append(xk)
+            Z.append(zk)
+        return ca.Function("lmpc_rollout_linearisation", [x0, DS, XR, UFF],
+                           [ca.horzcat(*rows), ca.horzcat(*X), ca.horzcat(*Z)],
+                           ["x", "ds", "x_ref", "u_ff"], ["dynamics", "X", "Z"], {"cse": True})
 
     def _build_qp(self) -> None:
         """Sparsity, constant values and update index maps of the QP; OSQP set up once."""
@@ -441,7 +508,8 @@ class OSQPBackend(Backend):
 
     # ------------------------------------------------------------------ stepping
     def reset(self) -> None:
-        """Forget the warm start (the next step starts from reference and feedforward) and OSQP's adapted rho."""
+        """Forget the warm start (the next step starts from reference and feedforward, linearised along the
+        reference) and OSQP's adapted rho."""
         self.solver.update_settings(rho=self._rho0)
         self._w_prev = np.zeros(self._nw)
         self._y_prev = np.zeros(self._nrows)
@@ -451,6 +519,8 @@ class OSQPBackend(Backend):
         self._X_ref = np.zeros((self.config.horizon + 1, self._nx))
         self._u_ff = np.zeros((self.config.horizon, self._nu))
         self._last_plan = (self._X_ref.copy(), self._u_ff.copy())
+        self._rollout_stage = np.zeros_like(self._stage)  # the stage data with the rollout's dynamics rows
+        self._along_rollout = False  # the next step linearises along the plan's rollout (far_linearisation)
 
     def _follows(self, t_prev: float | None, t: float, jitter: float = 1e-9) -> bool:
         """True when ``t`` is one sample after ``t_prev`` (to ``jitter`` seconds)."""
@@ -513,7 +583,9 @@ class OSQPBackend(Backend):
             w0, y0 = self._cold_guess()
         w0[:nx] = z0
         guess = (w0, y0)
-        if self._constraint_lin is not None and not self._linearise_constraints(t, w0, x_al):
+        if self._along_rollout:  # the last step left the reference linearisation's region
+            return self._solve_along_rollout(t, x_al, w0, y0, shift, cost0, None, 0)
+        if self._constraint_lin is not None and not self._linearise_constraints(t, w0, x_al, st):
             return Outcome(Status.FAILED_FALLBACK, 0, "non-finite constraint linearisation at the shifted plan",
                            math.nan, guess, guess, shift)
         error = self._qp.update(self._l, self._u, self._Ax, None if self._fixed_P else self._Px)
@@ -531,34 +603,133 @@ class OSQPBackend(Backend):
         if status.ok:  # divergence checks: the state against the reference, the LTV model's first step
             far_, off_ = self._divergence(x_al, w[self._ds0], X_ref[0], X_ref[1], st[0])
             far, off = float(far_[0]), float(off_[0])
-            # flagged, not failed: the QP's input is still the best the LTV model offers (a fallback to the
-            # shifted plan was measured to keep a robot kidnapped by 0.5 m / 2 rad from ever returning)
-            if not far <= self.values["max_state_error"]:
+            if not (far <= self.values["max_state_error"] and off <= self.values["max_linearisation_error"]):
+                reason = self._outside_reference_region(far, off)
+                if self.values["far_linearisation"] == "rollout":
+                    return self._solve_along_rollout(t, x_al, w0, y0, shift, cost0, reason, int(info.iter))
+                # flagged, not failed: the QP's input is still the best the LTV model offers (a fallback to
+                # the shifted plan was measured to keep a robot kidnapped by 0.5 m / 2 rad from returning)
                 status = Status.SOLVED_INEXACT
-                message = (f"{message}, but the state is {far:.3g} state-scale units from the reference "
-                           f"(max_state_error {self.values['max_state_error']:g}): the linearisation along it "
-                           "does not hold there")
-            elif not off <= self.values["max_linearisation_error"]:
-                status = Status.SOLVED_INEXACT
-                message = (f"{message}, but the state has left the linearisation's region: the LTV one-step "
-                           f"prediction is {off:.3g} state-scale units off the model's "
-                           f"(max_linearisation_error {self.values['max_linearisation_error']:g})")
+                message = f"{message}, but {reason}"
+        elif self.values["far_linearisation"] == "rollout" and not np.abs(z0).max() <= self.values["max_state_error"]:
+            reason = self._outside_reference_region(float(np.abs(z0).max()), 0.0)
+            return self._solve_along_rollout(t, x_al, w0, y0, shift, cost0, f"{reason} (along it: {message})",
+                                             int(info.iter))
         return Outcome(status, int(info.iter), message, float(info.obj_val) + cost0, (w, y), guess, shift)
 
-    def _linearise_constraints(self, t: float, w0: np.ndarray, x_al: np.ndarray) -> bool:
+    def _outside_reference_region(self, far: float, off: float) -> str | None:
+        """Why the expansion along the reference does not hold at this step (None: it holds).
+
+        ``far``: the measured state's distance from the reference; ``off``: the error of the expansion's
+        first step against the model's own step (both in units of the state scale, :meth:`_divergence`).
+        """
+        if not far <= self.values["max_state_error"]:
+            return (f"the state is {far:.3g} state-scale units from the reference (max_state_error "
+                    f"{self.values['max_state_error']:g}): the linearisation along it does not hold there")
+        if not off <= self.values["max_linearisation_error"]:
+            return (f"the state has left the linearisation's region: the LTV one-step prediction along the "
+                    f"reference is {off:.3g} state-scale units off the model's "
+                    f"(max_linearisation_error {self.values['max_linearisation_error']:g})")
+        return None
+
+    def _solve_along_rollout(self, t: float, x_al: np.ndarray, w0: np.ndarray, y0: np.ndarray, shift: Any,
+                             cost0: float, reason: str | None, spent: int) -> Outcome:
+        """The step's QP with its dynamics rows linearised along the rollout of the shifted plan w0.
+
+        Called with the reference data of the step in place (bounds, cost, stage data); only the
+        dynamics rows (values of A and right-hand sides), the general rows and the warm start's states
+        change (:meth:`_build_rollout_linearisation`). OSQP solves for the step dw from the rollout
+        w_bar (w = w_bar + dw: bounds l - A w_bar, u - A w_bar, linear cost q + P w_bar), so that its
+        tolerances, relative to the size of its data, are those of the step and not of the state error
+        (solved for w itself, a robot 7 m off got torques 15 % beyond their bound). ``reason``: why the
+        step left the reference (None: the last step did, and this step's solution decides whether the
+        next one returns); ``spent``: ADMM iterations already spent on this step along the reference.
+        """
+        nx, N = self._nx, self.config.horizon
+        st, lin, X_ref = self._stage, self._rollout_stage, self._X_ref
+        dynamics, X_bar, Z_bar = self._rollout_linearisation(x_al, w0[self._si].ravel(), X_ref.ravel(),
+                                                             self._u_ff.ravel())
+        rows = dynamics.reshape(N, -1)  # column-major (rows, N): per stage -A^, -B^, c^
+        self._along_rollout = True
+        if not np.isfinite(rows).all():  # (the rollout is in them: c^ holds z_bar)
+            return Outcome(Status.FAILED_FALLBACK, spent, "non-finite linearisation along the plan's rollout",
+                           math.nan, (w0, y0), (w0, y0), shift)
+        na, nb = self._a_sl.stop - self._a_sl.start, self._b_sl.stop - self._b_sl.start
+        lin[...] = st
+        lin[:, self._a_sl] = rows[:, :na]
+        lin[:, self._b_sl] = rows[:, na:na + nb]
+        c_hat = rows[:, na + nb:]
+        lin[:, self._lo_sl.start:self._lo_sl.start + nx] = lin[:, self._hi_sl.start:self._hi_sl.start + nx] = c_hat
+        self._l_stage[:, :nx] = self._u_stage[:, :nx] = c_hat
+        self._Ax[self._ax_pos] = lin.ravel()[self._ax_src]
+        w0[self._xi] = Z_bar.reshape(N + 1, nx)  # the rollout: on the linearised dynamics rows exactly
+        guess = (w0, y0)  # the fallback: the shifted plan's inputs, its states from the measurement
+        rollout = (X_bar.reshape(N + 1, nx), Z_bar.reshape(N + 1, nx))
+        if self._constraint_lin is not None and not self._linearise_constraints(t, w0, x_al, lin, rollout):
+            return Outcome(Status.FAILED_FALLBACK, spent, "non-finite constraint linearisation at the plan's "
+                           "rollout", math.nan, guess, guess, shift)
+        P_tpl, q, A_tpl = self._templates
+        A = sparse.csc_matrix((self._Ax, A_tpl.indices, A_tpl.indptr), shape=A_tpl.shape)
+        P = sparse.csc_matrix((self._Px, P_tpl.indices, P_tpl.indptr), shape=P_tpl.shape)  # upper triangle
+        w_bar = w0.copy()
+        Aw, Pw = A @ w_bar, P @ w_bar + P.T @ w_bar - P.diagonal() * w_bar
+        l_step = np.where(self._l <= -_INFTY, -_INFTY, self._l - Aw)  # (free rows stay free)
+        u_step = np.where(self._u >= _INFTY, _INFTY, self._u - Aw)
+        error = self._qp.update(l_step, u_step, self._Ax, None if self._fixed_P else self._Px) or \
+            self._qp.update_q(q + Pw)
+        if error:
+            self._setup_osqp()
+            return Outcome(Status.FAILED_FALLBACK, spent, f"OSQP update error {error} (solver set up afresh)",
+                           math.nan, guess, guess, shift)
+        if self.values["warm_start"]:
+            self._qp.warm_start(np.zeros_like(w_bar), y0)
+        dw, y, info = self._qp.solve()
+        message = _STATUS_NAMES.get(int(info.status_val), str(info.status))
+        if message == "OSQP_SIGINT":
+            raise KeyboardInterrupt("interrupted inside OSQP's solve")
+        w, y, iterations, objective = w_bar + dw, y.copy(), spent + int(info.iter), float(info.obj_val)
+        self._qp.update_q(q)  # the next step's QP (along the reference, or setting its own); resets OSQP's info
+        status = self._classify(message, w)
+        if not status.ok:
+            return Outcome(status, iterations, f"{message} (linearised along the model's rollout of the shifted "
+                           "plan from the measured state)", math.nan, (w, y), guess, shift)
+        cost = objective + 0.5 * float(w_bar @ Pw) + float(q @ w_bar) + cost0
+        ds0 = w[self._ds0]
+        far_, off_ = self._divergence(x_al, ds0, X_ref[0], X_ref[1], st[0])  # the reference's region
+        back = self._outside_reference_region(float(far_[0]), float(off_[0]))
+        self._along_rollout = back is not None
+        if reason is None:
+            reason = back or ("the state is back in the reference linearisation's region: the next step "
+                              "linearises along the reference")
+        message = (f"{message}, linearised along the model's rollout of the shifted plan from the measured "
+                   f"state: {reason}")
+        own = float(self._divergence(x_al, ds0, X_ref[0], X_ref[1], lin[0])[1][0])  # this QP's expansion
+        if not own <= self.values["max_linearisation_error"]:
+            status = Status.SOLVED_INEXACT
+            message = (f"{message}; but the QP's one-step prediction along the rollout is {own:.3g} state-scale "
+                       f"units off the model's (max_linearisation_error {self.values['max_linearisation_error']:g})")
+        return Outcome(status, iterations, message, cost, (w, y), guess, shift)
+
+    def _linearise_constraints(self, t: float, w0: np.ndarray, x_al: np.ndarray, stage: np.ndarray,
+                               rollout: tuple[np.ndarray, np.ndarray] | None = None) -> bool:
         """The general rows, linearised along the shifted plan w0 (the reference may run through an obstacle).
 
         The plan's inputs (ds_bar) are rolled out from the measured state through the model (x_bar, where
-        h and its Jacobians are taken) and through the QP's LTV model (z_bar). Row:
+        h and its Jacobians are taken) and through the QP's LTV model (z_bar; its dynamics rows are
+        ``stage``'s). Row:
         J_x D z + J_u u_scale ds - unit e <= -h(x_bar) + J_x D z_bar + J_u u_scale ds_bar: stage k at
         (x_k, u_k, t + k dt) (x_0 is the measurement), and the terminal rows at (x_N, u_{N-1}, t + N dt)
-        with the last stage's slacks. False when the data are not finite (nothing is handed to OSQP).
+        with the last stage's slacks. ``rollout``: (x_bar, z_bar), (N + 1, nx) each, when they are known
+        already (the dynamics rows linearised along that rollout). False when the data are not finite
+        (nothing is handed to OSQP).
         """
         N, nx, nu, mc = self.config.horizon, self._nx, self._nu, self._mc
         S = w0[self._si]                                       # (N, nu)
         U = self._u_ff + S * self.problem.u_scale
-        X_nl, Z_ltv = self._plan_rollouts(x_al, U.ravel(), w0[:nx], S.ravel(), self._stage.ravel())
-        X, Z = X_nl.reshape(N + 1, nx), Z_ltv.reshape(N + 1, nx)  # column-major (nx, N + 1) = row-major (N + 1, nx)
+        if rollout is None:
+            X_nl, Z_ltv = self._plan_rollouts(x_al, U.ravel(), w0[:nx], S.ravel(), stage.ravel())
+            rollout = X_nl.reshape(N + 1, nx), Z_ltv.reshape(N + 1, nx)  # column-major (nx, N + 1) = (N + 1, nx)
+        X, Z = rollout
         last = np.r_[0:N, N - 1]                               # points 0..N-1: the stages; N: the terminal state
         us, ss = U[last], S[last]
         ts = t + self.config.dt * np.arange(N + 1)
@@ -639,6 +810,22 @@ class OSQPBackend(Backend):
 class LinearMPC(MPCController):
     """Linearised tracking MPC: LTV model along the reference, sparse QP solved by OSQP.
 
+    Near the reference (the usual case) the dynamics are expanded along the
+    reference and its feedforward. A step whose state has left that
+    expansion's region (options ``max_state_error``,
+    ``max_linearisation_error``) is solved again with the dynamics expanded
+    along the model's rollout of the shifted previous plan from the measured
+    state (module docstring), and so are the steps after it until a solution
+    is back in the region. Such a step's status is SOLVED when OSQP solved its
+    QP (SOLVED_INEXACT if that expansion's own first step is
+    ``max_linearisation_error`` off the model's), its message says
+    "linearised along the model's rollout of the shifted plan" and why, its
+    cost is the QP's (the NMPC's cost of the planned deviations from the
+    reference, plus the soft-bound cost of the measured state), and its
+    iterations count both solves. With ``far_linearisation="reference"`` such
+    steps keep the expansion along the reference and are flagged
+    SOLVED_INEXACT (a robot kidnapped 7 m away then never returns).
+
     Parameters
     ----------
     model : Robot
@@ -718,6 +905,13 @@ class _OSQPCalls:
                 self.solver.update(l=l, u=u, Ax=Ax, Px=Px)
             return 0
         return self._ext.update_data_vec(None, l, u) or self._ext.update_data_mat(Px, None, Ax, None)
+
+    def update_q(self, q: np.ndarray) -> int:
+        """A new linear cost term; nonzero: OSQP's error code."""
+        if self._ext is None:
+            self.solver.update(q=q)
+            return 0
+        return self._ext.update_data_vec(q, None, None)
 
     def warm_start(self, x: np.ndarray, y: np.ndarray) -> None:
         """Primal and dual starting point of the next solve."""

@@ -35,6 +35,7 @@ LIBRARY_OPTIONS = {
                                          "its_linearisation",
     ("lmpc", "max_state_error"): "tests/test_reliability.py::test_the_lmpc_flags_a_state_that_has_left_"
                                  "its_linearisation",
+    ("lmpc", "far_linearisation"): "tests/test_lmpc_far.py::test_the_lmpc_comes_back_from_seven_metres",
 }
 
 

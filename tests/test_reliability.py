@@ -86,17 +86,21 @@ def test_fatrop_cannot_hang_a_step():
 
 def test_the_lmpc_flags_a_state_that_has_left_its_linearisation():
     """A reference five times faster than the robot can follow: the LMPC said SOLVED on 300 of 300 steps while
-    the robot ended 12 m off, and called a torque excess of 600 times the bound round-off."""
+    the robot ended 12 m off, and called a torque excess of 600 times the bound round-off. (Linearised along the
+    reference there, as here; by default such steps are linearised along the plan's rollout: tests/test_lmpc_far.py.)
+    """
     from experiments.runner import run_closed_loop
     from models import figure_eight
 
     fast = figure_eight().time_scaled(5)
-    record = run_closed_loop(LinearMPC(MODEL, fast), MODEL, fast, 300, DT, plant_method="rk4", plant_steps=4)
+    along_reference = {"far_linearisation": "reference"}
+    record = run_closed_loop(LinearMPC(MODEL, fast, options=along_reference), MODEL, fast, 300, DT,
+                             plant_method="rk4", plant_steps=4)
     error = np.hypot(*(record.output[:-1, :2] - record.reference_output[:-1, :2]).T)
     far = error > 0.5  # m, on a path 1.4 m wide
     assert far.sum() > 100
     assert not any(record.status[k] is Status.SOLVED for k in np.flatnonzero(far))  # flagged, every one
-    ctrl = LinearMPC(MODEL, fast)  # the two checks, by their messages
+    ctrl = LinearMPC(MODEL, fast, options=along_reference)  # the two checks, by their messages
     ahead = sample_reference(MODEL, fast, [0.0]).state[0]
     ahead[2] += 1.5  # heading 1.5 rad off: the LTV model's first step is far from the model's
     assert "linearisation's region" in ctrl.step(ahead, 0.0).message
