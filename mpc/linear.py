@@ -611,10 +611,11 @@ class OSQPBackend(Backend):
                 # the shifted plan was measured to keep a robot kidnapped by 0.5 m / 2 rad from returning)
                 status = Status.SOLVED_INEXACT
                 message = f"{message}, but {reason}"
-        elif self.values["far_linearisation"] == "rollout" and not np.abs(z0).max() <= self.values["max_state_error"]:
+        elif self.values["far_linearisation"] == "rollout":  # failed along the reference: was the state far?
             reason = self._outside_reference_region(float(np.abs(z0).max()), 0.0)
-            return self._solve_along_rollout(t, x_al, w0, y0, shift, cost0, f"{reason} (along it: {message})",
-                                             int(info.iter))
+            if reason is not None:
+                reason = f"{reason} (the QP along it: {message})"
+                return self._solve_along_rollout(t, x_al, w0, y0, shift, cost0, reason, int(info.iter))
         return Outcome(status, int(info.iter), message, float(info.obj_val) + cost0, (w, y), guess, shift)
 
     def _outside_reference_region(self, far: float, off: float) -> str | None:
@@ -685,14 +686,15 @@ class OSQPBackend(Backend):
             self._qp.warm_start(np.zeros_like(w_bar), y0)
         dw, y, info = self._qp.solve()
         message = _STATUS_NAMES.get(int(info.status_val), str(info.status))
+        w, y, iterations, objective = w_bar + dw, y.copy(), spent + int(info.iter), float(info.obj_val)
+        self._qp.update_q(q)  # for the next step's QP (along the reference, or setting its own); resets OSQP's info
         if message == "OSQP_SIGINT":
             raise KeyboardInterrupt("interrupted inside OSQP's solve")
-        w, y, iterations, objective = w_bar + dw, y.copy(), spent + int(info.iter), float(info.obj_val)
-        self._qp.update_q(q)  # the next step's QP (along the reference, or setting its own); resets OSQP's info
         status = self._classify(message, w)
         if not status.ok:
+            why = "" if reason is None else f": {reason}"
             return Outcome(status, iterations, f"{message} (linearised along the model's rollout of the shifted "
-                           "plan from the measured state)", math.nan, (w, y), guess, shift)
+                           f"plan from the measured state{why})", math.nan, (w, y), guess, shift)
         cost = objective + 0.5 * float(w_bar @ Pw) + float(q @ w_bar) + cost0
         ds0 = w[self._ds0]
         far_, off_ = self._divergence(x_al, ds0, X_ref[0], X_ref[1], st[0])  # the reference's region

@@ -88,3 +88,17 @@ def test_along_the_rollout_everywhere_the_lmpc_tracks_like_the_converged_nmpc():
     everywhere = inputs(LinearMPC(MODEL, REF, options={"max_state_error": 1e-12}))
     assert np.abs(everywhere - nmpc).max() < 0.05 * np.abs(lmpc - nmpc).max()
     assert np.array_equal(lmpc, inputs(LinearMPC(MODEL, REF, options={"far_linearisation": "reference"})))
+
+
+def test_a_far_step_says_why_it_left_the_reference_and_counts_both_solves():
+    """Capped at three ADMM iterations, 3 m off a reference five times too fast: the QP fails along the reference
+    (its torques beyond the bound), then along the rollout; the failure names both, and the step's iterations
+    are those of the two solves."""
+    fast = REF.time_scaled(5)
+    ctrl = LinearMPC(MODEL, fast, options={"max_iter": 3})
+    x = sample_reference(MODEL, fast, [0.0]).state[0] + [3.0, 3.0, 0.0, 0.0, 0.0]
+    result = ctrl.step(x, 0.0)
+    assert result.status is Status.FAILED_FALLBACK and result.iterations == 6
+    assert ALONG_ROLLOUT in result.message and "from the reference (max_state_error" in result.message
+    assert "the QP along it: OSQP_MAX_ITER_REACHED" in result.message
+    assert np.abs(result.u).max() <= 5e-3
