@@ -28,9 +28,9 @@ def kidnapped(ctrl, seconds, jump=300, move=(7.0, 0.0, 0.0)):
 
 
 def test_the_lmpc_comes_back_from_seven_metres():
-    """Moved 7 m mid-run (t = 9.9 s): linearised along the reference it never returned (24 failed steps, 74 m
-    off after 60 s); linearised along the rollout of its shifted plan it is back within 1 mm (in 22 s) with no
-    failed step, and then along the reference again."""
+    """Moved 7 m mid-run (t = 9.9 s): linearised along the reference it never returned (10 failed steps, 67 m
+    off after 60 s with this plant); linearised along the rollout of its shifted plan it is back within 1 mm
+    (in 22 s) with no failed step, and then along the reference again."""
     jump = 300
     results, errors = kidnapped(LinearMPC(MODEL, REF), 60.0, jump)
     along = np.array([ALONG_ROLLOUT in r.message for r in results])
