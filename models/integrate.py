@@ -14,7 +14,6 @@
 
 from __future__ import annotations
 
-import math
 import numbers
 from typing import Callable
 
@@ -248,9 +247,8 @@ def check_vector(name: str, value: ArrayLike, size: int) -> np.ndarray:
     part: nothing is truncated), strings (even numeric ones), booleans (a
     state or input is never a truth value), None and other objects, NaN and inf.
     """
-    if type(value) is np.ndarray and value.dtype is _FLOAT and value.shape == (size,) \
-            and math.isfinite(value @ value):  # the hot path of every step: a finite float vector (NaN, inf: below)
-        return value
+    if type(value) is np.ndarray and value.dtype is _FLOAT and value.shape == (size,) and np.isfinite(value).all():
+        return value  # the hot path of every step: a finite float vector (everything else: the careful way below)
     arr = np.asarray(value)
     if arr.dtype.kind not in "fiu":
         arr = _real_array(name, value, arr)

@@ -14,7 +14,8 @@ they can, so the QP or NLP is always feasible (the torque bounds stay hard).
   symbols (the model's state, input and time);
 - :class:`CircleObstacle`: a disc (static, or its centre a function of t) that
   the robot's output point, grown by the robot's radius, must not enter;
-- :class:`HalfPlane`: a corridor wall, n . p <= b for the output point p.
+- :class:`HalfPlane`: a corridor wall, n . p <= b for the output point p;
+- :class:`WheelSpeedLimit`: |wheel speeds| <= limit (``MPCConfig.wheel_speed_limit``).
 
 Obstacles and walls also give the clearance of a run (``clearance``), for the
 metrics and the figures.
@@ -194,9 +195,45 @@ class HalfPlane:
         return self.offset - self.robot_radius - np.asarray(positions, dtype=float) @ np.asarray(self.normal)
 
 
+@dataclass(frozen=True, eq=False)
+class WheelSpeedLimit:
+    """|wheel speeds(x)| <= limit (rad/s), for a robot that declares ``wheel_speeds``.
+
+    ``MPCConfig.wheel_speed_limit`` is this constraint (:class:`mpc.TrackingProblem` adds it): soft
+    like every general constraint, so a measured wheel speed above the limit, or one the torque
+    bounds cannot bring down in time, costs the exact penalty instead of making the problem infeasible.
+
+    Attributes
+    ----------
+    limit : float
+        rad/s (> 0).
+    name : str
+    """
+
+    limit: float
+    name: str = "wheel_speed_limit"
+
+    def __post_init__(self) -> None:
+        value = self.limit
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.floating)) or not np.isfinite(value) \
+                or value <= 0:
+            raise ValueError(f"WheelSpeedLimit.limit must be a positive finite number of rad/s; got {value!r}")
+        object.__setattr__(self, "limit", float(value))
+
+    def on(self, model: Robot) -> ca.Function:
+        """``(x, u, t) -> [omega / limit - 1; -omega / limit - 1]`` for the wheel speeds omega of ``model``
+        (relative to the limit: a slack of 0.1 is 10 % over it, whatever the limit's size)."""
+        model = check_controlled(model)
+        if model.wheel_speeds is None:
+            raise ValueError(f"WheelSpeedLimit: model {model.name!r} declares no wheel_speeds")
+        x, u, t = _symbols(model)
+        omega = model.wheel_speeds(x)
+        return _function(self.name, model, x, u, t, ca.vertcat(omega / self.limit - 1, -omega / self.limit - 1))
+
+
 #: What ``MPCConfig.constraints`` holds.
-Constraint = PathConstraint | CircleObstacle | HalfPlane
-CONSTRAINT_TYPES = (PathConstraint, CircleObstacle, HalfPlane)
+Constraint = PathConstraint | CircleObstacle | HalfPlane | WheelSpeedLimit
+CONSTRAINT_TYPES = (PathConstraint, CircleObstacle, HalfPlane, WheelSpeedLimit)
 
 
 def stacked(constraints: Sequence[Constraint], model: Robot) -> tuple[ca.Function | None, int]:

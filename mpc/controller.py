@@ -231,7 +231,8 @@ class MPCController:
         return float((np.abs(u_pred) - self._limit).max())
 
     def _wheel_speed_report(self, x_pred: np.ndarray) -> str:
-        """What a fallback plan does to a wheel-speed limit (a hard constraint): '' when it keeps it."""
+        """What a fallback plan does to the wheel-speed limit (a soft row of the solved problems, not of a
+        fallback): '' when it keeps it."""
         W, limit = self.problem.wheel_matrix, self.config.wheel_speed_limit
         if W is None or not np.isfinite(limit):
             return ""
@@ -297,9 +298,10 @@ class MPCController:
             excess = self._excess(u_pred) if self._bounded else 0.0
             message = f"{message}{self._wheel_speed_report(x_pred)}"
         self._t_prev = t
-        if excess > 0:  # within the backend's tolerance (checked above): round-off, put on the bound
-            u_pred = np.clip(u_pred, -self._limit, self._limit)
-            message = f"{message}; inputs within {excess:.1e} N m of the bound put on it"
+        if excess > 0:  # a solution: within the backend's tolerance (checked above), round-off put on the bound;
+            u_pred = np.clip(u_pred, -self._limit, self._limit)  # a fallback: the guess clipped (the feedforward)
+            message = (f"{message}; inputs within {excess:.1e} N m of the bound put on it" if status.ok else
+                       f"{message}; the fallback's inputs clipped to the bound (by up to {excess:.2g} N m)")
         x_pred[:, self._angles] -= out.shift
         return StepResult(u=u_pred[0].copy(), status=status, solve_time=time.perf_counter() - t_start,
                           iterations=int(out.iterations), x_pred=x_pred, u_pred=u_pred, cost=float(cost), t=t,

@@ -12,8 +12,8 @@ with e = x - x_ref and u = u_ff + du, so the prediction is the first-order
 expansion of exactly the NMPC's discrete map. Cost and constraints are the
 NMPC's: sum_k |e_k|_Q^2 + |du_k|_R^2 + |e_N|_P^2 with P the Riccati terminal
 weight rotated to the horizon end's reference heading, |u_k| <= torque_limit,
-optional wheel-speed bounds on x_1..x_N and soft state bounds on x_0..x_{N-1}
-whose slacks cost soft_penalty (slack^2 + slack).
+soft state bounds on x_0..x_{N-1} whose slacks cost soft_penalty (slack^2 +
+slack), and the soft general constraints (the wheel-speed limit among them).
 
 The QP is sparse (states and inputs are decision variables, stage by stage),
 built once and set up once; a step only updates numbers with the sparsity
@@ -192,11 +192,10 @@ class OSQPBackend(Backend):
         self._sv = nx + nu + ns + mc                   # variables per stage (general constraints' slacks last)
         self._nw = N * self._sv + nx
         self._has_torque = bool(np.any(np.isfinite(pr.torque_limit)))
-        self._has_wheel = math.isfinite(c.wheel_speed_limit) and pr.wheel_matrix is not None
-        # rows per stage: dynamics, torque bounds, wheel speeds of x_{k+1}, soft bounds, slack >= 0, general
+        # rows per stage: dynamics, torque bounds, soft bounds, slack >= 0, general (the wheel-speed limit among them)
         # constraints on (x_k, u_k), their slacks >= 0, and the terminal state's general rows (only the last
         # stage's are used, with its slacks; the others are free rows without entries)
-        self._rps = nx + nu * self._has_torque + nu * self._has_wheel + len(self._soft_rows) + ns + 3 * mc
+        self._rps = nx + nu * self._has_torque + len(self._soft_rows) + ns + 3 * mc
         self._nrows = nx + N * self._rps
         k = np.arange(N)[:, None]
         self._xi = np.vstack([k * self._sv + np.arange(nx), N * self._sv + np.arange(nx)])  # (N+1, nx)
@@ -205,7 +204,8 @@ class OSQPBackend(Backend):
         # the general rows of each stage (N, mc) and of the terminal state (mc,) in the row vector
         self._g_rows = nx + k * self._rps + (self._rps - 3 * mc) + np.arange(mc)
         self._t_rows = nx + (N - 1) * self._rps + (self._rps - mc) + np.arange(mc)
-        first = nx + nu * self._has_torque + nu * self._has_wheel
+        self._state_rows0 = np.setdiff1d(np.arange(mc), pr.input_rows)  # not imposed at stage 0 (as in the NLP)
+        first = nx + nu * self._has_torque
         self._ds_rows = nx + k * self._rps + nx + np.arange(nu) if self._has_torque else None
         angle_rows = [(first + r, i) for r, (i, _, _) in enumerate(self._soft_rows) if i in pr.angle_indices]
         self._soft_rows0 = nx + first + np.arange(len(self._soft_rows))  # stage 0's soft rows
@@ -230,7 +230,7 @@ class OSQPBackend(Backend):
     def _build_data_functions(self) -> None:
         """``window(t)``: data of all N stages; ``tail(t, w, y)``: the new last stage and the shifted warm start."""
         nx, nu = self._nx, self._nu
-        pr, c, N, dt = self.problem, self.config, self.config.horizon, self.config.dt
+        pr, N, dt = self.problem, self.config.horizon, self.config.dt
         D, sv, rps = self.scale, self._sv, self._rps
         tau = ca.SX.sym("tau")
         X, U = pr.horizon_reference(tau)              # the shared reference; columns 0 and 1 are used
@@ -246,10 +246,6 @@ class OSQPBackend(Backend):
         if self._has_torque:                          # |u_ff + u_scale ds| <= torque_limit
             lo_parts.append(ca.DM(-pr.s_bound) - uff / ca.DM(pr.u_scale))
             hi_parts.append(ca.DM(pr.s_bound) - uff / ca.DM(pr.u_scale))
-        if self._has_wheel and pr.wheel_matrix is not None:  # |wheel_matrix (x_ref + D z)| <= limit, on x_{k+1}
-            w_ref = ca.mtimes(ca.DM(pr.wheel_matrix), xr_next)
-            lo_parts.append(-c.wheel_speed_limit - w_ref)
-            hi_parts.append(c.wheel_speed_limit - w_ref)
         for i, _, side in self._soft_rows:
             bound = (self._soft_lo if side < 0 else self._soft_hi)[i]
             b = (bound - xr[i]) / D[i]
@@ -398,7 +394,6 @@ class OSQPBackend(Backend):
             put(i, i, 1.0)                            # z_0 = z_measured
         a_r, a_c = self._A_sp.get_triplet()
         b_r, b_c = self._B_sp.get_triplet()
-        W = pr.wheel_matrix * D[None, :] if self._has_wheel else None
         for k in range(N):
             r0, zk, zk1, dsk, ek = nx + k * rps, k * sv, (k + 1) * sv, k * sv + nx, k * sv + nx + nu
             base = k * self._nstage
@@ -412,12 +407,6 @@ class OSQPBackend(Backend):
             if self._has_torque:
                 for i in range(nu):
                     put(r + i, dsk + i, 1.0)
-                r += nu
-            if W is not None:                         # the wheel-speed rows (self._has_wheel)
-                for i in range(nu):
-                    for j in range(nx):
-                        if W[i, j] != 0:
-                            put(r + i, zk1 + j, W[i, j])
                 r += nu
             for i, j, side in self._soft_rows:      # x_i + slack >= lo, x_i - slack <= hi, scaled by D_i
                 put(r, zk + i, 1.0)
@@ -747,6 +736,7 @@ class OSQPBackend(Backend):
         self._Ax[self._jx_pos] = J.ravel()[self._jx_src]
         self._u[self._g_rows] = np.minimum(rhs[:N], _INFTY)
         self._u[self._t_rows] = np.minimum(rhs[N], _INFTY)
+        self._u[self._g_rows[0, self._state_rows0]] = _INFTY  # at z_0 (fixed) the rows without u are constants
         return True
 
     def keep(self, plan: Any) -> None:

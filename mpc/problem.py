@@ -15,11 +15,12 @@ Its sizes are the model's (nx states, nu inputs).
   written as least squares (``stage_residual``, ``terminal_residual``) so a
   Gauss-Newton Hessian is exact for it; P is the Riccati solution of the
   linearisation at the horizon's end (``terminal_weight``);
-- constraints: |u_i| <= torque_limit_i, |wheel speeds| <= wheel_speed_limit
-  for robots with wheel speeds (linear in the state: ``wheel_matrix @ x``),
-  soft state bounds (``soft_lower``, ``soft_upper``, ``soft_indices``) and
-  soft general constraints h(x, u, t) <= 0 (``path_constraints``,
-  ``n_constraints`` rows; :mod:`mpc.constraints`).
+- constraints: |u_i| <= torque_limit_i (hard), soft state bounds
+  (``soft_lower``, ``soft_upper``, ``soft_indices``) and soft general
+  constraints h(x, u, t) <= 0 (``path_constraints``, ``n_constraints`` rows;
+  :mod:`mpc.constraints`), among them |wheel speeds| <= wheel_speed_limit
+  for robots with wheel speeds (:class:`mpc.constraints.WheelSpeedLimit`;
+  linear in the state: ``wheel_matrix @ x``).
 
 Inputs are scaled: decision variables are s = u / u_scale with
 u_scale_i = torque_limit_i (or input i's peak feedforward when unbounded),
@@ -27,6 +28,8 @@ so that solver tolerances mean something at torques of 1e-3 N m.
 """
 
 from __future__ import annotations
+
+import math
 
 import casadi as ca
 import numpy as np
@@ -37,7 +40,7 @@ from models.reference import Reference
 from models.robot import Robot, check_controlled
 
 from .base import MPCConfig
-from .constraints import stacked
+from .constraints import WheelSpeedLimit, stacked
 
 TWO_PI = 2.0 * np.pi
 #: Spacing in s of the table of terminal weights along a reference.
@@ -145,7 +148,15 @@ class TrackingProblem:
         self.soft_indices = [i for i in range(nx)
                              if np.isfinite(self.soft_lower[i]) or np.isfinite(self.soft_upper[i])]
         # General constraints h(x, u, t) <= 0 (mpc.constraints), all rows in one Function (None: none).
-        self.path_constraints, self.n_constraints = stacked(config.constraints, model)
+        # The wheel-speed limit is one of them (soft, like the others).
+        wheel_limit = (WheelSpeedLimit(config.wheel_speed_limit),) if math.isfinite(config.wheel_speed_limit) else ()
+        self.path_constraints, self.n_constraints = stacked((*config.constraints, *wheel_limit), model)
+        # Rows that depend on the input: at stage 0 (x_0 is the measured state) only these are imposed,
+        # the others are constants there (a measured wheel speed above its limit is no constraint on u_0).
+        self.input_rows = np.zeros(0, dtype=int)
+        if self.path_constraints is not None:
+            h = self.path_constraints(x, u, ca.SX.sym("t"))
+            self.input_rows = np.array([i for i in range(h.numel()) if ca.depends_on(h[i], u)], dtype=int)
 
         # Weights. Terminal: see _terminal_factor.
         self.Q, self.R = np.asarray(config.Q), np.asarray(config.R)

@@ -123,7 +123,11 @@ class RTIBackend(Backend):
             # hpipm and daqp on none; with the car's soft steering bounds hpipm fails its dual check and
             # qrqp 13 steps of car_saturation, daqp none. Without soft bounds hpipm is the fastest that
             # never failed (saturation: qrqp 10 failures; N = 40: hpipm 0.87 ms, qrqp 2.6 ms median).
-            qp_name = "daqp" if lay.nslack else "hpipm"
+            # Around an obstacle hpipm failed its dual check on 2 cold steps, daqp on none; with the
+            # wheel-speed rows alone (limit 10 rad/s, active on most steps) daqp failed 10 of 909 steps
+            # at 11 ms median, hpipm none at 1.1 ms.
+            other_soft = bool(problem.soft_indices) or bool(problem.config.constraints)
+            qp_name = "daqp" if lay.nslack and other_soft else "hpipm"
         #: The conic plugin of the sparse QP (``qp_solver`` with "auto" resolved).
         self.qp_solver = qp_name
         conic_options = merge_options({"error_on_fail": False}, _QP_PLUGIN_OPTIONS[qp_name],

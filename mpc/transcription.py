@@ -3,10 +3,11 @@
 Decision variables, stage by stage (the order structure-exploiting solvers
 need): w = [x_0, s_0, (slack_0), x_1, s_1, ..., x_N], with s = u / u_scale.
 Constraints: x_0 = x_measured (through its bounds), the gaps
-x_{k+1} - F(x_k, u_k) = 0 with the shared discrete map F, wheel-speed bounds
-on x_1..x_N, soft state bounds on x_0..x_{N-1}, soft general constraints
+x_{k+1} - F(x_k, u_k) = 0 with the shared discrete map F, soft state bounds
+on x_0..x_{N-1}, soft general constraints (the wheel-speed limit among them)
 h(x_k, u_k, t_k) <= e_k for k = 0..N-1 (at k = 0 only u_0 is free: the input
-that is applied) and h(F(x_{N-1}, u_{N-1}), u_{N-1}, t_N) <= e_{N-1} on the
+that is applied, and only the rows that depend on it) and
+h(F(x_{N-1}, u_{N-1}), u_{N-1}, t_N) <= e_{N-1} on the
 terminal state (stage k's slacks after the state bounds';
 every row in the variables of its own stage, the layout fatrop detects);
 |s| <= torque_limit / u_scale as simple bounds. The cost and the reference come from
@@ -109,18 +110,18 @@ class MultipleShooting:
         # Row order, stage by stage: gap_k, then the path constraints of stage k
         # (the layout hpipm and fatrop detect). x_0 is fixed through its bounds.
         slack_cost: ca.SX | float = 0
-        wlim = c.wheel_speed_limit
-        C = None if pr.wheel_matrix is None else ca.DM(pr.wheel_matrix)
         lo_soft, hi_soft = pr.soft_lower, pr.soft_upper
         gap_rows = []
         for k in range(N):
             gap_rows.append(np.arange(len(lbg), len(lbg) + nx))
             add(X[k + 1] - pr.F(X[k], u_scale * S[k]), 0.0, 0.0, True)
-            if k > 0 and C is not None and np.isfinite(wlim):  # a finite limit has C (MPCConfig.resolved)
-                add(ca.mtimes(C, X[k]), -wlim, wlim, False)
             if pr.path_constraints is not None:  # h(x_k, u_k, t_k) <= e_k, in stage k's variables (x_0 fixed)
                 e = E[k][n_soft:]
-                add(pr.path_constraints(X[k], u_scale * S[k], t + k * c.dt) - e, -np.inf, 0.0, False)
+                h = pr.path_constraints(X[k], u_scale * S[k], t + k * c.dt) - e
+                if k > 0:
+                    add(h, -np.inf, 0.0, False)
+                elif pr.input_rows.size:  # at x_0 the rows without u are constants (problem.input_rows)
+                    add(h[list(pr.input_rows)], -np.inf, 0.0, False)
                 if k == N - 1:  # the terminal state, as F(x_{N-1}, u_{N-1}) (its slack shared)
                     u_last = u_scale * S[k]
                     add(pr.path_constraints(pr.F(X[k], u_last), u_last, t + N * c.dt) - e, -np.inf, 0.0, False)
@@ -132,8 +133,6 @@ class MultipleShooting:
                         add(X[k][i] - E[k][j], -np.inf, hi_soft[i], False)
                 slack_cost += c.soft_penalty * (ca.sumsqr(E[k]) + ca.sum1(E[k]))
             residuals.append(pr.stage_residual(X[k], S[k], X_ref[:, k], U_ff[:, k]))
-        if C is not None and np.isfinite(wlim):
-            add(ca.mtimes(C, X[N]), -wlim, wlim, False)
         residuals.append(pr.terminal_residual(X[N], X_ref[:, N], t + N * c.dt))
 
         self.w, self.p = w, ca.vertcat(ca.vec(X_ref), ca.vec(U_ff), t)

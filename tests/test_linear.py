@@ -237,59 +237,82 @@ def test_max_iterations_gives_inexact_but_usable_input(model, reference):
 
 @pytest.fixture(scope="module")
 def wheel_limited():
-    """Hard wheel-speed bound of 20 rad/s and torques of at most 1e-4 N m (slowing by < 0.1 rad/s a sample)."""
+    """Wheel-speed limit of 20 rad/s and torques of at most 1e-4 N m (slowing by < 0.1 rad/s a sample)."""
     return MPCConfig(dt=DT, torque_limit=1e-4, wheel_speed_limit=20.0)
 
 
-def test_infeasible_request_falls_back_to_shifted_plan(model, reference, wheel_limited):
+def test_a_wheel_speed_the_torques_cannot_bring_down_in_time_costs_its_penalty(model, reference, wheel_limited):
+    """25 rad/s at both wheels, more than the torque bound can remove over the horizon: the limit is soft
+    (the exact penalty), so the LMPC and IPOPT brake with everything they have on every stage (with the
+    limit as a hard constraint the QP was infeasible and the step fell back)."""
+    lmpc, nmpc = LinearMPC(model, reference, wheel_limited), NonlinearMPC(model, reference, wheel_limited)
+    X, _ = horizon(lmpc.problem, 1.0)
+    fast = X[:, 0].copy()
+    fast[3] = 0.6
+    W = lmpc.problem.wheel_matrix
+    assert np.all(W @ fast > 24.0)
+    for result in (lmpc.step(fast, 1.0), nmpc.step(fast, 1.0)):
+        assert result.status.ok, result.message
+        np.testing.assert_allclose(result.u_pred, -1e-4, rtol=2e-3)  # full braking, both wheels, all stages
+        speeds = (result.x_pred @ W.T).min(axis=1)
+        assert np.all(np.diff(speeds) < 0) and speeds[-1] > 20.0  # slowing down, still above the limit
+
+
+def infeasible(monkeypatch, ctrl):
+    """Make OSQP report every QP of ``ctrl`` primal infeasible (no QP of the LMPC is: its constraints other
+    than the torque bounds are soft; a numerical failure still can be)."""
+    import osqp
+
+    calls = ctrl.backend._qp
+    real = calls.solve
+
+    def solve():
+        w, y, info = real()
+        fake = type("Info", (), {"status_val": int(osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE),
+                                 "status": "primal infeasible", "iter": info.iter, "obj_val": info.obj_val})
+        return w, y, fake
+
+    monkeypatch.setattr(calls, "solve", solve)
+
+
+def test_a_failed_step_falls_back_to_the_shifted_plan(model, reference, wheel_limited, monkeypatch):
     ctrl = LinearMPC(model, reference, wheel_limited)
     t = 1.0
     X, _ = horizon(ctrl.problem, t)
-    first = ctrl.step(X[:, 0], t)  # on the reference, wheels at 12.6 rad/s: feasible
+    first = ctrl.step(X[:, 0], t)
     assert first.status is Status.SOLVED
-    fast = X[:, 1].copy()
-    fast[3] = 0.6  # 25 rad/s at both wheels, more than the torque bound can remove in one sample
-    assert np.all(ctrl.problem.wheel_matrix @ fast > 24.0)
-    res = ctrl.step(fast, t + DT)
-    assert res.status is Status.INFEASIBLE_FALLBACK
+    infeasible(monkeypatch, ctrl)
+    res = ctrl.step(X[:, 1], t + DT)
+    assert res.status is Status.INFEASIBLE_FALLBACK, res.message
     assert "INFEASIBLE" in res.message and res.failures == 1 and math.isnan(res.cost)
-    # the fallback cannot keep the limit either, and says so (the limit is a hard constraint)
-    over = np.abs(res.x_pred @ ctrl.problem.wheel_matrix.T).max() - 20.0
-    assert over > 4.0 and f"exceed wheel_speed_limit by {over:.3g} rad/s" in res.message
     np.testing.assert_allclose(res.u, first.u_pred[1], rtol=0, atol=1e-15)
-    np.testing.assert_allclose(res.x_pred[0], fast, rtol=0, atol=1e-12)
-    assert not res.status.ok
+    np.testing.assert_allclose(res.x_pred[0], X[:, 1], rtol=0, atol=1e-12)
     # a second failure in a row keeps walking along the last good plan
-    fast2 = X[:, 2].copy()
-    fast2[3] = 0.6
-    again = ctrl.step(fast2, t + 2 * DT)
+    again = ctrl.step(X[:, 2], t + 2 * DT)
     assert again.status is Status.INFEASIBLE_FALLBACK and again.failures == 2
     np.testing.assert_allclose(again.u, first.u_pred[2], rtol=0, atol=1e-15)
 
 
-def test_infeasible_first_step_falls_back_to_clipped_feedforward(model, reference, wheel_limited):
+def test_a_failed_first_step_falls_back_to_the_clipped_feedforward(model, reference, wheel_limited, monkeypatch):
     cfg = wheel_limited
     ctrl = LinearMPC(model, reference, cfg)
+    infeasible(monkeypatch, ctrl)
     t = 1.0
     X, _ = horizon(ctrl.problem, t)
-    fast = X[:, 0].copy()
-    fast[3] = 0.6
-    res = ctrl.step(fast, t)
+    res = ctrl.step(X[:, 0], t)
     assert res.status is Status.INFEASIBLE_FALLBACK
     u_ff = np.asarray(zoh_feedforward(model, reference, DT, cfg.reference_mode, cfg.feedforward_rule)(t)).ravel()
     assert np.abs(u_ff).max() > cfg.torque_limit  # so the clipping is visible
     np.testing.assert_allclose(res.u, np.clip(u_ff, -cfg.torque_limit, cfg.torque_limit), rtol=0, atol=1e-15)
-    # recovers once the request is feasible again
-    assert ctrl.step(X[:, 1], t + DT).status is Status.SOLVED
+    assert "the fallback's inputs clipped to the bound" in res.message
 
 
-def test_infeasible_request_raises_when_asked(model, reference, wheel_limited):
+def test_a_failed_step_raises_when_asked(model, reference, wheel_limited, monkeypatch):
     ctrl = LinearMPC(model, reference, wheel_limited, on_failure="raise")
+    infeasible(monkeypatch, ctrl)
     X, _ = horizon(ctrl.problem, 1.0)
-    fast = X[:, 0].copy()
-    fast[3] = 0.6
     with pytest.raises(SolverFailure, match="lmpc failed at t=1.0000"):
-        ctrl.step(fast, 1.0)
+        ctrl.step(X[:, 0], 1.0)
     assert ctrl.failures == 1
     ctrl.reset()
     assert ctrl.failures == 0

@@ -203,9 +203,9 @@ def test_acceptable_level_is_reported_inexact():
 
 
 def test_rti_qp_failure_falls_back():
-    """QP iteration cap 0 with an active bound: the Riccati path is refused, the QP fails, fallback."""
+    """QP iteration cap 0 with an active bound (no active-set Riccati passes): the QP fails, fallback."""
     cfg = dataclasses.replace(CFG, torque_limit=2e-4)
-    ctrl = NonlinearMPC(MODEL, REF, cfg, solver="rti", options={"max_qp_iter": 0})
+    ctrl = NonlinearMPC(MODEL, REF, cfg, solver="rti", options={"max_qp_iter": 0, "active_set_iter": 0})
     r = ctrl.step(reference_state(0.0) + OFFSET, 0.0)
     assert r.status is Status.FAILED_FALLBACK
     u_ff = np.asarray(zoh_feedforward(MODEL, REF, cfg.dt)(0.0)).ravel()
