@@ -4,17 +4,18 @@ Preparation (before the measurement): shift the previous plan, linearise the
 NLP of :class:`mpc.transcription.MultipleShooting` there (Gauss-Newton
 Hessian, exact for the least-squares cost) and factorise the QP without its
 inequalities by a Riccati recursion. Feedback (with the measurement): a
-forward sweep from the measured state. When its inputs leave their bounds and
-there are no path constraints, the active-set Riccati method: the recursion
-with the inputs of an active set clamped on their bounds, the set updated
-from the primal and dual signs (started from the previous plan's set, shifted
-by one stage), until it does not change: the bounded QP's optimum, in one to
-a few O(N) passes. Otherwise (path constraints, or a set that has not settled
-after ``active_set_iter`` passes) the bounded QP goes to DAQP on the condensed
-QP or to a CasADi ``conic`` plugin (qrqp, osqp, hpipm, daqp) on the sparse
-one. :meth:`RTIBackend.prepare` runs the preparation alone; a step that was
-not prepared runs preparation, angle alignment and sweep (or the first clamped
-pass) in one call.
+forward sweep from the measured state. When its inputs leave their bounds,
+the active-set Riccati method: the recursion with the inputs of an active set
+clamped on their bounds, the set updated from the primal and dual signs
+(started from the previous plan's set, shifted by one stage), until it does
+not change: the input-bounded QP's optimum, in one to a few O(N) passes, and
+the whole QP's when the linearised path constraints (soft state bounds,
+general rows) hold there with zero slack. Otherwise (path constraints active,
+or a set that has not settled after ``active_set_iter`` passes) the QP goes to
+DAQP on the condensed QP (no path constraints) or to a CasADi ``conic``
+plugin (qrqp, osqp, hpipm, daqp) on the sparse one. :meth:`RTIBackend.prepare`
+runs the preparation alone; a step that was not prepared runs preparation,
+angle alignment and sweep (or the first clamped pass) in one call.
 """
 
 from __future__ import annotations
@@ -172,9 +173,9 @@ class RTIBackend(Backend):
             method = "condensed" if lay.N <= CONDENSE_MAX_HORIZON else "sparse"
         if method == "condensed" and not path_rows:
             condense, rollout = self._build_condensing()
-        # Active input bounds without path constraints: the active-set Riccati method first.
-        active_set = (not path_rows and self.values["active_set_iter"] > 0
-                      and bool(np.any(np.isfinite(problem.s_bound))))
+        # Active input bounds: the active-set Riccati method first (its solution is the QP's when the
+        # path constraints hold there with zero slack, as for the sweep; else the sparse QP).
+        active_set = self.values["active_set_iter"] > 0 and bool(np.any(np.isfinite(problem.s_bound)))
         resolve = self._build_resolve() if active_set else None
         # A step that was not prepared beforehand: preparation, angle alignment and
         # sweep in one call (one pass of CasADi's virtual machine, no Python in between);
@@ -193,10 +194,11 @@ class RTIBackend(Backend):
                                 [*outs, shift, x_al, w, s_max, cost, jump, act], CSE)
             if resolve is not None:
                 act_in = ca.SX.sym("act", lay.N * lay.nu)
-                Gc, w, changes, cost, act = self._active_set_step(outs[1], outs[2], self._dynamics(outs[3], outs[4]),
-                                                                  act_in, x_al, outs[0], outs[5], s_off)
+                Gc, w, changes, cost, act, rows = self._active_set_step(
+                    outs[1], outs[2], self._dynamics(outs[3], outs[4]), act_in, x_al, outs[0], outs[5], s_off,
+                    outs[3], outs[4])
                 whole_clamped = ca.Function("rti_step_clamped", [w_prev, t, cold, x_meas, s_off, act_in],
-                                            [*outs[:7], Gc, shift, x_al, w, changes, cost, jump, act], CSE)
+                                            [*outs[:7], Gc, shift, x_al, w, changes, cost, jump, act, rows], CSE)
         replan = self._build_replan()
         if self.values["codegen"]:
             replan = compile_function(replan)
@@ -464,8 +466,10 @@ class RTIBackend(Backend):
         return [(-A[rows[k], ms.xi[k]], -A[rows[k], ms.si[k]], -g[rows[k]]) for k in range(ms.layout.N)]
 
     def _active_set_step(self, H: ca.SX, q: ca.SX, dynamics: list, act: ca.SX, x_meas: ca.SX, wl: ca.SX,
-                         f_lin: ca.SX, s_off: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]:
-        """One pass of the active-set Riccati method: (clamped gains, w, changes, cost, next active set)."""
+                         f_lin: ca.SX, s_off: ca.SX, A_g: ca.SX,
+                         g_lin: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]:
+        """One pass of the active-set Riccati method: (clamped gains, w, changes, cost, next active set, the
+        largest violation of the linearised path constraints with zero slacks, <= 0: they hold)."""
         lo, hi = self._deviation_bounds(wl, s_off)
         G = self._backward(H, q, dynamics, (act, lo, hi))
         dw, act_next = self._forward(G, x_meas, wl, (act, lo, hi))
@@ -473,22 +477,39 @@ class RTIBackend(Backend):
         m = ca.vertcat(*[self._clamped((act, lo, hi), k)[0] for k in range(self.transcription.layout.N)])
         changes = ca.sum1(ca.fabs(act_next - m * act))
         cost = f_lin + 0.5 * ca.mtimes([dw.T, H, dw]) + ca.dot(q, dw)
-        return G, wl + dw, changes, cost, act_next
+        rows = self._row_excess(A_g, g_lin, dw)
+        return G, wl + dw, changes, cost, act_next, (ca.SX(-1.0) if rows is None else rows)
+
+    def _row_excess(self, A_g: ca.SX, g_lin: ca.SX, dw: ca.SX) -> ca.SX | None:
+        """Largest violation of the linearised path constraints g(w_lin) + A dw (wheel speeds, soft state
+        bounds, general rows: slacks at zero) outside [lbg, ubg]; None without path constraints."""
+        ms = self.transcription
+        rows = [i for i, eq in enumerate(ms.equality) if not eq]
+        if not rows:
+            return None
+        g_rows = g_lin[rows] + ca.mtimes(A_g[rows, :], dw)
+        lo, hi = ms.lbg[rows], ms.ubg[rows]
+        parts = [g_rows[j] - hi[j] if np.isfinite(hi[j]) else None for j in range(len(rows))]
+        parts += [lo[j] - g_rows[j] if np.isfinite(lo[j]) else None for j in range(len(rows))]
+        return ca.mmax(ca.vertcat(*[p for p in parts if p is not None]))
 
     def _build_resolve(self) -> ca.Function:
-        """``(act, gains, H, q, x_meas, w_lin, cost_lin, s_off) -> (w, changes, cost, act_next)``: one pass of
-        the active-set Riccati method on a prepared QP (its dynamics from ``gains``)."""
+        """``(act, gains, H, q, x_meas, w_lin, cost_lin, s_off, A, g) -> (w, changes, cost, act_next, rows)``:
+        one pass of the active-set Riccati method on a prepared QP (its dynamics from ``gains``)."""
         ms = self.transcription
         lay = ms.layout
         act = ca.SX.sym("act", lay.N * lay.nu)
         G, x_meas = ca.SX.sym("gains", self._gains_size), ca.SX.sym("x_meas", lay.nx)
         wl, q, f_lin = ca.SX.sym("w_lin", lay.nw), ca.SX.sym("q", lay.nw), ca.SX.sym("cost_lin")
         H, s_off = ca.SX.sym("H", self._H_sp), ca.SX.sym("s_off", lay.nu)
+        A_g, g_lin = ca.SX.sym("A", self._A_sp), ca.SX.sym("g", ms.lbg.size)
         dynamics = [(A, B, c) for _, _, A, B, c in self._stage_blocks(G)]
-        _, w, changes, cost, act_next = self._active_set_step(H, q, dynamics, act, x_meas, wl, f_lin, s_off)
-        return ca.Function("rti_active_set", [act, G, H, q, x_meas, wl, f_lin, s_off], [w, changes, cost, act_next],
-                           ["act", "gains", "H", "q", "x_meas", "w_lin", "cost_lin", "s_off"],
-                           ["w", "changes", "cost", "act_next"], CSE)
+        _, w, changes, cost, act_next, rows = self._active_set_step(H, q, dynamics, act, x_meas, wl, f_lin, s_off,
+                                                                    A_g, g_lin)
+        return ca.Function("rti_active_set", [act, G, H, q, x_meas, wl, f_lin, s_off, A_g, g_lin],
+                           [w, changes, cost, act_next, rows],
+                           ["act", "gains", "H", "q", "x_meas", "w_lin", "cost_lin", "s_off", "A", "g"],
+                           ["w", "changes", "cost", "act_next", "path_excess"], CSE)
 
     def _build_sweep(self) -> ca.Function:
         """Feedback phase of the Riccati path: forward sweep from the measured state.
@@ -516,13 +537,9 @@ class RTIBackend(Backend):
         if not np.all(pr.s_bound == 1.0):  # per-input bounds in scaled units (1 / inf = 0: unbounded)
             s_abs = s_abs * ca.DM(np.tile(1.0 / pr.s_bound, N))
         excess = ca.mmax(s_abs) - 1.0
-        rows = [i for i, eq in enumerate(ms.equality) if not eq]
-        if rows:  # path constraints (wheel speeds, soft state bounds) of the linearised QP
-            g_rows = g_lin[rows] + ca.mtimes(A_g[rows, :], dw_v)
-            lo, hi = ms.lbg[rows], ms.ubg[rows]
-            parts = [g_rows[j] - hi[j] if np.isfinite(hi[j]) else None for j in range(len(rows))]
-            parts += [lo[j] - g_rows[j] if np.isfinite(lo[j]) else None for j in range(len(rows))]
-            excess = ca.fmax(excess, ca.mmax(ca.vertcat(*[p for p in parts if p is not None])))
+        rows = self._row_excess(A_g, g_lin, dw_v)
+        if rows is not None:  # path constraints (wheel speeds, soft state bounds) of the linearised QP
+            excess = ca.fmax(excess, rows)
         cost = f_lin + 0.5 * ca.mtimes([dw_v.T, H, dw_v]) + ca.dot(q, dw_v)
         return ca.Function("rti_sweep", [G, x_meas, wl, H, q, f_lin, A_g, g_lin, s_off], [w, excess, cost, act],
                            ["gains", "x_meas", "w_lin", "H", "q", "cost_lin", "A", "g", "s_off"],
@@ -578,7 +595,8 @@ class RTIBackend(Backend):
                 self._w_prev = self._replan(self._w_prev, outs[9])[0].copy()
                 outs = fused(self._w_prev, t, 0.0, x, off, *args)
             self._prepared = None
-            return outs[:8], outs[8], outs[9], (outs[10], outs[11], outs[12], outs[14], bool(args)), replanned
+            swept = (outs[10], outs[11], outs[12], outs[14], outs[15] if args else None, bool(args))
+            return outs[:8], outs[8], outs[9], swept, replanned
         if self._prepared is None or self._prepared[0] != t:
             self.prepare(t, warm)
         prepared = self._prepared[1]  # type: ignore[index]  # prepare() has just set it
@@ -602,26 +620,36 @@ class RTIBackend(Backend):
         if self._sweep is not None:
             if swept is None:  # a prepared step: the sweep with its gains, or the clamped pass
                 if act is not None and self._resolve is not None:
-                    swept = (*self._resolve(act, gains[:self._gains_size], H, q, x_al, wbar, f_lin, off), True)
+                    swept = (*self._resolve(act, gains[:self._gains_size], H, q, x_al, wbar, f_lin, off, A, g), True)
                 else:
-                    swept = (*self._sweep(gains, x_al, wbar, H, q, f_lin, A, g, off), False)
-            w, check, cost, act_next, clamped = swept
-            if (check[0] == 0.0 if clamped else check[0] <= 0.0) and math.isfinite(cost[0]):  # NaN fails both
-                if not clamped:
+                    swept = (*self._sweep(gains, x_al, wbar, H, q, f_lin, A, g, off), None, False)
+            w, check, cost, act_next, rows, clamped = swept
+            if not math.isfinite(cost[0]):  # NaN: the QP solvers below say what is wrong
+                pass
+            elif not clamped:
+                if check[0] <= 0.0:
                     return Outcome(Status.SOLVED, 1, "Riccati solution, inequalities inactive", float(cost[0]),
                                    w, wbar, shift)
-                return self._settled(w, act_next, 1, cost, wbar, shift)
-            if self._resolve is not None and np.isfinite(cost[0]):
+            elif check[0] == 0.0:
+                if rows[0] <= 0.0:
+                    return self._settled(w, act_next, 1, cost, wbar, shift)
+                note = "active set settled, path constraints active; "
+            # the active-set passes, when inputs leave their bounds (path constraints alone: the QP)
+            if self._resolve is not None and math.isfinite(cost[0]) and not note and act_next.any():
                 passes, limit = 1, self.values["active_set_iter"]
                 act = act_next.copy()  # (a view of the buffer the next pass writes)
                 while passes < limit:
-                    w, changes, cost, act_next = self._resolve(act, gains[:self._gains_size], H, q, x_al, wbar,
-                                                               f_lin, off)
+                    w, changes, cost, act_next, rows = self._resolve(act, gains[:self._gains_size], H, q, x_al,
+                                                                     wbar, f_lin, off, A, g)
                     passes += 1
-                    if changes[0] == 0.0 and np.isfinite(cost[0]):
-                        return self._settled(w, act_next, passes, cost, wbar, shift)
+                    if changes[0] == 0.0 and math.isfinite(cost[0]):
+                        if rows[0] <= 0.0:
+                            return self._settled(w, act_next, passes, cost, wbar, shift)
+                        note = f"active set settled in {passes} Riccati passes, path constraints active; "
+                        break
                     act = act_next.copy()
-                note = f"active set not settled in {passes} Riccati passes; "
+                else:
+                    note = f"active set not settled in {passes} Riccati passes; "
         if not (np.isfinite(q).all() and np.isfinite(H).all() and np.isfinite(A).all() and np.isfinite(g).all()):
             # (a QP solver given NaN raises and prints its matrices; the reference or the plan is not finite)
             return Outcome(Status.FAILED_FALLBACK, 0, "non-finite QP data (reference or linearisation)", np.nan,

@@ -84,3 +84,28 @@ def test_prepared_steps_equal_fused_steps_with_bounds_active():
         clamped += "active-set" in a.message
         x = plant.step(x, a.u)
     assert clamped >= 20
+
+
+@pytest.mark.parametrize("scenario, steps", [("car_saturation", 200), ("obstacle", 300)])
+def test_with_path_constraints_the_active_set_solution_is_taken_where_they_hold(scenario, steps):
+    """Soft path rows (the car's steering bounds; a disc): the active-set solution when the linearised rows
+    hold with zero slack (then it is the QP's optimum), the sparse QP when they do not; the same inputs
+    as the sparse QP (DAQP) alone."""
+    from experiments.scenarios import SCENARIOS
+
+    sc = SCENARIOS[scenario]
+    model, ref, config = sc.controller_model(), sc.path(), sc.mpc_config()
+    fast = NonlinearMPC(model, ref, config, solver="rti")
+    sparse = NonlinearMPC(model, ref, config, solver="rti", options={"active_set_iter": 0})
+    plant = Plant(model, sc.dt, method="rk4", steps=2)
+    x, messages = start_state(model, ref, sc.initial_offset), []
+    for k in range(steps):
+        a, b = fast.step(x, k * sc.dt), sparse.step(x, k * sc.dt)
+        assert a.status.ok and b.status.ok, (a.message, b.message)
+        np.testing.assert_allclose(a.u_pred, b.u_pred, rtol=0, atol=1e-10)  # N m (DAQP's accuracy)
+        messages.append(a.message)
+        x = plant.step(x, a.u)
+    settled = sum(m.startswith("active-set Riccati") for m in messages)
+    assert settled >= 10
+    if scenario == "obstacle":  # passing the disc the rows are active: the sparse QP, and the message says so
+        assert any("path constraints active; QP KKT" in m for m in messages)

@@ -293,10 +293,14 @@ def test_rti_takes_the_riccati_path_when_the_constraints_are_inactive():
     plain = NonlinearMPC(MODEL, REF, CFG, solver="rti").step(x, 3.0)
     assert fast.message.startswith("Riccati solution") and fast.status is Status.SOLVED
     np.testing.assert_allclose(fast.u, plain.u, rtol=1e-9, atol=1e-15)
-    # an active torque bound sends the same problem to the general QP
+    # an active torque bound: the active-set Riccati method (the wheel rows hold), or the general QP
     tight = dataclasses.replace(CFG, wheel_speed_limit=1e3, torque_limit=1e-3)
-    qp = NonlinearMPC(MODEL, REF, tight, solver="rti", options={"qp_solver": "daqp"}).step(x + OFFSET, 3.0)
+    qp = NonlinearMPC(MODEL, REF, tight, solver="rti", options={"qp_solver": "daqp", "active_set_iter": 0}).step(
+        x + OFFSET, 3.0)
     assert qp.message.startswith("QP KKT") and qp.status is Status.SOLVED, qp.message
+    clamped = NonlinearMPC(MODEL, REF, tight, solver="rti").step(x + OFFSET, 3.0)
+    assert clamped.message.startswith("active-set Riccati") and clamped.status is Status.SOLVED, clamped.message
+    np.testing.assert_allclose(clamped.u_pred, qp.u_pred, rtol=0, atol=1e-12)
 
 
 @pytest.mark.slow
