@@ -138,7 +138,8 @@ class MPCConfig:
         wheel for the differential drive).
     wheel_speed_limit : float
         Optional bound on |wheel angular speed| in rad/s (inf: none), for
-        robots that declare ``wheel_speeds``.
+        robots that declare ``wheel_speeds``; soft, one of the general
+        constraints (:class:`mpc.constraints.WheelSpeedLimit`).
     state_lower, state_upper : array (nx,) or None
         Optional soft bounds on the predicted states (NaN-free; +-inf for none),
         enforced with slack variables penalised by ``soft_penalty``.
@@ -158,8 +159,9 @@ class MPCConfig:
         How the reference state is formed (models.feedforward).
     constraints : tuple
         General constraints h(x, u, t) <= 0 (:mod:`mpc.constraints`: ``PathConstraint``,
-        ``CircleObstacle``, ``HalfPlane``) on every predicted state, soft with the exact
-        penalty ``soft_penalty``.
+        ``CircleObstacle``, ``HalfPlane``, ``WheelSpeedLimit``) on every predicted state, soft
+        with the exact penalty ``soft_penalty`` (``wheel_speed_limit`` adds its
+        ``WheelSpeedLimit``).
     """
 
     horizon: int = 20
@@ -230,8 +232,8 @@ class MPCConfig:
                 from None
         for c in constraints:
             if not isinstance(c, CONSTRAINT_TYPES):
-                raise ValueError(f"MPCConfig.constraints: {c!r} is not a PathConstraint, CircleObstacle or "
-                                 "HalfPlane (mpc.constraints)")
+                raise ValueError(f"MPCConfig.constraints: {c!r} is not a PathConstraint, CircleObstacle, "
+                                 "HalfPlane or WheelSpeedLimit (mpc.constraints)")
         object.__setattr__(self, "constraints", constraints)
 
     def resolved(self, model: Robot) -> MPCConfig:
