@@ -435,6 +435,7 @@ class RTIBackend(Backend):
         dx = x_meas - wl[:nx]
         dw: list[Any] = [-wl[i] for i in range(lay.nw)]  # slacks at zero; states and inputs below
         acts = []
+        bounded = ca.DM(np.isfinite(self.problem.s_bound).astype(float))  # unbounded inputs are never clamped
         for k, (K, kff, A, B, c) in enumerate(self._stage_blocks(G)):
             du = ca.mtimes(K, dx) + kff
             if clamp is not None:
@@ -448,7 +449,6 @@ class RTIBackend(Backend):
                 up, down = a > 0, a < 0
                 stays = up * (grad <= ACTIVE_SET_DUAL_TOL) - down * (grad >= -ACTIVE_SET_DUAL_TOL)
                 leaves = (du > hi[k * nu:(k + 1) * nu]) - (du < lo[k * nu:(k + 1) * nu])
-                bounded = ca.DM(np.isfinite(self.problem.s_bound).astype(float))
                 acts.append(bounded * (stays + (1 - m) * leaves))
             for j, i in enumerate(ms.xi[k]):
                 dw[i] = dx[j]
@@ -624,18 +624,16 @@ class RTIBackend(Backend):
                 else:
                     swept = (*self._sweep(gains, x_al, wbar, H, q, f_lin, A, g, off), None, False)
             w, check, cost, act_next, rows, clamped = swept
-            if not math.isfinite(cost[0]):  # NaN: the QP solvers below say what is wrong
-                pass
-            elif not clamped:
-                if check[0] <= 0.0:
-                    return Outcome(Status.SOLVED, 1, "Riccati solution, inequalities inactive", float(cost[0]),
-                                   w, wbar, shift)
-            elif check[0] == 0.0:
+            finite = math.isfinite(cost[0])  # (NaN: the QP solvers below say what is wrong)
+            if finite and not clamped and check[0] <= 0.0:
+                return Outcome(Status.SOLVED, 1, "Riccati solution, inequalities inactive", float(cost[0]),
+                               w, wbar, shift)
+            if finite and clamped and check[0] == 0.0:
                 if rows[0] <= 0.0:
                     return self._settled(w, act_next, 1, cost, wbar, shift)
                 note = "active set settled, path constraints active; "
             # the active-set passes, when inputs leave their bounds (path constraints alone: the QP)
-            if self._resolve is not None and math.isfinite(cost[0]) and not note and act_next.any():
+            if self._resolve is not None and finite and not note and act_next.any():
                 passes, limit = 1, self.values["active_set_iter"]
                 act = act_next.copy()  # (a view of the buffer the next pass writes)
                 while passes < limit:
