@@ -137,7 +137,7 @@ def zoh_feedforward(
     elif rule == "start":
         u = ff(t)[2]
     else:
-        u = sum(w * ff(t + s * dt)[2] for s, w in zip(_GL_NODES, _GL_WEIGHTS))
+        u = sum((w * ff(t + s * dt)[2] for s, w in zip(_GL_NODES, _GL_WEIGHTS)), ca.SX.zeros(model.nu))
     return ca.Function(f"zoh_feedforward_{rule}", [t], [u], ["t"], ["u_ff"])
 
 

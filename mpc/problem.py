@@ -10,7 +10,8 @@ Its sizes are the model's (nx states, nu inputs).
 - reference over the horizon: ``horizon_reference(t) -> (X_ref, U_ff)``, states
   at t + k dt (k = 0..N) in the model's coordinates, angles unwrapped along
   the horizon, and held-sample feedforward torques (k = 0..N-1), zero when
-  feedforward is off;
+  feedforward is off; ``next_horizon_reference(t, X_prev, U_prev)``, the same
+  from the previous sample's by a shift (only the last columns evaluated);
 - cost: sum_k |x_k - x_ref,k|_Q^2 + |u_k - u_ff,k|_R^2 + |x_N - x_ref,N|_P^2,
   written as least squares (``stage_residual``, ``terminal_residual``) so a
   Gauss-Newton Hessian is exact for it; P is the Riccati solution of the
@@ -131,6 +132,20 @@ class TrackingProblem:
         else:
             U_ff = ca.SX.zeros(nu, N)
         self.horizon_reference = ca.Function("horizon_reference", [t], [X_ref, U_ff], ["t"], ["X_ref", "U_ff"])
+        # The same reference one sample later from the previous one: its columns shifted, the last state
+        # (t + N dt) and torque (t + (N - 1) dt) evaluated, the last angle continued from the previous
+        # last column by the rule above; then every angle row moved by a multiple of 2 pi so that its
+        # first column lies in [-pi, pi] (horizon_reference(t + dt)'s branch; equal to it up to round-off).
+        X_prev, U_prev = ca.SX.sym("X_prev", nx, N + 1), ca.SX.sym("U_prev", nu, N)
+        last = ca.SX(ff_state(t + N * dt)[0])
+        for i in self.angle_indices:
+            last[int(i)] = X_prev[int(i), N] + wrap_angle(last[int(i)] - X_prev[int(i), N])
+        X_next = ca.horzcat(X_prev[:, 1:], last)
+        for i in self.angle_indices:
+            X_next[int(i), :] = X_next[int(i), :] - TWO_PI * ca.floor(X_next[int(i), 0] / TWO_PI + 0.5)
+        U_next = ca.horzcat(U_prev[:, 1:], ff_torque(t + (N - 1) * dt)) if config.feedforward else U_prev
+        self.next_horizon_reference = ca.Function("next_horizon_reference", [t, X_prev, U_prev], [X_next, U_next],
+                                                  ["t", "X_prev", "U_prev"], ["X_ref", "U_ff"])
 
         # Soft state bounds (+-inf for none): the configuration's and the robot's own, the tighter of
         # the two; and the states that have one.

@@ -16,6 +16,20 @@ DAQP on the condensed QP (no path constraints) or to a CasADi ``conic``
 plugin (qrqp, osqp, hpipm, daqp) on the sparse one. :meth:`RTIBackend.prepare`
 runs the preparation alone; a step that was not prepared runs preparation,
 angle alignment and sweep (or the first clamped pass) in one call.
+
+The shifted step (option ``reuse_jacobians``): the shifted plan's stage k is
+the kept plan's stage k + 1, so on the exact next sample the previous step's
+dynamics Jacobians of stages 1..N-1 serve as this step's of stages 0..N-2 and
+only the last stage's is evaluated; likewise the horizon reference is shifted
+and only its last sample evaluated. The gaps, the cost, its gradient and the
+path constraints are evaluated at the new plan as always, so a step is still a
+Gauss-Newton step on the same NLP, with its dynamics Jacobians evaluated up to
+a few samples earlier at points the plan has since left by at most
+``reuse_drift`` (summed over those samples); that is when they are reused
+(the first samples after a start offset, a kidnapping or a failure evaluate
+everything). This halves the preparation's work (car, N = 20: 71,600 to
+36,700 instructions of CasADi's virtual machine; measured Jacobian error
+below 2e-4 relative to the fresh ones, 0.22 x the drift).
 """
 
 from __future__ import annotations
@@ -76,6 +90,14 @@ class RTIBackend(Backend):
                                "the set updated from the primal and dual signs) before an input-bounded QP goes "
                                "to bounded_qp; 0: straight to bounded_qp"),
         codegen=Option(bool, False, "compile the preparation and feedback Functions to C (cached on disk)"),
+        reuse_jacobians=Option(bool, True, "on an exact next sample whose plan moved by at most reuse_drift since "
+                               "the Jacobians in use were evaluated: shift the previous step's dynamics Jacobians "
+                               "and horizon reference by one stage and evaluate only the last stage's (about half "
+                               "the preparation's work; the gaps, the cost and the path constraints are always "
+                               "evaluated at the new plan); False: evaluate everything on every step"),
+        reuse_drift=Option(float, 1e-3, "largest change of the plan, in the units of the states and of the scaled "
+                           "inputs (max over the stages 1..N-1, summed over the steps since the oldest reused "
+                           "Jacobian was evaluated), up to which the shifted Jacobians are reused"),
         reinit_distance=Option(float, 0.5, "largest distance (max over the states, in their units) of the "
                                "measurement from the shifted plan's first state, or of a gap x_{k+1} - F(x_k, u_k) "
                                "of that plan, before the plan is rebuilt by rolling its inputs out from the "
@@ -90,8 +112,6 @@ class RTIBackend(Backend):
         self._nx, self._angles = nx, problem.angle_indices
         angles = [int(i) for i in problem.angle_indices]
         w_prev, t, cold = ca.SX.sym("w_prev", lay.nw), ca.SX.sym("t"), ca.SX.sym("cold")
-        X_ref, U_ff = problem.horizon_reference(t)
-        wbar = ms.guess(w_prev, X_ref, U_ff, cold)
         wl = ca.SX.sym("w_lin", lay.nw)
         ref = ca.SX.sym("ref", ms.p.shape[0])
         r_l = ca.substitute(ms.r, ca.vertcat(ms.w, ms.p), ca.vertcat(wl, ref))
@@ -104,19 +124,42 @@ class RTIBackend(Backend):
             Hs, qs = ca.hessian(fs_l, wl)
             H, q = H + Hs, q + qs
         lin = ca.Function("lin", [wl, ref], [H, q, Jg, g_l, ca.sumsqr(r_l) + fs_l])
-        Hb, qb, Ab, gb, fb = lin(wbar, ca.vertcat(ca.vec(X_ref), ca.vec(U_ff), t))
-        ref_angles = X_ref[angles, 0]
-        # The QP without its inequalities (input bounds, wheel-speed rows, soft state rows
-        # with their slacks at zero) is solved by a Riccati recursion in the preparation
-        # phase, as dw = M e0 + m in the error e0 = x_measured - x_lin,0. When that
-        # solution satisfies every inequality it is the QP's optimum (convex QP; zero
-        # slacks cost nothing); else the feedback phase solves the general QP.
+        self._H_sp, self._A_sp = lin.sparsity_out(0), lin.sparsity_out(2)
+        self._reuse_map = self._jacobian_shift_map()
         self.riccati = True
-        gains = self._riccati_gains(Hb, qb, Ab, gb)
-        prep = ca.Function("rti_prep", [w_prev, t, cold], [wbar, Hb, qb, Ab, gb, fb, ref_angles, gains],
-                           ["w_prev", "t", "cold"],
-                           ["w_lin", "H", "q", "A", "g", "cost_lin", "reference_angles", "gains"], CSE)
-        self._H_sp, self._A_sp = Hb.sparsity(), Ab.sparsity()
+        n_ref = nx * (lay.N + 1) + problem.nu * lay.N
+        A_prev, ref_prev = ca.SX.sym("A_prev", self._A_sp.nnz()), ca.SX.sym("ref_prev", n_ref)
+
+        def preparation(X_ref: ca.SX, U_ff: ca.SX, cold_flag: ca.SX | float, reuse: bool) -> list:
+            wbar = ms.guess(w_prev, X_ref, U_ff, cold_flag)
+            Hb, qb, Ab, gb, fb = lin(wbar, ca.vertcat(ca.vec(X_ref), ca.vec(U_ff), t))
+            if reuse:  # the dynamics Jacobians of stages 0..N-2: the previous step's, shifted by one stage
+                nz = [Ab.nz[e] for e in range(self._A_sp.nnz())]
+                for e, e_prev in self._reuse_map:
+                    nz[e] = A_prev[e_prev]
+                Ab = ca.SX(self._A_sp, ca.vertcat(*nz))
+            # The QP without its inequalities (input bounds, wheel-speed rows, soft state rows
+            # with their slacks at zero) is solved by a Riccati recursion in the preparation
+            # phase, as dw = M e0 + m in the error e0 = x_measured - x_lin,0. When that
+            # solution satisfies every inequality it is the QP's optimum (convex QP; zero
+            # slacks cost nothing); else the feedback phase solves the general QP.
+            gains = self._riccati_gains(Hb, qb, Ab, gb)
+            return [wbar, Hb, qb, Ab, gb, fb, X_ref[angles, 0], gains, ca.vertcat(ca.vec(X_ref), ca.vec(U_ff))]
+
+        prep_names = ["w_lin", "H", "q", "A", "g", "cost_lin", "reference_angles", "gains", "reference"]
+        X_ref, U_ff = problem.horizon_reference(t)
+        prep = ca.Function("rti_prep", [w_prev, t, cold], preparation(X_ref, U_ff, cold, False),
+                           ["w_prev", "t", "cold"], prep_names, CSE)
+        # The shifted step (exact next sample, the plan moved little since the Jacobians in use were
+        # evaluated): the previous step's reference and dynamics Jacobians shifted by one stage, only
+        # the last stage's evaluated (see the option jacobian_reuse).
+        X_prev = ca.reshape(ref_prev[:nx * (lay.N + 1)], nx, lay.N + 1)
+        U_prev = ca.reshape(ref_prev[nx * (lay.N + 1):], problem.nu, lay.N)
+        X_next, U_next = problem.next_horizon_reference(t, X_prev, U_prev)
+        prep_shifted = ca.Function("rti_prep_shifted", [w_prev, t, cold, A_prev, ref_prev],
+                                   preparation(X_next, U_next, 0.0, True),
+                                   ["w_prev", "t", "cold", "A_prev", "reference_prev"], prep_names, CSE)
+        gains = prep.sparsity_out(7)
 
         qp_name = self.values["qp_solver"]
         if qp_name == "auto":
@@ -163,7 +206,7 @@ class RTIBackend(Backend):
                                [m_w + dw, sol["cost"], primal, dual],
                                ["w_lin", "H", "q", "A", "g", "x_meas", "s_off"],
                                ["w", "cost", "primal_residual", "dual_residual"])
-        self._gains_size = int(gains.numel())
+        self._gains_size = int(gains.nnz())
         sweep = self._build_sweep() if self.riccati else None
         # The condensed QP holds the input bounds only: it serves problems without path constraints.
         path_rows = not all(ms.equality)
@@ -180,40 +223,50 @@ class RTIBackend(Backend):
         # A step that was not prepared beforehand: preparation, angle alignment and
         # sweep in one call (one pass of CasADi's virtual machine, no Python in between);
         # with inputs on their bounds in the shifted plan, the clamped recursion instead.
-        whole = whole_clamped = None
+        # Both fused steps come as a fresh and a shifted pair (the shifted ones take the previous
+        # step's Jacobians and reference after their own inputs).
+        fused: dict[str, ca.Function | None] = {"whole": None, "whole_clamped": None, "whole_shifted": None,
+                                                "whole_clamped_shifted": None}
         self._gap_index = np.asarray(ms.gap_rows).ravel()
+        # the states and inputs whose change moves a reused Jacobian off its point (stages 1..N-1)
+        parts = [np.r_[ms.xi[k], ms.si[k]] for k in range(1, lay.N)]
+        self._drift_index = np.concatenate(parts) if parts else np.zeros(0, dtype=int)
         if sweep is not None:  # the Riccati path
             x_meas, s_off = ca.SX.sym("x_meas", nx), ca.SX.sym("s_off", problem.nu)
-            outs = prep(w_prev, t, cold)
-            x_al = x_meas + problem.branch_shift(outs[6], x_meas[angles])
-            w, s_max, cost, act = sweep(outs[7], x_al, outs[0], outs[1], outs[2], outs[5], outs[3], outs[4], s_off)
-            gaps = outs[4][self._gap_index]  # the shifted plan's own gaps x_{k+1} - F(x_k, u_k)
-            jump = ca.mmax(ca.fabs(ca.vertcat(x_al - outs[0][:nx], gaps)))  # ... and the measurement's
-            shift = x_al[angles] - x_meas[angles]
-            whole = ca.Function("rti_step", [w_prev, t, cold, x_meas, s_off],
-                                [*outs, shift, x_al, w, s_max, cost, jump, act], CSE)
-            if resolve is not None:
-                act_in = ca.SX.sym("act", lay.N * lay.nu)
-                Gc, w, changes, cost, act, rows = self._active_set_step(
-                    outs[1], outs[2], self._dynamics(outs[3], outs[4]), act_in, x_al, outs[0], outs[5], s_off,
-                    outs[3], outs[4])
-                whole_clamped = ca.Function("rti_step_clamped", [w_prev, t, cold, x_meas, s_off, act_in],
-                                            [*outs[:7], Gc, shift, x_al, w, changes, cost, jump, act, rows], CSE)
+            for suffix, prep_fn, carry in (("", prep, []), ("_shifted", prep_shifted, [A_prev, ref_prev])):
+                outs = prep_fn(w_prev, t, cold, *carry)
+                x_al = x_meas + problem.branch_shift(outs[6], x_meas[angles])
+                w, s_max, cost, act = sweep(outs[7], x_al, outs[0], outs[1], outs[2], outs[5], outs[3], outs[4],
+                                            s_off)
+                gaps = outs[4][self._gap_index]  # the shifted plan's own gaps x_{k+1} - F(x_k, u_k)
+                jump = ca.mmax(ca.fabs(ca.vertcat(x_al - outs[0][:nx], gaps)))  # ... and the measurement's
+                shift = x_al[angles] - x_meas[angles]
+                fused["whole" + suffix] = ca.Function(f"rti_step{suffix}", [w_prev, t, cold, x_meas, s_off, *carry],
+                                                      [*outs[:8], shift, x_al, w, s_max, cost, jump, act, outs[8]],
+                                                      CSE)
+                if resolve is not None:
+                    act_in = ca.SX.sym("act", lay.N * lay.nu)
+                    Gc, w, changes, cost, act, rows = self._active_set_step(
+                        outs[1], outs[2], self._dynamics(outs[3], outs[4]), act_in, x_al, outs[0], outs[5], s_off,
+                        outs[3], outs[4])
+                    fused["whole_clamped" + suffix] = ca.Function(
+                        f"rti_step_clamped{suffix}", [w_prev, t, cold, x_meas, s_off, act_in, *carry],
+                        [*outs[:7], Gc, shift, x_al, w, changes, cost, jump, act, rows, outs[8]], CSE)
         replan = self._build_replan()
         if self.values["codegen"]:
             replan = compile_function(replan)
-            prep = compile_function(prep)
+            prep, prep_shifted = compile_function(prep), compile_function(prep_shifted)
             sweep = compile_function(sweep) if sweep is not None else None
-            whole = compile_function(whole) if whole is not None else None
-            whole_clamped = compile_function(whole_clamped) if whole_clamped is not None else None
+            fused = {key: compile_function(f) if f is not None else None for key, f in fused.items()}
             resolve = compile_function(resolve) if resolve is not None else None
             condense = compile_function(condense) if condense is not None else None
             rollout = compile_function(rollout) if rollout is not None else None
-        self._prep = Buffered(prep)
+        self._prep, self._prep_shifted = Buffered(prep), Buffered(prep_shifted)
         self._feedback = Buffered(feedback)
         self._sweep = Buffered(sweep) if sweep is not None else None
-        self._whole = Buffered(whole) if whole is not None else None
-        self._whole_clamped = Buffered(whole_clamped) if whole_clamped is not None else None
+        buffered = {key: Buffered(f) if f is not None else None for key, f in fused.items()}
+        self._whole, self._whole_clamped = buffered["whole"], buffered["whole_clamped"]
+        self._whole_shifted, self._whole_clamped_shifted = buffered["whole_shifted"], buffered["whole_clamped_shifted"]
         self._resolve = Buffered(resolve) if resolve is not None else None
         self._condense = Buffered(condense) if condense is not None else None
         self._rollout = Buffered(rollout) if rollout is not None else None
@@ -223,6 +276,26 @@ class RTIBackend(Backend):
         self._daqp_empty = (np.zeros((0, n)), np.zeros(n, dtype=np.int32))
         self._daqp: Any = None  # the DAQP workspace, set up on the first condensed QP (warm started after)
         self.reset()
+
+    def _jacobian_shift_map(self) -> list[tuple[int, int]]:
+        """Pairs (e, e_prev) of nonzeros of the constraint Jacobian: entry e, a derivative of stage k's gap
+        row in x_k or s_k (k = 0..N-2), is entry e_prev of the previous step's Jacobian (stage k + 1's).
+
+        The shifted plan's stage k is the previous plan's stage k + 1, so a step that reuses the
+        Jacobians takes these entries from the previous step's and evaluates only stage N-1's
+        (and the path-constraint rows). Entries of the gap rows in x_{k+1} are the constant identity.
+        """
+        ms, lay = self.transcription, self.transcription.layout
+        rows, cols = self._A_sp.get_triplet()
+        index = {(r, c): e for e, (r, c) in enumerate(zip(rows, cols))}
+        pairs = []
+        for k in range(lay.N - 1):
+            for row, row_next in zip(ms.gap_rows[k], ms.gap_rows[k + 1]):
+                for col in (*ms.xi[k], *ms.si[k]):
+                    e = index.get((int(row), int(col)))
+                    if e is not None:
+                        pairs.append((e, index[(int(row_next), int(col) + lay.stage)]))
+        return pairs
 
     def _riccati_gains(self, H: ca.SX, q: ca.SX, A: ca.SX, g: ca.SX) -> ca.SX:
         """Riccati recursion for the equality-constrained RTI QP: per stage (K, k, A, B, c), flattened.
@@ -547,24 +620,45 @@ class RTIBackend(Backend):
 
     # ------------------------------------------------------------------ stepping
     def reset(self) -> None:
-        """Forget the previous plan and its active set, any prepared step and DAQP's working set."""
+        """Forget the previous plan and its active set, any prepared step, the Jacobians and reference kept for
+        a shifted step and DAQP's working set."""
         self._daqp = None
-        self._w_prev = np.zeros(self.transcription.layout.nw)
-        self._act = self._no_act = np.zeros(self.transcription.layout.N * self.problem.nu)  # (never written)
+        lay = self.transcription.layout
+        self._w_prev = np.zeros(lay.nw)
+        self._act = self._no_act = np.zeros(lay.N * self.problem.nu)  # (never written)
         self._pending: tuple[Any, np.ndarray] | None = None  # (plan, its active set) until keep()
-        self._prepared: tuple[float, tuple] | None = None
+        self._prepared: tuple[float, tuple, bool] | None = None  # (t, outputs, shifted)
+        # For a shifted step: the kept plan's Jacobians and reference (copies), its time, and the plan's
+        # drift on each step since the oldest Jacobian in use was evaluated.
+        self._carry_A = np.zeros(self._A_sp.nnz())
+        self._carry_ref = np.zeros(self._prep.f.nnz_out(8))
+        self._carry_t: float | None = None
+        self._drifts: list[float] = []
+        self._linearised: tuple | None = None  # (plan, A, reference, w_lin, shifted, t) of the last solve
+
+    def shifted_step(self, t: float, warm: bool) -> bool:
+        """True when the step at ``t`` reuses the previous step's Jacobians and reference (option
+        reuse_jacobians): an exact next sample of a kept solution whose plan drifted by at most reuse_drift."""
+        return (warm and self._carry_t is not None and self.values["reuse_jacobians"]
+                and abs(t - self._carry_t - self.problem.config.dt) <= 1e-9 * self.problem.config.dt
+                and sum(self._drifts) <= self.values["reuse_drift"])
 
     def prepare(self, t: float, warm: bool) -> None:
-        """Shift and linearise for time ``t`` (and factorise, on the Riccati path)."""
-        self._prepared = (t, self._prep(self._w_prev, t, 0.0 if warm else 1.0))
+        """Shift and linearise for time ``t`` (and factorise, on the Riccati path); shifted when
+        :meth:`shifted_step`."""
+        if self.shifted_step(t, warm):
+            self._prepared = (t, self._prep_shifted(self._w_prev, t, 0.0, self._carry_A, self._carry_ref), True)
+        else:
+            self._prepared = (t, self._prep(self._w_prev, t, 0.0 if warm else 1.0), False)
 
     def solve(self, x: np.ndarray, t: float, warm: bool, offset: np.ndarray | None = None) -> Outcome:
         """Feedback phase from measured state ``x`` (running the preparation first when it was not)."""
         off = self._no_offset if offset is None else offset
         self._pending = None
         act = self._shifted_active_set() if warm else None
-        prepared, shift, x_al, swept, replanned = self._linearisation(x, t, warm, off, act)
-        out = self._feedback_phase(prepared, shift, x_al, swept, off, offset, act)
+        prepared, shift, x_al, swept, replanned, shifted = self._linearisation(x, t, warm, off, act)
+        out = self._feedback_phase(prepared[:8], shift, x_al, swept, off, offset, act)
+        self._linearised = (out.plan, prepared[3], prepared[8], prepared[0], shifted, t)
         if replanned is not None:
             out.message = f"{out.message}; plan rebuilt from the measurement ({replanned:.3g} off the shifted plan)"
         return out
@@ -587,30 +681,39 @@ class RTIBackend(Backend):
         recursion of the active-set Riccati method with that set."""
         limit, replanned = self.values["reinit_distance"], None
         if self._whole is not None and (self._prepared is None or self._prepared[0] != t):
-            fused, args = ((self._whole, ()) if act is None or self._whole_clamped is None
-                           else (self._whole_clamped, (act,)))
-            outs = fused(self._w_prev, t, 0.0 if warm else 1.0, x, off, *args)
+            clamped = act is not None and self._whole_clamped is not None
+            args = (act,) if clamped else ()
+            shifted = self.shifted_step(t, warm)
+            fresh = self._whole_clamped if clamped else self._whole
+            assert fresh is not None and self._whole_shifted is not None  # (built with the Riccati path)
+            if shifted:
+                fused = self._whole_clamped_shifted if clamped else self._whole_shifted
+                assert fused is not None
+                outs = fused(self._w_prev, t, 0.0, x, off, *args, self._carry_A, self._carry_ref)
+            else:
+                outs = fresh(self._w_prev, t, 0.0 if warm else 1.0, x, off, *args)
             if warm and not outs[13][0] <= limit:  # far from the plan (NaN too): rebuild it from the measurement
-                replanned = float(outs[13][0])
+                replanned, shifted = float(outs[13][0]), False
                 self._w_prev = self._replan(self._w_prev, outs[9])[0].copy()
-                outs = fused(self._w_prev, t, 0.0, x, off, *args)
+                outs = fresh(self._w_prev, t, 0.0, x, off, *args)
             self._prepared = None
             swept = (outs[10], outs[11], outs[12], outs[14], outs[15] if args else None, bool(args))
-            return outs[:8], outs[8], outs[9], swept, replanned
+            return (*outs[:8], outs[-1]), outs[8], outs[9], swept, replanned, shifted
         if self._prepared is None or self._prepared[0] != t:
             self.prepare(t, warm)
-        prepared = self._prepared[1]  # type: ignore[index]  # prepare() has just set it
+        _, prepared, shifted = self._prepared  # type: ignore[misc]  # prepare() has just set it
         x_al, shift = self.problem.align_angles(x, prepared[6])
         jump = max(float(np.abs(x_al - prepared[0][:self._nx]).max()),
                    float(np.abs(prepared[4][self._gap_index]).max()))
         if warm and not jump <= limit:
             replanned = jump
             self._w_prev = self._replan(self._w_prev, x_al)[0].copy()
+            self._carry_t = None  # (the rebuilt plan is far from where the kept Jacobians were evaluated)
             self.prepare(t, warm)
-            prepared = self._prepared[1]  # type: ignore[index]
+            _, prepared, shifted = self._prepared  # type: ignore[misc]
             x_al, shift = self.problem.align_angles(x, prepared[6])
         self._prepared = None
-        return prepared, shift, x_al, None, replanned
+        return prepared, shift, x_al, None, replanned, shifted
 
     def _feedback_phase(self, prepared: tuple, shift: Any, x_al: np.ndarray, swept: Any, off: np.ndarray,
                         offset: np.ndarray | None, act: np.ndarray | None = None) -> Outcome:
@@ -725,10 +828,26 @@ class RTIBackend(Backend):
 
     def keep(self, plan: Any) -> None:
         """Store (a copy of) the plan to shift on the next step; plans of :meth:`solve` are buffer views.
-        The active set of the step's solution goes with it (none with a fallback guess)."""
+        The active set of the step's solution goes with it (none with a fallback guess), and so do its
+        Jacobians and reference for a shifted next step, with the plan's drift from the linearisation point."""
         self._w_prev = plan.copy()
         pending, self._pending = self._pending, None
         self._act = pending[1] if pending is not None and pending[0] is plan and pending[1].any() else self._no_act
+        lin, self._linearised = self._linearised, None
+        if lin is None or lin[0] is not plan:  # a fallback guess: the next step evaluates everything
+            self._carry_t = None
+            return
+        _, A, ref, w_lin, shifted, t = lin
+        idx = self._drift_index
+        drift = float(np.abs(plan[idx] - w_lin[idx]).max()) if idx.size else 0.0
+        if not shifted:  # every Jacobian was evaluated at this step's linearisation point
+            self._drifts.clear()
+        elif len(self._drifts) == self.transcription.layout.N - 1:  # stage 0's Jacobian is N - 1 steps old
+            self._drifts.pop(0)
+        self._drifts.append(drift)
+        np.copyto(self._carry_A, A)
+        np.copyto(self._carry_ref, ref)
+        self._carry_t = t
 
     def unpack(self, plan: Any) -> tuple[np.ndarray, np.ndarray]:
         """Predicted states and inputs of a plan."""

@@ -320,9 +320,17 @@ def test_codegen_matches_interpreted(tmp_path, monkeypatch):
             assert a.message == b.message
             messages.add(a.message.split(":")[0].split(" (")[0])
     assert {"condensed QP", "active-set Riccati"} <= messages, messages
-    # preparation, feedback sweep, both in one (and its clamped twin), the active-set pass, condensing and
-    # rollout of the bounded QP, the replan
-    assert len(list(tmp_path.glob("*.so"))) == 8
+    # shifted steps (the Jacobians and reference of the step before), along a plant from the reference
+    plant, x_k, shifted = Plant(MODEL, cfg.dt, method="rk4", steps=2), reference_state(0.5), 0
+    for k in range(6):
+        shifted += compiled.backend.shifted_step(0.5 + k * cfg.dt, k > 0)
+        a, b = plain.step(x_k, 0.5 + k * cfg.dt), compiled.step(x_k, 0.5 + k * cfg.dt)
+        np.testing.assert_allclose(b.u, a.u, rtol=1e-10, atol=1e-15)
+        x_k = plant.step(x_k, a.u)
+    assert shifted >= 3
+    # preparation (fresh and shifted), feedback sweep, both in one (fresh and shifted, and their clamped
+    # twins), the active-set pass, condensing and rollout of the bounded QP, the replan
+    assert len(list(tmp_path.glob("*.so"))) == 11
     again = NonlinearMPC(MODEL, REF, cfg, solver="rti", options={"codegen": True})  # from the cache
     np.testing.assert_allclose(again.step(x, 0.5).u, plain.step(x, 0.5).u, rtol=1e-10, atol=1e-15)
     # A damaged cache (truncated, garbage, empty library) is rebuilt, not loaded (that was SIGBUS). The
@@ -345,7 +353,7 @@ def test_codegen_matches_interpreted(tmp_path, monkeypatch):
                           env={**os.environ, "WMR_MPC_CACHE": str(tmp_path)})
     assert done.returncode == 0, done.stderr[-2000:]
     np.testing.assert_allclose(eval(done.stdout.strip()), plain.step(x, 0.5).u, rtol=1e-10, atol=1e-15)
-    assert libs[0].read_bytes() == data and len(list(tmp_path.glob("*.so"))) == 8
+    assert libs[0].read_bytes() == data and len(list(tmp_path.glob("*.so"))) == 11
 
 
 @pytest.mark.parametrize("coordinates", ["geometric", "mass"])

@@ -33,6 +33,9 @@ LIBRARY_OPTIONS = {
     ("fatrop", "max_wall_time"): "tests/test_reliability.py::test_fatrop_cannot_hang_a_step",
     ("fatrop", "deadline"): "tests/test_reliability.py::test_fatrop_cannot_hang_a_step",
     ("rti", "reinit_distance"): "tests/test_reliability.py::test_the_rti_comes_back_from_seven_metres",
+    ("rti", "reuse_jacobians"): "tests/test_jacobian_reuse.py::test_the_shifted_steps_track_as_the_fresh_ones",
+    ("rti", "reuse_drift"): "tests/test_jacobian_reuse.py::test_a_plan_that_moved_more_than_reuse_drift_"
+                            "evaluates_everything",
     ("lmpc", "max_linearisation_error"): "tests/test_reliability.py::test_the_lmpc_flags_a_state_that_has_left_"
                                          "its_linearisation",
     ("lmpc", "max_state_error"): "tests/test_reliability.py::test_the_lmpc_flags_a_state_that_has_left_"
