@@ -35,6 +35,7 @@ below 2e-4 relative to the fresh ones, 0.22 x the drift).
 from __future__ import annotations
 
 import math
+from collections import deque
 from typing import Any, Mapping
 
 import casadi as ca
@@ -126,6 +127,9 @@ class RTIBackend(Backend):
         lin = ca.Function("lin", [wl, ref], [H, q, Jg, g_l, ca.sumsqr(r_l) + fs_l])
         self._H_sp, self._A_sp = lin.sparsity_out(0), lin.sparsity_out(2)
         self._reuse_map = self._jacobian_shift_map()
+        # the states and inputs whose change moves a reused Jacobian off its point (stages 1..N-1)
+        parts = [np.r_[ms.xi[k], ms.si[k]] for k in range(1, lay.N)]
+        self._drift_index = np.concatenate(parts) if parts else np.zeros(0, dtype=int)
         self.riccati = True
         n_ref = nx * (lay.N + 1) + problem.nu * lay.N
         A_prev, ref_prev = ca.SX.sym("A_prev", self._A_sp.nnz()), ca.SX.sym("ref_prev", n_ref)
@@ -228,9 +232,6 @@ class RTIBackend(Backend):
         fused: dict[str, ca.Function | None] = {"whole": None, "whole_clamped": None, "whole_shifted": None,
                                                 "whole_clamped_shifted": None}
         self._gap_index = np.asarray(ms.gap_rows).ravel()
-        # the states and inputs whose change moves a reused Jacobian off its point (stages 1..N-1)
-        parts = [np.r_[ms.xi[k], ms.si[k]] for k in range(1, lay.N)]
-        self._drift_index = np.concatenate(parts) if parts else np.zeros(0, dtype=int)
         if sweep is not None:  # the Riccati path
             x_meas, s_off = ca.SX.sym("x_meas", nx), ca.SX.sym("s_off", problem.nu)
             for suffix, prep_fn, carry in (("", prep, []), ("_shifted", prep_shifted, [A_prev, ref_prev])):
@@ -242,8 +243,8 @@ class RTIBackend(Backend):
                 jump = ca.mmax(ca.fabs(ca.vertcat(x_al - outs[0][:nx], gaps)))  # ... and the measurement's
                 shift = x_al[angles] - x_meas[angles]
                 fused["whole" + suffix] = ca.Function(f"rti_step{suffix}", [w_prev, t, cold, x_meas, s_off, *carry],
-                                                      [*outs[:8], shift, x_al, w, s_max, cost, jump, act, outs[8]],
-                                                      CSE)
+                                                      [*outs[:8], shift, x_al, w, s_max, cost, jump, act, outs[8],
+                                                       self._drift(w, outs[0])], CSE)
                 if resolve is not None:
                     act_in = ca.SX.sym("act", lay.N * lay.nu)
                     Gc, w, changes, cost, act, rows = self._active_set_step(
@@ -251,7 +252,8 @@ class RTIBackend(Backend):
                         outs[3], outs[4])
                     fused["whole_clamped" + suffix] = ca.Function(
                         f"rti_step_clamped{suffix}", [w_prev, t, cold, x_meas, s_off, act_in, *carry],
-                        [*outs[:7], Gc, shift, x_al, w, changes, cost, jump, act, rows, outs[8]], CSE)
+                        [*outs[:7], Gc, shift, x_al, w, changes, cost, jump, act, rows, outs[8],
+                         self._drift(w, outs[0])], CSE)
         replan = self._build_replan()
         if self.values["codegen"]:
             replan = compile_function(replan)
@@ -273,6 +275,8 @@ class RTIBackend(Backend):
         self._replan = Buffered(replan)
         n = lay.N * lay.nu
         self._no_offset = np.zeros(problem.nu)
+        self._dt, self._reuse, self._reuse_drift = problem.config.dt, self.values["reuse_jacobians"], \
+            self.values["reuse_drift"]
         self._daqp_empty = (np.zeros((0, n)), np.zeros(n, dtype=np.int32))
         self._daqp: Any = None  # the DAQP workspace, set up on the first condensed QP (warm started after)
         self.reset()
@@ -296,6 +300,12 @@ class RTIBackend(Backend):
                     if e is not None:
                         pairs.append((e, index[(int(row_next), int(col) + lay.stage)]))
         return pairs
+
+    def _drift(self, w: ca.SX, w_lin: ca.SX) -> ca.SX:
+        """The plan's drift from its linearisation point: max |w - w_lin| over the states and scaled inputs of
+        stages 1..N-1 (the points of the next step's reused Jacobians; see :meth:`keep`)."""
+        idx = [int(i) for i in self._drift_index]
+        return ca.mmax(ca.fabs(w[idx] - w_lin[idx])) if idx else ca.SX(0.0)
 
     def _riccati_gains(self, H: ca.SX, q: ca.SX, A: ca.SX, g: ca.SX) -> ca.SX:
         """Riccati recursion for the equality-constrained RTI QP: per stage (K, k, A, B, c), flattened.
@@ -633,15 +643,14 @@ class RTIBackend(Backend):
         self._carry_A = np.zeros(self._A_sp.nnz())
         self._carry_ref = np.zeros(self._prep.f.nnz_out(8))
         self._carry_t: float | None = None
-        self._drifts: list[float] = []
-        self._linearised: tuple | None = None  # (plan, A, reference, w_lin, shifted, t) of the last solve
+        self._drifts: deque[float] = deque(maxlen=max(lay.N - 1, 1))  # (stage 0's Jacobian is N - 1 steps old)
+        self._linearised: tuple | None = None  # (plan, A, reference, w_lin, shifted, t, drift) of the last solve
 
     def shifted_step(self, t: float, warm: bool) -> bool:
         """True when the step at ``t`` reuses the previous step's Jacobians and reference (option
         reuse_jacobians): an exact next sample of a kept solution whose plan drifted by at most reuse_drift."""
-        return (warm and self._carry_t is not None and self.values["reuse_jacobians"]
-                and abs(t - self._carry_t - self.problem.config.dt) <= 1e-9 * self.problem.config.dt
-                and sum(self._drifts) <= self.values["reuse_drift"])
+        return (warm and self._carry_t is not None and abs(t - self._carry_t - self._dt) <= 1e-9 * self._dt
+                and sum(self._drifts) <= self._reuse_drift)
 
     def prepare(self, t: float, warm: bool) -> None:
         """Shift and linearise for time ``t`` (and factorise, on the Riccati path); shifted when
@@ -658,7 +667,9 @@ class RTIBackend(Backend):
         act = self._shifted_active_set() if warm else None
         prepared, shift, x_al, swept, replanned, shifted = self._linearisation(x, t, warm, off, act)
         out = self._feedback_phase(prepared[:8], shift, x_al, swept, off, offset, act)
-        self._linearised = (out.plan, prepared[3], prepared[8], prepared[0], shifted, t)
+        # the fused sweep computed its plan's drift; other plans' is computed in keep()
+        drift = float(swept[6][0]) if swept is not None and out.plan is swept[0] else None
+        self._linearised = (out.plan, prepared[3], prepared[8], prepared[0], shifted, t, drift)
         if replanned is not None:
             out.message = f"{out.message}; plan rebuilt from the measurement ({replanned:.3g} off the shifted plan)"
         return out
@@ -697,8 +708,8 @@ class RTIBackend(Backend):
                 self._w_prev = self._replan(self._w_prev, outs[9])[0].copy()
                 outs = fresh(self._w_prev, t, 0.0, x, off, *args)
             self._prepared = None
-            swept = (outs[10], outs[11], outs[12], outs[14], outs[15] if args else None, bool(args))
-            return (*outs[:8], outs[-1]), outs[8], outs[9], swept, replanned, shifted
+            swept = (outs[10], outs[11], outs[12], outs[14], outs[15] if args else None, bool(args), outs[-1])
+            return (*outs[:8], outs[-2]), outs[8], outs[9], swept, replanned, shifted
         if self._prepared is None or self._prepared[0] != t:
             self.prepare(t, warm)
         _, prepared, shifted = self._prepared  # type: ignore[misc]  # prepare() has just set it
@@ -726,7 +737,7 @@ class RTIBackend(Backend):
                     swept = (*self._resolve(act, gains[:self._gains_size], H, q, x_al, wbar, f_lin, off, A, g), True)
                 else:
                     swept = (*self._sweep(gains, x_al, wbar, H, q, f_lin, A, g, off), None, False)
-            w, check, cost, act_next, rows, clamped = swept
+            w, check, cost, act_next, rows, clamped = swept[:6]
             finite = math.isfinite(cost[0])  # (NaN: the QP solvers below say what is wrong)
             if finite and not clamped and check[0] <= 0.0:
                 return Outcome(Status.SOLVED, 1, "Riccati solution, inequalities inactive", float(cost[0]),
@@ -834,16 +845,15 @@ class RTIBackend(Backend):
         pending, self._pending = self._pending, None
         self._act = pending[1] if pending is not None and pending[0] is plan and pending[1].any() else self._no_act
         lin, self._linearised = self._linearised, None
-        if lin is None or lin[0] is not plan:  # a fallback guess: the next step evaluates everything
+        if not self._reuse or lin is None or lin[0] is not plan:  # a fallback guess: the next step evaluates all
             self._carry_t = None
             return
-        _, A, ref, w_lin, shifted, t = lin
-        idx = self._drift_index
-        drift = float(np.abs(plan[idx] - w_lin[idx]).max()) if idx.size else 0.0
+        _, A, ref, w_lin, shifted, t, drift = lin
+        if drift is None:
+            idx = self._drift_index
+            drift = float(np.abs(plan[idx] - w_lin[idx]).max()) if idx.size else 0.0
         if not shifted:  # every Jacobian was evaluated at this step's linearisation point
             self._drifts.clear()
-        elif len(self._drifts) == self.transcription.layout.N - 1:  # stage 0's Jacobian is N - 1 steps old
-            self._drifts.pop(0)
         self._drifts.append(drift)
         np.copyto(self._carry_A, A)
         np.copyto(self._carry_ref, ref)
