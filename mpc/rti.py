@@ -29,7 +29,7 @@ a few samples earlier at points the plan has since left by at most
 (the first samples after a start offset, a kidnapping or a failure evaluate
 everything). This halves the preparation's work (car, N = 20: 71,600 to
 36,700 instructions of CasADi's virtual machine; measured Jacobian error
-below 2e-4 relative to the fresh ones, 0.22 x the drift).
+below 6e-3 relative to the fresh ones, 0.2 x the drift).
 """
 
 from __future__ import annotations
@@ -96,7 +96,7 @@ class RTIBackend(Backend):
                                "and horizon reference by one stage and evaluate only the last stage's (about half "
                                "the preparation's work; the gaps, the cost and the path constraints are always "
                                "evaluated at the new plan); False: evaluate everything on every step"),
-        reuse_drift=Option(float, 1e-3, "largest change of the plan, in the units of the states and of the scaled "
+        reuse_drift=Option(float, 0.03, "largest change of the plan, in the units of the states and of the scaled "
                            "inputs (max over the stages 1..N-1, summed over the steps since the oldest reused "
                            "Jacobian was evaluated), up to which the shifted Jacobians are reused"),
         reinit_distance=Option(float, 0.5, "largest distance (max over the states, in their units) of the "

@@ -11,6 +11,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
+from experiments.metrics import compute_metrics
 from experiments.runner import run_closed_loop, sample_count, start_state
 from experiments.scenarios import OFFSET
 from models import Plant, car_like, diff_drive, figure_eight
@@ -85,12 +86,14 @@ def test_the_shifted_steps_track_as_the_fresh_ones(model):
     assert reused.failures == fresh.failures == 0
     steps = len(reused.u_command)
     assert len(errors) > 0.7 * steps  # most steps after the transient (about 2 s of 10) are shifted
-    # the reused Jacobians are within 1e-3 (relative) of the fresh ones at the same point, and their
-    # error stays below the drift the option allows (a first-order bound, measured: 0.22 x the drift)
-    assert errors[:, 0].max() < 1e-3 and np.all(errors[:, 0] <= errors[:, 1] + 1e-12)
+    # the reused Jacobians are within 1e-2 (relative) of the fresh ones at the same point, and their
+    # error stays below the drift since they were evaluated (a first-order bound; measured 0.2 x the drift)
+    assert errors[:, 0].max() < 1e-2 and np.all(errors[:, 0] <= errors[:, 1] + 1e-12)
     limit = np.asarray(MPCConfig().resolved(model).torque_limit)
     np.testing.assert_allclose(reused.u_command, fresh.u_command, rtol=0, atol=1e-4 * limit.min())
-    np.testing.assert_allclose(np.asarray(reused.state), np.asarray(fresh.state), rtol=0, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(reused.state), np.asarray(fresh.state), rtol=0, atol=1e-5)
+    rms = [compute_metrics(r).rms_position_error_after_2s_m for r in (reused, fresh)]
+    assert abs(rms[0] - rms[1]) <= 1e-3 * rms[1], rms
 
 
 def test_a_step_that_is_not_the_exact_next_sample_or_follows_a_fallback_evaluates_everything():
@@ -119,6 +122,6 @@ def test_a_plan_that_moved_more_than_reuse_drift_evaluates_everything():
     x = start_state(model, REF, OFFSET)
     ctrl = NonlinearMPC(model, REF, MPCConfig(), solver="rti")
     ctrl.step(x, 0.0)
-    assert sum(ctrl.backend._drifts) > 1e-3 and not ctrl.backend.shifted_step(DT, True)
+    assert sum(ctrl.backend._drifts) > ctrl.backend.values["reuse_drift"] and not ctrl.backend.shifted_step(DT, True)
     _, errors = _loop(model, {"reuse_drift": 1e-9}, seconds=2.0)
     assert len(errors) == 0
