@@ -156,7 +156,7 @@ class RTIBackend(Backend):
                            ["w_prev", "t", "cold"], prep_names, CSE)
         # The shifted step (exact next sample, the plan moved little since the Jacobians in use were
         # evaluated): the previous step's reference and dynamics Jacobians shifted by one stage, only
-        # the last stage's evaluated (see the option jacobian_reuse).
+        # the last stage's evaluated (see the option reuse_jacobians).
         X_prev = ca.reshape(ref_prev[:nx * (lay.N + 1)], nx, lay.N + 1)
         U_prev = ca.reshape(ref_prev[nx * (lay.N + 1):], problem.nu, lay.N)
         X_next, U_next = problem.next_horizon_reference(t, X_prev, U_prev)
