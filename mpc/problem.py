@@ -119,13 +119,20 @@ class TrackingProblem:
         t = ca.SX.sym("t")
         ff_state = feedforward_function(model, reference, config.reference_mode)
         ff_torque = zoh_feedforward(model, reference, dt, config.reference_mode, config.feedforward_rule)
+        angles = [int(i) for i in self.angle_indices]
+
+        def continued(state, previous, previous_raw):
+            """``state`` with its angles continued from the column ``previous`` by the wrapped step from
+            ``previous_raw`` (``previous`` before unwrapping): angles continuous along the horizon."""
+            column = ca.SX(state)
+            for i in angles:
+                column[i] = previous[i] + wrap_angle(state[i] - previous_raw[i])
+            return column
+
         states = [ff_state(t + k * dt)[0] for k in range(N + 1)]
         columns = [states[0]]
-        for k in range(N):  # angles continuous along the horizon
-            nxt = ca.SX(states[k + 1])
-            for i in self.angle_indices:
-                nxt[int(i)] = columns[-1][int(i)] + wrap_angle(states[k + 1][int(i)] - states[k][int(i)])
-            columns.append(nxt)
+        for k in range(N):
+            columns.append(continued(states[k + 1], columns[-1], states[k]))
         X_ref = ca.horzcat(*columns)
         if config.feedforward:
             U_ff = ca.horzcat(*[ff_torque(t + k * dt) for k in range(N)])
@@ -135,14 +142,11 @@ class TrackingProblem:
         # The same reference one sample later from the previous one: its columns shifted, the last state
         # (t + N dt) and torque (t + (N - 1) dt) evaluated, the last angle continued from the previous
         # last column by the rule above; then every angle row moved by a multiple of 2 pi so that its
-        # first column lies in [-pi, pi] (horizon_reference(t + dt)'s branch; equal to it up to round-off).
+        # first column lies in (-pi, pi] (horizon_reference(t + dt)'s branch, atan2's; equal to it up to
+        # round-off).
         X_prev, U_prev = ca.SX.sym("X_prev", nx, N + 1), ca.SX.sym("U_prev", nu, N)
-        last = ca.SX(ff_state(t + N * dt)[0])
-        for i in self.angle_indices:
-            last[int(i)] = X_prev[int(i), N] + wrap_angle(last[int(i)] - X_prev[int(i), N])
-        X_next = ca.horzcat(X_prev[:, 1:], last)
-        for i in self.angle_indices:
-            X_next[int(i), :] = X_next[int(i), :] - TWO_PI * ca.floor(X_next[int(i), 0] / TWO_PI + 0.5)
+        X_next = ca.horzcat(X_prev[:, 1:], continued(ff_state(t + N * dt)[0], X_prev[:, N], X_prev[:, N]))
+        X_next = X_next + ca.repmat(self.branch_shift(ca.SX.zeros(len(angles)), X_next[angles, 0]), 1, N + 1)
         U_next = ca.horzcat(U_prev[:, 1:], ff_torque(t + (N - 1) * dt)) if config.feedforward else U_prev
         self.next_horizon_reference = ca.Function("next_horizon_reference", [t, X_prev, U_prev], [X_next, U_next],
                                                   ["t", "X_prev", "U_prev"], ["X_ref", "U_ff"])

@@ -157,12 +157,15 @@ class RTIBackend(Backend):
         # The shifted step (exact next sample, the plan moved little since the Jacobians in use were
         # evaluated): the previous step's reference and dynamics Jacobians shifted by one stage, only
         # the last stage's evaluated (see the option reuse_jacobians).
-        X_prev = ca.reshape(ref_prev[:nx * (lay.N + 1)], nx, lay.N + 1)
-        U_prev = ca.reshape(ref_prev[nx * (lay.N + 1):], problem.nu, lay.N)
-        X_next, U_next = problem.next_horizon_reference(t, X_prev, U_prev)
-        prep_shifted = ca.Function("rti_prep_shifted", [w_prev, t, cold, A_prev, ref_prev],
-                                   preparation(X_next, U_next, 0.0, True),
-                                   ["w_prev", "t", "cold", "A_prev", "reference_prev"], prep_names, CSE)
+        # Built only with reuse_jacobians (without it no step is shifted).
+        prep_shifted = None
+        if self.values["reuse_jacobians"]:
+            X_prev = ca.reshape(ref_prev[:nx * (lay.N + 1)], nx, lay.N + 1)
+            U_prev = ca.reshape(ref_prev[nx * (lay.N + 1):], problem.nu, lay.N)
+            X_next, U_next = problem.next_horizon_reference(t, X_prev, U_prev)
+            prep_shifted = ca.Function("rti_prep_shifted", [w_prev, t, cold, A_prev, ref_prev],
+                                       preparation(X_next, U_next, 0.0, True),
+                                       ["w_prev", "t", "cold", "A_prev", "reference_prev"], prep_names, CSE)
         gains = prep.sparsity_out(7)
 
         qp_name = self.values["qp_solver"]
@@ -227,14 +230,17 @@ class RTIBackend(Backend):
         # A step that was not prepared beforehand: preparation, angle alignment and
         # sweep in one call (one pass of CasADi's virtual machine, no Python in between);
         # with inputs on their bounds in the shifted plan, the clamped recursion instead.
-        # Both fused steps come as a fresh and a shifted pair (the shifted ones take the previous
-        # step's Jacobians and reference after their own inputs).
+        # Both fused steps come fresh and, with reuse_jacobians, shifted (taking the previous step's
+        # Jacobians and reference after their own inputs).
         fused: dict[str, ca.Function | None] = {"whole": None, "whole_clamped": None, "whole_shifted": None,
                                                 "whole_clamped_shifted": None}
         self._gap_index = np.asarray(ms.gap_rows).ravel()
         if sweep is not None:  # the Riccati path
             x_meas, s_off = ca.SX.sym("x_meas", nx), ca.SX.sym("s_off", problem.nu)
-            for suffix, prep_fn, carry in (("", prep, []), ("_shifted", prep_shifted, [A_prev, ref_prev])):
+            variants: list[tuple[str, ca.Function, list]] = [("", prep, [])]
+            if prep_shifted is not None:
+                variants.append(("_shifted", prep_shifted, [A_prev, ref_prev]))
+            for suffix, prep_fn, carry in variants:
                 outs = prep_fn(w_prev, t, cold, *carry)
                 x_al = x_meas + problem.branch_shift(outs[6], x_meas[angles])
                 w, s_max, cost, act = sweep(outs[7], x_al, outs[0], outs[1], outs[2], outs[5], outs[3], outs[4],
@@ -257,13 +263,15 @@ class RTIBackend(Backend):
         replan = self._build_replan()
         if self.values["codegen"]:
             replan = compile_function(replan)
-            prep, prep_shifted = compile_function(prep), compile_function(prep_shifted)
+            prep = compile_function(prep)
+            prep_shifted = compile_function(prep_shifted) if prep_shifted is not None else None
             sweep = compile_function(sweep) if sweep is not None else None
             fused = {key: compile_function(f) if f is not None else None for key, f in fused.items()}
             resolve = compile_function(resolve) if resolve is not None else None
             condense = compile_function(condense) if condense is not None else None
             rollout = compile_function(rollout) if rollout is not None else None
-        self._prep, self._prep_shifted = Buffered(prep), Buffered(prep_shifted)
+        self._prep = Buffered(prep)
+        self._prep_shifted = Buffered(prep_shifted) if prep_shifted is not None else None
         self._feedback = Buffered(feedback)
         self._sweep = Buffered(sweep) if sweep is not None else None
         buffered = {key: Buffered(f) if f is not None else None for key, f in fused.items()}
@@ -656,6 +664,7 @@ class RTIBackend(Backend):
         """Shift and linearise for time ``t`` (and factorise, on the Riccati path); shifted when
         :meth:`shifted_step`."""
         if self.shifted_step(t, warm):
+            assert self._prep_shifted is not None  # (a step is shifted only with reuse_jacobians)
             self._prepared = (t, self._prep_shifted(self._w_prev, t, 0.0, self._carry_A, self._carry_ref), True)
         else:
             self._prepared = (t, self._prep(self._w_prev, t, 0.0 if warm else 1.0), False)
@@ -696,10 +705,10 @@ class RTIBackend(Backend):
             args = (act,) if clamped else ()
             shifted = self.shifted_step(t, warm)
             fresh = self._whole_clamped if clamped else self._whole
-            assert fresh is not None and self._whole_shifted is not None  # (built with the Riccati path)
+            assert fresh is not None  # (built with the Riccati path)
             if shifted:
                 fused = self._whole_clamped_shifted if clamped else self._whole_shifted
-                assert fused is not None
+                assert fused is not None  # (built with reuse_jacobians, the only way to a shifted step)
                 outs = fused(self._w_prev, t, 0.0, x, off, *args, self._carry_A, self._carry_ref)
             else:
                 outs = fresh(self._w_prev, t, 0.0 if warm else 1.0, x, off, *args)
