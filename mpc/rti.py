@@ -56,6 +56,14 @@ CONDENSE_MAX_HORIZON = 30
 CSE = {"cse": True}
 #: A clamped input leaves its bound when its multiplier is below -ACTIVE_SET_DUAL_TOL (scaled cost gradient).
 ACTIVE_SET_DUAL_TOL = 1e-10
+#: Outputs of a fused step (preparation and sweep, or its first clamped pass, in one call): the linearisation
+#: point, the constraint Jacobian and horizon reference (kept for a shifted next step), the angle shift, the
+#: aligned measurement, the new plan, the sweep's check (inequality excess; clamped: active-set changes), the
+#: QP's cost, the measurement's distance from the plan, the next active set and the plan's drift.
+FUSED_OUTPUTS = ("w_lin", "A", "reference", "shift", "x_al", "w", "check", "cost", "jump", "act", "drift")
+#: A clamped fused step's further outputs: the linearised path rows' excess and the QP's data for further
+#: active-set passes or the bounded QP (the last, the clamped gains, hold the same stage dynamics).
+CLAMPED_QP_DATA = ("H", "q", "g", "cost_lin", "reference_angles", "gains")
 #: KKT tolerance with which an RTI QP counts as solved (scaled variables).
 RTI_KKT_TOL = 1e-6
 #: DAQP's exit flags (daqp.dev, in words in DAQP_WORDS) as statuses: other flags are failures.
@@ -130,7 +138,6 @@ class RTIBackend(Backend):
         # the states and inputs whose change moves a reused Jacobian off its point (stages 1..N-1)
         parts = [np.r_[ms.xi[k], ms.si[k]] for k in range(1, lay.N)]
         self._drift_index = np.concatenate(parts) if parts else np.zeros(0, dtype=int)
-        self.riccati = True
         n_ref = nx * (lay.N + 1) + problem.nu * lay.N
         A_prev, ref_prev = ca.SX.sym("A_prev", self._A_sp.nnz()), ca.SX.sym("ref_prev", n_ref)
 
@@ -140,7 +147,8 @@ class RTIBackend(Backend):
             if reuse:  # the dynamics Jacobians of stages 0..N-2: the previous step's, shifted by one stage
                 nz = [Ab.nz[e] for e in range(self._A_sp.nnz())]
                 for e, e_prev in self._reuse_map:
-                    nz[e] = A_prev[e_prev]
+                    if not nz[e].is_constant():
+                        nz[e] = A_prev[e_prev]
                 Ab = ca.SX(self._A_sp, ca.vertcat(*nz))
             # The QP without its inequalities (input bounds, wheel-speed rows, soft state rows
             # with their slacks at zero) is solved by a Riccati recursion in the preparation
@@ -214,7 +222,7 @@ class RTIBackend(Backend):
                                ["w_lin", "H", "q", "A", "g", "x_meas", "s_off"],
                                ["w", "cost", "primal_residual", "dual_residual"])
         self._gains_size = int(gains.nnz())
-        sweep = self._build_sweep() if self.riccati else None
+        sweep = self._build_sweep()
         # The condensed QP holds the input bounds only: it serves problems without path constraints.
         path_rows = not all(ms.equality)
         condense = rollout = None
@@ -227,56 +235,29 @@ class RTIBackend(Backend):
         # path constraints hold there with zero slack, as for the sweep; else the sparse QP).
         active_set = self.values["active_set_iter"] > 0 and bool(np.any(np.isfinite(problem.s_bound)))
         resolve = self._build_resolve() if active_set else None
-        # A step that was not prepared beforehand: preparation, angle alignment and
-        # sweep in one call (one pass of CasADi's virtual machine, no Python in between);
-        # with inputs on their bounds in the shifted plan, the clamped recursion instead.
-        # Both fused steps come fresh and, with reuse_jacobians, shifted (taking the previous step's
-        # Jacobians and reference after their own inputs).
-        fused: dict[str, ca.Function | None] = {"whole": None, "whole_clamped": None, "whole_shifted": None,
-                                                "whole_clamped_shifted": None}
         self._gap_index = np.asarray(ms.gap_rows).ravel()
-        if sweep is not None:  # the Riccati path
-            x_meas, s_off = ca.SX.sym("x_meas", nx), ca.SX.sym("s_off", problem.nu)
-            variants: list[tuple[str, ca.Function, list]] = [("", prep, [])]
-            if prep_shifted is not None:
-                variants.append(("_shifted", prep_shifted, [A_prev, ref_prev]))
-            for suffix, prep_fn, carry in variants:
-                outs = prep_fn(w_prev, t, cold, *carry)
-                x_al = x_meas + problem.branch_shift(outs[6], x_meas[angles])
-                w, s_max, cost, act = sweep(outs[7], x_al, outs[0], outs[1], outs[2], outs[5], outs[3], outs[4],
-                                            s_off)
-                gaps = outs[4][self._gap_index]  # the shifted plan's own gaps x_{k+1} - F(x_k, u_k)
-                jump = ca.mmax(ca.fabs(ca.vertcat(x_al - outs[0][:nx], gaps)))  # ... and the measurement's
-                shift = x_al[angles] - x_meas[angles]
-                fused["whole" + suffix] = ca.Function(f"rti_step{suffix}", [w_prev, t, cold, x_meas, s_off, *carry],
-                                                      [*outs[:8], shift, x_al, w, s_max, cost, jump, act, outs[8],
-                                                       self._drift(w, outs[0])], CSE)
-                if resolve is not None:
-                    act_in = ca.SX.sym("act", lay.N * lay.nu)
-                    Gc, w, changes, cost, act, rows = self._active_set_step(
-                        outs[1], outs[2], self._dynamics(outs[3], outs[4]), act_in, x_al, outs[0], outs[5], s_off,
-                        outs[3], outs[4])
-                    fused["whole_clamped" + suffix] = ca.Function(
-                        f"rti_step_clamped{suffix}", [w_prev, t, cold, x_meas, s_off, act_in, *carry],
-                        [*outs[:7], Gc, shift, x_al, w, changes, cost, jump, act, rows, outs[8],
-                         self._drift(w, outs[0])], CSE)
+        variants: list[tuple[str, ca.Function, list]] = [("", prep, [])]
+        if prep_shifted is not None:
+            variants.append(("_shifted", prep_shifted, [A_prev, ref_prev]))
+        fused = self._build_fused(variants, [w_prev, t, cold], prep_names, sweep, resolve)
         replan = self._build_replan()
         if self.values["codegen"]:
             replan = compile_function(replan)
             prep = compile_function(prep)
             prep_shifted = compile_function(prep_shifted) if prep_shifted is not None else None
-            sweep = compile_function(sweep) if sweep is not None else None
-            fused = {key: compile_function(f) if f is not None else None for key, f in fused.items()}
+            sweep = compile_function(sweep)
+            fused = {key: compile_function(f) for key, f in fused.items()}
             resolve = compile_function(resolve) if resolve is not None else None
             condense = compile_function(condense) if condense is not None else None
             rollout = compile_function(rollout) if rollout is not None else None
         self._prep = Buffered(prep)
         self._prep_shifted = Buffered(prep_shifted) if prep_shifted is not None else None
         self._feedback = Buffered(feedback)
-        self._sweep = Buffered(sweep) if sweep is not None else None
-        buffered = {key: Buffered(f) if f is not None else None for key, f in fused.items()}
-        self._whole, self._whole_clamped = buffered["whole"], buffered["whole_clamped"]
-        self._whole_shifted, self._whole_clamped_shifted = buffered["whole_shifted"], buffered["whole_clamped_shifted"]
+        self._sweep = Buffered(sweep)
+        buffered = {key: Buffered(f) for key, f in fused.items()}
+        self._whole, self._whole_clamped = buffered["whole"], buffered.get("whole_clamped")
+        self._whole_shifted = buffered.get("whole_shifted")
+        self._whole_clamped_shifted = buffered.get("whole_clamped_shifted")
         self._resolve = Buffered(resolve) if resolve is not None else None
         self._condense = Buffered(condense) if condense is not None else None
         self._rollout = Buffered(rollout) if rollout is not None else None
@@ -288,6 +269,44 @@ class RTIBackend(Backend):
         self._daqp_empty = (np.zeros((0, n)), np.zeros(n, dtype=np.int32))
         self._daqp: Any = None  # the DAQP workspace, set up on the first condensed QP (warm started after)
         self.reset()
+
+    def _build_fused(self, variants: list, head: list, prep_names: list[str], sweep: ca.Function,
+                     resolve: ca.Function | None) -> dict[str, ca.Function]:
+        """The fused steps (a step that was not prepared beforehand): preparation, angle alignment and sweep in
+        one call (one pass of CasADi's virtual machine, no Python in between); with inputs on their bounds in
+        the shifted plan, the clamped recursion instead. Each comes fresh and, with reuse_jacobians, shifted
+        (``variants``: (suffix, preparation Function, its inputs after ``head`` = (w_prev, t, cold))).
+
+        Outputs: FUSED_OUTPUTS; a clamped step's also "rows" and CLAMPED_QP_DATA. An unclamped step whose
+        sweep is not the QP's solution gets the QP's data from the preparation Function (the same inputs,
+        :meth:`_qp_data`): their output would cost the common step 8 % of its instructions (car, N = 20).
+        """
+        pr, lay = self.problem, self.transcription.layout
+        angles = [int(i) for i in pr.angle_indices]
+        x_meas, s_off = ca.SX.sym("x_meas", pr.nx), ca.SX.sym("s_off", pr.nu)
+        fused: dict[str, ca.Function] = {}  # "whole", "whole_clamped" and their "_shifted"
+        for suffix, prep_fn, carry in variants:
+            o = dict(zip(prep_names, prep_fn(*head, *carry)))
+            x_al = x_meas + pr.branch_shift(o["reference_angles"], x_meas[angles])
+            w, s_max, cost, act = sweep(o["gains"], x_al, o["w_lin"], o["H"], o["q"], o["cost_lin"], o["A"],
+                                        o["g"], s_off)
+            gaps = o["g"][self._gap_index]  # the shifted plan's own gaps x_{k+1} - F(x_k, u_k)
+            jump = ca.mmax(ca.fabs(ca.vertcat(x_al - o["w_lin"][:pr.nx], gaps)))  # ... and the measurement's
+            shift = x_al[angles] - x_meas[angles]
+            common = [o["w_lin"], o["A"], o["reference"], shift, x_al]
+            fused["whole" + suffix] = ca.Function(
+                f"rti_step{suffix}", [*head, x_meas, s_off, *carry],
+                [*common, w, s_max, cost, jump, act, self._drift(w, o["w_lin"])], CSE)
+            if resolve is not None:
+                act_in = ca.SX.sym("act", lay.N * lay.nu)
+                Gc, w, changes, cost, act, rows = self._active_set_step(
+                    o["H"], o["q"], self._dynamics(o["A"], o["g"]), act_in, x_al, o["w_lin"], o["cost_lin"],
+                    s_off, o["A"], o["g"])
+                fused["whole_clamped" + suffix] = ca.Function(
+                    f"rti_step_clamped{suffix}", [*head, x_meas, s_off, act_in, *carry],
+                    [*common, w, changes, cost, jump, act, self._drift(w, o["w_lin"]), rows,
+                     *[o[name] for name in CLAMPED_QP_DATA[:-1]], Gc], CSE)
+        return fused
 
     def _jacobian_shift_map(self) -> list[tuple[int, int]]:
         """Pairs (e, e_prev) of nonzeros of the constraint Jacobian: entry e, a derivative of stage k's gap
@@ -646,6 +665,8 @@ class RTIBackend(Backend):
         self._act = self._no_act = np.zeros(lay.N * self.problem.nu)  # (never written)
         self._pending: tuple[Any, np.ndarray] | None = None  # (plan, its active set) until keep()
         self._prepared: tuple[float, tuple, bool] | None = None  # (t, outputs, shifted)
+        self._qp: tuple | None = None  # the QP of the step being solved (see _qp_data), or
+        self._qp_source: tuple[Buffered, tuple] | None = None  # the Function and inputs that give it
         # For a shifted step: the kept plan's Jacobians and reference (copies), its time, and the plan's
         # drift on each step since the oldest Jacobian in use was evaluated.
         self._carry_A = np.zeros(self._A_sp.nnz())
@@ -674,11 +695,11 @@ class RTIBackend(Backend):
         off = self._no_offset if offset is None else offset
         self._pending = None
         act = self._shifted_active_set() if warm else None
-        prepared, shift, x_al, swept, replanned, shifted = self._linearisation(x, t, warm, off, act)
-        out = self._feedback_phase(prepared[:8], shift, x_al, swept, off, offset, act)
+        (w_lin, A, ref), shift, x_al, swept, replanned, shifted = self._linearisation(x, t, warm, off, act)
+        out = self._feedback_phase(w_lin, shift, x_al, swept, off, offset, act)
         # the fused sweep computed its plan's drift; other plans' is computed in keep()
         drift = float(swept[6][0]) if swept is not None and out.plan is swept[0] else None
-        self._linearised = (out.plan, prepared[3], prepared[8], prepared[0], shifted, t, drift)
+        self._linearised = (out.plan, A, ref, w_lin, shifted, t, drift)
         if replanned is not None:
             out.message = f"{out.message}; plan rebuilt from the measurement ({replanned:.3g} off the shifted plan)"
         return out
@@ -691,37 +712,59 @@ class RTIBackend(Backend):
         nu = self.problem.nu
         return np.concatenate([self._act[nu:], self._act[-nu:]])
 
+    def _qp_data(self) -> tuple:
+        """This step's QP (w_lin, H, q, A, g, cost_lin, reference_angles, gains); a fused step without a clamped
+        pass does not return it: the preparation Function gives it from the same inputs (on the steps whose
+        sweep is not the QP's solution)."""
+        if self._qp is None:
+            assert self._qp_source is not None  # (set with _qp = None by the fused step)
+            fn, args = self._qp_source
+            self._qp = fn(*args)[:8]
+        return self._qp
+
     def _linearisation(self, x: np.ndarray, t: float, warm: bool, off: np.ndarray,
                        act: np.ndarray | None) -> tuple:
-        """The prepared QP for ``x`` at ``t`` (prepared now unless :meth:`prepare` did), the angle shift, the
-        aligned measurement, the fused sweep's outputs (None unless fused: (w, excess or changes, cost, active
-        set, clamped)) and the distance that made the plan be rebuilt from the measurement (None: it was not).
+        """Linearise for ``x`` at ``t`` (prepared now unless :meth:`prepare` did; the QP's data from
+        :meth:`_qp_data`): (w_lin, A, reference) of the linearisation, the angle shift, the aligned
+        measurement, the fused sweep's outputs (None unless fused: (w, excess or changes, cost, active set,
+        path rows' excess of a clamped pass, clamped, drift)), the distance that made the plan be rebuilt from
+        the measurement (None: it was not) and whether the step was shifted.
 
         With inputs on their bounds in the shifted plan (``act``), the fused step runs the clamped
         recursion of the active-set Riccati method with that set."""
         limit, replanned = self.values["reinit_distance"], None
-        if self._whole is not None and (self._prepared is None or self._prepared[0] != t):
+        if self._prepared is None or self._prepared[0] != t:  # the fused step
             clamped = act is not None and self._whole_clamped is not None
             args = (act,) if clamped else ()
             shifted = self.shifted_step(t, warm)
-            fresh = self._whole_clamped if clamped else self._whole
-            assert fresh is not None  # (built with the Riccati path)
+            fresh = self._whole_clamped if clamped and self._whole_clamped is not None else self._whole
+            source: tuple[Buffered, tuple]
             if shifted:
                 fused = self._whole_clamped_shifted if clamped else self._whole_shifted
-                assert fused is not None  # (built with reuse_jacobians, the only way to a shifted step)
-                outs = fused(self._w_prev, t, 0.0, x, off, *args, self._carry_A, self._carry_ref)
+                assert fused is not None and self._prep_shifted is not None  # (built with reuse_jacobians)
+                carry = (self._carry_A, self._carry_ref)
+                outs = fused(self._w_prev, t, 0.0, x, off, *args, *carry)
+                source = (self._prep_shifted, (self._w_prev, t, 0.0, *carry))
             else:
-                outs = fresh(self._w_prev, t, 0.0 if warm else 1.0, x, off, *args)
-            if warm and not outs[13][0] <= limit:  # far from the plan (NaN too): rebuild it from the measurement
-                replanned, shifted = float(outs[13][0]), False
-                self._w_prev = self._replan(self._w_prev, outs[9])[0].copy()
+                cold = 0.0 if warm else 1.0
+                outs = fresh(self._w_prev, t, cold, x, off, *args)
+                source = (self._prep, (self._w_prev, t, cold))
+            w_lin, A, ref, shift, x_al, w, check, cost, far, act_next, drift = outs[:len(FUSED_OUTPUTS)]
+            if warm and not far[0] <= limit:  # far from the plan (NaN too): rebuild it from the measurement
+                replanned, shifted = float(far[0]), False
+                self._w_prev = self._replan(self._w_prev, x_al)[0].copy()
                 outs = fresh(self._w_prev, t, 0.0, x, off, *args)
+                source = (self._prep, (self._w_prev, t, 0.0))
+                w_lin, A, ref, shift, x_al, w, check, cost, far, act_next, drift = outs[:len(FUSED_OUTPUTS)]
             self._prepared = None
-            swept = (outs[10], outs[11], outs[12], outs[14], outs[15] if args else None, bool(args), outs[-1])
-            return (*outs[:8], outs[-2]), outs[8], outs[9], swept, replanned, shifted
-        if self._prepared is None or self._prepared[0] != t:
-            self.prepare(t, warm)
-        _, prepared, shifted = self._prepared  # type: ignore[misc]  # prepare() has just set it
+            rows = None
+            if clamped:
+                rows, H, q, g, f_lin, angles, gains = outs[len(FUSED_OUTPUTS):]
+                self._qp = (w_lin, H, q, A, g, f_lin, angles, gains)
+            else:
+                self._qp, self._qp_source = None, source
+            return (w_lin, A, ref), shift, x_al, (w, check, cost, act_next, rows, clamped, drift), replanned, shifted
+        _, prepared, shifted = self._prepared  # prepared for this t by prepare()
         x_al, shift = self.problem.align_angles(x, prepared[6])
         jump = max(float(np.abs(x_al - prepared[0][:self._nx]).max()),
                    float(np.abs(prepared[4][self._gap_index]).max()))
@@ -730,47 +773,48 @@ class RTIBackend(Backend):
             self._w_prev = self._replan(self._w_prev, x_al)[0].copy()
             self._carry_t = None  # (the rebuilt plan is far from where the kept Jacobians were evaluated)
             self.prepare(t, warm)
-            _, prepared, shifted = self._prepared  # type: ignore[misc]
+            _, prepared, shifted = self._prepared
             x_al, shift = self.problem.align_angles(x, prepared[6])
         self._prepared = None
-        return prepared, shift, x_al, None, replanned, shifted
+        self._qp = prepared[:8]
+        return (prepared[0], prepared[3], prepared[8]), shift, x_al, None, replanned, shifted
 
-    def _feedback_phase(self, prepared: tuple, shift: Any, x_al: np.ndarray, swept: Any, off: np.ndarray,
+    def _feedback_phase(self, wbar: np.ndarray, shift: Any, x_al: np.ndarray, swept: Any, off: np.ndarray,
                         offset: np.ndarray | None, act: np.ndarray | None = None) -> Outcome:
         """The sweep, else the active-set Riccati passes, else the bounded QP (condensed or sparse)."""
-        wbar, H, q, A, g, f_lin, _angles, gains = prepared
         note = ""
-        if self._sweep is not None:
-            if swept is None:  # a prepared step: the sweep with its gains, or the clamped pass
-                if act is not None and self._resolve is not None:
-                    swept = (*self._resolve(act, gains[:self._gains_size], H, q, x_al, wbar, f_lin, off, A, g), True)
-                else:
-                    swept = (*self._sweep(gains, x_al, wbar, H, q, f_lin, A, g, off), None, False)
-            w, check, cost, act_next, rows, clamped = swept[:6]
-            finite = math.isfinite(cost[0])  # (NaN: the QP solvers below say what is wrong)
-            if finite and not clamped and check[0] <= 0.0:
-                return Outcome(Status.SOLVED, 1, "Riccati solution, inequalities inactive", float(cost[0]),
-                               w, wbar, shift)
-            if finite and clamped and check[0] == 0.0:
-                if rows[0] <= 0.0:
-                    return self._settled(w, act_next, 1, cost, wbar, shift)
-                note = "active set settled, path constraints active; "
-            # the active-set passes, when inputs leave their bounds (path constraints alone: the QP)
-            if self._resolve is not None and finite and not note and act_next.any():
-                passes, limit = 1, self.values["active_set_iter"]
-                act = act_next.copy()  # (a view of the buffer the next pass writes)
-                while passes < limit:
-                    w, changes, cost, act_next, rows = self._resolve(act, gains[:self._gains_size], H, q, x_al,
-                                                                     wbar, f_lin, off, A, g)
-                    passes += 1
-                    if changes[0] == 0.0 and math.isfinite(cost[0]):
-                        if rows[0] <= 0.0:
-                            return self._settled(w, act_next, passes, cost, wbar, shift)
-                        note = f"active set settled in {passes} Riccati passes, path constraints active; "
-                        break
-                    act = act_next.copy()
-                else:
-                    note = f"active set not settled in {passes} Riccati passes; "
+        if swept is None:  # a prepared step: the sweep with its gains, or the clamped pass
+            _, H, q, A, g, f_lin, _angles, gains = self._qp_data()
+            if act is not None and self._resolve is not None:
+                swept = (*self._resolve(act, gains[:self._gains_size], H, q, x_al, wbar, f_lin, off, A, g), True)
+            else:
+                swept = (*self._sweep(gains, x_al, wbar, H, q, f_lin, A, g, off), None, False)
+        w, check, cost, act_next, rows, clamped = swept[:6]
+        finite = math.isfinite(cost[0])  # (NaN: the QP solvers below say what is wrong)
+        if finite and not clamped and check[0] <= 0.0:
+            return Outcome(Status.SOLVED, 1, "Riccati solution, inequalities inactive", float(cost[0]),
+                           w, wbar, shift)
+        if finite and clamped and check[0] == 0.0:
+            if rows[0] <= 0.0:
+                return self._settled(w, act_next, 1, cost, wbar, shift)
+            note = "active set settled, path constraints active; "
+        _, H, q, A, g, f_lin, _angles, gains = self._qp_data()
+        # the active-set passes, when inputs leave their bounds (path constraints alone: the QP)
+        if self._resolve is not None and finite and not note and act_next.any():
+            passes, limit = 1, self.values["active_set_iter"]
+            act = act_next.copy()  # (a view of the buffer the next pass writes)
+            while passes < limit:
+                w, changes, cost, act_next, rows = self._resolve(act, gains[:self._gains_size], H, q, x_al,
+                                                                 wbar, f_lin, off, A, g)
+                passes += 1
+                if changes[0] == 0.0 and math.isfinite(cost[0]):
+                    if rows[0] <= 0.0:
+                        return self._settled(w, act_next, passes, cost, wbar, shift)
+                    note = f"active set settled in {passes} Riccati passes, path constraints active; "
+                    break
+                act = act_next.copy()
+            else:
+                note = f"active set not settled in {passes} Riccati passes; "
         if not (np.isfinite(q).all() and np.isfinite(H).all() and np.isfinite(A).all() and np.isfinite(g).all()):
             # (a QP solver given NaN raises and prints its matrices; the reference or the plan is not finite)
             return Outcome(Status.FAILED_FALLBACK, 0, "non-finite QP data (reference or linearisation)", np.nan,
