@@ -368,8 +368,8 @@ class RTIBackend(Backend):
             PA, PB = ca.mtimes(P, Ak), ca.mtimes(P, Bk)  # shared products
             Pc_p = ca.mtimes(P, ck) + p
             Qxx = H[xi[k], xi[k]] + ca.mtimes(Ak.T, PA)
-            Quu = H[si[k], si[k]] + ca.mtimes(Bk.T, PB)
-            Qux = H[si[k], xi[k]] + ca.mtimes(Bk.T, PA)
+            Quu = _symmetric_from_upper(H[si[k], si[k]] + ca.mtimes(Bk.T, PB))
+            Qux = H[si[k], xi[k]] + ca.mtimes(PB.T, Ak)  # B'PA as (PB)'A: A is sparse (fewer products than B'(PA))
             qx = q[xi[k]] + ca.mtimes(Ak.T, Pc_p)
             qu = q[si[k]] + ca.mtimes(Bk.T, Pc_p)
             if clamp is None:
