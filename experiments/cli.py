@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import signal
 import sys
 import tempfile
@@ -156,6 +157,16 @@ def _positive_seconds(text: str) -> float:
     return value
 
 
+def _jobs(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of processes; got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive number of processes; got {text!r}")
+    return value
+
+
 def _name_list(text: str) -> list[str]:
     names = [n.strip() for n in text.split(",") if n.strip()]
     if not names:
@@ -284,7 +295,7 @@ def _run(args: argparse.Namespace, scenario_names: Sequence[str] | None,
         try:
             runs = run_comparison(scenarios, controllers, nmpc_solver=args.nmpc_solver, duration=args.duration,
                                   store_predictions=args.animate, estimator=args.estimator,
-                                  progress=progress, on_run=report)
+                                  progress=progress, on_run=report, jobs=getattr(args, "jobs", 1))
             watch.check()
         except BaseException as err:
             stop = interrupted(err, f"during the runs ({len(finished)} finished): nothing written, {out} "
@@ -378,6 +389,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"comma-separated scenarios (default: all of --robot): {', '.join(SCENARIOS)}")
     p.add_argument("--controllers", type=_name_list, metavar="A,B",
                    help=f"comma-separated controllers (default: all): {', '.join(CONTROLLERS)}")
+    p.add_argument("--jobs", type=_jobs, default=os.cpu_count() or 1, metavar="N",
+                   help="processes running the (scenario, controller) pairs at once (default: one per core, "
+                        "here %(default)s; 1: one after another in this process, with progress bars)")
     _add_run_options(p)
     p.set_defaults(func=_compare, parser=p)
 

@@ -29,7 +29,9 @@ from __future__ import annotations
 import csv
 import json
 import math
+import multiprocessing
 import os
+import signal
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -146,8 +148,9 @@ def run_comparison(
     estimator: str | None = None,
     progress: Callable[[str], ProgressCallback | None] | None = None,
     on_run: Callable[[Run], None] | None = None,
+    jobs: int = 1,
 ) -> list[Run]:
-    """Run every controller on every scenario (scenario-major order).
+    """Run every controller on every scenario (the list in scenario-major order).
 
     Parameters
     ----------
@@ -159,34 +162,78 @@ def run_comparison(
         state, runs without one.
     progress : callable, optional
         ``progress(label)`` returns the progress callback of the run labelled
-        ``"<scenario>/<controller>"`` (or None).
+        ``"<scenario>/<controller>"`` (or None). Not called with ``jobs`` > 1.
     on_run : callable, optional
-        Called with each finished :class:`Run`.
+        Called with each finished :class:`Run` (with ``jobs`` > 1 in the order they finish).
+    jobs : int
+        Processes that run the (scenario, controller) pairs at once (spawned, each pair in one of
+        them; an error in a run is raised here and stops the others). 1: one after another in
+        this process. The runs' times are each measured in its own process, the processes
+        sharing the machine.
     """
-    runs = []
-    for scenario in scenarios:
-        for name in controllers:
-            kinds: tuple[str, ...] = (estimator,) if estimator is not None else \
-                tuple(dict.fromkeys((scenario.estimator, *scenario.compare_estimators)))
-            for kind in kinds:
-                start = time.perf_counter()
-                controller = make_controller(name, scenario.controller_model(), scenario.path(),
-                                             scenario.mpc_config(), solver=nmpc_solver if name == "nmpc" else None)
-                if not getattr(controller, "needs_state", True):  # open loop runs once, without estimator
-                    if kind != kinds[0]:
-                        continue
-                    kind = "none"
-                label = name if kind == "none" else f"{name}+{kind}"
-                built = time.perf_counter()
-                record = run_scenario(scenario, controller, duration=duration, store_predictions=store_predictions,
-                                      label=label, estimator=kind,
-                                      progress=None if progress is None else progress(f"{scenario.name}/{label}"))
-                run = Run(scenario, record, compute_metrics(record), str(getattr(controller, "name", name)),
-                          built - start, time.perf_counter() - built)
+    pairs = [(scenario, name) for scenario in scenarios for name in controllers]
+    settings: dict[str, Any] = {"nmpc_solver": nmpc_solver, "duration": duration,
+                                "store_predictions": store_predictions, "estimator": estimator}
+    if jobs < 1:
+        raise ValueError(f"jobs must be a positive number of processes; got {jobs!r}")
+    if jobs == 1 or len(pairs) == 1:
+        runs = []
+        for scenario, name in pairs:
+            for run in _pair_runs(scenario, name, progress=progress, **settings):
                 runs.append(run)
                 if on_run is not None:
                     on_run(run)
-    return runs
+        return runs
+    results: list[list[Run]] = [[] for _ in pairs]
+    pool = multiprocessing.get_context("spawn").Pool(min(jobs, len(pairs)), initializer=_ignore_sigint)
+    try:
+        for index, pair_runs in pool.imap_unordered(partial(_indexed_pair_runs, settings=settings),
+                                                    enumerate(pairs)):
+            results[index] = pair_runs
+            for run in pair_runs:
+                if on_run is not None:
+                    on_run(run)
+        pool.close()
+    except BaseException:
+        pool.terminate()  # (Ctrl-C, an error in a run or in on_run: the other runs stop)
+        raise
+    finally:
+        pool.join()
+    return [run for pair_runs in results for run in pair_runs]
+
+
+def _pair_runs(scenario: Scenario, name: str, *, nmpc_solver: str, duration: float | None,
+               store_predictions: bool, estimator: str | None,
+               progress: Callable[[str], ProgressCallback | None] | None = None) -> Iterator[Run]:
+    """The runs of controller ``name`` on ``scenario``: one per estimator (see :func:`run_comparison`)."""
+    kinds: tuple[str, ...] = (estimator,) if estimator is not None else \
+        tuple(dict.fromkeys((scenario.estimator, *scenario.compare_estimators)))
+    for kind in kinds:
+        start = time.perf_counter()
+        controller = make_controller(name, scenario.controller_model(), scenario.path(),
+                                     scenario.mpc_config(), solver=nmpc_solver if name == "nmpc" else None)
+        if not getattr(controller, "needs_state", True):  # open loop runs once, without estimator
+            if kind != kinds[0]:
+                continue
+            kind = "none"
+        label = name if kind == "none" else f"{name}+{kind}"
+        built = time.perf_counter()
+        record = run_scenario(scenario, controller, duration=duration, store_predictions=store_predictions,
+                              label=label, estimator=kind,
+                              progress=None if progress is None else progress(f"{scenario.name}/{label}"))
+        yield Run(scenario, record, compute_metrics(record), str(getattr(controller, "name", name)),
+                  built - start, time.perf_counter() - built)
+
+
+def _indexed_pair_runs(item: tuple[int, tuple[Scenario, str]], settings: dict[str, Any]) -> tuple[int, list[Run]]:
+    """A worker process's task: (index, the runs of the index-th pair)."""
+    index, (scenario, name) = item
+    return index, list(_pair_runs(scenario, name, **settings))
+
+
+def _ignore_sigint() -> None:
+    """Worker processes leave Ctrl-C to the parent, which stops them (Pool.terminate)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def write_outputs(runs: Sequence[Run], out_dir: Path, animate: bool = False) -> list[Path]:

@@ -30,6 +30,13 @@ a few samples earlier at points the plan has since left by at most
 everything). This halves the preparation's work (car, N = 20: 71,600 to
 36,700 instructions of CasADi's virtual machine; measured Jacobian error
 below 6e-3 relative to the fresh ones, 0.2 x the drift).
+
+A fused step returns what the common step needs (the new plan, its checks,
+what a shifted next step takes); an unclamped one whose sweep is not the
+QP's solution gets the QP's data from the preparation Function with the
+same inputs. With the Riccati recursion taking B'PA as (PB)'A (A is
+sparse) the car's shifted step is 31,500 instructions, the diff drive's
+19,900.
 """
 
 from __future__ import annotations

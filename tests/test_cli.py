@@ -10,7 +10,7 @@ import pytest
 from PIL import Image
 
 from experiments.cli import ProgressBar, build_parser, main
-from experiments.compare import SUMMARY_KEYS, TRAJECTORY_HEADER
+from experiments.compare import SUMMARY_KEYS, TRAJECTORY_HEADER, run_comparison
 from experiments.config import SCENARIO_KEYS, ConfigError, load_scenarios
 from experiments.scenarios import CONTROLLERS, SCENARIOS
 
@@ -100,6 +100,7 @@ def test_quiet_prints_nothing(tmp_path, capsys):
     (["track", "--controller", "nmpc", "--scenario", "bogus"], "unknown scenario(s) 'bogus'"),
     (["compare", "--nmpc-solver", "magic"], "invalid choice: 'magic'"),
     (["compare", "--duration", "-1"], "expected a positive number of seconds"),
+    (["compare", "--jobs", "0"], "expected a positive number of processes"),
 ])
 def test_unknown_names_exit_with_code_2_and_list_the_valid_ones(argv, message, tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
@@ -180,3 +181,26 @@ def test_all_commands_are_registered():
     sub = next(a for a in build_parser()._actions if a.dest == "command")
     assert set(sub.choices) == {"compare", "track", "openloop", "bench", "campaign"}
     assert set(CONTROLLERS) == {"open_loop", "nmpc", "lmpc"}
+
+
+def test_runs_in_worker_processes_are_the_runs_in_this_one():
+    """jobs = 2: the same records (states, inputs, estimates) in the same scenario-major order, on_run called
+    once per run; a bad controller name raised by a worker is raised here."""
+    scenarios = [SCENARIOS["mismatch"], SCENARIOS["saturation"]]
+    names = ["open_loop", "nmpc", "lmpc"]
+    seen: list[str] = []
+    serial = run_comparison(scenarios, names, nmpc_solver="rti", duration=1.0)
+    parallel = run_comparison(scenarios, names, nmpc_solver="rti", duration=1.0, jobs=2,
+                              on_run=lambda run: seen.append(f"{run.record.scenario}/{run.record.controller}"))
+    labels = [f"{r.record.scenario}/{r.record.controller}" for r in serial]
+    assert labels == [f"{r.record.scenario}/{r.record.controller}" for r in parallel]
+    assert {"mismatch/nmpc+ekf", "mismatch/lmpc+ekf"} < set(labels) and len(labels) == 8  # (mismatch: EKF too)
+    assert sorted(seen) == sorted(labels)
+    for a, b in zip(serial, parallel):
+        np.testing.assert_array_equal(a.record.state, b.record.state)
+        np.testing.assert_array_equal(a.record.u_command, b.record.u_command)
+        assert a.metrics.rms_position_error_m == b.metrics.rms_position_error_m
+    with pytest.raises(ValueError, match="fancy"):
+        run_comparison(scenarios, ["open_loop", "fancy"], duration=1.0, jobs=2)
+    with pytest.raises(ValueError, match="jobs must be a positive"):
+        run_comparison(scenarios, names, jobs=0)

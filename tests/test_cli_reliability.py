@@ -225,6 +225,34 @@ def test_ctrl_c_during_the_runs_exits_130_with_one_line_and_keeps_the_previous_r
     assert complete_folder(out) == before  # byte for byte
 
 
+def test_ctrl_c_during_runs_in_worker_processes_stops_them_and_writes_nothing(previous_results):
+    """--jobs 2: SIGINT to the command once the first run has finished (its line on stdout); the workers
+    ignore SIGINT and are stopped by the command, which exits 130 with its one line, writes nothing, and
+    takes seconds, not the remaining runs' time."""
+    out, before = previous_results
+    proc = subprocess.Popen([sys.executable, "-m", "experiments", "compare", "--scenarios", "offset,mismatch",
+                             "--controllers", "open_loop,nmpc", "--jobs", "2", "--out", str(out)], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        assert line.startswith(("offset/", "mismatch/")), (line, proc.stderr.read() if proc.stderr else "")
+        start = time.perf_counter()
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+        took = time.perf_counter() - start
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130
+    finished = interrupted_line(err)
+    assert finished.startswith("interrupted: during the runs (") and finished.endswith(
+        f" finished): nothing written, {out} keeps its previous results")
+    assert took < 3.0  # (the remaining runs take 5-10 s)
+    assert complete_folder(out) == before
+
+
 def test_ctrl_c_while_writing_exits_130_and_leaves_the_folder_marked_incomplete(previous_results):
     out, before = previous_results
     code, err = interrupt_cli("write", ["compare", *OPEN_LOOP, "--out", str(out), "--quiet"])
