@@ -33,6 +33,8 @@ import multiprocessing
 import os
 import signal
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -166,10 +168,10 @@ def run_comparison(
     on_run : callable, optional
         Called with each finished :class:`Run` (with ``jobs`` > 1 in the order they finish).
     jobs : int
-        Processes that run the (scenario, controller) pairs at once (spawned, each pair in one of
-        them; an error in a run is raised here and stops the others). 1: one after another in
-        this process. The runs' times are each measured in its own process, the processes
-        sharing the machine.
+        Processes that run the (scenario, controller) pairs at once (spawned: a script calling this
+        with jobs > 1 needs ``if __name__ == "__main__":``; an error in a run is raised here and
+        stops the others). 1: one after another in this process. The runs' times are each measured
+        in its own process, the processes sharing the machine.
     """
     pairs = [(scenario, name) for scenario in scenarios for name in controllers]
     settings: dict[str, Any] = {"nmpc_solver": nmpc_solver, "duration": duration,
@@ -185,20 +187,29 @@ def run_comparison(
                     on_run(run)
         return runs
     results: list[list[Run]] = [[] for _ in pairs]
-    pool = multiprocessing.get_context("spawn").Pool(min(jobs, len(pairs)), initializer=_ignore_sigint)
+    before = set(multiprocessing.active_children())
+    pool = ProcessPoolExecutor(min(jobs, len(pairs)), mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_ignore_sigint)
     try:
-        for index, pair_runs in pool.imap_unordered(partial(_indexed_pair_runs, settings=settings),
-                                                    enumerate(pairs)):
-            results[index] = pair_runs
-            for run in pair_runs:
+        futures = {pool.submit(_pair_run_list, scenario, name, settings): index
+                   for index, (scenario, name) in enumerate(pairs)}
+        for future in as_completed(futures):
+            results[futures[future]] = future.result()
+            for run in results[futures[future]]:
                 if on_run is not None:
                     on_run(run)
-        pool.close()
-    except BaseException:
-        pool.terminate()  # (Ctrl-C, an error in a run or in on_run: the other runs stop)
+    except BaseException as err:
+        # Ctrl-C, an error in a run or in on_run: the other runs stop (the workers ignore SIGINT)
+        pool.shutdown(wait=False, cancel_futures=True)
+        for process in set(multiprocessing.active_children()) - before:
+            process.terminate()
+        if isinstance(err, BrokenProcessPool):
+            raise RuntimeError(f"a worker process of run_comparison(jobs={jobs}) ended before its runs did "
+                               f"({err}); a script that calls it with jobs > 1 must do so under "
+                               "'if __name__ == \"__main__\":' (the workers are spawned and import it), or "
+                               "use jobs=1") from err
         raise
-    finally:
-        pool.join()
+    pool.shutdown()
     return [run for pair_runs in results for run in pair_runs]
 
 
@@ -225,14 +236,13 @@ def _pair_runs(scenario: Scenario, name: str, *, nmpc_solver: str, duration: flo
                   built - start, time.perf_counter() - built)
 
 
-def _indexed_pair_runs(item: tuple[int, tuple[Scenario, str]], settings: dict[str, Any]) -> tuple[int, list[Run]]:
-    """A worker process's task: (index, the runs of the index-th pair)."""
-    index, (scenario, name) = item
-    return index, list(_pair_runs(scenario, name, **settings))
+def _pair_run_list(scenario: Scenario, name: str, settings: dict[str, Any]) -> list[Run]:
+    """A worker process's task: the runs of one (scenario, controller) pair."""
+    return list(_pair_runs(scenario, name, **settings))
 
 
 def _ignore_sigint() -> None:
-    """Worker processes leave Ctrl-C to the parent, which stops them (Pool.terminate)."""
+    """Worker processes leave Ctrl-C to the parent, which stops them."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 

@@ -302,3 +302,18 @@ def test_what_casadi_makes_of_ctrl_c_is_an_interrupt(casadi_does, monkeypatch, t
                                     "its previous results"
     assert list(out.iterdir()) == []
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the CLI's handler is gone
+
+
+def test_a_script_without_a_main_guard_gets_an_error_not_a_hang(tmp_path):
+    """run_comparison(jobs=2) spawns its workers, which import the calling script: one that runs at import
+    (no ``if __name__ == "__main__":``) makes them end at start, and the call says so instead of waiting."""
+    script = tmp_path / "unguarded.py"
+    script.write_text("from experiments.compare import run_comparison\n"
+                      "from experiments.scenarios import SCENARIOS\n"
+                      "run_comparison([SCENARIOS['offset'], SCENARIOS['nominal']], ['open_loop'], duration=0.5, "
+                      "jobs=2)\n")
+    proc = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert proc.returncode == 1
+    assert "RuntimeError: a worker process of run_comparison(jobs=2) ended before its runs did" in proc.stderr
+    assert "if __name__ == \"__main__\":" in proc.stderr.splitlines()[-1]
