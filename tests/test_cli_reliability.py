@@ -153,9 +153,11 @@ def test_outputs_carry_a_manifest_of_this_run_and_nothing_half_written(tmp_path,
 #: ``python -m experiments`` with one function of experiments.compare wrapped so that it prints a word
 #: when the command has got there (the test then sends SIGINT).
 DRIVER = textwrap.dedent("""
-    import sys, time
+    import signal, sys, time
     import experiments.compare as compare
     from experiments.cli import main
+
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # (see DEFAULT_SIGINT)
 
     where = sys.argv[1]
     if where == "runs":  # during a run: after its 10th sample
@@ -178,6 +180,19 @@ DRIVER = textwrap.dedent("""
         compare.plot_paths = plot_paths
     sys.exit(main(sys.argv[2:]))
 """)
+
+
+#: Python code that gives SIGINT Python's default handler: a test run started as a background job of a
+#: non-interactive shell inherits SIGINT ignored (POSIX), and the CLI keeps an ignored SIGINT ignored.
+DEFAULT_SIGINT = "import signal; signal.signal(signal.SIGINT, signal.default_int_handler)"
+
+
+@pytest.fixture
+def default_sigint():
+    """SIGINT with Python's default handler in this process during the test (see DEFAULT_SIGINT)."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
 
 
 def interrupt_cli(where: str, argv: list[str]) -> tuple[int, str]:
@@ -230,7 +245,8 @@ def test_ctrl_c_during_runs_in_worker_processes_stops_them_and_writes_nothing(pr
     ignore SIGINT and are stopped by the command, which exits 130 with its one line, writes nothing, and
     takes seconds, not the remaining runs' time."""
     out, before = previous_results
-    proc = subprocess.Popen([sys.executable, "-m", "experiments", "compare", "--scenarios", "offset,mismatch",
+    command = f"{DEFAULT_SIGINT}; import runpy; runpy.run_module('experiments', run_name='__main__', alter_sys=True)"
+    proc = subprocess.Popen([sys.executable, "-c", command, "compare", "--scenarios", "offset,mismatch",
                              "--controllers", "open_loop,nmpc", "--jobs", "2", "--out", str(out)], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -272,7 +288,7 @@ def test_ctrl_c_while_writing_exits_130_and_leaves_the_folder_marked_incomplete(
 
 
 @pytest.mark.parametrize("casadi_does", ["system_error", "runtime_error_after_sigint", "swallows_sigint"])
-def test_what_casadi_makes_of_ctrl_c_is_an_interrupt(casadi_does, monkeypatch, tmp_path, capsys):
+def test_what_casadi_makes_of_ctrl_c_is_an_interrupt(casadi_does, monkeypatch, tmp_path, capsys, default_sigint):
     """The forms a Ctrl-C inside CasADi took when SIGINT was sent to compare (while a controller is built,
     where the CLI lets it raise at once): a SystemError whose cause is the KeyboardInterrupt (DM.__array__,
     the IPOPT callback), CVODES' RuntimeError "the right-hand side routine failed" with nothing in its
