@@ -53,7 +53,8 @@ def example_path(name: str) -> Path:
     return EXAMPLES[name]
 
 
-def _positive_int(text: str) -> int:
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
     try:
         value = int(text)
     except ValueError:
@@ -79,8 +80,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="campaign file (keys: see experiments/campaign_spec.py)")
     parser.add_argument("--example", choices=tuple(EXAMPLES),
                         help="run a built-in example campaign instead of CONFIG.toml")
-    parser.add_argument("--samples", type=_positive_int, metavar="N", help="number of samples (default: the file's)")
-    parser.add_argument("--workers", type=_positive_int, metavar="K",
+    parser.add_argument("--samples", type=positive_int, metavar="N", help="number of samples (default: the file's)")
+    parser.add_argument("--workers", type=positive_int, metavar="K",
                         help="worker processes of the local Dask cluster (default: one per core)")
     parser.add_argument("--scheduler", metavar="ADDRESS",
                         help="run on an existing Dask cluster (e.g. tcp://10.0.0.5:8786) instead of a local one")

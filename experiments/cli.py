@@ -157,16 +157,6 @@ def _positive_seconds(text: str) -> float:
     return value
 
 
-def _jobs(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of processes; got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive number of processes; got {text!r}")
-    return value
-
-
 def _name_list(text: str) -> list[str]:
     names = [n.strip() for n in text.split(",") if n.strip()]
     if not names:
@@ -376,6 +366,7 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the CLI."""
+    from .campaign import positive_int
     from .openloop import OPENLOOP_MODES
     from .scenarios import CONTROLLERS, SCENARIOS
 
@@ -389,7 +380,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"comma-separated scenarios (default: all of --robot): {', '.join(SCENARIOS)}")
     p.add_argument("--controllers", type=_name_list, metavar="A,B",
                    help=f"comma-separated controllers (default: all): {', '.join(CONTROLLERS)}")
-    p.add_argument("--jobs", type=_jobs, default=os.cpu_count() or 1, metavar="N",
+    p.add_argument("--jobs", type=positive_int, default=os.cpu_count() or 1, metavar="N",
                    help="processes running the (scenario, controller) pairs at once (default: one per core, "
                         "here %(default)s; 1: one after another in this process, with progress bars)")
     _add_run_options(p)

@@ -100,7 +100,7 @@ def test_quiet_prints_nothing(tmp_path, capsys):
     (["track", "--controller", "nmpc", "--scenario", "bogus"], "unknown scenario(s) 'bogus'"),
     (["compare", "--nmpc-solver", "magic"], "invalid choice: 'magic'"),
     (["compare", "--duration", "-1"], "expected a positive number of seconds"),
-    (["compare", "--jobs", "0"], "expected a positive number of processes"),
+    (["compare", "--jobs", "0"], "expected a positive integer"),
 ])
 def test_unknown_names_exit_with_code_2_and_list_the_valid_ones(argv, message, tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
