@@ -176,9 +176,9 @@ def run_comparison(
     pairs = [(scenario, name) for scenario in scenarios for name in controllers]
     settings: dict[str, Any] = {"nmpc_solver": nmpc_solver, "duration": duration,
                                 "store_predictions": store_predictions, "estimator": estimator}
-    if jobs < 1:
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
         raise ValueError(f"jobs must be a positive number of processes; got {jobs!r}")
-    if jobs == 1 or len(pairs) == 1:
+    if jobs == 1 or len(pairs) <= 1:
         runs = []
         for scenario, name in pairs:
             for run in _pair_runs(scenario, name, progress=progress, **settings):

@@ -202,5 +202,7 @@ def test_runs_in_worker_processes_are_the_runs_in_this_one():
         assert a.metrics.rms_position_error_m == b.metrics.rms_position_error_m
     with pytest.raises(ValueError, match="fancy"):
         run_comparison(scenarios, ["open_loop", "fancy"], duration=1.0, jobs=2)
-    with pytest.raises(ValueError, match="jobs must be a positive"):
-        run_comparison(scenarios, names, jobs=0)
+    for jobs in (0, 2.5, True):
+        with pytest.raises(ValueError, match="jobs must be a positive"):
+            run_comparison(scenarios, names, jobs=jobs)
+    assert run_comparison([], names, jobs=2) == []
