@@ -59,7 +59,8 @@ RTI_QP_SOLVERS = ("qrqp", "osqp", "hpipm", "daqp")
 BOUNDED_QP_METHODS = ("auto", "condensed", "sparse")
 #: Longest horizon for which "auto" condenses (the condensed QP's cost grows as N^2, the sparse one's as N).
 CONDENSE_MAX_HORIZON = 30
-#: Options of the RTI's SX Functions: common-subexpression elimination (3-5 % fewer VM instructions).
+#: Options of the RTI's SX Functions that run on most steps: common-subexpression elimination (3-5 % fewer VM
+#: instructions; two thirds of the build time).
 CSE = {"cse": True}
 #: A clamped input leaves its bound when its multiplier is below -ACTIVE_SET_DUAL_TOL (scaled cost gradient).
 ACTIVE_SET_DUAL_TOL = 1e-10
@@ -165,10 +166,13 @@ class RTIBackend(Backend):
             gains = self._riccati_gains(Hb, qb, Ab, gb)
             return [wbar, Hb, qb, Ab, gb, fb, X_ref[angles, 0], gains, ca.vertcat(ca.vec(X_ref), ca.vec(U_ff))]
 
+        # The Functions that run on few steps (the fresh ones when the shifted ones exist, the condensed QP)
+        # are built without common-subexpression elimination: it is two thirds of the build time.
+        self._cold_options = {} if self.values["reuse_jacobians"] else CSE
         prep_names = ["w_lin", "H", "q", "A", "g", "cost_lin", "reference_angles", "gains", "reference"]
         X_ref, U_ff = problem.horizon_reference(t)
         prep = ca.Function("rti_prep", [w_prev, t, cold], preparation(X_ref, U_ff, cold, False),
-                           ["w_prev", "t", "cold"], prep_names, CSE)
+                           ["w_prev", "t", "cold"], prep_names, self._cold_options)
         # The shifted step (exact next sample, the plan moved little since the Jacobians in use were
         # evaluated): the previous step's reference and dynamics Jacobians shifted by one stage, only
         # the last stage's evaluated (see the option reuse_jacobians).
@@ -301,9 +305,10 @@ class RTIBackend(Backend):
             jump = ca.mmax(ca.fabs(ca.vertcat(x_al - o["w_lin"][:pr.nx], gaps)))  # ... and the measurement's
             shift = x_al[angles] - x_meas[angles]
             common = [o["w_lin"], o["A"], o["reference"], shift, x_al]
+            options = CSE if suffix else self._cold_options
             fused["whole" + suffix] = ca.Function(
                 f"rti_step{suffix}", [*head, x_meas, s_off, *carry],
-                [*common, w, s_max, cost, jump, act, self._drift(w, o["w_lin"])], CSE)
+                [*common, w, s_max, cost, jump, act, self._drift(w, o["w_lin"])], options)
             if resolve is not None:
                 act_in = ca.SX.sym("act", lay.N * lay.nu)
                 Gc, w, changes, cost, act, rows = self._active_set_step(
@@ -312,7 +317,7 @@ class RTIBackend(Backend):
                 fused["whole_clamped" + suffix] = ca.Function(
                     f"rti_step_clamped{suffix}", [*head, x_meas, s_off, act_in, *carry],
                     [*common, w, changes, cost, jump, act, self._drift(w, o["w_lin"]), rows,
-                     *[o[name] for name in CLAMPED_QP_DATA[:-1]], Gc], CSE)
+                     *[o[name] for name in CLAMPED_QP_DATA[:-1]], Gc], options)
         return fused
 
     def _jacobian_shift_map(self) -> list[tuple[int, int]]:
@@ -493,7 +498,7 @@ class RTIBackend(Backend):
         bound = ca.DM(np.tile(pr.s_bound, N))
         condense = ca.Function("rti_condense", [G, H, q, x_meas, wl],
                                [ca.densify(Hc), ca.vertcat(*grad), -bound - s_lin, bound - s_lin],
-                               ["gains", "H", "q", "x_meas", "w_lin"], ["Hc", "gc", "lo", "hi"], CSE)
+                               ["gains", "H", "q", "x_meas", "w_lin"], ["Hc", "gc", "lo", "hi"], {})
         du, f_lin = ca.SX.sym("du", n), ca.SX.sym("cost_lin")
         dw: list[Any] = [-wl[i] for i in range(lay.nw)]  # slacks at zero
         dx = x_meas - wl[:nx]
