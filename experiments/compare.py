@@ -194,8 +194,9 @@ def run_comparison(
         futures = {pool.submit(_pair_run_list, scenario, name, settings): index
                    for index, (scenario, name) in enumerate(pairs)}
         for future in as_completed(futures):
-            results[futures[future]] = future.result()
-            for run in results[futures[future]]:
+            index = futures[future]
+            results[index] = future.result()
+            for run in results[index]:
                 if on_run is not None:
                     on_run(run)
     except BaseException as err:

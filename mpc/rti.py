@@ -750,31 +750,29 @@ class RTIBackend(Backend):
             args = (act,) if clamped else ()
             shifted = self.shifted_step(t, warm)
             fresh = self._whole_clamped if clamped and self._whole_clamped is not None else self._whole
-            source: tuple[Buffered, tuple]
+            cold = 0.0 if warm else 1.0  # (a shifted step or a replan is warm)
             if shifted:
                 fused = self._whole_clamped_shifted if clamped else self._whole_shifted
                 assert fused is not None and self._prep_shifted is not None  # (built with reuse_jacobians)
-                carry = (self._carry_A, self._carry_ref)
-                outs = fused(self._w_prev, t, 0.0, x, off, *args, *carry)
-                source = (self._prep_shifted, (self._w_prev, t, 0.0, *carry))
+                outs = fused(self._w_prev, t, cold, x, off, *args, self._carry_A, self._carry_ref)
             else:
-                cold = 0.0 if warm else 1.0
                 outs = fresh(self._w_prev, t, cold, x, off, *args)
-                source = (self._prep, (self._w_prev, t, cold))
-            w_lin, A, ref, shift, x_al, w, check, cost, far, act_next, drift = outs[:len(FUSED_OUTPUTS)]
+            far = outs[FUSED_OUTPUTS.index("jump")]
             if warm and not far[0] <= limit:  # far from the plan (NaN too): rebuild it from the measurement
                 replanned, shifted = float(far[0]), False
-                self._w_prev = self._replan(self._w_prev, x_al)[0].copy()
-                outs = fresh(self._w_prev, t, 0.0, x, off, *args)
-                source = (self._prep, (self._w_prev, t, 0.0))
-                w_lin, A, ref, shift, x_al, w, check, cost, far, act_next, drift = outs[:len(FUSED_OUTPUTS)]
+                self._w_prev = self._replan(self._w_prev, outs[FUSED_OUTPUTS.index("x_al")])[0].copy()
+                outs = fresh(self._w_prev, t, cold, x, off, *args)
+            w_lin, A, ref, shift, x_al, w, check, cost, _, act_next, drift = outs[:len(FUSED_OUTPUTS)]
             self._prepared = None
             rows = None
             if clamped:
                 rows, H, q, g, f_lin, angles, gains = outs[len(FUSED_OUTPUTS):]
                 self._qp = (w_lin, H, q, A, g, f_lin, angles, gains)
+            elif shifted and self._prep_shifted is not None:  # (always built when a step is shifted)
+                self._qp, self._qp_source = None, (self._prep_shifted, (self._w_prev, t, cold, self._carry_A,
+                                                                        self._carry_ref))
             else:
-                self._qp, self._qp_source = None, source
+                self._qp, self._qp_source = None, (self._prep, (self._w_prev, t, cold))
             return (w_lin, A, ref), shift, x_al, (w, check, cost, act_next, rows, clamped, drift), replanned, shifted
         _, prepared, shifted = self._prepared  # prepared for this t by prepare()
         x_al, shift = self.problem.align_angles(x, prepared[6])
