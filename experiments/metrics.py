@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from mpc.problem import wrap_angle
+from models.angles import wrap_angle
 
 from .runner import ClosedLoopRecord
 

@@ -38,10 +38,11 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from models.feedforward import sample_reference
-from models.integrate import Plant, check_vector
+from models.integrate import Plant
 from models.reference import Reference
 from models.robot import Robot, check_controlled, torque_limits
 from models.sensors import FullStateSensor, Sensor
+from models.validation import check_vector
 from mpc.base import Controller, Status
 
 #: Relative tolerance of the clip count: a command above the limit by less than

@@ -4,6 +4,7 @@ integrators.
 ``models`` imports casadi and numpy only, never a solver.
 """
 
+from .angles import wrap_angle
 from .car import CarLike, CarParams, car_like
 from .diffdrive import COORDINATES, DiffDrive, DiffDriveParams, diff_drive, diff_drive_flatness
 from .feedforward import (
@@ -29,6 +30,7 @@ from .reference import (
 )
 from .robot import ControlledModel, Robot, make_robot
 from .sensors import CombinedSensor, FullStateSensor, Measurement, PoseSensor, Sensor, WheelEncoders, combine
+from .validation import check_vector
 
 __all__ = [
     "COORDINATES",
@@ -55,6 +57,7 @@ __all__ = [
     "Sensor",
     "WheelEncoders",
     "car_like",
+    "check_vector",
     "circle",
     "combine",
     "diff_drive",
@@ -71,5 +74,6 @@ __all__ = [
     "simulate_continuous",
     "straight_line",
     "tangent_kinematics",
+    "wrap_angle",
     "zoh_feedforward",
 ]

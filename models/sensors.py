@@ -26,8 +26,8 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .integrate import check_vector
 from .robot import Robot, check_controlled, check_parameters
+from .validation import check_vector
 
 #: ``noise(y_true, normals) -> y_measured``: how a bound sensor corrupts the true measurement (ny,) given ny
 #: standard normal draws.

@@ -20,8 +20,9 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from models.feedforward import FEEDFORWARD_MODES, ZOH_RULES
-from models.integrate import METHODS, check_vector
+from models.integrate import METHODS
 from models.robot import Robot, check_controlled, square_weight, torque_limits
+from models.validation import check_vector
 
 from .constraints import CONSTRAINT_TYPES
 

@@ -49,9 +49,9 @@ from typing import Any, ClassVar, Mapping
 
 import numpy as np
 
-from models.integrate import check_vector
 from models.reference import Reference
 from models.robot import Robot
+from models.validation import check_vector
 
 from .base import MPCConfig, SolverFailure, Status, StepResult, check_state
 from .options import OptionTable

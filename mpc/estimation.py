@@ -71,9 +71,10 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
-from models.integrate import METHODS, check_vector, discrete_map
+from models.integrate import METHODS, discrete_map
 from models.robot import Robot, check_controlled, square_weight, torque_limits
 from models.sensors import Measurement, Sensor
+from models.validation import check_vector
 
 from .casadi_tools import Buffered
 

@@ -64,6 +64,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sparse
 
+from models.angles import wrap_angle
 from models.integrate import discrete_map
 from models.reference import Reference
 from models.robot import Robot
@@ -72,7 +73,7 @@ from .base import MPCConfig, Status, check_state
 from .casadi_tools import Buffered
 from .controller import Backend, MPCController, Outcome
 from .options import Option, OptionTable
-from .problem import TrackingProblem, wrap_angle
+from .problem import TrackingProblem
 
 if TYPE_CHECKING:  # pragma: no cover
     import control

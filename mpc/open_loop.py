@@ -7,9 +7,9 @@ import time
 import numpy as np
 
 from models.feedforward import zoh_feedforward
-from models.integrate import check_vector
 from models.reference import Reference
 from models.robot import Robot, check_controlled
+from models.validation import check_vector
 
 from .base import MPCConfig, Status, StepResult, check_state
 

@@ -35,6 +35,7 @@ import math
 import casadi as ca
 import numpy as np
 
+from models.angles import wrap_angle
 from models.feedforward import feedforward_function, sample_reference, zoh_feedforward
 from models.integrate import discrete_map
 from models.reference import Reference
@@ -49,16 +50,6 @@ TERMINAL_GRID_STEP = 0.25
 #: Span in s of the terminal-weight table of a non-periodic reference on a model that is not
 #: rotation invariant; later horizon ends use the table's last entry.
 TERMINAL_TABLE_SPAN = 60.0
-
-
-def wrap_angle(a):
-    """Angle wrapped to [-pi, pi) for numbers (the metrics' convention), smoothly by atan2 for symbols.
-
-    The symbolic form, atan2(sin a, cos a), lies in (-pi, pi]; the two differ only at a = pi + 2 k pi.
-    """
-    if isinstance(a, (ca.SX, ca.MX, ca.DM)):
-        return ca.atan2(ca.sin(a), ca.cos(a))
-    return (np.asarray(a, dtype=float) + np.pi) % (2 * np.pi) - np.pi
 
 
 class TrackingProblem:

@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 
 from models import Plant, diff_drive, figure_eight, sample_reference, zoh_feedforward
+from models.angles import wrap_angle
 from mpc.base import MPCConfig, SolverFailure, Status
 from mpc.linear import OSQP_OPTIONS, LinearMPC, _OSQPCalls
 from mpc.nonlinear import NonlinearMPC
-from mpc.problem import wrap_angle
 
 DT = 0.033
 OFFSET = np.array([0.05, -0.05, 0.2, 0.0, 0.0])  # the offset start of the scenarios

@@ -12,7 +12,7 @@ import pytest
 
 import models.reference as reference_module
 from models import Plant, diff_drive, discrete_map, figure_eight, reference_from_expression, simulate_continuous
-from models.integrate import check_vector
+from models.validation import check_vector
 
 MODEL = diff_drive()
 X0 = np.array([0.2, -0.1, 0.5, 0.3, 2.0])
