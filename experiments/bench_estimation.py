@@ -24,7 +24,8 @@ import numpy as np
 
 from models import Plant, PoseSensor, diff_drive, figure_eight, sample_reference
 from mpc import MPCConfig
-from mpc.estimation import Estimate, ExtendedKalmanFilter, MovingHorizonEstimator
+from mpc.contract import Estimate
+from mpc.estimation import ExtendedKalmanFilter, MovingHorizonEstimator
 from mpc.registry import CONTROLLERS, make_controller
 
 from .bench import fixed_width_table

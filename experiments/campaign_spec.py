@@ -57,7 +57,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from models.integrate import PLANT_METHODS
-from mpc.linear import OSQP_OPTIONS
+from mpc.backends.osqp import OSQP_OPTIONS
 from mpc.nonlinear import SOLVER_OPTIONS
 
 from .campaign_sampling import Parameter, check_keys, flatten_parameters, parameter_from_table

@@ -32,7 +32,7 @@ from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any, Mapping
 
-from mpc.base import MPCConfig
+from mpc.config import MPCConfig
 
 from .scenarios import ROBOTS, SCENARIOS, Scenario
 

@@ -43,7 +43,7 @@ from models.reference import Reference
 from models.robot import Robot, check_controlled, torque_limits
 from models.sensors import FullStateSensor, Sensor
 from models.validation import check_vector
-from mpc.base import Controller, Status
+from mpc.contract import Controller, Status
 
 #: Relative tolerance of the clip count: a command above the limit by less than
 #: this (a solver's own bound tolerance, e.g. IPOPT's 1e-8) is clipped but not counted.

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import casadi as ca
 import numpy as np
 
@@ -14,3 +16,12 @@ def wrap_angle(a):
     if isinstance(a, (ca.SX, ca.MX, ca.DM)):
         return ca.atan2(ca.sin(a), ca.cos(a))
     return (np.asarray(a, dtype=float) + np.pi) % (2 * np.pi) - np.pi
+
+
+def wrap_rows(e: ca.SX, rows: tuple[int, ...]) -> ca.SX:
+    """Angle rows of e wrapped to [-pi, pi) (the numbers' convention of :func:`wrap_angle`), symbolically."""
+    if not rows:
+        return e
+    parts = [e[i] - 2 * math.pi * ca.floor((e[i] + math.pi) / (2 * math.pi)) if i in rows else e[i]
+             for i in range(e.numel())]
+    return ca.vertcat(*parts)

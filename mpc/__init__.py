@@ -1,19 +1,21 @@
-"""Controllers built on the models: open loop, nonlinear MPC (CasADi), linearised MPC (OSQP).
+"""Controllers built on the models: open loop, nonlinear MPC (CasADi), linearised MPC (OSQP), and estimators.
 
-Every controller follows :class:`mpc.base.Controller`: built once, ``step(x, t)``
-returns a frozen :class:`StepResult`, ``reset()`` forgets the warm start. The
-MPCs share one skeleton (:class:`mpc.controller.MPCController`) with solver
-backends behind it; :mod:`mpc.registry` builds any of them by name.
+The user API. Every controller keeps :class:`Controller`: built once,
+``step(x, t)`` returns a frozen :class:`StepResult`, ``reset()`` forgets the
+warm start; every estimator keeps :class:`Estimator`. :class:`ControllerSpec`
+names a controller setting (name, solver, options) and builds it;
+:func:`make_controller` builds one by name. The extension API (the step
+skeleton, the solver backends, option tables) is :mod:`mpc.backends`.
 """
 
-from .base import Controller, MPCConfig, SolverFailure, Status, StepResult
-from .constraints import CircleObstacle, HalfPlane, PathConstraint
-from .controller import Backend, MPCController, Outcome
-from .estimation import Estimate, ExtendedKalmanFilter, MovingHorizonEstimator, NoiseSettings, default_noise
+from .config import MPCConfig
+from .constraints import CircleObstacle, HalfPlane, PathConstraint, WheelSpeedLimit
+from .contract import Controller, Estimate, Estimator, Status, StepResult
+from .errors import OptionTypeError, SolverFailure, SolverTimeout
+from .estimation import ExtendedKalmanFilter, MovingHorizonEstimator, NoiseSettings, default_noise
 from .linear import OSQP_OPTIONS, LinearMPC
 from .nonlinear import SOLVER_OPTIONS, SOLVERS, NonlinearMPC
 from .open_loop import OpenLoop
-from .options import Option, OptionTable
 from .problem import TrackingProblem
 from .registry import CONTROLLERS, VARIANTS, make_controller, make_variant
 
@@ -23,27 +25,26 @@ __all__ = [
     "SOLVERS",
     "SOLVER_OPTIONS",
     "VARIANTS",
-    "Backend",
     "CircleObstacle",
     "Controller",
     "Estimate",
+    "Estimator",
     "ExtendedKalmanFilter",
     "HalfPlane",
     "LinearMPC",
     "MPCConfig",
-    "MPCController",
     "MovingHorizonEstimator",
     "NoiseSettings",
     "NonlinearMPC",
     "OpenLoop",
-    "Option",
-    "OptionTable",
-    "Outcome",
+    "OptionTypeError",
     "PathConstraint",
     "SolverFailure",
+    "SolverTimeout",
     "Status",
     "StepResult",
     "TrackingProblem",
+    "WheelSpeedLimit",
     "default_noise",
     "make_controller",
     "make_variant",

@@ -15,6 +15,8 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
+from .errors import SolverTimeout
+
 
 class Buffered:
     """Evaluate a CasADi Function through ``Function.buffer()`` (no copies, ~0.1 us overhead).
@@ -46,10 +48,6 @@ class Buffered:
     def stats(self) -> dict:
         """Statistics of the last buffered call (``Function.stats`` does not see buffered calls)."""
         return self._buf.stats()
-
-
-class SolverTimeout(RuntimeError):
-    """A call did not return within its deadline (:class:`Deadline`)."""
 
 
 class Deadline:

@@ -1,11 +1,11 @@
 """Nonlinear MPC in CasADi: multiple shooting over the reduced model, behind the shared controller skeleton.
 
 ``NonlinearMPC(model, reference, config, solver=...)`` is an
-:class:`mpc.controller.MPCController` with the backend named by ``solver``
+:class:`mpc.backends.MPCController` with the backend named by ``solver``
 (:data:`SOLVERS`):
 
-- ``"ipopt"``, ``"fatrop"``, ``"sqp"``: full solves (:mod:`mpc.nlp`);
-- ``"rti"``: real-time iteration, one Gauss-Newton QP per step (:mod:`mpc.rti`);
+- ``"ipopt"``, ``"fatrop"``, ``"sqp"``: full solves (:mod:`mpc.backends.nlp`);
+- ``"rti"``: real-time iteration, one Gauss-Newton QP per step (:mod:`mpc.backends.rti`);
   :meth:`NonlinearMPC.prepare` runs its preparation phase before the
   measurement arrives.
 
@@ -21,19 +21,11 @@ from typing import Any, Mapping
 from models.reference import Reference
 from models.robot import Robot
 
-from .base import MPCConfig
-from .controller import Backend, MPCController
-from .nlp import FatropBackend, IpoptBackend, SqpBackend
+from .backends import NLP_BACKENDS as BACKENDS
+from .backends import MPCController
+from .config import MPCConfig
 from .options import OptionTable
-from .rti import RTIBackend
 
-#: Solver name -> backend class.
-BACKENDS: dict[str, type[Backend]] = {
-    "ipopt": IpoptBackend,
-    "fatrop": FatropBackend,
-    "sqp": SqpBackend,
-    "rti": RTIBackend,
-}
 SOLVERS = tuple(BACKENDS)
 #: Declared options per solver (name -> Option with type, default, help and target).
 SOLVER_OPTIONS: dict[str, OptionTable] = {name: cls.options for name, cls in BACKENDS.items()}

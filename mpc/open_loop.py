@@ -11,7 +11,8 @@ from models.reference import Reference
 from models.robot import Robot, check_controlled
 from models.validation import check_vector
 
-from .base import MPCConfig, Status, StepResult, check_state
+from .config import MPCConfig
+from .contract import Status, StepResult, check_state
 
 
 class OpenLoop:

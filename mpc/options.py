@@ -19,9 +19,7 @@ from typing import Any, Iterator, Mapping
 
 import numpy as np
 
-
-class OptionTypeError(TypeError, ValueError):
-    """An option value of the wrong type (a TypeError; also a ValueError for callers that catch those)."""
+from .errors import OptionTypeError
 
 
 @dataclass(frozen=True)

@@ -41,7 +41,7 @@ from models.integrate import discrete_map
 from models.reference import Reference
 from models.robot import Robot, check_controlled
 
-from .base import MPCConfig
+from .config import MPCConfig
 from .constraints import WheelSpeedLimit, stacked
 
 TWO_PI = 2.0 * np.pi

@@ -14,7 +14,8 @@ from typing import Any, Callable, Mapping
 from models.reference import Reference
 from models.robot import Robot
 
-from .base import Controller, MPCConfig
+from .config import MPCConfig
+from .contract import Controller
 from .linear import LinearMPC
 from .nonlinear import SOLVERS, NonlinearMPC
 from .open_loop import OpenLoop

@@ -25,7 +25,7 @@ from models import (
     figure_eight,
     sample_reference,
 )
-from mpc.base import MPCConfig
+from mpc.config import MPCConfig
 from mpc.estimation import ExtendedKalmanFilter, MovingHorizonEstimator, default_noise
 from mpc.open_loop import OpenLoop
 

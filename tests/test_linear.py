@@ -15,8 +15,11 @@ import pytest
 
 from models import Plant, diff_drive, figure_eight, sample_reference, zoh_feedforward
 from models.angles import wrap_angle
-from mpc.base import MPCConfig, SolverFailure, Status
-from mpc.linear import OSQP_OPTIONS, LinearMPC, _OSQPCalls
+from mpc.backends.osqp import OSQP_OPTIONS, _OSQPCalls
+from mpc.config import MPCConfig
+from mpc.contract import Status
+from mpc.errors import SolverFailure
+from mpc.linear import LinearMPC
 from mpc.nonlinear import NonlinearMPC
 
 DT = 0.033

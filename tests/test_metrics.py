@@ -7,7 +7,7 @@ import pytest
 
 from experiments.metrics import BOUND_TOLERANCE, compute_metrics, heading_error, position_error
 from experiments.runner import ClosedLoopRecord
-from mpc.base import Status
+from mpc.contract import Status
 
 DT = 0.1
 

@@ -13,10 +13,11 @@ import pytest
 
 from models import diff_drive, figure_eight
 from mpc import MPCConfig, NonlinearMPC, Status, TrackingProblem
-from mpc.linear import OSQPBackend
+from mpc.backends.osqp import OSQPBackend
+from mpc.backends.rti import RTI_QP_SOLVERS, RTIBackend
+from mpc.errors import OptionTypeError
 from mpc.nonlinear import BACKENDS
-from mpc.options import OptionTypeError, nested_get
-from mpc.rti import RTI_QP_SOLVERS, RTIBackend
+from mpc.options import nested_get
 
 MODEL, REF = diff_drive(), figure_eight()
 PROBLEM = TrackingProblem(MODEL, REF, MPCConfig(horizon=5))

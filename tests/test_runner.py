@@ -9,7 +9,8 @@ from experiments.openloop import run_openloop
 from experiments.runner import MeasurementNoise, TorqueDisturbance, run_closed_loop, sample_count, start_state
 from experiments.scenarios import SCENARIOS, run_scenario
 from models import DiffDriveParams, Plant, diff_drive, figure_eight, sample_reference
-from mpc.base import MPCConfig, Status, StepResult
+from mpc.config import MPCConfig
+from mpc.contract import Status, StepResult
 from mpc.open_loop import OpenLoop
 
 NX, NU = 5, 2  # the differential drive's sizes

@@ -48,12 +48,13 @@ from typing import Any, Mapping
 import casadi as ca
 import numpy as np
 
-from .base import Status
-from .casadi_tools import Buffered, compile_function
-from .controller import Backend, Outcome
-from .options import Option, OptionTable, merge_options
-from .problem import TrackingProblem
-from .transcription import MultipleShooting
+from ..casadi_tools import Buffered, compile_function
+from ..contract import Status
+from ..options import Option, OptionTable, merge_options
+from ..problem import TrackingProblem
+from ..transcription import MultipleShooting
+from .base import Backend, Outcome
+from .daqp import DAQP_STATUS, DAQP_WORDS
 
 RTI_QP_SOLVERS = ("qrqp", "osqp", "hpipm", "daqp")
 BOUNDED_QP_METHODS = ("auto", "condensed", "sparse")
@@ -74,11 +75,6 @@ FUSED_OUTPUTS = ("w_lin", "A", "reference", "shift", "x_al", "w", "check", "cost
 CLAMPED_QP_DATA = ("H", "q", "g", "cost_lin", "reference_angles", "gains")
 #: KKT tolerance with which an RTI QP counts as solved (scaled variables).
 RTI_KKT_TOL = 1e-6
-#: DAQP's exit flags (daqp.dev, in words in DAQP_WORDS) as statuses: other flags are failures.
-DAQP_STATUS: dict[int, Status] = {1: Status.SOLVED, 2: Status.SOLVED, -1: Status.INFEASIBLE_FALLBACK}
-DAQP_WORDS = {1: "optimal", 2: "soft optimal", -1: "infeasible", -2: "cycling", -3: "unbounded",
-              -4: "iteration limit", -5: "non-convex", -6: "initial working set overdetermined"}
-
 #: Fixed options of each QP plugin (merged with the declared ones).
 _QP_PLUGIN_OPTIONS: dict[str, dict[str, Any]] = {
     "qrqp": {"print_iter": False, "print_header": False},

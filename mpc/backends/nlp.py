@@ -18,12 +18,13 @@ from typing import Any, ClassVar, Mapping
 import casadi as ca
 import numpy as np
 
-from .base import Status
-from .casadi_tools import Buffered, Deadline, SolverTimeout
-from .controller import Backend, Outcome
-from .options import Option, OptionTable, merge_options
-from .problem import TrackingProblem
-from .transcription import MultipleShooting
+from ..casadi_tools import Buffered, Deadline
+from ..contract import Status
+from ..errors import SolverTimeout
+from ..options import Option, OptionTable, merge_options
+from ..problem import TrackingProblem
+from ..transcription import MultipleShooting
+from .base import Backend, Outcome
 
 #: Options every NLP solver takes (declared once; targets per plugin).
 NLP_OPTIONS = OptionTable(

@@ -1,8 +1,4 @@
-"""The controller contract shared by every controller: configuration, status, step result.
-
-A controller is built once and stepped many times: ``ctrl.step(x, t)`` takes
-the measured state and the current time (no hidden clock) and returns a frozen
-:class:`StepResult`; ``ctrl.reset()`` forgets the warm start.
+"""The tracking problem's settings shared by every MPC: :class:`MPCConfig`.
 
 :class:`MPCConfig` holds no sizes: weights and bounds are checked against the
 model they are used with by :meth:`MPCConfig.resolved` (Q is nx x nx, R is
@@ -12,101 +8,17 @@ torque limits are in its own units).
 
 from __future__ import annotations
 
-import enum
 import math
 from dataclasses import dataclass, fields, replace
-from typing import Any, Protocol, runtime_checkable
+from typing import Any
 
 import numpy as np
 
 from models.feedforward import FEEDFORWARD_MODES, ZOH_RULES
 from models.integrate import METHODS
 from models.robot import Robot, check_controlled, square_weight, torque_limits
-from models.validation import check_vector
 
 from .constraints import CONSTRAINT_TYPES
-
-
-class Status(enum.Enum):
-    """What the controller did on a step."""
-
-    SOLVED = "solved"
-    """The solver converged to its tolerances (for RTI: the QP was solved)."""
-    SOLVED_INEXACT = "solved-inexact"
-    """The solver stopped early (iteration cap, acceptable level) with a finite,
-    bound-respecting solution, which is used."""
-    FAILED_FALLBACK = "failed-fallback"
-    """The solve failed or returned non-finite numbers; the input is the next one
-    of the shifted previous plan, else the feedforward."""
-    INFEASIBLE_FALLBACK = "infeasible-fallback"
-    """The solver reported the problem infeasible; fallback as above."""
-    OPEN_LOOP = "open-loop"
-    """No optimisation: the feedforward torque (open-loop controller)."""
-
-    @property
-    def ok(self) -> bool:
-        """True when the returned input comes from a usable solution."""
-        return self in (Status.SOLVED, Status.SOLVED_INEXACT, Status.OPEN_LOOP)
-
-
-class SolverFailure(RuntimeError):
-    """Raised by a controller built with ``on_failure="raise"`` when a solve fails."""
-
-
-@dataclass(frozen=True)
-class StepResult:
-    """Outcome of one controller step.
-
-    Attributes
-    ----------
-    u : ndarray (nu,)
-        Inputs (torques, N m) to hold over [t, t + dt).
-    status : Status
-    solve_time : float
-        Wall-clock seconds spent inside ``step``.
-    iterations : int
-        Solver iterations (1 for RTI: one QP per step; ADMM iterations for the
-        LMPC; 0 for open loop).
-    x_pred : ndarray (N + 1, nx)
-        Predicted states, in the model's coordinates, with the angles in the
-        branch of the measured state.
-    u_pred : ndarray (N, nu)
-        Predicted inputs; ``u_pred[0]`` is ``u`` unless a fallback was taken.
-    cost : float
-        Optimal cost (NaN when not available).
-    t : float
-        The time the step was asked for.
-    message : str
-        The solver's own return status.
-    failures : int
-        Failed solves since construction (or the last ``reset``).
-    """
-
-    u: np.ndarray
-    status: Status
-    solve_time: float
-    iterations: int
-    x_pred: np.ndarray
-    u_pred: np.ndarray
-    cost: float
-    t: float
-    message: str = ""
-    failures: int = 0
-
-
-@runtime_checkable
-class Controller(Protocol):
-    """What every controller offers."""
-
-    name: str
-
-    def step(self, x: np.ndarray, t: float, disturbance: np.ndarray | None = None) -> StepResult:
-        """Input to hold over [t, t + dt) for measured state ``x`` (and an input-disturbance estimate)."""
-        ...
-
-    def reset(self) -> None:
-        """Forget warm starts and failure counts."""
-        ...
 
 
 @dataclass(frozen=True, eq=False)
@@ -312,9 +224,3 @@ def _square(name: str, value: Any, definite: bool) -> np.ndarray:
     return square_weight(name, value, n, definite)
 
 
-def check_state(x: np.ndarray, t: float, nx: int) -> tuple[np.ndarray, float]:
-    """Validate a measured state and time before any solver is called."""
-    arr = check_vector("x", x, nx)
-    if isinstance(t, bool) or not isinstance(t, (int, float, np.floating, np.integer)) or not math.isfinite(t):
-        raise ValueError(f"t must be a finite number of seconds; got {t!r}")
-    return arr, float(t)

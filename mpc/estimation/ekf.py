@@ -1,0 +1,279 @@
+"""The extended Kalman filter of the controllers' prediction model with an input-disturbance random walk."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import casadi as ca
+import numpy as np
+from numpy.typing import ArrayLike
+
+from models.angles import wrap_rows
+from models.integrate import METHODS, discrete_map
+from models.robot import Robot, check_controlled, square_weight
+from models.sensors import Measurement, Sensor
+from models.validation import check_vector
+
+from ..casadi_tools import Buffered
+from ..contract import Estimate
+from .checks import TIME_TOLERANCE, bind_measurement, check_time, positive_std
+from .noise import NoiseSettings, default_noise
+
+
+class ExtendedKalmanFilter:
+    """Extended Kalman filter of the controllers' prediction model with an input-disturbance random walk.
+
+    Parameters
+    ----------
+    model : Robot
+        The controllers' model (sizes nx, nu, nq, nv come from it).
+    sensor : sensor spec or Measurement
+        E.g. ``models.PoseSensor(2e-3, 0.01)``; bound to ``model`` here.
+    dt : float
+        Sample time in s (one prediction spans one sample).
+    x0 : array (nx,)
+        Initial state estimate.
+    P0 : array (nz, nz) or (nz,), optional
+        Initial covariance of [x; d] (positive definite); default :func:`default_noise`.
+    d0 : array (nu,), optional
+        Initial disturbance estimate (default zeros).
+    process_std : float or array (nx,), optional
+        Per-sample std of the state's process noise (Q_x = diag(process_std^2)).
+    process_covariance : array (nx, nx), optional
+        Q_x itself (positive definite); give at most one of the two. Default :func:`default_noise`.
+    disturbance : bool
+        Estimate an input disturbance d (random walk, entering as F(x, u + d)).
+    disturbance_std : float or array (nu,), optional
+        Per-sample std of d's random walk, per input (default :func:`default_noise`).
+    measurement_covariance : array (ny, ny) or (ny,), optional
+        Overrides the sensor's covariance (constant, positive definite).
+    integrator : {"rk4", "euler"}
+    integrator_steps : int
+        The prediction model's discretisation (as ``MPCConfig``).
+
+    Raises
+    ------
+    ValueError
+        On wrong sizes, non-finite x0, or covariances that are not positive
+        definite (the sensor's, evaluated at x0, included).
+    """
+
+    def __init__(self, model: Robot, sensor: Sensor | Measurement, dt: float, *, x0: ArrayLike,
+                 P0: ArrayLike | None = None, d0: ArrayLike | None = None, process_std: ArrayLike | None = None,
+                 process_covariance: ArrayLike | None = None, disturbance: bool = True,
+                 disturbance_std: ArrayLike | None = None, measurement_covariance: ArrayLike | None = None,
+                 integrator: str = "rk4", integrator_steps: int = 1) -> None:
+        self.model = model = check_controlled(model)
+        if integrator not in METHODS:
+            raise ValueError(f"integrator={integrator!r}: expected one of {METHODS}")
+        #: The prediction model x+ = F(x, u) (models.discrete_map: checks dt and the steps).
+        self.step_map = discrete_map(model, dt, integrator, integrator_steps)
+        self.dt = float(dt)
+        if not isinstance(disturbance, bool):
+            raise ValueError(f"disturbance must be True or False; got {disturbance!r}")
+        self.measurement = bind_measurement(sensor, model)
+        nx, nu = model.nx, model.nu
+        self.nx, self.nu, self.ny = nx, nu, self.measurement.ny
+        self.nd = nu if disturbance else 0
+        self.nz = nx + self.nd
+        self.disturbance = disturbance
+        self.noise = self._noise(process_std, process_covariance, disturbance_std, P0)
+        nz = self.nz
+        Qz = np.zeros((nz, nz))
+        Qz[:nx, :nx] = self.noise.process_covariance
+        Qz[nx:, nx:] = self.noise.disturbance_covariance
+        Qz.setflags(write=False)
+        #: Q of z = [x; d] per sample (nz x nz).
+        self.process_covariance = Qz
+        self.measurement_covariance = (None if measurement_covariance is None else square_weight(
+            "measurement_covariance", measurement_covariance, self.ny, definite=True))
+        z, P, u, y = ca.SX.sym("z", nz), ca.SX.sym("P", nz, nz), ca.SX.sym("u", nu), ca.SX.sym("y", self.ny)
+        z_pred, P_pred = self.predict_expressions(z, P, u)
+        correct = ca.Function("ekf_correction", [z, P, y], list(self.correct_expressions(z, P, y)))
+        z_post, P_post, e, R = correct(z_pred, P_pred, y)
+        z_only, P_only, e_only, R_only = correct(z, P, y)
+        dense = ca.densify
+        names_in, names_out = ["z", "P", "u", "y"], ["z_post", "P_post", "innovation", "z_prior", "P_prior", "R"]
+        self._predict_correct = Buffered(ca.Function(
+            "ekf_update", [z, P, u, y], [z_post, dense(P_post), e, z_pred, dense(P_pred), dense(R)],
+            names_in, names_out))
+        self._correct = Buffered(ca.Function(
+            "ekf_correct", [z, P, y], [z_only, dense(P_only), e_only, z, dense(P), dense(R_only)],
+            ["z", "P", "y"], names_out))
+        self._predict = Buffered(ca.Function(
+            "ekf_predict", [z, P, u], [z_pred, dense(P_pred)], ["z", "P", "u"], ["z_prior", "P_prior"]))
+        self._nan_innovation = np.full(self.ny, np.nan)
+        self._initial_P = self.noise.initial_covariance
+        self.reset(x0, None, d0)
+
+    # -- the stochastic model, written once ------------------------------------------------------------------
+
+    def augmented_map(self, z: Any, u: Any) -> Any:
+        """z+ = [F(x, u + d); d] (symbols or numbers)."""
+        x = z[:self.nx]
+        if self.nd == 0:
+            return self.step_map(x, u)
+        d = z[self.nx:]
+        return ca.vertcat(self.step_map(x, u + d), d)
+
+    def predict_expressions(self, z: ca.SX, P: ca.SX, u: ca.SX) -> tuple[ca.SX, ca.SX]:
+        """Prior mean and covariance one sample on: F_aug(z, u) and A P A' + Q, A = dF_aug/dz by AD."""
+        z_pred = self.augmented_map(z, u)
+        A = ca.jacobian(z_pred, z)
+        P_pred = A @ P @ A.T + self.process_covariance
+        return z_pred, 0.5 * (P_pred + P_pred.T)
+
+    def correct_expressions(self, z: ca.SX, P: ca.SX, y: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
+        """Posterior mean, covariance (Joseph form, symmetrised), wrapped innovation, R at z (z, P, y: symbols)."""
+        x = z[:self.nx]
+        y_pred = self.measurement.h(x)
+        H = ca.jacobian(y_pred, z)
+        e = wrap_rows(y - y_pred, self.measurement.angle_rows)
+        R = (self.measurement.covariance(x) if self.measurement_covariance is None
+             else ca.SX(ca.DM(self.measurement_covariance)))
+        S = H @ P @ H.T + R
+        K = ca.solve(S, H @ P).T  # P H' S^-1 (S and P symmetric)
+        I_KH = ca.SX.eye(self.nz) - K @ H
+        P_post = I_KH @ P @ I_KH.T + K @ R @ K.T  # Joseph form
+        return z + K @ e, 0.5 * (P_post + P_post.T), e, R
+
+    # -- construction helpers -------------------------------------------------------------------------------
+
+    def _noise(self, process_std: ArrayLike | None, process_covariance: ArrayLike | None,
+               disturbance_std: ArrayLike | None, P0: ArrayLike | None) -> NoiseSettings:
+        model, nx, nd, nz = self.model, self.nx, self.nd, self.nz
+        if process_std is not None and process_covariance is not None:
+            raise ValueError("give process_std or process_covariance, not both")
+        if disturbance_std is not None and not self.disturbance:
+            raise ValueError("disturbance_std is given but disturbance=False (no disturbance model)")
+        needs_default = (process_std is None and process_covariance is None) or P0 is None or \
+            (self.disturbance and disturbance_std is None)
+        defaults = default_noise(model, self.dt, self.disturbance) if needs_default else None
+        if process_covariance is not None:
+            Qx = square_weight("process_covariance", process_covariance, nx, definite=True)
+        elif process_std is not None:
+            Qx = np.diag(positive_std("process_std", process_std, nx) ** 2)
+        else:
+            assert defaults is not None
+            Qx = defaults.process_covariance
+        if disturbance_std is not None:
+            Qd = np.diag(positive_std("disturbance_std", disturbance_std, nd) ** 2)
+        elif defaults is not None:
+            Qd = defaults.disturbance_covariance
+        else:
+            Qd = np.zeros((0, 0))
+        P0_ = (square_weight("P0", P0, nz, definite=True) if P0 is not None
+               else defaults.initial_covariance if defaults is not None else None)
+        assert P0_ is not None
+        for arr in (Qx, Qd, P0_):
+            arr.setflags(write=False)
+        return NoiseSettings(process_covariance=Qx, disturbance_covariance=Qd, initial_covariance=P0_)
+
+    @classmethod
+    def for_controller(cls, controller: Any, sensor: Sensor | Measurement, **kw: Any) -> ExtendedKalmanFilter:
+        """The filter of ``controller``'s prediction model: its ``model``, ``config.dt``, integrator and steps.
+
+        ``kw`` are the other keyword arguments (``x0`` is required).
+        """
+        config = controller.config
+        return cls(controller.model, sensor, config.dt, integrator=config.integrator,
+                   integrator_steps=config.integrator_steps, **kw)
+
+    # -- lifecycle ------------------------------------------------------------------------------------------
+
+    def reset(self, x0: ArrayLike, P0: ArrayLike | None = None, d0: ArrayLike | None = None) -> None:
+        """Start again from ``x0`` (and ``d0``, default zeros) with covariance ``P0`` (default: the initial one).
+
+        Raises
+        ------
+        ValueError
+            On a wrong size, non-finite numbers, a P0 that is not positive
+            definite, or a sensor covariance at x0 that is not.
+        """
+        x0 = check_vector("x0", x0, self.nx)
+        d0 = np.zeros(self.nd) if d0 is None else check_vector("d0", d0, self.nd)
+        P = self._initial_P if P0 is None else square_weight("P0", P0, self.nz, definite=True)
+        if self.measurement_covariance is None:
+            R0 = np.asarray(self.measurement.covariance(x0))
+            eig = np.linalg.eigvalsh(R0)
+            if not np.all(np.isfinite(R0)) or eig.min() <= 1e-300:
+                raise ValueError(f"the {self.measurement.name} sensor's covariance at x0 is not positive definite "
+                                 f"(diagonal {np.diag(R0)}): give the sensor non-zero noise or give "
+                                 "measurement_covariance")
+        self._z = np.concatenate([x0, d0])
+        self._P = np.array(P, dtype=float)
+        self._t: float | None = None
+        # the last update's prior and measurement covariance (read by the MHE that owns this filter)
+        self.last_prior: tuple[np.ndarray, np.ndarray] = (self._z.copy(), self._P.copy())
+        self.last_measurement_covariance: np.ndarray | None = None
+
+    @property
+    def t(self) -> float | None:
+        """Time of the last update (None before the first)."""
+        return self._t
+
+    def update(self, y: ArrayLike, u_prev: ArrayLike | None, t: float) -> Estimate:
+        """Predict one sample with ``u_prev`` (None on the first call: none), then correct with ``y``.
+
+        Parameters
+        ----------
+        y : array (ny,)
+            The measurement at t; any non-finite entry (NaN: a missed reading)
+            skips the correction (prediction only, ``updated=False``).
+        u_prev : array (nu,) or None
+            The input held over [t - dt, t). None only on the first call
+            after construction or :meth:`reset` (x0 is then the prior at t);
+            given on the first call, x0 is the estimate at t - dt.
+        t : float
+            Time of y: one sample after the previous update's.
+
+        Raises
+        ------
+        ValueError
+            On a wrong size of y or u_prev, a non-finite u_prev or t, u_prev None
+            after the first update, or t not one sample after the last.
+        """
+        start = time.perf_counter()
+        y = np.asarray(y, dtype=float)
+        if y.shape != (self.ny,):
+            raise ValueError(f"y must have {self.ny} entries ({', '.join(self.measurement.labels)}); "
+                             f"got shape {y.shape}")
+        t = check_time(t)
+        measured = bool(np.isfinite(y).all())
+        if u_prev is None:
+            if self._t is not None:
+                raise ValueError("u_prev is None after the first update: give the input held since the last "
+                                 "update (or reset the filter)")
+            if measured:
+                z, P, e, z_prior, P_prior, R = self._correct(self._z, self._P.ravel(), y)
+                message = "corrected (first measurement, no prediction)"
+            else:
+                z, P, e, z_prior, P_prior, R = self._z, self._P, self._nan_innovation, self._z, self._P, None
+                message = "measurement skipped (non-finite entries in y): the initial estimate"
+        else:
+            u = np.asarray(u_prev, dtype=float)
+            if u.shape != (self.nu,):
+                raise ValueError(f"u_prev must have {self.nu} entries; got shape {u.shape}")
+            if not np.isfinite(u).all():
+                raise ValueError(f"u_prev must be finite; got {u}")
+            if self._t is not None and abs(t - self._t - self.dt) > TIME_TOLERANCE * self.dt:
+                raise ValueError(f"t={t!r} is not one sample (dt = {self.dt}) after the last update's t={self._t!r}")
+            if measured:
+                z, P, e, z_prior, P_prior, R = self._predict_correct(self._z, self._P.ravel(), u, y)
+                message = "predicted and corrected"
+            else:
+                z, P = self._predict(self._z, self._P.ravel(), u)
+                e, z_prior, P_prior, R = self._nan_innovation, z, P, None
+                message = "measurement skipped (non-finite entries in y): prediction only"
+        self._z = z = z.copy()
+        self._P = P = P.reshape(self.nz, self.nz).copy()
+        z.setflags(write=False)  # the Estimate's x and d are views of the filter's own state
+        P.setflags(write=False)
+        self._t = t
+        self.last_prior = (z_prior, P_prior.reshape(self.nz, self.nz))
+        self.last_measurement_covariance = None if R is None else R.reshape(self.ny, self.ny)
+        nx = self.nx
+        d = z[nx:] if self.nd else np.zeros(self.nu)
+        return Estimate(x=z[:nx], d=d, P=P, t=t, updated=measured, message=message, innovation=e.copy(),
+                        solve_time=time.perf_counter() - start)
