@@ -58,6 +58,12 @@ class Backend(ABC):
         types rejected).
     supports_prepare : bool
         True when the backend has a preparation phase (:meth:`prepare`).
+    supports_codegen : bool
+        True when the backend can compile its Functions to C (option ``codegen``).
+    supports_path_constraints : bool
+        True when it imposes soft state bounds and general constraints (``MPCConfig.constraints``).
+    supports_disturbance : bool
+        True when ``solve`` takes an input-disturbance ``offset`` (offset-free tracking with an estimator).
 
     Instance attributes (every instance has all of them)
     ----------------------------------------------------
@@ -72,6 +78,9 @@ class Backend(ABC):
 
     options: ClassVar[OptionTable]
     supports_prepare: ClassVar[bool] = False
+    supports_codegen: ClassVar[bool] = False
+    supports_path_constraints: ClassVar[bool] = True
+    supports_disturbance: ClassVar[bool] = True
 
     def __init__(self, problem: TrackingProblem, values: Mapping[str, Any]) -> None:
         self.problem = problem

@@ -117,6 +117,7 @@ class RTIBackend(Backend):
                                "measurement (a kidnapped robot, a diverging plan)"),
     )
     supports_prepare = True
+    supports_codegen = True
 
     def __init__(self, problem: TrackingProblem, values: Mapping[str, Any]) -> None:
         super().__init__(problem, values)
