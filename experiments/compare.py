@@ -48,14 +48,7 @@ from mpc.registry import make_controller
 
 from .animate import animate_run
 from .metrics import Metrics, compute_metrics, heading_error, position_error
-from .plots import (
-    plot_estimates,
-    plot_limited_states,
-    plot_paths,
-    plot_position_error,
-    plot_solve_times,
-    plot_torques,
-)
+from .plots import plot_estimates, plot_limited_states, plot_paths, plot_position_error, plot_solve_times, plot_torques
 from .runner import ClosedLoopRecord, ProgressCallback
 from .scenarios import Scenario, run_scenario
 

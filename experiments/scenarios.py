@@ -66,14 +66,7 @@ from mpc.estimation import ExtendedKalmanFilter, MovingHorizonEstimator
 from mpc.registry import CONTROLLERS as REGISTRY
 from mpc.registry import make_controller
 
-from .runner import (
-    ClosedLoopRecord,
-    ProgressCallback,
-    TorqueDisturbance,
-    run_closed_loop,
-    sample_count,
-    start_state,
-)
+from .runner import ClosedLoopRecord, ProgressCallback, TorqueDisturbance, run_closed_loop, sample_count, start_state
 
 #: Controller names of the registry (:data:`mpc.registry.CONTROLLERS`), accepted by the CLI.
 CONTROLLERS = tuple(REGISTRY)

@@ -2,7 +2,7 @@
 
 import json
 
-from experiments.bench import add_arguments, format_rows, run, run_benchmark
+from experiments.bench.controllers import add_arguments, format_rows, run, run_benchmark
 
 
 def test_benchmark_rows_and_json(tmp_path, capsys):

@@ -20,10 +20,10 @@ import pytest
 from PIL import Image
 
 from experiments.campaign import EXAMPLES, load_campaign, run_campaign, run_sample, run_task
-from experiments.campaign_results import TIMING_COLUMNS, columns, read_results
-from experiments.campaign_spec import PlantChoice, campaign_from_table, default_plant
-from experiments.cli import main
-from experiments.config import ConfigError
+from experiments.campaign.results import TIMING_COLUMNS, columns, read_results
+from experiments.campaign.spec import PlantChoice, campaign_from_table, default_plant
+from experiments.cli.commands import main
+from experiments.errors import ConfigError
 from experiments.metrics import compute_metrics
 from experiments.runner import run_closed_loop
 from experiments.scenarios import SCENARIOS, run_scenario
@@ -235,7 +235,7 @@ def test_bad_campaign_files_are_rejected_with_the_reason(tmp_path, text, message
 
 
 def test_plain_description_round_trips_and_is_json(small):
-    from experiments.campaign_spec import campaign_from_plain
+    from experiments.campaign.spec import campaign_from_plain
 
     again = campaign_from_plain(json.loads(small.json()))
     assert again.json() == small.json() and again.fingerprint() == small.fingerprint()

@@ -5,9 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from experiments.cli import main
-from experiments.config import load_scenarios
+from experiments.cli.commands import main
 from experiments.metrics import compute_metrics
+from experiments.scenario_files import load_scenarios
 from experiments.scenarios import SCENARIOS, Scenario, run_scenario, scenarios_of
 from models import CarParams, diff_drive, figure_eight
 from mpc import LinearMPC, MPCConfig

@@ -9,9 +9,11 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from experiments.cli import ProgressBar, build_parser, main
+from experiments.cli.commands import build_parser, main
+from experiments.cli.progress import ProgressBar
 from experiments.compare import SUMMARY_KEYS, TRAJECTORY_HEADER, run_comparison
-from experiments.config import SCENARIO_KEYS, ConfigError, load_scenarios
+from experiments.errors import ConfigError
+from experiments.scenario_files import SCENARIO_KEYS, load_scenarios
 from experiments.scenarios import CONTROLLERS, SCENARIOS
 
 REQUIRED_KEYS = {

@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 import experiments.compare as compare
-from experiments.cli import MAX_SAMPLES_PER_RUN, main
+from experiments.cli.commands import MAX_SAMPLES_PER_RUN, main
 from experiments.compare import INCOMPLETE_MARKER, MANIFEST
 
 ROOT = Path(__file__).resolve().parents[1]

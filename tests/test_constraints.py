@@ -111,7 +111,8 @@ def test_the_obstacle_scenario_scores_clearance_and_collisions(tmp_path):
 
 
 def test_obstacles_from_a_scenario_file(tmp_path):
-    from experiments.config import ConfigError, load_scenarios
+    from experiments.errors import ConfigError
+    from experiments.scenario_files import load_scenarios
 
     path = tmp_path / "obs.toml"
     path.write_text('[slalom]\nbase = "offset"\nobstacles = [{center = [1.8, 0.75], radius = 0.04}, '
@@ -177,7 +178,7 @@ def test_an_input_constraint_bounds_the_input_that_is_applied(solver):
 
 def test_a_scenario_file_does_not_double_its_obstacles(tmp_path):
     """An [x.mpc] table stored the obstacles in the config, and mpc_config() added them again."""
-    from experiments.config import load_scenarios
+    from experiments.scenario_files import load_scenarios
 
     path = tmp_path / "obs.toml"
     path.write_text('[a]\nbase = "obstacle"\n[a.mpc]\nhorizon = 10\n\n[b]\nbase = "a"\nobstacles = []\n')

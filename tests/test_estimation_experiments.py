@@ -8,11 +8,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from experiments.cli import main
+from experiments.cli.commands import main
 from experiments.compare import run_comparison, trajectory_header, write_outputs
-from experiments.config import ConfigError, load_scenarios
+from experiments.errors import ConfigError
 from experiments.metrics import compute_metrics
 from experiments.runner import run_closed_loop, start_state
+from experiments.scenario_files import load_scenarios
 from experiments.scenarios import SCENARIOS, Scenario, run_scenario
 from models import PoseSensor, diff_drive, figure_eight
 from mpc import ExtendedKalmanFilter, NonlinearMPC, OpenLoop

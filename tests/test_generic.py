@@ -9,7 +9,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from experiments.bench import closed_loop_cost
+from experiments.bench.controllers import closed_loop_cost
 from experiments.metrics import compute_metrics, position_error
 from experiments.runner import run_closed_loop, start_state
 from models import (

@@ -5,8 +5,8 @@ import csv
 import numpy as np
 import pytest
 
-from experiments.cli import main
-from experiments.openloop import CSV_HEADER, run_openloop
+from experiments.cli.commands import main
+from experiments.textbook import CSV_HEADER, run_openloop
 
 
 def test_book_mode_reproduces_listing_2_3():

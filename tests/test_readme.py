@@ -91,7 +91,7 @@ def test_readme_run_blocks_run(tmp_path, monkeypatch, capsys):
 
 
 def test_readme_scenario_file_loads_and_runs(tmp_path):
-    from experiments.config import load_scenarios
+    from experiments.scenario_files import load_scenarios
     from experiments.scenarios import run_scenario
 
     text = README.read_text()

@@ -5,9 +5,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from experiments.openloop import run_openloop
 from experiments.runner import MeasurementNoise, TorqueDisturbance, run_closed_loop, sample_count, start_state
 from experiments.scenarios import SCENARIOS, run_scenario
+from experiments.textbook import run_openloop
 from models import DiffDriveParams, Plant, diff_drive, figure_eight, sample_reference
 from mpc.config import MPCConfig
 from mpc.contract import Status, StepResult

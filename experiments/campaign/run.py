@@ -5,7 +5,7 @@ controller's name (:func:`run_task`). The worker draws the sample (the same
 draw as anywhere else: :meth:`CampaignSpec.draw`), builds the scenario, takes
 the controller from its own cache or builds it (construction costs 0.2-0.5 s,
 several seconds the first time in a process), runs the closed loop and sends
-back one row (:mod:`experiments.campaign_results`); no trajectory crosses the
+back one row (:mod:`experiments.campaign.results`); no trajectory crosses the
 wire unless ``keep_records`` asks for it.
 
 Failures: a run that raises becomes a row with ``status = "error"`` and the
@@ -38,18 +38,12 @@ import osqp
 
 from mpc.registry import make_controller
 
-from .campaign_results import (
-    CampaignError,
-    ResultsTable,
-    failed_row,
-    summarise,
-    write_figures,
-    write_summary,
-)
-from .campaign_spec import CampaignSpec, campaign_from_plain
-from .metrics import compute_metrics
-from .runner import ClosedLoopRecord, run_closed_loop, start_state
-from .scenarios import Scenario
+from ..errors import CampaignError
+from ..metrics import compute_metrics
+from ..runner import ClosedLoopRecord, run_closed_loop, start_state
+from ..scenarios import Scenario
+from .results import ResultsTable, failed_row, summarise, write_figures, write_summary
+from .spec import CampaignSpec, campaign_from_plain
 
 #: Settings (keys) whose idle controllers a worker process keeps (least recently used dropped).
 CACHE_SIZE = 8
@@ -207,7 +201,7 @@ def _warm_up() -> int:
     import control  # noqa: F401
     import scipy.linalg  # noqa: F401
 
-    import experiments.campaign_run  # noqa: F401
+    import experiments.campaign.run  # noqa: F401
 
     return os.getpid()
 
@@ -286,7 +280,7 @@ class CampaignResult:
     rows : list of dict
         The table, one row per (sample, controller), sorted.
     summary : list of dict
-        One row per controller (:func:`experiments.campaign_results.summarise`).
+        One row per controller (:func:`experiments.campaign.results.summarise`).
     files : list of Path
     ran : int
         Tasks run by this call (the others were in the folder already).

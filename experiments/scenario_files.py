@@ -34,6 +34,7 @@ from typing import Any, Mapping
 
 from mpc.config import MPCConfig
 
+from .errors import ConfigError
 from .scenarios import ROBOTS, SCENARIOS, Scenario
 
 try:
@@ -46,10 +47,6 @@ SCENARIO_KEYS = ("base",) + tuple(f.name for f in fields(Scenario) if f.name != 
 #: Keys of ``[name.model]`` / ``[name.plant]`` per robot.
 PARAMS_KEYS = {name: tuple(f.name for f in fields(kind.params)) for name, kind in ROBOTS.items()}
 MPC_KEYS = tuple(f.name for f in fields(MPCConfig) if f.name not in ("dt", "constraints"))  # obstacles: top level
-
-
-class ConfigError(ValueError):
-    """A scenario file that cannot be used; the message says where and why."""
 
 
 def load_scenarios(path: str | Path, known: Mapping[str, Scenario] | None = None) -> dict[str, Scenario]:

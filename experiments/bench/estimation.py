@@ -1,6 +1,6 @@
 """Benchmark: per-update time and accuracy of the EKF and the MHE along the figure-eight.
 
-``python -m experiments.bench_estimation`` runs the differential drive on the
+``python -m experiments.bench.estimation`` runs the differential drive on the
 figure-eight in closed loop: the nominal CVODES plant, a pose sensor (2 mm,
 0.01 rad) at the axle midpoint, a torque disturbance (a step of (+1e-3,
 -5e-4) N m from 10 s to 20 s plus white noise of 5e-5 N m), and a controller
@@ -28,7 +28,7 @@ from mpc.contract import Estimate
 from mpc.estimation import ExtendedKalmanFilter, MovingHorizonEstimator
 from mpc.registry import CONTROLLERS, make_controller
 
-from .bench import fixed_width_table
+from .controllers import fixed_width_table
 
 #: The disturbance of the run: a step on [10 s, 20 s) and white noise held over each sample (N m).
 STEP_TORQUE = (1e-3, -5e-4)
@@ -106,8 +106,8 @@ def format_table(rows: list[dict[str, Any]]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Command line: ``python -m experiments.bench_estimation [--duration S] [--horizon M] ...``."""
-    parser = argparse.ArgumentParser(prog="python -m experiments.bench_estimation", description=__doc__.split("\n")[0])
+    """Command line: ``python -m experiments.bench.estimation [--duration S] [--horizon M] ...``."""
+    parser = argparse.ArgumentParser(prog="python -m experiments.bench.estimation", description=__doc__.split("\n")[0])
     parser.add_argument("--duration", type=float, default=30.0, help="run length in s (default 30: one lap)")
     parser.add_argument("--horizon", type=int, default=20, help="the MHE's window M (default 20)")
     parser.add_argument("--controller", default="lmpc", choices=sorted(CONTROLLERS),

@@ -19,8 +19,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .config import ConfigError
-from .scenarios import ROBOTS, Scenario
+from ..errors import ConfigError
+from ..scenarios import ROBOTS, Scenario
 
 #: Distributions and their keys (required, optional).
 DISTRIBUTIONS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {

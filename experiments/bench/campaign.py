@@ -1,6 +1,6 @@
 """Benchmark of campaigns: closed-loop throughput per worker, Dask scaling and overhead, and the plant's cost.
 
-``python -m experiments.bench_campaign`` (all three parts; ``--parts`` selects):
+``python -m experiments.bench.campaign`` (all three parts; ``--parts`` selects):
 
 - ``throughput``: tasks of the example campaign ``mismatch`` (RTI with C code, the
   campaign plant) run one after another in this process, as one worker runs them:
@@ -33,11 +33,11 @@ import numpy as np
 
 from models.integrate import Plant
 
-from .campaign import EXAMPLES, load_campaign
-from .campaign_run import dask_client, run_campaign, run_sample
-from .campaign_spec import PlantChoice, campaign_from_table
-from .config import ConfigError
-from .scenarios import SCENARIOS
+from ..campaign import EXAMPLES, load_campaign
+from ..campaign.run import dask_client, run_campaign, run_sample
+from ..campaign.spec import PlantChoice, campaign_from_table
+from ..errors import ConfigError
+from ..scenarios import SCENARIOS
 
 #: Metrics compared between plants (tracking errors and effort).
 TRACKING_METRICS = ("rms_position_error_m", "max_position_error_m", "final_position_error_m",
@@ -212,8 +212,8 @@ def plants() -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``python -m experiments.bench_campaign``."""
-    parser = argparse.ArgumentParser(prog="python -m experiments.bench_campaign", description=__doc__,
+    """Entry point of ``python -m experiments.bench.campaign``."""
+    parser = argparse.ArgumentParser(prog="python -m experiments.bench.campaign", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--parts", default="throughput,scaling,plants",
                         help="comma-separated: throughput, scaling, plants (default: all)")

@@ -11,7 +11,7 @@ unknown keys are rejected with the valid ones::
     success_rms_error_m = 0.01      # success: finished, no fallback step, RMS error after 2 s <= this
     # scenario_file = "my_scenarios.toml"   # scenarios that [scenario] base may name (path relative to this file)
 
-    [scenario]                      # the base scenario: a table as in a scenario file (experiments/config.py)
+    [scenario]                      # the base scenario: a table as in a scenario file (experiments/scenario_files.py)
     base = "offset"                 # or simply: scenario = "offset"
 
     [controller.nmpc]               # optional, per controller: solver and options
@@ -60,10 +60,11 @@ from models.integrate import PLANT_METHODS
 from mpc.backends.osqp import OSQP_OPTIONS
 from mpc.nonlinear import SOLVER_OPTIONS
 
-from .campaign_sampling import Parameter, check_keys, flatten_parameters, parameter_from_table
-from .config import ConfigError, read_toml, scenario_from_table
-from .runner import run_closed_loop
-from .scenarios import CONTROLLERS, SCENARIOS, Scenario
+from ..errors import ConfigError
+from ..runner import run_closed_loop
+from ..scenario_files import read_toml, scenario_from_table
+from ..scenarios import CONTROLLERS, SCENARIOS, Scenario
+from .sampling import Parameter, check_keys, flatten_parameters, parameter_from_table
 
 #: Keys of a campaign file.
 CAMPAIGN_KEYS = ("name", "description", "scenario", "scenario_file", "controllers", "controller", "samples", "seed",
@@ -128,7 +129,7 @@ def _runner_takes(name: str) -> bool:
     return name in inspect.signature(run_closed_loop).parameters
 
 
-#: The plant chosen for campaigns by measurement (``python -m experiments.bench_campaign --parts plants``):
+#: The plant chosen for campaigns by measurement (``python -m experiments.bench.campaign --parts plants``):
 #: RK4 with 8 substeps per sample costs 47 us a sample against CVODES's 158 us at 1e-12 (3.4x less) and
 #: moves no resolved tracking metric of the built-in scenarios by more than 8.4e-5 of its value.
 MEASURED_CAMPAIGN_PLANT = ("rk4", 8)

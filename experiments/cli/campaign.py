@@ -1,21 +1,4 @@
-"""Monte-Carlo campaigns: robustness statistics over robot parameters, starts, noise and disturbances, on Dask.
-
-``python -m experiments campaign CONFIG.toml`` (or ``--example mismatch``) draws
-``samples`` variations of a base scenario (:mod:`experiments.campaign_spec`),
-runs every controller on each of them as one Dask task per (sample,
-controller) on a local cluster (one worker process per core) or on an existing
-one (``--scheduler tcp://host:8786``) (:mod:`experiments.campaign_run`), and
-writes the table, the summary per controller and the figures
-(:mod:`experiments.campaign_results`) into ``--out``. An interrupted campaign
-keeps its finished rows; ``--resume`` runs only the missing ones.
-
-The pieces, for scripts::
-
-    from experiments.campaign import load_campaign, run_campaign
-    spec = load_campaign("experiments/campaigns/mismatch.toml").with_samples(20)
-    result = run_campaign(spec, "results/campaign_mismatch", workers=2)
-    result.summary            # one row per controller
-"""
+"""``python -m experiments campaign``: its options and the command."""
 
 from __future__ import annotations
 
@@ -23,61 +6,15 @@ import argparse
 import sys
 from pathlib import Path
 
-from .campaign_results import CampaignError, format_summary, read_results, summarise
-from .campaign_run import CampaignResult, dask_client, run_campaign, run_sample, run_task
-from .campaign_sampling import DISTRIBUTIONS, sampled_keys
-from .campaign_spec import (
-    CampaignSpec,
-    PlantChoice,
-    campaign_from_table,
-    default_plant,
-    load_campaign,
-)
-from .config import ConfigError
-
-__all__ = [
-    "DISTRIBUTIONS", "EXAMPLES", "CampaignError", "CampaignResult", "CampaignSpec", "PlantChoice",
-    "campaign_from_table", "dask_client", "default_plant", "example_path", "format_summary", "load_campaign",
-    "read_results", "run_campaign", "run_sample", "run_task", "sampled_keys", "summarise",
-]
-
-_FOLDER = Path(__file__).parent / "campaigns"
-#: Built-in example campaigns (``--example NAME``): name -> TOML file.
-EXAMPLES = {path.stem: path for path in sorted(_FOLDER.glob("*.toml"))}
-
-
-def example_path(name: str) -> Path:
-    """The TOML file of the built-in example campaign ``name``."""
-    if name not in EXAMPLES:
-        raise ConfigError(f"unknown example campaign {name!r}; valid: {', '.join(EXAMPLES)}")
-    return EXAMPLES[name]
-
-
-def positive_int(text: str) -> int:
-    """argparse type: an integer >= 1."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer; got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer; got {text!r}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of seconds; got {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected a positive number of seconds; got {text!r}")
-    return value
+from ..campaign import EXAMPLES, example_path, format_summary, load_campaign, run_campaign
+from ..errors import CampaignError, ConfigError, UsageError
+from .args import positive_int, positive_seconds
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``python -m experiments campaign``."""
     parser.add_argument("config", nargs="?", type=Path, metavar="CONFIG.toml",
-                        help="campaign file (keys: see experiments/campaign_spec.py)")
+                        help="campaign file (keys: see experiments/campaign/spec.py)")
     parser.add_argument("--example", choices=tuple(EXAMPLES),
                         help="run a built-in example campaign instead of CONFIG.toml")
     parser.add_argument("--samples", type=positive_int, metavar="N", help="number of samples (default: the file's)")
@@ -85,7 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="worker processes of the local Dask cluster (default: one per core)")
     parser.add_argument("--scheduler", metavar="ADDRESS",
                         help="run on an existing Dask cluster (e.g. tcp://10.0.0.5:8786) instead of a local one")
-    parser.add_argument("--timeout", type=_positive_float, default=10.0, metavar="SECONDS",
+    parser.add_argument("--timeout", type=positive_seconds, default=10.0, metavar="SECONDS",
                         help="how long to wait for the scheduler and its first worker (default: 10)")
     parser.add_argument("--out", type=Path, metavar="DIR", help="output folder (default: results/campaign_<name>)")
     parser.add_argument("--resume", action="store_true",
@@ -95,8 +32,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """``python -m experiments campaign``: returns the exit code (2 for bad input, 130 when interrupted)."""
-    from .cli import UsageError
-
     if (args.config is None) == (args.example is None):
         raise UsageError("give a campaign file CONFIG.toml or --example NAME (one of them)")
     try:

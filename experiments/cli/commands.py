@@ -20,19 +20,21 @@ output folder holds, and exit code 130.
 from __future__ import annotations
 
 import argparse
-import math
 import os
-import signal
 import sys
 import tempfile
 import time
 from pathlib import Path
-from types import FrameType, TracebackType
-from typing import TYPE_CHECKING, Any, Callable, Sequence, TextIO
+from typing import TYPE_CHECKING, Callable, Sequence
+
+from ..errors import Interrupted, UsageError
+from .args import name_list, positive_seconds
+from .interrupts import InterruptWatch, caused_by_interrupt
+from .progress import ProgressBar
 
 if TYPE_CHECKING:  # the CLI imports the experiments lazily (fast --help)
-    from .compare import Run
-    from .scenarios import Scenario
+    from ..compare import Run
+    from ..scenarios import Scenario
 
 _PROG = "python -m experiments"
 #: Most samples one run of ``compare`` / ``track`` may have (duration / dt): about 9 hours at 33 ms.
@@ -42,134 +44,13 @@ MAX_SAMPLES_PER_RUN = 1_000_000
 INTERRUPTED_EXIT_CODE = 130
 
 
-class UsageError(Exception):
-    """A bad name or file given on the command line (exit code 2)."""
-
-
-class Interrupted(Exception):
-    """Ctrl-C during a command; the message says what its output folder holds (exit code 130)."""
-
-
-def caused_by_interrupt(err: BaseException) -> bool:
-    """Whether ``err`` is a KeyboardInterrupt or was raised while handling one (its cause or context chain).
-
-    CasADi turns a KeyboardInterrupt raised in a numpy conversion or in a solver's callback into
-    ``SystemError: ... returned a result with an exception set``, the interrupt as its cause.
-    """
-    seen: set[int] = set()
-    current: BaseException | None = err
-    while current is not None and id(current) not in seen:
-        if isinstance(current, KeyboardInterrupt):
-            return True
-        seen.add(id(current))
-        current = current.__cause__ or current.__context__
-    return False
-
-
-class InterruptWatch:
-    """Ctrl-C (SIGINT) within a ``with`` block, remembered even when a library swallows the KeyboardInterrupt.
-
-    The handler sets :attr:`requested` and raises KeyboardInterrupt as Python's own does, but while
-    :attr:`deferring` (set during a run's loop) only the flag is set on the first Ctrl-C and
-    :meth:`check`, called after every sample, raises it: the interrupt then never lands inside
-    CasADi, which turns it into other errors (``SystemError: ... returned a result with an
-    exception set``; CVODES' "the right-hand side routine failed", with its own lines on stderr) or
-    into a solver's ordinary failure. A second Ctrl-C raises at once. Installed only in the main
-    thread and only over Python's default handler (a process that ignores SIGINT keeps ignoring
-    it); the previous handler is restored on leaving the block.
-    """
-
-    def __init__(self) -> None:
-        self.requested = False
-        self.deferring = False
-        self._previous: Any = None
-        self._installed = False
-
-    def __enter__(self) -> InterruptWatch:
-        try:
-            if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
-                self._previous = signal.signal(signal.SIGINT, self._handle)
-                self._installed = True
-        except ValueError:  # not the main thread: no handler, the cause chain still tells
-            pass
-        return self
-
-    def __exit__(self, kind: type[BaseException] | None, err: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        if self._installed:
-            signal.signal(signal.SIGINT, self._previous)
-            self._installed = False
-
-    def _handle(self, signum: int, frame: FrameType | None) -> None:
-        again, self.requested = self.requested, True
-        if self.deferring and not again:
-            return  # check() raises it after this sample
-        raise KeyboardInterrupt
-
-    def check(self) -> None:
-        """Raise KeyboardInterrupt if Ctrl-C came since the block began."""
-        if self.requested:
-            raise KeyboardInterrupt
-
-    def explains(self, err: BaseException) -> bool:
-        """Whether ``err`` comes from Ctrl-C: an interrupt in its chain, or any error after a SIGINT."""
-        return self.requested or caused_by_interrupt(err)
-
-
-class ProgressBar:
-    """A one-line progress bar on ``stream``, shown only once a run takes longer than ``delay`` seconds.
-
-    Called as ``bar(done, total)`` (the runner's progress callback).
-    """
-
-    def __init__(self, label: str, stream: TextIO | None = None, delay: float = 1.5, width: int = 30) -> None:
-        self.label, self.stream, self.delay, self.width = label, stream or sys.stderr, delay, width
-        self._start = time.perf_counter()
-        self._last = -math.inf
-        self.shown = False
-        self.open = False  # a line is on the stream without its newline
-
-    def __call__(self, done: int, total: int) -> None:
-        now = time.perf_counter()
-        elapsed = now - self._start
-        finished = done >= total
-        if elapsed < self.delay and not self.shown:
-            return
-        if not finished and now - self._last < 0.1:
-            return
-        self._last = now
-        filled = int(self.width * done / max(total, 1))
-        bar = "#" * filled + "-" * (self.width - filled)
-        self.stream.write(f"\r{self.label:<24} [{bar}] {done:>5}/{total} {elapsed:6.1f} s")
-        if finished:
-            self.stream.write("\n")
-        self.stream.flush()
-        self.shown, self.open = True, not finished
-
-
-def _positive_seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of seconds; got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected a positive number of seconds; got {text!r}")
-    return value
-
-
-def _name_list(text: str) -> list[str]:
-    names = [n.strip() for n in text.split(",") if n.strip()]
-    if not names:
-        raise argparse.ArgumentTypeError("expected one or more comma-separated names")
-    return list(dict.fromkeys(names))
-
-
 def _scenarios(args: argparse.Namespace, names: Sequence[str] | None):
     """Scenarios named ``names`` (None: the built-in ones of ``--robot``, or the file's with --config)."""
     from dataclasses import replace
 
-    from .config import ConfigError, load_scenarios
-    from .scenarios import SCENARIOS, scenarios_of
+    from ..errors import ConfigError
+    from ..scenario_files import load_scenarios
+    from ..scenarios import SCENARIOS, scenarios_of
 
     known = dict(SCENARIOS)
     if args.config is not None:
@@ -191,7 +72,7 @@ def _scenarios(args: argparse.Namespace, names: Sequence[str] | None):
 
 
 def _controllers(names: Sequence[str] | None) -> list[str]:
-    from .scenarios import CONTROLLERS
+    from ..scenarios import CONTROLLERS
 
     if names is None:
         return list(CONTROLLERS)
@@ -234,7 +115,7 @@ def check_output_folder(out: Path) -> None:
 
 def _run(args: argparse.Namespace, scenario_names: Sequence[str] | None,
          controller_names: Sequence[str] | None) -> int:
-    from .compare import INCOMPLETE_MARKER, format_table, run_comparison, write_outputs
+    from ..compare import INCOMPLETE_MARKER, format_table, run_comparison, write_outputs
     scenarios = _scenarios(args, scenario_names)
     controllers = _controllers(controller_names)
     if args.estimator == "none" and [c for c in controllers if c != "open_loop"]:
@@ -322,7 +203,7 @@ def _track(args: argparse.Namespace) -> int:
 
 
 def _openloop(args: argparse.Namespace) -> int:
-    from .openloop import run_openloop, write_openloop
+    from ..textbook import run_openloop, write_openloop
 
     run = run_openloop(args.mode)
     files = write_openloop(run, Path(args.out))
@@ -342,16 +223,16 @@ def _openloop(args: argparse.Namespace) -> int:
 def _add_run_options(p: argparse.ArgumentParser) -> None:
     from mpc.nonlinear import SOLVERS
 
-    from .scenarios import ESTIMATORS, ROBOTS
+    from ..scenarios import ESTIMATORS, ROBOTS
 
     p.add_argument("--config", type=Path, metavar="FILE",
-                   help="TOML file of scenarios (keys: see experiments/config.py); they join the built-in "
+                   help="TOML file of scenarios (keys: see experiments/scenario_files.py); they join the built-in "
                         "ones and are the default selection")
     p.add_argument("--nmpc-solver", choices=SOLVERS, default="rti",
                    help="solver of nmpc (default: rti, the real-time iteration; ipopt, fatrop, sqp: full solves)")
     p.add_argument("--robot", choices=tuple(ROBOTS), default="diff_drive",
                    help="whose built-in scenarios run by default (default: diff_drive; car: the car_* scenarios)")
-    p.add_argument("--duration", type=_positive_seconds, metavar="SECONDS",
+    p.add_argument("--duration", type=positive_seconds, metavar="SECONDS",
                    help="simulate this long instead of the scenario's duration (at most "
                         f"{MAX_SAMPLES_PER_RUN:,} samples of the scenario's dt)")
     p.add_argument("--seed", type=int, help="seed for disturbances and noise (default: the scenario's)")
@@ -366,9 +247,9 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the CLI."""
-    from .campaign import positive_int
-    from .openloop import OPENLOOP_MODES
-    from .scenarios import CONTROLLERS, SCENARIOS
+    from ..scenarios import CONTROLLERS, SCENARIOS
+    from ..textbook import OPENLOOP_MODES
+    from .args import positive_int
 
     parser = argparse.ArgumentParser(prog=_PROG, description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -376,9 +257,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("compare", help="compare controllers on scenarios (the main job)",
                        description="Run the controllers on the scenarios; print a table and write results.")
-    p.add_argument("--scenarios", type=_name_list, metavar="A,B",
+    p.add_argument("--scenarios", type=name_list, metavar="A,B",
                    help=f"comma-separated scenarios (default: all of --robot): {', '.join(SCENARIOS)}")
-    p.add_argument("--controllers", type=_name_list, metavar="A,B",
+    p.add_argument("--controllers", type=name_list, metavar="A,B",
                    help=f"comma-separated controllers (default: all): {', '.join(CONTROLLERS)}")
     p.add_argument("--jobs", type=positive_int, default=os.cpu_count() or 1, metavar="N",
                    help="processes running the (scenario, controller) pairs at once (default: one per core, "
@@ -400,7 +281,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="print nothing")
     p.set_defaults(func=_openloop, parser=p)
 
-    from . import bench
+    from ..bench import controllers as bench
 
     p = sub.add_parser("bench", help="per-step solver timings for every solver and horizon",
                        description=bench.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)

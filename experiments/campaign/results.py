@@ -32,9 +32,10 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .campaign_spec import CampaignSpec
-from .metrics import Metrics
-from .plots import colour
+from ..errors import CampaignError
+from ..metrics import Metrics
+from ..plots import colour
+from .spec import CampaignSpec
 
 #: Columns that come from the wall clock or the machine (everything else repeats exactly).
 TIMING_COLUMNS = ("solve_time_median_ms", "solve_time_p95_ms", "solve_time_max_ms", "solve_time_mean_ms",
@@ -45,10 +46,6 @@ PARQUET_INTERVAL_S = 2.0
 _UNITS = {"m": "kg", "J": "kg m²", "L": "m", "r": "m", "d": "m", "b": "m", "wheelbase": "m",
           "initial_offset.0": "m", "initial_offset.1": "m", "initial_offset.2": "rad", "torque_limit": "N m",
           "noise_position": "m", "noise_heading": "rad", "disturbance_window.0": "s", "disturbance_window.1": "s"}
-
-
-class CampaignError(Exception):
-    """A campaign that cannot run as asked (unreachable scheduler, a folder of another campaign, ...)."""
 
 
 def columns(spec: CampaignSpec) -> dict[str, str]:

@@ -27,9 +27,9 @@ from models import figure_eight
 from mpc import MPCConfig, TrackingProblem
 from mpc.registry import VARIANTS, make_variant
 
-from .metrics import compute_metrics
-from .runner import ClosedLoopRecord, run_closed_loop, sample_count, start_state
-from .scenarios import OFFSET
+from ..metrics import compute_metrics
+from ..runner import ClosedLoopRecord, run_closed_loop, sample_count, start_state
+from ..scenarios import OFFSET
 
 
 def closed_loop_cost(record: ClosedLoopRecord, problem: TrackingProblem) -> float:
@@ -54,7 +54,7 @@ def run_benchmark(variants: list[str], horizons: list[int], duration: float = 30
     ``torque_limit`` (N m, every input; None: the robot's default) is the controllers' bound and the
     plant's actuator limit: 1e-3 is the ``saturation`` scenario's, where the bound is active.
     """
-    from .scenarios import ROBOTS
+    from ..scenarios import ROBOTS
 
     kind = ROBOTS[robot]
     model, reference = kind.build(kind.params(), None), figure_eight()
