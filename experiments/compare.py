@@ -44,7 +44,7 @@ from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
-from mpc.registry import make_controller
+from mpc.registry import ControllerSpec
 
 from .animate import animate_run
 from .metrics import Metrics, compute_metrics, heading_error, position_error
@@ -215,8 +215,8 @@ def _pair_runs(scenario: Scenario, name: str, *, nmpc_solver: str, duration: flo
         tuple(dict.fromkeys((scenario.estimator, *scenario.compare_estimators)))
     for kind in kinds:
         start = time.perf_counter()
-        controller = make_controller(name, scenario.controller_model(), scenario.path(),
-                                     scenario.mpc_config(), solver=nmpc_solver if name == "nmpc" else None)
+        controller = ControllerSpec(name).with_solver(nmpc_solver).build(
+            scenario.controller_model(), scenario.path(), scenario.mpc_config())
         if not getattr(controller, "needs_state", True):  # open loop runs once, without estimator
             if kind != kinds[0]:
                 continue

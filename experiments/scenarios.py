@@ -64,7 +64,7 @@ from models.sensors import FullStateSensor, PoseSensor, Sensor, WheelEncoders, c
 from mpc import CircleObstacle, Controller, HalfPlane, MPCConfig
 from mpc.estimation import ExtendedKalmanFilter, MovingHorizonEstimator
 from mpc.registry import CONTROLLERS as REGISTRY
-from mpc.registry import make_controller
+from mpc.registry import ControllerSpec
 
 from .runner import ClosedLoopRecord, ProgressCallback, TorqueDisturbance, run_closed_loop, sample_count, start_state
 
@@ -489,11 +489,11 @@ def run_scenario(
     Parameters
     ----------
     scenario : Scenario
-    controller : str or Controller
-        A name of :data:`CONTROLLERS` (built on the scenario's model, reference
-        and :meth:`Scenario.mpc_config`) or a ready controller.
+    controller : str, ControllerSpec or Controller
+        A name of :data:`CONTROLLERS` or a :class:`mpc.registry.ControllerSpec` (built on the
+        scenario's model, reference and :meth:`Scenario.mpc_config`), or a ready controller.
     nmpc_solver : str
-        Solver of ``nmpc`` (:data:`mpc.nonlinear.SOLVERS`).
+        Solver of a controller given by name that takes one (``nmpc``: :data:`mpc.nonlinear.SOLVERS`).
     duration : float, optional
         Shorter (or longer) run than the scenario's, in s.
     store_predictions : bool
@@ -513,8 +513,10 @@ def run_scenario(
     config = scenario.mpc_config()
     if isinstance(controller, str):
         label = controller if label is None else label
-        controller = make_controller(controller, model, reference, config,
-                                     solver=nmpc_solver if controller == "nmpc" else None)
+        controller = ControllerSpec(controller).with_solver(nmpc_solver).build(model, reference, config)
+    elif isinstance(controller, ControllerSpec):
+        label = controller.name if label is None else label
+        controller = controller.build(model, reference, config)
     else:
         check_robot(controller, model, scenario)
         if label is None:

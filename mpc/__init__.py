@@ -17,7 +17,7 @@ from .linear import OSQP_OPTIONS, LinearMPC
 from .nonlinear import SOLVER_OPTIONS, SOLVERS, NonlinearMPC
 from .open_loop import OpenLoop
 from .problem import TrackingProblem
-from .registry import CONTROLLERS, VARIANTS, make_controller, make_variant
+from .registry import CONTROLLERS, VARIANTS, ControllerSpec, make_controller, make_variant
 
 __all__ = [
     "CONTROLLERS",
@@ -27,6 +27,7 @@ __all__ = [
     "VARIANTS",
     "CircleObstacle",
     "Controller",
+    "ControllerSpec",
     "Estimate",
     "Estimator",
     "ExtendedKalmanFilter",

@@ -1,24 +1,29 @@
-"""One registry of controllers (name -> factory), used by the CLI, the scenarios and the benchmark.
+"""One registry of controllers, and :class:`ControllerSpec`, the one description of a controller setting.
 
 - :data:`CONTROLLERS`: ``open_loop``, ``nmpc`` (any solver of :data:`mpc.nonlinear.SOLVERS`),
-  ``lmpc``; :func:`make_controller` builds one by name.
-- :data:`VARIANTS`: named (controller, solver, options) settings, e.g. ``rti-codegen``;
-  :func:`make_variant` builds one.
+  ``lmpc``, each with what it can do (its solvers, its option tables, whether it uses the state);
+- :class:`ControllerSpec`: (name, solver, options), validated when made, built by
+  :meth:`ControllerSpec.build`: the scenarios, ``compare``, the benchmark and the campaigns all
+  describe their controllers with it, so no code outside this module branches on a name;
+- :data:`VARIANTS`: named specs (the benchmark's variants, e.g. ``rti-codegen``).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from types import MappingProxyType
 from typing import Any, Callable, Mapping
 
 from models.reference import Reference
 from models.robot import Robot
 
+from .backends import NLP_BACKENDS, Backend, OSQPBackend
 from .config import MPCConfig
 from .contract import Controller
 from .linear import LinearMPC
 from .nonlinear import SOLVERS, NonlinearMPC
 from .open_loop import OpenLoop
+from .options import OptionTable
 
 
 @dataclass(frozen=True)
@@ -30,71 +35,157 @@ class ControllerEntry:
     description : str
     factory : callable
         ``factory(model, reference, config, solver, options, on_failure) -> Controller``.
-    solvers : tuple of str
-        Solver names it accepts (empty: none).
+    backends : mapping
+        Solver name -> backend class (its options and capabilities); the key None for a
+        controller without a solver choice; empty for a controller without a backend.
+    default_solver : str or None
+        The solver used when none is given.
+    needs_state : bool
+        False for a controller that ignores the measured state (open loop: no estimator, it is
+        the baseline the feedback controllers are compared against).
     """
 
     description: str
     factory: Callable[..., Controller]
-    solvers: tuple[str, ...] = ()
+    backends: Mapping[str | None, type[Backend]] = field(default_factory=dict)
+    default_solver: str | None = None
+    needs_state: bool = True
+
+    @property
+    def solvers(self) -> tuple[str, ...]:
+        """Solver names it accepts (empty: none)."""
+        return tuple(name for name in self.backends if name is not None)
+
+    def backend(self, solver: str | None) -> type[Backend] | None:
+        """The backend class that ``solver`` (None: the default) selects, None without a backend."""
+        return self.backends.get(self.default_solver if solver is None else solver)
+
+    def options(self, solver: str | None) -> OptionTable | None:
+        """The option table of ``solver`` (None: the controller takes no options)."""
+        backend = self.backend(solver)
+        return None if backend is None else backend.options
 
 
 def _open_loop(model, reference, config, solver, options, on_failure):
-    if options:
-        raise ValueError(f"open_loop takes no options; got {sorted(options)}")
     return OpenLoop(model, reference, config)
 
 
 def _nmpc(model, reference, config, solver, options, on_failure):
-    return NonlinearMPC(model, reference, config, solver=solver or "ipopt", options=options, on_failure=on_failure)
+    return NonlinearMPC(model, reference, config, solver=solver, options=options, on_failure=on_failure)
 
 
 def _lmpc(model, reference, config, solver, options, on_failure):
     return LinearMPC(model, reference, config, options=options, on_failure=on_failure)
 
 
+_NMPC_BACKENDS: dict[str | None, type[Backend]] = {name: cls for name, cls in NLP_BACKENDS.items()}
+
 CONTROLLERS: dict[str, ControllerEntry] = {
-    "open_loop": ControllerEntry("inverse-dynamics feedforward only (the textbook's experiment)", _open_loop),
-    "nmpc": ControllerEntry("nonlinear MPC, multiple shooting in CasADi", _nmpc, SOLVERS),
-    "lmpc": ControllerEntry("linearised (LTV) MPC solved by OSQP", _lmpc),
+    "open_loop": ControllerEntry("inverse-dynamics feedforward only (the textbook's experiment)", _open_loop,
+                                 needs_state=False),
+    "nmpc": ControllerEntry("nonlinear MPC, multiple shooting in CasADi", _nmpc, _NMPC_BACKENDS, "ipopt"),
+    "lmpc": ControllerEntry("linearised (LTV) MPC solved by OSQP", _lmpc, {None: OSQPBackend}),
 }
+
+
+@dataclass(frozen=True, eq=False)
+class ControllerSpec:
+    """A controller setting: a registry name, its solver and options; checked when made.
+
+    Parameters
+    ----------
+    name : str
+        A key of :data:`CONTROLLERS`.
+    solver : str, optional
+        One of the controller's solvers (None: its default); refused by a controller without solvers.
+    options : mapping, optional
+        The backend's options (its :class:`mpc.backends.OptionTable`: unknown keys raise ValueError,
+        wrong types :class:`mpc.OptionTypeError`); refused by a controller without options.
+    """
+
+    name: str
+    solver: str | None = None
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.name not in CONTROLLERS:
+            raise ValueError(f"controller={self.name!r}: expected one of {tuple(CONTROLLERS)}")
+        entry = CONTROLLERS[self.name]
+        if self.solver is not None and self.solver not in entry.solvers:
+            raise ValueError(f"solver = {self.solver!r}: " + (f"expected one of {entry.solvers}" if entry.solvers
+                                                               else f"controller {self.name!r} takes no solver"))
+        if not isinstance(self.options, Mapping):
+            raise TypeError(f"options must be a mapping; got {self.options!r}")
+        table = entry.options(self.solver)
+        if table is None:
+            if self.options:
+                raise ValueError(f"{self.name} takes no options; got {sorted(self.options)}")
+        else:
+            table.validate(self.options, self.label)
+        object.__setattr__(self, "options", MappingProxyType(dict(self.options)))
+
+    @property
+    def entry(self) -> ControllerEntry:
+        """The registry entry of :attr:`name`."""
+        return CONTROLLERS[self.name]
+
+    @property
+    def backend(self) -> type[Backend] | None:
+        """The backend class this setting builds (its options and capabilities), None without one."""
+        return self.entry.backend(self.solver)
+
+    @property
+    def needs_state(self) -> bool:
+        """False for a controller that ignores the measured state (open loop)."""
+        return self.entry.needs_state
+
+    @property
+    def label(self) -> str:
+        """``name`` with the solver in parentheses when one is chosen or defaulted."""
+        solver = self.solver if self.solver is not None else self.entry.default_solver
+        return self.name if solver is None else f"{self.name} ({solver})"
+
+    def with_solver(self, solver: str | None) -> ControllerSpec:
+        """This setting with ``solver`` where the controller takes one (the others unchanged)."""
+        if solver is None or not self.entry.solvers or solver == self.solver:
+            return self
+        return ControllerSpec(self.name, solver, self.options)
+
+    def build(self, model: Robot, reference: Reference, config: MPCConfig | None = None, *,
+              on_failure: str = "fallback") -> Controller:
+        """The controller of this setting for ``model`` tracking ``reference``."""
+        return self.entry.factory(model, reference, MPCConfig() if config is None else config, self.solver,
+                                  dict(self.options), on_failure)
+
+    def plain(self) -> dict[str, Any]:
+        """JSON-ready form."""
+        return {"name": self.name, "solver": self.solver, "options": dict(self.options)}
+
+    def _key(self) -> tuple:
+        return self.name, self.solver, tuple(sorted((k, repr(v)) for k, v in self.options.items()))
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, ControllerSpec) and self._key() == other._key()
+
+    def __hash__(self) -> int:
+        return hash(self._key())
 
 
 def make_controller(name: str, model: Robot, reference: Reference, config: MPCConfig | None = None, *,
                     solver: str | None = None, options: Mapping[str, Any] | None = None,
                     on_failure: str = "fallback") -> Controller:
-    """Build the controller called ``name`` (a key of :data:`CONTROLLERS`).
+    """Build the controller called ``name`` (a key of :data:`CONTROLLERS`): ``ControllerSpec(...).build(...)``.
 
     ``solver`` picks the NMPC's solver (default ipopt) and is refused by
     controllers without solvers; ``options`` are the controller's options.
     """
-    if name not in CONTROLLERS:
-        raise ValueError(f"controller={name!r}: expected one of {tuple(CONTROLLERS)}")
-    entry = CONTROLLERS[name]
-    if solver is not None and solver not in entry.solvers:
-        raise ValueError(f"controller {name!r} takes no solver {solver!r}"
-                         + (f"; expected one of {entry.solvers}" if entry.solvers else ""))
-    return entry.factory(model, reference, MPCConfig() if config is None else config, solver, options, on_failure)
+    return ControllerSpec(name, solver, options or {}).build(model, reference, config, on_failure=on_failure)
 
 
-@dataclass(frozen=True)
-class Variant:
-    """A named controller setting (benchmark variants)."""
-
-    controller: str
-    solver: str | None = None
-    options: Mapping[str, Any] = field(default_factory=dict)
-
-    def build(self, model: Robot, reference: Reference, config: MPCConfig) -> Controller:
-        """The controller of this setting."""
-        return make_controller(self.controller, model, reference, config, solver=self.solver,
-                               options=dict(self.options))
-
-
-VARIANTS: dict[str, Variant] = {
-    **{solver: Variant("nmpc", solver) for solver in SOLVERS},
-    "rti-codegen": Variant("nmpc", "rti", {"codegen": True}),
-    "lmpc": Variant("lmpc"),
+VARIANTS: dict[str, ControllerSpec] = {
+    **{solver: ControllerSpec("nmpc", solver) for solver in SOLVERS},
+    "rti-codegen": ControllerSpec("nmpc", "rti", {"codegen": True}),
+    "lmpc": ControllerSpec("lmpc"),
 }
 
 

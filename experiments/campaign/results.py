@@ -214,6 +214,8 @@ def summarise(spec: CampaignSpec, rows: Sequence[dict[str, Any]]) -> list[dict[s
     median step times, the 95th percentile of their p95 and the largest step.
     """
     by = {(r["sample"], r["controller"]): r for r in rows}
+    # the open-loop baseline: the first controller that ignores the measured state
+    baseline = next((c.name for c in spec.controllers if not c.needs_state), None)
     out = []
     for name in spec.controller_names:
         mine = [r for r in rows if r["controller"] == name]
@@ -221,9 +223,9 @@ def summarise(spec: CampaignSpec, rows: Sequence[dict[str, Any]]) -> list[dict[s
         rms = np.array([r["rms_position_error_m"] for r in ok], dtype=float)
         late = np.array([r["rms_position_error_after_2s_m"] for r in ok], dtype=float)
         beats = None
-        if "open_loop" in spec.controller_names and name != "open_loop":
-            pairs = [(r["rms_position_error_m"], by[(r["sample"], "open_loop")]["rms_position_error_m"])
-                     for r in ok if by.get((r["sample"], "open_loop"), {}).get("status") == "ok"]
+        if baseline is not None and name != baseline:
+            pairs = [(r["rms_position_error_m"], by[(r["sample"], baseline)]["rms_position_error_m"])
+                     for r in ok if by.get((r["sample"], baseline), {}).get("status") == "ok"]
             beats = float(np.mean([a < b for a, b in pairs])) if pairs else None
         row: dict[str, Any] = {
             "controller": name, "runs": len(mine), "finished": len(ok),

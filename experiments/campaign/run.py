@@ -36,8 +36,6 @@ from typing import Any, Callable, Iterator
 import numpy as np
 import osqp
 
-from mpc.registry import make_controller
-
 from ..errors import CampaignError
 from ..metrics import compute_metrics
 from ..runner import ClosedLoopRecord, run_closed_loop, start_state
@@ -104,7 +102,7 @@ def _checkout(spec: CampaignSpec, name: str, scenario: Scenario) -> tuple[bytes,
     start = time.perf_counter()
     choice = next(c for c in spec.controllers if c.name == name)
     model, reference, config = scenario.controller_model(), scenario.path(), scenario.mpc_config()
-    controller = make_controller(name, model, reference, config, solver=choice.solver, options=choice.options)
+    controller = choice.build(model, reference, config)
     solver = getattr(getattr(controller, "backend", None), "solver", None)
     rho = float(solver.settings.rho) if isinstance(solver, osqp.OSQP) else None
     prepared = _Prepared(controller, model, reference, config, config.resolved(model).torque_limit, rho)

@@ -57,8 +57,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from models.integrate import PLANT_METHODS
-from mpc.backends.osqp import OSQP_OPTIONS
-from mpc.nonlinear import SOLVER_OPTIONS
+from mpc.registry import ControllerSpec
 
 from ..errors import ConfigError
 from ..runner import run_closed_loop
@@ -142,19 +141,6 @@ def default_plant() -> PlantChoice:
 
 
 @dataclass(frozen=True)
-class ControllerChoice:
-    """One controller of a campaign: a registry name with its solver and options."""
-
-    name: str
-    solver: str | None = None
-    options: Mapping[str, Any] | None = None
-
-    def plain(self) -> dict[str, Any]:
-        """JSON-ready form."""
-        return {"name": self.name, "solver": self.solver, "options": dict(self.options or {})}
-
-
-@dataclass(frozen=True)
 class CampaignSpec:
     """A validated campaign (see the module docstring).
 
@@ -166,7 +152,7 @@ class CampaignSpec:
     scenario_tables : dict
         Plain description of the base scenario (rebuilt in the workers): ``{"file": {name: table},
         "table": {...}}``.
-    controllers : tuple of ControllerChoice
+    controllers : tuple of ControllerSpec
     samples : int
     seed : int
     parameters : tuple of Parameter
@@ -180,7 +166,7 @@ class CampaignSpec:
     description: str
     scenario: Scenario
     scenario_tables: Mapping[str, Any]
-    controllers: tuple[ControllerChoice, ...]
+    controllers: tuple[ControllerSpec, ...]
     samples: int
     seed: int
     parameters: tuple[Parameter, ...]
@@ -361,7 +347,7 @@ def _scenario_from_tables(name: str, tables: Mapping[str, Any]) -> Scenario:
         raise ConfigError(f"[scenario]: {err}") from None
 
 
-def _controllers(data: Mapping[str, Any]) -> tuple[ControllerChoice, ...]:
+def _controllers(data: Mapping[str, Any]) -> tuple[ControllerSpec, ...]:
     names = data.get("controllers", list(CONTROLLERS))
     if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
         raise ConfigError(f"controllers must be a non-empty list of names from {list(CONTROLLERS)}; got {names!r}")
@@ -381,26 +367,10 @@ def _controllers(data: Mapping[str, Any]) -> tuple[ControllerChoice, ...]:
         solver = table.get("solver")
         options = _typed(f"controller.{name}.options", table.get("options", {}), dict)
         try:
-            _validate_controller(name, solver, options)
+            out.append(ControllerSpec(name, solver, options))
         except (ValueError, TypeError) as err:
             raise ConfigError(f"controller.{name}: {err}") from None
-        out.append(ControllerChoice(name, solver, options or None))
     return tuple(out)
-
-
-def _validate_controller(name: str, solver: str | None, options: Mapping[str, Any]) -> None:
-    from mpc.registry import CONTROLLERS as ENTRIES
-
-    entry = ENTRIES[name]
-    if solver is not None and solver not in entry.solvers:
-        raise ValueError(f"solver = {solver!r}: " + (f"expected one of {entry.solvers}" if entry.solvers
-                                                     else f"{name} takes no solver"))
-    if name == "nmpc":
-        SOLVER_OPTIONS[solver or "ipopt"].validate(options, f"nmpc ({solver or 'ipopt'})")
-    elif name == "lmpc":
-        OSQP_OPTIONS.validate(options, "lmpc")
-    elif options:
-        raise ValueError(f"{name} takes no options; got {sorted(options)}")
 
 
 def _count(name: str, value: Any) -> int:

@@ -115,10 +115,12 @@ def check_output_folder(out: Path) -> None:
 
 def _run(args: argparse.Namespace, scenario_names: Sequence[str] | None,
          controller_names: Sequence[str] | None) -> int:
+    from mpc.registry import CONTROLLERS as REGISTRY
+
     from ..compare import INCOMPLETE_MARKER, format_table, run_comparison, write_outputs
     scenarios = _scenarios(args, scenario_names)
     controllers = _controllers(controller_names)
-    if args.estimator == "none" and [c for c in controllers if c != "open_loop"]:
+    if args.estimator == "none" and [c for c in controllers if REGISTRY[c].needs_state]:
         blind = [s.name for s in scenarios if s.sensor != "full"]
         if blind:
             raise UsageError(f"scenario(s) {', '.join(blind)} measure only part of the state (sensor "

@@ -168,6 +168,11 @@ class MovingHorizonEstimator:
         return cls(controller.model, sensor, config.dt, integrator=config.integrator,
                    integrator_steps=config.integrator_steps, **kw)
 
+    @property
+    def t(self) -> float | None:
+        """Time of the last update (None before the first): the EKF run alongside keeps the clock."""
+        return self.ekf.t
+
     def reset(self, x0: ArrayLike, P0: ArrayLike | None = None, d0: ArrayLike | None = None) -> None:
         """Start again from ``x0`` (``d0``) with covariance ``P0`` (default the initial one); the window empties."""
         self.ekf.reset(x0, P0, d0)
