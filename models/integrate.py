@@ -4,10 +4,13 @@
   Listing 2.3) or RK4 with substeps, input held (zero-order hold); a CasADi
   Function usable with numbers or symbols (the controllers' prediction model).
 - :class:`Plant`: the accurate simulator (CVODES, tolerances 1e-12 by default,
-  or one of the explicit schemes), with the input held over each sample or
-  given as a CasADi function of time. A step that cannot give a finite state
-  (an input far too large for the model, CVODES giving up) raises a ValueError
-  naming the state, input and sample time; it never returns NaN or inf.
+  or one of the explicit schemes), with the command held over each sample and,
+  optionally, the effects of a real drive between command and wheel
+  (:mod:`models.actuation`: input delay, torque rate limit, first-order lag),
+  exact within a sample. A step that cannot give a finite state (an input far
+  too large for the model, CVODES giving up) raises a ValueError naming the
+  state, input and sample time; it never returns NaN or inf.
+- :func:`simulate_continuous`: CVODES with the input a CasADi function of time.
 """
 
 from __future__ import annotations
@@ -16,7 +19,9 @@ from typing import Callable
 
 import casadi as ca
 import numpy as np
+from numpy.typing import ArrayLike
 
+from .actuation import AppliedTorque, Drive, DriveSegment, lag_response
 from .lagrange import ReducedModel
 from .validation import check_vector
 
@@ -72,7 +77,7 @@ def discrete_map(model: ReducedModel, dt: float, method: str = "rk4", steps: int
 
 
 class Plant:
-    """Simulator of a model, stepped sample by sample with the input held.
+    """Simulator of a model, stepped sample by sample, with the drive of a real robot optional.
 
     All parameters are checked here, at construction; a bad one raises a
     ValueError (TypeError for a model that is not a ReducedModel).
@@ -88,17 +93,53 @@ class Plant:
         with the tolerances below; the others use :func:`discrete_map`.
     steps : int
         Substeps per sample for the explicit methods (>= 1); CVODES chooses its
-        own steps, so with ``"cvodes"`` only 1 is accepted.
+        own steps, so with ``"cvodes"`` only 1 is accepted. With a drive that
+        splits a sample into pieces (below), each piece gets ``steps`` substeps.
     tol : float
         Absolute and relative tolerance of CVODES, in :data:`PLANT_TOLERANCES`
         ([1e-14, 1e-2]); the explicit methods take no tolerance (only the
         default is accepted with them).
+    input_delay : float
+        Transport delay of the command in s (>= 0; any multiple of dt, whole or
+        not): the torque reaching the drive at t is the one commanded at
+        t - input_delay. A fractional delay (n + f) dt splits each sample into
+        two holds, u_{k-n-1} over its first f dt and u_{k-n} over the rest.
+    actuator_time_constant : float or array (nu,), optional
+        Time constant in s (> 0) of the first-order lag of the applied torque
+        behind the drive's set point, tau' = (r - tau) / T; None: no lag.
+    torque_rate_limit : float or array (nu,), optional
+        Slew-rate limit in N m / s (> 0) of the drive's set point: it moves
+        towards the delayed command at this rate, continuously (so the applied
+        torque changes by at most ``torque_rate_limit * dt`` over a sample,
+        and by no more over any interval of that length); None: no limit.
+    initial_input : array (nu,), optional
+        The command taken as sent before the first one after a reset (what a
+        delay applies first, where the set point and the lag start); None
+        (default): the first command itself, so a run starting at the
+        feedforward torque sees no kick; zeros: a drive switched on at t = 0.
 
     Notes
     -----
+    The drive (:class:`models.actuation.Drive`) acts in the order
+    command -> delay -> rate limit -> lag: the delay is transport before the
+    drive, whose controller rate-limits its set point and whose current loop
+    lags behind it. Its state (the commands in flight, the set point, the lag
+    state) is the plant's hidden state, kept between calls of :meth:`step`
+    and cleared by :meth:`reset` (:meth:`simulate` resets first). Within a
+    sample the drive is exact: the rate-limited set point is linear in time
+    between its kinks and the lag has a closed form there, and the robot is
+    integrated piece by piece with that torque as a function of time. With no
+    drive effect (the defaults) :meth:`step` integrates exactly as it did
+    before the drive existed (the same integrator with the same held input).
+
+    After each :meth:`step`, :attr:`last_applied` holds what the drive applied
+    over that sample (:class:`models.actuation.AppliedTorque`: its start, end
+    and mean): the torques whose rate a metric counts.
+
     :meth:`step` raises a ValueError when the state after the sample is not
     finite (e.g. an RK4 step under a torque of 1e200 N m overflows) or CVODES
     fails on the sample; the message gives the state, input and sample time.
+    The drive has then taken the command: :meth:`reset` before reusing the plant.
     """
 
     def __init__(
@@ -108,6 +149,11 @@ class Plant:
         method: str = "cvodes",
         steps: int = 1,
         tol: float = DEFAULT_PLANT_TOLERANCE,
+        *,
+        input_delay: float = 0.0,
+        actuator_time_constant: ArrayLike | None = None,
+        torque_rate_limit: ArrayLike | None = None,
+        initial_input: ArrayLike | None = None,
     ) -> None:
         if not isinstance(model, ReducedModel):
             raise TypeError(f"model must be a models.ReducedModel (e.g. models.diff_drive()); "
@@ -122,6 +168,11 @@ class Plant:
                              "own steps (set tol instead)")
         if method != "cvodes" and tol != DEFAULT_PLANT_TOLERANCE:
             raise ValueError(f"tol={tol!r} is CVODES's tolerance; method {method!r} takes steps instead")
+        #: The drive between the commanded and the applied torque (:class:`models.actuation.Drive`).
+        self.drive = Drive(model.nu, self.dt, input_delay=input_delay, time_constant=actuator_time_constant,
+                           rate_limit=torque_rate_limit, initial_input=initial_input)
+        #: What the drive applied over the last sample (None before the first step and after a reset).
+        self.last_applied: AppliedTorque | None = None
         if method == "cvodes":
             x = ca.SX.sym("x", model.nx)
             u = ca.SX.sym("u", model.nu)
@@ -136,18 +187,53 @@ class Plant:
             )
         else:
             self._step = discrete_map(model, self.dt, method, steps)
+        # pieces of a sample with the torque a function of time (a fractional delay, a rate limit, a lag)
+        self._segment: ca.Function | None = None if self.drive.holds else self._segment_integrator(steps, tol)
 
-    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """State after one sample from ``x`` with ``u`` held.
+    def reset(self) -> None:
+        """Clear the drive's state (commands in flight, set point, lag state) and :attr:`last_applied`."""
+        self.drive.reset()
+        self.last_applied = None
+
+    def step(self, x: np.ndarray, u: np.ndarray, disturbance: np.ndarray | None = None) -> np.ndarray:
+        """State after one sample from ``x`` with ``u`` commanded over it (held, through the drive).
+
+        Parameters
+        ----------
+        x : array (nx,)
+            The robot's state at the sample's start.
+        u : array (nu,)
+            The command for this sample.
+        disturbance : array (nu,), optional
+            A torque held over the sample and added to the drive's output (a
+            load at the wheel: it is neither delayed, nor rate-limited, nor
+            lagged). Without a drive effect ``step(x, u, d)`` is ``step(x, u + d)``.
 
         Raises
         ------
         ValueError
-            When ``x`` or ``u`` is not a finite real vector of the model's size,
-            or the state after the sample is not finite or CVODES fails on it.
+            When ``x``, ``u`` or ``disturbance`` is not a finite real vector of
+            the model's size, or the state after the sample is not finite or
+            CVODES fails on it.
         """
         x = check_vector("x", x, self.model.nx)
         u = check_vector("u", u, self.model.nu)
+        d = None if disturbance is None else check_vector("disturbance", disturbance, self.model.nu)
+        if self.drive.ideal:
+            x_next = self._held_step(x, u if d is None else u + d)
+            self.last_applied = AppliedTorque.held(u)
+            return x_next
+        segments, applied = self.drive.advance(u)
+        for seg in segments:
+            if self._segment is None:  # a whole-sample delay only: the ideal plant's step with an older command
+                x = self._held_step(x, seg.set_point if d is None else seg.set_point + d)
+            else:
+                x = self._segment_step(x, seg, d, len(segments))
+        self.last_applied = applied
+        return x
+
+    def _held_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """One sample with ``u`` held (the plant without a drive)."""
         if self.method == "cvodes":
             try:
                 x_next = self._step(x0=x, p=u)["xf"]
@@ -161,11 +247,72 @@ class Plant:
                              f"({_non_finite(np.asarray(x_next).ravel(), self.model.state_labels)})")
         return np.asarray(x_next).ravel()
 
-    def _where(self, x: np.ndarray, u: np.ndarray) -> str:
-        return f"plant step ({self.method}, dt={self.dt:g} s) from x={x.tolist()} with u={u.tolist()}"
+    def _segment_step(self, x: np.ndarray, seg: DriveSegment, d: np.ndarray | None, count: int) -> np.ndarray:
+        """``x`` after one piece of a sample, the drive's torque a function of time over it."""
+        zeros = np.zeros(self.model.nu)
+        p = np.concatenate([seg.applied, seg.set_point, seg.slope, zeros if d is None else d, [seg.duration]])
+        assert self._segment is not None
+        if self.method == "cvodes":
+            try:
+                x_next = self._segment(x0=x, p=p)["xf"]
+            except RuntimeError as err:
+                raise ValueError(f"{self._where(x, seg.set_point, seg, count)}: CVODES failed "
+                                 f"({_cvodes_flag(err)}); the input or state is probably far outside what the "
+                                 "model can integrate") from err
+        else:
+            x_next = self._segment(x, p)
+        if not x_next.is_regular():
+            raise ValueError(f"{self._where(x, seg.set_point, seg, count)}: the state became non-finite "
+                             f"({_non_finite(np.asarray(x_next).ravel(), self.model.state_labels)})")
+        return np.asarray(x_next).ravel()
+
+    def _segment_integrator(self, steps: int, tol: float) -> ca.Function:
+        """``(x, p) -> x_next`` over one piece of a sample, p = (applied, set point, slope, disturbance, duration).
+
+        The piece's time is scaled to [0, 1] (the duration is a parameter), so
+        one integrator serves every piece; the torque is the drive's closed form
+        (:func:`models.actuation.lag_response`, or the linear set point without a lag).
+        """
+        nx, nu = self.model.nx, self.model.nu
+        x = ca.SX.sym("x", nx)
+        a0, r0, slope, d = (ca.SX.sym(name, nu) for name in ("a0", "r0", "slope", "d"))
+        h = ca.SX.sym("h")
+        p = ca.vertcat(a0, r0, slope, d, h)
+        time_constant = self.drive.time_constant
+
+        def rate(state: ca.SX, tau: ca.SX | float) -> ca.SX:
+            t = h * tau
+            if time_constant is None:
+                torque = r0 + slope * t
+            else:
+                torque = lag_response(a0, r0, slope, t, ca.DM(time_constant), ca.expm1)
+            return h * self.model.forward(state, torque + d)
+
+        tau = ca.SX.sym("tau")
+        if self.method == "cvodes":
+            return ca.integrator("plant_drive", "cvodes", {"x": x, "t": tau, "p": p, "ode": rate(x, tau)}, 0.0, 1.0,
+                                 {"abstol": tol, "reltol": tol, "max_num_steps": 100000})
+        xn, dtau = x, 1.0 / steps
+        for i in range(steps):
+            t0 = i * dtau
+            if self.method == "euler":
+                xn = xn + dtau * rate(xn, t0)
+            else:  # classical RK4 of the time-varying x' = f(x, torque(t))
+                k1 = rate(xn, t0)
+                k2 = rate(xn + 0.5 * dtau * k1, t0 + 0.5 * dtau)
+                k3 = rate(xn + 0.5 * dtau * k2, t0 + 0.5 * dtau)
+                k4 = rate(xn + dtau * k3, t0 + dtau)
+                xn = xn + dtau / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return ca.Function(f"plant_drive_{self.method}_{steps}", [x, p], [xn], ["x0", "p"], ["xf"])
+
+    def _where(self, x: np.ndarray, u: np.ndarray, seg: DriveSegment | None = None, count: int = 1) -> str:
+        where = f"plant step ({self.method}, dt={self.dt:g} s) from x={x.tolist()} with u={u.tolist()}"
+        if seg is not None:
+            where += f" (a piece of {seg.duration:g} s of the sample, one of {count}, slope {seg.slope.tolist()})"
+        return where
 
     def simulate(self, x0: np.ndarray, inputs: np.ndarray) -> np.ndarray:
-        """States (K + 1, nx) from ``x0`` under held inputs (K, nu).
+        """States (K + 1, nx) from ``x0`` under held inputs (K, nu), the drive reset first.
 
         Raises the ValueError of :meth:`step` at the first sample whose state is not finite.
         """
@@ -173,6 +320,7 @@ class Plant:
         if inputs.ndim != 2 or inputs.shape[1] != self.model.nu:
             raise ValueError(f"inputs must have shape (K, {self.model.nu}); got {inputs.shape}")
         xs = [check_vector("x0", x0, self.model.nx)]
+        self.reset()
         for u in inputs:
             xs.append(self.step(xs[-1], u))
         return np.array(xs)

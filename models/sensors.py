@@ -11,7 +11,11 @@ returns a :class:`Measurement`:
   estimators assume;
 - ``measure(x, normals)``: the noisy (and quantised) measurement of a true
   state, given ny standard normal draws, so a run repeats exactly from the
-  numbers drawn for it.
+  numbers drawn for it;
+- ``delay``: how late the measurement arrives (s). The measurement of the
+  state at t arrives at t + delay; a :class:`MeasurementQueue` holds the
+  measurements in flight and hands over, as :class:`Reading` objects stamped
+  with the time they describe, those that have arrived by a given time.
 
 Physics only: no estimator lives here (they are in :mod:`mpc.estimation`).
 """
@@ -19,6 +23,8 @@ Physics only: no estimator lives here (they are in :mod:`mpc.estimation`).
 from __future__ import annotations
 
 import math
+import numbers
+from collections import deque
 from dataclasses import dataclass
 from typing import Callable, Protocol, runtime_checkable
 
@@ -28,6 +34,12 @@ from numpy.typing import ArrayLike
 
 from .robot import Robot, check_controlled, check_parameters
 from .validation import check_vector
+
+#: A reading whose arrival is at most this many seconds after the time asked about counts as arrived
+#: (:meth:`MeasurementQueue.arrived`): float sums of sample times and delays differ from products by ~1e-16 s.
+ARRIVAL_TOLERANCE = 1e-9
+
+_DELAY_MEANING = "seconds from the instant measured to the arrival"
 
 #: ``noise(y_true, normals) -> y_measured``: how a bound sensor corrupts the true measurement (ny,) given ny
 #: standard normal draws.
@@ -56,6 +68,10 @@ class Measurement:
         ``x (nx) -> R (ny x ny)``, dense and diagonal: the measurement noise covariance the estimators use.
     noise : callable
         ``noise(y_true, normals) -> y``: the corruption :meth:`measure` applies.
+    delay : float
+        Seconds (>= 0) between the instant measured and the measurement's
+        arrival (the sensor spec's ``delay``; 0: on time). :meth:`measure`
+        ignores it; a :class:`MeasurementQueue` applies it.
     """
 
     name: str
@@ -67,6 +83,7 @@ class Measurement:
     h: ca.Function
     covariance: ca.Function
     noise: NoiseModel
+    delay: float = 0.0
 
     def measure(self, x: ArrayLike, normals: ArrayLike) -> np.ndarray:
         """The measurement (ny,) of true state ``x`` (nx,) given ``normals``, ny standard normal draws.
@@ -122,18 +139,21 @@ class FullStateSensor:
         The default 0.01 (1 cm/s, 0.01 rad/s) is a few percent of the
         figure-eight's speeds (v up to 0.33 m/s); it changes only what the
         estimators assume, never :meth:`Measurement.measure`.
+    delay : float
+        Seconds (>= 0) from the instant measured to the measurement's arrival.
     """
 
     position_std: float = 0.0
     heading_std: float = 0.0
     speed_relative_std: float = 0.0
     speed_floor: float = 0.01
+    delay: float = 0.0
 
     def __post_init__(self) -> None:
         check_parameters(self, {"position_std": "position noise std", "heading_std": "heading noise std",
                                 "speed_relative_std": "relative speed noise std",
-                                "speed_floor": "covariance floor of |speed|"},
-                         non_negative=("position_std", "heading_std", "speed_relative_std"))
+                                "speed_floor": "covariance floor of |speed|", "delay": _DELAY_MEANING},
+                         non_negative=("position_std", "heading_std", "speed_relative_std", "delay"))
 
     def on(self, model: Robot) -> Measurement:
         """This sensor on ``model``: y = ``model.output_from_state(x)``, angle rows ``model.angle_indices``."""
@@ -161,7 +181,7 @@ class FullStateSensor:
             name="full state", model_name=model.name, nx=nx, ny=nx, labels=tuple(model.state_labels),
             angle_rows=tuple(model.angle_indices),
             h=ca.Function("h_full_state", [x], [y], ["x"], ["y"]),
-            covariance=_diagonal_function("R_full_state", x, variances), noise=noise)
+            covariance=_diagonal_function("R_full_state", x, variances), noise=noise, delay=self.delay)
 
 
 @dataclass(frozen=True)
@@ -178,14 +198,19 @@ class PoseSensor:
         Standard deviation in m on x and y (>= 0).
     heading_std : float
         Standard deviation in rad on the heading (>= 0).
+    delay : float
+        Seconds (>= 0) from the instant measured to the measurement's arrival
+        (a camera's or a motion-capture system's latency).
     """
 
     position_std: float
     heading_std: float
+    delay: float = 0.0
 
     def __post_init__(self) -> None:
-        check_parameters(self, {"position_std": "position noise std", "heading_std": "heading noise std"},
-                         non_negative=("position_std", "heading_std"))
+        check_parameters(self, {"position_std": "position noise std", "heading_std": "heading noise std",
+                                "delay": _DELAY_MEANING},
+                         non_negative=("position_std", "heading_std", "delay"))
 
     def on(self, model: Robot) -> Measurement:
         """This sensor on ``model``."""
@@ -203,7 +228,7 @@ class PoseSensor:
             name="pose", model_name=model.name, nx=model.nx, ny=3,
             labels=tuple(model.state_labels[i] for i in rows), angle_rows=(2,),
             h=ca.Function("h_pose", [x], [y], ["x"], ["y"]),
-            covariance=_diagonal_function("R_pose", x, variances), noise=noise)
+            covariance=_diagonal_function("R_pose", x, variances), noise=noise, delay=self.delay)
 
 
 @dataclass(frozen=True)
@@ -230,14 +255,17 @@ class WheelEncoders:
         Encoder increments per wheel revolution (> 0).
     dt : float
         Counting window (sample time) in s (> 0).
+    delay : float
+        Seconds (>= 0) from the instant measured to the measurement's arrival.
     """
 
     counts_per_revolution: float
     dt: float
+    delay: float = 0.0
 
     def __post_init__(self) -> None:
         check_parameters(self, {"counts_per_revolution": "encoder increments per revolution",
-                                "dt": "counting window in s"})
+                                "dt": "counting window in s", "delay": _DELAY_MEANING}, non_negative=("delay",))
 
     @property
     def speed_resolution(self) -> float:
@@ -269,7 +297,7 @@ class WheelEncoders:
             name="wheel encoders", model_name=model.name, nx=model.nx, ny=nw,
             labels=tuple(f"wheel_speed_{i}" for i in range(nw)), angle_rows=(),
             h=ca.Function("h_wheel_speeds", [x], [w], ["x"], ["y"]),
-            covariance=_diagonal_function("R_wheel_encoders", x, variances), noise=noise)
+            covariance=_diagonal_function("R_wheel_encoders", x, variances), noise=noise, delay=self.delay)
 
 
 @dataclass(frozen=True)
@@ -277,7 +305,10 @@ class CombinedSensor:
     """Several sensors read at the same instant: measurements, labels and angle rows stacked in order.
 
     The covariance is block diagonal (the sensors' noises are independent);
-    ``measure`` hands each sensor its own slice of the normal draws.
+    ``measure`` hands each sensor its own slice of the normal draws. The
+    stacked measurement arrives at once, so its sensors must share one
+    ``delay`` (a sensor spec without one counts as 0): sensors with different
+    delays are separate sensors, each with its own :class:`MeasurementQueue`.
 
     Attributes
     ----------
@@ -294,7 +325,16 @@ class CombinedSensor:
         for s in sensors:
             if not isinstance(s, Sensor):
                 raise ValueError(f"CombinedSensor.sensors must be sensors (with on(model)); got {s!r}")
+        delays = [getattr(s, "delay", 0.0) for s in sensors]
+        if any(d != delays[0] for d in delays):
+            raise ValueError(f"CombinedSensor.sensors must share one delay (their measurements are stacked and "
+                             f"arrive together); got delays {delays} s")
         object.__setattr__(self, "sensors", sensors)
+
+    @property
+    def delay(self) -> float:
+        """The delay its sensors share, in s."""
+        return float(getattr(self.sensors[0], "delay", 0.0))
 
     def on(self, model: Robot) -> Measurement:
         """The stacked measurement of every sensor on ``model``."""
@@ -315,7 +355,8 @@ class CombinedSensor:
             name=" + ".join(p.name for p in parts), model_name=model.name, nx=model.nx, ny=ny,
             labels=tuple(label for p in parts for label in p.labels), angle_rows=angle_rows,
             h=ca.Function("h_combined", [x], [y], ["x"], ["y"]),
-            covariance=ca.Function("R_combined", [x], [ca.densify(R)], ["x"], ["R"]), noise=noise)
+            covariance=ca.Function("R_combined", [x], [ca.densify(R)], ["x"], ["R"]), noise=noise,
+            delay=parts[0].delay)
 
 
 def combine(*sensors: Sensor) -> CombinedSensor:
@@ -323,5 +364,101 @@ def combine(*sensors: Sensor) -> CombinedSensor:
     return CombinedSensor(tuple(sensors))
 
 
-__all__ = ["CombinedSensor", "FullStateSensor", "Measurement", "NoiseModel", "PoseSensor", "Sensor",
-           "WheelEncoders", "combine"]
+@dataclass(frozen=True)
+class Reading:
+    """One measurement as delivered: its value, the instant it describes, and when it arrived.
+
+    Attributes
+    ----------
+    t : float
+        The time the measurement describes (the true state measured is x(t)).
+    arrival : float
+        When it arrives: ``t + delay``.
+    y : ndarray (ny,)
+        The measurement (read-only).
+    """
+
+    t: float
+    arrival: float
+    y: np.ndarray
+
+
+class MeasurementQueue:
+    """Measurements of a bound sensor in flight: taken at t, delivered from t + delay on.
+
+    ``queue.measure(t, x, normals)`` measures the true state x(t) now (the
+    noise is that instant's) and keeps the :class:`Reading`;
+    ``queue.arrived(now)`` hands over, oldest first, every reading that has
+    arrived by ``now`` and was not handed over before. A reading whose arrival
+    is within :data:`ARRIVAL_TOLERANCE` after ``now`` counts as arrived, so that
+    t + delay computed in floating point (0.033 + 0.066) is on time at the
+    sample time computed another way (3 * 0.033).
+
+    Parameters
+    ----------
+    measurement : Measurement
+        A bound sensor (``sensor.on(model)``); its ``delay`` is applied.
+    """
+
+    def __init__(self, measurement: Measurement) -> None:
+        if not isinstance(measurement, Measurement):
+            raise ValueError(f"measurement must be a models.Measurement (sensor.on(model)); got "
+                             f"{type(measurement).__name__}")
+        self.measurement = measurement
+        self.delay = float(measurement.delay)
+        self._in_flight: deque[Reading] = deque()
+        self._last_t = -math.inf
+
+    @property
+    def pending(self) -> tuple[Reading, ...]:
+        """Readings taken but not yet handed over, oldest first."""
+        return tuple(self._in_flight)
+
+    def reset(self) -> None:
+        """Drop the readings in flight (a new run)."""
+        self._in_flight.clear()
+        self._last_t = -math.inf
+
+    def measure(self, t: float, x: ArrayLike, normals: ArrayLike) -> Reading:
+        """Measure the true state ``x`` at time ``t``; the reading (returned, and kept) arrives at t + delay.
+
+        Raises
+        ------
+        ValueError
+            When ``t`` is not a finite number or is before the previous
+            reading's time, or ``x`` / ``normals`` is bad (:meth:`Measurement.measure`).
+        """
+        t = _time("t", t)
+        if t < self._last_t:
+            raise ValueError(f"t={t!r} is before the previous measurement's time {self._last_t!r}: measurements are "
+                             "taken in time order")
+        y = self.measurement.measure(x, normals)
+        y.setflags(write=False)
+        reading = Reading(t=t, arrival=t + self.delay, y=y)
+        self._in_flight.append(reading)
+        self._last_t = t
+        return reading
+
+    def arrived(self, now: float) -> tuple[Reading, ...]:
+        """The readings arrived by ``now`` (arrival <= now + ARRIVAL_TOLERANCE) not handed over yet, oldest first.
+
+        Raises
+        ------
+        ValueError
+            When ``now`` is not a finite number.
+        """
+        now = _time("now", now)
+        out = []
+        while self._in_flight and self._in_flight[0].arrival <= now + ARRIVAL_TOLERANCE:
+            out.append(self._in_flight.popleft())
+        return tuple(out)
+
+
+def _time(name: str, value: float) -> float:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real) or not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number of seconds; got {value!r}")
+    return float(value)
+
+
+__all__ = ["ARRIVAL_TOLERANCE", "CombinedSensor", "FullStateSensor", "Measurement", "MeasurementQueue", "NoiseModel",
+           "PoseSensor", "Reading", "Sensor", "WheelEncoders", "combine"]
