@@ -9,12 +9,12 @@ wheels receive, in this order (each effect optional)::
   at t reaches the drive at t + input_delay. Over the sample [t_k, t_k + dt)
   the delayed command is u_{k-n-1} on [t_k, t_k + f dt) and u_{k-n} on
   [t_k + f dt, t_k + dt): a fractional delay splits one sample into two holds.
-- **rate limit** (``rate_limit`` in N m / s per input): the drive's own
+- **rate limit** (``torque_rate_limit`` in N m / s per input): the drive's own
   controller slews its set point r towards c at the limit, continuously:
-  r' = rate_limit sign(c - r) until r = c. Within a hold r is linear in time
+  r' = torque_rate_limit sign(c - r) until r = c. Within a hold r is linear in time
   with one kink where it meets c, so it is computed exactly (no sub-sampling);
-  between any two instants |r(t2) - r(t1)| <= rate_limit |t2 - t1|.
-- **lag** (``time_constant`` T in s per input): the current loop follows the
+  between any two instants |r(t2) - r(t1)| <= torque_rate_limit |t2 - t1|.
+- **lag** (``actuator_time_constant`` T in s per input): the current loop follows the
   set point as a first-order lag, a' = (r - a) / T. With r linear in time
   over a segment (r0 + s t) it has the closed form
   a(t) = a0 + s t + (a0 - r0 + s T) expm1(-t / T) (:func:`lag_response`).
@@ -71,7 +71,7 @@ class DriveSegment:
     set_point : ndarray (nu,)
         Set point r0 at the piece's start (after the delay and the rate limit).
     slope : ndarray (nu,)
-        Rate of the set point over the piece in N m / s (0, or +-rate_limit while it slews).
+        Rate of the set point over the piece in N m / s (0, or +-torque_rate_limit while it slews).
     """
 
     duration: float
@@ -93,7 +93,7 @@ class AppliedTorque:
     end : ndarray (nu,)
         Applied just before t_k + dt (with a rate limit or a lag the applied
         torque is continuous, and ``end`` of a sample is ``start`` of the next;
-        successive ``end`` values differ by at most ``rate_limit * dt``).
+        successive ``end`` values differ by at most ``torque_rate_limit * dt``).
     mean : ndarray (nu,)
         Average over the sample (its integral divided by dt, in closed form).
     """
@@ -138,10 +138,10 @@ class Drive:
         Sample time in s (> 0): each command is held over one sample.
     input_delay : float
         Transport delay in s (>= 0, finite; any multiple of dt, whole or not).
-    time_constant : float or array (nu,), optional
+    actuator_time_constant : float or array (nu,), optional
         Time constant T of the first-order lag in s (> 0, finite), one for all
         inputs or one per input; None: no lag.
-    rate_limit : float or array (nu,), optional
+    torque_rate_limit : float or array (nu,), optional
         Slew-rate limit of the set point in N m / s (> 0, finite), one for all
         inputs or one per input; None: no limit.
     initial_input : array (nu,), optional
@@ -161,8 +161,8 @@ class Drive:
         nu: int,
         dt: float,
         input_delay: float = 0.0,
-        time_constant: ArrayLike | None = None,
-        rate_limit: ArrayLike | None = None,
+        actuator_time_constant: ArrayLike | None = None,
+        torque_rate_limit: ArrayLike | None = None,
         initial_input: ArrayLike | None = None,
     ) -> None:
         if isinstance(nu, bool) or not isinstance(nu, (int, np.integer)) or nu < 1:
@@ -181,8 +181,10 @@ class Drive:
         #: Whole samples n and fraction f of the delay (input_delay = (n + f) dt, 0 <= f < 1).
         self.delay_samples: int = int(whole)
         self.delay_fraction: float = 0.0 if abs(fraction) < DELAY_TOLERANCE else float(fraction)
-        self.time_constant: np.ndarray | None = per_input_positive("actuator_time_constant", time_constant, self.nu, "s")
-        self.rate_limit: np.ndarray | None = per_input_positive("torque_rate_limit", rate_limit, self.nu, "N m / s")
+        self.actuator_time_constant: np.ndarray | None = per_input_positive(
+            "actuator_time_constant", actuator_time_constant, self.nu, "s")
+        self.torque_rate_limit: np.ndarray | None = per_input_positive(
+            "torque_rate_limit", torque_rate_limit, self.nu, "N m / s")
         self.initial_input: np.ndarray | None = None if initial_input is None else _frozen(check_vector("initial_input",
                                                                                      initial_input, self.nu))
         self._queue: deque[np.ndarray] = deque(maxlen=self.delay_samples + 2)
@@ -192,12 +194,12 @@ class Drive:
     @property
     def ideal(self) -> bool:
         """True when the drive has no effect: no delay, no rate limit, no lag (the command is applied as held)."""
-        return self.input_delay == 0.0 and self.time_constant is None and self.rate_limit is None
+        return self.input_delay == 0.0 and self.actuator_time_constant is None and self.torque_rate_limit is None
 
     @property
     def holds(self) -> bool:
         """True when every sample is one hold of a past command (a whole-sample delay only)."""
-        return self.delay_fraction == 0.0 and self.time_constant is None and self.rate_limit is None
+        return self.delay_fraction == 0.0 and self.actuator_time_constant is None and self.torque_rate_limit is None
 
     @property
     def in_flight(self) -> tuple[np.ndarray, ...]:
@@ -233,46 +235,43 @@ class Drive:
             holds = ((first_hold, older), (self.dt - first_hold, newer))
         else:
             holds = ((self.dt, newer),)
-        segments: list[DriveSegment] = []
-        start = self._applied if (self.time_constant is not None or self.rate_limit is not None) else holds[0][1]
-        for duration, target in holds:
-            segments.extend(self._hold(duration, target))
-        end = self._applied if (self.time_constant is not None or self.rate_limit is not None) else holds[-1][1]
-        total = np.zeros(self.nu)
-        for seg in segments:
-            if self.time_constant is not None:
-                total += lag_integral(seg.applied, seg.set_point, seg.slope, seg.duration, self.time_constant)
+        segments = [seg for duration, target in holds for seg in self._hold(duration, target)]
+        lag = self.actuator_time_constant
+        mean = np.zeros(self.nu)
+        for seg in segments:  # weighted by the share of the sample (1.0 for a single hold: its value exactly)
+            if lag is not None:
+                mean += lag_integral(seg.applied, seg.set_point, seg.slope, seg.duration, lag) / self.dt
             else:
-                total += seg.set_point * seg.duration + 0.5 * seg.slope * seg.duration ** 2
-        applied = AppliedTorque(command=command, start=_frozen(np.array(start)), end=_frozen(np.array(end)),
-                                mean=_frozen(total / self.dt))
+                mean += (seg.set_point + 0.5 * seg.slope * seg.duration) * (seg.duration / self.dt)
+        applied = AppliedTorque(command=command, start=segments[0].applied, end=_frozen(self._applied),
+                                mean=_frozen(mean))
         return tuple(segments), applied
 
     def _hold(self, duration: float, target: np.ndarray) -> list[DriveSegment]:
         """The pieces of a hold of ``target`` over ``duration``, advancing the set point and the lag state."""
         zero = np.zeros(self.nu)
-        if self.rate_limit is None:
+        if self.torque_rate_limit is None:
             pieces = [(duration, np.array(target, dtype=float), zero)]
             ends = [np.array(target, dtype=float)]
         else:
             gap = target - self._set_point
-            reach = np.abs(gap) / self.rate_limit  # when each input's set point meets the target
+            reach = np.abs(gap) / self.torque_rate_limit  # when each input's set point meets the target
             kinks = sorted({float(v) for v in reach if 0.0 < v < duration})
             pieces, ends = [], []
             set_point, t0 = self._set_point, 0.0
             for t1 in [*kinks, duration]:
-                slope = np.where(reach > t0, np.sign(gap) * self.rate_limit, 0.0)
+                slope = np.where(reach > t0, np.sign(gap) * self.torque_rate_limit, 0.0)
                 pieces.append((t1 - t0, set_point, slope))
                 set_point = np.where(reach <= t1, target, set_point + slope * (t1 - t0))  # arrived: exactly target
                 ends.append(set_point)
                 t0 = t1
         segments = []
         for (length, r0, slope), r1 in zip(pieces, ends):
-            if self.time_constant is None:
+            if self.actuator_time_constant is None:
                 a0, a1 = r0, r1
             else:
                 a0 = self._applied
-                a1 = lag_response(a0, r0, slope, length, self.time_constant)
+                a1 = lag_response(a0, r0, slope, length, self.actuator_time_constant)
             segments.append(DriveSegment(length, _frozen(np.array(a0)), _frozen(np.array(r0)), _frozen(slope)))
             self._applied = np.array(a1, dtype=float)
         self._set_point = np.array(ends[-1], dtype=float)

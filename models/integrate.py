@@ -169,8 +169,8 @@ class Plant:
         if method != "cvodes" and tol != DEFAULT_PLANT_TOLERANCE:
             raise ValueError(f"tol={tol!r} is CVODES's tolerance; method {method!r} takes steps instead")
         #: The drive between the commanded and the applied torque (:class:`models.actuation.Drive`).
-        self.drive = Drive(model.nu, self.dt, input_delay=input_delay, time_constant=actuator_time_constant,
-                           rate_limit=torque_rate_limit, initial_input=initial_input)
+        self.drive = Drive(model.nu, self.dt, input_delay=input_delay, actuator_time_constant=actuator_time_constant,
+                           torque_rate_limit=torque_rate_limit, initial_input=initial_input)
         #: What the drive applied over the last sample (None before the first step and after a reset).
         self.last_applied: AppliedTorque | None = None
         if method == "cvodes":
@@ -278,7 +278,7 @@ class Plant:
         a0, r0, slope, d = (ca.SX.sym(name, nu) for name in ("a0", "r0", "slope", "d"))
         h = ca.SX.sym("h")
         p = ca.vertcat(a0, r0, slope, d, h)
-        time_constant = self.drive.time_constant
+        time_constant = self.drive.actuator_time_constant
 
         def rate(state: ca.SX, tau: ca.SX | float) -> ca.SX:
             t = h * tau
