@@ -185,8 +185,8 @@ class Drive:
             "actuator_time_constant", actuator_time_constant, self.nu, "s")
         self.torque_rate_limit: np.ndarray | None = per_input_positive(
             "torque_rate_limit", torque_rate_limit, self.nu, "N m / s")
-        self.initial_input: np.ndarray | None = None if initial_input is None else _frozen(check_vector("initial_input",
-                                                                                     initial_input, self.nu))
+        self.initial_input: np.ndarray | None = (
+            None if initial_input is None else _frozen(check_vector("initial_input", initial_input, self.nu)))
         self._queue: deque[np.ndarray] = deque(maxlen=self.delay_samples + 2)
         self._set_point: np.ndarray = np.zeros(self.nu)
         self._applied: np.ndarray = np.zeros(self.nu)
@@ -204,10 +204,10 @@ class Drive:
     @property
     def in_flight(self) -> tuple[np.ndarray, ...]:
         """Commands sent but not yet (fully) applied, oldest first (empty before the first command)."""
-        if not self._queue:
-            return ()
-        skip = 1 if self.delay_fraction == 0.0 else 0  # u_{k-n-1} is still applied in part with a fractional delay
-        return tuple(self._queue)[skip + 1:] if len(self._queue) > 1 else ()
+        # after sample k the queue holds u_{k-n-1} .. u_k; sample k + 1 applies u_{k+1-n} (a whole delay) or
+        # u_{k-n} and then u_{k+1-n} (a fractional one)
+        first = 2 if self.delay_fraction == 0.0 else 1
+        return tuple(self._queue)[first:]
 
     def reset(self) -> None:
         """Forget the commands in flight, the set point and the lag state (the next command starts afresh)."""

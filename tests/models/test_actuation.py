@@ -184,6 +184,10 @@ def test_fractional_delay_splits_the_sample_into_two_holds():
     # sample 0: before any command the initial input (zeros), then u_{-1} = zeros too
     np.testing.assert_array_equal(seen[0][1].end, [0.0, 0.0])
     np.testing.assert_allclose(seen[1][1].mean, 0.7 * u[0], rtol=1e-14)
+    # in flight after sample 2: u_1 (half applied: sample 3 still starts with it) and u_2
+    np.testing.assert_array_equal(np.array(drive.in_flight), np.array(u[1:]))
+    drive.reset()
+    assert drive.in_flight == ()
 
 
 # ---------------------------------------------------------------------------------------------------------------
