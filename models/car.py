@@ -43,6 +43,7 @@ import math
 from dataclasses import dataclass
 
 import casadi as ca
+import numpy as np
 
 from .lagrange import reduce_lagrangian
 from .robot import Robot, check_parameters, make_robot
@@ -214,7 +215,8 @@ def car_like(params: CarParams | None = None, max_steer: float = DEFAULT_MAX_STE
     params : CarParams, optional
         Car parameters (default: the small car of the module docstring).
     max_steer : float
-        Steering limit |delta| <= max_steer in rad (in (0, pi/2)); every MPC
+        Steering limit |delta| <= max_steer in rad (a real number in (0, pi/2), numpy scalars
+        included; booleans refused); every MPC
         enforces it (``state_lower`` / ``state_upper`` of the robot).
 
     Returns
@@ -224,8 +226,11 @@ def car_like(params: CarParams | None = None, max_steer: float = DEFAULT_MAX_STE
     params = CarParams() if params is None else params
     if not isinstance(params, CarParams):
         raise TypeError(f"params must be a CarParams; got {type(params).__name__}")
-    if isinstance(max_steer, bool) or not isinstance(max_steer, (int, float)) or not 0 < max_steer < math.pi / 2:
+    # Any real number (numpy's float32 and int64 too, as CarParams takes them), not a truth value.
+    real = isinstance(max_steer, (int, float, np.floating, np.integer)) and not isinstance(max_steer, bool)
+    if not real or not 0 < max_steer < math.pi / 2:
         raise ValueError(f"max_steer must be an angle in (0, pi/2) rad; got {max_steer!r}")
+    max_steer = float(max_steer)
     mech = car_mechanics(params)
     base = reduce_lagrangian(
         mech.q,
@@ -244,7 +249,7 @@ def car_like(params: CarParams | None = None, max_steer: float = DEFAULT_MAX_STE
     return make_robot(
         base, flatness=lambda D: car_flatness(D, wheelbase), flat_order=4, angle_indices=(2,),
         rotation_invariant=True, output_name="rear-axle midpoint", default_Q=DEFAULT_Q, default_R=DEFAULT_R,
-        default_torque_limit=DEFAULT_TORQUE_LIMIT, cls=CarLike, params=params, max_steer=float(max_steer),
+        default_torque_limit=DEFAULT_TORQUE_LIMIT, cls=CarLike, params=params, max_steer=max_steer,
         state_lower=steering_limits(-max_steer), state_upper=steering_limits(max_steer),
     )  # type: ignore[return-value]
 

@@ -27,6 +27,8 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
+from .validation import check_vector
+
 #: Order of the entries of :attr:`Reference.flat` (the path's tangent kinematics).
 FLAT_LABELS = ("x", "y", "phi", "v", "omega", "dv", "domega")
 
@@ -77,10 +79,20 @@ class Reference:
         """Flat quantities at ``times`` (shape (len, 7)) with the heading unwrapped.
 
         The heading is made continuous along time from t = 0 (where it lies in
-        (-pi, pi]), whatever the order or spacing of ``times``. Where the path's
-        speed is exactly zero (a cusp or a stop) the tangent is undefined: the
-        heading there is atan2(0, 0) = 0 plus the turns made so far, the turn
-        rate and its rate are NaN (:func:`models.sample_reference` refuses such
+        (-pi, pi]), whatever the order or spacing of ``times``: it is the wrapped
+        heading plus the turns made since t = 0. The work does not grow with t:
+        the turns are counted on a grid over one period (a periodic path whose
+        period is at most :data:`HEADING_SPAN`) or between the requested
+        instants (and t = 0) only, never over all of [0, t]. Two consecutive
+        instants more than :data:`HEADING_SPAN` s apart (of a path without such a
+        period) are not joined by a grid, whose size would grow with the gap:
+        across such a gap the heading takes the branch nearest (within pi) to
+        the heading before it, i.e. the turns made inside the gap are not
+        counted (the heading is right modulo 2 pi, and continuous across the
+        requested times on either side of the gap). Where the path's speed is
+        exactly zero (a cusp or a stop) the tangent is undefined: the heading
+        there is atan2(0, 0) = 0 plus the turns made so far, the turn rate and
+        its rate are NaN (:func:`models.sample_reference` refuses such
         instants), and the heading on either side is unaffected.
         """
         times = check_times("times", times)
@@ -89,26 +101,40 @@ class Reference:
         return flat
 
     def _continuous_heading(self, times: np.ndarray, wrapped: np.ndarray) -> np.ndarray:
-        """Heading continuous from t = 0: unwrapped along a grid fine enough that no step exceeds 0.5 rad.
+        """Heading continuous from t = 0: unwrapped along grids fine enough that no step exceeds 0.5 rad.
 
-        For a periodic path the grid covers one period only and the heading gains its winding
-        (2 pi times the number of turns per period) every period, so the cost does not grow with t.
+        For a periodic path (period <= HEADING_SPAN) the grid covers one period only and the heading
+        gains its winding (2 pi times the number of turns per period) every period. Otherwise the
+        grids join the sorted requested instants and t = 0 in blocks of at most HEADING_SPAN s; two
+        instants farther apart are joined by the nearest branch (see :meth:`sample`). Either way the
+        cost does not grow with t.
         """
-        if self.period is not None:
-            lo, hi = 0.0, float(self.period)
-        else:
-            lo, hi = min(0.0, float(times.min())), max(0.0, float(times.max()))
-        grid, unwrapped = self._unwrapped_grid(lo, hi)
-        if self.period is not None:
+        if self.period is not None and self.period <= HEADING_SPAN:
+            grid, unwrapped = self._unwrapped_grid(0.0, float(self.period))
             turns = np.round((unwrapped[-1] - unwrapped[0]) / (2 * np.pi))
             k = np.floor(times / self.period)
             guess = np.interp(times - k * self.period, grid, unwrapped) + 2 * np.pi * turns * k
-        else:
-            guess = np.interp(times, grid, unwrapped)
-        return wrapped + 2 * np.pi * np.round((guess - wrapped) / (2 * np.pi))
+            return _nearest_branch(wrapped, guess)
+        anchors, where = np.unique(np.append(times, 0.0), return_inverse=True)
+        zero = int(where[-1])
+        at_anchors = np.empty(anchors.size)
+        at_anchors[where[:-1]] = wrapped
+        if not np.any(times == 0.0):
+            at_anchors[zero] = _eval_rows(self.flat, np.zeros(1))[0, 2]
+        # Change of heading from each anchor to the next: the nearest branch (across a gap longer than
+        # HEADING_SPAN), or the turns counted on the grid of a block of anchors spanning HEADING_SPAN.
+        change = np.angle(np.exp(1j * np.diff(at_anchors)))
+        for first, last in _blocks(anchors, HEADING_SPAN):
+            grid, unwrapped = self._unwrapped_grid(float(anchors[first]), float(anchors[last]))
+            inside = slice(first, last + 1)
+            change[first:last] = np.diff(_nearest_branch(at_anchors[inside], np.interp(anchors[inside], grid,
+                                                                                      unwrapped)))
+        heading = np.concatenate([[0.0], np.cumsum(change)])
+        heading += at_anchors[zero] - heading[zero]  # in (-pi, pi] at t = 0
+        return _nearest_branch(at_anchors, heading)[where[:-1]]
 
     def _unwrapped_grid(self, lo: float, hi: float) -> tuple[np.ndarray, np.ndarray]:
-        """Grid on [lo, hi] and the heading unwrapped along it (equal to the wrapped one nearest t = 0).
+        """Grid on [lo, hi] and the heading unwrapped along it (equal to the wrapped one at lo).
 
         The grid has steps of _HEADING_STEP s; an interval across which the heading moves by
         _HEADING_JUMP rad or more is split in four, again and again, down to _HEADING_FINEST s. Only
@@ -128,9 +154,7 @@ class Reference:
             at = np.repeat(split + 1, 3)
             grid = np.insert(grid, at, inner)
             heading = np.insert(heading, at, _eval_rows(self.flat, inner)[:, 2])
-        unwrapped = np.concatenate([[0.0], np.cumsum(jumps)]) + heading[0]
-        i0 = int(np.argmin(np.abs(grid)))
-        return grid, unwrapped - (unwrapped[i0] - heading[i0])
+        return grid, np.concatenate([[0.0], np.cumsum(jumps)]) + heading[0]
 
 
 #: Heading unwrapping (:meth:`Reference.sample`): step of the grid in s, the largest heading change
@@ -138,6 +162,32 @@ class Reference:
 _HEADING_STEP = 0.01
 _HEADING_JUMP = 0.5
 _HEADING_FINEST = 1e-5
+#: Longest stretch of time in s that one unwrapping grid covers (100 000 steps of 0.01 s): the turns
+#: of a path are counted between requested instants at most this far apart (:meth:`Reference.sample`).
+HEADING_SPAN = 1000.0
+
+
+def _nearest_branch(wrapped: np.ndarray, guess: np.ndarray) -> np.ndarray:
+    """``wrapped`` plus the multiple of 2 pi that brings it nearest to ``guess``."""
+    return wrapped + 2 * np.pi * np.round((guess - wrapped) / (2 * np.pi))
+
+
+def _blocks(anchors: np.ndarray, span: float) -> list[tuple[int, int]]:
+    """Index ranges [first, last] of sorted ``anchors`` covering at most ``span`` each, sharing their ends.
+
+    Consecutive blocks share an anchor when the gap after a block is at most ``span``; a longer gap
+    is in no block. The blocks overlap only at their ends, so their grids cover at most
+    min(last - first anchor, (number of anchors - 1) x span) s together, however far from 0 they lie.
+    """
+    blocks, first = [], 0
+    while first < anchors.size - 1:
+        last = int(np.searchsorted(anchors, anchors[first] + span, side="right")) - 1
+        if last > first:
+            blocks.append((first, last))
+            first = last
+        else:
+            first += 1
+    return blocks
 
 
 def reference_from_expression(
@@ -253,8 +303,7 @@ def straight_line(
 ) -> Reference:
     """Straight line from ``start`` at constant ``speed`` (m/s) along ``heading`` (rad)."""
     x0, y0 = _point("start", start)
-    if not math.isfinite(heading):
-        raise ValueError(f"heading must be finite; got {heading!r}")
+    heading = _finite("heading", heading)
     vs = _positive("speed", speed)
     c, s = math.cos(heading), math.sin(heading)
     return reference_from_expression(
@@ -284,14 +333,26 @@ def check_times(name: str, times: ArrayLike) -> np.ndarray:
     return arr
 
 
+def _is_number(value: object) -> bool:
+    """True for a real number (int, float, numpy integer and floating scalars), False for booleans and the rest."""
+    return isinstance(value, (int, float, np.floating, np.integer)) and not isinstance(value, bool)
+
+
+def _finite(name: str, value: float) -> float:
+    if not _is_number(value) or not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number; got {value!r}")
+    return float(value)
+
+
 def _positive(name: str, value: float) -> float:
-    if not isinstance(value, (int, float, np.floating, np.integer)) or not math.isfinite(value) or value <= 0:
+    if not _is_number(value) or not math.isfinite(value) or value <= 0:
         raise ValueError(f"{name} must be a positive finite number; got {value!r}")
     return float(value)
 
 
 def _point(name: str, value: Sequence[float]) -> tuple[float, float]:
-    arr = np.asarray(value, dtype=float)
-    if arr.shape != (2,) or not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} must be two finite numbers (x, y); got {value!r}")
+    try:
+        arr = check_vector(name, value, 2)  # real numbers only: no booleans, no numeric strings
+    except ValueError as err:
+        raise ValueError(f"{name} must be two finite numbers (x, y); got {value!r}") from err
     return float(arr[0]), float(arr[1])
