@@ -6,7 +6,10 @@ import hashlib
 import os
 import platform
 import queue
+import shutil
+import stat
 import subprocess
+import tempfile
 import threading
 from pathlib import Path
 from typing import Any, Callable
@@ -100,11 +103,103 @@ class Deadline:
         return value
 
 
+class UnsafeCacheError(RuntimeError):
+    """The codegen cache folder, a parent of it or a file in it is not private to this user.
+
+    Raised by :func:`compile_function` (and :func:`private_cache_dir`, :func:`check_private`)
+    instead of loading or writing there: a library loaded from the cache runs its constructor in
+    this process, so the cache, like ssh's keys, must be something only this user can have written.
+    The message names the path and what is wrong. Remedies: remove the file (it is rebuilt), make
+    the folder private (``chmod 700``), or set ``WMR_MPC_CACHE`` to a folder of one's own.
+    """
+
+
 def cache_dir() -> Path:
-    """Folder for compiled code: $WMR_MPC_CACHE, else $XDG_CACHE_HOME/wmr-mpc, else ~/.cache/wmr-mpc."""
-    root = os.environ.get("WMR_MPC_CACHE") or os.path.join(
-        os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "wmr-mpc")
-    return Path(root)
+    """Folder for compiled code: $WMR_MPC_CACHE, else $XDG_CACHE_HOME/wmr-mpc, else ~/.cache/wmr-mpc.
+
+    A relative $XDG_CACHE_HOME is ignored (the XDG specification requires an absolute path), so the
+    cache is never the current directory by accident; without a home folder (``~`` does not expand)
+    an :class:`UnsafeCacheError` asks for $WMR_MPC_CACHE. The folder may not exist yet; it is
+    created and checked by :func:`private_cache_dir`.
+    """
+    root = os.environ.get("WMR_MPC_CACHE")
+    if root:
+        return Path(root)
+    xdg = os.environ.get("XDG_CACHE_HOME", "")
+    if os.path.isabs(xdg):
+        return Path(xdg, "wmr-mpc")
+    home = os.path.expanduser("~")
+    if not os.path.isabs(home):
+        raise UnsafeCacheError("no home folder to keep the codegen cache in (~ does not expand): set WMR_MPC_CACHE")
+    return Path(home, ".cache", "wmr-mpc")
+
+
+def check_private(path: str | os.PathLike[str], directory: bool = False, uid: int | None = None) -> os.stat_result:
+    """``os.lstat(path)`` when ``path`` is this user's own folder or regular file that nobody else can write.
+
+    Refused with an :class:`UnsafeCacheError` naming ``path``: a symbolic link (never followed), a
+    folder where a regular file is expected or the reverse, an owner other than ``uid`` (default:
+    ``os.geteuid()``, this process's user; root too trusts only its own files), or a mode that lets
+    the group or others write (``mode & 0o022``). A missing ``path`` raises FileNotFoundError.
+    """
+    uid = os.geteuid() if uid is None else uid
+    st = os.lstat(path)
+    kind = "folder" if directory else "regular file"
+    if stat.S_ISLNK(st.st_mode):
+        raise UnsafeCacheError(f"{path} is a symbolic link: the codegen cache takes only a {kind} of its own "
+                               "(remove the link; the cache is rebuilt)")
+    if not (stat.S_ISDIR(st.st_mode) if directory else stat.S_ISREG(st.st_mode)):
+        raise UnsafeCacheError(f"{path} is not a {kind}: the codegen cache cannot use it")
+    if st.st_uid != uid:
+        raise UnsafeCacheError(f"{path} is owned by uid {st.st_uid}, not by uid {uid} (this user): the codegen "
+                               "cache loads and writes only its own files (remove it, or set WMR_MPC_CACHE)")
+    if st.st_mode & 0o022:
+        raise UnsafeCacheError(f"{path} is writable by its group or others (mode {oct(stat.S_IMODE(st.st_mode))}): "
+                               "the codegen cache must be private to this user (chmod go-w, or set WMR_MPC_CACHE)")
+    return st
+
+
+def private_cache_dir() -> Path:
+    """:func:`cache_dir` with symbolic links resolved, created 0700 (missing parents too), and checked.
+
+    The folder must pass :func:`check_private`; each of its parents must be a folder owned by root
+    or this user that the group and others cannot write, unless it has the sticky bit (as /tmp:
+    there nobody else can rename or remove what is this user's). Otherwise another user could
+    replace the folder or a file in it; an :class:`UnsafeCacheError` names the path.
+    """
+    folder = Path(os.path.realpath(cache_dir()))
+    missing = []
+    path = folder
+    while not os.path.lexists(path):
+        missing.append(path)
+        path = path.parent
+    for path in reversed(missing):
+        try:
+            os.mkdir(path, 0o700)
+        except FileExistsError:  # made meanwhile (by another build, or by someone else: checked below)
+            pass
+    uid = os.geteuid()
+    for parent in folder.parents:
+        st = os.lstat(parent)
+        mode = stat.S_IMODE(st.st_mode)
+        if not stat.S_ISDIR(st.st_mode):
+            raise UnsafeCacheError(f"{parent} (a parent of the cache folder {folder}) is not a folder")
+        if st.st_uid not in (0, uid):
+            raise UnsafeCacheError(f"{parent} (a parent of the cache folder {folder}) is owned by uid {st.st_uid}, "
+                                   f"neither root nor this user (uid {uid}): they could replace the cache folder; "
+                                   "set WMR_MPC_CACHE to a folder of your own")
+        if mode & 0o022 and not mode & stat.S_ISVTX:
+            raise UnsafeCacheError(f"{parent} (a parent of the cache folder {folder}) is writable by its group or "
+                                   f"others without the sticky bit (mode {oct(mode)}): they could replace the cache "
+                                   "folder; set WMR_MPC_CACHE to a folder of your own")
+    check_private(folder, directory=True, uid=uid)
+    return folder
+
+
+def library_path(f: ca.Function, flags: tuple[str, ...] = ("-O2",)) -> Path:
+    """Where :func:`compile_function` keeps the library of ``f`` built with ``flags`` (it may not exist yet)."""
+    key = hashlib.sha256((f.serialize() + " ".join(flags) + platform.machine()).encode()).hexdigest()[:16]
+    return cache_dir() / f"{f.name()}_{key}.so"
 
 
 def compile_function(f: ca.Function, flags: tuple[str, ...] = ("-O2",)) -> ca.Function:
@@ -118,18 +213,39 @@ def compile_function(f: ca.Function, flags: tuple[str, ...] = ("-O2",)) -> ca.Fu
     file; a SHA-256 of the built library is kept beside it and checked before
     every load, so a damaged (truncated, emptied, overwritten) library is
     rebuilt instead of crashing the process.
+
+    A library loaded runs code in this process, so the cache holds only what
+    this user wrote: the folder is :func:`private_cache_dir` (0700, nobody
+    else can write it or replace it), and the library, its checksum and its C
+    source, where present, must pass :func:`check_private` (no symbolic link
+    is followed, no file of another user or writable by others is loaded or
+    overwritten). The build runs in a fresh private folder inside the cache;
+    the checksum is written through an exclusive, no-follow file of mode
+    0600, and the results are renamed into place (the library 0700, the
+    source and checksum 0600).
+
+    Raises
+    ------
+    UnsafeCacheError
+        (a RuntimeError) when the folder, a parent of it or one of those files
+        is not private to this user; the message names the path.
+    RuntimeError
+        When no working C compiler (gcc) builds the code.
     """
-    key = hashlib.sha256((f.serialize() + " ".join(flags) + platform.machine()).encode()).hexdigest()[:16]
-    folder = cache_dir()
-    folder.mkdir(parents=True, exist_ok=True)
-    name = f"{f.name()}_{key}"
-    lib, digest = folder / f"{name}.so", folder / f"{name}.so.sha256"
+    folder = private_cache_dir()
+    name = library_path(f, flags).stem
+    lib, digest, source = folder / f"{name}.so", folder / f"{name}.so.sha256", folder / f"{name}.c"
+    for path in (lib, digest, source):
+        try:
+            check_private(path)
+        except FileNotFoundError:
+            pass
     if not _intact(lib, digest):
-        _build(f, folder, name, lib, digest, flags)
+        _build(f, folder, name, flags)
     try:
         return ca.external(f.name(), str(lib))
     except RuntimeError:  # intact but not loadable (another libc, ...): build it here once more
-        _build(f, folder, name, lib, digest, flags)
+        _build(f, folder, name, flags)
         return ca.external(f.name(), str(lib))
 
 
@@ -145,20 +261,36 @@ def _intact(lib: Path, digest: Path) -> bool:
         return False
 
 
-def _build(f: ca.Function, folder: Path, name: str, lib: Path, digest: Path, flags: tuple[str, ...]) -> None:
-    """Generate, compile under temporary names, then rename the library and its checksum into place."""
-    gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-    gen.add(f)
-    tmp = gen.generate(str(folder) + os.sep)
-    tmp_lib = folder / f"{name}.{os.getpid()}.so"
+def _write_new(path: Path, data: bytes) -> None:
+    """Write ``data`` to a new file of mode 0600: never an existing file, never through a symbolic link."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC, 0o600)
+    with os.fdopen(fd, "wb") as out:
+        out.write(data)
+
+
+def _build(f: ca.Function, folder: Path, name: str, flags: tuple[str, ...]) -> None:
+    """Generate and compile in a fresh private folder, then rename the source, library and checksum into place."""
+    # 0700 under a new name, so nothing can be planted in it (and a name without ``name``: CasADi refuses a
+    # prefix that contains the file's name)
+    work = Path(tempfile.mkdtemp(prefix=".build-", dir=folder))
     try:
-        subprocess.run(["gcc", *flags, "-fPIC", "-shared", str(tmp), "-o", str(tmp_lib), "-lm"],
-                       check=True, capture_output=True)
-    except (OSError, subprocess.CalledProcessError) as err:
-        detail = getattr(err, "stderr", b"") or b""
-        raise RuntimeError(f"codegen=True needs a working C compiler (gcc) to build {tmp}: {err} "
-                           f"{detail.decode(errors='replace')[:500]}") from err
-    tmp_digest = folder / f"{name}.{os.getpid()}.sha256"
-    tmp_digest.write_text(_sha256(tmp_lib) + "\n")
-    os.replace(tmp_lib, lib)
-    os.replace(tmp_digest, digest)
+        gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+        gen.add(f)
+        tmp_source = Path(gen.generate(str(work) + os.sep))
+        tmp_lib = work / f"{name}.so"
+        try:
+            subprocess.run(["gcc", *flags, "-fPIC", "-shared", str(tmp_source), "-o", str(tmp_lib), "-lm"],
+                           check=True, capture_output=True)
+        except (OSError, subprocess.CalledProcessError) as err:
+            detail = getattr(err, "stderr", b"") or b""
+            raise RuntimeError(f"codegen=True needs a working C compiler (gcc) to build {folder / (name + '.c')}: "
+                               f"{err} {detail.decode(errors='replace')[:500]}") from err
+        os.chmod(tmp_source, 0o600)
+        os.chmod(tmp_lib, 0o700)
+        tmp_digest = work / f"{name}.so.sha256"
+        _write_new(tmp_digest, (_sha256(tmp_lib) + "\n").encode())
+        os.replace(tmp_source, folder / f"{name}.c")
+        os.replace(tmp_lib, folder / f"{name}.so")
+        os.replace(tmp_digest, folder / f"{name}.so.sha256")
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
