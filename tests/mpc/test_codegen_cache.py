@@ -230,3 +230,16 @@ def test_check_private_reports_what_is_wrong(tmp_path):
         casadi_tools.check_private(folder)
     with pytest.raises(FileNotFoundError):
         casadi_tools.check_private(folder / "missing")
+
+
+def test_the_cache_is_never_a_relative_folder_by_accident(tmp_path, monkeypatch):
+    """A relative $XDG_CACHE_HOME is ignored (the XDG specification requires an absolute path): it would put
+    the cache, code that this process loads, in whatever the current directory is."""
+    monkeypatch.delenv("WMR_MPC_CACHE", raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.setenv("XDG_CACHE_HOME", "relative/cache")
+    assert casadi_tools.cache_dir() == tmp_path / ".cache" / "wmr-mpc"
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert casadi_tools.cache_dir() == tmp_path / "xdg" / "wmr-mpc"
+    monkeypatch.setenv("WMR_MPC_CACHE", str(tmp_path / "mine"))
+    assert casadi_tools.cache_dir() == tmp_path / "mine"
