@@ -4,7 +4,8 @@ integrators.
 ``models`` imports casadi and numpy only, never a solver.
 """
 
-from .angles import wrap_angle
+from .actuation import DELAY_TOLERANCE, AppliedTorque, Drive, DriveSegment, lag_response
+from .angles import wrap_angle, wrap_rows
 from .car import CarLike, CarParams, car_like
 from .diffdrive import COORDINATES, DiffDrive, DiffDriveParams, diff_drive, diff_drive_flatness
 from .feedforward import (
@@ -29,27 +30,45 @@ from .reference import (
     tangent_kinematics,
 )
 from .robot import ControlledModel, Robot, make_robot
-from .sensors import CombinedSensor, FullStateSensor, Measurement, PoseSensor, Sensor, WheelEncoders, combine
+from .sensors import (
+    ARRIVAL_TOLERANCE,
+    CombinedSensor,
+    FullStateSensor,
+    Measurement,
+    MeasurementQueue,
+    PoseSensor,
+    Reading,
+    Sensor,
+    WheelEncoders,
+    combine,
+)
 from .validation import check_vector
 
 __all__ = [
+    "ARRIVAL_TOLERANCE",
     "COORDINATES",
-    "CarLike",
-    "CarParams",
-    "CombinedSensor",
-    "ControlledModel",
+    "DELAY_TOLERANCE",
     "FEEDFORWARD_MODES",
-    "FullStateSensor",
     "FLAT_LABELS",
     "METHODS",
     "PLANT_METHODS",
     "REFERENCES",
     "ZOH_RULES",
+    "AppliedTorque",
+    "CarLike",
+    "CarParams",
+    "CombinedSensor",
+    "ControlledModel",
     "DiffDrive",
     "DiffDriveParams",
+    "Drive",
+    "DriveSegment",
+    "FullStateSensor",
     "Measurement",
+    "MeasurementQueue",
     "Plant",
     "PoseSensor",
+    "Reading",
     "ReducedModel",
     "Reference",
     "ReferenceSamples",
@@ -65,6 +84,7 @@ __all__ = [
     "discrete_map",
     "feedforward_function",
     "figure_eight",
+    "lag_response",
     "lemniscate_bernoulli",
     "make_robot",
     "null_space_from_constraints",
@@ -75,5 +95,6 @@ __all__ = [
     "straight_line",
     "tangent_kinematics",
     "wrap_angle",
+    "wrap_rows",
     "zoh_feedforward",
 ]

@@ -11,7 +11,7 @@ skeleton, the solver backends, option tables) is :mod:`mpc.backends`.
 from .config import MPCConfig
 from .constraints import CircleObstacle, HalfPlane, PathConstraint, WheelSpeedLimit
 from .contract import Controller, Estimate, Estimator, Status, StepResult
-from .errors import OptionTypeError, SolverFailure, SolverTimeout
+from .errors import OptionTypeError, SolverFailure, SolverTimeout, UnsafeCacheError
 from .estimation import ExtendedKalmanFilter, MovingHorizonEstimator, NoiseSettings, default_noise
 from .linear import OSQP_OPTIONS, LinearMPC
 from .nonlinear import SOLVER_OPTIONS, SOLVERS, NonlinearMPC
@@ -45,6 +45,7 @@ __all__ = [
     "Status",
     "StepResult",
     "TrackingProblem",
+    "UnsafeCacheError",
     "WheelSpeedLimit",
     "default_noise",
     "make_controller",

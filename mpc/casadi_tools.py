@@ -18,7 +18,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .errors import SolverTimeout
+from .errors import SolverTimeout, UnsafeCacheError
 
 
 class Buffered:
@@ -99,17 +99,6 @@ class Deadline:
         if not ok:
             raise value
         return value
-
-
-class UnsafeCacheError(RuntimeError):
-    """The codegen cache folder, a parent of it or a file in it is not private to this user.
-
-    Raised by :func:`compile_function` (and :func:`private_cache_dir`, :func:`check_private`)
-    instead of loading or writing there: a library loaded from the cache runs its constructor in
-    this process, so the cache, like ssh's keys, must be something only this user can have written.
-    The message names the path and what is wrong. Remedies: remove the file (it is rebuilt), make
-    the folder private (``chmod 700``), or set ``WMR_MPC_CACHE`` to a folder of one's own.
-    """
 
 
 def cache_dir() -> Path:
