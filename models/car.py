@@ -25,7 +25,7 @@ the flatness map needs p to its fourth derivative.
 Defaults (a small car at the scale of the Example 2.11 robot): m = 0.75 kg,
 J = 0.001 kg m^2, Js = 1e-5 kg m^2, wheelbase 0.05 m, b = 0.025 m,
 r = 0.024 m, steering damping 1e-4 N m s, steering limit |delta| <= 0.6 rad.
-Measured on the book's figure-eight (``models.figure_eight()``, one lap of
+On the book's figure-eight (``models.figure_eight()``, one lap of
 30 s; torques held over samples of 0.033 s, midpoint rule, as for the diff drive):
 
 - peak |delta| = 0.539 rad (the tightest radius is 8.35 cm, a little before

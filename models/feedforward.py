@@ -120,10 +120,9 @@ def zoh_feedforward(
     rule : {"midpoint", "average", "start"}
         The continuous-time torque at t + dt/2 (default), its mean over the
         interval (4-point Gauss-Legendre), or its value at t (what Listing 2.3
-        does; first-order accurate only). Measured on the figure-eight with
-        dt = 0.033 s, open loop on the CVODES plant over 30 s, the maximum
-        position error is 7.5e-5 m with the midpoint rule, 2.7e-4 m with the
-        average and 1.0e-2 m with the torque sampled at t.
+        does; first-order accurate only). The midpoint rule is second-order
+        accurate in dt and the most accurate of the three on the figure-eight
+        (open loop on the accurate plant; the README's open-loop section).
     """
     _check(model, reference, mode)
     if rule not in ZOH_RULES:

@@ -254,9 +254,9 @@ def reduce_lagrangian(
         For each of M~, E~ and the velocity and position parts of V~, detect
         the coordinates it does not depend on (numerically, at random points)
         and set them to zero in that expression only, which folds terms like
-        cos^2 + sin^2 into constants (2.5x cheaper for the differential drive;
-        on an incline, where gravity makes V~ depend on the heading, 113 -> 49
-        instructions instead of none saved). Each simplified expression is
+        cos^2 + sin^2 into constants (several times cheaper to evaluate for
+        the differential drive, and on an incline too, where gravity makes V~
+        depend on the heading). Each simplified expression is
         checked against its original at other random points (the original is
         kept if they differ); the coordinates folded out of all of M~, V~, E~
         are reported in ``ignorable_coordinates``.

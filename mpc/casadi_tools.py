@@ -62,8 +62,8 @@ class Deadline:
     does not return in time raises :class:`SolverTimeout`; its thread is
     abandoned (a C loop cannot be interrupted: it keeps one core busy until
     the process ends) and the next call gets a fresh worker. The caller must
-    not reuse what the abandoned call holds (rebuild the solver). Cost: about
-    6 us a call (median; 25 us p95) on the 2-core test machine.
+    not reuse what the abandoned call holds (rebuild the solver). Cost: a
+    thread hand-over per call.
     """
 
     def __init__(self) -> None:

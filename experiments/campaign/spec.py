@@ -128,9 +128,9 @@ def _runner_takes(name: str) -> bool:
     return name in inspect.signature(run_closed_loop).parameters
 
 
-#: The plant chosen for campaigns by measurement (``python -m experiments.bench.campaign --parts plants``):
-#: RK4 with 8 substeps per sample costs 47 us a sample against CVODES's 158 us at 1e-12 (3.4x less) and
-#: moves no resolved tracking metric of the built-in scenarios by more than 8.4e-5 of its value.
+#: The plant chosen for campaigns (``python -m experiments.bench.campaign --parts plants`` measures it):
+#: RK4 with 8 substeps per sample is several times cheaper than CVODES at 1e-12 and moves no resolved
+#: tracking metric of the built-in scenarios by more than 1e-4 of its value (the README's campaign section).
 MEASURED_CAMPAIGN_PLANT = ("rk4", 8)
 
 

@@ -22,7 +22,7 @@ import experiments.compare as compare
 from experiments.cli.commands import MAX_SAMPLES_PER_RUN, main
 from experiments.compare import INCOMPLETE_MARKER, MANIFEST
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 QUICK = ["--scenarios", "offset", "--controllers", "lmpc", "--duration", "0.5"]
 #: A run that writes every kind of file but builds no MPC (building one takes seconds).
 OPEN_LOOP = ["--scenarios", "offset", "--controllers", "open_loop", "--duration", "0.5"]

@@ -28,20 +28,20 @@ LIBRARY_OPTIONS = {
     ("fatrop", "warm_start"): "test_warm_start_reaches_ipopt_and_fatrop",
     ("rti", "qp_solver"): "test_qp_solver_is_the_conic_plugin",
     ("rti", "bounded_qp"): "test_the_qp_iteration_cap_acts_on_every_qp_solver",
-    ("rti", "codegen"): "tests/test_nonlinear.py::test_codegen_matches_interpreted",
-    ("rti", "active_set_iter"): "tests/test_active_set.py::test_an_active_set_that_does_not_settle_goes_to_the_"
+    ("rti", "codegen"): "tests/mpc/test_nonlinear.py::test_codegen_matches_interpreted",
+    ("rti", "active_set_iter"): "tests/mpc/test_rti_active_set.py::test_an_active_set_that_does_not_settle_goes_to_the_"
                                 "bounded_qp",
-    ("fatrop", "max_wall_time"): "tests/test_reliability.py::test_fatrop_cannot_hang_a_step",
-    ("fatrop", "deadline"): "tests/test_reliability.py::test_fatrop_cannot_hang_a_step",
-    ("rti", "reinit_distance"): "tests/test_reliability.py::test_the_rti_comes_back_from_seven_metres",
-    ("rti", "reuse_jacobians"): "tests/test_jacobian_reuse.py::test_the_shifted_steps_track_as_the_fresh_ones",
-    ("rti", "reuse_drift"): "tests/test_jacobian_reuse.py::test_a_plan_that_moved_more_than_reuse_drift_"
+    ("fatrop", "max_wall_time"): "tests/mpc/test_faults.py::test_fatrop_cannot_hang_a_step",
+    ("fatrop", "deadline"): "tests/mpc/test_faults.py::test_fatrop_cannot_hang_a_step",
+    ("rti", "reinit_distance"): "tests/mpc/test_faults.py::test_the_rti_comes_back_from_seven_metres",
+    ("rti", "reuse_jacobians"): "tests/mpc/test_rti_shifted_step.py::test_the_shifted_steps_track_as_the_fresh_ones",
+    ("rti", "reuse_drift"): "tests/mpc/test_rti_shifted_step.py::test_a_plan_that_moved_more_than_reuse_drift_"
                             "evaluates_everything",
-    ("lmpc", "max_linearisation_error"): "tests/test_reliability.py::test_the_lmpc_flags_a_state_that_has_left_"
+    ("lmpc", "max_linearisation_error"): "tests/mpc/test_faults.py::test_the_lmpc_flags_a_state_that_has_left_"
                                          "its_linearisation",
-    ("lmpc", "max_state_error"): "tests/test_reliability.py::test_the_lmpc_flags_a_state_that_has_left_"
+    ("lmpc", "max_state_error"): "tests/mpc/test_faults.py::test_the_lmpc_flags_a_state_that_has_left_"
                                  "its_linearisation",
-    ("lmpc", "far_linearisation"): "tests/test_lmpc_far.py::test_the_lmpc_comes_back_from_seven_metres",
+    ("lmpc", "far_linearisation"): "tests/mpc/test_linear_rollout.py::test_the_lmpc_comes_back_from_seven_metres",
 }
 
 

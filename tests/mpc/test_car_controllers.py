@@ -1,6 +1,6 @@
 """The controller layer on a robot other than the differential drive: the car (nx = 6), every controller.
 
-The car is built by ``reduce_lagrangian`` (tests/test_car.py checks it against an
+The car is built by ``reduce_lagrangian`` (tests/models/test_car.py checks it against an
 independent derivation); here it goes through TrackingProblem, every NMPC
 backend, the LMPC, the open loop and the closed-loop runner.
 """

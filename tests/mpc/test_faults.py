@@ -87,7 +87,7 @@ def test_fatrop_cannot_hang_a_step():
 def test_the_lmpc_flags_a_state_that_has_left_its_linearisation():
     """A reference five times faster than the robot can follow: the LMPC said SOLVED on 300 of 300 steps while
     the robot ended 12 m off, and called a torque excess of 600 times the bound round-off. (Linearised along the
-    reference there, as here; by default such steps are linearised along the plan's rollout: tests/test_lmpc_far.py.)
+    reference there, as here; by default such steps are linearised along the plan's rollout: tests/mpc/test_linear_rollout.py.)
     """
     from experiments.runner import run_closed_loop
     from models import figure_eight
