@@ -1,5 +1,5 @@
 """Physics: constrained Lagrangian models, the robot interface, the differential drive and the car, references,
-integrators.
+geometric paths and their time-optimal timing, integrators.
 
 ``models`` imports casadi and numpy only, never a solver.
 """
@@ -17,6 +17,7 @@ from .feedforward import (
 )
 from .integrate import METHODS, PLANT_METHODS, Plant, discrete_map, simulate_continuous
 from .lagrange import ReducedModel, null_space_from_constraints, reduce_lagrangian
+from .path import BUILTIN_PATHS, Path, builtin_path, path_from_curve, path_from_waypoints
 from .reference import (
     FLAT_LABELS,
     REFERENCES,
@@ -30,9 +31,20 @@ from .reference import (
 )
 from .robot import ControlledModel, Robot, make_robot
 from .sensors import CombinedSensor, FullStateSensor, Measurement, PoseSensor, Sensor, WheelEncoders, combine
+from .timing import (
+    PathReference,
+    SpeedProfile,
+    TimingReport,
+    TorqueCoefficients,
+    check_drivable,
+    optimal_speed_profile,
+    time_optimal,
+    torque_coefficients,
+)
 from .validation import check_vector
 
 __all__ = [
+    "BUILTIN_PATHS",
     "COORDINATES",
     "CarLike",
     "CarParams",
@@ -48,6 +60,8 @@ __all__ = [
     "DiffDrive",
     "DiffDriveParams",
     "Measurement",
+    "Path",
+    "PathReference",
     "Plant",
     "PoseSensor",
     "ReducedModel",
@@ -55,8 +69,13 @@ __all__ = [
     "ReferenceSamples",
     "Robot",
     "Sensor",
+    "SpeedProfile",
+    "TimingReport",
+    "TorqueCoefficients",
     "WheelEncoders",
+    "builtin_path",
     "car_like",
+    "check_drivable",
     "check_vector",
     "circle",
     "combine",
@@ -68,12 +87,17 @@ __all__ = [
     "lemniscate_bernoulli",
     "make_robot",
     "null_space_from_constraints",
+    "optimal_speed_profile",
+    "path_from_curve",
+    "path_from_waypoints",
     "reduce_lagrangian",
     "reference_from_expression",
     "sample_reference",
     "simulate_continuous",
     "straight_line",
     "tangent_kinematics",
+    "time_optimal",
+    "torque_coefficients",
     "wrap_angle",
     "zoh_feedforward",
 ]
