@@ -291,9 +291,14 @@ def _pieces(pts: np.ndarray, closed: bool, radius: float, tol: float) -> list[_P
         k = (j + 1) % m
         need = tangent[j] + tangent[k]
         if need > lengths[j] + tol:
-            raise ValueError(f"the rounded corners at points[{j}] = {_fmt(pts[j])} and points[{k}] = "
-                             f"{_fmt(pts[k])} need {need:.4g} m of the {lengths[j]:.4g} m between them "
-                             f"(smoothing={radius:g} m): use a smaller smoothing or waypoints further apart")
+            if tangent[j] > 0 and tangent[k] > 0:
+                what = (f"the rounded corners at points[{j}] = {_fmt(pts[j])} and points[{k}] = {_fmt(pts[k])} "
+                        f"need {need:.4g} m of the {lengths[j]:.4g} m between them")
+            else:
+                c, other = (j, k) if tangent[j] > 0 else (k, j)
+                what = (f"the rounded corner at points[{c}] = {_fmt(pts[c])} needs {need:.4g} m of the "
+                        f"{lengths[j]:.4g} m to points[{other}] = {_fmt(pts[other])}")
+            raise ValueError(f"{what} (smoothing={radius:g} m): use a smaller smoothing or waypoints further apart")
         straight[j] = max(lengths[j] - need, 0.0)
     pieces: list[_Piece] = []
     s = 0.0

@@ -38,16 +38,20 @@ of the result minus that of the raw optimum (:class:`TimingReport`): for a
 rest-to-rest path at least tau (the convolution spreads the start and the
 stop over tau / 2 each).
 
-**At rest.** The flatness maps divide by the speed, so at rest (and, in
-floating point, near it: the car's map loses every digit below about
-1e-4 m/s) the heading and the torques are undefined. A
+**At rest.** The flatness maps divide by the speed, so at rest the heading
+and the torques are undefined, and near rest they lose precision in
+floating point (for the car on a curved start the steering torque's
+rounding error reaches the size of its limit below about 1e-5 m/s). A
 :class:`PathReference` therefore feeds the flatness map the path's
-derivatives with the speed s' floored at ``rest_speed`` (smoothly, below
-it; exactly s' above): at rest it reports speed rest_speed / 2 along the
-path's tangent, turn rate (rest_speed / 2) k and the torques of that
-creep, while its position stays put. Its ``derivatives`` are then not the
-exact time derivatives of ``position`` where the speed is below
-``rest_speed`` (a few milliseconds at each end of an open path).
+derivatives with the speed s' floored: s' itself from 2 ``rest_speed`` up,
+``rest_speed`` at rest, a C^3 blend between. At rest it reports the speed
+``rest_speed`` along the path's tangent, turn rate ``rest_speed`` k and the
+torques of that creep, while its position stays put; where s' < 2
+``rest_speed`` (a few tens of milliseconds at each end of an open path) its
+``derivatives`` are not the exact time derivatives of ``position``. A plant
+started open-loop from the reference state at t = 0 therefore drifts
+ahead at ``rest_speed`` (start it at rest instead); a controller sees a
+speed error of ``rest_speed``.
 """
 
 from __future__ import annotations
@@ -69,8 +73,8 @@ from .robot import Robot, check_controlled, torque_limits
 CHECK_STEP = 1e-3
 #: Default width in s of the smoothing kernel.
 DEFAULT_SMOOTHING_TIME = 0.1
-#: Default speed floor in m/s fed to the flatness map at rest.
-DEFAULT_REST_SPEED = 1e-3
+#: Default speed in m/s fed to the flatness map at rest (see the module docstring).
+DEFAULT_REST_SPEED = 1e-4
 #: Default grid step in m of the discretised problem.
 DEFAULT_GRID_STEP = 0.005
 
@@ -80,9 +84,10 @@ _KAPPA1 = _KAPPA.integ(lbnd=-1)
 _KAPPA2 = _KAPPA1.integ(lbnd=-1)
 _KAPPA3 = _KAPPA2.integ(lbnd=-1)
 # The time law's spline: knot intervals per kernel width, and coefficients held at each end of an
-# open path's law (all derivatives to the 6th vanish there: the law joins the rest C^6).
-_KNOTS_PER_KERNEL = 8
-_HELD = 7
+# open path's law (its derivatives to the 4th vanish there: the law joins the rest C^4, which the
+# car's flatness map needs; holding more makes the fit ring near the ends).
+_KNOTS_PER_KERNEL = 16
+_HELD = 5
 # sqrt(b + eps^2) stands for sqrt(b) in the damping term (finite derivatives at rest), m/s.
 _SQRT_EPS = 1e-4
 _MAX_PASSES = 8
@@ -198,8 +203,8 @@ class PathReference(Reference):
     """A :class:`models.Reference` that drives a :class:`models.Path` with a time law s(t).
 
     ``position(t) = path.position(s(t))``; :meth:`derivatives` gives the
-    path's derivatives by the chain rule with s' floored at ``rest_speed``
-    (see the module docstring), so that the flatness map stays finite at rest.
+    path's derivatives by the chain rule with s' floored (``rest_speed`` at
+    rest; see the module docstring), so that the flatness map stays finite at rest.
 
     Attributes (besides those of Reference)
     ----------
@@ -207,7 +212,7 @@ class PathReference(Reference):
     time_law : casadi.Function
         ``t -> s(t)``.
     rest_speed : float
-        Speed floor in m/s of the flatness map's input.
+        Speed in m/s the flatness map sees at rest.
     report : TimingReport or None
         How the time law was found (None for a re-timed copy).
     """
@@ -218,7 +223,7 @@ class PathReference(Reference):
     report: TimingReport | None = field(default=None, compare=False)
 
     def derivatives(self, order: int) -> ca.Function:
-        """``t -> D = [p, p', ..., p^(order)]`` (2 x (order + 1)) by the chain rule, s' floored at rest_speed."""
+        """``t -> D = [p, p', ..., p^(order)]`` (2 x (order + 1)) by the chain rule, s' floored (floored_speed)."""
         if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or order < 0:
             raise ValueError(f"order must be a non-negative integer; got {order!r}")
         t = ca.SX.sym("t")
@@ -239,11 +244,13 @@ class PathReference(Reference):
                               period=None if self.period is None else self.period / float(factor))
 
 
-def floored_speed(speed: ca.SX, floor: float) -> ca.SX:
-    """``speed`` where it is at least ``floor``, else floor g(speed / floor): g(0) = 1/2, C^3 at ``floor``.
+def floored_speed(speed: ca.SX, rest_speed: float) -> ca.SX:
+    """``speed`` from 2 ``rest_speed`` up; below, 2 rest_speed g(speed / (2 rest_speed)), ``rest_speed`` at 0.
 
-    g(u) = u + (1 - u)^4 (1/2 + u): g(1) = 1, g'(1) = 1, g''(1) = g'''(1) = 0, g'(0) = 0, g > 0.
+    g(u) = u + (1 - u)^4 (1/2 + u): g(0) = 1/2, g'(0) = 0, g(1) = 1, g'(1) = 1, and the second and
+    third derivatives of g vanish at 1 (C^3 at the join); g > 0.
     """
+    floor = 2 * rest_speed
     u = ca.fmax(speed / floor, 0.0)
     return ca.if_else(speed >= floor, speed, floor * (u + (1 - u) ** 4 * (0.5 + u)))
 
@@ -661,7 +668,7 @@ def time_optimal(path: Path, robot: Robot, torque_limit: float | ArrayLike | Non
     smoothing_time : float
         Width in s of the smoothing kernel (see the module docstring).
     rest_speed : float
-        Speed floor in m/s of the flatness map's input (see the module docstring).
+        Speed in m/s the flatness map sees at rest (see the module docstring).
     check_step : float
         The torques, wheel speeds and speed of the result are checked at this step in s.
     name : str, optional
@@ -709,16 +716,16 @@ def time_optimal(path: Path, robot: Robot, torque_limit: float | ArrayLike | Non
         torque, wheel, speed = _peaks(robot, reference, duration, limits, check_step)
         speed_ratio = speed / limits.speed
         over = max(float(torque.max()), wheel or 0.0, speed_ratio)
-        if over <= 1.0:
+        if over <= 1.0 + 1e-9:
             break
         if passes == _MAX_PASSES:
             raise RuntimeError(f"time_optimal: the smoothed reference of path {path.name!r} still exceeds a limit by "
                                f"{over - 1:.3g} (relative) after {_MAX_PASSES} passes; try a smaller smoothing_time")
-        # Scale down each exceeded limit by its overshoot (and 0.2 % more) and solve again.
-        torque_scale = torque_scale * np.where(torque > 1.0, 0.998 / np.maximum(torque, 1e-300), 1.0)
+        # Scale down each exceeded limit by its overshoot (and 2e-5 more: the time law's fit) and solve again.
+        torque_scale = torque_scale * np.where(torque > 1.0, (1 - 2e-5) / np.maximum(torque, 1e-300), 1.0)
         motion = max(wheel or 0.0, speed_ratio)
         if motion > 1.0:
-            speed_scale *= 0.998 / motion
+            speed_scale *= (1 - 2e-5) / motion
     report = TimingReport(optimal_duration=optimal, duration=duration, smoothing_cost=duration - optimal,
                           torque_scale=torque_scale, speed_scale=speed_scale, passes=passes,
                           peak_torque_ratio=torque, peak_wheel_speed_ratio=wheel, peak_speed=speed,
