@@ -40,8 +40,9 @@ stop over tau / 2 each).
 
 **At rest.** The flatness maps divide by the speed, so at rest the heading
 and the torques are undefined, and near rest they lose precision in
-floating point (for the car on a curved start the steering torque's
-rounding error reaches the size of its limit below about 1e-5 m/s). A
+floating point (for the car starting on a curve the steering torque's
+rounding error grows as the speed falls: 8 % of its default limit at
+1e-5 m/s, 1e-4 of it at 1e-4 m/s, the default ``rest_speed``). A
 :class:`PathReference` therefore feeds the flatness map the path's
 derivatives with the speed s' floored: s' itself from 2 ``rest_speed`` up,
 ``rest_speed`` at rest, a C^3 blend between. At rest it reports the speed
