@@ -1,5 +1,5 @@
 """Physics: constrained Lagrangian models, the robot interface, the differential drive and the car, references,
-integrators.
+geometric paths and their time-optimal timing, integrators, the plant's drive, sensors.
 
 ``models`` imports casadi and numpy only, never a solver.
 """
@@ -29,6 +29,7 @@ from .reference import (
     straight_line,
     tangent_kinematics,
 )
+from .path import BUILTIN_PATHS, Path, builtin_path, path_from_curve, path_from_waypoints
 from .robot import ControlledModel, Robot, make_robot
 from .sensors import (
     ARRIVAL_TOLERANCE,
@@ -42,10 +43,21 @@ from .sensors import (
     WheelEncoders,
     combine,
 )
+from .timing import (
+    PathReference,
+    SpeedProfile,
+    TimingReport,
+    TorqueCoefficients,
+    check_drivable,
+    optimal_speed_profile,
+    time_optimal,
+    torque_coefficients,
+)
 from .validation import check_vector
 
 __all__ = [
     "ARRIVAL_TOLERANCE",
+    "BUILTIN_PATHS",
     "COORDINATES",
     "DELAY_TOLERANCE",
     "FEEDFORWARD_MODES",
@@ -66,6 +78,8 @@ __all__ = [
     "FullStateSensor",
     "Measurement",
     "MeasurementQueue",
+    "Path",
+    "PathReference",
     "Plant",
     "PoseSensor",
     "Reading",
@@ -74,8 +88,13 @@ __all__ = [
     "ReferenceSamples",
     "Robot",
     "Sensor",
+    "SpeedProfile",
+    "TimingReport",
+    "TorqueCoefficients",
     "WheelEncoders",
+    "builtin_path",
     "car_like",
+    "check_drivable",
     "check_vector",
     "circle",
     "combine",
@@ -88,12 +107,17 @@ __all__ = [
     "lemniscate_bernoulli",
     "make_robot",
     "null_space_from_constraints",
+    "optimal_speed_profile",
+    "path_from_curve",
+    "path_from_waypoints",
     "reduce_lagrangian",
     "reference_from_expression",
     "sample_reference",
     "simulate_continuous",
     "straight_line",
     "tangent_kinematics",
+    "time_optimal",
+    "torque_coefficients",
     "wrap_angle",
     "wrap_rows",
     "zoh_feedforward",
