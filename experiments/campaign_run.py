@@ -34,7 +34,6 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 import numpy as np
-import osqp
 
 from mpc.registry import make_controller
 
@@ -65,7 +64,6 @@ class _Prepared:
     reference: Any
     config: Any
     torque_bound: np.ndarray
-    initial_rho: float | None
     peak_feedforward: dict[int, np.ndarray] = field(default_factory=dict)
 
 
@@ -111,9 +109,7 @@ def _checkout(spec: CampaignSpec, name: str, scenario: Scenario) -> tuple[bytes,
     choice = next(c for c in spec.controllers if c.name == name)
     model, reference, config = scenario.controller_model(), scenario.path(), scenario.mpc_config()
     controller = make_controller(name, model, reference, config, solver=choice.solver, options=choice.options)
-    solver = getattr(getattr(controller, "backend", None), "solver", None)
-    rho = float(solver.settings.rho) if isinstance(solver, osqp.OSQP) else None
-    prepared = _Prepared(controller, model, reference, config, config.resolved(model).torque_limit, rho)
+    prepared = _Prepared(controller, model, reference, config, config.resolved(model).torque_limit)
     return key, prepared, time.perf_counter() - start
 
 
@@ -126,16 +122,9 @@ def _checkin(key: bytes, prepared: _Prepared) -> None:
 
 
 def _reset(prepared: _Prepared) -> None:
-    """Forget the previous run: ``reset()``, and OSQP's adapted step size, which ``LinearMPC.reset()`` keeps.
-
-    OSQP adapts rho during a run (``adaptive_rho``); a reused LMPC whose rho is not restored gives
-    torques up to 1e-5 N m away from a fresh one's, so its rows would depend on the tasks its worker
-    ran before. Restored here until ``mpc.linear.OSQPBackend.reset`` does it; what OSQP keeps besides
-    leaves about 1e-12 N m (metrics repeat to about 1e-10).
-    """
+    """Forget the previous run: a reset controller steps as a freshly built one (its backend's ``reset``,
+    OSQP's adapted step size included), so a row does not depend on the tasks its worker ran before."""
     prepared.controller.reset()
-    if prepared.initial_rho is not None:
-        prepared.controller.backend.solver.update_settings(rho=prepared.initial_rho)
 
 
 def _worker_name() -> str:

@@ -15,7 +15,8 @@ import pytest
 
 from models import Plant, diff_drive, figure_eight, sample_reference, zoh_feedforward
 from models.angles import wrap_angle
-from mpc.backends.osqp import OSQP_OPTIONS, _OSQPCalls
+from mpc.backends.osqp import OSQP_OPTIONS
+from mpc.backends.osqp.calls import OSQPCalls
 from mpc.config import MPCConfig
 from mpc.contract import Status
 from mpc.errors import SolverFailure
@@ -388,7 +389,7 @@ def test_linearisation_is_a_discrete_state_space_of_the_jacobians(default_ctrl):
 def test_direct_osqp_calls_match_the_public_interface(model, reference):
     cfg = MPCConfig(dt=DT, torque_limit=1e-3)
     direct, public = LinearMPC(model, reference, cfg), LinearMPC(model, reference, cfg)
-    public.backend._qp = _OSQPCalls(public.backend.solver, direct=False)
+    public.backend._qp = OSQPCalls(public.backend.solver, direct=False)
     assert not public.backend._qp.direct
     X, _ = horizon(direct.problem, 0.0)
     x = X[:, 0] + OFFSET
