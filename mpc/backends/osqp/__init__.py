@@ -32,13 +32,13 @@ evaluates only the new last stage (and the shifted warm start); on any other
 step (the first, after :meth:`LinearMPC.reset`, a jump in time) it evaluates
 the whole horizon (a stage Function mapped over the N sample times).
 
-Far from the reference the expansion along it does not hold (a robot
-kidnapped far from it need not come back). A step whose measured state is more
-than ``max_state_error`` from the reference, or whose first step's expansion
-is more than ``max_linearisation_error`` off the model's own step, is solved
-again with its dynamics rows expanded along the model's rollout of the
-shifted previous plan from the measured state instead (the real-time
-iteration's point of linearisation, single-shooting style):
+Far from the reference the expansion along it does not hold (linearised
+along it, a robot kidnapped far from it did not come back). A step whose
+measured state is more than ``max_state_error`` from the reference, or whose
+first step's expansion is more than ``max_linearisation_error`` off the
+model's own step, is solved again with its dynamics rows expanded along the
+model's rollout of the shifted previous plan from the measured state instead
+(the real-time iteration's point of linearisation, single-shooting style):
 
     x_bar,0 = x,  x_bar,k+1 = F(x_bar,k, u_bar,k),  u_bar: the shifted plan's inputs,
     e_{k+1} = A_k e_k + B_k du_k + c_k,  A_k, B_k at (x_bar,k, u_bar,k),
@@ -58,7 +58,6 @@ sparsity templates; :func:`state_scale`), :mod:`.calls` (:class:`~.calls.OSQPCal
 the per-step calls into OSQP), :mod:`.backend` (:class:`OSQPBackend`: reset,
 the step along the reference or the rollout, classification; :data:`OSQP_OPTIONS`).
 """
-
 
 from .backend import OSQP_OPTIONS, OSQPBackend
 from .qp import state_scale
