@@ -18,6 +18,7 @@ from .feedforward import (
 )
 from .integrate import METHODS, PLANT_METHODS, Plant, discrete_map, simulate_continuous
 from .lagrange import ReducedModel, null_space_from_constraints, reduce_lagrangian
+from .path import BUILTIN_PATHS, Path, builtin_path, path_from_curve, path_from_waypoints
 from .reference import (
     FLAT_LABELS,
     REFERENCES,
@@ -29,7 +30,6 @@ from .reference import (
     straight_line,
     tangent_kinematics,
 )
-from .path import BUILTIN_PATHS, Path, builtin_path, path_from_curve, path_from_waypoints
 from .robot import ControlledModel, Robot, make_robot
 from .sensors import (
     ARRIVAL_TOLERANCE,

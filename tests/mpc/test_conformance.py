@@ -16,8 +16,16 @@ import numpy as np
 import pytest
 
 from models import PoseSensor, diff_drive, figure_eight, sample_reference
-from mpc import VARIANTS, Controller, ControllerSpec, Estimator, MPCConfig, Status
-from mpc import ExtendedKalmanFilter, MovingHorizonEstimator
+from mpc import (
+    VARIANTS,
+    Controller,
+    ControllerSpec,
+    Estimator,
+    ExtendedKalmanFilter,
+    MovingHorizonEstimator,
+    MPCConfig,
+    Status,
+)
 
 MODEL = diff_drive()
 REFERENCE = figure_eight()
@@ -131,7 +139,7 @@ def test_two_threads_get_whole_steps(built):
         th.join(timeout=120)
     assert not errors and len(results) == 2 * len(times)
     tol = 1e-4 * float(np.max(MODEL.default_torque_limit)) if spec.name == "lmpc" else 1e-9
-    for (i, t), u in results.items():
+    for (_, t), u in results.items():
         np.testing.assert_allclose(u, alone[t], atol=tol, rtol=0)
 
 
