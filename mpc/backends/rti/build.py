@@ -1,0 +1,448 @@
+"""Every CasADi Function of the RTI step, built once from a problem and the backend's options.
+
+:func:`build_functions` returns an :class:`RTIFunctions` record: the
+preparation Functions (linearisation at the shifted plan and the Riccati gains
+of the QP without inequalities; fresh, and shifted: the previous step's
+dynamics Jacobians and reference moved by one stage), the feedback Functions
+(the forward sweep, one active-set Riccati pass, the condensed input-bounded
+QP and its rollout, the sparse QP through a CasADi ``conic`` plugin with its
+KKT check), the fused steps (preparation, angle alignment and sweep or first
+clamped pass in one call), the replan from a measurement, and the sparsities
+and index maps the per-step driver needs. The symbolic algebra is
+:class:`.riccati.RiccatiAlgebra`'s.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import casadi as ca
+import numpy as np
+
+from ...casadi_tools import compile_function
+from ...options import OptionTable, merge_options
+from ...problem import TrackingProblem
+from ...transcription import MultipleShooting
+from .riccati import RiccatiAlgebra
+
+RTI_QP_SOLVERS = ("qrqp", "osqp", "hpipm", "daqp")
+BOUNDED_QP_METHODS = ("auto", "condensed", "sparse")
+#: Longest horizon for which "auto" condenses (the condensed QP's cost grows as N^2, the sparse one's as N).
+CONDENSE_MAX_HORIZON = 30
+#: Options of the RTI's SX Functions that run on most steps: common-subexpression elimination (fewer
+#: instructions of CasADi's virtual machine per call, at the price of a longer build).
+CSE = {"cse": True}
+#: Outputs of a fused step (preparation and sweep, or its first clamped pass, in one call): the linearisation
+#: point, the constraint Jacobian and horizon reference (kept for a shifted next step), the angle shift, the
+#: aligned measurement, the new plan, its violation of the QP's optimality conditions (unclamped: the largest
+#: excess over an inequality the recursion ignored, <= 0: the sweep solves the QP; clamped: the active-set
+#: changes, 0: the set settled), the QP's cost, the largest distance of the measurement and of the shifted
+#: plan's gaps from that plan, the next active set and the plan's drift from its linearisation point.
+FUSED_OUTPUTS = ("w_lin", "A", "reference", "shift", "x_al", "w", "kkt_violation", "cost", "plan_jump",
+                 "next_active_set", "drift")
+#: A clamped fused step's further outputs, after "path_excess" (the linearised path rows' largest excess):
+#: the QP's data for further active-set passes or the bounded QP (the last, the clamped gains, hold the same
+#: stage dynamics).
+CLAMPED_QP_DATA = ("H", "q", "g", "cost_lin", "reference_angles", "gains")
+#: Outputs of the preparation Functions (the first eight: the QP's data, :meth:`RTIBackend._qp_data`).
+PREP_OUTPUTS = ("w_lin", "H", "q", "A", "g", "cost_lin", "reference_angles", "gains", "reference")
+#: Fixed options of each QP plugin (merged with the declared ones).
+QP_PLUGIN_OPTIONS: dict[str, dict[str, Any]] = {
+    "qrqp": {"print_iter": False, "print_header": False},
+    "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-9, "eps_rel": 1e-9, "polish": True},
+             "warm_start_primal": True},
+    "hpipm": {"hpipm": {"mode": "balance"}},
+    "daqp": {},
+}
+
+
+@dataclass(frozen=True)
+class RTIFunctions:
+    """The Functions of an RTI backend and the maps its steps use (see the module docstring).
+
+    The Functions are plain (or, with the option ``codegen``, compiled) CasADi Functions; the
+    optional ones are None when the options leave them out (``prep_shifted`` and the shifted fused
+    steps without reuse_jacobians, the clamped ones without the active-set Riccati method,
+    ``condense`` / ``rollout`` unless the bounded QP is condensed).
+
+    Attributes
+    ----------
+    transcription : MultipleShooting
+    qp_solver : str
+        The conic plugin of the sparse QP (the option ``qp_solver`` with "auto" resolved).
+    solver : casadi.Function
+        That plugin's ``conic`` (embedded in ``feedback``).
+    solver_options : dict
+        The options handed to the conic plugin, with the condensed QP's (DAQP's, under "condensed").
+    H_sp, A_sp : casadi.Sparsity
+        Of the QP's Hessian and constraint Jacobian.
+    reuse_map : list of (int, int)
+        Nonzeros (e, e_prev) of the Jacobian that a shifted step takes from the previous step's.
+    drift_index : ndarray
+        The states and scaled inputs of stages 1..N-1 in the decision vector (the points of reused Jacobians).
+    gap_index : ndarray
+        The gap rows x_{k+1} - F(x_k, u_k) in the constraint vector.
+    gains_size : int
+        Length of the unclamped gains vector (the clamped one starts with it).
+    """
+
+    transcription: MultipleShooting
+    qp_solver: str
+    solver: ca.Function
+    solver_options: dict[str, Any]
+    H_sp: ca.Sparsity
+    A_sp: ca.Sparsity
+    reuse_map: list[tuple[int, int]]
+    drift_index: np.ndarray
+    gap_index: np.ndarray
+    gains_size: int
+    prep: ca.Function
+    prep_shifted: ca.Function | None
+    feedback: ca.Function
+    sweep: ca.Function
+    whole: ca.Function
+    whole_clamped: ca.Function | None
+    whole_shifted: ca.Function | None
+    whole_clamped_shifted: ca.Function | None
+    resolve: ca.Function | None
+    condense: ca.Function | None
+    rollout: ca.Function | None
+    replan: ca.Function
+
+
+def build_functions(problem: TrackingProblem, values: Mapping[str, Any], options: OptionTable) -> RTIFunctions:
+    """Build the RTI's Functions for ``problem`` with the validated option ``values``.
+
+    Parameters
+    ----------
+    problem : TrackingProblem
+    values : mapping
+        The RTI backend's validated options.
+    options : OptionTable
+        The table they were validated with (it maps them onto the QP plugins' options).
+
+    Returns
+    -------
+    RTIFunctions
+    """
+    return _Builder(problem, values, options).build()
+
+
+class _Builder:
+    """The shared symbols and maps of one build."""
+
+    def __init__(self, problem: TrackingProblem, values: Mapping[str, Any], options: OptionTable) -> None:
+        self.problem, self.values, self.options = problem, values, options
+        ms = self.transcription = MultipleShooting(problem)
+        self.algebra = RiccatiAlgebra(ms, problem.s_bound)
+        # The Functions that run on few steps (the fresh ones when the shifted ones exist, the condensed QP)
+        # are built without common-subexpression elimination: it lengthens the build and pays only on the
+        # Functions that run on most steps.
+        self.cold_options = {} if values["reuse_jacobians"] else CSE
+        self.gap_index = np.asarray(ms.gap_rows).ravel()
+        # the states and inputs whose change moves a reused Jacobian off its point (stages 1..N-1)
+        parts = [np.r_[ms.xi[k], ms.si[k]] for k in range(1, ms.layout.N)]
+        self.drift_index = np.concatenate(parts) if parts else np.zeros(0, dtype=int)
+
+    def build(self) -> RTIFunctions:
+        """Every Function (compiled to C with the option ``codegen``)."""
+        problem, ms = self.problem, self.transcription
+        lay, nx = ms.layout, problem.nx
+        angles = [int(i) for i in problem.angle_indices]
+        w_prev, t, cold = ca.SX.sym("w_prev", lay.nw), ca.SX.sym("t"), ca.SX.sym("cold")
+        wl = ca.SX.sym("w_lin", lay.nw)
+        ref = ca.SX.sym("ref", ms.p.shape[0])
+        r_l = ca.substitute(ms.r, ca.vertcat(ms.w, ms.p), ca.vertcat(wl, ref))
+        g_l = ca.substitute(ms.g, ca.vertcat(ms.w, ms.p), ca.vertcat(wl, ref))
+        fs_l = ca.substitute(ms.slack_cost, ms.w, wl) if lay.nslack else ca.SX(0)
+        Jr, Jg = ca.jacobian(r_l, wl), ca.jacobian(g_l, wl)
+        H = 2 * ca.mtimes(Jr.T, Jr)
+        q = 2 * ca.mtimes(Jr.T, r_l)
+        if lay.nslack:
+            Hs, qs = ca.hessian(fs_l, wl)
+            H, q = H + Hs, q + qs
+        lin = ca.Function("lin", [wl, ref], [H, q, Jg, g_l, ca.sumsqr(r_l) + fs_l])
+        self.H_sp, self.A_sp = lin.sparsity_out(0), lin.sparsity_out(2)
+        reuse_map = self.jacobian_shift_map()
+        n_ref = nx * (lay.N + 1) + problem.nu * lay.N
+        A_prev, ref_prev = ca.SX.sym("A_prev", self.A_sp.nnz()), ca.SX.sym("ref_prev", n_ref)
+
+        def preparation(X_ref: ca.SX, U_ff: ca.SX, cold_flag: ca.SX | float, reuse: bool) -> list:
+            wbar = ms.guess(w_prev, X_ref, U_ff, cold_flag)
+            Hb, qb, Ab, gb, fb = lin(wbar, ca.vertcat(ca.vec(X_ref), ca.vec(U_ff), t))
+            if reuse:  # the dynamics Jacobians of stages 0..N-2: the previous step's, shifted by one stage
+                nz = [Ab.nz[e] for e in range(self.A_sp.nnz())]
+                for e, e_prev in reuse_map:
+                    if not nz[e].is_constant():
+                        nz[e] = A_prev[e_prev]
+                Ab = ca.SX(self.A_sp, ca.vertcat(*nz))
+            # The QP without its inequalities (input bounds, wheel-speed rows, soft state rows
+            # with their slacks at zero) is solved by a Riccati recursion in the preparation
+            # phase, as dw = M e0 + m in the error e0 = x_measured - x_lin,0. When that
+            # solution satisfies every inequality it is the QP's optimum (convex QP; zero
+            # slacks cost nothing); else the feedback phase solves the general QP.
+            gains = self.algebra.gains(Hb, qb, Ab, gb)
+            return [wbar, Hb, qb, Ab, gb, fb, X_ref[angles, 0], gains, ca.vertcat(ca.vec(X_ref), ca.vec(U_ff))]
+
+        prep_names = list(PREP_OUTPUTS)
+        X_ref, U_ff = problem.horizon_reference(t)
+        prep = ca.Function("rti_prep", [w_prev, t, cold], preparation(X_ref, U_ff, cold, False),
+                           ["w_prev", "t", "cold"], prep_names, self.cold_options)
+        # The shifted step (exact next sample, the plan moved little since the Jacobians in use were
+        # evaluated): the previous step's reference and dynamics Jacobians shifted by one stage, only
+        # the last stage's evaluated (see the option reuse_jacobians).
+        # Built only with reuse_jacobians (without it no step is shifted).
+        prep_shifted = None
+        if self.values["reuse_jacobians"]:
+            X_prev = ca.reshape(ref_prev[:nx * (lay.N + 1)], nx, lay.N + 1)
+            U_prev = ca.reshape(ref_prev[nx * (lay.N + 1):], problem.nu, lay.N)
+            X_next, U_next = problem.next_horizon_reference(t, X_prev, U_prev)
+            prep_shifted = ca.Function("rti_prep_shifted", [w_prev, t, cold, A_prev, ref_prev],
+                                       preparation(X_next, U_next, 0.0, True),
+                                       ["w_prev", "t", "cold", "A_prev", "reference_prev"], prep_names, CSE)
+        self.gains_size = int(prep.sparsity_out(7).nnz())
+
+        qp_name = self.values["qp_solver"]
+        if qp_name == "auto":
+            # With soft state bounds or general constraints (slack variables in the QP) hpipm's dual check
+            # and qrqp's KKT check failed in the benchmarks where daqp's did not; without them (the
+            # wheel-speed rows alone included) hpipm is the fastest plugin that did not fail.
+            other_soft = bool(problem.soft_indices) or bool(problem.config.constraints)
+            qp_name = "daqp" if lay.nslack and other_soft else "hpipm"
+        conic_options = merge_options({"error_on_fail": False}, QP_PLUGIN_OPTIONS[qp_name],
+                                      self.options.solver_options(self.values, qp_name))
+        solver = ca.conic("rti_qp", qp_name, {"h": self.H_sp, "a": self.A_sp}, conic_options)
+        # the condensed input-bound QP (DAQP's settings under "condensed")
+        solver_options = {**conic_options, **self.options.solver_options(self.values, "condensed")}
+        feedback = self.feedback(solver)
+
+        sweep = self.sweep()
+        # The condensed QP holds the input bounds only: it serves problems without path constraints.
+        path_rows = not all(ms.equality)
+        condense = rollout = None
+        method = self.values["bounded_qp"]
+        if method == "auto":
+            method = "condensed" if lay.N <= CONDENSE_MAX_HORIZON else "sparse"
+        if method == "condensed" and not path_rows:
+            condense, rollout = self.condensing()
+        # Active input bounds: the active-set Riccati method first (its solution is the QP's when the
+        # path constraints hold there with zero slack, as for the sweep; else the sparse QP).
+        active_set = self.values["active_set_iter"] > 0 and bool(np.any(np.isfinite(problem.s_bound)))
+        resolve = self.resolve() if active_set else None
+        variants: list[tuple[str, ca.Function, list]] = [("", prep, [])]
+        if prep_shifted is not None:
+            variants.append(("_shifted", prep_shifted, [A_prev, ref_prev]))
+        fused = self.fused(variants, [w_prev, t, cold], sweep, resolve is not None)
+        replan = self.replan()
+        if self.values["codegen"]:
+            replan = compile_function(replan)
+            prep = compile_function(prep)
+            prep_shifted = compile_function(prep_shifted) if prep_shifted is not None else None
+            sweep = compile_function(sweep)
+            fused = {key: compile_function(f) for key, f in fused.items()}
+            resolve = compile_function(resolve) if resolve is not None else None
+            condense = compile_function(condense) if condense is not None else None
+            rollout = compile_function(rollout) if rollout is not None else None
+        return RTIFunctions(
+            transcription=ms, qp_solver=qp_name, solver=solver, solver_options=solver_options,
+            H_sp=self.H_sp, A_sp=self.A_sp, reuse_map=reuse_map, drift_index=self.drift_index,
+            gap_index=self.gap_index, gains_size=self.gains_size, prep=prep, prep_shifted=prep_shifted,
+            feedback=feedback, sweep=sweep, whole=fused["whole"], whole_clamped=fused.get("whole_clamped"),
+            whole_shifted=fused.get("whole_shifted"), whole_clamped_shifted=fused.get("whole_clamped_shifted"),
+            resolve=resolve, condense=condense, rollout=rollout, replan=replan)
+
+    def feedback(self, solver: ca.Function) -> ca.Function:
+        """``(w_lin, H, q, A, g, x_meas, s_off) -> (w, cost, primal_residual, dual_residual)``: the sparse QP
+        (``solver``) with its bounds from the measurement, and its KKT residuals, in one MX Function."""
+        problem, ms = self.problem, self.transcription
+        lay, nx = ms.layout, problem.nx
+        m_w = ca.MX.sym("w_lin", lay.nw)
+        m_H, m_A = ca.MX.sym("H", self.H_sp), ca.MX.sym("A", self.A_sp)
+        m_q, m_g = ca.MX.sym("q", lay.nw), ca.MX.sym("g", ms.lbg.size)
+        m_x, m_off = ca.MX.sym("x_meas", nx), ca.MX.sym("s_off", problem.nu)
+        # the input bounds move by the scaled disturbance (mpc.controller: offset-free tracking)
+        place = np.zeros((lay.nw, problem.nu))
+        for k in range(lay.N):
+            place[ms.si[k], np.arange(problem.nu)] = 1.0
+        moved = ca.mtimes(ca.DM(place), m_off)
+        lbw, ubw = ca.MX(ca.DM(ms.lbw)) + moved, ca.MX(ca.DM(ms.ubw)) + moved
+        lo = ca.vertcat(m_x - m_w[:nx], (lbw - m_w)[nx:])
+        hi = ca.vertcat(m_x - m_w[:nx], (ubw - m_w)[nx:])
+        lba, uba = ca.DM(ms.lbg) - m_g, ca.DM(ms.ubg) - m_g
+        # No dual warm start: qrqp embedded in a Function failed with shifted multipliers in
+        # tests (it succeeds with the same multipliers called directly); cold duals are robust.
+        sol = solver(h=m_H, g=m_q, a=m_A, lba=lba, uba=uba, lbx=lo, ubx=hi)
+        # The QP's own stats are not reachable from inside a Function: check its KKT conditions here.
+        dw, Adw = sol["x"], ca.mtimes(m_A, sol["x"])
+        primal = ca.mmax(ca.vertcat(ca.fmax(0, lba - Adw), ca.fmax(0, Adw - uba),
+                                    ca.fmax(0, lo - dw), ca.fmax(0, dw - hi)))
+        dual = ca.norm_inf(ca.mtimes(m_H, dw) + m_q + ca.mtimes(m_A.T, sol["lam_a"]) + sol["lam_x"])
+        return ca.Function("rti_feedback", [m_w, m_H, m_q, m_A, m_g, m_x, m_off],
+                           [m_w + dw, sol["cost"], primal, dual],
+                           ["w_lin", "H", "q", "A", "g", "x_meas", "s_off"],
+                           ["w", "cost", "primal_residual", "dual_residual"])
+
+    def fused(self, variants: list, head: list, sweep: ca.Function, clamped: bool) -> dict[str, ca.Function]:
+        """The fused steps (a step that was not prepared beforehand): preparation, angle alignment and sweep in
+        one call (one pass of CasADi's virtual machine, no Python in between); with inputs on their bounds in
+        the shifted plan (``clamped``: the active-set Riccati method is on), the clamped recursion instead.
+        Each comes fresh and, with reuse_jacobians, shifted (``variants``: (suffix, preparation Function, its
+        inputs after ``head`` = (w_prev, t, cold))).
+
+        Outputs: FUSED_OUTPUTS; a clamped step's also "path_excess" and CLAMPED_QP_DATA. An unclamped step
+        whose sweep is not the QP's solution gets the QP's data from the preparation Function (the same
+        inputs, :meth:`RTIBackend._qp_data`): outputting it here would add instructions to every common step.
+        """
+        pr, lay, algebra = self.problem, self.transcription.layout, self.algebra
+        angles = [int(i) for i in pr.angle_indices]
+        x_meas, s_off = ca.SX.sym("x_meas", pr.nx), ca.SX.sym("s_off", pr.nu)
+        head_names = ["w_prev", "t", "cold", "x_meas", "s_off"]
+        fused: dict[str, ca.Function] = {}  # "whole", "whole_clamped" and their "_shifted"
+        for suffix, prep_fn, carry in variants:
+            carry_names = ["A_prev", "reference_prev"] if carry else []
+            o = dict(zip(PREP_OUTPUTS, prep_fn(*head, *carry)))
+            x_al = x_meas + pr.branch_shift(o["reference_angles"], x_meas[angles])
+            w, s_max, cost, act = sweep(o["gains"], x_al, o["w_lin"], o["H"], o["q"], o["cost_lin"], o["A"],
+                                        o["g"], s_off)
+            gaps = o["g"][self.gap_index]  # the shifted plan's own gaps x_{k+1} - F(x_k, u_k)
+            jump = ca.mmax(ca.fabs(ca.vertcat(x_al - o["w_lin"][:pr.nx], gaps)))  # ... and the measurement's
+            shift = x_al[angles] - x_meas[angles]
+            common = [o["w_lin"], o["A"], o["reference"], shift, x_al]
+            options = CSE if suffix else self.cold_options
+            fused["whole" + suffix] = ca.Function(
+                f"rti_step{suffix}", [*head, x_meas, s_off, *carry],
+                [*common, w, s_max, cost, jump, act, self.drift(w, o["w_lin"])],
+                [*head_names, *carry_names], list(FUSED_OUTPUTS), options)
+            if clamped:
+                act_in = ca.SX.sym("act", lay.N * lay.nu)
+                Gc, w, changes, cost, act, rows = algebra.active_set_step(
+                    o["H"], o["q"], algebra.dynamics(o["A"], o["g"]), act_in, x_al, o["w_lin"], o["cost_lin"],
+                    s_off, o["A"], o["g"])
+                fused["whole_clamped" + suffix] = ca.Function(
+                    f"rti_step_clamped{suffix}", [*head, x_meas, s_off, act_in, *carry],
+                    [*common, w, changes, cost, jump, act, self.drift(w, o["w_lin"]), rows,
+                     *[o[name] for name in CLAMPED_QP_DATA[:-1]], Gc],
+                    [*head_names, "active_set", *carry_names], [*FUSED_OUTPUTS, "path_excess", *CLAMPED_QP_DATA],
+                    options)
+        return fused
+
+    def jacobian_shift_map(self) -> list[tuple[int, int]]:
+        """Pairs (e, e_prev) of nonzeros of the constraint Jacobian: entry e, a derivative of stage k's gap
+        row in x_k or s_k (k = 0..N-2), is entry e_prev of the previous step's Jacobian (stage k + 1's).
+
+        The shifted plan's stage k is the previous plan's stage k + 1, so a step that reuses the
+        Jacobians takes these entries from the previous step's and evaluates only stage N-1's
+        (and the path-constraint rows). Entries of the gap rows in x_{k+1} are the constant identity.
+        """
+        ms, lay = self.transcription, self.transcription.layout
+        rows, cols = self.A_sp.get_triplet()
+        index = {(r, c): e for e, (r, c) in enumerate(zip(rows, cols))}
+        pairs = []
+        for k in range(lay.N - 1):
+            for row, row_next in zip(ms.gap_rows[k], ms.gap_rows[k + 1]):
+                for col in (*ms.xi[k], *ms.si[k]):
+                    e = index.get((int(row), int(col)))
+                    if e is not None:
+                        pairs.append((e, index[(int(row_next), int(col) + lay.stage)]))
+        return pairs
+
+    def drift(self, w: ca.SX, w_lin: ca.SX) -> ca.SX:
+        """The plan's drift from its linearisation point: max |w - w_lin| over the states and scaled inputs of
+        stages 1..N-1 (the points of the next step's reused Jacobians; see :meth:`RTIBackend.keep`)."""
+        idx = [int(i) for i in self.drift_index]
+        return ca.mmax(ca.fabs(w[idx] - w_lin[idx])) if idx else ca.SX(0.0)
+
+    def _qp_symbols(self) -> tuple[ca.SX, ...]:
+        """Fresh symbols (gains, x_meas, w_lin, H, q, cost_lin, A, g, s_off) of a prepared QP's Function."""
+        ms = self.transcription
+        lay = ms.layout
+        G, x_meas = ca.SX.sym("gains", self.gains_size), ca.SX.sym("x_meas", lay.nx)
+        wl, q, f_lin = ca.SX.sym("w_lin", lay.nw), ca.SX.sym("q", lay.nw), ca.SX.sym("cost_lin")
+        H = ca.SX.sym("H", self.H_sp)
+        A_g, g_lin = ca.SX.sym("A", self.A_sp), ca.SX.sym("g", ms.lbg.size)
+        s_off = ca.SX.sym("s_off", lay.nu)  # input bounds moved by a disturbance (scaled)
+        return G, x_meas, wl, H, q, f_lin, A_g, g_lin, s_off
+
+    def condensing(self) -> tuple[ca.Function, ca.Function]:
+        """The input-bounded QP condensed onto the input deviations du (N nu variables), and its rollout.
+
+        ``condense(gains, H, q, x_meas, w_lin) -> (Hc, gc, lo, hi)``: min 1/2 du' Hc du + gc' du with
+        lo <= du <= hi (:meth:`RiccatiAlgebra.condensed_qp`);
+        ``rollout(gains, x_meas, w_lin, du, H, q, cost_lin) -> (w, cost)``.
+        """
+        G, x_meas, wl, H, q, _, _, _, _ = self._qp_symbols()
+        lay = self.transcription.layout
+        condense = ca.Function("rti_condense", [G, H, q, x_meas, wl],
+                               [*self.algebra.condensed_qp(G, H, q, x_meas, wl)],
+                               ["gains", "H", "q", "x_meas", "w_lin"], ["Hc", "gc", "lo", "hi"], {})
+        du, f_lin = ca.SX.sym("du", lay.N * lay.nu), ca.SX.sym("cost_lin")
+        dw_v = self.algebra.condensed_rollout(G, x_meas, wl, du)
+        cost = f_lin + 0.5 * ca.mtimes([dw_v.T, H, dw_v]) + ca.dot(q, dw_v)
+        rollout = ca.Function("rti_rollout", [G, x_meas, wl, du, H, q, f_lin], [wl + dw_v, cost],
+                              ["gains", "x_meas", "w_lin", "du", "H", "q", "cost_lin"], ["w", "cost"])
+        return condense, rollout
+
+    def replan(self) -> ca.Function:
+        """``(w_prev, x_start) -> w``: the plan with its inputs rolled out through F from ``x_start`` at stage 1.
+
+        After the shift by one sample the guess then starts at the measurement and has no gaps: the
+        linearisation point for a robot moved far from its plan, from which the full Gauss-Newton
+        steps of the old plan may alternate between the input bounds instead of returning to it.
+        """
+        ms, pr = self.transcription, self.problem
+        N = ms.layout.N
+        w_prev, x_start = ca.SX.sym("w_prev", ms.layout.nw), ca.SX.sym("x_start", pr.nx)
+        w = ca.SX(w_prev)
+        xk = x_start
+        for k in range(1, N + 1):
+            for j, i in enumerate(ms.xi[k]):
+                w[int(i)] = xk[j]
+            if k < N:
+                xk = pr.F(xk, ca.DM(pr.u_scale) * w_prev[ms.si[k]])
+        return ca.Function("rti_replan", [w_prev, x_start], [w], ["w_prev", "x_start"], ["w"])
+
+    def resolve(self) -> ca.Function:
+        """``(active_set, gains, H, q, x_meas, w_lin, cost_lin, s_off, A, g) -> (w, changes, cost,
+        next_active_set, path_excess)``: one pass of the active-set Riccati method on a prepared QP (its
+        dynamics from ``gains``)."""
+        lay = self.transcription.layout
+        act = ca.SX.sym("act", lay.N * lay.nu)
+        G, x_meas, wl, H, q, f_lin, A_g, g_lin, s_off = self._qp_symbols()
+        dynamics = [(A, B, c) for _, _, A, B, c in self.algebra.stage_blocks(G)]
+        _, w, changes, cost, act_next, rows = self.algebra.active_set_step(H, q, dynamics, act, x_meas, wl,
+                                                                           f_lin, s_off, A_g, g_lin)
+        return ca.Function("rti_active_set", [act, G, H, q, x_meas, wl, f_lin, s_off, A_g, g_lin],
+                           [w, changes, cost, act_next, rows],
+                           ["active_set", "gains", "H", "q", "x_meas", "w_lin", "cost_lin", "s_off", "A", "g"],
+                           ["w", "changes", "cost", "next_active_set", "path_excess"], CSE)
+
+    def sweep(self) -> ca.Function:
+        """Feedback phase of the Riccati path: forward sweep from the measured state.
+
+        ``(gains, x_meas, w_lin, H, q, cost_lin, A, g, s_off) -> (w, excess, cost, next_active_set)``; the
+        excess is the largest violation of an inequality the recursion ignored: max_i |s_i - s_off_i| /
+        s_bound_i - 1 over the inputs and the linearised path constraints g(w_lin) + A dw outside [lbg, ubg]
+        (<= 0: the sweep is the QP's solution); ``next_active_set`` marks the inputs beyond their upper (+1)
+        or lower (-1) bound, the first active set of the active-set Riccati method. Slack variables are zero
+        on this path.
+        """
+        pr, N = self.problem, self.transcription.layout.N
+        si = self.transcription.si
+        G, x_meas, wl, H, q, f_lin, A_g, g_lin, s_off = self._qp_symbols()
+        dw_v, _ = self.algebra.forward(G, x_meas, wl)
+        w = wl + dw_v
+        s_moved = w[si.ravel()] - ca.repmat(s_off, N, 1)
+        bound = ca.DM(np.tile(pr.s_bound, N))
+        act = (s_moved > bound) - (s_moved < -bound)  # never for an unbounded input (inf)
+        s_abs = ca.fabs(s_moved)
+        if not np.all(pr.s_bound == 1.0):  # per-input bounds in scaled units (1 / inf = 0: unbounded)
+            s_abs = s_abs * ca.DM(np.tile(1.0 / pr.s_bound, N))
+        excess = ca.mmax(s_abs) - 1.0
+        rows = self.algebra.row_excess(A_g, g_lin, dw_v)
+        if rows is not None:  # path constraints (wheel speeds, soft state bounds) of the linearised QP
+            excess = ca.fmax(excess, rows)
+        cost = f_lin + 0.5 * ca.mtimes([dw_v.T, H, dw_v]) + ca.dot(q, dw_v)
+        return ca.Function("rti_sweep", [G, x_meas, wl, H, q, f_lin, A_g, g_lin, s_off], [w, excess, cost, act],
+                           ["gains", "x_meas", "w_lin", "H", "q", "cost_lin", "A", "g", "s_off"],
+                           ["w", "excess", "cost", "next_active_set"], CSE)

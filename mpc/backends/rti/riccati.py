@@ -1,0 +1,309 @@
+"""The symbolic algebra of the RTI's QP: Riccati recursion, forward sweep, active-set pass, condensing.
+
+The RTI QP (a Gauss-Newton linearisation of :class:`mpc.transcription.MultipleShooting`)
+has the stage structure of an optimal control problem: its gap rows
+x_{k+1} - F(x_k, u_k) linearise to dx_{k+1} = A_k dx_k + B_k du_k + c_k, its
+Hessian is block diagonal per stage. :class:`RiccatiAlgebra` builds, from the
+CasADi SX expressions of that QP, the backward Riccati pass (free or with some
+inputs clamped on their bounds), the forward sweep from a measured state, one
+pass of the active-set Riccati method and the QP condensed onto the inputs.
+It returns expressions, not Functions: :mod:`.build` wraps them.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from ...transcription import MultipleShooting
+
+#: A clamped input leaves its bound when its multiplier is below -ACTIVE_SET_DUAL_TOL (scaled cost gradient).
+ACTIVE_SET_DUAL_TOL = 1e-10
+
+
+def symmetric_from_upper(M: ca.SX) -> ca.SX:
+    """The symmetric matrix with the upper triangle of ``M`` (removes round-off asymmetry, no arithmetic)."""
+    n = M.shape[0]
+    return ca.vertcat(*[ca.horzcat(*[M[min(i, j), max(i, j)] for j in range(n)]) for i in range(n)])
+
+
+def inv_small(A: ca.SX) -> ca.SX:
+    """Explicit inverse of a symbolic 1 x 1 or 2 x 2 matrix (cheaper than a symbolic QR)."""
+    if A.shape == (1, 1):
+        return 1 / A
+    if A.shape == (2, 2):
+        det = A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]
+        return ca.vertcat(ca.horzcat(A[1, 1], -A[0, 1]), ca.horzcat(-A[1, 0], A[0, 0])) / det
+    return ca.inv(A)
+
+
+class RiccatiAlgebra:
+    """The stage-wise algebra of the RTI QP of one transcription.
+
+    Parameters
+    ----------
+    transcription : MultipleShooting
+        The transcription whose QP this is (index maps, gap rows, path-constraint rows and bounds).
+    s_bound : ndarray (nu,)
+        The bound on the scaled inputs (inf: unbounded, never clamped).
+
+    Notes
+    -----
+    The gains vector of :meth:`gains` holds per stage (K, k, A, B, c), flattened; a clamped pass's
+    (:meth:`backward` with ``clamp``) appends per stage (Quu_, Qux_, qu_) after the N stage blocks.
+    ``clamp = (act, lo, hi)``: the active set (+1 / -1: the input on its upper / lower bound, 0: free)
+    and the deviation bounds of :meth:`deviation_bounds`.
+    """
+
+    def __init__(self, transcription: MultipleShooting, s_bound: np.ndarray) -> None:
+        self.transcription = transcription
+        self.s_bound = np.asarray(s_bound, dtype=float)
+
+    def dynamics(self, A: ca.SX, g: ca.SX) -> list[tuple[ca.SX, ca.SX, ca.SX]]:
+        """Stage dynamics (A_k, B_k, c_k) of the linearised gap rows (see :meth:`gains`)."""
+        ms = self.transcription
+        rows = list(ms.gap_rows)
+        return [(-A[rows[k], ms.xi[k]], -A[rows[k], ms.si[k]], -g[rows[k]]) for k in range(ms.layout.N)]
+
+    def gains(self, H: ca.SX, q: ca.SX, A: ca.SX, g: ca.SX) -> ca.SX:
+        """Riccati recursion for the equality-constrained RTI QP: per stage (K, k, A, B, c), flattened.
+
+        The feedback is du_k = K_k dx_k + k_k along dx_{k+1} = A_k dx_k + B_k du_k + c_k.
+
+        The stage blocks are sliced out of the same H, q, J_g and g(w_lin) that the
+        general QP receives. Gap rows k: x_{k+1} - F(x_k, u_k), so
+        dx_{k+1} = A_k dx_k + B_k du_k + c_k with A_k = -dg/dx_k, B_k = -dg/du_k, c_k = -g_k.
+        """
+        return self.backward(H, q, self.dynamics(A, g))
+
+    def backward(self, H: ca.SX, q: ca.SX, dynamics: list, clamp: tuple | None = None) -> ca.SX:
+        """The backward Riccati pass over the stage dynamics [(A_k, B_k, c_k)], as a flattened gains vector.
+
+        ``clamp = (act, lo, hi)`` holds the inputs with act_i = +1 (-1) on their upper (lower)
+        deviation bound hi_i (lo_i): with m the clamped mask, D = I - diag(m) and v the clamp
+        values, the stage's input is du = -(D Z D) (Quu_, Qux_ dx + qu_ + Quu_ m v) + m v with
+        Z = (D Quu_ D + diag(m))^-1 (block diagonal, the identity on the clamped inputs); the
+        cost-to-go keeps the unclamped form P = Qxx_ + Qux_' K, p = qx_ + Qux_' k (the
+        clamped rows of K are zero and the free rows of Quu_ du + Qux_ dx + qu_ vanish). The
+        clamped gains vector appends (Quu_, Qux_, qu_) per stage after the N stage blocks: the
+        forward sweep needs them for the clamped inputs' multipliers.
+        """
+        ms = self.transcription
+        N, nx = ms.layout.N, ms.layout.nx
+        xi, si = ms.xi, ms.si
+        P, p = H[xi[N], xi[N]], q[xi[N]]
+        gains: list[tuple[ca.SX, ca.SX]] = []
+        extras: list[ca.SX] = []
+        for k in reversed(range(N)):
+            Ak, Bk, ck = dynamics[k]
+            PA, PB = ca.mtimes(P, Ak), ca.mtimes(P, Bk)  # shared products
+            Pc_p = ca.mtimes(P, ck) + p
+            Qxx = H[xi[k], xi[k]] + ca.mtimes(Ak.T, PA)
+            Quu = symmetric_from_upper(H[si[k], si[k]] + ca.mtimes(Bk.T, PB))
+            Qux = H[si[k], xi[k]] + ca.mtimes(PB.T, Ak)  # B'PA as (PB)'A: A is sparse (fewer products than B'(PA))
+            qx = q[xi[k]] + ca.mtimes(Ak.T, Pc_p)
+            qu = q[si[k]] + ca.mtimes(Bk.T, Pc_p)
+            if clamp is None:
+                sol = ca.mtimes(inv_small(Quu), ca.horzcat(Qux, qu))
+                K, kff = -sol[:, :nx], -sol[:, nx]
+            else:
+                m, v = self.clamped(clamp, k)
+                free = 1 - m
+                Z = inv_small(Quu * ca.mtimes(free, free.T) + ca.diag(m))
+                ZD = Z - ca.diag(m)  # D Z D
+                mv = m * v
+                sol = ca.mtimes(ZD, ca.horzcat(Qux, qu + ca.mtimes(Quu, mv)))
+                K, kff = -sol[:, :nx], mv - sol[:, nx]
+                extras.append(ca.vertcat(ca.vec(symmetric_from_upper(Quu)), ca.vec(Qux), qu))
+            gains.append((K, kff))
+            P = symmetric_from_upper(Qxx + ca.mtimes(Qux.T, K))
+            p = qx + ca.mtimes(Qux.T, kff)
+        gains.reverse()
+        extras.reverse()
+        blocks = [ca.vertcat(ca.vec(ca.densify(gains[k][0])), ca.densify(gains[k][1]),
+                             *[ca.vec(ca.densify(M)) for M in dynamics[k]]) for k in range(N)]
+        return ca.densify(ca.vertcat(*blocks, *[ca.densify(e) for e in extras]))
+
+    def deviation_bounds(self, wl: ca.SX, s_off: ca.SX) -> tuple[ca.SX, ca.SX]:
+        """Bounds lo, hi (N nu) of the input deviations du = s - s_lin, moved by the scaled disturbance;
+        the unbounded inputs get 0 (they are never clamped, see :meth:`clamped`)."""
+        ms = self.transcription
+        N = ms.layout.N
+        bound = ca.DM(np.tile(np.where(np.isfinite(self.s_bound), self.s_bound, 0.0), N))
+        s_lin = wl[ms.si.ravel()] - ca.repmat(s_off, N, 1)
+        return -bound - s_lin, bound - s_lin
+
+    def clamped(self, clamp: tuple, k: int) -> tuple[ca.SX, ca.SX]:
+        """Mask m (1: on a bound) and clamp values v of stage ``k``'s inputs from ``clamp = (act, lo, hi)``."""
+        act, lo, hi = clamp
+        nu = self.transcription.layout.nu
+        a = act[k * nu:(k + 1) * nu] * ca.DM(np.isfinite(self.s_bound).astype(float))
+        up, down = a > 0, a < 0
+        return up + down, up * hi[k * nu:(k + 1) * nu] + down * lo[k * nu:(k + 1) * nu]
+
+    def stage_blocks(self, G: ca.SX) -> list[tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]]:
+        """Per stage (K, k, A, B, c) unpacked from the flattened gains vector of :meth:`gains`."""
+        lay = self.transcription.layout
+        nx, nu = lay.nx, lay.nu
+        per = nu * nx + nu + nx * nx + nx * nu + nx
+        blocks = []
+        for k in range(lay.N):
+            o = k * per
+            K = ca.reshape(G[o:o + nu * nx], nu, nx)
+            o += nu * nx
+            kff = G[o:o + nu]
+            o += nu
+            A = ca.reshape(G[o:o + nx * nx], nx, nx)
+            o += nx * nx
+            B = ca.reshape(G[o:o + nx * nu], nx, nu)
+            o += nx * nu
+            blocks.append((K, kff, A, B, G[o:o + nx]))
+        return blocks
+
+    def forward(self, G: ca.SX, x_meas: ca.SX, wl: ca.SX,
+                clamp: tuple | None = None) -> tuple[ca.SX, ca.SX | None]:
+        """The forward sweep from ``x_meas`` with the gains ``G``: dw (slacks at zero) and, for clamped gains
+        (``clamp = (act, lo, hi)`` of :meth:`backward`), the next active set.
+
+        The next active set is the primal-dual active-set rule: a free input beyond a bound goes on
+        it; a clamped input leaves its bound when its multiplier has the wrong sign (the gradient
+        Quu_ du + Qux_ dx + qu_ of the stage's cost-to-go pushes it inside by more than
+        :data:`ACTIVE_SET_DUAL_TOL`). When the set does not change, the sweep satisfies the bounds
+        and its multipliers are non-negative: it is the bounded QP's optimum.
+        """
+        ms = self.transcription
+        lay = ms.layout
+        N, nx, nu = lay.N, lay.nx, lay.nu
+        per = nu * nx + nu + nx * nx + nx * nu + nx  # a stage block of the gains vector
+        extra = nu * nu + nu * nx + nu  # (Quu_, Qux_, qu_) of a stage, after the N blocks
+        dx = x_meas - wl[:nx]
+        dw: list[Any] = [-wl[i] for i in range(lay.nw)]  # slacks at zero; states and inputs below
+        acts = []
+        bounded = ca.DM(np.isfinite(self.s_bound).astype(float))  # unbounded inputs are never clamped
+        for k, (K, kff, A, B, c) in enumerate(self.stage_blocks(G)):
+            du = ca.mtimes(K, dx) + kff
+            if clamp is not None:
+                act, lo, hi = clamp
+                o = N * per + k * extra
+                Quu = ca.reshape(G[o:o + nu * nu], nu, nu)
+                Qux = ca.reshape(G[o + nu * nu:o + nu * nu + nu * nx], nu, nx)
+                grad = ca.mtimes(Quu, du) + ca.mtimes(Qux, dx) + G[o + nu * nu + nu * nx:o + extra]
+                m, _ = self.clamped(clamp, k)
+                a = act[k * nu:(k + 1) * nu]
+                up, down = a > 0, a < 0
+                stays = up * (grad <= ACTIVE_SET_DUAL_TOL) - down * (grad >= -ACTIVE_SET_DUAL_TOL)
+                leaves = (du > hi[k * nu:(k + 1) * nu]) - (du < lo[k * nu:(k + 1) * nu])
+                acts.append(bounded * (stays + (1 - m) * leaves))
+            for j, i in enumerate(ms.xi[k]):
+                dw[i] = dx[j]
+            for j, i in enumerate(ms.si[k]):
+                dw[i] = du[j]
+            dx = ca.mtimes(A, dx) + ca.mtimes(B, du) + c
+        for j, i in enumerate(ms.xi[N]):
+            dw[i] = dx[j]
+        return ca.vertcat(*dw), (ca.vertcat(*acts) if clamp is not None else None)
+
+    def active_set_step(self, H: ca.SX, q: ca.SX, dynamics: list, act: ca.SX, x_meas: ca.SX, wl: ca.SX,
+                        f_lin: ca.SX, s_off: ca.SX, A_g: ca.SX,
+                        g_lin: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]:
+        """One pass of the active-set Riccati method: (clamped gains, w, changes, cost, next active set, the
+        largest violation of the linearised path constraints with zero slacks, <= 0: they hold)."""
+        lo, hi = self.deviation_bounds(wl, s_off)
+        G = self.backward(H, q, dynamics, (act, lo, hi))
+        dw, act_next = self.forward(G, x_meas, wl, (act, lo, hi))
+        assert act_next is not None  # (clamped gains give the next set)
+        m = ca.vertcat(*[self.clamped((act, lo, hi), k)[0] for k in range(self.transcription.layout.N)])
+        changes = ca.sum1(ca.fabs(act_next - m * act))
+        cost = f_lin + 0.5 * ca.mtimes([dw.T, H, dw]) + ca.dot(q, dw)
+        rows = self.row_excess(A_g, g_lin, dw)
+        return G, wl + dw, changes, cost, act_next, (ca.SX(-1.0) if rows is None else rows)
+
+    def row_excess(self, A_g: ca.SX, g_lin: ca.SX, dw: ca.SX) -> ca.SX | None:
+        """Largest violation of the linearised path constraints g(w_lin) + A dw (wheel speeds, soft state
+        bounds, general rows: slacks at zero) outside [lbg, ubg]; None without path constraints."""
+        ms = self.transcription
+        rows = [i for i, eq in enumerate(ms.equality) if not eq]
+        if not rows:
+            return None
+        g_rows = g_lin[rows] + ca.mtimes(A_g[rows, :], dw)
+        lo, hi = ms.lbg[rows], ms.ubg[rows]
+        parts = [g_rows[j] - hi[j] if np.isfinite(hi[j]) else None for j in range(len(rows))]
+        parts += [lo[j] - g_rows[j] if np.isfinite(lo[j]) else None for j in range(len(rows))]
+        return ca.mmax(ca.vertcat(*[p for p in parts if p is not None]))
+
+    def condensed_qp(self, G: ca.SX, H: ca.SX, q: ca.SX, x_meas: ca.SX,
+                     wl: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
+        """The input-bounded QP condensed onto the input deviations du (N nu variables): (Hc, gc, lo, hi).
+
+        min 1/2 du' Hc du + gc' du with lo <= du <= hi, from dx_{k+1} = A_k dx_k + B_k du_k + c_k,
+        dx_0 = x_meas - x_lin,0, the stage dynamics taken from the gains vector ``G``
+        (O(N^2 nx nu (nx + nu)), see the comments).
+        """
+        ms = self.transcription
+        lay = ms.layout
+        N, nx, nu = lay.N, lay.nx, lay.nu
+        n = N * nu
+        blocks = self.stage_blocks(G)
+        xi, si = ms.xi, ms.si
+        Qk = [H[xi[k], xi[k]] for k in range(N + 1)]
+        Rk = [H[si[k], si[k]] for k in range(N)]
+        Sk = [H[si[k], xi[k]] for k in range(N)]
+        qx = [q[xi[k]] for k in range(N + 1)]
+        qu = [q[si[k]] for k in range(N)]
+        # free response (du = 0) and its costate: the gradient at du = 0
+        dx0 = [x_meas - wl[:nx]]
+        for k in range(N):
+            _, _, A, _, c = blocks[k]
+            dx0.append(ca.mtimes(A, dx0[k]) + c)
+        lam = ca.mtimes(Qk[N], dx0[N]) + qx[N]
+        grad: list[Any] = [None] * N
+        for k in reversed(range(N)):
+            _, _, A, B, _ = blocks[k]
+            grad[k] = qu[k] + ca.mtimes(Sk[k], dx0[k]) + ca.mtimes(B.T, lam)
+            lam = ca.mtimes(Qk[k], dx0[k]) + qx[k] + ca.mtimes(A.T, lam)
+        # M_k = Q_k + A_k' M_{k+1} A_k (the state weight seen from stage k); with G_{i,j} the response of
+        # dx_i to du_j (G_{j+1,j} = B_j, G_{i+1,j} = A_i G_{i,j}):
+        # Hc_jj = R_j + B_j' M_{j+1} B_j,  Hc_ij = (M_{i+1} B_i)' G_{i+1,j} + S_i G_{i,j}  (i > j).
+        M = Qk[N]
+        Y: list[Any] = [None] * N
+        for k in reversed(range(N)):
+            A, B = blocks[k][2], blocks[k][3]
+            Y[k] = ca.mtimes(M, B)
+            M = symmetric_from_upper(Qk[k] + ca.mtimes([A.T, M, A]))
+        Hc = ca.SX.zeros(n, n)
+        for j in range(N):
+            B = blocks[j][3]
+            diag = Rk[j] + ca.mtimes(B.T, Y[j])
+            Hc[j * nu:(j + 1) * nu, j * nu:(j + 1) * nu] = symmetric_from_upper(diag)
+            resp = B  # G_{j+1,j}
+            for i in range(j + 1, N):
+                block = ca.mtimes(Sk[i], resp)
+                resp = ca.mtimes(blocks[i][2], resp)  # G_{i+1,j}
+                block = block + ca.mtimes(Y[i].T, resp)
+                Hc[i * nu:(i + 1) * nu, j * nu:(j + 1) * nu] = block
+                Hc[j * nu:(j + 1) * nu, i * nu:(i + 1) * nu] = block.T
+        s_lin = wl[si.ravel()]
+        bound = ca.DM(np.tile(self.s_bound, N))
+        return ca.densify(Hc), ca.vertcat(*grad), -bound - s_lin, bound - s_lin
+
+    def condensed_rollout(self, G: ca.SX, x_meas: ca.SX, wl: ca.SX, du: ca.SX) -> ca.SX:
+        """The step dw (slacks at zero) of the input deviations ``du`` of :meth:`condensed_qp`, rolled out
+        through the stage dynamics of ``G`` from dx_0 = x_meas - x_lin,0."""
+        ms = self.transcription
+        lay = ms.layout
+        N, nx, nu = lay.N, lay.nx, lay.nu
+        xi, si = ms.xi, ms.si
+        dw: list[Any] = [-wl[i] for i in range(lay.nw)]  # slacks at zero
+        dx = x_meas - wl[:nx]
+        for k, (_, _, A, B, c) in enumerate(self.stage_blocks(G)):
+            duk = du[k * nu:(k + 1) * nu]
+            for jj, i in enumerate(xi[k]):
+                dw[i] = dx[jj]
+            for jj, i in enumerate(si[k]):
+                dw[i] = duk[jj]
+            dx = ca.mtimes(A, dx) + ca.mtimes(B, duk) + c
+        for jj, i in enumerate(xi[N]):
+            dw[i] = dx[jj]
+        return ca.vertcat(*dw)
