@@ -19,6 +19,7 @@ from .feedforward import (
 from .integrate import METHODS, PLANT_METHODS, Plant, discrete_map, simulate_continuous
 from .lagrange import ReducedModel, null_space_from_constraints, reduce_lagrangian
 from .path import BUILTIN_PATHS, Path, builtin_path, path_from_curve, path_from_waypoints
+from .path_dynamics import TorqueCoefficients, check_drivable, torque_coefficients
 from .reference import (
     FLAT_LABELS,
     REFERENCES,
@@ -43,16 +44,7 @@ from .sensors import (
     WheelEncoders,
     combine,
 )
-from .timing import (
-    PathReference,
-    SpeedProfile,
-    TimingReport,
-    TorqueCoefficients,
-    check_drivable,
-    optimal_speed_profile,
-    time_optimal,
-    torque_coefficients,
-)
+from .timing import PathReference, SpeedProfile, TimingReport, optimal_speed_profile, time_optimal
 from .validation import check_vector
 
 __all__ = [

@@ -66,9 +66,20 @@ import numpy as np
 from numpy.polynomial import Polynomial
 from numpy.typing import ArrayLike
 
-from .path import Path, fit_spline, spline_function
+from .path import Path
+from .path_dynamics import (
+    DEFAULT_GRID_STEP,
+    check_drivable,
+    floored_speed,
+    path_jet,
+    speed_proportional_states,
+    time_jet,
+    torque_coefficients,
+)
 from .reference import Reference, tangent_kinematics
 from .robot import Robot, check_controlled, torque_limits
+from .splines import fit_spline, spline_function
+from .validation import check_positive
 
 #: Time step in s of the check of the returned reference's torques and speeds.
 CHECK_STEP = 1e-3
@@ -76,8 +87,6 @@ CHECK_STEP = 1e-3
 DEFAULT_SMOOTHING_TIME = 0.1
 #: Default speed in m/s fed to the flatness map at rest (see the module docstring).
 DEFAULT_REST_SPEED = 1e-4
-#: Default grid step in m of the discretised problem.
-DEFAULT_GRID_STEP = 0.005
 
 # Smoothing kernel kappa(z) = (315/256)(1 - z^2)^4 on [-1, 1] and its antiderivatives from -1.
 _KAPPA = (315 / 256) * Polynomial([1, 0, -1]) ** 4
@@ -92,30 +101,6 @@ _HELD = 5
 # sqrt(b + eps^2) stands for sqrt(b) in the damping term (finite derivatives at rest), m/s.
 _SQRT_EPS = 1e-4
 _MAX_PASSES = 8
-
-
-@dataclass(frozen=True)
-class TorqueCoefficients:
-    """tau = A a + B b + C sqrt(b) + D along a path (one row per arc length, one column per input).
-
-    Attributes
-    ----------
-    s : ndarray (K,)
-    A, B, C, D : ndarray (K, nu)
-        Coefficients of s'', s'^2, s' and 1.
-    """
-
-    s: np.ndarray
-    A: np.ndarray
-    B: np.ndarray
-    C: np.ndarray
-    D: np.ndarray
-
-    def torque(self, a: ArrayLike, b: ArrayLike) -> np.ndarray:
-        """Torques (K, nu) at s'' = ``a`` and s'^2 = ``b`` (scalars or (K,))."""
-        a_arr = np.asarray(a, dtype=float).reshape(-1, 1)
-        b_arr = np.asarray(b, dtype=float).reshape(-1, 1)
-        return self.A * a_arr + self.B * b_arr + self.C * np.sqrt(np.maximum(b_arr, 0.0)) + self.D
 
 
 @dataclass(frozen=True)
@@ -228,7 +213,7 @@ class PathReference(Reference):
         if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or order < 0:
             raise ValueError(f"order must be a non-negative integer; got {order!r}")
         t = ca.SX.sym("t")
-        jet = _time_jet(self.time_law, t, int(order))
+        jet = time_jet(self.time_law, t, int(order))
         if order >= 1:
             jet[1] = floored_speed(jet[1], self.rest_speed)
         D = path_jet(self.path, int(order))(ca.vertcat(*jet))
@@ -245,46 +230,14 @@ class PathReference(Reference):
                               period=None if self.period is None else self.period / float(factor))
 
 
-def floored_speed(speed: ca.SX, rest_speed: float) -> ca.SX:
-    """``speed`` from 2 ``rest_speed`` up; below, 2 rest_speed g(speed / (2 rest_speed)), ``rest_speed`` at 0.
-
-    g(u) = u + (1 - u)^4 (1/2 + u): g(0) = 1/2, g'(0) = 0, g(1) = 1, g'(1) = 1, and the second and
-    third derivatives of g vanish at 1 (C^3 at the join); g > 0.
-    """
-    floor = 2 * rest_speed
-    u = ca.fmax(speed / floor, 0.0)
-    return ca.if_else(speed >= floor, speed, floor * (u + (1 - u) ** 4 * (0.5 + u)))
-
-
-def _time_jet(law: ca.Function, t: ca.SX, order: int) -> list[ca.SX]:
-    """[s(t), s'(t), ..., s^(order)(t)] by AD."""
-    jet = [law(t)]
-    for _ in range(order):
-        jet.append(ca.jacobian(jet[-1], t))
-    return jet
-
-
-def path_jet(path: Path, order: int) -> ca.Function:
-    """``[s, s', ..., s^(order)] -> D = [p, p', ..., p^(order)]`` (2 x (order + 1)): the chain rule through p(s).
-
-    p^(j) = d/dt p^(j-1), the total derivative with s^(i) -> s^(i+1), so D is exact for any
-    jet; the path's derivatives in s come by AD.
-    """
-    q = ca.SX.sym("q", order + 1)
-    columns = [path.position(q[0])]
-    for j in range(order):
-        columns.append(ca.jtimes(columns[-1], q[: j + 1], q[1: j + 2]))
-    return ca.Function("path_jet", [q], [ca.horzcat(*columns)], ["jet"], ["D"])
-
-
 def path_reference(path: Path, time_law: ca.Function, name: str | None = None, period: float | None = None,
                    rest_speed: float = DEFAULT_REST_SPEED, report: TimingReport | None = None) -> PathReference:
     """The :class:`PathReference` of ``path`` driven by ``time_law`` (``t -> s(t)``)."""
     if not isinstance(path, Path):
         raise TypeError(f"path must be a models.Path; got {type(path).__name__}")
-    rest_speed = _positive("rest_speed", rest_speed)
+    rest_speed = check_positive("rest_speed", rest_speed)
     t = ca.SX.sym("t")
-    jet = _time_jet(time_law, t, 3)
+    jet = time_jet(time_law, t, 3)
     jet[1] = floored_speed(jet[1], rest_speed)
     D = path_jet(path, 3)(ca.vertcat(*jet))
     flat = ca.vertcat(D[:, 0], tangent_kinematics(D[:, 1], D[:, 2], D[:, 3]))
@@ -302,103 +255,6 @@ def path_reference(path: Path, time_law: ca.Function, name: str | None = None, p
 
 # ---------------------------------------------------------------------------------------------------------------
 # The robot along the path
-
-
-def path_dynamics(path: Path, robot: Robot) -> ca.Function:
-    """``(s, s', ..., s^(flat_order)) -> (state (nx), torque (nu))`` of ``robot`` following ``path``.
-
-    The robot's flatness map on the path's derivatives (:func:`path_jet`), its
-    ``state_from_output`` and inverse model: the reference state and the
-    feedforward of :func:`models.feedforward_function` ("exact" mode).
-    """
-    robot = check_controlled(robot)
-    if robot.inverse is None:
-        raise TypeError(f"robot {robot.name!r} has no inverse model")
-    q = ca.SX.sym("q", robot.flat_order + 1)
-    x_out, vdot = robot.flat_output(path_jet(path, robot.flat_order)(q))
-    state = robot.state_from_output(x_out)
-    return ca.Function("path_dynamics", [q], [state, robot.inverse(state, vdot)], ["jet"], ["x", "u"])
-
-
-def _evaluate(dynamics: ca.Function, s: np.ndarray, speed: float, accel: float, higher: float = 0.0
-              ) -> tuple[np.ndarray, np.ndarray]:
-    """States (K, nx) and torques (K, nu) along the path at arc lengths ``s`` with one (s', s'') for all."""
-    n = dynamics.nnz_in(0)
-    jet = np.zeros((n, s.size))
-    jet[0], jet[1], jet[2] = s, speed, accel
-    jet[3:] = higher
-    state, torque = dynamics.map(s.size)(jet)
-    return np.asarray(state).T, np.asarray(torque).T
-
-
-def torque_coefficients(path: Path, robot: Robot, s: ArrayLike) -> TorqueCoefficients:
-    """Coefficients of tau = A s'' + B s'^2 + C s' + D at arc lengths ``s``, from the robot's inverse dynamics.
-
-    Evaluated at (s', s'') = (1, 0), (2, 0), (3, 0) and (1, 1) (never at rest, where the flatness
-    map is singular), and checked at (0.6, -0.7) with the higher derivatives of s set to 1 (they
-    must not matter): the misfit must stay below 1e-6 of each input's largest coefficients along ``s``.
-
-    Raises
-    ------
-    ValueError
-        When the robot's torques along the path are not of this form (naming s).
-    """
-    robot = check_controlled(robot)
-    s_arr = np.atleast_1d(np.asarray(s, dtype=float))
-    dynamics = path_dynamics(path, robot)
-    f1, f2, f3 = (_evaluate(dynamics, s_arr, v, 0.0)[1] for v in (1.0, 2.0, 3.0))
-    B = (f3 - 2 * f2 + f1) / 2
-    C = f2 - f1 - 3 * B
-    D = f1 - B - C
-    A = _evaluate(dynamics, s_arr, 1.0, 1.0)[1] - f1
-    coefficients = TorqueCoefficients(s=s_arr, A=A, B=B, C=C, D=D)
-    probe = _evaluate(dynamics, s_arr, 0.6, -0.7, higher=1.0)[1]
-    predicted = coefficients.torque(-0.7, 0.36)
-    scale = (np.abs(A) + np.abs(B) + np.abs(C) + np.abs(D)).max(axis=0)  # each input's size along the path
-    scale = np.maximum(scale, 1e-9 * scale.max() + 1e-300)
-    error = np.abs(probe - predicted) / scale
-    if not np.all(np.isfinite(error)) or error.max() > 1e-6:
-        i = int(np.argmax(np.where(np.isfinite(error), error, np.inf).max(axis=1)))
-        raise ValueError(f"robot {robot.name!r}: its torques along path {path.name!r} are not of the form "
-                         f"A s'' + B s'^2 + C s' + D at s = {s_arr[i]:.6g} m (relative misfit {error[i].max():.3g}): "
-                         "time_optimal needs that form")
-    return coefficients
-
-
-def _speed_proportional_states(path: Path, robot: Robot, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """States at s' = 1 and s' = 2 (s'' = 0): equal entries are geometric, doubled ones proportional to s'."""
-    dynamics = path_dynamics(path, robot)
-    return _evaluate(dynamics, s, 1.0, 0.0)[0], _evaluate(dynamics, s, 2.0, 0.0)[0]
-
-
-def check_drivable(path: Path, robot: Robot, step: float = DEFAULT_GRID_STEP) -> None:
-    """Raise a ValueError if ``path`` asks a state of ``robot`` beyond the robot's own limits at any speed.
-
-    The states that do not depend on the speed along the path (e.g. the car's
-    steering angle delta = atan(wheelbase k)) are compared with
-    ``robot.state_lower`` / ``state_upper`` every ``step`` m; the message names
-    the arc length, the point and the state. (Speed-proportional states are
-    bounds on the speed, which :func:`time_optimal` imposes.)
-    """
-    robot = check_controlled(robot)
-    if not isinstance(path, Path):
-        raise TypeError(f"path must be a models.Path; got {type(path).__name__}")
-    step = _positive("step", step)
-    if robot.state_lower is None and robot.state_upper is None:
-        return
-    s = np.linspace(0.0, path.length, max(int(math.ceil(path.length / step)), 1) + 1)
-    one, two = _speed_proportional_states(path, robot, s)
-    geometric = np.isclose(one, two, rtol=1e-9, atol=1e-12)
-    lower = np.full(robot.nx, -np.inf) if robot.state_lower is None else robot.state_lower
-    upper = np.full(robot.nx, np.inf) if robot.state_upper is None else robot.state_upper
-    bad = geometric & ((one < lower) | (one > upper))
-    if bad.any():
-        i, j = np.argwhere(bad)[0]
-        xy = np.asarray(path.position(s[i])).ravel()
-        k = float(np.asarray(path.curvature(s[i]))[0, 0])
-        raise ValueError(f"path {path.name!r} is not drivable by {robot.name!r}: at s = {s[i]:.4g} m, point "
-                         f"({xy[0]:.4g}, {xy[1]:.4g}), curvature {k:.4g} 1/m, it needs {robot.state_labels[j]} = "
-                         f"{one[i, j]:.4g} outside the robot's limits [{lower[j]:.4g}, {upper[j]:.4g}]")
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -419,7 +275,7 @@ def _grid(path: Path, step: float) -> np.ndarray:
 def _speed_bounds(path: Path, robot: Robot, s: np.ndarray, limits: _Limits) -> np.ndarray:
     """Upper bounds on s' at arc lengths ``s`` from the speed, wheel-speed and speed-proportional state limits."""
     bound = np.full(s.size, limits.speed)
-    one, two = _speed_proportional_states(path, robot, s)
+    one, two = speed_proportional_states(path, robot, s)
     proportional = np.isclose(two, 2 * one, rtol=1e-9, atol=1e-12) & ~np.isclose(one, 0.0, atol=1e-12)
     lower = np.full(robot.nx, -np.inf) if robot.state_lower is None else robot.state_lower
     upper = np.full(robot.nx, np.inf) if robot.state_upper is None else robot.state_upper
@@ -502,8 +358,8 @@ def _limits(robot: Robot, torque_limit: object, wheel_speed_limit: float | None,
     if torque_limit is None:
         torque_limit = robot.default_torque_limit if robot.default_torque_limit is not None else math.inf
     torque = torque_limits("torque_limit", torque_limit, robot.nu) * (1 - margin)
-    wheel = math.inf if wheel_speed_limit is None else _positive("wheel_speed_limit", wheel_speed_limit)
-    speed = math.inf if speed_limit is None else _positive("speed_limit", speed_limit)
+    wheel = math.inf if wheel_speed_limit is None else check_positive("wheel_speed_limit", wheel_speed_limit)
+    speed = math.inf if speed_limit is None else check_positive("speed_limit", speed_limit)
     return _Limits(torque=np.array(torque), wheel_speed=wheel * (1 - margin), speed=speed * (1 - margin))
 
 
@@ -514,7 +370,7 @@ def optimal_speed_profile(path: Path, robot: Robot, torque_limit: float | ArrayL
     robot = check_controlled(robot)
     if not isinstance(path, Path):
         raise TypeError(f"path must be a models.Path; got {type(path).__name__}")
-    step = _positive("grid_step", grid_step)
+    step = check_positive("grid_step", grid_step)
     check_drivable(path, robot, step)
     problem = _Problem(path, robot, _limits(robot, torque_limit, wheel_speed_limit, speed_limit, margin), step)
     return problem.solve(np.ones(robot.nu), 1.0)
@@ -692,10 +548,10 @@ def time_optimal(path: Path, robot: Robot, torque_limit: float | ArrayLike | Non
     robot = check_controlled(robot)
     if not isinstance(path, Path):
         raise TypeError(f"path must be a models.Path; got {type(path).__name__}")
-    step = _positive("grid_step", grid_step)
-    width = _positive("smoothing_time", smoothing_time)
-    check_step = _positive("check_step", check_step)
-    rest_speed = _positive("rest_speed", rest_speed)
+    step = check_positive("grid_step", grid_step)
+    width = check_positive("smoothing_time", smoothing_time)
+    check_step = check_positive("check_step", check_step)
+    rest_speed = check_positive("rest_speed", rest_speed)
     limits = _limits(robot, torque_limit, wheel_speed_limit, speed_limit, margin)
     check_drivable(path, robot, step)
     torque_scale = np.ones(robot.nu)
@@ -735,14 +591,5 @@ def time_optimal(path: Path, robot: Robot, torque_limit: float | ArrayLike | Non
                           report=report)
 
 
-def _positive(name: str, value: float) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)) \
-            or not math.isfinite(value) or value <= 0:
-        raise ValueError(f"{name} must be a positive finite number; got {value!r}")
-    return float(value)
-
-
-__all__ = ["CHECK_STEP", "DEFAULT_GRID_STEP", "DEFAULT_REST_SPEED", "DEFAULT_SMOOTHING_TIME", "PathReference",
-           "SpeedProfile", "TimingReport", "TorqueCoefficients", "check_drivable", "floored_speed",
-           "optimal_speed_profile", "path_dynamics", "path_jet", "path_reference", "smoothed_law",
-           "time_optimal", "torque_coefficients"]
+__all__ = ["CHECK_STEP", "DEFAULT_REST_SPEED", "DEFAULT_SMOOTHING_TIME", "PathReference", "SpeedProfile",
+           "TimingReport", "optimal_speed_profile", "path_reference", "smoothed_law", "time_optimal"]
