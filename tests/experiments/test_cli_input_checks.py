@@ -293,9 +293,9 @@ def test_what_casadi_makes_of_ctrl_c_is_an_interrupt(casadi_does, monkeypatch, t
     where the CLI lets it raise at once): a SystemError whose cause is the KeyboardInterrupt (DM.__array__,
     the IPOPT callback), CVODES' RuntimeError "the right-hand side routine failed" with nothing in its
     chain, or nothing at all (caught, and the work goes on)."""
-    real_make = compare.make_controller
+    real_build = compare.ControllerSpec.build
 
-    def make_controller(*args, **kwargs):
+    def build(self, *args, **kwargs):
         if casadi_does == "system_error":
             raise SystemError("<function DM.__array__> returned a result with an exception set") \
                 from KeyboardInterrupt()
@@ -308,9 +308,9 @@ def test_what_casadi_makes_of_ctrl_c_is_an_interrupt(casadi_does, monkeypatch, t
         assert caught
         if casadi_does == "runtime_error_after_sigint":  # raised afresh: no interrupt in its chain
             raise RuntimeError('CVode returned "CV_RHSFUNC_FAIL"')
-        return real_make(*args, **kwargs)
+        return real_build(self, *args, **kwargs)
 
-    monkeypatch.setattr(compare, "make_controller", make_controller)
+    monkeypatch.setattr(compare.ControllerSpec, "build", build)
     out = tmp_path / "out"
     code, _, err = run_cli(["compare", *OPEN_LOOP, "--out", str(out), "--quiet"], capsys)
     assert code == 130
