@@ -10,6 +10,9 @@ Files written by :func:`write_outputs` into the output folder:
   ``<scenario>_torques.png``, with estimators ``<scenario>_estimates.png`` (estimated against
   true state and disturbance); for all runs: ``solve_times.png``;
 - with animations: ``<scenario>_<controller>.gif``;
+- ``report.html`` (:func:`experiments.report.write_comparison_report`): the summary table, each
+  scenario's description, settings and figures, the figures of all runs, the versions and the
+  machine, in one self-contained file (the figures embedded);
 - ``manifest.json`` (:data:`MANIFEST`), written last: ``{"files": [...], "runs": [...],
   "written": ...}``, the names of this run's files above (summaries first, as :func:`write_outputs`
   returns them), its runs (``<scenario>/<controller>``) and when it was written (UTC).
@@ -49,6 +52,7 @@ from mpc.registry import ControllerSpec
 from .animate import animate_run
 from .metrics import Metrics, compute_metrics, heading_error, position_error
 from .plots import plot_estimates, plot_limited_states, plot_paths, plot_position_error, plot_solve_times, plot_torques
+from .report import render_table, write_comparison_report
 from .runner import ClosedLoopRecord, ProgressCallback
 from .scenarios import Scenario, run_scenario
 
@@ -62,6 +66,19 @@ TRAJECTORY_HEADER = (
     "t", "x_ref", "y_ref", "phi_ref", "x", "y", "phi", "v", "omega", "position_error", "heading_error",
     "x_meas", "y_meas", "phi_meas", "v_meas", "omega_meas", "tau_r_cmd", "tau_l_cmd", "tau_r", "tau_l",
     "dist_tau_r", "dist_tau_l", "clipped", "status", "solve_time_ms", "iterations",
+)
+#: Columns of :func:`format_table`: title, summary key and format (``"milli"``: the value x 1e3, mm or mN m).
+SUMMARY_COLUMNS = (
+    ("scenario", "scenario", "{}"), ("controller", "controller", "{}"),
+    ("RMS err [mm]", "rms_position_error_m", "milli"),
+    ("RMS err >2s [mm]", "rms_position_error_after_2s_m", "milli"),
+    ("max err [mm]", "max_position_error_m", "milli"), ("final err [mm]", "final_position_error_m", "milli"),
+    ("RMS heading [rad]", "rms_heading_error_rad", "{:.3g}"), ("effort [N²m²s]", "control_effort", "{:.3g}"),
+    ("max |u| [mN m]", "max_abs_torque_nm", "milli"), ("bound viol.", "bound_violations", "{}"),
+    ("clipped", "clipped_samples", "{}"), ("solve med [ms]", "solve_time_median_ms", "{:.3g}"),
+    ("p95 [ms]", "solve_time_p95_ms", "{:.3g}"), ("max [ms]", "solve_time_max_ms", "{:.3g}"),
+    ("estimator med [ms]", "estimator_time_median_ms", "{:.3g}"),
+    ("failures", "failures", "{}"), ("steps", "steps", "{}"),
 )
 #: Marker file in an output folder while :func:`write_outputs` writes it (removed when done).
 INCOMPLETE_MARKER = "INCOMPLETE"
@@ -280,6 +297,7 @@ def write_outputs(runs: Sequence[Run], out_dir: Path, animate: bool = False) -> 
             figure(partial(animate_run, run.record, run.scenario.controller_model()),
                    out_dir / f"{run.record.scenario}_{run.record.controller}.gif")
     rows = [run.summary() for run in runs]
+    files.append(write_comparison_report(runs, out_dir, files, format_table(rows, "html")))
     summaries = [write_summary_csv(rows, out_dir / "summary.csv"), write_summary_json(rows, out_dir / "summary.json")]
     files = summaries[::-1] + files
     with atomic_path(manifest) as tmp:
@@ -366,31 +384,21 @@ def _g(values: np.ndarray) -> list[str]:
     return [f"{v:.12g}" for v in values]
 
 
-def format_table(rows: Sequence[dict[str, object]]) -> str:
-    """A plain-text (markdown) table of summary rows, errors in mm and torques in mN m."""
-    columns = [
-        ("scenario", "scenario", "{}"), ("controller", "controller", "{}"),
-        ("RMS err [mm]", "rms_position_error_m", "mm"), ("RMS err >2s [mm]", "rms_position_error_after_2s_m", "mm"),
-        ("max err [mm]", "max_position_error_m", "mm"), ("final err [mm]", "final_position_error_m", "mm"),
-        ("RMS heading [rad]", "rms_heading_error_rad", "{:.3g}"), ("effort [N²m²s]", "control_effort", "{:.3g}"),
-        ("max |u| [mN m]", "max_abs_torque_nm", "mNm"), ("bound viol.", "bound_violations", "{}"),
-        ("clipped", "clipped_samples", "{}"), ("solve med [ms]", "solve_time_median_ms", "{:.3g}"),
-        ("p95 [ms]", "solve_time_p95_ms", "{:.3g}"), ("max [ms]", "solve_time_max_ms", "{:.3g}"),
-        ("failures", "failures", "{}"), ("steps", "steps", "{}"),
-    ]
+def format_table(rows: Sequence[dict[str, object]], fmt: str = "text") -> str:
+    """The summary rows as a table (errors in mm, torques in mN m) in format ``fmt``.
 
-    def cell(value: Any, fmt: str) -> str:
+    ``fmt`` is a key of :data:`experiments.report.TABLE_FORMATS`: ``"text"`` (aligned columns),
+    ``"markdown"`` (a pipe table) or ``"html"``; every format shows the same digits. A value a run
+    does not have (NaN: no estimator, no solver) is ``-``.
+    """
+    def cell(value: Any, unit: str) -> str:
         if isinstance(value, float) and math.isnan(value):
             return "-"
-        if fmt == "mm":
+        if unit == "milli":
             return f"{1e3 * value:.3g}"
-        if fmt == "mNm":
-            return f"{1e3 * value:.3g}"
-        return fmt.format(value)
+        return unit.format(value)
 
-    table = [[title for title, _, _ in columns]]
-    table += [[cell(row.get(key, float("nan")), fmt) for _, key, fmt in columns] for row in rows]
-    widths = [max(len(r[i]) for r in table) for i in range(len(columns))]
-    lines = ["| " + " | ".join(c.ljust(w) for c, w in zip(r, widths)) + " |" for r in table]
-    lines.insert(1, "|" + "|".join("-" * (w + 2) for w in widths) + "|")
-    return "\n".join(lines)
+    table = [[cell(row.get(key, float("nan")), unit) for _, key, unit in SUMMARY_COLUMNS] for row in rows]
+    align = ["left" if unit == "{}" and key in ("scenario", "controller") else "right"
+             for _, key, unit in SUMMARY_COLUMNS]
+    return render_table([title for title, _, _ in SUMMARY_COLUMNS], table, fmt, align)

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import sys
 import time
 from pathlib import Path
@@ -28,6 +27,7 @@ from mpc import MPCConfig, TrackingProblem
 from mpc.registry import VARIANTS, make_variant
 
 from ..metrics import compute_metrics
+from ..report import render_table
 from ..runner import ClosedLoopRecord, run_closed_loop, sample_count, start_state
 from ..scenarios import OFFSET
 
@@ -91,31 +91,29 @@ def run_benchmark(variants: list[str], horizons: list[int], duration: float = 30
     return rows
 
 
-def fixed_width_table(columns: Sequence[tuple[str, str, Callable[[dict], Any]]], rows: Sequence[dict]) -> str:
-    """A fixed-width table: per column a title, a format spec starting with its alignment and width
-    (``"<12"``, ``">11.3f"``) and the row's value; the titles take the alignment and width."""
-    layout = [(title, spec, re.match(r"[<>^]?\d+", spec).group(), value)  # type: ignore[union-attr]
-              for title, spec, value in columns]
-    head = "".join(f"{title:{width}}" for title, _, width, _ in layout)
-    lines = [head, "-" * len(head)]
-    lines += ["".join(f"{value(r):{spec}}" for _, spec, _, value in layout) for r in rows]
-    return "\n".join(lines)
+def format_columns(columns: Sequence[tuple[str, str, Callable[[dict], Any]]], rows: Sequence[dict],
+                   fmt: str = "text") -> str:
+    """A table of ``rows`` in format ``fmt`` (:data:`experiments.report.TABLE_FORMATS`): per column a
+    title, a format spec (``"<"`` aligns left, else right; ``".3f"`` the digits) and the row's value."""
+    align = ["left" if spec.startswith("<") else "right" for _, spec, _ in columns]
+    cells = [[format(value(r), spec.lstrip("<>^").lstrip("0123456789")) for _, spec, value in columns] for r in rows]
+    return render_table([title for title, _, _ in columns], cells, fmt, align)
 
 
 #: Columns of :func:`format_rows`.
 BENCH_COLUMNS: tuple[tuple[str, str, Callable[[dict], Any]], ...] = (
-    ("variant", "<12", lambda r: r["variant"]), ("N", ">4", lambda r: r["horizon"]),
-    ("median ms", ">11.3f", lambda r: r["median_ms"]), ("p95 ms", ">9.3f", lambda r: r["p95_ms"]),
-    ("max ms", ">9.3f", lambda r: r["max_ms"]), ("iters", ">7.1f", lambda r: r["iterations_median"]),
-    ("fail", ">6d", lambda r: r["failures"]),
-    ("rms>2s mm", ">11.4f", lambda r: 1e3 * r["rms_position_error_after_2s_m"]),
-    ("cost/ipopt", ">12.4f", lambda r: r["cost_vs_ipopt"]), ("med/N20", ">9.2f", lambda r: r["median_vs_N20"]),
+    ("variant", "<", lambda r: r["variant"]), ("N", "d", lambda r: r["horizon"]),
+    ("median ms", ".3f", lambda r: r["median_ms"]), ("p95 ms", ".3f", lambda r: r["p95_ms"]),
+    ("max ms", ".3f", lambda r: r["max_ms"]), ("iters", ".1f", lambda r: r["iterations_median"]),
+    ("fail", "d", lambda r: r["failures"]),
+    ("rms>2s mm", ".4f", lambda r: 1e3 * r["rms_position_error_after_2s_m"]),
+    ("cost/ipopt", ".4f", lambda r: r["cost_vs_ipopt"]), ("med/N20", ".2f", lambda r: r["median_vs_N20"]),
 )
 
 
-def format_rows(rows: list[dict]) -> str:
-    """Fixed-width table of the benchmark records."""
-    return fixed_width_table(BENCH_COLUMNS, rows)
+def format_rows(rows: list[dict], fmt: str = "text") -> str:
+    """The benchmark records as a table in format ``fmt`` (``"text"``, ``"markdown"`` or ``"html"``)."""
+    return format_columns(BENCH_COLUMNS, rows, fmt)
 
 
 def _list(kind, choices=None):
@@ -142,6 +140,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="torque bound of every input in N m, for the controllers and the plant (default: "
                              "the robot's; 1e-3: the saturation scenario's, below what the reference needs)")
     parser.add_argument("--out", default="results", help="output folder for bench.json (default: results/)")
+    parser.add_argument("--format", choices=("text", "markdown"), default="text",
+                        help="the table on the terminal: aligned text (default) or a markdown pipe table")
     parser.add_argument("--quiet", action="store_true", help="print nothing")
 
 
@@ -170,7 +170,7 @@ def run(args: argparse.Namespace) -> int:
     path = out / (f"{stem}.json" if args.torque_limit is None else f"{stem}_limit_{args.torque_limit:g}.json")
     path.write_text(json.dumps(rows, indent=2))
     if not args.quiet:
-        print(format_rows(rows))
+        print(format_rows(rows, args.format))
         print(f"wrote {path}")
     return 0
 

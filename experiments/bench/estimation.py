@@ -28,7 +28,7 @@ from mpc.contract import Estimate
 from mpc.estimation import ExtendedKalmanFilter, MovingHorizonEstimator
 from mpc.registry import CONTROLLERS, make_controller
 
-from .controllers import fixed_width_table
+from .controllers import format_columns
 
 #: The disturbance of the run: a step on [10 s, 20 s) and white noise held over each sample (N m).
 STEP_TORQUE = (1e-3, -5e-4)
@@ -94,15 +94,15 @@ def run_benchmark(duration: float = 30.0, horizon: int = 20, controller: str = "
     return rows
 
 
-def format_table(rows: list[dict[str, Any]]) -> str:
-    """The rows as a fixed-width table."""
-    return fixed_width_table((
-        ("estimator", "<16", lambda r: r["estimator"]), ("median ms", ">10.4f", lambda r: r["median_ms"]),
-        ("p95 ms", ">9.4f", lambda r: r["p95_ms"]), ("max ms", ">9.3f", lambda r: r["max_ms"]),
-        ("pos mm", ">9.3f", lambda r: r["rms_position_mm"]), ("head mrad", ">10.2f", lambda r: r["rms_heading_mrad"]),
-        ("d mNm", ">8.4f", lambda r: r["rms_disturbance_mNm"]), ("QP", ">5d", lambda r: r["bounded_qp_samples"]),
-        ("fallb.", ">7d", lambda r: r["fallback_samples"]),
-    ), rows)
+def format_table(rows: list[dict[str, Any]], fmt: str = "text") -> str:
+    """The rows as a table in format ``fmt`` (``"text"``, ``"markdown"`` or ``"html"``)."""
+    return format_columns((
+        ("estimator", "<", lambda r: r["estimator"]), ("median ms", ".4f", lambda r: r["median_ms"]),
+        ("p95 ms", ".4f", lambda r: r["p95_ms"]), ("max ms", ".3f", lambda r: r["max_ms"]),
+        ("pos mm", ".3f", lambda r: r["rms_position_mm"]), ("head mrad", ".2f", lambda r: r["rms_heading_mrad"]),
+        ("d mNm", ".4f", lambda r: r["rms_disturbance_mNm"]), ("QP", "d", lambda r: r["bounded_qp_samples"]),
+        ("fallb.", "d", lambda r: r["fallback_samples"]),
+    ), rows, fmt)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -115,11 +115,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--feedback", default="ekf", choices=("ekf", "mhe"),
                         help="whose estimate the controller gets (default ekf)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--format", choices=("text", "markdown"), default="text",
+                        help="the table: aligned text (default) or a markdown pipe table")
     args = parser.parse_args(argv)
     rows = run_benchmark(args.duration, args.horizon, args.controller, args.feedback, args.seed)
     print(f"diff drive, figure-eight, {args.duration:g} s, pose sensor 2 mm / 0.01 rad, controller "
           f"{args.controller} on the {args.feedback.upper()} estimate; errors after {SCORE_AFTER:g} s")
-    print(format_table(rows))
+    print(format_table(rows, args.format))
     return 0
 
 

@@ -189,7 +189,7 @@ def _run(args: argparse.Namespace, scenario_names: Sequence[str] | None,
             raise stop from None
         watch.deferring = True  # a Ctrl-C from here on only ends the command once it has printed
         say("")
-        say(format_table([run.summary() for run in runs]))
+        say(format_table([run.summary() for run in runs], getattr(args, "format", "text")))
         say(f"\n{len(runs)} run(s) in {elapsed:.1f} s; wrote {len(files)} files to {args.out}")
         if watch.requested:
             raise Interrupted(f"after writing: the results in {out} are complete")
@@ -266,6 +266,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=positive_int, default=os.cpu_count() or 1, metavar="N",
                    help="processes running the (scenario, controller) pairs at once (default: one per core, "
                         "here %(default)s; 1: one after another in this process, with progress bars)")
+    p.add_argument("--format", choices=("text", "markdown"), default="text",
+                   help="the table on the terminal: aligned text (default) or a markdown pipe table; "
+                        "report.html in --out has it too")
     _add_run_options(p)
     p.set_defaults(func=_compare, parser=p)
 
