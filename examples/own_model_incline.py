@@ -1,6 +1,9 @@
-"""A robot of your own: a differential drive on an incline with viscous wheel friction, controlled by the NMPC.
+"""
+A robot of your own: a differential drive on an incline
+=======================================================
 
-Run: python examples/own_model_incline.py
+A differential drive on an incline with viscous wheel friction, built from its Lagrangian and
+controlled by the NMPC. Run: ``python examples/own_model_incline.py``.
 
 1. Write the Lagrangian (kinetic minus potential energy), the input map E,
    the dissipation and the kinematics S (or the constraints A), and let
@@ -44,22 +47,39 @@ def incline_robot(slope: float = 0.05, friction: float = 2e-6, m: float = 0.75, 
                       default_Q=(1e4, 1e4, 10, 1, 0.01), default_R=(1e5, 1e5), default_torque_limit=0.02)
 
 
-def main(seconds: float = 10.0) -> dict[str, float]:
-    """Open loop and NMPC on the incline from an offset start; RMS error after 2 s per controller, in m."""
+def main(seconds: float = 10.0, plot: bool = False) -> dict[str, float]:
+    """Open loop and NMPC on the incline from an offset start; RMS error after 2 s per controller, in m.
+
+    ``plot``: also draw both paths over the reference (matplotlib).
+    """
     robot, reference = incline_robot(), figure_eight()
     config = MPCConfig()  # the robot's own weights and torque limit
     x0 = start_state(robot, reference, (0.03, -0.03, 0.1))
     steps = int(round(seconds / config.dt))
-    errors = {}
+    errors, records = {}, []
     for name, controller in (("open_loop", OpenLoop(robot, reference, config)),
                              ("nmpc", NonlinearMPC(robot, reference, config, solver="rti"))):
         record = run_closed_loop(controller, robot, reference, steps, config.dt, x0=x0, torque_limit=0.02)
         metrics = compute_metrics(record)
+        records.append(record)
         errors[name] = metrics.rms_position_error_after_2s_m
         print(f"{name:>9}: RMS error after 2 s {1e3 * errors[name]:.4g} mm, failures {metrics.failures}, "
               f"peak torque {1e3 * metrics.max_abs_torque_nm:.3g} mN m")
+    if plot:
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(6, 5), constrained_layout=True)
+        ax.plot(*records[0].reference_output[:, :2].T, "k--", lw=1, label="reference")
+        for record in records:
+            ax.plot(*record.output[:, :2].T, label=record.controller)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x [m] (uphill)")
+        ax.set_ylabel("y [m]")
+        ax.set_title(f"On a {0.05:g} rad incline, {seconds:g} s")
+        ax.legend()
+        plt.show()
     return errors
 
 
 if __name__ == "__main__":
-    main()
+    main(plot=True)
