@@ -78,6 +78,7 @@ SUMMARY_COLUMNS = (
     ("clipped", "clipped_samples", "{}"), ("solve med [ms]", "solve_time_median_ms", "{:.3g}"),
     ("p95 [ms]", "solve_time_p95_ms", "{:.3g}"), ("max [ms]", "solve_time_max_ms", "{:.3g}"),
     ("estimator med [ms]", "estimator_time_median_ms", "{:.3g}"),
+    ("max state / limit", "max_state_limit_ratio", "{:.3f}"),
     ("failures", "failures", "{}"), ("steps", "steps", "{}"),
 )
 #: Marker file in an output folder while :func:`write_outputs` writes it (removed when done).
