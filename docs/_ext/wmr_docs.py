@@ -208,12 +208,14 @@ def _literal(value: Any) -> str:
 
 
 def _cell(text: str) -> str:
-    """Text for a list-table cell on one line (its own lines joined)."""
-    return " ".join(str(text).split()) or "\\-"
+    """Text for a list-table cell on one line (its own lines joined; ``|`` outside literals escaped)."""
+    parts = re.split(r"(``.+?``)", " ".join(str(text).split()))
+    return "".join(part if part.startswith("``") else part.replace("|", "\\|") for part in parts) or "\\-"
 
 
 def _list_table(title: str, css: str, headers: list[str], rows: Iterable[list[str]], widths: str) -> list[str]:
-    lines = [f".. list-table:: {title}", "   :header-rows: 1", f"   :class: wmr-keys {css}", f"   :widths: {widths}", ""]
+    lines = [f".. list-table:: {title}", "   :header-rows: 1", f"   :class: wmr-keys {css}",
+             f"   :widths: {widths}", ""]
     for row in [headers, *rows]:
         lines.append(f"   * - {_cell(row[0])}")
         lines += [f"     - {_cell(c)}" for c in row[1:]]
@@ -308,12 +310,11 @@ class ScenarioKeys(_Generated):
     """Every key of a scenario TOML file (``.. scenario-keys::``)."""
 
     def lines(self) -> list[str]:
+        from experiments.scenario_files import MPC_KEYS, PARAMS_KEYS, SCENARIO_KEYS
+        from experiments.scenarios import ESTIMATOR_OPTIONS, ROBOTS, Scenario
         from models import REFERENCES
         from mpc import ExtendedKalmanFilter, MovingHorizonEstimator
         from mpc.config import MPCConfig
-
-        from experiments.scenario_files import MPC_KEYS, PARAMS_KEYS, SCENARIO_KEYS
-        from experiments.scenarios import ESTIMATOR_OPTIONS, ROBOTS, Scenario
 
         out: list[str] = []
         described = {**_descriptions(Scenario, "Attributes"), **SCENARIO_EXTRA}
@@ -325,7 +326,7 @@ class ScenarioKeys(_Generated):
             default = defaults.get(key)
             shown = "\\-" if key == "base" or default is None or callable(default) else _literal(default)
             rows.append([f"``{key}``", shown, described.get(key, "")])
-        out += ["Top-level keys", "--------------", "", f"{len(SCENARIO_KEYS)} keys "
+        out += ["Keys of a scenario table", "------------------------", "", f"{len(SCENARIO_KEYS)} keys "
                 "(:data:`experiments.scenario_files.SCENARIO_KEYS`); each is a field of "
                 ":class:`experiments.Scenario` but ``base``.", ""]
         out += _list_table("Keys of a scenario table", "wmr-scenario-keys", ["key", "default", "what it sets"], rows,
@@ -414,7 +415,7 @@ class CampaignKeys(_Generated):
             if key not in text:
                 self.warn(f"campaign key {key!r} has no description")
             rows.append([f"``{key}``", text.get(key, "")])
-        out += ["Top-level keys", "--------------", "",
+        out += ["Keys of a campaign file", "-----------------------", "",
                 f"{len(CAMPAIGN_KEYS)} keys (:mod:`experiments.campaign.spec`).", ""]
         out += _list_table("Keys of a campaign file", "wmr-campaign-keys", ["key", "what it sets"], rows, "22 78")
         rows = []

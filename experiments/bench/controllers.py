@@ -35,7 +35,7 @@ from ..scenarios import OFFSET
 def closed_loop_cost(record: ClosedLoopRecord, problem: TrackingProblem) -> float:
     """Sum over the run of the MPCs' own stage cost |x - x_ref|_Q^2 + |u - u_ff|_R^2.
 
-    Evaluated with :attr:`mpc.TrackingProblem.stage_residual` (the same definition the
+    Evaluated with ``stage_residual`` of :class:`mpc.TrackingProblem` (the same definition the
     controllers optimise), the angles of x moved into the branch of x_ref.
     """
     x = np.array(record.state[:-1])
