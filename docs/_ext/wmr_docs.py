@@ -192,6 +192,8 @@ def _descriptions(obj: Any, section: str) -> dict[str, str]:
     for item in doc[section]:
         text = " ".join(line.strip() for line in item.desc).strip()
         kind = item.type.strip()
+        if not text and not kind:  # a name of a group whose description is on its last line
+            continue
         for name in item.name.split(","):
             name = name.strip()
             if name:
@@ -447,7 +449,8 @@ class CampaignKeys(_Generated):
 
 # ---------------------------------------------------------------------------------------------- docstrings
 
-_SECTION_NOTE = re.compile(r"^(\s*)(Attributes|Parameters|Returns|Raises|Notes) \((.+)\)\s*$")
+_SECTION_NOTE = re.compile(r"^(\s*)((?:Instance |Class )?(?:Attributes|Parameters|Returns|Raises|Notes))"
+                           r"(?: \((.+)\))?\s*$", re.IGNORECASE)
 
 
 def plain_docstring(app: Sphinx, what: str, name: str, obj: Any, options: Any, lines: list[str]) -> None:
@@ -455,8 +458,8 @@ def plain_docstring(app: Sphinx, what: str, name: str, obj: Any, options: Any, l
 
     - ``|x|`` is an absolute value or a norm, never an RST substitution: bars outside inline
       literals and literal blocks are escaped;
-    - a section title with a note (``Attributes (besides those of ReducedModel)``) becomes the
-      plain title, the note a sentence before it.
+    - a section title with a note or a qualifier (``Attributes (besides those of ReducedModel)``,
+      ``Instance Attributes``) becomes the plain numpydoc title, the note a sentence before it.
     """
     literal_indent: int | None = None
     for i, line in enumerate(list(lines)):
@@ -471,9 +474,11 @@ def plain_docstring(app: Sphinx, what: str, name: str, obj: Any, options: Any, l
         lines[i] = "".join(part if part.startswith("``") else part.replace("|", "\\|") for part in parts)
     for i in range(len(lines) - 1):
         match = _SECTION_NOTE.match(lines[i])
-        if match and set(lines[i + 1].strip()) == {"-"}:
+        if match and set(lines[i + 1].strip()) == {"-"} and (match.group(3) or " " in match.group(2)):
             indent, title, note = match.groups()
-            lines[i:i + 2] = [f"{indent}{title} {note}:", "", f"{indent}{title}", f"{indent}{'-' * len(title)}"]
+            plain = title.split()[-1].capitalize()
+            lines[i:i + 2] = [f"{indent}{title}" + (f" ({note})" if note else "") + ":", "", f"{indent}{plain}",
+                              f"{indent}{'-' * len(plain)}"]
             break
 
 

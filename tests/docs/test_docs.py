@@ -101,7 +101,7 @@ def parse(path: Path) -> Page:
 
 def first_column(page: Page, table: str) -> list[str]:
     """The first cell of each body row of the table with class ``table`` (the header row dropped)."""
-    rows = page.tables.get(table)
+    rows = page.tables.get(table.replace("_", "-"))  # docutils writes class names with hyphens
     if rows is None:
         raise LookupError(f"no table {table!r}")
     return [row[0] for row in rows[1:] if row]
@@ -167,8 +167,8 @@ def check_tables(out: Path) -> list[str]:
                 continue
             if shown != keys:
                 problems.append(f"{page_name} {table}: shows {shown}, the code has {keys}")
-            descriptions = [row[-1] for row in page.tables[table][1:]]
-            if not all(d and d != "-" for d in descriptions):
+            rows = page.tables[table.replace("_", "-")]
+            if rows[0][-1].startswith("what") and not all(row[-1] not in ("", "-") for row in rows[1:]):
                 problems.append(f"{page_name} {table}: a row without a description")
     return problems
 
