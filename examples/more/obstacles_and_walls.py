@@ -23,7 +23,7 @@ wall = HalfPlane(normal=(0.0, 1.0), offset=1.58)  # y <= 1.58 m
 config = MPCConfig(constraints=(disc, wall))
 records = []
 for controller in (NonlinearMPC(model, reference, config, solver="rti"), LinearMPC(model, reference, config)):
-    record = run_closed_loop(controller, model, reference, 300, config.dt)
+    record = run_closed_loop(controller, model, reference, 400, config.dt)
     m = compute_metrics(record)
     records.append(record)
     print(f"{controller.name}: min clearance {1e3 * m.min_clearance_m:.3f} mm, {m.collisions} collisions, "
@@ -40,5 +40,5 @@ ax.set_aspect("equal")
 ax.set_xlabel("x [m]")
 ax.set_ylabel("y [m]")
 ax.legend(loc="lower left")
-ax.set_title("10 s around a disc and under a wall")
+ax.set_title("13.2 s around a disc and under a wall")
 plt.show()
