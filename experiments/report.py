@@ -30,12 +30,9 @@ from dataclasses import fields, is_dataclass
 from datetime import datetime, timezone
 from importlib import metadata
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterable, Mapping, Sequence
+from typing import Any, Iterable, Mapping, Sequence
 
 from tabulate import tabulate
-
-if TYPE_CHECKING:
-    from .compare import Run
 
 #: Table formats of :func:`render_table` (the ``--format`` of ``compare`` and ``bench``) -> tabulate's names.
 TABLE_FORMATS: dict[str, str] = {"text": "simple", "markdown": "pipe", "html": "html"}
@@ -230,14 +227,15 @@ def scenario_settings(scenario: Any) -> dict[str, Any]:
     return out
 
 
-def write_comparison_report(runs: Sequence[Run], out_dir: Path, files: Sequence[Path], summary_table: str,
+def write_comparison_report(runs: Sequence[Any], out_dir: Path, files: Sequence[Path], summary_table: str,
                             title: str = "Comparison of controllers") -> Path:
     """Write ``report.html`` of a comparison into ``out_dir`` and return its path.
 
     Parameters
     ----------
     runs : sequence of Run
-        The runs (:class:`experiments.compare.Run`), in the order of the summary.
+        The runs (:class:`experiments.compare.Run`: ``scenario``, ``record``), in the order of the
+        summary (this module does not import :mod:`experiments.compare`, which imports it).
     out_dir : Path
         The comparison's folder; the report is written there (atomically).
     files : sequence of Path
