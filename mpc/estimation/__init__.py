@@ -22,7 +22,14 @@ w_x ~ N(0, Q_x), w_d ~ N(0, Q_d), v_k ~ N(0, R(x_k)), with h and R from a
 
 Both take ``update(y, u_prev, t) -> Estimate``: u_prev is the input held over
 the sample that ended at t (None on the first call: no prediction), t the time
-of y (no hidden clock: it must be one sample after the previous update's).
+of y (no hidden clock: it must be one sample after the previous update's, to a
+tolerance relative to dt plus a few float spacings of t, so that a unix-time
+clock works; a sample given twice is refused). A reading that is not finite,
+fails the innovation gate (chi-square on the normalised innovation squared,
+``gate_probability``; None: no gate) or gives a correction that is not finite
+is skipped and reported (``updated=False``, the message says why); the MHE
+leaves it out of its window's cost. One lock per estimator serialises
+``update`` and ``reset`` (safe to call from several threads).
 
 Default covariances come from the model's scales (:mod:`mpc.estimation.noise`).
 """

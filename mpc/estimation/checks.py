@@ -1,4 +1,4 @@
-"""Checks shared by the estimators: sample times, standard deviations, covariances, the bound sensor."""
+"""Checks shared by the estimators: sample times, standard deviations, covariances, the gate, the bound sensor."""
 
 from __future__ import annotations
 
@@ -10,8 +10,23 @@ from numpy.typing import ArrayLike
 from models.robot import Robot
 from models.sensors import Measurement, Sensor
 
-#: A prediction must span one sample: |t - t_prev - dt| <= TIME_TOLERANCE dt.
+#: A prediction must span one sample: |t - t_prev - dt| <= TIME_TOLERANCE dt + TIME_ULPS ulp(t)
+#: (:func:`sample_tolerance`).
 TIME_TOLERANCE = 1e-6
+
+
+#: Float spacings of t added to the sample tolerance: a clock far from zero (unix time, t ~ 1.7e9 s, where
+#: the spacing is 2.4e-7 s) rounds each t by up to half a spacing, beyond TIME_TOLERANCE dt.
+TIME_ULPS = 4
+
+
+#: The range of every variance the estimators are given (a std squared, an eigenvalue of a covariance).
+#: They multiply two covariances (A P A', K S K') and invert them (S^-1, the MHE's weights), so v^2 and
+#: 1 / v^2 must be finite with room for sums: outside this range the first updates overflow to inf or NaN.
+MIN_VARIANCE = 1e-150
+
+
+MAX_VARIANCE = 1e150
 
 
 def positive_std(name: str, value: ArrayLike, n: int) -> np.ndarray:
@@ -24,7 +39,43 @@ def positive_std(name: str, value: ArrayLike, n: int) -> np.ndarray:
     if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
         raise ValueError(f"{name} must be positive finite numbers (a covariance must be positive definite); "
                          f"got {value!r}")
+    if np.any(arr < math.sqrt(MIN_VARIANCE)) or np.any(arr > math.sqrt(MAX_VARIANCE)):  # squared: may overflow
+        raise ValueError(f"{name}={value!r}: its squares (the variances) must lie in [{MIN_VARIANCE:g}, "
+                         f"{MAX_VARIANCE:g}], so that their products and inverses stay finite")
     return arr
+
+
+def covariance_in_range(name: str, C: np.ndarray) -> np.ndarray:
+    """``C`` (symmetric, checked by ``models.robot.square_weight``), or a ValueError naming ``name`` when an
+    eigenvalue lies outside [MIN_VARIANCE, MAX_VARIANCE] (its square or its inverse would overflow)."""
+    eig = np.linalg.eigvalsh(C)
+    if eig.min() < MIN_VARIANCE or eig.max() > MAX_VARIANCE:
+        raise ValueError(f"{name} has eigenvalues in [{eig.min():.3g}, {eig.max():.3g}]: they must lie in "
+                         f"[{MIN_VARIANCE:g}, {MAX_VARIANCE:g}], so that products and inverses of the "
+                         "covariances stay finite")
+    return C
+
+
+def sample_tolerance(dt: float, t: float) -> float:
+    """How far t - t_prev may be from dt for t to count as the next sample (TIME_TOLERANCE, TIME_ULPS)."""
+    return TIME_TOLERANCE * dt + TIME_ULPS * math.ulp(t)
+
+
+def gate_threshold(probability: object, ny: int) -> float | None:
+    """The chi-square quantile of ``probability`` with ``ny`` degrees of freedom (None: no gate).
+
+    A reading whose normalised innovation squared e' S^-1 e exceeds it is rejected by the gate: with the
+    filter's own noise model, a fraction 1 - probability of the normal readings are.
+    """
+    if probability is None:
+        return None
+    if isinstance(probability, bool) or not isinstance(probability, (int, float, np.floating)) \
+            or not 0.0 < probability < 1.0:
+        raise ValueError(f"gate_probability must be a probability in (0, 1) (e.g. 0.9999), or None to switch "
+                         f"the innovation gate off; got {probability!r}")
+    from scipy.special import gammaincinv  # the chi-square quantile; imported only when a gate is used
+
+    return float(2.0 * gammaincinv(0.5 * ny, float(probability)))
 
 
 def bind_measurement(sensor: Sensor | Measurement, model: Robot) -> Measurement:

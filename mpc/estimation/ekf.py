@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+import threading
 import time
 from typing import Any
 
@@ -17,12 +19,59 @@ from models.validation import check_vector
 
 from ..casadi_tools import Buffered
 from ..contract import Estimate
-from .checks import TIME_TOLERANCE, bind_measurement, check_time, positive_std
+from .checks import (
+    bind_measurement,
+    check_time,
+    covariance_in_range,
+    gate_threshold,
+    positive_std,
+    sample_tolerance,
+)
 from .noise import NoiseSettings, default_noise
+
+#: The default probability of the innovation gate: 1 in 10^4 normal readings is rejected.
+DEFAULT_GATE_PROBABILITY = 0.9999
+
+
+#: The default number of readings in a row the gate rejects before it opens: one, an isolated outlier. A
+#: model error or a disturbance step the random walk did not expect raises the innovations over several
+#: samples; rejecting more of them delays the estimate that would correct it.
+DEFAULT_GATE_REACQUIRE_AFTER = 1
 
 
 class ExtendedKalmanFilter:
     """Extended Kalman filter of the controllers' prediction model with an input-disturbance random walk.
+
+    Each update predicts one sample, then corrects with the reading unless it
+    is skipped; a skipped reading gives the prediction alone, with
+    ``updated=False`` and a message that says why:
+
+    - non-finite entries in y (a missed reading);
+    - the innovation gate: the normalised innovation squared
+      e' S^-1 e (S = H P H' + R) above the chi-square quantile of
+      ``gate_probability`` with ny degrees of freedom (an outlier: with the
+      filter's noise model, a fraction 1 - gate_probability of the normal
+      readings is rejected; more when the noise model is too optimistic,
+      the innovations larger than it expects). After ``gate_reacquire_after`` rejections in a
+      row the estimate, not the readings, is taken as off (a model error, a
+      disturbance step the random walk did not expect, a lost filter): the
+      gate opens, and the readings are used as without a gate (the message
+      says "gate open") until one passes it, which closes it again. So the
+      gate drops at most the first ``gate_reacquire_after`` readings of an
+      excursion, and an outlier burst longer than that is taken as without
+      a gate;
+    - a correction that is not finite (a reading so large that e' S^-1 e
+      overflows), gate or no gate.
+
+    A prediction that is not finite (the state or its covariance overflowed,
+    e.g. under an input of 1e200 N m) keeps the previous estimate
+    (``updated=False``, the message says so; reset the filter).
+
+    Thread safety: :meth:`update` and :meth:`reset` take one lock, so one
+    filter updated from two threads gives each call a whole update. A sample
+    is fused once: an update at the time of the last one (a sample given
+    twice, e.g. by two threads feeding the same readings) is refused with a
+    ValueError and changes nothing; it is never predicted twice.
 
     Parameters
     ----------
@@ -51,19 +100,34 @@ class ExtendedKalmanFilter:
     integrator : {"rk4", "euler"}
     integrator_steps : int
         The prediction model's discretisation (as ``MPCConfig``).
+    gate_probability : float or None
+        Probability of the innovation gate (class docstring), in (0, 1);
+        None switches the gate off.
+    gate_reacquire_after : int
+        Readings in a row the gate rejects before it opens (>= 1; class docstring).
+
+    Attributes
+    ----------
+    gate_threshold : float or None
+        The gate's chi-square quantile (None without a gate).
 
     Raises
     ------
     ValueError
-        On wrong sizes, non-finite x0, or covariances that are not positive
-        definite (the sensor's, evaluated at x0, included).
+        On wrong sizes, non-finite x0, covariances that are not positive
+        definite (the sensor's, evaluated at x0, included), or variances
+        (stds squared, eigenvalues of the covariances) outside
+        [MIN_VARIANCE, MAX_VARIANCE] of :mod:`mpc.estimation.checks`, whose
+        products or inverses would overflow.
     """
 
     def __init__(self, model: Robot, sensor: Sensor | Measurement, dt: float, *, x0: ArrayLike,
                  P0: ArrayLike | None = None, d0: ArrayLike | None = None, process_std: ArrayLike | None = None,
                  process_covariance: ArrayLike | None = None, disturbance: bool = True,
                  disturbance_std: ArrayLike | None = None, measurement_covariance: ArrayLike | None = None,
-                 integrator: str = "rk4", integrator_steps: int = 1) -> None:
+                 integrator: str = "rk4", integrator_steps: int = 1,
+                 gate_probability: float | None = DEFAULT_GATE_PROBABILITY,
+                 gate_reacquire_after: int = DEFAULT_GATE_REACQUIRE_AFTER) -> None:
         self.model = model = check_controlled(model)
         if integrator not in METHODS:
             raise ValueError(f"integrator={integrator!r}: expected one of {METHODS}")
@@ -86,25 +150,43 @@ class ExtendedKalmanFilter:
         Qz.setflags(write=False)
         #: Q of z = [x; d] per sample (nz x nz).
         self.process_covariance = Qz
-        self.measurement_covariance = (None if measurement_covariance is None else square_weight(
-            "measurement_covariance", measurement_covariance, self.ny, definite=True))
+        self.measurement_covariance = (None if measurement_covariance is None else covariance_in_range(
+            "measurement_covariance", square_weight("measurement_covariance", measurement_covariance, self.ny,
+                                                    definite=True)))
+        self.gate_probability = gate_probability
+        self.gate_threshold = gate_threshold(gate_probability, self.ny)
+        if isinstance(gate_reacquire_after, bool) or not isinstance(gate_reacquire_after, (int, np.integer)) \
+                or gate_reacquire_after < 1:
+            raise ValueError(f"gate_reacquire_after must be a positive integer (readings in a row the gate "
+                             f"rejects before it opens); got {gate_reacquire_after!r}")
+        self.gate_reacquire_after = int(gate_reacquire_after)
         z, P, u, y = ca.SX.sym("z", nz), ca.SX.sym("P", nz, nz), ca.SX.sym("u", nu), ca.SX.sym("y", self.ny)
         z_pred, P_pred = self.predict_expressions(z, P, u)
         correct = ca.Function("ekf_correction", [z, P, y], list(self.correct_expressions(z, P, y)))
-        z_post, P_post, e, R = correct(z_pred, P_pred, y)
-        z_only, P_only, e_only, R_only = correct(z, P, y)
+        z_post, P_post, e, R, nis = correct(z_pred, P_pred, y)
+        z_only, P_only, e_only, R_only, nis_only = correct(z, P, y)
         dense = ca.densify
-        names_in, names_out = ["z", "P", "u", "y"], ["z_post", "P_post", "innovation", "z_prior", "P_prior", "R"]
+
+        def total(z: ca.SX, P: ca.SX) -> ca.SX:  # finite exactly when every entry is (or the sum overflows)
+            return ca.sum1(z) + ca.sum1(ca.vec(P))
+
+        # checks = [NIS, sum of the prior, sum of the posterior]: one cheap test for "all finite" per update
+        names_in = ["z", "P", "u", "y"]
+        names_out = ["z_post", "P_post", "innovation", "z_prior", "P_prior", "R", "checks"]
         self._predict_correct = Buffered(ca.Function(
-            "ekf_update", [z, P, u, y], [z_post, dense(P_post), e, z_pred, dense(P_pred), dense(R)],
+            "ekf_update", [z, P, u, y], [z_post, dense(P_post), e, z_pred, dense(P_pred), dense(R),
+                                         ca.vertcat(nis, total(z_pred, P_pred), total(z_post, P_post))],
             names_in, names_out))
         self._correct = Buffered(ca.Function(
-            "ekf_correct", [z, P, y], [z_only, dense(P_only), e_only, z, dense(P), dense(R_only)],
+            "ekf_correct", [z, P, y], [z_only, dense(P_only), e_only, z, dense(P), dense(R_only),
+                                       ca.vertcat(nis_only, total(z, P), total(z_only, P_only))],
             ["z", "P", "y"], names_out))
         self._predict = Buffered(ca.Function(
-            "ekf_predict", [z, P, u], [z_pred, dense(P_pred)], ["z", "P", "u"], ["z_prior", "P_prior"]))
+            "ekf_predict", [z, P, u], [z_pred, dense(P_pred), total(z_pred, P_pred)], ["z", "P", "u"],
+            ["z_prior", "P_prior", "total"]))
         self._nan_innovation = np.full(self.ny, np.nan)
         self._initial_P = self.noise.initial_covariance
+        self._lock = threading.Lock()
         self.reset(x0, None, d0)
 
     # -- the stochastic model, written once ------------------------------------------------------------------
@@ -124,8 +206,9 @@ class ExtendedKalmanFilter:
         P_pred = A @ P @ A.T + self.process_covariance
         return z_pred, 0.5 * (P_pred + P_pred.T)
 
-    def correct_expressions(self, z: ca.SX, P: ca.SX, y: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
-        """Posterior mean, covariance (Joseph form, symmetrised), wrapped innovation, R at z (z, P, y: symbols)."""
+    def correct_expressions(self, z: ca.SX, P: ca.SX, y: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]:
+        """Posterior mean, covariance (Joseph form, symmetrised), wrapped innovation e, R at z, and the
+        normalised innovation squared e' S^-1 e (S = H P H' + R) of the gate (z, P, y: symbols)."""
         x = z[:self.nx]
         y_pred = self.measurement.h(x)
         H = ca.jacobian(y_pred, z)
@@ -133,10 +216,12 @@ class ExtendedKalmanFilter:
         R = (self.measurement.covariance(x) if self.measurement_covariance is None
              else ca.SX(ca.DM(self.measurement_covariance)))
         S = H @ P @ H.T + R
-        K = ca.solve(S, H @ P).T  # P H' S^-1 (S and P symmetric)
+        X = ca.solve(S, ca.horzcat(H @ P, e))  # S^-1 [H P, e] in one solve
+        K = X[:, :self.nz].T  # P H' S^-1 (S and P symmetric)
+        nis = ca.dot(e, X[:, self.nz])
         I_KH = ca.SX.eye(self.nz) - K @ H
         P_post = I_KH @ P @ I_KH.T + K @ R @ K.T  # Joseph form
-        return z + K @ e, 0.5 * (P_post + P_post.T), e, R
+        return z + K @ e, 0.5 * (P_post + P_post.T), e, R, nis
 
     # -- construction helpers -------------------------------------------------------------------------------
 
@@ -151,7 +236,8 @@ class ExtendedKalmanFilter:
             (self.disturbance and disturbance_std is None)
         defaults = default_noise(model, self.dt, self.disturbance) if needs_default else None
         if process_covariance is not None:
-            Qx = square_weight("process_covariance", process_covariance, nx, definite=True)
+            Qx = covariance_in_range("process_covariance",
+                                     square_weight("process_covariance", process_covariance, nx, definite=True))
         elif process_std is not None:
             Qx = np.diag(positive_std("process_std", process_std, nx) ** 2)
         else:
@@ -163,7 +249,7 @@ class ExtendedKalmanFilter:
             Qd = defaults.disturbance_covariance
         else:
             Qd = np.zeros((0, 0))
-        P0_ = (square_weight("P0", P0, nz, definite=True) if P0 is not None
+        P0_ = (covariance_in_range("P0", square_weight("P0", P0, nz, definite=True)) if P0 is not None
                else defaults.initial_covariance if defaults is not None else None)
         assert P0_ is not None
         for arr in (Qx, Qd, P0_):
@@ -189,11 +275,13 @@ class ExtendedKalmanFilter:
         ------
         ValueError
             On a wrong size, non-finite numbers, a P0 that is not positive
-            definite, or a sensor covariance at x0 that is not.
+            definite or whose eigenvalues lie outside [MIN_VARIANCE, MAX_VARIANCE],
+            or a sensor covariance at x0 that is not positive definite.
         """
         x0 = check_vector("x0", x0, self.nx)
         d0 = np.zeros(self.nd) if d0 is None else check_vector("d0", d0, self.nd)
-        P = self._initial_P if P0 is None else square_weight("P0", P0, self.nz, definite=True)
+        P = self._initial_P if P0 is None else covariance_in_range(
+            "P0", square_weight("P0", P0, self.nz, definite=True))
         if self.measurement_covariance is None:
             R0 = np.asarray(self.measurement.covariance(x0))
             eig = np.linalg.eigvalsh(R0)
@@ -201,12 +289,17 @@ class ExtendedKalmanFilter:
                 raise ValueError(f"the {self.measurement.name} sensor's covariance at x0 is not positive definite "
                                  f"(diagonal {np.diag(R0)}): give the sensor non-zero noise or give "
                                  "measurement_covariance")
-        self._z = np.concatenate([x0, d0])
-        self._P = np.array(P, dtype=float)
-        self._t: float | None = None
-        # the last update's prior and measurement covariance (read by the MHE that owns this filter)
-        self.last_prior: tuple[np.ndarray, np.ndarray] = (self._z.copy(), self._P.copy())
-        self.last_measurement_covariance: np.ndarray | None = None
+            covariance_in_range(f"the {self.measurement.name} sensor's covariance at x0", R0)
+        with self._lock:
+            self._z = np.concatenate([x0, d0])
+            self._P = np.array(P, dtype=float)
+            self._t: float | None = None
+            self._rejections = 0  # readings in a row rejected by the gate (at gate_reacquire_after: open)
+            # the last update's prior and measurement covariance (read by the MHE that owns this filter)
+            self.last_prior: tuple[np.ndarray, np.ndarray] = (self._z.copy(), self._P.copy())
+            self.last_measurement_covariance: np.ndarray | None = None
+            #: Why the last reading was not used as given ("" when it was): read by the MHE.
+            self.last_note = ""
 
     @property
     def t(self) -> float | None:
@@ -220,52 +313,103 @@ class ExtendedKalmanFilter:
         ----------
         y : array (ny,)
             The measurement at t; any non-finite entry (NaN: a missed reading)
-            skips the correction (prediction only, ``updated=False``).
+            skips the correction (prediction only, ``updated=False``), and so
+            do the innovation gate and a correction that is not finite (class
+            docstring). ``innovation`` is NaN for a non-finite reading and
+            the rejected innovation for the others.
         u_prev : array (nu,) or None
             The input held over [t - dt, t). None only on the first call
             after construction or :meth:`reset` (x0 is then the prior at t);
             given on the first call, x0 is the estimate at t - dt.
         t : float
-            Time of y: one sample after the previous update's.
+            Time of y: one sample after the previous update's, to
+            :func:`mpc.estimation.checks.sample_tolerance`.
 
         Raises
         ------
         ValueError
             On a wrong size of y or u_prev, a non-finite u_prev or t, u_prev None
-            after the first update, or t not one sample after the last.
+            after the first update, t at the last update's time (a sample given
+            twice: refused, the filter unchanged) or t not one sample after it.
         """
+        with self._lock:
+            return self._update(y, u_prev, t)
+
+    def _update(self, y: ArrayLike, u_prev: ArrayLike | None, t: float) -> Estimate:
         start = time.perf_counter()
         y = np.asarray(y, dtype=float)
         if y.shape != (self.ny,):
             raise ValueError(f"y must have {self.ny} entries ({', '.join(self.measurement.labels)}); "
                              f"got shape {y.shape}")
         t = check_time(t)
+        last = self._t
+        tolerance = sample_tolerance(self.dt, t)
+        if last is not None and abs(t - last) <= tolerance:
+            raise ValueError(f"t={t!r} is the time of the last update: a sample given twice is refused (it "
+                             "would be predicted twice); the estimate is unchanged")
         measured = bool(np.isfinite(y).all())
+        predicted = u_prev is not None
+        R: np.ndarray | None
         if u_prev is None:
-            if self._t is not None:
+            if last is not None:
                 raise ValueError("u_prev is None after the first update: give the input held since the last "
                                  "update (or reset the filter)")
             if measured:
-                z, P, e, z_prior, P_prior, R = self._correct(self._z, self._P.ravel(), y)
-                message = "corrected (first measurement, no prediction)"
+                z, P, e, z_prior, P_prior, R, checks = self._correct(self._z, self._P.ravel(), y)
             else:
-                z, P, e, z_prior, P_prior, R = self._z, self._P, self._nan_innovation, self._z, self._P, None
-                message = "measurement skipped (non-finite entries in y): the initial estimate"
+                z_prior, P_prior, prior_total = self._z, self._P, 0.0
         else:
             u = np.asarray(u_prev, dtype=float)
             if u.shape != (self.nu,):
                 raise ValueError(f"u_prev must have {self.nu} entries; got shape {u.shape}")
             if not np.isfinite(u).all():
                 raise ValueError(f"u_prev must be finite; got {u}")
-            if self._t is not None and abs(t - self._t - self.dt) > TIME_TOLERANCE * self.dt:
-                raise ValueError(f"t={t!r} is not one sample (dt = {self.dt}) after the last update's t={self._t!r}")
+            if last is not None and abs(t - last - self.dt) > tolerance:
+                raise ValueError(f"t={t!r} is not one sample (dt = {self.dt}) after the last update's t={last!r}")
             if measured:
-                z, P, e, z_prior, P_prior, R = self._predict_correct(self._z, self._P.ravel(), u, y)
-                message = "predicted and corrected"
+                z, P, e, z_prior, P_prior, R, checks = self._predict_correct(self._z, self._P.ravel(), u, y)
             else:
-                z, P = self._predict(self._z, self._P.ravel(), u)
-                e, z_prior, P_prior, R = self._nan_innovation, z, P, None
-                message = "measurement skipped (non-finite entries in y): prediction only"
+                z_prior, P_prior, total = self._predict(self._z, self._P.ravel(), u)
+                prior_total = float(total[0])
+        if measured:
+            nis, prior_total, post_total = checks.tolist()
+        note = ""
+        threshold = self.gate_threshold
+        kept = not math.isfinite(prior_total)
+        if kept:
+            z, P, e, R = self._z, self._P, self._nan_innovation, None
+            z_prior, P_prior = z, P
+            measured = False
+            note = (f"prediction not finite (the state or its covariance overflowed under u_prev = {u_prev!r}): "
+                    "the previous estimate is kept; reset the filter")
+        elif not measured:
+            z, P, e, R = z_prior, P_prior, self._nan_innovation, None
+            note = "measurement skipped (non-finite entries in y)"
+        elif not (math.isfinite(nis) and math.isfinite(post_total)):
+            z, P, R = z_prior, P_prior, None
+            measured = False
+            note = f"measurement skipped (correction not finite: normalised innovation squared {nis:.3g})"
+        elif threshold is not None and nis > threshold:
+            if self._rejections < self.gate_reacquire_after:
+                self._rejections += 1
+                z, P, R = z_prior, P_prior, None
+                measured = False
+                note = (f"measurement rejected by the innovation gate (normalised innovation squared {nis:.3g} > "
+                        f"{threshold:.3g}, the chi-square quantile of {self.gate_probability} with {self.ny} "
+                        f"degrees of freedom; {self._rejections} in a row)")
+            else:  # the gate is open: the readings, not the model, are taken as right until one passes
+                note = (f"gate open (normalised innovation squared {nis:.3g} > {threshold:.3g} after "
+                        f"{self._rejections} readings in a row rejected: the estimate, not the readings, is taken "
+                        "as off)")
+        else:
+            self._rejections = 0
+        if measured:
+            base = "predicted and corrected" if predicted else "corrected (first measurement, no prediction)"
+            message = f"{note}; {base}" if note else base
+        elif kept:
+            message = note
+        else:
+            message = f"{note}: " + ("prediction only" if predicted else "the initial estimate")
         self._z = z = z.copy()
         self._P = P = P.reshape(self.nz, self.nz).copy()
         z.setflags(write=False)  # the Estimate's x and d are views of the filter's own state
@@ -273,6 +417,7 @@ class ExtendedKalmanFilter:
         self._t = t
         self.last_prior = (z_prior, P_prior.reshape(self.nz, self.nz))
         self.last_measurement_covariance = None if R is None else R.reshape(self.ny, self.ny)
+        self.last_note = note
         nx = self.nx
         d = z[nx:] if self.nd else np.zeros(self.nu)
         return Estimate(x=z[:nx], d=d, P=P, t=t, updated=measured, message=message, innovation=e.copy(),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import threading
 import time
 from typing import Any
 
@@ -18,7 +19,7 @@ from ..backends.daqp import DAQP_SOLVED
 from ..casadi_tools import Buffered
 from ..contract import Estimate
 from .checks import inverse_cholesky
-from .ekf import ExtendedKalmanFilter
+from .ekf import DEFAULT_GATE_PROBABILITY, DEFAULT_GATE_REACQUIRE_AFTER, ExtendedKalmanFilter
 
 #: DAQP's primal tolerance on the bounded step, relative to the disturbance bounds (its default 1e-6 is
 #: absolute, a thousandth of a 1e-3 N m bound).
@@ -40,8 +41,10 @@ class MovingHorizonEstimator:
     one sample (it used no measurement in the window), P_bar the prior
     covariance of the EKF run alongside at the window's start. R_i is the
     sensor's covariance at the EKF's prior of that sample (fixed when the
-    sample arrives, so the cost stays least squares); a skipped (non-finite)
-    measurement has no residual.
+    sample arrives, so the cost stays least squares); a measurement the EKF
+    alongside skipped (non-finite, rejected by its innovation gate, or whose
+    correction is not finite: see :class:`ExtendedKalmanFilter`) has no
+    residual, and the message starts with the reason.
 
     Each update runs ``gauss_newton_iterations`` Gauss-Newton steps from the
     shifted previous window (the new sample's node starts at the EKF's
@@ -55,11 +58,16 @@ class MovingHorizonEstimator:
     not finite or the QP fails, the estimate is the EKF's (the message says
     so); after a failure the next window starts from the EKF's estimates.
 
+    Thread safety and samples given twice: as :class:`ExtendedKalmanFilter`
+    (one lock around :meth:`update` and :meth:`reset`; an update at the last
+    update's time is refused with a ValueError, the window unchanged).
+
     Parameters
     ----------
     model, sensor, dt, x0, P0, d0, process_std, process_covariance, disturbance, disturbance_std,
-    measurement_covariance, integrator, integrator_steps
-        As :class:`ExtendedKalmanFilter` (the EKF alongside gets the same).
+    measurement_covariance, integrator, integrator_steps, gate_probability, gate_reacquire_after
+        As :class:`ExtendedKalmanFilter` (the EKF alongside gets the same; its gate decides which
+        readings enter the window's cost).
     horizon : int
         M, the number of samples in the window (>= 2).
     disturbance_bound : float or array (nu,), optional
@@ -74,7 +82,9 @@ class MovingHorizonEstimator:
                  process_std: ArrayLike | None = None, process_covariance: ArrayLike | None = None,
                  disturbance: bool = True, disturbance_std: ArrayLike | None = None,
                  measurement_covariance: ArrayLike | None = None, disturbance_bound: ArrayLike | None = None,
-                 gauss_newton_iterations: int = 1, integrator: str = "rk4", integrator_steps: int = 1) -> None:
+                 gauss_newton_iterations: int = 1, integrator: str = "rk4", integrator_steps: int = 1,
+                 gate_probability: float | None = DEFAULT_GATE_PROBABILITY,
+                 gate_reacquire_after: int = DEFAULT_GATE_REACQUIRE_AFTER) -> None:
         if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 2:
             raise ValueError(f"horizon must be an integer >= 2 (samples in the window); got {horizon!r}")
         if isinstance(gauss_newton_iterations, bool) or not isinstance(gauss_newton_iterations, (int, np.integer)) \
@@ -83,7 +93,8 @@ class MovingHorizonEstimator:
         self.ekf = ExtendedKalmanFilter(
             model, sensor, dt, x0=x0, P0=P0, d0=d0, process_std=process_std,
             process_covariance=process_covariance, disturbance=disturbance, disturbance_std=disturbance_std,
-            measurement_covariance=measurement_covariance, integrator=integrator, integrator_steps=integrator_steps)
+            measurement_covariance=measurement_covariance, integrator=integrator, integrator_steps=integrator_steps,
+            gate_probability=gate_probability, gate_reacquire_after=gate_reacquire_after)
         ekf = self.ekf
         self.model, self.measurement, self.dt = ekf.model, ekf.measurement, ekf.dt
         self.nx, self.nu, self.nd, self.nz, self.ny = ekf.nx, ekf.nu, ekf.nd, ekf.nz, ekf.ny
@@ -108,6 +119,7 @@ class MovingHorizonEstimator:
         self._reduced = Buffered(self._build_reduction(self._window.f.sparsity_out(3)))
         z, u = ca.SX.sym("z", nz), ca.SX.sym("u", self.nu)
         self._propagate = Buffered(ca.Function("mhe_propagate", [z, u], [ekf.augmented_map(z, u)]))
+        self._lock = threading.Lock()
         self.reset(x0, P0, d0)
 
     def _build_window(self, ekf: ExtendedKalmanFilter) -> ca.Function:
@@ -175,6 +187,10 @@ class MovingHorizonEstimator:
 
     def reset(self, x0: ArrayLike, P0: ArrayLike | None = None, d0: ArrayLike | None = None) -> None:
         """Start again from ``x0`` (``d0``) with covariance ``P0`` (default the initial one); the window empties."""
+        with self._lock:
+            self._reset(x0, P0, d0)
+
+    def _reset(self, x0: ArrayLike, P0: ArrayLike | None, d0: ArrayLike | None) -> None:
         self.ekf.reset(x0, P0, d0)
         M, nz, ny, nu = self.horizon, self.nz, self.ny, self.nu
         self._count = 0
@@ -193,6 +209,10 @@ class MovingHorizonEstimator:
 
         Parameters and exceptions as :meth:`ExtendedKalmanFilter.update`; ``innovation`` is the EKF's.
         """
+        with self._lock:
+            return self._update(y, u_prev, t)
+
+    def _update(self, y: ArrayLike, u_prev: ArrayLike | None, t: float) -> Estimate:
         start = time.perf_counter()
         first = self.ekf.t is None
         ekf = self.ekf.update(y, u_prev, t)  # validates y, u_prev and t
@@ -208,6 +228,8 @@ class MovingHorizonEstimator:
             self._z_bar[-1] = z_prior
         else:
             self._z_bar[-1] = self._propagate(self._returned, u_prev)[0]
+            if not math.isfinite(self._z_bar[-1].sum()):  # an overflowing prediction: the EKF's prior instead
+                self._z_bar[-1] = z_prior
         self._P_bar[-1] = P_prior
         z_ekf = np.concatenate([ekf.x, ekf.d[:self.nd]])
         self._ekf_z[-1] = z_ekf
@@ -261,7 +283,7 @@ class MovingHorizonEstimator:
         message = (f"MHE: {self.gauss_newton_iterations} Gauss-Newton iteration(s), cost {cost:.4g}"
                    + (f"; disturbance bounds active (DAQP, {qp_iterations} iterations)" if qp_iterations else ""))
         d = z[nx:] if self.nd else np.zeros(self.nu)
-        return Estimate(x=z[:nx], d=d, P=P, t=ekf.t, updated=ekf.updated, message=_skipped(ekf) + message,
+        return Estimate(x=z[:nx], d=d, P=P, t=ekf.t, updated=ekf.updated, message=self._note() + message,
                         innovation=ekf.innovation, solve_time=time.perf_counter() - start)
 
     def _bounded_step(self, Z: np.ndarray, H_nonzeros: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, int, int]:
@@ -288,9 +310,10 @@ class MovingHorizonEstimator:
 
     def _fallback(self, ekf: Estimate, z_ekf: np.ndarray, start: float, message: str) -> Estimate:
         self._returned = z_ekf.copy()
-        return Estimate(x=ekf.x, d=ekf.d, P=ekf.P, t=ekf.t, updated=ekf.updated, message=_skipped(ekf) + message,
+        return Estimate(x=ekf.x, d=ekf.d, P=ekf.P, t=ekf.t, updated=ekf.updated, message=self._note() + message,
                         innovation=ekf.innovation, solve_time=time.perf_counter() - start)
 
-
-def _skipped(ekf: Estimate) -> str:
-    return "" if ekf.updated else "measurement skipped (non-finite entries in y); "
+    def _note(self) -> str:
+        """What the EKF alongside did with the reading when it was not used as given ("" when it was)."""
+        note = self.ekf.last_note
+        return f"{note}; " if note else ""

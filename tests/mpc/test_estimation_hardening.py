@@ -303,23 +303,43 @@ def test_normal_readings_pass_the_gate_at_the_chi_square_rate():
     assert rejected_strict <= 1  # 0.01 % expected: fewer than 0.1 %
 
 
-def test_a_lost_filter_reacquires_after_consecutive_rejections():
-    """A filter started 0.5 m off with a small P0 rejects the readings, then takes them with its prior inflated."""
+def test_after_rejections_in_a_row_the_gate_opens_until_a_reading_passes():
+    """A filter started 0.2 m off with a 1 cm P0: the gate rejects two readings, then opens (the estimate is the
+    one of a filter without a gate that missed those two) and closes once a reading passes."""
     x_true = sample_reference(MODEL, REF, [0.0]).state[0]
-    x0 = x_true + np.array([0.5, 0.0, 0.0, 0.0, 0.0])
-    ekf = make(ExtendedKalmanFilter, x0=x0, P0=np.full(7, 1e-6), gate_reacquire_after=4)
+    x0 = x_true + np.array([0.2, 0.0, 0.0, 0.0, 0.0])
+    P0 = np.full(7, 1e-4)
+    gated = make(ExtendedKalmanFilter, x0=x0, P0=P0, gate_reacquire_after=2)
+    open_filter = make(ExtendedKalmanFilter, x0=x0, P0=P0, gate_probability=None)
     y = np.asarray(MODEL.output_from_state(x_true)).ravel()[:3]
-    estimates = [ekf.update(y, None, 0.0)] + [ekf.update(y, [0.0, 0.0], k * DT) for k in range(1, 8)]
-    assert [e.updated for e in estimates[:5]] == [False] * 4 + [True]
-    assert "reacquired" in estimates[4].message and "inflated" in estimates[4].message
-    assert all(e.updated for e in estimates[5:])
-    # after the reacquisition the estimate is within centimetres of the readings (it was 0.5 m off)
-    assert abs(estimates[-1].x[0] - x_true[0]) < 0.05
+    missing = np.full(3, np.nan)
+    got, want = [], []
+    for k in range(8):
+        u = None if k == 0 else [0.0, 0.0]
+        got.append(gated.update(y, u, k * DT))
+        want.append(open_filter.update(missing if k < 2 else y, u, k * DT))
+    assert [e.updated for e in got] == [False, False] + [True] * 6
+    assert "rejected by the innovation gate" in got[0].message and "2 in a row" in got[1].message
+    assert got[2].message.startswith("gate open") and got[2].message.endswith("; predicted and corrected")
+    assert all(e.message == "predicted and corrected" for e in got[3:])  # passed: the gate closed again
+    for a, b in zip(got, want):
+        np.testing.assert_allclose(a.x, b.x, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(a.P, b.P, rtol=1e-12, atol=1e-18)
+    assert abs(got[-1].x[0] - x_true[0]) < 0.01  # it was 0.2 m off
+    # an outlier after the gate closed is rejected again
+    outlier = y + np.array([1.0, 0.0, 0.0])
+    assert not gated.update(outlier, [0.0, 0.0], 8 * DT).updated
+
+
+def test_gate_options_are_checked():
     with pytest.raises(ValueError, match="gate_reacquire_after"):
         make(ExtendedKalmanFilter, gate_reacquire_after=0)
-    for bad in (0.0, 1.0, 1.5, np.nan, "high"):
+    with pytest.raises(ValueError, match="gate_reacquire_after"):
+        make(MovingHorizonEstimator, gate_reacquire_after=1.5)
+    for bad in (0.0, 1.0, 1.5, np.nan, "high", True):
         with pytest.raises(ValueError, match="gate_probability"):
             make(ExtendedKalmanFilter, gate_probability=bad)
+    assert make(ExtendedKalmanFilter, gate_probability=None).gate_threshold is None
 
 
 def test_the_runner_start_offset_is_not_gated():
