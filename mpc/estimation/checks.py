@@ -10,8 +10,7 @@ from numpy.typing import ArrayLike
 from models.robot import Robot
 from models.sensors import Measurement, Sensor
 
-#: A prediction must span one sample: |t - t_prev - dt| <= TIME_TOLERANCE dt + TIME_ULPS ulp(t)
-#: (:func:`sample_tolerance`).
+#: A prediction must span one sample: |t - t_prev - dt| <= TIME_TOLERANCE dt + TIME_ULPS ulp(t).
 TIME_TOLERANCE = 1e-6
 
 
@@ -54,11 +53,6 @@ def covariance_in_range(name: str, C: np.ndarray) -> np.ndarray:
                          f"[{MIN_VARIANCE:g}, {MAX_VARIANCE:g}], so that products and inverses of the "
                          "covariances stay finite")
     return C
-
-
-def sample_tolerance(dt: float, t: float) -> float:
-    """How far t - t_prev may be from dt for t to count as the next sample (TIME_TOLERANCE, TIME_ULPS)."""
-    return TIME_TOLERANCE * dt + TIME_ULPS * math.ulp(t)
 
 
 def gate_threshold(probability: object, ny: int) -> float | None:

@@ -20,17 +20,21 @@ from models.validation import check_vector
 from ..casadi_tools import Buffered
 from ..contract import Estimate
 from .checks import (
+    TIME_TOLERANCE,
+    TIME_ULPS,
     bind_measurement,
     check_time,
     covariance_in_range,
     gate_threshold,
     positive_std,
-    sample_tolerance,
 )
 from .noise import NoiseSettings, default_noise
 
-#: The default probability of the innovation gate: 1 in 10^4 normal readings is rejected.
-DEFAULT_GATE_PROBABILITY = 0.9999
+#: The default probability of the innovation gate: 1 in 10^6 normal readings is rejected. A real filter
+#: is not quite consistent (a torque step its random walk did not expect gives NIS ~30 for three pose
+#: rows in the estimation benchmark, where 0.9999 would reject some); the outliers the gate is for are far
+#: beyond (a 1 m error in a 2 mm pose reading: NIS ~2.5e5).
+DEFAULT_GATE_PROBABILITY = 1 - 1e-6
 
 
 #: The default number of readings in a row the gate rejects before it opens: one, an isolated outlier. A
@@ -167,19 +171,21 @@ class ExtendedKalmanFilter:
         z_only, P_only, e_only, R_only, nis_only = correct(z, P, y)
         dense = ca.densify
 
-        def total(z: ca.SX, P: ca.SX) -> ca.SX:  # finite exactly when every entry is (or the sum overflows)
-            return ca.sum1(z) + ca.sum1(ca.vec(P))
+        def total(z: ca.SX, P: ca.SX) -> ca.SX:
+            # finite exactly when z and P are (or the sum overflows): P is positive semidefinite, so its
+            # off-diagonal entries are bounded by its diagonal
+            return ca.sum1(z) + ca.trace(P)
 
-        # checks = [NIS, sum of the prior, sum of the posterior]: one cheap test for "all finite" per update
+        # checks = [NIS, total of the posterior]: one cheap test per update that everything is finite
         names_in = ["z", "P", "u", "y"]
         names_out = ["z_post", "P_post", "innovation", "z_prior", "P_prior", "R", "checks"]
         self._predict_correct = Buffered(ca.Function(
             "ekf_update", [z, P, u, y], [z_post, dense(P_post), e, z_pred, dense(P_pred), dense(R),
-                                         ca.vertcat(nis, total(z_pred, P_pred), total(z_post, P_post))],
+                                         ca.vertcat(nis, total(z_post, P_post))],
             names_in, names_out))
         self._correct = Buffered(ca.Function(
             "ekf_correct", [z, P, y], [z_only, dense(P_only), e_only, z, dense(P), dense(R_only),
-                                       ca.vertcat(nis_only, total(z, P), total(z_only, P_only))],
+                                       ca.vertcat(nis_only, total(z_only, P_only))],
             ["z", "P", "y"], names_out))
         self._predict = Buffered(ca.Function(
             "ekf_predict", [z, P, u], [z_pred, dense(P_pred), total(z_pred, P_pred)], ["z", "P", "u"],
@@ -187,6 +193,7 @@ class ExtendedKalmanFilter:
         self._nan_innovation = np.full(self.ny, np.nan)
         self._initial_P = self.noise.initial_covariance
         self._lock = threading.Lock()
+        self._time_tolerance = TIME_TOLERANCE * self.dt
         self.reset(x0, None, d0)
 
     # -- the stochastic model, written once ------------------------------------------------------------------
@@ -322,8 +329,8 @@ class ExtendedKalmanFilter:
             after construction or :meth:`reset` (x0 is then the prior at t);
             given on the first call, x0 is the estimate at t - dt.
         t : float
-            Time of y: one sample after the previous update's, to
-            :func:`mpc.estimation.checks.sample_tolerance`.
+            Time of y: one sample after the previous update's, to TIME_TOLERANCE dt
+            + TIME_ULPS ulp(t) (:mod:`mpc.estimation.checks`).
 
         Raises
         ------
@@ -332,93 +339,94 @@ class ExtendedKalmanFilter:
             after the first update, t at the last update's time (a sample given
             twice: refused, the filter unchanged) or t not one sample after it.
         """
-        with self._lock:
-            return self._update(y, u_prev, t)
-
-    def _update(self, y: ArrayLike, u_prev: ArrayLike | None, t: float) -> Estimate:
-        start = time.perf_counter()
-        y = np.asarray(y, dtype=float)
-        if y.shape != (self.ny,):
-            raise ValueError(f"y must have {self.ny} entries ({', '.join(self.measurement.labels)}); "
-                             f"got shape {y.shape}")
-        t = check_time(t)
-        last = self._t
-        tolerance = sample_tolerance(self.dt, t)
-        if last is not None and abs(t - last) <= tolerance:
-            raise ValueError(f"t={t!r} is the time of the last update: a sample given twice is refused (it "
-                             "would be predicted twice); the estimate is unchanged")
-        measured = bool(np.isfinite(y).all())
-        predicted = u_prev is not None
-        R: np.ndarray | None
-        if u_prev is None:
-            if last is not None:
-                raise ValueError("u_prev is None after the first update: give the input held since the last "
-                                 "update (or reset the filter)")
-            if measured:
-                z, P, e, z_prior, P_prior, R, checks = self._correct(self._z, self._P.ravel(), y)
+        with self._lock:  # one update at a time (the Buffered functions are not re-entrant)
+            start = time.perf_counter()
+            y = np.asarray(y, dtype=float)
+            if y.shape != (self.ny,):
+                raise ValueError(f"y must have {self.ny} entries ({', '.join(self.measurement.labels)}); "
+                                 f"got shape {y.shape}")
+            t = check_time(t)
+            last = self._t
+            tolerance = self._time_tolerance + TIME_ULPS * math.ulp(t)
+            if last is not None and abs(t - last) <= tolerance:
+                raise ValueError(f"t={t!r} is the time of the last update: a sample given twice is refused (it "
+                                 "would be predicted twice); the estimate is unchanged")
+            measured = bool(np.isfinite(y).all())
+            predicted = u_prev is not None
+            R: np.ndarray | None
+            if u_prev is None:
+                if last is not None:
+                    raise ValueError("u_prev is None after the first update: give the input held since the last "
+                                     "update (or reset the filter)")
+                if measured:
+                    z, P, e, z_prior, P_prior, R, checks = self._correct(self._z, self._P.ravel(), y)
+                else:
+                    z_prior, P_prior = self._z, self._P
+                    prior_ok = True
             else:
-                z_prior, P_prior, prior_total = self._z, self._P, 0.0
-        else:
-            u = np.asarray(u_prev, dtype=float)
-            if u.shape != (self.nu,):
-                raise ValueError(f"u_prev must have {self.nu} entries; got shape {u.shape}")
-            if not np.isfinite(u).all():
-                raise ValueError(f"u_prev must be finite; got {u}")
-            if last is not None and abs(t - last - self.dt) > tolerance:
-                raise ValueError(f"t={t!r} is not one sample (dt = {self.dt}) after the last update's t={last!r}")
+                u = np.asarray(u_prev, dtype=float)
+                if u.shape != (self.nu,):
+                    raise ValueError(f"u_prev must have {self.nu} entries; got shape {u.shape}")
+                if not np.isfinite(u).all():
+                    raise ValueError(f"u_prev must be finite; got {u}")
+                if last is not None and abs(t - last - self.dt) > tolerance:
+                    raise ValueError(f"t={t!r} is not one sample (dt = {self.dt}) after the last update's t={last!r}")
+                if measured:
+                    z, P, e, z_prior, P_prior, R, checks = self._predict_correct(self._z, self._P.ravel(), u, y)
+                else:
+                    z_prior, P_prior, total = self._predict(self._z, self._P.ravel(), u)
+                    prior_ok = math.isfinite(total[0])
             if measured:
-                z, P, e, z_prior, P_prior, R, checks = self._predict_correct(self._z, self._P.ravel(), u, y)
-            else:
-                z_prior, P_prior, total = self._predict(self._z, self._P.ravel(), u)
-                prior_total = float(total[0])
-        if measured:
-            nis, prior_total, post_total = checks.tolist()
-        note = ""
-        threshold = self.gate_threshold
-        kept = not math.isfinite(prior_total)
-        if kept:
-            z, P, e, R = self._z, self._P, self._nan_innovation, None
-            z_prior, P_prior = z, P
-            measured = False
-            note = (f"prediction not finite (the state or its covariance overflowed under u_prev = {u_prev!r}): "
-                    "the previous estimate is kept; reset the filter")
-        elif not measured:
-            z, P, e, R = z_prior, P_prior, self._nan_innovation, None
-            note = "measurement skipped (non-finite entries in y)"
-        elif not (math.isfinite(nis) and math.isfinite(post_total)):
-            z, P, R = z_prior, P_prior, None
-            measured = False
-            note = f"measurement skipped (correction not finite: normalised innovation squared {nis:.3g})"
-        elif threshold is not None and nis > threshold:
-            if self._rejections < self.gate_reacquire_after:
-                self._rejections += 1
+                nis, post_total = checks.tolist()
+                post_ok = math.isfinite(nis + post_total)
+                # a posterior that is not finite: was the prediction already? (rare: checked in full)
+                prior_ok = post_ok or bool(np.isfinite(z_prior).all() and np.isfinite(P_prior).all())
+            note = ""
+            threshold = self.gate_threshold
+            kept = not prior_ok
+            if kept:
+                z, P, e, R = self._z, self._P, self._nan_innovation, None
+                z_prior, P_prior = z, P
+                measured = False
+                note = (f"prediction not finite (the state or its covariance overflowed under u_prev = {u_prev!r}): "
+                        "the previous estimate is kept; reset the filter")
+            elif not measured:
+                z, P, e, R = z_prior, P_prior, self._nan_innovation, None
+                note = "measurement skipped (non-finite entries in y)"
+            elif not post_ok:
                 z, P, R = z_prior, P_prior, None
                 measured = False
-                note = (f"measurement rejected by the innovation gate (normalised innovation squared {nis:.3g} > "
-                        f"{threshold:.3g}, the chi-square quantile of {self.gate_probability} with {self.ny} "
-                        f"degrees of freedom; {self._rejections} in a row)")
-            else:  # the gate is open: the readings, not the model, are taken as right until one passes
-                note = (f"gate open (normalised innovation squared {nis:.3g} > {threshold:.3g} after "
-                        f"{self._rejections} readings in a row rejected: the estimate, not the readings, is taken "
-                        "as off)")
-        else:
-            self._rejections = 0
-        if measured:
-            base = "predicted and corrected" if predicted else "corrected (first measurement, no prediction)"
-            message = f"{note}; {base}" if note else base
-        elif kept:
-            message = note
-        else:
-            message = f"{note}: " + ("prediction only" if predicted else "the initial estimate")
-        self._z = z = z.copy()
-        self._P = P = P.reshape(self.nz, self.nz).copy()
-        z.setflags(write=False)  # the Estimate's x and d are views of the filter's own state
-        P.setflags(write=False)
-        self._t = t
-        self.last_prior = (z_prior, P_prior.reshape(self.nz, self.nz))
-        self.last_measurement_covariance = None if R is None else R.reshape(self.ny, self.ny)
-        self.last_note = note
-        nx = self.nx
-        d = z[nx:] if self.nd else np.zeros(self.nu)
-        return Estimate(x=z[:nx], d=d, P=P, t=t, updated=measured, message=message, innovation=e.copy(),
-                        solve_time=time.perf_counter() - start)
+                note = f"measurement skipped (correction not finite: normalised innovation squared {nis:.3g})"
+            elif threshold is not None and nis > threshold:
+                if self._rejections < self.gate_reacquire_after:
+                    self._rejections += 1
+                    z, P, R = z_prior, P_prior, None
+                    measured = False
+                    note = (f"measurement rejected by the innovation gate (normalised innovation squared {nis:.3g} > "
+                            f"{threshold:.3g}, the chi-square quantile of {self.gate_probability} with {self.ny} "
+                            f"degrees of freedom; {self._rejections} in a row)")
+                else:  # the gate is open: the readings, not the model, are taken as right until one passes
+                    note = (f"gate open (normalised innovation squared {nis:.3g} > {threshold:.3g} after "
+                            f"{self._rejections} readings in a row rejected: the estimate, not the readings, is taken "
+                            "as off)")
+            else:
+                self._rejections = 0
+            if measured:
+                base = "predicted and corrected" if predicted else "corrected (first measurement, no prediction)"
+                message = f"{note}; {base}" if note else base
+            elif kept:
+                message = note
+            else:
+                message = f"{note}: " + ("prediction only" if predicted else "the initial estimate")
+            self._z = z = z.copy()
+            self._P = P = P.reshape(self.nz, self.nz).copy()
+            z.setflags(write=False)  # the Estimate's x and d are views of the filter's own state
+            P.setflags(write=False)
+            self._t = t
+            self.last_prior = (z_prior, P_prior.reshape(self.nz, self.nz))
+            self.last_measurement_covariance = None if R is None else R.reshape(self.ny, self.ny)
+            self.last_note = note
+            nx = self.nx
+            d = z[nx:] if self.nd else np.zeros(self.nu)
+            return Estimate(x=z[:nx], d=d, P=P, t=t, updated=measured, message=message, innovation=e.copy(),
+                            solve_time=time.perf_counter() - start)

@@ -10,7 +10,10 @@
   thread; a sample given twice is refused;
 - the innovation gate: a 1 m outlier (500 sigma) is left out and the closed
   loop's tracking error stays that of the run without it; normal readings pass
-  at the rate the chi-square distribution predicts; a lost filter reacquires.
+  at the rate the chi-square distribution predicts; after rejections in a row
+  the gate opens (the estimates of a filter without a gate that missed those
+  readings) and closes when a reading passes, so that a torque step the
+  filter's random walk did not expect is tracked as without a gate.
 """
 
 import threading
@@ -20,7 +23,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from experiments.runner import run_closed_loop, start_state
+from experiments.runner import TorqueDisturbance, run_closed_loop, start_state
 from models import Plant, PoseSensor, diff_drive, figure_eight, sample_reference
 from models.sensors import Measurement
 from mpc import NonlinearMPC
@@ -232,12 +235,12 @@ class OutlierPose:
         return replace(bound, noise=noise)
 
 
-def closed_loop(cls, sensor, steps=240, **kw):
+def closed_loop(cls, sensor, steps=240, disturbance=None, **kw):
     ctrl = NonlinearMPC(MODEL, REF, solver="rti")
     extra = {"horizon": 10} if cls is MovingHorizonEstimator else {}
     est = cls.for_controller(ctrl, POSE, x0=np.zeros(5), **extra, **kw)
     record = run_closed_loop(ctrl, MODEL, REF, steps, DT, sensor=sensor, estimator=est, seed=1,
-                             plant_method="rk4", plant_steps=4)
+                             plant_method="rk4", plant_steps=4, disturbance=disturbance)
     return record, np.hypot(*(record.positions - record.reference_positions).T)
 
 
@@ -254,6 +257,24 @@ def test_a_one_metre_outlier_is_gated_and_the_tracking_error_stays_that_of_the_c
     # without the gate the same outlier is taken as a correction: the estimate jumps by centimetres
     _, open_error = closed_loop(cls, OutlierPose(POSE, at, [1.0, 0.0, 0.0]), gate_probability=None)
     assert open_error[after].max() > 10 * clean_error[after].max()
+
+
+def test_a_torque_step_the_random_walk_did_not_expect_is_tracked_as_without_a_gate():
+    """A step of 20 % of the torque limit at 3 s (off at 6 s) raises the innovations for a few samples. At the
+    default probability no reading is rejected (the run is the one without a gate); at 0.9999 some are, but the
+    gate opens after each (never two in a row) and the tracking error stays near the one without a gate."""
+    step = TorqueDisturbance(step=(1e-3, -5e-4), start=3.0, stop=6.0)
+    default, _ = closed_loop(ExtendedKalmanFilter, POSE, disturbance=step)
+    tight, tight_error = closed_loop(ExtendedKalmanFilter, POSE, disturbance=step, gate_probability=0.9999)
+    ungated, ungated_error = closed_loop(ExtendedKalmanFilter, POSE, disturbance=step, gate_probability=None)
+    assert not default.estimate_skipped.any()
+    np.testing.assert_array_equal(default.estimate_output, ungated.estimate_output)
+    skipped = np.flatnonzero(tight.estimate_skipped)
+    assert skipped.size >= 1 and np.all(tight.t[skipped] >= 3.0)  # readings under the step only
+    assert np.all(np.diff(skipped) > 1)  # the gate opens after one rejection: never two in a row
+    late = tight.t >= 2.0
+    rms_tight, rms_ungated = (np.sqrt(np.mean(err[late] ** 2)) for err in (tight_error, ungated_error))
+    assert rms_tight < 1.15 * rms_ungated
 
 
 def test_the_gate_reports_the_outlier_and_keeps_the_prediction(feedforward_run):
@@ -284,7 +305,7 @@ def test_normal_readings_pass_the_gate_at_the_chi_square_rate():
     ref = sample_reference(MODEL, REF, [0.0]).state[0]
     probability = 0.99
     ekf = make(ExtendedKalmanFilter, gate_probability=probability)
-    strict = make(ExtendedKalmanFilter)  # 0.9999: the default
+    strict = make(ExtendedKalmanFilter, gate_probability=0.9999)
     chol_P0 = np.linalg.cholesky(ekf.noise.initial_covariance)
     z = np.concatenate([ref, np.zeros(2)]) + chol_P0 @ rng.standard_normal(7)  # the truth ~ N(z0, P0)
     chol_Q = np.linalg.cholesky(ekf.process_covariance)
