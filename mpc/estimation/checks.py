@@ -55,6 +55,44 @@ def covariance_in_range(name: str, C: np.ndarray) -> np.ndarray:
     return C
 
 
+def chi_square_tail(x: float, dof: int) -> float:
+    """P(X > x) for X chi-square with ``dof`` (a positive integer) degrees of freedom, in closed form.
+
+    With h = x / 2: e^-h sum_{i < dof/2} h^i / i! for an even ``dof``, and
+    erfc(sqrt h) + e^-h sum_{i < (dof-1)/2} h^(i+1/2) / Gamma(i + 3/2) for an odd one.
+    """
+    h = 0.5 * x
+    if dof % 2 == 0:
+        term = total = 1.0
+        for i in range(1, dof // 2):
+            term *= h / i
+            total += term
+        return math.exp(-h) * total
+    term, total = 2.0 * math.sqrt(h / math.pi), 0.0  # h^(1/2) / Gamma(3/2)
+    for i in range((dof - 1) // 2):
+        total += term
+        term *= h / (i + 1.5)
+    return math.erfc(math.sqrt(h)) + math.exp(-h) * total
+
+
+def chi_square_quantile(probability: float, dof: int) -> float:
+    """x with P(X <= x) = ``probability`` for X chi-square with ``dof`` degrees of freedom (bisection on the
+    upper tail, so that probabilities near 1 keep their precision)."""
+    tail = 1.0 - probability
+    lo, hi = 0.0, float(dof) + 10.0
+    while chi_square_tail(hi, dof) > tail:
+        lo, hi = hi, 2.0 * hi
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if chi_square_tail(mid, dof) > tail:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo <= 1e-14 * hi:
+            break
+    return 0.5 * (lo + hi)
+
+
 def gate_threshold(probability: object, ny: int) -> float | None:
     """The chi-square quantile of ``probability`` with ``ny`` degrees of freedom (None: no gate).
 
@@ -67,9 +105,7 @@ def gate_threshold(probability: object, ny: int) -> float | None:
             or not 0.0 < probability < 1.0:
         raise ValueError(f"gate_probability must be a probability in (0, 1) (e.g. 0.9999), or None to switch "
                          f"the innovation gate off; got {probability!r}")
-    from scipy.special import gammaincinv  # the chi-square quantile; imported only when a gate is used
-
-    return float(2.0 * gammaincinv(0.5 * ny, float(probability)))
+    return chi_square_quantile(float(probability), ny)
 
 
 def bind_measurement(sensor: Sensor | Measurement, model: Robot) -> Measurement:

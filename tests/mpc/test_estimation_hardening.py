@@ -28,6 +28,7 @@ from models import Plant, PoseSensor, diff_drive, figure_eight, sample_reference
 from models.sensors import Measurement
 from mpc import NonlinearMPC
 from mpc.estimation import ExtendedKalmanFilter, MovingHorizonEstimator
+from mpc.estimation.checks import chi_square_quantile, chi_square_tail
 
 DT = 0.033
 MODEL, REF = diff_drive(), figure_eight()
@@ -350,6 +351,14 @@ def test_after_rejections_in_a_row_the_gate_opens_until_a_reading_passes():
     # an outlier after the gate closed is rejected again
     outlier = y + np.array([1.0, 0.0, 0.0])
     assert not gated.update(outlier, [0.0, 0.0], 8 * DT).updated
+
+
+@pytest.mark.parametrize("dof", [1, 2, 3, 5, 6, 9])
+def test_the_chi_square_quantile_is_scipys(dof):
+    for probability in (0.5, 0.99, 0.9999, 1 - 1e-6, 1 - 1e-12):
+        assert chi_square_quantile(probability, dof) == pytest.approx(stats.chi2.ppf(probability, dof), rel=1e-9)
+    for x in (0.1, 3.0, 40.0):
+        assert chi_square_tail(x, dof) == pytest.approx(stats.chi2.sf(x, dof), rel=1e-10)
 
 
 def test_gate_options_are_checked():
