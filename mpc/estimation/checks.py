@@ -1,4 +1,4 @@
-"""Checks shared by the estimators: sample times, standard deviations, covariances, the bound sensor."""
+"""Checks shared by the estimators: sample times, standard deviations, covariances, the gate, the bound sensor."""
 
 from __future__ import annotations
 
@@ -10,8 +10,22 @@ from numpy.typing import ArrayLike
 from models.robot import Robot
 from models.sensors import Measurement, Sensor
 
-#: A prediction must span one sample: |t - t_prev - dt| <= TIME_TOLERANCE dt.
+#: A prediction must span one sample: |t - t_prev - dt| <= TIME_TOLERANCE dt + TIME_ULPS ulp(t).
 TIME_TOLERANCE = 1e-6
+
+
+#: Float spacings of t added to the sample tolerance: a clock far from zero (unix time, t ~ 1.7e9 s, where
+#: the spacing is 2.4e-7 s) rounds each t by up to half a spacing, beyond TIME_TOLERANCE dt.
+TIME_ULPS = 4
+
+
+#: The range of every variance the estimators are given (a std squared, an eigenvalue of a covariance).
+#: They multiply two covariances (A P A', K S K') and invert them (S^-1, the MHE's weights), so v^2 and
+#: 1 / v^2 must be finite with room for sums: outside this range the first updates overflow to inf or NaN.
+MIN_VARIANCE = 1e-150
+
+
+MAX_VARIANCE = 1e150
 
 
 def positive_std(name: str, value: ArrayLike, n: int) -> np.ndarray:
@@ -24,7 +38,74 @@ def positive_std(name: str, value: ArrayLike, n: int) -> np.ndarray:
     if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
         raise ValueError(f"{name} must be positive finite numbers (a covariance must be positive definite); "
                          f"got {value!r}")
+    if np.any(arr < math.sqrt(MIN_VARIANCE)) or np.any(arr > math.sqrt(MAX_VARIANCE)):  # squared: may overflow
+        raise ValueError(f"{name}={value!r}: its squares (the variances) must lie in [{MIN_VARIANCE:g}, "
+                         f"{MAX_VARIANCE:g}], so that their products and inverses stay finite")
     return arr
+
+
+def covariance_in_range(name: str, C: np.ndarray) -> np.ndarray:
+    """``C`` (symmetric, checked by ``models.robot.square_weight``), or a ValueError naming ``name`` when an
+    eigenvalue lies outside [MIN_VARIANCE, MAX_VARIANCE] (its square or its inverse would overflow)."""
+    eig = np.linalg.eigvalsh(C)
+    if eig.min() < MIN_VARIANCE or eig.max() > MAX_VARIANCE:
+        raise ValueError(f"{name} has eigenvalues in [{eig.min():.3g}, {eig.max():.3g}]: they must lie in "
+                         f"[{MIN_VARIANCE:g}, {MAX_VARIANCE:g}], so that products and inverses of the "
+                         "covariances stay finite")
+    return C
+
+
+def chi_square_tail(x: float, dof: int) -> float:
+    """P(X > x) for X chi-square with ``dof`` (a positive integer) degrees of freedom, in closed form.
+
+    With h = x / 2: e^-h sum_{i < dof/2} h^i / i! for an even ``dof``, and
+    erfc(sqrt h) + e^-h sum_{i < (dof-1)/2} h^(i+1/2) / Gamma(i + 3/2) for an odd one.
+    """
+    h = 0.5 * x
+    if dof % 2 == 0:
+        term = total = 1.0
+        for i in range(1, dof // 2):
+            term *= h / i
+            total += term
+        return math.exp(-h) * total
+    term, total = 2.0 * math.sqrt(h / math.pi), 0.0  # h^(1/2) / Gamma(3/2)
+    for i in range((dof - 1) // 2):
+        total += term
+        term *= h / (i + 1.5)
+    return math.erfc(math.sqrt(h)) + math.exp(-h) * total
+
+
+def chi_square_quantile(probability: float, dof: int) -> float:
+    """x with P(X <= x) = ``probability`` for X chi-square with ``dof`` degrees of freedom (bisection on the
+    upper tail, so that probabilities near 1 keep their precision)."""
+    tail = 1.0 - probability
+    lo, hi = 0.0, float(dof) + 10.0
+    while chi_square_tail(hi, dof) > tail:
+        lo, hi = hi, 2.0 * hi
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if chi_square_tail(mid, dof) > tail:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo <= 1e-14 * hi:
+            break
+    return 0.5 * (lo + hi)
+
+
+def gate_threshold(probability: object, ny: int) -> float | None:
+    """The chi-square quantile of ``probability`` with ``ny`` degrees of freedom (None: no gate).
+
+    A reading whose normalised innovation squared e' S^-1 e exceeds it is rejected by the gate: with the
+    filter's own noise model, a fraction 1 - probability of the normal readings are.
+    """
+    if probability is None:
+        return None
+    if isinstance(probability, bool) or not isinstance(probability, (int, float, np.floating)) \
+            or not 0.0 < probability < 1.0:
+        raise ValueError(f"gate_probability must be a probability in (0, 1) (e.g. 0.9999), or None to switch "
+                         f"the innovation gate off; got {probability!r}")
+    return chi_square_quantile(float(probability), ny)
 
 
 def bind_measurement(sensor: Sensor | Measurement, model: Robot) -> Measurement:
