@@ -154,7 +154,8 @@ class ControllerSpec:
     def build(self, model: Robot, reference: Reference, config: MPCConfig | None = None, *,
               on_failure: str = "fallback") -> Controller:
         """The controller of this setting for ``model`` tracking ``reference``."""
-        return self.entry.factory(model, reference, MPCConfig() if config is None else config, self.solver,
+        solver = self.solver if self.solver is not None else self.entry.default_solver
+        return self.entry.factory(model, reference, MPCConfig() if config is None else config, solver,
                                   dict(self.options), on_failure)
 
     def plain(self) -> dict[str, Any]:
