@@ -20,6 +20,7 @@ output folder holds, and exit code 130.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import tempfile
@@ -153,8 +154,11 @@ def _run(args: argparse.Namespace, scenario_names: Sequence[str] | None,
             watch.check()
             finished.append(run)
             m = run.metrics
-            say(f"{run.record.scenario}/{run.record.controller}: RMS error after 2 s "
-                f"{1e3 * m.rms_position_error_after_2s_m:.3g} mm, median solve {m.solve_time_median_ms:.3g} ms, "
+            rms = m.rms_position_error_after_2s_m
+            error = (f"RMS error after 2 s {1e3 * rms:.3g} mm" if math.isfinite(rms)
+                     else "no RMS error after 2 s (shorter run)")
+            say(f"{run.record.scenario}/{run.record.controller}: {error}, "
+                f"median solve {m.solve_time_median_ms:.3g} ms, "
                 f"failures {m.failures} ({run.build_time_s + run.run_time_s:.1f} s)")
 
         def interrupted(err: BaseException, what: str) -> Interrupted | None:

@@ -80,7 +80,10 @@ def test_track_prints_a_table_and_animates(tmp_path, capsys):
     assert main(["track", "--controller", "nmpc", "--scenario", "offset", "--duration", "0.5", "--animate",
                  "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
-    assert "| offset" in out and "nmpc" in out and "RMS err [mm]" in out
+    assert "no RMS error after 2 s (shorter run)" in out
+    header = next(line for line in out.splitlines() if line.startswith("scenario"))
+    row = next(line for line in out.splitlines() if line.startswith("offset "))
+    assert "RMS err [mm]" in header and row.split()[:2] == ["offset", "nmpc"]
     rows = json.loads((tmp_path / "summary.json").read_text())
     assert len(rows) == 1 and rows[0]["controller"] == "nmpc" and rows[0]["controller_class"] == "nmpc-rti"
     gif = Image.open(tmp_path / "offset_nmpc.gif")

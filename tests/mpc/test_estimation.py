@@ -259,12 +259,14 @@ def test_nan_measurement_is_skipped(cls, offset_run):
 
 
 def test_mhe_falls_back_to_the_ekf_on_a_non_finite_step(offset_run):
-    """A reading of 1e300 overflows the window's cost: the step is not finite, the EKF's estimate is returned."""
+    """A reading of 1e150 (gate off; the EKF's correction is still finite) overflows the window's Gauss-Newton
+    step: the step is not finite, the EKF's estimate is returned. (1e300 never reaches the window: the EKF
+    alongside skips it as a non-finite correction, and the default gate rejects both.)"""
     times, torques, _, ys, x0 = offset_run
-    mhe = MovingHorizonEstimator(MODEL, POSE, DT, x0=x0, horizon=3)
+    mhe = MovingHorizonEstimator(MODEL, POSE, DT, x0=x0, horizon=3, gate_probability=None)
     run(mhe, times[:4], torques, ys)
     y = ys[4].copy()
-    y[0] = 1e300
+    y[0] = 1e150
     e = mhe.update(y, torques[3], times[4])
     assert e.message.startswith("MHE step not finite") and "EKF's estimate" in e.message
     np.testing.assert_array_equal(e.x, mhe.ekf._z[:5])  # the filter alongside holds what was returned
