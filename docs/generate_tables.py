@@ -3,7 +3,8 @@
 Run from the repository's root: ``python docs/generate_tables.py`` (all tables, several minutes on
 two cores) or ``python docs/generate_tables.py compare bench`` (some). Each table is the markdown
 table a command prints, written to ``docs/generated/<name>.md`` under a line that says which command,
-commit, time and machine produced it; the pages include these files. Nothing here is typed by hand:
+commit, time and machine produced it; the pages include these files, and the README holds copies of
+some of them between marker lines (copied in by this script). Nothing here is typed by hand:
 rerun the script after a change that moves the numbers (tests/docs checks that the tables' columns
 are the code's).
 """
@@ -11,6 +12,7 @@ are the code's).
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import subprocess
 import sys
@@ -24,8 +26,8 @@ OUT = DOCS / "generated"
 
 #: Table name -> the command's arguments after ``python -m``.
 TABLES: dict[str, list[str]] = {
-    "compare": ["experiments", "compare", "--format", "markdown"],
-    "compare_car": ["experiments", "compare", "--robot", "car", "--format", "markdown"],
+    "compare": ["experiments", "compare", "--format", "markdown", "--columns", "all"],
+    "compare_car": ["experiments", "compare", "--robot", "car", "--format", "markdown", "--columns", "all"],
     "bench": ["experiments", "bench", "--horizons", "20", "--format", "markdown"],
     "bench_saturation": ["experiments", "bench", "--variants", "ipopt,rti,rti-codegen", "--horizons", "20",
                          "--torque-limit", "1e-3", "--format", "markdown"],
@@ -58,6 +60,8 @@ def generate(name: str) -> Path:
         done = subprocess.run([sys.executable, "-m", *args], cwd=ROOT, capture_output=True, text=True, check=False)
         seconds = time.perf_counter() - start
         load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+        summary_file = Path(out) / "summary.json"
+        summary = json.loads(summary_file.read_text()) if name == "compare" and summary_file.is_file() else None
     if done.returncode != 0:
         raise RuntimeError(f"{' '.join(args)} failed ({done.returncode}):\n{done.stderr[-2000:]}")
     env = environment()
@@ -71,7 +75,42 @@ def generate(name: str) -> Path:
     OUT.mkdir(exist_ok=True)
     path = OUT / f"{name}.md"
     path.write_text(header + markdown_table(done.stdout) + "\n")
+    if summary is not None:  # the front page's table: the same run's errors, scenarios x controllers
+        from experiments.compare import format_error_table
+
+        (OUT / f"{name}_front.md").write_text(header + format_error_table(summary, "markdown") + "\n")
     return path
+
+
+#: The README's copy of a generated table sits between these lines (``{name}``: the table's name).
+README_START, README_END = "<!-- table {name}: docs/generate_tables.py writes it, do not edit -->", "<!-- end table -->"
+
+
+def table_of(name: str) -> str:
+    """The markdown table of ``docs/generated/<name>.md`` (without its header line)."""
+    return markdown_table((OUT / f"{name}.md").read_text())
+
+
+def readme_tables(text: str) -> dict[str, str]:
+    """The tables the README ``text`` holds between :data:`README_START` and :data:`README_END`, by name."""
+    found = {}
+    for name in [*TABLES, *(f"{n}_front" for n in TABLES)]:
+        start = README_START.format(name=name)
+        if start in text:
+            found[name] = text.split(start, 1)[1].split(README_END, 1)[0].strip()
+    return found
+
+
+def update_readme(readme: Path = ROOT / "README.md") -> list[str]:
+    """Copy each generated table the README holds into it; the names of those tables."""
+    text = readme.read_text()
+    names = list(readme_tables(text))
+    for name in names:
+        start = README_START.format(name=name)
+        head, tail = text.split(start, 1)
+        text = head + start + "\n" + table_of(name) + "\n" + README_END + tail.split(README_END, 1)[1]
+    readme.write_text(text)
+    return names
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -83,6 +122,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"unknown table(s) {unknown}; valid: {', '.join(TABLES)}")
     for name in args.names or list(TABLES):
         print(f"{name}: {generate(name)}", flush=True)
+    print(f"README.md: tables {', '.join(update_readme()) or '(none)'} copied in")
     return 0
 
 

@@ -81,6 +81,13 @@ SUMMARY_COLUMNS = (
     ("max state / limit", "max_state_limit_ratio", "{:.3f}"),
     ("failures", "failures", "{}"), ("steps", "steps", "{}"),
 )
+#: The keys of :data:`SUMMARY_COLUMNS` in the brief table (the terminal's default, the README's): what
+#: tells the controllers apart; ``report.html`` and ``summary.csv`` have every column.
+BRIEF_COLUMNS = ("scenario", "controller", "rms_position_error_after_2s_m", "max_position_error_m",
+                 "max_abs_torque_nm", "bound_violations", "clipped_samples", "solve_time_median_ms",
+                 "solve_time_p95_ms", "estimator_time_median_ms", "failures")
+#: Which columns a table shows: every one, or :data:`BRIEF_COLUMNS`.
+COLUMN_SETS = ("brief", "all")
 #: Marker file in an output folder while :func:`write_outputs` writes it (removed when done).
 INCOMPLETE_MARKER = "INCOMPLETE"
 #: The list of files of the run in an output folder, written last by :func:`write_outputs`.
@@ -385,13 +392,44 @@ def _g(values: np.ndarray) -> list[str]:
     return [f"{v:.12g}" for v in values]
 
 
-def format_table(rows: Sequence[dict[str, object]], fmt: str = "text") -> str:
+def format_error_table(rows: Sequence[dict[str, object]], fmt: str = "text",
+                       key: str = "rms_position_error_after_2s_m") -> str:
+    """One number per (scenario, controller) of the summary ``rows``: scenarios down, controllers across.
+
+    ``key`` is a summary key (default: the RMS position error after 2 s, shown in mm like every
+    length of :func:`format_table`); rows and columns keep the order of first appearance; ``-``
+    where a controller did not run a scenario.
+    """
+    units = {k: unit for _, k, unit in SUMMARY_COLUMNS}
+    if key not in units or key in ("scenario", "controller"):
+        raise ValueError(f"key must be a numeric summary column, one of {[k for k in units][2:]}, got {key!r}")
+    scenarios = list(dict.fromkeys(str(row["scenario"]) for row in rows))
+    controllers = list(dict.fromkeys(str(row["controller"]) for row in rows))
+    value = {(str(row["scenario"]), str(row["controller"])): row.get(key, float("nan")) for row in rows}
+    unit = units[key]
+    title = next(t for t, k, _ in SUMMARY_COLUMNS if k == key)
+
+    def cell(v: Any) -> str:
+        if v is None or (isinstance(v, float) and math.isnan(v)):
+            return "-"
+        return f"{1e3 * v:.3g}" if unit == "milli" else unit.format(v)
+
+    table = [[s] + [cell(value.get((s, c))) for c in controllers] for s in scenarios]
+    return render_table([f"scenario ({title})", *controllers], table, fmt, ["left"] + ["right"] * len(controllers))
+
+
+def format_table(rows: Sequence[dict[str, object]], fmt: str = "text", columns: str = "all") -> str:
     """The summary rows as a table (errors in mm, torques in mN m) in format ``fmt``.
 
     ``fmt`` is a key of :data:`experiments.report.TABLE_FORMATS`: ``"text"`` (aligned columns),
-    ``"markdown"`` (a pipe table) or ``"html"``; every format shows the same digits. A value a run
-    does not have (NaN: no estimator, no solver) is ``-``.
+    ``"markdown"`` (a pipe table) or ``"html"``; every format shows the same digits. ``columns`` is
+    ``"all"`` (:data:`SUMMARY_COLUMNS`) or ``"brief"`` (:data:`BRIEF_COLUMNS`). A value a run does not
+    have (NaN: no estimator, no solver) is ``-``.
     """
+    if columns not in COLUMN_SETS:
+        raise ValueError(f"columns must be one of {COLUMN_SETS}, got {columns!r}")
+    shown = [c for c in SUMMARY_COLUMNS if columns == "all" or c[1] in BRIEF_COLUMNS]
+
     def cell(value: Any, unit: str) -> str:
         if isinstance(value, float) and math.isnan(value):
             return "-"
@@ -399,7 +437,6 @@ def format_table(rows: Sequence[dict[str, object]], fmt: str = "text") -> str:
             return f"{1e3 * value:.3g}"
         return unit.format(value)
 
-    table = [[cell(row.get(key, float("nan")), unit) for _, key, unit in SUMMARY_COLUMNS] for row in rows]
-    align = ["left" if unit == "{}" and key in ("scenario", "controller") else "right"
-             for _, key, unit in SUMMARY_COLUMNS]
-    return render_table([title for title, _, _ in SUMMARY_COLUMNS], table, fmt, align)
+    table = [[cell(row.get(key, float("nan")), unit) for _, key, unit in shown] for row in rows]
+    align = ["left" if unit == "{}" and key in ("scenario", "controller") else "right" for _, key, unit in shown]
+    return render_table([title for title, _, _ in shown], table, fmt, align)

@@ -193,7 +193,7 @@ def _run(args: argparse.Namespace, scenario_names: Sequence[str] | None,
             raise stop from None
         watch.deferring = True  # a Ctrl-C from here on only ends the command once it has printed
         say("")
-        say(format_table([run.summary() for run in runs], getattr(args, "format", "text")))
+        say(format_table([run.summary() for run in runs], args.format, args.columns))
         say(f"\n{len(runs)} run(s) in {elapsed:.1f} s; wrote {len(files)} files to {args.out}")
         if watch.requested:
             raise Interrupted(f"after writing: the results in {out} are complete")
@@ -229,6 +229,7 @@ def _openloop(args: argparse.Namespace) -> int:
 def _add_run_options(p: argparse.ArgumentParser) -> None:
     from mpc.nonlinear import SOLVERS
 
+    from ..compare import COLUMN_SETS
     from ..scenarios import ESTIMATORS, ROBOTS
 
     p.add_argument("--config", type=Path, metavar="FILE",
@@ -249,6 +250,11 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                                                      "written last, lists the run's files")
     p.add_argument("--animate", action="store_true", help="also write a GIF per run")
     p.add_argument("--quiet", action="store_true", help="print nothing (no table, no progress bar)")
+    p.add_argument("--format", choices=("text", "markdown"), default="text",
+                   help="the table on the terminal: aligned text (default) or a markdown pipe table")
+    p.add_argument("--columns", choices=COLUMN_SETS, default="brief",
+                   help="the table's columns: brief (default: errors, torques, bounds, solve times, failures) or "
+                        "all; report.html and summary.csv in --out have all")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -270,9 +276,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=positive_int, default=os.cpu_count() or 1, metavar="N",
                    help="processes running the (scenario, controller) pairs at once (default: one per core, "
                         "here %(default)s; 1: one after another in this process, with progress bars)")
-    p.add_argument("--format", choices=("text", "markdown"), default="text",
-                   help="the table on the terminal: aligned text (default) or a markdown pipe table; "
-                        "report.html in --out has it too")
     _add_run_options(p)
     p.set_defaults(func=_compare, parser=p)
 

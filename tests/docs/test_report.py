@@ -11,7 +11,14 @@ from pathlib import Path
 
 import pytest
 
-from experiments.compare import SUMMARY_COLUMNS, format_table, run_comparison, write_outputs
+from experiments.compare import (
+    BRIEF_COLUMNS,
+    SUMMARY_COLUMNS,
+    format_error_table,
+    format_table,
+    run_comparison,
+    write_outputs,
+)
 from experiments.report import TABLE_FORMATS, render_table, write_campaign_report
 from experiments.scenarios import SCENARIOS
 
@@ -66,6 +73,26 @@ def test_the_summary_table_has_the_same_cells_in_every_format(comparison):
     assert all(cell in text for cell in cells)
     with pytest.raises(ValueError, match="fmt"):
         format_table(rows, "latex")
+    brief = format_table(rows, "markdown", "brief").splitlines()
+    header = [c.strip().replace("\\|", "|") for c in re.split(r"(?<!\\)\|", brief[0])[1:-1]]
+    titles = {key: title for title, key, _ in SUMMARY_COLUMNS}
+    assert header == [titles[key] for key in BRIEF_COLUMNS]
+    brief_cells = [c.strip() for c in re.split(r"(?<!\\)\|", brief[2])[1:-1]]
+    assert brief_cells == [cells[i] for i, (_, key, _) in enumerate(SUMMARY_COLUMNS) if key in BRIEF_COLUMNS]
+    with pytest.raises(ValueError, match="columns"):
+        format_table(rows, "text", "some")
+
+
+def test_the_error_table_has_one_cell_per_scenario_and_controller():
+    rows = [{"scenario": "a", "controller": "x", "rms_position_error_after_2s_m": 1.5e-3},
+            {"scenario": "a", "controller": "y", "rms_position_error_after_2s_m": float("nan")},
+            {"scenario": "b", "controller": "y", "rms_position_error_after_2s_m": 2.25e-2}]
+    lines = format_error_table(rows, "markdown").splitlines()
+    cells = [[c.strip() for c in line.strip("|").split("|")] for line in lines]
+    assert cells[0] == ["scenario (RMS err >2s [mm])", "x", "y"]
+    assert cells[2:] == [["a", "1.5", "-"], ["b", "-", "22.5"]]
+    with pytest.raises(ValueError, match="numeric summary column"):
+        format_error_table(rows, "text", key="controller")
 
 
 def test_render_table_aligns_escapes_and_checks_its_arguments():

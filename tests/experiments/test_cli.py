@@ -83,7 +83,8 @@ def test_track_prints_a_table_and_animates(tmp_path, capsys):
     assert "no RMS error after 2 s (shorter run)" in out
     header = next(line for line in out.splitlines() if line.startswith("scenario"))
     row = next(line for line in out.splitlines() if line.startswith("offset "))
-    assert "RMS err [mm]" in header and row.split()[:2] == ["offset", "nmpc"]
+    assert "RMS err >2s [mm]" in header and "effort" not in header  # the brief columns by default
+    assert row.split()[:2] == ["offset", "nmpc"]
     rows = json.loads((tmp_path / "summary.json").read_text())
     assert len(rows) == 1 and rows[0]["controller"] == "nmpc" and rows[0]["controller_class"] == "nmpc-rti"
     gif = Image.open(tmp_path / "offset_nmpc.gif")

@@ -210,15 +210,17 @@ def test_a_ctrl_c_taken_by_osqp_is_handed_back_as_keyboard_interrupt(monkeypatch
         ctrl.step(start_state(MODEL, ref), 0.0)
 
 
-@pytest.mark.parametrize("codegen", [False, True])
-def test_the_rti_comes_back_from_seven_metres(codegen):
+def test_the_rti_comes_back_from_seven_metres():
     """Moved 7 m mid-run: the full Gauss-Newton steps from the old plan alternated between the torque bounds
-    (1425 failed steps, 29 m off after 60 s); the plan rebuilt from the measurement brings it back."""
+    (1425 failed steps, 29 m off after 60 s); the plan rebuilt from the measurement brings it back.
+
+    Interpreted Functions only: the compiled ones give the same steps (tests/mpc/test_nonlinear.py,
+    ``test_codegen_matches_interpreted``), and compiling them here took 7 minutes of CI."""
     from experiments.runner import start_state
     from models import Plant, figure_eight
 
     ref = figure_eight()
-    ctrl = NonlinearMPC(MODEL, ref, solver="rti", options={"codegen": codegen})
+    ctrl = NonlinearMPC(MODEL, ref, solver="rti")
     plant = Plant(MODEL, DT, method="rk4", steps=2)
     x, jump, failures, rebuilt, error = start_state(MODEL, ref), 300, 0, 0, math.inf
     for k in range(jump + int(40.0 / DT)):
