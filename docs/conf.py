@@ -29,7 +29,7 @@ extensions = [
     "wmr_docs",
 ]
 source_suffix = {".rst": "restructuredtext", ".md": "markdown"}
-exclude_patterns = ["_build", "README_front_page.md", "measurements.md",
+exclude_patterns = ["_build", "measurements.md",
                     "auto_examples/*.ipynb", "auto_examples/**/*.ipynb",
                     "auto_examples/*.py", "auto_examples/**/*.py", "auto_examples/*.zip", "**/*.codeobj.json"]
 templates_path = ["_templates"]

@@ -37,6 +37,7 @@ import numpy as np
 
 from ..errors import CampaignError
 from ..metrics import compute_metrics
+from ..report import write_campaign_report
 from ..runner import ClosedLoopRecord, run_closed_loop, start_state
 from ..scenarios import Scenario
 from .results import ResultsTable, failed_row, summarise, write_figures, write_summary
@@ -347,6 +348,7 @@ def run_campaign(
     files = [table.parquet_path, table.csv_path, *write_summary(summary, out)]
     if figures:
         files += write_figures(spec, rows, out)
+    files.append(write_campaign_report(out, summary))  # last: it embeds the figures
     return CampaignResult(spec, out, rows, summary, files, len(tasks), elapsed, records)
 
 

@@ -166,11 +166,23 @@ def test_the_campaign_report_holds_its_summary_settings_and_figures(tmp_path):
 
 
 def test_the_front_page_has_at_most_200_lines_and_what_the_readme_tests_read():
-    proposal = ROOT / "docs" / "README_front_page.md"
-    page = proposal if proposal.exists() else ROOT / "README.md"  # the proposal, until it replaces the README
-    text = page.read_text()
+    text = (ROOT / "README.md").read_text()
     assert len(text.splitlines()) <= 200
     assert "<!-- loop-example -->\n```python" in text and "<!-- run -->\n```python" in text
     assert "[heavy_circle]" in text.split("```toml\n", 1)[1]
     for image in re.findall(r"!\[[^]]*\]\(([^)]+)\)", text):
         assert (ROOT / image).is_file(), image
+
+
+def test_the_readme_tables_are_the_generated_ones():
+    """Each table in the README is a copy of its docs/generated/ file (docs/generate_tables.py copies it)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("generate_tables", ROOT / "docs" / "generate_tables.py")
+    assert spec is not None and spec.loader is not None
+    tables = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tables)
+    found = tables.readme_tables((ROOT / "README.md").read_text())
+    assert "compare_front" in found  # the comparison table on the front page
+    for name, table in found.items():
+        assert table == tables.table_of(name), f"README's {name} table: run python docs/generate_tables.py"

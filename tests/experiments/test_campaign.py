@@ -4,6 +4,7 @@ The Dask tests start a real scheduler and real worker processes (``python -m das
 ``python -m dask worker`` on 127.0.0.1, free ports) and a LocalCluster, and shut them down.
 """
 
+import base64
 import csv
 import inspect
 import json
@@ -296,6 +297,11 @@ def test_local_cluster_writes_table_summary_and_figures(reference_run, small):
         path = result.out_dir / f"{name}.png"
         with Image.open(path) as image:
             assert path in result.files and image.size[0] > 600, name
+    report = result.out_dir / "report.html"  # the campaign's page: its summary and every figure embedded
+    assert report in result.files and result.files[-1] == report
+    page = report.read_text()
+    assert all(base64.b64encode((result.out_dir / f"{n}.png").read_bytes()).decode() in page
+               for n in ("ecdf_rms_error", "error_vs_parameters", "solve_times"))
 
 
 def test_campaign_through_a_remote_scheduler_equals_the_local_one_row_for_row(cluster, reference_run, tmp_path):
