@@ -178,9 +178,11 @@ class TrackingProblem:
             self._build_terminal_table(float(reference.period), periodic=True)
         elif model.rotation_invariant:
             self._terminal_mode = "rotated"
-            X0, U0 = (np.asarray(a) for a in self.horizon_reference(0.0))
+            t0 = self.first_finite_time(config.dt)
+            X0, U0 = (np.asarray(a) for a in self.horizon_reference(t0))
             self._heading0 = float(X0[model.heading_index, 0])
-            self._L0 = _upper_factor(riccati_terminal_weight(self.jacobians, X0[:, 0], U0[:, 0], self.Q, self.R))
+            self._L0 = _upper_factor(riccati_terminal_weight(self.jacobians, X0[:, 0], U0[:, 0], self.Q, self.R,
+                                                             t=t0))
         else:
             self._terminal_mode = "table"
             self._build_terminal_table(TERMINAL_TABLE_SPAN, periodic=False)
@@ -195,6 +197,19 @@ class TrackingProblem:
         L = self._terminal_factor(t_end, phi_end)
         self.terminal_weight = ca.Function("terminal_weight", [t_end, phi_end], [ca.mtimes(L.T, L)],
                                            ["t_end", "phi_end"], ["P"])
+
+    def first_finite_time(self, dt: float, samples: int = 10) -> float:
+        """The first of t = 0, dt, ..., samples dt where the reference's state and feedforward are finite.
+
+        A reference that starts from rest has no heading at t = 0 (and the flatness map divides by
+        the speed): the rotated terminal weight is then the linearisation's one sample later. 0.0
+        when none is finite (:func:`riccati_terminal_weight` then names t = 0).
+        """
+        for k in range(samples + 1):
+            X, U = (np.asarray(a) for a in self.horizon_reference(k * dt))
+            if np.all(np.isfinite(X[:, 0])) and np.all(np.isfinite(U[:, 0])):
+                return k * dt
+        return 0.0
 
     def _build_terminal_table(self, span: float, periodic: bool) -> None:
         """DARE solutions of the linearisation along the reference, as an interpolant.

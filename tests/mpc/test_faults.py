@@ -276,3 +276,31 @@ def test_reset_gives_the_freshly_built_controller_bit_for_bit(make):
     again, fresh = run(used, 30), run(make(ref), 30)
     for (ua, ia, sa), (ub, ib, sb) in zip(again, fresh):
         assert np.array_equal(ua, ub) and ia == ib and sa is sb
+
+
+FROM_REST = reference_from_expression(lambda t: ca.vertcat(0.05 * (1 - ca.cos(t)), 0.05 * (t - ca.sin(t))),
+                                      name="from_rest")  # speed 0 at t = 0: no heading there
+
+
+@pytest.mark.parametrize("make", [lambda: LinearMPC(MODEL, FROM_REST), lambda: NonlinearMPC(MODEL, FROM_REST,
+                                                                                            solver="rti")],
+                         ids=["lmpc", "rti"])
+def test_a_reference_from_rest_builds_and_runs(make):
+    """At t = 0 the reference has no heading (the flatness map divides by the speed): the LMPC's QP scaling and
+    both terminal weights are taken one sample later (LinearMPC raised OSQPException 4 at construction);
+    the first step reports the non-finite reference, the next ones track it."""
+    from models import Plant
+
+    ctrl = make()
+    assert np.all(np.isnan(FROM_REST.sample([0.0])[0, 4:]))  # the premise: no finite state at t = 0
+    assert ctrl.problem.first_finite_time(DT) == pytest.approx(DT)
+    plant = Plant(MODEL, DT, method="rk4", steps=2)
+    x = np.asarray(MODEL.state_from_axle(np.array([0.0, 0.0, math.pi / 2, 0.0, 0.0]))).ravel()
+    results = []
+    for k in range(60):
+        results.append(ctrl.step(x, k * DT))
+        x = plant.step(x, results[-1].u)
+    assert not results[0].status.ok and "non-finite" in results[0].message
+    assert all(r.status.ok for r in results[1:])
+    error = np.asarray(MODEL.axle_from_state(x)).ravel()[:2] - FROM_REST.sample([60 * DT])[0, :2]
+    assert np.hypot(*error) < 1e-3  # 2 s in, at speeds of 5 cm/s (the LMPC: 0.31 mm)

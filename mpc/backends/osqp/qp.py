@@ -49,7 +49,7 @@ def state_scale(problem: TrackingProblem, samples: float = 10.0) -> np.ndarray:
     1 and 100 samples: with 1 the scaled errors of a large transient are
     large numbers, which slows ADMM and loosens OSQP's relative tolerance.
     """
-    X0, U0 = (np.asarray(a) for a in problem.horizon_reference(0.0))
+    X0, U0 = (np.asarray(a) for a in problem.horizon_reference(problem.first_finite_time(problem.config.dt)))
     step = discrete_map(problem.model, problem.config.dt, "rk4", 1)
     x, u = ca.SX.sym("x", problem.nx), ca.SX.sym("u", problem.nu)
     B = np.asarray(ca.Function("B", [x, u], [ca.jacobian(step(x, u), u)])(X0[:, 0], U0[:, 0]))
@@ -381,7 +381,8 @@ class LTVQP:
         if not np.array_equal(pperm[-n_term:], np.arange(len(prow) - n_term, len(prow))):  # pragma: no cover
             raise RuntimeError("terminal block is not the tail of P's nonzeros")
         self._Px = np.asarray(pval, float)[pperm]
-        self._Px[-n_term:] = self._tail(0.0, np.zeros(self._nw), np.zeros(self._nrows))[1][nx:]
+        t0 = pr.first_finite_time(c.dt)  # a reference from rest has no heading at t = 0: the values one sample on
+        self._Px[-n_term:] = self._tail(t0, np.zeros(self._nw), np.zeros(self._nrows))[1][nx:]
         P_csc.data[:] = self._Px
         self._n_term = n_term
         self._fixed_P = c.Q_terminal is not None
