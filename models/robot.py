@@ -97,7 +97,9 @@ class ControlledModel(Protocol):
 class Robot(ReducedModel):
     """A :class:`ReducedModel` with what a controller needs to know (see :class:`ControlledModel`).
 
-    Attributes (besides those of ReducedModel)
+    Its attributes, besides those of :class:`ReducedModel`, follow.
+
+    Attributes
     ----------
     angle_indices, position_indices, heading_index, output_from_state, state_from_output,
     flat_order, flat_output, rotation_invariant

@@ -192,7 +192,9 @@ class PathReference(Reference):
     path's derivatives by the chain rule with s' floored (``rest_speed`` at
     rest; see the module docstring), so that the flatness map stays finite at rest.
 
-    Attributes (besides those of Reference)
+    Its attributes, besides those of :class:`Reference`, follow.
+
+    Attributes
     ----------
     path : Path
     time_law : casadi.Function

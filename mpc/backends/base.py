@@ -51,8 +51,11 @@ class Outcome:
 class Backend(ABC):
     """A solver behind :class:`MPCController`.
 
-    Class attributes
-    ----------------
+    ``options`` and the ``supports_*`` flags are class attributes (the backend's declaration); every
+    instance has the others.
+
+    Attributes
+    ----------
     options : OptionTable
         Declared options (shared entries declared once; unknown keys and wrong
         types rejected).
@@ -64,9 +67,6 @@ class Backend(ABC):
         True when it imposes soft state bounds and general constraints (``MPCConfig.constraints``).
     supports_disturbance : bool
         True when ``solve`` takes an input-disturbance ``offset`` (offset-free tracking with an estimator).
-
-    Instance attributes (every instance has all of them)
-    ----------------------------------------------------
     problem : TrackingProblem
     values : dict
         The validated options.

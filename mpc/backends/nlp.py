@@ -46,8 +46,10 @@ _INTERIOR_POINT = NLP_OPTIONS.extend(
 class NLPBackend(Backend):
     """Full solve of the NLP of :class:`mpc.transcription.MultipleShooting` with a CasADi ``nlpsol`` plugin.
 
-    Class attributes
-    ----------------
+    Its class attributes (besides those of :class:`Backend`) follow.
+
+    Attributes
+    ----------
     plugin : str
         The ``nlpsol`` plugin.
     status_map : mapping

@@ -52,7 +52,7 @@ class RiccatiAlgebra:
     Notes
     -----
     The gains vector of :meth:`gains` holds per stage (K, k, A, B, c), flattened; a clamped pass's
-    (:meth:`backward` with ``clamp``) appends per stage (Quu_, Qux_, qu_) after the N stage blocks.
+    (:meth:`backward` with ``clamp``) appends per stage (Q_uu, Q_ux, q_u) after the N stage blocks.
     ``clamp = (act, lo, hi)``: the active set (+1 / -1: the input on its upper / lower bound, 0: free)
     and the deviation bounds of :meth:`deviation_bounds`.
     """
@@ -83,11 +83,11 @@ class RiccatiAlgebra:
 
         ``clamp = (act, lo, hi)`` holds the inputs with act_i = +1 (-1) on their upper (lower)
         deviation bound hi_i (lo_i): with m the clamped mask, D = I - diag(m) and v the clamp
-        values, the stage's input is du = -(D Z D) (Quu_, Qux_ dx + qu_ + Quu_ m v) + m v with
-        Z = (D Quu_ D + diag(m))^-1 (block diagonal, the identity on the clamped inputs); the
-        cost-to-go keeps the unclamped form P = Qxx_ + Qux_' K, p = qx_ + Qux_' k (the
-        clamped rows of K are zero and the free rows of Quu_ du + Qux_ dx + qu_ vanish). The
-        clamped gains vector appends (Quu_, Qux_, qu_) per stage after the N stage blocks: the
+        values, the stage's input is du = -(D Z D) (Q_uu, Q_ux dx + q_u + Q_uu m v) + m v with
+        Z = (D Q_uu D + diag(m))^-1 (block diagonal, the identity on the clamped inputs); the
+        cost-to-go keeps the unclamped form P = Q_xx + Q_ux' K, p = q_x + Q_ux' k (the
+        clamped rows of K are zero and the free rows of Q_uu du + Q_ux dx + q_u vanish). The
+        clamped gains vector appends (Q_uu, Q_ux, q_u) per stage after the N stage blocks: the
         forward sweep needs them for the clamped inputs' multipliers.
         """
         ms = self.transcription
@@ -169,7 +169,7 @@ class RiccatiAlgebra:
 
         The next active set is the primal-dual active-set rule: a free input beyond a bound goes on
         it; a clamped input leaves its bound when its multiplier has the wrong sign (the gradient
-        Quu_ du + Qux_ dx + qu_ of the stage's cost-to-go pushes it inside by more than
+        Q_uu du + Q_ux dx + q_u of the stage's cost-to-go pushes it inside by more than
         :data:`ACTIVE_SET_DUAL_TOL`). When the set does not change, the sweep satisfies the bounds
         and its multipliers are non-negative: it is the bounded QP's optimum.
         """
@@ -177,7 +177,7 @@ class RiccatiAlgebra:
         lay = ms.layout
         N, nx, nu = lay.N, lay.nx, lay.nu
         per = nu * nx + nu + nx * nx + nx * nu + nx  # a stage block of the gains vector
-        extra = nu * nu + nu * nx + nu  # (Quu_, Qux_, qu_) of a stage, after the N blocks
+        extra = nu * nu + nu * nx + nu  # (Q_uu, Q_ux, q_u) of a stage, after the N blocks
         dx = x_meas - wl[:nx]
         dw: list[Any] = [-wl[i] for i in range(lay.nw)]  # slacks at zero; states and inputs below
         acts = []
