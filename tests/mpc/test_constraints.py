@@ -199,3 +199,25 @@ def test_the_obstacle_window_is_one_window_per_pass():
     assert edges.size == 4  # two passes (the figure-eight's two tops), two windows
     between = record.t[edges[1] + 1:edges[2] + 1]
     assert between.size > 0 and between[-1] - between[0] > OBSTACLE_RECOVERY
+
+
+@pytest.mark.parametrize("solver", ["ipopt", "rti", "rti-prepared", "lmpc"])
+def test_a_constraint_that_is_not_finite_fails_the_step(solver):
+    """h = sqrt(v - 10) is NaN everywhere: the RTI reported SOLVED ("inequalities inactive"; its largest-violation
+    check skipped the NaN row), the constraint silently ignored. Every solver must fail the step."""
+    from experiments.runner import start_state
+
+    config = MPCConfig(constraints=(PathConstraint(lambda x, u, t: ca.sqrt(x[3] - 10.0), name="nan"),))
+    if solver == "lmpc":
+        ctrl = LinearMPC(MODEL, REF, config)
+    else:
+        ctrl = NonlinearMPC(MODEL, REF, config, solver=solver.split("-")[0])
+    x = start_state(MODEL, REF)
+    if solver == "rti-prepared":  # the prepared path: preparation, then the sweep with its gains
+        ctrl.step(x, 0.0)
+        ctrl.prepare(DT)
+        result = ctrl.step(x, DT)
+    else:
+        result = ctrl.step(x, 0.0)
+    assert not result.status.ok, result.message
+    assert np.all(np.isfinite(result.u))  # the fallback input

@@ -441,7 +441,7 @@ class _Builder:
         excess = ca.mmax(s_abs) - 1.0
         rows = self.algebra.row_excess(A_g, g_lin, dw_v)
         if rows is not None:  # path constraints (wheel speeds, soft state bounds) of the linearised QP
-            excess = ca.fmax(excess, rows)
+            excess = ca.if_else(rows < excess, excess, rows)  # (fmax would drop a NaN row excess)
         cost = f_lin + 0.5 * ca.mtimes([dw_v.T, H, dw_v]) + ca.dot(q, dw_v)
         return ca.Function("rti_sweep", [G, x_meas, wl, H, q, f_lin, A_g, g_lin, s_off], [w, excess, cost, act],
                            ["gains", "x_meas", "w_lin", "H", "q", "cost_lin", "A", "g", "s_off"],

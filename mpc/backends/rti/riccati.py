@@ -231,7 +231,10 @@ class RiccatiAlgebra:
         lo, hi = ms.lbg[rows], ms.ubg[rows]
         parts = [g_rows[j] - hi[j] if np.isfinite(hi[j]) else None for j in range(len(rows))]
         parts += [lo[j] - g_rows[j] if np.isfinite(lo[j]) else None for j in range(len(rows))]
-        return ca.mmax(ca.vertcat(*[p for p in parts if p is not None]))
+        excess = ca.mmax(ca.vertcat(*[p for p in parts if p is not None]))
+        # mmax (fmax) skips NaN: a constraint that is not finite (NaN, inf) makes the excess NaN, so that no
+        # path takes the step as solved
+        return ca.if_else(ca.fabs(ca.sum1(g_rows)) < np.inf, excess, np.nan)
 
     def condensed_qp(self, G: ca.SX, H: ca.SX, q: ca.SX, x_meas: ca.SX,
                      wl: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
