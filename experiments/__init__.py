@@ -22,7 +22,7 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
-from .errors import CampaignError, ConfigError, Interrupted, UsageError
+from .errors import CampaignError, ConfigError, Interrupted, RunError, UsageError
 
 #: Public name -> the module that defines it.
 _HOMES = {
@@ -41,6 +41,7 @@ __all__ = [
     "ConfigError",
     "Interrupted",
     "Metrics",
+    "RunError",
     "SCENARIOS",
     "Scenario",
     "UsageError",

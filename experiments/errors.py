@@ -17,3 +17,8 @@ class UsageError(Exception):
 
 class Interrupted(Exception):
     """Ctrl-C during a command; the message says what its output folder holds (exit code 130)."""
+
+
+class RunError(Exception):
+    """A command that stopped part-way (a full disk, every worker gone, a worker killed); the message says
+    what was kept (exit code 1)."""

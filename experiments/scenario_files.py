@@ -28,6 +28,8 @@ default parameters.
 
 from __future__ import annotations
 
+import os
+import stat
 from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any, Mapping
@@ -35,6 +37,7 @@ from typing import Any, Mapping
 from mpc.config import MPCConfig
 
 from .errors import ConfigError
+from .limits import MAX_INPUT_FILE_BYTES, MAX_NAME_LENGTH
 from .scenarios import ROBOTS, SCENARIOS, Scenario
 
 try:
@@ -76,6 +79,7 @@ def load_scenarios(path: str | Path, known: Mapping[str, Scenario] | None = None
         where = f"scenario {name!r} in {path}"
         if not isinstance(table, dict):
             raise ConfigError(f"{path}: top-level key {name!r} must be a table [{name}] describing a scenario")
+        check_scenario_name(name, where)
         if name in SCENARIOS:
             raise ConfigError(f"{where}: the name is built in; choose another (base = {name!r} derives from it)")
         try:
@@ -96,8 +100,21 @@ def read_toml(path: Path, what: str, label: str = "") -> dict[str, Any]:
     a file that is not UTF-8 text, which TOML requires).
     """
     try:
-        with Path(path).open("rb") as fh:
-            return tomllib.load(fh)
+        info = os.stat(path)  # before opening: opening a FIFO would wait for a writer
+        if not stat.S_ISREG(info.st_mode):
+            raise ConfigError(f"cannot read {what} {path}: not a regular file (a device, a FIFO or a folder)")
+        if info.st_size > MAX_INPUT_FILE_BYTES:
+            raise ConfigError(f"cannot read {what} {path}: {info.st_size:,} bytes, more than the "
+                              f"{MAX_INPUT_FILE_BYTES:,} a {what} may have (MAX_INPUT_FILE_BYTES)")
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+        with os.fdopen(fd, "rb") as fh:
+            if not stat.S_ISREG(os.fstat(fh.fileno()).st_mode):  # replaced between stat and open
+                raise ConfigError(f"cannot read {what} {path}: not a regular file")
+            data = fh.read(MAX_INPUT_FILE_BYTES + 1)
+        if len(data) > MAX_INPUT_FILE_BYTES:
+            raise ConfigError(f"cannot read {what} {path}: more than the {MAX_INPUT_FILE_BYTES:,} bytes a "
+                              f"{what} may have (MAX_INPUT_FILE_BYTES)")
+        return tomllib.loads(data.decode("utf-8"))
     except OSError as err:
         raise ConfigError(f"cannot read {what} {path}: {err}") from err
     except tomllib.TOMLDecodeError as err:
@@ -105,6 +122,17 @@ def read_toml(path: Path, what: str, label: str = "") -> dict[str, Any]:
     except UnicodeDecodeError as err:
         raise ConfigError(f"{label}{path} is not valid TOML: it is not UTF-8 text (byte {err.object[err.start]:#04x} "
                           f"at offset {err.start}: {err.reason})") from err
+
+
+def check_scenario_name(name: str, where: str) -> None:
+    """Raise a ConfigError unless ``name`` can be part of a file name: at most :data:`MAX_NAME_LENGTH`
+    characters, no path separator, no control character."""
+    if len(name) > MAX_NAME_LENGTH:
+        raise ConfigError(f"{where}: the name has {len(name)} characters, more than the {MAX_NAME_LENGTH} a "
+                          "scenario name may have (it is part of the output file names)")
+    if not name or any(c in name for c in "/\\") or not name.isprintable():
+        raise ConfigError(f"{where}: the name must be printable text without '/' or '\\' (it is part of the "
+                          "output file names)")
 
 
 def scenario_from_table(name: str, table: Mapping[str, Any], known: Mapping[str, Scenario]) -> Scenario:

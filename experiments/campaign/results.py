@@ -96,6 +96,15 @@ class ResultsTable:
         self._spec_path = self.out_dir / "campaign.json"
         self._rows: dict[tuple[int, str], dict[str, Any]] = {}
         self.out_dir.mkdir(parents=True, exist_ok=True)
+        self._lock = _lock_folder(self.out_dir)
+        try:
+            self._open(resume)
+        except BaseException:
+            self._lock.close()
+            raise
+
+    def _open(self, resume: bool) -> None:
+        spec = self.spec
         exists = self._has_rows()
         if exists and not resume:
             raise CampaignError(f"{self.out_dir} already holds campaign results; pass --resume to continue them "
@@ -182,16 +191,59 @@ class ResultsTable:
         self._parquet_written = time.monotonic()
 
     def close(self) -> None:
-        """Write results.parquet and rewrite results.csv sorted (both atomically)."""
-        self._fh.close()
-        self._write_parquet()
-        tmp = self.csv_path.with_suffix(".csv.tmp")
-        with tmp.open("w", newline="") as fh:
-            writer = csv.writer(fh)
-            writer.writerow(self.columns)
-            for row in self.rows():
-                writer.writerow(["" if row[c] is None else row[c] for c in self.columns])
-        os.replace(tmp, self.csv_path)
+        """Write results.parquet and rewrite results.csv sorted (both atomically); release the folder."""
+        try:
+            self._fh.close()
+            self._write_parquet()
+            tmp = self.csv_path.with_suffix(".csv.tmp")
+            try:
+                with tmp.open("w", newline="") as fh:
+                    writer = csv.writer(fh)
+                    writer.writerow(self.columns)
+                    for row in self.rows():
+                        writer.writerow(["" if row[c] is None else row[c] for c in self.columns])
+                os.replace(tmp, self.csv_path)
+            finally:
+                tmp.unlink(missing_ok=True)
+        finally:
+            self._lock.close()
+
+    def abandon(self) -> None:
+        """Stop writing after a failure, keeping results.csv as the journal ``--resume`` reads (a line cut
+        by a full disk is dropped then); raises nothing, releases the folder."""
+        try:
+            self._fh.close()
+        except OSError:
+            pass
+        finally:
+            self._lock.close()
+
+
+#: The lock file of a campaign folder (held by the campaign writing into it).
+LOCK_FILE = ".campaign.lock"
+
+
+def _lock_folder(out_dir: Path) -> Any:
+    """An exclusive lock on ``out_dir`` (an open lock file; closing it releases the lock), or a CampaignError
+    when another campaign holds it."""
+    import fcntl
+
+    path = out_dir / LOCK_FILE
+    fh = path.open("a+")
+    try:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        fh.close()
+        raise CampaignError(f"another campaign is writing into {out_dir} (it holds {path}); wait for it to end "
+                            "or choose another --out") from None
+    except OSError:
+        fh.close()
+        raise
+    fh.seek(0)
+    fh.truncate()
+    fh.write(f"{os.getpid()}\n")
+    fh.flush()
+    return fh
 
 
 def read_results(out_dir: str | Path) -> list[dict[str, Any]]:
@@ -323,6 +375,11 @@ def write_figures(spec: CampaignSpec, rows: Sequence[dict[str, Any]], out_dir: P
             plot_solve_times(spec, ok, Path(out_dir) / "solve_times.png")]
 
 
+def _finite(value: Any) -> bool:
+    """A number to draw (an empty metric is None or NaN)."""
+    return value is not None and math.isfinite(value)
+
+
 def _pyplot() -> Any:
     import matplotlib.pyplot as plt
 
@@ -342,15 +399,21 @@ def plot_ecdf(spec: CampaignSpec, rows: Sequence[dict[str, Any]], path: Path) ->
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
     for ax, key, what in ((axes[0], "rms_position_error_m", "whole run"),
                           (axes[1], "rms_position_error_after_2s_m", "after 2 s")):
+        drawn = False
         for j, name in enumerate(spec.controller_names):
-            values = np.sort([r[key] for r in rows if r["controller"] == name and math.isfinite(r[key])])
+            values = np.sort([r[key] for r in rows if r["controller"] == name and _finite(r[key])])
             if values.size:
+                drawn = True
                 ax.step(np.maximum(values, 1e-9), np.arange(1, values.size + 1) / values.size, where="post",
                         color=colour(name, j), lw=max(0.9, 2.6 - 0.7 * j), label=f"{name} ({values.size} runs)")
         if key.endswith("after_2s_m"):
             ax.axvline(spec.success_rms_error_m, color="k", ls=":", lw=1,
                        label=f"success threshold {1e3 * spec.success_rms_error_m:g} mm")
-        ax.set_xscale("log")
+        if drawn:
+            ax.set_xscale("log")
+        else:  # e.g. runs of at most 2 s have no error after 2 s
+            ax.text(0.5, 0.5, "no finished run has this error\n(runs shorter than 2 s?)", ha="center",
+                    va="center", transform=ax.transAxes)
         ax.set(xlabel="RMS position error [m]", ylabel="fraction of runs with a smaller error", ylim=(0, 1.02),
                title=f"ECDF of the RMS position error ({what})")
         ax.grid(alpha=0.3, which="both")
@@ -364,13 +427,20 @@ def plot_parameters(spec: CampaignSpec, rows: Sequence[dict[str, Any]], path: Pa
     """RMS position error (whole run, after 2 s) against each sampled value, one panel per value."""
     plt = _pyplot()
     cols = spec.parameter_columns
-    fig, axes = plt.subplots(2, len(cols), figsize=(max(6.0, 2.8 * len(cols)), 6.0), squeeze=False, sharey="row")
+    metrics = [(key, what) for key, what in (("rms_position_error_m", "RMS error"),
+                                             ("rms_position_error_after_2s_m", "RMS error after 2 s"))
+               if any(_finite(r[key]) for r in rows)]  # runs of at most 2 s have no error after 2 s
+    fig, axes = plt.subplots(max(1, len(metrics)), len(cols), figsize=(max(6.0, 2.8 * len(cols)),
+                             3.0 * max(1, len(metrics))), squeeze=False, sharey="row")
     for k, column in enumerate(cols):
-        for row_index, (key, what) in enumerate((("rms_position_error_m", "RMS error"),
-                                                 ("rms_position_error_after_2s_m", "RMS error after 2 s"))):
+        if not metrics:
+            axes[0, k].text(0.5, 0.5, "no finished run has an error", ha="center", va="center",
+                            transform=axes[0, k].transAxes)
+            axes[0, k].set_xlabel(_label(column))
+        for row_index, (key, what) in enumerate(metrics):
             ax = axes[row_index, k]
             for j, name in enumerate(spec.controller_names):
-                mine = [r for r in rows if r["controller"] == name and math.isfinite(r[key])]
+                mine = [r for r in rows if r["controller"] == name and _finite(r[key])]
                 ax.scatter([r[column] for r in mine], [max(r[key], 1e-9) for r in mine], s=14, alpha=0.6,
                            marker="o^sv"[j % 4], facecolors="none" if j else colour(name, j),
                            edgecolors=colour(name, j), label=name if k == 0 else None)
@@ -381,9 +451,10 @@ def plot_parameters(spec: CampaignSpec, rows: Sequence[dict[str, Any]], path: Pa
             ax.grid(alpha=0.3, which="both")
             if k == 0:
                 ax.set_ylabel(f"{what} [m]")
-            if row_index == 1:
+            if row_index == len(metrics) - 1:
                 ax.set_xlabel(_label(column))
-    axes[0, 0].legend(loc="best", fontsize=8)
+    if metrics:
+        axes[0, 0].legend(loc="best", fontsize=8)
     fig.suptitle(f"campaign {spec.name}: position error against each sampled value ({len(rows)} runs, plant "
                  f"{spec.plant.label})", fontsize=10)
     return _save(fig, path, dpi=90)
@@ -397,7 +468,8 @@ def plot_solve_times(spec: CampaignSpec, rows: Sequence[dict[str, Any]], path: P
     names = spec.controller_names
     width = 0.8 / len(stats)
     for s, (key, what) in enumerate(stats):
-        data = [np.maximum([r[key] for r in rows if r["controller"] == name], 1e-4) for name in names]
+        data = [np.maximum([r[key] for r in rows if r["controller"] == name and _finite(r[key])] or [np.nan], 1e-4)
+                for name in names]
         pos = [j + (s - 1) * width for j in range(len(names))]
         box = ax.boxplot(data, positions=pos, widths=0.85 * width, whis=(5, 95), patch_artist=True,
                          manage_ticks=False, medianprops={"color": "k"}, flierprops={"markersize": 2})

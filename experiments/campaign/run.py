@@ -35,16 +35,20 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
-from ..errors import CampaignError
+from ..errors import CampaignError, RunError
 from ..metrics import compute_metrics
 from ..report import write_campaign_report
 from ..runner import ClosedLoopRecord, run_closed_loop, start_state
 from ..scenarios import Scenario
 from .results import ResultsTable, failed_row, summarise, write_figures, write_summary
-from .spec import CampaignSpec, campaign_from_plain
+from .spec import CampaignSpec, campaign_from_plain, check_campaign
 
 #: Settings (keys) whose idle controllers a worker process keeps (least recently used dropped).
 CACHE_SIZE = 8
+#: Default seconds a campaign waits for a worker to join a cluster that has none left.
+WORKER_WAIT_S = 30.0
+#: Seconds between checks of the cluster's workers while no row arrives.
+_POLL_S = 0.5
 
 
 # ------------------------------------------------------------------------------------------ worker side
@@ -230,9 +234,10 @@ def dask_client(workers: int | None = None, scheduler: str | None = None,
     if scheduler is not None:
         if workers is not None:
             raise CampaignError("workers applies to the local cluster; a scheduler brings its own workers")
+        probe_scheduler(scheduler, timeout)
         try:
             client = Client(scheduler, timeout=timeout, set_as_default=False)
-        except (OSError, TimeoutError, ValueError) as err:
+        except Exception as err:  # noqa: BLE001 - OSError, TimeoutError, a reply Dask cannot parse, ...
             raise CampaignError(f"cannot reach the Dask scheduler at {scheduler!r} within {timeout:g} s: "
                                 f"{type(err).__name__}: {err}") from None
     else:
@@ -255,6 +260,58 @@ def dask_client(workers: int | None = None, scheduler: str | None = None,
         client.close()
         if cluster is not None:
             cluster.close()
+
+
+#: Largest first message a Dask server's handshake may announce (bytes); an HTTP reply reads as far more.
+_MAX_HANDSHAKE_BYTES = 1 << 20
+
+
+def probe_scheduler(address: str, timeout: float) -> None:
+    """Check that a ``tcp://`` address answers as a Dask server does: it sends its handshake on connection.
+
+    A server that accepts and stays silent (Dask's client would wait past its own timeout) or replies
+    with something else (an HTTP server; Dask would read its text as a message length and run out of
+    memory) is refused here. Other schemes (``tls://``, ``inproc://``) are left to Dask.
+
+    Raises
+    ------
+    CampaignError
+        Naming the address: unreachable, silent for ``timeout`` seconds, or not speaking Dask's protocol.
+    """
+    import socket
+
+    from distributed.comm import parse_address
+    from distributed.comm.addressing import parse_host_port
+
+    try:
+        scheme, location = parse_address(address)
+        if scheme != "tcp":
+            return
+        host, port = parse_host_port(location)
+    except (ValueError, TypeError) as err:
+        raise CampaignError(f"--scheduler {address!r} is not an address like tcp://host:8786: {err}") from None
+    head = b""
+    try:
+        with socket.create_connection((host, port), timeout=timeout) as sock:
+            deadline = time.monotonic() + timeout
+            while len(head) < 8:
+                sock.settimeout(max(deadline - time.monotonic(), 1e-3))
+                chunk = sock.recv(8 - len(head))
+                if not chunk:
+                    break
+                head += chunk
+    except socket.timeout:
+        raise CampaignError(f"the server at {address!r} accepted the connection but sent no Dask handshake "
+                            f"within {timeout:g} s: is it a Dask scheduler?") from None
+    except OSError as err:
+        raise CampaignError(f"cannot reach the Dask scheduler at {address!r} within {timeout:g} s: "
+                            f"{type(err).__name__}: {err}") from None
+    if len(head) < 8:
+        raise CampaignError(f"the server at {address!r} closed the connection without a Dask handshake: "
+                            "is it a Dask scheduler?")
+    if head.startswith(b"HTTP") or int.from_bytes(head, "little") > _MAX_HANDSHAKE_BYTES:
+        raise CampaignError(f"the server at {address!r} does not speak Dask's protocol (it sent {head!r}): "
+                            "is it a Dask scheduler (default port 8786)?")
 
 
 @dataclass(frozen=True)
@@ -301,6 +358,7 @@ def run_campaign(
     figures: bool = True,
     on_row: Callable[[dict[str, Any]], None] | None = None,
     timeout: float = 10.0,
+    worker_wait: float = WORKER_WAIT_S,
 ) -> CampaignResult:
     """Run ``spec`` on Dask and write its table, summary and figures into ``out_dir``.
 
@@ -317,45 +375,81 @@ def run_campaign(
         Also bring the trajectories back (``CampaignResult.records``).
     on_row : callable, optional
         Called with every row as it arrives (after it is written).
+    timeout : float
+        Seconds to wait for the scheduler and its first worker.
+    worker_wait : float
+        Seconds to wait for a worker to join when the cluster has none left (every worker killed);
+        then a RunError, the finished rows kept for ``resume``.
+
+    Raises
+    ------
+    ConfigError
+        A controller, the reference or the estimator cannot be built (:func:`check_campaign`).
+    CampaignError
+        The folder holds other results, another campaign is writing into it, it cannot be written,
+        or the scheduler cannot be reached.
+    RunError
+        The folder filled up, or every worker was gone for ``worker_wait`` seconds; the finished rows
+        are in ``results.csv``.
     """
     if scheduler is not None and workers is not None:
         raise CampaignError("workers applies to the local cluster; a scheduler brings its own workers")
+    if not (isinstance(worker_wait, (int, float)) and not isinstance(worker_wait, bool) and worker_wait > 0
+            and math.isfinite(worker_wait)):
+        raise CampaignError(f"worker_wait must be a positive number of seconds; got {worker_wait!r}")
+    check_campaign(spec)  # a controller or estimator that cannot be built: one error, nothing submitted
     out = Path(out_dir)
-    table = ResultsTable(out, spec, resume=resume)
+    try:
+        table = ResultsTable(out, spec, resume=resume)
+    except OSError as err:
+        raise CampaignError(f"cannot create or write the output folder {out}: {err.strerror or err}") from None
     records: dict[tuple[int, str], ClosedLoopRecord] = {}
-    todo = [(i, c) for i in range(spec.samples) for c in spec.controller_names if (i, c) not in table.done]
-    tasks = []
-    for i, c in todo:  # samples the scenario rejects (a negative mass) are rows without a task
-        try:
-            spec.scenario_for(spec.draw(i))
-        except ValueError as err:
-            table.append(failed_row(spec, i, c, "invalid", str(err)))
-        else:
-            tasks.append((i, c))
+    tasks: list[tuple[int, str]] = []
     start = time.perf_counter()
     try:
+        for i in range(spec.samples):  # samples the scenario rejects (a negative mass) are rows without a task
+            mine = [c for c in spec.controller_names if (i, c) not in table.done]
+            if not mine:
+                continue
+            try:
+                spec.scenario_for(spec.draw(i))
+            except ValueError as err:
+                for c in mine:
+                    table.append(failed_row(spec, i, c, "invalid", str(err)))
+            else:
+                tasks.extend((i, c) for c in mine)
         if tasks:
             if client is None:
                 with dask_client(workers, scheduler, timeout) as own:
-                    _submit_all(own, spec, tasks, table, records, keep_records, progress, on_row)
+                    _submit_all(own, spec, tasks, table, records, keep_records, progress, on_row, worker_wait)
             else:
-                _submit_all(client, spec, tasks, table, records, keep_records, progress, on_row)
-    finally:
+                _submit_all(client, spec, tasks, table, records, keep_records, progress, on_row, worker_wait)
+    except OSError as err:
+        table.abandon()
+        raise RunError(f"cannot write the results into {out}: {err.strerror or err}; the finished rows are in "
+                       f"{table.csv_path}: make room and run again with --resume") from None
+    except BaseException:
+        table.abandon()  # the journal keeps the finished rows for --resume
+        raise
+    try:
         table.close()
-    elapsed = time.perf_counter() - start
-    rows = table.rows()
-    summary = summarise(spec, rows)
-    files = [table.parquet_path, table.csv_path, *write_summary(summary, out)]
-    if figures:
-        files += write_figures(spec, rows, out)
-    files.append(write_campaign_report(out, summary))  # last: it embeds the figures
+        elapsed = time.perf_counter() - start
+        rows = table.rows()
+        summary = summarise(spec, rows)
+        files = [table.parquet_path, table.csv_path, *write_summary(summary, out)]
+        if figures:
+            files += write_figures(spec, rows, out)
+        files.append(write_campaign_report(out, summary))  # last: it embeds the figures
+    except OSError as err:
+        raise RunError(f"cannot write the results into {out}: {err.strerror or err}; the rows are in "
+                       f"{table.csv_path}: make room and run again with --resume to write the rest") from None
     return CampaignResult(spec, out, rows, summary, files, len(tasks), elapsed, records)
 
 
 def _submit_all(client: Any, spec: CampaignSpec, tasks: list[tuple[int, str]], table: ResultsTable,
                 records: dict[tuple[int, str], ClosedLoopRecord], keep_records: bool, progress: bool,
-                on_row: Callable[[dict[str, Any]], None] | None) -> None:
-    from distributed import as_completed
+                on_row: Callable[[dict[str, Any]], None] | None, worker_wait: float = WORKER_WAIT_S) -> None:
+    from distributed import wait
     from tqdm import tqdm
 
     spec_json = spec.json()
@@ -375,29 +469,47 @@ def _submit_all(client: Any, spec: CampaignSpec, tasks: list[tuple[int, str]], t
     preparing = [client.submit(prepare_worker, spec_json, threads, workers=[address], allow_other_workers=False,
                                pure=False, key=f"{prefix}-prepare-{address}") for address, threads in
                  client.nthreads().items()]
-    first = [submit(t) for _, t in zip(range(window), pending)]
+    running = {submit(t) for _, t in zip(range(window), pending)}
     bar = tqdm(total=len(tasks), desc=f"campaign {spec.name}", unit="run", disable=not progress, file=sys.stderr,
                dynamic_ncols=True)
+    no_workers_since: float | None = None
     try:
-        completed = as_completed(first, loop=client.loop)
-        for future in completed:
-            i, c = owner.pop(future.key)
-            if future.status == "finished":
-                result = future.result()
-                row = result["row"]
-                if result["record"] is not None:
-                    records[(i, c)] = result["record"]
-            else:
-                err = future.exception()
-                row = failed_row(spec, i, c, "lost", f"{type(err).__name__}: {err}")
-            future.release()
-            table.append(row)
-            bar.update(1)
-            if on_row is not None:
-                on_row(row)
-            nxt = next(pending, None)
-            if nxt is not None:
-                completed.add(submit(nxt))
+        while running:
+            try:
+                with client.as_current():  # wait() takes the current client
+                    done = set(wait(list(running), timeout=_POLL_S, return_when="FIRST_COMPLETED").done)
+            except TimeoutError:
+                done = set()
+            if not done:  # nothing arrived: is anyone left to run the tasks?
+                if client.nthreads():
+                    no_workers_since = None
+                elif no_workers_since is None:
+                    no_workers_since = time.monotonic()
+                elif time.monotonic() - no_workers_since > worker_wait:
+                    raise RunError(f"the Dask cluster at {client.scheduler.address} has had no worker for "
+                                   f"{worker_wait:g} s (all of them ended); {len(table.done)} rows are in "
+                                   f"{table.csv_path}: start workers and run again with --resume")
+                continue
+            no_workers_since = None
+            for future in done:
+                running.discard(future)
+                i, c = owner.pop(future.key)
+                if future.status == "finished":
+                    result = future.result()
+                    row = result["row"]
+                    if result["record"] is not None:
+                        records[(i, c)] = result["record"]
+                else:
+                    err = future.exception()
+                    row = failed_row(spec, i, c, "lost", f"{type(err).__name__}: {err}")
+                future.release()
+                table.append(row)
+                bar.update(1)
+                if on_row is not None:
+                    on_row(row)
+                nxt = next(pending, None)
+                if nxt is not None:
+                    running.add(submit(nxt))
     finally:
         bar.close()
-        client.cancel(preparing)
+        client.cancel([*preparing, *running])

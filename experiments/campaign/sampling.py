@@ -22,6 +22,9 @@ import numpy as np
 from ..errors import ConfigError
 from ..scenarios import ROBOTS, Scenario
 
+__all__ = ["DISTRIBUTIONS", "MAX_SEED", "Parameter", "check_keys", "flatten_parameters", "parameter_from_table",
+           "sampled_keys"]
+
 #: Distributions and their keys (required, optional).
 DISTRIBUTIONS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "uniform": (("low", "high"), ("relative",)),
@@ -35,6 +38,8 @@ DISTRIBUTIONS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
 SCENARIO_SAMPLED = ("initial_offset", "torque_limit", "disturbance_step", "disturbance_window", "disturbance_noise",
                     "noise_position", "noise_heading", "noise_speed", "seed")
 _INTEGER_KEYS = ("seed",)
+#: Largest sampled ``seed`` (``integers`` draws up to high + 1, which must fit numpy's int64); seeds are >= 0.
+MAX_SEED = 2**63 - 2
 
 
 @dataclass(frozen=True)
@@ -161,7 +166,15 @@ def parameter_from_table(key: str, table: Any, scenario: Scenario) -> Parameter:
         raise ConfigError(f"{where}: relative = true multiplies the base value, which is {base_value!r}; "
                           "give absolute numbers")
     args = _distribution_args(where, key, dist, table, size)
-    return Parameter(key, dist, args, size, vector, relative, tuple(float(b) for b in base))
+    parameter = Parameter(key, dist, args, size, vector, relative, tuple(float(b) for b in base))
+    try:  # what the numbers allow but numpy cannot draw (a range wider than the largest float)
+        with np.errstate(over="raise", invalid="raise"):
+            drawn = parameter.draw(0, 0)
+    except (OverflowError, ValueError, FloatingPointError) as err:
+        raise ConfigError(f"{where}: cannot draw from these numbers ({type(err).__name__}: {err})") from None
+    if not np.all(np.isfinite(drawn)):
+        raise ConfigError(f"{where}: the draws are not finite (the range is too wide for floats)")
+    return parameter
 
 
 def _leaves(table: Mapping[str, Any], keys: tuple[str, ...]) -> list[Any]:
@@ -197,6 +210,8 @@ def _distribution_args(where: str, key: str, dist: str, table: Mapping[str, Any]
             raise ConfigError(f"{where}: {name} must be finite; got {value!r}")
         if whole and not all(isinstance(v, int) for v in arr):
             raise ConfigError(f"{where}: {name} must be integers for {key}; got {value!r}")
+        if integer and any(not 0 <= v <= MAX_SEED for v in arr):
+            raise ConfigError(f"{where}: {name} must be seeds from 0 to 2**63 - 2 = {MAX_SEED}; got {value!r}")
         return [int(v) for v in arr] if whole else [float(v) for v in vals]
 
     if dist in ("uniform", "loguniform", "integers"):
@@ -204,6 +219,9 @@ def _distribution_args(where: str, key: str, dist: str, table: Mapping[str, Any]
         low, high = numbers("low", table["low"], whole), numbers("high", table["high"], whole)
         if any(lo > hi for lo, hi in zip(low, high)) or (not whole and any(lo == hi for lo, hi in zip(low, high))):
             raise ConfigError(f"{where}: low must be below high; got low = {table['low']!r}, high = {table['high']!r}")
+        if not whole and not all(math.isfinite(hi - lo) for lo, hi in zip(low, high)):
+            raise ConfigError(f"{where}: high - low must be a finite number (at most about 1.8e308); got low = "
+                              f"{table['low']!r}, high = {table['high']!r}")
         if dist == "loguniform" and min(low) <= 0:
             raise ConfigError(f"{where}: loguniform needs low > 0; got {table['low']!r}")
         return {"low": low, "high": high}

@@ -60,6 +60,7 @@ from models.integrate import PLANT_METHODS
 from mpc.registry import ControllerSpec
 
 from ..errors import ConfigError
+from ..limits import MAX_CAMPAIGN_SAMPLES, MAX_NAME_LENGTH, MAX_SAMPLES_PER_RUN
 from ..runner import run_closed_loop
 from ..scenario_files import read_toml, scenario_from_table
 from ..scenarios import CONTROLLERS, SCENARIOS, Scenario
@@ -302,6 +303,9 @@ def _campaign(data: Mapping[str, Any], tables: Mapping[str, Any]) -> CampaignSpe
     name = data.get("name", "campaign")
     if not isinstance(name, str) or not name or not name.replace("_", "").replace("-", "").isalnum():
         raise ConfigError(f"name must be a word (letters, digits, _ or -); got {name!r}")
+    if len(name) > MAX_NAME_LENGTH:
+        raise ConfigError(f"name has {len(name)} characters, more than the {MAX_NAME_LENGTH} a name may have (it "
+                          "names the scenario and the output folder)")
     description = data.get("description", "")
     if not isinstance(description, str):
         raise ConfigError(f"description must be a string; got {description!r}")
@@ -322,6 +326,14 @@ def _campaign(data: Mapping[str, Any], tables: Mapping[str, Any]) -> CampaignSpe
     seed = data.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ConfigError(f"seed must be a non-negative integer; got {seed!r}")
+    try:
+        steps = scenario.steps()
+    except ValueError as err:
+        raise ConfigError(f"[scenario]: {err}") from None
+    if steps > MAX_SAMPLES_PER_RUN:
+        raise ConfigError(f"[scenario] duration = {scenario.duration:g} s at dt = {scenario.dt:g} s is {steps:,} "
+                          f"samples per run, more than the {MAX_SAMPLES_PER_RUN:,} a run may have "
+                          "(MAX_SAMPLES_PER_RUN); shorten the duration or lengthen dt")
     spec = CampaignSpec(name, description, scenario, tables, controllers, _count("samples", data.get("samples", 100)),
                         seed, parameters, plant, float(threshold), retries)
     try:
@@ -376,7 +388,50 @@ def _controllers(data: Mapping[str, Any]) -> tuple[ControllerSpec, ...]:
 def _count(name: str, value: Any) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:
         raise ConfigError(f"{name} must be a positive integer; got {value!r}")
+    if value > MAX_CAMPAIGN_SAMPLES:
+        raise ConfigError(f"{name} = {value:,} is more than the {MAX_CAMPAIGN_SAMPLES:,} a campaign may have "
+                          "(MAX_CAMPAIGN_SAMPLES); split it into campaigns with other seeds")
     return value
+
+
+def check_campaign(spec: CampaignSpec) -> None:
+    """Build once, in this process, what every task of ``spec`` builds: the base scenario's reference
+    and estimator, each controller, and sample 0's draw and scenario.
+
+    Called by :func:`experiments.campaign.run_campaign` before anything is submitted, so that a
+    setting that fails every run (a wrong-size ``Q``, ``reference_options`` the reference rejects,
+    an MHE horizon of 1) is one error rather than a table of failed rows.
+
+    Raises
+    ------
+    ConfigError
+        Naming the part that cannot be built and why.
+    """
+    base = spec.scenario
+    try:
+        reference = base.path()  # built from reference_options and evaluated at t = 0
+    except (ValueError, TypeError) as err:
+        raise ConfigError(f"[scenario] {spec.base_scenario!r}: {err}") from None
+    try:
+        base.make_estimator()
+    except (ValueError, TypeError) as err:
+        raise ConfigError(f"[scenario] estimator {base.estimator!r} (estimator_options "
+                          f"{base.estimator_options!r}): {err}") from None
+    model, config = base.controller_model(), base.mpc_config()
+    for choice in spec.controllers:
+        try:
+            choice.build(model, reference, config)
+        except Exception as err:  # noqa: BLE001 - whatever a backend raises, every run would raise it too
+            raise ConfigError(f"controller {choice.name!r} cannot be built for scenario {spec.base_scenario!r}: "
+                              f"{type(err).__name__}: {err}") from None
+    try:
+        values = spec.draw(0)
+    except (ValueError, OverflowError, TypeError) as err:
+        raise ConfigError(f"[parameters]: sample 0 cannot be drawn: {type(err).__name__}: {err}") from None
+    try:
+        spec.scenario_for(values)
+    except ValueError:
+        pass  # a sample the scenario rejects is an "invalid" row, not a campaign that cannot run
 
 
 def _typed(name: str, value: Any, kind: type) -> Any:

@@ -1,9 +1,13 @@
-"""The command line's argument types (argparse ``type=`` callables)."""
+"""The command line's argument types (argparse ``type=`` callables) and its check of an output folder."""
 
 from __future__ import annotations
 
 import argparse
 import math
+import tempfile
+from pathlib import Path
+
+from ..errors import UsageError
 
 
 def positive_int(text: str) -> int:
@@ -34,3 +38,15 @@ def name_list(text: str) -> list[str]:
     if not names:
         raise argparse.ArgumentTypeError("expected one or more comma-separated names")
     return list(dict.fromkeys(names))
+
+
+def check_output_folder(out: Path) -> None:
+    """Create ``out`` (with its parents) and write and remove a probe file in it, or raise a UsageError."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".write-probe-") as probe:
+            probe.write(b"probe")
+            probe.flush()
+    except OSError as err:
+        raise UsageError(f"--out {str(out)!r}: cannot create or write the output folder: "
+                         f"{err.strerror or err}") from None

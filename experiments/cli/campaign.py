@@ -7,8 +7,9 @@ import sys
 from pathlib import Path
 
 from ..campaign import EXAMPLES, example_path, format_summary, load_campaign, run_campaign
+from ..campaign.run import WORKER_WAIT_S
 from ..errors import CampaignError, ConfigError, UsageError
-from .args import positive_int, positive_seconds
+from .args import check_output_folder, positive_int, positive_seconds
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -24,6 +25,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="run on an existing Dask cluster (e.g. tcp://10.0.0.5:8786) instead of a local one")
     parser.add_argument("--timeout", type=positive_seconds, default=10.0, metavar="SECONDS",
                         help="how long to wait for the scheduler and its first worker (default: 10)")
+    parser.add_argument("--worker-wait", type=positive_seconds, default=WORKER_WAIT_S, metavar="SECONDS",
+                        help="how long to wait for a worker to join when the cluster has none left (every worker "
+                             f"killed) before stopping with an error, the finished rows kept (default: "
+                             f"{WORKER_WAIT_S:g})")
     parser.add_argument("--out", type=Path, metavar="DIR", help="output folder (default: results/campaign_<name>)")
     parser.add_argument("--resume", action="store_true",
                         help="keep the rows already in --out and run only the missing (sample, controller) pairs")
@@ -36,11 +41,12 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("give a campaign file CONFIG.toml or --example NAME (one of them)")
     try:
         spec = load_campaign(args.config if args.example is None else example_path(args.example))
+        if args.samples is not None:
+            spec = spec.with_samples(args.samples)
     except ConfigError as err:
         raise UsageError(str(err)) from None
-    if args.samples is not None:
-        spec = spec.with_samples(args.samples)
     out = args.out if args.out is not None else Path("results") / f"campaign_{spec.name}"
+    check_output_folder(out)
     say = (lambda *a: None) if args.quiet else print
     where = f"the Dask scheduler at {args.scheduler}" if args.scheduler else \
         f"a local Dask cluster ({f'{args.workers} worker(s)' if args.workers else 'one worker per core'})"
@@ -49,8 +55,8 @@ def run(args: argparse.Namespace) -> int:
         f"on {where}; results in {out}")
     try:
         result = run_campaign(spec, out, workers=args.workers, scheduler=args.scheduler, resume=args.resume,
-                              progress=not args.quiet, timeout=args.timeout)
-    except CampaignError as err:
+                              progress=not args.quiet, timeout=args.timeout, worker_wait=args.worker_wait)
+    except (CampaignError, ConfigError) as err:
         raise UsageError(str(err)) from None
     except KeyboardInterrupt:
         print(f"\ninterrupted: the finished rows are in {out}; run again with --resume to complete them",

@@ -23,13 +23,13 @@ import argparse
 import math
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Sequence
 
-from ..errors import Interrupted, UsageError
-from .args import name_list, positive_seconds
+from ..errors import Interrupted, RunError, UsageError
+from ..limits import MAX_SAMPLES_PER_RUN
+from .args import check_output_folder, name_list, positive_seconds
 from .interrupts import InterruptWatch, caused_by_interrupt
 from .progress import ProgressBar
 
@@ -38,9 +38,6 @@ if TYPE_CHECKING:  # the CLI imports the experiments lazily (fast --help)
     from ..scenarios import Scenario
 
 _PROG = "python -m experiments"
-#: Most samples one run of ``compare`` / ``track`` may have (duration / dt): about 9 hours at 33 ms.
-#: A run's record holds about 0.5 kB a sample (0.5 GB here) and its CSV about as much on disk.
-MAX_SAMPLES_PER_RUN = 1_000_000
 #: Exit code after Ctrl-C (128 + SIGINT, as a shell reports it).
 INTERRUPTED_EXIT_CODE = 130
 
@@ -100,18 +97,6 @@ def check_runs(scenarios: Sequence[Scenario], duration: float | None = None,
             raise UsageError(f"scenario {scenario.name!r}: duration = {seconds:g} s ({where}) at dt = "
                              f"{scenario.dt:g} s is {steps:,} samples per run, more than the {max_samples:,} a run "
                              "may have (MAX_SAMPLES_PER_RUN); shorten the duration or lengthen dt")
-
-
-def check_output_folder(out: Path) -> None:
-    """Create ``out`` (with its parents) and write and remove a probe file in it, or raise a UsageError."""
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=out, prefix=".write-probe-") as probe:
-            probe.write(b"probe")
-            probe.flush()
-    except OSError as err:
-        raise UsageError(f"--out {str(out)!r}: cannot create or write the output folder: "
-                         f"{err.strerror or err}") from None
 
 
 def _run(args: argparse.Namespace, scenario_names: Sequence[str] | None,
@@ -323,6 +308,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Interrupted as err:
         print(f"interrupted: {err}", file=sys.stderr)
         return INTERRUPTED_EXIT_CODE
+    except RunError as err:  # stopped part-way: what was kept is in the message
+        print(f"{_PROG} {args.command}: error: {err}", file=sys.stderr)
+        return 1
     except Exception as err:  # CasADi's SystemError around a KeyboardInterrupt, in any command
         if not caused_by_interrupt(err):
             raise
