@@ -50,6 +50,7 @@ import numpy as np
 from mpc.registry import ControllerSpec
 
 from .animate import animate_run
+from .errors import RunError
 from .metrics import Metrics, compute_metrics, heading_error, position_error
 from .plots import plot_estimates, plot_limited_states, plot_paths, plot_position_error, plot_solve_times, plot_torques
 from .report import render_table, write_comparison_report
@@ -206,14 +207,20 @@ def run_comparison(
         return runs
     results: list[list[Run]] = [[] for _ in pairs]
     before = set(multiprocessing.active_children())
-    pool = ProcessPoolExecutor(min(jobs, len(pairs)), mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_ignore_sigint)
+    context = multiprocessing.get_context("spawn")
+    started = context.SimpleQueue()  # (pair index, worker pid) as each pair starts: who ran what
+    pool = ProcessPoolExecutor(min(jobs, len(pairs)), mp_context=context, initializer=_start_worker,
+                               initargs=(started,))
+    workers: set[Any] = set()
+    finished: set[int] = set()
     try:
-        futures = {pool.submit(_pair_run_list, scenario, name, settings): index
+        futures = {pool.submit(_pair_run_list, scenario, name, settings, index): index
                    for index, (scenario, name) in enumerate(pairs)}
+        workers = set(multiprocessing.active_children()) - before  # spawned when the first pair was submitted
         for future in as_completed(futures):
             index = futures[future]
             results[index] = future.result()
+            finished.add(index)
             for run in results[index]:
                 if on_run is not None:
                     on_run(run)
@@ -223,6 +230,9 @@ def run_comparison(
         for process in set(multiprocessing.active_children()) - before:
             process.terminate()
         if isinstance(err, BrokenProcessPool):
+            killed = _killed_worker(workers, started, finished, pairs)
+            if killed is not None:
+                raise RunError(killed) from None
             raise RuntimeError(f"a worker process of run_comparison(jobs={jobs}) ended before its runs did "
                                f"({err}); a script that calls it with jobs > 1 must do so under "
                                "'if __name__ == \"__main__\":' (the workers are spawned and import it), or "
@@ -230,6 +240,35 @@ def run_comparison(
         raise
     pool.shutdown()
     return [run for pair_runs in results for run in pair_runs]
+
+
+def _killed_worker(workers: set[Any], started: Any, finished: set[int],
+                   pairs: Sequence[tuple[Scenario, str]]) -> str | None:
+    """What a worker killed by a signal was running (a message), or None when no worker was (one that
+    exited at start: a script without a main guard)."""
+    for process in workers:
+        process.join(5)  # terminated above; its exit code tells how it ended
+    running: dict[int, int] = {}  # pid -> the pair it started last
+    while not started.empty():
+        index, pid = started.get()
+        running[pid] = index
+    # the pool stops the other workers with SIGTERM once one is gone: the culprit ended otherwise
+    ends = {p.pid: p.exitcode for p in workers if p.exitcode is not None and p.exitcode < 0}
+    culprits = [pid for pid, code in ends.items() if code != -signal.SIGTERM] or list(ends)
+    if not culprits:
+        return None
+    pid = culprits[0]
+    code = ends[pid]
+    try:
+        how = f"killed by {signal.Signals(-code).name}"
+    except ValueError:
+        how = f"killed by signal {-code}"
+    index = running.get(pid)
+    what = "before it started a run" if index is None or index in finished else \
+        f"while running {pairs[index][0].name}/{pairs[index][1]}"
+    others = sorted(f"{pairs[i][0].name}/{pairs[i][1]}" for p, i in running.items() if p != pid and i not in finished)
+    stopped = f"; stopped with it: {', '.join(others)}" if others else ""
+    return f"a worker process (pid {pid}) ended abruptly ({how}) {what}{stopped}"
 
 
 def _pair_runs(scenario: Scenario, name: str, *, nmpc_solver: str, duration: float | None,
@@ -255,14 +294,22 @@ def _pair_runs(scenario: Scenario, name: str, *, nmpc_solver: str, duration: flo
                   built - start, time.perf_counter() - built)
 
 
-def _pair_run_list(scenario: Scenario, name: str, settings: dict[str, Any]) -> list[Run]:
+#: In a worker process of :func:`run_comparison`: where it says which pair it starts.
+_started: Any = None
+
+
+def _pair_run_list(scenario: Scenario, name: str, settings: dict[str, Any], index: int = -1) -> list[Run]:
     """A worker process's task: the runs of one (scenario, controller) pair."""
+    if _started is not None:
+        _started.put((index, os.getpid()))
     return list(_pair_runs(scenario, name, **settings))
 
 
-def _ignore_sigint() -> None:
-    """Worker processes leave Ctrl-C to the parent, which stops them."""
+def _start_worker(started: Any = None) -> None:
+    """Worker processes leave Ctrl-C to the parent, which stops them, and report the pairs they start."""
+    global _started
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _started = started
 
 
 def write_outputs(runs: Sequence[Run], out_dir: Path, animate: bool = False) -> list[Path]:

@@ -300,7 +300,7 @@ def probe_scheduler(address: str, timeout: float) -> None:
                 if not chunk:
                     break
                 head += chunk
-    except socket.timeout:
+    except TimeoutError:
         raise CampaignError(f"the server at {address!r} accepted the connection but sent no Dask handshake "
                             f"within {timeout:g} s: is it a Dask scheduler?") from None
     except OSError as err:
@@ -428,8 +428,11 @@ def run_campaign(
         table.abandon()
         raise RunError(f"cannot write the results into {out}: {err.strerror or err}; the finished rows are in "
                        f"{table.csv_path}: make room and run again with --resume") from None
-    except BaseException:
-        table.abandon()  # the journal keeps the finished rows for --resume
+    except BaseException:  # Ctrl-C, a scheduler gone, every worker gone: the finished rows are written
+        try:
+            table.close()
+        except OSError:
+            table.abandon()  # the journal keeps the finished rows for --resume
         raise
     try:
         table.close()

@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -162,9 +163,11 @@ def _run(args: argparse.Namespace, scenario_names: Sequence[str] | None,
         except BaseException as err:
             stop = interrupted(err, f"during the runs ({len(finished)} finished): nothing written, {out} "
                                     "keeps its previous results")
-            if stop is None:
-                raise
-            raise stop from None
+            if stop is not None:
+                raise stop from None
+            if isinstance(err, RunError):  # a worker process killed: which pair, and what the folder holds
+                raise RunError(f"{err}: nothing written, {out} keeps its previous results") from None
+            raise
         elapsed = time.perf_counter() - start
         try:
             files = write_outputs(runs, out, animate=args.animate)  # a swallowed Ctrl-C here: all written
@@ -295,7 +298,44 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns the process exit code (2 for bad names or files, 130 after Ctrl-C)."""
+    """Entry point; returns the process exit code (2 for bad names or files, 1 for a run stopped part-way,
+    130 after Ctrl-C).
+
+    Called as the program (``argv`` None: ``python -m experiments``, ``wmr-mpc``), a Ctrl-C after the
+    command has returned, while the interpreter shuts down (joining worker processes and threads), is
+    one line on stderr and exit code 130 too (:func:`exit_on_ctrl_c`).
+    """
+    try:
+        return _main(argv)
+    finally:
+        if argv is None:
+            exit_on_ctrl_c()
+
+
+def exit_on_ctrl_c() -> None:
+    """From now on, Ctrl-C (SIGINT) ends the process at once: one ``interrupted`` line, exit code 130.
+
+    For the interpreter's shutdown, where a KeyboardInterrupt would land in a join of threads or
+    processes (a traceback, and the process killed by SIGINT). Only in the main thread.
+    """
+    def handle(signum: int, frame: object) -> None:
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):
+                pass
+        try:
+            os.write(2, b"interrupted: while exiting (the command had finished)\n")
+        finally:
+            os._exit(INTERRUPTED_EXIT_CODE)
+
+    try:
+        signal.signal(signal.SIGINT, handle)
+    except ValueError:  # not the main thread
+        pass
+
+
+def _main(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
     import matplotlib
 

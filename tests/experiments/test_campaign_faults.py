@@ -7,7 +7,10 @@ on a localhost TCP port), short scenarios and one or two samples.
 
 import errno
 import os
+import signal
 import socket
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -176,3 +179,180 @@ def test_compare_refuses_a_scenario_name_too_long_for_a_file_name_before_the_run
     assert code == 2
     assert "300 characters" in _one_error_line(err)
     assert not out.exists() or not any(out.iterdir())
+
+
+# --------------------------------------------------------------- 26-28: the output folder
+def test_an_output_folder_that_cannot_be_written_is_one_error_line_exit_2(tmp_path, capsys):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    path = _campaign(tmp_path, 'scenario = { base = "offset", duration = 0.5 }\ncontrollers = ["open_loop"]\n'
+                               "samples = 1\n")
+    code, err = _cli(["campaign", str(path), "--out", str(blocker / "out"), "--quiet"], capsys)
+    assert code == 2 and "--out" in _one_error_line(err)
+    with pytest.raises(CampaignError, match="cannot create or write"):
+        run_campaign(campaign_from_table(SHORT), blocker / "out")
+
+
+def test_a_full_disk_stops_the_campaign_with_one_line_exit_1_and_keeps_the_rows(client, cluster, tmp_path,
+                                                                                 capsys, monkeypatch):
+    real_append = ResultsTable.append
+    calls = []
+
+    def append(self, row):
+        calls.append(row)
+        if len(calls) == 2:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        real_append(self, row)
+
+    monkeypatch.setattr(ResultsTable, "append", append)
+    spec = campaign_from_table({**SHORT, "samples": 3})
+    out = tmp_path / "out"
+    with pytest.raises(RunError, match="No space left on device.*--resume"):
+        run_campaign(spec, out, client=client)
+    assert (out / "results.csv").read_text().count("\n") == 2  # the header and the finished row
+    calls.clear()
+    path = _campaign(tmp_path, 'scenario = { base = "offset", duration = 0.5 }\ncontrollers = ["open_loop"]\n'
+                               "samples = 3\nseed = 1\n")
+    code, err = _cli(["campaign", str(path), "--out", str(tmp_path / "cli"), "--quiet", "--scheduler",
+                      cluster.scheduler_address], capsys)
+    assert code == 1 and "No space left on device" in _one_error_line(err)
+    monkeypatch.undo()
+    resumed = run_campaign(spec, out, client=client, resume=True, figures=False)
+    assert resumed.ran == 2 and [r["status"] for r in resumed.rows] == ["ok"] * 3
+
+
+def test_a_second_campaign_into_a_folder_in_use_is_refused_exit_2(tmp_path, capsys):
+    out = tmp_path / "out"
+    first = ResultsTable(out, campaign_from_table(SHORT))
+    try:
+        path = _campaign(tmp_path, 'scenario = { base = "nominal", duration = 0.5 }\ncontrollers = ["open_loop"]\n'
+                                   "samples = 1\n")
+        code, err = _cli(["campaign", str(path), "--out", str(out), "--quiet"], capsys)
+        assert code == 2 and "another campaign" in _one_error_line(err)
+        with pytest.raises(CampaignError, match="another campaign"):
+            ResultsTable(out, campaign_from_table(SHORT), resume=True)
+    finally:
+        first.close()
+    ResultsTable(out, campaign_from_table(SHORT), resume=True).close()  # released
+
+
+# --------------------------------------------------------------- 29-31: the scheduler
+class _Server:
+    """A localhost TCP server that accepts connections and sends ``reply`` (nothing: stays silent)."""
+
+    def __init__(self, reply: bytes = b"") -> None:
+        self.sock = socket.socket()
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.listen(8)
+        self.reply, self.conns, self.address = reply, [], f"tcp://127.0.0.1:{self.sock.getsockname()[1]}"
+        self.thread = threading.Thread(target=self._serve, daemon=True)
+        self.thread.start()
+
+    def _serve(self) -> None:
+        while True:
+            try:
+                conn, _ = self.sock.accept()
+            except OSError:
+                return
+            self.conns.append(conn)
+            if self.reply:
+                conn.sendall(self.reply)
+
+    def close(self) -> None:
+        self.sock.close()
+        for conn in self.conns:
+            conn.close()
+
+
+@pytest.mark.parametrize("reply, message", [(b"", "no Dask handshake"),
+                                            (b"HTTP/1.0 400 Bad Request\r\n\r\n", "does not speak Dask")])
+def test_a_scheduler_address_that_is_not_dask_is_exit_2_after_the_timeout(tmp_path, capsys, reply, message):
+    server = _Server(reply)
+    try:
+        path = _campaign(tmp_path, 'scenario = { base = "offset", duration = 0.5 }\ncontrollers = ["open_loop"]\n'
+                                   "samples = 1\n")
+        start = time.monotonic()
+        code, err = _cli(["campaign", str(path), "--out", str(tmp_path / "out"), "--quiet", "--scheduler",
+                          server.address, "--timeout", "1"], capsys)
+        assert code == 2 and message in _one_error_line(err)
+        assert time.monotonic() - start < 20
+    finally:
+        server.close()
+
+
+def test_a_cluster_whose_workers_all_end_stops_after_the_wait_and_keeps_the_rows(tmp_path):
+    from distributed import Client, LocalCluster
+
+    spec = campaign_from_table(SHORT)
+    out = tmp_path / "out"
+    with LocalCluster(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=":0") as local, \
+            Client(local, set_as_default=False) as own:
+        assert run_campaign(spec, out, client=own, figures=False).ran == 2
+        own.retire_workers(list(own.nthreads()), close_workers=True)  # every worker gone
+        start = time.monotonic()
+        with pytest.raises(RunError, match="no worker for 1 s"):
+            run_campaign(spec.with_samples(4), out, client=own, resume=True, worker_wait=1.0)
+        assert time.monotonic() - start < 30
+    rows = (out / "results.csv").read_text().splitlines()
+    assert [r.split(",")[:3] for r in rows[1:]] == [["0", "open_loop", "ok"], ["1", "open_loop", "ok"]]
+
+
+# --------------------------------------------------------------- 32, 38: compare --jobs 2 under signals
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _compare_process(tmp_path: Path, args: list[str], script: str = "") -> "subprocess.Popen[str]":
+    """``python -c`` running the CLI as the program (``main()`` reads sys.argv), after ``script``."""
+    code = (f"import sys\n{script}\nfrom experiments.cli.commands import main\n"
+            f"sys.argv = ['experiments', *{args!r}]\nsys.exit(main())\n")
+    return subprocess.Popen([sys.executable, "-c", code], cwd=tmp_path, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+
+
+def test_compare_with_a_killed_worker_says_which_pair_in_one_line_exit_1(tmp_path):
+    import psutil
+
+    out = tmp_path / "out"
+    proc = _compare_process(tmp_path, ["compare", "--scenarios", "offset,nominal", "--controllers", "nmpc",
+                                       "--duration", "60", "--jobs", "2", "--out", str(out), "--quiet"])
+    try:
+        parent, victim, deadline = psutil.Process(proc.pid), None, time.monotonic() + 120
+        while victim is None and time.monotonic() < deadline and proc.poll() is None:
+            for child in parent.children():
+                try:  # a spawned worker that has imported the library and started its pair
+                    if "spawn_main" in " ".join(child.cmdline()) and sum(child.cpu_times()[:2]) > 2.5:
+                        victim = child
+                        break
+                except psutil.NoSuchProcess:
+                    pass
+            time.sleep(0.2)
+        assert victim is not None, "no worker process ran"
+        victim.send_signal(signal.SIGKILL)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 1
+    line = _one_error_line(err)
+    assert "SIGKILL" in line and f"pid {victim.pid}" in line and ("offset/nmpc" in line or "nominal/nmpc" in line)
+    assert len([x for x in err.splitlines() if x.strip()]) == 1, err
+    assert not out.exists() or not (out / "manifest.json").exists()
+
+
+def test_ctrl_c_of_compare_while_it_shuts_down_is_exit_130_and_one_line(tmp_path):
+    out = tmp_path / "out"
+    proc = _compare_process(tmp_path, ["compare", "--scenarios", "offset,nominal", "--controllers", "open_loop",
+                                       "--duration", "0.5", "--jobs", "2", "--out", str(out)],
+                            script="import atexit, time\natexit.register(time.sleep, 30)  # a slow shutdown")
+    try:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            if line.startswith("2 run(s) in"):
+                break
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130
+    assert _one_error_line(err).startswith("interrupted") and len(err.strip().splitlines()) == 1, err
+    assert (out / "manifest.json").exists()
