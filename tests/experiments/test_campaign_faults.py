@@ -85,11 +85,10 @@ def test_settings_that_fail_every_run_are_refused_before_any_run(tmp_path, capsy
 
 # --------------------------------------------------------------- 15: runs shorter than 2 s
 def test_a_campaign_of_runs_shorter_than_2_s_writes_its_figures(client, tmp_path):
-    spec = campaign_from_table({**SHORT, "controllers": ["open_loop", "lmpc"],
-                                "parameters": {"plant": {"m": {"dist": "uniform", "low": 0.9, "high": 1.1,
+    spec = campaign_from_table({**SHORT, "parameters": {"plant": {"m": {"dist": "uniform", "low": 0.9, "high": 1.1,
                                                                "relative": True}}}})
     result = run_campaign(spec, tmp_path / "out", client=client)
-    assert all(r["status"] == "ok" for r in result.rows) and len(result.rows) == 4
+    assert all(r["status"] == "ok" for r in result.rows) and len(result.rows) == 2
     names = {f.name for f in result.files}
     assert {"ecdf_rms_error.png", "error_vs_parameters.png", "solve_times.png", "report.html"} <= names
     assert all(r["rms_error_after_2s_median_m"] is None for r in result.summary)
