@@ -25,12 +25,12 @@ from ..errors import CampaignError, ConfigError
 from .results import format_summary, read_results, summarise
 from .run import CampaignResult, dask_client, run_campaign, run_sample, run_task
 from .sampling import DISTRIBUTIONS, sampled_keys
-from .spec import CampaignSpec, PlantChoice, campaign_from_table, default_plant, load_campaign
+from .spec import CampaignSpec, PlantChoice, campaign_from_table, check_campaign, default_plant, load_campaign
 
 __all__ = [
     "DISTRIBUTIONS", "EXAMPLES", "CampaignError", "CampaignResult", "CampaignSpec", "PlantChoice",
-    "campaign_from_table", "dask_client", "default_plant", "example_path", "format_summary", "load_campaign",
-    "read_results", "run_campaign", "run_sample", "run_task", "sampled_keys", "summarise",
+    "campaign_from_table", "check_campaign", "dask_client", "default_plant", "example_path", "format_summary",
+    "load_campaign", "read_results", "run_campaign", "run_sample", "run_task", "sampled_keys", "summarise",
 ]
 
 _FOLDER = Path(__file__).parent / "examples"
