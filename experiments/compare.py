@@ -253,8 +253,11 @@ def _killed_worker(workers: set[Any], started: Any, finished: set[int],
         index, pid = started.get()
         running[pid] = index
     # the pool stops the other workers with SIGTERM once one is gone: the culprit ended otherwise
+    if any(p.exitcode is not None and p.exitcode >= 0 for p in workers):
+        return None  # a worker exited by itself (at start: the script's missing main guard)
     ends = {p.pid: p.exitcode for p in workers if p.exitcode is not None and p.exitcode < 0}
-    culprits = [pid for pid, code in ends.items() if code != -signal.SIGTERM] or list(ends)
+    culprits = [pid for pid, code in ends.items() if code != -signal.SIGTERM] or \
+        [pid for pid in ends if running.get(pid) is not None and running[pid] not in finished] or list(ends)
     if not culprits:
         return None
     pid = culprits[0]

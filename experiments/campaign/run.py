@@ -415,7 +415,7 @@ def run_campaign(
                 spec.scenario_for(spec.draw(i))
             except ValueError as err:
                 for c in mine:
-                    table.append(failed_row(spec, i, c, "invalid", str(err)))
+                    _append(table, failed_row(spec, i, c, "invalid", str(err)))
             else:
                 tasks.extend((i, c) for c in mine)
         if tasks:
@@ -424,10 +424,13 @@ def run_campaign(
                     _submit_all(own, spec, tasks, table, records, keep_records, progress, on_row, worker_wait)
             else:
                 _submit_all(client, spec, tasks, table, records, keep_records, progress, on_row, worker_wait)
-    except OSError as err:
+    except RunError:
+        table.abandon()  # the journal keeps the finished rows for --resume
+        raise
+    except OSError as err:  # the scheduler's connection lost (CommClosedError), ...
         table.abandon()
-        raise RunError(f"cannot write the results into {out}: {err.strerror or err}; the finished rows are in "
-                       f"{table.csv_path}: make room and run again with --resume") from None
+        raise RunError(f"the campaign lost its Dask cluster ({type(err).__name__}: {err}); the finished rows "
+                       f"are in {table.csv_path}: run again with --resume") from None
     except BaseException:  # Ctrl-C, a scheduler gone, every worker gone: the finished rows are written
         try:
             table.close()
@@ -447,6 +450,15 @@ def run_campaign(
         raise RunError(f"cannot write the results into {out}: {err.strerror or err}; the rows are in "
                        f"{table.csv_path}: make room and run again with --resume to write the rest") from None
     return CampaignResult(spec, out, rows, summary, files, len(tasks), elapsed, records)
+
+
+def _append(table: ResultsTable, row: dict[str, Any]) -> None:
+    """``table.append(row)``; a write that fails (a full disk) is a RunError saying where the rows are."""
+    try:
+        table.append(row)
+    except OSError as err:
+        raise RunError(f"cannot write the results into {table.out_dir}: {err.strerror or err}; the finished rows "
+                       f"are in {table.csv_path}: make room and run again with --resume") from None
 
 
 def _submit_all(client: Any, spec: CampaignSpec, tasks: list[tuple[int, str]], table: ResultsTable,
@@ -506,7 +518,7 @@ def _submit_all(client: Any, spec: CampaignSpec, tasks: list[tuple[int, str]], t
                     err = future.exception()
                     row = failed_row(spec, i, c, "lost", f"{type(err).__name__}: {err}")
                 future.release()
-                table.append(row)
+                _append(table, row)
                 bar.update(1)
                 if on_row is not None:
                     on_row(row)

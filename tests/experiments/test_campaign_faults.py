@@ -150,7 +150,7 @@ def test_a_scenario_file_that_is_not_a_small_regular_file_is_refused(tmp_path, k
         with open(target, "wb"):  # release the reader
             pass
     assert finished, f"load_campaign of a {kind} scenario_file did not return"
-    assert isinstance(err, ConfigError) and "scenario_file" in str(err) or target in str(err), err
+    assert isinstance(err, ConfigError) and "scenario_file" in str(err) and target in str(err), err
 
 
 def test_samples_and_duration_over_the_caps_are_refused(tmp_path, capsys):
