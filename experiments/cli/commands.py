@@ -22,14 +22,15 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import signal
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Sequence
 
-from ..errors import Interrupted, UsageError
-from .args import name_list, positive_seconds
+from ..errors import Interrupted, RunError, UsageError
+from ..limits import MAX_SAMPLES_PER_RUN
+from .args import check_output_folder, name_list, positive_seconds
 from .interrupts import InterruptWatch, caused_by_interrupt
 from .progress import ProgressBar
 
@@ -38,9 +39,6 @@ if TYPE_CHECKING:  # the CLI imports the experiments lazily (fast --help)
     from ..scenarios import Scenario
 
 _PROG = "python -m experiments"
-#: Most samples one run of ``compare`` / ``track`` may have (duration / dt): about 9 hours at 33 ms.
-#: A run's record holds about 0.5 kB a sample (0.5 GB here) and its CSV about as much on disk.
-MAX_SAMPLES_PER_RUN = 1_000_000
 #: Exit code after Ctrl-C (128 + SIGINT, as a shell reports it).
 INTERRUPTED_EXIT_CODE = 130
 
@@ -100,18 +98,6 @@ def check_runs(scenarios: Sequence[Scenario], duration: float | None = None,
             raise UsageError(f"scenario {scenario.name!r}: duration = {seconds:g} s ({where}) at dt = "
                              f"{scenario.dt:g} s is {steps:,} samples per run, more than the {max_samples:,} a run "
                              "may have (MAX_SAMPLES_PER_RUN); shorten the duration or lengthen dt")
-
-
-def check_output_folder(out: Path) -> None:
-    """Create ``out`` (with its parents) and write and remove a probe file in it, or raise a UsageError."""
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=out, prefix=".write-probe-") as probe:
-            probe.write(b"probe")
-            probe.flush()
-    except OSError as err:
-        raise UsageError(f"--out {str(out)!r}: cannot create or write the output folder: "
-                         f"{err.strerror or err}") from None
 
 
 def _run(args: argparse.Namespace, scenario_names: Sequence[str] | None,
@@ -177,9 +163,11 @@ def _run(args: argparse.Namespace, scenario_names: Sequence[str] | None,
         except BaseException as err:
             stop = interrupted(err, f"during the runs ({len(finished)} finished): nothing written, {out} "
                                     "keeps its previous results")
-            if stop is None:
-                raise
-            raise stop from None
+            if stop is not None:
+                raise stop from None
+            if isinstance(err, RunError):  # a worker process killed: which pair, and what the folder holds
+                raise RunError(f"{err}: nothing written, {out} keeps its previous results") from None
+            raise
         elapsed = time.perf_counter() - start
         try:
             files = write_outputs(runs, out, animate=args.animate)  # a swallowed Ctrl-C here: all written
@@ -310,7 +298,44 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns the process exit code (2 for bad names or files, 130 after Ctrl-C)."""
+    """Entry point; returns the process exit code (2 for bad names or files, 1 for a run stopped part-way,
+    130 after Ctrl-C).
+
+    Called as the program (``argv`` None: ``python -m experiments``, ``wmr-mpc``), a Ctrl-C after the
+    command has returned, while the interpreter shuts down (joining worker processes and threads), is
+    one line on stderr and exit code 130 too (:func:`exit_on_ctrl_c`).
+    """
+    try:
+        return _main(argv)
+    finally:
+        if argv is None:
+            exit_on_ctrl_c()
+
+
+def exit_on_ctrl_c() -> None:
+    """From now on, Ctrl-C (SIGINT) ends the process at once: one ``interrupted`` line, exit code 130.
+
+    For the interpreter's shutdown, where a KeyboardInterrupt would land in a join of threads or
+    processes (a traceback, and the process killed by SIGINT). Only in the main thread.
+    """
+    def handle(signum: int, frame: object) -> None:
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):
+                pass
+        try:
+            os.write(2, b"interrupted: while exiting (the command had finished)\n")
+        finally:
+            os._exit(INTERRUPTED_EXIT_CODE)
+
+    try:
+        signal.signal(signal.SIGINT, handle)
+    except ValueError:  # not the main thread
+        pass
+
+
+def _main(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
     import matplotlib
 
@@ -323,6 +348,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Interrupted as err:
         print(f"interrupted: {err}", file=sys.stderr)
         return INTERRUPTED_EXIT_CODE
+    except RunError as err:  # stopped part-way: what was kept is in the message
+        print(f"{_PROG} {args.command}: error: {err}", file=sys.stderr)
+        return 1
     except Exception as err:  # CasADi's SystemError around a KeyboardInterrupt, in any command
         if not caused_by_interrupt(err):
             raise
