@@ -70,6 +70,22 @@ class MPCConfig:
         book's torque sampled at t.
     reference_mode : {"exact", "book"}
         How the reference state is formed (models.feedforward).
+    input_delay : float
+        Dead time in s between a command and its action (>= 0, finite, at
+        most ``horizon * dt``; any multiple of dt, whole or not). The
+        controller keeps the commands still in flight, predicts the state over
+        the delay with them and solves from there (:mod:`mpc.actuation`), so
+        the first input of the plan is the one that acts when it arrives.
+    actuator_time_constant : float, sequence of nu floats, or None
+        Time constant in s (> 0) of a first-order lag of the applied torque
+        behind the command, one for all inputs or one per input: the applied
+        torques become states of the prediction model, the command its input,
+        with the command feedforward u_ff + T du_ff/dt. None: no lag.
+    torque_rate_limit : float, sequence of nu floats, or None
+        Largest rate of the command in N m / s (> 0), one for all inputs or one
+        per input: |u_k - u_{k-1}| <= limit dt on the plan, the first input
+        against the last one sent (soft rows of the prediction, exact penalty;
+        the applied input is held to it). None: no limit.
     constraints : tuple
         General constraints h(x, u, t) <= 0 (:mod:`mpc.constraints`: ``PathConstraint``,
         ``CircleObstacle``, ``HalfPlane``, ``WheelSpeedLimit``) on every predicted state, soft
@@ -93,6 +109,9 @@ class MPCConfig:
     feedforward_rule: str = "midpoint"
     reference_mode: str = "exact"
     constraints: tuple = ()
+    input_delay: float = 0.0
+    actuator_time_constant: Any = None
+    torque_rate_limit: Any = None
 
     def __post_init__(self) -> None:
         if isinstance(self.horizon, bool) or not isinstance(self.horizon, (int, np.integer)) or self.horizon < 1:
@@ -148,6 +167,17 @@ class MPCConfig:
                 raise ValueError(f"MPCConfig.constraints: {c!r} is not a PathConstraint, CircleObstacle, "
                                  "HalfPlane or WheelSpeedLimit (mpc.constraints)")
         object.__setattr__(self, "constraints", constraints)
+        delay = self.input_delay
+        if isinstance(delay, (bool, np.bool_)) or not isinstance(delay, (int, float, np.floating, np.integer)) \
+                or not math.isfinite(delay) or delay < 0:
+            raise ValueError(f"MPCConfig.input_delay must be a non-negative finite number of seconds; got {delay!r}")
+        object.__setattr__(self, "input_delay", float(delay))
+        if self.input_delay > self.horizon * self.dt * (1 + 1e-9):
+            raise ValueError(f"MPCConfig.input_delay={delay!r} s is longer than the horizon "
+                             f"({self.horizon} x {self.dt} s = {self.horizon * self.dt:.6g} s): the plan would end "
+                             "before its first input acts")
+        for name, unit in (("actuator_time_constant", "s"), ("torque_rate_limit", "N m / s")):
+            object.__setattr__(self, name, _per_input(name, getattr(self, name), unit))
 
     def resolved(self, model: Robot) -> MPCConfig:
         """This configuration for ``model``: sizes checked, defaults taken from the robot.
@@ -188,7 +218,18 @@ class MPCConfig:
         if math.isfinite(self.wheel_speed_limit) and getattr(model, "wheel_speeds", None) is None:
             raise ValueError(f"MPCConfig.wheel_speed_limit is finite but model {model.name!r} declares no "
                              "wheel_speeds")
-        return replace(self, Q=Q, R=R, torque_limit=limit)
+        per_input = {}
+        for name in ("actuator_time_constant", "torque_rate_limit"):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            arr = np.full(nu, value) if isinstance(value, float) else np.asarray(value, dtype=float)
+            if arr.shape != (nu,):
+                raise ValueError(f"MPCConfig.{name} must be one number or {nu} (one per input) {where}; "
+                                 f"got {arr.size}")
+            arr.setflags(write=False)
+            per_input[name] = arr
+        return replace(self, Q=Q, R=R, torque_limit=limit, **per_input)
 
     def _key(self) -> tuple:
         return tuple(v.tobytes() + str(v.shape).encode() if isinstance(v, np.ndarray) else v
@@ -213,6 +254,31 @@ def _positive_number(name: str, value: float, allow_inf: bool = False) -> None:
     if math.isnan(value) or value <= 0 or not (allow_inf or math.isfinite(value)):
         kind = "positive number (inf allowed)" if allow_inf else "positive finite number"
         raise ValueError(f"MPCConfig.{name} must be a {kind}; got {value!r}")
+
+
+def _per_input(name: str, value: Any, unit: str) -> float | tuple[float, ...] | None:
+    """None, one positive finite number (a float) or several (a tuple): the count is checked by ``resolved``."""
+    if value is None:
+        return None
+    what = f"MPCConfig.{name} must be None, one positive finite number ({unit}) or one per input"
+    if isinstance(value, (bool, np.bool_, str)):
+        raise ValueError(f"{what}; got {value!r}")
+    if isinstance(value, (int, float, np.floating, np.integer)) or (isinstance(value, np.ndarray) and value.ndim == 0):
+        entries, scalar = [value.item() if isinstance(value, np.ndarray) else value], True
+    else:
+        try:
+            entries, scalar = list(value), False
+        except TypeError:
+            raise ValueError(f"{what}; got {value!r}") from None
+        if isinstance(value, np.ndarray) and value.ndim != 1:
+            raise ValueError(f"{what}; got an array of shape {value.shape}")
+    if not entries or any(isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.floating, np.integer))
+                          for v in entries):
+        raise ValueError(f"{what}; got {value!r}")
+    arr = np.array(entries, dtype=float)
+    if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+        raise ValueError(f"{what}; got {value!r}")
+    return float(arr[0]) if scalar else tuple(float(v) for v in arr)
 
 
 def _square(name: str, value: Any, definite: bool) -> np.ndarray:
