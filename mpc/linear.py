@@ -84,6 +84,6 @@ class LinearMPC(MPCController):
         _, t = check_state(np.zeros(pr.nx), t, pr.nx)
         X, U = (np.asarray(a) for a in pr.horizon_reference(t))
         A, B = (np.asarray(m) for m in pr.jacobians(X[:, 0], U[:, 0]))
-        states, inputs = list(pr.model.state_labels), list(pr.model.input_labels)
+        states, inputs = list(pr.state_labels), list(pr.model.input_labels)
         return control.ss(A, B, np.eye(pr.nx), np.zeros((pr.nx, pr.nu)), self.config.dt,
                           states=states, inputs=inputs, outputs=states, name=f"{self.name}_error_dynamics")

@@ -37,10 +37,10 @@ import numpy as np
 
 from models.angles import wrap_angle
 from models.feedforward import feedforward_function, sample_reference, zoh_feedforward
-from models.integrate import discrete_map
 from models.reference import Reference
 from models.robot import Robot, check_controlled
 
+from .actuation import ActuatorModel
 from .config import MPCConfig
 from .constraints import WheelSpeedLimit, stacked
 
@@ -84,10 +84,14 @@ class TrackingProblem:
             raise TypeError(f"config must be an MPCConfig; got {type(config).__name__}")
         config = config.resolved(model)
         self.model, self.reference, self.config = model, reference, config
-        nx, nu = self.nx, self.nu = model.nx, model.nu
+        # the drive the controller models (lag, rate limit): extra states after the robot's (mpc.actuation)
+        self.actuator = actuator = ActuatorModel(model, config)
+        self.nx_robot = nxr = model.nx
+        nx, nu = self.nx, self.nu = actuator.nx, model.nu
+        self.state_labels = actuator.state_labels
         self.angle_indices = np.array(model.angle_indices, dtype=int)
         N, dt = config.horizon, config.dt
-        self.F = discrete_map(model, dt, config.integrator, config.integrator_steps)
+        self.F = actuator.discrete_map(dt, config.integrator, config.integrator_steps)
         x, u = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
         xn = self.F(x, u)
         self.jacobians = ca.Function("jacobians", [x, u], [ca.jacobian(xn, x), ca.jacobian(xn, u)],
@@ -95,7 +99,8 @@ class TrackingProblem:
 
         self.wheel_matrix = None  # wheel speeds are linear in the state: wheel_speeds(x) = W x
         if model.wheel_speeds is not None:
-            self.wheel_matrix = np.asarray(ca.Function("W", [x], [ca.jacobian(model.wheel_speeds(x), x)])(
+            xr = x[:nxr]
+            self.wheel_matrix = np.asarray(ca.Function("W", [x], [ca.jacobian(model.wheel_speeds(xr), x)])(
                 np.zeros(nx)))
         self.torque_limit = np.asarray(config.torque_limit, dtype=float)
         self.u_scale = self.torque_limit.copy()
@@ -119,6 +124,15 @@ class TrackingProblem:
             for i in angles:
                 column[i] = previous[i] + wrap_angle(state[i] - previous_raw[i])
             return column
+
+        if actuator.augmented:  # the command feedforward (with a lag: tau + T tau') and the extra states' reference
+            tt = ca.SX.sym("tt")
+            torque_rate = ca.Function("torque_rate", [tt], [ca.jacobian(ff_state(tt)[2], tt)])
+            ff_torque = actuator.command_feedforward(ff_torque, torque_rate, dt)
+            robot_state = ff_state
+
+            def ff_state(time):
+                return (actuator.extend_reference(robot_state(time)[0], robot_state(time)[2], ff_torque(time - dt)),)
 
         states = [ff_state(t + k * dt)[0] for k in range(N + 1)]
         columns = [states[0]]
@@ -148,10 +162,10 @@ class TrackingProblem:
         self.soft_upper = np.full(nx, np.inf)
         for lower in (config.state_lower, model.state_lower):
             if lower is not None:
-                self.soft_lower = np.maximum(self.soft_lower, lower)
+                self.soft_lower[:nxr] = np.maximum(self.soft_lower[:nxr], lower)
         for upper in (config.state_upper, model.state_upper):
             if upper is not None:
-                self.soft_upper = np.minimum(self.soft_upper, upper)
+                self.soft_upper[:nxr] = np.minimum(self.soft_upper[:nxr], upper)
         if np.any(self.soft_lower > self.soft_upper):
             raise ValueError(f"the state bounds of MPCConfig and of model {model.name!r} leave no feasible state: "
                              f"lower {self.soft_lower}, upper {self.soft_upper}")
@@ -161,6 +175,17 @@ class TrackingProblem:
         # The wheel-speed limit is one of them (soft, like the others).
         wheel_limit = (WheelSpeedLimit(config.wheel_speed_limit),) if math.isfinite(config.wheel_speed_limit) else ()
         self.path_constraints, self.n_constraints = stacked((*config.constraints, *wheel_limit), model)
+        # On the prediction state: the robot's rows on its part, then the torque-rate rows (mpc.actuation).
+        rate_rows = actuator.rate_rows(dt)
+        #: Number of torque-rate rows (the last rows of path_constraints).
+        self.n_rate_rows = 0 if rate_rows is None else 2 * nu
+        if actuator.augmented and (self.path_constraints is not None or rate_rows is not None):
+            tc = ca.SX.sym("t")
+            rows = [] if self.path_constraints is None else [self.path_constraints(x[:nxr], u, tc)]
+            rows += [] if rate_rows is None else [rate_rows(x, u, tc)]
+            h_all = ca.vertcat(*rows)
+            self.path_constraints = ca.Function("path_constraints", [x, u, tc], [h_all], ["x", "u", "t"], ["h"])
+            self.n_constraints = int(h_all.numel())
         # Rows that depend on the input: at stage 0 (x_0 is the measured state) only these are imposed,
         # the others are constants there (a measured wheel speed above its limit is no constraint on u_0).
         self.input_rows = np.zeros(0, dtype=int)
@@ -169,10 +194,10 @@ class TrackingProblem:
             self.input_rows = np.array([i for i in range(h.numel()) if ca.depends_on(h[i], u)], dtype=int)
 
         # Weights. Terminal: see _terminal_factor.
-        self.Q, self.R = np.asarray(config.Q), np.asarray(config.R)
+        self.Q, self.R = _padded(np.asarray(config.Q), nx), np.asarray(config.R)  # extra states: no weight
         self._terminal_mode = "fixed"
         if config.Q_terminal is not None:
-            self._L_fixed = _sqrt_psd(np.asarray(config.Q_terminal))
+            self._L_fixed = _sqrt_psd(_padded(np.asarray(config.Q_terminal), nx))
         elif reference.period is not None:
             self._terminal_mode = "table"
             self._build_terminal_table(float(reference.period), periodic=True)
@@ -292,9 +317,19 @@ def riccati_terminal_weight(jacobians: ca.Function, x: np.ndarray, u: np.ndarray
     return P
 
 
+def _padded(W: np.ndarray, n: int) -> np.ndarray:
+    """``W`` in the top-left corner of an n x n zero matrix."""
+    out = np.zeros((n, n))
+    out[:W.shape[0], :W.shape[1]] = W
+    return out
+
+
 def _upper_factor(P: np.ndarray) -> np.ndarray:
     """Upper-triangular L with L' L = P for a symmetric positive definite P (Cholesky)."""
-    return np.linalg.cholesky(P).T
+    try:
+        return np.linalg.cholesky(P).T
+    except np.linalg.LinAlgError:  # semi-definite (a state nothing depends on: the last command of a rate limit)
+        return _sqrt_psd(P)
 
 
 def _sqrt_psd(W: np.ndarray) -> np.ndarray:

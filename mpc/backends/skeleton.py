@@ -28,6 +28,18 @@ that is the nominal problem with the input bounds moved to
 by d (nothing else changes, so the warm start stays valid while d changes),
 and the skeleton returns u = v - d (the plan's inputs too).
 
+The drive (``MPCConfig.input_delay``, ``actuator_time_constant``,
+``torque_rate_limit``; :mod:`mpc.actuation`), once for every backend: the
+skeleton keeps the commands in flight, the applied torques of the lag and the
+last command (:class:`mpc.actuation.DeadTime`), hands the backend the
+prediction state at t + input_delay (the measured state predicted over the
+delay with the commands in flight, then the lag's torques and the last
+command) and solves for time t + input_delay, so the plan's first input is the
+one that acts when it arrives. The first input is held to the rate limit
+against the last command (the rows are soft in the prediction; a solver
+excess beyond round-off is taken off and the message says so). The plan
+reported has the robot's states only.
+
 Thread safety: a controller serialises its calls (``step``, ``prepare``,
 ``reset`` take one lock), so one controller stepped from two threads gives
 each call a whole step; two controllers run in parallel. Controllers cannot be
@@ -51,6 +63,7 @@ from models.reference import Reference
 from models.robot import Robot
 from models.validation import check_vector
 
+from ..actuation import DeadTime
 from ..config import MPCConfig
 from ..contract import Status, StepResult, check_state
 from ..errors import SolverFailure
@@ -114,6 +127,13 @@ class MPCController:
         self._uniform_limit = float(self._limit[0]) if np.all(self._limit == self._limit[0]) else None
         self.failures = 0
         self._t_prev: float | None = None
+        # the drive the controller models (mpc.actuation): None without one (the step is as before)
+        config = self.config
+        self._drive = DeadTime(self.problem.actuator, config) if (
+            config.input_delay > 0 or self.problem.actuator.augmented) else None
+        self._delay = config.input_delay
+        self._nx_robot = self.problem.nx_robot
+        self._rate_step = None if config.torque_rate_limit is None else np.asarray(config.torque_rate_limit) * config.dt
         # One step at a time: the solvers and their buffers are not re-entrant (IPOPT crashed, OSQP
         # returned wrong inputs when one controller was stepped from two threads); concurrent calls wait.
         self._lock = threading.Lock()
@@ -130,6 +150,8 @@ class MPCController:
             self.backend.reset()
             self._t_prev = None
             self.failures = 0
+            if self._drive is not None:
+                self._drive.reset()
 
     def _warm(self, t: float) -> bool:
         """True when ``t`` is one sample after the stored plan (to a quarter sample of clock jitter)."""
@@ -152,14 +174,29 @@ class MPCController:
         return "" if over <= 0 else (f"; the wheel speeds (measured, or of the fallback plan) exceed "
                                      f"wheel_speed_limit by {over:.3g} rad/s: the fallback cannot keep the limit")
 
+    def _rate_held(self, u_pred: np.ndarray, last: np.ndarray | None, message: str) -> tuple[np.ndarray, str]:
+        """The plan with its first input within the rate limit of the last command (and within the bounds)."""
+        if last is None:
+            return u_pred, message
+        step = self._rate_step
+        u0 = np.clip(u_pred[0], last - step, last + step)
+        if self._bounded:
+            u0 = np.clip(u0, -self._limit, self._limit)
+        excess = float(np.abs(u0 - u_pred[0]).max())
+        if excess > 0:
+            u_pred[0] = u0
+            if excess > 1e-9 * float(step.max()):
+                message = f"{message}; the first input moved by {excess:.2g} N m onto the torque-rate limit"
+        return u_pred, message
+
     def prepare(self, t: float) -> None:
         """Preparation phase for time ``t`` before the measurement arrives (real-time iteration only)."""
         if not self.backend.supports_prepare:
             raise ValueError(f"prepare() is the preparation phase of solver='rti' (the real-time iteration); "
                              f"{self.name} has none")
-        _, t = check_state(np.zeros(self.problem.nx), t, self.problem.nx)
+        _, t = check_state(np.zeros(self._nx_robot), t, self._nx_robot)
         with self._lock:
-            self.backend.prepare(t, self._warm(t))
+            self.backend.prepare(t + self._delay, self._warm(t))
 
     def step(self, x: np.ndarray, t: float, disturbance: np.ndarray | None = None) -> StepResult:
         """Inputs to hold over [t, t + dt) for the measured (or estimated) state ``x``.
@@ -174,13 +211,18 @@ class MPCController:
 
     def _step(self, x: np.ndarray, t: float, disturbance: np.ndarray | None = None) -> StepResult:
         t_start = time.perf_counter()
-        x, t = check_state(x, t, self.problem.nx)
+        x, t = check_state(x, t, self._nx_robot)
         d = offset = None
         if disturbance is not None:
             d = check_vector("disturbance", disturbance, self.problem.nu)
             offset = d / self.problem.u_scale
         backend = self.backend
-        out = backend.solve(x, t, self._warm(t), offset)
+        drive = self._drive
+        if drive is None:
+            out = backend.solve(x, t, self._warm(t), offset)
+        else:  # the plan starts where its first input acts (module docstring)
+            feedforward = np.asarray(self.problem.horizon_reference(t)[1])[:, 0] if drive.cold else None
+            out = backend.solve(drive.start(x, feedforward, d), t + self._delay, self._warm(t), offset)
         status, message = out.status, out.message
         excess = 0.0
         if status.ok:
@@ -215,6 +257,11 @@ class MPCController:
             message = (f"{message}; inputs within {excess:.1e} N m of the bound put on it" if status.ok else
                        f"{message}; the fallback's inputs clipped to the bound (by up to {excess:.2g} N m)")
         x_pred[:, self._angles] -= out.shift
+        if drive is not None:
+            x_pred = x_pred[:, :self._nx_robot]
+            if self._rate_step is not None:
+                u_pred, message = self._rate_held(u_pred, drive.last, message)
+            drive.sent(u_pred[0])
         return StepResult(u=u_pred[0].copy(), status=status, solve_time=time.perf_counter() - t_start,
                           iterations=int(out.iterations), x_pred=x_pred, u_pred=u_pred, cost=float(cost), t=t,
                           message=str(message), failures=self.failures)

@@ -50,13 +50,17 @@ def state_scale(problem: TrackingProblem, samples: float = 10.0) -> np.ndarray:
     large numbers, which slows ADMM and loosens OSQP's relative tolerance.
     """
     X0, U0 = (np.asarray(a) for a in problem.horizon_reference(0.0))
+    nxr = problem.nx_robot
     step = discrete_map(problem.model, problem.config.dt, "rk4", 1)
-    x, u = ca.SX.sym("x", problem.nx), ca.SX.sym("u", problem.nu)
-    B = np.asarray(ca.Function("B", [x, u], [ca.jacobian(step(x, u), u)])(X0[:, 0], U0[:, 0]))
+    x, u = ca.SX.sym("x", nxr), ca.SX.sym("u", problem.nu)
+    B = np.asarray(ca.Function("B", [x, u], [ca.jacobian(step(x, u), u)])(X0[:nxr, 0], U0[:, 0]))
     reach = (np.abs(B) * problem.u_scale).max(axis=1)
     i, j = problem.model.position_indices
     reach[[i, j]] = (np.hypot(B[i], B[j]) * problem.u_scale).max()
-    return samples * np.maximum(reach, 1e-9 * max(float(reach.max()), 1e-300))
+    scale = samples * np.maximum(reach, 1e-9 * max(float(reach.max()), 1e-300))
+    # the drive's extra states (mpc.actuation: applied torques, the last command) in input units
+    extra = np.tile(problem.u_scale, (problem.nx - nxr) // problem.nu)
+    return np.concatenate([scale, extra])
 
 
 class LTVQP:
