@@ -1,0 +1,115 @@
+"""The drive in every MPC (mpc.actuation): dead-time compensation, the rate limit, the actuator lag.
+
+Checked against independent answers: a delayed plant under compensation is the
+undelayed closed loop shifted by the delay; the applied torques of a
+rate-limited loop, read from the plant, keep the limit; the command
+feedforward drives a lagged plant along the reference.
+"""
+
+import numpy as np
+import pytest
+
+from models import diff_drive, figure_eight, sample_reference
+from models.integrate import Plant
+from mpc import MPCConfig, TrackingProblem, make_controller
+
+DT = 0.033
+SETTINGS = [("nmpc", "rti"), ("lmpc", None), ("nmpc", "ipopt")]
+OFFSET = np.array([0.01, -0.01, 0.05, 0.0, 0.0])
+
+
+@pytest.fixture(scope="module")
+def setup():
+    model, reference = diff_drive(), figure_eight()
+    x0 = sample_reference(model, reference, [0.0]).state[0] + OFFSET
+    return model, reference, x0
+
+
+def _loop(controller, plant, x, times):
+    states, inputs = [x], []
+    for t in times:
+        u = controller.step(x, float(t)).u
+        x = plant.step(x, u)
+        states.append(x)
+        inputs.append(u)
+    return np.array(states), np.array(inputs)
+
+
+@pytest.mark.parametrize("name, solver", SETTINGS)
+def test_whole_sample_delay_under_compensation_is_the_undelayed_loop_shifted(setup, name, solver):
+    model, reference, x0 = setup
+    n, K = 2, 12
+    delayed = make_controller(name, model, reference, MPCConfig(horizon=10, input_delay=n * DT), solver=solver)
+    ff0 = np.asarray(delayed.problem.horizon_reference(0.0)[1])[:, 0]  # what the cold controller takes as in flight
+    plant = Plant(model, DT, "rk4", input_delay=n * DT, initial_input=ff0)
+    xd, ud = _loop(delayed, plant, x0, np.arange(K) * DT)
+    undelayed = make_controller(name, model, reference, MPCConfig(horizon=10), solver=solver)
+    xu, uu = _loop(undelayed, Plant(model, DT, "rk4"), xd[n], np.arange(K) * DT + n * DT)
+    assert np.abs(ud - uu).max() < 1e-9 * np.abs(uu).max()
+    assert np.abs(xd[n:] - xu[:K + 1 - n]).max() < 1e-9
+    # and without compensation the loop is another one
+    plain = make_controller(name, model, reference, MPCConfig(horizon=10), solver=solver)
+    plant.reset()
+    _, up = _loop(plain, plant, x0, np.arange(K) * DT)
+    assert np.abs(up - uu).max() > 1e-2 * np.abs(uu).max()
+
+
+def test_fractional_delay_predicts_with_the_partial_sample(setup):
+    model, reference, x0 = setup
+    delay, K = 1.5 * DT, 12
+    delayed = make_controller("nmpc", model, reference, MPCConfig(horizon=10, input_delay=delay), solver="rti")
+    ff0 = np.asarray(delayed.problem.horizon_reference(0.0)[1])[:, 0]
+    plant = Plant(model, DT, "rk4", steps=4, input_delay=delay, initial_input=ff0)
+    xd, ud = _loop(delayed, plant, x0, np.arange(K) * DT)
+    # the undelayed loop from the state the delayed plant reaches at t = delay (ff0 held until then)
+    start = Plant(model, delay, "rk4", steps=6).step(x0, ff0)
+    undelayed = make_controller("nmpc", model, reference, MPCConfig(horizon=10), solver="rti")
+    _, uu = _loop(undelayed, Plant(model, DT, "rk4", steps=4), start, np.arange(K) * DT + delay)
+    assert np.abs(ud - uu).max() < 1e-4 * np.abs(uu).max()  # RK4 over the split samples: not to round-off
+
+
+@pytest.mark.parametrize("name, solver", SETTINGS)
+def test_rate_limit_holds_on_the_applied_torques(setup, name, solver):
+    model, reference, x0 = setup
+    rate, K = 0.02, 20  # N m / s: 6.6e-4 N m per sample, below what the offset start asks for
+    limited = make_controller(name, model, reference, MPCConfig(horizon=10, torque_rate_limit=rate), solver=solver)
+    ff0 = np.asarray(limited.problem.horizon_reference(0.0)[1])[:, 0]  # the last command of a cold start
+    plant = Plant(model, DT, "rk4")
+    _, u = _loop(limited, plant, x0, np.arange(K) * DT)
+    applied = np.vstack([ff0, u])
+    assert np.abs(np.diff(applied, axis=0)).max() <= rate * DT + 1e-9
+    assert limited.failures == 0
+    free = make_controller(name, model, reference, MPCConfig(horizon=10), solver=solver)
+    _, u_free = _loop(free, Plant(model, DT, "rk4"), x0, np.arange(K) * DT)
+    assert np.abs(np.diff(np.vstack([ff0, u_free]), axis=0)).max() > 2 * rate * DT
+
+
+def test_command_feedforward_drives_the_lagged_plant_along_the_reference(setup):
+    model, reference, _ = setup
+    T, K = 2 * DT, 60
+    samples = sample_reference(model, reference, np.arange(K + 1) * DT)
+    lagged = Plant(model, DT, "rk4", steps=4, actuator_time_constant=T, initial_input=samples.torque[0])
+    errors = {}
+    for label, config in (("command", MPCConfig(horizon=2, actuator_time_constant=T)),
+                          ("torque", MPCConfig(horizon=2))):
+        problem = TrackingProblem(model, reference, config)
+        lagged.reset()
+        x = samples.state[0]
+        for k in range(K):
+            x = lagged.step(x, np.asarray(problem.horizon_reference(k * DT)[1])[:, 0])
+        errors[label] = float(np.hypot(*(x[:2] - samples.state[K, :2])))
+    assert errors["command"] < 1e-4
+    assert errors["torque"] > 10 * errors["command"]
+
+
+def test_prediction_state_and_plan_shapes(setup):
+    model, reference, x0 = setup
+    config = MPCConfig(horizon=10, input_delay=DT, actuator_time_constant=DT, torque_rate_limit=0.05)
+    controller = make_controller("lmpc", model, reference, config)
+    assert controller.problem.nx == model.nx + 2 * model.nu
+    assert controller.problem.state_labels[model.nx:] == ("applied_tau_r", "applied_tau_l", "last_tau_r",
+                                                          "last_tau_l")
+    result = controller.step(x0, 0.0)
+    assert result.status.ok and result.x_pred.shape == (11, model.nx) and result.u_pred.shape == (10, model.nu)
+    with pytest.raises(ValueError, match="5"):
+        controller.step(np.zeros(model.nx + 2), 0.033)
