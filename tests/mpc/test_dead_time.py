@@ -16,6 +16,8 @@ from mpc import MPCConfig, TrackingProblem, make_controller
 DT = 0.033
 SETTINGS = [("nmpc", "rti"), ("lmpc", None), ("nmpc", "ipopt")]
 OFFSET = np.array([0.01, -0.01, 0.05, 0.0, 0.0])
+#: A fixed terminal weight: the Riccati table along the reference costs seconds to build and changes no claim here.
+P = np.diag([1e5, 1e5, 100.0, 10.0, 0.1])
 
 
 @pytest.fixture(scope="module")
@@ -39,16 +41,16 @@ def _loop(controller, plant, x, times):
 def test_whole_sample_delay_under_compensation_is_the_undelayed_loop_shifted(setup, name, solver):
     model, reference, x0 = setup
     n, K = 2, 12
-    delayed = make_controller(name, model, reference, MPCConfig(horizon=10, input_delay=n * DT), solver=solver)
+    delayed = make_controller(name, model, reference, MPCConfig(horizon=10, Q_terminal=P, input_delay=n * DT), solver=solver)
     ff0 = np.asarray(delayed.problem.horizon_reference(0.0)[1])[:, 0]  # what the cold controller takes as in flight
     plant = Plant(model, DT, "rk4", input_delay=n * DT, initial_input=ff0)
     xd, ud = _loop(delayed, plant, x0, np.arange(K) * DT)
-    undelayed = make_controller(name, model, reference, MPCConfig(horizon=10), solver=solver)
+    undelayed = make_controller(name, model, reference, MPCConfig(horizon=10, Q_terminal=P), solver=solver)
     xu, uu = _loop(undelayed, Plant(model, DT, "rk4"), xd[n], np.arange(K) * DT + n * DT)
     assert np.abs(ud - uu).max() < 1e-9 * np.abs(uu).max()
     assert np.abs(xd[n:] - xu[:K + 1 - n]).max() < 1e-9
     # and without compensation the loop is another one
-    plain = make_controller(name, model, reference, MPCConfig(horizon=10), solver=solver)
+    plain = make_controller(name, model, reference, MPCConfig(horizon=10, Q_terminal=P), solver=solver)
     plant.reset()
     _, up = _loop(plain, plant, x0, np.arange(K) * DT)
     assert np.abs(up - uu).max() > 1e-2 * np.abs(uu).max()
@@ -57,13 +59,13 @@ def test_whole_sample_delay_under_compensation_is_the_undelayed_loop_shifted(set
 def test_fractional_delay_predicts_with_the_partial_sample(setup):
     model, reference, x0 = setup
     delay, K = 1.5 * DT, 12
-    delayed = make_controller("nmpc", model, reference, MPCConfig(horizon=10, input_delay=delay), solver="rti")
+    delayed = make_controller("nmpc", model, reference, MPCConfig(horizon=10, Q_terminal=P, input_delay=delay), solver="rti")
     ff0 = np.asarray(delayed.problem.horizon_reference(0.0)[1])[:, 0]
     plant = Plant(model, DT, "rk4", steps=4, input_delay=delay, initial_input=ff0)
     xd, ud = _loop(delayed, plant, x0, np.arange(K) * DT)
     # the undelayed loop from the state the delayed plant reaches at t = delay (ff0 held until then)
     start = Plant(model, delay, "rk4", steps=6).step(x0, ff0)
-    undelayed = make_controller("nmpc", model, reference, MPCConfig(horizon=10), solver="rti")
+    undelayed = make_controller("nmpc", model, reference, MPCConfig(horizon=10, Q_terminal=P), solver="rti")
     _, uu = _loop(undelayed, Plant(model, DT, "rk4", steps=4), start, np.arange(K) * DT + delay)
     assert np.abs(ud - uu).max() < 1e-4 * np.abs(uu).max()  # RK4 over the split samples: not to round-off
 
@@ -72,14 +74,14 @@ def test_fractional_delay_predicts_with_the_partial_sample(setup):
 def test_rate_limit_holds_on_the_applied_torques(setup, name, solver):
     model, reference, x0 = setup
     rate, K = 0.02, 20  # N m / s: 6.6e-4 N m per sample, below what the offset start asks for
-    limited = make_controller(name, model, reference, MPCConfig(horizon=10, torque_rate_limit=rate), solver=solver)
+    limited = make_controller(name, model, reference, MPCConfig(horizon=10, Q_terminal=P, torque_rate_limit=rate), solver=solver)
     ff0 = np.asarray(limited.problem.horizon_reference(0.0)[1])[:, 0]  # the last command of a cold start
     plant = Plant(model, DT, "rk4")
     _, u = _loop(limited, plant, x0, np.arange(K) * DT)
     applied = np.vstack([ff0, u])
     assert np.abs(np.diff(applied, axis=0)).max() <= rate * DT + 1e-9
     assert limited.failures == 0
-    free = make_controller(name, model, reference, MPCConfig(horizon=10), solver=solver)
+    free = make_controller(name, model, reference, MPCConfig(horizon=10, Q_terminal=P), solver=solver)
     _, u_free = _loop(free, Plant(model, DT, "rk4"), x0, np.arange(K) * DT)
     assert np.abs(np.diff(np.vstack([ff0, u_free]), axis=0)).max() > 2 * rate * DT
 
@@ -90,8 +92,8 @@ def test_command_feedforward_drives_the_lagged_plant_along_the_reference(setup):
     samples = sample_reference(model, reference, np.arange(K + 1) * DT)
     lagged = Plant(model, DT, "rk4", steps=4, actuator_time_constant=T, initial_input=samples.torque[0])
     errors = {}
-    for label, config in (("command", MPCConfig(horizon=2, actuator_time_constant=T)),
-                          ("torque", MPCConfig(horizon=2))):
+    for label, config in (("command", MPCConfig(horizon=2, Q_terminal=P, actuator_time_constant=T)),
+                          ("torque", MPCConfig(horizon=2, Q_terminal=P))):
         problem = TrackingProblem(model, reference, config)
         lagged.reset()
         x = samples.state[0]
@@ -104,7 +106,7 @@ def test_command_feedforward_drives_the_lagged_plant_along_the_reference(setup):
 
 def test_prediction_state_and_plan_shapes(setup):
     model, reference, x0 = setup
-    config = MPCConfig(horizon=10, input_delay=DT, actuator_time_constant=DT, torque_rate_limit=0.05)
+    config = MPCConfig(horizon=10, Q_terminal=P, input_delay=DT, actuator_time_constant=DT, torque_rate_limit=0.05)
     controller = make_controller("lmpc", model, reference, config)
     assert controller.problem.nx == model.nx + 2 * model.nu
     assert controller.problem.state_labels[model.nx:] == ("applied_tau_r", "applied_tau_l", "last_tau_r",
