@@ -54,7 +54,7 @@ from .metrics import Metrics, compute_metrics, heading_error, position_error
 from .plots import plot_estimates, plot_limited_states, plot_paths, plot_position_error, plot_solve_times, plot_torques
 from .report import render_table, write_comparison_report
 from .runner import ClosedLoopRecord, ProgressCallback
-from .scenarios import Scenario, run_scenario
+from .scenarios import UNCOMPENSATED, Scenario, run_scenario
 
 SUMMARY_KEYS = (
     "controller", "scenario", "rms_position_error_m", "max_position_error_m", "final_position_error_m",
@@ -75,6 +75,7 @@ SUMMARY_COLUMNS = (
     ("max err [mm]", "max_position_error_m", "milli"), ("final err [mm]", "final_position_error_m", "milli"),
     ("RMS heading [rad]", "rms_heading_error_rad", "{:.3g}"), ("effort [N²m²s]", "control_effort", "{:.3g}"),
     ("max |u| [mN m]", "max_abs_torque_nm", "milli"), ("bound viol.", "bound_violations", "{}"),
+    ("rate viol.", "rate_violations", "{}"),
     ("clipped", "clipped_samples", "{}"), ("solve med [ms]", "solve_time_median_ms", "{:.3g}"),
     ("p95 [ms]", "solve_time_p95_ms", "{:.3g}"), ("max [ms]", "solve_time_max_ms", "{:.3g}"),
     ("estimator med [ms]", "estimator_time_median_ms", "{:.3g}"),
@@ -231,21 +232,24 @@ def _pair_runs(scenario: Scenario, name: str, *, nmpc_solver: str, duration: flo
     """The runs of controller ``name`` on ``scenario``: one per estimator (see :func:`run_comparison`)."""
     kinds: tuple[str, ...] = (estimator,) if estimator is not None else \
         tuple(dict.fromkeys((scenario.estimator, *scenario.compare_estimators)))
-    for kind in kinds:
-        start = time.perf_counter()
-        controller = ControllerSpec(name).with_solver(nmpc_solver).build(
-            scenario.controller_model(), scenario.path(), scenario.mpc_config())
-        if not getattr(controller, "needs_state", True):  # open loop runs once, without estimator
-            if kind != kinds[0]:
-                continue
-            kind = "none"
-        label = name if kind == "none" else f"{name}+{kind}"
-        built = time.perf_counter()
-        record = run_scenario(scenario, controller, duration=duration, store_predictions=store_predictions,
-                              label=label, estimator=kind,
-                              progress=None if progress is None else progress(f"{scenario.name}/{label}"))
-        yield Run(scenario, record, compute_metrics(record), str(getattr(controller, "name", name)),
-                  built - start, time.perf_counter() - built)
+    spec = ControllerSpec(name).with_solver(nmpc_solver)
+    # with a drive: compensated (row "nmpc") and not (row "nmpc-uncompensated"), for the MPCs that model it
+    compensations = scenario.compensations if spec.compensates_drive else (True,)
+    for compensated in compensations:
+        for kind in kinds:
+            start = time.perf_counter()
+            controller = spec.build(scenario.controller_model(), scenario.path(), scenario.mpc_config(compensated))
+            if not getattr(controller, "needs_state", True):  # open loop runs once, without estimator
+                if kind != kinds[0]:
+                    continue
+                kind = "none"
+            label = (name if compensated else f"{name}{UNCOMPENSATED}") + ("" if kind == "none" else f"+{kind}")
+            built = time.perf_counter()
+            record = run_scenario(scenario, controller, duration=duration, store_predictions=store_predictions,
+                                  label=label, estimator=kind, compensated=compensated,
+                                  progress=None if progress is None else progress(f"{scenario.name}/{label}"))
+            yield Run(scenario, record, compute_metrics(record), str(getattr(controller, "name", name)),
+                      built - start, time.perf_counter() - built)
 
 
 def _pair_run_list(scenario: Scenario, name: str, settings: dict[str, Any]) -> list[Run]:

@@ -22,6 +22,8 @@ from .runner import ClosedLoopRecord
 #: Relative tolerance on the torque bound: solvers may overshoot a bound by
 #: their own tolerance (IPOPT relaxes bounds by 1e-8 relative).
 BOUND_TOLERANCE = 1e-6
+#: Absolute tolerance in N m of the count of rate violations (:func:`rate_violations`).
+RATE_TOLERANCE = 1e-9
 #: A sample is a collision when the clearance to an obstacle is below -COLLISION_TOLERANCE (m): the
 #: constraints are soft with an exact penalty, met by the NLP solvers to about 1e-9 m, by the RTI to
 #: about 1e-6 m and by the LMPC (first order along its plan) to about 1e-5 m.
@@ -80,6 +82,9 @@ class Metrics:
     rms_position_error_outside_obstacles_m : float
         RMS position error for t_k >= 2 s outside the obstacles' windows (:func:`obstacle_window`;
         NaN: no obstacles).
+    rate_violations : int
+        Changes of the applied torque from one sample to the next (the drive's mean over each sample,
+        per input) beyond ``torque_rate_bound * dt`` + :data:`RATE_TOLERANCE` N m (0 without a rate bound).
     """
 
     rms_position_error_m: float
@@ -108,6 +113,7 @@ class Metrics:
     min_clearance_m: float = float("nan")
     collisions: int = 0
     rms_position_error_outside_obstacles_m: float = float("nan")
+    rate_violations: int = 0
 
     def as_dict(self) -> dict[str, float | int]:
         """The metrics as a plain dict (JSON-ready)."""
@@ -149,6 +155,7 @@ def compute_metrics(record: ClosedLoopRecord, settle_time: float = 2.0) -> Metri
                       "skipped_measurements": int(np.count_nonzero(np.asarray(record.estimate_skipped)))}
     if record.obstacles:
         optional.update(_obstacle_metrics(record, pos, late))
+    optional["rate_violations"] = rate_violations(record)
     return Metrics(
         rms_position_error_m=_rms(pos),
         max_position_error_m=float(pos.max()),
@@ -170,6 +177,15 @@ def compute_metrics(record: ClosedLoopRecord, settle_time: float = 2.0) -> Metri
         steps=record.steps,
         **optional,  # type: ignore[arg-type]
     )
+
+
+def rate_violations(record: ClosedLoopRecord) -> int:
+    """Sample-to-sample changes of the applied torque (per input) beyond the record's torque-rate bound
+    times dt plus :data:`RATE_TOLERANCE` (0 without a bound)."""
+    if record.torque_rate_bound is None or record.u_drive is None or record.steps < 2:
+        return 0
+    change = np.abs(np.diff(np.asarray(record.u_drive), axis=0))
+    return int(np.count_nonzero(change > np.asarray(record.torque_rate_bound) * record.dt + RATE_TOLERANCE))
 
 
 def clearance(record: ClosedLoopRecord) -> np.ndarray:

@@ -175,6 +175,13 @@ class ClosedLoopRecord:
         configured limits).
     predictions : tuple of ndarray or None
         ``x_pred`` of every step (controller coordinates) when requested.
+    u_drive : ndarray (K, nu) or None
+        What the plant's drive applied over each sample (its mean,
+        :attr:`models.Plant.last_applied`; before the disturbance): the
+        applied inputs delayed, rate-limited and lagged as the drive does.
+    torque_rate_bound : ndarray (nu,) or None
+        The torque-rate limit in N m / s the metrics count ``u_drive``'s
+        sample-to-sample changes against (None: none).
     seed : int
     position_indices : tuple of int
         Where the output point's (x, y) sit in ``output``.
@@ -228,6 +235,8 @@ class ClosedLoopRecord:
     estimate_skipped: np.ndarray | None = None
     estimator_time: np.ndarray | None = None
     obstacles: tuple = ()
+    u_drive: np.ndarray | None = None
+    torque_rate_bound: np.ndarray | None = None
 
     @property
     def positions(self) -> np.ndarray:
@@ -318,6 +327,10 @@ def run_closed_loop(
     controller_label: str | None = None,
     scenario_label: str = "",
     progress: ProgressCallback | None = None,
+    input_delay: float = 0.0,
+    actuator_time_constant: ArrayLike | None = None,
+    torque_rate_limit: ArrayLike | None = None,
+    torque_rate_bound: ArrayLike | None = None,
 ) -> ClosedLoopRecord:
     """Run ``controller`` against the plant for ``steps`` samples of ``dt``.
 
@@ -375,6 +388,13 @@ def run_closed_loop(
         Labels stored in the record (default: ``controller.name``).
     progress : callable, optional
         ``progress(done, total)`` after every sample.
+    input_delay, actuator_time_constant, torque_rate_limit
+        The plant's drive (:class:`models.Plant`: dead time in s, first-order
+        lag in s, slew-rate limit of the set point in N m / s; defaults: none).
+        The disturbance is a load at the wheel, after the drive.
+    torque_rate_bound : float or array (nu,), optional
+        Rate limit in N m / s recorded for the metrics' count of rate
+        violations (default: ``torque_rate_limit``; None: not counted).
 
     Returns
     -------
@@ -409,7 +429,10 @@ def run_closed_loop(
                          f"{getattr(controller, 'name', 'the controller')!r} needs the whole state: give an "
                          "estimator (mpc.ExtendedKalmanFilter or mpc.MovingHorizonEstimator; in a scenario "
                          "estimator = 'ekf' or 'mhe')")
-    plant = Plant(plant_model, dt, method=plant_method, steps=plant_steps)
+    plant = Plant(plant_model, dt, method=plant_method, steps=plant_steps, input_delay=input_delay,
+                  actuator_time_constant=actuator_time_constant, torque_rate_limit=torque_rate_limit)
+    rate_bound = torque_rate_limit if torque_rate_bound is None else torque_rate_bound
+    rate_bound = None if rate_bound is None else torque_limits("torque_rate_bound", rate_bound, nu)
     times = np.arange(steps + 1) * float(dt)
     x = start_state(plant_model, reference) if x0 is None else check_vector("x0", x0, nx)
 
@@ -424,6 +447,7 @@ def run_closed_loop(
     measurements = np.empty((steps, meas.ny))
     u_command = np.empty((steps, nu))
     u_applied = np.empty((steps, nu))
+    u_drive = np.empty((steps, nu))
     solve_time, cost = np.empty(steps), np.empty(steps)
     iterations = np.empty(steps, dtype=int)
     statuses: list[Status] = []
@@ -454,7 +478,9 @@ def run_closed_loop(
         solve_time[k], iterations[k], cost[k] = result.solve_time, result.iterations, result.cost
         if store_predictions:
             predictions.append(np.array(result.x_pred, dtype=float))
-        x = plant.step(x, u_applied[k] + disturbances[k])
+        x = plant.step(x, u_applied[k], disturbances[k])  # the ideal drive: the held u_applied + d, as before
+        assert plant.last_applied is not None
+        u_drive[k] = plant.last_applied.mean
         states[k + 1] = x
         if progress is not None:
             progress(k + 1, steps)
@@ -486,6 +512,7 @@ def run_closed_loop(
         input_labels=plant_model.input_labels, state_labels=plant_model.state_labels,
         state_lower=plant_model.state_lower, state_upper=plant_model.state_upper,
         output_name=plant_model.output_name, measurement_labels=meas.labels, sensor=meas.name, **estimated,
+        u_drive=u_drive, torque_rate_bound=rate_bound,
         obstacles=tuple(c for c in getattr(getattr(controller, "config", None), "constraints", ())
                         if hasattr(c, "clearance")),
     )

@@ -22,6 +22,13 @@ and the seed. The built-in ones (:data:`SCENARIOS`), for the differential drive:
 - ``obstacle``: a disc of 5 cm radius, grown by a robot radius of 5 cm, its
   centre 3 cm beside the path at t = 8 s: every MPC goes around it and
   rejoins the reference; offset start;
+- ``delay``: the drive acts 2 samples (66 ms) after the command; offset start;
+- ``actuator_lag``: the applied torque follows the command with a first-order
+  lag of 2 samples (66 ms); offset start;
+- ``rate_limit``: the torques may change by at most 0.02 N m/s (6.6e-4 N m
+  per sample), below what the offset start asks for (the MPCs' first
+  samples step by up to 2.4e-3 N m); the drive applies what is commanded and
+  the metric ``rate_violations`` counts the changes beyond the limit;
 
 and for the car (``robot="car"``):
 
@@ -41,6 +48,12 @@ the estimators the default comparison adds as rows (``nmpc+ekf``) for the
 MPCs: the built-in ``mismatch``, ``disturbance`` and ``noise`` add the EKF,
 ``pose_noise`` the MHE.
 
+The drive (``input_delay``, ``actuator_time_constant``, ``torque_rate_limit``)
+is the plant's (:class:`models.Plant`) and, compensated, the controllers'
+(the same fields of :class:`mpc.MPCConfig`): the default comparison runs the
+MPCs of a scenario with a drive with the compensation (rows ``nmpc``) and
+without (rows ``nmpc-uncompensated``, :data:`UNCOMPENSATED`).
+
 Scenarios can also be written in TOML (:func:`load_scenarios`, keys in
 :data:`SCENARIO_KEYS`).
 """
@@ -54,6 +67,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from models.actuation import Drive
 from models.car import CarParams, car_like
 from models.diffdrive import COORDINATES, DiffDriveParams, diff_drive
 from models.feedforward import sample_reference
@@ -72,6 +86,8 @@ from .runner import ClosedLoopRecord, ProgressCallback, TorqueDisturbance, run_c
 CONTROLLERS = tuple(REGISTRY)
 
 OFFSET = (0.05, -0.05, 0.2)
+#: Suffix of the row of a controller run without the drive's compensation (``nmpc-uncompensated``).
+UNCOMPENSATED = "-uncompensated"
 #: What a scenario's sensor can measure (``Scenario.sensor``).
 SENSORS = ("full", "pose", "encoders", "pose+encoders")
 #: Estimators between sensor and controller (``Scenario.estimator``).
@@ -188,6 +204,18 @@ class Scenario:
     mpc : MPCConfig or None
         The controllers' configuration (None: ``MPCConfig(dt=dt)`` with
         ``torque_limit`` when finite). Its ``dt`` must equal ``dt``.
+    input_delay : float
+        Dead time of the plant's drive in s (>= 0; any multiple of dt).
+    actuator_time_constant : float, tuple of float or None
+        First-order lag of the plant's applied torque in s (> 0; one or one per input).
+    torque_rate_limit : float, tuple of float or None
+        Largest rate of the torque in N m / s (> 0; one or one per input): the
+        controllers' limit when compensated, the bound of the metric
+        ``rate_violations``, and with ``drive_slews`` the plant drive's own slew limit.
+    drive_slews : bool
+        True: the plant's drive slews its set point at ``torque_rate_limit``
+        itself; False (default): it applies what is commanded (the limit is a
+        requirement the controllers must keep, counted by the metrics).
     """
 
     name: str
@@ -217,6 +245,10 @@ class Scenario:
     obstacles: tuple = ()
     seed: int = 0
     mpc: MPCConfig | None = None
+    input_delay: float = 0.0
+    actuator_time_constant: float | tuple[float, ...] | None = None
+    torque_rate_limit: float | tuple[float, ...] | None = None
+    drive_slews: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name or not self.name.replace("_", "").replace("-", "").isalnum():
@@ -294,11 +326,46 @@ class Scenario:
         if unknown:
             raise ValueError(f"Scenario.estimator_options: unknown key(s) {unknown}; valid: "
                              f"{', '.join(ESTIMATOR_OPTIONS)}")
+        self._check_drive()
         # the noise models validate their own numbers
         self.torque_disturbance(np.ones(len(self.disturbance_step)))
         self.sensor_spec()
         if "encoders" in self.sensor and ROBOTS[self.robot].build(self.model, self.coordinates).wheel_speeds is None:
             raise ValueError(f"Scenario.sensor={self.sensor!r} needs wheel speeds; robot {self.robot!r} declares none")
+
+    def _check_drive(self) -> None:
+        """The drive's fields, checked by the drive itself (the messages name the field)."""
+        if not isinstance(self.drive_slews, bool):
+            raise ValueError(f"Scenario.drive_slews must be true or false; got {self.drive_slews!r}")
+        for name in ("actuator_time_constant", "torque_rate_limit"):
+            value = getattr(self, name)
+            if isinstance(value, list):
+                object.__setattr__(self, name, tuple(value))
+        if self.drive_slews and self.torque_rate_limit is None:
+            raise ValueError("Scenario.drive_slews needs a torque_rate_limit")
+        try:
+            Drive(len(self.disturbance_step), self.dt, input_delay=self.input_delay,
+                  actuator_time_constant=self.actuator_time_constant, torque_rate_limit=self.torque_rate_limit)
+        except ValueError as err:
+            raise ValueError(f"Scenario.{err}") from None
+        self.mpc_config(compensated=True)  # MPCConfig's own checks: a delay longer than the horizon, say
+
+    @property
+    def has_drive(self) -> bool:
+        """True when the plant has a drive to compensate (a delay, a lag or a rate limit)."""
+        return self.input_delay > 0 or self.actuator_time_constant is not None or self.torque_rate_limit is not None
+
+    @property
+    def compensations(self) -> tuple[bool, ...]:
+        """The settings of the drive's compensation the default comparison runs: (True, False) with a
+        drive (rows ``nmpc`` and ``nmpc-uncompensated``), else (True,)."""
+        return (True, False) if self.has_drive else (True,)
+
+    def plant_drive(self) -> dict[str, Any]:
+        """Keyword arguments of :func:`experiments.runner.run_closed_loop` for the plant's drive."""
+        return {"input_delay": self.input_delay, "actuator_time_constant": self.actuator_time_constant,
+                "torque_rate_limit": self.torque_rate_limit if self.drive_slews else None,
+                "torque_rate_bound": self.torque_rate_limit}
 
     # ------------------------------------------------------------ derived objects
     def path(self) -> Reference:
@@ -333,9 +400,17 @@ class Scenario:
             return MPCConfig(dt=self.dt, torque_limit=self.torque_limit)
         return MPCConfig(dt=self.dt)
 
-    def mpc_config(self) -> MPCConfig:
-        """The controllers' configuration, the scenario's obstacles added to its constraints."""
+    def mpc_config(self, compensated: bool = True) -> MPCConfig:
+        """The controllers' configuration, the scenario's obstacles added to its constraints; ``compensated``:
+        with the scenario's drive (its delay, lag and rate limit, where set)."""
         config = self.base_mpc_config()
+        if compensated:
+            drive = {name: getattr(self, name) for name in ("actuator_time_constant", "torque_rate_limit")
+                     if getattr(self, name) is not None}
+            if self.input_delay > 0:
+                drive["input_delay"] = self.input_delay
+            if drive:
+                config = replace(config, **drive)
         if self.obstacles:
             config = replace(config, constraints=(*config.constraints, *self.obstacles))
         return config
@@ -455,6 +530,12 @@ SCENARIOS: dict[str, Scenario] = {
         Scenario("obstacle", "a disc of 5 cm (plus 5 cm of robot radius) 3 cm beside the path at t = 8 s; "
                  "offset start", initial_offset=OFFSET,
                  obstacles=(disc_beside_the_path(figure_eight(), 8.0, 0.03, 0.05, 0.05),)),
+        Scenario("delay", "the drive acts 2 samples (66 ms) after the command; offset start", initial_offset=OFFSET,
+                 input_delay=2 * 0.033),
+        Scenario("actuator_lag", "the applied torque lags the command, time constant 2 samples (66 ms); offset "
+                 "start", initial_offset=OFFSET, actuator_time_constant=2 * 0.033),
+        Scenario("rate_limit", "torque rate at most 0.02 N m/s (6.6e-4 N m per sample), below what the offset "
+                 "start asks for; offset start", initial_offset=OFFSET, torque_rate_limit=0.02),
         Scenario("car_nominal", "car: plant = model, start on the reference", robot="car"),
         Scenario("car_offset", "car: rear-axle pose offset by (+0.05 m, -0.05 m, +0.2 rad)", robot="car",
                  initial_offset=OFFSET),
@@ -483,6 +564,7 @@ def run_scenario(
     label: str | None = None,
     progress: ProgressCallback | None = None,
     estimator: str | None = None,
+    compensated: bool = True,
 ) -> ClosedLoopRecord:
     """Run one controller on one scenario.
 
@@ -507,10 +589,13 @@ def run_scenario(
         One of :data:`ESTIMATORS` instead of the scenario's own. A controller
         that does not use the state (``needs_state = False``: open loop) runs
         without one.
+    compensated : bool
+        Build a controller given by name with the scenario's drive in its
+        configuration (:meth:`Scenario.mpc_config`); False: without.
     """
     reference = scenario.path()
     model = scenario.controller_model()
-    config = scenario.mpc_config()
+    config = scenario.mpc_config(compensated)
     if isinstance(controller, str):
         label = controller if label is None else label
         controller = ControllerSpec(controller).with_solver(nmpc_solver).build(model, reference, config)
@@ -533,7 +618,7 @@ def run_scenario(
         disturbance=scenario.torque_disturbance(scenario.peak_feedforward()), sensor=scenario.sensor_spec(),
         estimator=scenario.make_estimator(kind), estimator_label=kind,
         seed=scenario.seed, reference_mode=config.reference_mode, store_predictions=store_predictions,
-        controller_label=label, scenario_label=scenario.name, progress=progress,
+        controller_label=label, scenario_label=scenario.name, progress=progress, **scenario.plant_drive(),
     )
 
 

@@ -43,6 +43,9 @@ class ControllerEntry:
     needs_state : bool
         False for a controller that ignores the measured state (open loop: no estimator, it is
         the baseline the feedback controllers are compared against).
+    compensates_drive : bool
+        True when the controller models the drive of ``MPCConfig`` (input delay, actuator lag,
+        torque-rate limit: every MPC); the comparisons run it with and without.
     """
 
     description: str
@@ -50,6 +53,7 @@ class ControllerEntry:
     backends: Mapping[str | None, type[Backend]] = field(default_factory=dict)
     default_solver: str | None = None
     needs_state: bool = True
+    compensates_drive: bool = True
 
     @property
     def solvers(self) -> tuple[str, ...]:
@@ -82,7 +86,7 @@ _NMPC_BACKENDS: dict[str | None, type[Backend]] = {name: cls for name, cls in NL
 
 CONTROLLERS: dict[str, ControllerEntry] = {
     "open_loop": ControllerEntry("inverse-dynamics feedforward only (the textbook's experiment)", _open_loop,
-                                 needs_state=False),
+                                 needs_state=False, compensates_drive=False),
     "nmpc": ControllerEntry("nonlinear MPC, multiple shooting in CasADi", _nmpc, _NMPC_BACKENDS, "ipopt"),
     "lmpc": ControllerEntry("linearised (LTV) MPC solved by OSQP", _lmpc, {None: OSQPBackend}),
 }
@@ -138,6 +142,11 @@ class ControllerSpec:
     def needs_state(self) -> bool:
         """False for a controller that ignores the measured state (open loop)."""
         return self.entry.needs_state
+
+    @property
+    def compensates_drive(self) -> bool:
+        """True for a controller that models the drive of ``MPCConfig`` (every MPC)."""
+        return self.entry.compensates_drive
 
     @property
     def label(self) -> str:

@@ -162,6 +162,7 @@ class _Builder:
         if lay.nslack:
             Hs, qs = ca.hessian(fs_l, wl)
             H, q = H + Hs, q + qs
+        q = ca.densify(q)  # a state in no residual (the drive's extras, mpc.actuation) leaves structural zeros
         lin = ca.Function("lin", [wl, ref], [H, q, Jg, g_l, ca.sumsqr(r_l) + fs_l])
         self.H_sp, self.A_sp = lin.sparsity_out(0), lin.sparsity_out(2)
         reuse_map = self.jacobian_shift_map()
