@@ -22,7 +22,7 @@
   where its first input acts. The step skeleton (:class:`mpc.backends.MPCController`)
   does this once for every backend.
 
-The extra states come after the robot's: z = [x; a (lag); p (rate limit)].
+The extra states come after the robot's: z = [x; a (lag); p / u_scale (rate limit)].
 Their weights are zero (they are tracked through the robot's states).
 """
 
@@ -51,6 +51,9 @@ class ActuatorModel:
     model : Robot
     config : MPCConfig
         Resolved against ``model`` (its per-input fields one value per input).
+    u_scale : array (nu,)
+        The inputs' units (:class:`mpc.problem.TrackingProblem`): the last command is a state in
+        these units (p / u_scale, numbers of order one like the scaled inputs: the QPs stay well scaled).
 
     Attributes
     ----------
@@ -63,8 +66,9 @@ class ActuatorModel:
         True when the prediction state has extras.
     """
 
-    def __init__(self, model: Robot, config: MPCConfig) -> None:
+    def __init__(self, model: Robot, config: MPCConfig, u_scale: np.ndarray) -> None:
         self.model, self.config = model, config
+        self.u_scale = np.asarray(u_scale, dtype=float)
         self.nx_robot, self.nu = model.nx, model.nu
         self.time_constant = None if config.actuator_time_constant is None else \
             np.asarray(config.actuator_time_constant, dtype=float)
@@ -111,7 +115,7 @@ class ActuatorModel:
         for _ in range(steps):
             zn = _STEP_RULES[method](self.continuous, zn, u, dt / steps)
         if self.last_index is not None:
-            zn = ca.vertcat(zn[:self.last_index.start], u)
+            zn = ca.vertcat(zn[:self.last_index.start], u / ca.DM(self.u_scale))
         return ca.Function(f"{method}_{steps}_drive", [z, u], [zn], ["x", "u"], ["x_next"])
 
     def extend_reference(self, state: ca.SX, torque: ca.SX, previous_command: ca.SX) -> ca.SX:
@@ -121,7 +125,7 @@ class ActuatorModel:
         if self.lag_index is not None:
             parts.append(torque)
         if self.last_index is not None:
-            parts.append(previous_command)
+            parts.append(previous_command / ca.DM(self.u_scale))
         return ca.vertcat(*parts)
 
     def command_feedforward(self, held: ca.Function, torque_rate: ca.Function, dt: float) -> ca.Function:
@@ -139,7 +143,7 @@ class ActuatorModel:
             return None
         z, u, t = ca.SX.sym("x", self.nx), ca.SX.sym("u", self.nu), ca.SX.sym("t")
         step = ca.DM(self.rate_limit * dt)
-        change = (u - z[self.last_index]) / step
+        change = (u - ca.DM(self.u_scale) * z[self.last_index]) / step
         return ca.Function("torque_rate_limit", [z, u, t], [ca.vertcat(change - 1, -change - 1)],
                            ["x", "u", "t"], ["h"])
 
@@ -189,7 +193,7 @@ class DeadTime:
                 y = rule(rates, y, U[:, j] + d, h / steps)
         z0 = [y]
         if actuator.last_index is not None:
-            z0.append(u_last + d)
+            z0.append((u_last + d) / ca.DM(actuator.u_scale))
         self._predict = ca.Function("dead_time", [x, a, U, u_last, d], [ca.vertcat(*z0)])
         self.reset()
 

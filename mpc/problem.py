@@ -84,8 +84,17 @@ class TrackingProblem:
             raise TypeError(f"config must be an MPCConfig; got {type(config).__name__}")
         config = config.resolved(model)
         self.model, self.reference, self.config = model, reference, config
+        nu = model.nu
+        self.torque_limit = np.asarray(config.torque_limit, dtype=float)
+        self.u_scale = self.torque_limit.copy()
+        if not np.all(np.isfinite(self.torque_limit)):  # unbounded inputs: scaled by their peak feedforward
+            peak_ff = np.abs(sample_reference(model, reference, np.linspace(0, 60, 601)).torque).max(axis=0)
+            free = ~np.isfinite(self.torque_limit)
+            self.u_scale[free] = np.maximum(peak_ff[free], 1e-6)
+        self.s_bound = self.torque_limit / self.u_scale  # bound on scaled inputs (inf allowed)
+        self.bounded_inputs = bool(np.all(np.isfinite(self.s_bound)))
         # the drive the controller models (lag, rate limit): extra states after the robot's (mpc.actuation)
-        self.actuator = actuator = ActuatorModel(model, config)
+        self.actuator = actuator = ActuatorModel(model, config, self.u_scale)
         self.nx_robot = nxr = model.nx
         nx, nu = self.nx, self.nu = actuator.nx, model.nu
         self.state_labels = actuator.state_labels
@@ -102,14 +111,6 @@ class TrackingProblem:
             xr = x[:nxr]
             self.wheel_matrix = np.asarray(ca.Function("W", [x], [ca.jacobian(model.wheel_speeds(xr), x)])(
                 np.zeros(nx)))
-        self.torque_limit = np.asarray(config.torque_limit, dtype=float)
-        self.u_scale = self.torque_limit.copy()
-        if not np.all(np.isfinite(self.torque_limit)):  # unbounded inputs: scaled by their peak feedforward
-            peak_ff = np.abs(sample_reference(model, reference, np.linspace(0, 60, 601)).torque).max(axis=0)
-            free = ~np.isfinite(self.torque_limit)
-            self.u_scale[free] = np.maximum(peak_ff[free], 1e-6)
-        self.s_bound = self.torque_limit / self.u_scale  # bound on scaled inputs (inf allowed)
-        self.bounded_inputs = bool(np.all(np.isfinite(self.s_bound)))
 
         # Reference over the horizon, one CasADi Function of the start time.
         t = ca.SX.sym("t")

@@ -4,7 +4,8 @@ Decision variables, stage by stage (the order structure-exploiting solvers
 need): w = [x_0, s_0, (slack_0), x_1, s_1, ..., x_N], with s = u / u_scale.
 Constraints: x_0 = x_measured (through its bounds), the gaps
 x_{k+1} - F(x_k, u_k) = 0 with the shared discrete map F, soft state bounds
-on x_0..x_{N-1}, soft general constraints (the wheel-speed limit among them)
+on x_0..x_{N-1}, soft general constraints (the wheel-speed limit among them; the
+torque-rate rows of :mod:`mpc.actuation` without slack: hard, always feasible)
 h(x_k, u_k, t_k) <= e_k for k = 0..N-1 (at k = 0 only u_0 is free: the input
 that is applied, and only the rows that depend on it) and
 h(F(x_{N-1}, u_{N-1}), u_{N-1}, t_N) <= e_{N-1} on the
@@ -89,7 +90,8 @@ class MultipleShooting:
         c = pr.config
         N, nx, nu = c.horizon, pr.nx, pr.nu
         n_soft = len(pr.soft_indices)
-        lay = self.layout = Layout(N, nx, nu, n_soft + pr.n_constraints)
+        n_hard = pr.n_rate_rows  # the torque-rate rows (the last ones) are hard: always feasible (mpc.actuation)
+        lay = self.layout = Layout(N, nx, nu, n_soft + pr.n_constraints - n_hard)
         self.xi, self.si = lay.x_index(), lay.s_index()
         u_scale = ca.DM(pr.u_scale)
         w = ca.SX.sym("w", lay.nw)
@@ -116,15 +118,17 @@ class MultipleShooting:
             gap_rows.append(np.arange(len(lbg), len(lbg) + nx))
             add(X[k + 1] - pr.F(X[k], u_scale * S[k]), 0.0, 0.0, True)
             if pr.path_constraints is not None:  # h(x_k, u_k, t_k) <= e_k, in stage k's variables (x_0 fixed)
-                e = E[k][n_soft:]
+                e = ca.vertcat(E[k][n_soft:] if lay.nslack else ca.SX(0, 1), ca.SX.zeros(n_hard))
                 h = pr.path_constraints(X[k], u_scale * S[k], t + k * c.dt) - e
                 if k > 0:
                     add(h, -np.inf, 0.0, False)
                 elif pr.input_rows.size:  # at x_0 the rows without u are constants (problem.input_rows)
                     add(h[list(pr.input_rows)], -np.inf, 0.0, False)
-                if k == N - 1:  # the terminal state, as F(x_{N-1}, u_{N-1}) (its slack shared)
+                n_term = pr.n_constraints - n_hard  # (a rate row of the terminal state is the constant -1)
+                if k == N - 1 and n_term:  # the terminal state, as F(x_{N-1}, u_{N-1}) (its slack shared)
                     u_last = u_scale * S[k]
-                    add(pr.path_constraints(pr.F(X[k], u_last), u_last, t + N * c.dt) - e, -np.inf, 0.0, False)
+                    h_term = pr.path_constraints(pr.F(X[k], u_last), u_last, t + N * c.dt)[:n_term]
+                    add(h_term - e[:n_term], -np.inf, 0.0, False)
             if lay.nslack:
                 for j, i in enumerate(pr.soft_indices):
                     if np.isfinite(lo_soft[i]):
