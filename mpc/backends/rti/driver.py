@@ -24,6 +24,7 @@ from ...casadi_tools import Buffered
 from ...contract import Status
 from ...options import Option, OptionTable
 from ...problem import TrackingProblem
+from ...rate_form import RateInputProblem
 from ..base import Backend, Outcome
 from ..daqp import DAQP_STATUS, DAQP_WORDS
 from . import build
@@ -71,7 +72,11 @@ class RTIBackend(Backend):
     supports_codegen = True
 
     def __init__(self, problem: TrackingProblem, values: Mapping[str, Any]) -> None:
-        super().__init__(problem, values)
+        # a torque-rate limit: the command's change is the decision variable, its limit a simple bound that
+        # the Riccati / active-set path handles (mpc.rate_form)
+        self._rate_form = problem.actuator.last_index is not None
+        super().__init__(RateInputProblem(problem) if self._rate_form else problem, values)  # type: ignore[arg-type]
+        problem = self.problem
         fns = build_functions(problem, self.values, self.options)
         self.transcription = fns.transcription
         lay = self.transcription.layout
@@ -144,7 +149,10 @@ class RTIBackend(Backend):
 
     def solve(self, x: np.ndarray, t: float, warm: bool, offset: np.ndarray | None = None) -> Outcome:
         """Feedback phase from measured state ``x`` (running the preparation first when it was not)."""
-        off = self._no_offset if offset is None else offset
+        # (in rate form the disturbance is in the measured last command: the rates' bounds do not move)
+        off = self._no_offset if offset is None or self._rate_form else offset
+        if self._rate_form:
+            offset = None
         self._pending = None
         act = self._shifted_active_set() if warm else None
         (w_lin, A, ref), shift, x_al, swept, replanned, shifted = self._linearisation(x, t, warm, off, act)
@@ -364,5 +372,8 @@ class RTIBackend(Backend):
         self._carry_t = t
 
     def unpack(self, plan: Any) -> tuple[np.ndarray, np.ndarray]:
-        """Predicted states and inputs of a plan."""
-        return self.transcription.unpack(plan)
+        """Predicted states and inputs of a plan (in rate form the commands, from the changes)."""
+        x_pred, u_pred = self.transcription.unpack(plan)
+        if self._rate_form:
+            u_pred = self.problem.commands(x_pred, u_pred)  # type: ignore[attr-defined]
+        return x_pred, u_pred
