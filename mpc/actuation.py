@@ -38,6 +38,7 @@ from models.actuation import DELAY_TOLERANCE
 from models.integrate import discrete_map, euler_step, rk4_step
 from models.robot import Robot
 
+from .casadi_tools import Buffered
 from .config import MPCConfig
 
 _STEP_RULES = {"euler": euler_step, "rk4": rk4_step}
@@ -194,7 +195,10 @@ class DeadTime:
         z0 = [y]
         if actuator.last_index is not None:
             z0.append((u_last + d) / ca.DM(actuator.u_scale))
-        self._predict = ca.Function("dead_time", [x, a, U, u_last, d], [ca.vertcat(*z0)])
+        # one buffered call per step (a plain CasADi call from Python costs about 16 us, a buffered one 0.1 us)
+        self._predict = Buffered(ca.Function("dead_time", [x, a, U, u_last, d], [ca.vertcat(*z0)]))
+        self._zero = np.zeros(nu)
+        self._flight = np.zeros((nu, max(self.in_flight_count, 1)))
         self.reset()
 
     def reset(self) -> None:
@@ -209,16 +213,17 @@ class DeadTime:
         ``feedforward``: the command feedforward at t, used for what was not sent yet (cold start);
         ``d``: the input disturbance (the plan holds the torque the plant feels, u + d).
         """
-        nu = self.actuator.nu
         if self._last is None:
             assert feedforward is not None, "a cold start needs the feedforward"
             ff = np.asarray(feedforward, dtype=float).ravel()
             self._queue.extend([ff] * self.in_flight_count)
             self._applied, self._last = ff.copy(), ff.copy()
-        U = np.array(self._queue).T if self.in_flight_count else np.zeros((nu, 1))
-        zero = np.zeros(nu)
-        z0 = self._predict(x, self._applied, U, self._last, zero if d is None else d)
-        return np.asarray(z0).ravel()
+        flight = self._flight
+        for j, u in enumerate(self._queue):
+            flight[:, j] = u
+        # (column-major, CasADi's order; a copy: the buffer is overwritten by the next call)
+        return self._predict(x, self._applied, flight.ravel(order="F"), self._last,
+                             self._zero if d is None else d)[0].copy()
 
     @property
     def cold(self) -> bool:
