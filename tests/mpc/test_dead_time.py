@@ -41,7 +41,8 @@ def _loop(controller, plant, x, times):
 def test_whole_sample_delay_under_compensation_is_the_undelayed_loop_shifted(setup, name, solver):
     model, reference, x0 = setup
     n, K = 2, 12
-    delayed = make_controller(name, model, reference, MPCConfig(horizon=10, Q_terminal=P, input_delay=n * DT), solver=solver)
+    config = MPCConfig(horizon=10, Q_terminal=P, input_delay=n * DT)
+    delayed = make_controller(name, model, reference, config, solver=solver)
     ff0 = np.asarray(delayed.problem.horizon_reference(0.0)[1])[:, 0]  # what the cold controller takes as in flight
     plant = Plant(model, DT, "rk4", input_delay=n * DT, initial_input=ff0)
     xd, ud = _loop(delayed, plant, x0, np.arange(K) * DT)
@@ -59,7 +60,8 @@ def test_whole_sample_delay_under_compensation_is_the_undelayed_loop_shifted(set
 def test_fractional_delay_predicts_with_the_partial_sample(setup):
     model, reference, x0 = setup
     delay, K = 1.5 * DT, 12
-    delayed = make_controller("nmpc", model, reference, MPCConfig(horizon=10, Q_terminal=P, input_delay=delay), solver="rti")
+    config = MPCConfig(horizon=10, Q_terminal=P, input_delay=delay)
+    delayed = make_controller("nmpc", model, reference, config, solver="rti")
     ff0 = np.asarray(delayed.problem.horizon_reference(0.0)[1])[:, 0]
     plant = Plant(model, DT, "rk4", steps=4, input_delay=delay, initial_input=ff0)
     xd, ud = _loop(delayed, plant, x0, np.arange(K) * DT)
@@ -74,7 +76,8 @@ def test_fractional_delay_predicts_with_the_partial_sample(setup):
 def test_rate_limit_holds_on_the_applied_torques(setup, name, solver):
     model, reference, x0 = setup
     rate, K = 0.02, 20  # N m / s: 6.6e-4 N m per sample, below what the offset start asks for
-    limited = make_controller(name, model, reference, MPCConfig(horizon=10, Q_terminal=P, torque_rate_limit=rate), solver=solver)
+    config = MPCConfig(horizon=10, Q_terminal=P, torque_rate_limit=rate)
+    limited = make_controller(name, model, reference, config, solver=solver)
     ff0 = np.asarray(limited.problem.horizon_reference(0.0)[1])[:, 0]  # the last command of a cold start
     plant = Plant(model, DT, "rk4")
     _, u = _loop(limited, plant, x0, np.arange(K) * DT)
