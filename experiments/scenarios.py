@@ -25,10 +25,9 @@ and the seed. The built-in ones (:data:`SCENARIOS`), for the differential drive:
 - ``delay``: the drive acts 2 samples (66 ms) after the command; offset start;
 - ``actuator_lag``: the applied torque follows the command with a first-order
   lag of 2 samples (66 ms); offset start;
-- ``rate_limit``: the torques may change by at most 0.02 N m/s (6.6e-4 N m
-  per sample), below what the offset start asks for (the MPCs' first
-  samples step by up to 2.4e-3 N m); the drive applies what is commanded and
-  the metric ``rate_violations`` counts the changes beyond the limit;
+- ``rate_limit``: torque rates at most 0.02 N m/s (6.6e-4 N m per sample;
+  the MPCs' first samples step by up to 2.4e-3 N m from the offset start),
+  counted by the metric ``rate_violations``;
 
 and for the car (``robot="car"``):
 
@@ -48,11 +47,9 @@ the estimators the default comparison adds as rows (``nmpc+ekf``) for the
 MPCs: the built-in ``mismatch``, ``disturbance`` and ``noise`` add the EKF,
 ``pose_noise`` the MHE.
 
-The drive (``input_delay``, ``actuator_time_constant``, ``torque_rate_limit``)
-is the plant's (:class:`models.Plant`) and, compensated, the controllers'
-(the same fields of :class:`mpc.MPCConfig`): the default comparison runs the
-MPCs of a scenario with a drive with the compensation (rows ``nmpc``) and
-without (rows ``nmpc-uncompensated``, :data:`UNCOMPENSATED`).
+The drive (``input_delay``, ``actuator_time_constant``, ``torque_rate_limit``) is the plant's and,
+compensated, the controllers' (:class:`mpc.MPCConfig`): the comparison runs the MPCs with the
+compensation (rows ``nmpc``) and without (rows ``nmpc-uncompensated``, :data:`UNCOMPENSATED`).
 
 Scenarios can also be written in TOML (:func:`load_scenarios`, keys in
 :data:`SCENARIO_KEYS`).
@@ -63,13 +60,13 @@ from __future__ import annotations
 import inspect
 import math
 from dataclasses import dataclass, field, replace
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 from models.actuation import Drive
-from models.car import CarParams, car_like
-from models.diffdrive import COORDINATES, DiffDriveParams, diff_drive
+from models.car import CarParams
+from models.diffdrive import DiffDriveParams
 from models.feedforward import sample_reference
 from models.integrate import PLANT_METHODS
 from models.reference import REFERENCES, Reference, figure_eight
@@ -80,6 +77,7 @@ from mpc.estimation import ExtendedKalmanFilter, MovingHorizonEstimator
 from mpc.registry import CONTROLLERS as REGISTRY
 from mpc.registry import ControllerSpec
 
+from .robots import ROBOTS
 from .runner import ClosedLoopRecord, ProgressCallback, TorqueDisturbance, run_closed_loop, sample_count, start_state
 
 #: Controller names of the registry (:data:`mpc.registry.CONTROLLERS`), accepted by the CLI.
@@ -101,30 +99,6 @@ ESTIMATOR_OPTIONS = tuple(name for name in inspect.signature(MovingHorizonEstima
 ASSUMED_EXACT_NOISE = (1e-4, 1e-3, 1e-3)
 
 
-@dataclass(frozen=True)
-class RobotKind:
-    """A robot the scenarios can name: its parameter class and how to build it.
-
-    Attributes
-    ----------
-    params : type
-        The frozen parameter dataclass (its fields are the TOML ``[name.plant]`` keys).
-    build : callable
-        ``build(params, coordinates) -> Robot``.
-    coordinates : tuple of str
-        Coordinate choices (the first is the default); empty: the robot has one.
-    """
-
-    params: type
-    build: Callable[[Any, str | None], Robot]
-    coordinates: tuple[str, ...] = ()
-
-
-#: Robots by name (the ``robot`` of a scenario).
-ROBOTS: dict[str, RobotKind] = {
-    "diff_drive": RobotKind(DiffDriveParams, lambda p, c: diff_drive(p, c or COORDINATES[0]), COORDINATES),
-    "car": RobotKind(CarParams, lambda p, c: car_like(p)),
-}
 
 
 @dataclass(frozen=True)
@@ -204,18 +178,12 @@ class Scenario:
     mpc : MPCConfig or None
         The controllers' configuration (None: ``MPCConfig(dt=dt)`` with
         ``torque_limit`` when finite). Its ``dt`` must equal ``dt``.
-    input_delay : float
-        Dead time of the plant's drive in s (>= 0; any multiple of dt).
-    actuator_time_constant : float, tuple of float or None
-        First-order lag of the plant's applied torque in s (> 0; one or one per input).
+    input_delay, actuator_time_constant : float
+        The plant drive's dead time (s, >= 0) and first-order lag (s, > 0, one or per input; None: none).
     torque_rate_limit : float, tuple of float or None
-        Largest rate of the torque in N m / s (> 0; one or one per input): the
-        controllers' limit when compensated, the bound of the metric
-        ``rate_violations``, and with ``drive_slews`` the plant drive's own slew limit.
-    drive_slews : bool
-        True: the plant's drive slews its set point at ``torque_rate_limit``
-        itself; False (default): it applies what is commanded (the limit is a
-        requirement the controllers must keep, counted by the metrics).
+        N m / s (> 0, one or per input): the controllers' limit when compensated, the bound of the
+        metric ``rate_violations``, and with ``drive_slews`` (True) the plant drive's own slew limit
+        (False, the default: the drive applies what is commanded).
     """
 
     name: str
@@ -357,8 +325,7 @@ class Scenario:
 
     @property
     def compensations(self) -> tuple[bool, ...]:
-        """The settings of the drive's compensation the default comparison runs: (True, False) with a
-        drive (rows ``nmpc`` and ``nmpc-uncompensated``), else (True,)."""
+        """The compensations the comparison runs: (True, False) with a drive, else (True,)."""
         return (True, False) if self.has_drive else (True,)
 
     def plant_drive(self) -> dict[str, Any]:

@@ -142,6 +142,7 @@ class ActuatorModel:
         """``(z, u, t) -> [(u - p) / (r dt) - 1; (p - u) / (r dt) - 1]`` (<= 0: within the limit), None without one."""
         if self.last_index is None:
             return None
+        assert self.rate_limit is not None  # (with last_index)
         z, u, t = ca.SX.sym("x", self.nx), ca.SX.sym("u", self.nu), ca.SX.sym("t")
         step = ca.DM(self.rate_limit * dt)
         change = (u - ca.DM(self.u_scale) * z[self.last_index]) / step
@@ -218,6 +219,7 @@ class DeadTime:
             ff = np.asarray(feedforward, dtype=float).ravel()
             self._queue.extend([ff] * self.in_flight_count)
             self._applied, self._last = ff.copy(), ff.copy()
+        assert self._applied is not None and self._last is not None  # (set together on the cold start)
         flight = self._flight
         for j, u in enumerate(self._queue):
             flight[:, j] = u

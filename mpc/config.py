@@ -218,7 +218,7 @@ class MPCConfig:
         if math.isfinite(self.wheel_speed_limit) and getattr(model, "wheel_speeds", None) is None:
             raise ValueError(f"MPCConfig.wheel_speed_limit is finite but model {model.name!r} declares no "
                              "wheel_speeds")
-        per_input = {}
+        per_input: dict[str, Any] = {}
         for name in ("actuator_time_constant", "torque_rate_limit"):
             value = getattr(self, name)
             if value is None:

@@ -132,8 +132,10 @@ class TrackingProblem:
             ff_torque = actuator.command_feedforward(ff_torque, torque_rate, dt)
             robot_state = ff_state
 
-            def ff_state(time):
+            def extended_state(time: ca.SX) -> tuple:
                 return (actuator.extend_reference(robot_state(time)[0], robot_state(time)[2], ff_torque(time - dt)),)
+
+            ff_state = extended_state  # type: ignore[assignment]
 
         states = [ff_state(t + k * dt)[0] for k in range(N + 1)]
         columns = [states[0]]

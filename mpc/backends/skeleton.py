@@ -179,6 +179,7 @@ class MPCController:
         if last is None:
             return u_pred, message
         step = self._rate_step
+        assert step is not None  # (called with a rate limit only)
         u0 = np.clip(u_pred[0], last - step, last + step)
         if self._bounded:
             u0 = np.clip(u0, -self._limit, self._limit)
