@@ -118,3 +118,17 @@ def test_prediction_state_and_plan_shapes(setup):
     assert result.status.ok and result.x_pred.shape == (11, model.nx) and result.u_pred.shape == (10, model.nu)
     with pytest.raises(ValueError, match="5"):
         controller.step(np.zeros(model.nx + 2), 0.033)
+
+
+def test_rti_keeps_its_riccati_path_under_the_rate_limit(setup):
+    model, reference, x0 = setup
+    config = MPCConfig(horizon=10, Q_terminal=P, torque_rate_limit=0.02)
+    controller = make_controller("nmpc", model, reference, config, solver="rti")
+    plant, x, messages = Plant(model, DT, "rk4"), x0, []
+    for k in range(20):
+        result = controller.step(x, k * DT)
+        messages.append(result.message)
+        x = plant.step(x, result.u)
+    on_riccati = [m for m in messages if m.startswith(("active-set Riccati", "Riccati solution"))]
+    assert len(on_riccati) >= 18, messages  # (the cold first step may need the bounded QP)
+    assert any("inputs on their bounds" in m for m in on_riccati)  # the rate limit was active, as a bound
