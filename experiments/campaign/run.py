@@ -153,6 +153,7 @@ def run_sample(spec: CampaignSpec, sample: int, name: str) -> tuple[dict[str, An
             sensor=scenario.sensor_spec(), estimator=scenario.make_estimator(), estimator_label=scenario.estimator,
             seed=scenario.seed, reference_mode=prepared.config.reference_mode,
             controller_label=name, scenario_label=scenario.name, **spec.plant.runner_options(),
+            **scenario.plant_drive(),
         )
     finally:
         _checkin(key, prepared)
