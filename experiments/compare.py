@@ -75,7 +75,6 @@ SUMMARY_COLUMNS = (
     ("max err [mm]", "max_position_error_m", "milli"), ("final err [mm]", "final_position_error_m", "milli"),
     ("RMS heading [rad]", "rms_heading_error_rad", "{:.3g}"), ("effort [N²m²s]", "control_effort", "{:.3g}"),
     ("max |u| [mN m]", "max_abs_torque_nm", "milli"), ("bound viol.", "bound_violations", "{}"),
-    ("rate viol.", "rate_violations", "{}"),
     ("clipped", "clipped_samples", "{}"), ("solve med [ms]", "solve_time_median_ms", "{:.3g}"),
     ("p95 [ms]", "solve_time_p95_ms", "{:.3g}"), ("max [ms]", "solve_time_max_ms", "{:.3g}"),
     ("estimator med [ms]", "estimator_time_median_ms", "{:.3g}"),
