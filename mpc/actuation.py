@@ -158,8 +158,9 @@ class DeadTime:
     measured state predicted over the delay with the commands in flight, the
     applied torques of the lag, the last command), :meth:`sent` records the
     command returned. Before the first command after :meth:`reset`, the
-    commands in flight, the lag's torque and the last command are taken as the
-    plan's feedforward at t (a drive that was following the reference).
+    commands in flight and the last command are taken as the command feedforward
+    at t and the lag's torque as the reference's inverse-dynamics torque (a
+    drive that was following the reference).
 
     Parameters
     ----------
@@ -208,17 +209,20 @@ class DeadTime:
         self._applied: np.ndarray | None = None
         self._last: np.ndarray | None = None
 
-    def start(self, x: np.ndarray, feedforward: np.ndarray | None, d: np.ndarray | None) -> np.ndarray:
+    def start(self, x: np.ndarray, feedforward: np.ndarray | None, d: np.ndarray | None,
+              applied: np.ndarray | None = None) -> np.ndarray:
         """The prediction state at t + input_delay from the measured robot state ``x`` at t.
 
         ``feedforward``: the command feedforward at t, used for what was not sent yet (cold start);
-        ``d``: the input disturbance (the plan holds the torque the plant feels, u + d).
+        ``applied``: the lag's torque then (the reference's inverse-dynamics torque; default the
+        feedforward); ``d``: the input disturbance (the plan holds the torque the plant feels, u + d).
         """
         if self._last is None:
             assert feedforward is not None, "a cold start needs the feedforward"
             ff = np.asarray(feedforward, dtype=float).ravel()
             self._queue.extend([ff] * self.in_flight_count)
-            self._applied, self._last = ff.copy(), ff.copy()
+            self._applied = ff.copy() if applied is None else np.asarray(applied, dtype=float).ravel().copy()
+            self._last = ff.copy()
         assert self._applied is not None and self._last is not None  # (set together on the cold start)
         flight = self._flight
         for j, u in enumerate(self._queue):

@@ -222,8 +222,13 @@ class MPCController:
         if drive is None:
             out = backend.solve(x, t, self._warm(t), offset)
         else:  # the plan starts where its first input acts (module docstring)
-            feedforward = np.asarray(self.problem.horizon_reference(t)[1])[:, 0] if drive.cold else None
-            out = backend.solve(drive.start(x, feedforward, d), t + self._delay, self._warm(t), offset)
+            feedforward = applied = None
+            if drive.cold:  # a drive that was following the reference (mpc.actuation.DeadTime)
+                X_ref, U_ff = (np.asarray(a) for a in self.problem.horizon_reference(t))
+                feedforward = U_ff[:, 0]
+                lag = self.problem.actuator.lag_index
+                applied = None if lag is None else X_ref[lag, 0]
+            out = backend.solve(drive.start(x, feedforward, d, applied), t + self._delay, self._warm(t), offset)
         status, message = out.status, out.message
         excess = 0.0
         if status.ok:
