@@ -22,6 +22,12 @@ and the seed. The built-in ones (:data:`SCENARIOS`), for the differential drive:
 - ``obstacle``: a disc of 5 cm radius, grown by a robot radius of 5 cm, its
   centre 3 cm beside the path at t = 8 s: every MPC goes around it and
   rejoins the reference; offset start;
+- ``delay``: the drive acts 2 samples (66 ms) after the command; offset start;
+- ``actuator_lag``: the applied torque follows the command with a first-order
+  lag of 2 samples (66 ms); offset start;
+- ``rate_limit``: torque rates at most 0.02 N m/s (6.6e-4 N m per sample;
+  the MPCs' first samples step by up to 2.4e-3 N m from the offset start),
+  counted by the metric ``rate_violations``;
 
 and for the car (``robot="car"``):
 
@@ -41,6 +47,10 @@ the estimators the default comparison adds as rows (``nmpc+ekf``) for the
 MPCs: the built-in ``mismatch``, ``disturbance`` and ``noise`` add the EKF,
 ``pose_noise`` the MHE.
 
+The drive (``input_delay``, ``actuator_time_constant``, ``torque_rate_limit``) is the plant's and,
+compensated, the controllers' (:class:`mpc.MPCConfig`): the comparison runs the MPCs with the
+compensation (rows ``nmpc``) and without (rows ``nmpc-uncompensated``, :data:`UNCOMPENSATED`).
+
 Scenarios can also be written in TOML (:func:`load_scenarios`, keys in
 :data:`SCENARIO_KEYS`).
 """
@@ -50,12 +60,13 @@ from __future__ import annotations
 import inspect
 import math
 from dataclasses import dataclass, field, replace
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
-from models.car import CarParams, car_like
-from models.diffdrive import COORDINATES, DiffDriveParams, diff_drive
+from models.actuation import Drive
+from models.car import CarParams
+from models.diffdrive import DiffDriveParams
 from models.feedforward import sample_reference
 from models.integrate import PLANT_METHODS
 from models.reference import REFERENCES, Reference, figure_eight
@@ -66,12 +77,15 @@ from mpc.estimation import ExtendedKalmanFilter, MovingHorizonEstimator
 from mpc.registry import CONTROLLERS as REGISTRY
 from mpc.registry import ControllerSpec
 
+from .robots import ROBOTS
 from .runner import ClosedLoopRecord, ProgressCallback, TorqueDisturbance, run_closed_loop, sample_count, start_state
 
 #: Controller names of the registry (:data:`mpc.registry.CONTROLLERS`), accepted by the CLI.
 CONTROLLERS = tuple(REGISTRY)
 
 OFFSET = (0.05, -0.05, 0.2)
+#: Suffix of the row of a controller run without the drive's compensation (``nmpc-uncompensated``).
+UNCOMPENSATED = "-uncompensated"
 #: What a scenario's sensor can measure (``Scenario.sensor``).
 SENSORS = ("full", "pose", "encoders", "pose+encoders")
 #: Estimators between sensor and controller (``Scenario.estimator``).
@@ -85,30 +99,6 @@ ESTIMATOR_OPTIONS = tuple(name for name in inspect.signature(MovingHorizonEstima
 ASSUMED_EXACT_NOISE = (1e-4, 1e-3, 1e-3)
 
 
-@dataclass(frozen=True)
-class RobotKind:
-    """A robot the scenarios can name: its parameter class and how to build it.
-
-    Attributes
-    ----------
-    params : type
-        The frozen parameter dataclass (its fields are the TOML ``[name.plant]`` keys).
-    build : callable
-        ``build(params, coordinates) -> Robot``.
-    coordinates : tuple of str
-        Coordinate choices (the first is the default); empty: the robot has one.
-    """
-
-    params: type
-    build: Callable[[Any, str | None], Robot]
-    coordinates: tuple[str, ...] = ()
-
-
-#: Robots by name (the ``robot`` of a scenario).
-ROBOTS: dict[str, RobotKind] = {
-    "diff_drive": RobotKind(DiffDriveParams, lambda p, c: diff_drive(p, c or COORDINATES[0]), COORDINATES),
-    "car": RobotKind(CarParams, lambda p, c: car_like(p)),
-}
 
 
 @dataclass(frozen=True)
@@ -188,6 +178,12 @@ class Scenario:
     mpc : MPCConfig or None
         The controllers' configuration (None: ``MPCConfig(dt=dt)`` with
         ``torque_limit`` when finite). Its ``dt`` must equal ``dt``.
+    input_delay, actuator_time_constant : float
+        The plant drive's dead time (s, >= 0) and first-order lag (s, > 0, one or per input; None: none).
+    torque_rate_limit : float, tuple of float or None
+        N m / s (> 0, one or per input): the controllers' limit when compensated, the bound of the
+        metric ``rate_violations``, and with ``drive_slews`` (True) the plant drive's own slew limit
+        (False, the default: the drive applies what is commanded).
     """
 
     name: str
@@ -217,6 +213,10 @@ class Scenario:
     obstacles: tuple = ()
     seed: int = 0
     mpc: MPCConfig | None = None
+    input_delay: float = 0.0
+    actuator_time_constant: float | tuple[float, ...] | None = None
+    torque_rate_limit: float | tuple[float, ...] | None = None
+    drive_slews: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name or not self.name.replace("_", "").replace("-", "").isalnum():
@@ -294,11 +294,45 @@ class Scenario:
         if unknown:
             raise ValueError(f"Scenario.estimator_options: unknown key(s) {unknown}; valid: "
                              f"{', '.join(ESTIMATOR_OPTIONS)}")
+        self._check_drive()
         # the noise models validate their own numbers
         self.torque_disturbance(np.ones(len(self.disturbance_step)))
         self.sensor_spec()
         if "encoders" in self.sensor and ROBOTS[self.robot].build(self.model, self.coordinates).wheel_speeds is None:
             raise ValueError(f"Scenario.sensor={self.sensor!r} needs wheel speeds; robot {self.robot!r} declares none")
+
+    def _check_drive(self) -> None:
+        """The drive's fields, checked by the drive itself (the messages name the field)."""
+        if not isinstance(self.drive_slews, bool):
+            raise ValueError(f"Scenario.drive_slews must be true or false; got {self.drive_slews!r}")
+        for name in ("actuator_time_constant", "torque_rate_limit"):
+            value = getattr(self, name)
+            if isinstance(value, list):
+                object.__setattr__(self, name, tuple(value))
+        if self.drive_slews and self.torque_rate_limit is None:
+            raise ValueError("Scenario.drive_slews needs a torque_rate_limit")
+        try:
+            Drive(len(self.disturbance_step), self.dt, input_delay=self.input_delay,
+                  actuator_time_constant=self.actuator_time_constant, torque_rate_limit=self.torque_rate_limit)
+        except ValueError as err:
+            raise ValueError(f"Scenario.{err}") from None
+        self.mpc_config(compensated=True)  # MPCConfig's own checks: a delay longer than the horizon, say
+
+    @property
+    def has_drive(self) -> bool:
+        """True when the plant has a drive to compensate (a delay, a lag or a rate limit)."""
+        return self.input_delay > 0 or self.actuator_time_constant is not None or self.torque_rate_limit is not None
+
+    @property
+    def compensations(self) -> tuple[bool, ...]:
+        """The compensations the comparison runs: (True, False) with a drive, else (True,)."""
+        return (True, False) if self.has_drive else (True,)
+
+    def plant_drive(self) -> dict[str, Any]:
+        """Keyword arguments of :func:`experiments.runner.run_closed_loop` for the plant's drive."""
+        return {"input_delay": self.input_delay, "actuator_time_constant": self.actuator_time_constant,
+                "torque_rate_limit": self.torque_rate_limit if self.drive_slews else None,
+                "torque_rate_bound": self.torque_rate_limit}
 
     # ------------------------------------------------------------ derived objects
     def path(self) -> Reference:
@@ -333,9 +367,17 @@ class Scenario:
             return MPCConfig(dt=self.dt, torque_limit=self.torque_limit)
         return MPCConfig(dt=self.dt)
 
-    def mpc_config(self) -> MPCConfig:
-        """The controllers' configuration, the scenario's obstacles added to its constraints."""
+    def mpc_config(self, compensated: bool = True) -> MPCConfig:
+        """The controllers' configuration, the scenario's obstacles added to its constraints; ``compensated``:
+        with the scenario's drive (its delay, lag and rate limit, where set)."""
         config = self.base_mpc_config()
+        if compensated:
+            drive = {name: getattr(self, name) for name in ("actuator_time_constant", "torque_rate_limit")
+                     if getattr(self, name) is not None}
+            if self.input_delay > 0:
+                drive["input_delay"] = self.input_delay
+            if drive:
+                config = replace(config, **drive)
         if self.obstacles:
             config = replace(config, constraints=(*config.constraints, *self.obstacles))
         return config
@@ -455,6 +497,12 @@ SCENARIOS: dict[str, Scenario] = {
         Scenario("obstacle", "a disc of 5 cm (plus 5 cm of robot radius) 3 cm beside the path at t = 8 s; "
                  "offset start", initial_offset=OFFSET,
                  obstacles=(disc_beside_the_path(figure_eight(), 8.0, 0.03, 0.05, 0.05),)),
+        Scenario("delay", "the drive acts 2 samples (66 ms) after the command; offset start", initial_offset=OFFSET,
+                 input_delay=2 * 0.033),
+        Scenario("actuator_lag", "the applied torque lags the command, time constant 2 samples (66 ms); offset "
+                 "start", initial_offset=OFFSET, actuator_time_constant=2 * 0.033),
+        Scenario("rate_limit", "torque rate at most 0.02 N m/s (6.6e-4 N m per sample), below what the offset "
+                 "start asks for; offset start", initial_offset=OFFSET, torque_rate_limit=0.02),
         Scenario("car_nominal", "car: plant = model, start on the reference", robot="car"),
         Scenario("car_offset", "car: rear-axle pose offset by (+0.05 m, -0.05 m, +0.2 rad)", robot="car",
                  initial_offset=OFFSET),
@@ -483,6 +531,7 @@ def run_scenario(
     label: str | None = None,
     progress: ProgressCallback | None = None,
     estimator: str | None = None,
+    compensated: bool = True,
 ) -> ClosedLoopRecord:
     """Run one controller on one scenario.
 
@@ -507,10 +556,13 @@ def run_scenario(
         One of :data:`ESTIMATORS` instead of the scenario's own. A controller
         that does not use the state (``needs_state = False``: open loop) runs
         without one.
+    compensated : bool
+        Build a controller given by name with the scenario's drive in its
+        configuration (:meth:`Scenario.mpc_config`); False: without.
     """
     reference = scenario.path()
     model = scenario.controller_model()
-    config = scenario.mpc_config()
+    config = scenario.mpc_config(compensated)
     if isinstance(controller, str):
         label = controller if label is None else label
         controller = ControllerSpec(controller).with_solver(nmpc_solver).build(model, reference, config)
@@ -533,7 +585,7 @@ def run_scenario(
         disturbance=scenario.torque_disturbance(scenario.peak_feedforward()), sensor=scenario.sensor_spec(),
         estimator=scenario.make_estimator(kind), estimator_label=kind,
         seed=scenario.seed, reference_mode=config.reference_mode, store_predictions=store_predictions,
-        controller_label=label, scenario_label=scenario.name, progress=progress,
+        controller_label=label, scenario_label=scenario.name, progress=progress, **scenario.plant_drive(),
     )
 
 
