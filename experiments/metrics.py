@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from models.angles import wrap_angle
+from models.path_projection import project_on_path
 
 from .runner import ClosedLoopRecord
 
@@ -32,6 +33,8 @@ COLLISION_TOLERANCE = 1e-5
 OBSTACLE_MARGIN = 0.1
 OBSTACLE_LEAD = 1.0
 OBSTACLE_RECOVERY = 3.0
+#: An open path's lap ends when the output point first comes within LAP_TOLERANCE (m) of the path's end.
+LAP_TOLERANCE = 0.005
 
 
 @dataclass(frozen=True)
@@ -80,6 +83,17 @@ class Metrics:
     rms_position_error_outside_obstacles_m : float
         RMS position error for t_k >= 2 s outside the obstacles' windows (:func:`obstacle_window`;
         NaN: no obstacles).
+    contour_error_rms_m, contour_error_max_m : float
+        Distance of the output point to the reference's geometric path (its projection on the
+        path's spline, :func:`models.path_projection.project_on_path`) for t_k >= 2 s: the error
+        across the path, whatever the timing (NaN: the reference is not a path's).
+    lap_time_s : float
+        An open path: the first t_k at which the output point is within :data:`LAP_TOLERANCE` of the
+        path's end; a closed one: the first t_k at which the projected progress has grown by one
+        length (NaN: not reached in the run, or no path).
+    lap_time_over_optimal : float
+        ``lap_time_s`` over the least time of the path under the timing's limits
+        (``ClosedLoopRecord.optimal_duration``; NaN: no lap or no time-optimal timing).
     """
 
     rms_position_error_m: float
@@ -108,6 +122,10 @@ class Metrics:
     min_clearance_m: float = float("nan")
     collisions: int = 0
     rms_position_error_outside_obstacles_m: float = float("nan")
+    contour_error_rms_m: float = float("nan")
+    contour_error_max_m: float = float("nan")
+    lap_time_s: float = float("nan")
+    lap_time_over_optimal: float = float("nan")
 
     def as_dict(self) -> dict[str, float | int]:
         """The metrics as a plain dict (JSON-ready)."""
@@ -149,6 +167,8 @@ def compute_metrics(record: ClosedLoopRecord, settle_time: float = 2.0) -> Metri
                       "skipped_measurements": int(np.count_nonzero(np.asarray(record.estimate_skipped)))}
     if record.obstacles:
         optional.update(_obstacle_metrics(record, pos, late))
+    if record.path is not None:
+        optional.update(path_metrics(record, late))
     return Metrics(
         rms_position_error_m=_rms(pos),
         max_position_error_m=float(pos.max()),
@@ -197,6 +217,23 @@ def _obstacle_metrics(record: ClosedLoopRecord, pos: np.ndarray, late: np.ndarra
     c = clearance(record)
     return {"min_clearance_m": float(c.min()), "collisions": int(np.count_nonzero(c < -COLLISION_TOLERANCE)),
             "rms_position_error_outside_obstacles_m": _rms(pos[late & ~obstacle_window(record)])}
+
+
+def path_metrics(record: ClosedLoopRecord, late: np.ndarray) -> dict[str, float]:
+    """The contouring error over the samples ``late`` and the lap time of a run along a path (see :class:`Metrics`)."""
+    path = record.path
+    projection = project_on_path(path, record.positions)
+    contour = projection.distance[late]
+    if path.closed:
+        progress = np.unwrap(projection.s, period=path.length)
+        done = np.flatnonzero(progress - progress[0] >= path.length)
+    else:
+        end = np.asarray(path.position(path.length)).ravel()
+        done = np.flatnonzero(np.hypot(*(record.positions - end).T) <= LAP_TOLERANCE)
+    lap = float(record.t[done[0]]) if done.size else float("nan")
+    return {"contour_error_rms_m": _rms(contour),
+            "contour_error_max_m": float(contour.max()) if contour.size else float("nan"),
+            "lap_time_s": lap, "lap_time_over_optimal": lap / record.optimal_duration}
 
 
 def _state_limits(record: ClosedLoopRecord) -> tuple[int, float]:

@@ -79,13 +79,23 @@ def plot_paths(records: Sequence[ClosedLoopRecord], path: Path, output_name: str
     """Output-point paths of ``records`` over the (dashed) reference of the first.
 
     ``output_name`` names the point in the title (the differential drive's axle midpoint by default).
+    A reference along a geometric path (``record.path``) also shows the path's waypoints (squares,
+    joined by a thin line: the polyline the path rounds).
     """
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6, 5.5))
     ref = records[0].reference_positions
+    route = records[0].path
+    if route is not None:
+        points = np.asarray(route.waypoints)
+        if route.closed:
+            points = np.vstack([points, points[:1]])
+        ax.plot(points[:, 0], points[:, 1], "s-", color="0.6", lw=0.6, ms=4, label="waypoints", zorder=2)
+        ref = np.vstack([ref, points])  # the plot's limits hold the whole route
     lo, hi = ref[:, :2].min(axis=0), ref[:, :2].max(axis=0)
     margin = 0.25 * (hi - lo).max() + 0.05
     lo, hi = lo - margin, hi + margin
+    ref = records[0].reference_positions
     ax.plot(ref[:, 0], ref[:, 1], "k--", lw=1.2, label="reference", zorder=3)
     for i, rec in enumerate(records):
         c = colour(rec.controller, i)

@@ -42,6 +42,7 @@ from models.integrate import Plant
 from models.reference import Reference
 from models.robot import Robot, check_controlled, torque_limits
 from models.sensors import FullStateSensor, Sensor
+from models.timing import PathReference
 from models.validation import check_vector
 from mpc.contract import Controller, Status
 
@@ -187,6 +188,12 @@ class ClosedLoopRecord:
         by the metrics.
     output_name : str
         What the output point is ("axle midpoint", "rear-axle midpoint").
+    path : models.Path or None
+        The geometric path of a reference timed along one (a ``models.PathReference``), for the
+        contouring and lap-time metrics; None otherwise.
+    optimal_duration : float
+        The least time of that path under the timing's limits (its ``TimingReport.optimal_duration``;
+        NaN: not a time-optimal reference).
     """
 
     controller: str
@@ -228,6 +235,8 @@ class ClosedLoopRecord:
     estimate_skipped: np.ndarray | None = None
     estimator_time: np.ndarray | None = None
     obstacles: tuple = ()
+    path: Any = None
+    optimal_duration: float = math.nan
 
     @property
     def positions(self) -> np.ndarray:
@@ -488,6 +497,9 @@ def run_closed_loop(
         output_name=plant_model.output_name, measurement_labels=meas.labels, sensor=meas.name, **estimated,
         obstacles=tuple(c for c in getattr(getattr(controller, "config", None), "constraints", ())
                         if hasattr(c, "clearance")),
+        path=reference.path if isinstance(reference, PathReference) else None,
+        optimal_duration=(reference.report.optimal_duration if isinstance(reference, PathReference)
+                          and reference.report is not None else math.nan),
     )
     for value in vars(record).values():
         if isinstance(value, np.ndarray):

@@ -24,6 +24,16 @@ robot's parameters (:class:`models.DiffDriveParams` or
 time), and ``reference_options`` the keyword arguments of the named reference.
 A scenario whose ``robot`` differs from its base's starts from that robot's
 default parameters.
+
+A scenario on a path (:mod:`experiments.routes`) names a waypoint file
+(header ``x,y``, relative to the TOML file) or a built-in path, and its timing::
+
+    [my_route]
+    path = "route.csv"              # or "warehouse_route"
+    route_options = {smoothing = 0.1}
+    timing = "time_optimal"         # the default
+    timing_options = {margin = 0.2, torque_limit = 4e-3}
+    # or: speed = 0.2               # cruising at 0.2 m/s (timing = "speed")
 """
 
 from __future__ import annotations
@@ -32,6 +42,7 @@ from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any, Mapping
 
+from models.path import BUILTIN_PATHS
 from mpc.config import MPCConfig
 
 from .errors import ConfigError
@@ -42,8 +53,9 @@ try:
 except ModuleNotFoundError:  # Python < 3.11
     import tomli as tomllib
 
-#: Keys a scenario table may have.
-SCENARIO_KEYS = ("base",) + tuple(f.name for f in fields(Scenario) if f.name != "name")
+#: Keys a scenario table may have (``path``: the Scenario's ``route``, a waypoint file relative to the TOML file).
+SCENARIO_KEYS = ("base",) + tuple("path" if f.name == "route" else f.name for f in fields(Scenario)
+                                  if f.name != "name")
 #: Keys of ``[name.model]`` / ``[name.plant]`` per robot.
 PARAMS_KEYS = {name: tuple(f.name for f in fields(kind.params)) for name, kind in ROBOTS.items()}
 MPC_KEYS = tuple(f.name for f in fields(MPCConfig) if f.name not in ("dt", "constraints"))  # obstacles: top level
@@ -79,7 +91,7 @@ def load_scenarios(path: str | Path, known: Mapping[str, Scenario] | None = None
         if name in SCENARIOS:
             raise ConfigError(f"{where}: the name is built in; choose another (base = {name!r} derives from it)")
         try:
-            scenario = scenario_from_table(name, table, {**known, **out})
+            scenario = scenario_from_table(name, table, {**known, **out}, base_dir=path.parent)
             scenario.path()  # builds the reference and evaluates it at t = 0: bad reference_options fail here
             out[name] = scenario
         except ConfigError as err:
@@ -107,10 +119,18 @@ def read_toml(path: Path, what: str, label: str = "") -> dict[str, Any]:
                           f"at offset {err.start}: {err.reason})") from err
 
 
-def scenario_from_table(name: str, table: Mapping[str, Any], known: Mapping[str, Scenario]) -> Scenario:
-    """One scenario from a parsed TOML table (see the module docstring)."""
+def scenario_from_table(name: str, table: Mapping[str, Any], known: Mapping[str, Scenario],
+                        base_dir: Path | None = None) -> Scenario:
+    """One scenario from a parsed TOML table (see the module docstring); ``path`` is relative to ``base_dir``."""
     _check_keys("key", table, SCENARIO_KEYS)
     table = dict(table)
+    if "path" in table:
+        route = table.pop("path")
+        if not isinstance(route, str) or not route:
+            raise ConfigError(f"path must be a waypoint file name (a string); got {route!r}")
+        table["route"] = route if route in BUILTIN_PATHS or base_dir is None else str(Path(base_dir) / route)
+    if "speed" in table and "timing" not in table:
+        table["timing"] = "speed"  # speed = 0.2 alone: cruising at that speed
     base_name = table.pop("base", None)
     if base_name is None:
         base = Scenario(name)

@@ -22,6 +22,10 @@ and the seed. The built-in ones (:data:`SCENARIOS`), for the differential drive:
 - ``obstacle``: a disc of 5 cm radius, grown by a robot radius of 5 cm, its
   centre 3 cm beside the path at t = 8 s: every MPC goes around it and
   rejoins the reference; offset start;
+- ``route_timed``: the built-in warehouse route timed by ``models.time_optimal``
+  at 80 % of the 5 mN m torque limit (``margin = 0.2``); offset start;
+- ``route_follow``: the same route timed at the full limit, and the
+  path-following MPC (``path_following``) on its path; offset start;
 
 and for the car (``robot="car"``):
 
@@ -66,12 +70,15 @@ from mpc.estimation import ExtendedKalmanFilter, MovingHorizonEstimator
 from mpc.registry import CONTROLLERS as REGISTRY
 from mpc.registry import ControllerSpec
 
+from .routes import check_route, route_reference
 from .runner import ClosedLoopRecord, ProgressCallback, TorqueDisturbance, run_closed_loop, sample_count, start_state
 
 #: Controller names of the registry (:data:`mpc.registry.CONTROLLERS`), accepted by the CLI.
 CONTROLLERS = tuple(REGISTRY)
 
 OFFSET = (0.05, -0.05, 0.2)
+#: Duration in s of the route scenarios (the route's time-optimal timing at 80 % of the limit: 20.5 s).
+ROUTE_DURATION = 21.0
 #: What a scenario's sensor can measure (``Scenario.sensor``).
 SENSORS = ("full", "pose", "encoders", "pose+encoders")
 #: Estimators between sensor and controller (``Scenario.estimator``).
@@ -188,6 +195,19 @@ class Scenario:
     mpc : MPCConfig or None
         The controllers' configuration (None: ``MPCConfig(dt=dt)`` with
         ``torque_limit`` when finite). Its ``dt`` must equal ``dt``.
+    route : str, path-like, models.Path or None
+        A geometric path replacing ``reference`` (:mod:`experiments.routes`): a built-in path's
+        name, a waypoint CSV file or a ``models.Path``.
+    route_options : dict
+        The path's options (``closed``, ``smoothing``).
+    timing : str
+        ``"time_optimal"`` (``models.time_optimal`` with ``timing_options``) or ``"speed"``.
+    timing_options : dict
+        Keyword arguments of ``models.time_optimal`` (``margin``, ``torque_limit``, ...).
+    speed : float or None
+        Cruising speed in m/s of ``timing = "speed"``.
+    path_following : bool
+        The default comparison also runs the path-following controllers on it (a route needed).
     """
 
     name: str
@@ -217,6 +237,12 @@ class Scenario:
     obstacles: tuple = ()
     seed: int = 0
     mpc: MPCConfig | None = None
+    route: Any = None
+    route_options: dict[str, Any] = field(default_factory=dict)
+    timing: str = "time_optimal"
+    timing_options: dict[str, Any] = field(default_factory=dict)
+    speed: float | None = None
+    path_following: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name or not self.name.replace("_", "").replace("-", "").isalnum():
@@ -294,6 +320,9 @@ class Scenario:
         if unknown:
             raise ValueError(f"Scenario.estimator_options: unknown key(s) {unknown}; valid: "
                              f"{', '.join(ESTIMATOR_OPTIONS)}")
+        check_route(self.route, self.route_options, self.timing, self.timing_options, self.speed)
+        if self.path_following and self.route is None:
+            raise ValueError("Scenario.path_following needs a route (a path to follow)")
         # the noise models validate their own numbers
         self.torque_disturbance(np.ones(len(self.disturbance_step)))
         self.sensor_spec()
@@ -302,7 +331,11 @@ class Scenario:
 
     # ------------------------------------------------------------ derived objects
     def path(self) -> Reference:
-        """The reference as a :class:`models.Reference`."""
+        """The reference as a :class:`models.Reference` (a route's: its timed ``models.PathReference``)."""
+        if self.route is not None:
+            return route_reference(self.route, self.route_options, ROBOTS[self.robot].build, self.model,
+                                   self.coordinates, self.timing, self.timing_options, self.speed,
+                                   self.torque_limit)
         if isinstance(self.reference, Reference):
             return self.reference
         try:  # built and evaluated at t = 0, so that a bad value is an error here, not in a run
@@ -455,6 +488,12 @@ SCENARIOS: dict[str, Scenario] = {
         Scenario("obstacle", "a disc of 5 cm (plus 5 cm of robot radius) 3 cm beside the path at t = 8 s; "
                  "offset start", initial_offset=OFFSET,
                  obstacles=(disc_beside_the_path(figure_eight(), 8.0, 0.03, 0.05, 0.05),)),
+        Scenario("route_timed", "the warehouse route timed by time_optimal at 80 % of the 5 mN m limit; "
+                 "offset start", initial_offset=OFFSET, route="warehouse_route", timing_options={"margin": 0.2},
+                 torque_limit=5e-3, duration=ROUTE_DURATION),
+        Scenario("route_follow", "path following on the warehouse route with the full 5 mN m limit, against "
+                 "tracking its time-optimal timing at that limit; offset start", initial_offset=OFFSET,
+                 route="warehouse_route", torque_limit=5e-3, duration=ROUTE_DURATION, path_following=True),
         Scenario("car_nominal", "car: plant = model, start on the reference", robot="car"),
         Scenario("car_offset", "car: rear-axle pose offset by (+0.05 m, -0.05 m, +0.2 rad)", robot="car",
                  initial_offset=OFFSET),

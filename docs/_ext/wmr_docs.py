@@ -305,6 +305,8 @@ class SolverOptions(_Generated):
 #: Keys of a scenario table that are not fields of ``Scenario``.
 SCENARIO_EXTRA = {
     "base": "A scenario to start from (built-in, or defined earlier in the file): the keys left out are its.",
+    "path": "(str) The scenario's ``route``: a waypoint CSV file (header ``x,y``) relative to the TOML file, or a "
+            "built-in path's name.",
 }
 
 

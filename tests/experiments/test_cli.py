@@ -161,12 +161,12 @@ def test_bad_config_files_are_rejected_with_a_clear_message(text, message, tmp_p
 
 def test_bad_config_file_on_the_command_line_exits_with_code_2(tmp_path, capsys):
     config = tmp_path / "bad.toml"
-    config.write_text('[x]\nspeed = 3\n')
+    config.write_text('[x]\nvelocity = 3\n')
     with pytest.raises(SystemExit) as exc:
         main(["compare", "--config", str(config), "--out", str(tmp_path), "--quiet"])
     assert exc.value.code == 2
     err = capsys.readouterr().err
-    assert "unknown key(s) ['speed']" in err and all(k in err for k in SCENARIO_KEYS)
+    assert "unknown key(s) ['velocity']" in err and all(k in err for k in SCENARIO_KEYS)
 
 
 def test_progress_bar_appears_only_for_long_runs():
