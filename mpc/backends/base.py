@@ -108,6 +108,10 @@ class Backend(ABC):
     def unpack(self, plan: Any) -> tuple[np.ndarray, np.ndarray]:
         """``(x_pred (N + 1, nx), u_pred (N, nu))`` of a plan; fresh arrays."""
 
+    def seed(self, w: np.ndarray) -> None:
+        """Store the decision vector ``w`` as the plan to shift on the next step (no multipliers)."""
+        self.keep(w)
+
     def bound_tolerance(self, plan: Any) -> np.ndarray:
         """Largest excess over the input bounds (per input, in input units) taken as solver round-off."""
         return 1e-8 * self.problem.torque_limit

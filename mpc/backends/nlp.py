@@ -180,6 +180,10 @@ class NLPBackend(Backend):
             return Status.FAILED_FALLBACK
         return status
 
+    def seed(self, w: np.ndarray) -> None:
+        """Store the decision vector ``w`` as the plan to shift (the multipliers of the last solution kept)."""
+        self.keep((w, None, None))
+
     def keep(self, plan: Any) -> None:
         """Store the plan (and its multipliers, when it is a solution)."""
         w, lam_x, lam_g = plan

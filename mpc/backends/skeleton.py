@@ -76,6 +76,9 @@ class MPCController:
     on_failure : {"fallback", "raise"}
     owner : str
         How option errors name the controller.
+    problem : TrackingProblem-like, optional
+        A ready problem with the tracking problem's interface (e.g. :class:`mpc.path_problem.PathFollowingProblem`)
+        instead of the ``TrackingProblem(model, reference, config)`` built here.
 
     Attributes
     ----------
@@ -95,14 +98,18 @@ class MPCController:
 
     name = "mpc"
 
-    def __init__(self, backend_class: type[Backend], model: Robot, reference: Reference,
+    def __init__(self, backend_class: type[Backend], model: Robot, reference: Reference | None,
                  config: MPCConfig | None = None, options: Mapping[str, Any] | None = None,
-                 on_failure: str = "fallback", owner: str = "the controller") -> None:
+                 on_failure: str = "fallback", owner: str = "the controller", problem: Any = None) -> None:
         config = MPCConfig() if config is None else config
         values = backend_class.options.validate(options, owner)
         if on_failure not in FAILURE_POLICIES:
             raise ValueError(f"on_failure={on_failure!r}: expected one of {FAILURE_POLICIES}")
-        self.problem = TrackingProblem(model, reference, config)
+        if problem is None:
+            if reference is None:
+                raise TypeError("a reference is needed (or a ready problem)")
+            problem = TrackingProblem(model, reference, config)
+        self.problem = problem
         self.model = self.problem.model
         self.config, self.on_failure, self.options = self.problem.config, on_failure, values
         self.backend = backend_class(self.problem, values)
@@ -130,6 +137,12 @@ class MPCController:
             self.backend.reset()
             self._t_prev = None
             self.failures = 0
+
+    def seed(self, plan: np.ndarray, t: float) -> None:
+        """Take the decision vector ``plan`` (the backend's transcription's layout) as the plan of the sample
+        before ``t``: the step at ``t`` starts from it shifted by one sample (a warm start of your own)."""
+        self.backend.seed(np.asarray(plan, dtype=float).copy())
+        self._t_prev = t - self.config.dt
 
     def _warm(self, t: float) -> bool:
         """True when ``t`` is one sample after the stored plan (to a quarter sample of clock jitter)."""

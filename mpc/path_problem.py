@@ -1,0 +1,244 @@
+"""The path-following (MPCC) problem: the progress along the path as a virtual state, for the shared backends.
+
+:class:`PathFollowingProblem` has the interface of :class:`mpc.problem.TrackingProblem`
+(sizes, discrete map, residuals, bounds, constraints), so the multiple
+shooting (:mod:`mpc.transcription`), the real-time iteration with its Riccati
+and active-set passes (:mod:`mpc.backends.rti`) and the NLP solvers
+(:mod:`mpc.backends.nlp`) solve it unchanged. Its sizes are the robot's plus
+the progress:
+
+- state z = [x; s; v_s]: the robot's state, the progress s along the path
+  (arc length, m) and its speed v_s = s' (m/s);
+- input [u; a_s]: the robot's torques and the progress acceleration
+  a_s = s'' (hard bounds |a_s| <= ``progress_accel_limit``);
+- dynamics: x+ = F(x, u) (the robot's discrete map) and the exact double
+  integrator s+ = s + dt v_s + dt^2 a_s / 2, v_s+ = v_s + dt a_s;
+- the point the robot should be at is the path's at s, driven with s' = v_s
+  and s'' = a_s: its output state x_p(s, v_s) and inverse-dynamics torques
+  u_p(s, v_s, a_s), tabulated along s (:func:`path_table`: the flatness map
+  and the inverse model, affine in s'' and v_s^2 for these robots). The
+  reference thus moves with the plan, not with the clock, and the RTI
+  linearises it with everything else;
+- cost, as least squares (so the Gauss-Newton Hessian is exact for it): the
+  output point's position error split into the contouring error e_c (across
+  the path, weight ``contour_weight``) and the lag error e_l (along it,
+  ``lag_weight``), the other output states' errors (the heading's wrapped)
+  with the diagonal of Q, u - u_p with R, the speed error v_s - v*(s) with
+  ``speed_weight`` and a_s with ``accel_weight``; the terminal stage's state
+  terms ``terminal_factor`` times heavier;
+- v*(s) is the speed target: the speed profile of a timing of the path (the
+  time-optimal one at the controller's limits by default: as fast as the
+  limits allow), optionally capped; on the first half of an open path it is
+  at least ``start_speed`` (at rest the profile is 0, and standing still would
+  cost nothing).
+
+The torque limits are hard, the robot's state limits and the configured
+constraints soft, as in the tracking problem.
+"""
+
+from __future__ import annotations
+
+import math
+
+import casadi as ca
+import numpy as np
+
+from models.integrate import discrete_map
+from models.path import Path
+from models.path_dynamics import speed_proportional_states, torque_coefficients
+from models.robot import Robot, check_controlled
+
+from .config import MPCConfig
+from .constraints import WheelSpeedLimit, stacked
+
+#: Spacing in m of the table of the path's derivatives (:func:`path_table`).
+PATH_TABLE_STEP = 1e-3
+#: How far in m beyond an open path's ends its table reaches.
+PATH_TABLE_OVERHANG = 0.5
+
+
+def speed_target_function(path: Path, s_grid: np.ndarray, speeds: np.ndarray, cap: float | None,
+                          start_speed: float) -> ca.Function:
+    """``s -> v*(s)``: linear interpolation of ``speeds`` on ``s_grid`` (periodic on a closed path, held beyond
+    an open one's ends), capped at ``cap``, at least ``start_speed`` on an open path's first half."""
+    s = ca.SX.sym("s")
+    L = path.length
+    table = ca.interpolant("speed_profile", "linear", [np.asarray(s_grid, float)], np.asarray(speeds, float))
+    arg = s - L * ca.floor(s / L) if path.closed else ca.fmin(ca.fmax(s, 0.0), L)
+    v = table(arg)
+    if cap is not None:
+        v = ca.fmin(v, cap)
+    if not path.closed:
+        v = ca.if_else(s < 0.5 * L, ca.fmax(v, start_speed), v)
+    return ca.Function("speed_target", [s], [v], ["s"], ["v"])
+
+
+class PathFollowingProblem:
+    """Discretisation, cost and constraints of the path-following MPC (see the module docstring).
+
+    Parameters
+    ----------
+    model : Robot
+    path : Path
+    config : MPCConfig
+        Resolved against the model; its torque limits must be finite.
+    speed_target : casadi.Function
+        ``s -> v*(s)`` (:func:`speed_target_function`).
+    contour_weight, lag_weight, speed_weight, accel_weight, terminal_factor : float
+    progress_accel_limit : float
+        Bound on |a_s| in m/s^2.
+
+    Attributes
+    ----------
+    nx, nu : int
+        Sizes of the augmented problem (the robot's + 2, + 1).
+    robot_nx, robot_nu : int
+        The robot's.
+    """
+
+    def __init__(self, model: Robot, path: Path, config: MPCConfig, speed_target: ca.Function,
+                 contour_weight: float, lag_weight: float, speed_weight: float, accel_weight: float,
+                 terminal_factor: float, progress_accel_limit: float) -> None:
+        model = check_controlled(model)
+        if not isinstance(path, Path):
+            raise TypeError(f"path must be a models.Path; got {type(path).__name__}")
+        config = config.resolved(model)
+        limit = np.asarray(config.torque_limit, dtype=float)
+        if not np.all(np.isfinite(limit)):
+            raise ValueError(f"path following needs finite torque limits (MPCConfig.torque_limit); got {limit}")
+        self.model, self.path, self.config = model, path, config
+        self.reference = None
+        n, m = self.robot_nx, self.robot_nu = model.nx, model.nu
+        nx, nu = self.nx, self.nu = n + 2, m + 1
+        N, dt = config.horizon, config.dt
+        self.angle_indices = np.zeros(0, dtype=int)  # the heading is aligned by the controller (its plan's branch)
+        F_robot = discrete_map(model, dt, config.integrator, config.integrator_steps)
+        z, w = ca.SX.sym("z", nx), ca.SX.sym("u", nu)
+        x, s, v = z[:n], z[n], z[n + 1]
+        a = w[m]
+        z_next = ca.vertcat(F_robot(x, w[:m]), s + dt * v + 0.5 * dt**2 * a, v + dt * a)
+        self.F = ca.Function("F", [z, w], [z_next], ["x", "u"], ["x_next"])
+        self.jacobians = ca.Function("jacobians", [z, w], [ca.jacobian(z_next, z), ca.jacobian(z_next, w)],
+                                     ["x", "u"], ["A", "B"])
+        self.torque_limit = np.r_[limit, progress_accel_limit]
+        self.u_scale = self.torque_limit.copy()
+        self.s_bound = np.ones(nu)
+        self.bounded_inputs = True
+
+        # The robot on the path at (s, v_s, a_s): output state and inverse-dynamics torques.
+        g0, g1, A, B, C, D = path_table(path, model)(s)
+        out_p = g0 + g1 * v
+        torque_p = A * a + B * v**2 + C * v + D
+        out = model.output_from_state(x)
+        error = out - out_p
+        h = model.heading_index
+        i, j = model.position_indices
+        theta = out_p[h]
+        lag = ca.cos(theta) * error[i] + ca.sin(theta) * error[j]
+        contour = -ca.sin(theta) * error[i] + ca.cos(theta) * error[j]
+        rest = [k for k in range(n) if k not in (i, j)]
+        q_diag = np.clip(np.diag(np.asarray(config.Q)), 0.0, None)
+        rest_errors = ca.vertcat(*[ca.atan2(ca.sin(error[k]), ca.cos(error[k])) if k == h else error[k]
+                                   for k in rest])
+        state_terms = ca.vertcat(math.sqrt(contour_weight) * contour, math.sqrt(lag_weight) * lag,
+                                 ca.DM(np.sqrt(q_diag[rest])) * rest_errors,
+                                 math.sqrt(speed_weight) * (v - speed_target(s)))
+        R_half = _sqrt_psd(np.asarray(config.R))
+        scaled = ca.SX.sym("s", nu)  # scaled inputs (the transcription's decision variables)
+        u_full = ca.DM(self.u_scale) * scaled
+        stage = ca.vertcat(state_terms, ca.mtimes(R_half, u_full[:m] - torque_p),
+                           math.sqrt(accel_weight) * scaled[m])
+        stage = ca.substitute(stage, w, u_full)
+        x_ref, u_ff = ca.SX.sym("x_ref", nx), ca.SX.sym("u_ff", nu)  # unused: the reference moves with the plan
+        self.stage_residual = ca.Function("stage_residual", [z, scaled, x_ref, u_ff], [stage],
+                                          ["x", "s", "x_ref", "u_ff"], ["r"])
+        terminal = ca.substitute(state_terms, w, ca.SX.zeros(nu)) * math.sqrt(terminal_factor)
+        self._terminal = ca.Function("terminal_residual", [z], [terminal])
+        self.contouring = ca.Function("contouring", [z], [ca.vertcat(contour, lag)], ["x"], ["e"])
+
+        t = ca.SX.sym("t")
+        self.horizon_reference = ca.Function("horizon_reference", [t], [ca.SX.zeros(nx, N + 1), ca.SX.zeros(nu, N)],
+                                             ["t"], ["X_ref", "U_ff"])
+        X_prev, U_prev = ca.SX.sym("X_prev", nx, N + 1), ca.SX.sym("U_prev", nu, N)
+        self.next_horizon_reference = ca.Function("next_horizon_reference", [t, X_prev, U_prev],
+                                                  [ca.SX.zeros(nx, N + 1), ca.SX.zeros(nu, N)],
+                                                  ["t", "X_prev", "U_prev"], ["X_ref", "U_ff"])
+
+        # Bounds and constraints: the robot's and the configuration's, on the robot's part of the state.
+        self.soft_lower, self.soft_upper = np.full(nx, -np.inf), np.full(nx, np.inf)
+        for lower in (config.state_lower, model.state_lower):
+            if lower is not None:
+                self.soft_lower[:n] = np.maximum(self.soft_lower[:n], lower)
+        for upper in (config.state_upper, model.state_upper):
+            if upper is not None:
+                self.soft_upper[:n] = np.minimum(self.soft_upper[:n], upper)
+        self.soft_indices = [k for k in range(nx)
+                             if np.isfinite(self.soft_lower[k]) or np.isfinite(self.soft_upper[k])]
+        self.wheel_matrix = None
+        if model.wheel_speeds is not None:
+            W = np.asarray(ca.Function("W", [x], [ca.jacobian(model.wheel_speeds(x), x)])(np.zeros(n)))
+            self.wheel_matrix = np.hstack([W, np.zeros((W.shape[0], 2))])
+        wheel_limit = (WheelSpeedLimit(config.wheel_speed_limit),) if math.isfinite(config.wheel_speed_limit) else ()
+        rows, self.n_constraints = stacked((*config.constraints, *wheel_limit), model)
+        self.path_constraints = None
+        self.input_rows = np.zeros(0, dtype=int)
+        if rows is not None:
+            hz = rows(x, w[:m], t)
+            self.path_constraints = ca.Function("path_constraints", [z, w, t], [hz], ["x", "u", "t"], ["h"])
+            self.input_rows = np.array([k for k in range(hz.numel()) if ca.depends_on(hz[k], w)], dtype=int)
+
+    def terminal_residual(self, x: ca.SX, x_ref: ca.SX, t_end: ca.SX) -> ca.SX:
+        """Residual of the terminal stage (its state terms, ``terminal_factor`` times heavier)."""
+        return self._terminal(x)
+
+    def align_angles(self, x: np.ndarray, reference_angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """No angle is aligned here (the controller aligns the heading to its plan's branch)."""
+        return x.copy(), np.zeros(0)
+
+    def branch_shift(self, reference_angles: ca.SX, angles: ca.SX) -> ca.SX:
+        """No angle states: a zero shift."""
+        return ca.SX.zeros(self.nx)
+
+
+def path_table(path: Path, model: Robot, step: float = PATH_TABLE_STEP) -> ca.Function:
+    """``s -> (g0, g1, A, B, C, D)``: the robot on the path at progress s, tabulated every ``step`` m and
+    interpolated linearly (one lookup per stage instead of the B-spline's derivatives, the flatness map and the
+    inverse model in every stage of the QP).
+
+    The output state at s' = v (s'' = 0) is g0(s) + g1(s) v (the pose and e.g. a car's steering angle are
+    geometric, the speeds proportional to v; :func:`models.path_dynamics.speed_proportional_states`), its heading
+    unwrapped along the table; the torques are A(s) s'' + B(s) v^2 + C(s) v + D(s)
+    (:func:`models.path_dynamics.torque_coefficients`, which checks that form). A closed path's s is taken
+    modulo its length, an open one's held within PATH_TABLE_OVERHANG of its ends (the path continues along
+    its end tangents). The position's interpolation error is below step^2 |p''| / 8 (6e-7 m on corners of
+    0.15 m radius at 1 mm).
+    """
+    L = path.length
+    lo, hi = (0.0, L) if path.closed else (-PATH_TABLE_OVERHANG, L + PATH_TABLE_OVERHANG)
+    grid = np.linspace(lo, hi, int(np.ceil((hi - lo) / step)) + 1)
+    one, two = speed_proportional_states(path, model, grid)
+    to_output = model.output_from_state.map(grid.size)
+    one, two = (np.asarray(to_output(x.T)).T for x in (one, two))
+    g1 = two - one
+    g0 = 2 * one - two
+    h = model.heading_index
+    g0[:, h] = np.unwrap(one[:, h])
+    g1[:, h] = 0.0
+    torque = torque_coefficients(path, model, grid)
+    table = np.hstack([g0, g1, torque.A, torque.B, torque.C, torque.D])
+    lookup = ca.interpolant("path_table", "linear", [grid], table.ravel())  # per sample, outputs fastest
+    s = ca.SX.sym("s")
+    arg = s - L * ca.floor(s / L) if path.closed else ca.fmin(ca.fmax(s, lo), hi)
+    row = lookup(arg)
+    n, m = model.nx, model.nu
+    parts = [row[:n], row[n:2 * n], *(row[2 * n + k * m:2 * n + (k + 1) * m] for k in range(4))]
+    return ca.Function("path_table", [s], parts, ["s"], ["g0", "g1", "A", "B", "C", "D"])
+
+
+def _sqrt_psd(W: np.ndarray) -> np.ndarray:
+    """L with L^T L = W for a symmetric PSD W."""
+    values, vectors = np.linalg.eigh(np.asarray(W, dtype=float))
+    return (vectors * np.sqrt(np.clip(values, 0.0, None))).T
+
+
+__all__ = ["PATH_TABLE_OVERHANG", "PATH_TABLE_STEP", "PathFollowingProblem", "path_table", "speed_target_function"]
