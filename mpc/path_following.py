@@ -60,16 +60,22 @@ PATH_OPTIONS = OptionTable(
 )
 
 
-class PathRTIBackend(RTIBackend):
-    """The RTI backend with the path-following options."""
+TABLE_METHODS = ("linear", "bspline")
 
-    options = RTIBackend.options.extend(**PATH_OPTIONS)
+
+class PathRTIBackend(RTIBackend):
+    """The RTI backend with the path-following options (the path's table interpolated linearly: cheapest)."""
+
+    options = RTIBackend.options.extend(**PATH_OPTIONS, path_table=Option(
+        str, "linear", "interpolation of the path table along s (path_problem.path_table)", choices=TABLE_METHODS))
 
 
 class PathIpoptBackend(IpoptBackend):
-    """The IPOPT backend with the path-following options."""
+    """The IPOPT backend with the path-following options (the path's table by cubic B-splines: smooth, as an
+    interior-point method with exact Hessians needs)."""
 
-    options = IpoptBackend.options.extend(**PATH_OPTIONS)
+    options = IpoptBackend.options.extend(**PATH_OPTIONS, path_table=Option(
+        str, "bspline", "interpolation of the path table along s (path_problem.path_table)", choices=TABLE_METHODS))
 
 
 #: Solvers of the path-following MPC.
@@ -150,10 +156,12 @@ class PathFollowingMPC(MPCController):
             raise ValueError(f"option 'speed_fraction' must be in (0, 1]; got {values['speed_fraction']!r}")
         speeds = speeds * values["speed_fraction"]
         self.path = geometry
-        self.speed_target = speed_target_function(geometry, s_grid, speeds, speed, values["start_speed"])
+        self.speed_target = speed_target_function(geometry, s_grid, speeds, speed, values["start_speed"],
+                                                  values["path_table"])
         problem = PathFollowingProblem(model, geometry, config, self.speed_target, values["contour_weight"],
                                        values["lag_weight"], values["speed_weight"], values["accel_weight"],
-                                       values["terminal_factor"], values["progress_accel_limit"])
+                                       values["terminal_factor"], values["progress_accel_limit"],
+                                       values["path_table"])
         self.solver = solver
         self.name = f"mpcc-{solver}"
         self._robot_nx, self._robot_nu = model.nx, model.nu
@@ -226,5 +234,5 @@ def _speed_along(model: Robot, out: np.ndarray, theta: float) -> float:
     return max(v * float(np.cos(out[model.heading_index] - theta)), 0.0)
 
 
-__all__ = ["PATH_BACKENDS", "PATH_OPTIONS", "PathFollowingMPC", "PathIpoptBackend", "PathRTIBackend",
+__all__ = ["PATH_BACKENDS", "PATH_OPTIONS", "TABLE_METHODS", "PathFollowingMPC", "PathIpoptBackend", "PathRTIBackend",
            "speed_profile"]

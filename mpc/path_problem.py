@@ -58,12 +58,14 @@ PATH_TABLE_OVERHANG = 0.5
 
 
 def speed_target_function(path: Path, s_grid: np.ndarray, speeds: np.ndarray, cap: float | None,
-                          start_speed: float) -> ca.Function:
-    """``s -> v*(s)``: linear interpolation of ``speeds`` on ``s_grid`` (periodic on a closed path, held beyond
-    an open one's ends), capped at ``cap``, at least ``start_speed`` on an open path's first half."""
+                          start_speed: float, method: str = "linear") -> ca.Function:
+    """``s -> v*(s)``: ``speeds`` on ``s_grid`` resampled every 2 mm and interpolated (``method``, as in
+    :func:`path_table`; periodic on a closed path, held beyond an open one's ends), capped at ``cap``, at least
+    ``start_speed`` on an open path's first half."""
     s = ca.SX.sym("s")
     L = path.length
-    table = ca.interpolant("speed_profile", "linear", [np.asarray(s_grid, float)], np.asarray(speeds, float))
+    grid = np.linspace(s_grid[0], s_grid[-1], max(int((s_grid[-1] - s_grid[0]) / 2e-3), 2) + 1)  # uniform 2 mm
+    table = ca.interpolant("speed_profile", method, [grid], np.interp(grid, s_grid, speeds))
     arg = s - L * ca.floor(s / L) if path.closed else ca.fmin(ca.fmax(s, 0.0), L)
     v = table(arg)
     if cap is not None:
@@ -87,6 +89,8 @@ class PathFollowingProblem:
     contour_weight, lag_weight, speed_weight, accel_weight, terminal_factor : float
     progress_accel_limit : float
         Bound on |a_s| in m/s^2.
+    table_method : {"linear", "bspline"}
+        Interpolation of the path's table (:func:`path_table`).
 
     Attributes
     ----------
@@ -98,7 +102,7 @@ class PathFollowingProblem:
 
     def __init__(self, model: Robot, path: Path, config: MPCConfig, speed_target: ca.Function,
                  contour_weight: float, lag_weight: float, speed_weight: float, accel_weight: float,
-                 terminal_factor: float, progress_accel_limit: float) -> None:
+                 terminal_factor: float, progress_accel_limit: float, table_method: str = "linear") -> None:
         model = check_controlled(model)
         if not isinstance(path, Path):
             raise TypeError(f"path must be a models.Path; got {type(path).__name__}")
@@ -126,7 +130,7 @@ class PathFollowingProblem:
         self.bounded_inputs = True
 
         # The robot on the path at (s, v_s, a_s): output state and inverse-dynamics torques.
-        g0, g1, A, B, C, D = path_table(path, model)(s)
+        g0, g1, A, B, C, D = path_table(path, model, method=table_method)(s)
         out_p = g0 + g1 * v
         torque_p = A * a + B * v**2 + C * v + D
         out = model.output_from_state(x)
@@ -200,10 +204,11 @@ class PathFollowingProblem:
         return ca.SX.zeros(self.nx)
 
 
-def path_table(path: Path, model: Robot, step: float = PATH_TABLE_STEP) -> ca.Function:
+def path_table(path: Path, model: Robot, step: float = PATH_TABLE_STEP, method: str = "linear") -> ca.Function:
     """``s -> (g0, g1, A, B, C, D)``: the robot on the path at progress s, tabulated every ``step`` m and
-    interpolated linearly (one lookup per stage instead of the B-spline's derivatives, the flatness map and the
-    inverse model in every stage of the QP).
+    interpolated (``method``: CasADi's "linear", or "bspline", cubic and smooth for an NLP solver's Hessian; one
+    lookup per stage instead of the B-spline's derivatives, the flatness map and the inverse model in every
+    stage of the QP).
 
     The output state at s' = v (s'' = 0) is g0(s) + g1(s) v (the pose and e.g. a car's steering angle are
     geometric, the speeds proportional to v; :func:`models.path_dynamics.speed_proportional_states`), its heading
@@ -226,7 +231,7 @@ def path_table(path: Path, model: Robot, step: float = PATH_TABLE_STEP) -> ca.Fu
     g1[:, h] = 0.0
     torque = torque_coefficients(path, model, grid)
     table = np.hstack([g0, g1, torque.A, torque.B, torque.C, torque.D])
-    lookup = ca.interpolant("path_table", "linear", [grid], table.ravel())  # per sample, outputs fastest
+    lookup = ca.interpolant("path_table", method, [grid], table.ravel())  # per sample, outputs fastest
     s = ca.SX.sym("s")
     arg = s - L * ca.floor(s / L) if path.closed else ca.fmin(ca.fmax(s, lo), hi)
     row = lookup(arg)
