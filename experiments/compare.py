@@ -163,7 +163,8 @@ def run_comparison(
     on_run: Callable[[Run], None] | None = None,
     jobs: int = 1,
 ) -> list[Run]:
-    """Run every controller on every scenario (the list in scenario-major order).
+    """Run every controller on every scenario (the list in scenario-major order); a path-following
+    controller (``mpcc``) only on the scenarios with ``path_following``.
 
     Parameters
     ----------
@@ -184,7 +185,9 @@ def run_comparison(
         stops the others). 1: one after another in this process. The runs' times are each measured
         in its own process, the processes sharing the machine.
     """
-    pairs = [(scenario, name) for scenario in scenarios for name in controllers]
+    # a path-following controller runs on the scenarios made for it (Scenario.path_following) only
+    pairs = [(scenario, name) for scenario in scenarios for name in controllers
+             if scenario.path_following or not ControllerSpec(name).follows_path]
     settings: dict[str, Any] = {"nmpc_solver": nmpc_solver, "duration": duration,
                                 "store_predictions": store_predictions, "estimator": estimator}
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:

@@ -55,8 +55,8 @@ PATH_OPTIONS = OptionTable(
     progress_accel_limit=Option(float, 2.0, "bound on |s''| of the progress in m/s^2"),
     speed_fraction=Option(float, 1.0, "the speed target is this fraction of the timing's speed profile (below 1: "
                           "torque kept free for feedback, about 1 - fraction^2 of it)"),
-    start_speed=Option(float, 0.02, "least speed target in m/s on the first half of an open path (at rest the "
-                       "profile is 0 and standing still would cost nothing)"),
+    start_speed=Option(float, 0.1, "least speed target in m/s from the start of an open path up to where the profile "
+                       "reaches it (from rest the profile rises as sqrt(s): s' = v*(s) lets the robot stand still)"),
 )
 
 
@@ -67,7 +67,9 @@ class PathRTIBackend(RTIBackend):
     """The RTI backend with the path-following options (the path's table interpolated linearly: cheapest)."""
 
     options = RTIBackend.options.extend(**PATH_OPTIONS, path_table=Option(
-        str, "linear", "interpolation of the path table along s (path_problem.path_table)", choices=TABLE_METHODS))
+        str, "linear", "interpolation of the path table along s (path_problem.path_table)", choices=TABLE_METHODS),
+        cse=Option(bool, False, "common-subexpression elimination in the RTI's Functions (off: a build 5x faster "
+                   "for 5 % more instructions per step on this problem)"))
 
 
 class PathIpoptBackend(IpoptBackend):
@@ -156,8 +158,8 @@ class PathFollowingMPC(MPCController):
             raise ValueError(f"option 'speed_fraction' must be in (0, 1]; got {values['speed_fraction']!r}")
         speeds = speeds * values["speed_fraction"]
         self.path = geometry
-        self.speed_target = speed_target_function(geometry, s_grid, speeds, speed, values["start_speed"],
-                                                  values["path_table"])
+        # (linear: a cubic B-spline of the profile, which rises as sqrt(s) from rest, made IPOPT fail at rest)
+        self.speed_target = speed_target_function(geometry, s_grid, speeds, speed, values["start_speed"])
         problem = PathFollowingProblem(model, geometry, config, self.speed_target, values["contour_weight"],
                                        values["lag_weight"], values["speed_weight"], values["accel_weight"],
                                        values["terminal_factor"], values["progress_accel_limit"],

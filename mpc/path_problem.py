@@ -28,9 +28,9 @@ the progress:
   terms ``terminal_factor`` times heavier;
 - v*(s) is the speed target: the speed profile of a timing of the path (the
   time-optimal one at the controller's limits by default: as fast as the
-  limits allow), optionally capped; on the first half of an open path it is
-  at least ``start_speed`` (at rest the profile is 0, and standing still would
-  cost nothing).
+  limits allow), optionally capped; from the start of an open path up to where
+  the profile first reaches ``start_speed`` it is at least that (the profile
+  rises as sqrt(s) from rest, and s' = v*(s) would let the robot stand still).
 
 The torque limits are hard, the robot's state limits and the configured
 constraints soft, as in the tracking problem.
@@ -61,7 +61,7 @@ def speed_target_function(path: Path, s_grid: np.ndarray, speeds: np.ndarray, ca
                           start_speed: float, method: str = "linear") -> ca.Function:
     """``s -> v*(s)``: ``speeds`` on ``s_grid`` resampled every 2 mm and interpolated (``method``, as in
     :func:`path_table`; periodic on a closed path, held beyond an open one's ends), capped at ``cap``, at least
-    ``start_speed`` on an open path's first half."""
+    ``start_speed`` on an open path from its start up to where the profile first reaches that speed."""
     s = ca.SX.sym("s")
     L = path.length
     grid = np.linspace(s_grid[0], s_grid[-1], max(int((s_grid[-1] - s_grid[0]) / 2e-3), 2) + 1)  # uniform 2 mm
@@ -70,8 +70,10 @@ def speed_target_function(path: Path, s_grid: np.ndarray, speeds: np.ndarray, ca
     v = table(arg)
     if cap is not None:
         v = ca.fmin(v, cap)
-    if not path.closed:
-        v = ca.if_else(s < 0.5 * L, ca.fmax(v, start_speed), v)
+    if not path.closed:  # the floor from the start up to where the profile first reaches it
+        above = np.flatnonzero(np.asarray(speeds) >= start_speed)
+        reach = float(s_grid[above[0]]) if above.size else 0.5 * L
+        v = ca.if_else(s < min(reach, 0.5 * L), ca.fmax(v, start_speed), v)
     return ca.Function("speed_target", [s], [v], ["s"], ["v"])
 
 
@@ -140,10 +142,10 @@ class PathFollowingProblem:
         theta = out_p[h]
         lag = ca.cos(theta) * error[i] + ca.sin(theta) * error[j]
         contour = -ca.sin(theta) * error[i] + ca.cos(theta) * error[j]
-        rest = [k for k in range(n) if k not in (i, j)]
         q_diag = np.clip(np.diag(np.asarray(config.Q)), 0.0, None)
-        rest_errors = ca.vertcat(*[ca.atan2(ca.sin(error[k]), ca.cos(error[k])) if k == h else error[k]
-                                   for k in rest])
+        rest = [k for k in range(n) if k not in (i, j) and q_diag[k] > 0]  # (rows of zero weight left out)
+        # the heading's error as 2 sin(e / 2): e near 0, its square 2 pi periodic (no branch to align)
+        rest_errors = ca.vertcat(*[2 * ca.sin(0.5 * error[k]) if k == h else error[k] for k in rest])
         state_terms = ca.vertcat(math.sqrt(contour_weight) * contour, math.sqrt(lag_weight) * lag,
                                  ca.DM(np.sqrt(q_diag[rest])) * rest_errors,
                                  math.sqrt(speed_weight) * (v - speed_target(s)))

@@ -1,7 +1,8 @@
 """One registry of controllers, and :class:`ControllerSpec`, the one description of a controller setting.
 
 - :data:`CONTROLLERS`: ``open_loop``, ``nmpc`` (any solver of :data:`mpc.nonlinear.SOLVERS`),
-  ``lmpc``, each with what it can do (its solvers, its option tables, whether it uses the state);
+  ``lmpc``, ``mpcc`` (path following, ``rti`` or ``ipopt``), each with what it can do (its solvers,
+  its option tables, whether it uses the state);
 - :class:`ControllerSpec`: (name, solver, options), validated when made, built by
   :meth:`ControllerSpec.build`: the scenarios, ``compare``, the benchmark and the campaigns all
   describe their controllers with it, so no code outside this module branches on a name;
@@ -16,6 +17,7 @@ from typing import Any, Callable, Mapping
 
 from models.reference import Reference
 from models.robot import Robot
+from models.timing import PathReference
 
 from .backends import NLP_BACKENDS, Backend, OSQPBackend
 from .config import MPCConfig
@@ -24,6 +26,7 @@ from .linear import LinearMPC
 from .nonlinear import SOLVERS, NonlinearMPC
 from .open_loop import OpenLoop
 from .options import OptionTable
+from .path_following import PATH_BACKENDS, PathFollowingMPC
 
 
 @dataclass(frozen=True)
@@ -43,6 +46,9 @@ class ControllerEntry:
     needs_state : bool
         False for a controller that ignores the measured state (open loop: no estimator, it is
         the baseline the feedback controllers are compared against).
+    follows_path : bool
+        True for a path-following controller: its reference must be a path's
+        (a ``models.PathReference``), and the comparisons run it only on the scenarios made for it.
     """
 
     description: str
@@ -50,6 +56,7 @@ class ControllerEntry:
     backends: Mapping[str | None, type[Backend]] = field(default_factory=dict)
     default_solver: str | None = None
     needs_state: bool = True
+    follows_path: bool = False
 
     @property
     def solvers(self) -> tuple[str, ...]:
@@ -74,17 +81,27 @@ def _nmpc(model, reference, config, solver, options, on_failure):
     return NonlinearMPC(model, reference, config, solver=solver, options=options, on_failure=on_failure)
 
 
+def _mpcc(model, reference, config, solver, options, on_failure):
+    if not isinstance(reference, PathReference):
+        raise ValueError(f"mpcc follows a path: its reference must be a models.PathReference (a scenario with a "
+                         f"route); got {type(reference).__name__} {getattr(reference, 'name', '')!r}")
+    return PathFollowingMPC(model, reference, config, solver=solver, options=options, on_failure=on_failure)
+
+
 def _lmpc(model, reference, config, solver, options, on_failure):
     return LinearMPC(model, reference, config, options=options, on_failure=on_failure)
 
 
 _NMPC_BACKENDS: dict[str | None, type[Backend]] = {name: cls for name, cls in NLP_BACKENDS.items()}
+_MPCC_BACKENDS: dict[str | None, type[Backend]] = {name: cls for name, cls in PATH_BACKENDS.items()}
 
 CONTROLLERS: dict[str, ControllerEntry] = {
     "open_loop": ControllerEntry("inverse-dynamics feedforward only (the textbook's experiment)", _open_loop,
                                  needs_state=False),
     "nmpc": ControllerEntry("nonlinear MPC, multiple shooting in CasADi", _nmpc, _NMPC_BACKENDS, "ipopt"),
     "lmpc": ControllerEntry("linearised (LTV) MPC solved by OSQP", _lmpc, {None: OSQPBackend}),
+    "mpcc": ControllerEntry("path following (MPCC): progress as a virtual state, contouring and lag errors",
+                            _mpcc, _MPCC_BACKENDS, "rti", follows_path=True),
 }
 
 
@@ -140,14 +157,19 @@ class ControllerSpec:
         return self.entry.needs_state
 
     @property
+    def follows_path(self) -> bool:
+        """True for a path-following controller (its reference a path's)."""
+        return self.entry.follows_path
+
+    @property
     def label(self) -> str:
         """``name`` with the solver in parentheses when one is chosen or defaulted."""
         solver = self.solver if self.solver is not None else self.entry.default_solver
         return self.name if solver is None else f"{self.name} ({solver})"
 
     def with_solver(self, solver: str | None) -> ControllerSpec:
-        """This setting with ``solver`` where the controller takes one (the others unchanged)."""
-        if solver is None or not self.entry.solvers or solver == self.solver:
+        """This setting with ``solver`` where the controller takes that solver (the others unchanged)."""
+        if solver is None or solver not in self.entry.solvers or solver == self.solver:
             return self
         return ControllerSpec(self.name, solver, self.options)
 

@@ -348,7 +348,7 @@ def _scenario_from_tables(name: str, tables: Mapping[str, Any]) -> Scenario:
 
 
 def _controllers(data: Mapping[str, Any]) -> tuple[ControllerSpec, ...]:
-    names = data.get("controllers", list(CONTROLLERS))
+    names = data.get("controllers", [n for n in CONTROLLERS if not ControllerSpec(n).follows_path])
     if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
         raise ConfigError(f"controllers must be a non-empty list of names from {list(CONTROLLERS)}; got {names!r}")
     unknown = [n for n in names if n not in CONTROLLERS]

@@ -139,7 +139,9 @@ class _Builder:
         # The Functions that run on few steps (the fresh ones when the shifted ones exist, the condensed QP)
         # are built without common-subexpression elimination: it lengthens the build and pays only on the
         # Functions that run on most steps.
-        self.cold_options = {} if values["reuse_jacobians"] else CSE
+        # the option cse (default on): off, every Function is built without it (a faster build of big problems)
+        self.cse = CSE if values.get("cse", True) else {}
+        self.cold_options = {} if values["reuse_jacobians"] else self.cse
         self.gap_index = np.asarray(ms.gap_rows).ravel()
         # the states and inputs whose change moves a reused Jacobian off its point (stages 1..N-1)
         parts = [np.r_[ms.xi[k], ms.si[k]] for k in range(1, ms.layout.N)]
@@ -200,7 +202,7 @@ class _Builder:
             X_next, U_next = problem.next_horizon_reference(t, X_prev, U_prev)
             prep_shifted = ca.Function("rti_prep_shifted", [w_prev, t, cold, A_prev, ref_prev],
                                        preparation(X_next, U_next, 0.0, True),
-                                       ["w_prev", "t", "cold", "A_prev", "reference_prev"], prep_names, CSE)
+                                       ["w_prev", "t", "cold", "A_prev", "reference_prev"], prep_names, self.cse)
         self.gains_size = int(prep.sparsity_out(7).nnz())
 
         qp_name = self.values["qp_solver"]
@@ -309,7 +311,7 @@ class _Builder:
             jump = ca.mmax(ca.fabs(ca.vertcat(x_al - o["w_lin"][:pr.nx], gaps)))  # ... and the measurement's
             shift = x_al[angles] - x_meas[angles]
             common = [o["w_lin"], o["A"], o["reference"], shift, x_al]
-            options = CSE if suffix else self.cold_options
+            options = self.cse if suffix else self.cold_options
             fused["whole" + suffix] = ca.Function(
                 f"rti_step{suffix}", [*head, x_meas, s_off, *carry],
                 [*common, w, s_max, cost, jump, act, self.drift(w, o["w_lin"])],
@@ -415,7 +417,7 @@ class _Builder:
         return ca.Function("rti_active_set", [act, G, H, q, x_meas, wl, f_lin, s_off, A_g, g_lin],
                            [w, changes, cost, act_next, rows],
                            ["active_set", "gains", "H", "q", "x_meas", "w_lin", "cost_lin", "s_off", "A", "g"],
-                           ["w", "changes", "cost", "next_active_set", "path_excess"], CSE)
+                           ["w", "changes", "cost", "next_active_set", "path_excess"], self.cse)
 
     def sweep(self) -> ca.Function:
         """Feedback phase of the Riccati path: forward sweep from the measured state.
@@ -445,4 +447,4 @@ class _Builder:
         cost = f_lin + 0.5 * ca.mtimes([dw_v.T, H, dw_v]) + ca.dot(q, dw_v)
         return ca.Function("rti_sweep", [G, x_meas, wl, H, q, f_lin, A_g, g_lin, s_off], [w, excess, cost, act],
                            ["gains", "x_meas", "w_lin", "H", "q", "cost_lin", "A", "g", "s_off"],
-                           ["w", "excess", "cost", "next_active_set"], CSE)
+                           ["w", "excess", "cost", "next_active_set"], self.cse)

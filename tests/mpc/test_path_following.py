@@ -1,0 +1,109 @@
+"""The path-following MPC (MPCC): its errors against closed forms on a straight aisle, a closed loop on a short
+route against the time-optimal duration of the same limit, the RTI against IPOPT, and bad input."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from experiments.compare import run_comparison
+from experiments.metrics import compute_metrics
+from experiments.scenarios import SCENARIOS, Scenario, run_scenario
+from models import diff_drive, figure_eight, path_from_waypoints, time_optimal
+from models.path_projection import project_on_path
+from mpc import MPCConfig
+from mpc.path_following import PathFollowingMPC
+from mpc.registry import ControllerSpec, make_controller
+
+LIMIT = 5e-3
+CONFIG = MPCConfig(torque_limit=LIMIT)
+
+
+@pytest.fixture(scope="module")
+def route():
+    path = path_from_waypoints([(0.0, 0.0), (0.8, 0.0), (0.8, 0.6)], smoothing=0.1, name="short")
+    return time_optimal(path, diff_drive(), torque_limit=LIMIT)  # the full limit: the optimum to compare with
+
+
+@pytest.fixture(scope="module")
+def rti(route):
+    return PathFollowingMPC(diff_drive(), route, CONFIG, solver="rti")
+
+
+@pytest.fixture(scope="module")
+def scenario(route):
+    return Scenario("short_follow", route=route.path, torque_limit=LIMIT, initial_offset=(0.02, -0.02, 0.1),
+                    duration=round(1.1 * route.report.optimal_duration, 2), path_following=True)
+
+
+def test_contouring_and_lag_errors_on_the_straight_aisle_are_the_offsets(rti):
+    model = diff_drive()
+    for x, y, s in ((0.3, 0.01, 0.3), (0.3, -0.02, 0.25), (0.1, 0.0, 0.15)):
+        state = np.asarray(model.state_from_output([x, y, 0.0, 0.1, 0.0])).ravel()
+        contour, lag = rti.errors(state, s)
+        assert contour == pytest.approx(y, abs=1e-9) and lag == pytest.approx(x - s, abs=1e-9)
+
+
+def test_follows_the_route_near_its_time_optimal_duration_within_the_limits(route, rti, scenario):
+    record = run_scenario(scenario, rti)
+    metrics = compute_metrics(record, settle_time=1.0)
+    optimum = route.report.optimal_duration  # time_optimal at the same (full) limit: a second method
+    # (the start is 2 cm ahead along the path, and the lap ends 5 mm before the end: a little below the optimum)
+    assert 0.9 * optimum <= metrics.lap_time_s <= 1.10 * optimum
+    assert metrics.contour_error_max_m <= 5e-3
+    assert metrics.failures == 0 and metrics.bound_violations == 0
+    assert metrics.max_abs_torque_nm <= LIMIT * (1 + 1e-9)
+    assert np.abs(record.u_command).max(axis=0).max() == pytest.approx(LIMIT, rel=1e-6)  # it uses the limit
+
+
+def test_rti_and_ipopt_drive_the_same_closed_loop(route, scenario):
+    """The same problem (the path's table by cubic B-splines for both): one QP per step against full solves."""
+    rti = PathFollowingMPC(diff_drive(), route, CONFIG, solver="rti", options={"path_table": "bspline"})
+    ipopt = PathFollowingMPC(diff_drive(), route, CONFIG, solver="ipopt")
+    short = replace(scenario, duration=1.0, initial_offset=(0.0, 0.0, 0.0))  # from rest on the path
+    a, b = (run_scenario(short, c) for c in (rti, ipopt))
+    assert a.failures == b.failures == 0
+    # across the path they agree to a fraction of a mm; along it the RTI (one Gauss-Newton step a sample)
+    # lags the converged solves by under 1 % of the distance driven while the inputs are on their bounds
+    across_a, across_b = (project_on_path(route.path, r.positions) for r in (a, b))
+    assert np.abs(across_a.signed - across_b.signed).max() < 3e-4
+    travelled = across_b.s[-1] - across_b.s[0]
+    assert np.abs(across_a.s - across_b.s).max() < 0.01 * travelled
+
+
+def test_the_progress_starts_at_the_projection_and_follows_the_plan(rti):
+    model = diff_drive()
+    state = np.asarray(model.state_from_output([0.2, 0.015, 0.0, 0.0, 0.0])).ravel()
+    rti.reset()
+    assert rti.progress is None
+    first = rti.step(state, 0.0)
+    assert first.u.shape == (2,) and first.x_pred.shape == (CONFIG.horizon + 1, model.nx)
+    assert rti.progress[0] == pytest.approx(0.2, abs=2e-3)  # the projection, moved by at most one sample
+    previous = rti.progress.copy()
+    rti.step(state, CONFIG.dt)
+    assert rti.progress[0] >= previous[0] - 1e-9  # not backwards
+    rti.reset()
+
+
+def test_the_compare_runs_path_following_only_where_the_scenario_asks_for_it():
+    runs = run_comparison([SCENARIOS["offset"]], ["mpcc", "open_loop"], duration=0.1)
+    assert [r.record.controller for r in runs] == ["open_loop"]
+    assert ControllerSpec("mpcc").follows_path and not ControllerSpec("nmpc").follows_path
+
+
+def test_bad_input_is_refused(route):
+    model = diff_drive()
+    with pytest.raises(TypeError, match="path must be a models.Path or a models.PathReference"):
+        PathFollowingMPC(model, figure_eight(), CONFIG)
+    with pytest.raises(ValueError, match=r"solver='fatrop': expected one of \('rti', 'ipopt'\)"):
+        PathFollowingMPC(model, route, CONFIG, solver="fatrop")
+    with pytest.raises(ValueError, match="speed must be a positive speed"):
+        PathFollowingMPC(model, route, CONFIG, speed=-0.1)
+    with pytest.raises(ValueError, match="option 'speed_fraction' must be in"):
+        PathFollowingMPC(model, route, CONFIG, options={"speed_fraction": 1.5})
+    with pytest.raises(ValueError, match="unknown option"):
+        PathFollowingMPC(model, route, CONFIG, options={"contour_wieght": 1.0})
+    with pytest.raises(ValueError, match="path following needs finite torque limits"):
+        PathFollowingMPC(model, route, MPCConfig(torque_limit=np.inf))
+    with pytest.raises(ValueError, match="mpcc follows a path: its reference must be a models.PathReference"):
+        make_controller("mpcc", model, figure_eight(), CONFIG)
