@@ -34,7 +34,9 @@ and for the car (``robot="car"``):
 - ``car_mismatch``: plant m and J x 1.2 and the mass centre b = 0.035 m
   instead of 0.025 m, offset start;
 - ``car_saturation``: drive-torque limit 1.4e-3 N m (the reference needs
-  1.61e-3 N m; steering 2.5e-4 N m as the car's default), offset start.
+  1.61e-3 N m; steering 2.5e-4 N m as the car's default), offset start;
+- ``car_route``: one lap (14.1 s) of the built-in race loop timed by
+  ``models.time_optimal`` at 80 % of the car's limits; offset start.
 
 Sensing and estimation: ``sensor`` names what is measured (:data:`SENSORS`:
 the full output state, the pose, wheel encoders, or pose and encoders) with
@@ -501,6 +503,9 @@ SCENARIOS: dict[str, Scenario] = {
                  robot="car", initial_offset=OFFSET, plant=CarParams(m=0.75 * 1.2, J=0.001 * 1.2, b=0.035)),
         Scenario("car_saturation", "car: drive torque limit 1.4e-3 N m (peak feedforward 1.61e-3 N m); "
                  "offset start", robot="car", initial_offset=OFFSET, torque_limit=(1.4e-3, 2.5e-4)),
+        Scenario("car_route", "car: one lap of the race loop timed by time_optimal at 80 % of its limits; offset "
+                 "start", robot="car", initial_offset=OFFSET, route="race_loop", timing_options={"margin": 0.2},
+                 duration=14.5),
     )
 }
 

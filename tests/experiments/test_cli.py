@@ -185,7 +185,7 @@ def test_progress_bar_appears_only_for_long_runs():
 def test_all_commands_are_registered():
     sub = next(a for a in build_parser()._actions if a.dest == "command")
     assert set(sub.choices) == {"compare", "track", "openloop", "bench", "campaign"}
-    assert set(CONTROLLERS) == {"open_loop", "nmpc", "lmpc"}
+    assert set(CONTROLLERS) == {"open_loop", "nmpc", "lmpc", "mpcc"}
 
 
 def test_runs_in_worker_processes_are_the_runs_in_this_one():

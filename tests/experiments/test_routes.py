@@ -89,3 +89,15 @@ def test_toml_path_must_be_a_string(tmp_path):
     config.write_text("[x]\npath = 3\n")
     with pytest.raises(ConfigError, match="path must be a waypoint file name"):
         load_scenarios(config)
+
+
+def test_the_car_route_is_one_lap_of_the_race_loop_within_the_steering_limit():
+    scenario = SCENARIOS["car_route"]
+    reference = scenario.path()
+    assert reference.path.closed and reference.period == pytest.approx(reference.report.duration)
+    assert scenario.duration >= reference.period  # one lap fits in the run
+    limit = scenario.controller_model().default_torque_limit
+    assert np.all(scenario.peak_feedforward() <= 0.8 * limit * (1 + 1e-4))  # margin = 0.2, sampled at dt here
+    metrics = compute_metrics(run_scenario(scenario, "nmpc", nmpc_solver="rti", duration=1.5), settle_time=1.0)
+    assert metrics.failures == 0 and metrics.state_limit_violations == 0 and metrics.bound_violations == 0
+    assert metrics.contour_error_max_m < 0.05  # converging from the 7 cm offset start
