@@ -20,6 +20,7 @@ from .integrate import METHODS, PLANT_METHODS, Plant, discrete_map, simulate_con
 from .lagrange import ReducedModel, null_space_from_constraints, reduce_lagrangian
 from .path import BUILTIN_PATHS, Path, builtin_path, path_from_curve, path_from_waypoints
 from .path_dynamics import TorqueCoefficients, check_drivable, torque_coefficients
+from .path_projection import Projection, project_on_path
 from .reference import (
     FLAT_LABELS,
     REFERENCES,
@@ -72,6 +73,7 @@ __all__ = [
     "MeasurementQueue",
     "Path",
     "PathReference",
+    "Projection",
     "Plant",
     "PoseSensor",
     "Reading",
@@ -102,6 +104,7 @@ __all__ = [
     "optimal_speed_profile",
     "path_from_curve",
     "path_from_waypoints",
+    "project_on_path",
     "reduce_lagrangian",
     "reference_from_expression",
     "sample_reference",

@@ -16,6 +16,7 @@ from .estimation import ExtendedKalmanFilter, MovingHorizonEstimator, NoiseSetti
 from .linear import OSQP_OPTIONS, LinearMPC
 from .nonlinear import SOLVER_OPTIONS, SOLVERS, NonlinearMPC
 from .open_loop import OpenLoop
+from .path_following import PathFollowingMPC
 from .problem import TrackingProblem
 from .registry import CONTROLLERS, VARIANTS, ControllerSpec, make_controller, make_variant
 
@@ -37,6 +38,7 @@ __all__ = [
     "MovingHorizonEstimator",
     "NoiseSettings",
     "NonlinearMPC",
+    "PathFollowingMPC",
     "OpenLoop",
     "OptionTypeError",
     "PathConstraint",
