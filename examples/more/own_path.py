@@ -28,6 +28,7 @@ def main(figure: str | None = None, show: bool = False) -> dict[str, float]:
     path = path_from_waypoints(WAYPOINTS, smoothing=0.15)  # corners rounded to >= 0.15 m radius
     reference = time_optimal(path, robot, torque_limit=LIMIT, margin=0.2)  # 20 % of the limit kept free
     report = reference.report
+    assert report is not None  # (time_optimal always reports)
     print(f"path {path.length:.3f} m; least time {report.optimal_duration:.3f} s, smoothed "
           f"{report.duration:.3f} s (+{report.smoothing_cost:.3f} s)")
 
@@ -56,7 +57,9 @@ def main(figure: str | None = None, show: bool = False) -> dict[str, float]:
         if np.hypot(*(np.asarray(robot.axle_from_state(x)).ravel()[:2] - end)) < 5e-3:
             lap = (k + 1) * config.dt
             break
-    optimum = time_optimal(path, robot, torque_limit=LIMIT).report.optimal_duration
+    full = time_optimal(path, robot, torque_limit=LIMIT).report  # the least time at the full limit
+    assert full is not None
+    optimum = full.optimal_duration
     print(f"path following: at the end after {lap:.3f} s, {lap / optimum:.3f} of the least time at the full limit")
 
     if figure is not None or show:
