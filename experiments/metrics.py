@@ -233,7 +233,8 @@ def path_metrics(record: ClosedLoopRecord, late: np.ndarray) -> dict[str, float]
     lap = float(record.t[done[0]]) if done.size else float("nan")
     return {"contour_error_rms_m": _rms(contour),
             "contour_error_max_m": float(contour.max()) if contour.size else float("nan"),
-            "lap_time_s": lap, "lap_time_over_optimal": lap / record.optimal_duration}
+            "lap_time_s": lap,
+            "lap_time_over_optimal": float("nan") if record.optimal_duration is None else lap / record.optimal_duration}
 
 
 def _state_limits(record: ClosedLoopRecord) -> tuple[int, float]:

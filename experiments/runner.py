@@ -191,9 +191,9 @@ class ClosedLoopRecord:
     path : models.Path or None
         The geometric path of a reference timed along one (a ``models.PathReference``), for the
         contouring and lap-time metrics; None otherwise.
-    optimal_duration : float
+    optimal_duration : float or None
         The least time of that path under the timing's limits (its ``TimingReport.optimal_duration``;
-        NaN: not a time-optimal reference).
+        None: not a time-optimal reference).
     """
 
     controller: str
@@ -236,7 +236,7 @@ class ClosedLoopRecord:
     estimator_time: np.ndarray | None = None
     obstacles: tuple = ()
     path: Any = None
-    optimal_duration: float = math.nan
+    optimal_duration: float | None = None
 
     @property
     def positions(self) -> np.ndarray:
@@ -499,7 +499,7 @@ def run_closed_loop(
                         if hasattr(c, "clearance")),
         path=reference.path if isinstance(reference, PathReference) else None,
         optimal_duration=(reference.report.optimal_duration if isinstance(reference, PathReference)
-                          and reference.report is not None else math.nan),
+                          and reference.report is not None else None),
     )
     for value in vars(record).values():
         if isinstance(value, np.ndarray):

@@ -15,6 +15,7 @@ from experiments.compare import SUMMARY_KEYS, TRAJECTORY_HEADER, run_comparison
 from experiments.errors import ConfigError
 from experiments.scenario_files import SCENARIO_KEYS, load_scenarios
 from experiments.scenarios import CONTROLLERS, SCENARIOS
+from mpc.registry import ControllerSpec
 
 REQUIRED_KEYS = {
     "controller", "scenario", "rms_position_error_m", "max_position_error_m", "final_position_error_m",
@@ -33,7 +34,7 @@ def compare_run(tmp_path_factory):
 def test_compare_writes_summaries_trajectories_and_figures(compare_run):
     code, out = compare_run
     assert code == 0
-    controllers = CONTROLLERS
+    controllers = [c for c in CONTROLLERS if not ControllerSpec(c).follows_path]  # mpcc: route_follow's only
     rows = json.loads((out / "summary.json").read_text())
     assert [(r["scenario"], r["controller"]) for r in rows] == [
         (s, c) for s in ("offset", "saturation") for c in controllers]
