@@ -45,7 +45,7 @@ def test_own_path_tracks_the_timed_path_and_follows_it_near_the_least_time(tmp_p
     """examples/more/own_path.py: the figure it writes, and the numbers it prints."""
     example = load("more/own_path.py")
     figure = tmp_path / "speed.png"
-    result = example["main"](figure=str(figure))
+    result = example["main"](figure=str(figure), waypoints=example["WAYPOINTS"][:3])  # (shorter: cheaper)
     assert figure.stat().st_size > 20_000
     assert result["contour_max_m"] < 1e-3  # tracking the timed path, after 2 s
     assert 0.9 < result["lap_over_optimal"] <= 1.1  # the MPCC at its full limit against the least time

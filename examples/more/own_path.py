@@ -22,10 +22,10 @@ WAYPOINTS = [(0.2, 0.2), (1.6, 0.2), (1.6, 0.9), (0.6, 0.9), (0.6, 1.5)]  # x, y
 LIMIT = 5e-3  # N m per wheel
 
 
-def main(figure: str | None = None, show: bool = False) -> dict[str, float]:
+def main(figure: str | None = None, show: bool = False, waypoints=WAYPOINTS) -> dict[str, float]:
     """Track the timed path and follow the path; returns the figures of merit (and draws the figure)."""
     robot = diff_drive()
-    path = path_from_waypoints(WAYPOINTS, smoothing=0.15)  # corners rounded to >= 0.15 m radius
+    path = path_from_waypoints(waypoints, smoothing=0.15)  # corners rounded to >= 0.15 m radius
     reference = time_optimal(path, robot, torque_limit=LIMIT, margin=0.2)  # 20 % of the limit kept free
     report = reference.report
     assert report is not None  # (time_optimal always reports)

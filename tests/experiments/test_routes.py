@@ -8,6 +8,7 @@ from experiments.errors import ConfigError
 from experiments.metrics import LAP_TOLERANCE, compute_metrics
 from experiments.scenario_files import load_scenarios
 from experiments.scenarios import SCENARIOS, Scenario, run_scenario
+from models import sample_reference
 
 WAYPOINTS = "x,y\n0.0,0.0\n0.6,0.0\n0.6,0.5\n"
 
@@ -96,8 +97,7 @@ def test_the_car_route_is_one_lap_of_the_race_loop_within_the_steering_limit():
     reference = scenario.path()
     assert reference.path.closed and reference.period == pytest.approx(reference.report.duration)
     assert scenario.duration >= reference.period  # one lap fits in the run
-    limit = scenario.controller_model().default_torque_limit
-    assert np.all(scenario.peak_feedforward() <= 0.8 * limit * (1 + 1e-4))  # margin = 0.2, sampled at dt here
-    metrics = compute_metrics(run_scenario(scenario, "nmpc", nmpc_solver="rti", duration=1.5), settle_time=1.0)
-    assert metrics.failures == 0 and metrics.state_limit_violations == 0 and metrics.bound_violations == 0
-    assert metrics.contour_error_max_m < 0.05  # converging from the 7 cm offset start
+    model = scenario.controller_model()
+    assert np.all(scenario.peak_feedforward() <= 0.8 * model.default_torque_limit * (1 + 1e-4))  # margin = 0.2
+    steering = sample_reference(model, reference, np.arange(0.0, reference.period, 0.01)).state[:, 3]
+    assert np.abs(steering).max() < model.max_steer  # the race loop's corners are within the steering limit

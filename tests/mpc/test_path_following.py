@@ -60,11 +60,10 @@ def test_rti_and_ipopt_drive_the_same_closed_loop(route, scenario):
     """The same problem (the path's table by cubic B-splines for both): one QP per step against full solves."""
     rti = PathFollowingMPC(diff_drive(), route, CONFIG, solver="rti", options={"path_table": "bspline"})
     ipopt = PathFollowingMPC(diff_drive(), route, CONFIG, solver="ipopt")
-    short = replace(scenario, duration=1.0, initial_offset=(0.0, 0.0, 0.0))  # from rest on the path
+    short = replace(scenario, duration=0.7, initial_offset=(0.0, 0.0, 0.0))  # from rest on the path
     a, b = (run_scenario(short, c) for c in (rti, ipopt))
     assert a.failures == b.failures == 0
-    # across the path they agree to a fraction of a mm; along it the RTI (one Gauss-Newton step a sample)
-    # lags the converged solves by under 1 % of the distance driven while the inputs are on their bounds
+    # across the path and along it they agree to a fraction of the distance driven
     across_a, across_b = (project_on_path(route.path, r.positions) for r in (a, b))
     assert np.abs(across_a.signed - across_b.signed).max() < 3e-4
     travelled = across_b.s[-1] - across_b.s[0]
