@@ -119,8 +119,13 @@ def _run(args: argparse.Namespace, scenario_names: Sequence[str] | None,
     from mpc.registry import CONTROLLERS as REGISTRY
 
     from ..compare import INCOMPLETE_MARKER, format_table, run_comparison, write_outputs
+    from ..scenarios import SCENARIOS
     scenarios = _scenarios(args, scenario_names)
     controllers = _controllers(controller_names)
+    if all(REGISTRY[c].follows_path for c in controllers) and not any(s.path_following for s in scenarios):
+        followers = [s.name for s in SCENARIOS.values() if s.path_following]
+        raise UsageError(f"{', '.join(controllers)} follow(s) a path: it runs on the scenarios with path_following "
+                         f"(built in: {', '.join(followers)}); none of {', '.join(s.name for s in scenarios)} has it")
     if args.estimator == "none" and [c for c in controllers if REGISTRY[c].needs_state]:
         blind = [s.name for s in scenarios if s.sensor != "full"]
         if blind:

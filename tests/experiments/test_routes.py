@@ -101,3 +101,13 @@ def test_the_car_route_is_one_lap_of_the_race_loop_within_the_steering_limit():
     assert np.all(scenario.peak_feedforward() <= 0.8 * model.default_torque_limit * (1 + 1e-4))  # margin = 0.2
     steering = sample_reference(model, reference, np.arange(0.0, reference.period, 0.01)).state[:, 3]
     assert np.abs(steering).max() < model.max_steer  # the race loop's corners are within the steering limit
+
+
+def test_the_path_follower_alone_on_a_scenario_without_a_path_is_a_usage_error(tmp_path, capsys):
+    from experiments.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["track", "--controller", "mpcc", "--scenario", "offset", "--out", str(tmp_path), "--quiet"])
+    assert exc.value.code == 2
+    assert "mpcc follow(s) a path: it runs on the scenarios with path_following (built in: route_follow)" \
+        in capsys.readouterr().err
