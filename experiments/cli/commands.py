@@ -162,7 +162,12 @@ def _run(args: argparse.Namespace, scenario_names: Sequence[str] | None,
             rms = m.rms_position_error_after_2s_m
             error = (f"RMS error after 2 s {1e3 * rms:.3g} mm" if math.isfinite(rms)
                      else "no RMS error after 2 s (shorter run)")
-            say(f"{run.record.scenario}/{run.record.controller}: {error}, "
+            on_path = ""  # a run along a path: its contouring error and lap time
+            if math.isfinite(m.contour_error_max_m):
+                on_path = f", contouring error after 2 s at most {1e3 * m.contour_error_max_m:.3g} mm"
+                if math.isfinite(m.lap_time_over_optimal):
+                    on_path += f", lap {m.lap_time_s:.3f} s ({m.lap_time_over_optimal:.3f} of the least time)"
+            say(f"{run.record.scenario}/{run.record.controller}: {error}{on_path}, "
                 f"median solve {m.solve_time_median_ms:.3g} ms, "
                 f"failures {m.failures} ({run.build_time_s + run.run_time_s:.1f} s)")
 
