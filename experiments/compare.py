@@ -50,6 +50,7 @@ import numpy as np
 from mpc.registry import ControllerSpec
 
 from .animate import animate_run
+from .errors import RunError
 from .metrics import Metrics, compute_metrics, heading_error, position_error
 from .plots import plot_estimates, plot_limited_states, plot_paths, plot_position_error, plot_solve_times, plot_torques
 from .report import render_table, write_comparison_report
@@ -81,6 +82,13 @@ SUMMARY_COLUMNS = (
     ("max state / limit", "max_state_limit_ratio", "{:.3f}"),
     ("failures", "failures", "{}"), ("steps", "steps", "{}"),
 )
+#: The keys of :data:`SUMMARY_COLUMNS` in the brief table (the terminal's default, the README's): what
+#: tells the controllers apart; ``report.html`` and ``summary.csv`` have every column.
+BRIEF_COLUMNS = ("scenario", "controller", "rms_position_error_after_2s_m", "max_position_error_m",
+                 "max_abs_torque_nm", "bound_violations", "clipped_samples", "solve_time_median_ms",
+                 "solve_time_p95_ms", "estimator_time_median_ms", "failures")
+#: Which columns a table shows: every one, or :data:`BRIEF_COLUMNS`.
+COLUMN_SETS = ("brief", "all")
 #: Marker file in an output folder while :func:`write_outputs` writes it (removed when done).
 INCOMPLETE_MARKER = "INCOMPLETE"
 #: The list of files of the run in an output folder, written last by :func:`write_outputs`.
@@ -202,14 +210,20 @@ def run_comparison(
         return runs
     results: list[list[Run]] = [[] for _ in pairs]
     before = set(multiprocessing.active_children())
-    pool = ProcessPoolExecutor(min(jobs, len(pairs)), mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_ignore_sigint)
+    context = multiprocessing.get_context("spawn")
+    started = context.SimpleQueue()  # (pair index, worker pid) as each pair starts: who ran what
+    pool = ProcessPoolExecutor(min(jobs, len(pairs)), mp_context=context, initializer=_start_worker,
+                               initargs=(started,))
+    workers: set[Any] = set()
+    finished: set[int] = set()
     try:
-        futures = {pool.submit(_pair_run_list, scenario, name, settings): index
+        futures = {pool.submit(_pair_run_list, scenario, name, settings, index): index
                    for index, (scenario, name) in enumerate(pairs)}
+        workers = set(multiprocessing.active_children()) - before  # spawned when the first pair was submitted
         for future in as_completed(futures):
             index = futures[future]
             results[index] = future.result()
+            finished.add(index)
             for run in results[index]:
                 if on_run is not None:
                     on_run(run)
@@ -219,6 +233,9 @@ def run_comparison(
         for process in set(multiprocessing.active_children()) - before:
             process.terminate()
         if isinstance(err, BrokenProcessPool):
+            killed = _killed_worker(workers, started, finished, pairs)
+            if killed is not None:
+                raise RunError(killed) from None
             raise RuntimeError(f"a worker process of run_comparison(jobs={jobs}) ended before its runs did "
                                f"({err}); a script that calls it with jobs > 1 must do so under "
                                "'if __name__ == \"__main__\":' (the workers are spawned and import it), or "
@@ -226,6 +243,38 @@ def run_comparison(
         raise
     pool.shutdown()
     return [run for pair_runs in results for run in pair_runs]
+
+
+def _killed_worker(workers: set[Any], started: Any, finished: set[int],
+                   pairs: Sequence[tuple[Scenario, str]]) -> str | None:
+    """What a worker killed by a signal was running (a message), or None when no worker was (one that
+    exited at start: a script without a main guard)."""
+    for process in workers:
+        process.join(5)  # terminated above; its exit code tells how it ended
+    running: dict[int, int] = {}  # pid -> the pair it started last
+    while not started.empty():
+        index, pid = started.get()
+        running[pid] = index
+    # the pool stops the other workers with SIGTERM once one is gone: the culprit ended otherwise
+    if any(p.exitcode is not None and p.exitcode >= 0 for p in workers):
+        return None  # a worker exited by itself (at start: the script's missing main guard)
+    ends = {p.pid: p.exitcode for p in workers if p.exitcode is not None and p.exitcode < 0}
+    culprits = [pid for pid, code in ends.items() if code != -signal.SIGTERM] or \
+        [pid for pid in ends if running.get(pid) is not None and running[pid] not in finished] or list(ends)
+    if not culprits:
+        return None
+    pid = culprits[0]
+    code = ends[pid]
+    try:
+        how = f"killed by {signal.Signals(-code).name}"
+    except ValueError:
+        how = f"killed by signal {-code}"
+    index = running.get(pid)
+    what = "before it started a run" if index is None or index in finished else \
+        f"while running {pairs[index][0].name}/{pairs[index][1]}"
+    others = sorted(f"{pairs[i][0].name}/{pairs[i][1]}" for p, i in running.items() if p != pid and i not in finished)
+    stopped = f"; stopped with it: {', '.join(others)}" if others else ""
+    return f"a worker process (pid {pid}) ended abruptly ({how}) {what}{stopped}"
 
 
 def _pair_runs(scenario: Scenario, name: str, *, nmpc_solver: str, duration: float | None,
@@ -251,14 +300,22 @@ def _pair_runs(scenario: Scenario, name: str, *, nmpc_solver: str, duration: flo
                   built - start, time.perf_counter() - built)
 
 
-def _pair_run_list(scenario: Scenario, name: str, settings: dict[str, Any]) -> list[Run]:
+#: In a worker process of :func:`run_comparison`: where it says which pair it starts.
+_started: Any = None
+
+
+def _pair_run_list(scenario: Scenario, name: str, settings: dict[str, Any], index: int = -1) -> list[Run]:
     """A worker process's task: the runs of one (scenario, controller) pair."""
+    if _started is not None:
+        _started.put((index, os.getpid()))
     return list(_pair_runs(scenario, name, **settings))
 
 
-def _ignore_sigint() -> None:
-    """Worker processes leave Ctrl-C to the parent, which stops them."""
+def _start_worker(started: Any = None) -> None:
+    """Worker processes leave Ctrl-C to the parent, which stops them, and report the pairs they start."""
+    global _started
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _started = started
 
 
 def write_outputs(runs: Sequence[Run], out_dir: Path, animate: bool = False) -> list[Path]:
@@ -388,13 +445,44 @@ def _g(values: np.ndarray) -> list[str]:
     return [f"{v:.12g}" for v in values]
 
 
-def format_table(rows: Sequence[dict[str, object]], fmt: str = "text") -> str:
+def format_error_table(rows: Sequence[dict[str, object]], fmt: str = "text",
+                       key: str = "rms_position_error_after_2s_m") -> str:
+    """One number per (scenario, controller) of the summary ``rows``: scenarios down, controllers across.
+
+    ``key`` is a summary key (default: the RMS position error after 2 s, shown in mm like every
+    length of :func:`format_table`); rows and columns keep the order of first appearance; ``-``
+    where a controller did not run a scenario.
+    """
+    units = {k: unit for _, k, unit in SUMMARY_COLUMNS}
+    if key not in units or key in ("scenario", "controller"):
+        raise ValueError(f"key must be a numeric summary column, one of {[k for k in units][2:]}, got {key!r}")
+    scenarios = list(dict.fromkeys(str(row["scenario"]) for row in rows))
+    controllers = list(dict.fromkeys(str(row["controller"]) for row in rows))
+    value = {(str(row["scenario"]), str(row["controller"])): row.get(key, float("nan")) for row in rows}
+    unit = units[key]
+    title = next(t for t, k, _ in SUMMARY_COLUMNS if k == key)
+
+    def cell(v: Any) -> str:
+        if v is None or (isinstance(v, float) and math.isnan(v)):
+            return "-"
+        return f"{1e3 * v:.3g}" if unit == "milli" else unit.format(v)
+
+    table = [[s] + [cell(value.get((s, c))) for c in controllers] for s in scenarios]
+    return render_table([f"scenario ({title})", *controllers], table, fmt, ["left"] + ["right"] * len(controllers))
+
+
+def format_table(rows: Sequence[dict[str, object]], fmt: str = "text", columns: str = "all") -> str:
     """The summary rows as a table (errors in mm, torques in mN m) in format ``fmt``.
 
     ``fmt`` is a key of :data:`experiments.report.TABLE_FORMATS`: ``"text"`` (aligned columns),
-    ``"markdown"`` (a pipe table) or ``"html"``; every format shows the same digits. A value a run
-    does not have (NaN: no estimator, no solver) is ``-``.
+    ``"markdown"`` (a pipe table) or ``"html"``; every format shows the same digits. ``columns`` is
+    ``"all"`` (:data:`SUMMARY_COLUMNS`) or ``"brief"`` (:data:`BRIEF_COLUMNS`). A value a run does not
+    have (NaN: no estimator, no solver) is ``-``.
     """
+    if columns not in COLUMN_SETS:
+        raise ValueError(f"columns must be one of {COLUMN_SETS}, got {columns!r}")
+    shown = [c for c in SUMMARY_COLUMNS if columns == "all" or c[1] in BRIEF_COLUMNS]
+
     def cell(value: Any, unit: str) -> str:
         if isinstance(value, float) and math.isnan(value):
             return "-"
@@ -402,7 +490,6 @@ def format_table(rows: Sequence[dict[str, object]], fmt: str = "text") -> str:
             return f"{1e3 * value:.3g}"
         return unit.format(value)
 
-    table = [[cell(row.get(key, float("nan")), unit) for _, key, unit in SUMMARY_COLUMNS] for row in rows]
-    align = ["left" if unit == "{}" and key in ("scenario", "controller") else "right"
-             for _, key, unit in SUMMARY_COLUMNS]
-    return render_table([title for title, _, _ in SUMMARY_COLUMNS], table, fmt, align)
+    table = [[cell(row.get(key, float("nan")), unit) for _, key, unit in shown] for row in rows]
+    align = ["left" if unit == "{}" and key in ("scenario", "controller") else "right" for _, key, unit in shown]
+    return render_table([title for title, _, _ in shown], table, fmt, align)
