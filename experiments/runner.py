@@ -42,6 +42,7 @@ from models.integrate import Plant
 from models.reference import Reference
 from models.robot import Robot, check_controlled, torque_limits
 from models.sensors import FullStateSensor, Sensor
+from models.timing import PathReference
 from models.validation import check_vector
 from mpc.contract import Controller, Status
 
@@ -194,6 +195,12 @@ class ClosedLoopRecord:
         by the metrics.
     output_name : str
         What the output point is ("axle midpoint", "rear-axle midpoint").
+    path : models.Path or None
+        The geometric path of a reference timed along one (a ``models.PathReference``), for the
+        contouring and lap-time metrics; None otherwise.
+    optimal_duration : float or None
+        The least time of that path under the timing's limits (its ``TimingReport.optimal_duration``;
+        None: not a time-optimal reference).
     """
 
     controller: str
@@ -237,6 +244,8 @@ class ClosedLoopRecord:
     obstacles: tuple = ()
     u_drive: np.ndarray | None = None
     torque_rate_bound: np.ndarray | None = None
+    path: Any = None
+    optimal_duration: float | None = None
 
     @property
     def positions(self) -> np.ndarray:
@@ -515,6 +524,9 @@ def run_closed_loop(
         u_drive=u_drive, torque_rate_bound=rate_bound,
         obstacles=tuple(c for c in getattr(getattr(controller, "config", None), "constraints", ())
                         if hasattr(c, "clearance")),
+        path=reference.path if isinstance(reference, PathReference) else None,
+        optimal_duration=(reference.report.optimal_duration if isinstance(reference, PathReference)
+                          and reference.report is not None else None),
     )
     for value in vars(record).values():
         if isinstance(value, np.ndarray):

@@ -4,39 +4,16 @@ A :class:`Scenario` is a frozen description of one experiment: the robot
 (:data:`ROBOTS`: ``diff_drive`` or ``car``), reference, sample time and
 duration, the controller's model and the plant's (possibly different)
 parameters, initial offset, actuator limit, disturbances, measurement noise
-and the seed. The built-in ones (:data:`SCENARIOS`), for the differential drive:
-
-- ``nominal``: plant = model, start on the reference;
-- ``offset``: start offset by (+0.05 m, -0.05 m, +0.2 rad);
-- ``mismatch``: plant m and J x 1.2 and d = 0.015 m (a shifted load, as in
-  Example 2.10), controller nominal, offset start;
-- ``disturbance``: a step of 20 % of the peak feedforward torque on the right
-  wheel for 10 s <= t < 15 s plus white torque noise (5 % of the peak), offset start;
-- ``noise``: measurement noise (2 mm on position, 0.01 rad on heading, 1 % on
-  speeds), offset start;
-- ``pose_noise``: only the axle midpoint's pose is measured (2 mm, 0.01 rad):
-  the controllers need a state estimate (the scenario's estimator is the EKF;
-  run without one it says so), offset start;
-- ``saturation``: actuator limit 1.0e-3 N m (below the peak feedforward of
-  1.26e-3 N m); the controllers get the same bound; offset start;
-- ``obstacle``: a disc of 5 cm radius, grown by a robot radius of 5 cm, its
-  centre 3 cm beside the path at t = 8 s: every MPC goes around it and
-  rejoins the reference; offset start;
-- ``delay``: the drive acts 2 samples (66 ms) after the command; offset start;
-- ``actuator_lag``: the applied torque follows the command with a first-order
-  lag of 2 samples (66 ms); offset start;
-- ``rate_limit``: torque rates at most 0.02 N m/s (6.6e-4 N m per sample;
-  the MPCs' first samples step by up to 2.4e-3 N m from the offset start),
-  counted by the metric ``rate_violations``;
-
-and for the car (``robot="car"``):
-
-- ``car_nominal``: plant = model, start on the reference;
-- ``car_offset``: rear-axle pose offset by (+0.05 m, -0.05 m, +0.2 rad);
-- ``car_mismatch``: plant m and J x 1.2 and the mass centre b = 0.035 m
-  instead of 0.025 m, offset start;
-- ``car_saturation``: drive-torque limit 1.4e-3 N m (the reference needs
-  1.61e-3 N m; steering 2.5e-4 N m as the car's default), offset start.
+and the seed. The built-in ones (:data:`SCENARIOS`; :func:`scenarios_of` a
+robot's) each say what they are in their ``description`` (``python -m
+experiments compare --help`` and the documentation list them): for the
+differential drive the figure-eight from the reference (``nominal``) or off it
+(``offset``, the start of all others), with a wrong model (``mismatch``), a
+torque disturbance, measurement noise (``noise``, ``pose_noise``), a torque
+limit below what the reference needs (``saturation``), a disc on the path
+(``obstacle``), the drive's dead time, lag and rate limit (``delay``,
+``actuator_lag``, ``rate_limit``) and the warehouse route (``route_timed``,
+``route_follow``); for the car (``robot="car"``) the ``car_*`` ones.
 
 Sensing and estimation: ``sensor`` names what is measured (:data:`SENSORS`:
 the full output state, the pose, wheel encoders, or pose and encoders) with
@@ -72,12 +49,14 @@ from models.integrate import PLANT_METHODS
 from models.reference import REFERENCES, Reference, figure_eight
 from models.robot import Robot, torque_limits
 from models.sensors import FullStateSensor, PoseSensor, Sensor, WheelEncoders, combine
-from mpc import CircleObstacle, Controller, HalfPlane, MPCConfig
+from mpc import Controller, MPCConfig
 from mpc.estimation import ExtendedKalmanFilter, MovingHorizonEstimator
 from mpc.registry import CONTROLLERS as REGISTRY
 from mpc.registry import ControllerSpec
 
+from .obstacles import disc_beside_the_path, obstacle_from
 from .robots import ROBOTS
+from .routes import check_route, route_reference
 from .runner import ClosedLoopRecord, ProgressCallback, TorqueDisturbance, run_closed_loop, sample_count, start_state
 
 #: Controller names of the registry (:data:`mpc.registry.CONTROLLERS`), accepted by the CLI.
@@ -86,6 +65,8 @@ CONTROLLERS = tuple(REGISTRY)
 OFFSET = (0.05, -0.05, 0.2)
 #: Suffix of the row of a controller run without the drive's compensation (``nmpc-uncompensated``).
 UNCOMPENSATED = "-uncompensated"
+#: Duration in s of the route scenarios (the route's time-optimal timing at 80 % of the limit: 20.5 s).
+ROUTE_DURATION = 21.0
 #: What a scenario's sensor can measure (``Scenario.sensor``).
 SENSORS = ("full", "pose", "encoders", "pose+encoders")
 #: Estimators between sensor and controller (``Scenario.estimator``).
@@ -184,6 +165,19 @@ class Scenario:
         N m / s (> 0, one or per input): the controllers' limit when compensated, the bound of the
         metric ``rate_violations``, and with ``drive_slews`` (True) the plant drive's own slew limit
         (False, the default: the drive applies what is commanded).
+    route : str, path-like, models.Path or None
+        A geometric path replacing ``reference`` (:mod:`experiments.routes`): a built-in path's
+        name, a waypoint CSV file or a ``models.Path``.
+    route_options : dict
+        The path's options (``closed``, ``smoothing``).
+    timing : str
+        ``"time_optimal"`` (``models.time_optimal`` with ``timing_options``) or ``"speed"``.
+    timing_options : dict
+        Keyword arguments of ``models.time_optimal`` (``margin``, ``torque_limit``, ...).
+    speed : float or None
+        Cruising speed in m/s of ``timing = "speed"``.
+    path_following : bool
+        The default comparison also runs the path-following controllers on it (a route needed).
     """
 
     name: str
@@ -217,6 +211,12 @@ class Scenario:
     actuator_time_constant: float | tuple[float, ...] | None = None
     torque_rate_limit: float | tuple[float, ...] | None = None
     drive_slews: bool = False
+    route: Any = None
+    route_options: dict[str, Any] = field(default_factory=dict)
+    timing: str = "time_optimal"
+    timing_options: dict[str, Any] = field(default_factory=dict)
+    speed: float | None = None
+    path_following: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name or not self.name.replace("_", "").replace("-", "").isalnum():
@@ -283,7 +283,7 @@ class Scenario:
         if isinstance(self.compare_estimators, str):
             raise ValueError(f"Scenario.compare_estimators must be a list of names; got {self.compare_estimators!r}")
         object.__setattr__(self, "compare_estimators", tuple(self.compare_estimators))
-        object.__setattr__(self, "obstacles", tuple(_obstacle(o) for o in self.obstacles))
+        object.__setattr__(self, "obstacles", tuple(obstacle_from(o) for o in self.obstacles))
         for name in (self.estimator, *self.compare_estimators):
             if name not in ESTIMATORS:
                 raise ValueError(f"Scenario estimator {name!r}: expected one of {ESTIMATORS}")
@@ -295,6 +295,9 @@ class Scenario:
             raise ValueError(f"Scenario.estimator_options: unknown key(s) {unknown}; valid: "
                              f"{', '.join(ESTIMATOR_OPTIONS)}")
         self._check_drive()
+        check_route(self.route, self.route_options, self.timing, self.timing_options, self.speed)
+        if self.path_following and self.route is None:
+            raise ValueError("Scenario.path_following needs a route (a path to follow)")
         # the noise models validate their own numbers
         self.torque_disturbance(np.ones(len(self.disturbance_step)))
         self.sensor_spec()
@@ -336,7 +339,11 @@ class Scenario:
 
     # ------------------------------------------------------------ derived objects
     def path(self) -> Reference:
-        """The reference as a :class:`models.Reference`."""
+        """The reference as a :class:`models.Reference` (a route's: its timed ``models.PathReference``)."""
+        if self.route is not None:
+            return route_reference(self.route, self.route_options, ROBOTS[self.robot].build, self.model,
+                                   self.coordinates, self.timing, self.timing_options, self.speed,
+                                   self.torque_limit)
         if isinstance(self.reference, Reference):
             return self.reference
         try:  # built and evaluated at t = 0, so that a bad value is an error here, not in a run
@@ -440,31 +447,6 @@ class Scenario:
                    integrator_steps=config.integrator_steps, **options)
 
 
-def _obstacle(value: Any) -> CircleObstacle | HalfPlane:
-    """An obstacle from an object or the keyword arguments of one (a TOML table)."""
-    if isinstance(value, (CircleObstacle, HalfPlane)):
-        return value
-    if isinstance(value, dict):
-        kind = CircleObstacle if "center" in value else HalfPlane if "normal" in value else None
-        if kind is None:
-            raise ValueError(f"Scenario.obstacles: {value!r} is neither a disc (center, radius, robot_radius) nor "
-                             "a wall (normal, offset, robot_radius)")
-        try:
-            return kind(**value)
-        except TypeError as err:
-            raise ValueError(f"Scenario.obstacles: {value!r}: {err}") from None
-    raise ValueError(f"Scenario.obstacles must hold mpc.CircleObstacle / mpc.HalfPlane or their keyword "
-                     f"arguments; got {value!r}")
-
-
-def disc_beside_the_path(reference: Reference, t: float, lateral: float, radius: float,
-                         robot_radius: float) -> CircleObstacle:
-    """A disc whose centre is ``lateral`` m to the left of the reference's point at ``t`` (its tangent's normal)."""
-    s = reference.sample([t])[0]
-    centre = s[:2] + lateral * np.array([-np.sin(s[2]), np.cos(s[2])])
-    return CircleObstacle(center=(float(centre[0]), float(centre[1])), radius=radius, robot_radius=robot_radius)
-
-
 def _floats(name: str, value: Any, n: int) -> tuple[float, ...]:
     arr = np.asarray(value, dtype=float) if not isinstance(value, str) else np.array([])
     if arr.shape != (n,) or not np.all(np.isfinite(arr)):
@@ -503,6 +485,12 @@ SCENARIOS: dict[str, Scenario] = {
                  "start", initial_offset=OFFSET, actuator_time_constant=2 * 0.033),
         Scenario("rate_limit", "torque rate at most 0.02 N m/s (6.6e-4 N m per sample), below what the offset "
                  "start asks for; offset start", initial_offset=OFFSET, torque_rate_limit=0.02),
+        Scenario("route_timed", "the warehouse route timed by time_optimal at 80 % of the 5 mN m limit; "
+                 "offset start", initial_offset=OFFSET, route="warehouse_route", timing_options={"margin": 0.2},
+                 torque_limit=5e-3, duration=ROUTE_DURATION),
+        Scenario("route_follow", "path following on the warehouse route with the full 5 mN m limit, against "
+                 "tracking its time-optimal timing at that limit; offset start", initial_offset=OFFSET,
+                 route="warehouse_route", torque_limit=5e-3, duration=ROUTE_DURATION, path_following=True),
         Scenario("car_nominal", "car: plant = model, start on the reference", robot="car"),
         Scenario("car_offset", "car: rear-axle pose offset by (+0.05 m, -0.05 m, +0.2 rad)", robot="car",
                  initial_offset=OFFSET),
@@ -510,6 +498,9 @@ SCENARIOS: dict[str, Scenario] = {
                  robot="car", initial_offset=OFFSET, plant=CarParams(m=0.75 * 1.2, J=0.001 * 1.2, b=0.035)),
         Scenario("car_saturation", "car: drive torque limit 1.4e-3 N m (peak feedforward 1.61e-3 N m); "
                  "offset start", robot="car", initial_offset=OFFSET, torque_limit=(1.4e-3, 2.5e-4)),
+        Scenario("car_route", "car: one lap of the race loop timed by time_optimal at 80 % of its limits; offset "
+                 "start", robot="car", initial_offset=OFFSET, route="race_loop", timing_options={"margin": 0.2},
+                 duration=14.5),
     )
 }
 

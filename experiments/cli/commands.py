@@ -105,8 +105,13 @@ def _run(args: argparse.Namespace, scenario_names: Sequence[str] | None,
     from mpc.registry import CONTROLLERS as REGISTRY
 
     from ..compare import INCOMPLETE_MARKER, format_table, run_comparison, write_outputs
+    from ..scenarios import SCENARIOS
     scenarios = _scenarios(args, scenario_names)
     controllers = _controllers(controller_names)
+    if all(REGISTRY[c].follows_path for c in controllers) and not any(s.path_following for s in scenarios):
+        followers = [s.name for s in SCENARIOS.values() if s.path_following]
+        raise UsageError(f"{', '.join(controllers)} follow(s) a path: it runs on the scenarios with path_following "
+                         f"(built in: {', '.join(followers)}); none of {', '.join(s.name for s in scenarios)} has it")
     if args.estimator == "none" and [c for c in controllers if REGISTRY[c].needs_state]:
         blind = [s.name for s in scenarios if s.sensor != "full"]
         if blind:
@@ -143,7 +148,12 @@ def _run(args: argparse.Namespace, scenario_names: Sequence[str] | None,
             rms = m.rms_position_error_after_2s_m
             error = (f"RMS error after 2 s {1e3 * rms:.3g} mm" if math.isfinite(rms)
                      else "no RMS error after 2 s (shorter run)")
-            say(f"{run.record.scenario}/{run.record.controller}: {error}, "
+            on_path = ""  # a run along a path: its contouring error and lap time
+            if math.isfinite(m.contour_error_max_m):
+                on_path = f", contouring error after 2 s at most {1e3 * m.contour_error_max_m:.3g} mm"
+                if math.isfinite(m.lap_time_over_optimal):
+                    on_path += f", lap {m.lap_time_s:.3f} s ({m.lap_time_over_optimal:.3f} of the least time)"
+            say(f"{run.record.scenario}/{run.record.controller}: {error}{on_path}, "
                 f"median solve {m.solve_time_median_ms:.3g} ms, "
                 f"failures {m.failures} ({run.build_time_s + run.run_time_s:.1f} s)")
 

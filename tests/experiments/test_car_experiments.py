@@ -12,13 +12,14 @@ from experiments.scenarios import SCENARIOS, Scenario, run_scenario, scenarios_o
 from models import CarParams, diff_drive, figure_eight
 from mpc import LinearMPC, MPCConfig
 
-CAR_SCENARIOS = ("car_nominal", "car_offset", "car_mismatch", "car_saturation")
+CAR_SCENARIOS = ("car_nominal", "car_offset", "car_mismatch", "car_saturation", "car_route")
 
 
 def test_the_built_in_scenarios_name_their_robot():
     assert tuple(scenarios_of("car")) == CAR_SCENARIOS
     assert set(scenarios_of("diff_drive")) == {"nominal", "offset", "mismatch", "disturbance", "noise", "pose_noise",
-                                             "saturation", "obstacle", "delay", "actuator_lag", "rate_limit"}
+                                             "saturation", "obstacle", "delay", "actuator_lag", "rate_limit",
+                                             "route_timed", "route_follow"}
     for name in CAR_SCENARIOS:
         scenario = SCENARIOS[name]
         assert scenario.robot == "car" and isinstance(scenario.model, CarParams)

@@ -15,6 +15,7 @@ from experiments.compare import SUMMARY_KEYS, TRAJECTORY_HEADER, run_comparison
 from experiments.errors import ConfigError
 from experiments.scenario_files import SCENARIO_KEYS, load_scenarios
 from experiments.scenarios import CONTROLLERS, SCENARIOS
+from mpc.registry import ControllerSpec
 
 REQUIRED_KEYS = {
     "controller", "scenario", "rms_position_error_m", "max_position_error_m", "final_position_error_m",
@@ -33,7 +34,7 @@ def compare_run(tmp_path_factory):
 def test_compare_writes_summaries_trajectories_and_figures(compare_run):
     code, out = compare_run
     assert code == 0
-    controllers = CONTROLLERS
+    controllers = [c for c in CONTROLLERS if not ControllerSpec(c).follows_path]  # mpcc: route_follow's only
     rows = json.loads((out / "summary.json").read_text())
     assert [(r["scenario"], r["controller"]) for r in rows] == [
         (s, c) for s in ("offset", "saturation") for c in controllers]
@@ -162,12 +163,12 @@ def test_bad_config_files_are_rejected_with_a_clear_message(text, message, tmp_p
 
 def test_bad_config_file_on_the_command_line_exits_with_code_2(tmp_path, capsys):
     config = tmp_path / "bad.toml"
-    config.write_text('[x]\nspeed = 3\n')
+    config.write_text('[x]\nvelocity = 3\n')
     with pytest.raises(SystemExit) as exc:
         main(["compare", "--config", str(config), "--out", str(tmp_path), "--quiet"])
     assert exc.value.code == 2
     err = capsys.readouterr().err
-    assert "unknown key(s) ['speed']" in err and all(k in err for k in SCENARIO_KEYS)
+    assert "unknown key(s) ['velocity']" in err and all(k in err for k in SCENARIO_KEYS)
 
 
 def test_progress_bar_appears_only_for_long_runs():
@@ -186,7 +187,7 @@ def test_progress_bar_appears_only_for_long_runs():
 def test_all_commands_are_registered():
     sub = next(a for a in build_parser()._actions if a.dest == "command")
     assert set(sub.choices) == {"compare", "track", "openloop", "bench", "campaign"}
-    assert set(CONTROLLERS) == {"open_loop", "nmpc", "lmpc"}
+    assert set(CONTROLLERS) == {"open_loop", "nmpc", "lmpc", "mpcc"}
 
 
 def test_runs_in_worker_processes_are_the_runs_in_this_one():
