@@ -12,10 +12,12 @@
 - **torque-rate limit** (``torque_rate_limit`` r): the last command p is an
   extra state (p+ = u), so that |u_k - u_{k-1}| <= r dt is a constraint
   h(x, u) <= 0 of stage k (the first input against the last one sent, held in
-  the measured state), imposed as soft rows of the general mechanism of
-  :mod:`mpc.constraints` (relative to the limit: (u - p) / (r dt) - 1 <= 0);
-  every backend imposes them as it imposes the other rows (OSQP: rows of the
-  constraint matrix; the RTI: its Riccati sweep while they are inactive);
+  the measured state), (u - p) / (r dt) - 1 <= 0 relative to the limit: hard
+  rows of the multiple-shooting NLP (always feasible: the torque bounds hold
+  the last command), soft rows of the general mechanism of
+  :mod:`mpc.constraints` in OSQP's constraint matrix, and for the RTI the
+  command's change as the decision variable (:mod:`mpc.rate_form`: the limit
+  a simple bound of its Riccati / active-set path);
 - **dead time** (``input_delay`` = (n + f) dt): :class:`DeadTime` keeps the
   commands in flight and predicts the state over the delay with them (a
   fractional delay first holds the oldest one over f dt), so the plan starts

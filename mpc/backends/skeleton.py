@@ -36,8 +36,8 @@ prediction state at t + input_delay (the measured state predicted over the
 delay with the commands in flight, then the lag's torques and the last
 command) and solves for time t + input_delay, so the plan's first input is the
 one that acts when it arrives. The first input is held to the rate limit
-against the last command (the rows are soft in the prediction; a solver
-excess beyond round-off is taken off and the message says so). The plan
+against the last command (a solver excess beyond round-off, e.g. of OSQP's
+soft rows, is taken off and the message says so). The plan
 reported has the robot's states only.
 
 Thread safety: a controller serialises its calls (``step``, ``prepare``,
