@@ -1,0 +1,10 @@
+"""Controllers as C code: the export of the RTI (:func:`export_rti`) and its Python binding.
+
+:func:`export_rti` (``NonlinearMPC(..., solver="rti").export_c(folder)``) writes a folder of C
+sources that builds a static and a shared library with no dependency beyond libc and libm, and an
+example closed loop (``main.c``).
+"""
+
+from .rti_c import C_ERRORS, C_STATUSES, EXPORT_FORMAT, EXPORTED_OPTIONS, export_rti
+
+__all__ = ["C_ERRORS", "C_STATUSES", "EXPORTED_OPTIONS", "EXPORT_FORMAT", "export_rti"]

@@ -1,0 +1,380 @@
+"""The RTI controller as C: :func:`export_rti` writes a folder that builds a library without Python.
+
+The folder holds
+
+- ``<name>_functions.c`` / ``.h``: CasADi's generated code of the RTI's Functions
+  (:func:`mpc.backends.rti.build_functions`: the fused steps, fresh and shifted, with and without
+  inputs clamped, the preparation Functions, one active-set Riccati pass, the condensed QP and its
+  rollout or the sparse QP with its KKT check, the replan); the reference is evaluated inside them
+  from the same expression as in Python;
+- ``<name>.c``: the hand-written step (``rti_step.c.in`` of this package) mirroring
+  :mod:`mpc.backends.skeleton` and :mod:`mpc.backends.rti.driver`, with ``<name>_config.h`` (the
+  constants of this controller) and ``<name>_slots.h`` (the table of the generated Functions);
+- ``<name>.h``: the API (``<name>_create`` / ``_step`` / ``_step_disturbance`` / ``_reset`` / ``_free``);
+- ``<name>_plant.c`` / ``.h`` and ``main.c``: the closed loop against an RK4 plant of the same robot
+  (the example, not part of the library);
+- ``Makefile`` and ``CMakeLists.txt`` (a static and a shared library, the example), and
+  ``export.json`` (sizes, format version and the library's version string, read by
+  :class:`mpc.export.CompiledController`).
+
+Where the Python RTI solves the sparse QP (path constraints active, or ``bounded_qp="sparse"``)
+through a CasADi conic plugin, the export uses CasADi's own ``qrqp``, the one plugin whose code
+CasADi generates without a library; the input-bounded QP condensed onto the inputs (DAQP in
+Python) is solved by a primal active-set method in the step's C (the same optimum: the QP is
+strictly convex).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from models.integrate import discrete_map
+
+from ..backends.rti import (
+    CLAMPED_QP_DATA,
+    FUSED_OUTPUTS,
+    PREP_OUTPUTS,
+    RTI_KKT_TOL,
+    RTIBackend,
+    build_functions,
+)
+from ..backends.skeleton import WARM_START_JITTER
+
+#: Version of the folder's layout and of the C API (export.json's "format"; the binding refuses another).
+EXPORT_FORMAT = 1
+#: Status codes of the C API, in the order of their values (0, 1, ...); the names of mpc.Status.
+C_STATUSES = ("SOLVED", "SOLVED_INEXACT", "FAILED_FALLBACK", "INFEASIBLE_FALLBACK")
+#: Error codes a C call returns (0: no error).
+C_ERRORS = {"ERR_NULL": -1, "ERR_STATE": -2, "ERR_TIME": -3, "ERR_DISTURBANCE": -4}
+#: The RTI options an export knows how to carry out; another option is refused by name.
+EXPORTED_OPTIONS = ("bounded_qp", "qp_solver", "max_qp_iter", "active_set_iter", "codegen", "reuse_jacobians",
+                    "reuse_drift", "reinit_distance")
+#: Sparse-QP plugins the export reproduces ("auto" resolves to daqp or hpipm in Python; the export's is qrqp).
+EXPORTED_QP_SOLVERS = ("auto", "qrqp")
+#: RK4 substeps per sample of the example's plant.
+PLANT_SUBSTEPS = 4
+#: Flags the folder's Makefile and CMakeLists.txt build with.
+C_FLAGS = ("-std=c99", "-O2", "-Wall", "-Wextra", "-Werror")
+#: CasADi's generated code declares every Function with one calling convention, whose parameters
+#: a Function may not use: that one warning is switched off in the generated file (nowhere else).
+_GENERATED_PREAMBLE = ('/* CasADi-generated code: one calling convention for every Function, whose parameters\n'
+                       '   a Function may leave unused (the only warning switched off, here only). */\n'
+                       '#if defined(__GNUC__)\n#pragma GCC diagnostic ignored "-Wunused-parameter"\n#endif\n')
+
+_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]{0,40}$")
+# slot name -> attribute of RTIFunctions
+_SLOTS = ("whole", "whole_clamped", "whole_shifted", "whole_clamped_shifted", "prep", "prep_shifted", "resolve",
+          "condense", "rollout", "feedback", "replan")
+
+
+def _refuse_unexportable(controller: Any) -> RTIBackend:
+    """The controller's RTI backend, or a ValueError naming what the export cannot carry out."""
+    backend = getattr(controller, "backend", None)
+    if not isinstance(backend, RTIBackend):
+        raise ValueError(f"export_c exports NonlinearMPC(..., solver='rti'); this controller's backend is "
+                         f"{type(backend).__name__} (solver {getattr(controller, 'solver', None)!r})")
+    unknown = sorted(set(backend.values) - set(EXPORTED_OPTIONS))
+    if unknown:
+        raise ValueError(f"export_c cannot export the RTI option(s) {unknown}: the C step carries out only "
+                         f"{EXPORTED_OPTIONS}")
+    if backend.values["qp_solver"] not in EXPORTED_QP_SOLVERS:
+        raise ValueError(f"export_c: qp_solver={backend.values['qp_solver']!r} is not exported: the exported "
+                         f"sparse QP is CasADi's qrqp (generated code); use qp_solver in {EXPORTED_QP_SOLVERS}")
+    if getattr(controller, "on_failure", "fallback") != "fallback":
+        raise ValueError(f"export_c: on_failure={controller.on_failure!r} is not exported (the C step always "
+                         "falls back and reports it; mpc.CompiledController(folder, on_failure='raise') raises)")
+    if not len(controller.problem.angle_indices):
+        raise ValueError("export_c: a model without angle states is not exported (the angle branch is built in)")
+    return backend
+
+
+def _renamed(f: ca.Function, name: str) -> ca.Function:
+    """``f`` under another name: an SX Function re-traced with common-subexpression elimination (the same
+    operations on the same operands, each computed once: the same numbers, a third of the code), an MX one
+    (the sparse QP) wrapped."""
+    if f.is_a("SXFunction"):
+        args = f.sx_in()
+        return ca.Function(name, args, f.call(args), f.name_in(), f.name_out(), {"cse": True})
+    mx = [ca.MX.sym(f.name_in(i), f.sparsity_in(i)) for i in range(f.n_in())]
+    return ca.Function(name, mx, f.call(mx), f.name_in(), f.name_out())
+
+
+def _c_array(values: Any, kind: str = "double") -> str:
+    items = [repr(float(v)) if kind == "double" else str(int(v)) for v in np.ravel(values)]
+    return "{" + ", ".join(items or ["0"]) + "}"
+
+
+def _double(v: float) -> str:
+    if np.isinf(v):
+        return "INFINITY" if v > 0 else "(-INFINITY)"
+    return repr(float(v))
+
+
+def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti") -> Path:
+    """Write the C export of ``controller`` (a ``NonlinearMPC(..., solver="rti")``) into ``folder``.
+
+    Parameters
+    ----------
+    controller : NonlinearMPC
+        With solver "rti"; a configuration the C step cannot carry out is refused (ValueError naming it).
+    folder : str or Path
+        Created if needed; the export's files are overwritten, nothing else is touched.
+    name : str
+        Prefix of the C symbols and files (a C identifier).
+
+    Returns
+    -------
+    Path
+        The folder.
+    """
+    if not isinstance(name, str) or not _NAME.match(name):
+        raise ValueError(f"name={name!r}: expected a C identifier of at most 41 characters")
+    backend = _refuse_unexportable(controller)
+    problem = controller.problem
+    values = {**backend.values, "codegen": False, "qp_solver": "qrqp"}
+    fns = build_functions(problem, values, backend.options)
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    present = {key: getattr(fns, key) for key in _SLOTS if getattr(fns, key) is not None}
+    if fns.condense is not None:
+        present.pop("feedback")  # the bounded QP is the condensed one (no path constraints)
+    gen = ca.CodeGenerator(f"{name}_functions.c", {"with_header": True, "prefix": f"{name}_cg_"})
+    renamed = {}
+    for key, f in present.items():
+        renamed[key] = _renamed(f, f"{name}_{key}")
+        gen.add(renamed[key])
+    source_dir = folder / "_gen"
+    source_dir.mkdir(exist_ok=True)
+    gen.generate(str(source_dir) + "/")
+    for suffix in (".c", ".h"):
+        text = (source_dir / f"{name}_functions{suffix}").read_text()
+        if suffix == ".c":
+            text = _GENERATED_PREAMBLE + text
+        (folder / f"{name}_functions{suffix}").write_text(text)
+        (source_dir / f"{name}_functions{suffix}").unlink()
+    source_dir.rmdir()
+
+    ms = fns.transcription
+    lay = ms.layout
+    digest = hashlib.sha256()
+    for key in sorted(renamed):
+        digest.update(renamed[key].serialize().encode())
+    version = f"wmr_mpc-rti-c format {EXPORT_FORMAT} {digest.hexdigest()[:16]}"
+    config = _config_header(name, backend, problem, fns, present, version)
+    (folder / f"{name}_config.h").write_text(config)
+    (folder / f"{name}_slots.h").write_text(_slots_header(name, renamed))
+    (folder / f"{name}.h").write_text(_api_header(name, lay, version))
+    template = resources.files("mpc.export").joinpath("rti_step.c.in").read_text()
+    (folder / f"{name}.c").write_text(template.replace("@name@", name).replace("@NAME@", name.upper()))
+    _write_example(folder, name, controller)
+    _write_build_files(folder, name)
+    manifest = {"format": EXPORT_FORMAT, "name": name, "version": version, "nx": lay.nx, "nu": lay.nu,
+                "horizon": lay.N, "dt": problem.config.dt, "statuses": list(C_STATUSES), "errors": C_ERRORS,
+                "model": type(problem.model).__name__, "state_labels": list(problem.model.state_labels),
+                "angle_indices": [int(i) for i in problem.angle_indices],
+                "torque_limit": [float(v) for v in problem.torque_limit],
+                "sparse_qp": "qrqp" if "feedback" in present else None,
+                "bounded_qp": "condensed" if "condense" in present else "sparse"}
+    (folder / "export.json").write_text(json.dumps(manifest, indent=2) + "\n")
+    return folder
+
+
+def _config_header(name: str, backend: RTIBackend, problem: Any, fns: Any, present: dict, version: str) -> str:
+    ms = fns.transcription
+    lay = ms.layout
+    v = backend.values
+    limit = problem.torque_limit
+    uniform = bool(np.all(limit == limit[0]))
+    angles = [int(i) for i in problem.angle_indices]
+    drift = np.asarray(fns.drift_index, dtype=int)
+    lines = [f"/* {name}_config.h: the constants of this export (written by mpc.export). */",
+             f"#define {name.upper()}_VERSION {json.dumps(version)}",
+             f"#define NX {lay.nx}", f"#define NU {lay.nu}", f"#define HORIZON {lay.N}", f"#define NW {lay.nw}",
+             f"#define STAGE {lay.stage}", f"#define NG {ms.lbg.size}",
+             f"#define NNZ_A {fns.A_sp.nnz()}", f"#define NNZ_H {fns.H_sp.nnz()}",
+             f"#define N_REF {present['prep'].nnz_out(PREP_OUTPUTS.index('reference'))}",
+             f"#define N_ANGLES {len(angles)}",
+             f"static const int ANGLE_INDEX[{max(len(angles), 1)}] = {_c_array(angles, 'int')};",
+             f"static const double U_SCALE[NU] = {_c_array(problem.u_scale)};",
+             f"static const double S_BOUND[NU] = {{{', '.join(_double(b) for b in problem.s_bound)}}};",
+             f"static const double TORQUE_LIMIT[NU] = {{{', '.join(_double(b) for b in limit)}}};",
+             f"#define UNIFORM_LIMIT {int(uniform)}", f"#define BOUNDED {int(bool(np.any(np.isfinite(limit))))}",
+             f"#define DT {_double(problem.config.dt)}", f"#define WARM_START_JITTER {_double(WARM_START_JITTER)}",
+             f"#define REINIT_DISTANCE {_double(v['reinit_distance'])}",
+             f"#define REUSE_DRIFT {_double(v['reuse_drift'])}",
+             f"#define REUSE {int(bool(v['reuse_jacobians']))}",
+             f"#define ACTIVE_SET_ITER {int(v['active_set_iter'])}", f"#define MAX_QP_ITER {int(v['max_qp_iter'])}",
+             f"#define RTI_KKT_TOL {_double(RTI_KKT_TOL)}",
+             f"#define HAS_CLAMPED {int('resolve' in present)}", f"#define HAS_CONDENSE {int('condense' in present)}",
+             f"#define N_DRIFT_INDEX {drift.size}",
+             f"static const int DRIFT_INDEX[{max(drift.size, 1)}] = {_c_array(drift, 'int')};",
+             f"#define DRIFT_MAXLEN {max(lay.N - 1, 1)}"]
+    for i, out in enumerate(FUSED_OUTPUTS):
+        lines.append(f"#define FO_{out.upper()} {i}")
+    lines.append(f"#define FO_PATH_EXCESS {len(FUSED_OUTPUTS)}")
+    for i, out in enumerate(CLAMPED_QP_DATA):
+        lines.append(f"#define FO_CL_{out.upper()} {len(FUSED_OUTPUTS) + 1 + i}")
+    for i, out in enumerate(PREP_OUTPUTS):
+        lines.append(f"#define PO_{out.upper()} {i}")
+    return "\n".join(lines) + "\n"
+
+
+def _slots_header(name: str, renamed: dict[str, ca.Function]) -> str:
+    lines = [f"/* {name}_slots.h: the generated Functions the step calls (written by mpc.export). */"]
+    for i, key in enumerate(renamed):
+        lines.append(f"#define SLOT_{key.upper()} {i}")
+    for key in _SLOTS:
+        if key not in renamed:
+            lines.append(f"#define SLOT_{key.upper()} (-1)")
+    lines.append(f"#define N_SLOTS {len(renamed)}")
+    lines.append(f"#define MAX_OUT {max(f.n_out() for f in renamed.values())}")
+    for i, f in enumerate(renamed.values()):
+        lines.append(f"static const int OUT_SIZE_{i}[] = {_c_array([f.nnz_out(k) for k in range(f.n_out())], 'int')};")
+    rows = []
+    for i, f in enumerate(renamed.values()):
+        n = f.name()
+        rows.append(f"    {{{n}, {n}_work, {n}_checkout, {n}_release, {n}_incref, {n}_decref, {f.n_in()}, "
+                    f"{f.n_out()}, OUT_SIZE_{i}}}")
+    lines.append("static const slot_def SLOTS[N_SLOTS] = {\n" + ",\n".join(rows) + "\n};")
+    return "\n".join(lines) + "\n"
+
+
+def _api_header(name: str, lay: Any, version: str) -> str:
+    up = name.upper()
+    statuses = "\n".join(f"#define {up}_{s} {i}" for i, s in enumerate(C_STATUSES))
+    errors = "\n".join(f"#define {up}_{k} ({v})" for k, v in C_ERRORS.items())
+    return f"""/* {name}.h: the exported RTI controller ({version}).
+
+   {name}_mem *m = {name}_create();        (all memory; NULL when out of memory)
+   {name}_info info; double u[{up}_NU];
+   int err = {name}_step(m, x, t, u, &info);  (x: {up}_NX states, t: s; u: torques to hold over [t, t + dt))
+   err != 0: bad input (NULL pointer, non-finite state, t not finite or before the last step's): nothing
+   was done, info.message (and {name}_last_message(m)) says why. err == 0: info.status is {up}_SOLVED, or
+   {up}_FAILED_FALLBACK with u the next input of the shifted previous plan (info.failures counts them).
+   {name}_reset(m) forgets the plan and the failure count; {name}_free(m) frees everything.
+   No step allocates memory. One mem per thread. */
+#ifndef {up}_H
+#define {up}_H
+
+#ifdef __cplusplus
+extern "C" {{
+#endif
+
+#define {up}_NX {lay.nx}
+#define {up}_NU {lay.nu}
+#define {up}_HORIZON {lay.N}
+
+{statuses}
+
+{errors}
+
+typedef struct {name}_mem {name}_mem;
+
+typedef struct {{
+    int status;                                  /* {up}_SOLVED, ... (valid when the call returned 0) */
+    int iterations;                              /* QP iterations (Riccati passes, active-set iterations) */
+    int failures;                                /* failed steps since create / reset */
+    int error;                                   /* the call's return code */
+    double cost;                                 /* the QP's cost (NaN on a fallback) */
+    double t;                                    /* the step's time */
+    double x_pred[({up}_HORIZON + 1) * {up}_NX]; /* predicted states, row k = stage k, the measurement's angle branch */
+    double u_pred[{up}_HORIZON * {up}_NU];       /* predicted torques, row k = stage k (N m) */
+    char message[256];
+}} {name}_info;
+
+{name}_mem *{name}_create(void);
+int {name}_step({name}_mem *mem, const double *x, double t, double *u, {name}_info *info);
+int {name}_step_disturbance({name}_mem *mem, const double *x, double t, const double *disturbance, double *u,
+                         {name}_info *info);
+int {name}_reset({name}_mem *mem);
+void {name}_free({name}_mem *mem);
+const char *{name}_version(void);
+const char *{name}_last_message(const {name}_mem *mem);
+
+#ifdef __cplusplus
+}}
+#endif
+
+#endif
+"""
+
+
+def _write_example(folder: Path, name: str, controller: Any) -> None:
+    """``<name>_plant.c`` (RK4 plant and the reference state, generated) and ``main.c`` (the closed loop)."""
+    from .example import main_source  # (the C text of the example)
+
+    problem = controller.problem
+    model, dt = problem.model, problem.config.dt
+    plant = discrete_map(model, dt, "rk4", PLANT_SUBSTEPS)
+    x, u = ca.SX.sym("x", model.nx), ca.SX.sym("u", model.nu)
+    t = ca.SX.sym("t")
+    X_ref, _ = problem.horizon_reference(t)
+    gen = ca.CodeGenerator(f"{name}_plant.c", {"with_header": True, "prefix": f"{name}_plant_"})
+    gen.add(ca.Function(f"{name}_plant", [x, u], [plant(x, u)], ["x", "u"], ["x_next"]))
+    gen.add(ca.Function(f"{name}_reference", [t], [X_ref[:, 0]], ["t"], ["x_ref"]))
+    source_dir = folder / "_gen"
+    source_dir.mkdir(exist_ok=True)
+    gen.generate(str(source_dir) + "/")
+    for suffix in (".c", ".h"):
+        text = (source_dir / f"{name}_plant{suffix}").read_text()
+        (folder / f"{name}_plant{suffix}").write_text(_GENERATED_PREAMBLE + text if suffix == ".c" else text)
+        (source_dir / f"{name}_plant{suffix}").unlink()
+    source_dir.rmdir()
+    i, j = model.position_indices
+    (folder / "main.c").write_text(main_source(name, int(i), int(j), int(model.heading_index), float(dt)))
+
+
+def _write_build_files(folder: Path, name: str) -> None:
+    flags = " ".join(C_FLAGS)
+    lib_sources = f"{name}.c {name}_functions.c"
+    (folder / "Makefile").write_text(f"""# Builds lib{name}.a, lib{name}.so and the example {name}_main (written by mpc.export).
+CC ?= cc
+CFLAGS ?= {flags}
+OBJ = {name}.o {name}_functions.o
+
+all: lib{name}.a lib{name}.so {name}_main
+
+%.o: %.c
+\t$(CC) $(CFLAGS) -fPIC -c $< -o $@
+
+lib{name}.a: $(OBJ)
+\t$(AR) rcs $@ $(OBJ)
+
+lib{name}.so: $(OBJ)
+\t$(CC) -shared -o $@ $(OBJ) -lm
+
+{name}_main: main.o {name}_plant.o lib{name}.a
+\t$(CC) -o $@ main.o {name}_plant.o lib{name}.a -lm
+
+clean:
+\trm -f *.o lib{name}.a lib{name}.so {name}_main
+
+.PHONY: all clean
+""")
+    (folder / "CMakeLists.txt").write_text(f"""# The exported RTI controller {name} (written by mpc.export).
+cmake_minimum_required(VERSION 3.10)
+project({name} C)
+set(CMAKE_C_STANDARD 99)
+set(CMAKE_C_STANDARD_REQUIRED ON)
+set(CMAKE_C_EXTENSIONS OFF)
+set(CMAKE_POSITION_INDEPENDENT_CODE ON)
+if(NOT CMAKE_BUILD_TYPE)
+  set(CMAKE_BUILD_TYPE Release)
+endif()
+add_compile_options(-O2 -Wall -Wextra -Werror)
+add_library({name}_objects OBJECT {lib_sources})
+add_library({name}_static STATIC $<TARGET_OBJECTS:{name}_objects>)
+add_library({name}_shared SHARED $<TARGET_OBJECTS:{name}_objects>)
+set_target_properties({name}_static {name}_shared PROPERTIES OUTPUT_NAME {name})
+target_link_libraries({name}_shared m)
+add_executable({name}_main main.c {name}_plant.c)
+target_link_libraries({name}_main {name}_static m)
+""")
