@@ -5,6 +5,8 @@ sources that builds a static and a shared library with no dependency beyond libc
 example closed loop (``main.c``).
 """
 
+from .compiled import CompiledController, build_export, compile_controller
 from .rti_c import C_ERRORS, C_STATUSES, EXPORT_FORMAT, EXPORTED_OPTIONS, export_rti
 
-__all__ = ["C_ERRORS", "C_STATUSES", "EXPORTED_OPTIONS", "EXPORT_FORMAT", "export_rti"]
+__all__ = ["C_ERRORS", "C_STATUSES", "EXPORTED_OPTIONS", "EXPORT_FORMAT", "CompiledController", "build_export",
+           "compile_controller", "export_rti"]

@@ -1,0 +1,238 @@
+"""The Python binding of an exported controller: :class:`CompiledController` (ctypes), and the build.
+
+``CompiledController(folder)`` loads the shared library of a folder written by
+:func:`mpc.export.export_rti` (building it first when it is missing) and keeps the controller
+contract (:class:`mpc.Controller`): ``step(x, t, disturbance=None) -> StepResult`` with the same
+statuses as the Python RTI, ``reset()``, ``failures``. A folder of another export format, or a
+library whose version string is not the folder's, is refused.
+
+:func:`compile_controller` exports a Python RTI into the private cache (one folder per version
+string: a changed problem never loads stale code) and returns its compiled twin: what the registry's
+solver ``rti-c`` builds.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import tempfile
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..casadi_tools import check_private, private_cache_dir
+from ..contract import Status, StepResult
+from ..errors import SolverFailure
+from .rti_c import C_FLAGS, C_STATUSES, EXPORT_FORMAT, export_rti
+
+__all__ = ["CompiledController", "build_export", "compile_controller"]
+
+_STATUS = tuple(Status[name] for name in C_STATUSES)
+
+
+def build_export(folder: str | Path, flags: tuple[str, ...] = C_FLAGS, cc: str | None = None) -> Path:
+    """Compile the library of an export folder (``lib<name>.so``) with ``flags``; returns its path.
+
+    The sources are compiled in parallel (one compiler per file), linked under a temporary name
+    and renamed into place, so a concurrent loader never sees a half-written library.
+
+    Raises
+    ------
+    RuntimeError
+        When the compiler fails (its output in the message).
+    """
+    folder = Path(folder)
+    name = _manifest(folder)["name"]
+    compiler = cc or os.environ.get("CC", "cc")
+    sources = [f"{name}.c", f"{name}_functions.c"]
+
+    def compile_one(source: str) -> str:
+        obj = f"{source[:-2]}.pic.o"
+        proc = subprocess.run([compiler, *flags, "-fPIC", "-c", source, "-o", obj], cwd=folder,
+                              capture_output=True, text=True)
+        if proc.returncode:
+            raise RuntimeError(f"{compiler} failed on {folder / source}:\n{proc.stderr[-3000:]}")
+        return obj
+
+    with ThreadPoolExecutor(max_workers=len(sources)) as pool:
+        objects = list(pool.map(compile_one, sources))
+    lib = folder / f"lib{name}.so"
+    partial = folder / f".lib{name}.so.{os.getpid()}.tmp"
+    proc = subprocess.run([compiler, "-shared", "-o", partial.name, *objects, "-lm"], cwd=folder,
+                          capture_output=True, text=True)
+    if proc.returncode:
+        raise RuntimeError(f"{compiler} failed to link {lib}:\n{proc.stderr[-3000:]}")
+    os.replace(partial, lib)
+    return lib
+
+
+def _manifest(folder: Path) -> dict[str, Any]:
+    path = folder / "export.json"
+    try:
+        manifest = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{folder} is not an export folder (no export.json; write one with export_c)") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != EXPORT_FORMAT:
+        found = manifest.get("format") if isinstance(manifest, dict) else None
+        raise ValueError(f"{path}: export format {found!r}, this version of mpc reads format {EXPORT_FORMAT}; "
+                         "export the controller again")
+    return manifest
+
+
+class CompiledController:
+    """An exported controller stepped through its C library (see the module docstring).
+
+    Parameters
+    ----------
+    folder : str or Path
+        An export folder (:func:`mpc.export.export_rti`); its library is built when missing.
+    on_failure : {"fallback", "raise"}
+        On a failed step: return the C step's fallback (status FAILED_FALLBACK), or raise
+        :class:`mpc.SolverFailure` after it (the C controller has counted it and kept its guess).
+    flags : tuple of str
+        Compiler flags of a build (default: ``-std=c99 -O2 -Wall -Wextra -Werror``).
+    model : Robot, optional
+        The robot it was exported for (reported as ``model``; the runner checks it against a scenario's).
+
+    Attributes
+    ----------
+    name : str
+    folder : Path
+    manifest : dict
+        ``export.json``.
+    failures : int
+    """
+
+    needs_state = True
+
+    def __init__(self, folder: str | Path, on_failure: str = "fallback", flags: tuple[str, ...] = C_FLAGS,
+                 model: Any = None) -> None:
+        if on_failure not in ("fallback", "raise"):
+            raise ValueError(f"on_failure={on_failure!r}: expected one of ('fallback', 'raise')")
+        self.folder = Path(folder)
+        self.manifest = m = _manifest(self.folder)
+        self.on_failure, self.model = on_failure, model
+        self.name = "nmpc-rti-c"
+        c_name = m["name"]
+        lib_path = self.folder / f"lib{c_name}.so"
+        if not lib_path.exists():
+            build_export(self.folder, flags)
+        lib = ctypes.CDLL(str(lib_path.resolve()))
+        nx, nu, N = int(m["nx"]), int(m["nu"]), int(m["horizon"])
+        self._nx, self._nu, self._N = nx, nu, N
+
+        class Info(ctypes.Structure):
+            _fields_ = [("status", ctypes.c_int), ("iterations", ctypes.c_int), ("failures", ctypes.c_int),
+                        ("error", ctypes.c_int), ("cost", ctypes.c_double), ("t", ctypes.c_double),
+                        ("x_pred", ctypes.c_double * ((N + 1) * nx)), ("u_pred", ctypes.c_double * (N * nu)),
+                        ("message", ctypes.c_char * 256)]
+
+        version = getattr(lib, f"{c_name}_version")
+        version.restype = ctypes.c_char_p
+        found = version().decode()
+        if found != m["version"]:
+            raise ValueError(f"{lib_path}: library version {found!r} is not the folder's {m['version']!r} "
+                             "(built from another export); delete the library to rebuild it")
+        create = getattr(lib, f"{c_name}_create")
+        create.restype = ctypes.c_void_p
+        self._free = getattr(lib, f"{c_name}_free")
+        self._free.argtypes = [ctypes.c_void_p]
+        self._reset = getattr(lib, f"{c_name}_reset")
+        self._reset.argtypes = [ctypes.c_void_p]
+        step = getattr(lib, f"{c_name}_step_disturbance")
+        step.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double, ctypes.c_void_p, ctypes.c_void_p,
+                         ctypes.c_void_p]
+        self._c_step = step
+        self._lib = lib
+        self._mem = create()
+        if not self._mem:
+            raise MemoryError(f"{c_name}_create returned NULL")
+        self._info = Info()
+        self._x, self._d, self._u = np.zeros(nx), np.zeros(nu), np.zeros(nu)
+        self._x_ptr, self._d_ptr, self._u_ptr = self._x.ctypes.data, self._d.ctypes.data, self._u.ctypes.data
+        self._info_ptr = ctypes.addressof(self._info)
+        self._x_pred = np.ctypeslib.as_array(self._info.x_pred).reshape(N + 1, nx)
+        self._u_pred = np.ctypeslib.as_array(self._info.u_pred).reshape(N, nu)
+        self.failures = 0
+        self._lock = threading.Lock()
+
+    def __del__(self) -> None:
+        mem, self._mem = getattr(self, "_mem", None), None
+        if mem:
+            self._free(mem)
+
+    def __getstate__(self) -> dict:
+        raise TypeError("CompiledController holds a loaded library and cannot be pickled; load the folder again "
+                        "in the other process")
+
+    def reset(self) -> None:
+        """Forget the plan, the active set, the clock and the failure count."""
+        with self._lock:
+            self._reset(self._mem)
+            self.failures = 0
+
+    def step(self, x: np.ndarray, t: float, disturbance: np.ndarray | None = None) -> StepResult:
+        """Inputs to hold over [t, t + dt) for the measured state ``x`` (``disturbance``: an input-disturbance
+        estimate, N m). Bad input raises ValueError with the C step's message (nothing is changed)."""
+        with self._lock:
+            t_start = time.perf_counter()
+            arr = np.asarray(x, dtype=float)
+            if arr.shape != (self._nx,):
+                raise ValueError(f"x must have shape ({self._nx},); got {arr.shape}")
+            if isinstance(t, bool) or not isinstance(t, (int, float, np.floating, np.integer)):
+                raise ValueError(f"t must be a finite number of seconds; got {t!r}")
+            self._x[:] = arr
+            d_ptr = None
+            if disturbance is not None:
+                d = np.asarray(disturbance, dtype=float)
+                if d.shape != (self._nu,):
+                    raise ValueError(f"disturbance must have shape ({self._nu},); got {d.shape}")
+                self._d[:] = d
+                d_ptr = self._d_ptr
+            err = self._c_step(self._mem, self._x_ptr, t, d_ptr, self._u_ptr, self._info_ptr)
+            info = self._info
+            if err:
+                raise ValueError(info.message.decode())
+            status = _STATUS[info.status]
+            self.failures = info.failures
+            message = info.message.decode()
+            if not status.ok and self.on_failure == "raise":
+                raise SolverFailure(f"{self.name} failed at t={float(t):.4f} s: {message}")
+            return StepResult(u=self._u.copy(), status=status, solve_time=time.perf_counter() - t_start,
+                              iterations=info.iterations, x_pred=self._x_pred.copy(), u_pred=self._u_pred.copy(),
+                              cost=info.cost, t=float(t), message=message, failures=info.failures)
+
+
+def compile_controller(controller: Any, on_failure: str = "fallback",
+                       flags: tuple[str, ...] = C_FLAGS) -> CompiledController:
+    """The compiled twin of a Python RTI ``controller``: exported into the private cache (one folder per
+    export version and compiler flags, built once) and loaded (see :class:`CompiledController`)."""
+    root = private_cache_dir() / "exports"
+    root.mkdir(mode=0o700, exist_ok=True)
+    check_private(root, directory=True)
+    tmp = Path(tempfile.mkdtemp(dir=root))
+    try:
+        export_rti(controller, tmp, name="wmr_rti")
+        version = _manifest(tmp)["version"]
+        key = hashlib.sha256(f"{version} {' '.join(flags)}".encode()).hexdigest()[:20]
+        target = root / key
+        if not (target / "libwmr_rti.so").exists():
+            build_export(tmp, flags)
+            if target.exists():  # a folder without its library (an interrupted build)
+                shutil.rmtree(target, ignore_errors=True)
+            try:
+                os.replace(tmp, target)
+            except OSError:  # another process put it there first
+                if not (target / "libwmr_rti.so").exists():
+                    raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return CompiledController(target, on_failure=on_failure, flags=flags, model=getattr(controller, "model", None))
