@@ -13,6 +13,7 @@ from .constraints import CircleObstacle, HalfPlane, PathConstraint, WheelSpeedLi
 from .contract import Controller, Estimate, Estimator, Status, StepResult
 from .errors import OptionTypeError, SolverFailure, SolverTimeout, UnsafeCacheError
 from .estimation import ExtendedKalmanFilter, MovingHorizonEstimator, NoiseSettings, default_noise
+from .export import CompiledController
 from .linear import OSQP_OPTIONS, LinearMPC
 from .nonlinear import SOLVER_OPTIONS, SOLVERS, NonlinearMPC
 from .open_loop import OpenLoop
@@ -26,6 +27,7 @@ __all__ = [
     "SOLVER_OPTIONS",
     "VARIANTS",
     "CircleObstacle",
+    "CompiledController",
     "Controller",
     "ControllerSpec",
     "Estimate",

@@ -16,6 +16,7 @@ sample with the feedforward appended at the tail.
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any, Mapping
 
 from models.reference import Reference
@@ -60,3 +61,10 @@ class NonlinearMPC(MPCController):
         self.name = f"nmpc-{solver}"
         super().__init__(BACKENDS[solver], model, reference, config, options, on_failure,
                          owner=f"solver {solver!r}")
+
+    def export_c(self, folder: str | Path, name: str = "wmr_rti") -> Path:
+        """Write this controller (solver "rti") as C sources, a header and build files into ``folder``
+        (:func:`mpc.export.export_rti`; a configuration the C step cannot carry out is refused by name)."""
+        from .export import export_rti
+
+        return export_rti(self, folder, name=name)

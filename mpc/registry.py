@@ -5,7 +5,9 @@
 - :class:`ControllerSpec`: (name, solver, options), validated when made, built by
   :meth:`ControllerSpec.build`: the scenarios, ``compare``, the benchmark and the campaigns all
   describe their controllers with it, so no code outside this module branches on a name;
-- :data:`VARIANTS`: named specs (the benchmark's variants, e.g. ``rti-codegen``).
+- :data:`VARIANTS`: named specs (the benchmark's variants, e.g. ``rti-codegen``, ``rti-c``);
+- :data:`COMPILED_SOLVERS`: the NMPC solvers that run as exported C (``rti-c``: the RTI through
+  :class:`mpc.export.CompiledController`).
 """
 
 from __future__ import annotations
@@ -70,7 +72,16 @@ def _open_loop(model, reference, config, solver, options, on_failure):
     return OpenLoop(model, reference, config)
 
 
+#: NMPC solvers run as exported C: name -> the Python solver that is exported (its options and capabilities).
+COMPILED_SOLVERS: dict[str, str] = {"rti-c": "rti"}
+
+
 def _nmpc(model, reference, config, solver, options, on_failure):
+    if solver in COMPILED_SOLVERS:
+        from .export import compile_controller  # (the export imports the backends, not the registry)
+
+        source = NonlinearMPC(model, reference, config, solver=COMPILED_SOLVERS[solver], options=options)
+        return compile_controller(source, on_failure=on_failure)
     return NonlinearMPC(model, reference, config, solver=solver, options=options, on_failure=on_failure)
 
 
@@ -79,6 +90,7 @@ def _lmpc(model, reference, config, solver, options, on_failure):
 
 
 _NMPC_BACKENDS: dict[str | None, type[Backend]] = {name: cls for name, cls in NLP_BACKENDS.items()}
+_NMPC_BACKENDS.update({name: NLP_BACKENDS[source] for name, source in COMPILED_SOLVERS.items()})
 
 CONTROLLERS: dict[str, ControllerEntry] = {
     "open_loop": ControllerEntry("inverse-dynamics feedforward only (the textbook's experiment)", _open_loop,
@@ -86,6 +98,8 @@ CONTROLLERS: dict[str, ControllerEntry] = {
     "nmpc": ControllerEntry("nonlinear MPC, multiple shooting in CasADi", _nmpc, _NMPC_BACKENDS, "ipopt"),
     "lmpc": ControllerEntry("linearised (LTV) MPC solved by OSQP", _lmpc, {None: OSQPBackend}),
 }
+#: The solvers of ``nmpc`` (the Python ones of :data:`mpc.nonlinear.SOLVERS` and the compiled ones).
+NMPC_SOLVERS: tuple[str, ...] = CONTROLLERS["nmpc"].solvers
 
 
 @dataclass(frozen=True, eq=False)
@@ -140,6 +154,11 @@ class ControllerSpec:
         return self.entry.needs_state
 
     @property
+    def compiled(self) -> bool:
+        """True for a setting that runs as exported C (a solver of :data:`COMPILED_SOLVERS`)."""
+        return self.solver in COMPILED_SOLVERS
+
+    @property
     def label(self) -> str:
         """``name`` with the solver in parentheses when one is chosen or defaulted."""
         solver = self.solver if self.solver is not None else self.entry.default_solver
@@ -186,6 +205,7 @@ def make_controller(name: str, model: Robot, reference: Reference, config: MPCCo
 VARIANTS: dict[str, ControllerSpec] = {
     **{solver: ControllerSpec("nmpc", solver) for solver in SOLVERS},
     "rti-codegen": ControllerSpec("nmpc", "rti", {"codegen": True}),
+    "rti-c": ControllerSpec("nmpc", "rti-c"),
     "lmpc": ControllerSpec("lmpc"),
 }
 

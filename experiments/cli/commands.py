@@ -227,7 +227,7 @@ def _openloop(args: argparse.Namespace) -> int:
 
 
 def _add_run_options(p: argparse.ArgumentParser) -> None:
-    from mpc.nonlinear import SOLVERS
+    from mpc.registry import NMPC_SOLVERS as SOLVERS
 
     from ..scenarios import ESTIMATORS, ROBOTS
 
@@ -235,7 +235,9 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
                    help="TOML file of scenarios (keys: see experiments/scenario_files.py); they join the built-in "
                         "ones and are the default selection")
     p.add_argument("--nmpc-solver", choices=SOLVERS, default="rti",
-                   help="solver of nmpc (default: rti, the real-time iteration; ipopt, fatrop, sqp: full solves)")
+                   help="solver of nmpc (default: rti, the real-time iteration; rti-c: the RTI exported to C, run "
+                        "through "
+                        "mpc.CompiledController; ipopt, fatrop, sqp: full solves)")
     p.add_argument("--robot", choices=tuple(ROBOTS), default="diff_drive",
                    help="whose built-in scenarios run by default (default: diff_drive; car: the car_* scenarios)")
     p.add_argument("--duration", type=positive_seconds, metavar="SECONDS",

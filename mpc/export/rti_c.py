@@ -335,7 +335,7 @@ def _write_example(folder: Path, name: str, controller: Any) -> None:
 def _write_build_files(folder: Path, name: str) -> None:
     flags = " ".join(C_FLAGS)
     lib_sources = f"{name}.c {name}_functions.c"
-    (folder / "Makefile").write_text(f"""# Builds lib{name}.a, lib{name}.so and the example {name}_main (written by mpc.export).
+    (folder / "Makefile").write_text(f"""# lib{name}.a, lib{name}.so and the example {name}_main (by mpc.export).
 CC ?= cc
 CFLAGS ?= {flags}
 OBJ = {name}.o {name}_functions.o

@@ -30,8 +30,8 @@ from mpc import (
 MODEL = diff_drive()
 REFERENCE = figure_eight()
 CONFIG = MPCConfig(horizon=8)
-# every variant but the compiled one (it is the RTI's Functions in C: its own test compiles it)
-SPECS = {name: spec for name, spec in VARIANTS.items() if not spec.options.get("codegen")}
+# every variant but the compiled ones (the RTI's Functions in C, the exported RTI: their own tests compile them)
+SPECS = {name: spec for name, spec in VARIANTS.items() if not spec.options.get("codegen") and not spec.compiled}
 SPECS["open_loop"] = ControllerSpec("open_loop")
 DT = CONFIG.dt
 
