@@ -55,7 +55,7 @@ def build_export(folder: str | Path, flags: tuple[str, ...] = C_FLAGS, cc: str |
     sources = [f"{name}.c", f"{name}_functions.c"]
 
     def compile_one(source: str) -> str:
-        obj = f"{source[:-2]}.pic.o"
+        obj = f"{source[:-2]}.o"  # (the Makefile's names: make then only builds what is left)
         proc = subprocess.run([compiler, *flags, "-fPIC", "-c", source, "-o", obj], cwd=folder,
                               capture_output=True, text=True)
         if proc.returncode:

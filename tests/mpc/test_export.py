@@ -1,0 +1,257 @@
+"""The RTI exported as C (mpc.export): the compiled closed loop equals the Python RTI's, a step allocates
+nothing, bad input at the C API is an error code with a message, the example builds and runs.
+
+Each export is compiled once per module at a short horizon (the code grows with N: N = 20 is the
+benchmark's, not the tests'), at -O1: the numbers do not depend on the optimisation level (no
+fast-math, -std=c99 contracts no multiply-add).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import dataclasses
+import json
+import math
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments.scenarios import SCENARIOS, run_scenario
+from mpc import CompiledController, NonlinearMPC, Status
+from mpc.export import build_export, export_rti
+
+HORIZON = 5
+DURATION = 4.0  # s of each closed loop (the offset start's transient and the bounds' activity within)
+FLAGS = ("-std=c99", "-O1", "-Wall", "-Wextra", "-Werror")
+SCENARIO_NAMES = ("offset", "saturation", "car_offset", "car_saturation", "obstacle")
+
+
+def _controller(name: str, **options) -> NonlinearMPC:
+    s = SCENARIOS[name]
+    config = dataclasses.replace(s.mpc_config(), horizon=HORIZON)
+    return NonlinearMPC(s.controller_model(), s.path(), config, solver="rti", options=options)
+
+
+@pytest.fixture(scope="module")
+def exports(tmp_path_factory) -> dict[str, tuple[NonlinearMPC, Path]]:
+    root = tmp_path_factory.mktemp("exports")
+    out = {}
+    for name in SCENARIO_NAMES:
+        ctrl = _controller(name)
+        folder = ctrl.export_c(root / name, name="ctl")
+        build_export(folder, FLAGS)
+        out[name] = (ctrl, folder)
+    return out
+
+
+@pytest.mark.parametrize("name", SCENARIO_NAMES)
+def test_the_compiled_closed_loop_equals_the_python_rti(exports, name):
+    ctrl, folder = exports[name]
+    scenario = SCENARIOS[name]
+    py = run_scenario(scenario, ctrl, duration=DURATION)
+    compiled = CompiledController(folder)
+    c = run_scenario(scenario, compiled, duration=DURATION)
+    assert np.abs(np.asarray(c.u_command) - np.asarray(py.u_command)).max() <= 1e-9
+    assert list(c.status) == list(py.status)
+    assert c.failures == py.failures
+    if name.endswith("saturation"):  # the bound is active: the active-set passes ran
+        limit = np.asarray(scenario.mpc_config().resolved(scenario.controller_model()).torque_limit)
+        assert np.any(np.isclose(np.abs(np.asarray(py.u_command)), limit, rtol=1e-9))
+
+
+def test_the_condensed_bounded_qp_gives_daqps_answer(exports, tmp_path):
+    """active_set_iter = 0: every step with a bound active goes to the bounded QP (DAQP in Python, the C
+    step's active-set method in C)."""
+    ctrl = _controller("saturation", active_set_iter=0)
+    folder = ctrl.export_c(tmp_path / "condensed", name="ctl")
+    build_export(folder, FLAGS)
+    scenario = SCENARIOS["saturation"]
+    py = run_scenario(scenario, ctrl, duration=DURATION)
+    c = run_scenario(scenario, CompiledController(folder), duration=DURATION)
+    assert sum("condensed QP" in m for m in c.message) > 10
+    assert np.abs(np.asarray(c.u_command) - np.asarray(py.u_command)).max() <= 1e-9
+    assert list(c.status) == list(py.status)
+
+
+def test_a_failed_step_falls_back_like_the_python_rti(exports):
+    """A state far from everything (NaN-free but huge): both fall back to the shifted plan and count it."""
+    ctrl, folder = exports["offset"]
+    compiled = CompiledController(folder)
+    ctrl.reset()
+    x = np.array([0.0, 0.0, 0.0, 0.0, 0.0])
+    for k in range(3):
+        a, b = ctrl.step(x, k * 0.033), compiled.step(x, k * 0.033)
+        assert np.abs(a.u - b.u).max() <= 1e-12
+    bad = np.array([1e200, -1e200, 0.0, 0.0, 0.0])
+    a, b = ctrl.step(bad, 3 * 0.033), compiled.step(bad, 3 * 0.033)
+    assert a.status == b.status
+    assert a.failures == b.failures == compiled.failures
+    assert np.abs(a.u - b.u).max() <= 1e-12
+    compiled.reset()
+    assert compiled.failures == 0
+
+
+def _api(folder: Path):
+    lib = ctypes.CDLL(str(folder / "libctl.so"))
+    lib.ctl_create.restype = ctypes.c_void_p
+    lib.ctl_step.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double, ctypes.c_void_p, ctypes.c_void_p]
+    lib.ctl_last_message.argtypes = [ctypes.c_void_p]
+    lib.ctl_last_message.restype = ctypes.c_char_p
+    lib.ctl_free.argtypes = [ctypes.c_void_p]
+    return lib
+
+
+def test_bad_input_at_the_c_api_is_an_error_code_with_a_message(exports):
+    _, folder = exports["offset"]
+    manifest = json.loads((folder / "export.json").read_text())
+    lib = _api(folder)
+    mem = lib.ctl_create()
+    x, u = np.zeros(5), np.zeros(2)
+    info = ctypes.create_string_buffer(8192)  # larger than ctl_info
+    errors = manifest["errors"]
+    assert lib.ctl_step(None, x.ctypes.data, 0.0, u.ctypes.data, info) == errors["ERR_NULL"]
+    assert lib.ctl_step(mem, None, 0.0, u.ctypes.data, info) == errors["ERR_NULL"]
+    assert lib.ctl_step(mem, x.ctypes.data, 0.0, None, info) == errors["ERR_NULL"]
+    assert b"NULL" in lib.ctl_last_message(mem)
+    x[2] = math.nan
+    assert lib.ctl_step(mem, x.ctypes.data, 0.0, u.ctypes.data, info) == errors["ERR_STATE"]
+    assert b"x[2]" in lib.ctl_last_message(mem)
+    x[2] = 0.0
+    assert lib.ctl_step(mem, x.ctypes.data, math.inf, u.ctypes.data, info) == errors["ERR_TIME"]
+    assert lib.ctl_step(mem, x.ctypes.data, 1.0, u.ctypes.data, info) == 0
+    assert lib.ctl_step(mem, x.ctypes.data, 0.5, u.ctypes.data, info) == errors["ERR_TIME"]
+    assert b"before the previous step" in lib.ctl_last_message(mem)
+    lib.ctl_free(mem)
+    lib.ctl_free(None)  # (a no-op)
+    compiled = CompiledController(folder)
+    with pytest.raises(ValueError, match="not finite"):
+        compiled.step(np.array([0.0, 0.0, math.nan, 0.0, 0.0]), 0.0)
+    with pytest.raises(ValueError, match="shape"):
+        compiled.step(np.zeros(4), 0.0)
+    compiled.step(np.zeros(5), 1.0)
+    with pytest.raises(ValueError, match="before the previous step"):
+        compiled.step(np.zeros(5), 0.5)
+
+
+def test_a_folder_of_another_version_is_refused(exports, tmp_path):
+    _, folder = exports["offset"]
+    other = tmp_path / "other"
+    shutil.copytree(folder, other)
+    manifest = json.loads((other / "export.json").read_text())
+    (other / "export.json").write_text(json.dumps({**manifest, "version": "wmr_mpc-rti-c format 1 0000"}))
+    with pytest.raises(ValueError, match="library version"):
+        CompiledController(other)
+    (other / "export.json").write_text(json.dumps({**manifest, "format": 0}))
+    with pytest.raises(ValueError, match="export format 0"):
+        CompiledController(other)
+    with pytest.raises(ValueError, match="not an export folder"):
+        CompiledController(tmp_path)
+
+
+def test_export_refuses_what_it_cannot_carry_out(tmp_path):
+    s = SCENARIOS["offset"]
+    model, reference = s.controller_model(), s.path()
+    config = dataclasses.replace(s.mpc_config(), horizon=3)
+    with pytest.raises(ValueError, match="solver='rti'"):
+        from mpc.export import export_rti as export
+
+        export(NonlinearMPC(model, reference, config, solver="sqp"), tmp_path)
+    with pytest.raises(ValueError, match="qp_solver='hpipm'"):
+        NonlinearMPC(model, reference, config, solver="rti", options={"qp_solver": "hpipm"}).export_c(tmp_path)
+    with pytest.raises(ValueError, match="on_failure"):
+        NonlinearMPC(model, reference, config, solver="rti", on_failure="raise").export_c(tmp_path)
+    with pytest.raises(ValueError, match="C identifier"):
+        export_rti(NonlinearMPC(model, reference, config, solver="rti"), tmp_path, name="no-dash")
+
+
+_COUNTING_HARNESS = r"""
+#include <stdio.h>
+#include <stdlib.h>
+#include "ctl.h"
+#include "ctl_plant.h"
+static long calls = 0;
+static int counting = 0;
+void *__real_malloc(size_t n);
+void *__real_calloc(size_t k, size_t n);
+void *__real_realloc(void *p, size_t n);
+void __real_free(void *p);
+void *__wrap_malloc(size_t n) { calls += counting; return __real_malloc(n); }
+void *__wrap_calloc(size_t k, size_t n) { calls += counting; return __real_calloc(k, n); }
+void *__wrap_realloc(void *p, size_t n) { calls += counting; return __real_realloc(p, n); }
+void __wrap_free(void *p) { calls += counting; __real_free(p); }
+int main(void)
+{
+    double x[CTL_NX], x_next[CTL_NX], u[CTL_NU], w[4096], t = 0.0;
+    casadi_int iw[64];
+    const casadi_real *arg[2];
+    casadi_real *res[1];
+    ctl_info info;
+    long created;
+    int k, solved = 0;
+    ctl_mem *m = ctl_create();
+    created = calls;
+    arg[0] = &t; res[0] = x;
+    ctl_reference(arg, res, iw, w, 0);
+    x[0] += 0.05; x[1] -= 0.05; x[2] += 0.2;
+    counting = 1;
+    for (k = 0; k < 1000; ++k) {
+        if (ctl_step(m, x, k * DT_STEP, u, &info)) return 2;
+        solved += info.status == CTL_SOLVED;
+        arg[0] = x; arg[1] = u; res[0] = x_next;
+        ctl_plant(arg, res, iw, w, 0);
+        for (int i = 0; i < CTL_NX; ++i) x[i] = x_next[i];
+    }
+    counting = 0;
+    ctl_free(m);
+    printf("%ld %ld %d\n", created, calls, solved);
+    return 0;
+}
+"""
+
+
+def test_no_step_allocates_memory(exports, tmp_path):
+    _, folder = exports["saturation"]  # (bounds active: the active-set passes run)
+    manifest = json.loads((folder / "export.json").read_text())
+    (folder / "count.c").write_text(_COUNTING_HARNESS.replace("DT_STEP", repr(manifest["dt"])))
+    wrap = "-Wl,--wrap=malloc,--wrap=calloc,--wrap=realloc,--wrap=free"
+    exe = tmp_path / "count"
+    subprocess.run(["cc", "-std=c99", "-O1", "-Wall", "-Wextra", "-Werror", wrap, "-o", str(exe), "count.c",
+                    "ctl_plant.c", "ctl.o", "ctl_functions.o", "-lm"], cwd=folder, check=True)
+    created, calls, solved = (int(v) for v in subprocess.run([str(exe)], capture_output=True, text=True,
+                                                              check=True).stdout.split())
+    assert created > 0  # the counter sees create's allocations
+    assert calls == 0
+    assert solved == 1000
+
+
+@pytest.mark.skipif(shutil.which("make") is None, reason="make is not installed")
+def test_the_example_builds_with_its_makefile_and_runs(exports):
+    _, folder = exports["offset"]
+    subprocess.run(["make", "CFLAGS=" + " ".join(FLAGS)], cwd=folder, check=True, capture_output=True)
+    assert (folder / "libctl.a").exists() and (folder / "libctl.so").exists()
+    out = subprocess.run([str(folder / "ctl_main"), "300"], capture_output=True, text=True, check=True).stdout
+    assert "median" in out and "p95" in out and "failures: 0" in out
+    error = float(out.split("final position error:")[1].split()[0])
+    assert error < 1e-3  # the offset start (7 cm) is gone after 10 s
+    if shutil.which("cmake"):
+        build = folder / "cmake-build"
+        subprocess.run(["cmake", "-S", str(folder), "-B", str(build)], check=True, capture_output=True)
+
+
+def test_the_compiled_controller_keeps_the_controller_contract(exports):
+    from mpc import Controller
+
+    _, folder = exports["car_offset"]
+    compiled = CompiledController(folder)
+    assert isinstance(compiled, Controller)
+    model = SCENARIOS["car_offset"].controller_model()
+    result = compiled.step(np.zeros(model.nx), 0.0)
+    assert result.status in (Status.SOLVED, Status.FAILED_FALLBACK)
+    assert result.x_pred.shape == (HORIZON + 1, model.nx) and result.u_pred.shape == (HORIZON, model.nu)
+    with pytest.raises(TypeError, match="pickled"):
+        import pickle
+
+        pickle.dumps(compiled)
