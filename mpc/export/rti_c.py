@@ -18,10 +18,10 @@ The folder holds
   :class:`mpc.export.CompiledController`).
 
 Where the Python RTI solves the sparse QP (path constraints active, or ``bounded_qp="sparse"``)
-through a CasADi conic plugin, the export uses CasADi's own ``qrqp``, the one plugin whose code
-CasADi generates without a library; the input-bounded QP condensed onto the inputs (DAQP in
-Python) is solved by a primal active-set method in the step's C (the same optimum: the QP is
-strictly convex).
+through a CasADi conic plugin, the export condenses it onto the inputs and slacks
+(:mod:`.sparse_qp`); that QP and the input-bounded QP condensed onto the inputs (DAQP in Python)
+are solved by primal active-set methods in the step's C (the same optima: the QPs are strictly
+convex).
 """
 
 from __future__ import annotations
@@ -47,6 +47,7 @@ from ..backends.rti import (
     build_functions,
 )
 from ..backends.skeleton import WARM_START_JITTER
+from .sparse_qp import sparse_qp_functions
 
 #: Version of the folder's layout and of the C API (export.json's "format"; the binding refuses another).
 EXPORT_FORMAT = 1
@@ -57,8 +58,6 @@ C_ERRORS = {"ERR_NULL": -1, "ERR_STATE": -2, "ERR_TIME": -3, "ERR_DISTURBANCE": 
 #: The RTI options an export knows how to carry out; another option is refused by name.
 EXPORTED_OPTIONS = ("bounded_qp", "qp_solver", "max_qp_iter", "active_set_iter", "codegen", "reuse_jacobians",
                     "reuse_drift", "reinit_distance")
-#: Sparse-QP plugins the export reproduces ("auto" resolves to daqp or hpipm in Python; the export's is qrqp).
-EXPORTED_QP_SOLVERS = ("auto", "qrqp")
 #: RK4 substeps per sample of the example's plant.
 PLANT_SUBSTEPS = 4
 #: Flags the folder's Makefile and CMakeLists.txt build with.
@@ -72,7 +71,7 @@ _GENERATED_PREAMBLE = ('/* CasADi-generated code: one calling convention for eve
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]{0,40}$")
 # slot name -> attribute of RTIFunctions
 _SLOTS = ("whole", "whole_clamped", "whole_shifted", "whole_clamped_shifted", "prep", "prep_shifted", "resolve",
-          "condense", "rollout", "feedback", "replan")
+          "condense", "rollout", "replan", "sparse_condense", "sparse_rollout")
 
 
 def _refuse_unexportable(controller: Any) -> RTIBackend:
@@ -85,9 +84,6 @@ def _refuse_unexportable(controller: Any) -> RTIBackend:
     if unknown:
         raise ValueError(f"export_c cannot export the RTI option(s) {unknown}: the C step carries out only "
                          f"{EXPORTED_OPTIONS}")
-    if backend.values["qp_solver"] not in EXPORTED_QP_SOLVERS:
-        raise ValueError(f"export_c: qp_solver={backend.values['qp_solver']!r} is not exported: the exported "
-                         f"sparse QP is CasADi's qrqp (generated code); use qp_solver in {EXPORTED_QP_SOLVERS}")
     if getattr(controller, "on_failure", "fallback") != "fallback":
         raise ValueError(f"export_c: on_failure={controller.on_failure!r} is not exported (the C step always "
                          "falls back and reports it; mpc.CompiledController(folder, on_failure='raise') raises)")
@@ -139,13 +135,14 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti") -> Pa
         raise ValueError(f"name={name!r}: expected a C identifier of at most 41 characters")
     backend = _refuse_unexportable(controller)
     problem = controller.problem
-    values = {**backend.values, "codegen": False, "qp_solver": "qrqp"}
-    fns = build_functions(problem, values, backend.options)
+    fns = build_functions(problem, {**backend.values, "codegen": False}, backend.options)
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    present = {key: getattr(fns, key) for key in _SLOTS if getattr(fns, key) is not None}
-    if fns.condense is not None:
-        present.pop("feedback")  # the bounded QP is the condensed one (no path constraints)
+    present = {key: getattr(fns, key) for key in _SLOTS[:10] if getattr(fns, key) is not None}
+    n_rows = 0
+    if fns.condense is None:  # path constraints (or bounded_qp="sparse"): the sparse QP, condensed
+        present["sparse_condense"], present["sparse_rollout"], n_rows = sparse_qp_functions(
+            fns.transcription, problem.s_bound, fns.H_sp, fns.A_sp, fns.gains_size)
     gen = ca.CodeGenerator(f"{name}_functions.c", {"with_header": True, "prefix": f"{name}_cg_"})
     renamed = {}
     for key, f in present.items():
@@ -168,7 +165,7 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti") -> Pa
     for key in sorted(renamed):
         digest.update(renamed[key].serialize().encode())
     version = f"wmr_mpc-rti-c format {EXPORT_FORMAT} {digest.hexdigest()[:16]}"
-    config = _config_header(name, backend, problem, fns, present, version)
+    config = _config_header(name, backend, problem, fns, present, version, n_rows)
     (folder / f"{name}_config.h").write_text(config)
     (folder / f"{name}_slots.h").write_text(_slots_header(name, renamed))
     (folder / f"{name}.h").write_text(_api_header(name, lay, version))
@@ -181,13 +178,13 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti") -> Pa
                 "model": type(problem.model).__name__, "state_labels": list(problem.model.state_labels),
                 "angle_indices": [int(i) for i in problem.angle_indices],
                 "torque_limit": [float(v) for v in problem.torque_limit],
-                "sparse_qp": "qrqp" if "feedback" in present else None,
                 "bounded_qp": "condensed" if "condense" in present else "sparse"}
     (folder / "export.json").write_text(json.dumps(manifest, indent=2) + "\n")
     return folder
 
 
-def _config_header(name: str, backend: RTIBackend, problem: Any, fns: Any, present: dict, version: str) -> str:
+def _config_header(name: str, backend: RTIBackend, problem: Any, fns: Any, present: dict, version: str,
+                   n_rows: int) -> str:
     ms = fns.transcription
     lay = ms.layout
     v = backend.values
@@ -216,7 +213,8 @@ def _config_header(name: str, backend: RTIBackend, problem: Any, fns: Any, prese
              f"#define HAS_CLAMPED {int('resolve' in present)}", f"#define HAS_CONDENSE {int('condense' in present)}",
              f"#define N_DRIFT_INDEX {drift.size}",
              f"static const int DRIFT_INDEX[{max(drift.size, 1)}] = {_c_array(drift, 'int')};",
-             f"#define DRIFT_MAXLEN {max(lay.N - 1, 1)}"]
+             f"#define DRIFT_MAXLEN {max(lay.N - 1, 1)}",
+             f"#define SQ_N {lay.N * (lay.nu + lay.nslack)}", f"#define SQ_M {n_rows}"]
     for i, out in enumerate(FUSED_OUTPUTS):
         lines.append(f"#define FO_{out.upper()} {i}")
     lines.append(f"#define FO_PATH_EXCESS {len(FUSED_OUTPUTS)}")
