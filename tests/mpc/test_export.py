@@ -2,8 +2,9 @@
 nothing, bad input at the C API is an error code with a message, the example builds and runs.
 
 Each export is compiled once per module at a short horizon (the code grows with N: N = 20 is the
-benchmark's, not the tests'), at -O1: the numbers do not depend on the optimisation level (no
-fast-math, -std=c99 contracts no multiply-add).
+benchmark's, not the tests'), at -O0: the numbers do not depend on the optimisation level (no
+fast-math, and -std=c99 contracts no multiply-add). car_offset and obstacle take the paths these take
+(the car's sparse QP, the diff drive's sweep and passes); they are left to the benchmark's runs.
 """
 
 from __future__ import annotations
@@ -23,10 +24,10 @@ from experiments.scenarios import SCENARIOS, run_scenario
 from mpc import CompiledController, NonlinearMPC, Status
 from mpc.export import build_export, export_rti
 
-HORIZON = 5
+HORIZON = 3
 DURATION = 4.0  # s of each closed loop (the offset start's transient and the bounds' activity within)
-FLAGS = ("-std=c99", "-O1", "-Wall", "-Wextra", "-Werror")
-SCENARIO_NAMES = ("offset", "saturation", "car_offset", "car_saturation", "obstacle")
+FLAGS = ("-std=c99", "-O0", "-Wall", "-Wextra", "-Werror")
+SCENARIO_NAMES = ("offset", "saturation", "car_saturation")
 
 
 def _controller(name: str, **options) -> NonlinearMPC:
@@ -62,6 +63,23 @@ def test_the_compiled_closed_loop_equals_the_python_rti(exports, name):
         assert np.any(np.isclose(np.abs(np.asarray(py.u_command)), limit, rtol=1e-9))
 
 
+class _Recording:
+    """A controller that keeps the messages of another's steps."""
+
+    name = "recording"
+
+    def __init__(self, inner) -> None:
+        self.inner, self.messages = inner, []
+
+    def step(self, x, t, disturbance=None):
+        result = self.inner.step(x, t, disturbance)
+        self.messages.append(result.message)
+        return result
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+
 def test_the_condensed_bounded_qp_gives_daqps_answer(exports, tmp_path):
     """active_set_iter = 0: every step with a bound active goes to the bounded QP (DAQP in Python, the C
     step's active-set method in C)."""
@@ -70,8 +88,9 @@ def test_the_condensed_bounded_qp_gives_daqps_answer(exports, tmp_path):
     build_export(folder, FLAGS)
     scenario = SCENARIOS["saturation"]
     py = run_scenario(scenario, ctrl, duration=DURATION)
-    c = run_scenario(scenario, CompiledController(folder), duration=DURATION)
-    assert sum("condensed QP" in m for m in c.message) > 10
+    compiled = _Recording(CompiledController(folder))
+    c = run_scenario(scenario, compiled, duration=DURATION)
+    assert sum("condensed QP" in m for m in compiled.messages) > 10
     assert np.abs(np.asarray(c.u_command) - np.asarray(py.u_command)).max() <= 1e-9
     assert list(c.status) == list(py.status)
 
@@ -151,20 +170,27 @@ def test_a_folder_of_another_version_is_refused(exports, tmp_path):
         CompiledController(tmp_path)
 
 
-def test_export_refuses_what_it_cannot_carry_out(tmp_path):
-    s = SCENARIOS["offset"]
-    model, reference = s.controller_model(), s.path()
-    config = dataclasses.replace(s.mpc_config(), horizon=3)
-    with pytest.raises(ValueError, match="solver='rti'"):
-        from mpc.export import export_rti as export
+def test_export_refuses_what_it_cannot_carry_out(exports, tmp_path):
+    from mpc import OpenLoop
 
-        export(NonlinearMPC(model, reference, config, solver="sqp"), tmp_path)
-    with pytest.raises(ValueError, match="qp_solver='hpipm'"):
-        NonlinearMPC(model, reference, config, solver="rti", options={"qp_solver": "hpipm"}).export_c(tmp_path)
-    with pytest.raises(ValueError, match="on_failure"):
-        NonlinearMPC(model, reference, config, solver="rti", on_failure="raise").export_c(tmp_path)
+    s = SCENARIOS["offset"]
+    with pytest.raises(ValueError, match="solver='rti'"):
+        export_rti(OpenLoop(s.controller_model(), s.path(), s.mpc_config()), tmp_path)
+    ctrl, _ = exports["offset"]
+    ctrl.backend.values["input_delay"] = 1  # (an option of a later RTI the C step does not carry out)
+    try:
+        with pytest.raises(ValueError, match="input_delay"):
+            ctrl.export_c(tmp_path)
+    finally:
+        del ctrl.backend.values["input_delay"]
+    ctrl.on_failure = "raise"
+    try:
+        with pytest.raises(ValueError, match="on_failure"):
+            ctrl.export_c(tmp_path)
+    finally:
+        ctrl.on_failure = "fallback"
     with pytest.raises(ValueError, match="C identifier"):
-        export_rti(NonlinearMPC(model, reference, config, solver="rti"), tmp_path, name="no-dash")
+        ctrl.export_c(tmp_path, name="no-dash")
 
 
 _COUNTING_HARNESS = r"""
@@ -191,8 +217,11 @@ int main(void)
     ctl_info info;
     long created;
     int k, solved = 0;
-    ctl_mem *m = ctl_create();
+    ctl_mem *m;
+    counting = 1;
+    m = ctl_create();
     created = calls;
+    calls = 0;
     arg[0] = &t; res[0] = x;
     ctl_reference(arg, res, iw, w, 0);
     x[0] += 0.05; x[1] -= 0.05; x[2] += 0.2;
@@ -244,10 +273,10 @@ def test_the_example_builds_with_its_makefile_and_runs(exports):
 def test_the_compiled_controller_keeps_the_controller_contract(exports):
     from mpc import Controller
 
-    _, folder = exports["car_offset"]
+    _, folder = exports["car_saturation"]
     compiled = CompiledController(folder)
     assert isinstance(compiled, Controller)
-    model = SCENARIOS["car_offset"].controller_model()
+    model = SCENARIOS["car_saturation"].controller_model()
     result = compiled.step(np.zeros(model.nx), 0.0)
     assert result.status in (Status.SOLVED, Status.FAILED_FALLBACK)
     assert result.x_pred.shape == (HORIZON + 1, model.nx) and result.u_pred.shape == (HORIZON, model.nu)
