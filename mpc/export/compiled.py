@@ -50,9 +50,9 @@ def build_export(folder: str | Path, flags: tuple[str, ...] = C_FLAGS, cc: str |
         When the compiler fails (its output in the message).
     """
     folder = Path(folder)
-    name = _manifest(folder)["name"]
+    manifest = _manifest(folder)
+    name, sources = manifest["name"], list(manifest["sources"])
     compiler = cc or os.environ.get("CC", "cc")
-    sources = [f"{name}.c", f"{name}_functions.c"]
 
     def compile_one(source: str) -> str:
         obj = f"{source[:-2]}.o"  # (the Makefile's names: make then only builds what is left)
@@ -62,7 +62,7 @@ def build_export(folder: str | Path, flags: tuple[str, ...] = C_FLAGS, cc: str |
             raise RuntimeError(f"{compiler} failed on {folder / source}:\n{proc.stderr[-3000:]}")
         return obj
 
-    with ThreadPoolExecutor(max_workers=len(sources)) as pool:
+    with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
         objects = list(pool.map(compile_one, sources))
     lib = folder / f"lib{name}.so"
     partial = folder / f".lib{name}.so.{os.getpid()}.tmp"

@@ -2,7 +2,8 @@
 
 The folder holds
 
-- ``<name>_functions.c`` / ``.h``: CasADi's generated code of the RTI's Functions
+- ``<name>_fn_<function>.c`` / ``.h`` (and ``<name>_functions.h``, which includes the headers):
+  CasADi's generated code of the RTI's Functions, one file each
   (:func:`mpc.backends.rti.build_functions`: the fused steps, fresh and shifted, with and without
   inputs clamped, the preparation Functions, one active-set Riccati pass, the condensed QP and its
   rollout or the sparse QP with its KKT check, the replan); the reference is evaluated inside them
@@ -29,6 +30,7 @@ from __future__ import annotations
 import hashlib
 import json
 import re
+import tempfile
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -143,21 +145,14 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti") -> Pa
     if fns.condense is None:  # path constraints (or bounded_qp="sparse"): the sparse QP, condensed
         present["sparse_condense"], present["sparse_rollout"], n_rows = sparse_qp_functions(
             fns.transcription, problem.s_bound, fns.H_sp, fns.A_sp, fns.gains_size)
-    gen = ca.CodeGenerator(f"{name}_functions.c", {"with_header": True, "prefix": f"{name}_cg_"})
-    renamed = {}
-    for key, f in present.items():
-        renamed[key] = _renamed(f, f"{name}_{key}")
-        gen.add(renamed[key])
-    source_dir = folder / "_gen"
-    source_dir.mkdir(exist_ok=True)
-    gen.generate(str(source_dir) + "/")
-    for suffix in (".c", ".h"):
-        text = (source_dir / f"{name}_functions{suffix}").read_text()
-        if suffix == ".c":
-            text = _GENERATED_PREAMBLE + text
-        (folder / f"{name}_functions{suffix}").write_text(text)
-        (source_dir / f"{name}_functions{suffix}").unlink()
-    source_dir.rmdir()
+    renamed = {key: _renamed(f, f"{name}_{key}") for key, f in present.items()}
+    sources = [f"{name}.c"]
+    for key, f in renamed.items():  # one file per Function: a parallel build, and no 5 MB file for the compiler
+        _generate(folder, f"{name}_fn_{key}", [f])
+        sources.append(f"{name}_fn_{key}.c")
+    (folder / f"{name}_functions.h").write_text(
+        f"/* {name}_functions.h: the generated Functions (written by mpc.export). */\n"
+        + "".join(f'#include "{name}_fn_{key}.h"\n' for key in renamed))
 
     ms = fns.transcription
     lay = ms.layout
@@ -172,9 +167,10 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti") -> Pa
     template = resources.files("mpc.export").joinpath("rti_step.c.in").read_text()
     (folder / f"{name}.c").write_text(template.replace("@name@", name).replace("@NAME@", name.upper()))
     _write_example(folder, name, controller)
-    _write_build_files(folder, name)
+    _write_build_files(folder, name, sources)
     manifest = {"format": EXPORT_FORMAT, "name": name, "version": version, "nx": lay.nx, "nu": lay.nu,
-                "horizon": lay.N, "dt": problem.config.dt, "statuses": list(C_STATUSES), "errors": C_ERRORS,
+                "horizon": lay.N, "dt": problem.config.dt, "sources": sources,
+                "statuses": list(C_STATUSES), "errors": C_ERRORS,
                 "model": type(problem.model).__name__, "state_labels": list(problem.model.state_labels),
                 "angle_indices": [int(i) for i in problem.angle_indices],
                 "torque_limit": [float(v) for v in problem.torque_limit],
@@ -315,28 +311,32 @@ def _write_example(folder: Path, name: str, controller: Any) -> None:
     x, u = ca.SX.sym("x", model.nx), ca.SX.sym("u", model.nu)
     t = ca.SX.sym("t")
     X_ref, _ = problem.horizon_reference(t)
-    gen = ca.CodeGenerator(f"{name}_plant.c", {"with_header": True, "prefix": f"{name}_plant_"})
-    gen.add(ca.Function(f"{name}_plant", [x, u], [plant(x, u)], ["x", "u"], ["x_next"]))
-    gen.add(ca.Function(f"{name}_reference", [t], [X_ref[:, 0]], ["t"], ["x_ref"]))
-    source_dir = folder / "_gen"
-    source_dir.mkdir(exist_ok=True)
-    gen.generate(str(source_dir) + "/")
-    for suffix in (".c", ".h"):
-        text = (source_dir / f"{name}_plant{suffix}").read_text()
-        (folder / f"{name}_plant{suffix}").write_text(_GENERATED_PREAMBLE + text if suffix == ".c" else text)
-        (source_dir / f"{name}_plant{suffix}").unlink()
-    source_dir.rmdir()
+    _generate(folder, f"{name}_plant", [ca.Function(f"{name}_plant", [x, u], [plant(x, u)], ["x", "u"], ["x_next"]),
+                                        ca.Function(f"{name}_reference", [t], [X_ref[:, 0]], ["t"], ["x_ref"])])
     i, j = model.position_indices
     (folder / "main.c").write_text(main_source(name, int(i), int(j), int(model.heading_index), float(dt)))
 
 
-def _write_build_files(folder: Path, name: str) -> None:
+def _generate(folder: Path, stem: str, functions: list[ca.Function]) -> None:
+    """CasADi's code of ``functions`` as ``stem.c`` and ``stem.h`` in ``folder`` (its internal names prefixed
+    with ``stem``; the one warning of CasADi's calling convention switched off in the .c)."""
+    gen = ca.CodeGenerator(f"{stem}.c", {"with_header": True, "prefix": f"{stem}_"})
+    for f in functions:
+        gen.add(f)
+    with tempfile.TemporaryDirectory(dir=folder) as tmp:
+        gen.generate(tmp + "/")
+        text = (Path(tmp) / f"{stem}.c").read_text()
+        (folder / f"{stem}.c").write_text(_GENERATED_PREAMBLE + text)
+        (folder / f"{stem}.h").write_text((Path(tmp) / f"{stem}.h").read_text())
+
+
+def _write_build_files(folder: Path, name: str, sources: list[str]) -> None:
     flags = " ".join(C_FLAGS)
-    lib_sources = f"{name}.c {name}_functions.c"
+    lib_sources = " ".join(sources)
     (folder / "Makefile").write_text(f"""# lib{name}.a, lib{name}.so and the example {name}_main (by mpc.export).
 CC ?= cc
 CFLAGS ?= {flags}
-OBJ = {name}.o {name}_functions.o
+OBJ = {" ".join(f[:-2] + ".o" for f in sources)}
 
 all: lib{name}.a lib{name}.so {name}_main
 

@@ -248,7 +248,7 @@ def test_no_step_allocates_memory(exports, tmp_path):
     wrap = "-Wl,--wrap=malloc,--wrap=calloc,--wrap=realloc,--wrap=free"
     exe = tmp_path / "count"
     subprocess.run(["cc", "-std=c99", "-O1", "-Wall", "-Wextra", "-Werror", wrap, "-o", str(exe), "count.c",
-                    "ctl_plant.c", "ctl.o", "ctl_functions.o", "-lm"], cwd=folder, check=True)
+                    "ctl_plant.c", *(f[:-2] + ".o" for f in manifest["sources"]), "-lm"], cwd=folder, check=True)
     created, calls, solved = (int(v) for v in subprocess.run([str(exe)], capture_output=True, text=True,
                                                               check=True).stdout.split())
     assert created > 0  # the counter sees create's allocations
@@ -284,3 +284,21 @@ def test_the_compiled_controller_keeps_the_controller_contract(exports):
         import pickle
 
         pickle.dumps(compiled)
+
+
+def test_the_registry_builds_the_compiled_rti_as_solver_rti_c():
+    from mpc import MPCConfig
+    from mpc.registry import VARIANTS, ControllerSpec
+
+    s = SCENARIOS["offset"]
+    spec = ControllerSpec("nmpc", "rti-c")
+    assert spec.compiled and VARIANTS["rti-c"] == spec
+    assert not ControllerSpec("nmpc", "rti").compiled
+    config = MPCConfig(horizon=2)
+    compiled = spec.build(s.controller_model(), s.path(), config)
+    python = ControllerSpec("nmpc", "rti").build(s.controller_model(), s.path(), config)
+    assert isinstance(compiled, CompiledController)
+    x = np.array([0.05, -0.05, 0.2, 0.0, 0.0])
+    for k in range(5):
+        a, b = python.step(x, k * config.dt), compiled.step(x, k * config.dt)
+        assert np.abs(a.u - b.u).max() <= 1e-12 and a.status == b.status
