@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from experiments import start_state
 from experiments.scenarios import SCENARIOS, run_scenario
 from mpc import CompiledController, NonlinearMPC, Status
 from mpc.export import build_export, export_rti
@@ -302,3 +303,22 @@ def test_the_registry_builds_the_compiled_rti_as_solver_rti_c():
     for k in range(5):
         a, b = python.step(x, k * config.dt), compiled.step(x, k * config.dt)
         assert np.abs(a.u - b.u).max() <= 1e-12 and a.status == b.status
+
+
+@pytest.mark.parametrize("name", ["saturation", "car_saturation"])
+def test_a_disturbance_estimate_moves_the_bounds_as_in_python(exports, name):
+    """step(x, t, disturbance=d): the plan holds u + d inside the moved bounds (offset-free tracking)."""
+    ctrl, folder = exports[name]
+    compiled = CompiledController(folder)
+    ctrl.reset()
+    scenario = SCENARIOS[name]
+    model, reference = scenario.controller_model(), scenario.path()
+    x = start_state(model, reference, (0.05, -0.05, 0.2))
+    d = 0.3 * np.asarray(scenario.mpc_config().resolved(model).torque_limit)
+    for k in range(20):
+        t = k * ctrl.config.dt
+        a, b = ctrl.step(x, t, disturbance=d), compiled.step(x, t, disturbance=d)
+        assert np.abs(a.u - b.u).max() <= 1e-9 and a.status == b.status
+        x = np.asarray(ctrl.problem.F(x, a.u + d)).ravel()  # (the plant feels u + d)
+    with pytest.raises(ValueError, match="disturbance"):
+        compiled.step(x, 20 * ctrl.config.dt, disturbance=np.array([math.nan, 0.0]))
