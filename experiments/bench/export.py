@@ -1,0 +1,89 @@
+"""Benchmark: the exported RTI's C step against the Python RTI with codegen, back to back.
+
+``python -m experiments.bench.export --scenarios offset,saturation`` exports each scenario's RTI
+(``NonlinearMPC(..., solver="rti").export_c``) into ``--out`` (default ``results/export``), builds it
+(``-O2``; minutes at N = 20), and, one scenario after another in this process:
+
+- runs the export's example (``main.c``: the closed loop against the exported RK4 plant, 909 steps,
+  times from ``clock_gettime``);
+- runs the scenario in Python with the RTI compiled by CasADi (``options={"codegen": True}``) and with
+  :class:`mpc.CompiledController` on the export (the binding), times from ``StepResult.solve_time``;
+
+and prints the medians (us), their ratios and the largest torque difference of the two closed loops.
+Times come from one process on a machine that may be shared: quote medians and ratios.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from mpc import CompiledController, NonlinearMPC
+from mpc.export import build_export
+
+from ..report import render_table
+from ..scenarios import SCENARIOS, run_scenario
+
+
+def _main_times(folder: Path, name: str, steps: int) -> dict[str, float]:
+    out = subprocess.run([str(folder / f"{name}_main"), str(steps)], capture_output=True, text=True,
+                         check=True).stdout
+    line = next(row for row in out.splitlines() if row.startswith("step time"))
+    parts = dict(part.strip().split(" ", 1) for part in line.split(":", 1)[1].split(","))
+    return {key: float(value.split()[0]) for key, value in parts.items()}
+
+
+def bench_export(names: list[str], out: Path, steps: int = 909) -> list[dict]:
+    """One row per scenario: the C step's median / p95 (main.c), the binding's and the Python RTI's
+    (codegen) medians in us, and the largest torque difference of the binding's and Python's loops."""
+    rows = []
+    for scenario_name in names:
+        s = SCENARIOS[scenario_name]
+        folder = out / scenario_name
+        source = NonlinearMPC(s.controller_model(), s.path(), s.mpc_config(), solver="rti")
+        source.export_c(folder, name="wmr_rti")
+        build_export(folder)
+        subprocess.run(["make", "wmr_rti_main"], cwd=folder, check=True, capture_output=True)
+        c_step = _main_times(folder, "wmr_rti", steps)
+        python = NonlinearMPC(s.controller_model(), s.path(), s.mpc_config(), solver="rti",
+                              options={"codegen": True})
+        py = run_scenario(s, python)
+        binding = run_scenario(s, CompiledController(folder))
+        py_us = 1e6 * float(np.median(py.solve_time))
+        rows.append({"scenario": scenario_name, "c_median_us": c_step["median"], "c_p95_us": c_step["p95"],
+                     "binding_median_us": 1e6 * float(np.median(binding.solve_time)), "python_codegen_median_us": py_us,
+                     "max_torque_difference_nm": float(np.abs(np.asarray(py.u_command)
+                                                              - np.asarray(binding.u_command)).max()),
+                     "failures": (py.failures, binding.failures)})
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The command line (see the module docstring)."""
+    parser = argparse.ArgumentParser(prog="python -m experiments.bench.export", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scenarios", default="offset,saturation,car_offset,car_saturation",
+                        help="comma-separated scenarios (default: %(default)s)")
+    parser.add_argument("--out", type=Path, default=Path("results") / "export", help="export folders' parent")
+    args = parser.parse_args(argv)
+    names = [n for n in args.scenarios.split(",") if n]
+    unknown = [n for n in names if n not in SCENARIOS]
+    if unknown:
+        parser.error(f"unknown scenarios {unknown}: expected some of {', '.join(SCENARIOS)}")
+    rows = bench_export(names, args.out)
+    cells = [[r["scenario"], f"{r['c_median_us']:.1f}", f"{r['c_p95_us']:.1f}", f"{r['binding_median_us']:.1f}",
+              f"{r['python_codegen_median_us']:.1f}", f"{r['c_median_us'] / r['python_codegen_median_us']:.2f}",
+              f"{r['binding_median_us'] / r['python_codegen_median_us']:.2f}",
+              f"{r['max_torque_difference_nm']:.1e}", "{} / {}".format(*r["failures"])] for r in rows]
+    print(render_table(["scenario", "C median us", "C p95 us", "binding median us", "Python codegen median us",
+                        "C / Python", "binding / Python", "max |du| N m", "failures (Python / C)"], cells, "text",
+                       ["left"] + ["right"] * 8))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
