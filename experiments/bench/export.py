@@ -2,7 +2,8 @@
 
 ``python -m experiments.bench.export --scenarios offset,saturation`` exports each scenario's RTI
 (``NonlinearMPC(..., solver="rti").export_c``) into ``--out`` (default ``results/export``), builds it
-(``-O2``; minutes at N = 20), and, one scenario after another in this process:
+(``-O2``; minutes at N = 20; an export folder of the same version is kept with its build), and, one
+scenario after another in this process:
 
 - runs the export's example (``main.c``: the closed loop against the exported RK4 plant, 909 steps,
   times from ``clock_gettime``);
@@ -16,8 +17,11 @@ Times come from one process on a machine that may be shared: quote medians and r
 from __future__ import annotations
 
 import argparse
+import json
+import shutil
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +31,13 @@ from mpc.export import build_export
 
 from ..report import render_table
 from ..scenarios import SCENARIOS, run_scenario
+
+
+def _version(folder: Path) -> str | None:
+    try:
+        return str(json.loads((folder / "export.json").read_text())["version"])
+    except (OSError, ValueError, KeyError):
+        return None
 
 
 def _main_times(folder: Path, name: str, steps: int) -> dict[str, float]:
@@ -41,12 +52,17 @@ def bench_export(names: list[str], out: Path, steps: int = 909) -> list[dict]:
     """One row per scenario: the C step's median / p95 (main.c), the binding's and the Python RTI's
     (codegen) medians in us, and the largest torque difference of the binding's and Python's loops."""
     rows = []
+    out.mkdir(parents=True, exist_ok=True)
     for scenario_name in names:
         s = SCENARIOS[scenario_name]
         folder = out / scenario_name
         source = NonlinearMPC(s.controller_model(), s.path(), s.mpc_config(), solver="rti")
-        source.export_c(folder, name="wmr_rti")
-        build_export(folder)
+        with tempfile.TemporaryDirectory(dir=out) as tmp:
+            source.export_c(tmp, name="wmr_rti")
+            if _version(Path(tmp)) != _version(folder) or not (folder / "libwmr_rti.so").exists():
+                shutil.rmtree(folder, ignore_errors=True)
+                shutil.copytree(tmp, folder)
+                build_export(folder)
         subprocess.run(["make", "wmr_rti_main"], cwd=folder, check=True, capture_output=True)
         c_step = _main_times(folder, "wmr_rti", steps)
         python = NonlinearMPC(s.controller_model(), s.path(), s.mpc_config(), solver="rti",
