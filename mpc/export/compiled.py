@@ -159,8 +159,9 @@ class CompiledController:
         self._x, self._d, self._u = np.zeros(nx), np.zeros(nu), np.zeros(nu)
         self._x_ptr, self._d_ptr, self._u_ptr = self._x.ctypes.data, self._d.ctypes.data, self._u.ctypes.data
         self._info_ptr = ctypes.addressof(self._info)
-        self._x_pred = np.ctypeslib.as_array(self._info.x_pred).reshape(N + 1, nx)
-        self._u_pred = np.ctypeslib.as_array(self._info.u_pred).reshape(N, nu)
+        raw = np.frombuffer(memoryview(self._info).cast("B"), dtype=np.uint8)  # (plain views of the struct)
+        self._x_pred = raw[Info.x_pred.offset:Info.x_pred.offset + 8 * (N + 1) * nx].view(np.float64).reshape(N + 1, nx)
+        self._u_pred = raw[Info.u_pred.offset:Info.u_pred.offset + 8 * N * nu].view(np.float64).reshape(N, nu)
         self.failures = 0
         self._lock = threading.Lock()
 
@@ -189,7 +190,7 @@ class CompiledController:
                 raise ValueError(f"x must have shape ({self._nx},); got {arr.shape}")
             if isinstance(t, bool) or not isinstance(t, (int, float, np.floating, np.integer)):
                 raise ValueError(f"t must be a finite number of seconds; got {t!r}")
-            self._x[:] = arr
+            np.copyto(self._x, arr)
             d_ptr = None
             if disturbance is not None:
                 d = np.asarray(disturbance, dtype=float)

@@ -156,15 +156,18 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti") -> Pa
 
     ms = fns.transcription
     lay = ms.layout
+    template = resources.files("mpc.export").joinpath("rti_step.c.in").read_text()
+    # the version: a digest of everything the library is built from (the Functions, the step, the constants)
     digest = hashlib.sha256()
     for key in sorted(renamed):
         digest.update(renamed[key].serialize().encode())
+    digest.update(template.encode())
+    digest.update(_config_header(name, backend, problem, fns, present, "", n_rows).encode())
     version = f"wmr_mpc-rti-c format {EXPORT_FORMAT} {digest.hexdigest()[:16]}"
     config = _config_header(name, backend, problem, fns, present, version, n_rows)
     (folder / f"{name}_config.h").write_text(config)
     (folder / f"{name}_slots.h").write_text(_slots_header(name, renamed))
     (folder / f"{name}.h").write_text(_api_header(name, lay, version))
-    template = resources.files("mpc.export").joinpath("rti_step.c.in").read_text()
     (folder / f"{name}.c").write_text(template.replace("@name@", name).replace("@NAME@", name.upper()))
     _write_example(folder, name, controller)
     _write_build_files(folder, name, sources)
