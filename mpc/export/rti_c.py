@@ -89,6 +89,15 @@ def _refuse_unexportable(controller: Any) -> RTIBackend:
     if getattr(controller, "on_failure", "fallback") != "fallback":
         raise ValueError(f"export_c: on_failure={controller.on_failure!r} is not exported (the C step always "
                          "falls back and reports it; mpc.CompiledController(folder, on_failure='raise') raises)")
+    config = controller.problem.config
+    for feature, inactive in (("input_delay", 0.0), ("actuator_time_constant", None), ("torque_rate_limit", None)):
+        value = getattr(config, feature, inactive)  # (configuration fields of later versions)
+        if value is not inactive and not (inactive == 0.0 and value == 0.0):
+            raise ValueError(f"export_c: MPCConfig.{feature}={value!r} is not exported (the C step predicts without "
+                             "it); export a controller without it")
+    if type(controller.problem).__name__ != "TrackingProblem":
+        raise ValueError(f"export_c exports the tracking problem; this controller's is "
+                         f"{type(controller.problem).__name__} (path following is not exported)")
     if not len(controller.problem.angle_indices):
         raise ValueError("export_c: a model without angle states is not exported (the angle branch is built in)")
     return backend
