@@ -80,13 +80,16 @@ SUMMARY_COLUMNS = (
     ("p95 [ms]", "solve_time_p95_ms", "{:.3g}"), ("max [ms]", "solve_time_max_ms", "{:.3g}"),
     ("estimator med [ms]", "estimator_time_median_ms", "{:.3g}"),
     ("max state / limit", "max_state_limit_ratio", "{:.3f}"),
+    ("rate viol.", "rate_violations", "{}"), ("contour max [mm]", "contour_error_max_m", "milli"),
+    ("lap / least time", "lap_time_over_optimal", "{:.3f}"),
     ("failures", "failures", "{}"), ("steps", "steps", "{}"),
 )
 #: The keys of :data:`SUMMARY_COLUMNS` in the brief table (the terminal's default, the README's): what
 #: tells the controllers apart; ``report.html`` and ``summary.csv`` have every column.
 BRIEF_COLUMNS = ("scenario", "controller", "rms_position_error_after_2s_m", "max_position_error_m",
                  "max_abs_torque_nm", "bound_violations", "clipped_samples", "solve_time_median_ms",
-                 "solve_time_p95_ms", "estimator_time_median_ms", "failures")
+                 "solve_time_p95_ms", "estimator_time_median_ms", "rate_violations", "contour_error_max_m",
+                 "failures")
 #: Which columns a table shows: every one, or :data:`BRIEF_COLUMNS`.
 COLUMN_SETS = ("brief", "all")
 #: Marker file in an output folder while :func:`write_outputs` writes it (removed when done).
@@ -487,7 +490,7 @@ def format_table(rows: Sequence[dict[str, object]], fmt: str = "text", columns: 
     shown = [c for c in SUMMARY_COLUMNS if columns == "all" or c[1] in BRIEF_COLUMNS]
 
     def cell(value: Any, unit: str) -> str:
-        if isinstance(value, float) and math.isnan(value):
+        if value is None or (isinstance(value, float) and math.isnan(value)):  # (NaN is null in summary.json)
             return "-"
         if unit == "milli":
             return f"{1e3 * value:.3g}"
