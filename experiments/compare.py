@@ -208,9 +208,11 @@ def run_comparison(
     results: list[list[Run]] = [[] for _ in pairs]
     before = set(multiprocessing.active_children())
     context = multiprocessing.get_context("spawn")
-    started = context.SimpleQueue()  # (pair index, worker pid) as each pair starts: who ran what
+    # (pair index, worker pid) as each pair starts: who ran what. A pipe, not a queue: no semaphore to
+    # leak, and each message is one write shorter than PIPE_BUF, atomic among the writers.
+    started, report_start = context.Pipe(duplex=False)
     pool = ProcessPoolExecutor(min(jobs, len(pairs)), mp_context=context, initializer=_start_worker,
-                               initargs=(started,))
+                               initargs=(report_start,))
     workers: set[Any] = set()
     finished: set[int] = set()
     try:
@@ -238,6 +240,9 @@ def run_comparison(
                                "'if __name__ == \"__main__\":' (the workers are spawned and import it), or "
                                "use jobs=1") from err
         raise
+    finally:
+        report_start.close()
+        started.close()
     pool.shutdown()
     return [run for pair_runs in results for run in pair_runs]
 
@@ -249,8 +254,8 @@ def _killed_worker(workers: set[Any], started: Any, finished: set[int],
     for process in workers:
         process.join(5)  # terminated above; its exit code tells how it ended
     running: dict[int, int] = {}  # pid -> the pair it started last
-    while not started.empty():
-        index, pid = started.get()
+    while started.poll():
+        index, pid = started.recv()
         running[pid] = index
     # the pool stops the other workers with SIGTERM once one is gone: the culprit ended otherwise
     if any(p.exitcode is not None and p.exitcode >= 0 for p in workers):
@@ -304,7 +309,7 @@ _started: Any = None
 def _pair_run_list(scenario: Scenario, name: str, settings: dict[str, Any], index: int = -1) -> list[Run]:
     """A worker process's task: the runs of one (scenario, controller) pair."""
     if _started is not None:
-        _started.put((index, os.getpid()))
+        _started.send((index, os.getpid()))
     return list(_pair_runs(scenario, name, **settings))
 
 

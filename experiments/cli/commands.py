@@ -301,38 +301,48 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the process exit code (2 for bad names or files, 1 for a run stopped part-way,
     130 after Ctrl-C).
 
-    Called as the program (``argv`` None: ``python -m experiments``, ``wmr-mpc``), a Ctrl-C after the
-    command has returned, while the interpreter shuts down (joining worker processes and threads), is
-    one line on stderr and exit code 130 too (:func:`exit_on_ctrl_c`).
+    Called as the program (``argv`` None: ``python -m experiments``, ``wmr-mpc``), it does not return but
+    ends the process with that code (:func:`exit_process`): a Ctrl-C after the command, while the process
+    shuts down, is then one line on stderr and exit code 130 too, never a traceback or a process killed
+    by SIGINT (the interpreter's own shutdown restores the default SIGINT handler).
     """
-    try:
+    if argv is not None:
         return _main(argv)
-    finally:
-        if argv is None:
-            exit_on_ctrl_c()
+    try:
+        code = _main(None)
+    except SystemExit as stop:  # argparse: --help, or a usage error (printed)
+        code = stop.code if isinstance(stop.code, int) else 0 if stop.code is None else 1
+    exit_process(code)
+    return code  # pragma: no cover - exit_process does not return
 
 
-def exit_on_ctrl_c() -> None:
-    """From now on, Ctrl-C (SIGINT) ends the process at once: one ``interrupted`` line, exit code 130.
+def exit_process(code: int) -> None:
+    """End the process with exit code ``code`` after flushing its output; a Ctrl-C (SIGINT) meanwhile is
+    one ``interrupted`` line and exit code 130.
 
-    For the interpreter's shutdown, where a KeyboardInterrupt would land in a join of threads or
-    processes (a traceback, and the process killed by SIGINT). Only in the main thread.
+    Skips the interpreter's shutdown (``os._exit``), whose joins of threads and processes and
+    teardown of modules a KeyboardInterrupt would land in: the commands' files are written and closed,
+    their worker processes stopped, by then; logging is shut down and stdout / stderr flushed here.
     """
-    def handle(signum: int, frame: object) -> None:
-        for stream in (sys.stdout, sys.stderr):
-            try:
-                stream.flush()
-            except (OSError, ValueError):
-                pass
+    def interrupted(signum: int, frame: object) -> None:
         try:
             os.write(2, b"interrupted: while exiting (the command had finished)\n")
         finally:
             os._exit(INTERRUPTED_EXIT_CODE)
 
     try:
-        signal.signal(signal.SIGINT, handle)
+        signal.signal(signal.SIGINT, interrupted)
     except ValueError:  # not the main thread
         pass
+    import logging
+
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)
 
 
 def _main(argv: Sequence[str] | None) -> int:

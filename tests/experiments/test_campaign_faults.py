@@ -337,13 +337,25 @@ def test_compare_with_a_killed_worker_says_which_pair_in_one_line_exit_1(tmp_pat
     assert not out.exists() or not (out / "manifest.json").exists()
 
 
+SLOW_TO_CLOSE = """
+import logging, time
+class SlowToClose(logging.Handler):
+    def emit(self, record):
+        pass
+    def close(self):
+        time.sleep(30)
+        super().close()
+logging.getLogger("slow").addHandler(SlowToClose())
+"""
+
+
 def test_ctrl_c_of_compare_while_it_shuts_down_is_exit_130_and_one_line(tmp_path):
-    """The shutdown (joining the pool's threads and processes) held open by a slow exit handler; one job
-    (the handler covers the interpreter's exit whatever ran before, and spawning costs seconds)."""
+    """The shutdown held open by a logging handler slow to close (logging is shut down as the process
+    exits); one job (the shutdown is the same whatever ran before, and spawning workers costs seconds)."""
     out = tmp_path / "out"
     proc = _compare_process(tmp_path, ["compare", "--scenarios", "offset", "--controllers", "open_loop",
                                        "--duration", "0.5", "--jobs", "1", "--out", str(out)],
-                            script="import atexit, time\natexit.register(time.sleep, 30)  # a slow shutdown")
+                            script=SLOW_TO_CLOSE)
     try:
         assert proc.stdout is not None
         for line in proc.stdout:
