@@ -20,6 +20,7 @@ output folder holds, and exit code 130.
 from __future__ import annotations
 
 import argparse
+import atexit
 import math
 import os
 import signal
@@ -301,48 +302,65 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the process exit code (2 for bad names or files, 1 for a run stopped part-way,
     130 after Ctrl-C).
 
-    Called as the program (``argv`` None: ``python -m experiments``, ``wmr-mpc``), it does not return but
-    ends the process with that code (:func:`exit_process`): a Ctrl-C after the command, while the process
-    shuts down, is then one line on stderr and exit code 130 too, never a traceback or a process killed
-    by SIGINT (the interpreter's own shutdown restores the default SIGINT handler).
+    Called as the program (``argv`` None: ``python -m experiments``, ``wmr-mpc``), a Ctrl-C after the
+    command, while the process shuts down, is one line on stderr and exit code 130 too, never a
+    traceback or a process killed by SIGINT (:class:`ProcessExit`).
     """
     if argv is not None:
         return _main(argv)
+    ending = ProcessExit()
     try:
         code = _main(None)
     except SystemExit as stop:  # argparse: --help, or a usage error (printed)
         code = stop.code if isinstance(stop.code, int) else 0 if stop.code is None else 1
-    exit_process(code)
-    return code  # pragma: no cover - exit_process does not return
+    finally:
+        ending.begin()
+    ending.code = code
+    return code
 
 
-def exit_process(code: int) -> None:
-    """End the process with exit code ``code`` after flushing its output; a Ctrl-C (SIGINT) meanwhile is
-    one ``interrupted`` line and exit code 130.
+class ProcessExit:
+    """The end of the program after its command: Ctrl-C (SIGINT) is one ``interrupted`` line and exit
+    code 130 until the process is gone.
 
-    Skips the interpreter's shutdown (``os._exit``), whose joins of threads and processes and
-    teardown of modules a KeyboardInterrupt would land in: the commands' files are written and closed,
-    their worker processes stopped, by then; logging is shut down and stdout / stderr flushed here.
+    Made before the command runs, it registers its :meth:`finish` with :mod:`atexit` first, so that it
+    runs last, after the exit handlers registered later (logging's, multiprocessing's joins of worker
+    processes and release of their semaphores); :meth:`begin`, when the command has returned, installs
+    the SIGINT handler, which covers the joins of threads and processes and those exit handlers;
+    :meth:`finish` flushes the output and ends the process with :attr:`code` (``os._exit``) instead of
+    the interpreter's teardown of modules, which restores SIGINT's default (a Ctrl-C there would kill
+    the process).
     """
-    def interrupted(signum: int, frame: object) -> None:
+
+    def __init__(self) -> None:
+        self.code: int | None = None
+        atexit.register(self.finish)
+
+    def begin(self) -> None:
+        """Install the SIGINT handler (main thread only)."""
+        try:
+            signal.signal(signal.SIGINT, self._interrupted)
+        except ValueError:  # not the main thread
+            pass
+
+    @staticmethod
+    def _interrupted(signum: int, frame: object) -> None:
         try:
             os.write(2, b"interrupted: while exiting (the command had finished)\n")
         finally:
             os._exit(INTERRUPTED_EXIT_CODE)
 
-    try:
-        signal.signal(signal.SIGINT, interrupted)
-    except ValueError:  # not the main thread
-        pass
-    import logging
-
-    logging.shutdown()
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except (OSError, ValueError):
-            pass
-    os._exit(code)
+    def finish(self) -> None:
+        """Flush stdout and stderr and end the process with :attr:`code` (nothing when it is None: the
+        command raised, the interpreter reports it)."""
+        if self.code is None:
+            return
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):
+                pass
+        os._exit(self.code)
 
 
 def _main(argv: Sequence[str] | None) -> int:

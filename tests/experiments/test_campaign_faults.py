@@ -337,25 +337,17 @@ def test_compare_with_a_killed_worker_says_which_pair_in_one_line_exit_1(tmp_pat
     assert not out.exists() or not (out / "manifest.json").exists()
 
 
-SLOW_TO_CLOSE = """
-import logging, time
-class SlowToClose(logging.Handler):
-    def emit(self, record):
-        pass
-    def close(self):
-        time.sleep(30)
-        super().close()
-logging.getLogger("slow").addHandler(SlowToClose())
-"""
+#: A thread that the interpreter joins as it exits (as it joins a process pool's threads): a slow shutdown.
+SLOW_TO_END = "import threading, time\nthreading.Thread(target=time.sleep, args=(30,)).start()"
 
 
 def test_ctrl_c_of_compare_while_it_shuts_down_is_exit_130_and_one_line(tmp_path):
-    """The shutdown held open by a logging handler slow to close (logging is shut down as the process
-    exits); one job (the shutdown is the same whatever ran before, and spawning workers costs seconds)."""
+    """The shutdown held open by a thread the interpreter joins; one job (the shutdown is the same whatever
+    ran before, and spawning workers costs seconds)."""
     out = tmp_path / "out"
     proc = _compare_process(tmp_path, ["compare", "--scenarios", "offset", "--controllers", "open_loop",
                                        "--duration", "0.5", "--jobs", "1", "--out", str(out)],
-                            script=SLOW_TO_CLOSE)
+                            script=SLOW_TO_END)
     try:
         assert proc.stdout is not None
         for line in proc.stdout:
