@@ -397,6 +397,8 @@ def run_campaign(
     if not (isinstance(worker_wait, (int, float)) and not isinstance(worker_wait, bool) and worker_wait > 0
             and math.isfinite(worker_wait)):
         raise CampaignError(f"worker_wait must be a positive number of seconds; got {worker_wait!r}")
+    if client is None and scheduler is not None:
+        probe_scheduler(scheduler, timeout)  # first: cheaper than building the controllers
     check_campaign(spec)  # a controller or estimator that cannot be built: one error, nothing submitted
     out = Path(out_dir)
     try:

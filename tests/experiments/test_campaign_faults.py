@@ -72,14 +72,14 @@ SHORT = {"scenario": {"base": "offset", "duration": 0.5}, "samples": 2, "seed": 
     ('{ base = "offset", duration = 0.5, reference_options = { amplitude = -1.0 } }', "amplitude"),
     ('{ base = "offset", duration = 0.5, estimator = "mhe", estimator_options = { horizon = 1 } }', "horizon"),
 ])
-def test_settings_that_fail_every_run_are_refused_before_any_run(tmp_path, capsys, scenario, what):
+def test_settings_that_fail_every_run_are_refused_before_any_run(cluster, tmp_path, capsys, scenario, what):
     path = _campaign(tmp_path, f'scenario = {scenario}\ncontrollers = ["lmpc"]\nsamples = 2\n')
     out = tmp_path / "out"
-    code, err = _cli(["campaign", str(path), "--out", str(out), "--quiet", "--scheduler", "tcp://127.0.0.1:9",
-                      "--timeout", "1"], capsys)
+    code, err = _cli(["campaign", str(path), "--out", str(out), "--quiet", "--scheduler", cluster.scheduler_address],
+                     capsys)
     assert code == 2
     line = _one_error_line(err)
-    assert "error:" in line and what in line and "cannot reach" not in line
+    assert "error:" in line and what in line
     assert not (out / "results.csv").exists()
 
 
