@@ -20,6 +20,7 @@ output folder holds, and exit code 130.
 from __future__ import annotations
 
 import argparse
+import atexit
 import math
 import os
 import signal
@@ -314,37 +315,64 @@ def main(argv: Sequence[str] | None = None) -> int:
     130 after Ctrl-C).
 
     Called as the program (``argv`` None: ``python -m experiments``, ``wmr-mpc``), a Ctrl-C after the
-    command has returned, while the interpreter shuts down (joining worker processes and threads), is
-    one line on stderr and exit code 130 too (:func:`exit_on_ctrl_c`).
+    command, while the process shuts down, is one line on stderr and exit code 130 too, never a
+    traceback or a process killed by SIGINT (:class:`ProcessExit`).
     """
-    try:
+    if argv is not None:
         return _main(argv)
+    ending = ProcessExit()
+    try:
+        code = _main(None)
+    except SystemExit as stop:  # argparse: --help, or a usage error (printed)
+        code = stop.code if isinstance(stop.code, int) else 0 if stop.code is None else 1
     finally:
-        if argv is None:
-            exit_on_ctrl_c()
+        ending.begin()
+    ending.code = code
+    return code
 
 
-def exit_on_ctrl_c() -> None:
-    """From now on, Ctrl-C (SIGINT) ends the process at once: one ``interrupted`` line, exit code 130.
+class ProcessExit:
+    """The end of the program after its command: Ctrl-C (SIGINT) is one ``interrupted`` line and exit
+    code 130 until the process is gone.
 
-    For the interpreter's shutdown, where a KeyboardInterrupt would land in a join of threads or
-    processes (a traceback, and the process killed by SIGINT). Only in the main thread.
+    Made before the command runs, it registers its :meth:`finish` with :mod:`atexit` first, so that it
+    runs last, after the exit handlers registered later (logging's, multiprocessing's joins of worker
+    processes and release of their semaphores); :meth:`begin`, when the command has returned, installs
+    the SIGINT handler, which covers the joins of threads and processes and those exit handlers;
+    :meth:`finish` flushes the output and ends the process with :attr:`code` (``os._exit``) instead of
+    the interpreter's teardown of modules, which restores SIGINT's default (a Ctrl-C there would kill
+    the process).
     """
-    def handle(signum: int, frame: object) -> None:
-        for stream in (sys.stdout, sys.stderr):
-            try:
-                stream.flush()
-            except (OSError, ValueError):
-                pass
+
+    def __init__(self) -> None:
+        self.code: int | None = None
+        atexit.register(self.finish)
+
+    def begin(self) -> None:
+        """Install the SIGINT handler (main thread only)."""
+        try:
+            signal.signal(signal.SIGINT, self._interrupted)
+        except ValueError:  # not the main thread
+            pass
+
+    @staticmethod
+    def _interrupted(signum: int, frame: object) -> None:
         try:
             os.write(2, b"interrupted: while exiting (the command had finished)\n")
         finally:
             os._exit(INTERRUPTED_EXIT_CODE)
 
-    try:
-        signal.signal(signal.SIGINT, handle)
-    except ValueError:  # not the main thread
-        pass
+    def finish(self) -> None:
+        """Flush stdout and stderr and end the process with :attr:`code` (nothing when it is None: the
+        command raised, the interpreter reports it)."""
+        if self.code is None:
+            return
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):
+                pass
+        os._exit(self.code)
 
 
 def _main(argv: Sequence[str] | None) -> int:

@@ -72,14 +72,14 @@ SHORT = {"scenario": {"base": "offset", "duration": 0.5}, "samples": 2, "seed": 
     ('{ base = "offset", duration = 0.5, reference_options = { amplitude = -1.0 } }', "amplitude"),
     ('{ base = "offset", duration = 0.5, estimator = "mhe", estimator_options = { horizon = 1 } }', "horizon"),
 ])
-def test_settings_that_fail_every_run_are_refused_before_any_run(tmp_path, capsys, scenario, what):
+def test_settings_that_fail_every_run_are_refused_before_any_run(cluster, tmp_path, capsys, scenario, what):
     path = _campaign(tmp_path, f'scenario = {scenario}\ncontrollers = ["lmpc"]\nsamples = 2\n')
     out = tmp_path / "out"
-    code, err = _cli(["campaign", str(path), "--out", str(out), "--quiet", "--scheduler", "tcp://127.0.0.1:9",
-                      "--timeout", "1"], capsys)
+    code, err = _cli(["campaign", str(path), "--out", str(out), "--quiet", "--scheduler", cluster.scheduler_address],
+                     capsys)
     assert code == 2
     line = _one_error_line(err)
-    assert "error:" in line and what in line and "cannot reach" not in line
+    assert "error:" in line and what in line
     assert not (out / "results.csv").exists()
 
 
@@ -337,13 +337,17 @@ def test_compare_with_a_killed_worker_says_which_pair_in_one_line_exit_1(tmp_pat
     assert not out.exists() or not (out / "manifest.json").exists()
 
 
+#: A thread that the interpreter joins as it exits (as it joins a process pool's threads): a slow shutdown.
+SLOW_TO_END = "import threading, time\nthreading.Thread(target=time.sleep, args=(30,)).start()"
+
+
 def test_ctrl_c_of_compare_while_it_shuts_down_is_exit_130_and_one_line(tmp_path):
-    """The shutdown (joining the pool's threads and processes) held open by a slow exit handler; one job
-    (the handler covers the interpreter's exit whatever ran before, and spawning costs seconds)."""
+    """The shutdown held open by a thread the interpreter joins; one job (the shutdown is the same whatever
+    ran before, and spawning workers costs seconds)."""
     out = tmp_path / "out"
     proc = _compare_process(tmp_path, ["compare", "--scenarios", "offset", "--controllers", "open_loop",
                                        "--duration", "0.5", "--jobs", "1", "--out", str(out)],
-                            script="import atexit, time\natexit.register(time.sleep, 30)  # a slow shutdown")
+                            script=SLOW_TO_END)
     try:
         assert proc.stdout is not None
         for line in proc.stdout:
