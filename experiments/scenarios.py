@@ -163,8 +163,10 @@ class Scenario:
         The plant drive's dead time (s, >= 0) and first-order lag (s, > 0, one or per input; None: none).
     torque_rate_limit : float, tuple of float or None
         N m / s (> 0, one or per input): the controllers' limit when compensated, the bound of the
-        metric ``rate_violations``, and with ``drive_slews`` (True) the plant drive's own slew limit
-        (False, the default: the drive applies what is commanded).
+        metric ``rate_violations``, and with ``drive_slews`` the plant drive's own slew limit.
+    drive_slews : bool
+        True: the plant's drive itself limits the torque rate to ``torque_rate_limit``; False (the
+        default): the drive applies what is commanded (the limit is the controllers' and the metric's).
     route : str, path-like, models.Path or None
         A geometric path replacing ``reference`` (:mod:`experiments.routes`): a built-in path's
         name, a waypoint CSV file or a ``models.Path``.

@@ -91,8 +91,9 @@ def draw(robot, reference, figure: str | None, show: bool) -> None:
     if figure is not None:
         fig.savefig(figure, dpi=110)
     if show:
-        plt.show()
-    plt.close(fig)
+        plt.show()  # (the gallery's build keeps the figure it shows)
+    else:
+        plt.close(fig)
 
 
 if __name__ == "__main__":
