@@ -236,6 +236,32 @@ Constraint = PathConstraint | CircleObstacle | HalfPlane | WheelSpeedLimit
 CONSTRAINT_TYPES = (PathConstraint, CircleObstacle, HalfPlane, WheelSpeedLimit)
 
 
+def soft_state_bounds(model: Robot, config: Any, nx: int) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """Soft bounds of a prediction state of ``nx`` entries whose first ``model.nx`` are the robot's.
+
+    The tighter of ``config.state_lower`` / ``state_upper`` (an :class:`mpc.MPCConfig`) and the robot's
+    own; +-inf elsewhere (the extra states of the prediction model have none). Returns (lower, upper,
+    the indices of the states with a bound).
+
+    Raises
+    ------
+    ValueError
+        The bounds leave no feasible state.
+    """
+    n = model.nx
+    lower, upper = np.full(nx, -np.inf), np.full(nx, np.inf)
+    for bound in (config.state_lower, model.state_lower):
+        if bound is not None:
+            lower[:n] = np.maximum(lower[:n], bound)
+    for bound in (config.state_upper, model.state_upper):
+        if bound is not None:
+            upper[:n] = np.minimum(upper[:n], bound)
+    if np.any(lower > upper):
+        raise ValueError(f"the state bounds of MPCConfig and of model {model.name!r} leave no feasible state: "
+                         f"lower {lower}, upper {upper}")
+    return lower, upper, [i for i in range(nx) if np.isfinite(lower[i]) or np.isfinite(upper[i])]
+
+
 def stacked(constraints: Sequence[Constraint], model: Robot) -> tuple[ca.Function | None, int]:
     """All rows ``(x, u, t) -> h`` of ``constraints`` for ``model`` in one Function, and their number."""
     if not constraints:

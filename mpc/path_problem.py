@@ -50,7 +50,7 @@ from models.robot import Robot, check_controlled
 
 from .actuation import ActuatorModel
 from .config import MPCConfig
-from .constraints import WheelSpeedLimit, stacked
+from .constraints import WheelSpeedLimit, soft_state_bounds, stacked
 
 #: Spacing in m of the table of the path's derivatives (:func:`path_table`).
 PATH_TABLE_STEP = 1e-3
@@ -182,15 +182,7 @@ class PathFollowingProblem:
                                                   ["t", "X_prev", "U_prev"], ["X_ref", "U_ff"])
 
         # Bounds and constraints: the robot's and the configuration's, on the robot's part of the state.
-        self.soft_lower, self.soft_upper = np.full(nx, -np.inf), np.full(nx, np.inf)
-        for lower in (config.state_lower, model.state_lower):
-            if lower is not None:
-                self.soft_lower[:n] = np.maximum(self.soft_lower[:n], lower)
-        for upper in (config.state_upper, model.state_upper):
-            if upper is not None:
-                self.soft_upper[:n] = np.minimum(self.soft_upper[:n], upper)
-        self.soft_indices = [k for k in range(nx)
-                             if np.isfinite(self.soft_lower[k]) or np.isfinite(self.soft_upper[k])]
+        self.soft_lower, self.soft_upper, self.soft_indices = soft_state_bounds(model, config, nx)
         self.wheel_matrix = None
         if model.wheel_speeds is not None:
             W = np.asarray(ca.Function("W", [x], [ca.jacobian(model.wheel_speeds(x), x)])(np.zeros(n)))

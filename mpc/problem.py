@@ -42,7 +42,7 @@ from models.robot import Robot, check_controlled
 
 from .actuation import ActuatorModel
 from .config import MPCConfig
-from .constraints import WheelSpeedLimit, stacked
+from .constraints import WheelSpeedLimit, soft_state_bounds, stacked
 
 TWO_PI = 2.0 * np.pi
 #: Spacing in s of the table of terminal weights along a reference.
@@ -161,19 +161,7 @@ class TrackingProblem:
 
         # Soft state bounds (+-inf for none): the configuration's and the robot's own, the tighter of
         # the two; and the states that have one.
-        self.soft_lower = np.full(nx, -np.inf)
-        self.soft_upper = np.full(nx, np.inf)
-        for lower in (config.state_lower, model.state_lower):
-            if lower is not None:
-                self.soft_lower[:nxr] = np.maximum(self.soft_lower[:nxr], lower)
-        for upper in (config.state_upper, model.state_upper):
-            if upper is not None:
-                self.soft_upper[:nxr] = np.minimum(self.soft_upper[:nxr], upper)
-        if np.any(self.soft_lower > self.soft_upper):
-            raise ValueError(f"the state bounds of MPCConfig and of model {model.name!r} leave no feasible state: "
-                             f"lower {self.soft_lower}, upper {self.soft_upper}")
-        self.soft_indices = [i for i in range(nx)
-                             if np.isfinite(self.soft_lower[i]) or np.isfinite(self.soft_upper[i])]
+        self.soft_lower, self.soft_upper, self.soft_indices = soft_state_bounds(model, config, nx)
         # General constraints h(x, u, t) <= 0 (mpc.constraints), all rows in one Function (None: none).
         # The wheel-speed limit is one of them (soft, like the others).
         wheel_limit = (WheelSpeedLimit(config.wheel_speed_limit),) if math.isfinite(config.wheel_speed_limit) else ()

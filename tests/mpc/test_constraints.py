@@ -221,3 +221,20 @@ def test_a_constraint_that_is_not_finite_fails_the_step(solver):
         result = ctrl.step(x, 0.0)
     assert not result.status.ok, result.message
     assert np.all(np.isfinite(result.u))  # the fallback input
+
+
+def test_soft_state_bounds_are_the_tighter_of_the_config_and_the_robot_on_the_robots_states():
+    from models import car_like
+    from mpc.constraints import soft_state_bounds
+
+    car = car_like()  # its own bound: the steering angle delta (index 3) within +-max_steer
+    n, steer = car.nx, car.state_labels.index("delta")
+    lower, upper = np.full(n, -np.inf), np.full(n, np.inf)
+    lower[steer], upper[steer], upper[0] = -2.0, 0.1, 5.0  # looser below, tighter above; a bound on x
+    lo, hi, idx = soft_state_bounds(car, MPCConfig(state_lower=lower, state_upper=upper), n + 2)
+    assert lo.shape == hi.shape == (n + 2,) and np.all(np.isinf(lo[n:])) and np.all(np.isinf(hi[n:]))
+    assert lo[steer] == car.state_lower[steer] and hi[steer] == 0.1 and hi[0] == 5.0
+    assert idx == [0, steer]
+    lower[steer], upper[steer] = 0.7, 0.8  # feasible alone, beyond the robot's max_steer
+    with pytest.raises(ValueError, match="leave no feasible state"):
+        soft_state_bounds(car, MPCConfig(state_lower=lower, state_upper=upper), n)
