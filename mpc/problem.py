@@ -115,6 +115,7 @@ class TrackingProblem:
         # Reference over the horizon, one CasADi Function of the start time.
         t = ca.SX.sym("t")
         ff_state = feedforward_function(model, reference, config.reference_mode)
+        self._check_within_robot_bounds(model, reference, ff_state, dt)
         ff_torque = zoh_feedforward(model, reference, dt, config.reference_mode, config.feedforward_rule)
         angles = [int(i) for i in self.angle_indices]
 
@@ -213,6 +214,30 @@ class TrackingProblem:
         L = self._terminal_factor(t_end, phi_end)
         self.terminal_weight = ca.Function("terminal_weight", [t_end, phi_end], [ca.mtimes(L.T, L)],
                                            ["t_end", "phi_end"], ["P"])
+
+    @staticmethod
+    def _check_within_robot_bounds(model: Robot, reference: Reference, ff_state: ca.Function, dt: float) -> None:
+        """The reference's states within the robot's own state bounds (the car's steering limit), every dt
+        over one period (or :data:`TERMINAL_TABLE_SPAN`): a reference beyond them is one the robot cannot
+        drive (the RTI failed every step from such a start, the fallback held the steering over its limit)."""
+        lower, upper = model.state_lower, model.state_upper
+        if lower is None and upper is None:
+            return
+        span = float(reference.period) if reference.period is not None else TERMINAL_TABLE_SPAN
+        times = np.arange(0.0, span, dt)
+        states = np.asarray(ff_state.map(times.size)(ca.DM(times).T)[0])  # (nx, samples)
+        for bound, side in ((lower, -1.0), (upper, 1.0)):
+            if bound is None:
+                continue
+            bound = np.asarray(bound, dtype=float)
+            with np.errstate(invalid="ignore"):
+                beyond = side * (states - bound[:, None]) > 1e-9 * (1.0 + np.abs(bound[:, None]))
+            if beyond.any():
+                i, k = (int(v[0]) for v in np.nonzero(beyond))
+                label = model.state_labels[i] if model.state_labels else f"state {i}"
+                raise ValueError(f"the reference needs {label} = {states[i, k]:.4g} at t = {times[k]:.4g} s, beyond "
+                                 f"the robot's own bound {label} {'<=' if side > 0 else '>='} {bound[i]:.4g} (e.g. "
+                                 "the car's max_steer): it cannot drive this reference")
 
     def first_finite_time(self, dt: float, samples: int = 10) -> float:
         """The first of t = 0, dt, ..., samples dt where the reference's state and feedforward are finite.

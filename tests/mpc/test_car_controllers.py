@@ -5,6 +5,8 @@ independent derivation); here it goes through TrackingProblem, every NMPC
 backend, the LMPC, the open loop and the closed-loop runner.
 """
 
+import math
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -191,3 +193,20 @@ def test_one_controller_stepped_from_two_threads_serialises_its_steps():
 def _step_all(ctrl, states, ks, results):
     for k in ks:
         results[k] = ctrl.step(states[k], 0.1 * k + 10 * (k % 2)).u
+
+
+@pytest.mark.parametrize("make", [lambda m, r: NonlinearMPC(m, r, solver="rti"),
+                                  lambda m, r: NonlinearMPC(m, r, solver="ipopt"), lambda m, r: LinearMPC(m, r)],
+                         ids=["rti", "ipopt", "lmpc"])
+def test_a_reference_beyond_the_steering_limit_is_refused_at_construction(make):
+    """A 5 cm circle needs delta = atan(L / R) = atan(0.05 / 0.05) = pi / 4 > max_steer = 0.6: the RTI failed
+    all 300 steps and its fallback held the steering 31 % over the limit. Refused, naming the bound; a 20 cm
+    circle (delta = 0.245) builds."""
+    from models import car_like, circle
+
+    car = car_like()
+    wheelbase = car.params.wheelbase
+    with pytest.raises(ValueError, match=r"needs delta = 0\.7854 .* delta <= 0\.6 \(e\.g\. the car's max_steer\)"):
+        make(car, circle(radius=0.05, period=10.0))
+    assert math.isclose(math.atan(wheelbase / 0.05), math.pi / 4)
+    make(car, circle(radius=0.2, period=10.0))
