@@ -456,6 +456,14 @@ def _g(values: np.ndarray) -> list[str]:
     return [f"{v:.12g}" for v in values]
 
 
+def _cell(value: Any, unit: str) -> str:
+    """One cell of a summary table: ``unit`` of :data:`SUMMARY_COLUMNS` ("milli": x 1e3, 3 digits, else a
+    format string); ``-`` for a value a run does not have (NaN; None, as NaN is null in summary.json)."""
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "-"
+    return f"{1e3 * value:.3g}" if unit == "milli" else unit.format(value)
+
+
 def format_error_table(rows: Sequence[dict[str, object]], fmt: str = "text",
                        key: str = "rms_position_error_after_2s_m") -> str:
     """One number per (scenario, controller) of the summary ``rows``: scenarios down, controllers across.
@@ -472,13 +480,7 @@ def format_error_table(rows: Sequence[dict[str, object]], fmt: str = "text",
     value = {(str(row["scenario"]), str(row["controller"])): row.get(key, float("nan")) for row in rows}
     unit = units[key]
     title = next(t for t, k, _ in SUMMARY_COLUMNS if k == key)
-
-    def cell(v: Any) -> str:
-        if v is None or (isinstance(v, float) and math.isnan(v)):
-            return "-"
-        return f"{1e3 * v:.3g}" if unit == "milli" else unit.format(v)
-
-    table = [[s] + [cell(value.get((s, c))) for c in controllers] for s in scenarios]
+    table = [[s] + [_cell(value.get((s, c)), unit) for c in controllers] for s in scenarios]
     return render_table([f"scenario ({title})", *controllers], table, fmt, ["left"] + ["right"] * len(controllers))
 
 
@@ -493,14 +495,6 @@ def format_table(rows: Sequence[dict[str, object]], fmt: str = "text", columns: 
     if columns not in COLUMN_SETS:
         raise ValueError(f"columns must be one of {COLUMN_SETS}, got {columns!r}")
     shown = [c for c in SUMMARY_COLUMNS if columns == "all" or c[1] in BRIEF_COLUMNS]
-
-    def cell(value: Any, unit: str) -> str:
-        if value is None or (isinstance(value, float) and math.isnan(value)):  # (NaN is null in summary.json)
-            return "-"
-        if unit == "milli":
-            return f"{1e3 * value:.3g}"
-        return unit.format(value)
-
-    table = [[cell(row.get(key, float("nan")), unit) for _, key, unit in shown] for row in rows]
+    table = [[_cell(row.get(key, float("nan")), unit) for _, key, unit in shown] for row in rows]
     align = ["left" if unit == "{}" and key in ("scenario", "controller") else "right" for _, key, unit in shown]
     return render_table([title for title, _, _ in shown], table, fmt, align)
