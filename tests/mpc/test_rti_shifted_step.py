@@ -125,3 +125,25 @@ def test_a_plan_that_moved_more_than_reuse_drift_evaluates_everything():
     assert sum(ctrl.backend._drifts) > ctrl.backend.values["reuse_drift"] and not ctrl.backend.shifted_step(DT, True)
     _, errors = _loop(model, {"reuse_drift": 1e-9}, seconds=2.0)
     assert len(errors) == 0
+
+
+def test_with_a_heavier_terminal_weight_a_smaller_reuse_drift_follows_the_fresh_rti_closer():
+    """reuse_drift bounds the plan's drift, not the inputs' difference: with Q_terminal = 10 Q the default
+    drift moves the diff drive's inputs by up to ~3e-4 of the torque limit from the fresh RTI's (measured
+    2.9e-4 over 10 s from the offset start), and reuse_drift = 1e-3 brings them within 1e-6 (measured 9.4e-8).
+    The bounds stated in docs/guide/controllers.md."""
+    model = diff_drive()
+    config = MPCConfig(Q_terminal=10.0 * np.asarray(MPCConfig().resolved(model).Q))
+    limit = np.asarray(config.resolved(model).torque_limit).min()
+
+    def inputs(options):
+        ctrl = NonlinearMPC(model, REF, config, solver="rti", options=options)
+        record = run_closed_loop(ctrl, model, REF, sample_count(10.0, DT), DT, x0=start_state(model, REF, OFFSET),
+                                 torque_limit=ctrl.backend.problem.torque_limit)
+        assert record.failures == 0
+        return np.asarray(record.u_command)
+
+    fresh = inputs({"reuse_jacobians": False})
+    default, tight = (np.abs(inputs({"reuse_drift": d}) - fresh).max() / limit for d in (0.03, 1e-3))
+    assert 1e-6 < default < 1e-3, default  # above the default terminal weight's 1e-6: the sensitivity shows
+    assert tight < 1e-6 and tight < 0.01 * default, (tight, default)
