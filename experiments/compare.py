@@ -36,6 +36,7 @@ import multiprocessing
 import os
 import signal
 import time
+import warnings
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
@@ -50,6 +51,7 @@ import numpy as np
 from mpc.registry import ControllerSpec
 
 from .animate import animate_run
+from .controller_cache import ControllerCache, cache_key
 from .errors import RunError
 from .metrics import Metrics, compute_metrics, heading_error, position_error
 from .plots import plot_estimates, plot_limited_states, plot_paths, plot_position_error, plot_solve_times, plot_torques
@@ -296,20 +298,29 @@ def _pair_runs(scenario: Scenario, name: str, *, nmpc_solver: str, duration: flo
     compensations = scenario.compensations if spec.compensates_drive else (True,)
     for compensated in compensations:
         for kind in kinds:
-            start = time.perf_counter()
-            controller = spec.build(scenario.controller_model(), scenario.path(), scenario.mpc_config(compensated))
-            if not getattr(controller, "needs_state", True):  # open loop runs once, without estimator
-                if kind != kinds[0]:
-                    continue
-                kind = "none"
-            label = (name if compensated else f"{name}{UNCOMPENSATED}") + ("" if kind == "none" else f"+{kind}")
-            built = time.perf_counter()
-            record = run_scenario(scenario, controller, duration=duration, store_predictions=store_predictions,
-                                  label=label, estimator=kind, compensated=compensated,
-                                  progress=None if progress is None else progress(f"{scenario.name}/{label}"))
+            model, path, config = scenario.controller_model(), scenario.path(), scenario.mpc_config(compensated)
+            key = cache_key(spec.name, spec.solver, sorted(spec.options.items()), model, path, config)
+            controller, build_s = _BUILT.checkout(key, partial(spec.build, model, path, config))
+            try:
+                if not getattr(controller, "needs_state", True):  # open loop runs once, without estimator
+                    if kind != kinds[0]:
+                        continue
+                    kind = "none"
+                label = (name if compensated else f"{name}{UNCOMPENSATED}") + ("" if kind == "none" else f"+{kind}")
+                start = time.perf_counter()
+                record = run_scenario(scenario, controller, duration=duration, store_predictions=store_predictions,
+                                      label=label, estimator=kind, compensated=compensated,
+                                      progress=None if progress is None else progress(f"{scenario.name}/{label}"))
+                run_s = time.perf_counter() - start
+            finally:
+                _BUILT.checkin(key, controller)  # run_scenario resets it: the next run starts as from a new one
             yield Run(scenario, record, compute_metrics(record), str(getattr(controller, "name", name)),
-                      built - start, time.perf_counter() - built)
+                      build_s, run_s)
 
+
+#: The controllers built in this process (in a worker of :func:`run_comparison`, or here with jobs = 1), by
+#: what they are built from: the scenarios sharing a controller's settings build it once.
+_BUILT = ControllerCache()
 
 #: In a worker process of :func:`run_comparison`: where it says which pair it starts.
 _started: Any = None
@@ -329,11 +340,15 @@ def _start_worker(started: Any = None) -> None:
     _started = started
 
 
-def write_outputs(runs: Sequence[Run], out_dir: Path, animate: bool = False) -> list[Path]:
+def write_outputs(runs: Sequence[Run], out_dir: Path, animate: bool = False, jobs: int = 1) -> list[Path]:
     """Write summaries, trajectories and figures of ``runs``, each file atomically (module docstring).
 
-    Returns the files of the run, summaries first (the ones :data:`MANIFEST` lists; not the manifest).
+    ``jobs`` > 1: the figures are drawn in that many spawned processes (a script calling this with
+    jobs > 1 needs ``if __name__ == "__main__":``). Returns the files of the run, summaries first (the
+    ones :data:`MANIFEST` lists; not the manifest), in the same order for any ``jobs``.
     """
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise ValueError(f"jobs must be a positive number of processes; got {jobs!r}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     labels = [f"{run.record.scenario}/{run.record.controller}" for run in runs]
@@ -346,28 +361,23 @@ def write_outputs(runs: Sequence[Run], out_dir: Path, animate: bool = False) -> 
                        f"one (the summaries and {MANIFEST} are written last).\n")
     manifest.unlink(missing_ok=True)  # it lists the previous run's files, which are being replaced
     files: list[Path] = []
-
-    def figure(plot: Callable[..., Path | None], path: Path) -> None:
-        with atomic_path(path) as tmp:
-            if plot(path=tmp) is None:  # nothing to draw (e.g. no estimator): no file
-                return
-        files.append(path)
-
+    figures: list[tuple[Callable[..., Path | None], Path]] = []
     for run in runs:
         files.append(write_trajectory(run.record, out_dir / f"{run.record.scenario}_{run.record.controller}.csv"))
     for scenario in dict.fromkeys(run.record.scenario for run in runs):
         records = [run.record for run in runs if run.record.scenario == scenario]
         point = records[0].output_name[:1].upper() + records[0].output_name[1:]
-        figure(partial(plot_paths, records, output_name=point), out_dir / f"{scenario}_paths.png")
-        figure(partial(plot_position_error, records, output_name=point), out_dir / f"{scenario}_position_error.png")
-        figure(partial(plot_torques, records), out_dir / f"{scenario}_torques.png")
-        figure(partial(plot_limited_states, records), out_dir / f"{scenario}_limited_states.png")
-        figure(partial(plot_estimates, records), out_dir / f"{scenario}_estimates.png")
-    figure(partial(plot_solve_times, [run.record for run in runs]), out_dir / "solve_times.png")
+        figures += [(partial(plot_paths, records, output_name=point), out_dir / f"{scenario}_paths.png"),
+                    (partial(plot_position_error, records, output_name=point),
+                     out_dir / f"{scenario}_position_error.png"),
+                    (partial(plot_torques, records), out_dir / f"{scenario}_torques.png"),
+                    (partial(plot_limited_states, records), out_dir / f"{scenario}_limited_states.png"),
+                    (partial(plot_estimates, records), out_dir / f"{scenario}_estimates.png")]
+    figures.append((partial(plot_solve_times, [run.record for run in runs]), out_dir / "solve_times.png"))
     if animate:
-        for run in runs:
-            figure(partial(animate_run, run.record, run.scenario.controller_model()),
-                   out_dir / f"{run.record.scenario}_{run.record.controller}.gif")
+        figures += [(partial(animate_run, run.record, run.scenario.controller_model()),
+                     out_dir / f"{run.record.scenario}_{run.record.controller}.gif") for run in runs]
+    files += [path for path in _draw_figures(figures, jobs) if path is not None]
     rows = [run.summary() for run in runs]
     files.append(write_comparison_report(runs, out_dir, files, format_table(rows, "html")))
     summaries = [write_summary_csv(rows, out_dir / "summary.csv"), write_summary_json(rows, out_dir / "summary.json")]
@@ -377,6 +387,37 @@ def write_outputs(runs: Sequence[Run], out_dir: Path, animate: bool = False) -> 
                                   indent=2) + "\n")
     marker.unlink()
     return files
+
+
+def _figure(plot: Callable[..., Path | None], path: Path) -> Path | None:
+    """Draw one figure atomically into ``path``; None when there is nothing to draw (e.g. no estimator)."""
+    with atomic_path(path) as tmp:
+        if plot(path=tmp) is None:
+            return None
+    return path
+
+
+def _draw_figures(figures: Sequence[tuple[Callable[..., Path | None], Path]], jobs: int) -> list[Path | None]:
+    """:func:`_figure` of each (plot, path), in order; in ``jobs`` spawned processes when > 1."""
+    if jobs == 1 or len(figures) <= 1:
+        return [_figure(plot, path) for plot, path in figures]
+    pool = ProcessPoolExecutor(min(jobs, len(figures)), mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_start_worker)
+    drawn: list[Path | None] = []
+    try:
+        futures = [pool.submit(_figure, plot, path) for plot, path in figures]
+        for future in futures:
+            drawn.append(future.result())
+    except BrokenProcessPool as err:  # a drawing process died: the runs are done, draw the rest here
+        pool.shutdown(wait=False, cancel_futures=True)
+        warnings.warn(f"a process drawing the figures ended abruptly ({err}); the remaining "
+                      f"{len(figures) - len(drawn)} figure(s) are drawn in this process", RuntimeWarning, stacklevel=3)
+        return drawn + [_figure(plot, path) for plot, path in figures[len(drawn):]]
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown()
+    return drawn
 
 
 @contextmanager

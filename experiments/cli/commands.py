@@ -181,7 +181,8 @@ def _run(args: argparse.Namespace, scenario_names: Sequence[str] | None,
             raise
         elapsed = time.perf_counter() - start
         try:
-            files = write_outputs(runs, out, animate=args.animate)  # a swallowed Ctrl-C here: all written
+            # a swallowed Ctrl-C here: all written
+            files = write_outputs(runs, out, animate=args.animate, jobs=getattr(args, "jobs", 1))
         except BaseException as err:
             marked = (out / INCOMPLETE_MARKER).exists()
             stop = interrupted(err, f"while writing: the results in {out} are incomplete (marked by "
@@ -275,7 +276,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controllers", type=name_list, metavar="A,B",
                    help=f"comma-separated controllers (default: all): {', '.join(CONTROLLERS)}")
     p.add_argument("--jobs", type=positive_int, default=os.cpu_count() or 1, metavar="N",
-                   help="processes running the (scenario, controller) pairs at once (default: one per core, "
+                   help="processes running the (scenario, controller) pairs at once, then drawing the figures "
+                        "(default: one per core, "
                         "here %(default)s; 1: one after another in this process, with progress bars)")
     _add_run_options(p)
     p.set_defaults(func=_compare, parser=p)
