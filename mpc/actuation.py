@@ -25,7 +25,13 @@
   does this once for every backend.
 
 The extra states come after the robot's: z = [x; a (lag); p / u_scale (rate limit)].
-Their weights are zero (they are tracked through the robot's states).
+The last command has no weight (it is tracked through the robot's states). With a
+lag the cost's R weighs the applied torque a, the torque that drives the robot
+as u does without a lag, against its reference (:meth:`ActuatorModel.applied_reference`),
+and the command u only by ``COMMAND_WEIGHT`` R, which keeps the QP's input
+Hessian definite: the command may lead the torque it asks for, so the lagged
+loop recovers from an offset nearly as the unlagged one does (R on the command
+instead slows the recovery by the lag; docs/guide/sim_to_real.md has the numbers).
 """
 
 from __future__ import annotations
@@ -44,6 +50,9 @@ from .casadi_tools import Buffered
 from .config import MPCConfig
 
 _STEP_RULES = {"euler": euler_step, "rk4": rk4_step}
+
+#: With a lag: the weight of the command, as a fraction of R (which weighs the applied torque).
+COMMAND_WEIGHT = 0.01
 
 
 class ActuatorModel:
@@ -139,6 +148,30 @@ class ActuatorModel:
         if self.time_constant is not None:
             u = u + ca.DM(self.time_constant) * torque_rate(t + 0.5 * dt)
         return ca.Function("command_feedforward", [t], [u], ["t"], ["u_ff"])
+
+    def applied_reference(self, command: ca.Function, held: ca.Function, dt: float) -> ca.Function:
+        """``t -> a_ref``: the applied torque at the start of the sample from ``t`` whose mean over the
+        sample, under the held ``command(t)``, is the held torque ``held(t)`` (the lag's exact solution
+        a(t + s) = u + (a - u) exp(-s / T) averaged over dt; None without a lag). The robot's reference
+        is driven by the held torque, so this is the applied torque consistent with it: weighting a
+        against the continuous torque at the sample instead biased the loop by ~1e-6 m."""
+        t = ca.SX.sym("t")
+        if self.time_constant is None:
+            raise ValueError("applied_reference: the model declares no actuator lag")
+        T = self.time_constant
+        gain = ca.DM(dt / (T * -np.expm1(-dt / T)))  # dt / (T (1 - exp(-dt / T)))
+        u = command(t)
+        return ca.Function("applied_reference", [t], [u - gain * (u - held(t))], ["t"], ["a_ref"])
+
+    def weights(self, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The stage weights of the prediction state and the input: ``Q`` (nx, already padded with zeros for
+        the extra states) and ``R`` of the robot; with a lag R moves to the applied torque and the command
+        keeps ``COMMAND_WEIGHT`` R (module docstring)."""
+        if self.lag_index is None:
+            return Q, R
+        Q = np.array(Q, dtype=float)
+        Q[self.lag_index, self.lag_index] = R
+        return Q, COMMAND_WEIGHT * np.asarray(R, dtype=float)
 
     def rate_rows(self, dt: float) -> ca.Function | None:
         """``(z, u, t) -> [(u - p) / (r dt) - 1; (p - u) / (r dt) - 1]`` (<= 0: within the limit), None without one."""

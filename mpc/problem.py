@@ -130,11 +130,13 @@ class TrackingProblem:
         if actuator.augmented:  # the command feedforward (with a lag: tau + T tau') and the extra states' reference
             tt = ca.SX.sym("tt")
             torque_rate = ca.Function("torque_rate", [tt], [ca.jacobian(ff_state(tt)[2], tt)])
-            ff_torque = actuator.command_feedforward(ff_torque, torque_rate, dt)
+            held, ff_torque = ff_torque, actuator.command_feedforward(ff_torque, torque_rate, dt)
             robot_state = ff_state
+            applied = None if actuator.lag_index is None else actuator.applied_reference(ff_torque, held, dt)
 
             def extended_state(time: ca.SX) -> tuple:
-                return (actuator.extend_reference(robot_state(time)[0], robot_state(time)[2], ff_torque(time - dt)),)
+                torque = robot_state(time)[2] if applied is None else applied(time)
+                return (actuator.extend_reference(robot_state(time)[0], torque, ff_torque(time - dt)),)
 
             ff_state = extended_state  # type: ignore[assignment]
 
@@ -186,7 +188,8 @@ class TrackingProblem:
             self.input_rows = np.array([i for i in range(h.numel()) if ca.depends_on(h[i], u)], dtype=int)
 
         # Weights. Terminal: see _terminal_factor.
-        self.Q, self.R = _padded(np.asarray(config.Q), nx), np.asarray(config.R)  # extra states: no weight
+        # extra states: no weight, but a lag's applied torque takes R (the command a fraction of it)
+        self.Q, self.R = actuator.weights(_padded(np.asarray(config.Q), nx), np.asarray(config.R))
         self._terminal_mode = "fixed"
         if config.Q_terminal is not None:
             self._L_fixed = _sqrt_psd(_padded(np.asarray(config.Q_terminal), nx))

@@ -132,3 +132,29 @@ def test_rti_keeps_its_riccati_path_under_the_rate_limit(setup):
     on_riccati = [m for m in messages if m.startswith(("active-set Riccati", "Riccati solution"))]
     assert len(on_riccati) >= 18, messages  # (the cold first step may need the bounded QP)
     assert any("inputs on their bounds" in m for m in on_riccati)  # the rate limit was active, as a bound
+
+
+def test_the_applied_torque_reference_averages_to_the_held_torque_over_its_sample(setup):
+    """a_ref(t): under the held command u(t) the lag a(t + s) = u + (a_ref - u) exp(-s / T) has the held torque
+    as its mean over the sample (checked by a 2,001-point trapezoid of the exact solution); the cost weighs
+    that applied torque with R and the command with COMMAND_WEIGHT R."""
+    from mpc.actuation import COMMAND_WEIGHT
+
+    model, reference, _ = setup
+    T = np.array([2 * DT, 3 * DT])
+    config = MPCConfig(horizon=5, Q_terminal=P, actuator_time_constant=T)
+    problem = TrackingProblem(model, reference, config)
+    lag = problem.actuator.lag_index
+    held_problem = TrackingProblem(model, reference, MPCConfig(horizon=5, Q_terminal=P))
+    s = np.linspace(0.0, DT, 2001)
+    for t in (0.3, 2.0, 7.7):
+        X, U = (np.asarray(a) for a in problem.horizon_reference(t))
+        held = np.asarray(held_problem.horizon_reference(t)[1])[:, 0]
+        a_ref, u = X[lag, 0], U[:, 0]
+        a = u[:, None] + (a_ref - u)[:, None] * np.exp(-s[None, :] / T[:, None])
+        np.testing.assert_allclose(np.trapezoid(a, s, axis=1) / DT, held, rtol=1e-6, atol=1e-12)
+        assert np.abs(u - held).max() > 1e-3 * np.abs(held).max()  # the command leads the torque: a real check
+    R = np.asarray(config.resolved(model).R)
+    np.testing.assert_array_equal(problem.Q[lag, lag], R)
+    np.testing.assert_array_equal(problem.R, COMMAND_WEIGHT * R)
+    np.testing.assert_array_equal(problem.Q[:model.nx, :model.nx], held_problem.Q)
