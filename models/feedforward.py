@@ -33,6 +33,7 @@ from numpy.typing import ArrayLike
 
 from .reference import Reference, check_times
 from .robot import Robot, check_controlled
+from .validation import check_positive
 
 FEEDFORWARD_MODES = ("book", "exact")
 ZOH_RULES = ("midpoint", "average", "start")
@@ -127,8 +128,7 @@ def zoh_feedforward(
     _check(model, reference, mode)
     if rule not in ZOH_RULES:
         raise ValueError(f"rule={rule!r}: expected one of {ZOH_RULES}")
-    if not (isinstance(dt, (int, float)) and np.isfinite(dt) and dt > 0):
-        raise ValueError(f"dt must be a positive finite number of seconds; got {dt!r}")
+    dt = check_positive("dt (s)", dt)  # numpy scalars accepted, True refused
     ff = feedforward_function(model, reference, mode)
     t = ca.SX.sym("t")
     if rule == "midpoint":

@@ -215,3 +215,14 @@ def test_figure_eight_heading_is_not_refined_and_matches_the_closed_form(evaluat
     wrapped = np.asarray(ref.flat.map(times.size)(times.reshape(1, -1)))[2]
     np.testing.assert_array_equal(flat[:, 2], wrapped + 2 * np.pi * np.round((expected - wrapped) / (2 * np.pi)))
     np.testing.assert_allclose(flat[:, 2], expected, atol=1e-6)
+
+
+def test_zoh_feedforward_takes_a_numpy_time_step_and_refuses_a_boolean_one():
+    from models import diff_drive, figure_eight, zoh_feedforward
+
+    model, reference = diff_drive(), figure_eight()
+    np.testing.assert_allclose(np.asarray(zoh_feedforward(model, reference, np.float32(0.033))(1.0)),
+                               np.asarray(zoh_feedforward(model, reference, float(np.float32(0.033)))(1.0)), rtol=0)
+    for bad in (True, 0.0, float("nan"), "0.033"):
+        with pytest.raises(ValueError, match="dt .*must be a positive finite number"):
+            zoh_feedforward(model, reference, bad)
