@@ -53,10 +53,11 @@ def build_export(folder: str | Path, flags: tuple[str, ...] = C_FLAGS, cc: str |
     manifest = _manifest(folder)
     name, sources = manifest["name"], list(manifest["sources"])
     compiler = cc or os.environ.get("CC", "cc")
+    includes = [f"-I{d}" for d in manifest.get("includes", [])]  # (the LMPC's: OSQP's headers)
 
     def compile_one(source: str) -> str:
         obj = f"{source[:-2]}.o"  # (the Makefile's names: make then only builds what is left)
-        proc = subprocess.run([compiler, *flags, "-fPIC", "-c", source, "-o", obj], cwd=folder,
+        proc = subprocess.run([compiler, *flags, *includes, "-fPIC", "-c", source, "-o", obj], cwd=folder,
                               capture_output=True, text=True)
         if proc.returncode:
             raise RuntimeError(f"{compiler} failed on {folder / source}:\n{proc.stderr[-3000:]}")
@@ -120,7 +121,7 @@ class CompiledController:
         self.folder = Path(folder)
         self.manifest = m = _manifest(self.folder)
         self.on_failure, self.model = on_failure, model
-        self.name = "nmpc-rti-c"
+        self.name = "lmpc-c" if m.get("controller") == "lmpc" else "nmpc-rti-c"
         c_name = m["name"]
         lib_path = self.folder / f"lib{c_name}.so"
         if not lib_path.exists():

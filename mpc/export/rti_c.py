@@ -70,7 +70,7 @@ _GENERATED_PREAMBLE = ('/* CasADi-generated code: one calling convention for eve
                        '   a Function may leave unused (the only warning switched off, here only). */\n'
                        '#if defined(__GNUC__)\n#pragma GCC diagnostic ignored "-Wunused-parameter"\n#endif\n')
 
-_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]{0,40}$")
+C_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]{0,40}$")
 # slot name -> attribute of RTIFunctions
 _SLOTS = ("whole", "whole_clamped", "whole_shifted", "whole_clamped_shifted", "prep", "prep_shifted", "resolve",
           "condense", "rollout", "replan", "sparse_condense", "sparse_rollout")
@@ -103,7 +103,7 @@ def _refuse_unexportable(controller: Any) -> RTIBackend:
     return backend
 
 
-def _renamed(f: ca.Function, name: str) -> ca.Function:
+def renamed_function(f: ca.Function, name: str) -> ca.Function:
     """``f`` under another name: an SX Function re-traced with common-subexpression elimination (the same
     operations on the same operands, each computed once: the same numbers, a third of the code), an MX one
     (the sparse QP) wrapped."""
@@ -114,12 +114,14 @@ def _renamed(f: ca.Function, name: str) -> ca.Function:
     return ca.Function(name, mx, f.call(mx), f.name_in(), f.name_out())
 
 
-def _c_array(values: Any, kind: str = "double") -> str:
+def c_array(values: Any, kind: str = "double") -> str:
+    """A C initialiser ``{...}`` of ``values`` (doubles written to round-trip, or ints)."""
     items = [repr(float(v)) if kind == "double" else str(int(v)) for v in np.ravel(values)]
     return "{" + ", ".join(items or ["0"]) + "}"
 
 
-def _double(v: float) -> str:
+def c_double(v: float) -> str:
+    """A C double literal of ``v`` (infinities as INFINITY)."""
     if np.isinf(v):
         return "INFINITY" if v > 0 else "(-INFINITY)"
     return repr(float(v))
@@ -142,7 +144,7 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti") -> Pa
     Path
         The folder.
     """
-    if not isinstance(name, str) or not _NAME.match(name):
+    if not isinstance(name, str) or not C_NAME.match(name):
         raise ValueError(f"name={name!r}: expected a C identifier of at most 41 characters")
     backend = _refuse_unexportable(controller)
     problem = controller.problem
@@ -154,10 +156,10 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti") -> Pa
     if fns.condense is None:  # path constraints (or bounded_qp="sparse"): the sparse QP, condensed
         present["sparse_condense"], present["sparse_rollout"], n_rows = sparse_qp_functions(
             fns.transcription, problem.s_bound, fns.H_sp, fns.A_sp, fns.gains_size)
-    renamed = {key: _renamed(f, f"{name}_{key}") for key, f in present.items()}
+    renamed = {key: renamed_function(f, f"{name}_{key}") for key, f in present.items()}
     sources = [f"{name}.c"]
     for key, f in renamed.items():  # one file per Function: a parallel build, and no 5 MB file for the compiler
-        _generate(folder, f"{name}_fn_{key}", [f])
+        generate_c(folder, f"{name}_fn_{key}", [f])
         sources.append(f"{name}_fn_{key}.c")
     (folder / f"{name}_functions.h").write_text(
         f"/* {name}_functions.h: the generated Functions (written by mpc.export). */\n"
@@ -178,7 +180,7 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti") -> Pa
     (folder / f"{name}_slots.h").write_text(_slots_header(name, renamed))
     (folder / f"{name}.h").write_text(_api_header(name, lay, version))
     (folder / f"{name}.c").write_text(template.replace("@name@", name).replace("@NAME@", name.upper()))
-    _write_example(folder, name, controller)
+    write_example(folder, name, controller)
     _write_build_files(folder, name, sources)
     manifest = {"format": EXPORT_FORMAT, "name": name, "version": version, "nx": lay.nx, "nu": lay.nu,
                 "horizon": lay.N, "dt": problem.config.dt, "sources": sources,
@@ -207,20 +209,20 @@ def _config_header(name: str, backend: RTIBackend, problem: Any, fns: Any, prese
              f"#define NNZ_A {fns.A_sp.nnz()}", f"#define NNZ_H {fns.H_sp.nnz()}",
              f"#define N_REF {present['prep'].nnz_out(PREP_OUTPUTS.index('reference'))}",
              f"#define N_ANGLES {len(angles)}",
-             f"static const int ANGLE_INDEX[{max(len(angles), 1)}] = {_c_array(angles, 'int')};",
-             f"static const double U_SCALE[NU] = {_c_array(problem.u_scale)};",
-             f"static const double S_BOUND[NU] = {{{', '.join(_double(b) for b in problem.s_bound)}}};",
-             f"static const double TORQUE_LIMIT[NU] = {{{', '.join(_double(b) for b in limit)}}};",
+             f"static const int ANGLE_INDEX[{max(len(angles), 1)}] = {c_array(angles, 'int')};",
+             f"static const double U_SCALE[NU] = {c_array(problem.u_scale)};",
+             f"static const double S_BOUND[NU] = {{{', '.join(c_double(b) for b in problem.s_bound)}}};",
+             f"static const double TORQUE_LIMIT[NU] = {{{', '.join(c_double(b) for b in limit)}}};",
              f"#define UNIFORM_LIMIT {int(uniform)}", f"#define BOUNDED {int(bool(np.any(np.isfinite(limit))))}",
-             f"#define DT {_double(problem.config.dt)}", f"#define WARM_START_JITTER {_double(WARM_START_JITTER)}",
-             f"#define REINIT_DISTANCE {_double(v['reinit_distance'])}",
-             f"#define REUSE_DRIFT {_double(v['reuse_drift'])}",
+             f"#define DT {c_double(problem.config.dt)}", f"#define WARM_START_JITTER {c_double(WARM_START_JITTER)}",
+             f"#define REINIT_DISTANCE {c_double(v['reinit_distance'])}",
+             f"#define REUSE_DRIFT {c_double(v['reuse_drift'])}",
              f"#define REUSE {int(bool(v['reuse_jacobians']))}",
              f"#define ACTIVE_SET_ITER {int(v['active_set_iter'])}", f"#define MAX_QP_ITER {int(v['max_qp_iter'])}",
-             f"#define RTI_KKT_TOL {_double(RTI_KKT_TOL)}",
+             f"#define RTI_KKT_TOL {c_double(RTI_KKT_TOL)}",
              f"#define HAS_CLAMPED {int('resolve' in present)}", f"#define HAS_CONDENSE {int('condense' in present)}",
              f"#define N_DRIFT_INDEX {drift.size}",
-             f"static const int DRIFT_INDEX[{max(drift.size, 1)}] = {_c_array(drift, 'int')};",
+             f"static const int DRIFT_INDEX[{max(drift.size, 1)}] = {c_array(drift, 'int')};",
              f"#define DRIFT_MAXLEN {max(lay.N - 1, 1)}",
              f"#define SQ_N {lay.N * (lay.nu + lay.nslack)}", f"#define SQ_M {n_rows}"]
     for i, out in enumerate(FUSED_OUTPUTS):
@@ -243,7 +245,7 @@ def _slots_header(name: str, renamed: dict[str, ca.Function]) -> str:
     lines.append(f"#define N_SLOTS {len(renamed)}")
     lines.append(f"#define MAX_OUT {max(f.n_out() for f in renamed.values())}")
     for i, f in enumerate(renamed.values()):
-        lines.append(f"static const int OUT_SIZE_{i}[] = {_c_array([f.nnz_out(k) for k in range(f.n_out())], 'int')};")
+        lines.append(f"static const int OUT_SIZE_{i}[] = {c_array([f.nnz_out(k) for k in range(f.n_out())], 'int')};")
     rows = []
     for i, f in enumerate(renamed.values()):
         n = f.name()
@@ -313,7 +315,7 @@ const char *{name}_last_message(const {name}_mem *mem);
 """
 
 
-def _write_example(folder: Path, name: str, controller: Any) -> None:
+def write_example(folder: Path, name: str, controller: Any) -> None:
     """``<name>_plant.c`` (RK4 plant and the reference state, generated) and ``main.c`` (the closed loop)."""
     from .example import main_source  # (the C text of the example)
 
@@ -323,13 +325,13 @@ def _write_example(folder: Path, name: str, controller: Any) -> None:
     x, u = ca.SX.sym("x", model.nx), ca.SX.sym("u", model.nu)
     t = ca.SX.sym("t")
     X_ref, _ = problem.horizon_reference(t)
-    _generate(folder, f"{name}_plant", [ca.Function(f"{name}_plant", [x, u], [plant(x, u)], ["x", "u"], ["x_next"]),
+    generate_c(folder, f"{name}_plant", [ca.Function(f"{name}_plant", [x, u], [plant(x, u)], ["x", "u"], ["x_next"]),
                                         ca.Function(f"{name}_reference", [t], [X_ref[:, 0]], ["t"], ["x_ref"])])
     i, j = model.position_indices
     (folder / "main.c").write_text(main_source(name, int(i), int(j), int(model.heading_index), float(dt)))
 
 
-def _generate(folder: Path, stem: str, functions: list[ca.Function]) -> None:
+def generate_c(folder: Path, stem: str, functions: list[ca.Function]) -> None:
     """CasADi's code of ``functions`` as ``stem.c`` and ``stem.h`` in ``folder`` (its internal names prefixed
     with ``stem``; the one warning of CasADi's calling convention switched off in the .c)."""
     gen = ca.CodeGenerator(f"{stem}.c", {"with_header": True, "prefix": f"{stem}_"})

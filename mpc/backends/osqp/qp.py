@@ -397,6 +397,34 @@ class LTVQP:
         self._templates = (P_csc, q, A_csc)
 
 
+    def export_layout(self) -> dict[str, Any]:
+        """What a C export of this QP needs (:mod:`mpc.export.lmpc_c`): sizes, index maps, templates, Functions.
+
+        Keys: sizes ``nx nu horizon nw nrows nstage rps n_term ns`` and flags ``has_torque fixed_P``;
+        the slices of a stage's data ``lo hi a b xr uff dh`` (start, stop); the Functions ``window tail
+        divergence rollout_linearisation`` (CasADi); index arrays ``ax_pos ax_src xi si ds_rows
+        soft_rows0 soft_ij angle_rows angle_row_states``; ``soft_lo soft_hi`` (of ``soft_ij``),
+        ``slack_unit``; the templates ``P`` and ``A`` (CSC), ``q``, the current values ``Ax`` and
+        ``Px``; ``scale``.
+        """
+        P_csc, q, A_csc = self._templates
+        sl = {k: (s.start, s.stop) for k, s in (("lo", self._lo_sl), ("hi", self._hi_sl), ("a", self._a_sl),
+                                                ("b", self._b_sl), ("xr", self._xr_sl), ("uff", self._uff_sl),
+                                                ("dh", self._dh_sl))}
+        empty = np.zeros(0, dtype=int)
+        return {"nx": self._nx, "nu": self._nu, "horizon": self.config.horizon, "nw": self._nw,
+                "nrows": self._nrows, "nstage": self._nstage, "rps": self._rps, "n_term": self._n_term,
+                "ns": self._ns, "mc": self._mc, "has_torque": self._has_torque, "fixed_P": self._fixed_P,
+                "slices": sl, "window": self._window.f, "tail": self._tail.f, "divergence": self._divergence.f,
+                "rollout_linearisation": self._rollout_linearisation.f,
+                "ax_pos": self._ax_pos, "ax_src": self._ax_src, "xi": self._xi, "si": self._si,
+                "ds_rows": self._ds_rows if self._ds_rows is not None else empty,
+                "soft_rows0": self._soft_rows0, "soft_ij": self._soft_ij,
+                "soft_lo": self._soft_lo[self._soft_ij], "soft_hi": self._soft_hi[self._soft_ij],
+                "angle_rows": self._angle_rows if self._angle_rows is not None else empty,
+                "angle_row_states": self._angle_row_states, "P": P_csc, "A": A_csc, "q": q,
+                "Ax": self._Ax.copy(), "Px": self._Px.copy(), "scale": self.scale.copy()}
+
 def _csc_with_permutation(rows: list[int], cols: list[int],
                           shape: tuple[int, int]) -> tuple[sparse.csc_matrix, np.ndarray]:
     """CSC pattern of the triplets and, for each CSC slot, the index of its triplet."""
