@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, Mapping
 
 import numpy as np
@@ -69,6 +70,14 @@ class LinearMPC(MPCController):
                  options: Mapping[str, Any] | None = None, on_failure: str = "fallback") -> None:
         super().__init__(OSQPBackend, model, reference, config, options, on_failure, owner="LinearMPC")
         self.scale = self.backend.scale
+
+    def export_c(self, folder: str | Path, name: str = "wmr_lmpc") -> Path:
+        """Write this controller as C sources (OSQP's embedded code among them), a header and build files into
+        ``folder`` (:func:`mpc.export.export_lmpc`; a configuration the C step cannot carry out is refused by
+        name). Load the folder with :class:`mpc.CompiledController`."""
+        from .export import export_lmpc
+
+        return export_lmpc(self, folder, name=name)
 
     def linearisation(self, t: float) -> control.StateSpace:
         """Error dynamics e_{k+1} = A e_k + B du_k at time ``t`` as a discrete ``control.StateSpace``.

@@ -7,6 +7,7 @@
   :meth:`ControllerSpec.build`: the scenarios, ``compare``, the benchmark and the campaigns all
   describe their controllers with it, so no code outside this module branches on a name;
 - :data:`VARIANTS`: named specs (the benchmark's variants, e.g. ``rti-codegen``, ``rti-c``);
+- :data:`LMPC_COMPILED_SOLVER` (``lmpc-c``): the LMPC as exported C (variant ``lmpc-c``);
 - :data:`COMPILED_SOLVERS`: the NMPC solvers that run as exported C (``rti-c``: the RTI through
   :class:`mpc.export.CompiledController`).
 """
@@ -85,6 +86,8 @@ def _open_loop(model, reference, config, solver, options, on_failure):
 
 #: NMPC solvers run as exported C: name -> the Python solver that is exported (its options and capabilities).
 COMPILED_SOLVERS: dict[str, str] = {"rti-c": "rti"}
+#: The LMPC's solver that runs as exported C (:meth:`mpc.LinearMPC.export_c`, OSQP's embedded code).
+LMPC_COMPILED_SOLVER = "lmpc-c"
 
 
 def _nmpc(model, reference, config, solver, options, on_failure):
@@ -104,6 +107,10 @@ def _mpcc(model, reference, config, solver, options, on_failure):
 
 
 def _lmpc(model, reference, config, solver, options, on_failure):
+    if solver == LMPC_COMPILED_SOLVER:
+        from .export import compile_controller
+
+        return compile_controller(LinearMPC(model, reference, config, options=options), on_failure=on_failure)
     return LinearMPC(model, reference, config, options=options, on_failure=on_failure)
 
 
@@ -115,7 +122,8 @@ CONTROLLERS: dict[str, ControllerEntry] = {
     "open_loop": ControllerEntry("inverse-dynamics feedforward only (the textbook's experiment)", _open_loop,
                                  needs_state=False, compensates_drive=False),
     "nmpc": ControllerEntry("nonlinear MPC, multiple shooting in CasADi", _nmpc, _NMPC_BACKENDS, "ipopt"),
-    "lmpc": ControllerEntry("linearised (LTV) MPC solved by OSQP", _lmpc, {None: OSQPBackend}),
+    "lmpc": ControllerEntry("linearised (LTV) MPC solved by OSQP", _lmpc,
+                            {None: OSQPBackend, LMPC_COMPILED_SOLVER: OSQPBackend}),
     "mpcc": ControllerEntry("path following (MPCC): progress as a virtual state, contouring and lag errors",
                             _mpcc, _MPCC_BACKENDS, "rti", follows_path=True),
 }
@@ -186,8 +194,9 @@ class ControllerSpec:
 
     @property
     def compiled(self) -> bool:
-        """True for a setting that runs as exported C (a solver of :data:`COMPILED_SOLVERS`)."""
-        return self.solver in COMPILED_SOLVERS
+        """True for a setting that runs as exported C (a solver of :data:`COMPILED_SOLVERS`, or the LMPC's
+        :data:`LMPC_COMPILED_SOLVER`)."""
+        return self.solver in COMPILED_SOLVERS or (self.name == "lmpc" and self.solver == LMPC_COMPILED_SOLVER)
 
     @property
     def label(self) -> str:
@@ -238,6 +247,7 @@ VARIANTS: dict[str, ControllerSpec] = {
     "rti-codegen": ControllerSpec("nmpc", "rti", {"codegen": True}),
     "rti-c": ControllerSpec("nmpc", "rti-c"),
     "lmpc": ControllerSpec("lmpc"),
+    "lmpc-c": ControllerSpec("lmpc", LMPC_COMPILED_SOLVER),
 }
 
 

@@ -1,4 +1,5 @@
-"""Controllers as C code: the export of the RTI (:func:`export_rti`) and its Python binding.
+"""Controllers as C code: the exports of the RTI (:func:`export_rti`) and of the LMPC (:func:`export_lmpc`),
+and their Python binding.
 
 :func:`export_rti` (``NonlinearMPC(..., solver="rti").export_c(folder)``) writes a folder of C
 sources that builds a static and a shared library with no dependency beyond libc and libm, and an
@@ -6,7 +7,8 @@ example closed loop (``main.c``).
 """
 
 from .compiled import CompiledController, build_export, compile_controller
+from .lmpc_c import LMPC_EXPORTED_OPTIONS, export_lmpc
 from .rti_c import C_ERRORS, C_STATUSES, EXPORT_FORMAT, EXPORTED_OPTIONS, export_rti
 
 __all__ = ["C_ERRORS", "C_STATUSES", "EXPORTED_OPTIONS", "EXPORT_FORMAT", "CompiledController", "build_export",
-           "compile_controller", "export_rti"]
+           "LMPC_EXPORTED_OPTIONS", "compile_controller", "export_lmpc", "export_rti"]

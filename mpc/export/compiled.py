@@ -31,11 +31,21 @@ import numpy as np
 from ..casadi_tools import check_private, private_cache_dir
 from ..contract import Status, StepResult
 from ..errors import SolverFailure
+from .lmpc_c import export_lmpc
 from .rti_c import C_FLAGS, C_STATUSES, EXPORT_FORMAT, export_rti
 
 __all__ = ["CompiledController", "build_export", "compile_controller"]
 
 _STATUS = tuple(Status[name] for name in C_STATUSES)
+_LIBRARY_LOCKS: dict[str, Any] = {}
+_LOCKS_LOCK = threading.Lock()
+
+
+def _library_lock(path: str) -> Any:
+    """The one (reentrant) lock of the loaded library ``path`` (its instances share a workspace; a garbage
+    collection may free one inside another's call)."""
+    with _LOCKS_LOCK:
+        return _LIBRARY_LOCKS.setdefault(path, threading.RLock())
 
 
 def build_export(folder: str | Path, flags: tuple[str, ...] = C_FLAGS, cc: str | None = None) -> Path:
@@ -164,12 +174,17 @@ class CompiledController:
         self._x_pred = raw[Info.x_pred.offset:Info.x_pred.offset + 8 * (N + 1) * nx].view(np.float64).reshape(N + 1, nx)
         self._u_pred = raw[Info.u_pred.offset:Info.u_pred.offset + 8 * N * nu].view(np.float64).reshape(N, nu)
         self.failures = 0
-        self._lock = threading.Lock()
+        # the LMPC's library has one OSQP workspace for all its instances (they take turns): one lock per library
+        self._lock: Any = _library_lock(str(lib_path.resolve())) if m.get("shared_workspace") else threading.Lock()
 
     def __del__(self) -> None:
         mem, self._mem = getattr(self, "_mem", None), None
         if mem:
-            self._free(mem)
+            if self.manifest.get("shared_workspace"):
+                with self._lock:
+                    self._free(mem)
+            else:
+                self._free(mem)
 
     def __getstate__(self) -> dict:
         raise TypeError("CompiledController holds a loaded library and cannot be pickled; load the folder again "
@@ -215,25 +230,29 @@ class CompiledController:
 
 def compile_controller(controller: Any, on_failure: str = "fallback",
                        flags: tuple[str, ...] = C_FLAGS) -> CompiledController:
-    """The compiled twin of a Python RTI ``controller``: exported into the private cache (one folder per
-    export version and compiler flags, built once) and loaded (see :class:`CompiledController`)."""
+    """The compiled twin of a Python RTI or LinearMPC ``controller``: exported into the private cache (one
+    folder per export version and compiler flags, built once) and loaded (see :class:`CompiledController`)."""
+    from ..backends.osqp import OSQPBackend
+
+    lmpc = isinstance(getattr(controller, "backend", None), OSQPBackend)
+    c_name = "wmr_lmpc" if lmpc else "wmr_rti"
     root = private_cache_dir() / "exports"
     root.mkdir(mode=0o700, exist_ok=True)
     check_private(root, directory=True)
     tmp = Path(tempfile.mkdtemp(dir=root))
     try:
-        export_rti(controller, tmp, name="wmr_rti")
+        (export_lmpc if lmpc else export_rti)(controller, tmp, name=c_name)
         version = _manifest(tmp)["version"]
         key = hashlib.sha256(f"{version} {' '.join(flags)}".encode()).hexdigest()[:20]
         target = root / key
-        if not (target / "libwmr_rti.so").exists():
+        if not (target / f"lib{c_name}.so").exists():
             build_export(tmp, flags)
             if target.exists():  # a folder without its library (an interrupted build)
                 shutil.rmtree(target, ignore_errors=True)
             try:
                 os.replace(tmp, target)
             except OSError:  # another process put it there first
-                if not (target / "libwmr_rti.so").exists():
+                if not (target / f"lib{c_name}.so").exists():
                     raise
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
