@@ -1,0 +1,266 @@
+"""The LinearMPC exported as C (mpc.export.export_lmpc): the compiled closed loop equals the Python LMPC's
+(torques to 1e-9 N m, statuses, failure counts), the solve along the rollout and the fallback too, instances
+of one library stay independent, a step allocates nothing, bad input at the C API is an error code.
+
+Each export is compiled once per module at a short horizon, at -O0 (the numbers do not depend on the
+optimisation level: no fast-math, and -std=c99 contracts no multiply-add).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import dataclasses
+import json
+import math
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments.scenarios import SCENARIOS, run_scenario
+from mpc import CompiledController, LinearMPC, Status
+from mpc.export import build_export, export_lmpc
+
+HORIZON = 3
+DURATION = 4.0
+FLAGS = ("-std=c99", "-O0", "-Wall", "-Wextra", "-Werror")
+SCENARIO_NAMES = ("offset", "saturation", "car_offset")
+
+
+def _controller(name: str, **options) -> LinearMPC:
+    s = SCENARIOS[name]
+    config = dataclasses.replace(s.mpc_config(), horizon=HORIZON)
+    return LinearMPC(s.controller_model(), s.path(), config, options=options)
+
+
+@pytest.fixture(scope="module")
+def exports(tmp_path_factory) -> dict[str, tuple[LinearMPC, Path]]:
+    root = tmp_path_factory.mktemp("lmpc_exports")
+    out = {}
+    for name in SCENARIO_NAMES:
+        ctrl = _controller(name)
+        folder = ctrl.export_c(root / name, name="ctl")
+        build_export(folder, FLAGS)
+        out[name] = (ctrl, folder)
+    return out
+
+
+@pytest.mark.parametrize("name", SCENARIO_NAMES)
+def test_the_compiled_closed_loop_equals_the_python_lmpc(exports, name):
+    ctrl, folder = exports[name]
+    scenario = SCENARIOS[name]
+    py = run_scenario(scenario, ctrl, duration=DURATION)
+    compiled = CompiledController(folder)
+    assert compiled.name == "lmpc-c"
+    c = run_scenario(scenario, compiled, duration=DURATION)
+    assert np.abs(np.asarray(c.u_command) - np.asarray(py.u_command)).max() <= 1e-9
+    assert list(c.status) == list(py.status)
+    assert c.failures == py.failures
+    if name == "saturation":  # the bound is active
+        limit = np.asarray(scenario.mpc_config().resolved(scenario.controller_model()).torque_limit)
+        assert np.any(np.isclose(np.abs(np.asarray(py.u_command)), limit, rtol=1e-9))
+
+
+def test_a_kidnapped_robot_is_solved_along_the_rollout_as_in_python_and_instances_are_independent(exports):
+    """0.9 m off the path (beyond max_state_error): both solve along the rollout of the shifted plan. A second
+    instance of the same library, stepped in between on another state, changes nothing (OSQP's workspace
+    is swapped), and a reset one equals a fresh one."""
+    ctrl, folder = exports["offset"]
+    ctrl.reset()
+    first, second = CompiledController(folder), CompiledController(folder)
+    other = _controller("offset")
+    x = np.array([0.7, -0.5, 2.0, 0.0, 0.0])
+    rollout = 0
+    for k in range(30):
+        t = k * ctrl.config.dt
+        a, b = ctrl.step(x, t), first.step(x, t)
+        c, d = other.step(x + 0.01, t), second.step(x + 0.01, t)
+        assert np.abs(a.u - b.u).max() <= 1e-9 and a.status == b.status
+        assert np.abs(c.u - d.u).max() <= 1e-9 and c.status == d.status
+        rollout += "rollout" in a.message and "rollout" in b.message
+        x = np.asarray(ctrl.problem.F(x, a.u)).ravel()
+    assert rollout >= 10
+    ctrl.reset()
+    first.reset()
+    x = np.array([0.05, -0.05, 0.2, 0.0, 0.0])
+    for k in range(5):
+        a, b = ctrl.step(x, k * ctrl.config.dt), first.step(x, k * ctrl.config.dt)
+        assert np.abs(a.u - b.u).max() <= 1e-12
+
+
+def test_a_failed_step_falls_back_like_the_python_lmpc(exports):
+    ctrl, folder = exports["offset"]
+    compiled = CompiledController(folder)
+    ctrl.reset()
+    x = np.array([0.0, 0.0, 0.0, 0.0, 0.0])
+    for k in range(3):
+        a, b = ctrl.step(x, k * 0.033), compiled.step(x, k * 0.033)
+        assert np.abs(a.u - b.u).max() <= 1e-12
+    bad = np.array([1e200, -1e200, 0.0, 0.0, 0.0])
+    a, b = ctrl.step(bad, 3 * 0.033), compiled.step(bad, 3 * 0.033)
+    assert a.status == b.status and not a.status.ok
+    assert a.failures == b.failures == compiled.failures == 1
+    assert np.abs(a.u - b.u).max() <= 1e-12
+    compiled.reset()
+    assert compiled.failures == 0
+
+
+def _api(folder: Path):
+    lib = ctypes.CDLL(str(folder / "libctl.so"))
+    lib.ctl_create.restype = ctypes.c_void_p
+    lib.ctl_step.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double, ctypes.c_void_p, ctypes.c_void_p]
+    lib.ctl_last_message.argtypes = [ctypes.c_void_p]
+    lib.ctl_last_message.restype = ctypes.c_char_p
+    lib.ctl_free.argtypes = [ctypes.c_void_p]
+    return lib
+
+
+def test_bad_input_at_the_c_api_is_an_error_code_with_a_message(exports, tmp_path):
+    _, folder = exports["offset"]
+    manifest = json.loads((folder / "export.json").read_text())
+    lib = _api(folder)
+    mem = lib.ctl_create()
+    x, u = np.zeros(5), np.zeros(2)
+    info = ctypes.create_string_buffer(8192)  # larger than ctl_info
+    errors = manifest["errors"]
+    assert lib.ctl_step(None, x.ctypes.data, 0.0, u.ctypes.data, info) == errors["ERR_NULL"]
+    assert lib.ctl_step(mem, None, 0.0, u.ctypes.data, info) == errors["ERR_NULL"]
+    assert lib.ctl_step(mem, x.ctypes.data, 0.0, u.ctypes.data, None) == errors["ERR_NULL"]
+    assert b"NULL" in lib.ctl_last_message(mem)
+    x[2] = math.nan
+    assert lib.ctl_step(mem, x.ctypes.data, 0.0, u.ctypes.data, info) == errors["ERR_STATE"]
+    assert b"x[2]" in lib.ctl_last_message(mem)
+    x[2] = 0.0
+    assert lib.ctl_step(mem, x.ctypes.data, math.nan, u.ctypes.data, info) == errors["ERR_TIME"]
+    assert lib.ctl_step(mem, x.ctypes.data, 1.0, u.ctypes.data, info) == 0
+    assert lib.ctl_step(mem, x.ctypes.data, 0.5, u.ctypes.data, info) == errors["ERR_TIME"]
+    assert b"before the previous step" in lib.ctl_last_message(mem)
+    lib.ctl_free(mem)
+    lib.ctl_free(None)
+    compiled = CompiledController(folder)
+    with pytest.raises(ValueError, match="disturbance"):
+        compiled.step(np.zeros(5), 0.0, disturbance=np.array([math.nan, 0.0]))
+    other = tmp_path / "other"
+    shutil.copytree(folder, other)
+    (other / "export.json").write_text(json.dumps({**manifest, "version": "wmr_mpc-lmpc-c format 1 0000"}))
+    with pytest.raises(ValueError, match="library version"):
+        CompiledController(other)
+
+
+def test_export_refuses_what_it_cannot_carry_out(exports, tmp_path):
+    from mpc import MPCConfig, NonlinearMPC
+
+    s = SCENARIOS["offset"]
+    with pytest.raises(ValueError, match="LinearMPC"):
+        export_lmpc(NonlinearMPC(s.controller_model(), s.path(), MPCConfig(horizon=2), solver="rti"), tmp_path)
+    with pytest.raises(ValueError, match="polish"):
+        _controller("offset", polish=True).export_c(tmp_path)
+    limited = LinearMPC(s.controller_model(), s.path(), dataclasses.replace(
+        s.mpc_config(), horizon=HORIZON, wheel_speed_limit=20.0))
+    with pytest.raises(ValueError, match="general constraints"):
+        limited.export_c(tmp_path)
+    with pytest.raises(ValueError, match="input_delay"):
+        LinearMPC(s.controller_model(), s.path(), dataclasses.replace(
+            s.mpc_config(), horizon=HORIZON, input_delay=0.033)).export_c(tmp_path)
+    ctrl, _ = exports["offset"]
+    ctrl.on_failure = "raise"
+    try:
+        with pytest.raises(ValueError, match="on_failure"):
+            ctrl.export_c(tmp_path)
+    finally:
+        ctrl.on_failure = "fallback"
+    with pytest.raises(ValueError, match="C identifier"):
+        ctrl.export_c(tmp_path, name="no-dash")
+
+
+_COUNTING_HARNESS = r"""
+#include <stdio.h>
+#include <stdlib.h>
+#include "ctl.h"
+#include "ctl_plant.h"
+static long calls = 0;
+static int counting = 0;
+void *__real_malloc(size_t n);
+void *__real_calloc(size_t k, size_t n);
+void *__real_realloc(void *p, size_t n);
+void __real_free(void *p);
+void *__wrap_malloc(size_t n) { calls += counting; return __real_malloc(n); }
+void *__wrap_calloc(size_t k, size_t n) { calls += counting; return __real_calloc(k, n); }
+void *__wrap_realloc(void *p, size_t n) { calls += counting; return __real_realloc(p, n); }
+void __wrap_free(void *p) { calls += counting; __real_free(p); }
+int main(void)
+{
+    double x[CTL_NX], x_next[CTL_NX], u[CTL_NU], w[4096], t = 0.0;
+    casadi_int iw[64];
+    const casadi_real *arg[2];
+    casadi_real *res[1];
+    ctl_info info;
+    long created;
+    int k, solved = 0;
+    ctl_mem *m;
+    counting = 1;
+    m = ctl_create();
+    created = calls;
+    calls = 0;
+    arg[0] = &t; res[0] = x;
+    ctl_reference(arg, res, iw, w, 0);
+    x[0] += 0.05; x[1] -= 0.05; x[2] += 0.2;
+    for (k = 0; k < 1000; ++k) {
+        if (ctl_step(m, x, k * DT_STEP, u, &info)) return 2;
+        solved += info.status == CTL_SOLVED;
+        arg[0] = x; arg[1] = u; res[0] = x_next;
+        ctl_plant(arg, res, iw, w, 0);
+        for (int i = 0; i < CTL_NX; ++i) x[i] = x_next[i];
+    }
+    counting = 0;
+    ctl_free(m);
+    printf("%ld %ld %d\n", created, calls, solved);
+    return 0;
+}
+"""
+
+
+def test_no_step_allocates_memory(exports, tmp_path):
+    _, folder = exports["saturation"]
+    manifest = json.loads((folder / "export.json").read_text())
+    (folder / "count.c").write_text(_COUNTING_HARNESS.replace("DT_STEP", repr(manifest["dt"])))
+    wrap = "-Wl,--wrap=malloc,--wrap=calloc,--wrap=realloc,--wrap=free"
+    exe = tmp_path / "count"
+    includes = [f"-I{d}" for d in manifest["includes"]]
+    subprocess.run(["cc", "-std=c99", "-O1", "-Wall", "-Wextra", "-Werror", *includes, wrap, "-o", str(exe),
+                    "count.c", "ctl_plant.c", *(f[:-2] + ".o" for f in manifest["sources"]), "-lm"],
+                   cwd=folder, check=True)
+    created, calls, solved = (int(v) for v in subprocess.run([str(exe)], capture_output=True, text=True,
+                                                              check=True).stdout.split())
+    assert created > 0
+    assert calls == 0
+    assert solved > 900  # (OSQP's max_iter steps are SOLVED_INEXACT)
+
+
+def test_the_example_builds_with_its_makefile_and_runs(exports):
+    _, folder = exports["offset"]
+    subprocess.run(["make", "CFLAGS=" + " ".join(FLAGS)], cwd=folder, check=True, capture_output=True)
+    assert (folder / "libctl.a").exists() and (folder / "libctl.so").exists()
+    out = subprocess.run([str(folder / "ctl_main"), "300"], capture_output=True, text=True, check=True).stdout
+    assert "median" in out and "p95" in out and "failures: 0" in out
+    assert float(out.split("final position error:")[1].split()[0]) < 1e-2
+
+
+def test_the_registry_builds_the_compiled_lmpc_as_solver_lmpc_c():
+    from mpc import MPCConfig
+    from mpc.registry import VARIANTS, ControllerSpec
+
+    s = SCENARIOS["offset"]
+    spec = ControllerSpec("lmpc", "lmpc-c")
+    assert spec.compiled and VARIANTS["lmpc-c"] == spec and not ControllerSpec("lmpc").compiled
+    config = MPCConfig(horizon=2)
+    compiled = spec.build(s.controller_model(), s.path(), config)
+    python = ControllerSpec("lmpc").build(s.controller_model(), s.path(), config)
+    assert isinstance(compiled, CompiledController)
+    x = np.array([0.05, -0.05, 0.2, 0.0, 0.0])
+    for k in range(5):
+        a, b = python.step(x, k * config.dt), compiled.step(x, k * config.dt)
+        assert np.abs(a.u - b.u).max() <= 1e-12 and a.status == b.status
+    assert b.status is Status.SOLVED
