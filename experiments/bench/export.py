@@ -1,4 +1,5 @@
-"""Benchmark: the exported RTI's C step against the Python RTI with codegen, back to back.
+"""Benchmark: the exported RTI's C step against the Python RTI with codegen (``--controller lmpc``: the
+exported LinearMPC's against the Python LMPC), back to back.
 
 ``python -m experiments.bench.export --scenarios offset,saturation`` exports each scenario's RTI
 (``NonlinearMPC(..., solver="rti").export_c``) into ``--out`` (default ``results/export``), builds it
@@ -26,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mpc import CompiledController, NonlinearMPC
+from mpc import CompiledController, LinearMPC, NonlinearMPC
 from mpc.export import build_export
 
 from ..report import render_table
@@ -48,25 +49,35 @@ def _main_times(folder: Path, name: str, steps: int) -> dict[str, float]:
     return {key: float(value.split()[0]) for key, value in parts.items()}
 
 
-def bench_export(names: list[str], out: Path, steps: int = 909) -> list[dict]:
-    """One row per scenario: the C step's median / p95 (main.c), the binding's and the Python RTI's
-    (codegen) medians in us, and the largest torque difference of the binding's and Python's loops."""
+def bench_export(names: list[str], out: Path, steps: int = 909, controller: str = "rti") -> list[dict]:
+    """One row per scenario: the C step's median / p95 (main.c), the binding's and the Python controller's
+    (the RTI with codegen, or the LinearMPC: ``controller`` "rti" or "lmpc") medians in us, and the largest
+    torque difference of the binding's and Python's loops."""
     rows = []
     out.mkdir(parents=True, exist_ok=True)
+    c_name = f"wmr_{controller}"
     for scenario_name in names:
         s = SCENARIOS[scenario_name]
-        folder = out / scenario_name
-        source = NonlinearMPC(s.controller_model(), s.path(), s.mpc_config(), solver="rti")
+        folder = out / f"{scenario_name}_{controller}" if controller != "rti" else out / scenario_name
+        source: NonlinearMPC | LinearMPC
+        if controller == "lmpc":
+            source = LinearMPC(s.controller_model(), s.path(), s.mpc_config())
+        else:
+            source = NonlinearMPC(s.controller_model(), s.path(), s.mpc_config(), solver="rti")
         with tempfile.TemporaryDirectory(dir=out) as tmp:
-            source.export_c(tmp, name="wmr_rti")
-            if _version(Path(tmp)) != _version(folder) or not (folder / "libwmr_rti.so").exists():
+            source.export_c(tmp, name=c_name)
+            if _version(Path(tmp)) != _version(folder) or not (folder / f"lib{c_name}.so").exists():
                 shutil.rmtree(folder, ignore_errors=True)
                 shutil.copytree(tmp, folder)
                 build_export(folder)
-        subprocess.run(["make", "wmr_rti_main"], cwd=folder, check=True, capture_output=True)
-        c_step = _main_times(folder, "wmr_rti", steps)
-        python = NonlinearMPC(s.controller_model(), s.path(), s.mpc_config(), solver="rti",
-                              options={"codegen": True})
+        subprocess.run(["make", f"{c_name}_main"], cwd=folder, check=True, capture_output=True)
+        c_step = _main_times(folder, c_name, steps)
+        python: NonlinearMPC | LinearMPC
+        if controller == "lmpc":
+            python = LinearMPC(s.controller_model(), s.path(), s.mpc_config())
+        else:
+            python = NonlinearMPC(s.controller_model(), s.path(), s.mpc_config(), solver="rti",
+                                  options={"codegen": True})
         py = run_scenario(s, python)
         binding = run_scenario(s, CompiledController(folder))
         py_us = 1e6 * float(np.median(py.solve_time))
@@ -85,18 +96,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scenarios", default="offset,saturation,car_offset,car_saturation",
                         help="comma-separated scenarios (default: %(default)s)")
     parser.add_argument("--out", type=Path, default=Path("results") / "export", help="export folders' parent")
+    parser.add_argument("--controller", choices=("rti", "lmpc"), default="rti",
+                        help="the exported controller: the RTI (against Python with codegen) or the LinearMPC "
+                             "(against the Python LMPC)")
     args = parser.parse_args(argv)
     names = [n for n in args.scenarios.split(",") if n]
     unknown = [n for n in names if n not in SCENARIOS]
     if unknown:
         parser.error(f"unknown scenarios {unknown}: expected some of {', '.join(SCENARIOS)}")
-    rows = bench_export(names, args.out)
+    rows = bench_export(names, args.out, controller=args.controller)
     cells = [[r["scenario"], f"{r['c_median_us']:.1f}", f"{r['c_p95_us']:.1f}", f"{r['binding_median_us']:.1f}",
               f"{r['python_codegen_median_us']:.1f}", f"{r['c_median_us'] / r['python_codegen_median_us']:.2f}",
               f"{r['binding_median_us'] / r['python_codegen_median_us']:.2f}",
               f"{r['max_torque_difference_nm']:.1e}", "{} / {}".format(*r["failures"])] for r in rows]
-    print(render_table(["scenario", "C median us", "C p95 us", "binding median us", "Python codegen median us",
-                        "C / Python", "binding / Python", "max |du| N m", "failures (Python / C)"], cells, "text",
+    python = "Python codegen median us" if args.controller == "rti" else "Python LMPC median us"
+    print(render_table(["scenario", "C median us", "C p95 us", "binding median us", python, "C / Python",
+                        "binding / Python", "max |du| N m", "failures (Python / C)"], cells, "text",
                        ["left"] + ["right"] * 8))
     return 0
 
