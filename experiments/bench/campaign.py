@@ -32,10 +32,11 @@ from typing import Any
 import numpy as np
 
 from models.integrate import Plant
+from mpc.registry import ControllerSpec
 
 from ..campaign import EXAMPLES, load_campaign
 from ..campaign.run import dask_client, run_campaign, run_sample
-from ..campaign.spec import PlantChoice, campaign_from_table
+from ..campaign.spec import COMPILED_SOLVERS, CampaignSpec, PlantChoice, campaign_from_table
 from ..errors import ConfigError
 from ..scenarios import SCENARIOS
 
@@ -60,9 +61,22 @@ def _stats(values: Any) -> str:
     return f"median {np.median(arr):.3f}  p95 {np.percentile(arr, 95):.3f}  max {arr.max():.3f}"
 
 
-def throughput(samples: int, controller: str = "nmpc") -> dict[str, Any]:
-    """Tasks of the example campaign for ``controller`` in this process (after one warm-up task)."""
+def compiled_campaign(spec: CampaignSpec) -> CampaignSpec:
+    """``spec`` with each controller that can run as exported C set to its compiled twin (``options =
+    {compiled = true}``: rti-c, lmpc-c); the others unchanged."""
+    out = []
+    for c in spec.controllers:
+        solver = COMPILED_SOLVERS.get((c.name, c.solver))
+        out.append(c if solver is None else ControllerSpec(c.name, solver, c.options))
+    return replace(spec, controllers=tuple(out))
+
+
+def throughput(samples: int, controller: str = "nmpc", compiled: bool = False) -> dict[str, Any]:
+    """Tasks of the example campaign for ``controller`` in this process (after one warm-up task); ``compiled``:
+    with the controller as exported C (:func:`compiled_campaign`)."""
     spec = load_campaign(EXAMPLES["mismatch"])
+    if compiled:
+        spec = compiled_campaign(spec)
     run_sample(spec, samples, controller)  # builds (and compiles) the controller: not timed
     step_ms: list[float] = []
     loop_ms: list[float] = []
@@ -219,6 +233,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="comma-separated: throughput, scaling, plants (default: all)")
     parser.add_argument("--samples", type=int, default=32, help="samples of the throughput and scaling runs")
     parser.add_argument("--out", type=Path, default=Path("results/bench_campaign.json"))
+    parser.add_argument("--controller", default="nmpc", help="the throughput's controller (default: nmpc)")
+    parser.add_argument("--compiled", action="store_true",
+                        help="the throughput with the controller as exported C (rti-c, lmpc-c)")
     args = parser.parse_args(argv)
     parts = [p.strip() for p in args.parts.split(",") if p.strip()]
     unknown = sorted(set(parts) - {"throughput", "scaling", "plants"})
@@ -226,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"unknown part(s) {unknown}" if unknown else "--samples must be positive")
     results: dict[str, Any] = {}
     if "throughput" in parts:
-        results["throughput"] = throughput(args.samples)
+        results["throughput"] = throughput(args.samples, args.controller, args.compiled)
     if "scaling" in parts:
         results["scaling"] = scaling(args.samples)
     if "plants" in parts:

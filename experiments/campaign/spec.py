@@ -16,7 +16,7 @@ unknown keys are rejected with the valid ones::
 
     [controller.nmpc]               # optional, per controller: solver and options
     solver = "rti"
-    options = { codegen = true }
+    options = { codegen = true }    # { compiled = true }: the controller as exported C (rti-c, lmpc-c)
 
     [plant]                         # optional: the simulated plant (default: default_plant())
     method = "cvodes"
@@ -377,12 +377,35 @@ def _controllers(data: Mapping[str, Any]) -> tuple[ControllerSpec, ...]:
         table = _typed(f"controller.{name}", settings.get(name, {}), dict)
         check_keys(f"controller.{name} key", table, CONTROLLER_KEYS)
         solver = table.get("solver")
-        options = _typed(f"controller.{name}.options", table.get("options", {}), dict)
+        options = dict(_typed(f"controller.{name}.options", table.get("options", {}), dict))
+        if "compiled" in options:
+            solver = _compiled_solver(name, solver, options.pop("compiled"))
         try:
             out.append(ControllerSpec(name, solver, options))
         except (ValueError, TypeError) as err:
             raise ConfigError(f"controller.{name}: {err}") from None
     return tuple(out)
+
+
+#: ``options = {compiled = true}``: the solver of a controller setting that runs as exported C, by controller and
+#: Python solver (mpc.registry: the RTI's export ``rti-c``, the LinearMPC's ``lmpc-c``).
+COMPILED_SOLVERS = {("nmpc", "rti"): "rti-c", ("nmpc", "rti-c"): "rti-c", ("lmpc", None): "lmpc-c",
+                    ("lmpc", "lmpc-c"): "lmpc-c"}
+
+
+def _compiled_solver(name: str, solver: Any, compiled: Any) -> Any:
+    """The solver of ``[controller.<name>] options = {compiled = ...}`` (the controller as exported C)."""
+    if not isinstance(compiled, bool):
+        raise ConfigError(f"controller.{name}.options.compiled must be true or false; got {compiled!r}")
+    if not compiled:
+        return solver
+    key = (name, solver)
+    if key not in COMPILED_SOLVERS:
+        runs = sorted({f"{n} (solver {s!r})" if s else n for n, s in COMPILED_SOLVERS if s != "rti-c"
+                       and s != "lmpc-c"})
+        raise ConfigError(f"controller.{name}: compiled = true runs a controller as exported C, which "
+                          f"{', '.join(runs)} can; {name} with solver {solver!r} cannot")
+    return COMPILED_SOLVERS[key]
 
 
 def _count(name: str, value: Any) -> int:
