@@ -40,6 +40,7 @@ from ..metrics import compute_metrics
 from ..report import write_campaign_report
 from ..runner import ClosedLoopRecord, run_closed_loop, start_state
 from ..scenarios import Scenario
+from .compiled_loop import loop_refusal, run_loop_in_c
 from .results import ResultsTable, failed_row, summarise, write_figures, write_summary
 from .spec import CampaignSpec, campaign_from_plain, check_campaign
 
@@ -148,18 +149,24 @@ def run_sample(spec: CampaignSpec, sample: int, name: str) -> tuple[dict[str, An
         steps = scenario.steps()
         if steps not in prepared.peak_feedforward:
             prepared.peak_feedforward[steps] = scenario.peak_feedforward()
-        plant_model = scenario.plant_model()
         _reset(prepared)
-        record = run_closed_loop(
-            prepared.controller, plant_model, prepared.reference, steps, scenario.dt,
-            controller_model=prepared.model, x0=start_state(plant_model, prepared.reference, scenario.initial_offset),
-            plant_method=spec.plant.method, torque_limit=scenario.torque_limit, torque_bound=prepared.torque_bound,
-            disturbance=scenario.torque_disturbance(prepared.peak_feedforward[steps]),
-            sensor=scenario.sensor_spec(), estimator=scenario.make_estimator(), estimator_label=scenario.estimator,
-            seed=scenario.seed, reference_mode=prepared.config.reference_mode,
-            controller_label=name, scenario_label=scenario.name, **spec.plant.runner_options(),
-            **scenario.plant_drive(),
-        )
+        disturbance = scenario.torque_disturbance(prepared.peak_feedforward[steps])
+        if loop_refusal(spec, scenario, prepared.controller) is None:  # the whole loop in C (compiled_loop)
+            record = run_loop_in_c(prepared.controller, scenario, prepared.model, prepared.reference, steps,
+                                   spec.plant.steps, prepared.torque_bound, disturbance,
+                                   prepared.config.reference_mode, name, key)
+        else:
+            plant_model = scenario.plant_model()
+            record = run_closed_loop(
+                prepared.controller, plant_model, prepared.reference, steps, scenario.dt,
+                controller_model=prepared.model,
+                x0=start_state(plant_model, prepared.reference, scenario.initial_offset),
+                plant_method=spec.plant.method, torque_limit=scenario.torque_limit, torque_bound=prepared.torque_bound,
+                disturbance=disturbance, sensor=scenario.sensor_spec(), estimator=scenario.make_estimator(),
+                estimator_label=scenario.estimator, seed=scenario.seed, reference_mode=prepared.config.reference_mode,
+                controller_label=name, scenario_label=scenario.name, **spec.plant.runner_options(),
+                **scenario.plant_drive(),
+            )
     finally:
         _checkin(key, prepared)
     metrics = compute_metrics(record).as_dict()
