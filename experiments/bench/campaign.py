@@ -3,9 +3,11 @@
 ``python -m experiments.bench.campaign`` (all three parts; ``--parts`` selects):
 
 - ``throughput``: tasks of the example campaign ``mismatch`` (RTI with C code, the
-  campaign plant) run one after another in this process, as one worker runs them:
-  per-step controller time and closed-loop time per step (median, p95, max) and
-  closed-loop steps per second, per-task setup included;
+  campaign plant; ``--example starts``: the RTI and the LMPC as exported C, whole closed
+  loops in C; ``--compiled``: the controller as exported C; ``--controller``) run one after
+  another in this process, as one worker runs them: per-step controller time and
+  closed-loop time per step (median, p95, max) and closed-loop steps per second, per-task
+  setup included;
 - ``scaling``: the same campaign (``--samples``, all its controllers) on a LocalCluster
   of 1 and of 2 worker processes: wall time and speed-up, and the task overhead
   (scheduling, serialisation, transfer): 1 - (sum of the tasks' own run times) /
@@ -71,10 +73,12 @@ def compiled_campaign(spec: CampaignSpec) -> CampaignSpec:
     return replace(spec, controllers=tuple(out))
 
 
-def throughput(samples: int, controller: str = "nmpc", compiled: bool = False) -> dict[str, Any]:
-    """Tasks of the example campaign for ``controller`` in this process (after one warm-up task); ``compiled``:
-    with the controller as exported C (:func:`compiled_campaign`)."""
-    spec = load_campaign(EXAMPLES["mismatch"])
+def throughput(samples: int, controller: str = "nmpc", compiled: bool = False,
+               example: str = "mismatch") -> dict[str, Any]:
+    """Tasks of the example campaign ``example`` for ``controller`` in this process (after one warm-up task);
+    ``compiled``: with the controller as exported C (:func:`compiled_campaign`; the example ``starts`` has it
+    so, and its whole closed loops run in C: :mod:`experiments.campaign.compiled_loop`)."""
+    spec = load_campaign(EXAMPLES[example])
     if compiled:
         spec = compiled_campaign(spec)
     run_sample(spec, samples, controller)  # builds (and compiles) the controller: not timed
@@ -87,10 +91,10 @@ def throughput(samples: int, controller: str = "nmpc", compiled: bool = False) -
         loop_ms.append(1e3 * row["run_time_s"] / record.steps)
         steps += record.steps
         busy += row["run_time_s"]
-    out = {"controller": controller, "plant": spec.plant.label, "runs": samples, "steps": steps,
+    out = {"example": example, "controller": controller, "plant": spec.plant.label, "runs": samples, "steps": steps,
            "steps_per_s": steps / busy, "controller_step_ms": step_ms, "closed_loop_step_ms": loop_ms}
-    print(f"throughput: {controller} ({spec.controllers[spec.controller_names.index(controller)].solver}), plant "
-          f"{spec.plant.label}, {samples} runs of {record.steps} steps in one process")
+    print(f"throughput: {example}, {controller} ({spec.controllers[spec.controller_names.index(controller)].solver}), "
+          f"plant {spec.plant.label}, {samples} runs of {record.steps} steps in one process")
     print(f"  controller step [ms]:            {_stats(step_ms)}")
     print(f"  closed-loop time per step [ms]:  {_stats(loop_ms)}  (per run, setup included)")
     print(f"  {out['steps_per_s']:.0f} closed-loop steps/s per worker")
@@ -236,6 +240,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--controller", default="nmpc", help="the throughput's controller (default: nmpc)")
     parser.add_argument("--compiled", action="store_true",
                         help="the throughput with the controller as exported C (rti-c, lmpc-c)")
+    parser.add_argument("--example", default="mismatch", choices=tuple(EXAMPLES),
+                        help="the throughput's example campaign (default: mismatch; starts: compiled loops in C)")
     args = parser.parse_args(argv)
     parts = [p.strip() for p in args.parts.split(",") if p.strip()]
     unknown = sorted(set(parts) - {"throughput", "scaling", "plants"})
@@ -243,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"unknown part(s) {unknown}" if unknown else "--samples must be positive")
     results: dict[str, Any] = {}
     if "throughput" in parts:
-        results["throughput"] = throughput(args.samples, args.controller, args.compiled)
+        results["throughput"] = throughput(args.samples, args.controller, args.compiled, args.example)
     if "scaling" in parts:
         results["scaling"] = scaling(args.samples)
     if "plants" in parts:
