@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from experiments.scenarios import SCENARIOS, run_scenario
-from mpc import CompiledController, LinearMPC, Status
+from mpc import CompiledController, LinearMPC
 from mpc.export import build_export, export_lmpc
 
 HORIZON = 3
@@ -248,19 +248,11 @@ def test_the_example_builds_with_its_makefile_and_runs(exports):
     assert float(out.split("final position error:")[1].split()[0]) < 1e-2
 
 
-def test_the_registry_builds_the_compiled_lmpc_as_solver_lmpc_c():
-    from mpc import MPCConfig
-    from mpc.registry import VARIANTS, ControllerSpec
+def test_the_registry_names_the_compiled_lmpc_lmpc_c():
+    """(Built through the registry by tests/experiments/test_campaign_compiled.py.)"""
+    from mpc.registry import CONTROLLERS, VARIANTS, ControllerSpec
 
-    s = SCENARIOS["offset"]
     spec = ControllerSpec("lmpc", "lmpc-c")
     assert spec.compiled and VARIANTS["lmpc-c"] == spec and not ControllerSpec("lmpc").compiled
-    config = MPCConfig(horizon=2)
-    compiled = spec.build(s.controller_model(), s.path(), config)
-    python = ControllerSpec("lmpc").build(s.controller_model(), s.path(), config)
-    assert isinstance(compiled, CompiledController)
-    x = np.array([0.05, -0.05, 0.2, 0.0, 0.0])
-    for k in range(5):
-        a, b = python.step(x, k * config.dt), compiled.step(x, k * config.dt)
-        assert np.abs(a.u - b.u).max() <= 1e-12 and a.status == b.status
-    assert b.status is Status.SOLVED
+    assert "lmpc-c" in CONTROLLERS["lmpc"].solvers
+    assert ControllerSpec("nmpc", "rti").with_solver("lmpc-c").solver == "rti"  # (not an NMPC solver)

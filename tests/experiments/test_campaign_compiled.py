@@ -1,0 +1,90 @@
+"""Campaigns on compiled loops: ``options = {compiled = true}`` runs a controller as exported C, and where the
+whole closed loop can be C (experiments.campaign.compiled_loop) the task runs it in C with the metrics of the
+Python loop (the same compiled controller stepped by experiments.runner.run_closed_loop) to 1e-9 relative.
+
+One LMPC at N = 3 is compiled (through the registry's lmpc-c, into the private cache) for the module.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import experiments.campaign.run as campaign_run
+from experiments.campaign import EXAMPLES, load_campaign, run_sample
+from experiments.campaign.compiled_loop import loop_refusal
+from experiments.campaign.spec import campaign_from_table
+from experiments.errors import ConfigError
+from mpc import CompiledController
+
+TIME_METRICS = ("solve_time", "run_time", "build_time")
+
+
+def _table(**changes) -> dict:
+    table = {"scenario": {"base": "noise", "mpc": {"horizon": 3}, "duration": 6.0}, "samples": 3, "seed": 5,
+             "controllers": ["lmpc"], "controller": {"lmpc": {"options": {"compiled": True}}},
+             "plant": {"method": "rk4", "steps": 2},
+             "parameters": {"initial_offset": {"dist": "uniform", "low": [-0.1, -0.1, -0.4],
+                                               "high": [0.1, 0.1, 0.4]},
+                            "seed": {"dist": "integers", "low": 0, "high": 1000}}}
+    table.update(changes)
+    return table
+
+
+def test_compiled_true_selects_the_exported_controllers_and_is_refused_where_there_is_none():
+    spec = campaign_from_table(_table(controllers=["nmpc", "lmpc", "open_loop"], controller={
+        "nmpc": {"solver": "rti", "options": {"compiled": True, "codegen": True}},
+        "lmpc": {"options": {"compiled": True}}}))
+    nmpc, lmpc, _ = spec.controllers
+    assert (nmpc.solver, dict(nmpc.options), lmpc.solver) == ("rti-c", {"codegen": True}, "lmpc-c")
+    assert nmpc.compiled and lmpc.compiled
+    for controller in ({"nmpc": {"options": {"compiled": True}}},  # (ipopt: no export)
+                       {"open_loop": {"options": {"compiled": True}}}):
+        with pytest.raises(ConfigError, match="compiled = true"):
+            campaign_from_table(_table(controllers=list(controller), controller=controller))
+    with pytest.raises(ConfigError, match="true or false"):
+        campaign_from_table(_table(controller={"lmpc": {"options": {"compiled": "yes"}}}))
+    starts = load_campaign(EXAMPLES["starts"])
+    assert all(c.compiled for c in starts.controllers) and starts.plant.method == "rk4"
+
+
+def _compiled(spec):
+    scenario = spec.scenario
+    return spec.controllers[0].build(scenario.controller_model(), scenario.path(), scenario.mpc_config())
+
+
+def test_the_loop_in_c_gives_the_python_loops_metrics(monkeypatch):
+    spec = campaign_from_table(_table())
+    controller = _compiled(spec)
+    assert isinstance(controller, CompiledController)
+    for sample in range(2):
+        assert loop_refusal(spec, spec.scenario_for(spec.draw(sample)), controller) is None
+        row_c, rec_c = run_sample(spec, sample, "lmpc")
+        with monkeypatch.context() as patch:  # the same task in the Python loop, with the same compiled controller
+            patch.setattr(campaign_run, "loop_refusal", lambda *args: "the Python loop, for the comparison")
+            row_p, rec_p = run_sample(spec, sample, "lmpc")
+        assert np.abs(rec_c.u_command - rec_p.u_command).max() <= 1e-12
+        assert np.abs(rec_c.state - rec_p.state).max() <= 1e-12
+        assert rec_c.status == rec_p.status and row_c["failures"] == row_p["failures"]
+        assert np.ptp(rec_c.measurement - rec_c.output[:-1]) > 0  # the noise is there
+        compared = 0
+        for key, value in row_p.items():
+            if isinstance(value, float) and not any(key.startswith(t) for t in TIME_METRICS) and math.isfinite(value):
+                assert row_c[key] == pytest.approx(value, rel=1e-9, abs=1e-300), key
+                compared += 1
+        assert compared > 10
+
+
+def test_where_the_loop_cannot_run_in_c_the_python_loop_runs_and_says_why():
+    spec = campaign_from_table(_table(parameters={"plant": {"m": {"dist": "uniform", "low": 0.9, "high": 1.1,
+                                                                  "relative": True}}}))
+    row, record = run_sample(spec, 0, "lmpc")
+    controller = _compiled(spec)
+    assert "plant.m" in str(loop_refusal(spec, spec.scenario_for(spec.draw(0)), controller))
+    assert row["status"] == "ok" and record.steps > 0
+    python = campaign_from_table(_table(controller={}))
+    assert loop_refusal(python, python.scenario, object()) == "the controller is not compiled"
+    cvodes = campaign_from_table(_table(plant={"method": "cvodes"}))
+    assert "cvodes" in str(loop_refusal(cvodes, cvodes.scenario, controller))
