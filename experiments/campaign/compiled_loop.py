@@ -25,8 +25,10 @@ import hashlib
 import os
 import pickle
 import subprocess
+import tempfile
 import threading
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import casadi as ca
@@ -186,26 +188,30 @@ def _library(controller: CompiledController, plant_model: Any, controller_model:
     with _lock:
         if key in _libraries:
             return _libraries[key]
-        if not lib_path.exists():
+        if not lib_path.exists():  # built in a folder of its own, then moved: workers may build it at once
             folder.mkdir(exist_ok=True)
-            generate_c(folder, "loop_fn", functions)
-            i, j = plant_model.position_indices
-            text = (LOOP_SOURCE.replace("@name@", name).replace("@NAME@", name.upper())
-                    .replace("@nq@", str(plant_model.nq)).replace("@ix@", str(int(i))).replace("@iy@", str(int(j))))
-            sizes = [max(int(getattr(f, k)()) for f in functions) for k in ("sz_iw", "sz_w")]
-            text = text.replace('#include "loop_fn.h"', f'#include "loop_fn.h"\n#define LOOP_IW {max(sizes[0], 1)}\n'
-                                                        f'#define LOOP_W {max(sizes[1], 1)}')
-            (folder / "loop.c").write_text(text)
-            objects = [str(controller.folder / f"{s[:-2]}.o") for s in controller.manifest["sources"]]
-            includes = [f"-I{controller.folder}"] + [f"-I{controller.folder / d}"
-                                                     for d in controller.manifest.get("includes", [])]
-            partial = folder / f".libloop.so.{os.getpid()}.tmp"
-            proc = subprocess.run(["cc", *C_FLAGS, *includes, "-fPIC", "-shared", "-Wl,-Bsymbolic", "-o",
-                                   str(partial), "loop.c", "loop_fn.c", *objects, "-lm"], cwd=folder,
-                                  capture_output=True, text=True)
-            if proc.returncode:
-                raise RuntimeError(f"cc failed on {folder / 'loop.c'}:\n{proc.stderr[-3000:]}")
-            os.replace(partial, lib_path)
+            with tempfile.TemporaryDirectory(dir=folder) as tmp:
+                build = Path(tmp)
+                generate_c(build, "loop_fn", functions)
+                i, j = plant_model.position_indices
+                text = (LOOP_SOURCE.replace("@name@", name).replace("@NAME@", name.upper())
+                        .replace("@nq@", str(plant_model.nq)).replace("@ix@", str(int(i)))
+                        .replace("@iy@", str(int(j))))
+                sizes = [max(int(getattr(f, k)()) for f in functions) for k in ("sz_iw", "sz_w")]
+                text = text.replace('#include "loop_fn.h"', f'#include "loop_fn.h"\n#define LOOP_IW {max(sizes[0], 1)}'
+                                                            f'\n#define LOOP_W {max(sizes[1], 1)}')
+                (build / "loop.c").write_text(text)
+                objects = [str(controller.folder / f"{s[:-2]}.o") for s in controller.manifest["sources"]]
+                includes = [f"-I{controller.folder}"] + [f"-I{controller.folder / d}"
+                                                         for d in controller.manifest.get("includes", [])]
+                proc = subprocess.run(["cc", *C_FLAGS, *includes, "-fPIC", "-shared", "-Wl,-Bsymbolic", "-o",
+                                       "libloop.so", "loop.c", "loop_fn.c", *objects, "-lm"], cwd=build,
+                                      capture_output=True, text=True)
+                if proc.returncode:
+                    raise RuntimeError(f"cc failed on the loop of {controller.folder}:\n{proc.stderr[-3000:]}")
+                for source in ("loop.c", "loop_fn.c", "loop_fn.h"):  # (kept beside the library, to read)
+                    os.replace(build / source, folder / source)
+                os.replace(build / "libloop.so", lib_path)
         lib = ctypes.CDLL(str(lib_path))
         fn = lib.loop_simulate
         fn.restype = ctypes.c_int

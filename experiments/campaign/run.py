@@ -6,7 +6,9 @@ draw as anywhere else: :meth:`CampaignSpec.draw`), builds the scenario, takes
 the controller from its own cache or builds it (construction costs 0.2-0.5 s,
 several seconds the first time in a process), runs the closed loop and sends
 back one row (:mod:`experiments.campaign.results`); no trajectory crosses the
-wire unless ``keep_records`` asks for it.
+wire unless ``keep_records`` asks for it. A compiled controller (``options =
+{compiled = true}``) runs its whole closed loop in C where it can
+(:mod:`experiments.campaign.compiled_loop`), else in the Python loop.
 
 Failures: a run that raises becomes a row with ``status = "error"`` and the
 exception's message; a task whose worker dies is rescheduled by Dask on
