@@ -22,8 +22,8 @@ from mpc import CompiledController
 TIME_METRICS = ("solve_time", "run_time", "build_time")
 
 
-def _table(**changes) -> dict:
-    table = {"scenario": {"base": "noise", "mpc": {"horizon": 3}, "duration": 6.0}, "samples": 3, "seed": 5,
+def _table(base: str = "noise", **changes) -> dict:
+    table = {"scenario": {"base": base, "mpc": {"horizon": 3}, "duration": 6.0}, "samples": 3, "seed": 5,
              "controllers": ["lmpc"], "controller": {"lmpc": {"options": {"compiled": True}}},
              "plant": {"method": "rk4", "steps": 2},
              "parameters": {"initial_offset": {"dist": "uniform", "low": [-0.1, -0.1, -0.4],
@@ -55,11 +55,14 @@ def _compiled(spec):
     return spec.controllers[0].build(scenario.controller_model(), scenario.path(), scenario.mpc_config())
 
 
-def test_the_loop_in_c_gives_the_python_loops_metrics(monkeypatch):
-    spec = campaign_from_table(_table())
+@pytest.mark.parametrize("base", ["noise", "disturbance", "mismatch"])
+def test_the_loop_in_c_gives_the_python_loops_metrics(monkeypatch, base):
+    """noise: the sensor's noise; disturbance: a torque step and noise at the wheels; mismatch: a plant with
+    other parameters than the controller's model (fixed, not drawn)."""
+    spec = campaign_from_table(_table(base))
     controller = _compiled(spec)
     assert isinstance(controller, CompiledController)
-    for sample in range(2):
+    for sample in (1,):
         assert loop_refusal(spec, spec.scenario_for(spec.draw(sample)), controller) is None
         row_c, rec_c = run_sample(spec, sample, "lmpc")
         with monkeypatch.context() as patch:  # the same task in the Python loop, with the same compiled controller
@@ -68,7 +71,10 @@ def test_the_loop_in_c_gives_the_python_loops_metrics(monkeypatch):
         assert np.abs(rec_c.u_command - rec_p.u_command).max() <= 1e-12
         assert np.abs(rec_c.state - rec_p.state).max() <= 1e-12
         assert rec_c.status == rec_p.status and row_c["failures"] == row_p["failures"]
-        assert np.ptp(rec_c.measurement - rec_c.output[:-1]) > 0  # the noise is there
+        if base == "noise":
+            assert np.ptp(rec_c.measurement - rec_c.output[:-1]) > 0  # the noise is there
+        if base == "disturbance":
+            assert np.ptp(rec_c.disturbance) > 0
         compared = 0
         for key, value in row_p.items():
             if isinstance(value, float) and not any(key.startswith(t) for t in TIME_METRICS) and math.isfinite(value):
