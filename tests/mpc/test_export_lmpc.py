@@ -63,6 +63,24 @@ def test_the_compiled_closed_loop_equals_the_python_lmpc(exports, name):
         assert np.any(np.isclose(np.abs(np.asarray(py.u_command)), limit, rtol=1e-9))
 
 
+def test_soft_state_bounds_on_the_heading_follow_the_reference_branch_as_in_python(tmp_path):
+    """Soft bounds on y, the heading and v (the heading's rows moved into the reference's unwrapped branch)."""
+    s = SCENARIOS["offset"]
+    lower = np.array([-np.inf, -np.inf, -1.0, -np.inf, -np.inf])
+    upper = np.array([np.inf, 0.35, 7.0, 0.5, np.inf])
+    config = dataclasses.replace(s.mpc_config(), horizon=HORIZON, state_lower=lower, state_upper=upper,
+                                 soft_penalty=1e4)
+    ctrl = LinearMPC(s.controller_model(), s.path(), config)
+    folder = ctrl.export_c(tmp_path / "soft", name="ctl")
+    build_export(folder, FLAGS)
+    py = run_scenario(s, ctrl, duration=DURATION)
+    c = run_scenario(s, CompiledController(folder), duration=DURATION)
+    assert np.abs(np.asarray(c.u_command) - np.asarray(py.u_command)).max() <= 1e-9
+    assert list(c.status) == list(py.status) and c.failures == py.failures
+    free = run_scenario(s, _controller("offset"), duration=DURATION)  # (the bounds change the torques)
+    assert np.abs(np.asarray(free.u_command) - np.asarray(py.u_command)).max() > 1e-3
+
+
 def test_a_kidnapped_robot_is_solved_along_the_rollout_as_in_python_and_instances_are_independent(exports):
     """0.9 m off the path (beyond max_state_error): both solve along the rollout of the shifted plan. A second
     instance of the same library, stepped in between on another state, changes nothing (OSQP's workspace
