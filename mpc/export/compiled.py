@@ -1,14 +1,16 @@
 """The Python binding of an exported controller: :class:`CompiledController` (ctypes), and the build.
 
 ``CompiledController(folder)`` loads the shared library of a folder written by
-:func:`mpc.export.export_rti` (building it first when it is missing) and keeps the controller
-contract (:class:`mpc.Controller`): ``step(x, t, disturbance=None) -> StepResult`` with the same
-statuses as the Python RTI, ``reset()``, ``failures``. A folder of another export format, or a
-library whose version string is not the folder's, is refused.
+:func:`mpc.export.export_rti` or :func:`mpc.export.export_lmpc` (building it first when it is missing)
+and keeps the controller contract (:class:`mpc.Controller`): ``step(x, t, disturbance=None) ->
+StepResult`` with the same statuses as the Python controller, ``reset()``, ``failures``. A folder of
+another export format, or a library whose version string is not the folder's, is refused.
 
-:func:`compile_controller` exports a Python RTI into the private cache (one folder per version
-string: a changed problem never loads stale code) and returns its compiled twin: what the registry's
-solver ``rti-c`` builds.
+:func:`compile_controller` exports a Python RTI or LinearMPC into the private cache (one folder per
+version string: a changed problem never loads stale code) and returns its compiled twin: what the
+registry's solvers ``rti-c`` and ``lmpc-c`` build. :func:`build_export` compiles OSQP's sources (the
+same in every LMPC export of one OSQP version) once per compiler, flags and OSQP headers into the
+private cache (``osqp_objects``) and copies them from there.
 """
 
 from __future__ import annotations
@@ -65,12 +67,23 @@ def build_export(folder: str | Path, flags: tuple[str, ...] = C_FLAGS, cc: str |
     compiler = cc or os.environ.get("CC", "cc")
     includes = [f"-I{d}" for d in manifest.get("includes", [])]  # (the LMPC's: OSQP's headers)
 
+    shared = _shared_object_key(folder, manifest, compiler, flags)
+
     def compile_one(source: str) -> str:
         obj = f"{source[:-2]}.o"  # (the Makefile's names: make then only builds what is left)
+        cached = None if shared is None or not source.startswith("osqp/src/") else \
+            shared / f"{hashlib.sha256((folder / source).read_bytes()).hexdigest()[:24]}.o"
+        if cached is not None and cached.exists():
+            shutil.copyfile(cached, folder / obj)
+            return obj
         proc = subprocess.run([compiler, *flags, *includes, "-fPIC", "-c", source, "-o", obj], cwd=folder,
                               capture_output=True, text=True)
         if proc.returncode:
             raise RuntimeError(f"{compiler} failed on {folder / source}:\n{proc.stderr[-3000:]}")
+        if cached is not None:  # (written under a temporary name and renamed: concurrent builds see whole files)
+            partial = cached.with_name(f".{cached.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+            shutil.copyfile(folder / obj, partial)
+            os.replace(partial, cached)
         return obj
 
     with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
@@ -83,6 +96,25 @@ def build_export(folder: str | Path, flags: tuple[str, ...] = C_FLAGS, cc: str |
         raise RuntimeError(f"{compiler} failed to link {lib}:\n{proc.stderr[-3000:]}")
     os.replace(partial, lib)
     return lib
+
+
+def _shared_object_key(folder: Path, manifest: dict[str, Any], compiler: str, flags: tuple[str, ...]) -> Path | None:
+    """The private cache's folder of OSQP's compiled sources for this compiler, these flags and OSQP's headers
+    (the same for every LMPC export of one OSQP version: compiled once); None for an export without OSQP."""
+    osqp_dir = folder / "osqp"
+    if not (osqp_dir / "osqp_configure.h").is_file():
+        return None
+    digest = hashlib.sha256(f"{compiler} {' '.join(flags)} {manifest.get('includes')}".encode())
+    for header in sorted(osqp_dir.rglob("*.h")):
+        if header.parent != osqp_dir or header.name == "osqp_configure.h":  # (not the workspace's own header)
+            digest.update(str(header.relative_to(folder)).encode())
+            digest.update(header.read_bytes())
+    root = private_cache_dir() / "osqp_objects"
+    root.mkdir(mode=0o700, exist_ok=True)
+    check_private(root, directory=True)
+    target = root / digest.hexdigest()[:20]
+    target.mkdir(mode=0o700, exist_ok=True)
+    return target
 
 
 def _manifest(folder: Path) -> dict[str, Any]:
