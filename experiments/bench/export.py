@@ -24,6 +24,7 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
+from typing import Any, Callable
 
 import numpy as np
 
@@ -32,6 +33,15 @@ from mpc.export import build_export
 
 from ..report import render_table
 from ..scenarios import SCENARIOS, run_scenario
+
+#: ``--controller``: (the controller exported, the Python controller it is compared with), by scenario.
+_CONTROLLERS: dict[str, tuple[Callable[[Any], Any], Callable[[Any], Any]]] = {
+    "rti": (lambda s: NonlinearMPC(s.controller_model(), s.path(), s.mpc_config(), solver="rti"),
+            lambda s: NonlinearMPC(s.controller_model(), s.path(), s.mpc_config(), solver="rti",
+                                   options={"codegen": True})),
+    "lmpc": (lambda s: LinearMPC(s.controller_model(), s.path(), s.mpc_config()),
+             lambda s: LinearMPC(s.controller_model(), s.path(), s.mpc_config())),
+}
 
 
 def _version(folder: Path) -> str | None:
@@ -59,11 +69,8 @@ def bench_export(names: list[str], out: Path, steps: int = 909, controller: str 
     for scenario_name in names:
         s = SCENARIOS[scenario_name]
         folder = out / f"{scenario_name}_{controller}" if controller != "rti" else out / scenario_name
-        source: NonlinearMPC | LinearMPC
-        if controller == "lmpc":
-            source = LinearMPC(s.controller_model(), s.path(), s.mpc_config())
-        else:
-            source = NonlinearMPC(s.controller_model(), s.path(), s.mpc_config(), solver="rti")
+        exported, python_twin = _CONTROLLERS[controller]
+        source = exported(s)
         with tempfile.TemporaryDirectory(dir=out) as tmp:
             source.export_c(tmp, name=c_name)
             if _version(Path(tmp)) != _version(folder) or not (folder / f"lib{c_name}.so").exists():
@@ -72,12 +79,7 @@ def bench_export(names: list[str], out: Path, steps: int = 909, controller: str 
                 build_export(folder)
         subprocess.run(["make", f"{c_name}_main"], cwd=folder, check=True, capture_output=True)
         c_step = _main_times(folder, c_name, steps)
-        python: NonlinearMPC | LinearMPC
-        if controller == "lmpc":
-            python = LinearMPC(s.controller_model(), s.path(), s.mpc_config())
-        else:
-            python = NonlinearMPC(s.controller_model(), s.path(), s.mpc_config(), solver="rti",
-                                  options={"codegen": True})
+        python = python_twin(s)
         py = run_scenario(s, python)
         binding = run_scenario(s, CompiledController(folder))
         py_us = 1e6 * float(np.median(py.solve_time))
@@ -96,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scenarios", default="offset,saturation,car_offset,car_saturation",
                         help="comma-separated scenarios (default: %(default)s)")
     parser.add_argument("--out", type=Path, default=Path("results") / "export", help="export folders' parent")
-    parser.add_argument("--controller", choices=("rti", "lmpc"), default="rti",
+    parser.add_argument("--controller", choices=tuple(_CONTROLLERS), default="rti",
                         help="the exported controller: the RTI (against Python with codegen) or the LinearMPC "
                              "(against the Python LMPC)")
     args = parser.parse_args(argv)

@@ -163,7 +163,7 @@ class CompiledController:
         self.folder = Path(folder)
         self.manifest = m = _manifest(self.folder)
         self.on_failure, self.model = on_failure, model
-        self.name = "lmpc-c" if m.get("controller") == "lmpc" else "nmpc-rti-c"
+        self.name = str(m.get("controller_name", "nmpc-rti-c"))  # (the RTI's first folders had no such key)
         c_name = m["name"]
         lib_path = self.folder / f"lib{c_name}.so"
         if not lib_path.exists():

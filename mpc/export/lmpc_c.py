@@ -128,7 +128,7 @@ def export_lmpc(controller: Any, folder: str | Path, name: str = "wmr_lmpc") -> 
     osqp_sources = _write_osqp(folder, name, backend, lay)
     template = resources.files("mpc.export").joinpath("lmpc_step.c.in").read_text()
     work = {k: max(int(getattr(f, k)()) for f in functions.values()) for k in ("sz_arg", "sz_res", "sz_iw", "sz_w")}
-    digest = hashlib.sha256()
+    digest = hashlib.sha256(b"lmpc-c manifest 2")  # (the manifest's layout: a cached folder of another is not reused)
     for f in functions.values():
         digest.update(f.serialize().encode())
     digest.update(template.encode())
@@ -141,7 +141,7 @@ def export_lmpc(controller: Any, folder: str | Path, name: str = "wmr_lmpc") -> 
     write_example(folder, name, controller)
     sources = [f"{name}.c", f"{name}_fn.c", *osqp_sources]
     _write_build_files(folder, name, sources)
-    manifest = {"format": EXPORT_FORMAT, "controller": "lmpc", "name": name, "version": version,
+    manifest = {"format": EXPORT_FORMAT, "controller_name": "lmpc-c", "name": name, "version": version,
                 "nx": lay["nx"], "nu": lay["nu"], "horizon": lay["horizon"], "dt": problem.config.dt,
                 "sources": sources, "includes": list(INCLUDES), "statuses": list(C_STATUSES), "errors": C_ERRORS,
                 "model": type(problem.model).__name__, "state_labels": list(problem.model.state_labels),

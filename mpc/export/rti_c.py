@@ -182,7 +182,8 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti") -> Pa
     (folder / f"{name}.c").write_text(template.replace("@name@", name).replace("@NAME@", name.upper()))
     write_example(folder, name, controller)
     _write_build_files(folder, name, sources)
-    manifest = {"format": EXPORT_FORMAT, "name": name, "version": version, "nx": lay.nx, "nu": lay.nu,
+    manifest = {"format": EXPORT_FORMAT, "controller_name": "nmpc-rti-c", "name": name, "version": version,
+                "nx": lay.nx, "nu": lay.nu,
                 "horizon": lay.N, "dt": problem.config.dt, "sources": sources,
                 "statuses": list(C_STATUSES), "errors": C_ERRORS,
                 "model": type(problem.model).__name__, "state_labels": list(problem.model.state_labels),
