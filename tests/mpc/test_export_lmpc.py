@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from experiments import start_state
 from experiments.scenarios import SCENARIOS, run_scenario
 from mpc import CompiledController, LinearMPC
 from mpc.export import build_export, export_lmpc
@@ -106,6 +107,24 @@ def test_a_kidnapped_robot_is_solved_along_the_rollout_as_in_python_and_instance
     for k in range(5):
         a, b = ctrl.step(x, k * ctrl.config.dt), first.step(x, k * ctrl.config.dt)
         assert np.abs(a.u - b.u).max() <= 1e-12
+
+
+@pytest.mark.parametrize("name", ["saturation", "car_offset"])
+def test_a_disturbance_estimate_moves_the_bounds_as_in_python(exports, name):
+    """step(x, t, disturbance=d): the plan holds u + d inside the moved bounds (offset-free tracking)."""
+    ctrl, folder = exports[name]
+    compiled = CompiledController(folder)
+    ctrl.reset()
+    scenario = SCENARIOS[name]
+    model = scenario.controller_model()
+    x = start_state(model, scenario.path(), (0.05, -0.05, 0.2))
+    limit = np.asarray(ctrl.problem.torque_limit)
+    d = 0.3 * (limit if np.all(np.isfinite(limit)) else np.full(model.nu, 1e-3))
+    for k in range(30):
+        t = k * ctrl.config.dt
+        a, b = ctrl.step(x, t, disturbance=d), compiled.step(x, t, disturbance=d)
+        assert np.abs(a.u - b.u).max() <= 1e-9 and a.status == b.status
+        x = np.asarray(ctrl.problem.F(x, a.u + d)).ravel()  # (the plant feels u + d)
 
 
 def test_a_failed_step_falls_back_like_the_python_lmpc(exports):
