@@ -1,14 +1,16 @@
 """The Python binding of an exported controller: :class:`CompiledController` (ctypes), and the build.
 
 ``CompiledController(folder)`` loads the shared library of a folder written by
-:func:`mpc.export.export_rti` (building it first when it is missing) and keeps the controller
-contract (:class:`mpc.Controller`): ``step(x, t, disturbance=None) -> StepResult`` with the same
-statuses as the Python RTI, ``reset()``, ``failures``. A folder of another export format, or a
-library whose version string is not the folder's, is refused.
+:func:`mpc.export.export_rti` or :func:`mpc.export.export_lmpc` (building it first when it is missing)
+and keeps the controller contract (:class:`mpc.Controller`): ``step(x, t, disturbance=None) ->
+StepResult`` with the same statuses as the Python controller, ``reset()``, ``failures``. A folder of
+another export format, or a library whose version string is not the folder's, is refused.
 
-:func:`compile_controller` exports a Python RTI into the private cache (one folder per version
-string: a changed problem never loads stale code) and returns its compiled twin: what the registry's
-solver ``rti-c`` builds.
+:func:`compile_controller` exports a Python RTI or LinearMPC into the private cache (one folder per
+version string: a changed problem never loads stale code) and returns its compiled twin: what the
+registry's solvers ``rti-c`` and ``lmpc-c`` build. :func:`build_export` compiles OSQP's sources (the
+same in every LMPC export of one OSQP version) once per compiler, flags and OSQP headers into the
+private cache (``osqp_objects``) and copies them from there.
 """
 
 from __future__ import annotations
@@ -31,11 +33,21 @@ import numpy as np
 from ..casadi_tools import check_private, private_cache_dir
 from ..contract import Status, StepResult
 from ..errors import SolverFailure
+from .lmpc_c import export_lmpc
 from .rti_c import C_FLAGS, C_STATUSES, EXPORT_FORMAT, export_rti
 
 __all__ = ["CompiledController", "build_export", "compile_controller"]
 
 _STATUS = tuple(Status[name] for name in C_STATUSES)
+_LIBRARY_LOCKS: dict[str, Any] = {}
+_LOCKS_LOCK = threading.Lock()
+
+
+def _library_lock(path: str) -> Any:
+    """The one (reentrant) lock of the loaded library ``path`` (its instances share a workspace; a garbage
+    collection may free one inside another's call)."""
+    with _LOCKS_LOCK:
+        return _LIBRARY_LOCKS.setdefault(path, threading.RLock())
 
 
 def build_export(folder: str | Path, flags: tuple[str, ...] = C_FLAGS, cc: str | None = None) -> Path:
@@ -53,13 +65,25 @@ def build_export(folder: str | Path, flags: tuple[str, ...] = C_FLAGS, cc: str |
     manifest = _manifest(folder)
     name, sources = manifest["name"], list(manifest["sources"])
     compiler = cc or os.environ.get("CC", "cc")
+    includes = [f"-I{d}" for d in manifest.get("includes", [])]  # (the LMPC's: OSQP's headers)
+
+    shared = _shared_object_key(folder, manifest, compiler, flags)
 
     def compile_one(source: str) -> str:
         obj = f"{source[:-2]}.o"  # (the Makefile's names: make then only builds what is left)
-        proc = subprocess.run([compiler, *flags, "-fPIC", "-c", source, "-o", obj], cwd=folder,
+        cached = None if shared is None or not source.startswith("osqp/src/") else \
+            shared / f"{hashlib.sha256((folder / source).read_bytes()).hexdigest()[:24]}.o"
+        if cached is not None and cached.exists():
+            shutil.copyfile(cached, folder / obj)
+            return obj
+        proc = subprocess.run([compiler, *flags, *includes, "-fPIC", "-c", source, "-o", obj], cwd=folder,
                               capture_output=True, text=True)
         if proc.returncode:
             raise RuntimeError(f"{compiler} failed on {folder / source}:\n{proc.stderr[-3000:]}")
+        if cached is not None:  # (written under a temporary name and renamed: concurrent builds see whole files)
+            partial = cached.with_name(f".{cached.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+            shutil.copyfile(folder / obj, partial)
+            os.replace(partial, cached)
         return obj
 
     with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
@@ -72,6 +96,25 @@ def build_export(folder: str | Path, flags: tuple[str, ...] = C_FLAGS, cc: str |
         raise RuntimeError(f"{compiler} failed to link {lib}:\n{proc.stderr[-3000:]}")
     os.replace(partial, lib)
     return lib
+
+
+def _shared_object_key(folder: Path, manifest: dict[str, Any], compiler: str, flags: tuple[str, ...]) -> Path | None:
+    """The private cache's folder of OSQP's compiled sources for this compiler, these flags and OSQP's headers
+    (the same for every LMPC export of one OSQP version: compiled once); None for an export without OSQP."""
+    osqp_dir = folder / "osqp"
+    if not (osqp_dir / "osqp_configure.h").is_file():
+        return None
+    digest = hashlib.sha256(f"{compiler} {' '.join(flags)} {manifest.get('includes')}".encode())
+    for header in sorted(osqp_dir.rglob("*.h")):
+        if header.parent != osqp_dir or header.name == "osqp_configure.h":  # (not the workspace's own header)
+            digest.update(str(header.relative_to(folder)).encode())
+            digest.update(header.read_bytes())
+    root = private_cache_dir() / "osqp_objects"
+    root.mkdir(mode=0o700, exist_ok=True)
+    check_private(root, directory=True)
+    target = root / digest.hexdigest()[:20]
+    target.mkdir(mode=0o700, exist_ok=True)
+    return target
 
 
 def _manifest(folder: Path) -> dict[str, Any]:
@@ -120,7 +163,7 @@ class CompiledController:
         self.folder = Path(folder)
         self.manifest = m = _manifest(self.folder)
         self.on_failure, self.model = on_failure, model
-        self.name = "nmpc-rti-c"
+        self.name = str(m.get("controller_name", "nmpc-rti-c"))  # (the RTI's first folders had no such key)
         c_name = m["name"]
         lib_path = self.folder / f"lib{c_name}.so"
         if not lib_path.exists():
@@ -163,12 +206,17 @@ class CompiledController:
         self._x_pred = raw[Info.x_pred.offset:Info.x_pred.offset + 8 * (N + 1) * nx].view(np.float64).reshape(N + 1, nx)
         self._u_pred = raw[Info.u_pred.offset:Info.u_pred.offset + 8 * N * nu].view(np.float64).reshape(N, nu)
         self.failures = 0
-        self._lock = threading.Lock()
+        # the LMPC's library has one OSQP workspace for all its instances (they take turns): one lock per library
+        self._lock: Any = _library_lock(str(lib_path.resolve())) if m.get("shared_workspace") else threading.Lock()
 
     def __del__(self) -> None:
         mem, self._mem = getattr(self, "_mem", None), None
         if mem:
-            self._free(mem)
+            if self.manifest.get("shared_workspace"):
+                with self._lock:
+                    self._free(mem)
+            else:
+                self._free(mem)
 
     def __getstate__(self) -> dict:
         raise TypeError("CompiledController holds a loaded library and cannot be pickled; load the folder again "
@@ -214,25 +262,29 @@ class CompiledController:
 
 def compile_controller(controller: Any, on_failure: str = "fallback",
                        flags: tuple[str, ...] = C_FLAGS) -> CompiledController:
-    """The compiled twin of a Python RTI ``controller``: exported into the private cache (one folder per
-    export version and compiler flags, built once) and loaded (see :class:`CompiledController`)."""
+    """The compiled twin of a Python RTI or LinearMPC ``controller``: exported into the private cache (one
+    folder per export version and compiler flags, built once) and loaded (see :class:`CompiledController`)."""
+    from ..backends.osqp import OSQPBackend
+
+    lmpc = isinstance(getattr(controller, "backend", None), OSQPBackend)
+    c_name = "wmr_lmpc" if lmpc else "wmr_rti"
     root = private_cache_dir() / "exports"
     root.mkdir(mode=0o700, exist_ok=True)
     check_private(root, directory=True)
     tmp = Path(tempfile.mkdtemp(dir=root))
     try:
-        export_rti(controller, tmp, name="wmr_rti")
+        (export_lmpc if lmpc else export_rti)(controller, tmp, name=c_name)
         version = _manifest(tmp)["version"]
         key = hashlib.sha256(f"{version} {' '.join(flags)}".encode()).hexdigest()[:20]
         target = root / key
-        if not (target / "libwmr_rti.so").exists():
+        if not (target / f"lib{c_name}.so").exists():
             build_export(tmp, flags)
             if target.exists():  # a folder without its library (an interrupted build)
                 shutil.rmtree(target, ignore_errors=True)
             try:
                 os.replace(tmp, target)
             except OSError:  # another process put it there first
-                if not (target / "libwmr_rti.so").exists():
+                if not (target / f"lib{c_name}.so").exists():
                     raise
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
