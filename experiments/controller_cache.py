@@ -8,10 +8,13 @@ controller's reset gives the freshly built one, bit for bit: the conformance
 tests), so a process builds each such combination once and resets it before
 every run.
 
-The key is the pickle of what the controller is built from: two equal
-settings built independently pickle to the same bytes. Settings that do not
-pickle (a constraint holding a Python function, e.g. a moving disc) get no key
-and are built every time.
+The key (:func:`cache_key`) is the pickle of what the controller is built
+from: two equal settings built independently pickle to the same bytes.
+Settings that do not pickle (a constraint holding a Python function, e.g. a
+moving disc) get no key and are built every time. A user may make its own
+bytes key (a campaign's adds its controller table and keys such a constraint
+by its identity, so that the tasks sharing that object share the controller).
+Used by :mod:`experiments.compare` and the campaign workers.
 """
 
 from __future__ import annotations

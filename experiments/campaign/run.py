@@ -26,9 +26,7 @@ import math
 import os
 import pickle
 import sys
-import threading
 import time
-from collections import OrderedDict
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
@@ -37,6 +35,7 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
+from ..controller_cache import ControllerCache
 from ..errors import CampaignError, RunError
 from ..metrics import compute_metrics
 from ..report import write_campaign_report
@@ -69,8 +68,7 @@ class _Prepared:
 
 #: Idle controllers by key, per worker process; a task takes one out and puts it back, so that
 #: threads of one worker never share a controller.
-_idle: OrderedDict[bytes, list[_Prepared]] = OrderedDict()
-_lock = threading.Lock()
+_cache = ControllerCache(CACHE_SIZE)
 
 
 @lru_cache(maxsize=8)
@@ -100,25 +98,19 @@ def _constraint_key(constraint: object) -> object:
 def _checkout(spec: CampaignSpec, name: str, scenario: Scenario) -> tuple[bytes, _Prepared, float]:
     """An idle controller of ``name`` for ``scenario`` (built when there is none) and the seconds spent building."""
     key = _key(spec, name, scenario)
-    with _lock:
-        idle = _idle.get(key)
-        if idle:
-            _idle.move_to_end(key)
-            return key, idle.pop(), 0.0
-    start = time.perf_counter()
-    choice = next(c for c in spec.controllers if c.name == name)
-    model, reference, config = scenario.controller_model(), scenario.path(), scenario.mpc_config()
-    controller = choice.build(model, reference, config)
-    prepared = _Prepared(controller, model, reference, config, config.resolved(model).torque_limit)
-    return key, prepared, time.perf_counter() - start
+
+    def build() -> _Prepared:
+        choice = next(c for c in spec.controllers if c.name == name)
+        model, reference, config = scenario.controller_model(), scenario.path(), scenario.mpc_config()
+        return _Prepared(choice.build(model, reference, config), model, reference, config,
+                         config.resolved(model).torque_limit)
+
+    prepared, seconds = _cache.checkout(key, build)
+    return key, prepared, seconds
 
 
 def _checkin(key: bytes, prepared: _Prepared) -> None:
-    with _lock:
-        _idle.setdefault(key, []).append(prepared)
-        _idle.move_to_end(key)
-        while len(_idle) > CACHE_SIZE:
-            _idle.popitem(last=False)
+    _cache.checkin(key, prepared)
 
 
 def _reset(prepared: _Prepared) -> None:
