@@ -1,4 +1,5 @@
-"""Checks shared by the estimators: sample times, standard deviations, covariances, the gate, the bound sensor."""
+"""Checks shared by the estimators: sample times, late readings, standard deviations, covariances, the gate, the
+bound sensor."""
 
 from __future__ import annotations
 
@@ -26,6 +27,10 @@ MIN_VARIANCE = 1e-150
 
 
 MAX_VARIANCE = 1e150
+
+
+#: The most samples a reading may be late (a sensor's delay in samples): the history an estimator keeps.
+MAX_DELAY_SAMPLES = 10_000
 
 
 def positive_std(name: str, value: ArrayLike, n: int) -> np.ndarray:
@@ -134,3 +139,53 @@ def inverse_cholesky(name: str, C: np.ndarray) -> np.ndarray:
     except np.linalg.LinAlgError:
         raise ValueError(f"{name} is not positive definite") from None
     return np.linalg.inv(L)
+
+
+def delay_samples(delay: float, dt: float) -> int:
+    """How many samples late a reading of a sensor with ``delay`` (s) is fused: delay / dt rounded up (to
+    TIME_TOLERANCE), the history an estimator keeps; a ValueError when ``delay`` is not a non-negative
+    finite number or exceeds MAX_DELAY_SAMPLES samples."""
+    if isinstance(delay, bool) or not isinstance(delay, (int, float, np.floating, np.integer)) \
+            or not math.isfinite(delay) or delay < 0:
+        raise ValueError(f"the sensor's delay must be a non-negative finite number of seconds (from the instant "
+                         f"measured to the arrival); got {delay!r}")
+    samples = max(0, math.ceil(delay / dt - TIME_TOLERANCE))
+    if samples > MAX_DELAY_SAMPLES:
+        raise ValueError(f"the sensor's delay {delay!r} s is {samples} samples of dt = {dt}: an estimator keeps at "
+                         f"most MAX_DELAY_SAMPLES = {MAX_DELAY_SAMPLES} samples of history")
+    return samples
+
+
+def reading_lag(measured_at: float, t: float, dt: float, tolerance: float, history: int, available: int,
+                last_reading: float | None) -> int:
+    """The samples between a reading's instant ``measured_at`` and now ``t`` (0: on time), or a ValueError.
+
+    Refused: ``measured_at`` not finite, after t, not on a sample (to ``tolerance`` per sample), older
+    than ``history`` samples (the estimator's, from its sensor's delay) or than the ``available``
+    estimates (the updates since the start), or not after ``last_reading`` (the previous finite
+    reading's instant, None: not checked).
+    """
+    if isinstance(measured_at, bool) or not isinstance(measured_at, (int, float, np.floating, np.integer)) \
+            or not math.isfinite(measured_at):
+        raise ValueError(f"measured_at must be a finite number of seconds (the instant the reading describes); "
+                         f"got {measured_at!r}")
+    measured_at = float(measured_at)
+    age = t - measured_at
+    if age < -tolerance:
+        raise ValueError(f"measured_at={measured_at!r} is after t={t!r}: a reading describes an instant that has "
+                         "passed (a delay is never negative)")
+    lag = max(0, round(age / dt))
+    if abs(age - lag * dt) > tolerance * max(1, lag):
+        raise ValueError(f"measured_at={measured_at!r} is not a sample of t={t!r}: t - measured_at = {age!r} s "
+                         f"is not a whole number of samples (dt = {dt})")
+    if lag > history:
+        raise ValueError(f"the reading of measured_at={measured_at!r} is {lag} sample(s) old at t={t!r}; the "
+                         f"estimator keeps {history} sample(s) of history (its sensor's delay in samples): give "
+                         "the sensor the delay its readings have (models.sensors, delay=)")
+    if lag > available:
+        raise ValueError(f"the reading of measured_at={measured_at!r} is {lag} sample(s) old, before the "
+                         f"estimator's first update ({available} earlier estimate(s)): nothing to correct there")
+    if last_reading is not None and measured_at <= last_reading + tolerance:
+        raise ValueError(f"measured_at={measured_at!r} is not after the previous reading's instant "
+                         f"{last_reading!r}: readings are fused in time order, each once")
+    return lag

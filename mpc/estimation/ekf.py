@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections import deque
 from typing import Any
 
 import casadi as ca
@@ -25,8 +26,10 @@ from .checks import (
     bind_measurement,
     check_time,
     covariance_in_range,
+    delay_samples,
     gate_threshold,
     positive_std,
+    reading_lag,
 )
 from .noise import NoiseSettings, default_noise
 
@@ -141,6 +144,9 @@ class ExtendedKalmanFilter:
         if not isinstance(disturbance, bool):
             raise ValueError(f"disturbance must be True or False; got {disturbance!r}")
         self.measurement = bind_measurement(sensor, model)
+        #: How many samples late a reading may be: its sensor's ``delay`` in samples, rounded up (a reading
+        #: of t arrives at t + delay and is fused at the first sample after); the history the filter keeps.
+        self.delay_samples = delay_samples(self.measurement.delay, self.dt)
         nx, nu = model.nx, model.nu
         self.nx, self.nu, self.ny = nx, nu, self.measurement.ny
         self.nd = nu if disturbance else 0
@@ -301,27 +307,36 @@ class ExtendedKalmanFilter:
             self._z = np.concatenate([x0, d0])
             self._P = np.array(P, dtype=float)
             self._t: float | None = None
+            #: (t, z, P, u_prev) of the last delay_samples updates: where a late reading is fused
+            self._history: deque[tuple[float, np.ndarray, np.ndarray, np.ndarray | None]] = deque(
+                maxlen=self.delay_samples)
+            self._last_reading = -math.inf  # the time of the last finite reading (they come in time order)
             self._rejections = 0  # readings in a row rejected by the gate (at gate_reacquire_after: open)
             # the last update's prior and measurement covariance (read by the MHE that owns this filter)
             self.last_prior: tuple[np.ndarray, np.ndarray] = (self._z.copy(), self._P.copy())
             self.last_measurement_covariance: np.ndarray | None = None
             #: Why the last reading was not used as given ("" when it was): read by the MHE.
             self.last_note = ""
+            #: (t, z, P) of the samples the last update changed, oldest first: from a late reading's time
+            #: to t when it was fused (the corrected sample, then the predictions), else t's alone.
+            self.last_revised: tuple[tuple[float, np.ndarray, np.ndarray], ...] = ()
 
     @property
     def t(self) -> float | None:
         """Time of the last update (None before the first)."""
         return self._t
 
-    def update(self, y: ArrayLike, u_prev: ArrayLike | None, t: float) -> Estimate:
-        """Predict one sample with ``u_prev`` (None on the first call: none), then correct with ``y``.
+    def update(self, y: ArrayLike, u_prev: ArrayLike | None, t: float, *,
+               measured_at: float | None = None) -> Estimate:
+        """Predict one sample with ``u_prev`` (None on the first call: none), then fuse ``y`` at its own time.
 
         Parameters
         ----------
         y : array (ny,)
-            The measurement at t; any non-finite entry (NaN: a missed reading)
-            skips the correction (prediction only, ``updated=False``), and so
-            do the innovation gate and a correction that is not finite (class
+            The reading that arrived by t, of the instant ``measured_at``; any
+            non-finite entry (NaN: a missed reading, or none arrived) skips the
+            correction (prediction only, ``updated=False``), and so do the
+            innovation gate and a correction that is not finite (class
             docstring). ``innovation`` is NaN for a non-finite reading and
             the rejected innovation for the others.
         u_prev : array (nu,) or None
@@ -329,15 +344,25 @@ class ExtendedKalmanFilter:
             after construction or :meth:`reset` (x0 is then the prior at t);
             given on the first call, x0 is the estimate at t - dt.
         t : float
-            Time of y: one sample after the previous update's, to TIME_TOLERANCE dt
+            Now, the time of the estimate: one sample after the previous update's, to TIME_TOLERANCE dt
             + TIME_ULPS ulp(t) (:mod:`mpc.estimation.checks`).
+        measured_at : float, optional
+            The instant ``y`` describes (default t: on time). A late reading (a sensor with a ``delay``)
+            is of a sample at most :attr:`delay_samples` before t: it corrects the estimate of that
+            sample, which is then predicted again to t with the inputs given since (a late reading
+            gives the estimate a filter that had it on time would give). Readings must come in time
+            order (each after the previous finite one).
 
         Raises
         ------
         ValueError
             On a wrong size of y or u_prev, a non-finite u_prev or t, u_prev None
             after the first update, t at the last update's time (a sample given
-            twice: refused, the filter unchanged) or t not one sample after it.
+            twice: refused, the filter unchanged) or t not one sample after it;
+            on a ``measured_at`` that is not finite, after t, not on a sample,
+            older than the history (:attr:`delay_samples`, from the sensor's
+            ``delay``) or than the filter's first update, or not after the
+            previous reading's. The filter is unchanged by a refused update.
         """
         with self._lock:  # one update at a time (the Buffered functions are not re-entrant)
             start = time.perf_counter()
@@ -352,17 +377,11 @@ class ExtendedKalmanFilter:
                 raise ValueError(f"t={t!r} is the time of the last update: a sample given twice is refused (it "
                                  "would be predicted twice); the estimate is unchanged")
             measured = bool(np.isfinite(y).all())
-            predicted = u_prev is not None
-            R: np.ndarray | None
+            u: np.ndarray | None = None
             if u_prev is None:
                 if last is not None:
                     raise ValueError("u_prev is None after the first update: give the input held since the last "
                                      "update (or reset the filter)")
-                if measured:
-                    z, P, e, z_prior, P_prior, R, checks = self._correct(self._z, self._P.ravel(), y)
-                else:
-                    z_prior, P_prior = self._z, self._P
-                    prior_ok = True
             else:
                 u = np.asarray(u_prev, dtype=float)
                 if u.shape != (self.nu,):
@@ -371,62 +390,158 @@ class ExtendedKalmanFilter:
                     raise ValueError(f"u_prev must be finite; got {u}")
                 if last is not None and abs(t - last - self.dt) > tolerance:
                     raise ValueError(f"t={t!r} is not one sample (dt = {self.dt}) after the last update's t={last!r}")
-                if measured:
-                    z, P, e, z_prior, P_prior, R, checks = self._predict_correct(self._z, self._P.ravel(), u, y)
-                else:
-                    z_prior, P_prior, total = self._predict(self._z, self._P.ravel(), u)
-                    prior_ok = math.isfinite(total[0])
+            lag = 0 if measured_at is None else reading_lag(
+                measured_at, t, self.dt, tolerance, self.delay_samples, len(self._history),
+                self._last_reading if measured else None)
+            if lag:
+                assert u is not None  # a late reading needs a history: never on the first update
+                return self._fuse_late(y, u, t, lag, measured, start)
+            return self._fuse_on_time(y, u, t, measured, start)
+
+    def _fuse_on_time(self, y: np.ndarray, u: np.ndarray | None, t: float, measured: bool, start: float) -> Estimate:
+        """The update with a reading of t (or none): predict and correct in one Function."""
+        predicted = u is not None
+        R: np.ndarray | None
+        if u is None:
             if measured:
-                nis, post_total = checks.tolist()
-                post_ok = math.isfinite(nis + post_total)
-                # a posterior that is not finite: was the prediction already? (rare: checked in full)
-                prior_ok = post_ok or bool(np.isfinite(z_prior).all() and np.isfinite(P_prior).all())
-            note = ""
-            threshold = self.gate_threshold
-            kept = not prior_ok
-            if kept:
-                z, P, e, R = self._z, self._P, self._nan_innovation, None
-                z_prior, P_prior = z, P
-                measured = False
-                note = (f"prediction not finite (the state or its covariance overflowed under u_prev = {u_prev!r}): "
-                        "the previous estimate is kept; reset the filter")
-            elif not measured:
-                z, P, e, R = z_prior, P_prior, self._nan_innovation, None
-                note = "measurement skipped (non-finite entries in y)"
-            elif not post_ok:
-                z, P, R = z_prior, P_prior, None
-                measured = False
-                note = f"measurement skipped (correction not finite: normalised innovation squared {nis:.3g})"
-            elif threshold is not None and nis > threshold:
-                if self._rejections < self.gate_reacquire_after:
-                    self._rejections += 1
-                    z, P, R = z_prior, P_prior, None
-                    measured = False
-                    note = (f"measurement rejected by the innovation gate (normalised innovation squared {nis:.3g} > "
-                            f"{threshold:.3g}, the chi-square quantile of {self.gate_probability} with {self.ny} "
-                            f"degrees of freedom; {self._rejections} in a row)")
-                else:  # the gate is open: the readings, not the model, are taken as right until one passes
-                    note = (f"gate open (normalised innovation squared {nis:.3g} > {threshold:.3g} after "
-                            f"{self._rejections} readings in a row rejected: the estimate, not the readings, is taken "
-                            "as off)")
+                z, P, e, z_prior, P_prior, R, checks = self._correct(self._z, self._P.ravel(), y)
             else:
-                self._rejections = 0
-            if measured:
-                base = "predicted and corrected" if predicted else "corrected (first measurement, no prediction)"
-                message = f"{note}; {base}" if note else base
-            elif kept:
-                message = note
-            else:
-                message = f"{note}: " + ("prediction only" if predicted else "the initial estimate")
-            self._z = z = z.copy()
-            self._P = P = P.reshape(self.nz, self.nz).copy()
-            z.setflags(write=False)  # the Estimate's x and d are views of the filter's own state
-            P.setflags(write=False)
-            self._t = t
-            self.last_prior = (z_prior, P_prior.reshape(self.nz, self.nz))
-            self.last_measurement_covariance = None if R is None else R.reshape(self.ny, self.ny)
-            self.last_note = note
-            nx = self.nx
-            d = z[nx:] if self.nd else np.zeros(self.nu)
-            return Estimate(x=z[:nx], d=d, P=P, t=t, updated=measured, message=message, innovation=e.copy(),
-                            solve_time=time.perf_counter() - start)
+                z_prior, P_prior = self._z, self._P
+                prior_ok = True
+        elif measured:
+            z, P, e, z_prior, P_prior, R, checks = self._predict_correct(self._z, self._P.ravel(), u, y)
+        else:
+            z_prior, P_prior, total = self._predict(self._z, self._P.ravel(), u)
+            prior_ok = math.isfinite(total[0])
+        nis = math.nan
+        post_ok = False
+        if measured:
+            nis, post_total = checks.tolist()
+            post_ok = math.isfinite(nis + post_total)
+            # a posterior that is not finite: was the prediction already? (rare: checked in full)
+            prior_ok = post_ok or bool(np.isfinite(z_prior).all() and np.isfinite(P_prior).all())
+        used, note = self._judge(measured, prior_ok, post_ok, nis)
+        kept = not prior_ok
+        if kept:
+            z, P, e, R = self._z, self._P, self._nan_innovation, None
+            z_prior, P_prior = z, P
+            note = self._overflow_note(u)
+        elif not used:
+            z, P, R = z_prior, P_prior, None
+            if not measured:
+                e = self._nan_innovation
+        if used:
+            message = "predicted and corrected" if predicted else "corrected (first measurement, no prediction)"
+        elif kept:
+            message = ""
+        else:
+            message = "prediction only" if predicted else "the initial estimate"
+        z, P = self._store(z, P, t, u, measured and not kept)
+        self.last_prior = (z_prior, P_prior.reshape(self.nz, self.nz))
+        self.last_measurement_covariance = None if R is None else R.reshape(self.ny, self.ny)
+        self.last_revised = ((t, z, P),)
+        return self._estimate(z, P, t, used, note, message, e, start)
+
+    def _fuse_late(self, y: np.ndarray, u: np.ndarray, t: float, lag: int, measured: bool, start: float) -> Estimate:
+        """The update with a reading of ``lag`` samples ago: correct that sample's estimate, predict it to t."""
+        past = list(self._history)[-lag:]  # the samples t - lag dt .. t - dt
+        t_m, z_m, P_m, _ = past[0]
+        inputs = [entry[3] for entry in past[1:]] + [u]  # held from t - lag dt on
+        e, R = self._nan_innovation, None
+        nis, post_ok = math.nan, False
+        if measured:
+            z_m_post, P_m_post, e, _, _, R, checks = self._correct(z_m, P_m.ravel(), y)
+            nis, post_total = checks.tolist()
+            post_ok = math.isfinite(nis + post_total)
+        used, note = self._judge(measured, True, post_ok, nis)
+        if used:  # the chain from the corrected sample, with the inputs sent since
+            z, P = z_m_post.copy(), P_m_post.copy()
+            revised = [(t_m, z, P)]
+            for entry_t, u_j in zip([*(entry[0] for entry in past[1:]), t], inputs):
+                z, P, total = (v.copy() for v in self._predict(z, P, u_j))  # the buffers are reused
+                revised.append((entry_t, z, P))
+        else:
+            z, P, total = self._predict(self._z, self._P.ravel(), u)
+            revised = [(t, z, P)]
+        kept = not math.isfinite(total[0])
+        if kept:
+            z, P, e, R, used = self._z, self._P, self._nan_innovation, None, False
+            note = self._overflow_note(u)
+            revised = []
+        for i, (t_j, z_j, P_j) in enumerate(revised[:-1]):  # the history's samples, now with the reading
+            index = len(self._history) - lag + i
+            z_j, P_j = _frozen(z_j, P_j.reshape(self.nz, self.nz))
+            self._history[index] = (t_j, z_j, P_j, self._history[index][3])
+            revised[i] = (t_j, z_j, P_j)
+        z, P = self._store(z, P, t, u, measured and not kept, t_m)
+        if revised:
+            revised[-1] = (t, z, P)
+        if used:
+            message = (f"late reading ({lag} sample(s), {t - t_m:.4g} s old) corrected at its own time and "
+                       f"predicted {lag} sample(s) to t")
+        else:
+            message = "" if kept else "prediction only"
+        self.last_prior = (z, P)
+        self.last_measurement_covariance = None if R is None else R.reshape(self.ny, self.ny)
+        self.last_revised = tuple(revised) if revised else ((t, z, P),)
+        return self._estimate(z, P, t, used, note, message, e, start)
+
+    def _judge(self, measured: bool, prior_ok: bool, post_ok: bool, nis: float) -> tuple[bool, str]:
+        """(use the correction, why not as given: a note) after the checks of the class docstring."""
+        threshold = self.gate_threshold
+        if not prior_ok:
+            return False, ""
+        if not measured:
+            return False, "measurement skipped (non-finite entries in y)"
+        if not post_ok:
+            return False, f"measurement skipped (correction not finite: normalised innovation squared {nis:.3g})"
+        if threshold is not None and nis > threshold:
+            if self._rejections < self.gate_reacquire_after:
+                self._rejections += 1
+                return False, (f"measurement rejected by the innovation gate (normalised innovation squared "
+                               f"{nis:.3g} > {threshold:.3g}, the chi-square quantile of {self.gate_probability} "
+                               f"with {self.ny} degrees of freedom; {self._rejections} in a row)")
+            # the gate is open: the readings, not the model, are taken as right until one passes
+            return True, (f"gate open (normalised innovation squared {nis:.3g} > {threshold:.3g} after "
+                          f"{self._rejections} readings in a row rejected: the estimate, not the readings, is taken "
+                          "as off)")
+        self._rejections = 0
+        return True, ""
+
+    @staticmethod
+    def _overflow_note(u: np.ndarray | None) -> str:
+        return (f"prediction not finite (the state or its covariance overflowed under u_prev = {u!r}): "
+                "the previous estimate is kept; reset the filter")
+
+    def _store(self, z: np.ndarray, P: np.ndarray, t: float, u: np.ndarray | None, reading: bool,
+               reading_t: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Keep (z, P) as the estimate at t (read-only copies) and in the history; returns them."""
+        self._z, self._P = z, P = _frozen(z, P.reshape(self.nz, self.nz))
+        self._t = t
+        if reading:
+            self._last_reading = t if reading_t is None else reading_t
+        if self.delay_samples:
+            self._history.append((t, z, P, None if u is None else u.copy()))
+        return z, P
+
+    def _estimate(self, z: np.ndarray, P: np.ndarray, t: float, used: bool, note: str, message: str,
+                  e: np.ndarray, start: float) -> Estimate:
+        self.last_note = note
+        if not message:
+            text = note
+        elif used:
+            text = f"{note}; {message}" if note else message
+        else:
+            text = f"{note}: {message}"
+        nx = self.nx
+        d = z[nx:] if self.nd else np.zeros(self.nu)
+        return Estimate(x=z[:nx], d=d, P=P, t=t, updated=used, message=text, innovation=e.copy(),
+                        solve_time=time.perf_counter() - start)
+
+
+def _frozen(z: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Read-only copies (the Estimate's x and d are views of the filter's own state)."""
+    z, P = z.copy(), P.copy()
+    z.setflags(write=False)
+    P.setflags(write=False)
+    return z, P
