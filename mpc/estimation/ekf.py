@@ -447,6 +447,7 @@ class ExtendedKalmanFilter:
         past = list(self._history)[-lag:]  # the samples t - lag dt .. t - dt
         t_m, z_m, P_m, _ = past[0]
         inputs = [entry[3] for entry in past[1:]] + [u]  # held from t - lag dt on
+        assert all(u_j is not None for u_j in inputs)  # only the first update has none, and it is past[0]
         e, R = self._nan_innovation, None
         nis, post_ok = math.nan, False
         if measured:
@@ -457,8 +458,8 @@ class ExtendedKalmanFilter:
         if used:  # the chain from the corrected sample, with the inputs sent since
             z, P = z_m_post.copy(), P_m_post.copy()
             revised = [(t_m, z, P)]
-            for entry_t, u_j in zip([*(entry[0] for entry in past[1:]), t], inputs):
-                z, P, total = (v.copy() for v in self._predict(z, P, u_j))  # the buffers are reused
+            for entry_t, u_j in zip([*(entry[0] for entry in past[1:]), t], inputs):  # copies: buffers reused
+                z, P, total = (v.copy() for v in self._predict(z, P, u_j))  # type: ignore[arg-type]
                 revised.append((entry_t, z, P))
         else:
             z, P, total = self._predict(self._z, self._P.ravel(), u)
