@@ -320,6 +320,8 @@ class ExtendedKalmanFilter:
             #: (t, z, P) of the samples the last update changed, oldest first: from a late reading's time
             #: to t when it was fused (the corrected sample, then the predictions), else t's alone.
             self.last_revised: tuple[tuple[float, np.ndarray, np.ndarray], ...] = ()
+            #: How many samples before t the last update's reading was of (0: on time, or none).
+            self.last_lag = 0
 
     @property
     def t(self) -> float | None:
@@ -393,6 +395,7 @@ class ExtendedKalmanFilter:
             lag = 0 if measured_at is None else reading_lag(
                 measured_at, t, self.dt, tolerance, self.delay_samples, len(self._history),
                 self._last_reading if measured else None)
+            self.last_lag = lag
             if lag:
                 assert u is not None  # a late reading needs a history: never on the first update
                 return self._fuse_late(y, u, t, lag, measured, start)

@@ -99,6 +99,10 @@ class MovingHorizonEstimator:
         self.model, self.measurement, self.dt = ekf.model, ekf.measurement, ekf.dt
         self.nx, self.nu, self.nd, self.nz, self.ny = ekf.nx, ekf.nu, ekf.nd, ekf.nz, ekf.ny
         self.horizon = M = int(horizon)
+        if ekf.delay_samples > M - 1:
+            raise ValueError(f"the sensor's delay ({self.measurement.delay!r} s, {ekf.delay_samples} samples of dt = "
+                             f"{self.dt}) must fit in the window: at most horizon - 1 = {M - 1} samples (a late "
+                             "reading takes its place at its own sample)")
         self.gauss_newton_iterations = int(gauss_newton_iterations)
         if disturbance_bound is not None and not disturbance:
             raise ValueError("disturbance_bound is given but disturbance=False (no disturbance model)")
@@ -204,21 +208,24 @@ class MovingHorizonEstimator:
         self._returned: np.ndarray | None = None
         self._fresh = True  # the window's guess is the EKF's (after warm-up or a failure)
 
-    def update(self, y: ArrayLike, u_prev: ArrayLike | None, t: float) -> Estimate:
+    def update(self, y: ArrayLike, u_prev: ArrayLike | None, t: float, *,
+               measured_at: float | None = None) -> Estimate:
         """One sample: the EKF alongside, then the window's Gauss-Newton step(s) (see the class docstring).
 
-        Parameters and exceptions as :meth:`ExtendedKalmanFilter.update`; ``innovation`` is the EKF's.
+        Parameters and exceptions as :meth:`ExtendedKalmanFilter.update`; ``innovation`` is the EKF's. A
+        late reading (``measured_at`` before t) takes its place in the window at its own sample.
         """
         with self._lock:
-            return self._update(y, u_prev, t)
+            return self._update(y, u_prev, t, measured_at)
 
-    def _update(self, y: ArrayLike, u_prev: ArrayLike | None, t: float) -> Estimate:
+    def _update(self, y: ArrayLike, u_prev: ArrayLike | None, t: float, measured_at: float | None) -> Estimate:
         start = time.perf_counter()
         first = self.ekf.t is None
-        ekf = self.ekf.update(y, u_prev, t)  # validates y, u_prev and t
+        ekf = self.ekf.update(y, u_prev, t, measured_at=measured_at)  # validates y, u_prev, t and measured_at
+        lag = self.ekf.last_lag
+        node = self.horizon - 1 - lag  # the reading's place in the window
         z_prior, P_prior = self.ekf.last_prior
         y = np.asarray(y, dtype=float)
-        nx, nz, M = self.nx, self.nz, self.horizon
         for arr in (self._Z, self._Y, self._W, self._z_bar, self._P_bar, self._ekf_z):
             arr[:-1] = arr[1:]
         if not first:
@@ -234,14 +241,29 @@ class MovingHorizonEstimator:
         z_ekf = np.concatenate([ekf.x, ekf.d[:self.nd]])
         self._ekf_z[-1] = z_ekf
         self._Z[-1] = z_ekf
+        self._Y[-1] = 0.0
+        self._W[-1] = 0.0
         if ekf.updated:
             R = self.ekf.last_measurement_covariance
             assert R is not None
-            self._Y[-1] = y
-            self._W[-1] = inverse_cholesky("the measurement covariance", R).ravel(order="F")
-        else:
-            self._Y[-1] = 0.0
-            self._W[-1] = 0.0
+            self._Y[node] = y
+            self._W[node] = inverse_cholesky("the measurement covariance", R).ravel(order="F")
+        if lag and ekf.updated:  # the EKF's samples from the reading's on, revised with it
+            for j, (_, z_j, P_j) in enumerate(self.ekf.last_revised):
+                self._ekf_z[node + j] = z_j
+                if j:
+                    self._P_bar[node + j] = P_j
+        estimate = self._solve(ekf, z_ekf, start)
+        if lag:  # the arrival cost of the sample after the reading's: the estimate there, given the readings to it
+            at_reading = self._ekf_z[node] if self._fresh else self._Z[node]
+            z_bar = self._propagate(at_reading, self._U[node])[0]
+            if math.isfinite(z_bar.sum()):
+                self._z_bar[node + 1] = z_bar
+        return estimate
+
+    def _solve(self, ekf: Estimate, z_ekf: np.ndarray, start: float) -> Estimate:
+        """The window's estimate (or the EKF's while it fills, or after a failure)."""
+        nx, nz, M = self.nx, self.nz, self.horizon
         self._count += 1
         if self._count < M:
             return self._fallback(ekf, z_ekf, start, f"EKF estimate while the MHE window fills "
