@@ -8,11 +8,17 @@ One sample k (t_k = k dt, k = 0..K-1):
    differential drive, the rear-axle midpoint of a car), so a plant whose mass
    centre sits elsewhere (another d) is measured as a real sensor would. The
    default is the full output state (:class:`models.FullStateSensor`, noise
-   from ``noise``);
+   from ``noise``). A sensor with a ``delay`` sends its readings through a
+   :class:`models.MeasurementQueue`: the reading of t_j reaches the estimator
+   at the first sample at or after t_j + delay (none before the first one
+   arrives: a NaN reading, prediction only);
 2. estimate: without an estimator the measured output state is mapped into
    the controller model's coordinates (``controller_model.state_from_output``);
    with one (:mod:`mpc.estimation`), ``estimator.update(y_k, u_{k-1}, t_k)``
-   gives the state estimate and the input-disturbance estimate d_k, and the
+   gives the state estimate and the input-disturbance estimate d_k (a late
+   reading is given as ``update(y, u_{k-1}, t_k, measured_at=t_j)`` when the
+   estimator's own sensor declares a delay, so it fuses the reading at t_j;
+   else as a reading of now, the uncompensated loop), and the
    controller gets both (``step(x_hat, t_k, disturbance=d_k)``: offset-free
    tracking). A sensor that does not measure the whole state needs an
    estimator (a ValueError says so), except for a controller that declares
@@ -41,7 +47,7 @@ from models.feedforward import sample_reference
 from models.integrate import Plant
 from models.reference import Reference
 from models.robot import Robot, check_controlled, torque_limits
-from models.sensors import FullStateSensor, Sensor
+from models.sensors import FullStateSensor, MeasurementQueue, Sensor
 from models.timing import PathReference
 from models.validation import check_vector
 from mpc.contract import Controller, Status
@@ -138,7 +144,8 @@ class ClosedLoopRecord:
         The state the controller was given, in its model's coordinates (the
         estimate when an estimator ran).
     measurement : ndarray (K, ny) or None
-        What the sensor returned (``measurement_labels``; ``sensor`` says what it is).
+        What the sensor measured at each t_k (``measurement_labels``; ``sensor`` says what it is); a
+        sensor with a delay delivered it later.
     estimate_output : ndarray (K, nx) or None
         The estimate mapped to the output point (``controller_model.output_from_state``),
         comparable with ``output``; None without an estimator.
@@ -375,7 +382,9 @@ def run_closed_loop(
         Noise of the default full-state sensor (``FullStateSensor``); not with ``sensor``.
     sensor : Sensor, optional
         What is measured (:mod:`models.sensors`; default: the full output
-        state, with ``noise``). Bound to the plant model here.
+        state, with ``noise``). Bound to the plant model here. With a
+        ``delay`` its readings arrive late (module docstring) and an
+        estimator is required.
     estimator : optional
         An estimator of :mod:`mpc.estimation` (``update(y, u_prev, t)``,
         ``reset(x0)``) on the controller's model and this sensor; with
@@ -433,6 +442,14 @@ def run_closed_loop(
     meas = sensor.on(plant_model)
     full_state = isinstance(sensor, FullStateSensor)
     needs_state = bool(getattr(controller, "needs_state", True))
+    queue = MeasurementQueue(meas) if meas.delay > 0 else None
+    if queue is not None and estimator is None and needs_state:
+        raise ValueError(f"the {meas.name} sensor's readings arrive {meas.delay!r} s late: give an estimator, which "
+                         "fuses each at its own time and predicts it to now (mpc.ExtendedKalmanFilter or "
+                         "mpc.MovingHorizonEstimator with the sensor's delay; in a scenario estimator = 'ekf')")
+    # an estimator whose sensor declares a delay is told each reading's instant; one that declares none fuses
+    # what arrives as a reading of now (the uncompensated loop)
+    timestamps = float(getattr(getattr(estimator, "measurement", None), "delay", 0.0)) > 0
     if estimator is None and not full_state and needs_state:
         raise ValueError(f"the sensor measures only {meas.name} ({', '.join(meas.labels)}); "
                          f"{getattr(controller, 'name', 'the controller')!r} needs the whole state: give an "
@@ -468,17 +485,28 @@ def run_closed_loop(
         if estimator is not None:
             estimator.reset(ref.state[0])
     from_output = controller_model.state_from_output
+    no_reading = np.full(meas.ny, np.nan)  # what the estimator is given before the first reading arrives
     for k in range(steps):
         t_k = float(times[k])
         y = meas.measure(x, noise_draws[k])
         measurements[k] = y
+        measured_at = t_k
+        if queue is not None:  # the reading of t_k arrives at t_k + delay: the estimator gets what has arrived
+            queue.measure(t_k, x, noise_draws[k])
+            arrived = queue.arrived(t_k)
+            if len(arrived) > 1:
+                raise RuntimeError(f"{len(arrived)} readings arrived at t = {t_k!r} (one per sample is expected "
+                                   "of a constant delay)")
+            y, measured_at = (arrived[0].y, arrived[0].t) if arrived else (no_reading, t_k)
         if estimator is not None:
-            est = estimator.update(y, u_applied[k - 1] if k > 0 else None, t_k)
+            u_prev = u_applied[k - 1] if k > 0 else None
+            est = (estimator.update(y, u_prev, t_k, measured_at=measured_at) if timestamps
+                   else estimator.update(y, u_prev, t_k))
             estimates.append(est)
             x_c = est.x
             result = controller.step(x_c, t_k, disturbance=est.d)
         else:
-            x_c = np.asarray(from_output(y)).ravel() if full_state else ref.state[k]
+            x_c = np.asarray(from_output(y)).ravel() if full_state and queue is None else ref.state[k]
             result = controller.step(x_c, t_k)
         u = np.asarray(result.u, dtype=float).reshape(nu)
         measured[k], u_command[k] = x_c, u

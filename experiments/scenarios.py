@@ -9,7 +9,8 @@ robot's) each say what they are in their ``description`` (``python -m
 experiments compare --help`` and the documentation list them): for the
 differential drive the figure-eight from the reference (``nominal``) or off it
 (``offset``, the start of all others), with a wrong model (``mismatch``), a
-torque disturbance, measurement noise (``noise``, ``pose_noise``), a torque
+torque disturbance, measurement noise (``noise``, ``pose_noise``), late pose
+readings (``late_odometry``), a torque
 limit below what the reference needs (``saturation``), a disc on the path
 (``obstacle``), the drive's dead time, lag and rate limit (``delay``,
 ``actuator_lag``, ``rate_limit``) and the warehouse route (``route_timed``,
@@ -26,7 +27,8 @@ MPCs: the built-in ``mismatch``, ``disturbance`` and ``noise`` add the EKF,
 
 The drive (``input_delay``, ``actuator_time_constant``, ``torque_rate_limit``) is the plant's and,
 compensated, the controllers' (:class:`mpc.MPCConfig`): the comparison runs the MPCs with the
-compensation (rows ``nmpc``) and without (rows ``nmpc-uncompensated``, :data:`UNCOMPENSATED`).
+compensation (rows ``nmpc``) and without (rows ``nmpc-uncompensated``, :data:`UNCOMPENSATED`). So
+does a ``measurement_delay``, whose compensation is the estimator's (it knows the delay or not).
 
 Scenarios can also be written in TOML (:func:`load_scenarios`, keys in
 :data:`SCENARIO_KEYS`).
@@ -48,9 +50,9 @@ from models.feedforward import sample_reference
 from models.integrate import PLANT_METHODS
 from models.reference import REFERENCES, Reference, figure_eight
 from models.robot import Robot, torque_limits
-from models.sensors import FullStateSensor, PoseSensor, Sensor, WheelEncoders, combine
+from models.sensors import Sensor
 from mpc import Controller, MPCConfig
-from mpc.estimation import ExtendedKalmanFilter, MovingHorizonEstimator
+from mpc.estimation.checks import delay_samples
 from mpc.registry import CONTROLLERS as REGISTRY
 from mpc.registry import ControllerSpec
 
@@ -58,6 +60,7 @@ from .obstacles import disc_beside_the_path, obstacle_from
 from .robots import ROBOTS
 from .routes import check_route, route_reference
 from .runner import ClosedLoopRecord, ProgressCallback, TorqueDisturbance, run_closed_loop, sample_count, start_state
+from .sensing import ESTIMATOR_OPTIONS, ESTIMATORS, MHE_HORIZON, SENSORS, scenario_estimator, scenario_sensor
 
 #: Controller names of the registry (:data:`mpc.registry.CONTROLLERS`), accepted by the CLI.
 CONTROLLERS = tuple(REGISTRY)
@@ -67,19 +70,6 @@ OFFSET = (0.05, -0.05, 0.2)
 UNCOMPENSATED = "-uncompensated"
 #: Duration in s of the route scenarios (the route's time-optimal timing at 80 % of the limit: 20.5 s).
 ROUTE_DURATION = 21.0
-#: What a scenario's sensor can measure (``Scenario.sensor``).
-SENSORS = ("full", "pose", "encoders", "pose+encoders")
-#: Estimators between sensor and controller (``Scenario.estimator``).
-ESTIMATORS = ("none", "ekf", "mhe")
-#: Keys of ``Scenario.estimator_options``: the keyword arguments of the estimators (``horizon``:
-#: the MHE's only) but those the scenario sets itself.
-ESTIMATOR_OPTIONS = tuple(name for name in inspect.signature(MovingHorizonEstimator).parameters
-                          if name not in ("model", "sensor", "dt", "x0", "integrator", "integrator_steps"))
-#: Noise an estimator assumes for an exact full-state sensor (position m, heading rad, relative speed):
-#: a Kalman filter needs a positive measurement covariance.
-ASSUMED_EXACT_NOISE = (1e-4, 1e-3, 1e-3)
-
-
 
 
 @dataclass(frozen=True)
@@ -138,6 +128,10 @@ class Scenario:
         estimator.
     encoder_counts : int
         Encoder counts per wheel revolution.
+    measurement_delay : float
+        Seconds (>= 0) from the instant measured to the reading's arrival (the sensor's ``delay``):
+        compensated, the estimator knows it and fuses each reading at its instant; not (rows
+        ``-uncompensated``), it fuses what arrives as a reading of now. Needs an estimator.
     estimator : str
         One of :data:`ESTIMATORS`: ``"none"`` (the controller gets the
         measured state), ``"ekf"`` or ``"mhe"`` (:mod:`mpc.estimation`, on
@@ -203,6 +197,7 @@ class Scenario:
     noise_speed: float = 0.0
     sensor: str = "full"
     encoder_counts: int = 2048
+    measurement_delay: float = 0.0
     estimator: str = "none"
     estimator_options: dict[str, Any] = field(default_factory=dict)
     compare_estimators: tuple[str, ...] = ()
@@ -297,6 +292,7 @@ class Scenario:
             raise ValueError(f"Scenario.estimator_options: unknown key(s) {unknown}; valid: "
                              f"{', '.join(ESTIMATOR_OPTIONS)}")
         self._check_drive()
+        self._check_measurement_delay()
         check_route(self.route, self.route_options, self.timing, self.timing_options, self.speed)
         if self.path_following and self.route is None:
             raise ValueError("Scenario.path_following needs a route (a path to follow)")
@@ -323,6 +319,20 @@ class Scenario:
             raise ValueError(f"Scenario.{err}") from None
         self.mpc_config(compensated=True)  # MPCConfig's own checks: a delay longer than the horizon, say
 
+    def _check_measurement_delay(self) -> None:
+        delay = self.measurement_delay
+        if isinstance(delay, bool) or not isinstance(delay, (int, float)) or not math.isfinite(delay) or delay < 0:
+            raise ValueError(f"Scenario.measurement_delay must be a non-negative finite number of seconds; got "
+                             f"{delay!r}")
+        estimators = (self.estimator, *self.compare_estimators)
+        if delay > 0 and "none" in estimators:
+            raise ValueError(f"Scenario.measurement_delay={delay!r}: late readings need an estimator (estimator = "
+                             "'ekf' or 'mhe'), which fuses each at its own time")
+        horizon = self.estimator_options.get("horizon", MHE_HORIZON)
+        if "mhe" in estimators and isinstance(horizon, int) and delay_samples(delay, self.dt) > horizon - 1:
+            raise ValueError(f"Scenario.measurement_delay={delay!r} s is {delay_samples(delay, self.dt)} samples: "
+                             f"more than the MHE's window of {horizon} samples holds (horizon - 1)")
+
     @property
     def has_drive(self) -> bool:
         """True when the plant has a drive to compensate (a delay, a lag or a rate limit)."""
@@ -330,8 +340,8 @@ class Scenario:
 
     @property
     def compensations(self) -> tuple[bool, ...]:
-        """The compensations the comparison runs: (True, False) with a drive, else (True,)."""
-        return (True, False) if self.has_drive else (True,)
+        """The compensations the comparison runs: (True, False) with a drive or late readings, else (True,)."""
+        return (True, False) if self.has_drive or self.measurement_delay > 0 else (True,)
 
     def plant_drive(self) -> dict[str, Any]:
         """Keyword arguments of :func:`experiments.runner.run_closed_loop` for the plant's drive."""
@@ -412,41 +422,26 @@ class Scenario:
         return TorqueDisturbance(step=tuple(peak * np.asarray(self.disturbance_step)), start=start, stop=stop,
                                  noise_std=tuple(peak * self.disturbance_noise))
 
-    def sensor_spec(self, assumed: bool = False) -> Sensor:
-        """The sensor (:mod:`models.sensors`) with the scenario's noise.
+    def sensor_spec(self, assumed: bool = False, compensated: bool = True) -> Sensor:
+        """The sensor (:mod:`models.sensors`) with the scenario's noise and ``measurement_delay``.
 
-        ``assumed``: the sensor as an estimator models it: a channel without noise (an exact
-        measurement) gets :data:`ASSUMED_EXACT_NOISE` (a Kalman filter needs a positive covariance).
+        ``assumed``: the sensor as an estimator models it (:func:`experiments.sensing.scenario_sensor`:
+        an exact channel gets a small noise), with the delay when ``compensated``, else without.
         """
-        position, heading, speed = self.noise_position, self.noise_heading, self.noise_speed
-        if assumed:
-            position, heading, speed = (v if v > 0 else a for v, a in zip((position, heading, speed),
-                                                                           ASSUMED_EXACT_NOISE))
-        if self.sensor == "full":
-            return FullStateSensor(position, heading, speed)
-        pose = PoseSensor(position, heading)
-        if self.sensor == "pose":
-            return pose
-        encoders = WheelEncoders(self.encoder_counts, self.dt)
-        return encoders if self.sensor == "encoders" else combine(pose, encoders)
+        delay = self.measurement_delay if compensated or not assumed else 0.0
+        return scenario_sensor(self.sensor, (self.noise_position, self.noise_heading, self.noise_speed),
+                               self.encoder_counts, self.dt, delay, assumed)
 
-    def make_estimator(self, kind: str | None = None) -> Any:
-        """A fresh estimator ``kind`` (default: the scenario's) on the controller's model, or None for "none"."""
+    def make_estimator(self, kind: str | None = None, compensated: bool = True) -> Any:
+        """A fresh estimator ``kind`` (default: the scenario's) on the controller's model, or None for "none";
+        ``compensated``: it knows the sensor's delay (it fuses late readings at their instants)."""
         kind = self.estimator if kind is None else kind
-        if kind not in ESTIMATORS:
-            raise ValueError(f"estimator {kind!r}: expected one of {ESTIMATORS}")
         if kind == "none":
             return None
         model, config = self.controller_model(), self.mpc_config()
         x0 = sample_reference(model, self.path(), [0.0]).state[0]
-        cls = ExtendedKalmanFilter if kind == "ekf" else MovingHorizonEstimator
-        options = dict(self.estimator_options)
-        if kind == "ekf":  # the MHE's own settings
-            for name in set(options) - set(inspect.signature(ExtendedKalmanFilter).parameters):
-                options.pop(name)
-        sensor = self.sensor_spec(assumed=True)
-        return cls(model, sensor, self.dt, x0=x0, integrator=config.integrator,
-                   integrator_steps=config.integrator_steps, **options)
+        return scenario_estimator(kind, model, self.sensor_spec(assumed=True, compensated=compensated), self.dt,
+                                  x0, config.integrator, config.integrator_steps, self.estimator_options)
 
 
 def _floats(name: str, value: Any, n: int) -> tuple[float, ...]:
@@ -476,6 +471,9 @@ SCENARIOS: dict[str, Scenario] = {
         Scenario("pose_noise", "only the axle-midpoint pose is measured, 2 mm and 0.01 rad noise; EKF; "
                  "offset start", initial_offset=OFFSET, sensor="pose", noise_position=2e-3, noise_heading=0.01,
                  estimator="ekf", compare_estimators=("mhe",), estimator_options=EXACT_MODEL),
+        Scenario("late_odometry", "as pose_noise, but each pose reading arrives 1 sample (33 ms) late; EKF; "
+                 "offset start", initial_offset=OFFSET, sensor="pose", noise_position=2e-3, noise_heading=0.01,
+                 measurement_delay=0.033, estimator="ekf", estimator_options=EXACT_MODEL),
         Scenario("saturation", "torque limit 1.0e-3 N m (peak feedforward 1.26e-3 N m); offset start",
                  initial_offset=OFFSET, torque_limit=1.0e-3),
         Scenario("obstacle", "a disc of 5 cm (plus 5 cm of robot radius) 3 cm beside the path at t = 8 s; "
@@ -551,7 +549,8 @@ def run_scenario(
         without one.
     compensated : bool
         Build a controller given by name with the scenario's drive in its
-        configuration (:meth:`Scenario.mpc_config`); False: without.
+        configuration (:meth:`Scenario.mpc_config`), and the estimator with the
+        sensor's delay (:meth:`Scenario.make_estimator`); False: without.
     """
     reference = scenario.path()
     model = scenario.controller_model()
@@ -576,7 +575,7 @@ def run_scenario(
         plant_method=scenario.plant_method, torque_limit=scenario.torque_limit,
         torque_bound=config.resolved(model).torque_limit,
         disturbance=scenario.torque_disturbance(scenario.peak_feedforward()), sensor=scenario.sensor_spec(),
-        estimator=scenario.make_estimator(kind), estimator_label=kind,
+        estimator=scenario.make_estimator(kind, compensated), estimator_label=kind,
         seed=scenario.seed, reference_mode=config.reference_mode, store_predictions=store_predictions,
         controller_label=label, scenario_label=scenario.name, progress=progress, **scenario.plant_drive(),
     )
