@@ -85,6 +85,14 @@ class Measurement:
     noise: NoiseModel
     delay: float = 0.0
 
+    def __post_init__(self) -> None:
+        delay = self.delay
+        if isinstance(delay, (bool, np.bool_)) or not isinstance(delay, numbers.Real) or not math.isfinite(delay) \
+                or delay < 0:
+            raise ValueError(f"Measurement.delay ({_DELAY_MEANING}) must be a non-negative finite number; got "
+                             f"{delay!r}")
+        object.__setattr__(self, "delay", float(delay))
+
     def measure(self, x: ArrayLike, normals: ArrayLike) -> np.ndarray:
         """The measurement (ny,) of true state ``x`` (nx,) given ``normals``, ny standard normal draws.
 
