@@ -24,7 +24,11 @@ Both take ``update(y, u_prev, t) -> Estimate``: u_prev is the input held over
 the sample that ended at t (None on the first call: no prediction), t the time
 of y (no hidden clock: it must be one sample after the previous update's, to a
 tolerance relative to dt plus a few float spacings of t, so that a unix-time
-clock works; a sample given twice is refused). A reading that is not finite,
+clock works; a sample given twice is refused). A late reading (a sensor with a
+``delay``) is given as ``update(y, u_prev, t, measured_at=t_y)``: the EKF
+corrects its estimate of t_y (kept, with the covariances and inputs, for the
+sensor's delay in samples) and predicts it again to t with the inputs sent
+since; the MHE places it in its window at t_y. A reading that is not finite,
 fails the innovation gate (chi-square on the normalised innovation squared,
 ``gate_probability``; None: no gate) or gives a correction that is not finite
 is skipped and reported (``updated=False``, the message says why); the MHE

@@ -70,6 +70,11 @@ class ExtendedKalmanFilter:
     - a correction that is not finite (a reading so large that e' S^-1 e
       overflows), gate or no gate.
 
+    Late readings (a sensor with a ``delay``, :attr:`delay_samples` of them): :meth:`update` with
+    ``measured_at`` corrects the estimate of that sample, kept in a history of the last
+    :attr:`delay_samples` estimates, covariances and inputs, and predicts it again to now; the
+    checks above are made at the reading's own sample.
+
     A prediction that is not finite (the state or its covariance overflowed,
     e.g. under an input of 1e200 N m) keeps the previous estimate
     (``updated=False``, the message says so; reset the filter).
