@@ -54,6 +54,12 @@ class MovingHorizonEstimator:
     step is solved by DAQP instead (never a clip). ``Estimate.P`` is the last
     node's block of the inverse Gauss-Newton Hessian (bounds ignored).
 
+    A late reading (a sensor with a ``delay``; :meth:`update` with ``measured_at``) takes its place
+    at its own sample of the window; the EKF alongside fuses it there too, its revised estimates and
+    covariances replace those of the samples after it, and the arrival cost of the sample after it
+    becomes the window's estimate there, propagated (so it carries the reading once the window has
+    moved past it).
+
     Until M samples exist (skipped measurements count), and whenever a step is
     not finite or the QP fails, the estimate is the EKF's (the message says
     so); after a failure the next window starts from the EKF's estimates.
@@ -69,7 +75,7 @@ class MovingHorizonEstimator:
         As :class:`ExtendedKalmanFilter` (the EKF alongside gets the same; its gate decides which
         readings enter the window's cost).
     horizon : int
-        M, the number of samples in the window (>= 2).
+        M, the number of samples in the window (>= 2; more than the sensor's delay in samples).
     disturbance_bound : float or array (nu,), optional
         |d_i| <= bound_i (inf: none). Default: the model's default torque
         limit (a disturbance beyond it would saturate the actuators), else none.
