@@ -12,7 +12,8 @@ unknown keys are rejected with the valid ones::
     # scenario_file = "my_scenarios.toml"   # scenarios that [scenario] base may name (path relative to this file)
 
     [scenario]                      # the base scenario: a table as in a scenario file (experiments/scenario_files.py)
-    base = "offset"                 # or simply: scenario = "offset"
+    base = "offset"                 # or simply: scenario = "offset"; a waypoint file (path = "route.csv")
+                                    # is relative to this file, in a scenario_file relative to that one
 
     [controller.nmpc]               # optional, per controller: solver and options
     solver = "rti"
@@ -272,11 +273,14 @@ def campaign_from_table(data: Mapping[str, Any], base_dir: Path | None = None) -
     """A campaign from a parsed TOML document (see the module docstring); paths are relative to ``base_dir``."""
     check_keys("key", data, CAMPAIGN_KEYS)
     file_tables: dict[str, Any] = {}
+    file_dir = None  # the folders a scenario's waypoint file (path = "route.csv") is relative to
+    table_dir = None if base_dir is None else str(Path(base_dir).resolve())
     if "scenario_file" in data:
         scenario_file = Path(_typed("scenario_file", data["scenario_file"], str))
         if not scenario_file.is_absolute() and base_dir is not None:
             scenario_file = base_dir / scenario_file
         file_tables = read_toml(scenario_file, "scenario_file", label="scenario_file ")
+        file_dir = str(scenario_file.parent.resolve())
     if "scenario" not in data:
         raise ConfigError(f"scenario is required: a scenario name ({', '.join(SCENARIOS)} or one of scenario_file) "
                           "or a table [scenario] with base = ... and the fields to change")
@@ -285,7 +289,7 @@ def campaign_from_table(data: Mapping[str, Any], base_dir: Path | None = None) -
         table = {"base": table}
     if not isinstance(table, dict):
         raise ConfigError(f"scenario must be a scenario name or a table [scenario]; got {table!r}")
-    return _campaign(data, {"file": file_tables, "table": dict(table)})
+    return _campaign(data, {"file": file_tables, "table": dict(table), "file_dir": file_dir, "table_dir": table_dir})
 
 
 def campaign_from_plain(plain: Mapping[str, Any]) -> CampaignSpec:
@@ -350,13 +354,17 @@ def _scenario_from_tables(name: str, tables: Mapping[str, Any]) -> Scenario:
         if not isinstance(table, dict):
             raise ConfigError(f"scenario_file: top-level key {key!r} must be a table describing a scenario")
         try:
-            known[key] = scenario_from_table(key, table, known)
+            known[key] = scenario_from_table(key, table, known, base_dir=_folder(tables.get("file_dir")))
         except (ValueError, TypeError) as err:
             raise ConfigError(f"scenario {key!r} of scenario_file: {err}") from None
     try:
-        return scenario_from_table(name, tables["table"], known)
+        return scenario_from_table(name, tables["table"], known, base_dir=_folder(tables.get("table_dir")))
     except (ValueError, TypeError) as err:
         raise ConfigError(f"[scenario]: {err}") from None
+
+
+def _folder(path: str | None) -> Path | None:
+    return None if path is None else Path(path)
 
 
 def _controllers(data: Mapping[str, Any]) -> tuple[ControllerSpec, ...]:

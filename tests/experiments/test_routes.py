@@ -111,3 +111,30 @@ def test_the_path_follower_alone_on_a_scenario_without_a_path_is_a_usage_error(t
     assert exc.value.code == 2
     assert "mpcc follow(s) a path: it runs on the scenarios with path_following (built in: route_follow)" \
         in capsys.readouterr().err
+
+
+def test_a_campaign_names_a_waypoint_file_relative_to_itself_and_to_its_scenario_file(route_file, tmp_path):
+    """The campaign's [scenario] path is relative to the campaign file, a scenario_file's to that file; both
+    survive the trip to the workers (CampaignSpec.plain) from another working directory."""
+    import os
+
+    from experiments.campaign import load_campaign
+    from experiments.campaign.spec import campaign_from_plain
+
+    folder = route_file.parent
+    (folder / "scenarios.toml").write_text('[cruise_file]\npath = "short.csv"\nspeed = 0.2\nduration = 2.0\n')
+    campaign = folder / "c.toml"
+    for scenario in ('[scenario]\nbase = "offset"\npath = "short.csv"\nspeed = 0.2\nduration = 2.0\n',
+                     'scenario_file = "scenarios.toml"\nscenario = "cruise_file"\n'):
+        campaign.write_text('name = "c"\nsamples = 2\ncontrollers = ["open_loop"]\n' + scenario +
+                            '[parameters]\nseed = { dist = "integers", low = 0, high = 9 }\n')
+        cwd = os.getcwd()
+        os.chdir(tmp_path)  # not where the files are
+        try:
+            spec = load_campaign(campaign)
+            again = campaign_from_plain(spec.plain())
+        finally:
+            os.chdir(cwd)
+        for s in (spec, again):
+            assert s.scenario.route == str(route_file.resolve())
+            assert s.scenario.path().period is None  # an open path, timed at 0.2 m/s
