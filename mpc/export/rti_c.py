@@ -48,6 +48,7 @@ from ..backends.rti import (
     RTIBackend,
     build_functions,
 )
+from ..actuation import DeadTime
 from ..backends.skeleton import WARM_START_JITTER
 from .sparse_qp import sparse_qp_functions
 
@@ -60,6 +61,8 @@ C_ERRORS = {"ERR_NULL": -1, "ERR_STATE": -2, "ERR_TIME": -3, "ERR_DISTURBANCE": 
 #: The RTI options an export knows how to carry out; another option is refused by name.
 EXPORTED_OPTIONS = ("bounded_qp", "qp_solver", "max_qp_iter", "active_set_iter", "codegen", "reuse_jacobians",
                     "reuse_drift", "reinit_distance")
+#: The drive's features the C step does not carry out (input_delay and actuator_time_constant it does).
+UNEXPORTED_DRIVE = ("torque_rate_limit",)
 #: RK4 substeps per sample of the example's plant.
 PLANT_SUBSTEPS = 4
 #: Flags the folder's Makefile and CMakeLists.txt build with.
@@ -73,7 +76,7 @@ _GENERATED_PREAMBLE = ('/* CasADi-generated code: one calling convention for eve
 C_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]{0,40}$")
 # slot name -> attribute of RTIFunctions
 _SLOTS = ("whole", "whole_clamped", "whole_shifted", "whole_clamped_shifted", "prep", "prep_shifted", "resolve",
-          "condense", "rollout", "replan", "sparse_condense", "sparse_rollout")
+          "condense", "rollout", "replan", "sparse_condense", "sparse_rollout", "dead_time", "cold_start")
 
 
 def _refuse_unexportable(controller: Any) -> RTIBackend:
@@ -90,9 +93,9 @@ def _refuse_unexportable(controller: Any) -> RTIBackend:
         raise ValueError(f"export_c: on_failure={controller.on_failure!r} is not exported (the C step always "
                          "falls back and reports it; mpc.CompiledController(folder, on_failure='raise') raises)")
     config = controller.problem.config
-    for feature, inactive in (("input_delay", 0.0), ("actuator_time_constant", None), ("torque_rate_limit", None)):
-        value = getattr(config, feature, inactive)  # (configuration fields of later versions)
-        if value is not inactive and not (inactive == 0.0 and value == 0.0):
+    for feature in UNEXPORTED_DRIVE:
+        value = getattr(config, feature, None)  # (configuration fields of later versions)
+        if value is not None:
             raise ValueError(f"export_c: MPCConfig.{feature}={value!r} is not exported (the C step predicts without "
                              "it); export a controller without it")
     if type(controller.problem).__name__ != "TrackingProblem":
@@ -156,6 +159,9 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti") -> Pa
     if fns.condense is None:  # path constraints (or bounded_qp="sparse"): the sparse QP, condensed
         present["sparse_condense"], present["sparse_rollout"], n_rows = sparse_qp_functions(
             fns.transcription, problem.s_bound, fns.H_sp, fns.A_sp, fns.gains_size)
+    drive = drive_of(controller)
+    if drive is not None:
+        present.update(drive_functions(problem, drive))
     renamed = {key: renamed_function(f, f"{name}_{key}") for key, f in present.items()}
     sources = [f"{name}.c"]
     for key, f in renamed.items():  # one file per Function: a parallel build, and no 5 MB file for the compiler
@@ -173,29 +179,88 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti") -> Pa
     for key in sorted(renamed):
         digest.update(renamed[key].serialize().encode())
     digest.update(template.encode())
-    digest.update(_config_header(name, backend, problem, fns, present, "", n_rows).encode())
+    digest.update(_config_header(name, backend, problem, fns, present, "", n_rows, drive).encode())
     version = f"wmr_mpc-rti-c format {EXPORT_FORMAT} {digest.hexdigest()[:16]}"
-    config = _config_header(name, backend, problem, fns, present, version, n_rows)
+    config = _config_header(name, backend, problem, fns, present, version, n_rows, drive)
     (folder / f"{name}_config.h").write_text(config)
     (folder / f"{name}_slots.h").write_text(_slots_header(name, renamed))
-    (folder / f"{name}.h").write_text(_api_header(name, lay, version))
+    (folder / f"{name}.h").write_text(_api_header(name, problem.nx_robot, lay, version))
     (folder / f"{name}.c").write_text(template.replace("@name@", name).replace("@NAME@", name.upper()))
     write_example(folder, name, controller)
     _write_build_files(folder, name, sources)
     manifest = {"format": EXPORT_FORMAT, "controller_name": "nmpc-rti-c", "name": name, "version": version,
-                "nx": lay.nx, "nu": lay.nu,
+                "nx": problem.nx_robot, "nu": lay.nu,
                 "horizon": lay.N, "dt": problem.config.dt, "sources": sources,
                 "statuses": list(C_STATUSES), "errors": C_ERRORS,
                 "model": type(problem.model).__name__, "state_labels": list(problem.model.state_labels),
                 "angle_indices": [int(i) for i in problem.angle_indices],
                 "torque_limit": [float(v) for v in problem.torque_limit],
-                "bounded_qp": "condensed" if "condense" in present else "sparse"}
+                "bounded_qp": "condensed" if "condense" in present else "sparse",
+                "input_delay": float(problem.config.input_delay),
+                "actuator_time_constant": None if problem.actuator.time_constant is None else
+                [float(v) for v in problem.actuator.time_constant]}
     (folder / "export.json").write_text(json.dumps(manifest, indent=2) + "\n")
     return folder
 
 
+def drive_of(controller: Any) -> DeadTime | None:
+    """The drive the controller's step models (a :class:`mpc.actuation.DeadTime` of its problem, built as the
+    step skeleton builds it), or None without a delay and a lag."""
+    problem = controller.problem
+    config = problem.config
+    if not (config.input_delay > 0 or problem.actuator.augmented):
+        return None
+    return DeadTime(problem.actuator, config)
+
+
+def drive_holds(drive: DeadTime) -> list[tuple[float, int]]:
+    """The holds of one sample [t_k, t_k + dt) as :meth:`mpc.actuation.DeadTime.sent` advances the lag over
+    them: (duration, index into [commands in flight..., the new command])."""
+    f, dt = drive.fraction, drive.dt
+    holds = [(f * dt, 0), ((1 - f) * dt, 1)] if f > 0 else [(dt, 0)]
+    return [h for h in holds if h[0] > 0]
+
+
+def drive_functions(problem: Any, drive: DeadTime) -> dict[str, ca.Function]:
+    """The C step's Functions of the drive: ``dead_time`` (x, a, U in flight, d) -> z0, the prediction state at
+    t + input_delay (the prediction model's discrete map over the delay: the oldest command over the
+    fraction f dt first, then one sample each; a the lag's torque, the plant feels u + d), and
+    ``cold_start`` t -> (u_ff, a_ref), the command feedforward and the lag's torque at t (the commands in
+    flight before the first one sent, mpc.backends.skeleton)."""
+    act, config = problem.actuator, problem.config
+    nxr, nu = act.nx_robot, act.nu
+    x, a, d = ca.SX.sym("x", nxr), ca.SX.sym("a", nu), ca.SX.sym("d", nu)
+    U = ca.SX.sym("U", nu, max(drive.in_flight_count, 1))
+    lag = act.lag_index is not None
+    y = ca.vertcat(x, a + d) if lag else x
+    durations = ([drive.fraction * drive.dt] if drive.fraction > 0 else []) + [drive.dt] * drive.samples
+    for j, h in enumerate(durations):
+        y = act.discrete_map(h, config.integrator, config.integrator_steps)(y, U[:, j] + d)
+    t = ca.SX.sym("t")
+    X_ref, U_ff = problem.horizon_reference(t)
+    applied = X_ref[act.lag_index, 0] if lag else U_ff[:, 0]
+    return {"dead_time": ca.Function("dead_time", [x, a, U, d], [y], ["x", "a", "U", "d"], ["z0"]),
+            "cold_start": ca.Function("cold_start", [t], [U_ff[:, 0], applied], ["t"], ["u_ff", "a_ref"])}
+
+
+def _drive_lines(problem: Any, drive: DeadTime | None) -> list[str]:
+    """The drive's constants of ``<name>_config.h`` (HAS_DRIVE 0 without one)."""
+    if drive is None:
+        return ["#define HAS_DRIVE 0", "#define HAS_LAG 0", "#define N_FLIGHT 0", "#define DELAY 0.0",
+                "#define N_HOLDS 1", "static const int HOLD_INDEX[1] = {0};",
+                "static const double HOLD_DECAY[1] = {0.0};"]
+    T = problem.actuator.time_constant
+    holds = drive_holds(drive)
+    decay = [np.exp(-h / T) for h, _ in holds] if T is not None else [np.zeros(drive.actuator.nu)]
+    return [f"#define HAS_DRIVE 1", f"#define HAS_LAG {int(T is not None)}",
+            f"#define N_FLIGHT {drive.in_flight_count}", f"#define DELAY {c_double(drive.delay)}",
+            f"#define N_HOLDS {len(holds)}",
+            f"static const int HOLD_INDEX[N_HOLDS] = {c_array([j for _, j in holds], 'int')};",
+            f"static const double HOLD_DECAY[{len(decay)} * NU] = {c_array(np.concatenate(decay))};"]
+
+
 def _config_header(name: str, backend: RTIBackend, problem: Any, fns: Any, present: dict, version: str,
-                   n_rows: int) -> str:
+                   n_rows: int, drive: DeadTime | None = None) -> str:
     ms = fns.transcription
     lay = ms.layout
     v = backend.values
@@ -205,7 +270,8 @@ def _config_header(name: str, backend: RTIBackend, problem: Any, fns: Any, prese
     drift = np.asarray(fns.drift_index, dtype=int)
     lines = [f"/* {name}_config.h: the constants of this export (written by mpc.export). */",
              f"#define {name.upper()}_VERSION {json.dumps(version)}",
-             f"#define NX {lay.nx}", f"#define NU {lay.nu}", f"#define HORIZON {lay.N}", f"#define NW {lay.nw}",
+             f"#define NX {lay.nx}", f"#define NX_ROBOT {problem.nx_robot}", f"#define NU {lay.nu}",
+             f"#define HORIZON {lay.N}", f"#define NW {lay.nw}",
              f"#define STAGE {lay.stage}", f"#define NG {ms.lbg.size}",
              f"#define NNZ_A {fns.A_sp.nnz()}", f"#define NNZ_H {fns.H_sp.nnz()}",
              f"#define N_REF {present['prep'].nnz_out(PREP_OUTPUTS.index('reference'))}",
@@ -225,7 +291,8 @@ def _config_header(name: str, backend: RTIBackend, problem: Any, fns: Any, prese
              f"#define N_DRIFT_INDEX {drift.size}",
              f"static const int DRIFT_INDEX[{max(drift.size, 1)}] = {c_array(drift, 'int')};",
              f"#define DRIFT_MAXLEN {max(lay.N - 1, 1)}",
-             f"#define SQ_N {lay.N * (lay.nu + lay.nslack)}", f"#define SQ_M {n_rows}"]
+             f"#define SQ_N {lay.N * (lay.nu + lay.nslack)}", f"#define SQ_M {n_rows}",
+             *_drive_lines(problem, drive)]
     for i, out in enumerate(FUSED_OUTPUTS):
         lines.append(f"#define FO_{out.upper()} {i}")
     lines.append(f"#define FO_PATH_EXCESS {len(FUSED_OUTPUTS)}")
@@ -256,7 +323,7 @@ def _slots_header(name: str, renamed: dict[str, ca.Function]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _api_header(name: str, lay: Any, version: str) -> str:
+def _api_header(name: str, nx_robot: int, lay: Any, version: str) -> str:
     up = name.upper()
     statuses = "\n".join(f"#define {up}_{s} {i}" for i, s in enumerate(C_STATUSES))
     errors = "\n".join(f"#define {up}_{k} ({v})" for k, v in C_ERRORS.items())
@@ -277,7 +344,7 @@ def _api_header(name: str, lay: Any, version: str) -> str:
 extern "C" {{
 #endif
 
-#define {up}_NX {lay.nx}
+#define {up}_NX {nx_robot}
 #define {up}_NU {lay.nu}
 #define {up}_HORIZON {lay.N}
 
