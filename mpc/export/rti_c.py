@@ -40,6 +40,7 @@ import numpy as np
 
 from models.integrate import discrete_map
 
+from ..actuation import DeadTime
 from ..backends.rti import (
     CLAMPED_QP_DATA,
     FUSED_OUTPUTS,
@@ -48,7 +49,6 @@ from ..backends.rti import (
     RTIBackend,
     build_functions,
 )
-from ..actuation import DeadTime
 from ..backends.skeleton import WARM_START_JITTER
 from .sparse_qp import sparse_qp_functions
 
@@ -85,6 +85,9 @@ def _refuse_unexportable(controller: Any) -> RTIBackend:
     if not isinstance(backend, RTIBackend):
         raise ValueError(f"export_c exports NonlinearMPC(..., solver='rti'); this controller's backend is "
                          f"{type(backend).__name__} (solver {getattr(controller, 'solver', None)!r})")
+    if type(controller.problem).__name__ != "TrackingProblem":
+        raise ValueError(f"export_c exports the tracking problem; this controller's is "
+                         f"{type(controller.problem).__name__} (path following is not exported)")
     unknown = sorted(set(backend.values) - set(EXPORTED_OPTIONS))
     if unknown:
         raise ValueError(f"export_c cannot export the RTI option(s) {unknown}: the C step carries out only "
@@ -98,9 +101,6 @@ def _refuse_unexportable(controller: Any) -> RTIBackend:
         if value is not None:
             raise ValueError(f"export_c: MPCConfig.{feature}={value!r} is not exported (the C step predicts without "
                              "it); export a controller without it")
-    if type(controller.problem).__name__ != "TrackingProblem":
-        raise ValueError(f"export_c exports the tracking problem; this controller's is "
-                         f"{type(controller.problem).__name__} (path following is not exported)")
     if not len(controller.problem.angle_indices):
         raise ValueError("export_c: a model without angle states is not exported (the angle branch is built in)")
     return backend
@@ -252,7 +252,7 @@ def _drive_lines(problem: Any, drive: DeadTime | None) -> list[str]:
     T = problem.actuator.time_constant
     holds = drive_holds(drive)
     decay = [np.exp(-h / T) for h, _ in holds] if T is not None else [np.zeros(drive.actuator.nu)]
-    return [f"#define HAS_DRIVE 1", f"#define HAS_LAG {int(T is not None)}",
+    return ["#define HAS_DRIVE 1", f"#define HAS_LAG {int(T is not None)}",
             f"#define N_FLIGHT {drive.in_flight_count}", f"#define DELAY {c_double(drive.delay)}",
             f"#define N_HOLDS {len(holds)}",
             f"static const int HOLD_INDEX[N_HOLDS] = {c_array([j for _, j in holds], 'int')};",

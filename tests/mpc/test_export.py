@@ -184,7 +184,7 @@ def test_export_refuses_what_it_cannot_carry_out(exports, tmp_path):
             ctrl.export_c(tmp_path)
     finally:
         del ctrl.backend.values["input_delay"]
-    for feature, value in (("input_delay", 0.033), ("torque_rate_limit", 0.1)):
+    for feature, value in (("torque_rate_limit", 0.1),):  # (input_delay and the lag: tests/mpc/test_export_drive.py)
         had = hasattr(ctrl.problem.config, feature)
         previous = getattr(ctrl.problem.config, feature, None)
         object.__setattr__(ctrl.problem.config, feature, value)  # (fields of a later MPCConfig)
