@@ -247,9 +247,7 @@ def drive_functions(problem: Any, drive: DeadTime) -> dict[str, ca.Function]:
 def _drive_lines(problem: Any, drive: DeadTime | None) -> list[str]:
     """The drive's constants of ``<name>_config.h`` (HAS_DRIVE 0 without one)."""
     if drive is None:
-        return ["#define HAS_DRIVE 0", "#define HAS_LAG 0", "#define N_FLIGHT 0", "#define DELAY 0.0",
-                "#define N_HOLDS 1", "static const int HOLD_INDEX[1] = {0};",
-                "static const double HOLD_DECAY[1] = {0.0};"]
+        return ["#define HAS_DRIVE 0", "#define HAS_LAG 0", "#define N_FLIGHT 0", "#define DELAY 0.0"]
     T = problem.actuator.time_constant
     holds = drive_holds(drive)
     decay = [np.exp(-h / T) for h, _ in holds] if T is not None else [np.zeros(drive.actuator.nu)]
