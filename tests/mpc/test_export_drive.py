@@ -151,3 +151,13 @@ def test_the_rate_limit_and_path_following_are_still_refused_by_name(tmp_path):
     with pytest.raises(ValueError, match="path following"):
         export_rti(follow, tmp_path / "follow")
     assert not (tmp_path / "rate" / "export.json").exists()
+
+
+def test_the_example_of_an_export_with_a_drive_builds_and_runs(exports):
+    """main.c with the drive's Functions (its plant acts at once: a run, not a check of the loop)."""
+    _, _, folder = exports["delay_and_lag"]
+    subprocess.run(["make", "ctl_main", "CFLAGS=" + " ".join(FLAGS)], cwd=folder, check=True, capture_output=True)
+    out = subprocess.run([str(folder / "ctl_main"), "100"], capture_output=True, text=True, check=True).stdout
+    assert "median" in out and "failures: 0" in out
+    # the start's 7 cm offset is gone to a few tenths of a millimetre (the plant's missing drive leaves that)
+    assert float(out.split("final position error:")[1].split()[0]) < 2e-3
