@@ -234,13 +234,18 @@ class DeadTime:
             z0.append((u_last + d) / ca.DM(actuator.u_scale))
         # one buffered call per step (a plain CasADi call from Python costs about 16 us, a buffered one 0.1 us)
         self._predict = Buffered(ca.Function("dead_time", [x, a, U, u_last, d], [ca.vertcat(*z0)]))
+        # without a delay or a lag the prediction state is [x; (u_last + d) / u_scale]: no call needed
+        self._trivial = not durations and T is None
+        self._inv_scale = 1.0 / np.asarray(actuator.u_scale, dtype=float)
         self._zero = np.zeros(nu)
-        self._flight = np.zeros((nu, max(self.in_flight_count, 1)))
         self.reset()
 
     def reset(self) -> None:
         """Forget the commands sent (the next :meth:`start` is a cold start)."""
         self._queue: deque[np.ndarray] = deque(maxlen=max(self.in_flight_count, 1))
+        # the commands in flight, oldest first, one per row: C order, so that the flat view is CasADi's
+        # column-major nu x n matrix (no copy per step)
+        self._flight = np.zeros((max(self.in_flight_count, 1), self.actuator.nu))
         self._applied: np.ndarray | None = None
         self._last: np.ndarray | None = None
 
@@ -256,14 +261,15 @@ class DeadTime:
             assert feedforward is not None, "a cold start needs the feedforward"
             ff = np.asarray(feedforward, dtype=float).ravel()
             self._queue.extend([ff] * self.in_flight_count)
+            self._flight[:self.in_flight_count] = ff
             self._applied = ff.copy() if applied is None else np.asarray(applied, dtype=float).ravel().copy()
             self._last = ff.copy()
         assert self._applied is not None and self._last is not None  # (set together on the cold start)
-        flight = self._flight
-        for j, u in enumerate(self._queue):
-            flight[:, j] = u
-        # (column-major, CasADi's order; a copy: the buffer is overwritten by the next call)
-        return self._predict(x, self._applied, flight.ravel(order="F"), self._last,
+        if self._trivial:
+            last = self._last if d is None else self._last + d
+            return np.concatenate((x, last * self._inv_scale)) if self.actuator.last_index is not None else x.copy()
+        # (a copy: the buffer is overwritten by the next call)
+        return self._predict(x, self._applied, self._flight.ravel(), self._last,
                              self._zero if d is None else d)[0].copy()
 
     @property
@@ -287,6 +293,9 @@ class DeadTime:
             self._applied = a
         if self.in_flight_count:
             self._queue.append(np.array(u, dtype=float))
+            flight = self._flight
+            flight[:-1] = flight[1:]
+            flight[-1] = u
         self._last = np.array(u, dtype=float)
 
 

@@ -190,9 +190,14 @@ class TrackingProblem:
         # Weights. Terminal: see _terminal_factor.
         # extra states: no weight, but a lag's applied torque takes R (the command a fraction of it)
         self.Q, self.R = actuator.weights(_padded(np.asarray(config.Q), nx), np.asarray(config.R))
+        # The terminal weight on the states the future cost depends on: the last command of a rate limit
+        # (the extra states after them) enters no later cost or dynamics (its block of the DARE solution is
+        # zero), so the terminal residual leaves it out (structurally: the RTI's Riccati sweep then does
+        # not carry it).
+        self._terminal_nx = nx if actuator.last_index is None else actuator.last_index.start
         self._terminal_mode = "fixed"
         if config.Q_terminal is not None:
-            self._L_fixed = _sqrt_psd(_padded(np.asarray(config.Q_terminal), nx))
+            self._L_fixed = _sqrt_psd(_padded(np.asarray(config.Q_terminal), self._terminal_nx))
         elif reference.period is not None:
             self._terminal_mode = "table"
             self._build_terminal_table(float(reference.period), periodic=True)
@@ -201,8 +206,9 @@ class TrackingProblem:
             t0 = self.first_finite_time(config.dt)
             X0, U0 = (np.asarray(a) for a in self.horizon_reference(t0))
             self._heading0 = float(X0[model.heading_index, 0])
+            n = self._terminal_nx
             self._L0 = _upper_factor(riccati_terminal_weight(self.jacobians, X0[:, 0], U0[:, 0], self.Q, self.R,
-                                                             t=t0))
+                                                             t=t0)[:n, :n])
         else:
             self._terminal_mode = "table"
             self._build_terminal_table(TERMINAL_TABLE_SPAN, periodic=False)
@@ -215,7 +221,9 @@ class TrackingProblem:
                                           ["x", "s", "x_ref", "u_ff"], ["r"])
         t_end, phi_end = ca.SX.sym("t_end"), ca.SX.sym("phi_end")
         L = self._terminal_factor(t_end, phi_end)
-        self.terminal_weight = ca.Function("terminal_weight", [t_end, phi_end], [ca.mtimes(L.T, L)],
+        P_end = ca.SX.zeros(nx, nx)
+        P_end[:self._terminal_nx, :self._terminal_nx] = ca.mtimes(L.T, L)
+        self.terminal_weight = ca.Function("terminal_weight", [t_end, phi_end], [P_end],
                                            ["t_end", "phi_end"], ["P"])
 
     @staticmethod
@@ -269,7 +277,8 @@ class TrackingProblem:
         for t_i in grid:
             X, U = (np.asarray(a) for a in self.horizon_reference(t_i))
             P = riccati_terminal_weight(self.jacobians, X[:, 0], U[:, 0], self.Q, self.R, t=float(t_i))
-            factors.append(_upper_factor(P).ravel(order="F"))
+            n = self._terminal_nx
+            factors.append(_upper_factor(P[:n, :n]).ravel(order="F"))
         self._span, self._periodic = span, periodic
         self._factor_table = ca.interpolant("terminal_factor", "linear", [grid], np.array(factors).ravel())
 
@@ -284,7 +293,7 @@ class TrackingProblem:
           for the path's speed and curvature, exact when they are constant);
         - otherwise: the table along the first TERMINAL_TABLE_SPAN seconds.
         """
-        nx = self.nx
+        nx = self._terminal_nx
         if self._terminal_mode == "fixed":
             return ca.SX(ca.DM(self._L_fixed))
         if self._terminal_mode == "table":
@@ -302,7 +311,8 @@ class TrackingProblem:
 
     def terminal_residual(self, x, x_ref, t_end):
         """Residual r with |r|^2 = |x - x_ref|_P^2 at the horizon's end t_end (symbolic)."""
-        return ca.mtimes(self._terminal_factor(t_end, x_ref[self.model.heading_index]), x - x_ref)
+        n = self._terminal_nx  # (the last command of a rate limit has no terminal weight, see __init__)
+        return ca.mtimes(self._terminal_factor(t_end, x_ref[self.model.heading_index]), x[:n] - x_ref[:n])
 
     def terminal_matrix(self, t_end: float, phi_end: float) -> np.ndarray:
         """Numeric terminal weight P at the horizon's end t_end, reference heading ``phi_end``."""

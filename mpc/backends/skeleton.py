@@ -193,6 +193,8 @@ class MPCController:
             return u_pred, message
         step = self._rate_step
         assert step is not None  # (called with a rate limit only)
+        if (np.abs(u_pred[0] - last) <= step).all():  # (the common case, without the clips' cost)
+            return u_pred, message
         u0 = np.clip(u_pred[0], last - step, last + step)
         if self._bounded:
             u0 = np.clip(u0, -self._limit, self._limit)

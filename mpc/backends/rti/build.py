@@ -24,7 +24,7 @@ from ...casadi_tools import compile_function
 from ...options import OptionTable, merge_options
 from ...problem import TrackingProblem
 from ...transcription import MultipleShooting
-from .riccati import RiccatiAlgebra
+from .riccati import RateClamp, RiccatiAlgebra
 
 RTI_QP_SOLVERS = ("qrqp", "osqp", "hpipm", "daqp")
 BOUNDED_QP_METHODS = ("auto", "condensed", "sparse")
@@ -85,6 +85,8 @@ class RTIFunctions:
         The gap rows x_{k+1} - F(x_k, u_k) in the constraint vector.
     gains_size : int
         Length of the unclamped gains vector (the clamped one starts with it).
+    rate : RateClamp or None
+        The torque-rate limit held by the active-set passes (None: none).
     """
 
     transcription: MultipleShooting
@@ -97,6 +99,7 @@ class RTIFunctions:
     drift_index: np.ndarray
     gap_index: np.ndarray
     gains_size: int
+    rate: RateClamp | None
     prep: ca.Function
     prep_shifted: ca.Function | None
     feedback: ca.Function
@@ -135,7 +138,8 @@ class _Builder:
     def __init__(self, problem: TrackingProblem, values: Mapping[str, Any], options: OptionTable) -> None:
         self.problem, self.values, self.options = problem, values, options
         ms = self.transcription = MultipleShooting(problem)
-        self.algebra = RiccatiAlgebra(ms, problem.s_bound)
+        self.rate = self.rate_clamp()
+        self.algebra = RiccatiAlgebra(ms, problem.s_bound, self.rate)
         # The Functions that run on few steps (the fresh ones when the shifted ones exist, the condensed QP)
         # are built without common-subexpression elimination: it lengthens the build and pays only on the
         # Functions that run on most steps.
@@ -213,6 +217,10 @@ class _Builder:
             # wheel-speed rows alone included) hpipm is the fastest plugin that did not fail.
             other_soft = bool(problem.soft_indices) or bool(problem.config.constraints)
             qp_name = "daqp" if lay.nslack and other_soft else "hpipm"
+            if self.rate is not None:
+                # a rate limit's last commands enter no cost (zero Hessian rows): hpipm's and daqp's solutions
+                # failed the KKT check on that QP from the offset start, osqp's held it to 1e-10
+                qp_name = "osqp"
         conic_options = merge_options({"error_on_fail": False}, QP_PLUGIN_OPTIONS[qp_name],
                                       self.options.solver_options(self.values, qp_name))
         solver = ca.conic("rti_qp", qp_name, {"h": self.H_sp, "a": self.A_sp}, conic_options)
@@ -231,7 +239,8 @@ class _Builder:
             condense, rollout = self.condensing()
         # Active input bounds: the active-set Riccati method first (its solution is the QP's when the
         # path constraints hold there with zero slack, as for the sweep; else the sparse QP).
-        active_set = self.values["active_set_iter"] > 0 and bool(np.any(np.isfinite(problem.s_bound)))
+        active_set = self.values["active_set_iter"] > 0 and (bool(np.any(np.isfinite(problem.s_bound)))
+                                                              or self.rate is not None)
         resolve = self.resolve() if active_set else None
         variants: list[tuple[str, ca.Function, list]] = [("", prep, [])]
         if prep_shifted is not None:
@@ -250,7 +259,7 @@ class _Builder:
         return RTIFunctions(
             transcription=ms, qp_solver=qp_name, solver=solver, solver_options=solver_options,
             H_sp=self.H_sp, A_sp=self.A_sp, reuse_map=reuse_map, drift_index=self.drift_index,
-            gap_index=self.gap_index, gains_size=self.gains_size, prep=prep, prep_shifted=prep_shifted,
+            gap_index=self.gap_index, gains_size=self.gains_size, rate=self.rate, prep=prep, prep_shifted=prep_shifted,
             feedback=feedback, sweep=sweep, whole=fused["whole"], whole_clamped=fused.get("whole_clamped"),
             whole_shifted=fused.get("whole_shifted"), whole_clamped_shifted=fused.get("whole_clamped_shifted"),
             resolve=resolve, condense=condense, rollout=rollout, replan=replan)
@@ -329,6 +338,32 @@ class _Builder:
                     [*head_names, "active_set", *carry_names], [*FUSED_OUTPUTS, "path_excess", *CLAMPED_QP_DATA],
                     options)
         return fused
+
+    def rate_clamp(self) -> RateClamp | None:
+        """The torque-rate limit (``MPCConfig.torque_rate_limit``) as a clamp of the active-set Riccati method:
+        the last command's states, the bound on s_k - p_k and the rate rows of the constraint vector (the last
+        ``n_rate_rows`` of each stage's path constraints, :class:`mpc.transcription.MultipleShooting`); None
+        without a limit."""
+        pr, ms = self.problem, self.transcription
+        last = pr.actuator.last_index
+        if last is None:
+            return None
+        nu, n_rate = pr.nu, pr.n_rate_rows
+        rows = []
+        for k in range(ms.layout.N):
+            start = int(ms.gap_rows[k][-1]) + 1
+            count = pr.n_constraints if k > 0 else len(pr.input_rows)
+            rows.append(np.arange(start + count - n_rate, start + count))
+        # each rate row (upper rows, then lower rows) in s_k,i and p_k,i alone
+        sp = ca.jacobian_sparsity(ms.g, ms.w).T  # (column r: the variables of row r)
+        for k, stage_rows in enumerate(rows):
+            for j, row in enumerate(stage_rows):
+                i = j % nu
+                found = {int(c) for c in sp.row()[sp.colind()[row]:sp.colind()[row + 1]]}
+                if found != {int(ms.si[k][i]), int(ms.xi[k][last.start + i])}:
+                    raise AssertionError(f"constraint row {row} is not the rate row of input {i} at stage {k}")
+        bound = np.asarray(pr.actuator.rate_limit, dtype=float) * pr.config.dt / pr.u_scale
+        return RateClamp(last=np.arange(last.start, last.stop), bound=bound, rows=np.concatenate(rows))
 
     def jacobian_shift_map(self) -> list[tuple[int, int]]:
         """Pairs (e, e_prev) of nonzeros of the constraint Jacobian: entry e, a derivative of stage k's gap
@@ -438,6 +473,10 @@ class _Builder:
         s_moved = w[si.ravel()] - ca.repmat(s_off, N, 1)
         bound = ca.DM(np.tile(pr.s_bound, N))
         act = (s_moved > bound) - (s_moved < -bound)  # never for an unbounded input (inf)
+        if self.rate is not None:  # the bound each input exceeds most, rate bounds included (codes +-2)
+            xi, bounds = self.transcription.xi, self.algebra.clamp_bounds(wl, s_off)
+            act = ca.vertcat(*[self.algebra.next_codes(None, dw_v[si[k]], dw_v[xi[k]], None, bounds, k)
+                               for k in range(N)])
         s_abs = ca.fabs(s_moved)
         if not np.all(pr.s_bound == 1.0):  # per-input bounds in scaled units (1 / inf = 0: unbounded)
             s_abs = s_abs * ca.DM(np.tile(1.0 / pr.s_bound, N))

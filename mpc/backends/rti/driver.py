@@ -24,7 +24,6 @@ from ...casadi_tools import Buffered
 from ...contract import Status
 from ...options import Option, OptionTable
 from ...problem import TrackingProblem
-from ...rate_form import RateInputProblem
 from ..base import Backend, Outcome
 from ..daqp import DAQP_STATUS, DAQP_WORDS
 from . import build
@@ -46,7 +45,8 @@ class RTIBackend(Backend):
                           "N nu inputs, dense, by DAQP, warm started), 'sparse' "
                           "(qp_solver), or 'auto' (condensed up to N = 30)", choices=BOUNDED_QP_METHODS),
         qp_solver=Option(str, "auto", "CasADi conic plugin for the sparse QP (path constraints active, or "
-                         "bounded_qp='sparse'); 'auto': daqp with soft state bounds, else hpipm",
+                         "bounded_qp='sparse'); 'auto': osqp with a torque-rate limit, else daqp with soft state bounds, "
+                         "else hpipm",
                          choices=("auto", *RTI_QP_SOLVERS)),
         max_qp_iter=Option(int, 1000, "iteration cap of the QP solvers",
                            target={"qrqp": "max_iter", "osqp": "osqp.max_iter", "hpipm": "hpipm.iter_max",
@@ -72,12 +72,10 @@ class RTIBackend(Backend):
     supports_codegen = True
 
     def __init__(self, problem: TrackingProblem, values: Mapping[str, Any]) -> None:
-        # a torque-rate limit: the command's change is the decision variable, its limit a simple bound that
-        # the Riccati / active-set path handles (mpc.rate_form)
-        self._rate_form = problem.actuator.last_index is not None
-        super().__init__(RateInputProblem(problem) if self._rate_form else problem, values)  # type: ignore[arg-type]
-        problem = self.problem
+        super().__init__(problem, values)
         fns = build_functions(problem, self.values, self.options)
+        # a torque-rate limit: the active-set Riccati passes hold it (codes +-2, mpc.backends.rti.riccati)
+        self._rate = fns.rate
         self.transcription = fns.transcription
         lay = self.transcription.layout
         self._nx = problem.nx
@@ -149,10 +147,7 @@ class RTIBackend(Backend):
 
     def solve(self, x: np.ndarray, t: float, warm: bool, offset: np.ndarray | None = None) -> Outcome:
         """Feedback phase from measured state ``x`` (running the preparation first when it was not)."""
-        # (in rate form the disturbance is in the measured last command: the rates' bounds do not move)
-        off = self._no_offset if offset is None or self._rate_form else offset
-        if self._rate_form:
-            offset = None
+        off = self._no_offset if offset is None else offset
         self._pending = None
         act = self._shifted_active_set() if warm else None
         (w_lin, A, ref), shift, x_al, swept, replanned, shifted = self._linearisation(x, t, warm, off, act)
@@ -284,10 +279,21 @@ class RTIBackend(Backend):
             out = self._solve_sparse(wbar, H, q, A, g, f_lin, x_al, off, shift)
         out.message = note + out.message
         if out.status.ok and self._resolve is not None:  # the next step's first active set
-            s = out.plan[self.transcription.si.ravel()] - np.tile(off, self.transcription.layout.N)
-            bound = np.tile(self.problem.s_bound, self.transcription.layout.N) * (1 - 1e-9)
-            self._pending = (out.plan, (s >= bound).astype(float) - (s <= -bound))
+            self._pending = (out.plan, self._active_codes(out.plan, off))
         return out
+
+    def _active_codes(self, plan: np.ndarray, off: np.ndarray) -> np.ndarray:
+        """The active set of a QP solution (to 1e-9 of a bound): +-1 on a torque bound, else +-2 on a rate
+        bound, 0 free."""
+        ms = self.transcription
+        s = plan[ms.si] - off
+        bound = self.problem.s_bound * (1 - 1e-9)
+        codes = (s >= bound).astype(float) - (s <= -bound)
+        if self._rate is not None:
+            change = plan[ms.si] - plan[ms.xi[:-1][:, self._rate.last]]
+            rb = self._rate.bound * (1 - 1e-6)  # (the sparse QP solvers hold a row to about 1e-8)
+            codes = np.where(codes != 0, codes, 2.0 * ((change >= rb).astype(float) - (change <= -rb)))
+        return codes.ravel()
 
     def _settled(self, w: np.ndarray, act: np.ndarray, passes: int, cost: np.ndarray, wbar: np.ndarray,
                  shift: Any) -> Outcome:
@@ -372,8 +378,5 @@ class RTIBackend(Backend):
         self._carry_t = t
 
     def unpack(self, plan: Any) -> tuple[np.ndarray, np.ndarray]:
-        """Predicted states and inputs of a plan (in rate form the commands, from the changes)."""
-        x_pred, u_pred = self.transcription.unpack(plan)
-        if self._rate_form:
-            u_pred = self.problem.commands(x_pred, u_pred)  # type: ignore[attr-defined]
-        return x_pred, u_pred
+        """Predicted states and inputs of a plan."""
+        return self.transcription.unpack(plan)

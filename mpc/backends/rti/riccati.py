@@ -12,6 +12,7 @@ It returns expressions, not Functions: :mod:`.build` wraps them.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import casadi as ca
@@ -21,12 +22,44 @@ from ...transcription import MultipleShooting
 
 #: A clamped input leaves its bound when its multiplier is below -ACTIVE_SET_DUAL_TOL (scaled cost gradient).
 ACTIVE_SET_DUAL_TOL = 1e-10
+#: A clamped input moves to its other bound on the same side (torque bound / rate bound) when it exceeds that
+#: one by more than this (scaled units; below it round-off of two coinciding bounds).
+ACTIVE_SET_PRIMAL_TOL = 1e-12
+
+
+@dataclass(frozen=True)
+class RateClamp:
+    """A torque-rate limit |s_k - p_k| <= bound as a clamp of the active-set Riccati method.
+
+    p_k is the last command, a state (``MPCConfig.torque_rate_limit``, :mod:`mpc.actuation`), in the units
+    of the scaled inputs s. An input clamped on its rate bound is an affine function of the stage's state,
+    du_k = dp_k + v (active-set code +2 / -2), one clamped on its torque bound a constant (+1 / -1).
+
+    Attributes
+    ----------
+    last : ndarray of int (nu,)
+        The last command's positions in the state.
+    bound : ndarray (nu,)
+        The bound on s_k - p_k: r dt / u_scale.
+    rows : ndarray of int
+        The rate rows of the transcription's constraint vector: the clamped passes hold them, so the
+        path-constraint check of a clamped pass leaves them out.
+    """
+
+    last: np.ndarray
+    bound: np.ndarray
+    rows: np.ndarray
 
 
 def symmetric_from_upper(M: ca.SX) -> ca.SX:
     """The symmetric matrix with the upper triangle of ``M`` (removes round-off asymmetry, no arithmetic)."""
     n = M.shape[0]
     return ca.vertcat(*[ca.horzcat(*[M[min(i, j), max(i, j)] for j in range(n)]) for i in range(n)])
+
+
+def _pick(condition: Any, x: Any, y: Any) -> Any:
+    """Elementwise ``x`` where ``condition`` (0 / 1) holds, else ``y``."""
+    return y + condition * (x - y)
 
 
 def inv_small(A: ca.SX) -> ca.SX:
@@ -48,18 +81,22 @@ class RiccatiAlgebra:
         The transcription whose QP this is (index maps, gap rows, path-constraint rows and bounds).
     s_bound : ndarray (nu,)
         The bound on the scaled inputs (inf: unbounded, never clamped).
+    rate : RateClamp, optional
+        A torque-rate limit held by the active-set passes (codes +-2) instead of the general QP.
 
     Notes
     -----
     The gains vector of :meth:`gains` holds per stage (K, k, A, B, c), flattened; a clamped pass's
     (:meth:`backward` with ``clamp``) appends per stage (Q_uu, Q_ux, q_u) after the N stage blocks.
     ``clamp = (act, lo, hi)``: the active set (+1 / -1: the input on its upper / lower bound, 0: free)
-    and the deviation bounds of :meth:`deviation_bounds`.
+    and the deviation bounds of :meth:`deviation_bounds`; with a rate limit ``(act, lo, hi, rlo, rhi)``,
+    codes +2 / -2 for the upper / lower rate bound and the bounds of :meth:`rate_deviation_bounds`.
     """
 
-    def __init__(self, transcription: MultipleShooting, s_bound: np.ndarray) -> None:
+    def __init__(self, transcription: MultipleShooting, s_bound: np.ndarray, rate: RateClamp | None = None) -> None:
         self.transcription = transcription
         self.s_bound = np.asarray(s_bound, dtype=float)
+        self.rate = rate
 
     def dynamics(self, A: ca.SX, g: ca.SX) -> list[tuple[ca.SX, ca.SX, ca.SX]]:
         """Stage dynamics (A_k, B_k, c_k) of the linearised gap rows (see :meth:`gains`)."""
@@ -86,8 +123,9 @@ class RiccatiAlgebra:
         values, the stage's input is du = -(D Z D) (Q_uu, Q_ux dx + q_u + Q_uu m v) + m v with
         Z = (D Q_uu D + diag(m))^-1 (block diagonal, the identity on the clamped inputs); the
         cost-to-go keeps the unclamped form P = Q_xx + Q_ux' K, p = q_x + Q_ux' k (the
-        clamped rows of K are zero and the free rows of Q_uu du + Q_ux dx + q_u vanish). The
-        clamped gains vector appends (Q_uu, Q_ux, q_u) per stage after the N stage blocks: the
+        clamped rows of K are zero and the free rows of Q_uu du + Q_ux dx + q_u vanish). With a rate
+        limit an input on its rate bound is du = T dx + v (T picks the last command): K = T - (D Z D)
+        (Q_ux + Q_uu T) and the cost-to-go is Q at du = K dx + k in full. The clamped gains vector appends (Q_uu, Q_ux, q_u) per stage after the N stage blocks: the
         forward sweep needs them for the clamped inputs' multipliers.
         """
         ms = self.transcription
@@ -114,12 +152,22 @@ class RiccatiAlgebra:
                 Z = inv_small(Quu * ca.mtimes(free, free.T) + ca.diag(m))
                 ZD = Z - ca.diag(m)  # D Z D
                 mv = m * v
-                sol = ca.mtimes(ZD, ca.horzcat(Qux, qu + ca.mtimes(Quu, mv)))
-                K, kff = -sol[:, :nx], mv - sol[:, nx]
+                T = self.rate_feedback(clamp, k)
+                if T is None:
+                    sol = ca.mtimes(ZD, ca.horzcat(Qux, qu + ca.mtimes(Quu, mv)))
+                    K, kff = -sol[:, :nx], mv - sol[:, nx]
+                else:  # inputs on a rate bound follow the last command: du_c = T dx + v
+                    sol = ca.mtimes(ZD, ca.horzcat(Qux + ca.mtimes(Quu, T), qu + ca.mtimes(Quu, mv)))
+                    K, kff = T - sol[:, :nx], mv - sol[:, nx]
                 extras.append(ca.vertcat(ca.vec(symmetric_from_upper(Quu)), ca.vec(Qux), qu))
             gains.append((K, kff))
-            P = symmetric_from_upper(Qxx + ca.mtimes(Qux.T, K))
-            p = qx + ca.mtimes(Qux.T, kff)
+            if clamp is not None and self.rate is not None:
+                # the clamped rows of K are not zero: the cost-to-go in full, Q at du = K dx + kff
+                P = symmetric_from_upper(Qxx + ca.mtimes(Qux.T, K) + ca.mtimes(K.T, Qux + ca.mtimes(Quu, K)))
+                p = qx + ca.mtimes(Qux.T, kff) + ca.mtimes(K.T, qu + ca.mtimes(Quu, kff))
+            else:
+                P = symmetric_from_upper(Qxx + ca.mtimes(Qux.T, K))
+                p = qx + ca.mtimes(Qux.T, kff)
         gains.reverse()
         extras.reverse()
         blocks = [ca.vertcat(ca.vec(ca.densify(gains[k][0])), ca.densify(gains[k][1]),
@@ -136,12 +184,74 @@ class RiccatiAlgebra:
         return -bound - s_lin, bound - s_lin
 
     def clamped(self, clamp: tuple, k: int) -> tuple[ca.SX, ca.SX]:
-        """Mask m (1: on a bound) and clamp values v of stage ``k``'s inputs from ``clamp = (act, lo, hi)``."""
-        act, lo, hi = clamp
+        """Mask m (1: on a bound) and clamp values v of stage ``k``'s inputs from ``clamp = (act, lo, hi)``
+        (with a rate limit ``(act, lo, hi, rlo, rhi)``: an input on its rate bound is du = dp + v)."""
+        act, lo, hi = clamp[:3]
         nu = self.transcription.layout.nu
-        a = act[k * nu:(k + 1) * nu] * ca.DM(np.isfinite(self.s_bound).astype(float))
-        up, down = a > 0, a < 0
-        return up + down, up * hi[k * nu:(k + 1) * nu] + down * lo[k * nu:(k + 1) * nu]
+        sl = slice(k * nu, (k + 1) * nu)
+        torque_bounded = ca.DM(np.isfinite(self.s_bound).astype(float))
+        if self.rate is None:
+            a = act[sl] * torque_bounded
+            up, down = a > 0, a < 0
+            return up + down, up * hi[sl] + down * lo[sl]
+        rlo, rhi = clamp[3:]
+        a = act[sl]
+        up, down = (a == 1) * torque_bounded, (a == -1) * torque_bounded
+        rate_up, rate_down = a == 2, a == -2
+        return (up + down + rate_up + rate_down,
+                up * hi[sl] + down * lo[sl] + rate_up * rhi[sl] + rate_down * rlo[sl])
+
+    def rate_feedback(self, clamp: tuple, k: int) -> ca.SX | None:
+        """T (nu x nx) of stage ``k``'s inputs on a rate bound, du = T dx + v (T picks their last command);
+        None without a rate limit."""
+        if self.rate is None:
+            return None
+        lay = self.transcription.layout
+        a = clamp[0][k * lay.nu:(k + 1) * lay.nu]
+        T = ca.SX.zeros(lay.nu, lay.nx)
+        for i, j in enumerate(self.rate.last):
+            T[i, int(j)] = (a[i] == 2) + (a[i] == -2)
+        return T
+
+    def rate_deviation_bounds(self, wl: ca.SX) -> tuple[ca.SX, ca.SX]:
+        """Bounds rlo, rhi (N nu) of du_k - dp_k (the input's deviation less its last command's): the rate
+        limit |s_k - p_k| <= bound about the linearisation point (no disturbance offset: both are torques
+        the plant feels)."""
+        ms, rate = self.transcription, self.rate
+        assert rate is not None  # (with a rate limit only)
+        N = ms.layout.N
+        change = ca.vertcat(*[wl[ms.si[k]] - wl[ms.xi[k][rate.last]] for k in range(N)])
+        bound = ca.DM(np.tile(rate.bound, N))
+        return -bound - change, bound - change
+
+    def clamp_bounds(self, wl: ca.SX, s_off: ca.SX) -> tuple[ca.SX, ...]:
+        """The bounds of a clamp: (lo, hi) of :meth:`deviation_bounds`, with a rate limit also (rlo, rhi)."""
+        lo, hi = self.deviation_bounds(wl, s_off)
+        return (lo, hi) if self.rate is None else (lo, hi, *self.rate_deviation_bounds(wl))
+
+    def next_codes(self, a: ca.SX | None, du: ca.SX, dx: ca.SX, grad: ca.SX | None, bounds: tuple,
+                   k: int) -> ca.SX:
+        """Stage ``k``'s next active-set codes with a rate limit: a clamped input (codes ``a``, None: none is
+        clamped) keeps its bound while its multiplier has the right sign (``grad``) and moves to its other
+        bound on the same side when it exceeds that one; a free input goes on the bound it exceeds most."""
+        assert self.rate is not None
+        nu = self.transcription.layout.nu
+        sl = slice(k * nu, (k + 1) * nu)
+        lo, hi, rlo, rhi = (b[sl] for b in bounds)
+        change = du - dx[[int(j) for j in self.rate.last]]
+        torque_bounded = ca.DM(np.isfinite(self.s_bound).astype(float))
+        over_t, under_t = torque_bounded * (du - hi), torque_bounded * (lo - du)  # (unbounded: 0, never > 0)
+        over_r, under_r = change - rhi, rlo - change
+        free_up = _pick(over_r > 0, _pick(over_r > over_t, 2, 1), over_t > 0)
+        free_down = _pick(under_r > 0, _pick(under_r > under_t, 2, 1), under_t > 0)
+        codes = free_up - free_down
+        if a is None:
+            return codes
+        tol, dual = ACTIVE_SET_PRIMAL_TOL, ACTIVE_SET_DUAL_TOL
+        stays_up, stays_down = (a > 0) * (grad <= dual), (a < 0) * (grad >= -dual)
+        up = _pick(a == 1, _pick(over_r > tol, 2, 1), _pick(over_t > tol, 1, 2))
+        down = _pick(a == -1, _pick(under_r > tol, 2, 1), _pick(under_t > tol, 1, 2))
+        return stays_up * up - stays_down * down + (a == 0) * codes
 
     def stage_blocks(self, G: ca.SX) -> list[tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]]:
         """Per stage (K, k, A, B, c) unpacked from the flattened gains vector of :meth:`gains`."""
@@ -185,17 +295,20 @@ class RiccatiAlgebra:
         for k, (K, kff, A, B, c) in enumerate(self.stage_blocks(G)):
             du = ca.mtimes(K, dx) + kff
             if clamp is not None:
-                act, lo, hi = clamp
+                act, lo, hi = clamp[:3]
                 o = N * per + k * extra
                 Quu = ca.reshape(G[o:o + nu * nu], nu, nu)
                 Qux = ca.reshape(G[o + nu * nu:o + nu * nu + nu * nx], nu, nx)
                 grad = ca.mtimes(Quu, du) + ca.mtimes(Qux, dx) + G[o + nu * nu + nu * nx:o + extra]
-                m, _ = self.clamped(clamp, k)
                 a = act[k * nu:(k + 1) * nu]
-                up, down = a > 0, a < 0
-                stays = up * (grad <= ACTIVE_SET_DUAL_TOL) - down * (grad >= -ACTIVE_SET_DUAL_TOL)
-                leaves = (du > hi[k * nu:(k + 1) * nu]) - (du < lo[k * nu:(k + 1) * nu])
-                acts.append(bounded * (stays + (1 - m) * leaves))
+                if self.rate is not None:
+                    acts.append(self.next_codes(a, du, dx, grad, clamp[1:], k))
+                else:
+                    m, _ = self.clamped(clamp, k)
+                    up, down = a > 0, a < 0
+                    stays = up * (grad <= ACTIVE_SET_DUAL_TOL) - down * (grad >= -ACTIVE_SET_DUAL_TOL)
+                    leaves = (du > hi[k * nu:(k + 1) * nu]) - (du < lo[k * nu:(k + 1) * nu])
+                    acts.append(bounded * (stays + (1 - m) * leaves))
             for j, i in enumerate(ms.xi[k]):
                 dw[i] = dx[j]
             for j, i in enumerate(ms.si[k]):
@@ -210,21 +323,23 @@ class RiccatiAlgebra:
                         g_lin: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]:
         """One pass of the active-set Riccati method: (clamped gains, w, changes, cost, next active set, the
         largest violation of the linearised path constraints with zero slacks, <= 0: they hold)."""
-        lo, hi = self.deviation_bounds(wl, s_off)
-        G = self.backward(H, q, dynamics, (act, lo, hi))
-        dw, act_next = self.forward(G, x_meas, wl, (act, lo, hi))
+        clamp = (act, *self.clamp_bounds(wl, s_off))
+        G = self.backward(H, q, dynamics, clamp)
+        dw, act_next = self.forward(G, x_meas, wl, clamp)
         assert act_next is not None  # (clamped gains give the next set)
-        m = ca.vertcat(*[self.clamped((act, lo, hi), k)[0] for k in range(self.transcription.layout.N)])
+        m = ca.vertcat(*[self.clamped(clamp, k)[0] for k in range(self.transcription.layout.N)])
         changes = ca.sum1(ca.fabs(act_next - m * act))
         cost = f_lin + 0.5 * ca.mtimes([dw.T, H, dw]) + ca.dot(q, dw)
-        rows = self.row_excess(A_g, g_lin, dw)
+        rows = self.row_excess(A_g, g_lin, dw, clamped=True)
         return G, wl + dw, changes, cost, act_next, (ca.SX(-1.0) if rows is None else rows)
 
-    def row_excess(self, A_g: ca.SX, g_lin: ca.SX, dw: ca.SX) -> ca.SX | None:
+    def row_excess(self, A_g: ca.SX, g_lin: ca.SX, dw: ca.SX, clamped: bool = False) -> ca.SX | None:
         """Largest violation of the linearised path constraints g(w_lin) + A dw (wheel speeds, soft state
-        bounds, general rows: slacks at zero) outside [lbg, ubg]; None without path constraints."""
+        bounds, general rows: slacks at zero) outside [lbg, ubg]; None without path constraints. A
+        ``clamped`` pass leaves the rate rows out (it holds them, :class:`RateClamp`)."""
         ms = self.transcription
-        rows = [i for i, eq in enumerate(ms.equality) if not eq]
+        held = set() if not clamped or self.rate is None else {int(i) for i in self.rate.rows}
+        rows = [i for i, eq in enumerate(ms.equality) if not eq and i not in held]
         if not rows:
             return None
         g_rows = g_lin[rows] + ca.mtimes(A_g[rows, :], dw)
