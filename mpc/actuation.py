@@ -15,9 +15,10 @@
   the measured state), (u - p) / (r dt) - 1 <= 0 relative to the limit: hard
   rows of the multiple-shooting NLP (always feasible: the torque bounds hold
   the last command), soft rows of the general mechanism of
-  :mod:`mpc.constraints` in OSQP's constraint matrix, and for the RTI the
-  command's change as the decision variable (:mod:`mpc.rate_form`: the limit
-  a simple bound of its Riccati / active-set path);
+  :mod:`mpc.constraints` in OSQP's constraint matrix, and for the RTI a bound
+  that its active-set Riccati passes clamp (an input on it follows its last
+  command, :mod:`mpc.backends.rti.riccati`); p enters no cost, so the RTI's
+  unclamped Riccati sweep is the one without the limit;
 - **dead time** (``input_delay`` = (n + f) dt): :class:`DeadTime` keeps the
   commands in flight and predicts the state over the delay with them (a
   fractional delay first holds the oldest one over f dt), so the plan starts

@@ -52,7 +52,7 @@ def run(horizon: int = 20, duration: float = 30.0, rounds: int = 2) -> list[dict
                                   input_delay=delay, torque_rate_bound=rate, controller_label=f"rti-{name}")
             times[name].append(1e3 * np.asarray(rec.solve_time))
             last[name] = rec
-    rows = []
+    rows: list[dict[str, Any]] = []
     for name, _, _ in VARIANTS:
         ms = np.concatenate(times[name])
         m = compute_metrics(last[name])

@@ -158,3 +158,38 @@ def test_the_applied_torque_reference_averages_to_the_held_torque_over_its_sampl
     np.testing.assert_array_equal(problem.Q[lag, lag], R)
     np.testing.assert_array_equal(problem.R, COMMAND_WEIGHT * R)
     np.testing.assert_array_equal(problem.Q[:model.nx, :model.nx], held_problem.Q)
+
+
+def test_rti_rate_clamps_give_the_sparse_qp_solution(setup):
+    """The active-set Riccati passes with inputs on their rate bounds (an affine clamp on the last command)
+    solve the same QP as OSQP on the rows |u_k - u_{k-1}| <= r dt: the same plans, step after step."""
+    model, reference, x0 = setup
+    config = MPCConfig(horizon=10, Q_terminal=P, torque_rate_limit=0.02)
+    riccati = make_controller("nmpc", model, reference, config, solver="rti", options={"active_set_iter": 200})
+    sparse = make_controller("nmpc", model, reference, config, solver="rti",
+                             options={"active_set_iter": 0, "qp_solver": "osqp"})
+    plant, x, clamped, step = Plant(model, DT, "rk4"), x0, [], 0.02 * DT
+    last = riccati.problem.horizon_reference(0.0)[1].full()[:, 0]  # the cold start's last command
+    for k in range(8):
+        a, b = riccati.step(x, k * DT), sparse.step(x, k * DT)
+        assert a.status.ok and b.status.ok, (a.message, b.message)
+        assert np.abs(a.u_pred - b.u_pred).max() < 1e-6 * step, (k, a.message, b.message)
+        changes = np.abs(np.diff(np.vstack([last, a.u_pred]), axis=0))
+        if a.message.startswith("active-set Riccati") and changes.max() > (1 - 1e-9) * step:
+            clamped.append(k)  # settled with inputs on their rate bounds
+        last, x = a.u, plant.step(x, a.u)
+    assert clamped[:4] == [0, 1, 2, 3], clamped
+
+
+def test_rti_sweep_under_a_rate_limit_costs_what_the_plain_one_costs(setup):
+    """The last command enters no cost, so the unclamped Riccati sweep does not carry it: the fused shifted step
+    of the rate-limited RTI has about the plain one's instructions (the rate-input form had twice as many)."""
+    from mpc.backends.rti import RTIBackend, build_functions
+
+    model, reference, _ = setup
+    values = RTIBackend.options.validate({}, "test")
+    counts = {}
+    for label, rate in (("plain", None), ("rate", 0.02)):
+        problem = TrackingProblem(model, reference, MPCConfig(horizon=10, Q_terminal=P, torque_rate_limit=rate))
+        counts[label] = build_functions(problem, values, RTIBackend.options).whole_shifted.n_instructions()
+    assert counts["rate"] < 1.25 * counts["plain"], counts

@@ -45,8 +45,8 @@ class RTIBackend(Backend):
                           "N nu inputs, dense, by DAQP, warm started), 'sparse' "
                           "(qp_solver), or 'auto' (condensed up to N = 30)", choices=BOUNDED_QP_METHODS),
         qp_solver=Option(str, "auto", "CasADi conic plugin for the sparse QP (path constraints active, or "
-                         "bounded_qp='sparse'); 'auto': osqp with a torque-rate limit, else daqp with soft state bounds, "
-                         "else hpipm",
+                         "bounded_qp='sparse'); 'auto': osqp with a torque-rate limit, else daqp with soft state "
+                         "bounds, else hpipm",
                          choices=("auto", *RTI_QP_SOLVERS)),
         max_qp_iter=Option(int, 1000, "iteration cap of the QP solvers",
                            target={"qrqp": "max_iter", "osqp": "osqp.max_iter", "hpipm": "hpipm.iter_max",

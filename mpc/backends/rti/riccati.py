@@ -125,7 +125,8 @@ class RiccatiAlgebra:
         cost-to-go keeps the unclamped form P = Q_xx + Q_ux' K, p = q_x + Q_ux' k (the
         clamped rows of K are zero and the free rows of Q_uu du + Q_ux dx + q_u vanish). With a rate
         limit an input on its rate bound is du = T dx + v (T picks the last command): K = T - (D Z D)
-        (Q_ux + Q_uu T) and the cost-to-go is Q at du = K dx + k in full. The clamped gains vector appends (Q_uu, Q_ux, q_u) per stage after the N stage blocks: the
+        (Q_ux + Q_uu T) and the cost-to-go is Q at du = K dx + k in full. The clamped gains vector
+        appends (Q_uu, Q_ux, q_u) per stage after the N stage blocks: the
         forward sweep needs them for the clamped inputs' multipliers.
         """
         ms = self.transcription
@@ -247,6 +248,7 @@ class RiccatiAlgebra:
         codes = free_up - free_down
         if a is None:
             return codes
+        assert grad is not None  # (given with the codes of a clamped pass)
         tol, dual = ACTIVE_SET_PRIMAL_TOL, ACTIVE_SET_DUAL_TOL
         stays_up, stays_down = (a > 0) * (grad <= dual), (a < 0) * (grad >= -dual)
         up = _pick(a == 1, _pick(over_r > tol, 2, 1), _pick(over_t > tol, 1, 2))
