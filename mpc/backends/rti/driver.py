@@ -252,6 +252,8 @@ class RTIBackend(Backend):
             if rows[0] <= 0.0:
                 return self._settled(w, act_next, 1, cost, wbar, shift)
             note = "active set settled, path constraints active; "
+        if finite and not clamped and self._rate is not None:  # the sweep's first active set, rate bounds too
+            act_next = self._violated_codes(w, off)
         _, H, q, A, g, f_lin, _angles, gains = self._qp_data()
         # the active-set passes, when inputs leave their bounds (path constraints alone: the QP)
         if self._resolve is not None and finite and not note and act_next.any():
@@ -281,6 +283,19 @@ class RTIBackend(Backend):
         if out.status.ok and self._resolve is not None:  # the next step's first active set
             self._pending = (out.plan, self._active_codes(out.plan, off))
         return out
+
+    def _violated_codes(self, w: np.ndarray, off: np.ndarray) -> np.ndarray:
+        """The first active set of the passes after a sweep under a rate limit: each input on the bound it
+        exceeds most (+-1 torque, +-2 rate; the rule of :meth:`RiccatiAlgebra.next_codes`, evaluated here on
+        the few steps that need it rather than in every sweep)."""
+        ms, rate = self.transcription, self._rate
+        assert rate is not None  # (with a rate limit only)
+        s = w[ms.si]
+        over_t = np.where(np.isfinite(self.problem.s_bound), np.abs(s - off) - self.problem.s_bound, -np.inf)
+        over_r = np.abs(s - w[ms.xi[:-1][:, rate.last]]) - rate.bound
+        code = np.where((over_r > 0) & (over_r > over_t), 2.0, np.where(over_t > 0, 1.0, 0.0))
+        direction = np.where(code == 2.0, np.sign(s - w[ms.xi[:-1][:, rate.last]]), np.sign(s - off))
+        return (code * direction).ravel()
 
     def _active_codes(self, plan: np.ndarray, off: np.ndarray) -> np.ndarray:
         """The active set of a QP solution (to 1e-9 of a bound): +-1 on a torque bound, else +-2 on a rate

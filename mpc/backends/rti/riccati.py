@@ -230,11 +230,10 @@ class RiccatiAlgebra:
         lo, hi = self.deviation_bounds(wl, s_off)
         return (lo, hi) if self.rate is None else (lo, hi, *self.rate_deviation_bounds(wl))
 
-    def next_codes(self, a: ca.SX | None, du: ca.SX, dx: ca.SX, grad: ca.SX | None, bounds: tuple,
-                   k: int) -> ca.SX:
-        """Stage ``k``'s next active-set codes with a rate limit: a clamped input (codes ``a``, None: none is
-        clamped) keeps its bound while its multiplier has the right sign (``grad``) and moves to its other
-        bound on the same side when it exceeds that one; a free input goes on the bound it exceeds most."""
+    def next_codes(self, a: ca.SX, du: ca.SX, dx: ca.SX, grad: ca.SX, bounds: tuple, k: int) -> ca.SX:
+        """Stage ``k``'s next active-set codes with a rate limit: a clamped input (codes ``a``) keeps its bound
+        while its multiplier has the right sign (``grad``) and moves to its other bound on the same side when
+        it exceeds that one; a free input goes on the bound it exceeds most."""
         assert self.rate is not None
         nu = self.transcription.layout.nu
         sl = slice(k * nu, (k + 1) * nu)
@@ -246,9 +245,6 @@ class RiccatiAlgebra:
         free_up = _pick(over_r > 0, _pick(over_r > over_t, 2, 1), over_t > 0)
         free_down = _pick(under_r > 0, _pick(under_r > under_t, 2, 1), under_t > 0)
         codes = free_up - free_down
-        if a is None:
-            return codes
-        assert grad is not None  # (given with the codes of a clamped pass)
         tol, dual = ACTIVE_SET_PRIMAL_TOL, ACTIVE_SET_DUAL_TOL
         stays_up, stays_down = (a > 0) * (grad <= dual), (a < 0) * (grad >= -dual)
         up = _pick(a == 1, _pick(over_r > tol, 2, 1), _pick(over_t > tol, 1, 2))
