@@ -4,9 +4,10 @@
 the figure-eight from the offset start of the comparison, four ways in one
 process: plain, with dead-time compensation (the plant's drive acts 2 samples
 late), with the torque-rate limit of the ``rate_limit`` scenario (0.02 N m/s,
-the plant's applied changes counted against it) and with both. The four runs
-are interleaved ``--rounds`` times (the machine's noise then falls on all of
-them alike) and the step times of the rounds pooled. It prints per variant the
+the plant's applied changes counted against it) and with both. The step times
+come from the four loops run in lockstep (each sample, each controller steps
+once: the machine's noise falls on all of them alike), ``--rounds`` times,
+pooled. It prints per variant the
 controller's step time (median, p95, max, from ``StepResult.solve_time``:
 everything inside ``step``), the median's ratio to the plain step's, the
 failures, the rate violations and the RMS position error after 2 s.
@@ -20,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from models import diff_drive, figure_eight
+from models import Plant, diff_drive, figure_eight
 from mpc import MPCConfig, NonlinearMPC
 
 from ..metrics import compute_metrics
@@ -35,7 +36,12 @@ VARIANTS = (("plain", 0.0, None), ("delay", DELAY, None), ("rate", 0.0, RATE_LIM
 
 
 def run(horizon: int = 20, duration: float = 30.0, rounds: int = 2) -> list[dict[str, Any]]:
-    """The four variants' rows (module docstring), their step times pooled over ``rounds``."""
+    """The four variants' rows (module docstring).
+
+    The step times come from ``rounds`` runs of the four closed loops in lockstep (each sample, each
+    controller steps once, on an RK4 plant with its drive), so that the machine's load falls on the four
+    alike; failures, rate violations and the error from one :func:`run_closed_loop` each (CVODES plant).
+    """
     model, reference = diff_drive(), figure_eight()
     dt = MPCConfig().dt
     steps = sample_count(duration, dt)
@@ -43,21 +49,30 @@ def run(horizon: int = 20, duration: float = 30.0, rounds: int = 2) -> list[dict
     controllers = {name: NonlinearMPC(model, reference, MPCConfig(horizon=horizon, input_delay=delay,
                                                                     torque_rate_limit=rate), solver="rti")
                    for name, delay, rate in VARIANTS}
-    times: dict[str, list[np.ndarray]] = {name: [] for name, _, _ in VARIANTS}
-    last: dict[str, Any] = {}
+    times: dict[str, list[float]] = {name: [] for name, _, _ in VARIANTS}
     for _ in range(rounds):
+        loops = {}
         for name, delay, rate in VARIANTS:
             ctrl = controllers[name]
-            rec = run_closed_loop(ctrl, model, reference, steps, dt, x0=x0, torque_limit=ctrl.problem.torque_limit,
-                                  input_delay=delay, torque_rate_bound=rate, controller_label=f"rti-{name}")
-            times[name].append(1e3 * np.asarray(rec.solve_time))
-            last[name] = rec
+            ctrl.reset()
+            ff0 = np.asarray(ctrl.problem.horizon_reference(0.0)[1])[:, 0]
+            loops[name] = [Plant(model, dt, "rk4", input_delay=delay, torque_rate_limit=rate, initial_input=ff0),
+                           x0.copy()]
+        for k in range(steps):
+            for name, _, _ in VARIANTS:
+                plant, x = loops[name]
+                result = controllers[name].step(x, k * dt)
+                times[name].append(1e3 * result.solve_time)
+                loops[name][1] = plant.step(x, result.u)
     rows: list[dict[str, Any]] = []
-    for name, _, _ in VARIANTS:
-        ms = np.concatenate(times[name])
-        m = compute_metrics(last[name])
+    for name, delay, rate in VARIANTS:
+        ctrl = controllers[name]
+        rec = run_closed_loop(ctrl, model, reference, steps, dt, x0=x0, torque_limit=ctrl.problem.torque_limit,
+                              input_delay=delay, torque_rate_bound=rate, controller_label=f"rti-{name}")
+        ms = np.asarray(times[name])
+        m = compute_metrics(rec)
         rows.append({"variant": name, "median_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95)),
-                     "max_ms": float(ms.max()), "failures": int(last[name].failures),
+                     "max_ms": float(ms.max()), "failures": int(rec.failures),
                      "rate_violations": m.rate_violations,
                      "rms_mm": 1e3 * m.rms_position_error_after_2s_m})
     plain = rows[0]["median_ms"]
