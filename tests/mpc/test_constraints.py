@@ -6,7 +6,7 @@ import pytest
 
 from experiments.runner import run_closed_loop
 from models import diff_drive, figure_eight
-from mpc import LinearMPC, MPCConfig, NonlinearMPC
+from mpc import LinearMPC, MPCConfig, NonlinearMPC, Status
 from mpc.constraints import CircleObstacle, HalfPlane, PathConstraint
 
 MODEL, REF = diff_drive(), figure_eight()
@@ -238,3 +238,38 @@ def test_soft_state_bounds_are_the_tighter_of_the_config_and_the_robot_on_the_ro
     lower[steer], upper[steer] = 0.7, 0.8  # feasible alone, beyond the robot's max_steer
     with pytest.raises(ValueError, match="leave no feasible state"):
         soft_state_bounds(car, MPCConfig(state_lower=lower, state_upper=upper), n)
+
+
+def test_rti_beside_many_small_discs_solves_each_step_without_running_to_its_iteration_cap():
+    """Issue 25 item 4: ten 1 cm discs 2 cm beside the path (every 0.1 s) and a robot radius of 1.5 cm, so the
+    reference itself runs 5 mm inside them. hpipm on that QP stopped only at its iteration cap (its default
+    complementarity tolerance was out of reach at the soft rows' scale), its iterates degraded meanwhile, and
+    the first step failed the KKT check (dual residual 6e2) after 1000 iterations. Now every step solves, also
+    with the cap at 40 iterations (each step's QP bounded by that count), the robot stays out of the discs
+    (to 0.1 mm, the linearisation's) and a QP cut off too early is a reported failure."""
+    from experiments.obstacles import disc_beside_the_path
+    from experiments.runner import start_state
+    from experiments.scenarios import OFFSET
+    from models import Plant
+
+    model, reference = diff_drive(), figure_eight()
+    discs = tuple(disc_beside_the_path(reference, t, 0.02, 0.01, 0.015) for t in 0.1 * np.arange(1, 11))
+    config = MPCConfig(horizon=20, constraints=discs)
+    x0 = start_state(model, reference, OFFSET)
+    default = NonlinearMPC(model, reference, config, solver="rti")
+    assert default.backend.qp_solver == "hpipm"  # (daqp, dense, took seconds per step on this QP)
+    for options in ({}, {"max_qp_iter": 40}):
+        ctrl = NonlinearMPC(model, reference, config, solver="rti", options=options)
+        plant, x, positions = Plant(model, 0.033, "rk4"), x0, []
+        for k in range(30):
+            result = ctrl.step(x, k * 0.033)
+            assert result.status is Status.SOLVED, (options, k, result.message)
+            x = plant.step(x, result.u)
+            positions.append(x[:2])
+        times = 0.033 * np.arange(1, 31)
+        clearance = np.min([d.clearance(np.array(positions), times) for d in discs])
+        assert clearance > -1e-4, (options, clearance)
+        assert ctrl.failures == 0
+    cut = NonlinearMPC(model, reference, config, solver="rti", options={"max_qp_iter": 2})
+    result = cut.step(x0, 0.0)
+    assert result.status is Status.FAILED_FALLBACK and "QP KKT residuals" in result.message and cut.failures == 1

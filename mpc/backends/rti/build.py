@@ -47,6 +47,13 @@ FUSED_OUTPUTS = ("w_lin", "A", "reference", "shift", "x_al", "w", "kkt_violation
 CLAMPED_QP_DATA = ("H", "q", "g", "cost_lin", "reference_angles", "gains")
 #: Outputs of the preparation Functions (the first eight: the QP's data, :meth:`RTIBackend._qp_data`).
 PREP_OUTPUTS = ("w_lin", "H", "q", "A", "g", "cost_lin", "reference_angles", "gains", "reference")
+#: Largest QP (decision variables) that "auto" gives the dense daqp.
+DENSE_QP_MAX_VARIABLES = 200
+#: hpipm on a QP with slack variables (soft rows, penalty MPCConfig.soft_penalty): its default complementarity
+#: tolerance (1e-8) was out of reach at that scale, and past its convergence (about 20 iterations) its iterates
+#: degraded until the KKT check failed at the iteration cap (50 discs beside the path: 2.5 s, dual residual
+#: 6e2); stopped at 1e-6 it solved the same QP in 20 iterations.
+HPIPM_SOFT_ROW_OPTIONS = {"hpipm": {"res_m_max": 1e-6}}
 #: Fixed options of each QP plugin (merged with the declared ones).
 QP_PLUGIN_OPTIONS: dict[str, dict[str, Any]] = {
     "qrqp": {"print_iter": False, "print_header": False},
@@ -215,13 +222,19 @@ class _Builder:
             # With soft state bounds or general constraints (slack variables in the QP) hpipm's dual check
             # and qrqp's KKT check failed in the benchmarks where daqp's did not; without them (the
             # wheel-speed rows alone included) hpipm is the fastest plugin that did not fail.
+            # daqp is dense: past DENSE_QP_MAX_VARIABLES (many soft rows, e.g. obstacles) hpipm (50 discs:
+            # daqp took seconds per step, hpipm 20-40 ms).
             other_soft = bool(problem.soft_indices) or bool(problem.config.constraints)
-            qp_name = "daqp" if lay.nslack and other_soft else "hpipm"
+            small = lay.nw <= DENSE_QP_MAX_VARIABLES
+            qp_name = "daqp" if lay.nslack and other_soft and small else "hpipm"
             if self.rate is not None:
                 # a rate limit's last commands enter no cost (zero Hessian rows): hpipm's and daqp's solutions
                 # failed the KKT check on that QP from the offset start, osqp's held it to 1e-10
                 qp_name = "osqp"
-        conic_options = merge_options({"error_on_fail": False}, QP_PLUGIN_OPTIONS[qp_name],
+        plugin_options = QP_PLUGIN_OPTIONS[qp_name]
+        if qp_name == "hpipm" and lay.nslack:
+            plugin_options = merge_options(plugin_options, HPIPM_SOFT_ROW_OPTIONS)
+        conic_options = merge_options({"error_on_fail": False}, plugin_options,
                                       self.options.solver_options(self.values, qp_name))
         solver = ca.conic("rti_qp", qp_name, {"h": self.H_sp, "a": self.A_sp}, conic_options)
         # the condensed input-bound QP (DAQP's settings under "condensed")
