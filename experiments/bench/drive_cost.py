@@ -51,19 +51,18 @@ def run(horizon: int = 20, duration: float = 30.0, rounds: int = 2) -> list[dict
                    for name, delay, rate in VARIANTS}
     times: dict[str, list[float]] = {name: [] for name, _, _ in VARIANTS}
     for _ in range(rounds):
-        loops = {}
+        plants, states = {}, {}
         for name, delay, rate in VARIANTS:
             ctrl = controllers[name]
             ctrl.reset()
             ff0 = np.asarray(ctrl.problem.horizon_reference(0.0)[1])[:, 0]
-            loops[name] = [Plant(model, dt, "rk4", input_delay=delay, torque_rate_limit=rate, initial_input=ff0),
-                           x0.copy()]
+            plants[name] = Plant(model, dt, "rk4", input_delay=delay, torque_rate_limit=rate, initial_input=ff0)
+            states[name] = x0.copy()
         for k in range(steps):
             for name, _, _ in VARIANTS:
-                plant, x = loops[name]
-                result = controllers[name].step(x, k * dt)
+                result = controllers[name].step(states[name], k * dt)
                 times[name].append(1e3 * result.solve_time)
-                loops[name][1] = plant.step(x, result.u)
+                states[name] = plants[name].step(states[name], result.u)
     rows: list[dict[str, Any]] = []
     for name, delay, rate in VARIANTS:
         ctrl = controllers[name]
