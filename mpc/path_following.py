@@ -213,10 +213,10 @@ class PathFollowingMPC(MPCController):
             progress = plan[self.backend.transcription.xi[1][n:]]  # type: ignore[attr-defined]
         else:
             progress = self.progress
-        x = x.copy()
-        x[h] += 2 * np.pi * np.round((self._heading - x[h]) / (2 * np.pi))
+        z = np.concatenate((x, progress))  # (np.r_ costs several us per call)
+        z[h] += 2 * np.pi * round(float((self._heading - x[h]) / (2 * np.pi)))
         d = None if disturbance is None else np.r_[np.asarray(disturbance, dtype=float).ravel(), 0.0]
-        result = super()._step(np.r_[x, progress], t, d)
+        result = super()._step(z, t, d)
         self.progress = result.x_pred[1, n:].copy()
         self._heading = float(result.x_pred[1, h])
         return replace(result, u=result.u[:self._robot_nu], u_pred=result.u_pred[:, :self._robot_nu],

@@ -143,7 +143,9 @@ class PathFollowingProblem:
         self.bounded_inputs = True
 
         # The robot on the path at (s, v_s, a_s): output state and inverse-dynamics torques.
-        g0, g1, A, B, C, D = path_table(path, model, method=table_method)(s)
+        # one lookup per stage for the path and the speed target (each lookup and its derivative is a call
+        # of about 1 us inside the step's Function: the speed target's own table doubled them)
+        g0, g1, A, B, C, D, v_target = path_table(path, model, method=table_method, speed_target=speed_target)(s)
         out_p = g0 + g1 * v
         torque_p = A * a + B * v**2 + C * v + D
         out = model.output_from_state(x)
@@ -159,7 +161,7 @@ class PathFollowingProblem:
         rest_errors = ca.vertcat(*[2 * ca.sin(0.5 * error[k]) if k == h else error[k] for k in rest])
         state_terms = ca.vertcat(math.sqrt(contour_weight) * contour, math.sqrt(lag_weight) * lag,
                                  ca.DM(np.sqrt(q_diag[rest])) * rest_errors,
-                                 math.sqrt(speed_weight) * (v - speed_target(s)))
+                                 math.sqrt(speed_weight) * (v - v_target))
         R_half = _sqrt_psd(np.asarray(config.R))
         scaled = ca.SX.sym("s", nu)  # scaled inputs (the transcription's decision variables)
         u_full = ca.DM(self.u_scale) * scaled
@@ -209,7 +211,8 @@ class PathFollowingProblem:
         return ca.SX.zeros(self.nx)
 
 
-def path_table(path: Path, model: Robot, step: float = PATH_TABLE_STEP, method: str = "linear") -> ca.Function:
+def path_table(path: Path, model: Robot, step: float = PATH_TABLE_STEP, method: str = "linear",
+               speed_target: ca.Function | None = None) -> ca.Function:
     """``s -> (g0, g1, A, B, C, D)``: the robot on the path at progress s, tabulated every ``step`` m and
     interpolated (``method``: CasADi's "linear", or "bspline", cubic and smooth for an NLP solver's Hessian; one
     lookup per stage instead of the B-spline's derivatives, the flatness map and the inverse model in every
@@ -221,7 +224,8 @@ def path_table(path: Path, model: Robot, step: float = PATH_TABLE_STEP, method: 
     (:func:`models.path_dynamics.torque_coefficients`, which checks that form). A closed path's s is taken
     modulo its length, an open one's held within PATH_TABLE_OVERHANG of its ends (the path continues along
     its end tangents). The position's interpolation error is below step^2 |p''| / 8 (6e-7 m on corners of
-    0.15 m radius at 1 mm).
+    0.15 m radius at 1 mm). With ``speed_target`` (``s -> v*(s)``) its values on the grid are a last column and
+    a last output ``v_target``: one lookup for both.
     """
     L = path.length
     lo, hi = (0.0, L) if path.closed else (-PATH_TABLE_OVERHANG, L + PATH_TABLE_OVERHANG)
@@ -235,14 +239,22 @@ def path_table(path: Path, model: Robot, step: float = PATH_TABLE_STEP, method: 
     g0[:, h] = np.unwrap(one[:, h])
     g1[:, h] = 0.0
     torque = torque_coefficients(path, model, grid)
-    table = np.hstack([g0, g1, torque.A, torque.B, torque.C, torque.D])
-    lookup = ca.interpolant("path_table", method, [grid], table.ravel())  # per sample, outputs fastest
+    columns = [g0, g1, torque.A, torque.B, torque.C, torque.D]
+    if speed_target is not None:
+        columns.append(np.asarray(speed_target.map(grid.size)(grid.reshape(1, -1))).reshape(-1, 1))
+    table = np.hstack(columns)
+    # per sample, outputs fastest; the uniform grid looked up by bisection (faster than the default here)
+    lookup = ca.interpolant("path_table", method, [grid], table.ravel(), {"lookup_mode": ["binary"]})
     s = ca.SX.sym("s")
     arg = s - L * ca.floor(s / L) if path.closed else ca.fmin(ca.fmax(s, lo), hi)
     row = lookup(arg)
     n, m = model.nx, model.nu
     parts = [row[:n], row[n:2 * n], *(row[2 * n + k * m:2 * n + (k + 1) * m] for k in range(4))]
-    return ca.Function("path_table", [s], parts, ["s"], ["g0", "g1", "A", "B", "C", "D"])
+    names = ["g0", "g1", "A", "B", "C", "D"]
+    if speed_target is not None:
+        parts.append(row[2 * n + 4 * m])
+        names.append("v_target")
+    return ca.Function("path_table", [s], parts, ["s"], names)
 
 
 def _sqrt_psd(W: np.ndarray) -> np.ndarray:
