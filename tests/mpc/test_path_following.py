@@ -109,3 +109,25 @@ def test_bad_input_is_refused(route):
             PathFollowingMPC(model, route, replace(CONFIG, **drive))
     with pytest.raises(ValueError, match="mpcc follows a path: its reference must be a models.PathReference"):
         make_controller("mpcc", model, figure_eight(), CONFIG)
+
+
+def test_the_path_table_carries_the_speed_target_in_its_one_lookup(route, rti):
+    """The speed target is a column of the path table (one lookup per stage): at the table's grid points it is
+    the speed target itself, between them within its linear interpolation, and the other columns do not move."""
+    from mpc.path_problem import PATH_TABLE_OVERHANG, PATH_TABLE_STEP, path_table
+
+    path, target = route.path, rti.speed_target
+    plain, merged = path_table(path, diff_drive()), path_table(path, diff_drive(), speed_target=target)
+    lo, hi = -PATH_TABLE_OVERHANG, path.length + PATH_TABLE_OVERHANG  # (the table's grid on an open path)
+    grid = np.linspace(lo, hi, int(np.ceil((hi - lo) / PATH_TABLE_STEP)) + 1)
+    on = grid[::37]
+    between = 0.5 * (grid[:-1] + grid[1:])[::37]
+    v = np.asarray(target.map(on.size)(on.reshape(1, -1))).ravel()
+    assert np.abs(np.asarray(merged.map(on.size)(on.reshape(1, -1))[6]).ravel() - v).max() < 1e-12
+    v_mid = np.asarray(merged.map(between.size)(between.reshape(1, -1))[6]).ravel()
+    v_ends = [np.asarray(target.map(between.size)(ends[::37].reshape(1, -1))).ravel() for ends in (grid[:-1], grid[1:])]
+    assert np.abs(v_mid - 0.5 * (v_ends[0] + v_ends[1])).max() < 1e-9
+    for k in range(6):
+        a = np.asarray(plain.map(between.size)(between.reshape(1, -1))[k])
+        b = np.asarray(merged.map(between.size)(between.reshape(1, -1))[k])
+        assert np.abs(a - b).max() == 0.0
