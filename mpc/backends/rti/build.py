@@ -24,7 +24,7 @@ from ...casadi_tools import compile_function
 from ...options import OptionTable, merge_options
 from ...problem import TrackingProblem
 from ...transcription import MultipleShooting
-from .riccati import RiccatiAlgebra
+from .riccati import RateClamp, RiccatiAlgebra
 
 RTI_QP_SOLVERS = ("qrqp", "osqp", "hpipm", "daqp")
 BOUNDED_QP_METHODS = ("auto", "condensed", "sparse")
@@ -47,6 +47,13 @@ FUSED_OUTPUTS = ("w_lin", "A", "reference", "shift", "x_al", "w", "kkt_violation
 CLAMPED_QP_DATA = ("H", "q", "g", "cost_lin", "reference_angles", "gains")
 #: Outputs of the preparation Functions (the first eight: the QP's data, :meth:`RTIBackend._qp_data`).
 PREP_OUTPUTS = ("w_lin", "H", "q", "A", "g", "cost_lin", "reference_angles", "gains", "reference")
+#: Largest QP (decision variables) that "auto" gives the dense daqp.
+DENSE_QP_MAX_VARIABLES = 200
+#: hpipm on a QP with slack variables (soft rows, penalty MPCConfig.soft_penalty): its default complementarity
+#: tolerance (1e-8) was out of reach at that scale, and past its convergence (about 20 iterations) its iterates
+#: degraded until the KKT check failed at the iteration cap (50 discs beside the path: 2.5 s, dual residual
+#: 6e2); stopped at 1e-6 it solved the same QP in 20 iterations.
+HPIPM_SOFT_ROW_OPTIONS = {"hpipm": {"res_m_max": 1e-6}}
 #: Fixed options of each QP plugin (merged with the declared ones).
 QP_PLUGIN_OPTIONS: dict[str, dict[str, Any]] = {
     "qrqp": {"print_iter": False, "print_header": False},
@@ -85,6 +92,8 @@ class RTIFunctions:
         The gap rows x_{k+1} - F(x_k, u_k) in the constraint vector.
     gains_size : int
         Length of the unclamped gains vector (the clamped one starts with it).
+    rate : RateClamp or None
+        The torque-rate limit held by the active-set passes (None: none).
     """
 
     transcription: MultipleShooting
@@ -97,6 +106,7 @@ class RTIFunctions:
     drift_index: np.ndarray
     gap_index: np.ndarray
     gains_size: int
+    rate: RateClamp | None
     prep: ca.Function
     prep_shifted: ca.Function | None
     feedback: ca.Function
@@ -135,7 +145,8 @@ class _Builder:
     def __init__(self, problem: TrackingProblem, values: Mapping[str, Any], options: OptionTable) -> None:
         self.problem, self.values, self.options = problem, values, options
         ms = self.transcription = MultipleShooting(problem)
-        self.algebra = RiccatiAlgebra(ms, problem.s_bound)
+        self.rate = self.rate_clamp()
+        self.algebra = RiccatiAlgebra(ms, problem.s_bound, self.rate)
         # The Functions that run on few steps (the fresh ones when the shifted ones exist, the condensed QP)
         # are built without common-subexpression elimination: it lengthens the build and pays only on the
         # Functions that run on most steps.
@@ -211,9 +222,19 @@ class _Builder:
             # With soft state bounds or general constraints (slack variables in the QP) hpipm's dual check
             # and qrqp's KKT check failed in the benchmarks where daqp's did not; without them (the
             # wheel-speed rows alone included) hpipm is the fastest plugin that did not fail.
+            # daqp is dense: past DENSE_QP_MAX_VARIABLES (many soft rows, e.g. obstacles) hpipm (50 discs:
+            # daqp took seconds per step, hpipm 20-40 ms).
             other_soft = bool(problem.soft_indices) or bool(problem.config.constraints)
-            qp_name = "daqp" if lay.nslack and other_soft else "hpipm"
-        conic_options = merge_options({"error_on_fail": False}, QP_PLUGIN_OPTIONS[qp_name],
+            small = lay.nw <= DENSE_QP_MAX_VARIABLES
+            qp_name = "daqp" if lay.nslack and other_soft and small else "hpipm"
+            if self.rate is not None:
+                # a rate limit's last commands enter no cost (zero Hessian rows): hpipm's and daqp's solutions
+                # failed the KKT check on that QP from the offset start, osqp's held it to 1e-10
+                qp_name = "osqp"
+        plugin_options = QP_PLUGIN_OPTIONS[qp_name]
+        if qp_name == "hpipm" and lay.nslack:
+            plugin_options = merge_options(plugin_options, HPIPM_SOFT_ROW_OPTIONS)
+        conic_options = merge_options({"error_on_fail": False}, plugin_options,
                                       self.options.solver_options(self.values, qp_name))
         solver = ca.conic("rti_qp", qp_name, {"h": self.H_sp, "a": self.A_sp}, conic_options)
         # the condensed input-bound QP (DAQP's settings under "condensed")
@@ -231,7 +252,8 @@ class _Builder:
             condense, rollout = self.condensing()
         # Active input bounds: the active-set Riccati method first (its solution is the QP's when the
         # path constraints hold there with zero slack, as for the sweep; else the sparse QP).
-        active_set = self.values["active_set_iter"] > 0 and bool(np.any(np.isfinite(problem.s_bound)))
+        active_set = self.values["active_set_iter"] > 0 and (bool(np.any(np.isfinite(problem.s_bound)))
+                                                              or self.rate is not None)
         resolve = self.resolve() if active_set else None
         variants: list[tuple[str, ca.Function, list]] = [("", prep, [])]
         if prep_shifted is not None:
@@ -250,7 +272,7 @@ class _Builder:
         return RTIFunctions(
             transcription=ms, qp_solver=qp_name, solver=solver, solver_options=solver_options,
             H_sp=self.H_sp, A_sp=self.A_sp, reuse_map=reuse_map, drift_index=self.drift_index,
-            gap_index=self.gap_index, gains_size=self.gains_size, prep=prep, prep_shifted=prep_shifted,
+            gap_index=self.gap_index, gains_size=self.gains_size, rate=self.rate, prep=prep, prep_shifted=prep_shifted,
             feedback=feedback, sweep=sweep, whole=fused["whole"], whole_clamped=fused.get("whole_clamped"),
             whole_shifted=fused.get("whole_shifted"), whole_clamped_shifted=fused.get("whole_clamped_shifted"),
             resolve=resolve, condense=condense, rollout=rollout, replan=replan)
@@ -329,6 +351,32 @@ class _Builder:
                     [*head_names, "active_set", *carry_names], [*FUSED_OUTPUTS, "path_excess", *CLAMPED_QP_DATA],
                     options)
         return fused
+
+    def rate_clamp(self) -> RateClamp | None:
+        """The torque-rate limit (``MPCConfig.torque_rate_limit``) as a clamp of the active-set Riccati method:
+        the last command's states, the bound on s_k - p_k and the rate rows of the constraint vector (the last
+        ``n_rate_rows`` of each stage's path constraints, :class:`mpc.transcription.MultipleShooting`); None
+        without a limit."""
+        pr, ms = self.problem, self.transcription
+        last = pr.actuator.last_index
+        if last is None:
+            return None
+        nu, n_rate = pr.nu, pr.n_rate_rows
+        rows = []
+        for k in range(ms.layout.N):
+            start = int(ms.gap_rows[k][-1]) + 1
+            count = pr.n_constraints if k > 0 else len(pr.input_rows)
+            rows.append(np.arange(start + count - n_rate, start + count))
+        # each rate row (upper rows, then lower rows) in s_k,i and p_k,i alone
+        sp = ca.jacobian_sparsity(ms.g, ms.w).T  # (column r: the variables of row r)
+        for k, stage_rows in enumerate(rows):
+            for j, row in enumerate(stage_rows):
+                i = j % nu
+                found = {int(c) for c in sp.row()[sp.colind()[row]:sp.colind()[row + 1]]}
+                if found != {int(ms.si[k][i]), int(ms.xi[k][last.start + i])}:
+                    raise AssertionError(f"constraint row {row} is not the rate row of input {i} at stage {k}")
+        bound = np.asarray(pr.actuator.rate_limit, dtype=float) * pr.config.dt / pr.u_scale
+        return RateClamp(last=np.arange(last.start, last.stop), bound=bound, rows=np.concatenate(rows))
 
     def jacobian_shift_map(self) -> list[tuple[int, int]]:
         """Pairs (e, e_prev) of nonzeros of the constraint Jacobian: entry e, a derivative of stage k's gap
@@ -438,6 +486,7 @@ class _Builder:
         s_moved = w[si.ravel()] - ca.repmat(s_off, N, 1)
         bound = ca.DM(np.tile(pr.s_bound, N))
         act = (s_moved > bound) - (s_moved < -bound)  # never for an unbounded input (inf)
+        # (under a rate limit the driver adds the rate bounds' codes on the steps that need them)
         s_abs = ca.fabs(s_moved)
         if not np.all(pr.s_bound == 1.0):  # per-input bounds in scaled units (1 / inf = 0: unbounded)
             s_abs = s_abs * ca.DM(np.tile(1.0 / pr.s_bound, N))
