@@ -118,7 +118,8 @@ class MultipleShooting:
             gap_rows.append(np.arange(len(lbg), len(lbg) + nx))
             add(X[k + 1] - pr.F(X[k], u_scale * S[k]), 0.0, 0.0, True)
             if pr.path_constraints is not None:  # h(x_k, u_k, t_k) <= e_k, in stage k's variables (x_0 fixed)
-                e = ca.vertcat(E[k][n_soft:] if lay.nslack else ca.SX(0, 1), ca.SX.zeros(n_hard))
+                # (a 1-element SX sliced past its end is 1x0, not 0x1: only slice when soft rows remain)
+                e = ca.vertcat(E[k][n_soft:] if lay.nslack > n_soft else ca.SX(0, 1), ca.SX.zeros(n_hard))
                 h = pr.path_constraints(X[k], u_scale * S[k], t + k * c.dt) - e
                 if k > 0:
                     add(h, -np.inf, 0.0, False)

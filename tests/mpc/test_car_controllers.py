@@ -210,3 +210,20 @@ def test_a_reference_beyond_the_steering_limit_is_refused_at_construction(make):
         make(car, circle(radius=0.05, period=10.0))
     assert math.isclose(math.atan(wheelbase / 0.05), math.pi / 4)
     make(car, circle(radius=0.2, period=10.0))
+
+
+@pytest.mark.parametrize("solver", ["rti", "ipopt"])
+def test_the_car_with_its_soft_steering_bound_and_a_torque_rate_limit_holds_the_limit(solver):
+    """One soft state (the steering angle) and the hard rate rows: the multiple-shooting transcription sliced
+    the single slack past its end (a 1x0 SX, 5 rows against 4) and every NLP controller of the car failed at
+    construction. From the offset start the applied torque changes stay within the limit, no failure."""
+    from experiments.scenarios import OFFSET
+
+    reference, rate, dt = figure_eight(), 0.05, 0.033
+    controller = NonlinearMPC(CAR, reference, MPCConfig(torque_rate_limit=rate), solver=solver)
+    record = run_closed_loop(controller, CAR, reference, 60, dt, x0=start_state(CAR, reference, OFFSET),
+                             plant_method="rk4", torque_rate_bound=rate)
+    assert record.failures == 0 and compute_metrics(record).rate_violations == 0
+    first = np.asarray(controller.problem.horizon_reference(0.0)[1])[:, 0]  # the last command of a cold start
+    steps = np.abs(np.diff(np.vstack([first, record.u_applied]), axis=0))
+    assert steps.max() <= rate * dt + 1e-9 and steps.max() > 0.5 * rate * dt  # held, and active
