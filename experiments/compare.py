@@ -196,7 +196,9 @@ def run_comparison(
         Processes that run the (scenario, controller) pairs at once (spawned: a script calling this
         with jobs > 1 needs ``if __name__ == "__main__":``; an error in a run is raised here and
         stops the others). 1: one after another in this process. The runs' times are each measured
-        in its own process, the processes sharing the machine.
+        in its own process, the processes sharing the machine. In each process a controller is built
+        once per setting (model, reference, config, solver and options) and reset for the next run that
+        shares it (:mod:`experiments.controller_cache`; its ``build_time_s`` is then 0), for this call only.
     """
     # a path-following controller runs on the scenarios made for it (Scenario.path_following) only
     pairs = [(scenario, name) for scenario in scenarios for name in controllers
@@ -206,9 +208,9 @@ def run_comparison(
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
         raise ValueError(f"jobs must be a positive number of processes; got {jobs!r}")
     if jobs == 1 or len(pairs) <= 1:
-        runs = []
+        runs, built = [], ControllerCache()  # this call's controllers, dropped when it returns
         for scenario, name in pairs:
-            for run in _pair_runs(scenario, name, progress=progress, **settings):
+            for run in _pair_runs(scenario, name, built, progress=progress, **settings):
                 runs.append(run)
                 if on_run is not None:
                     on_run(run)
@@ -287,7 +289,7 @@ def _killed_worker(workers: set[Any], started: Any, finished: set[int],
     return f"a worker process (pid {pid}) ended abruptly ({how}) {what}{stopped}"
 
 
-def _pair_runs(scenario: Scenario, name: str, *, nmpc_solver: str, duration: float | None,
+def _pair_runs(scenario: Scenario, name: str, built: ControllerCache, *, nmpc_solver: str, duration: float | None,
                store_predictions: bool, estimator: str | None,
                progress: Callable[[str], ProgressCallback | None] | None = None) -> Iterator[Run]:
     """The runs of controller ``name`` on ``scenario``: one per estimator (see :func:`run_comparison`)."""
@@ -300,7 +302,7 @@ def _pair_runs(scenario: Scenario, name: str, *, nmpc_solver: str, duration: flo
         for kind in kinds:
             model, path, config = scenario.controller_model(), scenario.path(), scenario.mpc_config(compensated)
             key = cache_key(spec.name, spec.solver, sorted(spec.options.items()), model, path, config)
-            controller, build_s = _BUILT.checkout(key, partial(spec.build, model, path, config))
+            controller, build_s = built.checkout(key, partial(spec.build, model, path, config))
             try:
                 if not getattr(controller, "needs_state", True):  # open loop runs once, without estimator
                     if kind != kinds[0]:
@@ -313,14 +315,14 @@ def _pair_runs(scenario: Scenario, name: str, *, nmpc_solver: str, duration: flo
                                       progress=None if progress is None else progress(f"{scenario.name}/{label}"))
                 run_s = time.perf_counter() - start
             finally:
-                _BUILT.checkin(key, controller)  # run_scenario resets it: the next run starts as from a new one
+                built.checkin(key, controller)  # run_scenario resets it: the next run starts as from a new one
             yield Run(scenario, record, compute_metrics(record), str(getattr(controller, "name", name)),
                       build_s, run_s)
 
 
-#: The controllers built in this process (in a worker of :func:`run_comparison`, or here with jobs = 1), by
-#: what they are built from: the scenarios sharing a controller's settings build it once.
-_BUILT = ControllerCache()
+#: The controllers built in a worker process of :func:`run_comparison` (which lives for one call), by what
+#: they are built from: the scenarios sharing a controller's settings build it once.
+_built: ControllerCache | None = None
 
 #: In a worker process of :func:`run_comparison`: where it says which pair it starts.
 _started: Any = None
@@ -330,7 +332,10 @@ def _pair_run_list(scenario: Scenario, name: str, settings: dict[str, Any], inde
     """A worker process's task: the runs of one (scenario, controller) pair."""
     if _started is not None:
         _started.send((index, os.getpid()))
-    return list(_pair_runs(scenario, name, **settings))
+    global _built
+    if _built is None:
+        _built = ControllerCache()
+    return list(_pair_runs(scenario, name, _built, **settings))
 
 
 def _start_worker(started: Any = None) -> None:

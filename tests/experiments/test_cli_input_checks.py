@@ -170,14 +170,13 @@ DRIVER = textwrap.dedent("""
                     progress(done, total)
             return real_run(*args, progress=step, **kwargs)
         compare.run_scenario = run_scenario
-    else:  # while writing: the trajectories are written, a figure is being drawn
-        real_plot = compare.plot_paths
-        def plot_paths(*args, **kwargs):
-            path = real_plot(*args, **kwargs)
+    else:  # while writing: the trajectories are written, the figures are being drawn (here or in workers)
+        real_draw = compare._draw_figures
+        def draw_figures(*args, **kwargs):
             print("HERE", flush=True)
             time.sleep(60)
-            return path
-        compare.plot_paths = plot_paths
+            return real_draw(*args, **kwargs)
+        compare._draw_figures = draw_figures
     sys.exit(main(sys.argv[2:]))
 """)
 
