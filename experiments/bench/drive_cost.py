@@ -1,16 +1,17 @@
 """Benchmark: what the drive's compensation costs the RTI per step (issue 22).
 
 ``python -m experiments.bench.drive_cost`` runs the RTI (N = 20 by default) on
-the figure-eight from the offset start of the comparison, four ways in one
+the figure-eight from the offset start of the comparison, five ways in one
 process: plain, with dead-time compensation (the plant's drive acts 2 samples
 late), with the torque-rate limit of the ``rate_limit`` scenario (0.02 N m/s,
-the plant's applied changes counted against it) and with both. The step times
-come from the four loops run in lockstep (each sample, each controller steps
+the plant's applied changes counted against it), with both, and with the
+actuator lag of the ``actuator_lag`` scenario (66 ms, modelled). The step
+times come from the loops run in lockstep (each sample, each controller steps
 once: the machine's noise falls on all of them alike), ``--rounds`` times,
-pooled. It prints per variant the
-controller's step time (median, p95, max, from ``StepResult.solve_time``:
-everything inside ``step``), the median's ratio to the plain step's, the
-failures, the rate violations and the RMS position error after 2 s.
+pooled. It prints per variant the controller's step time (median, p95, max,
+from ``StepResult.solve_time``: everything inside ``step``), the median's
+ratio to the plain step's, the failures, the rate violations and the RMS
+position error after 2 s.
 """
 
 from __future__ import annotations
@@ -28,18 +29,19 @@ from ..metrics import compute_metrics
 from ..runner import run_closed_loop, sample_count, start_state
 from ..scenarios import OFFSET
 
-#: The ``delay`` scenario's input delay (2 samples of 33 ms) and the ``rate_limit`` scenario's limit (N m/s).
-DELAY, RATE_LIMIT = 2 * 0.033, 0.02
-#: (name, input delay, torque-rate limit) of the four variants.
-VARIANTS = (("plain", 0.0, None), ("delay", DELAY, None), ("rate", 0.0, RATE_LIMIT),
-            ("delay+rate", DELAY, RATE_LIMIT))
+#: The ``delay`` scenario's input delay (2 samples of 33 ms), the ``rate_limit`` scenario's limit (N m/s) and
+#: the ``actuator_lag`` scenario's time constant (2 samples).
+DELAY, RATE_LIMIT, LAG = 2 * 0.033, 0.02, 2 * 0.033
+#: (name, input delay, torque-rate limit, actuator time constant) of the variants.
+VARIANTS = (("plain", 0.0, None, None), ("delay", DELAY, None, None), ("rate", 0.0, RATE_LIMIT, None),
+            ("delay+rate", DELAY, RATE_LIMIT, None), ("lag", 0.0, None, LAG))
 
 
 def run(horizon: int = 20, duration: float = 30.0, rounds: int = 2) -> list[dict[str, Any]]:
-    """The four variants' rows (module docstring).
+    """The variants' rows (module docstring).
 
-    The step times come from ``rounds`` runs of the four closed loops in lockstep (each sample, each
-    controller steps once, on an RK4 plant with its drive), so that the machine's load falls on the four
+    The step times come from ``rounds`` runs of the closed loops in lockstep (each sample, each
+    controller steps once, on an RK4 plant with its drive), so that the machine's load falls on them
     alike; failures, rate violations and the error from one :func:`run_closed_loop` each (CVODES plant).
     """
     model, reference = diff_drive(), figure_eight()
@@ -47,27 +49,30 @@ def run(horizon: int = 20, duration: float = 30.0, rounds: int = 2) -> list[dict
     steps = sample_count(duration, dt)
     x0 = start_state(model, reference, OFFSET)
     controllers = {name: NonlinearMPC(model, reference, MPCConfig(horizon=horizon, input_delay=delay,
-                                                                    torque_rate_limit=rate), solver="rti")
-                   for name, delay, rate in VARIANTS}
-    times: dict[str, list[float]] = {name: [] for name, _, _ in VARIANTS}
+                                                                    torque_rate_limit=rate,
+                                                                    actuator_time_constant=lag), solver="rti")
+                   for name, delay, rate, lag in VARIANTS}
+    times: dict[str, list[float]] = {name: [] for name, *_ in VARIANTS}
     for _ in range(rounds):
         plants, states = {}, {}
-        for name, delay, rate in VARIANTS:
+        for name, delay, rate, lag in VARIANTS:
             ctrl = controllers[name]
             ctrl.reset()
             ff0 = np.asarray(ctrl.problem.horizon_reference(0.0)[1])[:, 0]
-            plants[name] = Plant(model, dt, "rk4", input_delay=delay, torque_rate_limit=rate, initial_input=ff0)
+            plants[name] = Plant(model, dt, "rk4", input_delay=delay, torque_rate_limit=rate,
+                                 actuator_time_constant=lag, initial_input=ff0)
             states[name] = x0.copy()
         for k in range(steps):
-            for name, _, _ in VARIANTS:
+            for name, *_ in VARIANTS:
                 result = controllers[name].step(states[name], k * dt)
                 times[name].append(1e3 * result.solve_time)
                 states[name] = plants[name].step(states[name], result.u)
     rows: list[dict[str, Any]] = []
-    for name, delay, rate in VARIANTS:
+    for name, delay, rate, lag in VARIANTS:
         ctrl = controllers[name]
         rec = run_closed_loop(ctrl, model, reference, steps, dt, x0=x0, torque_limit=ctrl.problem.torque_limit,
-                              input_delay=delay, torque_rate_bound=rate, controller_label=f"rti-{name}")
+                              input_delay=delay, torque_rate_bound=rate, actuator_time_constant=lag,
+                              controller_label=f"rti-{name}")
         ms = np.asarray(times[name])
         m = compute_metrics(rec)
         rows.append({"variant": name, "median_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95)),
@@ -84,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m experiments.bench.drive_cost", description=__doc__.split("\n")[0])
     parser.add_argument("--horizon", type=int, default=20, help="N (default 20)")
     parser.add_argument("--duration", type=float, default=30.0, help="seconds per run (default 30)")
-    parser.add_argument("--rounds", type=int, default=2, help="interleaved rounds of the four runs (default 2)")
+    parser.add_argument("--rounds", type=int, default=2, help="interleaved rounds of the runs (default 2)")
     args = parser.parse_args(argv)
     rows = run(args.horizon, args.duration, args.rounds)
     print(f"RTI, N = {args.horizon}, figure-eight, offset start, {args.duration:g} s x {args.rounds} rounds")
