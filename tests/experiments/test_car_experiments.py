@@ -18,8 +18,8 @@ CAR_SCENARIOS = ("car_nominal", "car_offset", "car_mismatch", "car_saturation", 
 def test_the_built_in_scenarios_name_their_robot():
     assert tuple(scenarios_of("car")) == CAR_SCENARIOS
     assert set(scenarios_of("diff_drive")) == {"nominal", "offset", "mismatch", "disturbance", "noise", "pose_noise",
-                                             "saturation", "obstacle", "delay", "actuator_lag", "rate_limit", "late_odometry",
-                                             "route_timed", "route_follow"}
+                                             "saturation", "obstacle", "delay", "actuator_lag", "rate_limit",
+                                             "late_odometry", "route_timed", "route_follow"}
     for name in CAR_SCENARIOS:
         scenario = SCENARIOS[name]
         assert scenario.robot == "car" and isinstance(scenario.model, CarParams)
