@@ -535,26 +535,42 @@ def run_closed_loop(
         }
     to_output = plant_model.output_from_state
     outputs = np.asarray(to_output.map(steps + 1)(states.T)).T
-    clipped = np.any(np.abs(u_command) > limit * (1 + CLIP_TOLERANCE), axis=1)
-    record = ClosedLoopRecord(
+    return finished_record(
+        plant_model, reference, meas, limit,
         controller=controller_label if controller_label is not None else str(getattr(controller, "name", "")),
         scenario=scenario_label, dt=float(dt), t=times, state=states, output=outputs,
         reference_output=ref.output, reference_state=ref.state, measured=measured, measurement=measurements,
         u_command=u_command,
-        u_applied=u_applied, disturbance=disturbances, u_feedforward=ref.torque[:-1], clipped=clipped,
+        u_applied=u_applied, disturbance=disturbances, u_feedforward=ref.torque[:-1],
         status=tuple(statuses), solve_time=solve_time, iterations=iterations, cost=cost,
-        torque_limit=np.array(limit), torque_bound=np.array(bound),
-        predictions=tuple(predictions) if store_predictions else None, seed=int(seed),
-        position_indices=plant_model.position_indices, heading_index=plant_model.heading_index,
-        input_labels=plant_model.input_labels, state_labels=plant_model.state_labels,
-        state_lower=plant_model.state_lower, state_upper=plant_model.state_upper,
-        output_name=plant_model.output_name, measurement_labels=meas.labels, sensor=meas.name, **estimated,
+        torque_bound=np.array(bound),
+        predictions=tuple(predictions) if store_predictions else None, seed=int(seed), **estimated,
         u_drive=u_drive, torque_rate_bound=rate_bound,
         obstacles=tuple(c for c in getattr(getattr(controller, "config", None), "constraints", ())
                         if hasattr(c, "clearance")),
-        path=reference.path if isinstance(reference, PathReference) else None,
-        optimal_duration=(reference.report.optimal_duration if isinstance(reference, PathReference)
-                          and reference.report is not None else None),
+    )
+
+
+def finished_record(plant_model: Robot, reference: Reference, bound_sensor: Any, torque_limit: np.ndarray,
+                    **loop: Any) -> ClosedLoopRecord:
+    """The record of a finished closed loop (this module's, or one run elsewhere, e.g. in C).
+
+    ``loop``: the :class:`ClosedLoopRecord` fields the loop produced (its arrays, labels of the run, the
+    estimator's fields); added here: the samples whose command exceeded ``torque_limit`` (``clipped``), the
+    limit, the plant's labels and bounds, the labels of ``bound_sensor`` (the sensor bound to the plant), the
+    reference's path and least time when it is a path's timing. Every array of the record is read-only.
+    """
+    path_timing = reference if isinstance(reference, PathReference) else None
+    record = ClosedLoopRecord(
+        **loop, clipped=np.any(np.abs(loop["u_command"]) > torque_limit * (1 + CLIP_TOLERANCE), axis=1),
+        torque_limit=np.array(torque_limit), position_indices=plant_model.position_indices,
+        heading_index=plant_model.heading_index, input_labels=plant_model.input_labels,
+        state_labels=plant_model.state_labels, state_lower=plant_model.state_lower,
+        state_upper=plant_model.state_upper, output_name=plant_model.output_name,
+        measurement_labels=bound_sensor.labels, sensor=bound_sensor.name,
+        path=None if path_timing is None else path_timing.path,
+        optimal_duration=(None if path_timing is None or path_timing.report is None
+                          else path_timing.report.optimal_duration),
     )
     for value in vars(record).values():
         if isinstance(value, np.ndarray):

@@ -37,13 +37,12 @@ import numpy as np
 from models.feedforward import sample_reference
 from models.integrate import discrete_map
 from models.robot import torque_limits
-from models.timing import PathReference
 from models.validation import check_vector
 from mpc import CompiledController, Status
 from mpc.export import C_STATUSES
 from mpc.export.rti_c import C_FLAGS, generate_c
 
-from ..runner import CLIP_TOLERANCE, ClosedLoopRecord
+from ..runner import ClosedLoopRecord, finished_record
 
 __all__ = ["LOOP_SOURCE", "loop_refusal", "run_loop_in_c"]
 
@@ -313,27 +312,18 @@ def run_loop_in_c(controller: CompiledController, scenario: Any, controller_mode
     if err:
         raise ValueError(f"the closed loop in C stopped: {message.value.decode()}")
     outputs = np.asarray(fixed.outputs(states.T)).T
-    clipped = np.any(np.abs(u_command) > limit * (1 + CLIP_TOLERANCE), axis=1)
     drive = scenario.plant_drive()
     rate_bound = drive["torque_rate_bound"]
     rate_bound = None if rate_bound is None else torque_limits("torque_rate_bound", rate_bound, nu)
-    record = ClosedLoopRecord(
+    record = finished_record(
+        plant_model, reference, meas, limit,
         controller=controller_label, scenario=scenario.name, dt=dt, t=times, state=states, output=outputs,
         reference_output=ref.output, reference_state=ref.state, measured=measured, measurement=measurement,
         u_command=u_command, u_applied=u_applied, disturbance=disturbances, u_feedforward=ref.torque[:-1],
-        clipped=clipped, status=tuple(_STATUS[s] for s in status), solve_time=solve_time,
-        iterations=iterations.astype(int), cost=cost, torque_limit=np.array(limit), torque_bound=np.array(bound),
-        predictions=None, seed=int(scenario.seed), position_indices=plant_model.position_indices,
-        heading_index=plant_model.heading_index, input_labels=plant_model.input_labels,
-        state_labels=plant_model.state_labels, state_lower=plant_model.state_lower,
-        state_upper=plant_model.state_upper, output_name=plant_model.output_name, measurement_labels=meas.labels,
-        sensor=meas.name, u_drive=u_applied.copy(), torque_rate_bound=rate_bound, obstacles=(),
-        path=reference.path if isinstance(reference, PathReference) else None,
-        optimal_duration=(reference.report.optimal_duration if isinstance(reference, PathReference)
-                          and reference.report is not None else None),
+        status=tuple(_STATUS[s] for s in status), solve_time=solve_time,
+        iterations=iterations.astype(int), cost=cost, torque_bound=np.array(bound),
+        predictions=None, seed=int(scenario.seed), u_drive=u_applied.copy(), torque_rate_bound=rate_bound,
+        obstacles=(),
     )
-    for value in vars(record).values():
-        if isinstance(value, np.ndarray):
-            value.setflags(write=False)
     controller.failures = int(failures.value)
     return record
