@@ -44,7 +44,18 @@ from ..backends.osqp import OSQPBackend
 from ..backends.osqp.backend import MAX_BOUND_EXCESS
 from ..backends.osqp.qp import OSQP_INFTY
 from ..backends.skeleton import WARM_START_JITTER
-from .rti_c import C_ERRORS, C_FLAGS, C_NAME, C_STATUSES, EXPORT_FORMAT, c_array, c_double, generate_c, write_example
+from .rti_c import (
+    C_ERRORS,
+    C_FLAGS,
+    C_NAME,
+    C_STATUSES,
+    EXPORT_FORMAT,
+    api_declarations,
+    c_array,
+    c_double,
+    generate_c,
+    write_example,
+)
 
 __all__ = ["LMPC_EXPORTED_OPTIONS", "OSQP_PREAMBLE", "export_lmpc"]
 
@@ -292,8 +303,6 @@ def _config_header(name: str, backend: OSQPBackend, problem: Any, lay: dict[str,
 
 def _api_header(name: str, lay: dict[str, Any], version: str) -> str:
     up = name.upper()
-    statuses = "\n".join(f"#define {up}_{s} {i}" for i, s in enumerate(C_STATUSES))
-    errors = "\n".join(f"#define {up}_{k} ({v})" for k, v in C_ERRORS.items())
     nx, nu, N = lay["nx"], lay["nu"], lay["horizon"]
     return f"""/* {name}.h: the exported linearised MPC ({version}).
 
@@ -307,50 +316,7 @@ def _api_header(name: str, lay: dict[str, Any], version: str) -> str:
    {name}_reset(m) forgets the plan and the failure count; {name}_free(m) frees everything.
    No step allocates memory. The mems of one library share OSQP's workspace (a step swaps it): step
    them from one thread. */
-#ifndef {up}_H
-#define {up}_H
-
-#ifdef __cplusplus
-extern "C" {{
-#endif
-
-#define {up}_NX {nx}
-#define {up}_NU {nu}
-#define {up}_HORIZON {N}
-
-{statuses}
-
-{errors}
-
-typedef struct {name}_mem {name}_mem;
-
-typedef struct {{
-    int status;                                  /* {up}_SOLVED, ... (valid when the call returned 0) */
-    int iterations;                              /* ADMM iterations of the step (both solves, if two) */
-    int failures;                                /* failed steps since create / reset */
-    int error;                                   /* the call's return code */
-    double cost;                                 /* the QP's cost (NaN on a fallback) */
-    double t;                                    /* the step's time */
-    double x_pred[({up}_HORIZON + 1) * {up}_NX]; /* predicted states, row k = stage k, the measurement's angle branch */
-    double u_pred[{up}_HORIZON * {up}_NU];       /* predicted torques, row k = stage k (N m) */
-    char message[256];
-}} {name}_info;
-
-{name}_mem *{name}_create(void);
-int {name}_step({name}_mem *mem, const double *x, double t, double *u, {name}_info *info);
-int {name}_step_disturbance({name}_mem *mem, const double *x, double t, const double *disturbance, double *u,
-                         {name}_info *info);
-int {name}_reset({name}_mem *mem);
-void {name}_free({name}_mem *mem);
-const char *{name}_version(void);
-const char *{name}_last_message(const {name}_mem *mem);
-
-#ifdef __cplusplus
-}}
-#endif
-
-#endif
-"""
+""" + api_declarations(name, nx, nu, N, 'ADMM iterations of the step (both solves, if two)')
 
 
 def _write_build_files(folder: Path, name: str, sources: list[str]) -> None:

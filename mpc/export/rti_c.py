@@ -322,30 +322,23 @@ def _slots_header(name: str, renamed: dict[str, ca.Function]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _api_header(name: str, nx_robot: int, lay: Any, version: str) -> str:
+def api_declarations(name: str, nx: int, nu: int, horizon: int, iterations: str) -> str:
+    """The part of an exported controller's header after its opening comment, the same for every export:
+    the sizes, statuses and error codes, the info struct (``iterations`` the comment on its iteration
+    count) and the API's functions."""
     up = name.upper()
     statuses = "\n".join(f"#define {up}_{s} {i}" for i, s in enumerate(C_STATUSES))
     errors = "\n".join(f"#define {up}_{k} ({v})" for k, v in C_ERRORS.items())
-    return f"""/* {name}.h: the exported RTI controller ({version}).
-
-   {name}_mem *m = {name}_create();        (all memory; NULL when out of memory)
-   {name}_info info; double u[{up}_NU];
-   int err = {name}_step(m, x, t, u, &info);  (x: {up}_NX states, t: s; u: torques to hold over [t, t + dt))
-   err != 0: bad input (NULL pointer, non-finite state, t not finite or before the last step's): nothing
-   was done, info.message (and {name}_last_message(m)) says why. err == 0: info.status is {up}_SOLVED, or
-   {up}_FAILED_FALLBACK with u the next input of the shifted previous plan (info.failures counts them).
-   {name}_reset(m) forgets the plan and the failure count; {name}_free(m) frees everything.
-   No step allocates memory. One mem per thread. */
-#ifndef {up}_H
+    return f"""#ifndef {up}_H
 #define {up}_H
 
 #ifdef __cplusplus
 extern "C" {{
 #endif
 
-#define {up}_NX {nx_robot}
-#define {up}_NU {lay.nu}
-#define {up}_HORIZON {lay.N}
+#define {up}_NX {nx}
+#define {up}_NU {nu}
+#define {up}_HORIZON {horizon}
 
 {statuses}
 
@@ -355,7 +348,7 @@ typedef struct {name}_mem {name}_mem;
 
 typedef struct {{
     int status;                                  /* {up}_SOLVED, ... (valid when the call returned 0) */
-    int iterations;                              /* QP iterations (Riccati passes, active-set iterations) */
+    int iterations;                              /* {iterations} */
     int failures;                                /* failed steps since create / reset */
     int error;                                   /* the call's return code */
     double cost;                                 /* the QP's cost (NaN on a fallback) */
@@ -380,6 +373,21 @@ const char *{name}_last_message(const {name}_mem *mem);
 
 #endif
 """
+
+
+def _api_header(name: str, nx_robot: int, lay: Any, version: str) -> str:
+    up = name.upper()
+    return f"""/* {name}.h: the exported RTI controller ({version}).
+
+   {name}_mem *m = {name}_create();        (all memory; NULL when out of memory)
+   {name}_info info; double u[{up}_NU];
+   int err = {name}_step(m, x, t, u, &info);  (x: {up}_NX states, t: s; u: torques to hold over [t, t + dt))
+   err != 0: bad input (NULL pointer, non-finite state, t not finite or before the last step's): nothing
+   was done, info.message (and {name}_last_message(m)) says why. err == 0: info.status is {up}_SOLVED, or
+   {up}_FAILED_FALLBACK with u the next input of the shifted previous plan (info.failures counts them).
+   {name}_reset(m) forgets the plan and the failure count; {name}_free(m) frees everything.
+   No step allocates memory. One mem per thread. */
+""" + api_declarations(name, nx_robot, lay.nu, lay.N, 'QP iterations (Riccati passes, active-set iterations)')
 
 
 def write_example(folder: Path, name: str, controller: Any) -> None:
