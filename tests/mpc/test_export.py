@@ -25,6 +25,8 @@ from experiments.scenarios import SCENARIOS, run_scenario
 from mpc import CompiledController, NonlinearMPC, Status
 from mpc.export import build_export, export_rti
 
+from .export_harness import count_allocations
+
 HORIZON = 3
 DURATION = 4.0  # s of each closed loop (the offset start's transient and the bounds' activity within)
 FLAGS = ("-std=c99", "-O0", "-Wall", "-Wextra", "-Werror")
@@ -206,64 +208,9 @@ def test_export_refuses_what_it_cannot_carry_out(exports, tmp_path):
         ctrl.export_c(tmp_path, name="no-dash")
 
 
-_COUNTING_HARNESS = r"""
-#include <stdio.h>
-#include <stdlib.h>
-#include "ctl.h"
-#include "ctl_plant.h"
-static long calls = 0;
-static int counting = 0;
-void *__real_malloc(size_t n);
-void *__real_calloc(size_t k, size_t n);
-void *__real_realloc(void *p, size_t n);
-void __real_free(void *p);
-void *__wrap_malloc(size_t n) { calls += counting; return __real_malloc(n); }
-void *__wrap_calloc(size_t k, size_t n) { calls += counting; return __real_calloc(k, n); }
-void *__wrap_realloc(void *p, size_t n) { calls += counting; return __real_realloc(p, n); }
-void __wrap_free(void *p) { calls += counting; __real_free(p); }
-int main(void)
-{
-    double x[CTL_NX], x_next[CTL_NX], u[CTL_NU], w[4096], t = 0.0;
-    casadi_int iw[64];
-    const casadi_real *arg[2];
-    casadi_real *res[1];
-    ctl_info info;
-    long created;
-    int k, solved = 0;
-    ctl_mem *m;
-    counting = 1;
-    m = ctl_create();
-    created = calls;
-    calls = 0;
-    arg[0] = &t; res[0] = x;
-    ctl_reference(arg, res, iw, w, 0);
-    x[0] += 0.05; x[1] -= 0.05; x[2] += 0.2;
-    counting = 1;
-    for (k = 0; k < 1000; ++k) {
-        if (ctl_step(m, x, k * DT_STEP, u, &info)) return 2;
-        solved += info.status == CTL_SOLVED;
-        arg[0] = x; arg[1] = u; res[0] = x_next;
-        ctl_plant(arg, res, iw, w, 0);
-        for (int i = 0; i < CTL_NX; ++i) x[i] = x_next[i];
-    }
-    counting = 0;
-    ctl_free(m);
-    printf("%ld %ld %d\n", created, calls, solved);
-    return 0;
-}
-"""
-
-
 def test_no_step_allocates_memory(exports, tmp_path):
     _, folder = exports["saturation"]  # (bounds active: the active-set passes run)
-    manifest = json.loads((folder / "export.json").read_text())
-    (folder / "count.c").write_text(_COUNTING_HARNESS.replace("DT_STEP", repr(manifest["dt"])))
-    wrap = "-Wl,--wrap=malloc,--wrap=calloc,--wrap=realloc,--wrap=free"
-    exe = tmp_path / "count"
-    subprocess.run(["cc", "-std=c99", "-O1", "-Wall", "-Wextra", "-Werror", wrap, "-o", str(exe), "count.c",
-                    "ctl_plant.c", *(f[:-2] + ".o" for f in manifest["sources"]), "-lm"], cwd=folder, check=True)
-    created, calls, solved = (int(v) for v in subprocess.run([str(exe)], capture_output=True, text=True,
-                                                              check=True).stdout.split())
+    created, calls, solved = count_allocations(folder, tmp_path / "count")
     assert created > 0  # the counter sees create's allocations
     assert calls == 0
     assert solved == 1000

@@ -23,7 +23,7 @@ from models.integrate import discrete_map
 from mpc import CompiledController, MPCConfig, NonlinearMPC
 from mpc.export import build_export, export_rti
 
-from .test_export import _COUNTING_HARNESS
+from .export_harness import count_allocations
 
 HORIZON = 3
 DURATION = 2.0  # s: the offset start's transient, with the delayed / lagged drive
@@ -122,14 +122,7 @@ def test_reset_forgets_the_commands_in_flight_as_python_does(exports, case):
 
 def test_no_step_with_a_delay_allocates_memory(exports, tmp_path):
     _, _, folder = exports["delay_and_lag"]
-    manifest = json.loads((folder / "export.json").read_text())
-    (folder / "count.c").write_text(_COUNTING_HARNESS.replace("DT_STEP", repr(manifest["dt"])))
-    wrap = "-Wl,--wrap=malloc,--wrap=calloc,--wrap=realloc,--wrap=free"
-    exe = tmp_path / "count"
-    subprocess.run(["cc", "-std=c99", "-O1", "-Wall", "-Wextra", "-Werror", wrap, "-o", str(exe), "count.c",
-                    "ctl_plant.c", *(f[:-2] + ".o" for f in manifest["sources"]), "-lm"], cwd=folder, check=True)
-    created, calls, solved = (int(v) for v in subprocess.run([str(exe)], capture_output=True, text=True,
-                                                              check=True).stdout.split())
+    created, calls, solved = count_allocations(folder, tmp_path / "count")
     assert created > 0  # the counter sees create's allocations
     assert calls == 0
     assert solved == 1000

@@ -1,0 +1,74 @@
+"""Counting the allocations of an exported controller's steps (the C exports' tests).
+
+The harness links an export (its ``ctl`` library objects and the example's RK4 plant ``ctl_plant.c``) with
+malloc, calloc, realloc and free wrapped (``-Wl,--wrap=...``), creates a controller, then runs 1,000
+closed-loop steps from the offset start and prints the calls counted in create, the calls counted in the
+steps and the steps that returned SOLVED.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+COUNTING_HARNESS = r"""
+#include <stdio.h>
+#include <stdlib.h>
+#include "ctl.h"
+#include "ctl_plant.h"
+static long calls = 0;
+static int counting = 0;
+void *__real_malloc(size_t n);
+void *__real_calloc(size_t k, size_t n);
+void *__real_realloc(void *p, size_t n);
+void __real_free(void *p);
+void *__wrap_malloc(size_t n) { calls += counting; return __real_malloc(n); }
+void *__wrap_calloc(size_t k, size_t n) { calls += counting; return __real_calloc(k, n); }
+void *__wrap_realloc(void *p, size_t n) { calls += counting; return __real_realloc(p, n); }
+void __wrap_free(void *p) { calls += counting; __real_free(p); }
+int main(void)
+{
+    double x[CTL_NX], x_next[CTL_NX], u[CTL_NU], w[4096], t = 0.0;
+    casadi_int iw[64];
+    const casadi_real *arg[2];
+    casadi_real *res[1];
+    ctl_info info;
+    long created;
+    int k, solved = 0;
+    ctl_mem *m;
+    counting = 1;
+    m = ctl_create();
+    created = calls;
+    calls = 0;
+    arg[0] = &t; res[0] = x;
+    ctl_reference(arg, res, iw, w, 0);
+    x[0] += 0.05; x[1] -= 0.05; x[2] += 0.2;
+    for (k = 0; k < 1000; ++k) {
+        if (ctl_step(m, x, k * DT_STEP, u, &info)) return 2;
+        solved += info.status == CTL_SOLVED;
+        arg[0] = x; arg[1] = u; res[0] = x_next;
+        ctl_plant(arg, res, iw, w, 0);
+        for (int i = 0; i < CTL_NX; ++i) x[i] = x_next[i];
+    }
+    counting = 0;
+    ctl_free(m);
+    printf("%ld %ld %d\n", created, calls, solved);
+    return 0;
+}
+"""
+
+
+def count_allocations(folder: Path, exe: Path) -> tuple[int, int, int]:
+    """Build the harness against the export in ``folder`` (its objects built) into ``exe`` and run it:
+    (allocations in create, allocations in 1,000 steps, steps SOLVED)."""
+    manifest = json.loads((folder / "export.json").read_text())
+    (folder / "count.c").write_text(COUNTING_HARNESS.replace("DT_STEP", repr(manifest["dt"])))
+    wrap = "-Wl,--wrap=malloc,--wrap=calloc,--wrap=realloc,--wrap=free"
+    includes = [f"-I{d}" for d in manifest.get("includes", [])]
+    subprocess.run(["cc", "-std=c99", "-O1", "-Wall", "-Wextra", "-Werror", *includes, wrap, "-o", str(exe),
+                    "count.c", "ctl_plant.c", *(f[:-2] + ".o" for f in manifest["sources"]), "-lm"],
+                   cwd=folder, check=True)
+    out = subprocess.run([str(exe)], capture_output=True, text=True, check=True).stdout.split()
+    created, calls, solved = (int(v) for v in out)
+    return created, calls, solved
