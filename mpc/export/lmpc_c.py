@@ -46,7 +46,6 @@ from ..backends.osqp.qp import OSQP_INFTY
 from ..backends.skeleton import WARM_START_JITTER
 from .rti_c import (
     C_ERRORS,
-    C_FLAGS,
     C_NAME,
     C_STATUSES,
     EXPORT_FORMAT,
@@ -54,6 +53,7 @@ from .rti_c import (
     c_array,
     c_double,
     generate_c,
+    write_build_files,
     write_example,
 )
 
@@ -151,7 +151,7 @@ def export_lmpc(controller: Any, folder: str | Path, name: str = "wmr_lmpc") -> 
     (folder / f"{name}.c").write_text(template.replace("@name@", name).replace("@NAME@", name.upper()))
     write_example(folder, name, controller)
     sources = [f"{name}.c", f"{name}_fn.c", *osqp_sources]
-    _write_build_files(folder, name, sources)
+    write_build_files(folder, name, sources, "linearised MPC", tuple(INCLUDES))
     manifest = {"format": EXPORT_FORMAT, "controller_name": "lmpc-c", "name": name, "version": version,
                 "nx": lay["nx"], "nu": lay["nu"], "horizon": lay["horizon"], "dt": problem.config.dt,
                 "sources": sources, "includes": list(INCLUDES), "statuses": list(C_STATUSES), "errors": C_ERRORS,
@@ -319,52 +319,3 @@ def _api_header(name: str, lay: dict[str, Any], version: str) -> str:
 """ + api_declarations(name, nx, nu, N, 'ADMM iterations of the step (both solves, if two)')
 
 
-def _write_build_files(folder: Path, name: str, sources: list[str]) -> None:
-    flags = " ".join(C_FLAGS)
-    inc = " ".join(f"-I{d}" for d in INCLUDES)
-    objects = " ".join(f[:-2] + ".o" for f in sources)
-    (folder / "Makefile").write_text(f"""# lib{name}.a, lib{name}.so and the example {name}_main (by mpc.export).
-CC ?= cc
-CFLAGS ?= {flags}
-INCLUDES = {inc}
-OBJ = {objects}
-
-all: lib{name}.a lib{name}.so {name}_main
-
-%.o: %.c
-\t$(CC) $(CFLAGS) $(INCLUDES) -fPIC -c $< -o $@
-
-lib{name}.a: $(OBJ)
-\t$(AR) rcs $@ $(OBJ)
-
-lib{name}.so: $(OBJ)
-\t$(CC) -shared -o $@ $(OBJ) -lm
-
-{name}_main: main.o {name}_plant.o lib{name}.a
-\t$(CC) -o $@ main.o {name}_plant.o lib{name}.a -lm
-
-clean:
-\trm -f $(OBJ) main.o {name}_plant.o lib{name}.a lib{name}.so {name}_main
-
-.PHONY: all clean
-""")
-    (folder / "CMakeLists.txt").write_text(f"""# The exported linearised MPC {name} (written by mpc.export).
-cmake_minimum_required(VERSION 3.10)
-project({name} C)
-set(CMAKE_C_STANDARD 99)
-set(CMAKE_C_STANDARD_REQUIRED ON)
-set(CMAKE_C_EXTENSIONS OFF)
-set(CMAKE_POSITION_INDEPENDENT_CODE ON)
-if(NOT CMAKE_BUILD_TYPE)
-  set(CMAKE_BUILD_TYPE Release)
-endif()
-add_compile_options(-O2 -Wall -Wextra -Werror)
-include_directories({" ".join(INCLUDES)})
-add_library({name}_objects OBJECT {" ".join(sources)})
-add_library({name}_static STATIC $<TARGET_OBJECTS:{name}_objects>)
-add_library({name}_shared SHARED $<TARGET_OBJECTS:{name}_objects>)
-set_target_properties({name}_static {name}_shared PROPERTIES OUTPUT_NAME {name})
-target_link_libraries({name}_shared m)
-add_executable({name}_main main.c {name}_plant.c)
-target_link_libraries({name}_main {name}_static m)
-""")

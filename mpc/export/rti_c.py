@@ -188,7 +188,7 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti") -> Pa
     (folder / f"{name}.h").write_text(_api_header(name, problem.nx_robot, lay, version))
     (folder / f"{name}.c").write_text(template.replace("@name@", name).replace("@NAME@", name.upper()))
     write_example(folder, name, controller)
-    _write_build_files(folder, name, sources)
+    write_build_files(folder, name, sources, "RTI controller")
     manifest = {"format": EXPORT_FORMAT, "controller_name": "nmpc-rti-c", "name": name, "version": version,
                 "nx": problem.nx_robot, "nu": lay.nu,
                 "horizon": lay.N, "dt": problem.config.dt, "sources": sources,
@@ -419,18 +419,25 @@ def generate_c(folder: Path, stem: str, functions: list[ca.Function]) -> None:
         (folder / f"{stem}.h").write_text((Path(tmp) / f"{stem}.h").read_text())
 
 
-def _write_build_files(folder: Path, name: str, sources: list[str]) -> None:
+def write_build_files(folder: Path, name: str, sources: list[str], title: str,
+                      includes: tuple[str, ...] = ()) -> None:
+    """The export's ``Makefile`` and ``CMakeLists.txt``: a static and a shared library of ``sources`` and the
+    example ``<name>_main``; ``title`` names the controller in their first line, ``includes`` are the
+    folders (relative to ``folder``) of headers the sources need beside their own."""
     flags = " ".join(C_FLAGS)
-    lib_sources = " ".join(sources)
+    objects = " ".join(f[:-2] + ".o" for f in sources)
+    include_line = f"INCLUDES = {' '.join(f'-I{d}' for d in includes)}\n" if includes else ""
+    include_flags = " $(INCLUDES)" if includes else ""
+    cmake_includes = f"include_directories({' '.join(includes)})\n" if includes else ""
     (folder / "Makefile").write_text(f"""# lib{name}.a, lib{name}.so and the example {name}_main (by mpc.export).
 CC ?= cc
 CFLAGS ?= {flags}
-OBJ = {" ".join(f[:-2] + ".o" for f in sources)}
+{include_line}OBJ = {objects}
 
 all: lib{name}.a lib{name}.so {name}_main
 
 %.o: %.c
-\t$(CC) $(CFLAGS) -fPIC -c $< -o $@
+\t$(CC) $(CFLAGS){include_flags} -fPIC -c $< -o $@
 
 lib{name}.a: $(OBJ)
 \t$(AR) rcs $@ $(OBJ)
@@ -442,11 +449,11 @@ lib{name}.so: $(OBJ)
 \t$(CC) -o $@ main.o {name}_plant.o lib{name}.a -lm
 
 clean:
-\trm -f *.o lib{name}.a lib{name}.so {name}_main
+\trm -f $(OBJ) main.o {name}_plant.o lib{name}.a lib{name}.so {name}_main
 
 .PHONY: all clean
 """)
-    (folder / "CMakeLists.txt").write_text(f"""# The exported RTI controller {name} (written by mpc.export).
+    (folder / "CMakeLists.txt").write_text(f"""# The exported {title} {name} (written by mpc.export).
 cmake_minimum_required(VERSION 3.10)
 project({name} C)
 set(CMAKE_C_STANDARD 99)
@@ -457,7 +464,7 @@ if(NOT CMAKE_BUILD_TYPE)
   set(CMAKE_BUILD_TYPE Release)
 endif()
 add_compile_options(-O2 -Wall -Wextra -Werror)
-add_library({name}_objects OBJECT {lib_sources})
+{cmake_includes}add_library({name}_objects OBJECT {" ".join(sources)})
 add_library({name}_static STATIC $<TARGET_OBJECTS:{name}_objects>)
 add_library({name}_shared SHARED $<TARGET_OBJECTS:{name}_objects>)
 set_target_properties({name}_static {name}_shared PROPERTIES OUTPUT_NAME {name})
