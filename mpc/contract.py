@@ -132,7 +132,6 @@ class Controller(Protocol):
         ...
 
 
-
 @runtime_checkable
 class Estimator(Protocol):
     """What every state estimator offers (:class:`mpc.ExtendedKalmanFilter`, :class:`mpc.MovingHorizonEstimator`)."""
@@ -142,8 +141,11 @@ class Estimator(Protocol):
         """Time of the last accepted update (None before the first)."""
         ...
 
-    def update(self, y: ArrayLike, u_prev: ArrayLike | None, t: float) -> Estimate:
-        """Fuse the measurement ``y`` of time ``t``; ``u_prev`` is the input held since the previous update."""
+    def update(self, y: ArrayLike, u_prev: ArrayLike | None, t: float,
+               measured_at: float | None = None) -> Estimate:
+        """Fuse the measurement ``y`` that arrived by time ``t``; ``u_prev`` is the input held since the previous
+        update. A late reading gives the instant it describes as ``measured_at`` (a sample before ``t``); None:
+        it describes ``t``."""
         ...
 
     def reset(self, x0: ArrayLike, P0: ArrayLike | None = None, d0: ArrayLike | None = None) -> None:
