@@ -146,7 +146,7 @@ class _Builder:
         self.problem, self.values, self.options = problem, values, options
         ms = self.transcription = MultipleShooting(problem)
         self.rate = self.rate_clamp()
-        self.algebra = RiccatiAlgebra(ms, problem.s_bound, self.rate)
+        self.algebra = RiccatiAlgebra(ms, problem.s_bound, self.rate, structured=True)
         # The Functions that run on few steps (the fresh ones when the shifted ones exist, the condensed QP)
         # are built without common-subexpression elimination: it lengthens the build and pays only on the
         # Functions that run on most steps.

@@ -72,6 +72,19 @@ def inv_small(A: ca.SX) -> ca.SX:
     return ca.inv(A)
 
 
+def _shaped(column: ca.SX, rows: int, cols: int, template: ca.SX | None) -> ca.SX:
+    """The ``rows x cols`` matrix stored column-major in ``column``; with a ``template``, only its structural
+    nonzeros, its constant entries taken from it (the values ``column`` holds there)."""
+    if template is None:
+        return ca.reshape(column, rows, cols)
+    sp = template.sparsity()
+    if sp.nnz() == 0:
+        return ca.SX(rows, cols)
+    r, c = sp.get_triplet()
+    nz = [template.nz[e] if template.nz[e].is_constant() else column[i + j * rows] for e, (i, j) in enumerate(zip(r, c))]
+    return ca.SX(sp, ca.vertcat(*nz))
+
+
 class RiccatiAlgebra:
     """The stage-wise algebra of the RTI QP of one transcription.
 
@@ -83,6 +96,12 @@ class RiccatiAlgebra:
         The bound on the scaled inputs (inf: unbounded, never clamped).
     rate : RateClamp, optional
         A torque-rate limit held by the active-set passes (codes +-2) instead of the general QP.
+    structured : bool
+        Unpack the stage dynamics of a gains vector (:meth:`stage_blocks`) with the sparsity of the
+        transcription's gap-row Jacobian and its constant entries (x_{k+1} = x_k + dt v_k has the constants 1
+        and dt): the passes that read the dynamics from the gains (active-set passes, sweep, condensing) skip
+        the structural zeros and the products with constants. The same numbers (the skipped products are with
+        exact zeros and the constants are the values the gains hold); False: dense.
 
     Notes
     -----
@@ -93,10 +112,17 @@ class RiccatiAlgebra:
     codes +2 / -2 for the upper / lower rate bound and the bounds of :meth:`rate_deviation_bounds`.
     """
 
-    def __init__(self, transcription: MultipleShooting, s_bound: np.ndarray, rate: RateClamp | None = None) -> None:
+    def __init__(self, transcription: MultipleShooting, s_bound: np.ndarray, rate: RateClamp | None = None,
+                 structured: bool = False) -> None:
         self.transcription = transcription
         self.s_bound = np.asarray(s_bound, dtype=float)
         self.rate = rate
+        # per stage the templates (A_k, B_k): their sparsity, constant entries as constants (see stage_blocks)
+        self.templates: list[tuple[ca.SX, ca.SX]] | None = None
+        if structured:
+            ms = transcription
+            jacobian = ca.jacobian(ms.g, ms.w)
+            self.templates = [(A, B) for A, B, _ in self.dynamics(jacobian, ms.g)]
 
     def dynamics(self, A: ca.SX, g: ca.SX) -> list[tuple[ca.SX, ca.SX, ca.SX]]:
         """Stage dynamics (A_k, B_k, c_k) of the linearised gap rows (see :meth:`gains`)."""
@@ -252,7 +278,8 @@ class RiccatiAlgebra:
         return stays_up * up - stays_down * down + (a == 0) * codes
 
     def stage_blocks(self, G: ca.SX) -> list[tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]]:
-        """Per stage (K, k, A, B, c) unpacked from the flattened gains vector of :meth:`gains`."""
+        """Per stage (K, k, A, B, c) unpacked from the flattened gains vector of :meth:`gains` (A and B with the
+        dynamics' structure when ``structured``)."""
         lay = self.transcription.layout
         nx, nu = lay.nx, lay.nu
         per = nu * nx + nu + nx * nx + nx * nu + nx
@@ -263,9 +290,9 @@ class RiccatiAlgebra:
             o += nu * nx
             kff = G[o:o + nu]
             o += nu
-            A = ca.reshape(G[o:o + nx * nx], nx, nx)
+            A = _shaped(G[o:o + nx * nx], nx, nx, None if self.templates is None else self.templates[k][0])
             o += nx * nx
-            B = ca.reshape(G[o:o + nx * nu], nx, nu)
+            B = _shaped(G[o:o + nx * nu], nx, nu, None if self.templates is None else self.templates[k][1])
             o += nx * nu
             blocks.append((K, kff, A, B, G[o:o + nx]))
         return blocks
