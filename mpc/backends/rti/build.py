@@ -170,7 +170,9 @@ class _Builder:
         g_l = ca.substitute(ms.g, ca.vertcat(ms.w, ms.p), ca.vertcat(wl, ref))
         fs_l = ca.substitute(ms.slack_cost, ms.w, wl) if lay.nslack else ca.SX(0)
         Jr, Jg = ca.jacobian(r_l, wl), ca.jacobian(g_l, wl)
-        H = 2 * ca.mtimes(Jr.T, Jr)
+        # the upper triangle mirrored (the same numbers: a product and its transpose's add the same terms in the
+        # same order; the lower triangle's products are not evaluated)
+        H = ca.triu2symm(ca.triu(2 * ca.mtimes(Jr.T, Jr)))
         q = 2 * ca.mtimes(Jr.T, r_l)
         if lay.nslack:
             Hs, qs = ca.hessian(fs_l, wl)
