@@ -14,7 +14,8 @@ readings (``late_odometry``), a torque
 limit below what the reference needs (``saturation``), a disc on the path
 (``obstacle``), the drive's dead time, lag and rate limit (``delay``,
 ``actuator_lag``, ``rate_limit``) and the warehouse route (``route_timed``,
-``route_follow``); for the car (``robot="car"``) the ``car_*`` ones.
+``route_follow``); for the car (``robot="car"``) the ``car_*`` ones (``car_route_follow`` its path
+following).
 
 Sensing and estimation: ``sensor`` names what is measured (:data:`SENSORS`:
 the full output state, the pose, wheel encoders, or pose and encoders) with
@@ -501,6 +502,9 @@ SCENARIOS: dict[str, Scenario] = {
         Scenario("car_route", "car: one lap of the race loop timed by time_optimal at 80 % of its limits; offset "
                  "start", robot="car", initial_offset=OFFSET, route="race_loop", timing_options={"margin": 0.2},
                  duration=14.5),
+        Scenario("car_route_follow", "car: path following on the race loop with the full limits, against tracking "
+                 "its time-optimal timing at those limits (12.4 s a lap); offset start", robot="car",
+                 initial_offset=OFFSET, route="race_loop", duration=14.5, path_following=True),
     )
 }
 

@@ -12,7 +12,7 @@ from experiments.scenarios import SCENARIOS, Scenario, run_scenario, scenarios_o
 from models import CarParams, diff_drive, figure_eight
 from mpc import LinearMPC, MPCConfig
 
-CAR_SCENARIOS = ("car_nominal", "car_offset", "car_mismatch", "car_saturation", "car_route")
+CAR_SCENARIOS = ("car_nominal", "car_offset", "car_mismatch", "car_saturation", "car_route", "car_route_follow")
 
 
 def test_the_built_in_scenarios_name_their_robot():

@@ -109,8 +109,8 @@ def test_the_path_follower_alone_on_a_scenario_without_a_path_is_a_usage_error(t
     with pytest.raises(SystemExit) as exc:
         main(["track", "--controller", "mpcc", "--scenario", "offset", "--out", str(tmp_path), "--quiet"])
     assert exc.value.code == 2
-    assert "mpcc follow(s) a path: it runs on the scenarios with path_following (built in: route_follow)" \
-        in capsys.readouterr().err
+    assert ("mpcc follow(s) a path: it runs on the scenarios with path_following (built in: route_follow, "
+            "car_route_follow)") in capsys.readouterr().err
 
 
 def test_a_campaign_names_a_waypoint_file_relative_to_itself_and_to_its_scenario_file(route_file, tmp_path):
