@@ -159,3 +159,36 @@ def test_the_car_follows_the_race_loop_near_its_least_time_and_its_sparse_qps_so
     assert metrics.contour_error_max_m <= 5e-3
     steering = record.state[:, model.state_labels.index("delta")]
     assert np.abs(steering).max() <= model.max_steer
+
+
+def test_the_rtis_structured_stage_dynamics_give_the_dense_ones_numbers(route, scenario):
+    """The RTI reads the stage dynamics from its gains vector with the gap Jacobian's sparsity and constants
+    (RiccatiAlgebra(structured=True)): on the MPCC's QP (its progress rows [1 dt; 0 1] constant) the forward
+    sweep and the condensed QP equal the dense algebra's, with fewer instructions."""
+    import casadi as ca
+
+    from mpc.backends.rti import RiccatiAlgebra
+
+    controller = PathFollowingMPC(diff_drive(), route, CONFIG, solver="rti")
+    offset = np.asarray(diff_drive().state_from_output([0.02, -0.02, 0.1, 0.0, 0.0])).ravel()
+    for k in range(3):  # a warm plan to linearise at
+        controller.step(offset, k * CONFIG.dt)
+    backend = controller.backend
+    w_prev, t = backend._w_prev, 3 * CONFIG.dt
+    w_lin, H, q, _, _, _, _, gains, _ = (np.asarray(v).copy() for v in backend._prep(w_prev, t, 0.0))
+    ms = backend.transcription
+    G, x0, wl = ca.SX.sym("G", gains.size), ca.SX.sym("x", ms.layout.nx), ca.SX.sym("w", ms.layout.nw)
+    Hs, qs = ca.SX.sym("H", backend._prep.f.sparsity_out(1)), ca.SX.sym("q", ms.layout.nw)
+    x_meas = w_lin[:ms.layout.nx] + 1e-3
+    outputs, sizes = [], []
+    for structured in (False, True):
+        algebra = RiccatiAlgebra(ms, controller.problem.s_bound, structured=structured)
+        dw, _ = algebra.forward(G, x0, wl)
+        Hc, gc, _, _ = algebra.condensed_qp(G, Hs, qs, x0, wl)
+        f = ca.Function("f", [G, x0, wl, Hs, qs], [dw, Hc, gc])
+        sizes.append(f.n_instructions())
+        outputs.append([np.asarray(v) for v in f(gains, x_meas, w_lin, ca.DM(Hs.sparsity(), H), q)])
+    for dense, structured in zip(*outputs):
+        np.testing.assert_allclose(structured, dense, rtol=0, atol=1e-12 * max(1.0, np.abs(dense).max()))
+    assert np.abs(outputs[0][0]).max() > 1e-6  # a step that moves
+    assert sizes[1] < 0.6 * sizes[0]

@@ -81,7 +81,8 @@ def _shaped(column: ca.SX, rows: int, cols: int, template: ca.SX | None) -> ca.S
     if sp.nnz() == 0:
         return ca.SX(rows, cols)
     r, c = sp.get_triplet()
-    nz = [template.nz[e] if template.nz[e].is_constant() else column[i + j * rows] for e, (i, j) in enumerate(zip(r, c))]
+    nz = [template.nz[e] if template.nz[e].is_constant() else column[i + j * rows]
+          for e, (i, j) in enumerate(zip(r, c))]
     return ca.SX(sp, ca.vertcat(*nz))
 
 
