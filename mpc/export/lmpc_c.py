@@ -99,10 +99,6 @@ def _refuse_unexportable(controller: Any) -> OSQPBackend:
     if type(controller.problem).__name__ != "TrackingProblem":
         raise ValueError(f"export_c exports the tracking problem; this controller's is "
                          f"{type(controller.problem).__name__} (path following is not exported)")
-    if backend.problem.n_constraints:  # (general rows: obstacles, wheel speeds, ...)
-        raise ValueError(f"export_c: the LinearMPC's general constraints ({backend.problem.n_constraints} rows: "
-                         "path constraints, obstacles or wheel_speed_limit) are not exported; export a controller "
-                         "without them")
     if not len(controller.problem.angle_indices):
         raise ValueError("export_c: a model without angle states is not exported (the angle branch is built in)")
     return backend
@@ -132,9 +128,11 @@ def export_lmpc(controller: Any, folder: str | Path, name: str = "wmr_lmpc") -> 
     lay = backend.export_layout()
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
+    keys = ("window", "tail", "divergence", "rollout_linearisation") + (
+        ("plan_rollouts", "general_rows") if lay["mc"] else ())
     functions = {key: ca.Function(f"{name}_{key}", lay[key].sx_in(), lay[key].call(lay[key].sx_in()),
                                   lay[key].name_in(), lay[key].name_out(), {"cse": True})
-                 for key in ("window", "tail", "divergence", "rollout_linearisation")}
+                 for key in keys}
     generate_c(folder, f"{name}_fn", list(functions.values()))
     osqp_sources = _write_osqp(folder, name, backend, lay)
     template = resources.files("mpc.export").joinpath("lmpc_step.c.in").read_text()
@@ -296,9 +294,21 @@ def _config_header(name: str, backend: OSQPBackend, problem: Any, lay: dict[str,
              f"#define MAX_LINEARISATION_ERROR {c_double(v['max_linearisation_error'])}",
              f"#define FAR_ROLLOUT {int(v['far_linearisation'] == 'rollout')}",
              f"#define WARM_START {int(bool(v['warm_start']))}",
+             *_general_rows_lines(lay),
              f"#define LMPC_INFTY {c_double(OSQP_INFTY)}",
              *(f"#define WORK_{k[3:].upper()} {max(n, 1)}" for k, n in work.items())]
     return "\n".join(lines) + "\n"
+
+
+def _general_rows_lines(lay: dict[str, Any]) -> list[str]:
+    """The general rows' constants of ``<name>_config.h`` (MC 0 without them)."""
+    n_jx, n0 = int(np.asarray(lay["jx_pos"]).size), int(np.asarray(lay["state_rows0"]).size)
+    return [f"#define MC {lay['mc']}", f"#define N_JX {n_jx}", f"#define N_STATE_ROWS0 {n0}",
+            f"static const int JX_POS[N_JX > 0 ? N_JX : 1] = {_ints(lay['jx_pos'])};",
+            f"static const int JX_SRC[N_JX > 0 ? N_JX : 1] = {_ints(lay['jx_src'])};",
+            f"static const int G_ROWS[MC > 0 ? HORIZON * MC : 1] = {_ints(lay['g_rows'])};",
+            f"static const int T_ROWS[MC > 0 ? MC : 1] = {_ints(lay['t_rows'])};",
+            f"static const int STATE_ROWS0[N_STATE_ROWS0 > 0 ? N_STATE_ROWS0 : 1] = {_ints(lay['state_rows0'])};"]
 
 
 def _api_header(name: str, lay: dict[str, Any], version: str) -> str:

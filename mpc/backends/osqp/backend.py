@@ -188,7 +188,7 @@ class OSQPBackend(Backend, LTVQP):
         guess = (w0, y0)
         if self._along_rollout:  # the last step left the reference linearisation's region
             return self._solve_along_rollout(t, x_al, w0, y0, shift, cost0, None, 0)
-        if self._constraint_lin is not None and not self._linearise_constraints(t, w0, x_al, st):
+        if self._general_rows is not None and not self._linearise_constraints(t, w0, x_al, st):
             return Outcome(Status.FAILED_FALLBACK, 0, "non-finite constraint linearisation at the shifted plan",
                            math.nan, guess, guess, shift)
         error = self._qp.update(self._l, self._u, self._Ax, None if self._fixed_P else self._Px)
@@ -269,7 +269,7 @@ class OSQPBackend(Backend, LTVQP):
         w0[self._xi] = Z_bar.reshape(N + 1, nx)  # the rollout: on the linearised dynamics rows exactly
         guess = (w0, y0)  # the fallback: the shifted plan's inputs, its states from the measurement
         rollout = (X_bar.reshape(N + 1, nx), Z_bar.reshape(N + 1, nx))
-        if self._constraint_lin is not None and not self._linearise_constraints(t, w0, x_al, lin, rollout):
+        if self._general_rows is not None and not self._linearise_constraints(t, w0, x_al, lin, rollout):
             return Outcome(Status.FAILED_FALLBACK, spent, "non-finite constraint linearisation at the plan's "
                            "rollout", math.nan, guess, guess, shift)
         P_tpl, q, A_tpl = self._templates
@@ -328,7 +328,7 @@ class OSQPBackend(Backend, LTVQP):
         already (the dynamics rows linearised along that rollout). False when the data are not finite
         (nothing is handed to OSQP).
         """
-        N, nx, nu, mc = self.config.horizon, self._nx, self._nu, self._mc
+        N, nx, mc = self.config.horizon, self._nx, self._mc
         S = w0[self._si]                                       # (N, nu)
         U = self._u_ff + S * self.problem.u_scale
         if rollout is None:
@@ -336,17 +336,12 @@ class OSQPBackend(Backend, LTVQP):
             rollout = X_nl.reshape(N + 1, nx), Z_ltv.reshape(N + 1, nx)  # column-major (nx, N + 1) = (N + 1, nx)
         X, Z = rollout
         last = np.r_[0:N, N - 1]                               # points 0..N-1: the stages; N: the terminal state
-        us, ss = U[last], S[last]
         ts = t + self.config.dt * np.arange(N + 1)
-        assert self._constraint_lin is not None  # built whenever there are general rows
-        h, Jx, Ju = self._constraint_lin(X.ravel(), us.ravel(), ts)  # column-major (nx, N + 1) blocks
-        h = h.reshape(N + 1, mc)                               # mapped outputs: column-major blocks
-        Jx = Jx.reshape(N + 1, nx, mc).transpose(0, 2, 1)      # (N + 1, mc, nx)
-        Ju = Ju.reshape(N + 1, nu, mc).transpose(0, 2, 1)      # (N + 1, mc, nu)
-        rhs = -h + np.einsum("kij,kj->ki", Jx, Z) + np.einsum("kij,kj->ki", Ju, ss)
-        J = np.concatenate([Jx, Ju], axis=2)
+        assert self._general_rows is not None  # built whenever there are general rows
+        rhs, J = self._general_rows(X.ravel(), U[last].ravel(), ts, Z.ravel(), S[last].ravel())
         if not (np.isfinite(rhs).all() and np.isfinite(J).all()):
             return False
+        rhs = rhs.reshape(N + 1, mc)                           # column-major (mc, N + 1)
         self._Ax[self._jx_pos] = J.ravel()[self._jx_src]
         self._u[self._g_rows] = np.minimum(rhs[:N], OSQP_INFTY)
         self._u[self._t_rows] = np.minimum(rhs[N], OSQP_INFTY)

@@ -224,7 +224,7 @@ class LTVQP:
             [ca.mmax(ca.fabs(z0)), ca.mmax(ca.fabs((pr.F(xm, vm) - xr1) / ca.DM(D) - ltv))],
             ["x", "ds", "x_ref", "x_ref1", "stage0"], ["state_error", "linearisation_error"]))
         self._ds0 = slice(nx, nx + nu)  # stage 0's scaled inputs in w
-        self._constraint_lin = None
+        self._general_rows: Buffered | None = None
         if self._mc:  # h and its Jacobians at the N points of the shifted plan, scaled to the QP's units
             xs, us_, ts = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("t")
             assert pr.path_constraints is not None  # n_constraints > 0
@@ -232,7 +232,19 @@ class LTVQP:
             lin = ca.Function("constraint_lin", [xs, us_, ts],
                               [h, ca.densify(ca.mtimes(ca.jacobian(h, xs), ca.diag(ca.DM(D)))),
                                ca.densify(ca.mtimes(ca.jacobian(h, us_), ca.diag(ca.DM(pr.u_scale))))])
-            self._constraint_lin = Buffered(lin.map(N + 1))
+            # The rows' numbers in one call: J = [J_x, J_u] at the N + 1 points and the right-hand sides
+            # -h(x_bar) + J_x z_bar + J_u ds_bar (module docstring of OSQPBackend._linearise_constraints)
+            Xp, Zp = ca.SX.sym("X", nx, N + 1), ca.SX.sym("Z", nx, N + 1)
+            Up, Sp, Tp = ca.SX.sym("U", nu, N + 1), ca.SX.sym("S", nu, N + 1), ca.SX.sym("T", 1, N + 1)
+            hs, Jxs, Jus = lin.map(N + 1)(Xp, Up, Tp)
+            rhs, jac = [], []
+            for k in range(N + 1):
+                Jx_k, Ju_k = Jxs[:, k * nx:(k + 1) * nx], Jus[:, k * nu:(k + 1) * nu]
+                rhs.append(-hs[:, k] + ca.mtimes(Jx_k, Zp[:, k]) + ca.mtimes(Ju_k, Sp[:, k]))
+                jac.append(ca.reshape(ca.horzcat(Jx_k, Ju_k).T, -1, 1))  # row by row: (point, row, column)
+            self._general_rows = Buffered(ca.Function(
+                "lmpc_general_rows", [Xp, Up, Tp, Zp, Sp], [ca.horzcat(*rhs), ca.horzcat(*jac)],
+                ["X", "U", "t", "Z", "S"], ["rhs", "J"], {"cse": True}))
             # The plan's inputs rolled out twice from the measured state: through the model (where the
             # rows are linearised) and through this step's LTV model (what the QP predicts for them).
             # The rows then constrain the model's trajectory to first order in the QP's deviation from
@@ -400,12 +412,15 @@ class LTVQP:
     def export_layout(self) -> dict[str, Any]:
         """What a C export of this QP needs (:mod:`mpc.export.lmpc_c`): sizes, index maps, templates, Functions.
 
-        Keys: sizes ``nx nu horizon nw nrows nstage rps n_term ns`` and flags ``has_torque fixed_P``;
+        Keys: sizes ``nx nu horizon nw nrows nstage rps n_term ns mc`` and flags ``has_torque fixed_P``;
         the slices of a stage's data ``lo hi a b xr uff dh`` (start, stop); the Functions ``window tail
         divergence rollout_linearisation`` (CasADi); index arrays ``ax_pos ax_src xi si ds_rows
         soft_rows0 soft_ij angle_rows angle_row_states``; ``soft_lo soft_hi`` (of ``soft_ij``),
         ``slack_unit``; the templates ``P`` and ``A`` (CSC), ``q``, the current values ``Ax`` and
-        ``Px``; ``scale``.
+        ``Px``; ``scale``; the general rows' (``mc`` of them per point): the Functions ``plan_rollouts``
+        and ``general_rows`` (None without rows), the index arrays ``jx_pos jx_src`` (their Jacobians'
+        places in A's values), ``g_rows`` (N mc, stage by stage), ``t_rows`` (the terminal point's) and
+        ``state_rows0`` (stage 0's rows without an input, left free).
         """
         P_csc, q, A_csc = self._templates
         sl = {k: (s.start, s.stop) for k, s in (("lo", self._lo_sl), ("hi", self._hi_sl), ("a", self._a_sl),
@@ -423,7 +438,18 @@ class LTVQP:
                 "soft_lo": self._soft_lo[self._soft_ij], "soft_hi": self._soft_hi[self._soft_ij],
                 "angle_rows": self._angle_rows if self._angle_rows is not None else empty,
                 "angle_row_states": self._angle_row_states, "P": P_csc, "A": A_csc, "q": q,
-                "Ax": self._Ax.copy(), "Px": self._Px.copy(), "scale": self.scale.copy()}
+                "Ax": self._Ax.copy(), "Px": self._Px.copy(), "scale": self.scale.copy(),
+                **self._general_rows_layout()}
+
+    def _general_rows_layout(self) -> dict[str, Any]:
+        """The general rows' part of :meth:`export_layout` (Functions None and index arrays empty without them)."""
+        empty = np.zeros(0, dtype=int)
+        if self._general_rows is None:
+            return {"plan_rollouts": None, "general_rows": None, "jx_pos": empty, "jx_src": empty,
+                    "g_rows": empty, "t_rows": empty, "state_rows0": empty}
+        return {"plan_rollouts": self._plan_rollouts.f, "general_rows": self._general_rows.f,
+                "jx_pos": self._jx_pos, "jx_src": self._jx_src, "g_rows": self._g_rows.ravel(),
+                "t_rows": self._t_rows, "state_rows0": self._g_rows[0, self._state_rows0]}
 
 def _csc_with_permutation(rows: list[int], cols: list[int],
                           shape: tuple[int, int]) -> tuple[sparse.csc_matrix, np.ndarray]:
