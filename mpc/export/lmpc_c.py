@@ -40,10 +40,12 @@ import casadi as ca
 import numpy as np
 import osqp
 
+from ..actuation import DeadTime
 from ..backends.osqp import OSQPBackend
 from ..backends.osqp.backend import MAX_BOUND_EXCESS
 from ..backends.osqp.qp import OSQP_INFTY
 from ..backends.skeleton import WARM_START_JITTER
+from .drive_c import DRIVE_C, drive_lines
 from .rti_c import (
     C_ERRORS,
     C_NAME,
@@ -52,6 +54,8 @@ from .rti_c import (
     api_declarations,
     c_array,
     c_double,
+    drive_functions,
+    drive_of,
     generate_c,
     write_build_files,
     write_example,
@@ -91,11 +95,12 @@ def _refuse_unexportable(controller: Any) -> OSQPBackend:
         raise ValueError(f"export_c: on_failure={controller.on_failure!r} is not exported (the C step always "
                          "falls back and reports it; mpc.CompiledController(folder, on_failure='raise') raises)")
     config = controller.problem.config
-    for feature, inactive in (("input_delay", 0.0), ("actuator_time_constant", None), ("torque_rate_limit", None)):
-        value = getattr(config, feature, inactive)
-        if value is not inactive and not (inactive == 0.0 and value == 0.0):
-            raise ValueError(f"export_c: MPCConfig.{feature}={value!r} is not exported (the C step predicts without "
-                             "it); export a controller without it")
+    if config.torque_rate_limit is not None:
+        with_it = [f"{f}={getattr(config, f)!r}" for f in ("input_delay", "actuator_time_constant")
+                   if getattr(config, f) not in (None, 0.0)]
+        if with_it:
+            raise ValueError(f"export_c: MPCConfig.torque_rate_limit together with {' and '.join(with_it)} is not "
+                             "exported (a rate limit is exported alone); export a controller without one of them")
     if type(controller.problem).__name__ != "TrackingProblem":
         raise ValueError(f"export_c exports the tracking problem; this controller's is "
                          f"{type(controller.problem).__name__} (path following is not exported)")
@@ -130,32 +135,39 @@ def export_lmpc(controller: Any, folder: str | Path, name: str = "wmr_lmpc") -> 
     folder.mkdir(parents=True, exist_ok=True)
     keys = ("window", "tail", "divergence", "rollout_linearisation") + (
         ("plan_rollouts", "general_rows") if lay["mc"] else ())
-    functions = {key: ca.Function(f"{name}_{key}", lay[key].sx_in(), lay[key].call(lay[key].sx_in()),
-                                  lay[key].name_in(), lay[key].name_out(), {"cse": True})
-                 for key in keys}
+    drive = drive_of(controller)
+    sources_of = {key: lay[key] for key in keys}
+    if drive is not None:  # the prediction over the delay and the cold start (mpc.actuation.DeadTime)
+        sources_of.update(drive_functions(problem, drive))
+    functions = {key: ca.Function(f"{name}_{key}", f.sx_in(), f.call(f.sx_in()), f.name_in(), f.name_out(),
+                                  {"cse": True})
+                 for key, f in sources_of.items()}
     generate_c(folder, f"{name}_fn", list(functions.values()))
     osqp_sources = _write_osqp(folder, name, backend, lay)
-    template = resources.files("mpc.export").joinpath("lmpc_step.c.in").read_text()
+    template = resources.files("mpc.export").joinpath("lmpc_step.c.in").read_text().replace("@drive@", DRIVE_C)
     work = {k: max(int(getattr(f, k)()) for f in functions.values()) for k in ("sz_arg", "sz_res", "sz_iw", "sz_w")}
     digest = hashlib.sha256(b"lmpc-c manifest 2")  # (the manifest's layout: a cached folder of another is not reused)
     for f in functions.values():
         digest.update(f.serialize().encode())
     digest.update(template.encode())
     digest.update((folder / "osqp" / f"{name}_workspace.c").read_bytes())
-    digest.update(_config_header(name, backend, problem, lay, work, "").encode())
+    digest.update(_config_header(name, backend, problem, lay, work, "", drive).encode())
     version = f"wmr_mpc-lmpc-c format {EXPORT_FORMAT} {digest.hexdigest()[:16]}"
-    (folder / f"{name}_config.h").write_text(_config_header(name, backend, problem, lay, work, version))
-    (folder / f"{name}.h").write_text(_api_header(name, lay, version))
+    (folder / f"{name}_config.h").write_text(_config_header(name, backend, problem, lay, work, version, drive))
+    (folder / f"{name}.h").write_text(_api_header(name, problem.nx_robot, lay, version))
     (folder / f"{name}.c").write_text(template.replace("@name@", name).replace("@NAME@", name.upper()))
     write_example(folder, name, controller)
     sources = [f"{name}.c", f"{name}_fn.c", *osqp_sources]
     write_build_files(folder, name, sources, "linearised MPC", tuple(INCLUDES))
     manifest = {"format": EXPORT_FORMAT, "controller_name": "lmpc-c", "name": name, "version": version,
-                "nx": lay["nx"], "nu": lay["nu"], "horizon": lay["horizon"], "dt": problem.config.dt,
+                "nx": problem.nx_robot, "nu": lay["nu"], "horizon": lay["horizon"], "dt": problem.config.dt,
                 "sources": sources, "includes": list(INCLUDES), "statuses": list(C_STATUSES), "errors": C_ERRORS,
                 "model": type(problem.model).__name__, "state_labels": list(problem.model.state_labels),
                 "angle_indices": [int(i) for i in problem.angle_indices],
-                "torque_limit": [float(v) for v in problem.torque_limit], "shared_workspace": True}
+                "torque_limit": [float(v) for v in problem.torque_limit], "shared_workspace": True,
+                "input_delay": float(problem.config.input_delay),
+                "actuator_time_constant": _listed(problem.actuator.time_constant),
+                "torque_rate_limit": _listed(problem.actuator.rate_limit)}
     (folder / "export.json").write_text(json.dumps(manifest, indent=2) + "\n")
     return folder
 
@@ -232,6 +244,10 @@ void {name}_osqp_load(const unsigned char *from)
 """
 
 
+def _listed(values: Any) -> list[float] | None:
+    return None if values is None else [float(v) for v in np.ravel(values)]
+
+
 def _ints(values: Any) -> str:
     return c_array(np.asarray(values, dtype=int).ravel(), "int")
 
@@ -242,7 +258,7 @@ def _doubles(values: Any) -> str:
 
 
 def _config_header(name: str, backend: OSQPBackend, problem: Any, lay: dict[str, Any], work: dict[str, int],
-                   version: str) -> str:
+                   version: str, drive: DeadTime | None) -> str:
     v = backend.values
     limit = problem.torque_limit
     uniform = bool(np.all(limit == limit[0]))
@@ -294,7 +310,7 @@ def _config_header(name: str, backend: OSQPBackend, problem: Any, lay: dict[str,
              f"#define MAX_LINEARISATION_ERROR {c_double(v['max_linearisation_error'])}",
              f"#define FAR_ROLLOUT {int(v['far_linearisation'] == 'rollout')}",
              f"#define WARM_START {int(bool(v['warm_start']))}",
-             *_general_rows_lines(lay),
+             *_general_rows_lines(lay), *drive_lines(problem, drive),
              f"#define LMPC_INFTY {c_double(OSQP_INFTY)}",
              *(f"#define WORK_{k[3:].upper()} {max(n, 1)}" for k, n in work.items())]
     return "\n".join(lines) + "\n"
@@ -311,9 +327,9 @@ def _general_rows_lines(lay: dict[str, Any]) -> list[str]:
             f"static const int STATE_ROWS0[N_STATE_ROWS0 > 0 ? N_STATE_ROWS0 : 1] = {_ints(lay['state_rows0'])};"]
 
 
-def _api_header(name: str, lay: dict[str, Any], version: str) -> str:
+def _api_header(name: str, nx: int, lay: dict[str, Any], version: str) -> str:
     up = name.upper()
-    nx, nu, N = lay["nx"], lay["nu"], lay["horizon"]
+    nu, N = lay["nu"], lay["horizon"]
     return f"""/* {name}.h: the exported linearised MPC ({version}).
 
    {name}_mem *m = {name}_create();        (all memory; NULL when out of memory)
