@@ -94,6 +94,7 @@ class OSQPBackend(Backend, LTVQP):
         LTVQP.__init__(self, problem)  # the layout, data Functions and templates (:mod:`.qp`)
         self.solver_options = {"verbose": False, "adaptive_rho": True,
                                **self.options.solver_options(self.values, "osqp")}
+        self._fresh = False
         self.reset()  # sets OSQP up
 
     def _setup_osqp(self) -> None:
@@ -102,6 +103,7 @@ class OSQPBackend(Backend, LTVQP):
         self.solver = osqp.OSQP()
         self.solver.setup(P_csc, q, A_csc, np.zeros(self._nrows), np.zeros(self._nrows), **self.solver_options)
         self._qp = OSQPCalls(self.solver)
+        self._fresh = True  # as set up: reset() need not set it up again (until a step hands it numbers)
 
     # ------------------------------------------------------------------ stepping
     def reset(self) -> None:
@@ -113,7 +115,8 @@ class OSQPBackend(Backend, LTVQP):
         workspace, and setting rho back to its initial value alone still left later inputs different
         from a fresh controller's.
         """
-        self._setup_osqp()
+        if not self._fresh:  # (the controller's reset right after the backend's own: set up once)
+            self._setup_osqp()
         self._w_prev = np.zeros(self._nw)
         self._y_prev = np.zeros(self._nrows)
         self._t_data: float | None = None
@@ -133,6 +136,7 @@ class OSQPBackend(Backend, LTVQP):
         """Update the QP's numbers for (x, t), warm start it and solve it."""
         nx = self._nx
         st = self._stage
+        self._fresh = False  # (OSQP's workspace is handed this step's numbers below)
         # Stage data are shifted only for exactly the next sample (they are functions of the
         # sample times); the plan is shifted for the next sample up to the skeleton's clock jitter.
         if self._follows(self._t_data, t):

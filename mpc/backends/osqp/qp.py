@@ -32,7 +32,7 @@ __all__ = ["OSQP_INFTY", "LTVQP", "state_scale"]
 OSQP_INFTY = float(osqp.constant("OSQP_INFTY"))
 
 
-def state_scale(problem: TrackingProblem, samples: float = 10.0) -> np.ndarray:
+def state_scale(problem: TrackingProblem, samples: float = 10.0, t_first: float | None = None) -> np.ndarray:
     """Units D of the state error in the QP (e = D z), shape (nx,).
 
     D_i is ``samples`` times the change of state i over one sample caused by
@@ -48,8 +48,12 @@ def state_scale(problem: TrackingProblem, samples: float = 10.0) -> np.ndarray:
     from the offset start, nominal and with torque_limit = 1e-3 N m, against
     1 and 100 samples: with 1 the scaled errors of a large transient are
     large numbers, which slows ADMM and loosens OSQP's relative tolerance.
+    ``t_first``: ``problem.first_finite_time(dt)`` when the caller has it (the
+    reference's first point is taken there).
     """
-    X0, U0 = (np.asarray(a) for a in problem.horizon_reference(problem.first_finite_time(problem.config.dt)))
+    if t_first is None:
+        t_first = problem.first_finite_time(problem.config.dt)
+    X0, U0 = (np.asarray(a) for a in problem.horizon_reference(t_first))
     nxr = problem.nx_robot
     step = discrete_map(problem.model, problem.config.dt, "rk4", 1)
     x, u = ca.SX.sym("x", nxr), ca.SX.sym("u", problem.nu)
@@ -85,7 +89,8 @@ class LTVQP:
         self.config: MPCConfig = problem.config
         self._nx, self._nu = problem.nx, problem.nu
         self._angles = problem.angle_indices
-        self.scale = state_scale(problem)
+        self._t_first = problem.first_finite_time(self.config.dt)  # (a reference from rest: one sample on)
+        self.scale = state_scale(problem, t_first=self._t_first)
         self._build_layout()
         self._build_data_functions()
         self._build_qp()
@@ -397,8 +402,8 @@ class LTVQP:
         if not np.array_equal(pperm[-n_term:], np.arange(len(prow) - n_term, len(prow))):  # pragma: no cover
             raise RuntimeError("terminal block is not the tail of P's nonzeros")
         self._Px = np.asarray(pval, float)[pperm]
-        t0 = pr.first_finite_time(c.dt)  # a reference from rest has no heading at t = 0: the values one sample on
-        self._Px[-n_term:] = self._tail(t0, np.zeros(self._nw), np.zeros(self._nrows))[1][nx:]
+        # a reference from rest has no heading at t = 0: the values one sample on
+        self._Px[-n_term:] = self._tail(self._t_first, np.zeros(self._nw), np.zeros(self._nrows))[1][nx:]
         P_csc.data[:] = self._Px
         self._n_term = n_term
         self._fixed_P = c.Q_terminal is not None
