@@ -1,30 +1,71 @@
 """The drive in an exported step (``MPCConfig.input_delay``, ``actuator_time_constant``, ``torque_rate_limit``).
 
 Shared C of the exports (:mod:`.lmpc_c` uses it; the RTI's :mod:`.rti_c` keeps its own copy of the delay
-and lag for now): :func:`drive_lines`, the constants of ``<name>_config.h``, and :data:`DRIVE_C`, the C of
+and lag for now): :func:`dead_time_function`, the prediction over the delay with the last command (the
+rate limit's state) in it, :func:`drive_lines`, the constants of ``<name>_config.h``, and :data:`DRIVE_C`, the C of
 :class:`mpc.actuation.DeadTime` (the commands in flight, the lag's applied torque, the last command: their
 cold start, the prediction state at t + input_delay, the advance on a sent command) and of the skeleton's
-torque-rate hold (:meth:`mpc.backends.MPCController._rate_held`). The Functions the C calls are those of
-:func:`mpc.export.rti_c.drive_functions` (``dead_time``, ``cold_start``), evaluated from the same
-expressions as in Python.
+torque-rate hold (:meth:`mpc.backends.MPCController._rate_held`). The Functions the C calls
+(:func:`dead_time_function`, :func:`cold_start_function`) are built from the same expressions as Python's.
 
 :data:`DRIVE_C` expects, before it: ``NX_ROBOT``, ``NU``, the constants of :func:`drive_lines`,
 ``TORQUE_LIMIT``/``BOUNDED``, a mem type ``@name@_mem`` with the fields ``flight``, ``applied``, ``last``,
 ``has_sent``, ``z0`` and ``no_disturbance``, and ``call(m, fn, n_in, in, n_out, out)`` evaluating one
-generated Function (``@name@_dead_time``, ``@name@_cold_start``). A rate limit is exported alone (no delay,
-no lag: the prediction state is then the measurement and the last command).
+generated Function (``@name@_dead_time`` of :func:`dead_time_function`, ``@name@_cold_start`` of
+:func:`cold_start_function`).
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+import casadi as ca
 import numpy as np
+
+from models.integrate import euler_step, rk4_step
 
 from ..actuation import DeadTime
 from .rti_c import c_array, c_double, drive_holds
 
-__all__ = ["DRIVE_C", "drive_lines"]
+__all__ = ["DRIVE_C", "cold_start_function", "dead_time_function", "drive_lines"]
+
+_STEP_RULES = {"euler": euler_step, "rk4": rk4_step}
+
+
+def cold_start_function(problem: Any) -> ca.Function:
+    """``cold_start`` t -> (u_ff, a_ref): the command feedforward and the lag's torque at t (the reference's;
+    the feedforward without a lag), the commands in flight and the last command before the first one sent
+    (:meth:`mpc.backends.MPCController.step` on a cold drive)."""
+    t = ca.SX.sym("t")
+    X_ref, U_ff = problem.horizon_reference(t)
+    lag = problem.actuator.lag_index
+    applied = U_ff[:, 0] if lag is None else X_ref[lag, 0]
+    return ca.Function("cold_start", [t], [U_ff[:, 0], applied], ["t"], ["u_ff", "a_ref"])
+
+
+def dead_time_function(problem: Any, drive: DeadTime) -> ca.Function:
+    """``dead_time`` (x, a, U in flight, u_last, d) -> z0: the prediction state at t + input_delay as
+    :meth:`mpc.actuation.DeadTime.start` predicts it (the oldest command over the fraction f dt first, then
+    one sample each, the plant feeling u + d; a the lag's torque; the last command (u_last + d) / u_scale).
+
+    The steps are the configuration's rule on the prediction model's rates
+    (:meth:`mpc.actuation.ActuatorModel.continuous`, whose last-command rates are zero: that state is the
+    last command throughout), so a rate limit is predicted with a delay or a lag too.
+    """
+    act, config = problem.actuator, problem.config
+    nxr, nu = act.nx_robot, act.nu
+    x, a, d, u_last = (ca.SX.sym(n, m) for n, m in (("x", nxr), ("a", nu), ("d", nu), ("u_last", nu)))
+    U = ca.SX.sym("U", nu, max(drive.in_flight_count, 1))
+    parts = [x] + ([a + d] if act.lag_index is not None else [])
+    if act.last_index is not None:
+        parts.append((u_last + d) / ca.DM(act.u_scale))
+    z = ca.vertcat(*parts)
+    durations = ([drive.fraction * drive.dt] if drive.fraction > 0 else []) + [drive.dt] * drive.samples
+    steps, rule = config.integrator_steps, _STEP_RULES[config.integrator]
+    for j, h in enumerate(durations):
+        for _ in range(steps):
+            z = rule(act.continuous, z, U[:, j] + d, h / steps)
+    return ca.Function("dead_time", [x, a, U, u_last, d], [z], ["x", "a", "U", "u_last", "d"], ["z0"])
 
 
 def drive_lines(problem: Any, drive: DeadTime | None) -> list[str]:
@@ -73,15 +114,15 @@ static const double *drive_start(@name@_mem *m, const double *x, double t, const
         for (j = 0; j < N_FLIGHT; ++j) memcpy(m->flight + j * NU, m->last, sizeof(double) * NU);
         m->has_sent = 1;
     }
-    if (TRIVIAL_DRIVE) {
+    if (TRIVIAL_DRIVE) {  /* a rate limit alone: [x; (last + d) / u_scale], no call (as in Python) */
         memcpy(m->z0, x, sizeof(double) * NX_ROBOT);
-    } else {
-        in[0] = x; in[1] = m->applied; in[2] = m->flight; in[3] = d ? d : m->no_disturbance;
-        out[0] = m->z0;
-        call(m, @name@_dead_time, 4, in, 1, out);
-    }
-    if (HAS_RATE)  /* (a rate limit is exported alone: TRIVIAL_DRIVE) */
         for (j = 0; j < NU; ++j) m->z0[NX - NU + j] = (d ? m->last[j] + d[j] : m->last[j]) * INV_U_SCALE[j];
+    } else {
+        const double *in5[5];
+        in5[0] = x; in5[1] = m->applied; in5[2] = m->flight; in5[3] = m->last; in5[4] = d ? d : m->no_disturbance;
+        out[0] = m->z0;
+        call(m, @name@_dead_time, 5, in5, 1, out);
+    }
     return m->z0;
 }
 

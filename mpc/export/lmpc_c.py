@@ -5,7 +5,12 @@ The folder holds
 - ``<name>_fn.c`` / ``.h``: CasADi's generated code of the LMPC's data Functions
   (:class:`mpc.backends.osqp.qp.LTVQP`: the stage data of the whole horizon, the new last stage with
   the shifted warm start, the divergence checks, the dynamics linearised along the rollout of the
-  shifted plan); the reference is evaluated inside them from the same expression as in Python;
+  shifted plan; with general rows (obstacles, path constraints, ``wheel_speed_limit``, the torque-rate
+  limit) the plan's rollouts and the rows' linearisation, whose values go into A's and whose right-hand
+  sides into the upper bounds, the sparsity fixed); the reference is evaluated inside them from the same
+  expression as in Python; with a drive (``input_delay``, ``actuator_time_constant``,
+  ``torque_rate_limit``) also the prediction over the delay and the cold start's commands
+  (:mod:`.drive_c`: the Functions and the drive's C). The API takes the robot's state;
 - ``osqp/``: OSQP's own C sources and the workspace of this controller's QP written by
   ``osqp.OSQP.codegen`` (embedded mode 2: matrix updates, no allocation), set up in Python from the
   same templates as the Python LMPC's (so its ordering and scaling are the Python solver's); a table
@@ -45,7 +50,7 @@ from ..backends.osqp import OSQPBackend
 from ..backends.osqp.backend import MAX_BOUND_EXCESS
 from ..backends.osqp.qp import OSQP_INFTY
 from ..backends.skeleton import WARM_START_JITTER
-from .drive_c import DRIVE_C, drive_lines
+from .drive_c import DRIVE_C, cold_start_function, dead_time_function, drive_lines
 from .rti_c import (
     C_ERRORS,
     C_NAME,
@@ -54,7 +59,6 @@ from .rti_c import (
     api_declarations,
     c_array,
     c_double,
-    drive_functions,
     drive_of,
     generate_c,
     write_build_files,
@@ -94,13 +98,6 @@ def _refuse_unexportable(controller: Any) -> OSQPBackend:
     if getattr(controller, "on_failure", "fallback") != "fallback":
         raise ValueError(f"export_c: on_failure={controller.on_failure!r} is not exported (the C step always "
                          "falls back and reports it; mpc.CompiledController(folder, on_failure='raise') raises)")
-    config = controller.problem.config
-    if config.torque_rate_limit is not None:
-        with_it = [f"{f}={getattr(config, f)!r}" for f in ("input_delay", "actuator_time_constant")
-                   if getattr(config, f) not in (None, 0.0)]
-        if with_it:
-            raise ValueError(f"export_c: MPCConfig.torque_rate_limit together with {' and '.join(with_it)} is not "
-                             "exported (a rate limit is exported alone); export a controller without one of them")
     if type(controller.problem).__name__ != "TrackingProblem":
         raise ValueError(f"export_c exports the tracking problem; this controller's is "
                          f"{type(controller.problem).__name__} (path following is not exported)")
@@ -138,9 +135,9 @@ def export_lmpc(controller: Any, folder: str | Path, name: str = "wmr_lmpc") -> 
     drive = drive_of(controller)
     sources_of = {key: lay[key] for key in keys}
     if drive is not None:  # the prediction over the delay and the cold start (mpc.actuation.DeadTime)
-        sources_of.update(drive_functions(problem, drive))
-    functions = {key: ca.Function(f"{name}_{key}", f.sx_in(), f.call(f.sx_in()), f.name_in(), f.name_out(),
-                                  {"cse": True})
+        sources_of.update(cold_start=cold_start_function(problem), dead_time=dead_time_function(problem, drive))
+    # the same expression graphs as Python evaluates (CasADi's cse option rewrites some: ulps apart on the lag's)
+    functions = {key: ca.Function(f"{name}_{key}", f.sx_in(), f.call(f.sx_in()), f.name_in(), f.name_out())
                  for key, f in sources_of.items()}
     generate_c(folder, f"{name}_fn", list(functions.values()))
     osqp_sources = _write_osqp(folder, name, backend, lay)

@@ -196,9 +196,6 @@ def test_export_refuses_what_it_cannot_carry_out(exports, tmp_path):
         export_lmpc(NonlinearMPC(s.controller_model(), s.path(), MPCConfig(horizon=2), solver="rti"), tmp_path)
     with pytest.raises(ValueError, match="polish"):
         _controller("offset", polish=True).export_c(tmp_path)
-    with pytest.raises(ValueError, match="torque_rate_limit together with input_delay"):
-        LinearMPC(s.controller_model(), s.path(), dataclasses.replace(
-            s.mpc_config(), horizon=HORIZON, input_delay=0.033, torque_rate_limit=1.0)).export_c(tmp_path)
     ctrl, _ = exports["offset"]
     ctrl.on_failure = "raise"
     try:

@@ -1,7 +1,7 @@
 """The LinearMPC's C export with general rows (an obstacle, the wheel-speed limit) and with the drive (dead time,
 actuator lag, torque-rate limit): the compiled closed loop equals the Python LMPC's (torques to 1e-9 N m, the
-same statuses and failure counts), on a run where the feature changes the torques; a step allocates nothing;
-what is still refused is refused by name.
+same statuses and failure counts), on a run where the feature changes the torques (a rate limit also with a
+fractional dead time and a lag); a step allocates nothing. (What is still refused: test_export_lmpc.py.)
 
 Each export is compiled once per module at a short horizon, at -O0 (as in test_export_lmpc.py).
 """
@@ -30,6 +30,8 @@ CASES = {
     "delay": ("delay", {}, {"input_delay": 0.0}, 4.0),
     "actuator_lag": ("actuator_lag", {}, {"actuator_time_constant": None}, 4.0),
     "rate_limit": ("rate_limit", {}, {"torque_rate_limit": None}, 4.0),
+    "rate_limit_delay_lag": ("rate_limit", {"input_delay": 0.05, "actuator_time_constant": 0.066},
+                             {"torque_rate_limit": None}, 4.0),
 }
 
 
@@ -68,9 +70,10 @@ def test_the_compiled_closed_loop_equals_the_python_lmpc_where_the_feature_acts(
     assert np.abs(np.asarray(without.u_command) - u_py).max() > 1e-3  # (the feature changes the torques)
 
 
-def test_the_torque_rate_limit_holds_in_the_compiled_loop(exports):
+@pytest.mark.parametrize("case", ["rate_limit", "rate_limit_delay_lag"])
+def test_the_torque_rate_limit_holds_in_the_compiled_loop(exports, case):
     """The commands sent change by at most torque_rate_limit dt a sample, and the limit is reached."""
-    ctrl, folder = exports["rate_limit"]
+    ctrl, folder = exports[case]
     scenario = SCENARIOS["rate_limit"]
     c = run_scenario(scenario, CompiledController(folder), duration=4.0)
     step = np.asarray(ctrl.config.torque_rate_limit) * ctrl.config.dt
@@ -102,11 +105,3 @@ def test_no_step_allocates_memory(exports, tmp_path, case):
     assert created > 0
     assert calls == 0
     assert solved > 900
-
-
-def test_a_rate_limit_with_a_lag_is_refused_by_name(tmp_path):
-    """(With a delay: test_export_lmpc.py.)"""
-    s = SCENARIOS["rate_limit"]
-    config = dataclasses.replace(s.mpc_config(), horizon=HORIZON, actuator_time_constant=0.066)
-    with pytest.raises(ValueError, match="torque_rate_limit together with actuator_time_constant"):
-        LinearMPC(s.controller_model(), s.path(), config).export_c(tmp_path)
