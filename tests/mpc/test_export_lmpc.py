@@ -38,16 +38,19 @@ def _controller(name: str, **options) -> LinearMPC:
     return LinearMPC(s.controller_model(), s.path(), config, options=options)
 
 
+def exported(root: Path, controllers: dict[str, LinearMPC]) -> dict[str, tuple[LinearMPC, Path]]:
+    """Each controller exported (as ``ctl``) into ``root / key`` and built with FLAGS: key -> (controller, folder)."""
+    out = {}
+    for key, ctrl in controllers.items():
+        folder = ctrl.export_c(root / key, name="ctl")
+        build_export(folder, FLAGS)
+        out[key] = (ctrl, folder)
+    return out
+
+
 @pytest.fixture(scope="module")
 def exports(tmp_path_factory) -> dict[str, tuple[LinearMPC, Path]]:
-    root = tmp_path_factory.mktemp("lmpc_exports")
-    out = {}
-    for name in SCENARIO_NAMES:
-        ctrl = _controller(name)
-        folder = ctrl.export_c(root / name, name="ctl")
-        build_export(folder, FLAGS)
-        out[name] = (ctrl, folder)
-    return out
+    return exported(tmp_path_factory.mktemp("lmpc_exports"), {name: _controller(name) for name in SCENARIO_NAMES})
 
 
 @pytest.mark.parametrize("name", SCENARIO_NAMES)

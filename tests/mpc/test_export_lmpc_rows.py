@@ -3,7 +3,7 @@ actuator lag, torque-rate limit): the compiled closed loop equals the Python LMP
 same statuses and failure counts), on a run where the feature changes the torques (a rate limit also with a
 fractional dead time and a lag); a step allocates nothing. (What is still refused: test_export_lmpc.py.)
 
-Each export is compiled once per module at a short horizon, at -O0 (as in test_export_lmpc.py).
+Each export is compiled once per module at a short horizon, at -O0 (test_export_lmpc.exported).
 """
 
 from __future__ import annotations
@@ -16,12 +16,10 @@ import pytest
 
 from experiments.scenarios import SCENARIOS, run_scenario
 from mpc import CompiledController, LinearMPC
-from mpc.export import build_export
 
 from .export_harness import count_allocations
+from .test_export_lmpc import HORIZON, exported
 
-HORIZON = 3
-FLAGS = ("-std=c99", "-O0", "-Wall", "-Wextra", "-Werror")
 #: case: (scenario, the config's changes, the changes that switch the feature off, duration in s). The obstacle
 #: is passed after 7.6 s; 12 rad/s is below the offset start's wheel speeds.
 CASES = {
@@ -44,14 +42,7 @@ def _controller(case: str, switched_off: bool = False) -> LinearMPC:
 
 @pytest.fixture(scope="module")
 def exports(tmp_path_factory) -> dict[str, tuple[LinearMPC, Path]]:
-    root = tmp_path_factory.mktemp("lmpc_rows")
-    out = {}
-    for case in CASES:
-        ctrl = _controller(case)
-        folder = ctrl.export_c(root / case, name="ctl")
-        build_export(folder, FLAGS)
-        out[case] = (ctrl, folder)
-    return out
+    return exported(tmp_path_factory.mktemp("lmpc_rows"), {case: _controller(case) for case in CASES})
 
 
 @pytest.mark.parametrize("case", list(CASES))
