@@ -32,7 +32,7 @@ __all__ = ["OSQP_INFTY", "LTVQP", "state_scale"]
 OSQP_INFTY = float(osqp.constant("OSQP_INFTY"))
 
 
-def state_scale(problem: TrackingProblem, samples: float = 10.0) -> np.ndarray:
+def state_scale(problem: TrackingProblem, samples: float = 10.0, t_first: float | None = None) -> np.ndarray:
     """Units D of the state error in the QP (e = D z), shape (nx,).
 
     D_i is ``samples`` times the change of state i over one sample caused by
@@ -48,8 +48,12 @@ def state_scale(problem: TrackingProblem, samples: float = 10.0) -> np.ndarray:
     from the offset start, nominal and with torque_limit = 1e-3 N m, against
     1 and 100 samples: with 1 the scaled errors of a large transient are
     large numbers, which slows ADMM and loosens OSQP's relative tolerance.
+    ``t_first``: ``problem.first_finite_time(dt)`` when the caller has it (the
+    reference's first point is taken there).
     """
-    X0, U0 = (np.asarray(a) for a in problem.horizon_reference(problem.first_finite_time(problem.config.dt)))
+    if t_first is None:
+        t_first = problem.first_finite_time(problem.config.dt)
+    X0, U0 = (np.asarray(a) for a in problem.horizon_reference(t_first))
     nxr = problem.nx_robot
     step = discrete_map(problem.model, problem.config.dt, "rk4", 1)
     x, u = ca.SX.sym("x", nxr), ca.SX.sym("u", problem.nu)
@@ -85,7 +89,8 @@ class LTVQP:
         self.config: MPCConfig = problem.config
         self._nx, self._nu = problem.nx, problem.nu
         self._angles = problem.angle_indices
-        self.scale = state_scale(problem)
+        self._t_first = problem.first_finite_time(self.config.dt)  # (a reference from rest: one sample on)
+        self.scale = state_scale(problem, t_first=self._t_first)
         self._build_layout()
         self._build_data_functions()
         self._build_qp()
@@ -224,7 +229,7 @@ class LTVQP:
             [ca.mmax(ca.fabs(z0)), ca.mmax(ca.fabs((pr.F(xm, vm) - xr1) / ca.DM(D) - ltv))],
             ["x", "ds", "x_ref", "x_ref1", "stage0"], ["state_error", "linearisation_error"]))
         self._ds0 = slice(nx, nx + nu)  # stage 0's scaled inputs in w
-        self._constraint_lin = None
+        self._general_rows: Buffered | None = None
         if self._mc:  # h and its Jacobians at the N points of the shifted plan, scaled to the QP's units
             xs, us_, ts = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("t")
             assert pr.path_constraints is not None  # n_constraints > 0
@@ -232,7 +237,19 @@ class LTVQP:
             lin = ca.Function("constraint_lin", [xs, us_, ts],
                               [h, ca.densify(ca.mtimes(ca.jacobian(h, xs), ca.diag(ca.DM(D)))),
                                ca.densify(ca.mtimes(ca.jacobian(h, us_), ca.diag(ca.DM(pr.u_scale))))])
-            self._constraint_lin = Buffered(lin.map(N + 1))
+            # The rows' numbers in one call: J = [J_x, J_u] at the N + 1 points and the right-hand sides
+            # -h(x_bar) + J_x z_bar + J_u ds_bar (module docstring of OSQPBackend._linearise_constraints)
+            Xp, Zp = ca.SX.sym("X", nx, N + 1), ca.SX.sym("Z", nx, N + 1)
+            Up, Sp, Tp = ca.SX.sym("U", nu, N + 1), ca.SX.sym("S", nu, N + 1), ca.SX.sym("T", 1, N + 1)
+            hs, Jxs, Jus = lin.map(N + 1)(Xp, Up, Tp)
+            rhs, jac = [], []
+            for k in range(N + 1):
+                Jx_k, Ju_k = Jxs[:, k * nx:(k + 1) * nx], Jus[:, k * nu:(k + 1) * nu]
+                rhs.append(-hs[:, k] + ca.mtimes(Jx_k, Zp[:, k]) + ca.mtimes(Ju_k, Sp[:, k]))
+                jac.append(ca.reshape(ca.horzcat(Jx_k, Ju_k).T, -1, 1))  # row by row: (point, row, column)
+            self._general_rows = Buffered(ca.Function(
+                "lmpc_general_rows", [Xp, Up, Tp, Zp, Sp], [ca.horzcat(*rhs), ca.horzcat(*jac)],
+                ["X", "U", "t", "Z", "S"], ["rhs", "J"], {"cse": True}))
             # The plan's inputs rolled out twice from the measured state: through the model (where the
             # rows are linearised) and through this step's LTV model (what the QP predicts for them).
             # The rows then constrain the model's trajectory to first order in the QP's deviation from
@@ -385,8 +402,8 @@ class LTVQP:
         if not np.array_equal(pperm[-n_term:], np.arange(len(prow) - n_term, len(prow))):  # pragma: no cover
             raise RuntimeError("terminal block is not the tail of P's nonzeros")
         self._Px = np.asarray(pval, float)[pperm]
-        t0 = pr.first_finite_time(c.dt)  # a reference from rest has no heading at t = 0: the values one sample on
-        self._Px[-n_term:] = self._tail(t0, np.zeros(self._nw), np.zeros(self._nrows))[1][nx:]
+        # a reference from rest has no heading at t = 0: the values one sample on
+        self._Px[-n_term:] = self._tail(self._t_first, np.zeros(self._nw), np.zeros(self._nrows))[1][nx:]
         P_csc.data[:] = self._Px
         self._n_term = n_term
         self._fixed_P = c.Q_terminal is not None
@@ -400,12 +417,15 @@ class LTVQP:
     def export_layout(self) -> dict[str, Any]:
         """What a C export of this QP needs (:mod:`mpc.export.lmpc_c`): sizes, index maps, templates, Functions.
 
-        Keys: sizes ``nx nu horizon nw nrows nstage rps n_term ns`` and flags ``has_torque fixed_P``;
+        Keys: sizes ``nx nu horizon nw nrows nstage rps n_term ns mc`` and flags ``has_torque fixed_P``;
         the slices of a stage's data ``lo hi a b xr uff dh`` (start, stop); the Functions ``window tail
         divergence rollout_linearisation`` (CasADi); index arrays ``ax_pos ax_src xi si ds_rows
         soft_rows0 soft_ij angle_rows angle_row_states``; ``soft_lo soft_hi`` (of ``soft_ij``),
         ``slack_unit``; the templates ``P`` and ``A`` (CSC), ``q``, the current values ``Ax`` and
-        ``Px``; ``scale``.
+        ``Px``; ``scale``; the general rows' (``mc`` of them per point): the Functions ``plan_rollouts``
+        and ``general_rows`` (None without rows), the index arrays ``jx_pos jx_src`` (their Jacobians'
+        places in A's values), ``g_rows`` (N mc, stage by stage), ``t_rows`` (the terminal point's) and
+        ``state_rows0`` (stage 0's rows without an input, left free).
         """
         P_csc, q, A_csc = self._templates
         sl = {k: (s.start, s.stop) for k, s in (("lo", self._lo_sl), ("hi", self._hi_sl), ("a", self._a_sl),
@@ -423,7 +443,18 @@ class LTVQP:
                 "soft_lo": self._soft_lo[self._soft_ij], "soft_hi": self._soft_hi[self._soft_ij],
                 "angle_rows": self._angle_rows if self._angle_rows is not None else empty,
                 "angle_row_states": self._angle_row_states, "P": P_csc, "A": A_csc, "q": q,
-                "Ax": self._Ax.copy(), "Px": self._Px.copy(), "scale": self.scale.copy()}
+                "Ax": self._Ax.copy(), "Px": self._Px.copy(), "scale": self.scale.copy(),
+                **self._general_rows_layout()}
+
+    def _general_rows_layout(self) -> dict[str, Any]:
+        """The general rows' part of :meth:`export_layout` (Functions None and index arrays empty without them)."""
+        empty = np.zeros(0, dtype=int)
+        if self._general_rows is None:
+            return {"plan_rollouts": None, "general_rows": None, "jx_pos": empty, "jx_src": empty,
+                    "g_rows": empty, "t_rows": empty, "state_rows0": empty}
+        return {"plan_rollouts": self._plan_rollouts.f, "general_rows": self._general_rows.f,
+                "jx_pos": self._jx_pos, "jx_src": self._jx_src, "g_rows": self._g_rows.ravel(),
+                "t_rows": self._t_rows, "state_rows0": self._g_rows[0, self._state_rows0]}
 
 def _csc_with_permutation(rows: list[int], cols: list[int],
                           shape: tuple[int, int]) -> tuple[sparse.csc_matrix, np.ndarray]:
