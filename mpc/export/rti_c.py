@@ -62,8 +62,9 @@ C_ERRORS = {"ERR_NULL": -1, "ERR_STATE": -2, "ERR_TIME": -3, "ERR_DISTURBANCE": 
 #: The RTI options an export knows how to carry out; another option is refused by name.
 EXPORTED_OPTIONS = ("bounded_qp", "qp_solver", "max_qp_iter", "active_set_iter", "codegen", "reuse_jacobians",
                     "reuse_drift", "reinit_distance")
-#: The drive's features the C step does not carry out (input_delay and actuator_time_constant it does).
-UNEXPORTED_DRIVE = ("torque_rate_limit",)
+#: The drive's features the C step does not carry out (input_delay, actuator_time_constant and
+#: torque_rate_limit it does).
+UNEXPORTED_DRIVE: tuple[str, ...] = ()
 #: RK4 substeps per sample of the example's plant.
 PLANT_SUBSTEPS = 4
 #: Flags the folder's Makefile and CMakeLists.txt build with.
@@ -198,6 +199,8 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti") -> Pa
                 "torque_limit": [float(v) for v in problem.torque_limit],
                 "bounded_qp": "condensed" if "condense" in present else "sparse",
                 "input_delay": float(problem.config.input_delay),
+                "torque_rate_limit": None if problem.actuator.rate_limit is None else
+                [float(v) for v in problem.actuator.rate_limit],
                 "actuator_time_constant": None if problem.actuator.time_constant is None else
                 [float(v) for v in problem.actuator.time_constant]}
     (folder / "export.json").write_text(json.dumps(manifest, indent=2) + "\n")
@@ -223,35 +226,53 @@ def drive_holds(drive: DeadTime) -> list[tuple[float, int]]:
 
 
 def drive_functions(problem: Any, drive: DeadTime) -> dict[str, ca.Function]:
-    """The C step's Functions of the drive: ``dead_time`` (x, a, U in flight, d) -> z0, the prediction state at
-    t + input_delay (the prediction model's discrete map over the delay: the oldest command over the
-    fraction f dt first, then one sample each; a the lag's torque, the plant feels u + d), and
-    ``cold_start`` t -> (u_ff, a_ref), the command feedforward and the lag's torque at t (the commands in
-    flight before the first one sent, mpc.backends.skeleton)."""
+    """The C step's Functions of the drive: ``dead_time`` (x, a, U in flight, u_last, d) -> z0, the prediction
+    state at t + input_delay (the prediction model's discrete map over the delay: the oldest command over the
+    fraction f dt first, then one sample each; a the lag's torque, the plant feels u + d; with a torque-rate
+    limit the last command sent, (u_last + d) / u_scale, ends the state), and ``cold_start`` t -> (u_ff,
+    a_ref), the command feedforward and the lag's torque at t (the commands in flight and the last command
+    before the first one sent, mpc.backends.skeleton)."""
     act, config = problem.actuator, problem.config
     nxr, nu = act.nx_robot, act.nu
-    x, a, d = ca.SX.sym("x", nxr), ca.SX.sym("a", nu), ca.SX.sym("d", nu)
+    x, a, d, u_last = ca.SX.sym("x", nxr), ca.SX.sym("a", nu), ca.SX.sym("d", nu), ca.SX.sym("u_last", nu)
     U = ca.SX.sym("U", nu, max(drive.in_flight_count, 1))
     lag = act.lag_index is not None
-    y = ca.vertcat(x, a + d) if lag else x
     durations = ([drive.fraction * drive.dt] if drive.fraction > 0 else []) + [drive.dt] * drive.samples
+    # (DeadTime.start's arithmetic: without a delay and a lag it multiplies by the inverse scale)
+    scaled = (lambda v: v * ca.DM(1.0 / act.u_scale)) if not durations and not lag else \
+        (lambda v: v / ca.DM(act.u_scale))
+    last = ca.vertcat() if act.last_index is None else scaled(u_last + d)
+    # (the discrete map moves the last command too: it is put back after the delay's holds)
+    y = ca.vertcat(x, a + d, last) if lag else ca.vertcat(x, last)
     for j, h in enumerate(durations):
         y = act.discrete_map(h, config.integrator, config.integrator_steps)(y, U[:, j] + d)
+    y = ca.vertcat(y[:y.shape[0] - last.shape[0]], last)
     t = ca.SX.sym("t")
     X_ref, U_ff = problem.horizon_reference(t)
     applied = X_ref[act.lag_index, 0] if lag else U_ff[:, 0]
-    return {"dead_time": ca.Function("dead_time", [x, a, U, d], [y], ["x", "a", "U", "d"], ["z0"]),
+    return {"dead_time": ca.Function("dead_time", [x, a, U, u_last, d], [y], ["x", "a", "U", "u_last", "d"],
+                                     ["z0"]),
             "cold_start": ca.Function("cold_start", [t], [U_ff[:, 0], applied], ["t"], ["u_ff", "a_ref"])}
 
 
-def _drive_lines(problem: Any, drive: DeadTime | None) -> list[str]:
-    """The drive's constants of ``<name>_config.h`` (HAS_DRIVE 0 without one)."""
+def _drive_lines(problem: Any, drive: DeadTime | None, rate: Any) -> list[str]:
+    """The drive's constants of ``<name>_config.h`` (HAS_DRIVE 0 without one; ``rate`` the RTI's
+    :class:`mpc.backends.rti.riccati.RateClamp` or None: HAS_RATE 0)."""
+    if rate is None:
+        lines = ["#define HAS_RATE 0", "#define LAST_INDEX 0", "static const double RATE_STEP[1] = {0.0};",
+                 "static const double RATE_BOUND[1] = {0.0};"]
+    else:  # the last command's place in the prediction state, the limit per sample (N m) and scaled
+        step = np.broadcast_to(np.asarray(problem.config.torque_rate_limit, dtype=float) * problem.config.dt,
+                               (problem.nu,))  # (the skeleton's clip of the first input, in N m)
+        lines = ["#define HAS_RATE 1", f"#define LAST_INDEX {int(rate.last[0])}",
+                 f"static const double RATE_STEP[NU] = {c_array(step)};",
+                 f"static const double RATE_BOUND[NU] = {c_array(rate.bound)};"]
     if drive is None:
-        return ["#define HAS_DRIVE 0", "#define HAS_LAG 0", "#define N_FLIGHT 0", "#define DELAY 0.0"]
+        return [*lines, "#define HAS_DRIVE 0", "#define HAS_LAG 0", "#define N_FLIGHT 0", "#define DELAY 0.0"]
     T = problem.actuator.time_constant
     holds = drive_holds(drive)
     decay = [np.exp(-h / T) for h, _ in holds] if T is not None else [np.zeros(drive.actuator.nu)]
-    return ["#define HAS_DRIVE 1", f"#define HAS_LAG {int(T is not None)}",
+    return [*lines, "#define HAS_DRIVE 1", f"#define HAS_LAG {int(T is not None)}",
             f"#define N_FLIGHT {drive.in_flight_count}", f"#define DELAY {c_double(drive.delay)}",
             f"#define N_HOLDS {len(holds)}",
             f"static const int HOLD_INDEX[N_HOLDS] = {c_array([j for _, j in holds], 'int')};",
@@ -291,7 +312,7 @@ def _config_header(name: str, backend: RTIBackend, problem: Any, fns: Any, prese
              f"static const int DRIFT_INDEX[{max(drift.size, 1)}] = {c_array(drift, 'int')};",
              f"#define DRIFT_MAXLEN {max(lay.N - 1, 1)}",
              f"#define SQ_N {lay.N * (lay.nu + lay.nslack)}", f"#define SQ_M {n_rows}",
-             *_drive_lines(problem, drive)]
+             *_drive_lines(problem, drive, fns.rate)]
     for i, out in enumerate(FUSED_OUTPUTS):
         lines.append(f"#define FO_{out.upper()} {i}")
     lines.append(f"#define FO_PATH_EXCESS {len(FUSED_OUTPUTS)}")
