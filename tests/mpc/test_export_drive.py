@@ -1,7 +1,8 @@
 """The drive through the C export (mpc.export): a dead time (whole and fractional samples), an actuator lag
 and both. The compiled closed loop equals the Python RTI's (whose skeleton keeps the commands in flight and
 predicts over the delay with mpc.actuation.DeadTime), reset forgets the commands in flight as Python's does,
-a step with a delay allocates nothing, and what the C step still does not carry out is refused by name.
+a step with a delay allocates nothing, and what the C step still does not carry out is refused by name
+(the torque-rate limit it carries out: test_export_rate.py).
 
 Each export is compiled once per module at a short horizon and at -O0 (as in test_export.py).
 """
@@ -128,22 +129,18 @@ def test_no_step_with_a_delay_allocates_memory(exports, tmp_path):
     assert solved == 1000
 
 
-def test_the_rate_limit_and_path_following_are_still_refused_by_name(tmp_path):
+def test_path_following_is_still_refused_by_name(tmp_path):
+    """(The torque-rate limit is exported: tests/mpc/test_export_rate.py.)"""
     from models import diff_drive, path_from_waypoints, time_optimal
     from mpc.path_following import PathFollowingMPC
 
-    s = SCENARIOS["rate_limit"]
-    config = dataclasses.replace(s.mpc_config(), horizon=HORIZON)
-    rate = NonlinearMPC(s.controller_model(), s.path(), config, solver="rti")
-    with pytest.raises(ValueError, match="torque_rate_limit"):
-        rate.export_c(tmp_path / "rate")
     limit = 5e-3
     path = path_from_waypoints([(0.0, 0.0), (0.8, 0.0), (0.8, 0.6)], smoothing=0.1, name="short")
     route = time_optimal(path, diff_drive(), torque_limit=limit)
     follow = PathFollowingMPC(diff_drive(), route, MPCConfig(torque_limit=limit, horizon=HORIZON), solver="rti")
     with pytest.raises(ValueError, match="path following"):
         export_rti(follow, tmp_path / "follow")
-    assert not (tmp_path / "rate" / "export.json").exists()
+    assert not (tmp_path / "follow" / "export.json").exists()
 
 
 def test_the_example_of_an_export_with_a_drive_builds_and_runs(exports):
