@@ -62,9 +62,6 @@ C_ERRORS = {"ERR_NULL": -1, "ERR_STATE": -2, "ERR_TIME": -3, "ERR_DISTURBANCE": 
 #: The RTI options an export knows how to carry out; another option is refused by name.
 EXPORTED_OPTIONS = ("bounded_qp", "qp_solver", "max_qp_iter", "active_set_iter", "codegen", "reuse_jacobians",
                     "reuse_drift", "reinit_distance")
-#: The drive's features the C step does not carry out (input_delay, actuator_time_constant and
-#: torque_rate_limit it does).
-UNEXPORTED_DRIVE: tuple[str, ...] = ()
 #: RK4 substeps per sample of the example's plant.
 PLANT_SUBSTEPS = 4
 #: Flags the folder's Makefile and CMakeLists.txt build with.
@@ -97,12 +94,7 @@ def _refuse_unexportable(controller: Any) -> RTIBackend:
     if getattr(controller, "on_failure", "fallback") != "fallback":
         raise ValueError(f"export_c: on_failure={controller.on_failure!r} is not exported (the C step always "
                          "falls back and reports it; mpc.CompiledController(folder, on_failure='raise') raises)")
-    config = controller.problem.config
-    for feature in UNEXPORTED_DRIVE:
-        value = getattr(config, feature, None)  # (configuration fields of later versions)
-        if value is not None:
-            raise ValueError(f"export_c: MPCConfig.{feature}={value!r} is not exported (the C step predicts without "
-                             "it); export a controller without it")
+    # (the drive: input_delay, actuator_time_constant and torque_rate_limit are all carried out)
     if not len(controller.problem.angle_indices):
         raise ValueError("export_c: a model without angle states is not exported (the angle branch is built in)")
     return backend

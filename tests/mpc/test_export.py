@@ -186,18 +186,8 @@ def test_export_refuses_what_it_cannot_carry_out(exports, tmp_path):
             ctrl.export_c(tmp_path)
     finally:
         del ctrl.backend.values["input_delay"]
-    for feature, value in (("torque_rate_limit", 0.1),):  # (input_delay and the lag: tests/mpc/test_export_drive.py)
-        had = hasattr(ctrl.problem.config, feature)
-        previous = getattr(ctrl.problem.config, feature, None)
-        object.__setattr__(ctrl.problem.config, feature, value)  # (fields of a later MPCConfig)
-        try:
-            with pytest.raises(ValueError, match=feature):
-                ctrl.export_c(tmp_path)
-        finally:
-            if had:
-                object.__setattr__(ctrl.problem.config, feature, previous)
-            else:
-                object.__delattr__(ctrl.problem.config, feature)
+    # (the drive, input_delay, the lag and torque_rate_limit, is exported: tests/mpc/test_export_drive.py,
+    # tests/mpc/test_export_rate.py; what is still refused by name there too)
     ctrl.on_failure = "raise"
     try:
         with pytest.raises(ValueError, match="on_failure"):
