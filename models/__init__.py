@@ -7,7 +7,7 @@ geometric paths and their time-optimal timing, integrators, the plant's drive, s
 from .actuation import DELAY_TOLERANCE, AppliedTorque, Drive, DriveSegment, lag_response
 from .angles import wrap_angle, wrap_rows
 from .car import CarLike, CarParams, car_like
-from .diffdrive import COORDINATES, DiffDrive, DiffDriveParams, diff_drive, diff_drive_flatness
+from .diffdrive import COORDINATES, DiffDrive, DiffDriveParams, diff_drive, diff_drive_flatness, diff_drive_parametric
 from .feedforward import (
     FEEDFORWARD_MODES,
     ZOH_RULES,
@@ -32,7 +32,7 @@ from .reference import (
     straight_line,
     tangent_kinematics,
 )
-from .robot import ControlledModel, Robot, make_robot
+from .robot import ControlledModel, ParametricRobot, Robot, make_robot
 from .sensors import (
     ARRIVAL_TOLERANCE,
     CombinedSensor,
@@ -72,6 +72,7 @@ __all__ = [
     "Measurement",
     "MeasurementQueue",
     "Path",
+    "ParametricRobot",
     "PathReference",
     "Projection",
     "Plant",
@@ -94,6 +95,7 @@ __all__ = [
     "combine",
     "diff_drive",
     "diff_drive_flatness",
+    "diff_drive_parametric",
     "discrete_map",
     "feedforward_function",
     "figure_eight",

@@ -33,9 +33,9 @@ from dataclasses import dataclass
 
 import casadi as ca
 
-from .lagrange import reduce_lagrangian
+from .lagrange import ReducedModel, reduce_lagrangian
 from .reference import tangent_kinematics
-from .robot import Robot, check_parameters, make_robot
+from .robot import ParametricRobot, Robot, check_parameters, make_robot
 
 COORDINATES = ("mass", "geometric")
 
@@ -127,7 +127,52 @@ def diff_drive(params: DiffDriveParams | None = None, coordinates: str = "mass")
         raise ValueError(f"params must be a DiffDriveParams; got {type(params).__name__}")
     if coordinates not in COORDINATES:
         raise ValueError(f"coordinates={coordinates!r}: expected one of {COORDINATES}")
-    m, J, L, r, d = params.m, params.J, params.L, params.r, params.d
+    base, to_state, to_axle, wheel_speeds = _equations(
+        (params.m, params.J, params.L, params.r, params.d), coordinates)
+    return make_robot(
+        base, flatness=diff_drive_flatness, flat_order=3, angle_indices=(2,), output_from_state=to_axle,
+        state_from_output=to_state, rotation_invariant=True, output_name="axle midpoint",
+        default_Q=DEFAULT_Q, default_R=DEFAULT_R, default_torque_limit=DEFAULT_TORQUE_LIMIT,
+        wheel_speeds=wheel_speeds,
+        cls=DiffDrive, params=params, coordinates=coordinates, state_from_axle=to_state, axle_from_state=to_axle,
+    )  # type: ignore[return-value]
+
+def diff_drive_parametric(coordinates: str = "mass", nominal: DiffDriveParams | None = None) -> ParametricRobot:
+    """The differential drive of :func:`diff_drive` with its parameters (m, J, L, r, d) an input ``p``.
+
+    The same equations, built by the same code on CasADi symbols: at ``p = values(params)`` its
+    Functions equal those of ``diff_drive(params, coordinates)`` to round-off.
+
+    Parameters
+    ----------
+    coordinates : {"mass", "geometric"}
+    nominal : DiffDriveParams, optional
+        Where the builder's numeric steps are made (default: Example 2.11); the Functions hold for any
+        parameters whose reduced model has the same structure (positive m, J, L, r).
+
+    Returns
+    -------
+    ParametricRobot
+    """
+    nominal = DiffDriveParams() if nominal is None else nominal
+    if not isinstance(nominal, DiffDriveParams):
+        raise ValueError(f"nominal must be a DiffDriveParams; got {type(nominal).__name__}")
+    if coordinates not in COORDINATES:
+        raise ValueError(f"coordinates={coordinates!r}: expected one of {COORDINATES}")
+    labels = ("m", "J", "L", "r", "d")
+    p = ca.SX.sym("p", len(labels))
+    base, to_state, to_axle, _ = _equations(tuple(p[i] for i in range(len(labels))), coordinates, p,
+                                            tuple(float(getattr(nominal, k)) for k in labels))
+    return ParametricRobot(name=base.name, nq=base.nq, nx=base.nx, nu=base.nu, parameter_labels=labels,
+                           forward=base.forward, output_from_state=to_axle, state_from_output=to_state)
+
+
+def _equations(values: tuple, coordinates: str, parameters: ca.SX | None = None,
+               nominal: tuple[float, ...] | None = None) -> tuple[ReducedModel, ca.Function, ca.Function, ca.Function]:
+    """The reduced model, ``state_from_axle``, ``axle_from_state`` and ``wheel_speeds`` at ``values`` =
+    (m, J, L, r, d): numbers, or the symbols ``parameters`` (numeric steps at ``nominal``; every Function
+    then takes them as its last input)."""
+    m, J, L, r, d = values
 
     q = ca.SX.sym("q", 3)
     dq = ca.SX.sym("dq", 3)
@@ -155,6 +200,8 @@ def diff_drive(params: DiffDriveParams | None = None, coordinates: str = "mass")
         name=f"diff_drive_{coordinates}",
         state_labels=("x", "y", "phi", "v", "omega"),
         input_labels=("tau_r", "tau_l"),
+        parameters=parameters,
+        parameter_values=nominal,
     )
 
     xa = ca.SX.sym("x_axle", 5)
@@ -166,12 +213,7 @@ def diff_drive(params: DiffDriveParams | None = None, coordinates: str = "mass")
     axle_from_state = ca.vertcat(xs[:2] - shift * es, xs[2:])
     wheel = ca.vertcat(xs[3] + xs[4] * L / 2, xs[3] - xs[4] * L / 2) / r
 
-    to_state = ca.Function("state_from_axle", [xa], [state_from_axle], ["x_axle"], ["x"])
-    to_axle = ca.Function("axle_from_state", [xs], [axle_from_state], ["x"], ["x_axle"])
-    return make_robot(
-        base, flatness=diff_drive_flatness, flat_order=3, angle_indices=(2,), output_from_state=to_axle,
-        state_from_output=to_state, rotation_invariant=True, output_name="axle midpoint",
-        default_Q=DEFAULT_Q, default_R=DEFAULT_R, default_torque_limit=DEFAULT_TORQUE_LIMIT,
-        wheel_speeds=ca.Function("wheel_speeds", [xs], [wheel], ["x"], ["wheel_speeds"]),
-        cls=DiffDrive, params=params, coordinates=coordinates, state_from_axle=to_state, axle_from_state=to_axle,
-    )  # type: ignore[return-value]
+    extra, names = ([], []) if parameters is None else ([parameters], ["p"])
+    return (base, ca.Function("state_from_axle", [xa, *extra], [state_from_axle], ["x_axle", *names], ["x"]),
+            ca.Function("axle_from_state", [xs, *extra], [axle_from_state], ["x", *names], ["x_axle"]),
+            ca.Function("wheel_speeds", [xs, *extra], [wheel], ["x", *names], ["wheel_speeds"]))

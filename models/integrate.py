@@ -23,6 +23,7 @@ from numpy.typing import ArrayLike
 
 from .actuation import AppliedTorque, Drive, DriveSegment, lag_response
 from .lagrange import ReducedModel
+from .robot import ParametricRobot
 from .validation import check_vector
 
 METHODS = ("euler", "rk4")
@@ -51,12 +52,14 @@ def rk4_step(f: Callable, x, u, h: float):
 _STEPS = {"euler": euler_step, "rk4": rk4_step}
 
 
-def discrete_map(model: ReducedModel, dt: float, method: str = "rk4", steps: int = 1) -> ca.Function:
+def discrete_map(model: ReducedModel | ParametricRobot, dt: float, method: str = "rk4", steps: int = 1) -> ca.Function:
     """Sampled model ``(x, u) -> x_next`` over one sample dt with u held.
 
     Parameters
     ----------
-    model : ReducedModel
+    model : ReducedModel or ParametricRobot
+        With open parameters (a :class:`models.ParametricRobot`, or a model built with
+        ``parameters=``): ``(x, u, p) -> x_next``.
     dt : float
         Sample time in s (> 0).
     method : {"euler", "rk4"}
@@ -71,9 +74,15 @@ def discrete_map(model: ReducedModel, dt: float, method: str = "rk4", steps: int
     u = ca.SX.sym("u", model.nu)
     h = dt / steps
     xn = x
+    forward: Callable = model.forward
+    extra, names = [], []
+    if model.forward.n_in() == 3:  # open parameters p
+        p = ca.SX.sym("p", model.forward.size1_in(2))
+        extra, names = [p], ["p"]
+        forward = lambda x_, u_: model.forward(x_, u_, p)  # noqa: E731
     for _ in range(steps):
-        xn = _STEPS[method](model.forward, xn, u, h)
-    return ca.Function(f"{method}_{steps}", [x, u], [xn], ["x", "u"], ["x_next"])
+        xn = _STEPS[method](forward, xn, u, h)
+    return ca.Function(f"{method}_{steps}", [x, u, *extra], [xn], ["x", "u", *names], ["x_next"])
 
 
 class Plant:

@@ -55,6 +55,9 @@ class ReducedModel:
         all three, see ``drop_ignorable`` of :func:`reduce_lagrangian`; a
         coordinate that enters only some of them is folded out of the others
         but not listed here).
+
+    Built with open physical parameters (``parameters=`` of :func:`reduce_lagrangian`),
+    every Function takes them as its last input ``p``.
     """
 
     name: str
@@ -219,6 +222,8 @@ def reduce_lagrangian(
     state_labels: Sequence[str] = (),
     input_labels: Sequence[str] = (),
     drop_ignorable: bool = True,
+    parameters: ca.SX | None = None,
+    parameter_values: Sequence[float] | None = None,
 ) -> ReducedModel:
     """Build the reduced model (seed eqs. 2.54-2.58) of a constrained Lagrangian system.
 
@@ -260,12 +265,23 @@ def reduce_lagrangian(
         checked against its original at other random points (the original is
         kept if they differ); the coordinates folded out of all of M~, V~, E~
         are reported in ``ignorable_coordinates``.
+    parameters : casadi.SX, optional
+        A column of symbols the expressions may contain besides q and q' (physical
+        parameters left open, for a plant whose parameters change from run to run):
+        every Function of the model then takes them as its last input (``forward``
+        ``(x, u, p) -> xdot``, ...), and the numeric steps (A S = 0, the folding of
+        ignorable coordinates, the choice of pseudo-velocities) are made at
+        ``parameter_values``.
+    parameter_values : sequence of float, optional
+        Values of ``parameters`` (one each, finite) for those numeric steps; given
+        with ``parameters`` only.
 
     Returns
     -------
     ReducedModel
     """
     n = q.shape[0]
+    at_values = _parameter_substitution(parameters, parameter_values)
     if q.shape != (n, 1) or dq.shape != (n, 1):
         raise ValueError(f"q and dq must be column symbols of equal length; got {q.shape} and {dq.shape}")
     if (lagrangian is None) == (mass_matrix is None):
@@ -302,13 +318,15 @@ def reduce_lagrangian(
     if kinematics is None:
         assert constraints is not None  # at least one of the two is given (checked above)
         A = constraints
+        if velocity_indices is None and parameters is not None:
+            velocity_indices = _automatic_velocity_indices(at_values(A), q)
         S = null_space_from_constraints(A, q, velocity_indices)
     elif constraints is None:
         S = kinematics
-        A = _left_null_space_rows(S, q)
+        A = _left_null_space_rows(S, q, at_values)
     else:
         S, A = kinematics, constraints
-        _check_annihilates(A, S, q)
+        _check_annihilates(at_values(A), at_values(S), q)
     nv = S.shape[1]
     nu = input_map.shape[1]
 
@@ -328,39 +346,61 @@ def reduce_lagrangian(
 
     ignorable: tuple[int, ...] = ()
     if drop_ignorable:
-        M_red, V_red, E_red, ignorable = _fold_ignorable_coordinates(M_red, V_red, E_red, q, v)
+        M_red, V_red, E_red, ignorable = _fold_ignorable_coordinates(M_red, V_red, E_red, q, v, at_values)
     vdot_fwd = ca.solve(M_red, ca.mtimes(E_red, u) - V_red)  # eq. 2.55
     xdot = ca.vertcat(dq_of_v, vdot_fwd)  # eq. 2.57
     xlab = tuple(state_labels) or tuple(f"q{i}" for i in range(n)) + tuple(f"v{i}" for i in range(nv))
     ulab = tuple(input_labels) or tuple(f"u{i}" for i in range(nu))
 
+    extra, extra_names = ([], []) if parameters is None else ([parameters], ["p"])
+
+    def function(fname: str, inputs: list, outputs: list, in_names: list, out_names: list) -> ca.Function:
+        return ca.Function(fname, inputs + extra, outputs, in_names + extra_names, out_names)
+
     inverse = None
     if nu == nv:
         u_inv = ca.solve(E_red, ca.mtimes(M_red, vdot) + V_red)  # eq. 2.56
-        inverse = ca.Function("inverse", [x, vdot], [u_inv], ["x", "vdot"], ["u"])
+        inverse = function("inverse", [x, vdot], [u_inv], ["x", "vdot"], ["u"])
 
     return ReducedModel(
         name=name,
         nq=n,
         nv=nv,
         nu=nu,
-        forward=ca.Function("forward", [x, u], [xdot], ["x", "u"], ["xdot"]),
+        forward=function("forward", [x, u], [xdot], ["x", "u"], ["xdot"]),
         inverse=inverse,
-        linearised=ca.Function(
+        linearised=function(
             "linearised", [x, vdot], [ca.vertcat(dq_of_v, vdot)], ["x", "uz"], ["xdot"]
         ),  # eq. 2.58
-        reduced_mass=ca.Function("reduced_mass", [q], [M_red], ["q"], ["M_red"]),
-        reduced_bias=ca.Function("reduced_bias", [x], [V_red], ["x"], ["V_red"]),
-        reduced_input=ca.Function("reduced_input", [q], [E_red], ["q"], ["E_red"]),
-        kinematics=ca.Function("kinematics", [q], [S], ["q"], ["S"]),
-        constraints=ca.Function("constraints", [q], [A], ["q"], ["A"]),
+        reduced_mass=function("reduced_mass", [q], [M_red], ["q"], ["M_red"]),
+        reduced_bias=function("reduced_bias", [x], [V_red], ["x"], ["V_red"]),
+        reduced_input=function("reduced_input", [q], [E_red], ["q"], ["E_red"]),
+        kinematics=function("kinematics", [q], [S], ["q"], ["S"]),
+        constraints=function("constraints", [q], [A], ["q"], ["A"]),
         state_labels=xlab,
         input_labels=ulab,
         ignorable_coordinates=ignorable,
     )
 
 
-def _left_null_space_rows(S: ca.SX, q: ca.SX) -> ca.SX:
+def _parameter_substitution(parameters: ca.SX | None,
+                            values: Sequence[float] | None) -> Callable[[ca.SX], ca.SX]:
+    """``expr -> expr`` with ``parameters`` replaced by ``values`` (the identity without parameters), checked."""
+    if parameters is None:
+        if values is not None:
+            raise ValueError("parameter_values= goes with parameters= (the symbols they are the values of)")
+        return lambda expr: expr
+    if not isinstance(parameters, ca.SX) or parameters.shape[1] != 1 or not parameters.is_valid_input():
+        raise ValueError(f"parameters must be a column of CasADi SX symbols; got {parameters!r}")
+    arr = np.array([] if values is None else values, dtype=float).ravel()
+    if arr.shape != (parameters.shape[0],) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"parameter_values must be {parameters.shape[0]} finite numbers (one per parameter); "
+                         f"got {values!r}")
+    return lambda expr: ca.substitute(expr, parameters, ca.DM(arr))
+
+
+def _left_null_space_rows(S: ca.SX, q: ca.SX,
+                          at_values: Callable[[ca.SX], ca.SX] = lambda expr: expr) -> ca.SX:
     """Constraint matrix A(q) with A S = 0 from S(q) (the dual of the above).
 
     Picks n - m rows of S that form an invertible block S_ind at a random
@@ -370,7 +410,7 @@ def _left_null_space_rows(S: ca.SX, q: ca.SX) -> ca.SX:
     from itertools import combinations
 
     n, k = S.shape
-    s_num = ca.Function("S", [q], [S])
+    s_num = ca.Function("S", [q], [at_values(S)])
     q_test = np.random.default_rng(1).uniform(-1.0, 1.0, q.shape[0])
     s_val = np.asarray(s_num(q_test))
     for ind in combinations(range(n), k):
@@ -400,7 +440,8 @@ def _check_annihilates(A: ca.SX, S: ca.SX, q: ca.SX) -> None:
 
 
 def _fold_ignorable_coordinates(
-    M_red: ca.SX, V_red: ca.SX, E_red: ca.SX, q: ca.SX, v: ca.SX
+    M_red: ca.SX, V_red: ca.SX, E_red: ca.SX, q: ca.SX, v: ca.SX,
+    at_values: Callable[[ca.SX], ca.SX] = lambda expr: expr,
 ) -> tuple[ca.SX, ca.SX, ca.SX, tuple[int, ...]]:
     """M~, V~, E~ with the coordinates each does not depend on folded out, and those ignorable in all three.
 
@@ -408,19 +449,20 @@ def _fold_ignorable_coordinates(
     centrifugal, damping) and its position part V~(q, 0) (gravity, potential
     forces): on an incline the heading enters the second only, so it can
     still be folded out of the first. The split is used when it folds out
-    more coordinates than V~ taken whole.
+    more coordinates than V~ taken whole. ``at_values``: the expressions at
+    the parameters' values, where they are evaluated (the folding is symbolic).
     """
     V_pos = ca.substitute(V_red, v, ca.SX.zeros(v.shape[0]))
     V_vel = V_red - V_pos
     (M_red, V_whole, E_red, V_vel, V_pos), folded = _drop_ignorable_coordinates(
-        [M_red, V_red, E_red, V_vel, V_pos], q, v)
+        [M_red, V_red, E_red, V_vel, V_pos], q, v, at_values)
     V_red = V_vel + V_pos if set(folded[3]) > set(folded[1]) else V_whole
     ignorable = tuple(i for i in range(q.shape[0]) if all(i in f for f in folded[:3]))
     return M_red, V_red, E_red, ignorable
 
 
 def _drop_ignorable_coordinates(
-    exprs: list[ca.SX], q: ca.SX, v: ca.SX
+    exprs: list[ca.SX], q: ca.SX, v: ca.SX, at_values: Callable[[ca.SX], ca.SX] = lambda expr: expr,
 ) -> tuple[list[ca.SX], list[tuple[int, ...]]]:
     """Fold out of each expression the coordinates it does not depend on.
 
@@ -456,7 +498,7 @@ def _drop_ignorable_coordinates(
     out: list[ca.SX] = []
     folded: list[tuple[int, ...]] = []
     for expr in exprs:
-        f = ca.Function("expr", [q, v], [expr])
+        f = ca.Function("expr", [q, v], [at_values(expr)])
         base = [f(qq, vv) for qq, vv in sample]
         ignorable = []
         for i in range(nq):
@@ -471,7 +513,7 @@ def _drop_ignorable_coordinates(
             if same:
                 ignorable.append(i)
         simplified = ca.substitute(expr, q[ignorable], ca.SX.zeros(len(ignorable))) if ignorable else expr
-        g = ca.Function("expr_simplified", [q, v], [simplified])
+        g = ca.Function("expr_simplified", [q, v], [at_values(simplified)])
         if all(close(f(qq, vv), g(qq, vv)) for qq, vv in points(8)):
             out.append(simplified)
             folded.append(tuple(ignorable))

@@ -138,6 +138,45 @@ class Robot(ReducedModel):
     state_upper: np.ndarray | None = None
 
 
+@dataclass(frozen=True)
+class ParametricRobot:
+    """A robot's equations with its physical parameters an input ``p``: one Function for every value of them.
+
+    Built by the robot's own builder on symbols (e.g. :func:`models.diff_drive_parametric`), so the
+    equations are the robot's; for a plant whose parameters change from run to run (compiled once,
+    given each run's values, ``values(params)``).
+
+    Attributes
+    ----------
+    name : str
+    nq, nx, nu : int
+        Numbers of coordinates, states and inputs.
+    parameter_labels : tuple of str
+        The fields of the robot's parameter dataclass, in the order of ``p``.
+    forward : casadi.Function
+        ``(x, u, p) -> xdot`` (seed eq. 2.57).
+    output_from_state, state_from_output : casadi.Function
+        ``(x, p) -> x_out`` and ``(x_out, p) -> x`` (see :class:`ControlledModel`).
+    """
+
+    name: str
+    nq: int
+    nx: int
+    nu: int
+    parameter_labels: tuple[str, ...]
+    forward: ca.Function
+    output_from_state: ca.Function
+    state_from_output: ca.Function
+
+    def values(self, params: object) -> np.ndarray:
+        """``p`` for the parameter dataclass ``params`` (its fields ``parameter_labels``, in that order)."""
+        missing = [name for name in self.parameter_labels if not hasattr(params, name)]
+        if missing:
+            raise ValueError(f"params {params!r} has no {missing[0]!r}: {self.name} takes "
+                             f"{', '.join(self.parameter_labels)}")
+        return np.array([float(getattr(params, name)) for name in self.parameter_labels])
+
+
 def identity_map(nx: int, name: str) -> ca.Function:
     """``x -> x`` on nx states (the output state of a robot whose coordinates describe the output point)."""
     x = ca.SX.sym("x", nx)
@@ -360,6 +399,6 @@ def _indices(name: str, value: Sequence[int], n: int) -> tuple[int, ...]:
     return tuple(out)
 
 
-__all__ = ["ControlledModel", "FlatnessMap", "Robot", "check_controlled", "identity_map", "make_robot",
-           "square_weight", "torque_limits"]
+__all__ = ["ControlledModel", "FlatnessMap", "ParametricRobot", "Robot", "check_controlled", "identity_map",
+           "make_robot", "square_weight", "torque_limits"]
 
