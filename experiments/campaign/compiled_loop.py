@@ -4,16 +4,20 @@ A campaign controller set to run as exported C (``[controller.nmpc] options = {c
 the registry's ``rti-c`` / ``lmpc-c``, a :class:`mpc.CompiledController`) runs its closed loop in C
 when everything in the loop can be C (:func:`loop_refusal` says why not otherwise): the plant
 ``method = "rk4"`` with a drive that holds the torque (no dead time, lag or slew), a full-state sensor
-(noise allowed: the normal draws come from Python), no estimator, and a plant that is the same for
-every sample (no ``plant.*`` or ``model.*`` draws: robots are built from numbers, so a drawn plant
-would need compiling for every sample). Elsewhere the compiled controller runs in the Python loop
+(noise allowed: the normal draws come from Python), no estimator, and no ``model.*`` draws (those
+rebuild the controller). Drawn ``plant.*`` parameters run in C where the robot has a parametric model
+(:data:`PARAMETRIC_ROBOTS`: the differential drive, :func:`models.diff_drive_parametric`, the same
+equations with the parameters an input): its plant is compiled once and given each sample's values;
+a robot without one (the car) compiles its plant with its parameters as constants, so its drawn plant
+is refused. Elsewhere the compiled controller runs in the Python loop
 (:func:`experiments.runner.run_closed_loop`), as any controller.
 
 The loop (``loop.c``, :data:`LOOP_SOURCE`, built next to the controller's export, one library per
-controller export and plant) does what :func:`experiments.runner.run_closed_loop` does for such a
+controller export and plant structure) does what :func:`experiments.runner.run_closed_loop` does for such a
 run, in the same order: measure (the sensor's ``h``, then its noise), convert to the controller's
 state (``state_from_output``), step the controller, clip to the torque limit, add the disturbance,
-step the plant (CasADi's code of the plant's RK4 map, ``models.integrate.discrete_map``). The record
+step the plant (CasADi's code of the plant's RK4 map, ``models.integrate.discrete_map``, with the
+sample's parameters ``p``). The record
 is built from the returned arrays as the runner builds it (:func:`run_loop_in_c`), so the metrics are
 the Python loop's (to round-off; the controller's times are the C step's).
 """
@@ -34,9 +38,10 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from models.diffdrive import COORDINATES, diff_drive_parametric
 from models.feedforward import sample_reference
 from models.integrate import discrete_map
-from models.robot import torque_limits
+from models.robot import ParametricRobot, torque_limits
 from models.validation import check_vector
 from mpc import CompiledController, Status
 from mpc.export import C_STATUSES
@@ -44,7 +49,10 @@ from mpc.export.rti_c import C_FLAGS, generate_c
 
 from ..runner import ClosedLoopRecord, finished_record
 
-__all__ = ["LOOP_SOURCE", "loop_refusal", "run_loop_in_c"]
+__all__ = ["LOOP_SOURCE", "PARAMETRIC_ROBOTS", "loop_refusal", "run_loop_in_c"]
+
+#: The robots whose plant the loop in C takes with its parameters an input (``coordinates -> model``).
+PARAMETRIC_ROBOTS = {"diff_drive": lambda coordinates: diff_drive_parametric(coordinates or COORDINATES[0])}
 
 _STATUS = tuple(Status[name] for name in C_STATUSES)
 _libraries: dict[str, Any] = {}
@@ -69,11 +77,12 @@ static const int POSITIONS[2] = {@ix@, @iy@};
 
 typedef int (*eval_fn)(const casadi_real **, casadi_real **, casadi_int *, casadi_real *, int);
 
-static void eval1(eval_fn f, const double *a, const double *b, double *out, casadi_int *iw, double *w)
+static void eval1(eval_fn f, const double *a, const double *b, const double *c, double *out, casadi_int *iw,
+                  double *w)
 {
-    const casadi_real *arg[2];
+    const casadi_real *arg[3];
     casadi_real *res[1];
-    arg[0] = a; arg[1] = b; res[0] = out;
+    arg[0] = a; arg[1] = b; arg[2] = c; res[0] = out;
     f(arg, res, iw, w, 0);
 }
 
@@ -84,15 +93,16 @@ static double now(void)
     return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
 }
 
-int loop_simulate(const double *x0, int steps, double dt, const double *normals, const double *noise_std,
-                  const double *disturbance, const double *limit, double *states, double *measurement,
-                  double *measured, double *u_command, double *u_applied, int *status, int *iterations,
-                  double *cost, double *solve_time, int *failures, char *message);
+int loop_simulate(const double *x0, const double *params, int steps, double dt, const double *normals,
+                  const double *noise_std, const double *disturbance, const double *limit, double *states,
+                  double *measurement, double *measured, double *u_command, double *u_applied, int *status,
+                  int *iterations, double *cost, double *solve_time, int *failures, char *message);
 
-int loop_simulate(const double *x0, int steps, double dt, const double *normals, const double *noise_std,
-                  const double *disturbance, const double *limit, double *states, double *measurement,
-                  double *measured, double *u_command, double *u_applied, int *status, int *iterations,
-                  double *cost, double *solve_time, int *failures, char *message)
+/* params: the plant's parameters (its robot's parametric model's p; none for a plant compiled with them) */
+int loop_simulate(const double *x0, const double *params, int steps, double dt, const double *normals,
+                  const double *noise_std, const double *disturbance, const double *limit, double *states,
+                  double *measurement, double *measured, double *u_command, double *u_applied, int *status,
+                  int *iterations, double *cost, double *solve_time, int *failures, char *message)
 {
     static casadi_int iw[LOOP_IW];
     static double w[LOOP_W];
@@ -106,13 +116,13 @@ int loop_simulate(const double *x0, int steps, double dt, const double *normals,
     for (k = 0; k < steps; ++k) {
         double t = (double)k * dt, t0;
         int err;
-        eval1(loop_h, x, NULL, y, iw, w);
+        eval1(loop_h, x, params, NULL, y, iw, w);
         for (i = 0; i < NX; ++i) scale[i] = noise_std[1];
         scale[POSITIONS[0]] = scale[POSITIONS[1]] = noise_std[0];
         for (i = NQ; i < NX; ++i) scale[i] = noise_std[2] * fabs(y[i]);
         for (i = 0; i < NX; ++i) y[i] = y[i] + scale[i] * normals[k * NX + i];
         memcpy(measurement + k * NX, y, sizeof y);
-        eval1(loop_from_output, y, NULL, xc, iw, w);
+        eval1(loop_from_output, y, NULL, NULL, xc, iw, w);
         memcpy(measured + k * NX, xc, sizeof xc);
         t0 = now();
         err = @name@_step(m, xc, t, u, &info);
@@ -131,7 +141,7 @@ int loop_simulate(const double *x0, int steps, double dt, const double *normals,
         iterations[k] = info.iterations;
         cost[k] = info.cost;
         *failures = info.failures;
-        eval1(loop_plant, x, v, x, iw, w);
+        eval1(loop_plant, x, v, params, x, iw, w);
         for (i = 0; i < NX; ++i)
             if (!isfinite(x[i])) {
                 snprintf(message, 256, "the plant's state became non-finite in sample %d (x[%d] = %g)", k, i, x[i]);
@@ -152,10 +162,13 @@ def loop_refusal(spec: Any, scenario: Any, controller: Any) -> str | None:
         return "the controller is not compiled"
     if spec.plant.method != "rk4":
         return f"the plant is {spec.plant.label}: only an RK4 plant runs in C"
-    drawn = [p.key for p in spec.parameters if p.key.startswith(("plant.", "model."))]
+    drawn = [p.key for p in spec.parameters if p.key.startswith("model.")]
     if drawn:
-        return (f"the campaign draws {drawn[0]}: every sample has its own robot, which would need compiling for "
-                "every sample")
+        return f"the campaign draws {drawn[0]}: every sample has its own controller model"
+    drawn = [p.key for p in spec.parameters if p.key.startswith("plant.")]
+    if drawn and scenario.robot not in PARAMETRIC_ROBOTS:
+        return (f"the campaign draws {drawn[0]} and the {scenario.robot} has no parametric model (models."
+                f"{'/'.join(PARAMETRIC_ROBOTS)}_parametric): its plant would need compiling for every sample")
     if scenario.estimator != "none":
         return f"the scenario's estimator {scenario.estimator!r} runs in Python"
     if scenario.sensor != "full":
@@ -168,15 +181,37 @@ def loop_refusal(spec: Any, scenario: Any, controller: Any) -> str | None:
     return None
 
 
-def _library(controller: CompiledController, plant_model: Any, controller_model: Any, dt: float,
-             plant_steps: int) -> Any:
+def _plant_parameters(scenario: Any) -> Any:
+    """The plant's parameter dataclass (the scenario's plant, else its model)."""
+    return scenario.model if scenario.plant is None else scenario.plant
+
+
+def _parametric_plant(scenario: Any) -> ParametricRobot:
+    """The plant with its parameters an input: its robot's parametric model, or (a robot without one) the
+    plant built on the scenario's numbers, with no parameters."""
+    if scenario.robot in PARAMETRIC_ROBOTS:
+        return PARAMETRIC_ROBOTS[scenario.robot](scenario.coordinates)
+    model = scenario.plant_model()
+    x, u, none = ca.SX.sym("x", model.nx), ca.SX.sym("u", model.nu), ca.SX.sym("p", 0)
+    return ParametricRobot(
+        name=model.name, nq=model.nq, nx=model.nx, nu=model.nu, parameter_labels=(),
+        forward=ca.Function("forward", [x, u, none], [model.forward(x, u)], ["x", "u", "p"], ["xdot"]),
+        output_from_state=ca.Function("output_from_state", [x, none], [model.output_from_state(x)], ["x", "p"],
+                                      ["x_out"]),
+        state_from_output=ca.Function("state_from_output", [x, none], [model.state_from_output(x)], ["x_out", "p"],
+                                      ["x"]))
+
+
+def _library(controller: CompiledController, plant: ParametricRobot, position_indices: tuple[int, int],
+             controller_model: Any, dt: float, plant_steps: int) -> Any:
     """The loop's library for this controller export and plant (built once into the export's folder)."""
     name = controller.manifest["name"]
-    meas = _full_state(plant_model)
-    plant = discrete_map(plant_model, dt, "rk4", plant_steps)
-    x, u = ca.SX.sym("x", plant_model.nx), ca.SX.sym("u", plant_model.nu)
-    functions = [ca.Function("loop_plant", [x, u], [plant(x, u)], ["x", "u"], ["x_next"]),
-                 ca.Function("loop_h", [x], [meas.h(x)], ["x"], ["y"]),
+    x, u = ca.SX.sym("x", plant.nx), ca.SX.sym("u", plant.nu)
+    p = ca.SX.sym("p", plant.forward.size1_in(2))
+    rk4 = discrete_map(plant, dt, "rk4", plant_steps)
+    # loop_h: the full-state sensor's h (models.FullStateSensor: y = output_from_state(x)) with the plant's p
+    functions = [ca.Function("loop_plant", [x, u, p], [rk4(x, u, p)], ["x", "u", "p"], ["x_next"]),
+                 ca.Function("loop_h", [x, p], [plant.output_from_state(x, p)], ["x", "p"], ["y"]),
                  ca.Function("loop_from_output", [x], [controller_model.state_from_output(x)], ["y"], ["x"])]
     digest = hashlib.sha256(controller.manifest["version"].encode())
     for f in functions:
@@ -192,9 +227,9 @@ def _library(controller: CompiledController, plant_model: Any, controller_model:
             with tempfile.TemporaryDirectory(dir=folder) as tmp:
                 build = Path(tmp)
                 generate_c(build, "loop_fn", functions)
-                i, j = plant_model.position_indices
+                i, j = position_indices
                 text = (LOOP_SOURCE.replace("@name@", name).replace("@NAME@", name.upper())
-                        .replace("@nq@", str(plant_model.nq)).replace("@ix@", str(int(i)))
+                        .replace("@nq@", str(plant.nq)).replace("@ix@", str(int(i)))
                         .replace("@iy@", str(int(j))))
                 sizes = [max(int(getattr(f, k)()) for f in functions) for k in ("sz_iw", "sz_w")]
                 text = text.replace('#include "loop_fn.h"', f'#include "loop_fn.h"\n#define LOOP_IW {max(sizes[0], 1)}'
@@ -214,7 +249,7 @@ def _library(controller: CompiledController, plant_model: Any, controller_model:
         lib = ctypes.CDLL(str(lib_path))
         fn = lib.loop_simulate
         fn.restype = ctypes.c_int
-        fn.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_double, *([ctypes.c_void_p] * 15)]
+        fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int, ctypes.c_double, *([ctypes.c_void_p] * 15)]
         _libraries[key] = fn
         return fn
 
@@ -227,9 +262,14 @@ def _full_state(plant_model: Any) -> Any:
 
 @dataclass
 class _Fixed:
-    """What every run of one controller setting and plant shares: built on its first run."""
+    """What every run of one controller setting and plant structure shares: built on its first run.
 
-    plant_model: Any
+    ``labels_model``: the first run's plant, for the record's labels and bounds and the reference's output
+    at t = 0 (neither depends on the parameters a parametric plant takes).
+    """
+
+    labels_model: Any
+    plant: ParametricRobot
     simulate: Any
     outputs: Any
     start_output: np.ndarray
@@ -241,15 +281,17 @@ _fixed: dict[tuple, _Fixed] = {}
 
 def _shared(controller: CompiledController, scenario: Any, controller_model: Any, reference: Any,
             plant_steps: int, setting: bytes, steps: int) -> _Fixed:
-    key = (setting, pickle.dumps((scenario.robot, scenario.coordinates, scenario.model, scenario.plant)), plant_steps,
-           steps)
+    numbers = None if scenario.robot in PARAMETRIC_ROBOTS else _plant_parameters(scenario)
+    key = (setting, pickle.dumps((scenario.robot, scenario.coordinates, numbers)), plant_steps, steps)
     with _lock:
         fixed = _fixed.get(key)
     if fixed is None:
-        plant_model = scenario.plant_model()
-        simulate = _library(controller, plant_model, controller_model, float(scenario.dt), plant_steps)
-        fixed = _Fixed(plant_model, simulate, plant_model.output_from_state.map(steps + 1),
-                       sample_reference(plant_model, reference, [0.0]).output[0].copy())
+        labels_model = scenario.plant_model()
+        plant = _parametric_plant(scenario)
+        simulate = _library(controller, plant, labels_model.position_indices, controller_model, float(scenario.dt),
+                            plant_steps)
+        fixed = _Fixed(labels_model, plant, simulate, plant.output_from_state.map(steps + 1),
+                       sample_reference(labels_model, reference, [0.0]).output[0].copy())
         with _lock:
             if len(_fixed) >= 16:
                 _fixed.pop(next(iter(_fixed)))
@@ -272,12 +314,13 @@ def run_loop_in_c(controller: CompiledController, scenario: Any, controller_mode
         When a controller step refuses its input or the plant's state becomes non-finite (the C loop's message).
     """
     fixed = _shared(controller, scenario, controller_model, reference, plant_steps, setting, steps)
-    plant_model, simulate = fixed.plant_model, fixed.simulate
+    plant_model, simulate = fixed.labels_model, fixed.simulate
+    params = np.ascontiguousarray(fixed.plant.values(_plant_parameters(scenario)), dtype=float)
     # start_state(plant_model, reference, scenario.initial_offset), with the reference's output at 0 kept
     output = fixed.start_output.copy()
     output[[*plant_model.position_indices, plant_model.heading_index]] += check_vector(
         "offset", scenario.initial_offset, 3)
-    x0 = np.asarray(plant_model.state_from_output(output)).ravel()
+    x0 = np.asarray(fixed.plant.state_from_output(output, params)).ravel()
     dt = float(scenario.dt)
     nx, nu = plant_model.nx, plant_model.nu
     sensor = scenario.sensor_spec()
@@ -304,14 +347,14 @@ def run_loop_in_c(controller: CompiledController, scenario: Any, controller_mode
     disturbances = np.ascontiguousarray(disturbances, dtype=float)
     noise_draws = np.ascontiguousarray(noise_draws, dtype=float)
     with _lock:  # (the loop's library holds its own controller and work arrays: one call at a time)
-        err = simulate(x0.ctypes.data, steps, dt, noise_draws.ctypes.data, noise_std.ctypes.data,
+        err = simulate(x0.ctypes.data, params.ctypes.data, steps, dt, noise_draws.ctypes.data, noise_std.ctypes.data,
                        disturbances.ctypes.data, np.ascontiguousarray(limit).ctypes.data, states.ctypes.data,
                        measurement.ctypes.data, measured.ctypes.data, u_command.ctypes.data, u_applied.ctypes.data,
                        status.ctypes.data, iterations.ctypes.data, cost.ctypes.data, solve_time.ctypes.data,
                        ctypes.byref(failures), message)
     if err:
         raise ValueError(f"the closed loop in C stopped: {message.value.decode()}")
-    outputs = np.asarray(fixed.outputs(states.T)).T
+    outputs = np.asarray(fixed.outputs(states.T, params)).T
     drive = scenario.plant_drive()
     rate_bound = drive["torque_rate_bound"]
     rate_bound = None if rate_bound is None else torque_limits("torque_rate_bound", rate_bound, nu)

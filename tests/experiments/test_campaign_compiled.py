@@ -55,14 +55,21 @@ def _compiled(spec):
     return spec.controllers[0].build(scenario.controller_model(), scenario.path(), scenario.mpc_config())
 
 
-@pytest.mark.parametrize("base", ["noise", "disturbance", "mismatch"])
+DRAWN_PLANT = {"plant": {"m": {"dist": "uniform", "low": 0.7, "high": 1.3, "relative": True},
+                         "J": {"dist": "uniform", "low": 0.7, "high": 1.3, "relative": True},
+                         "d": {"dist": "uniform", "low": 0.0, "high": 0.03}},
+               "seed": {"dist": "integers", "low": 0, "high": 1000}}
+
+
+@pytest.mark.parametrize("base", ["noise", "disturbance", "mismatch", "drawn"])
 def test_the_loop_in_c_gives_the_python_loops_metrics(monkeypatch, base):
     """noise: the sensor's noise; disturbance: a torque step and noise at the wheels; mismatch: a plant with
-    other parameters than the controller's model (fixed, not drawn)."""
-    spec = campaign_from_table(_table(base))
+    other parameters than the controller's model (fixed, not drawn); drawn: the plant's m, J and d drawn per
+    sample (the example campaign mismatch's draws), the plant compiled once with its parameters an input."""
+    spec = campaign_from_table(_table("noise", parameters=DRAWN_PLANT) if base == "drawn" else _table(base))
     controller = _compiled(spec)
     assert isinstance(controller, CompiledController)
-    for sample in (1,):
+    for sample in (1, 2) if base == "drawn" else (1,):
         assert loop_refusal(spec, spec.scenario_for(spec.draw(sample)), controller) is None
         row_c, rec_c = run_sample(spec, sample, "lmpc")
         with monkeypatch.context() as patch:  # the same task in the Python loop, with the same compiled controller
@@ -75,6 +82,10 @@ def test_the_loop_in_c_gives_the_python_loops_metrics(monkeypatch, base):
             assert np.ptp(rec_c.measurement - rec_c.output[:-1]) > 0  # the noise is there
         if base == "disturbance":
             assert np.ptp(rec_c.disturbance) > 0
+        if base == "drawn":  # each sample's own plant: its mass centre (d) moves the measured axle point
+            plant = spec.scenario_for(spec.draw(sample)).plant
+            assert plant.d != spec.scenario.model.d and plant.m != spec.scenario.model.m
+            assert np.abs(rec_c.output[:, :2] - rec_c.state[:, :2]).max() > 0.9 * plant.d
         compared = 0
         for key, value in row_p.items():
             if isinstance(value, float) and not any(key.startswith(t) for t in TIME_METRICS) and math.isfinite(value):
@@ -84,12 +95,15 @@ def test_the_loop_in_c_gives_the_python_loops_metrics(monkeypatch, base):
 
 
 def test_where_the_loop_cannot_run_in_c_the_python_loop_runs_and_says_why():
-    spec = campaign_from_table(_table(parameters={"plant": {"m": {"dist": "uniform", "low": 0.9, "high": 1.1,
+    spec = campaign_from_table(_table(parameters={"model": {"m": {"dist": "uniform", "low": 0.9, "high": 1.1,
                                                                   "relative": True}}}))
     row, record = run_sample(spec, 0, "lmpc")
     controller = _compiled(spec)
-    assert "plant.m" in str(loop_refusal(spec, spec.scenario_for(spec.draw(0)), controller))
+    assert "model.m" in str(loop_refusal(spec, spec.scenario_for(spec.draw(0)), controller))
     assert row["status"] == "ok" and record.steps > 0
+    car = campaign_from_table(_table("car_offset", parameters={"plant": {"m": {"dist": "uniform", "low": 0.9,
+                                                                               "high": 1.1, "relative": True}}}))
+    assert "car has no parametric model" in str(loop_refusal(car, car.scenario_for(car.draw(0)), controller))
     python = campaign_from_table(_table(controller={}))
     assert loop_refusal(python, python.scenario, object()) == "the controller is not compiled"
     cvodes = campaign_from_table(_table(plant={"method": "cvodes"}))
