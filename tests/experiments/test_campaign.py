@@ -50,13 +50,9 @@ def _toml(tmp_path: Path, text: str, name: str = "campaign.toml") -> Path:
     return path
 
 
-#: Relative tolerance of the LMPC's repeated runs: a reused LMPC after reset() repeats a fresh one's torques
-#: to about 1e-12 N m (OSQP keeps state that reset() does not restore); every other cell repeats exactly.
-REPEAT_RTOL = 1e-9
-
-
 class _Table(list):
-    """Rows compared cell by cell: exactly (NaN equal to NaN), the LMPC's floats to REPEAT_RTOL."""
+    """Rows compared cell by cell, exactly (NaN equal to NaN): every cell of a repeated run repeats bit for bit,
+    the LMPC's too (its reset() restores OSQP's adapted step size, so a reused LMPC steps as a fresh one)."""
 
     def __eq__(self, other):
         return len(self) == len(other) and all(_same_row(a, b) for a, b in zip(self, other))
@@ -67,11 +63,10 @@ class _Table(list):
 def _same_row(a, b):
     if a.keys() != b.keys():
         return False
-    rtol = REPEAT_RTOL if a.get("controller") == "lmpc" else 0.0
     for key, x in a.items():
         y = b[key]
         if isinstance(x, float) and isinstance(y, float):
-            if not (math.isnan(x) and math.isnan(y)) and not math.isclose(x, y, rel_tol=rtol, abs_tol=0.0):
+            if not (math.isnan(x) and math.isnan(y)) and x != y:
                 return False
         elif x != y:
             return False
@@ -264,7 +259,7 @@ def test_a_task_is_run_scenario_of_its_sample_and_a_reused_controller_repeats_a_
                if k not in TIMING_COLUMNS)  # the first run of a fresh controller: exactly run_scenario's
     fresh["controller"] = first["controller"] = again["controller"] = "lmpc"
     assert _deterministic([again]) == _deterministic([fresh])
-    assert again["rms_position_error_m"] == pytest.approx(fresh["rms_position_error_m"], rel=REPEAT_RTOL)
+    assert again["rms_position_error_m"] == fresh["rms_position_error_m"]
     assert rows[0][1]["build_time_s"] == 0.0 and rows[0][0]["status"] == "ok"
     assert record.steps == 75 and set(rows[0][0]) == set(columns(small))
 
