@@ -122,11 +122,7 @@ def diff_drive(params: DiffDriveParams | None = None, coordinates: str = "mass")
     -------
     DiffDrive
     """
-    params = DiffDriveParams() if params is None else params
-    if not isinstance(params, DiffDriveParams):
-        raise ValueError(f"params must be a DiffDriveParams; got {type(params).__name__}")
-    if coordinates not in COORDINATES:
-        raise ValueError(f"coordinates={coordinates!r}: expected one of {COORDINATES}")
+    params = _checked("params", params, coordinates)
     base, to_state, to_axle, wheel_speeds = _equations(
         (params.m, params.J, params.L, params.r, params.d), coordinates)
     return make_robot(
@@ -154,17 +150,23 @@ def diff_drive_parametric(coordinates: str = "mass", nominal: DiffDriveParams | 
     -------
     ParametricRobot
     """
-    nominal = DiffDriveParams() if nominal is None else nominal
-    if not isinstance(nominal, DiffDriveParams):
-        raise ValueError(f"nominal must be a DiffDriveParams; got {type(nominal).__name__}")
-    if coordinates not in COORDINATES:
-        raise ValueError(f"coordinates={coordinates!r}: expected one of {COORDINATES}")
+    nominal = _checked("nominal", nominal, coordinates)
     labels = ("m", "J", "L", "r", "d")
     p = ca.SX.sym("p", len(labels))
     base, to_state, to_axle, _ = _equations(tuple(p[i] for i in range(len(labels))), coordinates, p,
                                             tuple(float(getattr(nominal, k)) for k in labels))
     return ParametricRobot(name=base.name, nq=base.nq, nx=base.nx, nu=base.nu, parameter_labels=labels,
                            forward=base.forward, output_from_state=to_axle, state_from_output=to_state)
+
+
+def _checked(name: str, params: DiffDriveParams | None, coordinates: str) -> DiffDriveParams:
+    """``params`` (default: Example 2.11), checked with ``coordinates``; a ValueError naming ``name`` otherwise."""
+    params = DiffDriveParams() if params is None else params
+    if not isinstance(params, DiffDriveParams):
+        raise ValueError(f"{name} must be a DiffDriveParams; got {type(params).__name__}")
+    if coordinates not in COORDINATES:
+        raise ValueError(f"coordinates={coordinates!r}: expected one of {COORDINATES}")
+    return params
 
 
 def _equations(values: tuple, coordinates: str, parameters: ca.SX | None = None,
