@@ -21,7 +21,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .actuation import AppliedTorque, Drive, DriveSegment, lag_response
+from .actuation import AppliedTorque, Drive, DriveSegment, lag_response, per_input_positive
 from .lagrange import ReducedModel
 from .robot import ParametricRobot
 from .validation import check_vector
@@ -83,6 +83,61 @@ def discrete_map(model: ReducedModel | ParametricRobot, dt: float, method: str =
     for _ in range(steps):
         xn = _STEPS[method](forward, xn, u, h)
     return ca.Function(f"{method}_{steps}", [x, u, *extra], [xn], ["x", "u", *names], ["x_next"])
+
+
+def _segment_rate(model: ReducedModel | ParametricRobot, time_constant: np.ndarray | None, x: ca.SX,
+                  tau: ca.SX) -> tuple[Callable, ca.SX]:
+    """The scaled rate ``(state, tau) -> h f(state, torque(h tau) + d)`` of one piece of a sample, and its p."""
+    nu = model.nu
+    a0, r0, slope, d = (ca.SX.sym(name, nu) for name in ("a0", "r0", "slope", "d"))
+    h = ca.SX.sym("h")
+    p = ca.vertcat(a0, r0, slope, d, h)
+    forward: Callable = model.forward
+    if model.forward.n_in() == 3:  # open parameters: the caller appends them to p
+        params = ca.SX.sym("params", model.forward.size1_in(2))
+        p = ca.vertcat(p, params)
+        forward = lambda x_, u_: model.forward(x_, u_, params)  # noqa: E731
+
+    def rate(state: ca.SX, tau: ca.SX | float) -> ca.SX:
+        t = h * tau
+        if time_constant is None:
+            torque = r0 + slope * t
+        else:
+            torque = lag_response(a0, r0, slope, t, ca.DM(time_constant), ca.expm1)
+        return h * forward(state, torque + d)
+
+    return rate, p
+
+
+def drive_segment_map(model: ReducedModel | ParametricRobot, actuator_time_constant: ArrayLike | None,
+                      method: str = "rk4", steps: int = 1) -> ca.Function:
+    """``(x0, p) -> xf`` over one piece of a sample of a plant with a drive (:class:`models.actuation.Drive`).
+
+    p = (applied, set point, slope, disturbance, duration) of the piece (:class:`models.actuation.DriveSegment`
+    and the disturbance added to the drive's output; with open parameters, a :class:`models.ParametricRobot`,
+    followed by them). The piece's time is scaled to [0, 1] (the duration is a parameter), so one map
+    serves every piece; the torque is the drive's closed form (:func:`models.actuation.lag_response` with
+    ``actuator_time_constant``, or the linear set point without a lag), integrated by ``steps`` steps of
+    ``method`` ("euler" or "rk4").
+    """
+    if method not in METHODS:
+        raise ValueError(f"method={method!r}: expected one of {METHODS}")
+    steps = _check_steps(steps)
+    time_constant = per_input_positive("actuator_time_constant", actuator_time_constant, model.nu, "s")
+    x = ca.SX.sym("x", model.nx)
+    rate, p = _segment_rate(model, time_constant, x, ca.SX.sym("tau"))
+    xn, dtau = x, 1.0 / steps
+    for i in range(steps):
+        t0 = i * dtau
+        if method == "euler":
+            xn = xn + dtau * rate(xn, t0)
+        else:  # classical RK4 of the time-varying x' = f(x, torque(t))
+            k1 = rate(xn, t0)
+            k2 = rate(xn + 0.5 * dtau * k1, t0 + 0.5 * dtau)
+            k3 = rate(xn + 0.5 * dtau * k2, t0 + 0.5 * dtau)
+            k4 = rate(xn + dtau * k3, t0 + dtau)
+            xn = xn + dtau / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return ca.Function(f"plant_drive_{method}_{steps}", [x, p], [xn], ["x0", "p"], ["xf"])
 
 
 class Plant:
@@ -276,43 +331,14 @@ class Plant:
         return np.asarray(x_next).ravel()
 
     def _segment_integrator(self, steps: int, tol: float) -> ca.Function:
-        """``(x, p) -> x_next`` over one piece of a sample, p = (applied, set point, slope, disturbance, duration).
-
-        The piece's time is scaled to [0, 1] (the duration is a parameter), so
-        one integrator serves every piece; the torque is the drive's closed form
-        (:func:`models.actuation.lag_response`, or the linear set point without a lag).
-        """
-        nx, nu = self.model.nx, self.model.nu
-        x = ca.SX.sym("x", nx)
-        a0, r0, slope, d = (ca.SX.sym(name, nu) for name in ("a0", "r0", "slope", "d"))
-        h = ca.SX.sym("h")
-        p = ca.vertcat(a0, r0, slope, d, h)
-        time_constant = self.drive.actuator_time_constant
-
-        def rate(state: ca.SX, tau: ca.SX | float) -> ca.SX:
-            t = h * tau
-            if time_constant is None:
-                torque = r0 + slope * t
-            else:
-                torque = lag_response(a0, r0, slope, t, ca.DM(time_constant), ca.expm1)
-            return h * self.model.forward(state, torque + d)
-
+        """``(x, p) -> x_next`` over one piece of a sample (:func:`drive_segment_map`; CVODES's here)."""
+        if self.method != "cvodes":
+            return drive_segment_map(self.model, self.drive.actuator_time_constant, self.method, steps)
+        x = ca.SX.sym("x", self.model.nx)
         tau = ca.SX.sym("tau")
-        if self.method == "cvodes":
-            return ca.integrator("plant_drive", "cvodes", {"x": x, "t": tau, "p": p, "ode": rate(x, tau)}, 0.0, 1.0,
-                                 {"abstol": tol, "reltol": tol, "max_num_steps": 100000})
-        xn, dtau = x, 1.0 / steps
-        for i in range(steps):
-            t0 = i * dtau
-            if self.method == "euler":
-                xn = xn + dtau * rate(xn, t0)
-            else:  # classical RK4 of the time-varying x' = f(x, torque(t))
-                k1 = rate(xn, t0)
-                k2 = rate(xn + 0.5 * dtau * k1, t0 + 0.5 * dtau)
-                k3 = rate(xn + 0.5 * dtau * k2, t0 + 0.5 * dtau)
-                k4 = rate(xn + dtau * k3, t0 + dtau)
-                xn = xn + dtau / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-        return ca.Function(f"plant_drive_{self.method}_{steps}", [x, p], [xn], ["x0", "p"], ["xf"])
+        rate, p = _segment_rate(self.model, self.drive.actuator_time_constant, x, tau)
+        return ca.integrator("plant_drive", "cvodes", {"x": x, "t": tau, "p": p, "ode": rate(x, tau)}, 0.0, 1.0,
+                             {"abstol": tol, "reltol": tol, "max_num_steps": 100000})
 
     def _where(self, x: np.ndarray, u: np.ndarray, seg: DriveSegment | None = None, count: int = 1) -> str:
         where = f"plant step ({self.method}, dt={self.dt:g} s) from x={x.tolist()} with u={u.tolist()}"
