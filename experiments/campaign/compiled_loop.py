@@ -3,7 +3,8 @@
 A campaign controller set to run as exported C (``[controller.nmpc] options = {compiled = true}``:
 the registry's ``rti-c`` / ``lmpc-c``, a :class:`mpc.CompiledController`) runs its closed loop in C
 when everything in the loop can be C (:func:`loop_refusal` says why not otherwise): the plant
-``method = "rk4"`` with a drive that holds the torque (no dead time, lag or slew), a full-state sensor
+``method = "rk4"`` (with the scenario's drive, if any: dead time, whole or fractional, slew, lag, as
+:class:`models.actuation.Drive` steps it, in ``loop.c``), a full-state sensor
 (noise allowed: the normal draws come from Python), no estimator, and no ``model.*`` draws (those
 rebuild the controller). Drawn ``plant.*`` parameters run in C where the robot has a parametric model
 (:data:`PARAMETRIC_ROBOTS`: the differential drive, :func:`models.diff_drive_parametric`, the same
@@ -17,9 +18,10 @@ controller export and plant structure) does what :func:`experiments.runner.run_c
 run, in the same order: measure (the sensor's ``h``, then its noise), convert to the controller's
 state (``state_from_output``), step the controller, clip to the torque limit, add the disturbance,
 step the plant (CasADi's code of the plant's RK4 map, ``models.integrate.discrete_map``, with the
-sample's parameters ``p``). The record
-is built from the returned arrays as the runner builds it (:func:`run_loop_in_c`), so the metrics are
-the Python loop's (to round-off; the controller's times are the C step's).
+sample's parameters ``p``; with a drive, its pieces of the sample, ``models.integrate.drive_segment_map``,
+the disturbance added after the drive). The record is built from the returned arrays as the runner
+builds it (:func:`run_loop_in_c`), so the metrics are the Python loop's (to round-off; the controller's
+times are the C step's).
 """
 
 from __future__ import annotations
@@ -38,9 +40,10 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from models.actuation import Drive
 from models.diffdrive import COORDINATES, diff_drive_parametric
 from models.feedforward import sample_reference
-from models.integrate import discrete_map
+from models.integrate import discrete_map, drive_segment_map
 from models.robot import ParametricRobot, torque_limits
 from models.validation import check_vector
 from mpc import CompiledController, Status
@@ -59,8 +62,8 @@ _libraries: dict[str, Any] = {}
 _lock = threading.Lock()
 
 LOOP_SOURCE = r"""/* loop.c: the closed loop of @name@ against an RK4 plant (by experiments.campaign.compiled_loop).
-   @name@_simulate runs what experiments.runner.run_closed_loop runs for a campaign task (full-state sensor,
-   held torques, no estimator) and fills the caller's arrays. */
+   loop_simulate runs what experiments.runner.run_closed_loop runs for a campaign task (full-state sensor,
+   no estimator; the plant's drive as models.actuation.Drive steps it) and fills the caller's arrays. */
 #define _POSIX_C_SOURCE 199309L
 #include <math.h>
 #include <stdio.h>
@@ -73,6 +76,14 @@ LOOP_SOURCE = r"""/* loop.c: the closed loop of @name@ against an RK4 plant (by 
 #define NX @NAME@_NX
 #define NU @NAME@_NU
 #define NQ @nq@
+/* the drive (models.actuation.Drive): DRIVE 0 ideal, 1 a whole-sample delay only (each sample one hold of a
+   past command), 2 pieces of a sample integrated by loop_segment (a fractional delay, a rate limit, a lag) */
+#define DRIVE @drive@
+#define DELAY_N @delay_n@
+#define DELAY_F @delay_f@
+#define HAS_RATE @has_rate@
+#define HAS_LAG @has_lag@
+#define NP @np@
 static const int POSITIONS[2] = {@ix@, @iy@};
 
 typedef int (*eval_fn)(const casadi_real **, casadi_real **, casadi_int *, casadi_real *, int);
@@ -86,6 +97,123 @@ static void eval1(eval_fn f, const double *a, const double *b, const double *c, 
     f(arg, res, iw, w, 0);
 }
 
+#if DRIVE
+static const double RATE[NU] = {@rate@};
+static const double LAG[NU] = {@lag@};
+/* the drive's state: the commands in flight (oldest first), the set point and the lag state */
+static double queue[DELAY_N + 2][NU], set_point[NU], applied_now[NU];
+static int queued;
+
+/* lag_response and lag_integral of models.actuation, the same operations */
+static double lag_response(double a0, double r0, double slope, double t, double tc)
+{
+    return a0 + slope * t + (a0 - r0 + slope * tc) * expm1(-t / tc);
+}
+
+static double lag_integral(double a0, double r0, double slope, double t, double tc)
+{
+    return (a0 * t + 0.5 * slope * t * t + (a0 - r0 + slope * tc) * (-tc * expm1(-t / tc) - t));
+}
+
+/* one piece of a sample (Drive._hold's segment): its torque integrated on x, its share of the mean */
+static void piece(double *x, double length, const double *r0, const double *r1, const double *slope,
+                  const double *d, const double *params, double dt, double *mean, casadi_int *iw, double *w)
+{
+    double p[4 * NU + 1 + NP + 1], a0[NU], v[NU], x_next[NX];
+    int i;
+    for (i = 0; i < NU; ++i) {
+        a0[i] = HAS_LAG ? applied_now[i] : r0[i];
+        applied_now[i] = HAS_LAG ? lag_response(a0[i], r0[i], slope[i], length, LAG[i]) : r1[i];
+        if (HAS_LAG) mean[i] += lag_integral(a0[i], r0[i], slope[i], length, LAG[i]) / dt;
+        else mean[i] += (r0[i] + 0.5 * slope[i] * length) * (length / dt);
+    }
+#if DRIVE == 1  /* a whole-sample delay only: the ideal plant's step with an older command */
+    (void)p;
+    (void)a0;
+    for (i = 0; i < NU; ++i) v[i] = r0[i] + d[i];
+    eval1(loop_plant, x, v, params, x_next, iw, w);
+#else
+    (void)v;
+    for (i = 0; i < NU; ++i) {
+        p[i] = a0[i];
+        p[NU + i] = r0[i];
+        p[2 * NU + i] = slope[i];
+        p[3 * NU + i] = d[i];
+    }
+    p[4 * NU] = length;
+    for (i = 0; i < NP; ++i) p[4 * NU + 1 + i] = params[i];
+    eval1(loop_segment, x, p, NULL, x_next, iw, w);
+#endif
+    memcpy(x, x_next, sizeof x_next);
+}
+
+/* a hold of target over duration (Drive._hold): the rate-limited set point's pieces, between its kinks */
+static void hold(double *x, double duration, const double *target, const double *d, const double *params,
+                 double dt, double *mean, casadi_int *iw, double *w)
+{
+    double gap[NU], reach[NU], kinks[NU + 1], r0[NU], r1[NU], slope[NU], t0 = 0.0, t1;
+    int i, j, n = 0;
+    if (!HAS_RATE) {
+        for (i = 0; i < NU; ++i) slope[i] = 0.0;
+        piece(x, duration, target, target, slope, d, params, dt, mean, iw, w);
+        for (i = 0; i < NU; ++i) set_point[i] = target[i];
+        return;
+    }
+    for (i = 0; i < NU; ++i) {
+        gap[i] = target[i] - set_point[i];
+        reach[i] = fabs(gap[i]) / RATE[i];  /* when this input's set point meets the target */
+        if (reach[i] > 0.0 && reach[i] < duration) kinks[n++] = reach[i];
+    }
+    for (i = 1; i < n; ++i)  /* sorted, each once: sorted(set(...)) */
+        for (j = i; j > 0 && kinks[j - 1] > kinks[j]; --j) {
+            double swap = kinks[j];
+            kinks[j] = kinks[j - 1];
+            kinks[j - 1] = swap;
+        }
+    for (i = j = 0; i < n; ++i)
+        if (j == 0 || kinks[i] != kinks[j - 1]) kinks[j++] = kinks[i];
+    n = j;
+    kinks[n++] = duration;
+    for (j = 0; j < n; ++j) {
+        t1 = kinks[j];
+        for (i = 0; i < NU; ++i) {
+            slope[i] = reach[i] > t0 ? (gap[i] > 0 ? RATE[i] : (gap[i] < 0 ? -RATE[i] : 0.0)) : 0.0;
+            r0[i] = set_point[i];
+            r1[i] = reach[i] <= t1 ? target[i] : set_point[i] + slope[i] * (t1 - t0);
+        }
+        piece(x, t1 - t0, r0, r1, slope, d, params, dt, mean, iw, w);
+        for (i = 0; i < NU; ++i) set_point[i] = r1[i];
+        t0 = t1;
+    }
+}
+
+/* Drive.advance and Plant.step: command u (clipped) for the next sample, disturbance d at the wheels */
+static void drive_step(double *x, const double *u, const double *d, const double *params, double dt,
+                       double *mean, casadi_int *iw, double *w)
+{
+    int i, j;
+    if (!queued) {  /* the first command after a reset: held before it, as if forever */
+        for (j = 0; j <= DELAY_N; ++j) memcpy(queue[j], u, sizeof queue[j]);
+        memcpy(set_point, u, sizeof set_point);
+        memcpy(applied_now, u, sizeof applied_now);
+        queued = DELAY_N + 1;
+    }
+    if (queued == DELAY_N + 2) {  /* the oldest leaves */
+        for (j = 0; j <= DELAY_N; ++j) memcpy(queue[j], queue[j + 1], sizeof queue[j]);
+        --queued;
+    }
+    memcpy(queue[queued++], u, sizeof queue[0]);
+    for (i = 0; i < NU; ++i) mean[i] = 0.0;
+    if (DELAY_F > 0.0) {  /* u_{k-n-1} over the first f dt, u_{k-n} over the rest */
+        double first = DELAY_F * dt;
+        hold(x, first, queue[0], d, params, dt, mean, iw, w);
+        hold(x, dt - first, queue[1], d, params, dt, mean, iw, w);
+    } else {
+        hold(x, dt, queue[1], d, params, dt, mean, iw, w);
+    }
+}
+#endif
+
 static double now(void)
 {
     struct timespec ts;
@@ -95,14 +223,14 @@ static double now(void)
 
 int loop_simulate(const double *x0, const double *params, int steps, double dt, const double *normals,
                   const double *noise_std, const double *disturbance, const double *limit, double *states,
-                  double *measurement, double *measured, double *u_command, double *u_applied, int *status,
-                  int *iterations, double *cost, double *solve_time, int *failures, char *message);
+                  double *measurement, double *measured, double *u_command, double *u_applied, double *u_drive,
+                  int *status, int *iterations, double *cost, double *solve_time, int *failures, char *message);
 
 /* params: the plant's parameters (its robot's parametric model's p; none for a plant compiled with them) */
 int loop_simulate(const double *x0, const double *params, int steps, double dt, const double *normals,
                   const double *noise_std, const double *disturbance, const double *limit, double *states,
-                  double *measurement, double *measured, double *u_command, double *u_applied, int *status,
-                  int *iterations, double *cost, double *solve_time, int *failures, char *message)
+                  double *measurement, double *measured, double *u_command, double *u_applied, double *u_drive,
+                  int *status, int *iterations, double *cost, double *solve_time, int *failures, char *message)
 {
     static casadi_int iw[LOOP_IW];
     static double w[LOOP_W];
@@ -113,6 +241,9 @@ int loop_simulate(const double *x0, const double *params, int steps, double dt, 
     if (!m) { snprintf(message, 256, "out of memory"); return -100; }
     for (i = 0; i < NX; ++i) states[i] = x[i] = x0[i];
     *failures = 0;
+#if DRIVE
+    queued = 0;
+#endif
     for (k = 0; k < steps; ++k) {
         double t = (double)k * dt, t0;
         int err;
@@ -141,7 +272,13 @@ int loop_simulate(const double *x0, const double *params, int steps, double dt, 
         iterations[k] = info.iterations;
         cost[k] = info.cost;
         *failures = info.failures;
+#if DRIVE
+        drive_step(x, u_applied + k * NU, disturbance + k * NU, params, dt, u_drive + k * NU, iw, w);
+        (void)v;
+#else  /* the ideal drive: the held u_applied + d */
         eval1(loop_plant, x, v, params, x, iw, w);
+        memcpy(u_drive + k * NU, u_applied + k * NU, sizeof u);
+#endif
         for (i = 0; i < NX; ++i)
             if (!isfinite(x[i])) {
                 snprintf(message, 256, "the plant's state became non-finite in sample %d (x[%d] = %g)", k, i, x[i]);
@@ -173,9 +310,6 @@ def loop_refusal(spec: Any, scenario: Any, controller: Any) -> str | None:
         return f"the scenario's estimator {scenario.estimator!r} runs in Python"
     if scenario.sensor != "full":
         return f"the scenario's sensor {scenario.sensor!r}: only the full-state sensor is in the C loop"
-    drive = scenario.plant_drive()
-    if drive["input_delay"] or drive["actuator_time_constant"] is not None or drive["torque_rate_limit"] is not None:
-        return "the plant's drive (dead time, lag or slew) is not in the C loop"
     if getattr(scenario.sensor_spec(), "delay", 0.0):
         return "a delayed sensor is not in the C loop"
     return None
@@ -202,9 +336,19 @@ def _parametric_plant(scenario: Any) -> ParametricRobot:
                                       ["x"]))
 
 
+def _drive_constants(drive: Drive) -> dict[str, str]:
+    """The drive's numbers in loop.c (exactly Drive's doubles)."""
+    mode = 0 if drive.ideal else (1 if drive.holds else 2)
+    rate, lag = drive.torque_rate_limit, drive.actuator_time_constant
+    return {"drive": str(mode), "delay_n": str(drive.delay_samples), "delay_f": repr(drive.delay_fraction),
+            "has_rate": str(int(rate is not None)), "has_lag": str(int(lag is not None)),
+            "rate": ", ".join(repr(float(v)) for v in (np.zeros(drive.nu) if rate is None else rate)),
+            "lag": ", ".join(repr(float(v)) for v in (np.ones(drive.nu) if lag is None else lag))}
+
+
 def _library(controller: CompiledController, plant: ParametricRobot, position_indices: tuple[int, int],
-             controller_model: Any, dt: float, plant_steps: int) -> Any:
-    """The loop's library for this controller export and plant (built once into the export's folder)."""
+             controller_model: Any, dt: float, plant_steps: int, drive: Drive) -> Any:
+    """The loop's library for this controller export, plant and drive (built once into the export's folder)."""
     name = controller.manifest["name"]
     x, u = ca.SX.sym("x", plant.nx), ca.SX.sym("u", plant.nu)
     p = ca.SX.sym("p", plant.forward.size1_in(2))
@@ -213,7 +357,12 @@ def _library(controller: CompiledController, plant: ParametricRobot, position_in
     functions = [ca.Function("loop_plant", [x, u, p], [rk4(x, u, p)], ["x", "u", "p"], ["x_next"]),
                  ca.Function("loop_h", [x, p], [plant.output_from_state(x, p)], ["x", "p"], ["y"]),
                  ca.Function("loop_from_output", [x], [controller_model.state_from_output(x)], ["y"], ["x"])]
-    digest = hashlib.sha256(controller.manifest["version"].encode())
+    constants = {**_drive_constants(drive), "np": str(plant.forward.size1_in(2))}
+    if constants["drive"] == "2":  # pieces of a sample: Plant's map over one (models.integrate.drive_segment_map)
+        segment = drive_segment_map(plant, drive.actuator_time_constant, "rk4", plant_steps)
+        piece = ca.SX.sym("p", segment.size1_in(1))
+        functions.append(ca.Function("loop_segment", [x, piece], [segment(x, piece)], ["x0", "p"], ["xf"]))
+    digest = hashlib.sha256((controller.manifest["version"] + repr(sorted(constants.items()))).encode())
     for f in functions:
         digest.update(f.serialize().encode())
     folder = controller.folder / f"loop_{digest.hexdigest()[:16]}"
@@ -231,6 +380,8 @@ def _library(controller: CompiledController, plant: ParametricRobot, position_in
                 text = (LOOP_SOURCE.replace("@name@", name).replace("@NAME@", name.upper())
                         .replace("@nq@", str(plant.nq)).replace("@ix@", str(int(i)))
                         .replace("@iy@", str(int(j))))
+                for key, value in constants.items():
+                    text = text.replace(f"@{key}@", value)
                 sizes = [max(int(getattr(f, k)()) for f in functions) for k in ("sz_iw", "sz_w")]
                 text = text.replace('#include "loop_fn.h"', f'#include "loop_fn.h"\n#define LOOP_IW {max(sizes[0], 1)}'
                                                             f'\n#define LOOP_W {max(sizes[1], 1)}')
@@ -249,7 +400,7 @@ def _library(controller: CompiledController, plant: ParametricRobot, position_in
         lib = ctypes.CDLL(str(lib_path))
         fn = lib.loop_simulate
         fn.restype = ctypes.c_int
-        fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int, ctypes.c_double, *([ctypes.c_void_p] * 15)]
+        fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int, ctypes.c_double, *([ctypes.c_void_p] * 16)]
         _libraries[key] = fn
         return fn
 
@@ -282,14 +433,17 @@ _fixed: dict[tuple, _Fixed] = {}
 def _shared(controller: CompiledController, scenario: Any, controller_model: Any, reference: Any,
             plant_steps: int, setting: bytes, steps: int) -> _Fixed:
     numbers = None if scenario.robot in PARAMETRIC_ROBOTS else _plant_parameters(scenario)
-    key = (setting, pickle.dumps((scenario.robot, scenario.coordinates, numbers)), plant_steps, steps)
+    drive = scenario.plant_drive()
+    key = (setting, pickle.dumps((scenario.robot, scenario.coordinates, numbers, drive)), plant_steps, steps)
     with _lock:
         fixed = _fixed.get(key)
     if fixed is None:
         labels_model = scenario.plant_model()
         plant = _parametric_plant(scenario)
         simulate = _library(controller, plant, labels_model.position_indices, controller_model, float(scenario.dt),
-                            plant_steps)
+                            plant_steps, Drive(plant.nu, float(scenario.dt), input_delay=drive["input_delay"],
+                                               actuator_time_constant=drive["actuator_time_constant"],
+                                               torque_rate_limit=drive["torque_rate_limit"]))
         fixed = _Fixed(labels_model, plant, simulate, plant.output_from_state.map(steps + 1),
                        sample_reference(labels_model, reference, [0.0]).output[0].copy())
         with _lock:
@@ -338,7 +492,7 @@ def run_loop_in_c(controller: CompiledController, scenario: Any, controller_mode
                                                                      mode=reference_mode, zoh_dt=dt)
     noise_std = np.array([sensor.position_std, sensor.heading_std, sensor.speed_relative_std], dtype=float)
     states, measurement, measured = np.empty((steps + 1, nx)), np.empty((steps, nx)), np.empty((steps, nx))
-    u_command, u_applied = np.empty((steps, nu)), np.empty((steps, nu))
+    u_command, u_applied, u_drive = np.empty((steps, nu)), np.empty((steps, nu)), np.empty((steps, nu))
     status, iterations = np.empty(steps, dtype=np.intc), np.empty(steps, dtype=np.intc)
     cost, solve_time = np.empty(steps), np.empty(steps)
     failures = ctypes.c_int(0)
@@ -350,8 +504,8 @@ def run_loop_in_c(controller: CompiledController, scenario: Any, controller_mode
         err = simulate(x0.ctypes.data, params.ctypes.data, steps, dt, noise_draws.ctypes.data, noise_std.ctypes.data,
                        disturbances.ctypes.data, np.ascontiguousarray(limit).ctypes.data, states.ctypes.data,
                        measurement.ctypes.data, measured.ctypes.data, u_command.ctypes.data, u_applied.ctypes.data,
-                       status.ctypes.data, iterations.ctypes.data, cost.ctypes.data, solve_time.ctypes.data,
-                       ctypes.byref(failures), message)
+                       u_drive.ctypes.data, status.ctypes.data, iterations.ctypes.data, cost.ctypes.data,
+                       solve_time.ctypes.data, ctypes.byref(failures), message)
     if err:
         raise ValueError(f"the closed loop in C stopped: {message.value.decode()}")
     outputs = np.asarray(fixed.outputs(states.T, params)).T
@@ -365,7 +519,7 @@ def run_loop_in_c(controller: CompiledController, scenario: Any, controller_mode
         u_command=u_command, u_applied=u_applied, disturbance=disturbances, u_feedforward=ref.torque[:-1],
         status=tuple(_STATUS[s] for s in status), solve_time=solve_time,
         iterations=iterations.astype(int), cost=cost, torque_bound=np.array(bound),
-        predictions=None, seed=int(scenario.seed), u_drive=u_applied.copy(), torque_rate_bound=rate_bound,
+        predictions=None, seed=int(scenario.seed), u_drive=u_drive, torque_rate_bound=rate_bound,
         obstacles=(),
     )
     controller.failures = int(failures.value)

@@ -7,16 +7,20 @@ One LMPC at N = 3 is compiled (through the registry's lmpc-c, into the private c
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
 import experiments.campaign.run as campaign_run
+from experiments import start_state
 from experiments.campaign import EXAMPLES, load_campaign, run_sample
-from experiments.campaign.compiled_loop import loop_refusal
+from experiments.campaign.compiled_loop import loop_refusal, run_loop_in_c
 from experiments.campaign.spec import campaign_from_table
 from experiments.errors import ConfigError
+from experiments.metrics import compute_metrics
+from experiments.runner import run_closed_loop
 from mpc import CompiledController
 
 TIME_METRICS = ("solve_time", "run_time", "build_time")
@@ -108,3 +112,47 @@ def test_where_the_loop_cannot_run_in_c_the_python_loop_runs_and_says_why():
     assert loop_refusal(python, python.scenario, object()) == "the controller is not compiled"
     cvodes = campaign_from_table(_table(plant={"method": "cvodes"}))
     assert "cvodes" in str(loop_refusal(cvodes, cvodes.scenario, controller))
+
+
+#: Plant drives the loop in C carries out (the controller ignores them: the compiled LMPC exports none).
+DRIVES = {"whole_delay": {"input_delay": 2 * 0.033},
+          "slew": {"torque_rate_limit": 0.02, "drive_slews": True},
+          "fractional_delay_lag_slew": {"input_delay": 1.5 * 0.033, "actuator_time_constant": (0.066, 0.05),
+                                        "torque_rate_limit": 0.02, "drive_slews": True}}
+
+
+@pytest.mark.parametrize("drive", list(DRIVES))
+def test_the_plants_drive_in_c_is_the_python_plants(drive):
+    """The loop in C with the plant's drive (models.actuation.Drive's equations in loop.c) against
+    run_closed_loop with the same compiled controller and drive: the same torques, states and applied torques
+    to round-off (the compiled plant's and CasADi's evaluation differ by 1e-15 in a state; a slewing drive's
+    kinks grow that to about 1e-11 over the run, well inside the 1e-9 relative asked of the metrics)."""
+    spec = campaign_from_table(_table("noise", parameters=DRAWN_PLANT))
+    scenario = dataclasses.replace(spec.scenario_for(spec.draw(1)), **DRIVES[drive])
+    model, reference = scenario.controller_model(), scenario.path()
+    config = scenario.mpc_config(compensated=False)
+    controller = spec.controllers[0].build(model, reference, config)
+    assert loop_refusal(spec, scenario, controller) is None
+    steps, bound = scenario.steps(), config.resolved(model).torque_limit
+    controller.reset()
+    rec_c = run_loop_in_c(controller, scenario, model, reference, steps, spec.plant.steps, bound, None,
+                          config.reference_mode, "lmpc", f"drive {drive}".encode())
+    controller.reset()
+    plant_model = scenario.plant_model()
+    rec_p = run_closed_loop(
+        controller, plant_model, reference, steps, scenario.dt, controller_model=model,
+        x0=start_state(plant_model, reference, scenario.initial_offset), plant_method="rk4",
+        torque_limit=scenario.torque_limit, torque_bound=bound, sensor=scenario.sensor_spec(), seed=scenario.seed,
+        reference_mode=config.reference_mode, **spec.plant.runner_options(), **scenario.plant_drive())
+    for field in ("u_command", "u_applied", "u_drive", "state", "measurement"):
+        ours, theirs = getattr(rec_c, field), getattr(rec_p, field)
+        assert np.abs(ours - theirs).max() <= 1e-9 * np.abs(theirs).max(), field
+    assert rec_c.status == rec_p.status
+    metrics_c, metrics_p = compute_metrics(rec_c).as_dict(), compute_metrics(rec_p).as_dict()
+    for key, value in metrics_p.items():
+        if isinstance(value, float) and math.isfinite(value) and not key.startswith(TIME_METRICS):
+            assert metrics_c[key] == pytest.approx(value, rel=1e-9, abs=1e-300), key
+    # the drive acts: the applied torque is not the command, and a slewing drive moves at its rate at most
+    assert np.abs(rec_c.u_drive - rec_c.u_applied).max() > 1e-5
+    if "torque_rate_limit" in DRIVES[drive]:
+        assert np.abs(np.diff(rec_c.u_drive, axis=0)).max() <= 0.02 * scenario.dt * (1 + 1e-9)
