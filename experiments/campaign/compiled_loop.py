@@ -48,6 +48,7 @@ from models.robot import ParametricRobot, torque_limits
 from models.validation import check_vector
 from mpc import CompiledController, Status
 from mpc.export import C_STATUSES
+from mpc.export.example import DRIVE_SOURCE, drive_defines
 from mpc.export.rti_c import C_FLAGS, generate_c
 
 from ..runner import ClosedLoopRecord, finished_record
@@ -78,12 +79,8 @@ LOOP_SOURCE = r"""/* loop.c: the closed loop of @name@ against an RK4 plant (by 
 #define NQ @nq@
 /* the drive (models.actuation.Drive): DRIVE 0 ideal, 1 a whole-sample delay only (each sample one hold of a
    past command), 2 pieces of a sample integrated by loop_segment (a fractional delay, a rate limit, a lag) */
-#define DRIVE @drive@
-#define DELAY_N @delay_n@
-#define DELAY_F @delay_f@
-#define HAS_RATE @has_rate@
-#define HAS_LAG @has_lag@
-#define NP @np@
+@drive_defines@#define DRIVE_HOLD_STEP(x, v, out) eval1(loop_plant, x, v, params, out, iw, w)
+#define DRIVE_SEGMENT_STEP(x, p, out) eval1(loop_segment, x, p, NULL, out, iw, w)
 static const int POSITIONS[2] = {@ix@, @iy@};
 
 typedef int (*eval_fn)(const casadi_real **, casadi_real **, casadi_int *, casadi_real *, int);
@@ -97,123 +94,7 @@ static void eval1(eval_fn f, const double *a, const double *b, const double *c, 
     f(arg, res, iw, w, 0);
 }
 
-#if DRIVE
-static const double RATE[NU] = {@rate@};
-static const double LAG[NU] = {@lag@};
-/* the drive's state: the commands in flight (oldest first), the set point and the lag state */
-static double queue[DELAY_N + 2][NU], set_point[NU], applied_now[NU];
-static int queued;
-
-/* lag_response and lag_integral of models.actuation, the same operations */
-static double lag_response(double a0, double r0, double slope, double t, double tc)
-{
-    return a0 + slope * t + (a0 - r0 + slope * tc) * expm1(-t / tc);
-}
-
-static double lag_integral(double a0, double r0, double slope, double t, double tc)
-{
-    return (a0 * t + 0.5 * slope * t * t + (a0 - r0 + slope * tc) * (-tc * expm1(-t / tc) - t));
-}
-
-/* one piece of a sample (Drive._hold's segment): its torque integrated on x, its share of the mean */
-static void piece(double *x, double length, const double *r0, const double *r1, const double *slope,
-                  const double *d, const double *params, double dt, double *mean, casadi_int *iw, double *w)
-{
-    double p[4 * NU + 1 + NP + 1], a0[NU], v[NU], x_next[NX];
-    int i;
-    for (i = 0; i < NU; ++i) {
-        a0[i] = HAS_LAG ? applied_now[i] : r0[i];
-        applied_now[i] = HAS_LAG ? lag_response(a0[i], r0[i], slope[i], length, LAG[i]) : r1[i];
-        if (HAS_LAG) mean[i] += lag_integral(a0[i], r0[i], slope[i], length, LAG[i]) / dt;
-        else mean[i] += (r0[i] + 0.5 * slope[i] * length) * (length / dt);
-    }
-#if DRIVE == 1  /* a whole-sample delay only: the ideal plant's step with an older command */
-    (void)p;
-    (void)a0;
-    for (i = 0; i < NU; ++i) v[i] = r0[i] + d[i];
-    eval1(loop_plant, x, v, params, x_next, iw, w);
-#else
-    (void)v;
-    for (i = 0; i < NU; ++i) {
-        p[i] = a0[i];
-        p[NU + i] = r0[i];
-        p[2 * NU + i] = slope[i];
-        p[3 * NU + i] = d[i];
-    }
-    p[4 * NU] = length;
-    for (i = 0; i < NP; ++i) p[4 * NU + 1 + i] = params[i];
-    eval1(loop_segment, x, p, NULL, x_next, iw, w);
-#endif
-    memcpy(x, x_next, sizeof x_next);
-}
-
-/* a hold of target over duration (Drive._hold): the rate-limited set point's pieces, between its kinks */
-static void hold(double *x, double duration, const double *target, const double *d, const double *params,
-                 double dt, double *mean, casadi_int *iw, double *w)
-{
-    double gap[NU], reach[NU], kinks[NU + 1], r0[NU], r1[NU], slope[NU], t0 = 0.0, t1;
-    int i, j, n = 0;
-    if (!HAS_RATE) {
-        for (i = 0; i < NU; ++i) slope[i] = 0.0;
-        piece(x, duration, target, target, slope, d, params, dt, mean, iw, w);
-        for (i = 0; i < NU; ++i) set_point[i] = target[i];
-        return;
-    }
-    for (i = 0; i < NU; ++i) {
-        gap[i] = target[i] - set_point[i];
-        reach[i] = fabs(gap[i]) / RATE[i];  /* when this input's set point meets the target */
-        if (reach[i] > 0.0 && reach[i] < duration) kinks[n++] = reach[i];
-    }
-    for (i = 1; i < n; ++i)  /* sorted, each once: sorted(set(...)) */
-        for (j = i; j > 0 && kinks[j - 1] > kinks[j]; --j) {
-            double swap = kinks[j];
-            kinks[j] = kinks[j - 1];
-            kinks[j - 1] = swap;
-        }
-    for (i = j = 0; i < n; ++i)
-        if (j == 0 || kinks[i] != kinks[j - 1]) kinks[j++] = kinks[i];
-    n = j;
-    kinks[n++] = duration;
-    for (j = 0; j < n; ++j) {
-        t1 = kinks[j];
-        for (i = 0; i < NU; ++i) {
-            slope[i] = reach[i] > t0 ? (gap[i] > 0 ? RATE[i] : (gap[i] < 0 ? -RATE[i] : 0.0)) : 0.0;
-            r0[i] = set_point[i];
-            r1[i] = reach[i] <= t1 ? target[i] : set_point[i] + slope[i] * (t1 - t0);
-        }
-        piece(x, t1 - t0, r0, r1, slope, d, params, dt, mean, iw, w);
-        for (i = 0; i < NU; ++i) set_point[i] = r1[i];
-        t0 = t1;
-    }
-}
-
-/* Drive.advance and Plant.step: command u (clipped) for the next sample, disturbance d at the wheels */
-static void drive_step(double *x, const double *u, const double *d, const double *params, double dt,
-                       double *mean, casadi_int *iw, double *w)
-{
-    int i, j;
-    if (!queued) {  /* the first command after a reset: held before it, as if forever */
-        for (j = 0; j <= DELAY_N; ++j) memcpy(queue[j], u, sizeof queue[j]);
-        memcpy(set_point, u, sizeof set_point);
-        memcpy(applied_now, u, sizeof applied_now);
-        queued = DELAY_N + 1;
-    }
-    if (queued == DELAY_N + 2) {  /* the oldest leaves */
-        for (j = 0; j <= DELAY_N; ++j) memcpy(queue[j], queue[j + 1], sizeof queue[j]);
-        --queued;
-    }
-    memcpy(queue[queued++], u, sizeof queue[0]);
-    for (i = 0; i < NU; ++i) mean[i] = 0.0;
-    if (DELAY_F > 0.0) {  /* u_{k-n-1} over the first f dt, u_{k-n} over the rest */
-        double first = DELAY_F * dt;
-        hold(x, first, queue[0], d, params, dt, mean, iw, w);
-        hold(x, dt - first, queue[1], d, params, dt, mean, iw, w);
-    } else {
-        hold(x, dt, queue[1], d, params, dt, mean, iw, w);
-    }
-}
-#endif
-
+@drive_source@
 static double now(void)
 {
     struct timespec ts;
@@ -336,16 +217,6 @@ def _parametric_plant(scenario: Any) -> ParametricRobot:
                                       ["x"]))
 
 
-def _drive_constants(drive: Drive) -> dict[str, str]:
-    """The drive's numbers in loop.c (exactly Drive's doubles)."""
-    mode = 0 if drive.ideal else (1 if drive.holds else 2)
-    rate, lag = drive.torque_rate_limit, drive.actuator_time_constant
-    return {"drive": str(mode), "delay_n": str(drive.delay_samples), "delay_f": repr(drive.delay_fraction),
-            "has_rate": str(int(rate is not None)), "has_lag": str(int(lag is not None)),
-            "rate": ", ".join(repr(float(v)) for v in (np.zeros(drive.nu) if rate is None else rate)),
-            "lag": ", ".join(repr(float(v)) for v in (np.ones(drive.nu) if lag is None else lag))}
-
-
 def _library(controller: CompiledController, plant: ParametricRobot, position_indices: tuple[int, int],
              controller_model: Any, dt: float, plant_steps: int, drive: Drive) -> Any:
     """The loop's library for this controller export, plant and drive (built once into the export's folder)."""
@@ -357,12 +228,19 @@ def _library(controller: CompiledController, plant: ParametricRobot, position_in
     functions = [ca.Function("loop_plant", [x, u, p], [rk4(x, u, p)], ["x", "u", "p"], ["x_next"]),
                  ca.Function("loop_h", [x, p], [plant.output_from_state(x, p)], ["x", "p"], ["y"]),
                  ca.Function("loop_from_output", [x], [controller_model.state_from_output(x)], ["y"], ["x"])]
-    constants = {**_drive_constants(drive), "np": str(plant.forward.size1_in(2))}
-    if constants["drive"] == "2":  # pieces of a sample: Plant's map over one (models.integrate.drive_segment_map)
+    if not drive.holds:  # pieces of a sample: Plant's map over one (models.integrate.drive_segment_map)
         segment = drive_segment_map(plant, drive.actuator_time_constant, "rk4", plant_steps)
         piece = ca.SX.sym("p", segment.size1_in(1))
         functions.append(ca.Function("loop_segment", [x, piece], [segment(x, piece)], ["x0", "p"], ["xf"]))
-    digest = hashlib.sha256((controller.manifest["version"] + repr(sorted(constants.items()))).encode())
+    i, j = position_indices
+    sizes = [max(int(getattr(f, k)()) for f in functions) for k in ("sz_iw", "sz_w")]
+    text = (LOOP_SOURCE.replace("@name@", name).replace("@NAME@", name.upper()).replace("@nq@", str(plant.nq))
+            .replace("@ix@", str(int(i))).replace("@iy@", str(int(j)))
+            .replace("@drive_defines@", drive_defines(drive, plant.forward.size1_in(2)))
+            .replace("@drive_source@", DRIVE_SOURCE)
+            .replace('#include "loop_fn.h"', f'#include "loop_fn.h"\n#define LOOP_IW {max(sizes[0], 1)}'
+                                             f'\n#define LOOP_W {max(sizes[1], 1)}'))
+    digest = hashlib.sha256((controller.manifest["version"] + text).encode())
     for f in functions:
         digest.update(f.serialize().encode())
     folder = controller.folder / f"loop_{digest.hexdigest()[:16]}"
@@ -376,15 +254,6 @@ def _library(controller: CompiledController, plant: ParametricRobot, position_in
             with tempfile.TemporaryDirectory(dir=folder) as tmp:
                 build = Path(tmp)
                 generate_c(build, "loop_fn", functions)
-                i, j = position_indices
-                text = (LOOP_SOURCE.replace("@name@", name).replace("@NAME@", name.upper())
-                        .replace("@nq@", str(plant.nq)).replace("@ix@", str(int(i)))
-                        .replace("@iy@", str(int(j))))
-                for key, value in constants.items():
-                    text = text.replace(f"@{key}@", value)
-                sizes = [max(int(getattr(f, k)()) for f in functions) for k in ("sz_iw", "sz_w")]
-                text = text.replace('#include "loop_fn.h"', f'#include "loop_fn.h"\n#define LOOP_IW {max(sizes[0], 1)}'
-                                                            f'\n#define LOOP_W {max(sizes[1], 1)}')
                 (build / "loop.c").write_text(text)
                 objects = [str(controller.folder / f"{s[:-2]}.o") for s in controller.manifest["sources"]]
                 includes = [f"-I{controller.folder}"] + [f"-I{controller.folder / d}"

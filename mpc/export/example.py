@@ -1,8 +1,188 @@
-"""The C example of an export (``main.c``): the closed loop against the exported RK4 plant, with timing."""
+"""The C example of an export (``main.c``): the closed loop against the exported RK4 plant, with timing.
+
+Also the plant's drive in C (:data:`DRIVE_SOURCE`, :func:`drive_defines`): what :class:`models.Plant` does
+with a :class:`models.actuation.Drive` (dead time, whole or fractional; slew; lag), for the example's plant
+and the campaigns' loops in C (``experiments.campaign.compiled_loop``).
+"""
 
 from __future__ import annotations
 
-__all__ = ["main_source"]
+import casadi as ca
+import numpy as np
+
+from models.actuation import Drive
+from models.integrate import discrete_map, drive_segment_map
+from models.lagrange import ReducedModel
+
+__all__ = ["DRIVE_SOURCE", "drive_defines", "main_source", "plant_functions"]
+
+#: The plant's drive in C: ``drive_step(x, u, d, params, dt, mean, iw, w)`` advances the state ``x`` over
+#: one sample commanded ``u`` (disturbance ``d`` at the wheels, after the drive) and gives the applied
+#: torque's mean over it, by the steps of :meth:`models.actuation.Drive.advance` and
+#: :meth:`models.Plant.step` (the same operations, in the same order); ``queued = 0`` resets it. The file
+#: that includes it defines ``NX``, ``NU``, :func:`drive_defines`' macros, and
+#: ``DRIVE_HOLD_STEP(x, v, out)`` (the plant over a sample with ``v`` held) and
+#: ``DRIVE_SEGMENT_STEP(x, p, out)`` (over a piece, ``p`` of :func:`models.integrate.drive_segment_map`),
+#: which may use ``params``, ``iw`` and ``w``.
+DRIVE_SOURCE = r"""#if DRIVE
+static const double RATE[NU] = {DRIVE_RATE};
+static const double LAG[NU] = {DRIVE_LAG};
+/* the drive's state: the commands in flight (oldest first), the set point and the lag state */
+static double queue[DELAY_N + 2][NU], set_point[NU], applied_now[NU];
+static int queued;
+
+/* lag_response and lag_integral of models.actuation, the same operations */
+static double lag_response(double a0, double r0, double slope, double t, double tc)
+{
+    return a0 + slope * t + (a0 - r0 + slope * tc) * expm1(-t / tc);
+}
+
+static double lag_integral(double a0, double r0, double slope, double t, double tc)
+{
+    return (a0 * t + 0.5 * slope * t * t + (a0 - r0 + slope * tc) * (-tc * expm1(-t / tc) - t));
+}
+
+/* one piece of a sample (Drive._hold's segment): its torque integrated on x, its share of the mean */
+static void piece(double *x, double length, const double *r0, const double *r1, const double *slope,
+                  const double *d, const double *params, double dt, double *mean, casadi_int *iw, double *w)
+{
+    double p[4 * NU + 1 + NP + 1], a0[NU], v[NU], x_next[NX];
+    int i;
+    (void)params;
+    (void)iw;
+    (void)w;
+    for (i = 0; i < NU; ++i) {
+        a0[i] = HAS_LAG ? applied_now[i] : r0[i];
+        applied_now[i] = HAS_LAG ? lag_response(a0[i], r0[i], slope[i], length, LAG[i]) : r1[i];
+        if (HAS_LAG) mean[i] += lag_integral(a0[i], r0[i], slope[i], length, LAG[i]) / dt;
+        else mean[i] += (r0[i] + 0.5 * slope[i] * length) * (length / dt);
+    }
+#if DRIVE == 1  /* a whole-sample delay only: the ideal plant's step with an older command */
+    (void)p;
+    (void)a0;
+    for (i = 0; i < NU; ++i) v[i] = r0[i] + d[i];
+    DRIVE_HOLD_STEP(x, v, x_next);
+#else
+    (void)v;
+    for (i = 0; i < NU; ++i) {
+        p[i] = a0[i];
+        p[NU + i] = r0[i];
+        p[2 * NU + i] = slope[i];
+        p[3 * NU + i] = d[i];
+    }
+    p[4 * NU] = length;
+    for (i = 0; i < NP; ++i) p[4 * NU + 1 + i] = params[i];
+    DRIVE_SEGMENT_STEP(x, p, x_next);
+#endif
+    memcpy(x, x_next, sizeof x_next);
+}
+
+/* a hold of target over duration (Drive._hold): the rate-limited set point's pieces, between its kinks */
+static void hold(double *x, double duration, const double *target, const double *d, const double *params,
+                 double dt, double *mean, casadi_int *iw, double *w)
+{
+    double gap[NU], reach[NU], kinks[NU + 1], r0[NU], r1[NU], slope[NU], t0 = 0.0, t1;
+    int i, j, n = 0;
+    if (!HAS_RATE) {
+        for (i = 0; i < NU; ++i) slope[i] = 0.0;
+        piece(x, duration, target, target, slope, d, params, dt, mean, iw, w);
+        for (i = 0; i < NU; ++i) set_point[i] = target[i];
+        return;
+    }
+    for (i = 0; i < NU; ++i) {
+        gap[i] = target[i] - set_point[i];
+        reach[i] = fabs(gap[i]) / RATE[i];  /* when this input's set point meets the target */
+        if (reach[i] > 0.0 && reach[i] < duration) kinks[n++] = reach[i];
+    }
+    for (i = 1; i < n; ++i)  /* sorted, each once: sorted(set(...)) */
+        for (j = i; j > 0 && kinks[j - 1] > kinks[j]; --j) {
+            double swap = kinks[j];
+            kinks[j] = kinks[j - 1];
+            kinks[j - 1] = swap;
+        }
+    for (i = j = 0; i < n; ++i)
+        if (j == 0 || kinks[i] != kinks[j - 1]) kinks[j++] = kinks[i];
+    n = j;
+    kinks[n++] = duration;
+    for (j = 0; j < n; ++j) {
+        t1 = kinks[j];
+        for (i = 0; i < NU; ++i) {
+            slope[i] = reach[i] > t0 ? (gap[i] > 0 ? RATE[i] : (gap[i] < 0 ? -RATE[i] : 0.0)) : 0.0;
+            r0[i] = set_point[i];
+            r1[i] = reach[i] <= t1 ? target[i] : set_point[i] + slope[i] * (t1 - t0);
+        }
+        piece(x, t1 - t0, r0, r1, slope, d, params, dt, mean, iw, w);
+        for (i = 0; i < NU; ++i) set_point[i] = r1[i];
+        t0 = t1;
+    }
+}
+
+/* Drive.advance and Plant.step: command u (clipped) for the next sample, disturbance d at the wheels */
+static void drive_step(double *x, const double *u, const double *d, const double *params, double dt,
+                       double *mean, casadi_int *iw, double *w)
+{
+    int i, j;
+    if (!queued) {  /* the first command after a reset: held before it, as if forever */
+        for (j = 0; j <= DELAY_N; ++j) memcpy(queue[j], u, sizeof queue[j]);
+        memcpy(set_point, u, sizeof set_point);
+        memcpy(applied_now, u, sizeof applied_now);
+        queued = DELAY_N + 1;
+    }
+    if (queued == DELAY_N + 2) {  /* the oldest leaves */
+        for (j = 0; j <= DELAY_N; ++j) memcpy(queue[j], queue[j + 1], sizeof queue[j]);
+        --queued;
+    }
+    memcpy(queue[queued++], u, sizeof queue[0]);
+    for (i = 0; i < NU; ++i) mean[i] = 0.0;
+    if (DELAY_F > 0.0) {  /* u_{k-n-1} over the first f dt, u_{k-n} over the rest */
+        double first = DELAY_F * dt;
+        hold(x, first, queue[0], d, params, dt, mean, iw, w);
+        hold(x, dt - first, queue[1], d, params, dt, mean, iw, w);
+    } else {
+        hold(x, dt, queue[1], d, params, dt, mean, iw, w);
+    }
+}
+#endif
+"""
+
+
+def drive_defines(drive: Drive | None, parameters: int = 0) -> str:
+    """The C macros of ``drive`` for :data:`DRIVE_SOURCE` (None: the ideal drive), exactly its doubles.
+
+    ``DRIVE`` is 0 (ideal), 1 (a whole-sample delay only: every sample one hold of a past command) or 2
+    (pieces of a sample by ``DRIVE_SEGMENT_STEP``); ``parameters``: how many open parameters the plant
+    takes after a piece's p (``NP``).
+    """
+    if drive is None or drive.ideal:
+        mode, n, f, rate, lag = 0, 0, 0.0, None, None
+    else:
+        mode = 1 if drive.holds else 2
+        n, f = drive.delay_samples, drive.delay_fraction
+        rate, lag = drive.torque_rate_limit, drive.actuator_time_constant
+    nu = 1 if drive is None else drive.nu
+
+    def values(arr: np.ndarray | None, default: float) -> str:
+        return ", ".join(repr(float(v)) for v in (np.full(nu, default) if arr is None else arr))
+
+    return "\n".join([f"#define DRIVE {mode}", f"#define DELAY_N {n}", f"#define DELAY_F {f!r}",
+                      f"#define HAS_RATE {int(rate is not None)}", f"#define HAS_LAG {int(lag is not None)}",
+                      f"#define NP {int(parameters)}", f"#define DRIVE_RATE {values(rate, 0.0)}",
+                      f"#define DRIVE_LAG {values(lag, 1.0)}"]) + "\n"
+
+
+def plant_functions(name: str, model: ReducedModel, dt: float, substeps: int, drive: Drive | None = None
+                    ) -> list[ca.Function]:
+    """The example plant's Functions for ``<name>_plant.c``: ``<name>_plant`` ``(x, u) -> x_next`` (RK4 with
+    ``substeps``) and, with a drive that splits samples into pieces, ``<name>_plant_segment`` ``(x0, p) -> xf``
+    (:func:`models.integrate.drive_segment_map`, for ``DRIVE_SEGMENT_STEP``)."""
+    x, u = ca.SX.sym("x", model.nx), ca.SX.sym("u", model.nu)
+    plant = discrete_map(model, dt, "rk4", substeps)
+    out = [ca.Function(f"{name}_plant", [x, u], [plant(x, u)], ["x", "u"], ["x_next"])]
+    if drive is not None and not drive.holds:
+        segment = drive_segment_map(model, drive.actuator_time_constant, "rk4", substeps)
+        p = ca.SX.sym("p", segment.size1_in(1))
+        out.append(ca.Function(f"{name}_plant_segment", [x, p], [segment(x, p)], ["x0", "p"], ["xf"]))
+    return out
 
 
 def main_source(name: str, ix: int, iy: int, heading: int, dt: float) -> str:
