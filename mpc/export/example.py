@@ -185,21 +185,43 @@ def plant_functions(name: str, model: ReducedModel, dt: float, substeps: int, dr
     return out
 
 
-def main_source(name: str, ix: int, iy: int, heading: int, dt: float) -> str:
+def main_source(name: str, ix: int, iy: int, heading: int, dt: float, drive: Drive | None = None) -> str:
     """The text of ``main.c`` for the export ``name`` (position states ``ix``, ``iy``, heading ``heading``).
 
     ``<name>_main [steps [dx dy dphi]]``: starts at the reference state at t = 0 moved by (dx, dy, dphi)
     (default 300 steps from (0.05, -0.05, 0.2)), steps the controller and the plant, prints the median,
     95th percentile and largest time of a step (``clock_gettime``, monotonic clock), the failures and the
     final position error; exit status 0 when no call returned an error.
+
+    ``drive``: the plant's drive (:data:`DRIVE_SOURCE`; ``<name>_plant.c`` then holds
+    :func:`plant_functions` with it), so that the plant acts as :class:`models.Plant` with that drive
+    does; None (or an ideal drive): the command is applied at once.
     """
+    with_drive = drive is not None and not drive.ideal
+    up = name.upper()
+    drive_text = "" if not with_drive else (
+        f"#define NX {up}_NX\n#define NU {up}_NU\n" + drive_defines(drive)
+        + f"#define DRIVE_HOLD_STEP(x, v, out) eval({name}_plant, x, v, out, iw, w)\n"
+        + f"#define DRIVE_SEGMENT_STEP(x, p, out) eval({name}_plant_segment, x, p, out, iw, w)\n"
+        + DRIVE_SOURCE + "\n")
+    segment_work = (f"    {name}_plant_segment_work(&sz_arg, &sz_res, &sz_iw_seg, &sz_w_seg);\n"
+                    "    if (sz_w_seg > sz_w) sz_w = sz_w_seg;\n    if (sz_iw_seg > sz_iw) sz_iw = sz_iw_seg;\n"
+                    if with_drive and not drive.holds else "")
+    # the plant through the drive: a zero load at the wheels, the applied torque's mean (not printed)
+    drive_declarations = "" if not with_drive else (
+        f"    double no_load[{up}_NU] = {{0.0}}, mean[{up}_NU];\n    casadi_int sz_iw_seg = 0, sz_w_seg = 0;\n"
+        "    (void)x_next;\n    (void)sz_iw_seg;\n    (void)sz_w_seg;\n")
+    plant_step = (f"        eval({name}_plant, x, u, x_next, iw, w);\n"
+                  f"        for (int i = 0; i < {up}_NX; ++i) x[i] = x_next[i];\n")
+    if with_drive:
+        plant_step = "        drive_step(x, u, no_load, NULL, DT, mean, iw, w);\n"
     return f"""/* main.c: the closed loop of {name} against the exported RK4 plant (written by mpc.export).
    usage: {name}_main [steps [dx dy dphi]] */
 #define _POSIX_C_SOURCE 199309L
 #include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
-#include <time.h>
+{"#include <string.h>" + chr(10) if with_drive else ""}#include <time.h>
 
 #include "{name}.h"
 #include "{name}_plant.h"
@@ -231,7 +253,7 @@ static int eval(int (*f)(const casadi_real **, casadi_real **, casadi_int *, cas
     return f(arg, res, iw, w, 0);
 }}
 
-int main(int argc, char **argv)
+{drive_text}int main(int argc, char **argv)
 {{
     int steps = argc > 1 ? atoi(argv[1]) : 300;
     double offset[3] = {{0.05, -0.05, 0.2}};
@@ -239,7 +261,7 @@ int main(int argc, char **argv)
     double *times, t = 0.0, error;
     casadi_int sz_arg, sz_res, sz_iw, sz_w, sz_w_ref, *iw;
     double *w;
-    {name}_info info;
+{drive_declarations}    {name}_info info;
     {name}_mem *m;
     int k, failures = 0;
     if (steps < 1) {{
@@ -249,7 +271,7 @@ int main(int argc, char **argv)
     for (k = 0; k < 3 && argc > 2 + k; ++k) offset[k] = atof(argv[2 + k]);
     {name}_plant_work(&sz_arg, &sz_res, &sz_iw, &sz_w);
     {name}_reference_work(&sz_arg, &sz_res, &sz_iw, &sz_w_ref);
-    if (sz_w_ref > sz_w) sz_w = sz_w_ref;
+{segment_work}    if (sz_w_ref > sz_w) sz_w = sz_w_ref;
     iw = (casadi_int *)malloc(sizeof(casadi_int) * (size_t)(sz_iw + 1));
     w = (double *)malloc(sizeof(double) * (size_t)(sz_w + 1));
     times = (double *)malloc(sizeof(double) * (size_t)steps);
@@ -275,9 +297,7 @@ int main(int argc, char **argv)
         }}
         times[k] = t1 - t0;
         failures = info.failures;
-        eval({name}_plant, x, u, x_next, iw, w);
-        for (int i = 0; i < {name.upper()}_NX; ++i) x[i] = x_next[i];
-    }}
+{plant_step}    }}
     t = steps * DT;
     eval({name}_reference, &t, NULL, x_ref, iw, w);
     error = hypot(x[{ix}] - x_ref[{ix}], x[{iy}] - x_ref[{iy}]);
