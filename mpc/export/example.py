@@ -206,7 +206,7 @@ def main_source(name: str, ix: int, iy: int, heading: int, dt: float, drive: Dri
         + DRIVE_SOURCE + "\n")
     segment_work = (f"    {name}_plant_segment_work(&sz_arg, &sz_res, &sz_iw_seg, &sz_w_seg);\n"
                     "    if (sz_w_seg > sz_w) sz_w = sz_w_seg;\n    if (sz_iw_seg > sz_iw) sz_iw = sz_iw_seg;\n"
-                    if with_drive and not drive.holds else "")
+                    if drive is not None and not drive.holds else "")
     # the plant through the drive: a zero load at the wheels, the applied torque's mean (not printed)
     drive_declarations = "" if not with_drive else (
         f"    double no_load[{up}_NU] = {{0.0}}, mean[{up}_NU];\n    casadi_int sz_iw_seg = 0, sz_w_seg = 0;\n"
