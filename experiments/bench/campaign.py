@@ -4,7 +4,8 @@
 
 - ``throughput``: tasks of the example campaign ``mismatch`` (RTI with C code, the
   campaign plant; ``--example starts``: the RTI and the LMPC as exported C, whole closed
-  loops in C; ``--compiled``: the controller as exported C; ``--controller``) run one after
+  loops in C; ``--compiled``: the controller as exported C, and so the whole closed loop
+  in C, the drawn plant's too; ``--controller``) run one after
   another in this process, as one worker runs them: per-step controller time and
   closed-loop time per step (median, p95, max) and closed-loop steps per second, per-task
   setup included;
