@@ -1,6 +1,8 @@
 """Campaigns on compiled loops: ``options = {compiled = true}`` runs a controller as exported C, and where the
 whole closed loop can be C (experiments.campaign.compiled_loop) the task runs it in C with the metrics of the
-Python loop (the same compiled controller stepped by experiments.runner.run_closed_loop) to 1e-9 relative.
+Python loop (the same compiled controller stepped by experiments.runner.run_closed_loop) to 1e-9 relative: with
+noise, a disturbance, a fixed or a drawn plant (its parameters an input of the compiled plant), and the plant's
+drive (dead time, whole or fractional, slew, lag).
 
 One LMPC at N = 3 is compiled (through the registry's lmpc-c, into the private cache) for the module.
 """
