@@ -74,15 +74,18 @@ def discrete_map(model: ReducedModel | ParametricRobot, dt: float, method: str =
     u = ca.SX.sym("u", model.nu)
     h = dt / steps
     xn = x
-    forward: Callable = model.forward
-    extra, names = [], []
-    if model.forward.n_in() == 3:  # open parameters p
-        p = ca.SX.sym("p", model.forward.size1_in(2))
-        extra, names = [p], ["p"]
-        forward = lambda x_, u_: model.forward(x_, u_, p)  # noqa: E731
+    forward, extra = _open_forward(model)
     for _ in range(steps):
         xn = _STEPS[method](forward, xn, u, h)
-    return ca.Function(f"{method}_{steps}", [x, u, *extra], [xn], ["x", "u", *names], ["x_next"])
+    return ca.Function(f"{method}_{steps}", [x, u, *extra], [xn], ["x", "u", *["p"] * len(extra)], ["x_next"])
+
+
+def _open_forward(model: ReducedModel | ParametricRobot) -> tuple[Callable, list[ca.SX]]:
+    """``model.forward`` as ``(x, u) -> xdot`` and the symbols of its open parameters (none, or ``[p]``)."""
+    if model.forward.n_in() != 3:
+        return model.forward, []
+    p = ca.SX.sym("p", model.forward.size1_in(2))
+    return (lambda x, u: model.forward(x, u, p)), [p]
 
 
 def _segment_rate(model: ReducedModel | ParametricRobot, time_constant: np.ndarray | None, x: ca.SX,
@@ -91,12 +94,8 @@ def _segment_rate(model: ReducedModel | ParametricRobot, time_constant: np.ndarr
     nu = model.nu
     a0, r0, slope, d = (ca.SX.sym(name, nu) for name in ("a0", "r0", "slope", "d"))
     h = ca.SX.sym("h")
-    p = ca.vertcat(a0, r0, slope, d, h)
-    forward: Callable = model.forward
-    if model.forward.n_in() == 3:  # open parameters: the caller appends them to p
-        params = ca.SX.sym("params", model.forward.size1_in(2))
-        p = ca.vertcat(p, params)
-        forward = lambda x_, u_: model.forward(x_, u_, params)  # noqa: E731
+    forward, extra = _open_forward(model)
+    p = ca.vertcat(a0, r0, slope, d, h, *extra)  # (open parameters last)
 
     def rate(state: ca.SX, tau: ca.SX | float) -> ca.SX:
         t = h * tau

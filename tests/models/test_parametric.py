@@ -7,13 +7,21 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from models import DiffDriveParams, diff_drive, diff_drive_parametric, discrete_map, reduce_lagrangian
+from models import (
+    DiffDriveParams,
+    diff_drive,
+    diff_drive_parametric,
+    discrete_map,
+    drive_segment_map,
+    reduce_lagrangian,
+)
 
 
 @pytest.mark.parametrize("coordinates", ["mass", "geometric"])
 def test_the_parametric_diff_drive_is_the_diff_drive_at_every_drawn_parameter(coordinates):
     parametric = diff_drive_parametric(coordinates)
     rk4 = discrete_map(parametric, 0.02, "rk4", 3)
+    piece = drive_segment_map(parametric, (0.05, 0.07), "rk4", 2)  # a piece of a sample through a lag
     rng = np.random.default_rng(7)
     for _ in range(4):
         params = DiffDriveParams(m=rng.uniform(0.5, 1.0), J=rng.uniform(7e-4, 1.3e-3), L=rng.uniform(0.05, 0.1),
@@ -22,6 +30,9 @@ def test_the_parametric_diff_drive_is_the_diff_drive_at_every_drawn_parameter(co
         x, u = rng.uniform(-1, 1, 5), rng.uniform(-5e-3, 5e-3, 2)
         pairs = [(parametric.forward(x, u, p), robot.forward(x, u)),
                  (rk4(x, u, p), discrete_map(robot, 0.02, "rk4", 3)(x, u)),
+                 (piece(x, np.concatenate([u, 0.5 * u, -u, 0.1 * u, [0.013], p])),
+                  drive_segment_map(robot, (0.05, 0.07), "rk4", 2)(x, np.concatenate([u, 0.5 * u, -u, 0.1 * u,
+                                                                                      [0.013]]))),
                  (parametric.output_from_state(x, p), robot.output_from_state(x)),
                  (parametric.state_from_output(x, p), robot.state_from_output(x))]
         for ours, theirs in pairs:
