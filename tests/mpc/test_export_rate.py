@@ -31,13 +31,13 @@ FLAGS = ("-std=c99", "-O0", "-Wall", "-Wextra", "-Werror")
 DT = 0.033
 #: name -> (scenario, what it changes): the issue's rate limit (unbounded torques: codes +-2 alone), with a
 #: delay, and the car with torque bounds and a rate limit (codes +-1 and +-2).
-CASES = {
+CASES: dict[str, tuple[str, dict[str, Any]]] = {
     "rate_limit": ("rate_limit", {}),
     "delay_and_rate": ("rate_limit", {"input_delay": 2 * DT}),
     "car_rate": ("car_saturation", {"torque_rate_limit": (0.02, 0.004)}),
 }
 #: The diff drive with torque bounds and the rate limit (the fallback QP's test).
-RATE_AND_BOUNDS = ("rate_limit", {"torque_limit": 1e-3})
+RATE_AND_BOUNDS: tuple[str, dict[str, Any]] = ("rate_limit", {"torque_limit": 1e-3})
 
 
 def _scenario(case: str):
