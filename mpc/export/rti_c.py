@@ -7,8 +7,9 @@ The folder holds
   (:func:`mpc.backends.rti.build_functions`: the fused steps, fresh and shifted, with and without
   inputs clamped, the preparation Functions, one active-set Riccati pass, the condensed QP and its
   rollout or the sparse QP with its KKT check, the replan); the reference is evaluated inside them
-  from the same expression as in Python; with a drive (``input_delay``, ``actuator_time_constant``)
-  also the prediction over the delay and the cold start's commands in flight (:func:`drive_functions`);
+  from the same expression as in Python; with a drive (``input_delay``, ``actuator_time_constant``,
+  ``torque_rate_limit``) also the prediction over the delay and the cold start's commands in flight and last
+  command (:func:`drive_functions`);
 - ``<name>.c``: the hand-written step (``rti_step.c.in`` of this package) mirroring
   :mod:`mpc.backends.skeleton` and :mod:`mpc.backends.rti.driver`, with ``<name>_config.h`` (the
   constants of this controller) and ``<name>_slots.h`` (the table of the generated Functions);
