@@ -72,3 +72,38 @@ def count_allocations(folder: Path, exe: Path) -> tuple[int, int, int]:
     out = subprocess.run([str(exe)], capture_output=True, text=True, check=True).stdout.split()
     created, calls, solved = (int(v) for v in out)
     return created, calls, solved
+
+
+def export_scenarios(root: Path, scenarios: dict, horizon: int, flags: tuple[str, ...]) -> dict:
+    """``{case: (the Python RTI, the scenario, its built export folder)}`` for ``scenarios`` ({case:
+    Scenario}): each scenario's ``NonlinearMPC(..., solver="rti")`` at ``horizon``, exported as ``ctl`` into
+    ``root / case`` and built with ``flags``."""
+    import dataclasses
+
+    from mpc import NonlinearMPC
+    from mpc.export import build_export
+
+    out = {}
+    for case, scenario in scenarios.items():
+        config = dataclasses.replace(scenario.mpc_config(), horizon=horizon)
+        ctrl = NonlinearMPC(scenario.controller_model(), scenario.path(), config, solver="rti")
+        folder = ctrl.export_c(root / case, name="ctl")
+        build_export(folder, flags)
+        out[case] = (ctrl, scenario, folder)
+    return out
+
+
+def assert_same_closed_loop(ctrl, scenario, folder: Path, duration: float):
+    """Run ``scenario`` with the Python controller and with the compiled export in ``folder``: the torques
+    equal to 1e-9 N m, the same statuses and failure counts. Returns the Python run."""
+    import numpy as np
+
+    from experiments.scenarios import run_scenario
+    from mpc import CompiledController
+
+    py = run_scenario(scenario, ctrl, duration=duration)
+    c = run_scenario(scenario, CompiledController(folder), duration=duration)
+    assert np.abs(np.asarray(c.u_command) - np.asarray(py.u_command)).max() <= 1e-9
+    assert list(c.status) == list(py.status)
+    assert c.failures == py.failures
+    return py

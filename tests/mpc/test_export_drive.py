@@ -22,9 +22,9 @@ from experiments import start_state
 from experiments.scenarios import SCENARIOS, run_scenario
 from models.integrate import discrete_map
 from mpc import CompiledController, MPCConfig, NonlinearMPC
-from mpc.export import build_export, export_rti
+from mpc.export import export_rti
 
-from .export_harness import count_allocations
+from .export_harness import assert_same_closed_loop, count_allocations, export_scenarios
 
 HORIZON = 3
 DURATION = 2.0  # s: the offset start's transient, with the delayed / lagged drive
@@ -46,26 +46,14 @@ def _scenario(case: str):
 
 @pytest.fixture(scope="module")
 def exports(tmp_path_factory) -> dict[str, tuple[NonlinearMPC, Any, Path]]:
-    root = tmp_path_factory.mktemp("drive_exports")
-    out = {}
-    for case in CASES:
-        scenario = _scenario(case)
-        config = dataclasses.replace(scenario.mpc_config(), horizon=HORIZON)
-        ctrl = NonlinearMPC(scenario.controller_model(), scenario.path(), config, solver="rti")
-        folder = ctrl.export_c(root / case, name="ctl")
-        build_export(folder, FLAGS)
-        out[case] = (ctrl, scenario, folder)
-    return out
+    return export_scenarios(tmp_path_factory.mktemp("drive_exports"), {case: _scenario(case) for case in CASES},
+                            HORIZON, FLAGS)
 
 
 @pytest.mark.parametrize("case", list(CASES))
 def test_the_compiled_closed_loop_with_a_drive_equals_the_python_rti(exports, case):
     ctrl, scenario, folder = exports[case]
-    py = run_scenario(scenario, ctrl, duration=DURATION)
-    c = run_scenario(scenario, CompiledController(folder), duration=DURATION)
-    assert np.abs(np.asarray(c.u_command) - np.asarray(py.u_command)).max() <= 1e-9
-    assert list(c.status) == list(py.status)
-    assert c.failures == py.failures
+    py = assert_same_closed_loop(ctrl, scenario, folder, DURATION)
     # the drive matters: a controller that ignores it commands other torques on the same plant
     blind = NonlinearMPC(scenario.controller_model(), scenario.path(),
                          dataclasses.replace(scenario.mpc_config(compensated=False), horizon=HORIZON), solver="rti")

@@ -23,7 +23,7 @@ from models.integrate import discrete_map
 from mpc import CompiledController, NonlinearMPC
 from mpc.export import build_export
 
-from .export_harness import count_allocations
+from .export_harness import assert_same_closed_loop, count_allocations, export_scenarios
 
 HORIZON = 3
 DURATION = 3.0  # s: the offset start's transient, where the rate limit holds the torques
@@ -47,26 +47,14 @@ def _scenario(case: str):
 
 @pytest.fixture(scope="module")
 def exports(tmp_path_factory) -> dict[str, tuple[NonlinearMPC, Any, Path]]:
-    root = tmp_path_factory.mktemp("rate_exports")
-    out = {}
-    for case in CASES:
-        scenario = _scenario(case)
-        config = dataclasses.replace(scenario.mpc_config(), horizon=HORIZON)
-        ctrl = NonlinearMPC(scenario.controller_model(), scenario.path(), config, solver="rti")
-        folder = ctrl.export_c(root / case, name="ctl")
-        build_export(folder, FLAGS)
-        out[case] = (ctrl, scenario, folder)
-    return out
+    return export_scenarios(tmp_path_factory.mktemp("rate_exports"), {case: _scenario(case) for case in CASES},
+                            HORIZON, FLAGS)
 
 
 @pytest.mark.parametrize("case", list(CASES))
 def test_the_compiled_closed_loop_with_a_rate_limit_equals_the_python_rti(exports, case):
     ctrl, scenario, folder = exports[case]
-    py = run_scenario(scenario, ctrl, duration=DURATION)
-    c = run_scenario(scenario, CompiledController(folder), duration=DURATION)
-    assert np.abs(np.asarray(c.u_command) - np.asarray(py.u_command)).max() <= 1e-9
-    assert list(c.status) == list(py.status)
-    assert c.failures == py.failures
+    py = assert_same_closed_loop(ctrl, scenario, folder, DURATION)
     # the limit matters: the torques move by r dt in some samples, and a controller without it commands others
     step = np.asarray(scenario.mpc_config().torque_rate_limit, dtype=float) * DT
     moves = np.abs(np.diff(np.asarray(py.u_command), axis=0))
