@@ -145,7 +145,18 @@ class PathFollowingProblem:
         # The robot on the path at (s, v_s, a_s): output state and inverse-dynamics torques.
         # one lookup per stage for the path and the speed target (each lookup and its derivative is a call
         # of about 1 us inside the step's Function: the speed target's own table doubled them)
-        g0, g1, A, B, C, D, v_target = path_table(path, model, method=table_method, speed_target=speed_target)(s)
+        # With the linear table the stage's terms are written in a symbol of the table's row, so that the RTI
+        # can give their Jacobian the row's slope (``table_rows``, :class:`mpc.transcription.MultipleShooting`).
+        table = path_table(path, model, method=table_method, speed_target=speed_target)
+        row = ca.SX.sym("row", sum(table.numel_out(i) for i in range(table.n_out())))
+        #: ``s -> (row, row_s)`` (:func:`path_table_rows`) with the linear table, else None.
+        self.table_rows = None
+        self.progress_index = n  # s's place in the state
+        if table_method == "linear":
+            self.table_rows = path_table_rows(path, model, speed_target=speed_target)
+            g0, g1, A, B, C, D, v_target = _row_parts(row, model, True)
+        else:
+            g0, g1, A, B, C, D, v_target = table(s)
         out_p = g0 + g1 * v
         torque_p = A * a + B * v**2 + C * v + D
         out = model.output_from_state(x)
@@ -169,11 +180,20 @@ class PathFollowingProblem:
                            math.sqrt(accel_weight) * scaled[m])
         stage = ca.substitute(stage, w, u_full)
         x_ref, u_ff = ca.SX.sym("x_ref", nx), ca.SX.sym("u_ff", nu)  # unused: the reference moves with the plan
+        terminal = ca.substitute(state_terms, w, ca.SX.zeros(nu)) * math.sqrt(terminal_factor)
+        contouring = ca.vertcat(contour, lag)
+        if self.table_rows is not None:
+            #: The stage's and the terminal residual in the row of the table at the stage's s (the row an input).
+            self.stage_residual_rows = ca.Function("stage_residual_rows", [z, scaled, row], [stage],
+                                                   ["x", "s", "row"], ["r"])
+            self.terminal_residual_rows = ca.Function("terminal_residual_rows", [z, row], [terminal],
+                                                      ["x", "row"], ["r"])
+            stage, terminal, contouring = ca.substitute([stage, terminal, contouring], [row],
+                                                        [self.table_rows(s)[0]])
         self.stage_residual = ca.Function("stage_residual", [z, scaled, x_ref, u_ff], [stage],
                                           ["x", "s", "x_ref", "u_ff"], ["r"])
-        terminal = ca.substitute(state_terms, w, ca.SX.zeros(nu)) * math.sqrt(terminal_factor)
         self._terminal = ca.Function("terminal_residual", [z], [terminal])
-        self.contouring = ca.Function("contouring", [z], [ca.vertcat(contour, lag)], ["x"], ["e"])
+        self.contouring = ca.Function("contouring", [z], [contouring], ["x"], ["e"])
 
         t = ca.SX.sym("t")
         self.horizon_reference = ca.Function("horizon_reference", [t], [ca.SX.zeros(nx, N + 1), ca.SX.zeros(nu, N)],
@@ -214,7 +234,7 @@ class PathFollowingProblem:
 def path_table(path: Path, model: Robot, step: float = PATH_TABLE_STEP, method: str = "linear",
                speed_target: ca.Function | None = None) -> ca.Function:
     """``s -> (g0, g1, A, B, C, D)``: the robot on the path at progress s, tabulated every ``step`` m and
-    interpolated (``method``: CasADi's "linear", or "bspline", cubic and smooth for an NLP solver's Hessian; one
+    interpolated (``method``: "linear", or CasADi's "bspline", cubic and smooth for an NLP solver's Hessian; one
     lookup per stage instead of the B-spline's derivatives, the flatness map and the inverse model in every
     stage of the QP).
 
@@ -225,8 +245,49 @@ def path_table(path: Path, model: Robot, step: float = PATH_TABLE_STEP, method: 
     modulo its length, an open one's held within PATH_TABLE_OVERHANG of its ends (the path continues along
     its end tangents). The position's interpolation error is below step^2 |p''| / 8 (6e-7 m on corners of
     0.15 m radius at 1 mm). With ``speed_target`` (``s -> v*(s)``) its values on the grid are a last column and
-    a last output ``v_target``: one lookup for both.
+    a last output ``v_target``: one lookup for both. The linear table is :func:`path_table_rows`' row.
     """
+    if method == "linear":
+        rows = path_table_rows(path, model, step, speed_target)
+        s = ca.SX.sym("s")
+        return _split_row(rows(s)[0], s, model, speed_target is not None)
+    lo, hi, grid, table = _tabulate(path, model, step, speed_target)
+    # per sample, outputs fastest; the uniform grid looked up by bisection (faster than the default here)
+    lookup = ca.interpolant("path_table", method, [grid], table.ravel(), {"lookup_mode": ["binary"]})
+    s = ca.SX.sym("s")
+    return _split_row(lookup(_table_argument(path, s, lo, hi)), s, model, speed_target is not None)
+
+
+def path_table_rows(path: Path, model: Robot, step: float = PATH_TABLE_STEP,
+                    speed_target: ca.Function | None = None) -> ca.Function:
+    """``s -> (row, row_s)``: :func:`path_table`'s linear table, its outputs stacked in one row, and the row's
+    derivative in s, from one lookup.
+
+    The row is the linear interpolation written out, row_k + slope_k (s - s_k), with the sample k = floor((s -
+    s_0) / step) and (row_k, slope_k) looked up at the integer k: its derivative is slope_k times that of the
+    table's argument (1 on the path, 0 where an open path's table is held), with no derivative of the lookup.
+    (CasADi's Jacobian of an interpolant of s calls the interpolant's forward derivative once per colour of its
+    columns; the RTI gets the rows' Jacobian from ``row_s`` instead, :class:`mpc.transcription.MultipleShooting`.)
+    """
+    lo, hi, grid, table = _tabulate(path, model, step, speed_target)
+    spacing = np.diff(grid)
+    slopes = np.vstack([np.diff(table, axis=0) / spacing[:, None], np.zeros((1, table.shape[1]))])
+    lookup = ca.interpolant("path_table", "linear", [np.arange(grid.size, dtype=float)],
+                            np.hstack([table, slopes]).ravel(), {"lookup_mode": ["exact"]})
+    s = ca.SX.sym("s")
+    arg = _table_argument(path, s, lo, hi)
+    h = (hi - lo) / (grid.size - 1)
+    k = ca.fmin(ca.fmax(ca.floor((arg - lo) / h), 0), grid.size - 2)
+    sample = lookup(k)
+    m = table.shape[1]
+    row_k, slope_k = sample[:m], sample[m:]
+    row = row_k + slope_k * (arg - (lo + h * k))
+    return ca.Function("path_table_rows", [s], [row, slope_k * ca.jacobian(arg, s)], ["s"], ["row", "row_s"])
+
+
+def _tabulate(path: Path, model: Robot, step: float,
+              speed_target: ca.Function | None) -> tuple[float, float, np.ndarray, np.ndarray]:
+    """The table's range, its uniform grid and its rows (g0, g1, A, B, C, D[, v_target]) on the grid."""
     L = path.length
     lo, hi = (0.0, L) if path.closed else (-PATH_TABLE_OVERHANG, L + PATH_TABLE_OVERHANG)
     grid = np.linspace(lo, hi, int(np.ceil((hi - lo) / step)) + 1)
@@ -242,19 +303,26 @@ def path_table(path: Path, model: Robot, step: float = PATH_TABLE_STEP, method: 
     columns = [g0, g1, torque.A, torque.B, torque.C, torque.D]
     if speed_target is not None:
         columns.append(np.asarray(speed_target.map(grid.size)(grid.reshape(1, -1))).reshape(-1, 1))
-    table = np.hstack(columns)
-    # per sample, outputs fastest; the uniform grid looked up by bisection (faster than the default here)
-    lookup = ca.interpolant("path_table", method, [grid], table.ravel(), {"lookup_mode": ["binary"]})
-    s = ca.SX.sym("s")
-    arg = s - L * ca.floor(s / L) if path.closed else ca.fmin(ca.fmax(s, lo), hi)
-    row = lookup(arg)
+    return lo, hi, grid, np.hstack(columns)
+
+
+def _table_argument(path: Path, s: ca.SX, lo: float, hi: float) -> ca.SX:
+    """The table's argument at progress s: modulo a closed path's length, an open one's held in [lo, hi]."""
+    L = path.length
+    return s - L * ca.floor(s / L) if path.closed else ca.fmin(ca.fmax(s, lo), hi)
+
+
+def _row_parts(row: ca.SX, model: Robot, with_speed: bool) -> list[ca.SX]:
+    """The table's stacked row split into (g0, g1, A, B, C, D[, v_target])."""
     n, m = model.nx, model.nu
     parts = [row[:n], row[n:2 * n], *(row[2 * n + k * m:2 * n + (k + 1) * m] for k in range(4))]
-    names = ["g0", "g1", "A", "B", "C", "D"]
-    if speed_target is not None:
-        parts.append(row[2 * n + 4 * m])
-        names.append("v_target")
-    return ca.Function("path_table", [s], parts, ["s"], names)
+    return parts + [row[2 * n + 4 * m]] if with_speed else parts
+
+
+def _split_row(row: ca.SX, s: ca.SX, model: Robot, with_speed: bool) -> ca.Function:
+    """``s -> (g0, g1, A, B, C, D[, v_target])`` from a stacked row in s."""
+    names = ["g0", "g1", "A", "B", "C", "D"] + (["v_target"] if with_speed else [])
+    return ca.Function("path_table", [s], _row_parts(row, model, with_speed), ["s"], names)
 
 
 def _sqrt_psd(W: np.ndarray) -> np.ndarray:
@@ -263,4 +331,5 @@ def _sqrt_psd(W: np.ndarray) -> np.ndarray:
     return (vectors * np.sqrt(np.clip(values, 0.0, None))).T
 
 
-__all__ = ["PATH_TABLE_OVERHANG", "PATH_TABLE_STEP", "PathFollowingProblem", "path_table", "speed_target_function"]
+__all__ = ["PATH_TABLE_OVERHANG", "PATH_TABLE_STEP", "PathFollowingProblem", "path_table", "path_table_rows",
+           "speed_target_function"]

@@ -69,6 +69,10 @@ class MultipleShooting:
         Decision variables and parameters p = [vec(X_ref), vec(U_ff), t].
     r : casadi.SX
         Least-squares residual (cost = |r|^2 + slack cost).
+    rows, row_values, row_jacobian, r_rows : casadi.SX or None
+        With a problem that has ``table_rows`` (:class:`mpc.path_problem.PathFollowingProblem`): a symbol of each
+        stage's table row, their values and Jacobian in w, and r written in those symbols (r is r_rows at the
+        values); else None.
     g, lbg, ubg, equality
         Constraints (stage by stage: gap, then path constraints), their bounds
         and which rows are equalities.
@@ -142,6 +146,18 @@ class MultipleShooting:
 
         self.w, self.p = w, ca.vertcat(ca.vec(X_ref), ca.vec(U_ff), t)
         self.r, self.g = ca.vertcat(*residuals), ca.vertcat(*g)
+        self.rows = self.row_values = self.row_jacobian = self.r_rows = None
+        table_rows = getattr(pr, "table_rows", None)
+        if table_rows is not None:  # a path-following problem's table rows, a symbol per stage
+            i = pr.progress_index
+            rows = [ca.SX.sym(f"row_{k}", table_rows.numel_out(0)) for k in range(N + 1)]
+            looked_up = [table_rows(X[k][i]) for k in range(N + 1)]
+            self.rows = ca.vertcat(*rows)
+            self.row_values = ca.vertcat(*[value for value, _ in looked_up])
+            self.row_jacobian = ca.vertcat(*[ca.mtimes(slope, ca.jacobian(X[k][i], w))
+                                             for k, (_, slope) in enumerate(looked_up)])
+            self.r_rows = ca.vertcat(*[pr.stage_residual_rows(X[k], S[k], rows[k]) for k in range(N)],
+                                     pr.terminal_residual_rows(X[N], rows[N]))
         self.slack_cost = slack_cost
         self.f = ca.sumsqr(self.r) + slack_cost
         self.lbg, self.ubg = np.array(lbg, float), np.array(ubg, float)

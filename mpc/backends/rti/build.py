@@ -158,6 +158,19 @@ class _Builder:
         parts = [np.r_[ms.xi[k], ms.si[k]] for k in range(1, ms.layout.N)]
         self.drift_index = np.concatenate(parts) if parts else np.zeros(0, dtype=int)
 
+    def residual_and_jacobian(self, r_l: ca.SX, wl: ca.SX, ref: ca.SX) -> tuple[ca.SX, ca.SX]:
+        """The residual r_l and its Jacobian in wl; with table rows (a path-following problem) both from one
+        lookup of each stage's row, the Jacobian by the chain rule through the rows with their Jacobian given
+        (the lookup is not differentiated: CasADi would call its derivative once per colour of the columns)."""
+        ms = self.transcription
+        if ms.rows is None:
+            return r_l, ca.jacobian(r_l, wl)
+        at = [ca.vertcat(ms.w, ms.p)], [ca.vertcat(wl, ref)]
+        r_rows, values, row_jacobian = ca.substitute([ms.r_rows, ms.row_values, ms.row_jacobian], *at)
+        J = ca.jacobian(r_rows, wl) + ca.mtimes(ca.jacobian(r_rows, ms.rows), row_jacobian)
+        r_l, J = ca.substitute([r_rows, J], [ms.rows], [values])
+        return r_l, J
+
     def build(self) -> RTIFunctions:
         """Every Function (compiled to C with the option ``codegen``)."""
         problem, ms = self.problem, self.transcription
@@ -169,7 +182,8 @@ class _Builder:
         r_l = ca.substitute(ms.r, ca.vertcat(ms.w, ms.p), ca.vertcat(wl, ref))
         g_l = ca.substitute(ms.g, ca.vertcat(ms.w, ms.p), ca.vertcat(wl, ref))
         fs_l = ca.substitute(ms.slack_cost, ms.w, wl) if lay.nslack else ca.SX(0)
-        Jr, Jg = ca.jacobian(r_l, wl), ca.jacobian(g_l, wl)
+        r_l, Jr = self.residual_and_jacobian(r_l, wl, ref)
+        Jg = ca.jacobian(g_l, wl)
         # the upper triangle mirrored (the same numbers: a product and its transpose's add the same terms in the
         # same order; the lower triangle's products are not evaluated)
         H = ca.triu2symm(ca.triu(2 * ca.mtimes(Jr.T, Jr)))
