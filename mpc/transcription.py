@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from .path_problem import PathFollowingProblem
 from .problem import TrackingProblem
 
 
@@ -147,17 +148,17 @@ class MultipleShooting:
         self.w, self.p = w, ca.vertcat(ca.vec(X_ref), ca.vec(U_ff), t)
         self.r, self.g = ca.vertcat(*residuals), ca.vertcat(*g)
         self.rows = self.row_values = self.row_jacobian = self.r_rows = None
-        table_rows = getattr(pr, "table_rows", None)
-        if table_rows is not None:  # a path-following problem's table rows, a symbol per stage
-            i = pr.progress_index
+        table_rows = pr.table_rows if isinstance(pr, PathFollowingProblem) else None
+        if isinstance(pr, PathFollowingProblem) and table_rows is not None:  # a symbol per stage for its row
+            i, stage_rows, terminal_rows = pr.progress_index, pr.stage_residual_rows, pr.terminal_residual_rows
             rows = [ca.SX.sym(f"row_{k}", table_rows.numel_out(0)) for k in range(N + 1)]
             looked_up = [table_rows(X[k][i]) for k in range(N + 1)]
             self.rows = ca.vertcat(*rows)
             self.row_values = ca.vertcat(*[value for value, _ in looked_up])
             self.row_jacobian = ca.vertcat(*[ca.mtimes(slope, ca.jacobian(X[k][i], w))
                                              for k, (_, slope) in enumerate(looked_up)])
-            self.r_rows = ca.vertcat(*[pr.stage_residual_rows(X[k], S[k], rows[k]) for k in range(N)],
-                                     pr.terminal_residual_rows(X[N], rows[N]))
+            self.r_rows = ca.vertcat(*[stage_rows(X[k], S[k], rows[k]) for k in range(N)],
+                                     terminal_rows(X[N], rows[N]))
         self.slack_cost = slack_cost
         self.f = ca.sumsqr(self.r) + slack_cost
         self.lbg, self.ubg = np.array(lbg, float), np.array(ubg, float)

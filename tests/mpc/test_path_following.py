@@ -192,3 +192,43 @@ def test_the_rtis_structured_stage_dynamics_give_the_dense_ones_numbers(route, s
         np.testing.assert_allclose(structured, dense, rtol=0, atol=1e-12 * max(1.0, np.abs(dense).max()))
     assert np.abs(outputs[0][0]).max() > 1e-6  # a step that moves
     assert sizes[1] < 0.6 * sizes[0]
+
+
+def test_the_table_rows_and_their_slope_equal_the_interpolation_and_the_differentiated_residual(route, rti):
+    """path_table_rows' row is linear between grid points (at a midpoint the mean of the ends) and its row_s a
+    central difference; the residual written in the rows, at
+    the looked-up rows, is the transcription's r, and the chain rule through the rows with their given Jacobian
+    (what the RTI builds) equals CasADi's Jacobian of r through the lookup."""
+    import casadi as ca
+
+    from mpc.path_problem import path_table_rows
+    from mpc.transcription import MultipleShooting
+
+    path, model = route.path, diff_drive()
+    rows = path_table_rows(path, model)
+
+    def lookup(at: np.ndarray) -> list:
+        return rows.map(at.size)(at.reshape(1, -1))
+
+    s = np.linspace(0.01, path.length - 0.01, 97) + 0.37e-3  # between grid points
+    value, slope = (np.asarray(v) for v in lookup(s))
+    from mpc.path_problem import PATH_TABLE_OVERHANG, PATH_TABLE_STEP
+    lo, hi = -PATH_TABLE_OVERHANG, path.length + PATH_TABLE_OVERHANG  # (the table's grid on an open path)
+    grid = np.linspace(lo, hi, int(np.ceil((hi - lo) / PATH_TABLE_STEP)) + 1)[1000:-1000:41]
+    step = (hi - lo) / (int(np.ceil((hi - lo) / PATH_TABLE_STEP)))
+    at = [np.asarray(lookup(g)[0]) for g in (grid, grid + 0.5 * step, grid + step)]
+    assert np.abs(at[1] - 0.5 * (at[0] + at[2])).max() < 1e-12 * max(1.0, np.abs(at[1]).max())
+    h = 1e-7
+    up, down = (np.asarray(lookup(s + d)[0]) for d in (h, -h))
+    assert np.abs(slope - (up - down) / (2 * h)).max() < 1e-5 * max(1.0, np.abs(slope).max())
+    ms = MultipleShooting(rti.problem)
+    r_rows = ca.substitute(ms.r_rows, ms.rows, ms.row_values)
+    chain = ca.substitute(ca.jacobian(ms.r_rows, ms.w) + ca.mtimes(ca.jacobian(ms.r_rows, ms.rows), ms.row_jacobian),
+                          ms.rows, ms.row_values)
+    check = ca.Function("check", [ms.w, ms.p], [ms.r, r_rows, ca.jacobian(ms.r, ms.w), chain])
+    rng = np.random.default_rng(3)
+    w0 = 0.1 * rng.standard_normal(ms.layout.nw)
+    w0[ms.xi[:, rti.problem.progress_index]] = np.linspace(0.3, 0.6, ms.layout.N + 1)  # s along the route
+    r, r2, J, J2 = (np.asarray(ca.densify(v)) for v in check(w0, np.zeros(ms.p.shape[0])))
+    assert np.abs(r - r2).max() < 1e-12
+    assert np.abs(J - J2).max() < 1e-9 * max(1.0, np.abs(J).max())

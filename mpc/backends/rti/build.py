@@ -165,11 +165,15 @@ class _Builder:
         ms = self.transcription
         if ms.rows is None:
             return r_l, ca.jacobian(r_l, wl)
-        at = [ca.vertcat(ms.w, ms.p)], [ca.vertcat(wl, ref)]
-        r_rows, values, row_jacobian = ca.substitute([ms.r_rows, ms.row_values, ms.row_jacobian], *at)
+        n_r, n_rows, jac_shape = ms.r_rows.numel(), ms.rows.numel(), ms.row_jacobian.shape
+        # each substitution in one go, so that a stage's lookup stays one node for its row and its slope
+        stacked = ca.substitute(ca.vertcat(ms.r_rows, ms.row_values, ca.vec(ms.row_jacobian)),
+                                ca.vertcat(ms.w, ms.p), ca.vertcat(wl, ref))
+        r_rows, values = stacked[:n_r], stacked[n_r:n_r + n_rows]
+        row_jacobian = ca.reshape(stacked[n_r + n_rows:], *jac_shape)
         J = ca.jacobian(r_rows, wl) + ca.mtimes(ca.jacobian(r_rows, ms.rows), row_jacobian)
-        r_l, J = ca.substitute([r_rows, J], [ms.rows], [values])
-        return r_l, J
+        both = ca.substitute(ca.vertcat(r_rows, ca.vec(J)), ms.rows, values)
+        return both[:n_r], ca.reshape(both[n_r:], *J.shape)
 
     def build(self) -> RTIFunctions:
         """Every Function (compiled to C with the option ``codegen``)."""
