@@ -101,6 +101,12 @@ class PathFollowingProblem:
         Sizes of the augmented problem (the robot's + 2, + 1).
     robot_nx, robot_nu : int
         The robot's.
+    progress_index : int
+        The progress s's place in the state.
+    table_rows : casadi.Function or None
+        ``s -> (row, row_s)`` (:func:`path_table_rows`) with the linear table, else None; with it
+        ``stage_residual_rows`` ``(x, s, row) -> r`` and ``terminal_residual_rows`` ``(x, row) -> r`` are the
+        residuals with the row an input (``stage_residual`` and the terminal residual are them at the row of s).
     """
 
     def __init__(self, model: Robot, path: Path, config: MPCConfig, speed_target: ca.Function,
@@ -144,19 +150,18 @@ class PathFollowingProblem:
 
         # The robot on the path at (s, v_s, a_s): output state and inverse-dynamics torques.
         # one lookup per stage for the path and the speed target (each lookup and its derivative is a call
-        # of about 1 us inside the step's Function: the speed target's own table doubled them)
-        # With the linear table the stage's terms are written in a symbol of the table's row, so that the RTI
-        # can give their Jacobian the row's slope (``table_rows``, :class:`mpc.transcription.MultipleShooting`).
-        table = path_table(path, model, method=table_method, speed_target=speed_target)
-        row = ca.SX.sym("row", sum(table.numel_out(i) for i in range(table.n_out())))
-        #: ``s -> (row, row_s)`` (:func:`path_table_rows`) with the linear table, else None.
-        self.table_rows = None
-        self.progress_index = n  # s's place in the state
+        # of about 1 us inside the step's Function: the speed target's own table doubled them). With the linear
+        # table the stage's terms are written in a symbol of the table's row, and the row is that of
+        # ``table_rows`` at s: the RTI gives their Jacobian the row's slope (mpc.transcription.MultipleShooting),
+        # so that the lookup is not differentiated.
+        self.progress_index = n
+        self.table_rows: ca.Function | None = None
         if table_method == "linear":
             self.table_rows = path_table_rows(path, model, speed_target=speed_target)
+            row = ca.SX.sym("row", self.table_rows.numel_out(0))
             g0, g1, A, B, C, D, v_target = _row_parts(row, model, True)
         else:
-            g0, g1, A, B, C, D, v_target = table(s)
+            g0, g1, A, B, C, D, v_target = path_table(path, model, method=table_method, speed_target=speed_target)(s)
         out_p = g0 + g1 * v
         torque_p = A * a + B * v**2 + C * v + D
         out = model.output_from_state(x)
@@ -183,7 +188,7 @@ class PathFollowingProblem:
         terminal = ca.substitute(state_terms, w, ca.SX.zeros(nu)) * math.sqrt(terminal_factor)
         contouring = ca.vertcat(contour, lag)
         if self.table_rows is not None:
-            #: The stage's and the terminal residual in the row of the table at the stage's s (the row an input).
+            # the stage's and the terminal residual with the row an input
             self.stage_residual_rows = ca.Function("stage_residual_rows", [z, scaled, row], [stage],
                                                    ["x", "s", "row"], ["r"])
             self.terminal_residual_rows = ca.Function("terminal_residual_rows", [z, row], [terminal],
