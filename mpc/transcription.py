@@ -148,9 +148,9 @@ class MultipleShooting:
         self.w, self.p = w, ca.vertcat(ca.vec(X_ref), ca.vec(U_ff), t)
         self.r, self.g = ca.vertcat(*residuals), ca.vertcat(*g)
         self.rows = self.row_values = self.row_jacobian = self.r_rows = None
-        table_rows = pr.table_rows if isinstance(pr, PathFollowingProblem) else None
-        if isinstance(pr, PathFollowingProblem) and table_rows is not None:  # a symbol per stage for its row
-            i, stage_rows, terminal_rows = pr.progress_index, pr.stage_residual_rows, pr.terminal_residual_rows
+        if isinstance(pr, PathFollowingProblem) and pr.table_rows is not None:  # a symbol per stage for its row
+            table_rows, i = pr.table_rows, pr.progress_index
+            stage_rows, terminal_rows = pr.stage_residual_rows, pr.terminal_residual_rows
             rows = [ca.SX.sym(f"row_{k}", table_rows.numel_out(0)) for k in range(N + 1)]
             looked_up = [table_rows(X[k][i]) for k in range(N + 1)]
             self.rows = ca.vertcat(*rows)
