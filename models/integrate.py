@@ -80,6 +80,56 @@ def discrete_map(model: ReducedModel | ParametricRobot, dt: float, method: str =
     return ca.Function(f"{method}_{steps}", [x, u, *extra], [xn], ["x", "u", *["p"] * len(extra)], ["x_next"])
 
 
+class _Tangent:
+    """A state and its Jacobian in (x, u), carried through a step rule (:func:`rk4_step`, :func:`euler_step`):
+    the sums and scalings a rule applies act on both."""
+
+    def __init__(self, value: ca.SX, jacobian: ca.SX) -> None:
+        self.value, self.jacobian = value, jacobian
+
+    def __add__(self, other: "_Tangent") -> "_Tangent":
+        return _Tangent(self.value + other.value, self.jacobian + other.jacobian)
+
+    def __rmul__(self, scale: float) -> "_Tangent":
+        return _Tangent(scale * self.value, scale * self.jacobian)
+
+
+def discrete_map_jacobian(model: ReducedModel, dt: float, method: str = "rk4", steps: int = 1) -> ca.Function:
+    """``(x, u) -> (A, B)``: the Jacobians of :func:`discrete_map` in x and u by the chain rule through its step
+    rule (the model's Jacobian at each stage point, times the stage point's Jacobian). The same derivatives as
+    ``ca.jacobian`` of the expanded map (to round-off) in fewer operations: AD of the expanded RK4 does not
+    see its stages' shared structure (the car, N = 1: 1,239 instructions against 1,856).
+
+    Parameters
+    ----------
+    model : ReducedModel
+        Without open parameters.
+    dt, method, steps
+        As in :func:`discrete_map`.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method={method!r}: expected one of {METHODS}")
+    if model.forward.n_in() != 2:
+        raise ValueError("discrete_map_jacobian: the model has open parameters (use ca.jacobian of discrete_map)")
+    dt = _check_dt(dt)
+    steps = _check_steps(steps)
+    nx, nu = model.nx, model.nu
+    x, u = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
+    xs, us = ca.SX.sym("xs", nx), ca.SX.sym("us", nu)
+    f = model.forward(xs, us)
+    local = ca.Function("forward_jacobian", [xs, us], [f, ca.jacobian(f, xs), ca.jacobian(f, us)])
+
+    def forward(z: _Tangent, _u: ca.SX) -> _Tangent:
+        value, fx, fu = local(z.value, u)
+        return _Tangent(value, ca.mtimes(fx, z.jacobian) + ca.horzcat(ca.SX(nx, nx), fu))
+
+    xn = _Tangent(x, ca.horzcat(ca.SX.eye(nx), ca.SX(nx, nu)))
+    for _ in range(steps):
+        xn = _STEPS[method](forward, xn, u, dt / steps)
+    J = xn.jacobian
+    return ca.Function(f"{method}_{steps}_jacobian", [x, u], [J[:, :nx], J[:, nx:]], ["x", "u"], ["A", "B"])
+
+
 def _open_forward(model: ReducedModel | ParametricRobot) -> tuple[Callable, list[ca.SX]]:
     """``model.forward`` as ``(x, u) -> xdot`` and the symbols of its open parameters (none, or ``[p]``)."""
     if model.forward.n_in() != 3:

@@ -20,8 +20,11 @@ from typing import Any, Mapping
 import casadi as ca
 import numpy as np
 
+from models.integrate import discrete_map_jacobian
+
 from ...casadi_tools import compile_function
 from ...options import OptionTable, merge_options
+from ...path_problem import PathFollowingProblem
 from ...problem import TrackingProblem
 from ...transcription import MultipleShooting
 from .riccati import RateClamp, RiccatiAlgebra
@@ -175,6 +178,41 @@ class _Builder:
         both = ca.substitute(ca.vertcat(r_rows, ca.vec(J)), ms.rows, values)
         return both[:n_r], ca.reshape(both[n_r:], *J.shape)
 
+    def constraint_jacobian(self, g_l: ca.SX, wl: ca.SX) -> ca.SX:
+        """The Jacobian of the constraints g_l in wl, with the sparsity of ``ca.jacobian``: the gap rows from the
+        discrete map's Jacobian by the chain rule through its step rule (:func:`models.discrete_map_jacobian`:
+        a third fewer operations than AD of the expanded RK4 for the car), the other rows by AD. A problem whose
+        map is not the robot's plain :func:`models.discrete_map` (a drive's extra states, path following, open
+        parameters) gets ``ca.jacobian`` of all rows."""
+        pr, ms = self.problem, self.transcription
+        c, model = pr.config, pr.model
+        if isinstance(pr, PathFollowingProblem) or pr.actuator.augmented or model.forward.n_in() != 2:
+            return ca.jacobian(g_l, wl)
+        stage_jacobian = discrete_map_jacobian(model, c.dt, c.integrator, c.integrator_steps)
+        sp = ca.jacobian_sparsity(g_l, wl)
+        entries: dict[tuple[int, int], ca.SX] = {}
+        others = sorted(set(range(g_l.numel())) - {int(r) for r in self.gap_index})
+        if others:
+            J_rows = ca.jacobian(g_l[others], wl)
+            for e, (r, col) in enumerate(zip(*J_rows.sparsity().get_triplet())):
+                entries[(others[r], col)] = J_rows.nz[e]
+        u_scale = ca.DM(pr.u_scale)
+        for k in range(ms.layout.N):
+            A, B = stage_jacobian(wl[ms.xi[k]], u_scale * wl[ms.si[k]])
+            for i, row in enumerate(ms.gap_rows[k]):
+                entries[(int(row), int(ms.xi[k + 1][i]))] = ca.SX(1.0)
+                for j, col in enumerate(ms.xi[k]):
+                    if A.sparsity().has_nz(i, j):
+                        entries[(int(row), int(col))] = -A[i, j]
+                for j, col in enumerate(ms.si[k]):
+                    if B.sparsity().has_nz(i, j):
+                        entries[(int(row), int(col))] = -(B[i, j] * pr.u_scale[j])
+        triplets = list(zip(*sp.get_triplet()))
+        extra = set(entries) - set(triplets)
+        if extra:  # a derivative the chain rule keeps that AD found structurally zero
+            raise AssertionError(f"constraint Jacobian: entries {sorted(extra)[:3]} outside ca.jacobian's sparsity")
+        return ca.SX(sp, ca.vertcat(*[entries.get(key, ca.SX(0.0)) for key in triplets]))
+
     def build(self) -> RTIFunctions:
         """Every Function (compiled to C with the option ``codegen``)."""
         problem, ms = self.problem, self.transcription
@@ -187,7 +225,7 @@ class _Builder:
         g_l = ca.substitute(ms.g, ca.vertcat(ms.w, ms.p), ca.vertcat(wl, ref))
         fs_l = ca.substitute(ms.slack_cost, ms.w, wl) if lay.nslack else ca.SX(0)
         r_l, Jr = self.residual_and_jacobian(r_l, wl, ref)
-        Jg = ca.jacobian(g_l, wl)
+        Jg = self.constraint_jacobian(g_l, wl)
         # the upper triangle mirrored (the same numbers: a product and its transpose's add the same terms in the
         # same order; the lower triangle's products are not evaluated)
         H = ca.triu2symm(ca.triu(2 * ca.mtimes(Jr.T, Jr)))
