@@ -16,7 +16,15 @@ from .feedforward import (
     sample_reference,
     zoh_feedforward,
 )
-from .integrate import METHODS, PLANT_METHODS, Plant, discrete_map, discrete_map_jacobian, drive_segment_map, simulate_continuous
+from .integrate import (
+    METHODS,
+    PLANT_METHODS,
+    Plant,
+    discrete_map,
+    discrete_map_jacobian,
+    drive_segment_map,
+    simulate_continuous,
+)
 from .lagrange import ReducedModel, null_space_from_constraints, reduce_lagrangian
 from .path import BUILTIN_PATHS, Path, builtin_path, path_from_curve, path_from_waypoints
 from .path_dynamics import TorqueCoefficients, check_drivable, torque_coefficients

@@ -87,10 +87,10 @@ class _Tangent:
     def __init__(self, value: ca.SX, jacobian: ca.SX) -> None:
         self.value, self.jacobian = value, jacobian
 
-    def __add__(self, other: "_Tangent") -> "_Tangent":
+    def __add__(self, other: _Tangent) -> _Tangent:
         return _Tangent(self.value + other.value, self.jacobian + other.jacobian)
 
-    def __rmul__(self, scale: float) -> "_Tangent":
+    def __rmul__(self, scale: float) -> _Tangent:
         return _Tangent(scale * self.value, scale * self.jacobian)
 
 
