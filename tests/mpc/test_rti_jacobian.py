@@ -22,18 +22,16 @@ def _relative(a, b):
 @pytest.mark.parametrize("model", [diff_drive(), car_like()], ids=["diff_drive", "car"])
 def test_the_chain_rule_jacobian_is_ad_of_the_expanded_map(model, method, steps):
     """(A, B) of discrete_map_jacobian = ca.jacobian of discrete_map in x and u, to round-off, at random
-    points (states within 0.4 of zero: the car's steering well inside +-pi/2); the same sparsity."""
+    points (states within 0.4 of zero, torques of the scenarios' size); the same sparsity."""
     F = discrete_map(model, DT, method, steps)
     x, u = ca.SX.sym("x", model.nx), ca.SX.sym("u", model.nu)
     ad = ca.Function("ad", [x, u], [ca.jacobian(F(x, u), x), ca.jacobian(F(x, u), u)])
     chain = discrete_map_jacobian(model, DT, method, steps)
     rng = np.random.default_rng(3)
     for _ in range(5):
-        xv, uv = rng.uniform(-0.4, 0.4, model.nx), rng.uniform(-2, 2, model.nu)
+        xv, uv = rng.uniform(-0.4, 0.4, model.nx), rng.uniform(-5e-3, 5e-3, model.nu)
         for got, want in zip(chain(xv, uv), ad(xv, uv)):
-            # (the car's entries at random states span many decades: round-off of the products, relative
-            # to the largest)
-            assert _relative(got, want) < 1e-12
+            assert _relative(got, want) < 1e-13
     for i in range(2):
         assert chain.sparsity_out(i) == ad.sparsity_out(i)
     # fewer operations than AD (the point of it)
