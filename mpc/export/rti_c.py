@@ -39,7 +39,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from models.integrate import discrete_map
+from models.actuation import Drive
 
 from ..actuation import DeadTime
 from ..backends.rti import (
@@ -404,19 +404,32 @@ def _api_header(name: str, nx_robot: int, lay: Any, version: str) -> str:
 
 
 def write_example(folder: Path, name: str, controller: Any) -> None:
-    """``<name>_plant.c`` (RK4 plant and the reference state, generated) and ``main.c`` (the closed loop)."""
-    from .example import main_source  # (the C text of the example)
+    """``<name>_plant.c`` (RK4 plant and the reference state, generated) and ``main.c`` (the closed loop), the
+    plant driven by the controller's drive (:func:`example_drive`)."""
+    from .example import main_source, plant_functions  # (the C text of the example)
 
     problem = controller.problem
     model, dt = problem.model, problem.config.dt
-    plant = discrete_map(model, dt, "rk4", PLANT_SUBSTEPS)
-    x, u = ca.SX.sym("x", model.nx), ca.SX.sym("u", model.nu)
+    drive = example_drive(problem)
     t = ca.SX.sym("t")
     X_ref, _ = problem.horizon_reference(t)
-    generate_c(folder, f"{name}_plant", [ca.Function(f"{name}_plant", [x, u], [plant(x, u)], ["x", "u"], ["x_next"]),
-                                        ca.Function(f"{name}_reference", [t], [X_ref[:, 0]], ["t"], ["x_ref"])])
+    # the robot's reference state (a lag's augmented reference also holds the torque after it)
+    generate_c(folder, f"{name}_plant", [*plant_functions(name, model, dt, PLANT_SUBSTEPS, drive),
+                                        ca.Function(f"{name}_reference", [t], [X_ref[:model.nx, 0]], ["t"],
+                                                    ["x_ref"])])
     i, j = model.position_indices
-    (folder / "main.c").write_text(main_source(name, int(i), int(j), int(model.heading_index), float(dt)))
+    (folder / "main.c").write_text(main_source(name, int(i), int(j), int(model.heading_index), float(dt), drive))
+
+
+def example_drive(problem: Any) -> Drive | None:
+    """The example plant's :class:`models.actuation.Drive`: the controller's input delay and actuator time
+    constant (None without either). Its torque-rate limit is the controller's to keep, as in a scenario whose
+    drive does not slew (``drive_slews=False``, the default): the plant applies what is commanded."""
+    config, act = problem.config, problem.actuator
+    if not (config.input_delay > 0 or act.time_constant is not None):
+        return None
+    return Drive(problem.model.nu, config.dt, input_delay=config.input_delay,
+                 actuator_time_constant=act.time_constant)
 
 
 def generate_c(folder: Path, stem: str, functions: list[ca.Function]) -> None:

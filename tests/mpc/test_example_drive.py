@@ -2,8 +2,8 @@
 ``plant_functions``): main.c's closed loop through a fractional dead time and a lag ends where the Python RTI's
 loop against models.Plant with the same drive and RK4 plant ends, and not where it ends without the drive.
 
-One export at a short horizon, built at -O0 as in test_export_drive.py; its example regenerated with the drive
-(what mpc.export.rti_c.write_example would write with it).
+One export at a short horizon, built at -O0 as in test_export_drive.py: its own example (mpc.export.rti_c.write_example
+gives the plant the controller's drive and main.c the robot's reference state, not the lag's augmented one).
 """
 
 from __future__ import annotations
@@ -17,11 +17,9 @@ import pytest
 
 from experiments.scenarios import SCENARIOS
 from models import Plant
-from models.actuation import Drive
 from mpc import NonlinearMPC
 from mpc.export import build_export
-from mpc.export.example import main_source, plant_functions
-from mpc.export.rti_c import PLANT_SUBSTEPS, generate_c
+from mpc.export.rti_c import PLANT_SUBSTEPS
 
 HORIZON = 3
 FLAGS = ("-std=c99", "-O0", "-Wall", "-Wextra", "-Werror")
@@ -53,13 +51,8 @@ def test_the_examples_plant_carries_the_controllers_drive(tmp_path):
     folder = ctrl.export_c(tmp_path / "ctl", name="ctl")
     build_export(folder, FLAGS)
     t = ca.SX.sym("t")
-    # the robot's reference state (the lag's augmented reference carries the torque after it: not main.c's)
-    reference = ca.Function("ctl_reference", [t], [ctrl.problem.horizon_reference(t)[0][:model.nx, 0]], ["t"],
-                            ["x_ref"])
-    the_drive = Drive(model.nu, DT, **drive)
-    generate_c(folder, "ctl_plant", [*plant_functions("ctl", model, DT, PLANT_SUBSTEPS, the_drive), reference])
-    ix, iy = model.position_indices
-    (folder / "main.c").write_text(main_source("ctl", ix, iy, model.heading_index, DT, the_drive))
+    reference = ca.Function("reference", [t], [ctrl.problem.horizon_reference(t)[0][:model.nx, 0]])
+    assert "#define DRIVE 2" in (folder / "main.c").read_text()  # (a fractional delay and a lag: pieces)
     subprocess.run(["make", "ctl_main", "CFLAGS=" + " ".join(FLAGS)], cwd=folder, check=True, capture_output=True)
     out = subprocess.run([str(folder / "ctl_main"), str(STEPS)], capture_output=True, text=True, check=True).stdout
     assert "median" in out and "failures: 0" in out
