@@ -205,6 +205,11 @@ class CompiledController:
         raw = np.frombuffer(memoryview(self._info).cast("B"), dtype=np.uint8)  # (plain views of the struct)
         self._x_pred = raw[Info.x_pred.offset:Info.x_pred.offset + 8 * (N + 1) * nx].view(np.float64).reshape(N + 1, nx)
         self._u_pred = raw[Info.u_pred.offset:Info.u_pred.offset + 8 * N * nu].view(np.float64).reshape(N, nu)
+        self._progress = None
+        if m.get("progress"):  # (a path-following export: the progress along the path it carries)
+            self._progress = getattr(lib, f"{c_name}_progress")
+            self._progress.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
+            self._progress_out = np.zeros(2)
         self.failures = 0
         # the LMPC's library has one OSQP workspace for all its instances (they take turns): one lock per library
         self._lock: Any = _library_lock(str(lib_path.resolve())) if m.get("shared_workspace") else threading.Lock()
@@ -221,6 +226,17 @@ class CompiledController:
     def __getstate__(self) -> dict:
         raise TypeError("CompiledController holds a loaded library and cannot be pickled; load the folder again "
                         "in the other process")
+
+    @property
+    def progress(self) -> np.ndarray | None:
+        """(s, s') the next step starts from along the path (a path-following export; None before a first
+        step, or without a path)."""
+        if self._progress is None:
+            return None
+        with self._lock:
+            if self._progress(self._mem, self._progress_out.ctypes.data):
+                return None
+            return self._progress_out.copy()
 
     def reset(self) -> None:
         """Forget the plan, the active set, the clock and the failure count."""

@@ -84,10 +84,13 @@ def _refuse_unexportable(controller: Any) -> RTIBackend:
     if not isinstance(backend, RTIBackend):
         raise ValueError(f"export_c exports NonlinearMPC(..., solver='rti'); this controller's backend is "
                          f"{type(backend).__name__} (solver {getattr(controller, 'solver', None)!r})")
-    if type(controller.problem).__name__ != "TrackingProblem":
-        raise ValueError(f"export_c exports the tracking problem; this controller's is "
-                         f"{type(controller.problem).__name__} (path following is not exported)")
-    unknown = sorted(set(backend.values) - set(EXPORTED_OPTIONS))
+    kind = type(controller.problem).__name__
+    if kind not in ("TrackingProblem", "PathFollowingProblem"):
+        raise ValueError(f"export_c exports the tracking and the path-following problems; this controller's is "
+                         f"{kind}")
+    # (a subclass's own options, the path-following problem's weights and table, are built into its problem)
+    own = set(type(backend).options) - set(RTIBackend.options)
+    unknown = sorted(set(backend.values) - set(EXPORTED_OPTIONS) - own)
     if unknown:
         raise ValueError(f"export_c cannot export the RTI option(s) {unknown}: the C step carries out only "
                          f"{EXPORTED_OPTIONS}")
@@ -95,7 +98,7 @@ def _refuse_unexportable(controller: Any) -> RTIBackend:
         raise ValueError(f"export_c: on_failure={controller.on_failure!r} is not exported (the C step always "
                          "falls back and reports it; mpc.CompiledController(folder, on_failure='raise') raises)")
     # (the drive: input_delay, actuator_time_constant and torque_rate_limit are all carried out)
-    if not len(controller.problem.angle_indices):
+    if not len(controller.problem.angle_indices) and kind == "TrackingProblem":
         raise ValueError("export_c: a model without angle states is not exported (the angle branch is built in)")
     return backend
 
@@ -124,7 +127,7 @@ def c_double(v: float) -> str:
     return repr(float(v))
 
 
-def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti") -> Path:
+def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti", wrapped: bool = False) -> Path:
     """Write the C export of ``controller`` (a ``NonlinearMPC(..., solver="rti")``) into ``folder``.
 
     Parameters
@@ -135,6 +138,10 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti") -> Pa
         Created if needed; the export's files are overwritten, nothing else is touched.
     name : str
         Prefix of the C symbols and files (a C identifier).
+    wrapped : bool
+        False: a path-following controller (``PathFollowingMPC(..., solver="rti")``) is exported with its step
+        around this RTI's (:func:`mpc.export.path_c.export_path`). True: this RTI step alone, without the
+        example (what ``export_path`` wraps).
 
     Returns
     -------
@@ -145,6 +152,10 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti") -> Pa
         raise ValueError(f"name={name!r}: expected a C identifier of at most 41 characters")
     backend = _refuse_unexportable(controller)
     problem = controller.problem
+    if type(problem).__name__ == "PathFollowingProblem" and not wrapped:
+        from .path_c import export_path  # (the MPCC's step around this RTI's)
+
+        return export_path(controller, folder, name)
     fns = build_functions(problem, {**backend.values, "codegen": False}, backend.options)
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -180,7 +191,8 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti") -> Pa
     (folder / f"{name}_slots.h").write_text(_slots_header(name, renamed))
     (folder / f"{name}.h").write_text(_api_header(name, problem.nx_robot, lay, version))
     (folder / f"{name}.c").write_text(template.replace("@name@", name).replace("@NAME@", name.upper()))
-    write_example(folder, name, controller)
+    if not wrapped:
+        write_example(folder, name, controller)
     write_build_files(folder, name, sources, "RTI controller")
     manifest = {"format": EXPORT_FORMAT, "controller_name": "nmpc-rti-c", "name": name, "version": version,
                 "nx": problem.nx_robot, "nu": lay.nu,
