@@ -1,0 +1,120 @@
+"""The C export of the path-following MPC (MPCC, RTI; mpc.export.path_c): the binding's closed loop equals the
+Python controller's (torques to 1e-9 N m, statuses, failures, the progress, the whole StepResult), through a
+step that is not the next sample (the projection again) and a reset; no allocation in 1,000 steps; bad input
+refused; the example builds and runs.
+
+One export of a short path at a short horizon, built at -O0 (the path's table is in the generated code of
+six Functions: a short path keeps it small; the scenario routes' numbers are in the CHANGELOG).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import subprocess
+
+import numpy as np
+import pytest
+
+from models import Plant, diff_drive, path_from_waypoints, time_optimal
+from mpc import MPCConfig
+from mpc.export import CompiledController, build_export, export_rti
+from mpc.path_following import PathFollowingMPC
+
+from .export_harness import count_allocations
+
+HORIZON = 4
+LIMIT = 5e-3
+FLAGS = ("-std=c99", "-O0", "-Wall", "-Wextra", "-Werror")
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    path = path_from_waypoints([(0.0, 0.0), (0.4, 0.0), (0.4, 0.3)], smoothing=0.1, name="corner")
+    model = diff_drive()
+    ctrl = PathFollowingMPC(model, time_optimal(path, model, torque_limit=LIMIT),
+                            MPCConfig(torque_limit=LIMIT, horizon=HORIZON), solver="rti")
+    folder = export_rti(ctrl, tmp_path_factory.mktemp("mpcc") / "ctl", name="ctl")
+    build_export(folder, FLAGS)
+    return ctrl, folder
+
+
+def _start(model):
+    return np.asarray(model.state_from_output([0.02, -0.03, 0.15, 0.05, 0.0])).ravel()
+
+
+def test_the_compiled_loop_is_the_python_mpccs(exported):
+    ctrl, folder = exported
+    compiled = CompiledController(folder, model=ctrl.model)
+    assert compiled.name == "mpcc-rti-c" and compiled.progress is None
+    dt = ctrl.config.dt
+    plant = Plant(ctrl.model, dt, "rk4", 4)
+    x = _start(ctrl.model)
+    ctrl.reset()
+    clock, worst, steps = 0.0, 0.0, 0
+    for k in range(90):
+        if k == 40:
+            clock += 2 * dt  # not the next sample: both project the robot on the path again
+        if k == 65:
+            along = ctrl.progress[0]
+            ctrl.reset()
+            compiled.reset()
+            x = _start(ctrl.model)
+        d = np.array([2e-4, -1e-4]) if 20 <= k < 30 else None  # an input-disturbance estimate
+        py, c = ctrl.step(x, clock, d), compiled.step(x, clock, d)
+        assert c.status == py.status and c.failures == py.failures and c.iterations == py.iterations
+        worst = max(worst, float(np.abs(c.u - py.u).max()))
+        assert np.abs(c.u_pred - py.u_pred).max() <= 1e-9
+        assert np.abs(c.x_pred - py.x_pred).max() <= 1e-9
+        assert c.cost == pytest.approx(py.cost, rel=1e-9, abs=1e-12)
+        assert np.abs(compiled.progress - ctrl.progress).max() <= 1e-9
+        steps += py.status.ok
+        x = plant.step(x, py.u)
+        clock += dt
+    assert worst <= 1e-9
+    assert steps == 90  # (every step solved: the comparison is not of fallbacks)
+    assert along > 0.3  # it went round the corner (the progress is the arc length)
+
+
+def test_no_allocation_in_a_thousand_steps(exported, tmp_path):
+    _, folder = exported
+    created, calls, solved = count_allocations(folder, tmp_path / "count")
+    assert created > 0  # the counter sees create's allocations
+    assert calls == 0
+    assert solved > 0
+
+
+def test_bad_input_is_refused_and_changes_nothing(exported):
+    ctrl, folder = exported
+    compiled = CompiledController(folder, model=ctrl.model)
+    x = _start(ctrl.model)
+    first = compiled.step(x, 0.0)
+    with pytest.raises(ValueError, match="not finite"):
+        compiled.step(np.r_[np.nan, x[1:]], ctrl.config.dt)
+    with pytest.raises(ValueError, match="before the previous step"):
+        compiled.step(x, -1.0)
+    with pytest.raises(ValueError, match="disturbance"):
+        compiled.step(x, ctrl.config.dt, disturbance=np.array([np.inf, 0.0]))
+    again = compiled.step(x, ctrl.config.dt)  # the next sample of the first step, as if nothing came between
+    ctrl.reset()
+    ctrl.step(x, 0.0)
+    assert np.abs(again.u - ctrl.step(x, ctrl.config.dt).u).max() <= 1e-9 and first.status.ok
+    name = json.loads((folder / "export.json").read_text())["name"]
+    step = getattr(ctypes.CDLL(str((folder / f"lib{name}.so").resolve())), f"{name}_step")
+    step.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double, ctypes.c_void_p, ctypes.c_void_p]
+    assert step(None, None, ctypes.c_double(0.0), None, None) == -1  # ERR_NULL, no crash
+
+
+def test_the_example_builds_and_runs(exported):
+    _, folder = exported
+    subprocess.run(["make", "ctl_main", "CFLAGS=" + " ".join(FLAGS)], cwd=folder, check=True, capture_output=True)
+    out = subprocess.run([str(folder / "ctl_main"), "60"], capture_output=True, text=True, check=True).stdout
+    assert "median" in out and "failures: 0" in out
+
+
+def test_the_ipopt_mpcc_is_refused_by_name(exported, tmp_path):
+    ctrl, _ = exported
+    ipopt = PathFollowingMPC(ctrl.model, ctrl.path, MPCConfig(torque_limit=LIMIT, horizon=HORIZON), solver="ipopt")
+    with pytest.raises(ValueError, match="solver='rti'"):
+        export_rti(ipopt, tmp_path / "ipopt")
+    assert not (tmp_path / "ipopt" / "export.json").exists()
