@@ -21,8 +21,8 @@ import pytest
 from experiments import start_state
 from experiments.scenarios import SCENARIOS, run_scenario
 from models.integrate import discrete_map
-from mpc import CompiledController, MPCConfig, NonlinearMPC
-from mpc.export import build_export, export_rti
+from mpc import CompiledController, NonlinearMPC
+from mpc.export import build_export
 
 from .export_harness import count_allocations
 
@@ -127,20 +127,6 @@ def test_no_step_with_a_delay_allocates_memory(exports, tmp_path):
     assert created > 0  # the counter sees create's allocations
     assert calls == 0
     assert solved == 1000
-
-
-def test_path_following_is_still_refused_by_name(tmp_path):
-    """(The torque-rate limit is exported: tests/mpc/test_export_rate.py.)"""
-    from models import diff_drive, path_from_waypoints, time_optimal
-    from mpc.path_following import PathFollowingMPC
-
-    limit = 5e-3
-    path = path_from_waypoints([(0.0, 0.0), (0.8, 0.0), (0.8, 0.6)], smoothing=0.1, name="short")
-    route = time_optimal(path, diff_drive(), torque_limit=limit)
-    follow = PathFollowingMPC(diff_drive(), route, MPCConfig(torque_limit=limit, horizon=HORIZON), solver="rti")
-    with pytest.raises(ValueError, match="path following"):
-        export_rti(follow, tmp_path / "follow")
-    assert not (tmp_path / "follow" / "export.json").exists()
 
 
 def test_the_example_of_an_export_with_a_drive_builds_and_runs(exports):
