@@ -93,7 +93,7 @@ def export_path(controller: Any, folder: str | Path, name: str) -> Path:
     limit = np.asarray(problem.torque_limit[:model.nu], dtype=float)
     manifest.update({"controller_name": "mpcc-rti-c", "name": name, "version": version, "nx": n, "nu": model.nu,
                      "sources": sources, "core": core, "progress": True,
-                     "state_labels": list(model.state_labels), "angle_indices": [int(model.heading_index)],
+                     "state_labels": list(model.state_labels),
                      "torque_limit": [float(v) for v in limit], "path_length": float(path.length),
                      "path_closed": bool(path.closed)})
     (folder / "export.json").write_text(json.dumps(manifest, indent=2) + "\n")
