@@ -158,6 +158,23 @@ class _Builder:
         parts = [np.r_[ms.xi[k], ms.si[k]] for k in range(1, ms.layout.N)]
         self.drift_index = np.concatenate(parts) if parts else np.zeros(0, dtype=int)
 
+    def residual_and_jacobian(self, r_l: ca.SX, wl: ca.SX, ref: ca.SX) -> tuple[ca.SX, ca.SX]:
+        """The residual r_l and its Jacobian in wl; with table rows (a path-following problem) both from one
+        lookup of each stage's row, the Jacobian by the chain rule through the rows with their Jacobian given
+        (the lookup is not differentiated: CasADi would call its derivative once per colour of the columns)."""
+        ms = self.transcription
+        if ms.rows is None:
+            return r_l, ca.jacobian(r_l, wl)
+        n_r, n_rows, jac_shape = ms.r_rows.numel(), ms.rows.numel(), ms.row_jacobian.shape
+        # each substitution in one go, so that a stage's lookup stays one node for its row and its slope
+        stacked = ca.substitute(ca.vertcat(ms.r_rows, ms.row_values, ca.vec(ms.row_jacobian)),
+                                ca.vertcat(ms.w, ms.p), ca.vertcat(wl, ref))
+        r_rows, values = stacked[:n_r], stacked[n_r:n_r + n_rows]
+        row_jacobian = ca.reshape(stacked[n_r + n_rows:], *jac_shape)
+        J = ca.jacobian(r_rows, wl) + ca.mtimes(ca.jacobian(r_rows, ms.rows), row_jacobian)
+        both = ca.substitute(ca.vertcat(r_rows, ca.vec(J)), ms.rows, values)
+        return both[:n_r], ca.reshape(both[n_r:], *J.shape)
+
     def build(self) -> RTIFunctions:
         """Every Function (compiled to C with the option ``codegen``)."""
         problem, ms = self.problem, self.transcription
@@ -169,7 +186,8 @@ class _Builder:
         r_l = ca.substitute(ms.r, ca.vertcat(ms.w, ms.p), ca.vertcat(wl, ref))
         g_l = ca.substitute(ms.g, ca.vertcat(ms.w, ms.p), ca.vertcat(wl, ref))
         fs_l = ca.substitute(ms.slack_cost, ms.w, wl) if lay.nslack else ca.SX(0)
-        Jr, Jg = ca.jacobian(r_l, wl), ca.jacobian(g_l, wl)
+        r_l, Jr = self.residual_and_jacobian(r_l, wl, ref)
+        Jg = ca.jacobian(g_l, wl)
         # the upper triangle mirrored (the same numbers: a product and its transpose's add the same terms in the
         # same order; the lower triangle's products are not evaluated)
         H = ca.triu2symm(ca.triu(2 * ca.mtimes(Jr.T, Jr)))
