@@ -222,6 +222,14 @@ class PathFollowingMPC(MPCController):
         return replace(result, u=result.u[:self._robot_nu], u_pred=result.u_pred[:, :self._robot_nu],
                        x_pred=result.x_pred[:, :n])
 
+    def export_c(self, folder: Any, name: str = "wmr_mpcc") -> Any:
+        """Write this controller (``solver="rti"``) as C into ``folder`` (a ``pathlib.Path`` or str) and return
+        the folder (:func:`mpc.export.export_path`: the RTI's C step and this step around it; a configuration the
+        C step cannot carry out is refused by name)."""
+        from .export import export_path
+
+        return export_path(self, folder, name=name)
+
     def errors(self, x: np.ndarray, s: float) -> tuple[float, float]:
         """(contouring, lag) errors in m of robot state ``x`` against the path's point at progress ``s``."""
         e = np.asarray(self.path_problem.contouring(np.r_[check_state(x, 0.0, self._robot_nx)[0], s, 0.0])).ravel()

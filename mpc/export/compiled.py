@@ -1,7 +1,8 @@
 """The Python binding of an exported controller: :class:`CompiledController` (ctypes), and the build.
 
 ``CompiledController(folder)`` loads the shared library of a folder written by
-:func:`mpc.export.export_rti` or :func:`mpc.export.export_lmpc` (building it first when it is missing)
+:func:`mpc.export.export_rti`, :func:`mpc.export.export_path` or :func:`mpc.export.export_lmpc`
+(building it first when it is missing)
 and keeps the controller contract (:class:`mpc.Controller`): ``step(x, t, disturbance=None) ->
 StepResult`` with the same statuses as the Python controller, ``reset()``, ``failures``. A folder of
 another export format, or a library whose version string is not the folder's, is refused.
@@ -34,6 +35,7 @@ from ..casadi_tools import check_private, private_cache_dir
 from ..contract import Status, StepResult
 from ..errors import SolverFailure
 from .lmpc_c import export_lmpc
+from .path_c import export_path
 from .rti_c import C_FLAGS, C_STATUSES, EXPORT_FORMAT, export_rti
 
 __all__ = ["CompiledController", "build_export", "compile_controller"]
@@ -283,13 +285,15 @@ def compile_controller(controller: Any, on_failure: str = "fallback",
     from ..backends.osqp import OSQPBackend
 
     lmpc = isinstance(getattr(controller, "backend", None), OSQPBackend)
-    c_name = "wmr_lmpc" if lmpc else "wmr_rti"
+    path = type(getattr(controller, "problem", None)).__name__ == "PathFollowingProblem"
+    export, c_name = ((export_lmpc, "wmr_lmpc") if lmpc else (export_path, "wmr_mpcc") if path
+                      else (export_rti, "wmr_rti"))
     root = private_cache_dir() / "exports"
     root.mkdir(mode=0o700, exist_ok=True)
     check_private(root, directory=True)
     tmp = Path(tempfile.mkdtemp(dir=root))
     try:
-        (export_lmpc if lmpc else export_rti)(controller, tmp, name=c_name)
+        export(controller, tmp, name=c_name)
         version = _manifest(tmp)["version"]
         key = hashlib.sha256(f"{version} {' '.join(flags)}".encode()).hexdigest()[:20]
         target = root / key

@@ -38,6 +38,7 @@ from models.path_projection import NEWTON_STEPS, PROJECTION_GRID_STEP
 
 from ..backends.skeleton import WARM_START_JITTER
 from .rti_c import (
+    C_NAME,
     EXPORT_FORMAT,
     PLANT_SUBSTEPS,
     api_declarations,
@@ -51,14 +52,19 @@ from .rti_c import (
 __all__ = ["export_path"]
 
 
-def export_path(controller: Any, folder: str | Path, name: str) -> Path:
-    """Write the C export of ``controller`` (a ``PathFollowingMPC(..., solver="rti")``) into ``folder``.
-
-    Called by :func:`mpc.export.export_rti` for a path-following controller (which checks ``name`` and
-    refuses what the C step cannot carry out); see the module docstring.
+def export_path(controller: Any, folder: str | Path, name: str = "wmr_mpcc") -> Path:
+    """Write the C export of ``controller`` (a ``PathFollowingMPC(..., solver="rti")``) into ``folder``
+    (``PathFollowingMPC.export_c``); see the module docstring. The RTI step inside is
+    :func:`mpc.export.export_rti`'s (which refuses, by name, what the C step cannot carry out).
     """
     from .example import main_source, plant_functions  # (the C text of the example)
 
+    if type(getattr(controller, "problem", None)).__name__ != "PathFollowingProblem":
+        raise ValueError(f"export_path exports PathFollowingMPC(..., solver='rti'); got {type(controller).__name__} "
+                         "(a tracking RTI: NonlinearMPC.export_c, mpc.export.export_rti)")
+    if not isinstance(name, str) or not C_NAME.match(name) or len(name) > 37:
+        raise ValueError(f"name={name!r}: expected a C identifier of at most 37 characters (the RTI step inside "
+                         "is <name>_rti)")
     folder = Path(folder)
     core = f"{name}_rti"
     export_rti(controller, folder, name=core, wrapped=True)

@@ -140,9 +140,8 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti", wrapp
     name : str
         Prefix of the C symbols and files (a C identifier).
     wrapped : bool
-        False: a path-following controller (``PathFollowingMPC(..., solver="rti")``) is exported with its step
-        around this RTI's (:func:`mpc.export.path_c.export_path`). True: this RTI step alone, without the
-        example (what ``export_path`` wraps).
+        True: this RTI step alone, without the example (what :func:`mpc.export.path_c.export_path` wraps for
+        a ``PathFollowingMPC(..., solver="rti")``, which is exported by it, not here).
 
     Returns
     -------
@@ -154,9 +153,8 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti", wrapp
     backend = _refuse_unexportable(controller)
     problem = controller.problem
     if type(problem).__name__ == "PathFollowingProblem" and not wrapped:
-        from .path_c import export_path  # (the MPCC's step around this RTI's)
-
-        return export_path(controller, folder, name)
+        raise ValueError("export_rti: a path-following controller is exported with its own step around the RTI's: "
+                         "PathFollowingMPC.export_c(folder) (mpc.export.export_path)")
     fns = build_functions(problem, {**backend.values, "codegen": False}, backend.options)
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)

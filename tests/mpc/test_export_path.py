@@ -16,9 +16,9 @@ import subprocess
 import numpy as np
 import pytest
 
-from models import Plant, diff_drive, path_from_waypoints, time_optimal
-from mpc import MPCConfig
-from mpc.export import CompiledController, build_export, export_rti
+from models import Plant, diff_drive, figure_eight, path_from_waypoints, time_optimal
+from mpc import MPCConfig, NonlinearMPC
+from mpc.export import CompiledController, build_export, export_path, export_rti
 from mpc.path_following import PathFollowingMPC
 
 from .export_harness import count_allocations
@@ -34,7 +34,7 @@ def exported(tmp_path_factory):
     model = diff_drive()
     ctrl = PathFollowingMPC(model, time_optimal(path, model, torque_limit=LIMIT),
                             MPCConfig(torque_limit=LIMIT, horizon=HORIZON), solver="rti")
-    folder = export_rti(ctrl, tmp_path_factory.mktemp("mpcc") / "ctl", name="ctl")
+    folder = ctrl.export_c(tmp_path_factory.mktemp("mpcc") / "ctl", name="ctl")
     build_export(folder, FLAGS)
     return ctrl, folder
 
@@ -116,5 +116,17 @@ def test_the_ipopt_mpcc_is_refused_by_name(exported, tmp_path):
     ctrl, _ = exported
     ipopt = PathFollowingMPC(ctrl.model, ctrl.path, MPCConfig(torque_limit=LIMIT, horizon=HORIZON), solver="ipopt")
     with pytest.raises(ValueError, match="solver='rti'"):
-        export_rti(ipopt, tmp_path / "ipopt")
+        ipopt.export_c(tmp_path / "ipopt")
     assert not (tmp_path / "ipopt" / "export.json").exists()
+
+
+def test_each_export_function_refuses_the_other_controller_by_name(exported, tmp_path):
+    ctrl, _ = exported
+    with pytest.raises(ValueError, match="PathFollowingMPC.export_c"):
+        export_rti(ctrl, tmp_path / "rti")
+    tracking = NonlinearMPC(ctrl.model, figure_eight(), MPCConfig(horizon=HORIZON), solver="rti")
+    with pytest.raises(ValueError, match="NonlinearMPC.export_c"):
+        export_path(tracking, tmp_path / "path")
+    with pytest.raises(ValueError, match="at most 37 characters"):
+        ctrl.export_c(tmp_path / "long", name="x" * 38)
+    assert not any(tmp_path.rglob("export.json"))
