@@ -11,6 +11,10 @@ it the folder holds
   (:func:`models.path_projection.project_on_path`: its grid of points as a table, its Newton steps on the
   path's spline), the path driven at the projected speed (:func:`models.path_dynamics.path_dynamics`), seeded
   as the plan of the sample before;
+- ``<name>_table.c`` / ``.h``: the path's table (:func:`mpc.path_problem.path_table_rows`' interpolant: its rows
+  and slopes, and its grid), once: CasADi writes an interpolant's data into each generated file of a Function
+  that looks it up (six of the RTI's), :func:`share_tables` moves those arrays here and points the files at it
+  (route_follow, N = 20: 59 MB of C -> 17 MB);
 - ``<name>_path.c`` / ``.h``: the generated Functions of that (the output point, the path's jet and tangent
   angle, the path dynamics), ``<name>_path_config.h``: the constants and the grid;
 - ``<name>.h``: the API of the tracking export (the robot's sizes: ``x`` the robot's state, ``u`` its
@@ -26,6 +30,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -49,7 +54,12 @@ from .rti_c import (
     write_build_files,
 )
 
-__all__ = ["export_path"]
+__all__ = ["SHARED_TABLE_MIN", "export_path", "share_tables"]
+
+#: Entries of a generated constant array from which :func:`share_tables` moves it into the table file.
+SHARED_TABLE_MIN = 1000
+#: A constant array of CasADi's generated code: ``static const casadi_real casadi_cK[n] = {...};``.
+_CONSTANT_ARRAY = re.compile(r"static const casadi_real (casadi_c\d+)\[(\d+)\] = \s*\{([^}]*)\};\n")
 
 
 def export_path(controller: Any, folder: str | Path, name: str = "wmr_mpcc") -> Path:
@@ -73,6 +83,7 @@ def export_path(controller: Any, folder: str | Path, name: str = "wmr_mpcc") -> 
     n, N, dt = model.nx, problem.config.horizon, problem.config.dt
     functions = _path_functions(name, controller)
     generate_c(folder, f"{name}_path", functions)
+    table = share_tables(folder, f"{name}_table", [f for f in manifest["sources"] if f != f"{core}.c"])
     template = resources.files("mpc.export").joinpath("path_step.c.in").read_text()
     config = _path_config(name, controller, manifest["version"])
     digest = hashlib.sha256(manifest["version"].encode())
@@ -94,7 +105,7 @@ def export_path(controller: Any, folder: str | Path, name: str = "wmr_mpcc") -> 
                                         ca.Function(f"{name}_reference", [t], [start + 0 * t], ["t"], ["x_ref"])])
     i, j = model.position_indices
     (folder / "main.c").write_text(main_source(name, int(i), int(j), int(model.heading_index), float(dt)))
-    sources = [*manifest["sources"], f"{name}.c", f"{name}_path.c"]
+    sources = [*manifest["sources"], f"{name}.c", f"{name}_path.c", *table]
     write_build_files(folder, name, sources, "path-following controller (MPCC)")
     limit = np.asarray(problem.torque_limit[:model.nu], dtype=float)
     manifest.update({"controller_name": "mpcc-rti-c", "name": name, "version": version, "nx": n, "nu": model.nu,
@@ -104,6 +115,39 @@ def export_path(controller: Any, folder: str | Path, name: str = "wmr_mpcc") -> 
                      "path_closed": bool(path.closed)})
     (folder / "export.json").write_text(json.dumps(manifest, indent=2) + "\n")
     return folder
+
+
+def share_tables(folder: Path, stem: str, generated: list[str]) -> list[str]:
+    """Write each constant array of at least :data:`SHARED_TABLE_MIN` entries that the ``generated`` files
+    (CasADi's code, in ``folder``) hold once, into ``stem.c`` (``const double <stem>_<k>[n]``, the numbers
+    as Python writes them: the same doubles, CasADi writes 17 digits) and ``stem.h`` (their declarations), and
+    point the files at it (their array's definition replaced by the header and ``#define casadi_cK
+    <stem>_<k>``). Returns ``[stem.c]``, or ``[]`` where no file holds such an array (nothing written).
+    """
+    shared: dict[str, tuple[str, int, np.ndarray]] = {}  # the array's text -> (its symbol, size, values)
+
+    def redirect(match: re.Match) -> str:
+        local, size, body = match.group(1), int(match.group(2)), match.group(3)
+        values = np.array([float(v) for v in body.split(",")]) if size >= SHARED_TABLE_MIN else None
+        if values is None or values.size != size or not np.all(np.isfinite(values)):
+            return match.group(0)  # (a small array, or one with a literal c_array does not write)
+        symbol, _, _ = shared.setdefault(body, (f"{stem}_{len(shared)}", size, values))
+        return f'#include "{stem}.h"\n#undef {local}\n#define {local} {symbol}\n'
+
+    for source in generated:
+        (folder / source).write_text(_CONSTANT_ARRAY.sub(redirect, (folder / source).read_text()))
+    if not shared:
+        return []
+    declarations = [f"extern const double {symbol}[{size}];" for symbol, size, _ in shared.values()]
+    (folder / f"{stem}.h").write_text(
+        f"/* {stem}.h: the constant arrays of the generated Functions, once (written by mpc.export). */\n"
+        f"#ifndef {stem.upper()}_H\n#define {stem.upper()}_H\n" + "\n".join(declarations) + "\n#endif\n")
+    definitions = [f"const double {symbol}[{size}] = {{\n"
+                   + ",\n".join(c_array(values[k:k + 8])[1:-1] for k in range(0, size, 8)) + "};"
+                   for symbol, size, values in shared.values()]
+    (folder / f"{stem}.c").write_text(f'/* {stem}.c: the path\'s table (written by mpc.export). */\n'
+                                      f'#include "{stem}.h"\n' + "\n".join(definitions) + "\n")
+    return [f"{stem}.c"]
 
 
 def _path_functions(name: str, controller: Any) -> list[ca.Function]:
