@@ -1,15 +1,15 @@
 """One registry of controllers, and :class:`ControllerSpec`, the one description of a controller setting.
 
 - :data:`CONTROLLERS`: ``open_loop``, ``nmpc`` (any solver of :data:`mpc.nonlinear.SOLVERS`),
-  ``lmpc``, ``mpcc`` (path following, ``rti`` or ``ipopt``), each with what it can do (its solvers,
+  ``lmpc``, ``mpcc`` (path following, ``rti``, ``rti-c`` or ``ipopt``), each with what it can do (its solvers,
   its option tables, whether it uses the state);
 - :class:`ControllerSpec`: (name, solver, options), validated when made, built by
   :meth:`ControllerSpec.build`: the scenarios, ``compare``, the benchmark and the campaigns all
   describe their controllers with it, so no code outside this module branches on a name;
 - :data:`VARIANTS`: named specs (the benchmark's variants, e.g. ``rti-codegen``, ``rti-c``);
 - :data:`LMPC_COMPILED_SOLVER` (``lmpc-c``): the LMPC as exported C (variant ``lmpc-c``);
-- :data:`COMPILED_SOLVERS`: the NMPC solvers that run as exported C (``rti-c``: the RTI through
-  :class:`mpc.export.CompiledController`).
+- :data:`COMPILED_SOLVERS`: the NMPC's and the MPCC's solvers that run as exported C (``rti-c``: the RTI, or
+  the MPCC's RTI with its path-following step, through :class:`mpc.export.CompiledController`).
 """
 
 from __future__ import annotations
@@ -84,7 +84,8 @@ def _open_loop(model, reference, config, solver, options, on_failure):
     return OpenLoop(model, reference, config)
 
 
-#: NMPC solvers run as exported C: name -> the Python solver that is exported (its options and capabilities).
+#: NMPC and MPCC solvers run as exported C: name -> the Python solver that is exported (its options and
+#: capabilities).
 COMPILED_SOLVERS: dict[str, str] = {"rti-c": "rti"}
 #: The LMPC's solver that runs as exported C (:meth:`mpc.LinearMPC.export_c`, OSQP's embedded code).
 LMPC_COMPILED_SOLVER = "lmpc-c"
@@ -103,6 +104,11 @@ def _mpcc(model, reference, config, solver, options, on_failure):
     if not isinstance(reference, PathReference):
         raise ValueError(f"mpcc follows a path: its reference must be a models.PathReference (a scenario with a "
                          f"route); got {type(reference).__name__} {getattr(reference, 'name', '')!r}")
+    if solver in COMPILED_SOLVERS:
+        from .export import compile_controller  # (export_path, for a path-following controller)
+
+        source = PathFollowingMPC(model, reference, config, solver=COMPILED_SOLVERS[solver], options=options)
+        return compile_controller(source, on_failure=on_failure)
     return PathFollowingMPC(model, reference, config, solver=solver, options=options, on_failure=on_failure)
 
 
@@ -117,6 +123,7 @@ def _lmpc(model, reference, config, solver, options, on_failure):
 _NMPC_BACKENDS: dict[str | None, type[Backend]] = {name: cls for name, cls in NLP_BACKENDS.items()}
 _MPCC_BACKENDS: dict[str | None, type[Backend]] = {name: cls for name, cls in PATH_BACKENDS.items()}
 _NMPC_BACKENDS.update({name: NLP_BACKENDS[source] for name, source in COMPILED_SOLVERS.items()})
+_MPCC_BACKENDS.update({name: PATH_BACKENDS[source] for name, source in COMPILED_SOLVERS.items()})
 
 CONTROLLERS: dict[str, ControllerEntry] = {
     "open_loop": ControllerEntry("inverse-dynamics feedforward only (the textbook's experiment)", _open_loop,

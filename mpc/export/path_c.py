@@ -128,10 +128,12 @@ def share_tables(folder: Path, stem: str, generated: list[str]) -> list[str]:
 
     def redirect(match: re.Match) -> str:
         local, size, body = match.group(1), int(match.group(2)), match.group(3)
-        values = np.array([float(v) for v in body.split(",")]) if size >= SHARED_TABLE_MIN else None
-        if values is None or values.size != size or not np.all(np.isfinite(values)):
-            return match.group(0)  # (a small array, or one with a literal c_array does not write)
-        symbol, _, _ = shared.setdefault(body, (f"{stem}_{len(shared)}", size, values))
+        if body not in shared:
+            values = np.array([float(v) for v in body.split(",")]) if size >= SHARED_TABLE_MIN else None
+            if values is None or values.size != size or not np.all(np.isfinite(values)):
+                return match.group(0)  # (a small array, or one with a literal c_array does not write)
+            shared[body] = (f"{stem}_{len(shared)}", size, values)
+        symbol = shared[body][0]
         return f'#include "{stem}.h"\n#undef {local}\n#define {local} {symbol}\n'
 
     for source in generated:

@@ -9,6 +9,7 @@ steps and the steps that returned SOLVED.
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 from pathlib import Path
 
@@ -93,17 +94,32 @@ def export_scenarios(root: Path, scenarios: dict, horizon: int, flags: tuple[str
     return out
 
 
-def assert_same_closed_loop(ctrl, scenario, folder: Path, duration: float):
-    """Run ``scenario`` with the Python controller and with the compiled export in ``folder``: the torques
-    equal to 1e-9 N m, the same statuses and failure counts. Returns the Python run."""
+def assert_same_closed_loop(ctrl, scenario, folder, duration: float):
+    """Run ``scenario`` with the Python controller and with the compiled export in ``folder`` (or a
+    :class:`mpc.CompiledController` already loaded): the torques equal to 1e-9 N m, the same statuses and
+    failure counts. Returns the Python run."""
     import numpy as np
 
     from experiments.scenarios import run_scenario
     from mpc import CompiledController
 
     py = run_scenario(scenario, ctrl, duration=duration)
-    c = run_scenario(scenario, CompiledController(folder), duration=duration)
+    compiled = folder if isinstance(folder, CompiledController) else CompiledController(folder)
+    c = run_scenario(scenario, compiled, duration=duration)
     assert np.abs(np.asarray(c.u_command) - np.asarray(py.u_command)).max() <= 1e-9
     assert list(c.status) == list(py.status)
     assert c.failures == py.failures
     return py
+
+
+def cmake_build(folder: Path, build: bool = True) -> bool:
+    """Configure the export in ``folder`` with its CMakeLists.txt into ``folder / "cmake-build"`` and, with
+    ``build``, build its targets (the libraries and the example, at the flags it sets: -O2); False (nothing
+    done) where ``cmake`` is not on PATH (CI has it)."""
+    if shutil.which("cmake") is None:
+        return False
+    out = folder / "cmake-build"
+    subprocess.run(["cmake", "-S", str(folder), "-B", str(out)], check=True, capture_output=True)
+    if build:
+        subprocess.run(["cmake", "--build", str(out), "-j", "2"], check=True, capture_output=True)
+    return True

@@ -25,7 +25,7 @@ from experiments.scenarios import SCENARIOS, run_scenario
 from mpc import CompiledController, NonlinearMPC, Status
 from mpc.export import build_export, export_rti
 
-from .export_harness import count_allocations
+from .export_harness import cmake_build, count_allocations
 
 HORIZON = 3
 DURATION = 4.0  # s of each closed loop (the offset start's transient and the bounds' activity within)
@@ -215,9 +215,7 @@ def test_the_example_builds_with_its_makefile_and_runs(exports):
     assert "median" in out and "p95" in out and "failures: 0" in out
     error = float(out.split("final position error:")[1].split()[0])
     assert error < 1e-3  # the offset start (7 cm) is gone after 10 s
-    if shutil.which("cmake"):
-        build = folder / "cmake-build"
-        subprocess.run(["cmake", "-S", str(folder), "-B", str(build)], check=True, capture_output=True)
+    cmake_build(folder, build=False)  # (configured where cmake is on PATH)
 
 
 def test_the_compiled_controller_keeps_the_controller_contract(exports):

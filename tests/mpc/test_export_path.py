@@ -10,18 +10,23 @@ six Functions: a short path keeps it small; the scenario routes' numbers are in 
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import json
+import re
 import subprocess
 
 import numpy as np
 import pytest
 
+from experiments.scenarios import SCENARIOS
 from models import Plant, diff_drive, figure_eight, path_from_waypoints, time_optimal
 from mpc import MPCConfig, NonlinearMPC
 from mpc.export import CompiledController, build_export, export_path, export_rti
 from mpc.path_following import PathFollowingMPC
+from mpc.path_problem import PATH_TABLE_OVERHANG
+from mpc.registry import ControllerSpec
 
-from .export_harness import count_allocations
+from .export_harness import assert_same_closed_loop, cmake_build, count_allocations
 
 HORIZON = 4
 LIMIT = 5e-3
@@ -130,3 +135,72 @@ def test_each_export_function_refuses_the_other_controller_by_name(exported, tmp
     with pytest.raises(ValueError, match="at most 37 characters"):
         ctrl.export_c(tmp_path / "long", name="x" * 38)
     assert not any(tmp_path.rglob("export.json"))
+
+
+def test_the_export_builds_with_cmake_and_its_example_runs(exported):
+    """The folder's CMakeLists.txt builds the libraries and the example (at -O2: the path's table in one file
+    of its own, the generated Functions one file each)."""
+    _, folder = exported
+    assert cmake_build(folder)  # (cmake is on CI's PATH)
+    build = folder / "cmake-build"
+    assert (build / "libctl.a").exists() and (build / "libctl.so").exists()
+    out = subprocess.run([str(build / "ctl_main"), "60"], capture_output=True, text=True, check=True).stdout
+    assert "median" in out and "failures: 0" in out
+
+
+def test_the_table_is_in_the_folder_once(exported):
+    """The path's table is one pair of arrays in <name>_table.c (rows and slopes, and the integer grid of the
+    lookup), the rows path_table_rows' (its slope bit for bit, its row at mid-sample), and every generated
+    Function that looks the table up points at them: no other file holds a large array."""
+    ctrl, folder = exported
+    text = (folder / "ctl_table.c").read_text()
+    values, grid = (np.array([float(v) for v in body.split(",")])
+                    for body in re.findall(r"\] = \{\n(.*?)\};", text, re.S))
+    rows = ctrl.problem.table_rows
+    m = rows.numel_out(0)
+    table = values.reshape(grid.size, 2 * m)
+    assert np.array_equal(grid, np.arange(grid.size))
+    lo, hi = -PATH_TABLE_OVERHANG, ctrl.path.length + PATH_TABLE_OVERHANG  # (an open path's table reaches beyond)
+    h = (hi - lo) / (grid.size - 1)
+    for k in (0, 17, grid.size // 2, grid.size - 2):
+        s = lo + h * (k + 0.5)
+        row, slope = (np.asarray(v).ravel() for v in rows(s))
+        assert np.array_equal(table[k, m:], slope)
+        assert np.abs(table[k, :m] + table[k, m:] * (s - (lo + h * k)) - row).max() <= 1e-12 * (1 + np.abs(row).max())
+    pointing = [f.name for f in folder.glob("*.c") if '#include "ctl_table.h"' in f.read_text()]
+    assert len(pointing) == 7  # the table's own file and the six Functions that look it up
+    for f in folder.glob("*.c"):
+        if f.name != "ctl_table.c":
+            sizes = [int(n) for n in re.findall(r"static const casadi_real casadi_c\d+\[(\d+)\]", f.read_text())]
+            assert max(sizes, default=0) < 1000, f.name
+
+
+def _scenario_mpcc(name, **options):
+    """The scenario's MPCC (RTI) at the tests' horizon, and the scenario."""
+    scenario = SCENARIOS[name]
+    config = dataclasses.replace(scenario.mpc_config(), horizon=HORIZON)
+    return PathFollowingMPC(scenario.controller_model(), scenario.path(), config, solver="rti",
+                            options=options), scenario
+
+
+def test_the_registry_runs_route_follow_with_the_compiled_mpcc():
+    """ControllerSpec("mpcc", "rti-c") is the MPCC exported and compiled (mpc.export.compile_controller, -O2);
+    route_follow's closed loop with it gives the Python MPCC's torques and statuses."""
+    python, scenario = _scenario_mpcc("route_follow")
+    spec = ControllerSpec("mpcc", "rti-c")
+    assert spec.compiled and spec.follows_path and not ControllerSpec("mpcc", "rti").compiled
+    compiled = spec.build(scenario.controller_model(), scenario.path(), python.config)
+    assert isinstance(compiled, CompiledController) and compiled.name == "mpcc-rti-c"
+    record = assert_same_closed_loop(python, scenario, compiled, duration=1.5)
+    assert all(status.ok for status in record.status)  # (solved steps compared, not fallbacks)
+
+
+def test_the_car_mpccs_export_equals_the_python_mpcc(tmp_path):
+    """car_route_follow: the car's MPCC exported (the steering bounds soft: the sparse QP condensed, solved by
+    the C step's active set) gives the Python MPCC's torques. The Python RTI's QP is qrqp's here, solved to
+    the end: HPIPM's ("auto") stops at a dual residual of 1e-8, 4e-5 N m from the exact optimum."""
+    python, scenario = _scenario_mpcc("car_route_follow", qp_solver="qrqp")
+    folder = python.export_c(tmp_path / "car", name="ctl")
+    build_export(folder, FLAGS)
+    record = assert_same_closed_loop(python, scenario, folder, duration=1.5)
+    assert all(status.ok for status in record.status)
