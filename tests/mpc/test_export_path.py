@@ -1,10 +1,12 @@
 """The C export of the path-following MPC (MPCC, RTI; mpc.export.path_c): the binding's closed loop equals the
 Python controller's (torques to 1e-9 N m, statuses, failures, the progress, the whole StepResult), through a
 step that is not the next sample (the projection again) and a reset; no allocation in 1,000 steps; bad input
-refused; the example builds and runs.
+refused; the path's table once in the folder; the example builds and runs (make, CMake); the registry's
+compiled MPCC (``mpcc`` / ``rti-c``) on route_follow and the car's export on car_route_follow give the
+Python MPCC's torques.
 
-One export of a short path at a short horizon, built at -O0 (the path's table is in the generated code of
-six Functions: a short path keeps it small; the scenario routes' numbers are in the CHANGELOG).
+The exports are of short horizons, built at -O0 (the registry's at -O2, in the private cache; CMake's at the
+-O2 its CMakeLists.txt sets), the module's of a short path (the scenario routes' sizes are in the CHANGELOG).
 """
 
 from __future__ import annotations
