@@ -24,6 +24,7 @@ from experiments.scenarios import SCENARIOS
 from models import Plant, diff_drive, figure_eight, path_from_waypoints, time_optimal
 from mpc import MPCConfig, NonlinearMPC
 from mpc.export import CompiledController, build_export, export_path, export_rti
+from mpc.export.path_c import SHARED_TABLE_MIN
 from mpc.path_following import PathFollowingMPC
 from mpc.path_problem import PATH_TABLE_OVERHANG
 from mpc.registry import ControllerSpec
@@ -174,7 +175,7 @@ def test_the_table_is_in_the_folder_once(exported):
     for f in folder.glob("*.c"):
         if f.name != "ctl_table.c":
             sizes = [int(n) for n in re.findall(r"static const casadi_real casadi_c\d+\[(\d+)\]", f.read_text())]
-            assert max(sizes, default=0) < 1000, f.name
+            assert max(sizes, default=0) < SHARED_TABLE_MIN, f.name
 
 
 def _scenario_mpcc(name, **options):
