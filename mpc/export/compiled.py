@@ -21,6 +21,7 @@ import hashlib
 import json
 import os
 import shutil
+import struct
 import subprocess
 import tempfile
 import threading
@@ -41,6 +42,9 @@ from .rti_c import C_FLAGS, C_STATUSES, EXPORT_FORMAT, export_rti
 __all__ = ["CompiledController", "build_export", "compile_controller"]
 
 _STATUS = tuple(Status[name] for name in C_STATUSES)
+#: The head of ``<name>_info``: status, iterations, failures, error (ints), cost (double).
+_INFO_HEAD = struct.Struct("=iiiid")
+_FLOAT = np.dtype(np.float64)
 _LIBRARY_LOCKS: dict[str, Any] = {}
 _LOCKS_LOCK = threading.Lock()
 
@@ -201,6 +205,10 @@ class CompiledController:
         if not self._mem:
             raise MemoryError(f"{c_name}_create returned NULL")
         self._info = Info()
+        if Info.cost.offset != _INFO_HEAD.size - 8:
+            raise RuntimeError(f"{c_name}_info's layout is not (int, int, int, int, double, ...)")
+        self._x_shape = (nx,)
+        self._message_raw, self._message = b"", ""
         self._x, self._d, self._u = np.zeros(nx), np.zeros(nu), np.zeros(nu)
         self._x_ptr, self._d_ptr, self._u_ptr = self._x.ctypes.data, self._d.ctypes.data, self._u.ctypes.data
         self._info_ptr = ctypes.addressof(self._info)
@@ -251,12 +259,15 @@ class CompiledController:
         estimate, N m). Bad input raises ValueError with the C step's message (nothing is changed)."""
         with self._lock:
             t_start = time.perf_counter()
-            arr = np.asarray(x, dtype=float)
-            if arr.shape != (self._nx,):
-                raise ValueError(f"x must have shape ({self._nx},); got {arr.shape}")
-            if isinstance(t, bool) or not isinstance(t, (int, float, np.floating, np.integer)):
+            if type(x) is np.ndarray and x.dtype == _FLOAT and x.shape == self._x_shape:
+                self._x[:] = x  # (the closed loop's case: no conversion)
+            else:
+                arr = np.asarray(x, dtype=float)
+                if arr.shape != self._x_shape:
+                    raise ValueError(f"x must have shape ({self._nx},); got {arr.shape}")
+                self._x[:] = arr
+            if type(t) is not float and (isinstance(t, bool) or not isinstance(t, (int, np.floating, np.integer))):
                 raise ValueError(f"t must be a finite number of seconds; got {t!r}")
-            np.copyto(self._x, arr)
             d_ptr = None
             if disturbance is not None:
                 d = np.asarray(disturbance, dtype=float)
@@ -265,17 +276,21 @@ class CompiledController:
                 self._d[:] = d
                 d_ptr = self._d_ptr
             err = self._c_step(self._mem, self._x_ptr, t, d_ptr, self._u_ptr, self._info_ptr)
-            info = self._info
+            status_code, iterations, failures, _, cost = _INFO_HEAD.unpack_from(self._info)
+            raw = self._info.message
             if err:
-                raise ValueError(info.message.decode())
-            status = _STATUS[info.status]
-            self.failures = info.failures
-            message = info.message.decode()
+                raise ValueError(raw.decode())
+            if raw != self._message_raw:  # (a step's message mostly repeats the last one's: decoded once)
+                self._message_raw, self._message = raw, raw.decode()
+            status = _STATUS[status_code]
+            self.failures = failures
             if not status.ok and self.on_failure == "raise":
-                raise SolverFailure(f"{self.name} failed at t={float(t):.4f} s: {message}")
-            return StepResult(u=self._u.copy(), status=status, solve_time=time.perf_counter() - t_start,
-                              iterations=info.iterations, x_pred=self._x_pred.copy(), u_pred=self._u_pred.copy(),
-                              cost=info.cost, t=float(t), message=message, failures=info.failures)
+                raise SolverFailure(f"{self.name} failed at t={float(t):.4f} s: {self._message}")
+            u = self._u.copy()  # (copies: the next step overwrites the C memory)
+            solve_time = time.perf_counter() - t_start
+            return StepResult(u=u, status=status, solve_time=solve_time, iterations=iterations,
+                              x_pred=self._x_pred.copy(), u_pred=self._u_pred.copy(), cost=cost, t=float(t),
+                              message=self._message, failures=failures)
 
 
 def compile_controller(controller: Any, on_failure: str = "fallback",

@@ -188,10 +188,16 @@ def plant_functions(name: str, model: ReducedModel, dt: float, substeps: int, dr
 def main_source(name: str, ix: int, iy: int, heading: int, dt: float, drive: Drive | None = None) -> str:
     """The text of ``main.c`` for the export ``name`` (position states ``ix``, ``iy``, heading ``heading``).
 
-    ``<name>_main [steps [dx dy dphi]]``: starts at the reference state at t = 0 moved by (dx, dy, dphi)
-    (default 300 steps from (0.05, -0.05, 0.2)), steps the controller and the plant, prints the median,
-    95th percentile and largest time of a step (``clock_gettime``, monotonic clock), the failures and the
-    final position error; exit status 0 when no call returned an error.
+    ``<name>_main [--evict MB] [steps [dx dy dphi]]``: starts at the reference state at t = 0 moved by
+    (dx, dy, dphi) (default 300 steps from (0.05, -0.05, 0.2)), steps the controller and the plant, prints
+    the median, 95th percentile and largest time of a step (``clock_gettime``, monotonic clock), the
+    failures and the final position error; exit status 0 when no call returned an error.
+
+    ``--evict MB``: then the same closed loop again (after ``<name>_reset``) with ``MB`` megabytes of a
+    buffer written between two steps, and its step times on a line ``evicted step time (MB MB written
+    between steps): median ...``: the step with the caches another program's work leaves (what a robot's
+    computer running other work between two control steps sees), beside the tight loop's, then that loop's
+    failures and final position error (the tight loop's: the caches change no number).
 
     ``drive``: the plant's drive (:data:`DRIVE_SOURCE`; ``<name>_plant.c`` then holds
     :func:`plant_functions` with it), so that the plant acts as :class:`models.Plant` with that drive
@@ -209,19 +215,21 @@ def main_source(name: str, ix: int, iy: int, heading: int, dt: float, drive: Dri
                     if drive is not None and not drive.holds else "")
     # the plant through the drive: a zero load at the wheels, the applied torque's mean (not printed)
     drive_declarations = "" if not with_drive else (
-        f"    double no_load[{up}_NU] = {{0.0}}, mean[{up}_NU];\n    casadi_int sz_iw_seg = 0, sz_w_seg = 0;\n"
-        "    (void)x_next;\n    (void)sz_iw_seg;\n    (void)sz_w_seg;\n")
+        f"    double no_load[{up}_NU] = {{0.0}}, mean[{up}_NU];\n    (void)x_next;\n")
+    segment_declarations = "" if drive is None or drive.holds else "    casadi_int sz_iw_seg = 0, sz_w_seg = 0;\n"
     plant_step = (f"        eval({name}_plant, x, u, x_next, iw, w);\n"
                   f"        for (int i = 0; i < {up}_NX; ++i) x[i] = x_next[i];\n")
     if with_drive:
         plant_step = "        drive_step(x, u, no_load, NULL, DT, mean, iw, w);\n"
+    restart_drive = "    queued = 0;  /* the drive starts again */\n" if with_drive else ""
     return f"""/* main.c: the closed loop of {name} against the exported RK4 plant (written by mpc.export).
-   usage: {name}_main [steps [dx dy dphi]] */
+   usage: {name}_main [--evict MB] [steps [dx dy dphi]] */
 #define _POSIX_C_SOURCE 199309L
 #include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
-{"#include <string.h>" + chr(10) if with_drive else ""}#include <time.h>
+#include <string.h>
+#include <time.h>
 
 #include "{name}.h"
 #include "{name}_plant.h"
@@ -253,40 +261,31 @@ static int eval(int (*f)(const casadi_real **, casadi_real **, casadi_int *, cas
     return f(arg, res, iw, w, 0);
 }}
 
-{drive_text}int main(int argc, char **argv)
+/* the median, 95th percentile and largest of times[0 .. steps) (sorted here), in us */
+static void print_times(const char *label, double *times, int steps)
 {{
-    int steps = argc > 1 ? atoi(argv[1]) : 300;
-    double offset[3] = {{0.05, -0.05, 0.2}};
-    double x[{name.upper()}_NX], x_next[{name.upper()}_NX], x_ref[{name.upper()}_NX], u[{name.upper()}_NU];
-    double *times, t = 0.0, error;
-    casadi_int sz_arg, sz_res, sz_iw, sz_w, sz_w_ref, *iw;
-    double *w;
+    qsort(times, (size_t)steps, sizeof(double), by_value);
+    printf("%s: median %.2f us, p95 %.2f us, max %.2f us\\n", label, 1e6 * times[steps / 2],
+           1e6 * times[(int)(0.95 * (steps - 1))], 1e6 * times[steps - 1]);
+}}
+
+{drive_text}/* the closed loop from the offset start: each step's time into times; evict > 0 bytes of buffer written
+   between two steps (outside the timed call). Returns 0, or 1 after a step's error (printed). */
+static int closed_loop({name}_mem *m, int steps, const double *offset, volatile unsigned char *buffer,
+                       size_t evict, double *times, int *failures, double *error, casadi_int *iw, double *w)
+{{
+    double x[{up}_NX], x_next[{up}_NX], x_ref[{up}_NX], u[{up}_NU], t = 0.0;
 {drive_declarations}    {name}_info info;
-    {name}_mem *m;
-    int k, failures = 0;
-    if (steps < 1) {{
-        fprintf(stderr, "steps must be a positive integer\\n");
-        return 2;
-    }}
-    for (k = 0; k < 3 && argc > 2 + k; ++k) offset[k] = atof(argv[2 + k]);
-    {name}_plant_work(&sz_arg, &sz_res, &sz_iw, &sz_w);
-    {name}_reference_work(&sz_arg, &sz_res, &sz_iw, &sz_w_ref);
-{segment_work}    if (sz_w_ref > sz_w) sz_w = sz_w_ref;
-    iw = (casadi_int *)malloc(sizeof(casadi_int) * (size_t)(sz_iw + 1));
-    w = (double *)malloc(sizeof(double) * (size_t)(sz_w + 1));
-    times = (double *)malloc(sizeof(double) * (size_t)steps);
-    m = {name}_create();
-    if (!iw || !w || !times || !m) {{
-        fprintf(stderr, "out of memory\\n");
-        return 1;
-    }}
-    eval({name}_reference, &t, NULL, x, iw, w);
+    size_t b;
+    int k;
+{restart_drive}    eval({name}_reference, &t, NULL, x, iw, w);
     x[{ix}] += offset[0];
     x[{iy}] += offset[1];
     x[{heading}] += offset[2];
     for (k = 0; k < steps; ++k) {{
         double t0, t1;
         int err;
+        for (b = 0; b < evict; b += 64) buffer[b] = (unsigned char)(buffer[b] + 1);
         t = k * DT;
         t0 = now();
         err = {name}_step(m, x, t, u, &info);
@@ -296,18 +295,67 @@ static int eval(int (*f)(const casadi_real **, casadi_real **, casadi_int *, cas
             return 1;
         }}
         times[k] = t1 - t0;
-        failures = info.failures;
+        *failures = info.failures;
 {plant_step}    }}
     t = steps * DT;
     eval({name}_reference, &t, NULL, x_ref, iw, w);
-    error = hypot(x[{ix}] - x_ref[{ix}], x[{iy}] - x_ref[{iy}]);
-    qsort(times, (size_t)steps, sizeof(double), by_value);
+    *error = hypot(x[{ix}] - x_ref[{ix}], x[{iy}] - x_ref[{iy}]);
+    return 0;
+}}
+
+int main(int argc, char **argv)
+{{
+    int first = argc > 2 && strcmp(argv[1], "--evict") == 0 ? 3 : 1;  /* the first positional argument */
+    double evict_mb = first == 3 ? atof(argv[2]) : 0.0;
+    int steps = argc > first ? atoi(argv[first]) : 300;
+    double offset[3] = {{0.05, -0.05, 0.2}};
+    double *times, error;
+    casadi_int sz_arg, sz_res, sz_iw, sz_w, sz_w_ref, *iw;
+    double *w;
+    unsigned char *buffer = NULL;
+    size_t evict = 0;
+{segment_declarations}    {name}_mem *m;
+    int k, failures = 0;
+    if (steps < 1) {{
+        fprintf(stderr, "steps must be a positive integer\\n");
+        return 2;
+    }}
+    if (first == 3 && !(evict_mb > 0.0 && evict_mb <= 4096.0)) {{
+        fprintf(stderr, "--evict takes the megabytes written between two steps (0 < MB <= 4096)\\n");
+        return 2;
+    }}
+    for (k = 0; k < 3 && argc > first + 1 + k; ++k) offset[k] = atof(argv[first + 1 + k]);
+    {name}_plant_work(&sz_arg, &sz_res, &sz_iw, &sz_w);
+    {name}_reference_work(&sz_arg, &sz_res, &sz_iw, &sz_w_ref);
+{segment_work}    if (sz_w_ref > sz_w) sz_w = sz_w_ref;
+    iw = (casadi_int *)malloc(sizeof(casadi_int) * (size_t)(sz_iw + 1));
+    w = (double *)malloc(sizeof(double) * (size_t)(sz_w + 1));
+    times = (double *)malloc(sizeof(double) * (size_t)steps);
+    if (evict_mb > 0.0) {{
+        evict = (size_t)(evict_mb * 1048576.0);
+        buffer = (unsigned char *)calloc(evict, 1);
+    }}
+    m = {name}_create();
+    if (!iw || !w || !times || !m || (evict && !buffer)) {{
+        fprintf(stderr, "out of memory\\n");
+        return 1;
+    }}
+    if (closed_loop(m, steps, offset, buffer, 0, times, &failures, &error, iw, w)) return 1;
     printf("{name}: %d steps of %g s\\n", steps, DT);
-    printf("step time: median %.2f us, p95 %.2f us, max %.2f us\\n", 1e6 * times[steps / 2],
-           1e6 * times[(int)(0.95 * (steps - 1))], 1e6 * times[steps - 1]);
+    print_times("step time", times, steps);
     printf("failures: %d\\n", failures);
     printf("final position error: %.6g m\\n", error);
+    if (evict) {{
+        char label[80];
+        {name}_reset(m);
+        if (closed_loop(m, steps, offset, buffer, evict, times, &failures, &error, iw, w)) return 1;
+        snprintf(label, sizeof label, "evicted step time (%g MB written between steps)", evict_mb);
+        print_times(label, times, steps);
+        printf("evicted failures: %d\\n", failures);
+        printf("evicted final position error: %.6g m\\n", error);
+    }}
     {name}_free(m);
+    free(buffer);
     free(times);
     free(iw);
     free(w);

@@ -271,3 +271,65 @@ def test_a_disturbance_estimate_moves_the_bounds_as_in_python(exports, name):
         x = np.asarray(ctrl.problem.F(x, a.u + d)).ravel()  # (the plant feels u + d)
     with pytest.raises(ValueError, match="disturbance"):
         compiled.step(x, 20 * ctrl.config.dt, disturbance=np.array([math.nan, 0.0]))
+
+
+def test_the_binding_takes_any_state_like_its_fast_path_and_owns_its_results(exports):
+    """A list, a strided view, an int or numpy t: the same steps as a float64 array and a float t (the
+    binding's fast path); a result keeps its arrays when the next step overwrites the C memory."""
+    _, folder = exports["offset"]
+    fast, other = CompiledController(folder), CompiledController(folder)
+    x = np.array([0.05, -0.05, 0.2, 0.0, 0.0])
+    wide = np.zeros((5, 2))
+    wide[:, 0] = x
+    forms = [(list(x), 0), (wide[:, 0], np.float64(0.033)), (tuple(x), np.int64(1))]
+    for x_form, t in forms:
+        a, b = fast.step(x, float(t)), other.step(x_form, t)
+        assert np.array_equal(a.u, b.u) and np.array_equal(a.x_pred, b.x_pred) and a.status == b.status
+        assert b.t == float(t) and a.message == b.message
+    kept = fast.step(x, 1.033)
+    u, x_pred, u_pred = kept.u.copy(), kept.x_pred.copy(), kept.u_pred.copy()
+    after = fast.step(x + 0.01, 1.066)
+    assert not np.array_equal(after.x_pred, x_pred)  # (the next step wrote other numbers into the C memory)
+    assert np.array_equal(kept.u, u) and np.array_equal(kept.x_pred, x_pred) and np.array_equal(kept.u_pred, u_pred)
+    for t in (True, "1.0", None):
+        with pytest.raises(ValueError, match="t must be a finite number"):
+            fast.step(x, t)
+    with pytest.raises(ValueError, match="shape"):
+        fast.step(np.zeros((5, 1)), 3.0)
+
+
+def test_the_binding_reports_each_steps_own_message_and_raises_on_failure(exports):
+    """The solved step's message, the fallback's, then the solved one's again (none is stale);
+    on_failure="raise" raises SolverFailure on the fallback and counts it as "fallback" does."""
+    from mpc import SolverFailure
+
+    _, folder = exports["offset"]
+    falls, raises = CompiledController(folder), CompiledController(folder, on_failure="raise")
+    x, bad = np.zeros(5), np.array([1e200, -1e200, 0.0, 0.0, 0.0])
+    solved = falls.step(x, 0.0)
+    raises.step(x, 0.0)
+    fallback = falls.step(bad, 0.033)
+    with pytest.raises(SolverFailure, match="failed at t=0.0330 s"):
+        raises.step(bad, 0.033)
+    assert fallback.status == Status.FAILED_FALLBACK and fallback.message and fallback.message != solved.message
+    assert raises.failures == falls.failures == 1
+    falls.reset()
+    assert falls.step(x, 0.0).message == solved.message
+
+
+@pytest.mark.skipif(shutil.which("make") is None, reason="make is not installed")
+def test_the_example_times_the_step_with_the_caches_evicted_too(exports):
+    """``ctl_main --evict MB``: the same closed loop again with a buffer written between steps: its own timing
+    line, and the same failures and final error (the caches change no number)."""
+    _, folder = exports["offset"]
+    subprocess.run(["make", "ctl_main", "CFLAGS=" + " ".join(FLAGS)], cwd=folder, check=True, capture_output=True)
+    out = subprocess.run([str(folder / "ctl_main"), "--evict", "1", "60"], capture_output=True, text=True,
+                         check=True).stdout
+    lines = dict(line.split(": ", 1) for line in out.splitlines() if ": " in line)
+    assert lines["evicted final position error"] == lines["final position error"]
+    assert lines["evicted failures"] == lines["failures"] == "0"
+    evicted = next(value for key, value in lines.items() if key.startswith("evicted step time (1 MB"))
+    median, p95, largest = (float(part.split()[1]) for part in evicted.split(", "))
+    assert 0 < median <= p95 <= largest
+    refused = subprocess.run([str(folder / "ctl_main"), "--evict", "0", "60"], capture_output=True, text=True)
+    assert refused.returncode == 2 and "--evict" in refused.stderr
