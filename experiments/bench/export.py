@@ -7,7 +7,9 @@ exported LinearMPC's against the Python LMPC), back to back.
 scenario after another in this process:
 
 - runs the export's example (``main.c``: the closed loop against the exported RK4 plant, 909 steps,
-  times from ``clock_gettime``);
+  times from ``clock_gettime``), in a tight loop and again with ``--evict`` MB (default 8) written
+  between two steps (``main.c --evict``: the step with the caches another program's work leaves, as
+  the binding's step in a Python closed loop finds them);
 - runs the scenario in Python with the RTI compiled by CasADi (``options={"codegen": True}``) and with
   :class:`mpc.CompiledController` on the export (the binding), times from ``StepResult.solve_time``;
 
@@ -51,16 +53,22 @@ def _version(folder: Path) -> str | None:
         return None
 
 
-def _main_times(folder: Path, name: str, steps: int) -> dict[str, float]:
-    out = subprocess.run([str(folder / f"{name}_main"), str(steps)], capture_output=True, text=True,
-                         check=True).stdout
-    line = next(row for row in out.splitlines() if row.startswith("step time"))
-    parts = dict(part.strip().split(" ", 1) for part in line.split(":", 1)[1].split(","))
-    return {key: float(value.split()[0]) for key, value in parts.items()}
+def _main_times(folder: Path, name: str, steps: int, evict_mb: float) -> dict[str, dict[str, float]]:
+    """main.c's step times (us) by loop: "tight" and "evicted" (``evict_mb`` MB written between steps)."""
+    out = subprocess.run([str(folder / f"{name}_main"), "--evict", repr(evict_mb), str(steps)],
+                         capture_output=True, text=True, check=True).stdout
+    times = {}
+    for loop, start in (("tight", "step time"), ("evicted", "evicted step time")):
+        line = next(row for row in out.splitlines() if row.startswith(start))
+        parts = dict(part.strip().split(" ", 1) for part in line.split(":", 1)[1].split(","))
+        times[loop] = {key: float(value.split()[0]) for key, value in parts.items()}
+    return times
 
 
-def bench_export(names: list[str], out: Path, steps: int = 909, controller: str = "rti") -> list[dict]:
-    """One row per scenario: the C step's median / p95 (main.c), the binding's and the Python controller's
+def bench_export(names: list[str], out: Path, steps: int = 909, controller: str = "rti",
+                 evict_mb: float = 8.0) -> list[dict]:
+    """One row per scenario: the C step's median / p95 (main.c; and its median with ``evict_mb`` MB written
+    between steps), the binding's and the Python controller's
     (the RTI with codegen, or the LinearMPC: ``controller`` "rti" or "lmpc") medians in us, and the largest
     torque difference of the binding's and Python's loops."""
     rows = []
@@ -78,12 +86,13 @@ def bench_export(names: list[str], out: Path, steps: int = 909, controller: str 
                 shutil.copytree(tmp, folder)
                 build_export(folder)
         subprocess.run(["make", f"{c_name}_main"], cwd=folder, check=True, capture_output=True)
-        c_step = _main_times(folder, c_name, steps)
+        c_step = _main_times(folder, c_name, steps, evict_mb)
         python = python_twin(s)
         py = run_scenario(s, python)
         binding = run_scenario(s, CompiledController(folder))
         py_us = 1e6 * float(np.median(py.solve_time))
-        rows.append({"scenario": scenario_name, "c_median_us": c_step["median"], "c_p95_us": c_step["p95"],
+        rows.append({"scenario": scenario_name, "c_median_us": c_step["tight"]["median"],
+                     "c_p95_us": c_step["tight"]["p95"], "c_evicted_median_us": c_step["evicted"]["median"],
                      "binding_median_us": 1e6 * float(np.median(binding.solve_time)), "python_codegen_median_us": py_us,
                      "max_torque_difference_nm": float(np.abs(np.asarray(py.u_command)
                                                               - np.asarray(binding.u_command)).max()),
@@ -101,20 +110,25 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--controller", choices=tuple(_CONTROLLERS), default="rti",
                         help="the exported controller: the RTI (against Python with codegen) or the LinearMPC "
                              "(against the Python LMPC)")
+    parser.add_argument("--evict", type=float, default=8.0, metavar="MB",
+                        help="megabytes main.c writes between two steps in its second loop (default: %(default)s)")
     args = parser.parse_args(argv)
     names = [n for n in args.scenarios.split(",") if n]
     unknown = [n for n in names if n not in SCENARIOS]
     if unknown:
         parser.error(f"unknown scenarios {unknown}: expected some of {', '.join(SCENARIOS)}")
-    rows = bench_export(names, args.out, controller=args.controller)
-    cells = [[r["scenario"], f"{r['c_median_us']:.1f}", f"{r['c_p95_us']:.1f}", f"{r['binding_median_us']:.1f}",
+    if not 0 < args.evict <= 4096:
+        parser.error(f"--evict {args.evict}: expected megabytes in (0, 4096]")
+    rows = bench_export(names, args.out, controller=args.controller, evict_mb=args.evict)
+    cells = [[r["scenario"], f"{r['c_median_us']:.1f}", f"{r['c_p95_us']:.1f}", f"{r['c_evicted_median_us']:.1f}",
+              f"{r['binding_median_us']:.1f}",
               f"{r['python_codegen_median_us']:.1f}", f"{r['c_median_us'] / r['python_codegen_median_us']:.2f}",
               f"{r['binding_median_us'] / r['python_codegen_median_us']:.2f}",
               f"{r['max_torque_difference_nm']:.1e}", "{} / {}".format(*r["failures"])] for r in rows]
     python = "Python codegen median us" if args.controller == "rti" else "Python LMPC median us"
-    print(render_table(["scenario", "C median us", "C p95 us", "binding median us", python, "C / Python",
-                        "binding / Python", "max |du| N m", "failures (Python / C)"], cells, "text",
-                       ["left"] + ["right"] * 8))
+    print(render_table(["scenario", "C median us", "C p95 us", f"C evicted ({args.evict:g} MB) median us",
+                        "binding median us", python, "C / Python", "binding / Python", "max |du| N m",
+                        "failures (Python / C)"], cells, "text", ["left"] + ["right"] * 9))
     return 0
 
 

@@ -45,6 +45,7 @@ _STATUS = tuple(Status[name] for name in C_STATUSES)
 #: The head of ``<name>_info``: status, iterations, failures, error (ints), cost (double).
 _INFO_HEAD = struct.Struct("=iiiid")
 _FLOAT = np.dtype(np.float64)
+_c_double = ctypes.c_double
 _LIBRARY_LOCKS: dict[str, Any] = {}
 _LOCKS_LOCK = threading.Lock()
 
@@ -196,10 +197,10 @@ class CompiledController:
         self._free.argtypes = [ctypes.c_void_p]
         self._reset = getattr(lib, f"{c_name}_reset")
         self._reset.argtypes = [ctypes.c_void_p]
-        step = getattr(lib, f"{c_name}_step_disturbance")
-        step.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double, ctypes.c_void_p, ctypes.c_void_p,
-                         ctypes.c_void_p]
-        self._c_step = step
+        # (no argtypes: step's arguments are passed as ctypes objects built here, which ctypes takes as they
+        # are, rather than converted from Python numbers on every call)
+        self._c_step = getattr(lib, f"{c_name}_step_disturbance")
+        self._c_step.restype = ctypes.c_int
         self._lib = lib
         self._mem = create()
         if not self._mem:
@@ -210,8 +211,9 @@ class CompiledController:
         self._x_shape = (nx,)
         self._message_raw, self._message = b"", ""
         self._x, self._d, self._u = np.zeros(nx), np.zeros(nu), np.zeros(nu)
-        self._x_ptr, self._d_ptr, self._u_ptr = self._x.ctypes.data, self._d.ctypes.data, self._u.ctypes.data
-        self._info_ptr = ctypes.addressof(self._info)
+        self._mem_arg = ctypes.c_void_p(self._mem)
+        self._x_arg, self._d_arg, self._u_arg = (ctypes.c_void_p(a.ctypes.data) for a in (self._x, self._d, self._u))
+        self._info_arg = ctypes.c_void_p(ctypes.addressof(self._info))
         raw = np.frombuffer(memoryview(self._info).cast("B"), dtype=np.uint8)  # (plain views of the struct)
         self._x_pred = raw[Info.x_pred.offset:Info.x_pred.offset + 8 * (N + 1) * nx].view(np.float64).reshape(N + 1, nx)
         self._u_pred = raw[Info.u_pred.offset:Info.u_pred.offset + 8 * N * nu].view(np.float64).reshape(N, nu)
@@ -268,14 +270,14 @@ class CompiledController:
                 self._x[:] = arr
             if type(t) is not float and (isinstance(t, bool) or not isinstance(t, (int, np.floating, np.integer))):
                 raise ValueError(f"t must be a finite number of seconds; got {t!r}")
-            d_ptr = None
+            d_arg = None
             if disturbance is not None:
                 d = np.asarray(disturbance, dtype=float)
                 if d.shape != (self._nu,):
                     raise ValueError(f"disturbance must have shape ({self._nu},); got {d.shape}")
                 self._d[:] = d
-                d_ptr = self._d_ptr
-            err = self._c_step(self._mem, self._x_ptr, t, d_ptr, self._u_ptr, self._info_ptr)
+                d_arg = self._d_arg
+            err = self._c_step(self._mem_arg, self._x_arg, _c_double(t), d_arg, self._u_arg, self._info_arg)
             status_code, iterations, failures, _, cost = _INFO_HEAD.unpack_from(self._info)
             raw = self._info.message
             if err:
