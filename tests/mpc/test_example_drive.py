@@ -60,3 +60,7 @@ def test_the_examples_plant_carries_the_controllers_drive(tmp_path):
     with_drive = _python_final_error(ctrl, reference, drive)
     assert c_error == pytest.approx(with_drive, rel=1e-5)  # (main.c prints 6 digits)
     assert abs(_python_final_error(ctrl, reference, {}) - with_drive) > 1e-3 * with_drive  # the drive matters
+    evicted = subprocess.run([str(folder / "ctl_main"), "--evict", "1", str(STEPS)], capture_output=True, text=True,
+                             check=True).stdout  # (its second loop starts the plant's drive again)
+    again = evicted.split("evicted final position error:")[1].split()[0]
+    assert again == out.split("final position error:")[1].split()[0]
