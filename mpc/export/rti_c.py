@@ -76,7 +76,7 @@ _GENERATED_PREAMBLE = ('/* CasADi-generated code: one calling convention for eve
 C_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]{0,40}$")
 # slot name -> attribute of RTIFunctions
 _SLOTS = ("whole", "whole_clamped", "whole_shifted", "whole_clamped_shifted", "prep", "prep_shifted", "resolve",
-          "condense", "rollout", "replan", "sparse_condense", "sparse_rollout", "dead_time", "cold_start")
+          "condense", "rollout", "replan", "reference", "sparse_condense", "sparse_rollout", "dead_time", "cold_start")
 
 
 def _refuse_unexportable(controller: Any) -> RTIBackend:
@@ -158,7 +158,7 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti", wrapp
     fns = build_functions(problem, {**backend.values, "codegen": False}, backend.options)
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    present = {key: getattr(fns, key) for key in _SLOTS[:10] if getattr(fns, key) is not None}
+    present = {key: getattr(fns, key) for key in _SLOTS[:11] if getattr(fns, key) is not None}
     n_rows = 0
     if fns.condense is None:  # path constraints (or bounded_qp="sparse"): the sparse QP, condensed
         present["sparse_condense"], present["sparse_rollout"], n_rows = sparse_qp_functions(

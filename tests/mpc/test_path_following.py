@@ -175,7 +175,8 @@ def test_the_rtis_structured_stage_dynamics_give_the_dense_ones_numbers(route, s
         controller.step(offset, k * CONFIG.dt)
     backend = controller.backend
     w_prev, t = backend._w_prev, 3 * CONFIG.dt
-    w_lin, H, q, _, _, _, _, gains, _ = (np.asarray(v).copy() for v in backend._prep(w_prev, t, 0.0))
+    prepared = backend._prep(w_prev, t, 0.0, backend.previous_reference(t))
+    w_lin, H, q, _, _, _, _, gains, _ = (np.asarray(v).copy() for v in prepared)
     ms = backend.transcription
     G, x0, wl = ca.SX.sym("G", gains.size), ca.SX.sym("x", ms.layout.nx), ca.SX.sym("w", ms.layout.nw)
     Hs, qs = ca.SX.sym("H", backend._prep.f.sparsity_out(1)), ca.SX.sym("q", ms.layout.nw)

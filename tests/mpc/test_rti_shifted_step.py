@@ -36,6 +36,31 @@ def test_the_shifted_reference_is_the_reference_one_sample_later(model):
     assert worst < 1e-11 and worst_u < 1e-12, (worst, worst_u)
 
 
+def test_every_step_shifts_the_previous_samples_reference():
+    """The horizon reference a step linearises at is the previous sample's shifted: the kept one on the exact
+    next sample (also on a step whose Jacobians are evaluated afresh), else evaluated at t - dt; either way
+    horizon_reference(t) to round-off (the independent answer), and on a shifted sample exactly the kept one
+    moved by one stage."""
+    model = car_like()
+    ctrl = NonlinearMPC(model, REF, MPCConfig(), solver="rti", options={"reuse_drift": 1e-12})  # no Jacobian reuse
+    be, problem = ctrl.backend, ctrl.problem
+    x = start_state(model, REF, OFFSET)
+    n_x = problem.nx * (ctrl.config.horizon + 1)
+    for t in (0.0, DT, 2 * DT, 7.3 * DT):  # (the last no sample after the one before)
+        kept = be._carry_ref.copy() if be._ref_t is not None and abs(t - be._ref_t - DT) < 1e-12 else None
+        ctrl.step(x, t)
+        ref = be._carry_ref
+        X, U = (np.asarray(v) for v in problem.horizon_reference(t))
+        assert be._ref_t == t
+        np.testing.assert_allclose(ref[:n_x], X.ravel(order="F"), rtol=0, atol=1e-11)
+        np.testing.assert_allclose(ref[n_x:], U.ravel(order="F"), rtol=1e-12, atol=0)
+        if kept is not None:  # stages 0..N-1 of this reference are stages 1..N of the kept one
+            nx = problem.nx
+            np.testing.assert_array_equal(ref[:n_x - nx], kept[nx:n_x])
+        assert (kept is None) == (t in (0.0, 7.3 * DT))
+    assert not be.shifted_step(8.3 * DT, True)  # (the Jacobians were fresh on every step)
+
+
 @pytest.mark.parametrize("model", [diff_drive(), car_like()], ids=["diff_drive", "car"])
 def test_with_a_plan_at_its_linearisation_point_the_shifted_preparation_is_the_fresh_one(model):
     ctrl = NonlinearMPC(model, REF, MPCConfig(), solver="rti")
@@ -43,9 +68,9 @@ def test_with_a_plan_at_its_linearisation_point_the_shifted_preparation_is_the_f
     x = start_state(model, REF, OFFSET)
     for k in range(5):  # a plan off the reference
         ctrl.step(x, k * DT)
-    outs = be._prep(be._w_prev, 5 * DT, 0.0)
+    outs = be._prep(be._w_prev, 5 * DT, 0.0, be.previous_reference(5 * DT))
     w_lin, A, ref = outs[0].copy(), outs[3].copy(), outs[8].copy()
-    fresh = [o.copy() for o in be._prep(w_lin, 6 * DT, 0.0)]
+    fresh = [o.copy() for o in be._prep(w_lin, 6 * DT, 0.0, ref)]
     shifted = be._prep_shifted(w_lin, 6 * DT, 0.0, A, ref)
     # every structural entry of the stage Jacobian [dF/dx, dF/du] of stages 0..N-2 is taken over
     xs, us = ca.SX.sym("x", model.nx), ca.SX.sym("u", model.nu)
@@ -68,7 +93,7 @@ def _loop(model, options, seconds=10.0):
 
         def checked(x, t, warm, offset=None):  # the reused Jacobians against fresh ones at the same point
             if be.shifted_step(t, warm):
-                fresh = be._prep(be._w_prev, t, 0.0)[3].copy()
+                fresh = be._prep(be._w_prev, t, 0.0, be.previous_reference(t))[3].copy()
                 stale = be._prep_shifted(be._w_prev, t, 0.0, be._carry_A, be._carry_ref)[3]
                 errors.append((np.abs(stale - fresh).max() / np.abs(fresh).max(), sum(be._drifts)))
             return solve(x, t, warm, offset)

@@ -2,8 +2,9 @@
 
 :func:`build_functions` returns an :class:`RTIFunctions` record: the
 preparation Functions (linearisation at the shifted plan and the Riccati gains
-of the QP without inequalities; fresh, and shifted: the previous step's
-dynamics Jacobians and reference moved by one stage), the feedback Functions
+of the QP without inequalities, the previous sample's horizon reference moved by
+one stage; fresh, and shifted: the previous step's dynamics Jacobians moved by
+one stage too), the horizon reference at a time, the feedback Functions
 (the forward sweep, one active-set Riccati pass, the condensed input-bounded
 QP and its rollout, the sparse QP through a CasADi ``conic`` plugin with its
 KKT check), the fused steps (preparation, angle alignment and sweep or first
@@ -71,6 +72,8 @@ QP_PLUGIN_OPTIONS: dict[str, dict[str, Any]] = {
 class RTIFunctions:
     """The Functions of an RTI backend and the maps its steps use (see the module docstring).
 
+    Every preparation (and fused step) shifts the previous sample's horizon reference it is given
+    (``reference_prev``): the kept one on an exact next sample, else ``reference(t - dt)``.
     The Functions are plain (or, with the option ``codegen``, compiled) CasADi Functions; the
     optional ones are None when the options leave them out (``prep_shifted`` and the shifted fused
     steps without reuse_jacobians, the clamped ones without the active-set Riccati method,
@@ -122,6 +125,7 @@ class RTIFunctions:
     condense: ca.Function | None
     rollout: ca.Function | None
     replan: ca.Function
+    reference: ca.Function
 
 
 def build_functions(problem: TrackingProblem, values: Mapping[str, Any], options: OptionTable) -> RTIFunctions:
@@ -258,18 +262,22 @@ class _Builder:
             return [wbar, Hb, qb, Ab, gb, fb, X_ref[angles, 0], gains, ca.vertcat(ca.vec(X_ref), ca.vec(U_ff))]
 
         prep_names = list(PREP_OUTPUTS)
+        # Every preparation takes the previous sample's horizon reference and shifts it (only its last sample
+        # evaluated): the kept one on an exact next sample, else reference(t - dt) (the driver's choice).
+        X_prev = ca.reshape(ref_prev[:nx * (lay.N + 1)], nx, lay.N + 1)
+        U_prev = ca.reshape(ref_prev[nx * (lay.N + 1):], problem.nu, lay.N)
+        X_next, U_next = problem.next_horizon_reference(t, X_prev, U_prev)
         X_ref, U_ff = problem.horizon_reference(t)
-        prep = ca.Function("rti_prep", [w_prev, t, cold], preparation(X_ref, U_ff, cold, False),
-                           ["w_prev", "t", "cold"], prep_names, self.cold_options)
+        reference = ca.Function("rti_reference", [t], [ca.vertcat(ca.vec(X_ref), ca.vec(U_ff))], ["t"],
+                                ["reference"])
+        prep = ca.Function("rti_prep", [w_prev, t, cold, ref_prev], preparation(X_next, U_next, cold, False),
+                           ["w_prev", "t", "cold", "reference_prev"], prep_names, self.cold_options)
         # The shifted step (exact next sample, the plan moved little since the Jacobians in use were
-        # evaluated): the previous step's reference and dynamics Jacobians shifted by one stage, only
-        # the last stage's evaluated (see the option reuse_jacobians).
+        # evaluated): the previous step's dynamics Jacobians shifted by one stage too, only the last
+        # stage's evaluated (see the option reuse_jacobians).
         # Built only with reuse_jacobians (without it no step is shifted).
         prep_shifted = None
         if self.values["reuse_jacobians"]:
-            X_prev = ca.reshape(ref_prev[:nx * (lay.N + 1)], nx, lay.N + 1)
-            U_prev = ca.reshape(ref_prev[nx * (lay.N + 1):], problem.nu, lay.N)
-            X_next, U_next = problem.next_horizon_reference(t, X_prev, U_prev)
             prep_shifted = ca.Function("rti_prep_shifted", [w_prev, t, cold, A_prev, ref_prev],
                                        preparation(X_next, U_next, 0.0, True),
                                        ["w_prev", "t", "cold", "A_prev", "reference_prev"], prep_names, self.cse)
@@ -313,13 +321,14 @@ class _Builder:
         active_set = self.values["active_set_iter"] > 0 and (bool(np.any(np.isfinite(problem.s_bound)))
                                                               or self.rate is not None)
         resolve = self.resolve() if active_set else None
-        variants: list[tuple[str, ca.Function, list]] = [("", prep, [])]
+        variants: list[tuple[str, ca.Function, list]] = [("", prep, [ref_prev])]
         if prep_shifted is not None:
             variants.append(("_shifted", prep_shifted, [A_prev, ref_prev]))
         fused = self.fused(variants, [w_prev, t, cold], sweep, resolve is not None)
         replan = self.replan()
         if self.values["codegen"]:
             replan = compile_function(replan)
+            reference = compile_function(reference)
             prep = compile_function(prep)
             prep_shifted = compile_function(prep_shifted) if prep_shifted is not None else None
             sweep = compile_function(sweep)
@@ -333,7 +342,7 @@ class _Builder:
             gap_index=self.gap_index, gains_size=self.gains_size, rate=self.rate, prep=prep, prep_shifted=prep_shifted,
             feedback=feedback, sweep=sweep, whole=fused["whole"], whole_clamped=fused.get("whole_clamped"),
             whole_shifted=fused.get("whole_shifted"), whole_clamped_shifted=fused.get("whole_clamped_shifted"),
-            resolve=resolve, condense=condense, rollout=rollout, replan=replan)
+            resolve=resolve, condense=condense, rollout=rollout, replan=replan, reference=reference)
 
     def feedback(self, solver: ca.Function) -> ca.Function:
         """``(w_lin, H, q, A, g, x_meas, s_off) -> (w, cost, primal_residual, dual_residual)``: the sparse QP
@@ -371,7 +380,7 @@ class _Builder:
         one call (one pass of CasADi's virtual machine, no Python in between); with inputs on their bounds in
         the shifted plan (``clamped``: the active-set Riccati method is on), the clamped recursion instead.
         Each comes fresh and, with reuse_jacobians, shifted (``variants``: (suffix, preparation Function, its
-        inputs after ``head`` = (w_prev, t, cold))).
+        inputs after ``head`` = (w_prev, t, cold): the previous sample's reference, and the kept Jacobians)).
 
         Outputs: FUSED_OUTPUTS; a clamped step's also "path_excess" and CLAMPED_QP_DATA. An unclamped step
         whose sweep is not the QP's solution gets the QP's data from the preparation Function (the same
@@ -383,7 +392,7 @@ class _Builder:
         head_names = ["w_prev", "t", "cold", "x_meas", "s_off"]
         fused: dict[str, ca.Function] = {}  # "whole", "whole_clamped" and their "_shifted"
         for suffix, prep_fn, carry in variants:
-            carry_names = ["A_prev", "reference_prev"] if carry else []
+            carry_names = prep_fn.name_in()[len(head):]
             o = dict(zip(PREP_OUTPUTS, prep_fn(*head, *carry)))
             x_al = x_meas + pr.branch_shift(o["reference_angles"], x_meas[angles])
             w, s_max, cost, act = sweep(o["gains"], x_al, o["w_lin"], o["H"], o["q"], o["cost_lin"], o["A"],

@@ -102,6 +102,7 @@ class RTIBackend(Backend):
         self._condense = Buffered(fns.condense) if fns.condense is not None else None
         self._rollout = Buffered(fns.rollout) if fns.rollout is not None else None
         self._replan = Buffered(fns.replan)
+        self._reference = Buffered(fns.reference)
         n = lay.N * lay.nu
         self._no_offset = np.zeros(problem.nu)
         self._dt, self._reuse, self._reuse_drift = problem.config.dt, self.values["reuse_jacobians"], \
@@ -122,10 +123,12 @@ class RTIBackend(Backend):
         self._prepared: tuple[float, tuple, bool] | None = None  # (t, outputs, shifted)
         self._qp: tuple | None = None  # the QP of the step being solved (see _qp_data), or
         self._qp_source: tuple[Buffered, tuple] | None = None  # the Function and inputs that give it
-        # For a shifted step: the kept plan's Jacobians and reference (copies), its time, and the plan's
+        # The last linearisation's horizon reference (a copy) and its time (None: none kept), which the next
+        # sample shifts; for a shifted step also the kept plan's Jacobians (a copy), its time, and the plan's
         # drift on each step since the oldest Jacobian in use was evaluated.
-        self._carry_A = np.zeros(self._A_sp.nnz())
         self._carry_ref = np.zeros(self._prep.f.nnz_out(8))
+        self._ref_t: float | None = None
+        self._carry_A = np.zeros(self._A_sp.nnz())
         self._carry_t: float | None = None
         self._drifts: deque[float] = deque(maxlen=max(lay.N - 1, 1))  # (stage 0's Jacobian is N - 1 steps old)
         self._linearised: tuple | None = None  # (plan, A, reference, w_lin, shifted, t, drift) of the last solve
@@ -136,6 +139,13 @@ class RTIBackend(Backend):
         return (warm and self._carry_t is not None and abs(t - self._carry_t - self._dt) <= 1e-9 * self._dt
                 and sum(self._drifts) <= self._reuse_drift)
 
+    def previous_reference(self, t: float) -> np.ndarray:
+        """The horizon reference one sample before ``t``, which the preparation for ``t`` shifts: the kept one
+        when ``t`` is its exact next sample, else evaluated at t - dt."""
+        if self._ref_t is not None and abs(t - self._ref_t - self._dt) <= 1e-9 * self._dt:
+            return self._carry_ref
+        return self._reference(t - self._dt)[0]
+
     def prepare(self, t: float, warm: bool) -> None:
         """Shift and linearise for time ``t`` (and factorise, on the Riccati path); shifted when
         :meth:`shifted_step`."""
@@ -143,7 +153,8 @@ class RTIBackend(Backend):
             assert self._prep_shifted is not None  # (a step is shifted only with reuse_jacobians)
             self._prepared = (t, self._prep_shifted(self._w_prev, t, 0.0, self._carry_A, self._carry_ref), True)
         else:
-            self._prepared = (t, self._prep(self._w_prev, t, 0.0 if warm else 1.0), False)
+            self._prepared = (t, self._prep(self._w_prev, t, 0.0 if warm else 1.0, self.previous_reference(t)),
+                              False)
 
     def solve(self, x: np.ndarray, t: float, warm: bool, offset: np.ndarray | None = None) -> Outcome:
         """Feedback phase from measured state ``x`` (running the preparation first when it was not)."""
@@ -194,17 +205,18 @@ class RTIBackend(Backend):
             shifted = self.shifted_step(t, warm)
             fresh = self._whole_clamped if clamped and self._whole_clamped is not None else self._whole
             cold = 0.0 if warm else 1.0  # (a shifted step or a replan is warm)
+            ref_prev = self._carry_ref if shifted else self.previous_reference(t)
             if shifted:
                 fused = self._whole_clamped_shifted if clamped else self._whole_shifted
                 assert fused is not None and self._prep_shifted is not None  # (built with reuse_jacobians)
-                outs = fused(self._w_prev, t, cold, x, off, *args, self._carry_A, self._carry_ref)
+                outs = fused(self._w_prev, t, cold, x, off, *args, self._carry_A, ref_prev)
             else:
-                outs = fresh(self._w_prev, t, cold, x, off, *args)
+                outs = fresh(self._w_prev, t, cold, x, off, *args, ref_prev)
             far = outs[FUSED_OUTPUTS.index("plan_jump")]
             if warm and not far[0] <= limit:  # far from the plan (NaN too): rebuild it from the measurement
                 replanned, shifted = float(far[0]), False
                 self._w_prev = self._replan(self._w_prev, outs[FUSED_OUTPUTS.index("x_al")])[0].copy()
-                outs = fresh(self._w_prev, t, cold, x, off, *args)
+                outs = fresh(self._w_prev, t, cold, x, off, *args, ref_prev)
             w_lin, A, ref, shift, x_al, w, violation, cost, _, act_next, drift = outs[:len(FUSED_OUTPUTS)]
             self._prepared = None
             rows = None
@@ -215,7 +227,7 @@ class RTIBackend(Backend):
                 self._qp, self._qp_source = None, (self._prep_shifted, (self._w_prev, t, cold, self._carry_A,
                                                                         self._carry_ref))
             else:
-                self._qp, self._qp_source = None, (self._prep, (self._w_prev, t, cold))
+                self._qp, self._qp_source = None, (self._prep, (self._w_prev, t, cold, ref_prev))
             return ((w_lin, A, ref), shift, x_al, (w, violation, cost, act_next, rows, clamped, drift), replanned,
                     shifted)
         _, prepared, shifted = self._prepared  # prepared for this t by prepare()
@@ -378,10 +390,13 @@ class RTIBackend(Backend):
         pending, self._pending = self._pending, None
         self._act = pending[1] if pending is not None and pending[0] is plan and pending[1].any() else self._no_act
         lin, self._linearised = self._linearised, None
+        if lin is not None:  # the reference does not depend on the plan: the next sample shifts it in any case
+            np.copyto(self._carry_ref, lin[2])
+            self._ref_t = lin[5]
         if not self._reuse or lin is None or lin[0] is not plan:  # a fallback guess: the next step evaluates all
             self._carry_t = None
             return
-        _, A, ref, w_lin, shifted, t, drift = lin
+        _, A, _, w_lin, shifted, t, drift = lin
         if drift is None:
             idx = self._drift_index
             drift = float(np.abs(plan[idx] - w_lin[idx]).max()) if idx.size else 0.0
@@ -389,7 +404,6 @@ class RTIBackend(Backend):
             self._drifts.clear()
         self._drifts.append(drift)
         np.copyto(self._carry_A, A)
-        np.copyto(self._carry_ref, ref)
         self._carry_t = t
 
     def unpack(self, plan: Any) -> tuple[np.ndarray, np.ndarray]:
