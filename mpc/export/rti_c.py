@@ -76,7 +76,8 @@ _GENERATED_PREAMBLE = ('/* CasADi-generated code: one calling convention for eve
 C_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]{0,40}$")
 # slot name -> attribute of RTIFunctions
 _SLOTS = ("whole", "whole_clamped", "whole_shifted", "whole_clamped_shifted", "prep", "prep_shifted", "resolve",
-          "condense", "rollout", "replan", "reference", "sparse_condense", "sparse_rollout", "dead_time", "cold_start")
+          "condense", "rollout", "replan", "horizon_reference",
+          "sparse_condense", "sparse_rollout", "dead_time", "cold_start")
 
 
 def _refuse_unexportable(controller: Any) -> RTIBackend:

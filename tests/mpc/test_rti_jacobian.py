@@ -56,7 +56,7 @@ def test_the_prepared_constraint_jacobian_is_ad_of_the_constraints(model):
     ms = fns.transcription
     rng = np.random.default_rng(5)
     w_prev = rng.uniform(-0.5, 0.5, ms.layout.nw)
-    out = fns.prep(w_prev=w_prev, t=1.3, cold=0.0, reference_prev=fns.reference(t=1.3 - DT)["reference"])
+    out = fns.prep(w_prev=w_prev, t=1.3, cold=0.0, reference_prev=fns.horizon_reference(t=1.3 - DT)["reference"])
     p = np.r_[np.asarray(out["reference"]).ravel(), 1.3]
     jac = ca.Function("constraint_jacobian", [ms.w, ms.p], [ca.jacobian(ms.g, ms.w)])
     want = jac(out["w_lin"], p)

@@ -73,7 +73,7 @@ class RTIFunctions:
     """The Functions of an RTI backend and the maps its steps use (see the module docstring).
 
     Every preparation (and fused step) shifts the previous sample's horizon reference it is given
-    (``reference_prev``): the kept one on an exact next sample, else ``reference(t - dt)``.
+    (``reference_prev``): the kept one on an exact next sample, else ``horizon_reference(t - dt)``.
     The Functions are plain (or, with the option ``codegen``, compiled) CasADi Functions; the
     optional ones are None when the options leave them out (``prep_shifted`` and the shifted fused
     steps without reuse_jacobians, the clamped ones without the active-set Riccati method,
@@ -125,7 +125,7 @@ class RTIFunctions:
     condense: ca.Function | None
     rollout: ca.Function | None
     replan: ca.Function
-    reference: ca.Function
+    horizon_reference: ca.Function
 
 
 def build_functions(problem: TrackingProblem, values: Mapping[str, Any], options: OptionTable) -> RTIFunctions:
@@ -268,8 +268,8 @@ class _Builder:
         U_prev = ca.reshape(ref_prev[nx * (lay.N + 1):], problem.nu, lay.N)
         X_next, U_next = problem.next_horizon_reference(t, X_prev, U_prev)
         X_ref, U_ff = problem.horizon_reference(t)
-        reference = ca.Function("rti_reference", [t], [ca.vertcat(ca.vec(X_ref), ca.vec(U_ff))], ["t"],
-                                ["reference"])
+        horizon_reference = ca.Function("rti_horizon_reference", [t], [ca.vertcat(ca.vec(X_ref), ca.vec(U_ff))],
+                                        ["t"], ["reference"])
         prep = ca.Function("rti_prep", [w_prev, t, cold, ref_prev], preparation(X_next, U_next, cold, False),
                            ["w_prev", "t", "cold", "reference_prev"], prep_names, self.cold_options)
         # The shifted step (exact next sample, the plan moved little since the Jacobians in use were
@@ -328,7 +328,7 @@ class _Builder:
         replan = self.replan()
         if self.values["codegen"]:
             replan = compile_function(replan)
-            reference = compile_function(reference)
+            horizon_reference = compile_function(horizon_reference)
             prep = compile_function(prep)
             prep_shifted = compile_function(prep_shifted) if prep_shifted is not None else None
             sweep = compile_function(sweep)
@@ -342,7 +342,8 @@ class _Builder:
             gap_index=self.gap_index, gains_size=self.gains_size, rate=self.rate, prep=prep, prep_shifted=prep_shifted,
             feedback=feedback, sweep=sweep, whole=fused["whole"], whole_clamped=fused.get("whole_clamped"),
             whole_shifted=fused.get("whole_shifted"), whole_clamped_shifted=fused.get("whole_clamped_shifted"),
-            resolve=resolve, condense=condense, rollout=rollout, replan=replan, reference=reference)
+            resolve=resolve, condense=condense, rollout=rollout, replan=replan,
+            horizon_reference=horizon_reference)
 
     def feedback(self, solver: ca.Function) -> ca.Function:
         """``(w_lin, H, q, A, g, x_meas, s_off) -> (w, cost, primal_residual, dual_residual)``: the sparse QP

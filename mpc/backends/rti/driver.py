@@ -102,7 +102,7 @@ class RTIBackend(Backend):
         self._condense = Buffered(fns.condense) if fns.condense is not None else None
         self._rollout = Buffered(fns.rollout) if fns.rollout is not None else None
         self._replan = Buffered(fns.replan)
-        self._reference = Buffered(fns.reference)
+        self._reference = Buffered(fns.horizon_reference)
         n = lay.N * lay.nu
         self._no_offset = np.zeros(problem.nu)
         self._dt, self._reuse, self._reuse_drift = problem.config.dt, self.values["reuse_jacobians"], \
