@@ -20,8 +20,9 @@ alignment and sweep (or the first clamped pass) in one call.
 The shifted step (option ``reuse_jacobians``): the shifted plan's stage k is
 the kept plan's stage k + 1, so on the exact next sample the previous step's
 dynamics Jacobians of stages 1..N-1 serve as this step's of stages 0..N-2 and
-only the last stage's is evaluated; likewise the horizon reference is shifted
-and only its last sample evaluated. The gaps, the cost, its gradient and the
+only the last stage's is evaluated. The horizon reference is shifted (only its
+last sample evaluated) on every exact next sample, whether or not the Jacobians
+are: it does not depend on the plan. The gaps, the cost, its gradient and the
 path constraints are evaluated at the new plan as always, so a step is still a
 Gauss-Newton step on the same NLP, with its dynamics Jacobians evaluated up to
 a few samples earlier at points the plan has since left by at most

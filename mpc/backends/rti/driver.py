@@ -57,9 +57,9 @@ class RTIBackend(Backend):
         codegen=Option(bool, False, "compile the preparation and feedback Functions to C (cached on disk)"),
         reuse_jacobians=Option(bool, True, "on an exact next sample whose plan moved by at most reuse_drift since "
                                "the Jacobians in use were evaluated: shift the previous step's dynamics Jacobians "
-                               "and horizon reference by one stage and evaluate only the last stage's (the gaps, "
-                               "the cost and the path constraints are always evaluated at the new plan); False: "
-                               "evaluate everything on every step"),
+                               "by one stage and evaluate only the last stage's (the gaps, the cost and the path "
+                               "constraints are always evaluated at the new plan; the horizon reference is shifted "
+                               "on every exact next sample); False: evaluate every Jacobian on every step"),
         reuse_drift=Option(float, 0.03, "largest change of the plan, in the units of the states and of the scaled "
                            "inputs (max over the stages 1..N-1, summed over the steps since the oldest reused "
                            "Jacobian was evaluated), up to which the shifted Jacobians are reused"),
