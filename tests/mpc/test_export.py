@@ -25,7 +25,7 @@ from experiments.scenarios import SCENARIOS, run_scenario
 from mpc import CompiledController, NonlinearMPC, Status
 from mpc.export import build_export, export_rti
 
-from .export_harness import cmake_build, count_allocations
+from .export_harness import assert_same_closed_loop, cmake_build, count_allocations
 
 HORIZON = 3
 DURATION = 4.0  # s of each closed loop (the offset start's transient and the bounds' activity within)
@@ -64,6 +64,17 @@ def test_the_compiled_closed_loop_equals_the_python_rti(exports, name):
     if name.endswith("saturation"):  # the bound is active: the active-set passes ran
         limit = np.asarray(scenario.mpc_config().resolved(scenario.controller_model()).torque_limit)
         assert np.any(np.isclose(np.abs(np.asarray(py.u_command)), limit, rtol=1e-9))
+
+
+def test_without_jacobian_reuse_the_compiled_loop_equals_the_python_rti(tmp_path):
+    """reuse_jacobians=False: every Jacobian evaluated on every step, the horizon reference still shifted from
+    the previous sample's (the kept one, or the one evaluated at t - dt on the first step): the same torques and
+    statuses as Python's, which takes the same path."""
+    ctrl = _controller("car_saturation", reuse_jacobians=False)
+    folder = ctrl.export_c(tmp_path / "no_reuse", name="ctl")
+    build_export(folder, FLAGS)
+    assert "SLOT_WHOLE_SHIFTED (-1)" in (folder / "ctl_slots.h").read_text()  # (no shifted Functions built)
+    assert_same_closed_loop(ctrl, SCENARIOS["car_saturation"], folder, DURATION)
 
 
 class _Recording:
