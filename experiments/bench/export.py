@@ -85,6 +85,11 @@ def bench_export(names: list[str], out: Path, steps: int = 909, controller: str 
                 shutil.rmtree(folder, ignore_errors=True)
                 shutil.copytree(tmp, folder)
                 build_export(folder)
+            else:  # the same library: the example's files (not in the version) copied where they changed
+                for file in Path(tmp).iterdir():
+                    target = folder / file.name
+                    if file.is_file() and (not target.exists() or target.read_bytes() != file.read_bytes()):
+                        shutil.copyfile(file, target)
         subprocess.run(["make", f"{c_name}_main"], cwd=folder, check=True, capture_output=True)
         c_step = _main_times(folder, c_name, steps, evict_mb)
         python = python_twin(s)
