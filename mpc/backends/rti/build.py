@@ -77,7 +77,8 @@ class RTIFunctions:
     The Functions are plain (or, with the option ``codegen``, compiled) CasADi Functions; the
     optional ones are None when the options leave them out (``prep_shifted`` and the shifted fused
     steps without reuse_jacobians, the clamped ones without the active-set Riccati method,
-    ``condense`` / ``rollout`` unless the bounded QP is condensed).
+    ``condense`` / ``rollout`` unless the bounded QP is condensed, ``condense_rate`` / ``rollout_rate`` unless
+    it is condensed with its torque-rate rows: a rate limit whose rows are the only path constraints).
 
     Attributes
     ----------
@@ -124,6 +125,8 @@ class RTIFunctions:
     resolve: ca.Function | None
     condense: ca.Function | None
     rollout: ca.Function | None
+    condense_rate: ca.Function | None
+    rollout_rate: ca.Function | None
     replan: ca.Function
     horizon_reference: ca.Function
 
@@ -316,6 +319,14 @@ class _Builder:
             method = "condensed" if lay.N <= CONDENSE_MAX_HORIZON else "sparse"
         if method == "condensed" and not path_rows:
             condense, rollout = self.condensing()
+        # With a torque-rate limit and no other path rows: condensed with the rate rows as general rows (the
+        # twin of the exported step's dense QP, mpc.export.sparse_qp), exact where osqp's ADMM failed the KKT
+        # check on some of these QPs.
+        condense_rate = rollout_rate = None
+        rate_rows_only = (self.rate is not None and not lay.nslack and
+                          {i for i, eq in enumerate(ms.equality) if not eq} == {int(i) for i in self.rate.rows})
+        if method == "condensed" and rate_rows_only:
+            condense_rate, rollout_rate = self.condensing(rate_rows=True)
         # Active input bounds: the active-set Riccati method first (its solution is the QP's when the
         # path constraints hold there with zero slack, as for the sweep; else the sparse QP).
         active_set = self.values["active_set_iter"] > 0 and (bool(np.any(np.isfinite(problem.s_bound)))
@@ -336,13 +347,16 @@ class _Builder:
             resolve = compile_function(resolve) if resolve is not None else None
             condense = compile_function(condense) if condense is not None else None
             rollout = compile_function(rollout) if rollout is not None else None
+            condense_rate = compile_function(condense_rate) if condense_rate is not None else None
+            rollout_rate = compile_function(rollout_rate) if rollout_rate is not None else None
         return RTIFunctions(
             transcription=ms, qp_solver=qp_name, solver=solver, solver_options=solver_options,
             H_sp=self.H_sp, A_sp=self.A_sp, reuse_map=reuse_map, drift_index=self.drift_index,
             gap_index=self.gap_index, gains_size=self.gains_size, rate=self.rate, prep=prep, prep_shifted=prep_shifted,
             feedback=feedback, sweep=sweep, whole=fused["whole"], whole_clamped=fused.get("whole_clamped"),
             whole_shifted=fused.get("whole_shifted"), whole_clamped_shifted=fused.get("whole_clamped_shifted"),
-            resolve=resolve, condense=condense, rollout=rollout, replan=replan,
+            resolve=resolve, condense=condense, rollout=rollout, condense_rate=condense_rate,
+            rollout_rate=rollout_rate, replan=replan,
             horizon_reference=horizon_reference)
 
     def feedback(self, solver: ca.Function) -> ca.Function:
@@ -483,18 +497,22 @@ class _Builder:
         s_off = ca.SX.sym("s_off", lay.nu)  # input bounds moved by a disturbance (scaled)
         return G, x_meas, wl, H, q, f_lin, A_g, g_lin, s_off
 
-    def condensing(self) -> tuple[ca.Function, ca.Function]:
+    def condensing(self, rate_rows: bool = False) -> tuple[ca.Function, ca.Function]:
         """The input-bounded QP condensed onto the input deviations du (N nu variables), and its rollout.
 
         ``condense(gains, H, q, x_meas, w_lin) -> (Hc, gc, lo, hi)``: min 1/2 du' Hc du + gc' du with
-        lo <= du <= hi (:meth:`RiccatiAlgebra.condensed_qp`);
+        lo <= du <= hi (:meth:`RiccatiAlgebra.condensed_qp`); with ``rate_rows`` also ``(C, rlo, rhi)``,
+        the torque-rate rows rlo <= C du <= rhi (:meth:`RiccatiAlgebra.condensed_rate_rows`);
         ``rollout(gains, x_meas, w_lin, du, H, q, cost_lin) -> (w, cost)``.
         """
         G, x_meas, wl, H, q, _, _, _, _ = self._qp_symbols()
         lay = self.transcription.layout
-        condense = ca.Function("rti_condense", [G, H, q, x_meas, wl],
-                               [*self.algebra.condensed_qp(G, H, q, x_meas, wl)],
-                               ["gains", "H", "q", "x_meas", "w_lin"], ["Hc", "gc", "lo", "hi"], {})
+        outputs, names = [*self.algebra.condensed_qp(G, H, q, x_meas, wl)], ["Hc", "gc", "lo", "hi"]
+        if rate_rows:
+            outputs += [*self.algebra.condensed_rate_rows(G, x_meas, wl)]
+            names += ["C", "rlo", "rhi"]
+        condense = ca.Function("rti_condense_rate" if rate_rows else "rti_condense", [G, H, q, x_meas, wl],
+                               outputs, ["gains", "H", "q", "x_meas", "w_lin"], names, {})
         du, f_lin = ca.SX.sym("du", lay.N * lay.nu), ca.SX.sym("cost_lin")
         dw_v = self.algebra.condensed_rollout(G, x_meas, wl, du)
         cost = f_lin + 0.5 * ca.mtimes([dw_v.T, H, dw_v]) + ca.dot(q, dw_v)

@@ -101,6 +101,9 @@ class RTIBackend(Backend):
         self._resolve = Buffered(fns.resolve) if fns.resolve is not None else None
         self._condense = Buffered(fns.condense) if fns.condense is not None else None
         self._rollout = Buffered(fns.rollout) if fns.rollout is not None else None
+        # the same with the torque-rate rows (a rate limit, no other path constraints)
+        self._condense_rate = Buffered(fns.condense_rate) if fns.condense_rate is not None else None
+        self._rollout_rate = Buffered(fns.rollout_rate) if fns.rollout_rate is not None else None
         self._replan = Buffered(fns.replan)
         self._reference = Buffered(fns.horizon_reference)
         n = lay.N * lay.nu
@@ -287,8 +290,11 @@ class RTIBackend(Backend):
             # (a QP solver given NaN raises and prints its matrices; the reference or the plan is not finite)
             return Outcome(Status.FAILED_FALLBACK, 0, "non-finite QP data (reference or linearisation)", np.nan,
                            wbar, wbar, shift)
-        if self._condense is not None:
-            out = self._solve_condensed(gains[:self._gains_size], x_al, wbar, H, q, f_lin, shift, offset)
+        condensed = (self._condense, self._rollout) if self._condense is not None else \
+            (self._condense_rate, self._rollout_rate)
+        if condensed[0] is not None:
+            out = self._solve_condensed(*condensed, gains[:self._gains_size], x_al, wbar, H, q, f_lin, shift,
+                                        offset)
         else:
             out = self._solve_sparse(wbar, H, q, A, g, f_lin, x_al, off, shift)
         out.message = note + out.message
@@ -346,27 +352,31 @@ class RTIBackend(Backend):
             return Outcome(Status.FAILED_FALLBACK, 1, message, np.nan, wbar, wbar, shift)
         return Outcome(Status.SOLVED, 1, message, float(f_lin[0] + cost[0]), w, wbar, shift)
 
-    def _solve_condensed(self, gains: np.ndarray, x_al: np.ndarray, wbar: np.ndarray, H: np.ndarray,
-                         q: np.ndarray, f_lin: np.ndarray, shift: np.ndarray,
+    def _solve_condensed(self, condense: Buffered, rollout: Any, gains: np.ndarray, x_al: np.ndarray,
+                         wbar: np.ndarray, H: np.ndarray, q: np.ndarray, f_lin: np.ndarray, shift: np.ndarray,
                          offset: np.ndarray | None = None) -> Outcome:
-        """The input-bounded QP condensed onto the inputs, solved by DAQP (warm: its last working set)."""
-        condense, rollout = self._condense, self._rollout
-        assert condense is not None and rollout is not None  # built whenever this path is taken
-        Hc, gc, lo, hi = condense(gains, H, q, x_al, wbar)
+        """The QP condensed onto the inputs (``condense``: its input bounds, and with a torque-rate limit its
+        rate rows as general rows), solved by DAQP (warm: its last working set), rolled out by ``rollout``."""
+        Hc, gc, lo, hi, *rate_rows = condense(gains, H, q, x_al, wbar)
         if offset is not None:  # bounds on the torque the plant feels (fresh arrays: the views stay intact)
             moved = np.tile(offset, self.transcription.layout.N)
             lo, hi = lo + moved, hi + moved
         n = gc.size
         Hm = Hc.reshape(n, n)
+        C, sense = self._daqp_empty
+        if rate_rows:  # rlo <= C du <= rhi after the bounds (C column-major in the buffer)
+            C = np.ascontiguousarray(rate_rows[0].reshape(n, n).T)
+            lo, hi = np.concatenate([lo, rate_rows[1]]), np.concatenate([hi, rate_rows[2]])
+            sense = np.zeros(2 * n, dtype=np.int32)
         try:
             if self._daqp is None:
                 import daqp
 
                 self._daqp = daqp.Model()
-                self._daqp.setup(Hm, gc, self._daqp_empty[0], hi, lo, self._daqp_empty[1])
+                self._daqp.setup(Hm, gc, C, hi, lo, sense)
                 self._daqp.settings = {"iter_limit": self.values["max_qp_iter"]}
             else:
-                self._daqp.update(H=Hm, f=gc, bupper=hi, blower=lo)
+                self._daqp.update(H=Hm, f=gc, A=C if rate_rows else None, bupper=hi, blower=lo)
             du, _, flag, info = self._daqp.solve()
         except Exception as err:  # a singular or non-finite Hessian
             self._daqp = None
@@ -374,12 +384,13 @@ class RTIBackend(Backend):
                            wbar, wbar, shift)
         iterations = int(info.get("iterations", 1))
         word = DAQP_WORDS.get(int(flag), "unknown")
-        message = f"condensed QP (DAQP exit flag {flag}: {word}, {iterations} iterations)"
+        rows = " with the rate rows" if rate_rows else ""
+        message = f"condensed QP{rows} (DAQP exit flag {flag}: {word}, {iterations} iterations)"
         status = DAQP_STATUS.get(int(flag), Status.FAILED_FALLBACK)
         if not status.ok or not np.all(np.isfinite(du)):
             self._daqp = None  # forget a working set that failed
             return Outcome(Status.FAILED_FALLBACK, iterations, message, np.nan, wbar, wbar, shift)
-        w, cost = rollout(gains, x_al, wbar, np.clip(du, lo, hi), H, q, f_lin)
+        w, cost = rollout(gains, x_al, wbar, np.clip(du, lo[:n], hi[:n]), H, q, f_lin)
         return Outcome(status, iterations, message, float(cost[0]), w, wbar, shift)
 
     def keep(self, plan: Any) -> None:

@@ -432,6 +432,38 @@ class RiccatiAlgebra:
         bound = ca.DM(np.tile(self.s_bound, N))
         return ca.densify(Hc), ca.vertcat(*grad), -bound - s_lin, bound - s_lin
 
+    def condensed_rate_rows(self, G: ca.SX, x_meas: ca.SX, wl: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX]:
+        """The torque-rate rows of the QP condensed onto the input deviations du (:meth:`condensed_qp`): (C,
+        rlo, rhi) with rlo <= C du <= rhi, one row per input and stage (N nu x N nu, dense).
+
+        Row (k, i) is du_k,i - dp_k,i with dp_k the last command's deviation, a state: dx_k = f_k +
+        sum_{j<k} G_{k,j} du_j (f_k the free response from dx_0 = x_meas - x_lin,0, G_{k,j} the response
+        to du_j of :meth:`condensed_qp`), so the last commands (states with no cost: zero rows of the
+        sparse Hessian) leave the QP; stage 0's is the measured one. The bounds are
+        :meth:`rate_deviation_bounds`' moved by the free response's last commands.
+        """
+        rate = self.rate
+        if rate is None:
+            raise ValueError("condensed_rate_rows: the algebra has no torque-rate limit (rate=None)")
+        lay = self.transcription.layout
+        N, nx, nu = lay.N, lay.nx, lay.nu
+        last = [int(j) for j in rate.last]
+        blocks = self.stage_blocks(G)
+        dx, free = x_meas - wl[:nx], []
+        for k in range(N):
+            free.append(dx[last])
+            dx = ca.mtimes(blocks[k][2], dx) + blocks[k][4]
+        C = ca.SX.zeros(N * nu, N * nu)
+        for j in range(N):
+            C[j * nu:(j + 1) * nu, j * nu:(j + 1) * nu] = ca.DM.eye(nu)
+            resp = blocks[j][3]  # G_{j+1,j}
+            for i in range(j + 1, N):
+                C[i * nu:(i + 1) * nu, j * nu:(j + 1) * nu] = -resp[last, :]
+                resp = ca.mtimes(blocks[i][2], resp)  # G_{i+1,j}
+        rlo, rhi = self.rate_deviation_bounds(wl)
+        shift = ca.vertcat(*free)
+        return ca.densify(C), rlo + shift, rhi + shift
+
     def condensed_rollout(self, G: ca.SX, x_meas: ca.SX, wl: ca.SX, du: ca.SX) -> ca.SX:
         """The step dw (slacks at zero) of the input deviations ``du`` of :meth:`condensed_qp`, rolled out
         through the stage dynamics of ``G`` from dx_0 = x_meas - x_lin,0."""
