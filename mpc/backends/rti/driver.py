@@ -290,11 +290,11 @@ class RTIBackend(Backend):
             # (a QP solver given NaN raises and prints its matrices; the reference or the plan is not finite)
             return Outcome(Status.FAILED_FALLBACK, 0, "non-finite QP data (reference or linearisation)", np.nan,
                            wbar, wbar, shift)
-        condensed = (self._condense, self._rollout) if self._condense is not None else \
-            (self._condense_rate, self._rollout_rate)
-        if condensed[0] is not None:
-            out = self._solve_condensed(*condensed, gains[:self._gains_size], x_al, wbar, H, q, f_lin, shift,
-                                        offset)
+        condense, rollout = ((self._condense, self._rollout) if self._condense is not None else
+                             (self._condense_rate, self._rollout_rate))
+        if condense is not None and rollout is not None:
+            out = self._solve_condensed(condense, rollout, gains[:self._gains_size], x_al, wbar, H, q, f_lin,
+                                        shift, offset)
         else:
             out = self._solve_sparse(wbar, H, q, A, g, f_lin, x_al, off, shift)
         out.message = note + out.message
@@ -352,7 +352,7 @@ class RTIBackend(Backend):
             return Outcome(Status.FAILED_FALLBACK, 1, message, np.nan, wbar, wbar, shift)
         return Outcome(Status.SOLVED, 1, message, float(f_lin[0] + cost[0]), w, wbar, shift)
 
-    def _solve_condensed(self, condense: Buffered, rollout: Any, gains: np.ndarray, x_al: np.ndarray,
+    def _solve_condensed(self, condense: Buffered, rollout: Buffered, gains: np.ndarray, x_al: np.ndarray,
                          wbar: np.ndarray, H: np.ndarray, q: np.ndarray, f_lin: np.ndarray, shift: np.ndarray,
                          offset: np.ndarray | None = None) -> Outcome:
         """The QP condensed onto the inputs (``condense``: its input bounds, and with a torque-rate limit its

@@ -1,0 +1,146 @@
+"""The Python RTI's QP under a torque-rate limit with input bounds: condensed onto the inputs, the rate rows as
+general rows (DAQP), exact where osqp's ADMM failed the KKT check (issue 23).
+
+The QP is the first step's from the offset start of the ``rate_limit`` scenario with a tight torque limit at
+N = 10, on which the active-set Riccati passes do not settle and osqp (bounded_qp="sparse") fails: the
+condensed solution satisfies its KKT conditions (DAQP's multipliers, checked here) and equals CasADi's qrqp on
+the sparse QP; the compiled export's closed loop (its own dense active-set QP) equals the Python RTI's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from experiments import start_state
+from experiments.scenarios import SCENARIOS
+from mpc import NonlinearMPC
+from mpc.backends.rti import PREP_OUTPUTS, RTI_KKT_TOL, build_functions
+from mpc.casadi_tools import Buffered
+from mpc.export import build_export
+
+from .export_harness import assert_same_closed_loop
+
+HORIZON = 10
+SCENARIO = dataclasses.replace(SCENARIOS["rate_limit"], torque_limit=1e-3)
+FLAGS = ("-std=c99", "-O0", "-Wall", "-Wextra", "-Werror")
+
+
+def _controller(**options) -> NonlinearMPC:
+    config = dataclasses.replace(SCENARIO.mpc_config(), horizon=HORIZON)
+    return NonlinearMPC(SCENARIO.controller_model(), SCENARIO.path(), config, solver="rti", options=options)
+
+
+def _sparse_kkt(fns, qp: dict, x: np.ndarray, dw: np.ndarray, tol: float = 1e-9) -> tuple[float, float]:
+    """The stationarity residual of the sparse QP (min 1/2 dw' H dw + q' dw, the gaps and the measured state
+    as equalities, the input bounds and rate rows) at ``dw``, with least-squares multipliers of its equalities
+    and of the inequalities active at ``dw`` (within ``tol``), and the largest wrong-signed multiplier; inf
+    when ``dw`` violates a constraint by more than ``tol``."""
+    ms = fns.transcription
+    nx = ms.layout.nx
+    H = np.asarray(ca.DM(fns.H_sp, qp["H"]))
+    A = np.asarray(ca.DM(fns.A_sp, qp["A"]))
+    g, q, wl = qp["g"], qp["q"], qp["w_lin"]
+    lo, hi = np.r_[x - wl[:nx], (ms.lbw - wl)[nx:]], np.r_[x - wl[:nx], (ms.ubw - wl)[nx:]]
+    lba, uba, Adw = ms.lbg - g, ms.ubg - g, A @ dw
+    if (dw < lo - tol).any() or (dw > hi + tol).any() or (Adw < lba - tol).any() or (Adw > uba + tol).any():
+        return np.inf, np.inf
+    columns, signs = [], []  # sign +1: an upper side (multiplier >= 0), -1: a lower side, 0: an equality
+    for gradient, value, lower, upper in ((np.eye(dw.size), dw, lo, hi), (A, Adw, lba, uba)):
+        for i in range(value.size):
+            at_lo, at_hi = value[i] <= lower[i] + tol, value[i] >= upper[i] - tol
+            if at_lo or at_hi:
+                columns.append(gradient[i])
+                signs.append(0 if at_lo and at_hi else (1 if at_hi else -1))
+    J, s = np.array(columns).T, np.array(signs)
+    stationarity = H @ dw + q
+    lam = np.linalg.lstsq(J, -stationarity, rcond=None)[0]
+    wrong = np.r_[0.0, -lam[s > 0], lam[s < 0]].max()
+    return float(np.abs(stationarity + J @ lam).max()), float(wrong)
+
+
+@pytest.fixture(scope="module")
+def first_qp():
+    """The controller, its state at the start, and the first step's QP data (the cold preparation at t = 0)."""
+    ctrl = _controller()
+    model, reference = SCENARIO.controller_model(), SCENARIO.path()
+    robot = start_state(model, reference, SCENARIO.initial_offset, 0.0)
+    # the prediction state: the robot's and, on a cold start, the last command taken as the feedforward (scaled)
+    U_ff = np.asarray(ctrl.problem.horizon_reference(0.0)[1])
+    x = np.r_[robot, U_ff[:, 0] / ctrl.problem.u_scale]
+    backend = ctrl.backend
+    fns = build_functions(ctrl.problem, backend.values, backend.options)
+    lay = fns.transcription.layout
+    # (the Functions' outputs as their nonzeros, as the driver calls them)
+    ref_prev = Buffered(fns.horizon_reference)(-SCENARIO.dt)[0].copy()
+    qp = dict(zip(PREP_OUTPUTS, (v.copy() for v in Buffered(fns.prep)(np.zeros(lay.nw), 0.0, 1.0, ref_prev))))
+    return ctrl, robot, x, fns, qp
+
+
+def test_auto_condenses_the_rate_limited_qp_and_the_sparse_plugin_stays_osqp(first_qp):
+    ctrl, _, _, fns, _ = first_qp
+    assert fns.condense_rate is not None and fns.condense is None  # (the export keeps its own sparse QP)
+    assert fns.qp_solver == "osqp"
+    sparse = build_functions(ctrl.problem, {**ctrl.backend.values, "bounded_qp": "sparse"}, ctrl.backend.options)
+    assert sparse.condense_rate is None
+
+
+def test_the_condensed_rate_qp_satisfies_its_kkt_conditions_and_equals_qrqp_on_the_sparse_qp(first_qp):
+    import daqp
+
+    ctrl, robot, x, fns, qp = first_qp
+    n = HORIZON * ctrl.problem.nu
+    gains = qp["gains"][:fns.gains_size]
+    Hc, gc, lo, hi, C, rlo, rhi = (v.copy() for v in Buffered(fns.condense_rate)(gains, qp["H"], qp["q"], x,
+                                                                                 qp["w_lin"]))
+    Hc, C = Hc.reshape(n, n), C.reshape(n, n, order="F")  # (column-major nonzeros of dense matrices)
+    du, _, flag, info = daqp.solve(Hc, gc, C, np.r_[hi, rhi], np.r_[lo, rlo], np.zeros(2 * n, dtype=np.int32))
+    assert flag == 1
+    lam = info["lam"]  # (> 0 on an upper bound, < 0 on a lower one)
+    scale = 1.0 + np.abs(gc).max()
+    assert np.abs(Hc @ du + gc + lam[:n] + C.T @ lam[n:]).max() <= 1e-9 * scale  # stationarity
+    rows = C @ du
+    assert (du >= lo - 1e-12).all() and (du <= hi + 1e-12).all()  # primal feasibility
+    assert (rows >= rlo - 1e-12).all() and (rows <= rhi + 1e-12).all()
+    value, lower, upper = np.r_[du, rows], np.r_[lo, rlo], np.r_[hi, rhi]
+    assert (lam * np.where(lam > 0, upper - value, value - lower)).__abs__().max() <= 1e-12  # complementarity
+    # both kinds of rows are active: the torque bounds and the rate rows
+    assert np.count_nonzero(lam[:n]) >= 1 and np.count_nonzero(lam[n:]) >= 1
+    w_c = Buffered(fns.rollout_rate)(gains, x, qp["w_lin"], du, qp["H"], qp["q"], qp["cost_lin"])[0].copy()
+
+    # the sparse QP's KKT conditions at the rolled-out solution, with multipliers of its own (least squares on
+    # the gap rows and the active rows and bounds), whatever solved it
+    residual, wrong_sign = _sparse_kkt(fns, qp, x, w_c - qp["w_lin"])
+    assert residual <= 1e-9 * (1.0 + np.abs(qp["q"]).max()) and wrong_sign <= 1e-9
+    # a second exact method on the condensed QP: CasADi's qrqp (on the sparse QP it fails: the last commands'
+    # zero Hessian rows, as osqp's ADMM does)
+    qrqp = ca.conic("condensed", "qrqp", {"h": ca.DM(Hc).sparsity(), "a": ca.DM(C).sparsity()},
+                    {"print_iter": False, "print_header": False, "error_on_fail": True})
+    du_q = np.asarray(qrqp(h=ca.DM(Hc), g=gc, a=ca.DM(C), lba=rlo, uba=rhi, lbx=lo, ubx=hi)["x"]).ravel()
+    np.testing.assert_allclose(du_q, du, rtol=0, atol=1e-9)
+    osqp = Buffered(build_functions(ctrl.problem, {**ctrl.backend.values, "bounded_qp": "sparse"},
+                                    ctrl.backend.options).feedback)
+    _, _, primal_o, dual_o = osqp(qp["w_lin"], qp["H"], qp["q"], qp["A"], qp["g"], x, np.zeros(ctrl.problem.nu))
+    # the QP osqp failed: its KKT check (the driver's tolerance) does not hold
+    assert not (primal_o[0] <= RTI_KKT_TOL and dual_o[0] <= RTI_KKT_TOL * (1.0 + np.abs(qp["q"]).max()))
+    # the controller's first step takes that solution
+    step = ctrl.step(robot, 0.0)
+    assert step.status.ok and "condensed QP with the rate rows" in step.message, step.message
+    np.testing.assert_allclose(step.u_pred, ctrl.backend.unpack(w_c)[1], rtol=0, atol=1e-12)  # N m
+
+
+def test_the_compiled_closed_loop_equals_the_python_rti_where_osqp_failed(tmp_path):
+    """Before the condensed rate QP, the Python RTI (osqp) failed on the first steps of this run where the C
+    step solved them: the closed loops differed; now the torques agree to 1e-9 N m, statuses too."""
+    ctrl = _controller()
+    folder = ctrl.export_c(tmp_path / "rate_qp", name="ctl")
+    build_export(folder, FLAGS)
+    py = assert_same_closed_loop(ctrl, SCENARIO, folder, 1.0)
+    assert py.failures == 0
+    osqp = _controller(bounded_qp="sparse")
+    from experiments.scenarios import run_scenario
+
+    assert run_scenario(SCENARIO, osqp, duration=1.0).failures >= 1
