@@ -132,15 +132,12 @@ def test_the_condensed_rate_qp_satisfies_its_kkt_conditions_and_equals_qrqp_on_t
     np.testing.assert_allclose(step.u_pred, ctrl.backend.unpack(w_c)[1], rtol=0, atol=1e-12)  # N m
 
 
-def test_the_compiled_closed_loop_equals_the_python_rti_where_osqp_failed(tmp_path):
-    """Before the condensed rate QP, the Python RTI (osqp) failed on the first steps of this run where the C
-    step solved them: the closed loops differed; now the torques agree to 1e-9 N m, statuses too."""
-    ctrl = _controller()
+def test_the_compiled_closed_loop_equals_the_python_rti_where_osqp_failed(first_qp, tmp_path):
+    """The run of the QP above (osqp, before the condensed rate QP, failed its first steps where the C step
+    solved them: the closed loops differed): the torques agree to 1e-9 N m, the statuses and failure counts too
+    (the export's dense active-set QP, mpc/export/rti_step.c.in)."""
+    ctrl = first_qp[0]
     folder = ctrl.export_c(tmp_path / "rate_qp", name="ctl")
     build_export(folder, FLAGS)
     py = assert_same_closed_loop(ctrl, SCENARIO, folder, 1.0)
     assert py.failures == 0
-    osqp = _controller(bounded_qp="sparse")
-    from experiments.scenarios import run_scenario
-
-    assert run_scenario(SCENARIO, osqp, duration=1.0).failures >= 1
