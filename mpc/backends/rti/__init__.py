@@ -12,8 +12,9 @@ not change: the input-bounded QP's optimum (each pass O(N)), and the whole
 QP's when the linearised path constraints (soft state bounds, general rows)
 hold there with zero slack. Otherwise (path constraints active, or a set that
 has not settled after ``active_set_iter`` passes) the QP goes to DAQP on the
-condensed QP (no path constraints) or to a CasADi ``conic`` plugin (qrqp,
-osqp, hpipm, daqp) on the sparse one. :meth:`RTIBackend.prepare` runs the
+condensed QP (no path constraints but a torque-rate limit's rows, general rows
+of the condensed QP) or to a CasADi ``conic`` plugin (qrqp, osqp, hpipm, daqp)
+on the sparse one. :meth:`RTIBackend.prepare` runs the
 preparation alone; a step that was not prepared runs preparation, angle
 alignment and sweep (or the first clamped pass) in one call.
 

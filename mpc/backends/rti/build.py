@@ -298,7 +298,8 @@ class _Builder:
             qp_name = "daqp" if lay.nslack and other_soft and small else "hpipm"
             if self.rate is not None:
                 # a rate limit's last commands enter no cost (zero Hessian rows): hpipm's and daqp's solutions
-                # failed the KKT check on that QP from the offset start, osqp's held it to 1e-10
+                # failed the KKT check on that QP from the offset start, osqp's held it to 1e-10 (and failed
+                # others with torque bounds too: a QP without other path rows is condensed, below)
                 qp_name = "osqp"
         plugin_options = QP_PLUGIN_OPTIONS[qp_name]
         if qp_name == "hpipm" and lay.nslack:
