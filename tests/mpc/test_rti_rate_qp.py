@@ -3,8 +3,10 @@ general rows (DAQP), exact where osqp's ADMM failed the KKT check (issue 23).
 
 The QP is the first step's from the offset start of the ``rate_limit`` scenario with a tight torque limit at
 N = 10, on which the active-set Riccati passes do not settle and osqp (bounded_qp="sparse") fails: the
-condensed solution satisfies its KKT conditions (DAQP's multipliers, checked here) and equals CasADi's qrqp on
-the sparse QP; the compiled export's closed loop (its own dense active-set QP) equals the Python RTI's.
+condensed solution satisfies the condensed QP's KKT conditions (DAQP's multipliers, checked here) and the
+sparse QP's (multipliers of its own, by least squares), and equals CasADi's qrqp on the condensed QP (on the
+sparse QP qrqp fails, as osqp and the sparse daqp do); the compiled export's closed loop (its own dense
+active-set QP) equals the Python RTI's.
 """
 
 from __future__ import annotations
@@ -88,7 +90,7 @@ def test_auto_condenses_the_rate_limited_qp_and_the_sparse_plugin_stays_osqp(fir
     assert sparse.condense_rate is None
 
 
-def test_the_condensed_rate_qp_satisfies_its_kkt_conditions_and_equals_qrqp_on_the_sparse_qp(first_qp):
+def test_the_condensed_rate_qp_satisfies_the_kkt_conditions_and_equals_qrqp(first_qp):
     import daqp
 
     ctrl, robot, x, fns, qp = first_qp
