@@ -11,9 +11,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import subprocess
 from pathlib import Path
 from typing import Any
 
+import daqp
 import numpy as np
 import pytest
 
@@ -138,6 +140,76 @@ def test_no_rate_limited_step_allocates_memory(exports, tmp_path):
     created, calls, solved = count_allocations(folder, tmp_path / "count")
     assert created > 0  # the counter sees create's allocations
     assert calls == 0
-    # (the harness's loop from the offset start, its own RK4 plant: a few steps' sparse QPs end at the iteration
-    # limit, degenerate rate rows, where the Python RTI's osqp fails too; their fallback allocates nothing)
-    assert solved >= 990
+    assert solved == 1000
+
+
+#: The allocation harness's closed loop (1,000 steps from the offset start, the export's RK4 plant) with the
+#: step's source included (its statics seen): after each step whose sparse QP ran (its condensed data in the
+#: slot's outputs, made NaN before the step), the QP's data and the C's solution, one line a step.
+QP_TRACE_HARNESS = r"""
+#include "ctl.c"
+#include "ctl_plant.h"
+static void put(const double *a, int n) { int i; for (i = 0; i < n; ++i) printf(" %.17g", a[i]); }
+int main(void)
+{
+    double x[CTL_NX], x_next[CTL_NX], u[CTL_NU], w[4096], t = 0.0;
+    casadi_int iw[64];
+    const casadi_real *arg[2];
+    casadi_real *res[1];
+    ctl_info info;
+    int k, i, solved = 0;
+    ctl_mem *m = ctl_create();
+    arg[0] = &t; res[0] = x;
+    ctl_reference(arg, res, iw, w, 0);
+    x[0] += 0.05; x[1] -= 0.05; x[2] += 0.2;
+    for (k = 0; k < 1000; ++k) {
+        OUT(SLOT_SPARSE_CONDENSE, 0)[0] = NAN;
+        if (ctl_step(m, x, k * DT, u, &info)) return 2;
+        solved += info.status == CTL_SOLVED;
+        if (isfinite(OUT(SLOT_SPARSE_CONDENSE, 0)[0])) {
+            printf("%d %d %d %d", k, info.status, SQ_N, SQ_M);
+            for (i = 0; i < 6; ++i) put(OUT(SLOT_SPARSE_CONDENSE, i), SLOTS[SLOT_SPARSE_CONDENSE].out_size[i]);
+            put(m->qz, SQ_N);
+            printf("\n");
+        }
+        arg[0] = x; arg[1] = u; res[0] = x_next;
+        ctl_plant(arg, res, iw, w, 0);
+        for (i = 0; i < CTL_NX; ++i) x[i] = x_next[i];
+    }
+    ctl_free(m);
+    printf("solved %d\n", solved);
+    return 0;
+}
+"""
+
+
+def test_the_car_with_a_rate_limit_solves_every_sparse_qp_of_a_long_run_as_daqp_does(exports, tmp_path):
+    """The car's loop with torque bounds and a rate limit, 1,000 steps: every step is SOLVED (the fallback QP's
+    rate rows, which the torque bounds make parallel, once cycled on 2 of these steps), and every sparse QP the
+    C step solved has DAQP's optimum (an exact active-set method, here in Python on the C's QP data) to 1e-10
+    and holds its constraints."""
+    _, _, folder = exports["car_rate"]
+    manifest = json.loads((folder / "export.json").read_text())
+    (folder / "qp_trace.c").write_text(QP_TRACE_HARNESS)
+    exe = tmp_path / "qp_trace"
+    others = [f[:-2] + ".o" for f in manifest["sources"] if f != "ctl.c"]
+    subprocess.run(["cc", "-std=c99", "-O1", "-Wall", "-Wextra", "-Werror", "-Wno-format-truncation", "-I.",
+                    "-o", str(exe), "qp_trace.c", "ctl_plant.c", *others, "-lm"], cwd=folder, check=True)
+    *lines, last = subprocess.run([str(exe)], capture_output=True, text=True, check=True).stdout.splitlines()
+    assert last == "solved 1000"
+    assert len(lines) >= 50  # (the bounds and the rate rows active in the sparse QP on about one step in ten)
+    worst = 0.0
+    for line in lines:
+        step, status, n, m, *numbers = line.split()
+        n, m = int(n), int(m)
+        v = np.array(numbers, dtype=float)
+        sizes = np.cumsum([n * n, n, m * n, m, n, n, n])
+        H, g, C, d, lo, hi, z = np.split(v, sizes[:-1])
+        H, C = H.reshape(n, n), C.reshape(m, n)
+        assert int(status) == 0, f"step {step}"
+        assert (C @ z <= d + 1e-10).all() and (lo <= z).all() and (z <= hi).all()
+        x, _, flag, _ = daqp.solve(H, g, C, np.concatenate([hi, d]), np.concatenate([lo, np.full(m, -1e30)]),
+                                   np.zeros(n + m, dtype=np.int32), primal_tol=1e-12)
+        assert flag == 1
+        worst = max(worst, float(np.abs(z - np.asarray(x)).max()))
+    assert worst <= 1e-10
