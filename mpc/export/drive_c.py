@@ -1,18 +1,19 @@
 """The drive in an exported step (``MPCConfig.input_delay``, ``actuator_time_constant``, ``torque_rate_limit``).
 
-Shared C of the exports (:mod:`.lmpc_c` uses it; the RTI's :mod:`.rti_c` keeps its own copy of the delay
-and lag for now): :func:`dead_time_function`, the prediction over the delay with the last command (the
-rate limit's state) in it, :func:`drive_lines`, the constants of ``<name>_config.h``, and :data:`DRIVE_C`, the C of
-:class:`mpc.actuation.DeadTime` (the commands in flight, the lag's applied torque, the last command: their
-cold start, the prediction state at t + input_delay, the advance on a sent command) and of the skeleton's
-torque-rate hold (:meth:`mpc.backends.MPCController._rate_held`). The Functions the C calls
+Shared C of the exports (:mod:`.lmpc_c` and :mod:`.rti_c` include it): :func:`dead_time_function`, the
+prediction over the delay with the last command (the rate limit's state) in it, :func:`drive_lines`, the
+constants of ``<name>_config.h``, and :data:`DRIVE_C`, the C of :class:`mpc.actuation.DeadTime` (the commands
+in flight, the lag's applied torque, the last command: their cold start, the prediction state at
+t + input_delay, the advance on a sent command) and of the skeleton's torque-rate hold
+(:meth:`mpc.backends.MPCController._rate_held`, the move in N m). The Functions the C calls
 (:func:`dead_time_function`, :func:`cold_start_function`) are built from the same expressions as Python's.
 
-:data:`DRIVE_C` expects, before it: ``NX_ROBOT``, ``NU``, the constants of :func:`drive_lines`,
-``TORQUE_LIMIT``/``BOUNDED``, a mem type ``@name@_mem`` with the fields ``flight``, ``applied``, ``last``,
-``has_sent``, ``z0`` and ``no_disturbance``, and ``call(m, fn, n_in, in, n_out, out)`` evaluating one
-generated Function (``@name@_dead_time`` of :func:`dead_time_function`, ``@name@_cold_start`` of
-:func:`cold_start_function`).
+:data:`DRIVE_C` expects, before it: ``NX``, ``NX_ROBOT``, ``NU``, the constants of :func:`drive_lines` (the
+RTI's own lines with :func:`drive_constants`), ``TORQUE_LIMIT``/``BOUNDED``, a mem type ``@name@_mem`` with the
+fields ``flight``, ``applied``, ``last``, ``has_sent``, ``z0`` and ``no_disturbance``, and each export's two
+calls of its generated Functions: ``drive_cold_start(m, t)`` (``m->last``, ``m->applied``: ``u_ff``, ``a_ref``
+of :func:`cold_start_function`) and ``drive_dead_time(m, x, d)`` (``m->z0`` of :func:`dead_time_function` at
+``x``, ``m->applied``, ``m->flight``, ``m->last``, ``d``).
 """
 
 from __future__ import annotations
@@ -25,9 +26,10 @@ import numpy as np
 from models.integrate import euler_step, rk4_step
 
 from ..actuation import DeadTime
-from .rti_c import c_array, c_double, drive_holds
+from .c_text import c_array, c_double
 
-__all__ = ["DRIVE_C", "cold_start_function", "dead_time_function", "drive_lines"]
+__all__ = ["DRIVE_C", "cold_start_function", "dead_time_function", "drive_constants", "drive_holds",
+           "drive_lines"]
 
 _STEP_RULES = {"euler": euler_step, "rk4": rk4_step}
 
@@ -71,8 +73,6 @@ def dead_time_function(problem: Any, drive: DeadTime) -> ca.Function:
 def drive_lines(problem: Any, drive: DeadTime | None) -> list[str]:
     """The drive's constants of ``<name>_config.h`` (``HAS_DRIVE 0`` without one).
 
-    ``TRIVIAL_DRIVE``: no delay and no lag (a rate limit alone), where the prediction state is the measured
-    one with the last command (no Function call, as in :meth:`mpc.actuation.DeadTime.start`);
     ``RATE_STEP`` the largest change of a command over one sample (torque_rate_limit dt).
     """
     nxr, nu = problem.nx_robot, problem.nu
@@ -83,16 +83,33 @@ def drive_lines(problem: Any, drive: DeadTime | None) -> list[str]:
     T, rate = act.time_constant, act.rate_limit
     holds = drive_holds(drive)
     decay = [np.exp(-h / T) for h, _ in holds] if T is not None else [np.zeros(nu)]
-    trivial = drive.samples == 0 and drive.fraction == 0 and T is None
     return [f"#define NX_ROBOT {nxr}", "#define HAS_DRIVE 1", f"#define HAS_LAG {int(T is not None)}",
-            f"#define HAS_RATE {int(rate is not None)}", f"#define TRIVIAL_DRIVE {int(trivial)}",
+            f"#define HAS_RATE {int(rate is not None)}",
             f"#define N_FLIGHT {drive.in_flight_count}", f"#define DELAY {c_double(drive.delay)}",
             f"#define N_HOLDS {len(holds)}",
             f"static const int HOLD_INDEX[N_HOLDS] = {c_array([j for _, j in holds], 'int')};",
             f"static const double HOLD_DECAY[{len(decay)} * NU] = {c_array(np.concatenate(decay))};",
             f"static const double RATE_STEP[NU] = "
             f"{c_array(np.zeros(nu) if rate is None else np.asarray(rate) * problem.config.dt)};",
-            f"static const double INV_U_SCALE[NU] = {c_array(1.0 / np.asarray(problem.u_scale, dtype=float))};"]
+            *drive_constants(problem, drive)]
+
+
+def drive_constants(problem: Any, drive: DeadTime) -> list[str]:
+    """The constants :data:`DRIVE_C` needs beyond the delay, the lag and the rate limit: ``TRIVIAL_DRIVE``
+    (no delay and no lag, a rate limit alone: the prediction state is the measured one with the last command,
+    no Function call, as in :meth:`mpc.actuation.DeadTime.start`) and ``INV_U_SCALE``."""
+    trivial = drive.samples == 0 and drive.fraction == 0 and problem.actuator.time_constant is None
+    return [f"#define TRIVIAL_DRIVE {int(trivial)}",
+            f"static const double INV_U_SCALE[NU] = "
+            f"{c_array(1.0 / np.asarray(drive.actuator.u_scale, dtype=float))};"]
+
+
+def drive_holds(drive: DeadTime) -> list[tuple[float, int]]:
+    """The holds of one sample [t_k, t_k + dt) as :meth:`mpc.actuation.DeadTime.sent` advances the lag over
+    them: (duration, index into [commands in flight..., the new command])."""
+    f, dt = drive.fraction, drive.dt
+    holds = [(f * dt, 0), ((1 - f) * dt, 1)] if f > 0 else [(dt, 0)]
+    return [h for h in holds if h[0] > 0]
 
 
 #: The drive's C (module docstring); ``@name@`` is the export's name.
@@ -104,13 +121,9 @@ DRIVE_C = r"""
  * reference's): [x predicted over the delay with the commands in flight (and the lag); (last + d) / u_scale] */
 static const double *drive_start(@name@_mem *m, const double *x, double t, const double *d)
 {
-    const double *in[4];
-    double *out[2];
     int j;
     if (!m->has_sent) {
-        in[0] = &t;
-        out[0] = m->last; out[1] = m->applied;
-        call(m, @name@_cold_start, 1, in, 2, out);
+        drive_cold_start(m, t);
         for (j = 0; j < N_FLIGHT; ++j) memcpy(m->flight + j * NU, m->last, sizeof(double) * NU);
         m->has_sent = 1;
     }
@@ -118,33 +131,28 @@ static const double *drive_start(@name@_mem *m, const double *x, double t, const
         memcpy(m->z0, x, sizeof(double) * NX_ROBOT);
         for (j = 0; j < NU; ++j) m->z0[NX - NU + j] = (d ? m->last[j] + d[j] : m->last[j]) * INV_U_SCALE[j];
     } else {
-        const double *in5[5];
-        in5[0] = x; in5[1] = m->applied; in5[2] = m->flight; in5[3] = m->last; in5[4] = d ? d : m->no_disturbance;
-        out[0] = m->z0;
-        call(m, @name@_dead_time, 5, in5, 1, out);
+        drive_dead_time(m, x, d ? d : m->no_disturbance);
     }
     return m->z0;
 }
 
-/* MPCController._rate_held: the first input within the rate limit of the last command (and the bounds);
- * 1 when it moved by more than round-off */
-static int rate_held(@name@_mem *m, double *u0)
+/* MPCController._rate_held: the first input within the rate limit of the last command (and within the
+ * bounds); the largest move (N m), 0 when it was within. */
+static double rate_held(@name@_mem *m, double *u0)
 {
-    int j, inside = 1, moved = 0;
-    for (j = 0; j < NU; ++j) inside = inside && fabs(u0[j] - m->last[j]) <= RATE_STEP[j];
-    if (!HAS_RATE || inside) return 0;
+    double move = 0.0;
+    int j, within = 1;
+    if (!HAS_RATE) return 0.0;
+    for (j = 0; j < NU; ++j) if (!(fabs(u0[j] - m->last[j]) <= RATE_STEP[j])) within = 0;
+    if (within) return 0.0;
     for (j = 0; j < NU; ++j) {
-        double lo = m->last[j] - RATE_STEP[j], hi = m->last[j] + RATE_STEP[j], v = u0[j];
-        v = v < lo ? lo : v;
-        v = v > hi ? hi : v;
-        if (BOUNDED) {
-            v = v < -TORQUE_LIMIT[j] ? -TORQUE_LIMIT[j] : v;
-            v = v > TORQUE_LIMIT[j] ? TORQUE_LIMIT[j] : v;
-        }
-        moved = moved || fabs(v - u0[j]) > 0;
+        double lo = m->last[j] - RATE_STEP[j], hi = m->last[j] + RATE_STEP[j];
+        double v = u0[j] < lo ? lo : (u0[j] > hi ? hi : u0[j]);
+        if (BOUNDED) v = v < -TORQUE_LIMIT[j] ? -TORQUE_LIMIT[j] : (v > TORQUE_LIMIT[j] ? TORQUE_LIMIT[j] : v);
+        if (fabs(v - u0[j]) > move) move = fabs(v - u0[j]);
         u0[j] = v;
     }
-    return moved;
+    return move;
 }
 
 /* DeadTime.sent: command u held over [t, t + dt): the lag's torque advances over the sample's holds

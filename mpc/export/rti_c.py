@@ -52,6 +52,8 @@ from ..backends.rti import (
     build_functions,
 )
 from ..backends.skeleton import WARM_START_JITTER
+from .c_text import c_array, c_double
+from .drive_c import DRIVE_C, drive_constants, drive_holds
 from .sparse_qp import sparse_qp_functions
 
 #: Version of the folder's layout and of the C API (export.json's "format"; the binding refuses another).
@@ -116,19 +118,6 @@ def renamed_function(f: ca.Function, name: str) -> ca.Function:
     return ca.Function(name, mx, f.call(mx), f.name_in(), f.name_out())
 
 
-def c_array(values: Any, kind: str = "double") -> str:
-    """A C initialiser ``{...}`` of ``values`` (doubles written to round-trip, or ints)."""
-    items = [repr(float(v)) if kind == "double" else str(int(v)) for v in np.ravel(values)]
-    return "{" + ", ".join(items or ["0"]) + "}"
-
-
-def c_double(v: float) -> str:
-    """A C double literal of ``v`` (infinities as INFINITY)."""
-    if np.isinf(v):
-        return "INFINITY" if v > 0 else "(-INFINITY)"
-    return repr(float(v))
-
-
 def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti", wrapped: bool = False) -> Path:
     """Write the C export of ``controller`` (a ``NonlinearMPC(..., solver="rti")``) into ``folder``.
 
@@ -178,7 +167,7 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti", wrapp
 
     ms = fns.transcription
     lay = ms.layout
-    template = resources.files("mpc.export").joinpath("rti_step.c.in").read_text()
+    template = resources.files("mpc.export").joinpath("rti_step.c.in").read_text().replace("@drive@", DRIVE_C)
     # the version: a digest of everything the library is built from (the Functions, the step, the constants)
     digest = hashlib.sha256()
     for key in sorted(renamed):
@@ -219,14 +208,6 @@ def drive_of(controller: Any) -> DeadTime | None:
     if not (config.input_delay > 0 or problem.actuator.augmented):
         return None
     return DeadTime(problem.actuator, config)
-
-
-def drive_holds(drive: DeadTime) -> list[tuple[float, int]]:
-    """The holds of one sample [t_k, t_k + dt) as :meth:`mpc.actuation.DeadTime.sent` advances the lag over
-    them: (duration, index into [commands in flight..., the new command])."""
-    f, dt = drive.fraction, drive.dt
-    holds = [(f * dt, 0), ((1 - f) * dt, 1)] if f > 0 else [(dt, 0)]
-    return [h for h in holds if h[0] > 0]
 
 
 def drive_functions(problem: Any, drive: DeadTime) -> dict[str, ca.Function]:
@@ -280,7 +261,8 @@ def _drive_lines(problem: Any, drive: DeadTime | None, rate: Any) -> list[str]:
             f"#define N_FLIGHT {drive.in_flight_count}", f"#define DELAY {c_double(drive.delay)}",
             f"#define N_HOLDS {len(holds)}",
             f"static const int HOLD_INDEX[N_HOLDS] = {c_array([j for _, j in holds], 'int')};",
-            f"static const double HOLD_DECAY[{len(decay)} * NU] = {c_array(np.concatenate(decay))};"]
+            f"static const double HOLD_DECAY[{len(decay)} * NU] = {c_array(np.concatenate(decay))};",
+            *drive_constants(problem, drive)]
 
 
 def _config_header(name: str, backend: RTIBackend, problem: Any, fns: Any, present: dict, version: str,

@@ -1,8 +1,9 @@
 """The torque-rate limit through the C export (mpc.export): the last command carried in the C memory (a state
 of the prediction), the active-set passes' rate codes (+-2) and bounds, the rate rows of the condensed sparse
 QP and the skeleton's hold of the first input. The compiled closed loop equals the Python RTI's, reset forgets
-the last command as Python's does, the C fallback QP has the optimum of Python's osqp and of a second method,
-and a rate-limited step allocates nothing.
+the last command as Python's does, the C fallback QP has the optimum of Python's osqp and of a second method
+(and DAQP's on every sparse QP of the car's 1,000-step loop, all solved), and a rate-limited step allocates
+nothing.
 
 Each export is compiled once per module at a short horizon and at -O0 (as in test_export.py).
 """
@@ -25,7 +26,7 @@ from models.integrate import discrete_map
 from mpc import CompiledController, NonlinearMPC
 from mpc.export import build_export
 
-from .export_harness import assert_same_closed_loop, count_allocations, export_scenarios
+from .export_harness import COUNTING_HARNESS, assert_same_closed_loop, count_allocations, export_scenarios
 
 HORIZON = 3
 DURATION = 3.0  # s: the offset start's transient, where the rate limit holds the torques
@@ -145,42 +146,22 @@ def test_no_rate_limited_step_allocates_memory(exports, tmp_path):
 
 #: The allocation harness's closed loop (1,000 steps from the offset start, the export's RK4 plant) with the
 #: step's source included (its statics seen): after each step whose sparse QP ran (its condensed data in the
-#: slot's outputs, made NaN before the step), the QP's data and the C's solution, one line a step.
-QP_TRACE_HARNESS = r"""
-#include "ctl.c"
-#include "ctl_plant.h"
-static void put(const double *a, int n) { int i; for (i = 0; i < n; ++i) printf(" %.17g", a[i]); }
-int main(void)
-{
-    double x[CTL_NX], x_next[CTL_NX], u[CTL_NU], w[4096], t = 0.0;
-    casadi_int iw[64];
-    const casadi_real *arg[2];
-    casadi_real *res[1];
-    ctl_info info;
-    int k, i, solved = 0;
-    ctl_mem *m = ctl_create();
-    arg[0] = &t; res[0] = x;
-    ctl_reference(arg, res, iw, w, 0);
-    x[0] += 0.05; x[1] -= 0.05; x[2] += 0.2;
-    for (k = 0; k < 1000; ++k) {
-        OUT(SLOT_SPARSE_CONDENSE, 0)[0] = NAN;
-        if (ctl_step(m, x, k * DT, u, &info)) return 2;
-        solved += info.status == CTL_SOLVED;
+#: slot's outputs, made NaN before the step), a line of the QP's data and the C's solution.
+QP_TRACE_EDITS = (
+    ('#include "ctl.h"\n', '#include "ctl.c"\n'),
+    ('#include "ctl_plant.h"\n', '#include "ctl_plant.h"\n'
+     'static void put(const double *a, int n) { int i; for (i = 0; i < n; ++i) printf(" %.17g", a[i]); }\n'),
+    ("        if (ctl_step(", "        OUT(SLOT_SPARSE_CONDENSE, 0)[0] = NAN;\n        if (ctl_step("),
+    ("        solved += info.status == CTL_SOLVED;\n", """        solved += info.status == CTL_SOLVED;
         if (isfinite(OUT(SLOT_SPARSE_CONDENSE, 0)[0])) {
+            int q;
             printf("%d %d %d %d", k, info.status, SQ_N, SQ_M);
-            for (i = 0; i < 6; ++i) put(OUT(SLOT_SPARSE_CONDENSE, i), SLOTS[SLOT_SPARSE_CONDENSE].out_size[i]);
+            for (q = 0; q < 6; ++q) put(OUT(SLOT_SPARSE_CONDENSE, q), SLOTS[SLOT_SPARSE_CONDENSE].out_size[q]);
             put(m->qz, SQ_N);
-            printf("\n");
+            printf("\\n");
         }
-        arg[0] = x; arg[1] = u; res[0] = x_next;
-        ctl_plant(arg, res, iw, w, 0);
-        for (i = 0; i < CTL_NX; ++i) x[i] = x_next[i];
-    }
-    ctl_free(m);
-    printf("solved %d\n", solved);
-    return 0;
-}
-"""
+"""),
+)
 
 
 def test_the_car_with_a_rate_limit_solves_every_sparse_qp_of_a_long_run_as_daqp_does(exports, tmp_path):
@@ -190,13 +171,18 @@ def test_the_car_with_a_rate_limit_solves_every_sparse_qp_of_a_long_run_as_daqp_
     and holds its constraints."""
     _, _, folder = exports["car_rate"]
     manifest = json.loads((folder / "export.json").read_text())
-    (folder / "qp_trace.c").write_text(QP_TRACE_HARNESS)
+    source = COUNTING_HARNESS.replace("DT_STEP", repr(manifest["dt"]))
+    for before, after in QP_TRACE_EDITS:
+        assert source.count(before) == 1
+        source = source.replace(before, after)
+    (folder / "qp_trace.c").write_text(source)
     exe = tmp_path / "qp_trace"
     others = [f[:-2] + ".o" for f in manifest["sources"] if f != "ctl.c"]
     subprocess.run(["cc", "-std=c99", "-O1", "-Wall", "-Wextra", "-Werror", "-Wno-format-truncation", "-I.",
-                    "-o", str(exe), "qp_trace.c", "ctl_plant.c", *others, "-lm"], cwd=folder, check=True)
+                    "-Wl,--wrap=malloc,--wrap=calloc,--wrap=realloc,--wrap=free", "-o", str(exe), "qp_trace.c",
+                    "ctl_plant.c", *others, "-lm"], cwd=folder, check=True)
     *lines, last = subprocess.run([str(exe)], capture_output=True, text=True, check=True).stdout.splitlines()
-    assert last == "solved 1000"
+    assert last.split()[1:] == ["0", "1000"]  # (no allocation in the steps, all SOLVED)
     assert len(lines) >= 50  # (the bounds and the rate rows active in the sparse QP on about one step in ten)
     worst = 0.0
     for line in lines:
