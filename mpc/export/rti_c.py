@@ -23,8 +23,8 @@ The folder holds
 Where the Python RTI solves the sparse QP (path constraints active, or ``bounded_qp="sparse"``)
 through a CasADi conic plugin, the export condenses it onto the inputs and slacks
 (:mod:`.sparse_qp`); that QP and the input-bounded QP condensed onto the inputs (DAQP in Python)
-are solved in the step's C, the first by a primal active-set method, the second by Goldfarb and Idnani's
-dual one (the same optima: the QPs are strictly convex).
+are solved in the step's C by primal active-set methods, the sparse one, where its primal method does not end
+optimal, by Goldfarb and Idnani's dual one (the same optima: the QPs are strictly convex).
 """
 
 from __future__ import annotations
