@@ -167,7 +167,9 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti", wrapp
 
     ms = fns.transcription
     lay = ms.layout
-    template = resources.files("mpc.export").joinpath("rti_step.c.in").read_text().replace("@drive@", DRIVE_C)
+    texts = resources.files("mpc.export")
+    template = (texts.joinpath("rti_step.c.in").read_text().replace("@qp@", texts.joinpath("qp_step.c.in").read_text())
+                .replace("@drive@", DRIVE_C))
     # the version: a digest of everything the library is built from (the Functions, the step, the constants)
     digest = hashlib.sha256()
     for key in sorted(renamed):
