@@ -1,8 +1,9 @@
 """The torque-rate limit through the C export (mpc.export): the last command carried in the C memory (a state
 of the prediction), the active-set passes' rate codes (+-2) and bounds, the rate rows of the condensed sparse
 QP and the skeleton's hold of the first input. The compiled closed loop equals the Python RTI's, reset forgets
-the last command as Python's does, the C fallback QP has the optimum of Python's osqp and of a second method,
-and a rate-limited step allocates nothing.
+the last command as Python's does, the C fallback QP has the optimum of Python's osqp and of a second method
+(and DAQP's on every sparse QP of the car's 1,000-step loop, all solved), and a rate-limited step allocates
+nothing.
 
 Each export is compiled once per module at a short horizon and at -O0 (as in test_export.py).
 """
@@ -11,9 +12,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import subprocess
 from pathlib import Path
 from typing import Any
 
+import daqp
 import numpy as np
 import pytest
 
@@ -23,7 +26,7 @@ from models.integrate import discrete_map
 from mpc import CompiledController, NonlinearMPC
 from mpc.export import build_export
 
-from .export_harness import assert_same_closed_loop, count_allocations, export_scenarios
+from .export_harness import COUNTING_HARNESS, assert_same_closed_loop, count_allocations, export_scenarios
 
 HORIZON = 3
 DURATION = 3.0  # s: the offset start's transient, where the rate limit holds the torques
@@ -138,6 +141,61 @@ def test_no_rate_limited_step_allocates_memory(exports, tmp_path):
     created, calls, solved = count_allocations(folder, tmp_path / "count")
     assert created > 0  # the counter sees create's allocations
     assert calls == 0
-    # (the harness's loop from the offset start, its own RK4 plant: a few steps' sparse QPs end at the iteration
-    # limit, degenerate rate rows, where the Python RTI's osqp fails too; their fallback allocates nothing)
-    assert solved >= 990
+    assert solved == 1000
+
+
+#: The allocation harness's closed loop (1,000 steps from the offset start, the export's RK4 plant) with the
+#: step's source included (its statics seen): after each step whose sparse QP ran (its condensed data in the
+#: slot's outputs, made NaN before the step), a line of the QP's data and the C's solution.
+QP_TRACE_EDITS = (
+    ('#include "ctl.h"\n', '#include "ctl.c"\n'),
+    ('#include "ctl_plant.h"\n', '#include "ctl_plant.h"\n'
+     'static void put(const double *a, int n) { int i; for (i = 0; i < n; ++i) printf(" %.17g", a[i]); }\n'),
+    ("        if (ctl_step(", "        OUT(SLOT_SPARSE_CONDENSE, 0)[0] = NAN;\n        if (ctl_step("),
+    ("        solved += info.status == CTL_SOLVED;\n", """        solved += info.status == CTL_SOLVED;
+        if (isfinite(OUT(SLOT_SPARSE_CONDENSE, 0)[0])) {
+            int q;
+            printf("%d %d %d %d", k, info.status, SQ_N, SQ_M);
+            for (q = 0; q < 6; ++q) put(OUT(SLOT_SPARSE_CONDENSE, q), SLOTS[SLOT_SPARSE_CONDENSE].out_size[q]);
+            put(m->qz, SQ_N);
+            printf("\\n");
+        }
+"""),
+)
+
+
+def test_the_car_with_a_rate_limit_solves_every_sparse_qp_of_a_long_run_as_daqp_does(exports, tmp_path):
+    """The car's loop with torque bounds and a rate limit, 1,000 steps: every step is SOLVED (the fallback QP's
+    rate rows, which the torque bounds make parallel, once cycled on 2 of these steps), and every sparse QP the
+    C step solved has DAQP's optimum (an exact active-set method, here in Python on the C's QP data) to 1e-10
+    and holds its constraints."""
+    _, _, folder = exports["car_rate"]
+    manifest = json.loads((folder / "export.json").read_text())
+    source = COUNTING_HARNESS.replace("DT_STEP", repr(manifest["dt"]))
+    for before, after in QP_TRACE_EDITS:
+        assert source.count(before) == 1
+        source = source.replace(before, after)
+    (folder / "qp_trace.c").write_text(source)
+    exe = tmp_path / "qp_trace"
+    others = [f[:-2] + ".o" for f in manifest["sources"] if f != "ctl.c"]
+    subprocess.run(["cc", "-std=c99", "-O1", "-Wall", "-Wextra", "-Werror", "-Wno-format-truncation", "-I.",
+                    "-Wl,--wrap=malloc,--wrap=calloc,--wrap=realloc,--wrap=free", "-o", str(exe), "qp_trace.c",
+                    "ctl_plant.c", *others, "-lm"], cwd=folder, check=True)
+    *lines, last = subprocess.run([str(exe)], capture_output=True, text=True, check=True).stdout.splitlines()
+    assert last.split()[1:] == ["0", "1000"]  # (no allocation in the steps, all SOLVED)
+    assert len(lines) >= 50  # (the bounds and the rate rows active in the sparse QP on about one step in ten)
+    worst = 0.0
+    for line in lines:
+        step, status, n, m, *numbers = line.split()
+        n, m = int(n), int(m)
+        v = np.array(numbers, dtype=float)
+        sizes = np.cumsum([n * n, n, m * n, m, n, n, n])
+        H, g, C, d, lo, hi, z = np.split(v, sizes[:-1])
+        H, C = H.reshape(n, n), C.reshape(m, n)
+        assert int(status) == 0, f"step {step}"
+        assert (C @ z <= d + 1e-10).all() and (lo <= z).all() and (z <= hi).all()
+        x, _, flag, _ = daqp.solve(H, g, C, np.concatenate([hi, d]), np.concatenate([lo, np.full(m, -1e30)]),
+                                   np.zeros(n + m, dtype=np.int32), primal_tol=1e-12)
+        assert flag == 1
+        worst = max(worst, float(np.abs(z - np.asarray(x)).max()))
+    assert worst <= 1e-10
