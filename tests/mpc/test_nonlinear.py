@@ -329,8 +329,8 @@ def test_codegen_matches_interpreted(tmp_path, monkeypatch):
         x_k = plant.step(x_k, a.u)
     assert shifted >= 3
     # preparation (fresh and shifted), feedback sweep, both in one (fresh and shifted, and their clamped
-    # twins), the active-set pass, condensing and rollout of the bounded QP, the replan
-    assert len(list(tmp_path.glob("*.so"))) == 11
+    # twins), the active-set pass, condensing and rollout of the bounded QP, the replan, the horizon reference
+    assert len(list(tmp_path.glob("*.so"))) == 12
     again = NonlinearMPC(MODEL, REF, cfg, solver="rti", options={"codegen": True})  # from the cache
     np.testing.assert_allclose(again.step(x, 0.5).u, plain.step(x, 0.5).u, rtol=1e-10, atol=1e-15)
     # A damaged cache (truncated, garbage, empty library) is rebuilt, not loaded (that was SIGBUS). The
@@ -353,7 +353,7 @@ def test_codegen_matches_interpreted(tmp_path, monkeypatch):
                           env={**os.environ, "WMR_MPC_CACHE": str(tmp_path)})
     assert done.returncode == 0, done.stderr[-2000:]
     np.testing.assert_allclose(eval(done.stdout.strip()), plain.step(x, 0.5).u, rtol=1e-10, atol=1e-15)
-    assert libs[0].read_bytes() == data and len(list(tmp_path.glob("*.so"))) == 11
+    assert libs[0].read_bytes() == data and len(list(tmp_path.glob("*.so"))) == 12
 
 
 @pytest.mark.parametrize("coordinates", ["geometric", "mass"])
