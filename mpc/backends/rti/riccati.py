@@ -157,50 +157,72 @@ class RiccatiAlgebra:
         forward sweep needs them for the clamped inputs' multipliers.
         """
         ms = self.transcription
-        N, nx = ms.layout.N, ms.layout.nx
+        N = ms.layout.N
         xi, si = ms.xi, ms.si
         P, p = H[xi[N], xi[N]], q[xi[N]]
         gains: list[tuple[ca.SX, ca.SX]] = []
         extras: list[ca.SX] = []
         for k in reversed(range(N)):
-            Ak, Bk, ck = dynamics[k]
-            PA, PB = ca.mtimes(P, Ak), ca.mtimes(P, Bk)  # shared products
-            Pc_p = ca.mtimes(P, ck) + p
-            Qxx = H[xi[k], xi[k]] + ca.mtimes(Ak.T, PA)
-            Quu = symmetric_from_upper(H[si[k], si[k]] + ca.mtimes(Bk.T, PB))
-            Qux = H[si[k], xi[k]] + ca.mtimes(PB.T, Ak)  # B'PA as (PB)'A: A is sparse (fewer products than B'(PA))
-            qx = q[xi[k]] + ca.mtimes(Ak.T, Pc_p)
-            qu = q[si[k]] + ca.mtimes(Bk.T, Pc_p)
-            if clamp is None:
-                sol = ca.mtimes(inv_small(Quu), ca.horzcat(Qux, qu))
-                K, kff = -sol[:, :nx], -sol[:, nx]
-            else:
-                m, v = self.clamped(clamp, k)
-                free = 1 - m
-                Z = inv_small(Quu * ca.mtimes(free, free.T) + ca.diag(m))
-                ZD = Z - ca.diag(m)  # D Z D
-                mv = m * v
-                T = self.rate_feedback(clamp, k)
-                if T is None:
-                    sol = ca.mtimes(ZD, ca.horzcat(Qux, qu + ca.mtimes(Quu, mv)))
-                    K, kff = -sol[:, :nx], mv - sol[:, nx]
-                else:  # inputs on a rate bound follow the last command: du_c = T dx + v
-                    sol = ca.mtimes(ZD, ca.horzcat(Qux + ca.mtimes(Quu, T), qu + ca.mtimes(Quu, mv)))
-                    K, kff = T - sol[:, :nx], mv - sol[:, nx]
-                extras.append(ca.vertcat(ca.vec(symmetric_from_upper(Quu)), ca.vec(Qux), qu))
+            cost = (H[xi[k], xi[k]], H[si[k], si[k]], H[si[k], xi[k]], q[xi[k]], q[si[k]])
+            K, kff, P, p, extra = self.backward_stage(P, p, cost, dynamics[k],
+                                                      None if clamp is None else self.stage_clamp(clamp, k))
             gains.append((K, kff))
-            if clamp is not None and self.rate is not None:
-                # the clamped rows of K are not zero: the cost-to-go in full, Q at du = K dx + kff
-                P = symmetric_from_upper(Qxx + ca.mtimes(Qux.T, K) + ca.mtimes(K.T, Qux + ca.mtimes(Quu, K)))
-                p = qx + ca.mtimes(Qux.T, kff) + ca.mtimes(K.T, qu + ca.mtimes(Quu, kff))
-            else:
-                P = symmetric_from_upper(Qxx + ca.mtimes(Qux.T, K))
-                p = qx + ca.mtimes(Qux.T, kff)
+            if extra is not None:
+                extras.append(extra)
         gains.reverse()
         extras.reverse()
         blocks = [ca.vertcat(ca.vec(ca.densify(gains[k][0])), ca.densify(gains[k][1]),
                              *[ca.vec(ca.densify(M)) for M in dynamics[k]]) for k in range(N)]
         return ca.densify(ca.vertcat(*blocks, *[ca.densify(e) for e in extras]))
+
+    def stage_clamp(self, clamp: tuple, k: int) -> tuple:
+        """Stage ``k``'s part of ``clamp = (act, lo, hi[, rlo, rhi])`` (nu entries each): the clamp of
+        :meth:`backward_stage` and :meth:`forward_stage`."""
+        nu = self.transcription.layout.nu
+        return tuple(b[k * nu:(k + 1) * nu] for b in clamp)
+
+    def backward_stage(self, P: ca.SX, p: ca.SX, cost: tuple, dynamics: tuple,
+                       clamp: tuple | None = None) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX | None]:
+        """One stage of :meth:`backward`: from the cost-to-go (P, p) of stage k + 1, the stage's cost blocks
+        ``cost = (H_xx, H_uu, H_ux, q_x, q_u)`` and ``dynamics = (A_k, B_k, c_k)``, the feedback (K, kff) and the
+        cost-to-go (P, p) of stage k; with the stage's ``clamp`` (:meth:`stage_clamp`) also (Q_uu, Q_ux, q_u)
+        flattened (the clamped gains vector's extra block), else None. The equations: :meth:`backward`."""
+        nx = self.transcription.layout.nx
+        Hxx, Huu, Hux, q_x, q_u = cost
+        Ak, Bk, ck = dynamics
+        PA, PB = ca.mtimes(P, Ak), ca.mtimes(P, Bk)  # shared products
+        Pc_p = ca.mtimes(P, ck) + p
+        Qxx = Hxx + ca.mtimes(Ak.T, PA)
+        Quu = symmetric_from_upper(Huu + ca.mtimes(Bk.T, PB))
+        Qux = Hux + ca.mtimes(PB.T, Ak)  # B'PA as (PB)'A: A is sparse (fewer products than B'(PA))
+        qx = q_x + ca.mtimes(Ak.T, Pc_p)
+        qu = q_u + ca.mtimes(Bk.T, Pc_p)
+        extra = None
+        if clamp is None:
+            sol = ca.mtimes(inv_small(Quu), ca.horzcat(Qux, qu))
+            K, kff = -sol[:, :nx], -sol[:, nx]
+        else:
+            m, v = self.clamped(clamp, 0)
+            free = 1 - m
+            Z = inv_small(Quu * ca.mtimes(free, free.T) + ca.diag(m))
+            ZD = Z - ca.diag(m)  # D Z D
+            mv = m * v
+            T = self.rate_feedback(clamp, 0)
+            if T is None:
+                sol = ca.mtimes(ZD, ca.horzcat(Qux, qu + ca.mtimes(Quu, mv)))
+                K, kff = -sol[:, :nx], mv - sol[:, nx]
+            else:  # inputs on a rate bound follow the last command: du_c = T dx + v
+                sol = ca.mtimes(ZD, ca.horzcat(Qux + ca.mtimes(Quu, T), qu + ca.mtimes(Quu, mv)))
+                K, kff = T - sol[:, :nx], mv - sol[:, nx]
+            extra = ca.vertcat(ca.vec(symmetric_from_upper(Quu)), ca.vec(Qux), qu)
+        if clamp is not None and self.rate is not None:
+            # the clamped rows of K are not zero: the cost-to-go in full, Q at du = K dx + kff
+            P = symmetric_from_upper(Qxx + ca.mtimes(Qux.T, K) + ca.mtimes(K.T, Qux + ca.mtimes(Quu, K)))
+            p = qx + ca.mtimes(Qux.T, kff) + ca.mtimes(K.T, qu + ca.mtimes(Quu, kff))
+        else:
+            P = symmetric_from_upper(Qxx + ca.mtimes(Qux.T, K))
+            p = qx + ca.mtimes(Qux.T, kff)
+        return K, kff, P, p, extra
 
     def deviation_bounds(self, wl: ca.SX, s_off: ca.SX) -> tuple[ca.SX, ca.SX]:
         """Bounds lo, hi (N nu) of the input deviations du = s - s_lin, moved by the scaled disturbance;
@@ -317,32 +339,50 @@ class RiccatiAlgebra:
         dx = x_meas - wl[:nx]
         dw: list[Any] = [-wl[i] for i in range(lay.nw)]  # slacks at zero; states and inputs below
         acts = []
-        bounded = ca.DM(np.isfinite(self.s_bound).astype(float))  # unbounded inputs are never clamped
-        for k, (K, kff, A, B, c) in enumerate(self.stage_blocks(G)):
-            du = ca.mtimes(K, dx) + kff
+        for k, block in enumerate(self.stage_blocks(G)):
+            stage = None
             if clamp is not None:
-                act, lo, hi = clamp[:3]
                 o = N * per + k * extra
-                Quu = ca.reshape(G[o:o + nu * nu], nu, nu)
-                Qux = ca.reshape(G[o + nu * nu:o + nu * nu + nu * nx], nu, nx)
-                grad = ca.mtimes(Quu, du) + ca.mtimes(Qux, dx) + G[o + nu * nu + nu * nx:o + extra]
-                a = act[k * nu:(k + 1) * nu]
-                if self.rate is not None:
-                    acts.append(self.next_codes(a, du, dx, grad, clamp[1:], k))
-                else:
-                    m, _ = self.clamped(clamp, k)
-                    up, down = a > 0, a < 0
-                    stays = up * (grad <= ACTIVE_SET_DUAL_TOL) - down * (grad >= -ACTIVE_SET_DUAL_TOL)
-                    leaves = (du > hi[k * nu:(k + 1) * nu]) - (du < lo[k * nu:(k + 1) * nu])
-                    acts.append(bounded * (stays + (1 - m) * leaves))
+                stage = (self.stage_clamp(clamp, k), G[o:o + extra])
+            du, dx_next, act = self.forward_stage(block, dx, *(stage or ()))
+            if act is not None:
+                acts.append(act)
             for j, i in enumerate(ms.xi[k]):
                 dw[i] = dx[j]
             for j, i in enumerate(ms.si[k]):
                 dw[i] = du[j]
-            dx = ca.mtimes(A, dx) + ca.mtimes(B, du) + c
+            dx = dx_next
         for j, i in enumerate(ms.xi[N]):
             dw[i] = dx[j]
         return ca.vertcat(*dw), (ca.vertcat(*acts) if clamp is not None else None)
+
+    def forward_stage(self, block: tuple, dx: ca.SX, clamp: tuple | None = None,
+                      extra: ca.SX | None = None) -> tuple[ca.SX, ca.SX, ca.SX | None]:
+        """One stage of :meth:`forward`: from the stage's gains block (K, kff, A, B, c) of :meth:`stage_blocks`
+        and its state deviation ``dx``, the input deviation du, the next stage's dx and, with the stage's
+        ``clamp`` (:meth:`stage_clamp`) and ``extra`` (its (Q_uu, Q_ux, q_u) of the clamped gains vector), its
+        next active-set codes (else None). The rule: :meth:`forward`."""
+        lay = self.transcription.layout
+        nx, nu = lay.nx, lay.nu
+        K, kff, A, B, c = block
+        du = ca.mtimes(K, dx) + kff
+        act = None
+        if clamp is not None:
+            assert extra is not None  # (a clamped stage has its multipliers' data)
+            bounded = ca.DM(np.isfinite(self.s_bound).astype(float))  # unbounded inputs are never clamped
+            a, lo, hi = clamp[:3]
+            Quu = ca.reshape(extra[:nu * nu], nu, nu)
+            Qux = ca.reshape(extra[nu * nu:nu * nu + nu * nx], nu, nx)
+            grad = ca.mtimes(Quu, du) + ca.mtimes(Qux, dx) + extra[nu * nu + nu * nx:]
+            if self.rate is not None:
+                act = self.next_codes(a, du, dx, grad, clamp[1:], 0)
+            else:
+                m, _ = self.clamped(clamp, 0)
+                up, down = a > 0, a < 0
+                stays = up * (grad <= ACTIVE_SET_DUAL_TOL) - down * (grad >= -ACTIVE_SET_DUAL_TOL)
+                leaves = (du > hi) - (du < lo)
+                act = bounded * (stays + (1 - m) * leaves)
+        return du, ca.mtimes(A, dx) + ca.mtimes(B, du) + c, act
 
     def active_set_step(self, H: ca.SX, q: ca.SX, dynamics: list, act: ca.SX, x_meas: ca.SX, wl: ca.SX,
                         f_lin: ca.SX, s_off: ca.SX, A_g: ca.SX,
