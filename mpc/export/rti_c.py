@@ -54,6 +54,7 @@ from ..backends.rti import (
 from ..backends.skeleton import WARM_START_JITTER
 from .c_text import c_array, c_double
 from .drive_c import DRIVE_C, drive_constants, drive_holds
+from .loop_c import LOOP_KERNELS, loop_form, uncovered
 from .sparse_qp import sparse_qp_functions
 
 #: Version of the folder's layout and of the C API (export.json's "format"; the binding refuses another).
@@ -156,6 +157,12 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti", wrapp
     drive = drive_of(controller)
     if drive is not None:
         present.update(drive_functions(problem, drive))
+    loop_lines = ["#define HAS_LOOP 0"]
+    if uncovered(controller, fns, drive) is None:  # the unclamped step in loop form, not the fused Functions
+        loop = loop_form(controller, fns)
+        present = {key: f for key, f in present.items() if key not in ("whole", "whole_shifted")}
+        present.update(loop.kernels)
+        loop_lines = loop.config
     renamed = {key: renamed_function(f, f"{name}_{key}") for key, f in present.items()}
     sources = [f"{name}.c"]
     for key, f in renamed.items():  # one file per Function: a parallel build, and no 5 MB file for the compiler
@@ -169,15 +176,16 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti", wrapp
     lay = ms.layout
     texts = resources.files("mpc.export")
     template = (texts.joinpath("rti_step.c.in").read_text().replace("@qp@", texts.joinpath("qp_step.c.in").read_text())
-                .replace("@drive@", DRIVE_C))
+                .replace("@drive@", DRIVE_C).replace("@loop@", texts.joinpath("loop_step.c.in").read_text()))
     # the version: a digest of everything the library is built from (the Functions, the step, the constants)
     digest = hashlib.sha256()
     for key in sorted(renamed):
         digest.update(renamed[key].serialize().encode())
     digest.update(template.encode())
     digest.update(_config_header(name, backend, problem, fns, present, "", n_rows, drive).encode())
+    digest.update("\n".join(loop_lines).encode())
     version = f"wmr_mpc-rti-c format {EXPORT_FORMAT} {digest.hexdigest()[:16]}"
-    config = _config_header(name, backend, problem, fns, present, version, n_rows, drive)
+    config = _config_header(name, backend, problem, fns, present, version, n_rows, drive) + "\n".join(loop_lines) + "\n"
     (folder / f"{name}_config.h").write_text(config)
     (folder / f"{name}_slots.h").write_text(_slots_header(name, renamed))
     (folder / f"{name}.h").write_text(_api_header(name, problem.nx_robot, lay, version))
@@ -315,7 +323,7 @@ def _slots_header(name: str, renamed: dict[str, ca.Function]) -> str:
     lines = [f"/* {name}_slots.h: the generated Functions the step calls (written by mpc.export). */"]
     for i, key in enumerate(renamed):
         lines.append(f"#define SLOT_{key.upper()} {i}")
-    for key in _SLOTS:
+    for key in (*_SLOTS, *LOOP_KERNELS):
         if key not in renamed:
             lines.append(f"#define SLOT_{key.upper()} (-1)")
     lines.append(f"#define N_SLOTS {len(renamed)}")
