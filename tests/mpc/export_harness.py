@@ -123,3 +123,49 @@ def cmake_build(folder: Path, build: bool = True) -> bool:
     if build:
         subprocess.run(["cmake", "--build", str(out), "-j", "2"], check=True, capture_output=True)
     return True
+
+
+LOOP_PROBE = r"""
+#include "ctl.c"
+/* the loop form's outputs (FUSED_OUTPUTS, concatenated) on given inputs; 0 when the export has no loop form */
+int ctl_loop_probe(int shifted, const double *w_prev, double t, double cold, const double *x, const double *s_off,
+                   const double *A_prev, const double *ref_prev, double *out)
+{
+#if HAS_LOOP
+    static const int sizes[FO_DRIFT + 1] = {NW, NNZ_A, N_REF, N_ANGLES, NX, NW, 1, 1, 1, NS, 1};
+    ctl_mem *m = ctl_create();
+    int k;
+    if (!m) return -1;
+    loop_step(m, shifted, w_prev, t, cold, x, s_off, A_prev, ref_prev);
+    for (k = 0; k <= FO_DRIFT; ++k) {
+        memcpy(out, m->lp_out[k], sizeof(double) * sizes[k]);
+        out += sizes[k];
+    }
+    ctl_free(m);
+    return 1;
+#else
+    (void)shifted; (void)w_prev; (void)t; (void)cold; (void)x; (void)s_off; (void)A_prev; (void)ref_prev;
+    (void)out;
+    return 0;
+#endif
+}
+"""
+
+
+def loop_probe(folder: Path):
+    """A shared library of the export in ``folder`` (built, named ``ctl``) with ``ctl_loop_probe``: the
+    step's loop form (``loop_step`` of ``ctl.c``) on given inputs, its FUSED_OUTPUTS concatenated. Returns
+    the ctypes function."""
+    import ctypes
+
+    manifest = json.loads((folder / "export.json").read_text())
+    (folder / "probe.c").write_text(LOOP_PROBE)
+    objects = [f[:-2] + ".o" for f in manifest["sources"] if f != "ctl.c"]
+    lib = folder / "libprobe.so"
+    subprocess.run(["cc", "-std=c99", "-O0", "-Wall", "-Wextra", "-Werror", "-fPIC", "-shared", "-o", str(lib),
+                    "probe.c", *objects, "-lm"], cwd=folder, check=True)
+    probe = ctypes.CDLL(str(lib)).ctl_loop_probe
+    dbl = ctypes.POINTER(ctypes.c_double)
+    probe.argtypes = [ctypes.c_int, dbl, ctypes.c_double, ctypes.c_double, dbl, dbl, dbl, dbl, dbl]
+    probe.restype = ctypes.c_int
+    return probe
