@@ -55,7 +55,8 @@ def test_the_loop_form_equals_the_fused_functions(tmp_path, name):
     x0 = np.array(fns.whole(np.zeros(lay.nw), t - dt, 1.0, np.zeros(lay.nx), np.zeros(lay.nu),
                             fns.horizon_reference(t - 2 * dt))[FUSED_OUTPUTS.index("w_lin")]).ravel()[:lay.nx]
     first = fns.whole(np.zeros(lay.nw), t - dt, 1.0, x0 + 0.01, np.zeros(lay.nu), fns.horizon_reference(t - 2 * dt))
-    w_prev, A_prev, ref_prev = (np.array(ca.DM(first[FUSED_OUTPUTS.index(k)]).nonzeros()) for k in ("w", "A", "reference"))
+    w_prev, A_prev, ref_prev = (np.array(ca.DM(first[FUSED_OUTPUTS.index(k)]).nonzeros())
+                                for k in ("w", "A", "reference"))
     x = w_prev[fns.transcription.xi[1]] + np.linspace(-0.01, 0.02, lay.nx)
     s_off = np.full(lay.nu, 0.003)
     sizes = [fns.whole.nnz_out(i) for i in range(len(FUSED_OUTPUTS))]
