@@ -39,7 +39,10 @@ from .c_text import c_array, c_double
 
 #: The kernels' slot names (``SLOT_LOOP_...`` in the slots header).
 LOOP_KERNELS = ("loop_reference", "loop_branch", "loop_map", "loop_map_jacobian", "loop_stage_cost",
-                "loop_terminal_cost", "loop_backward", "loop_forward")
+                "loop_terminal_cost", "loop_backward", "loop_forward", "loop_clamp_bounds", "loop_backward_clamped",
+                "loop_forward_clamped")
+#: The RTI's Functions the loop form replaces in an export (its slots).
+LOOP_REPLACES = ("whole", "whole_shifted", "whole_clamped", "whole_clamped_shifted", "resolve")
 #: Common-subexpression elimination in the kernels.
 _CSE = {"cse": True}
 
@@ -162,6 +165,14 @@ def loop_form(controller: Any, fns: Any) -> LoopForm:
     cost = (H0[:nx, :nx], H0[nx:, nx:], H0[nx:, :nx], qx, qu)
     K, kff, P_prev, p_prev, _ = algebra.backward_stage(ca.reshape(P, nx, nx), p, cost, (A_b, B_b, c_b))
     du, dx_next, _ = algebra.forward_stage((K_b, k_b, A_b, B_b, c_b), dx)
+    # the clamped stage of an active-set pass: the stage's codes and deviation bounds (RiccatiAlgebra.stage_clamp)
+    act, lo, hi = ca.SX.sym("act", nu), ca.SX.sym("lo", nu), ca.SX.sym("hi", nu)
+    extra_in = ca.SX.sym("extra", nu * nu + nu * nx + nu)
+    K_c, k_c, P_c, p_c, extra = algebra.backward_stage(ca.reshape(P, nx, nx), p, cost, (A_b, B_b, c_b), (act, lo, hi))
+    du_c, dx_c, act_next = algebra.forward_stage((K_b, k_b, A_b, B_b, c_b), dx, (act, lo, hi), extra_in)
+    mask, _ = algebra.clamped((act, lo, hi), 0)
+    w_lin, s_off = ca.SX.sym("w_lin", lay.nw), ca.SX.sym("s_off", nu)
+    bounds = algebra.clamp_bounds(w_lin, s_off)
     dense = ca.densify
     kernels = {
         "loop_reference": ca.Function("loop_reference", [t, ref_prev],
@@ -179,6 +190,13 @@ def loop_form(controller: Any, fns: Any) -> LoopForm:
         "loop_backward": ca.Function("loop_backward", [P, p, qx, qu, block_in],
                                      [dense(ca.vec(P_prev)), dense(p_prev), dense(ca.vec(K)), dense(kff)], _CSE),
         "loop_forward": ca.Function("loop_forward", [block_in, dx], [dense(du), dense(dx_next)], _CSE),
+        "loop_clamp_bounds": ca.Function("loop_clamp_bounds", [w_lin, s_off], [dense(b) for b in bounds], _CSE),
+        "loop_backward_clamped": ca.Function(
+            "loop_backward_clamped", [P, p, qx, qu, block_in, act, lo, hi],
+            [dense(ca.vec(P_c)), dense(p_c), dense(ca.vec(K_c)), dense(k_c), dense(extra)], _CSE),
+        "loop_forward_clamped": ca.Function(
+            "loop_forward_clamped", [block_in, dx, act, lo, hi, extra_in],
+            [dense(du_c), dense(dx_c), dense(act_next), dense(mask)], _CSE),
     }
     return LoopForm(kernels, _index_maps(problem, fns, prep_out, H_stage, per))
 
@@ -196,6 +214,7 @@ def _index_maps(problem: Any, fns: Any, prep_out: list, H_stage: np.ndarray, per
     s_col = {int(c): (k, j) for k in range(N) for j, c in enumerate(ms.si[k])}
     nnz = fns.A_sp.nnz()
     stage, offset, const = np.full(nnz, -1), np.zeros(nnz, dtype=int), np.zeros(nnz)
+    H_lines = _hessian_maps(fns, prep_out)
     for e, (row, col) in enumerate(zip(rows, cols)):
         entry = A_expr.nz[e]
         if entry.is_constant():
@@ -228,7 +247,9 @@ def _index_maps(problem: Any, fns: Any, prep_out: list, H_stage: np.ndarray, per
     soft = _soft_rows(problem, ms)
     n_soft = max(len(soft), 1)
     bounds = np.asarray(problem.s_bound, dtype=float)
-    return ["#define HAS_LOOP 1", f"#define LOOP_PER {per}", f"#define LOOP_N_SOFT {len(soft)}",
+    return [*H_lines, "#define HAS_LOOP 1", f"#define LOOP_PER {per}", f"#define LOOP_EXTRA {nu * nu + nu * nx + nu}",
+            f"#define LOOP_N_SOFT {len(soft)}",
+            f"static const int LOOP_GAP_START[HORIZON] = {c_array([ms.gap_rows[k][0] for k in range(N)], 'int')};",
             f"#define LOOP_SCALED_EXCESS {int(not np.all(bounds == 1.0))}",
             f"static const int LOOP_A_STAGE[NNZ_A] = {c_array(stage, 'int')};",
             f"static const int LOOP_A_OFFSET[NNZ_A] = {c_array(offset, 'int')};",
@@ -240,3 +261,37 @@ def _index_maps(problem: Any, fns: Any, prep_out: list, H_stage: np.ndarray, per
             f"static const double LOOP_SOFT_LO[{n_soft}] = {{{', '.join(c_double(r[1]) for r in soft) or '0'}}};",
             f"static const double LOOP_SOFT_HI[{n_soft}] = {{{', '.join(c_double(r[2]) for r in soft) or '0'}}};",
             f"static const double LOOP_INV_S_BOUND[NU] = {c_array(1.0 / bounds)};"]
+
+
+def _hessian_maps(fns: Any, prep_out: list) -> list[str]:
+    """Where the QP's Hessian nonzeros (H_sp order) and gradient (NW) come from: the terminal block's entries
+    (its dense index), the others constant (their values); the gradient's slack entries are constant."""
+    ms = fns.transcription
+    lay = ms.layout
+    N, nx = lay.N, lay.nx
+    H, q = prep_out[PREP_OUTPUTS.index("H")], prep_out[PREP_OUTPUTS.index("q")]
+    rows, cols = fns.H_sp.get_triplet()
+    terminal = {int(c): j for j, c in enumerate(ms.xi[N])}
+    source, const = np.full(fns.H_sp.nnz(), -1), np.zeros(fns.H_sp.nnz())
+    for e, (row, col) in enumerate(zip(rows, cols)):
+        if H.nz[e].is_constant():
+            const[e] = float(H.nz[e])
+        elif row in terminal and col in terminal:
+            source[e] = terminal[row] + terminal[col] * nx
+        else:
+            raise AssertionError(f"loop form: Hessian entry ({row}, {col}) is neither constant nor terminal")
+    terminal_index = np.full(nx * nx, -1)
+    for e, (row, col) in enumerate(zip(rows, cols)):
+        if row in terminal and col in terminal:
+            terminal_index[terminal[row] + terminal[col] * nx] = e
+    variables = {int(i) for k in range(N + 1) for i in ms.xi[k]} | {int(i) for k in range(N) for i in ms.si[k]}
+    q_const = np.zeros(lay.nw)
+    for i in range(lay.nw):
+        if i not in variables:
+            if not q[i].is_constant():
+                raise AssertionError(f"loop form: gradient entry {i} (a slack) is not constant")
+            q_const[i] = float(q[i])
+    return [f"static const int LOOP_H_TERMINAL[NNZ_H] = {c_array(source, 'int')};",
+            f"static const double LOOP_H_CONSTANT[NNZ_H] = {c_array(const)};",
+            f"static const int LOOP_HN_INDEX[NX * NX] = {c_array(terminal_index, 'int')};",
+            f"static const double LOOP_Q_CONSTANT[NW] = {c_array(q_const)};"]

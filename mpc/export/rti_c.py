@@ -63,7 +63,7 @@ from ..backends.rti import (
 from ..backends.skeleton import WARM_START_JITTER
 from .c_text import c_array, c_double
 from .drive_c import DRIVE_C, drive_constants, drive_holds
-from .loop_c import LOOP_KERNELS, loop_form, uncovered
+from .loop_c import LOOP_KERNELS, LOOP_REPLACES, loop_form, uncovered
 from .sparse_qp import sparse_qp_functions
 
 #: Version of the folder's layout and of the C API (export.json's "format"; the binding refuses another).
@@ -169,7 +169,7 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti", wrapp
     loop_lines = ["#define HAS_LOOP 0"]
     if uncovered(controller, fns, drive) is None:  # the unclamped step in loop form, not the fused Functions
         loop = loop_form(controller, fns)
-        present = {key: f for key, f in present.items() if key not in ("whole", "whole_shifted")}
+        present = {key: f for key, f in present.items() if key not in LOOP_REPLACES}
         present.update(loop.kernels)
         loop_lines = loop.config
     renamed = {key: renamed_function(f, f"{name}_{key}") for key, f in present.items()}
@@ -312,7 +312,7 @@ def _config_header(name: str, backend: RTIBackend, problem: Any, fns: Any, prese
              f"#define REUSE {int(bool(v['reuse_jacobians']))}",
              f"#define ACTIVE_SET_ITER {int(v['active_set_iter'])}", f"#define MAX_QP_ITER {int(v['max_qp_iter'])}",
              f"#define RTI_KKT_TOL {c_double(RTI_KKT_TOL)}",
-             f"#define HAS_CLAMPED {int('resolve' in present)}", f"#define HAS_CONDENSE {int('condense' in present)}",
+             f"#define HAS_CLAMPED {int(fns.resolve is not None)}", f"#define HAS_CONDENSE {int('condense' in present)}",
              f"#define N_DRIFT_INDEX {drift.size}",
              f"static const int DRIFT_INDEX[{max(drift.size, 1)}] = {c_array(drift, 'int')};",
              f"#define DRIFT_MAXLEN {max(lay.N - 1, 1)}",

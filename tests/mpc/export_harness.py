@@ -125,27 +125,33 @@ def cmake_build(folder: Path, build: bool = True) -> bool:
     return True
 
 
+
 LOOP_PROBE = r"""
 #include "ctl.c"
-/* the loop form's outputs (FUSED_OUTPUTS, concatenated) on given inputs; 0 when the export has no loop form */
-int ctl_loop_probe(int shifted, const double *w_prev, double t, double cold, const double *x, const double *s_off,
-                   const double *A_prev, const double *ref_prev, double *out)
+/* the loop form's outputs on given inputs (the fused Functions' arguments; sizes: their outputs' sizes),
+ * concatenated: a fused step's (clamped 0 / 1), or resolve's (resolve 1); 0 when the export has no loop form */
+int ctl_loop_probe(int shifted, int clamped, int resolve, const double *const *args, const int *sizes, int n_out,
+                   double *out)
 {
-#if HAS_LOOP
-    static const int sizes[FO_DRIFT + 1] = {NW, NNZ_A, N_REF, N_ANGLES, NX, NW, 1, 1, 1, NS, 1};
+#if HAS_LOOP && HAS_CLAMPED
     ctl_mem *m = ctl_create();
+    double *const *outputs;
     int k;
     if (!m) return -1;
-    loop_step(m, shifted, w_prev, t, cold, x, s_off, A_prev, ref_prev);
-    for (k = 0; k <= FO_DRIFT; ++k) {
-        memcpy(out, m->lp_out[k], sizeof(double) * sizes[k]);
+    if (resolve) {
+        outputs = resolve_pass(m, args);
+    } else {
+        loop_step(m, shifted, clamped, args);
+        outputs = m->lp_out;
+    }
+    for (k = 0; k < n_out; ++k) {
+        memcpy(out, outputs[k], sizeof(double) * sizes[k]);
         out += sizes[k];
     }
     ctl_free(m);
     return 1;
 #else
-    (void)shifted; (void)w_prev; (void)t; (void)cold; (void)x; (void)s_off; (void)A_prev; (void)ref_prev;
-    (void)out;
+    (void)shifted; (void)clamped; (void)resolve; (void)args; (void)sizes; (void)n_out; (void)out;
     return 0;
 #endif
 }
@@ -153,9 +159,10 @@ int ctl_loop_probe(int shifted, const double *w_prev, double t, double cold, con
 
 
 def loop_probe(folder: Path):
-    """A shared library of the export in ``folder`` (built, named ``ctl``) with ``ctl_loop_probe``: the
-    step's loop form (``loop_step`` of ``ctl.c``) on given inputs, its FUSED_OUTPUTS concatenated. Returns
-    the ctypes function."""
+    """A shared library of the export in ``folder`` (built, named ``ctl``) with ``ctl_loop_probe(shifted,
+    clamped, resolve, args, sizes, n_out, out)``: the step's loop form (``loop_step`` / ``resolve_pass`` of
+    ``ctl.c``) on the fused Function's arguments ``args``, its ``n_out`` outputs (of ``sizes``) concatenated
+    into ``out``. Returns the ctypes function."""
     import ctypes
 
     manifest = json.loads((folder / "export.json").read_text())
@@ -166,6 +173,7 @@ def loop_probe(folder: Path):
                     "probe.c", *objects, "-lm"], cwd=folder, check=True)
     probe = ctypes.CDLL(str(lib)).ctl_loop_probe
     dbl = ctypes.POINTER(ctypes.c_double)
-    probe.argtypes = [ctypes.c_int, dbl, ctypes.c_double, ctypes.c_double, dbl, dbl, dbl, dbl, dbl]
+    probe.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.POINTER(dbl), ctypes.POINTER(ctypes.c_int),
+                      ctypes.c_int, dbl]
     probe.restype = ctypes.c_int
     return probe
