@@ -17,11 +17,15 @@ Functions are built from, and the constant C arrays that place their outputs in 
   stage's gains block (A, B, c in the structured templates of the algebra);
 - ``loop_forward`` (block, dx) -> du, dx_next: :meth:`RiccatiAlgebra.forward_stage`.
 
-The loop form covers the unclamped step (fresh and shifted) of a :class:`mpc.problem.TrackingProblem` whose
-discrete map is the robot's plain one, without a drive (delay, lag, rate limit), without path constraints
-(soft state bounds, the car's steering rows, are covered: their rows are the state itself), with a constant
-stage Hessian and stage templates equal at every stage; :func:`uncovered` names what keeps a controller on the
-fused Functions.
+- ``loop_clamp_bounds`` (w_lin, s_off) -> lo, hi (:meth:`RiccatiAlgebra.clamp_bounds`),
+  ``loop_backward_clamped`` and ``loop_forward_clamped``: the clamped stage of an active-set pass (the stage's
+  codes and bounds, :meth:`RiccatiAlgebra.stage_clamp`; the forward one also gives the next codes and the mask).
+
+The loop form covers the fused steps, unclamped and clamped, fresh and shifted, and the active-set pass of a
+:class:`mpc.problem.TrackingProblem` whose discrete map is the robot's plain one, without a drive (delay, lag,
+rate limit), without path constraints (soft state bounds, the car's steering rows, are covered: their rows are
+the state itself), with a constant stage Hessian and stage templates equal at every stage; :func:`uncovered`
+names what keeps a controller on the fused Functions.
 """
 
 from __future__ import annotations

@@ -20,14 +20,14 @@ The folder holds
   ``export.json`` (sizes, format version and the library's version string, read by
   :class:`mpc.export.CompiledController`).
 
-The unclamped step (``whole`` / ``whole_shifted``, most steps) is exported in loop form where
-:func:`mpc.export.loop_c.uncovered` allows (a tracking problem without a drive, path constraints or open model
-parameters; soft state bounds included): loops over stages calling small per-stage kernels
-(``loop_step.c.in``, included into the step at its loop mark) compute the same outputs in the same layouts, and
-those two fused Functions are not generated. Kept as CasADi Functions: the clamped fused steps
-(``whole_clamped[_shifted]``) and the active-set pass (``resolve``), the preparations, the bounded QPs, the
-replan, the reference, the drive's; and every fused step of a configuration the loop form does not cover
-(obstacles and other path constraints, wheel-speed rows, path following, a drive's states, a torque-rate limit).
+The fused steps (``whole`` / ``whole_shifted``, most steps, and the clamped ``whole_clamped[_shifted]``) and
+the active-set pass (``resolve``) are exported in loop form where :func:`mpc.export.loop_c.uncovered` allows (a
+tracking problem without a drive, path constraints or open model parameters; soft state bounds included): loops
+over stages calling small per-stage kernels (``loop_step.c.in``, included into the step at its loop mark)
+compute the same outputs in the same layouts, and those five Functions are not generated. Kept as CasADi
+Functions: the preparations, the bounded QPs, the replan, the reference, the drive's; and every fused step
+of a configuration the loop form does not cover (obstacles and other path constraints, wheel-speed rows, path
+following, a drive's states, a torque-rate limit).
 
 Where the Python RTI solves the sparse QP (path constraints active, or ``bounded_qp="sparse"``)
 through a CasADi conic plugin, the export condenses it onto the inputs and slacks
