@@ -174,6 +174,7 @@ def loop_form(controller: Any, fns: Any) -> LoopForm:
     extra_in = ca.SX.sym("extra", nu * nu + nu * nx + nu)
     K_c, k_c, P_c, p_c, extra = algebra.backward_stage(ca.reshape(P, nx, nx), p, cost, (A_b, B_b, c_b), (act, lo, hi))
     du_c, dx_c, act_next = algebra.forward_stage((K_b, k_b, A_b, B_b, c_b), dx, (act, lo, hi), extra_in)
+    assert extra is not None and act_next is not None  # (a clamped stage gives both)
     mask, _ = algebra.clamped((act, lo, hi), 0)
     w_lin, s_off = ca.SX.sym("w_lin", lay.nw), ca.SX.sym("s_off", nu)
     bounds = algebra.clamp_bounds(w_lin, s_off)
