@@ -177,3 +177,37 @@ def loop_probe(folder: Path):
                       ctypes.c_int, dbl]
     probe.restype = ctypes.c_int
     return probe
+
+
+#: Outputs the loop form computes with the fused Functions' operations in their order: the same bits (the
+#: others, the plan, its cost, drift and rows' excess, to LOOP_RTOL: the cost's sums run in another order).
+LOOP_BITWISE = {"w_lin", "A", "reference", "shift", "x_al", "next_active_set", "plan_jump", "H", "q", "g",
+                "reference_angles", "gains", "changes", "kkt_violation"}
+LOOP_RTOL = 1e-12
+
+
+def assert_loop_form_equals(probe, f, args: list, shifted: int, clamped: int, resolve: int) -> None:
+    """The fused Function ``f``'s outputs on ``args`` (CasADi) against the loop form's (``probe`` of
+    :func:`loop_probe`): LOOP_BITWISE to the bit, the others to LOOP_RTOL."""
+    import ctypes
+
+    import casadi as ca
+    import numpy as np
+
+    def nonzeros(value):
+        return np.array(ca.DM(value).nonzeros())
+
+    arrays = [np.ascontiguousarray(np.atleast_1d(nonzeros(a) if isinstance(a, ca.DM) else np.asarray(a, float)))
+              for a in args]  # (a sparse matrix: its nonzeros)
+    dbl = ctypes.POINTER(ctypes.c_double)
+    pointers = (dbl * len(arrays))(*[a.ctypes.data_as(dbl) for a in arrays])
+    sizes = [f.nnz_out(i) for i in range(f.n_out())]
+    out = np.zeros(sum(sizes))
+    assert probe(shifted, clamped, resolve, pointers, (ctypes.c_int * len(sizes))(*sizes), len(sizes),
+                 out.ctypes.data_as(dbl)) == 1
+    for key, got, want in zip(f.name_out(), np.split(out, np.cumsum(sizes)[:-1]), f(*args)):
+        want = nonzeros(want)
+        if key in LOOP_BITWISE:
+            assert np.array_equal(got, want), (f.name(), key, np.max(np.abs(got - want)))
+        else:
+            assert np.allclose(got, want, rtol=LOOP_RTOL, atol=1e-15), (f.name(), key, np.max(np.abs(got - want)))

@@ -17,15 +17,19 @@ import shutil
 import subprocess
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
 import pytest
 
 from experiments import start_state
 from experiments.scenarios import SCENARIOS, run_scenario
 from mpc import CompiledController, NonlinearMPC, Status
+from mpc.backends.rti import FUSED_OUTPUTS, build_functions
 from mpc.export import build_export, export_rti
+from mpc.export.loop_c import uncovered
+from mpc.export.rti_c import drive_of
 
-from .export_harness import assert_same_closed_loop, cmake_build, count_allocations
+from .export_harness import assert_loop_form_equals, assert_same_closed_loop, cmake_build, count_allocations, loop_probe
 
 HORIZON = 3
 DURATION = 4.0  # s of each closed loop (the offset start's transient and the bounds' activity within)
@@ -342,3 +346,41 @@ def test_the_example_times_the_step_with_the_caches_evicted_too(exports):
     assert 0 < median <= p95 <= largest
     refused = subprocess.run([str(folder / "ctl_main"), "--evict", "0", "60"], capture_output=True, text=True)
     assert refused.returncode == 2 and "--evict" in refused.stderr
+
+
+@pytest.mark.parametrize("name", ["offset", "car_saturation"])
+def test_the_loop_form_equals_the_fused_functions_it_replaces(exports, name):
+    # the loop form's C (loop_step / resolve_pass of ctl.c, through a probe library) against whole,
+    # whole_shifted, whole_clamped, whole_clamped_shifted and resolve evaluated by CasADi, on the inputs of a
+    # closed loop's second step: the plan, Jacobians and reference of a cold first step, a measurement near its
+    # stage 1, an active set with inputs on both bounds
+    ctrl, folder = exports[name]
+    probe = loop_probe(folder)
+    fns = build_functions(ctrl.problem, {**ctrl.backend.values, "codegen": False}, ctrl.backend.options)
+    lay, dt = fns.transcription.layout, ctrl.problem.config.dt
+    nonzeros = lambda v: np.array(ca.DM(v).nonzeros())  # noqa: E731
+    t = 0.5
+    zero_w, zero_u, ref_0 = np.zeros(lay.nw), np.zeros(lay.nu), fns.horizon_reference(t - 2 * dt)
+    x0 = nonzeros(fns.whole(zero_w, t - dt, 1.0, np.zeros(lay.nx), zero_u, ref_0)[0])[:lay.nx]
+    first = fns.whole(zero_w, t - dt, 1.0, x0 + 0.01, zero_u, ref_0)
+    w_prev, A_prev, ref_prev = (nonzeros(first[FUSED_OUTPUTS.index(k)]) for k in ("w", "A", "reference"))
+    x = w_prev[fns.transcription.xi[1]] + np.linspace(-0.01, 0.02, lay.nx)
+    s_off = np.full(lay.nu, 0.003)
+    act = np.resize([1.0, 0.0, 0.0, -1.0], lay.N * lay.nu)
+    assert not np.array_equal(nonzeros(first[FUSED_OUTPUTS.index("w")]), nonzeros(first[0]))  # (a real sweep)
+    assert_loop_form_equals(probe, fns.whole, [w_prev, t, 0.0, x, s_off, ref_prev], 0, 0, 0)
+    assert_loop_form_equals(probe, fns.whole, [w_prev, t, 1.0, x, s_off, ref_prev], 0, 0, 0)
+    assert_loop_form_equals(probe, fns.whole_shifted, [w_prev, t, 0.0, x, s_off, A_prev, ref_prev], 1, 0, 0)
+    assert_loop_form_equals(probe, fns.whole_clamped, [w_prev, t, 0.0, x, s_off, act, ref_prev], 0, 1, 0)
+    assert_loop_form_equals(probe, fns.whole_clamped_shifted, [w_prev, t, 0.0, x, s_off, act, A_prev, ref_prev],
+                            1, 1, 0)
+    p = fns.prep(w_prev, t, 0.0, ref_prev)  # (w_lin, H, q, A, g, cost_lin, reference_angles, gains, reference)
+    assert_loop_form_equals(probe, fns.resolve, [act, p[7], p[1], p[2], x, p[0], p[5], s_off, p[3], p[4]], 0, 0, 1)
+
+
+def test_the_configurations_the_loop_form_does_not_cover_keep_the_fused_functions():
+    for name, covered in (("offset", True), ("car_offset", True), ("obstacle", False), ("rate_limit", False)):
+        ctrl = _controller(name)
+        fns = build_functions(ctrl.problem, {**ctrl.backend.values, "codegen": False}, ctrl.backend.options)
+        reason = uncovered(ctrl, fns, drive_of(ctrl))
+        assert (reason is None) == covered, (name, reason)
