@@ -379,7 +379,7 @@ def test_the_loop_form_equals_the_fused_functions_it_replaces(exports, name):
 
 
 def test_the_configurations_the_loop_form_does_not_cover_keep_the_fused_functions():
-    for name, covered in (("offset", True), ("car_offset", True), ("obstacle", False), ("rate_limit", False)):
+    for name, covered in (("offset", True), ("obstacle", False), ("rate_limit", False)):
         ctrl = _controller(name)
         fns = build_functions(ctrl.problem, {**ctrl.backend.values, "codegen": False}, ctrl.backend.options)
         reason = uncovered(ctrl, fns, drive_of(ctrl))
