@@ -66,21 +66,18 @@ def _expressions(f: ca.Function) -> tuple[list[ca.SX], list[ca.SX]]:
     return args, f.call(args)
 
 
-def uncovered(controller: Any, fns: Any, drive: Any) -> str | None:
+def uncovered(controller: Any, drive: Any) -> str | None:
     """Why the loop form does not cover ``controller``'s step (the fused Functions are exported instead), or
-    None. ``fns``: its :class:`mpc.backends.rti.RTIFunctions`; ``drive``: its drive (None: none)."""
+    None. ``drive``: its drive (:func:`mpc.export.rti_c.drive_of`; None: none)."""
     problem = controller.problem
-    ms = fns.transcription
     if type(problem).__name__ != "TrackingProblem":
         return f"a {type(problem).__name__}"
-    if drive is not None or problem.actuator.augmented or fns.rate is not None:
+    if drive is not None or problem.actuator.augmented or problem.actuator.last_index is not None:
         return "a drive (input delay, actuator lag or torque-rate limit)"
     if problem.model.forward.n_in() != 2:
         return "a model with open parameters"
-    if problem.path_constraints is not None:
+    if problem.path_constraints is not None or problem.n_constraints:
         return "path constraints (wheel speeds, obstacles, general rows)"
-    if ms.layout.nslack != len(problem.soft_indices):
-        return "slack variables other than the soft state bounds'"
     return None
 
 

@@ -378,9 +378,8 @@ def test_the_loop_form_equals_the_fused_functions_it_replaces(exports, name):
     assert_loop_form_equals(probe, fns.resolve, [act, p[7], p[1], p[2], x, p[0], p[5], s_off, p[3], p[4]], 0, 0, 1)
 
 
-def test_the_configurations_the_loop_form_does_not_cover_keep_the_fused_functions():
-    for name, covered in (("offset", True), ("obstacle", False), ("rate_limit", False)):
-        ctrl = _controller(name)
-        fns = build_functions(ctrl.problem, {**ctrl.backend.values, "codegen": False}, ctrl.backend.options)
-        reason = uncovered(ctrl, fns, drive_of(ctrl))
+def test_the_configurations_the_loop_form_does_not_cover_keep_the_fused_functions(exports):
+    for name, covered in (("offset", True), ("car_saturation", True), ("obstacle", False), ("rate_limit", False)):
+        ctrl = exports[name][0] if name in exports else _controller(name)
+        reason = uncovered(ctrl, drive_of(ctrl))
         assert (reason is None) == covered, (name, reason)
