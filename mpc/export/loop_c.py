@@ -247,6 +247,8 @@ def _index_maps(problem: Any, fns: Any, prep_out: list, H_stage: np.ndarray, per
             for j, col in enumerate(ms.si[k]):
                 dynamics[k, nx * nx + i + j * nx] = index.get((int(row), int(col)), -1)
     soft = _soft_rows(problem, ms)
+    h_rows, h_cols = (list(a) for a in np.nonzero(H_stage))  # the stage Hessian's nonzeros (the plan's cost)
+    h_values = [float(H_stage[i, j]) for i, j in zip(h_rows, h_cols)]
     n_soft = max(len(soft), 1)
     bounds = np.asarray(problem.s_bound, dtype=float)
     return [*H_lines, "#define HAS_LOOP 1", f"#define LOOP_PER {per}", f"#define LOOP_EXTRA {nu * nu + nu * nx + nu}",
@@ -258,7 +260,10 @@ def _index_maps(problem: Any, fns: Any, prep_out: list, H_stage: np.ndarray, per
             f"static const int LOOP_A_PREVIOUS[NNZ_A] = {c_array(previous, 'int')};",
             f"static const double LOOP_A_CONSTANT[NNZ_A] = {c_array(const)};",
             f"static const int LOOP_DYNAMICS[HORIZON * NX * (NX + NU)] = {c_array(dynamics, 'int')};",
-            f"static const double LOOP_H_STAGE[(NX + NU) * (NX + NU)] = {c_array(H_stage.ravel(order='F'))};",
+            f"#define LOOP_H_NNZ {max(len(h_rows), 1)}",
+            f"static const int LOOP_H_ROW[LOOP_H_NNZ] = {c_array(h_rows or [0], 'int')};",
+            f"static const int LOOP_H_COL[LOOP_H_NNZ] = {c_array(h_cols or [0], 'int')};",
+            f"static const double LOOP_H_VALUE[LOOP_H_NNZ] = {c_array(h_values or [0.0])};",
             f"static const int LOOP_SOFT_STATE[{n_soft}] = {c_array([r[0] for r in soft], 'int')};",
             f"static const double LOOP_SOFT_LO[{n_soft}] = {{{', '.join(c_double(r[1]) for r in soft) or '0'}}};",
             f"static const double LOOP_SOFT_HI[{n_soft}] = {{{', '.join(c_double(r[2]) for r in soft) or '0'}}};",

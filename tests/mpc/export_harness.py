@@ -129,7 +129,8 @@ def cmake_build(folder: Path, build: bool = True) -> bool:
 LOOP_PROBE = r"""
 #include "ctl.c"
 /* the loop form's outputs on given inputs (the fused Functions' arguments; sizes: their outputs' sizes),
- * concatenated: a fused step's (clamped 0 / 1), or resolve's (resolve 1); 0 when the export has no loop form */
+ * concatenated: a fused step's (clamped 0 / 1), resolve's (resolve 1) or an unclamped step's QP data (resolve 2,
+ * the preparation's outputs); 0 when the export has no loop form */
 int ctl_loop_probe(int shifted, int clamped, int resolve, const double *const *args, const int *sizes, int n_out,
                    double *out)
 {
@@ -138,6 +139,27 @@ int ctl_loop_probe(int shifted, int clamped, int resolve, const double *const *a
     double *const *outputs;
     int k;
     if (!m) return -1;
+    if (resolve == 2) {  /* an unclamped step's QP data (the preparation Function's outputs, PREP_OUTPUTS) */
+        loop_step(m, shifted, 0, args);
+        loop_qp_data(m);
+        m->lp_resolve_out[0] = m->lp_w_lin; m->lp_resolve_out[1] = m->lp_H; m->lp_resolve_out[2] = m->lp_q;
+        m->lp_resolve_out[3] = m->lp_A; m->lp_resolve_out[4] = m->lp_gfull;
+        outputs = m->lp_resolve_out;
+        for (k = 0; k < 5 && k < n_out; ++k) {
+            memcpy(out, outputs[k], sizeof(double) * sizes[k]);
+            out += sizes[k];
+        }
+        {
+            double *rest[4];
+            rest[0] = &m->lp_f; rest[1] = m->lp_ref_angles; rest[2] = m->lp_pgains[0]; rest[3] = m->lp_ref;
+            for (k = 5; k < n_out; ++k) {
+                memcpy(out, rest[k - 5], sizeof(double) * sizes[k]);
+                out += sizes[k];
+            }
+        }
+        ctl_free(m);
+        return 1;
+    }
     if (resolve) {
         outputs = resolve_pass(m, args);
     } else {
@@ -186,9 +208,10 @@ LOOP_BITWISE = {"w_lin", "A", "reference", "shift", "x_al", "next_active_set", "
 LOOP_RTOL = 1e-12
 
 
-def assert_loop_form_equals(probe, f, args: list, shifted: int, clamped: int, resolve: int) -> None:
-    """The fused Function ``f``'s outputs on ``args`` (CasADi) against the loop form's (``probe`` of
-    :func:`loop_probe`): LOOP_BITWISE to the bit, the others to LOOP_RTOL."""
+def assert_loop_form_equals(probe, f, args: list, shifted: int, clamped: int, resolve: int,
+                            probe_args: list | None = None) -> None:
+    """The Function ``f``'s outputs on ``args`` (CasADi) against the loop form's (``probe`` of :func:`loop_probe`
+    on ``probe_args``, default ``args``): LOOP_BITWISE to the bit, the others to LOOP_RTOL."""
     import ctypes
 
     import casadi as ca
@@ -198,7 +221,7 @@ def assert_loop_form_equals(probe, f, args: list, shifted: int, clamped: int, re
         return np.array(ca.DM(value).nonzeros())
 
     arrays = [np.ascontiguousarray(np.atleast_1d(nonzeros(a) if isinstance(a, ca.DM) else np.asarray(a, float)))
-              for a in args]  # (a sparse matrix: its nonzeros)
+              for a in (args if probe_args is None else probe_args)]  # (a sparse matrix: its nonzeros)
     dbl = ctypes.POINTER(ctypes.c_double)
     pointers = (dbl * len(arrays))(*[a.ctypes.data_as(dbl) for a in arrays])
     sizes = [f.nnz_out(i) for i in range(f.n_out())]

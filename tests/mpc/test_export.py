@@ -350,10 +350,10 @@ def test_the_example_times_the_step_with_the_caches_evicted_too(exports):
 
 @pytest.mark.parametrize("name", ["offset", "car_saturation"])
 def test_the_loop_form_equals_the_fused_functions_it_replaces(exports, name):
-    # the loop form's C (loop_step / resolve_pass of ctl.c, through a probe library) against whole,
-    # whole_shifted, whole_clamped, whole_clamped_shifted and resolve evaluated by CasADi, on the inputs of a
-    # closed loop's second step: the plan, Jacobians and reference of a cold first step, a measurement near its
-    # stage 1, an active set with inputs on both bounds
+    # the loop form's C (loop_step / resolve_pass / loop_qp_data of ctl.c, through a probe library) against
+    # whole, whole_shifted, whole_clamped, whole_clamped_shifted, resolve, prep and prep_shifted evaluated by
+    # CasADi, on the inputs of a closed loop's second step: the plan, Jacobians and reference of a cold first
+    # step, a measurement near its stage 1, an active set with inputs on both bounds
     ctrl, folder = exports[name]
     probe = loop_probe(folder)
     fns = build_functions(ctrl.problem, {**ctrl.backend.values, "codegen": False}, ctrl.backend.options)
@@ -374,6 +374,10 @@ def test_the_loop_form_equals_the_fused_functions_it_replaces(exports, name):
     assert_loop_form_equals(probe, fns.whole_clamped, [w_prev, t, 0.0, x, s_off, act, ref_prev], 0, 1, 0)
     assert_loop_form_equals(probe, fns.whole_clamped_shifted, [w_prev, t, 0.0, x, s_off, act, A_prev, ref_prev],
                             1, 1, 0)
+    # an unclamped step's QP data: the preparation Functions' outputs
+    assert_loop_form_equals(probe, fns.prep, [w_prev, t, 0.0, ref_prev], 0, 0, 2, [w_prev, t, 0.0, x, s_off, ref_prev])
+    assert_loop_form_equals(probe, fns.prep_shifted, [w_prev, t, 0.0, A_prev, ref_prev], 1, 0, 2,
+                            [w_prev, t, 0.0, x, s_off, A_prev, ref_prev])
     p = fns.prep(w_prev, t, 0.0, ref_prev)  # (w_lin, H, q, A, g, cost_lin, reference_angles, gains, reference)
     assert_loop_form_equals(probe, fns.resolve, [act, p[7], p[1], p[2], x, p[0], p[5], s_off, p[3], p[4]], 0, 0, 1)
 
