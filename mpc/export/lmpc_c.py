@@ -19,8 +19,11 @@ The folder holds
   update error). The workspace is one per library: instances of one library take turns in it (the
   step swaps the state of another instance out and its own in), so they are independent but not to
   be stepped from two threads at once;
-- ``<name>.c``: the hand-written step (``lmpc_step.c.in``) mirroring :mod:`mpc.backends.skeleton`
-  and :class:`mpc.backends.osqp.OSQPBackend`, with ``<name>_config.h`` (the constants);
+- ``<name>.c``: the hand-written step mirroring :mod:`mpc.backends.skeleton` and
+  :class:`mpc.backends.osqp.OSQPBackend` (:func:`_step_text`: ``lmpc_step.c.in``, the skeleton's step and
+  the memory, with ``lmpc_solve.c.in``, OSQPBackend's solve, at its ``@solve@`` mark and
+  ``lmpc_rollout.c.in``, the solve along the rollout, at that one's ``@rollout@``), with ``<name>_config.h``
+  (the constants);
 - ``<name>.h``: the API (the RTI export's: ``<name>_create`` / ``_step`` / ``_step_disturbance`` /
   ``_reset`` / ``_free``, the same info struct);
 - ``<name>_plant.c`` / ``.h`` and ``main.c``: the closed-loop example (:mod:`.example`);
@@ -141,7 +144,7 @@ def export_lmpc(controller: Any, folder: str | Path, name: str = "wmr_lmpc") -> 
                  for key, f in sources_of.items()}
     generate_c(folder, f"{name}_fn", list(functions.values()))
     osqp_sources = _write_osqp(folder, name, backend, lay)
-    template = resources.files("mpc.export").joinpath("lmpc_step.c.in").read_text().replace("@drive@", DRIVE_C)
+    template = _step_text()
     work = {k: max(int(getattr(f, k)()) for f in functions.values()) for k in ("sz_arg", "sz_res", "sz_iw", "sz_w")}
     digest = hashlib.sha256(b"lmpc-c manifest 2")  # (the manifest's layout: a cached folder of another is not reused)
     for f in functions.values():
@@ -167,6 +170,15 @@ def export_lmpc(controller: Any, folder: str | Path, name: str = "wmr_lmpc") -> 
                 "torque_rate_limit": _listed(problem.actuator.rate_limit)}
     (folder / "export.json").write_text(json.dumps(manifest, indent=2) + "\n")
     return folder
+
+
+def _step_text() -> str:
+    """The text of ``<name>.c`` before its names are put in: the step's C texts of this package joined at their
+    marks (``@solve@``, ``@rollout@``), with the drive's C (:data:`.drive_c.DRIVE_C`) at ``@drive@``."""
+    texts = resources.files("mpc.export")
+    solve = texts.joinpath("lmpc_solve.c.in").read_text().replace("@rollout@",
+                                                                  texts.joinpath("lmpc_rollout.c.in").read_text())
+    return texts.joinpath("lmpc_step.c.in").read_text().replace("@solve@", solve).replace("@drive@", DRIVE_C)
 
 
 def _write_osqp(folder: Path, name: str, backend: OSQPBackend, lay: dict[str, Any]) -> list[str]:

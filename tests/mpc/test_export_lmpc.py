@@ -12,6 +12,7 @@ import ctypes
 import dataclasses
 import json
 import math
+import re
 import shutil
 import subprocess
 from pathlib import Path
@@ -225,6 +226,37 @@ def test_the_example_builds_with_its_makefile_and_runs(exports):
     out = subprocess.run([str(folder / "ctl_main"), "300"], capture_output=True, text=True, check=True).stdout
     assert "median" in out and "p95" in out and "failures: 0" in out
     assert float(out.split("final position error:")[1].split()[0]) < 1e-2
+
+
+def test_the_step_is_its_c_texts_joined_at_their_marks(exports):
+    """The step's C texts (mpc/export/lmpc_*.c.in) are each under the house's 600 lines, and the written step
+    holds each one whole (its names put in), with no mark left."""
+    from importlib import resources
+
+    _, folder = exports["offset"]
+    step = (folder / "ctl.c").read_text()
+    assert "@" not in step
+    texts = resources.files("mpc.export")
+    pieces = {key: texts.joinpath(f"lmpc_{key}.c.in").read_text() for key in ("step", "solve", "rollout")}
+    for key, text in pieces.items():
+        assert text.count("\n") < 600, key
+        for part in re.split(r"@(?:solve|rollout|drive)@", text):  # (each text's runs between its marks)
+            assert part.replace("@name@", "ctl").replace("@NAME@", "CTL") in step, key
+
+
+@pytest.mark.parametrize("level", ["-O1", "-O3"])
+def test_the_example_with_the_step_included_compiles_without_a_warning_at(exports, tmp_path, level):
+    """main.c with ctl.c included in place of ctl.h (one translation unit, as a test harness that sees the
+    step's statics builds it) at -O1 and -O3, where GCC's -Wformat-truncation looks at the step's messages."""
+    _, folder = exports["car_offset"]
+    manifest = json.loads((folder / "export.json").read_text())
+    main = (folder / "main.c").read_text()
+    assert main.count('#include "ctl.h"\n') == 1
+    (tmp_path / "unity.c").write_text(main.replace('#include "ctl.h"\n', '#include "ctl.c"\n'))
+    includes = [f"-I{folder / d}" for d in (".", *manifest["includes"])]
+    done = subprocess.run(["cc", *FLAGS[:1], level, *FLAGS[2:], *includes, "-c", str(tmp_path / "unity.c"),
+                           "-o", str(tmp_path / "unity.o")], capture_output=True, text=True)
+    assert done.returncode == 0 and "warning" not in done.stderr, done.stderr
 
 
 def test_the_registry_names_the_compiled_lmpc_lmpc_c():
