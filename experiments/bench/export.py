@@ -2,16 +2,17 @@
 exported LinearMPC's against the Python LMPC), back to back.
 
 ``python -m experiments.bench.export --scenarios offset,saturation`` exports each scenario's RTI
-(``NonlinearMPC(..., solver="rti").export_c``) into ``--out`` (default ``results/export``), builds it
-(``-O2``; minutes at N = 20; an export folder of the same version is kept with its build), and, one
-scenario after another in this process:
+(``NonlinearMPC(..., solver="rti").export_c``; at the scenario's horizon, or ``--horizon``) into ``--out``
+(default ``results/export``), builds it (``-O2``; minutes at N = 20; an export folder of the same version
+is kept with its build), and, one scenario after another in this process:
 
-- runs the export's example (``main.c``: the closed loop against the exported RK4 plant, 909 steps,
-  times from ``clock_gettime``), in a tight loop and again with ``--evict`` MB (default 8) written
-  between two steps (``main.c --evict``: the step with the caches another program's work leaves, as
-  the binding's step in a Python closed loop finds them);
-- runs the scenario in Python with the RTI compiled by CasADi (``options={"codegen": True}``) and with
-  :class:`mpc.CompiledController` on the export (the binding), times from ``StepResult.solve_time``;
+- runs the export's example (``main.c``: the closed loop against the exported RK4 plant, ``--steps``
+  steps (default: the scenario's, 909 in 30 s), times from ``clock_gettime``), in a tight loop and
+  again with ``--evict`` MB (default 8) written between two steps (``main.c --evict``: the step with
+  the caches another program's work leaves, as the binding's step in a Python closed loop finds them);
+- runs the scenario (as many steps) in Python with the RTI compiled by CasADi
+  (``options={"codegen": True}``) and with :class:`mpc.CompiledController` on the export (the binding),
+  times from ``StepResult.solve_time``;
 
 and prints the medians (us), their ratios and the largest torque difference of the two closed loops.
 Times come from one process on a machine that may be shared: quote medians and ratios.
@@ -20,6 +21,7 @@ Times come from one process on a machine that may be shared: quote medians and r
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import shutil
 import subprocess
@@ -36,13 +38,13 @@ from mpc.export import build_export
 from ..report import render_table
 from ..scenarios import SCENARIOS, run_scenario
 
-#: ``--controller``: (the controller exported, the Python controller it is compared with), by scenario.
-_CONTROLLERS: dict[str, tuple[Callable[[Any], Any], Callable[[Any], Any]]] = {
-    "rti": (lambda s: NonlinearMPC(s.controller_model(), s.path(), s.mpc_config(), solver="rti"),
-            lambda s: NonlinearMPC(s.controller_model(), s.path(), s.mpc_config(), solver="rti",
-                                   options={"codegen": True})),
-    "lmpc": (lambda s: LinearMPC(s.controller_model(), s.path(), s.mpc_config()),
-             lambda s: LinearMPC(s.controller_model(), s.path(), s.mpc_config())),
+#: ``--controller``: (the controller exported, the Python controller it is compared with), by scenario and
+#: configuration.
+_CONTROLLERS: dict[str, tuple[Callable[[Any, Any], Any], Callable[[Any, Any], Any]]] = {
+    "rti": (lambda s, c: NonlinearMPC(s.controller_model(), s.path(), c, solver="rti"),
+            lambda s, c: NonlinearMPC(s.controller_model(), s.path(), c, solver="rti", options={"codegen": True})),
+    "lmpc": (lambda s, c: LinearMPC(s.controller_model(), s.path(), c),
+             lambda s, c: LinearMPC(s.controller_model(), s.path(), c)),
 }
 
 
@@ -65,12 +67,17 @@ def _main_times(folder: Path, name: str, steps: int, evict_mb: float) -> dict[st
     return times
 
 
-def bench_export(names: list[str], out: Path, steps: int = 909, controller: str = "rti",
-                 evict_mb: float = 8.0) -> list[dict]:
+def bench_export(names: list[str], out: Path, steps: int | None = None, controller: str = "rti",
+                 evict_mb: float = 8.0, horizon: int | None = None) -> list[dict]:
     """One row per scenario: the C step's median / p95 (main.c; and its median with ``evict_mb`` MB written
     between steps), the binding's and the Python controller's
     (the RTI with codegen, or the LinearMPC: ``controller`` "rti" or "lmpc") medians in us, and the largest
-    torque difference of the binding's and Python's loops."""
+    torque difference of the binding's and Python's loops; ``steps`` steps each (None: the scenario's), at the
+    scenario's horizon or ``horizon``."""
+    if steps is not None and not (isinstance(steps, int) and steps >= 1):
+        raise ValueError(f"steps={steps!r}: expected a positive whole number or None (the scenario's)")
+    if horizon is not None and not (isinstance(horizon, int) and horizon >= 1):
+        raise ValueError(f"horizon={horizon!r}: expected a positive whole number or None (the scenario's)")
     rows = []
     out.mkdir(parents=True, exist_ok=True)
     c_name = f"wmr_{controller}"
@@ -78,7 +85,8 @@ def bench_export(names: list[str], out: Path, steps: int = 909, controller: str 
         s = SCENARIOS[scenario_name]
         folder = out / f"{scenario_name}_{controller}" if controller != "rti" else out / scenario_name
         exported, python_twin = _CONTROLLERS[controller]
-        source = exported(s)
+        config = s.mpc_config() if horizon is None else dataclasses.replace(s.mpc_config(), horizon=horizon)
+        source = exported(s, config)
         with tempfile.TemporaryDirectory(dir=out) as tmp:
             source.export_c(tmp, name=c_name)
             if _version(Path(tmp)) != _version(folder) or not (folder / f"lib{c_name}.so").exists():
@@ -91,10 +99,11 @@ def bench_export(names: list[str], out: Path, steps: int = 909, controller: str 
                     if file.is_file() and (not target.exists() or target.read_bytes() != file.read_bytes()):
                         shutil.copyfile(file, target)
         subprocess.run(["make", f"{c_name}_main"], cwd=folder, check=True, capture_output=True)
-        c_step = _main_times(folder, c_name, steps, evict_mb)
-        python = python_twin(s)
-        py = run_scenario(s, python)
-        binding = run_scenario(s, CompiledController(folder))
+        n = s.steps() if steps is None else steps
+        c_step = _main_times(folder, c_name, n, evict_mb)
+        python = python_twin(s, config)
+        py = run_scenario(s, python, duration=n * s.dt)
+        binding = run_scenario(s, CompiledController(folder), duration=n * s.dt)
         py_us = 1e6 * float(np.median(py.solve_time))
         rows.append({"scenario": scenario_name, "c_median_us": c_step["tight"]["median"],
                      "c_p95_us": c_step["tight"]["p95"], "c_evicted_median_us": c_step["evicted"]["median"],
@@ -117,6 +126,9 @@ def main(argv: list[str] | None = None) -> int:
                              "(against the Python LMPC)")
     parser.add_argument("--evict", type=float, default=8.0, metavar="MB",
                         help="megabytes main.c writes between two steps in its second loop (default: %(default)s)")
+    parser.add_argument("--steps", type=int, default=None,
+                        help="steps of each closed loop (default: the scenario's, 909 in 30 s)")
+    parser.add_argument("--horizon", type=int, default=None, help="N (default: each scenario's)")
     args = parser.parse_args(argv)
     names = [n for n in args.scenarios.split(",") if n]
     unknown = [n for n in names if n not in SCENARIOS]
@@ -124,7 +136,11 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"unknown scenarios {unknown}: expected some of {', '.join(SCENARIOS)}")
     if not 0 < args.evict <= 4096:
         parser.error(f"--evict {args.evict}: expected megabytes in (0, 4096]")
-    rows = bench_export(names, args.out, controller=args.controller, evict_mb=args.evict)
+    if args.steps is not None and args.steps < 1:
+        parser.error(f"--steps {args.steps}: expected a positive whole number")
+    if args.horizon is not None and args.horizon < 1:
+        parser.error(f"--horizon {args.horizon}: expected a positive whole number")
+    rows = bench_export(names, args.out, args.steps, args.controller, args.evict, args.horizon)
     cells = [[r["scenario"], f"{r['c_median_us']:.1f}", f"{r['c_p95_us']:.1f}", f"{r['c_evicted_median_us']:.1f}",
               f"{r['binding_median_us']:.1f}",
               f"{r['python_codegen_median_us']:.1f}", f"{r['c_median_us'] / r['python_codegen_median_us']:.2f}",
