@@ -7,6 +7,8 @@ and the campaigns' loops in C (``experiments.campaign.compiled_loop``).
 
 from __future__ import annotations
 
+import re
+
 import casadi as ca
 import numpy as np
 
@@ -205,11 +207,14 @@ def main_source(name: str, ix: int, iy: int, heading: int, dt: float, drive: Dri
     """
     with_drive = drive is not None and not drive.ideal
     up = name.upper()
-    drive_text = "" if not with_drive else (
+    drive_macros = "" if not with_drive else (
         f"#define NX {up}_NX\n#define NU {up}_NU\n" + drive_defines(drive)
         + f"#define DRIVE_HOLD_STEP(x, v, out) eval({name}_plant, x, v, out, iw, w)\n"
-        + f"#define DRIVE_SEGMENT_STEP(x, p, out) eval({name}_plant_segment, x, p, out, iw, w)\n"
-        + DRIVE_SOURCE + "\n")
+        + f"#define DRIVE_SEGMENT_STEP(x, p, out) eval({name}_plant_segment, x, p, out, iw, w)\n")
+    # each #undef first: a harness that includes <name>.c in place of <name>.h has the step's macros by then
+    drive_text = "" if not with_drive else (
+        "".join(f"#undef {macro}\n" for macro in re.findall(r"^#define (\w+)", drive_macros, re.M))
+        + drive_macros + DRIVE_SOURCE + "\n")
     segment_work = (f"    {name}_plant_segment_work(&sz_arg, &sz_res, &sz_iw_seg, &sz_w_seg);\n"
                     "    if (sz_w_seg > sz_w) sz_w = sz_w_seg;\n    if (sz_iw_seg > sz_iw) sz_iw = sz_iw_seg;\n"
                     if drive is not None and not drive.holds else "")

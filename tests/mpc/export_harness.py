@@ -123,3 +123,18 @@ def cmake_build(folder: Path, build: bool = True) -> bool:
     if build:
         subprocess.run(["cmake", "--build", str(out), "-j", "2"], check=True, capture_output=True)
     return True
+
+
+def compile_with_step_included(folder: Path, level: str, obj: Path) -> subprocess.CompletedProcess:
+    """Compile the export's ``main.c`` with ``ctl.c`` included in place of ``ctl.h`` (one translation unit, as a
+    harness that sees the step's statics builds it) into ``obj`` at ``-std=c99 <level> -Wall -Wextra -Werror``;
+    the finished compiler run (its stderr holds any warning)."""
+    manifest = json.loads((folder / "export.json").read_text())
+    main = (folder / "main.c").read_text()
+    if main.count('#include "ctl.h"\n') != 1:
+        raise ValueError(f"{folder / 'main.c'} does not include ctl.h once")
+    unity = obj.with_suffix(".c")
+    unity.write_text(main.replace('#include "ctl.h"\n', '#include "ctl.c"\n'))
+    includes = [f"-I{folder / d}" for d in (".", *manifest.get("includes", []))]
+    return subprocess.run(["cc", "-std=c99", level, "-Wall", "-Wextra", "-Werror", *includes, "-c", str(unity),
+                           "-o", str(obj)], capture_output=True, text=True)

@@ -25,7 +25,7 @@ from experiments.scenarios import SCENARIOS, run_scenario
 from mpc import CompiledController, LinearMPC
 from mpc.export import build_export, export_lmpc
 
-from .export_harness import count_allocations
+from .export_harness import compile_with_step_included, count_allocations
 
 HORIZON = 3
 DURATION = 4.0
@@ -246,16 +246,10 @@ def test_the_step_is_its_c_texts_joined_at_their_marks(exports):
 
 @pytest.mark.parametrize("level", ["-O1", "-O3"])
 def test_the_example_with_the_step_included_compiles_without_a_warning_at(exports, tmp_path, level):
-    """main.c with ctl.c included in place of ctl.h (one translation unit, as a test harness that sees the
-    step's statics builds it) at -O1 and -O3, where GCC's -Wformat-truncation looks at the step's messages."""
+    """main.c with ctl.c included in place of ctl.h at -O1 and -O3, where GCC's -Wformat-truncation looks at
+    the step's messages (with a drive: test_export_lmpc_rows.py)."""
     _, folder = exports["car_offset"]
-    manifest = json.loads((folder / "export.json").read_text())
-    main = (folder / "main.c").read_text()
-    assert main.count('#include "ctl.h"\n') == 1
-    (tmp_path / "unity.c").write_text(main.replace('#include "ctl.h"\n', '#include "ctl.c"\n'))
-    includes = [f"-I{folder / d}" for d in (".", *manifest["includes"])]
-    done = subprocess.run(["cc", *FLAGS[:1], level, *FLAGS[2:], *includes, "-c", str(tmp_path / "unity.c"),
-                           "-o", str(tmp_path / "unity.o")], capture_output=True, text=True)
+    done = compile_with_step_included(folder, level, tmp_path / "unity.o")
     assert done.returncode == 0 and "warning" not in done.stderr, done.stderr
 
 

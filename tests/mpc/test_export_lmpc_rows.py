@@ -17,7 +17,7 @@ import pytest
 from experiments.scenarios import SCENARIOS, run_scenario
 from mpc import CompiledController, LinearMPC
 
-from .export_harness import count_allocations
+from .export_harness import compile_with_step_included, count_allocations
 from .test_export_lmpc import HORIZON, exported
 
 #: case: (scenario, the config's changes, the changes that switch the feature off, duration in s). The obstacle
@@ -96,3 +96,12 @@ def test_no_step_allocates_memory(exports, tmp_path, case):
     assert created > 0
     assert calls == 0
     assert solved > 900
+
+
+@pytest.mark.parametrize("case", ["actuator_lag", "rate_limit_delay_lag"])
+def test_the_example_with_the_step_included_compiles_without_a_warning_with_a_drive(exports, tmp_path, case):
+    """main.c, whose plant has the drive (its own NX and NU), with ctl.c included in place of ctl.h, at -O1."""
+    _, folder = exports[case]
+    assert "#define NX CTL_NX" in (folder / "main.c").read_text()  # (the example's drive)
+    done = compile_with_step_included(folder, "-O1", tmp_path / "unity.o")
+    assert done.returncode == 0 and "warning" not in done.stderr, done.stderr
