@@ -34,6 +34,7 @@ import math
 
 import casadi as ca
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from models.angles import wrap_angle
 from models.feedforward import feedforward_function, sample_reference, zoh_feedforward
@@ -274,11 +275,18 @@ class TrackingProblem:
         m = max(4, int(np.ceil(span / TERMINAL_GRID_STEP)))
         grid = np.linspace(0.0, span, m + 1)
         factors = []
-        for t_i in grid:
-            X, U = (np.asarray(a) for a in self.horizon_reference(t_i))
-            P = riccati_terminal_weight(self.jacobians, X[:, 0], U[:, 0], self.Q, self.R, t=float(t_i))
-            n = self._terminal_nx
-            factors.append(_upper_factor(P[:n, :n]).ravel(order="F"))
+        # The DAREs of small matrices, one BLAS thread each: OpenBLAS's threads made each triangular solve of a
+        # 5 x 5 system take ~15 ms on a busy 2-core machine (the table's 121 DAREs 5.8 s of an 8 s build; 1.1 s
+        # on one thread). The limit is the process's BLAS, restored on leaving; it reaches the libraries loaded
+        # when it is set: python-control (and SciPy's LAPACK under it) first.
+        import control  # noqa: F401
+
+        with threadpool_limits(limits=1, user_api="blas"):
+            for t_i in grid:
+                X, U = (np.asarray(a) for a in self.horizon_reference(t_i))
+                P = riccati_terminal_weight(self.jacobians, X[:, 0], U[:, 0], self.Q, self.R, t=float(t_i))
+                n = self._terminal_nx
+                factors.append(_upper_factor(P[:n, :n]).ravel(order="F"))
         self._span, self._periodic = span, periodic
         self._factor_table = ca.interpolant("terminal_factor", "linear", [grid], np.array(factors).ravel())
 

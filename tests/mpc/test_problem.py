@@ -6,6 +6,7 @@ import casadi as ca
 import control
 import numpy as np
 import pytest
+from threadpoolctl import threadpool_info
 
 from models import diff_drive, figure_eight, reference_from_expression
 from mpc import MPCConfig, TrackingProblem
@@ -22,8 +23,14 @@ def dare_at(problem: TrackingProblem, t: float) -> np.ndarray:
     return control.dare(A, B, problem.Q, problem.R)[0]
 
 
+def blas_threads() -> list[tuple[str, int]]:
+    return sorted((str(i["filepath"]), int(i["num_threads"])) for i in threadpool_info() if i["user_api"] == "blas")
+
+
 def test_periodic_table_is_the_riccati_solution_at_the_horizon_end():
-    pr = TrackingProblem(MODEL, figure_eight(), CFG)
+    before = blas_threads()
+    pr = TrackingProblem(MODEL, figure_eight(), CFG)  # (its DAREs on one BLAS thread, the process's restored)
+    assert blas_threads() == before
     for t in (0.0, 5 * TERMINAL_GRID_STEP, 17.0):  # grid points
         P = dare_at(pr, t)
         np.testing.assert_allclose(pr.terminal_matrix(t, 0.0), P, rtol=1e-9, atol=1e-9 * np.abs(P).max())
