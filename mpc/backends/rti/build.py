@@ -6,10 +6,11 @@ of the QP without inequalities, the previous sample's horizon reference moved by
 one stage; fresh, and shifted: the previous step's dynamics Jacobians moved by
 one stage too), the horizon reference at a time, the feedback Functions
 (the forward sweep, one active-set Riccati pass, the condensed input-bounded
-QP and its rollout, the sparse QP through a CasADi ``conic`` plugin with its
-KKT check), the fused steps (preparation, angle alignment and sweep or first
-clamped pass in one call), the replan from a measurement, and the sparsities
-and index maps the per-step driver needs. The symbolic algebra is
+QP and its rollout, the sparse QP condensed onto the inputs and slacks or
+through a CasADi ``conic`` plugin with its KKT check, :mod:`.sparse_qp`), the
+fused steps (preparation, angle alignment and sweep or first clamped pass in
+one call), the replan from a measurement, and the sparsities and index maps
+the per-step driver needs. The symbolic algebra is
 :class:`.riccati.RiccatiAlgebra`'s.
 """
 
@@ -29,6 +30,7 @@ from ...path_problem import PathFollowingProblem
 from ...problem import TrackingProblem
 from ...transcription import MultipleShooting
 from .riccati import RateClamp, RiccatiAlgebra
+from .sparse_qp import conic_feedback, sparse_qp_functions
 
 RTI_QP_SOLVERS = ("qrqp", "osqp", "hpipm", "daqp")
 BOUNDED_QP_METHODS = ("auto", "condensed", "sparse")
@@ -78,7 +80,10 @@ class RTIFunctions:
     optional ones are None when the options leave them out (``prep_shifted`` and the shifted fused
     steps without reuse_jacobians, the clamped ones without the active-set Riccati method,
     ``condense`` / ``rollout`` unless the bounded QP is condensed, ``condense_rate`` / ``rollout_rate`` unless
-    it is condensed with its torque-rate rows: a rate limit whose rows are the only path constraints).
+    it is condensed with its torque-rate rows: a rate limit whose rows are the only path constraints;
+    ``condense_path`` / ``rollout_path`` unless the sparse QP with its path rows is condensed onto the inputs
+    and slacks, :func:`.sparse_qp.sparse_qp_functions`: other path rows, N <= CONDENSE_MAX_HORIZON and at
+    most DENSE_QP_MAX_VARIABLES inputs and slacks).
 
     Attributes
     ----------
@@ -127,6 +132,8 @@ class RTIFunctions:
     rollout: ca.Function | None
     condense_rate: ca.Function | None
     rollout_rate: ca.Function | None
+    condense_path: ca.Function | None
+    rollout_path: ca.Function | None
     replan: ca.Function
     horizon_reference: ca.Function
 
@@ -309,7 +316,7 @@ class _Builder:
         solver = ca.conic("rti_qp", qp_name, {"h": self.H_sp, "a": self.A_sp}, conic_options)
         # the condensed input-bound QP (DAQP's settings under "condensed")
         solver_options = {**conic_options, **self.options.solver_options(self.values, "condensed")}
-        feedback = self.feedback(solver)
+        feedback = conic_feedback(problem, ms, self.H_sp, self.A_sp, solver)
 
         sweep = self.sweep()
         # The condensed QP holds the input bounds only: it serves problems without path constraints.
@@ -328,6 +335,14 @@ class _Builder:
                           {i for i, eq in enumerate(ms.equality) if not eq} == {int(i) for i in self.rate.rows})
         if method == "condensed" and rate_rows_only:
             condense_rate, rollout_rate = self.condensing(rate_rows=True)
+        # Other path rows: the sparse QP condensed onto the inputs and slacks with all its path rows as general
+        # rows (the exported C step's QP, the same Functions), by DAQP where osqp's ADMM failed the KKT check.
+        condense_path = rollout_path = None
+        small = lay.N * (lay.nu + lay.nslack) <= DENSE_QP_MAX_VARIABLES
+        finite = [i for i, eq in enumerate(ms.equality) if not eq and np.isfinite([ms.lbg[i], ms.ubg[i]]).any()]
+        if method == "condensed" and finite and not rate_rows_only and small:
+            condense_path, rollout_path, _ = sparse_qp_functions(ms, problem.s_bound, self.H_sp, self.A_sp,
+                                                                 self.gains_size, cse=False)
         # Active input bounds: the active-set Riccati method first (its solution is the QP's when the
         # path constraints hold there with zero slack, as for the sweep; else the sparse QP).
         active_set = self.values["active_set_iter"] > 0 and (bool(np.any(np.isfinite(problem.s_bound)))
@@ -350,6 +365,8 @@ class _Builder:
             rollout = compile_function(rollout) if rollout is not None else None
             condense_rate = compile_function(condense_rate) if condense_rate is not None else None
             rollout_rate = compile_function(rollout_rate) if rollout_rate is not None else None
+            condense_path = compile_function(condense_path) if condense_path is not None else None
+            rollout_path = compile_function(rollout_path) if rollout_path is not None else None
         return RTIFunctions(
             transcription=ms, qp_solver=qp_name, solver=solver, solver_options=solver_options,
             H_sp=self.H_sp, A_sp=self.A_sp, reuse_map=reuse_map, drift_index=self.drift_index,
@@ -357,39 +374,8 @@ class _Builder:
             feedback=feedback, sweep=sweep, whole=fused["whole"], whole_clamped=fused.get("whole_clamped"),
             whole_shifted=fused.get("whole_shifted"), whole_clamped_shifted=fused.get("whole_clamped_shifted"),
             resolve=resolve, condense=condense, rollout=rollout, condense_rate=condense_rate,
-            rollout_rate=rollout_rate, replan=replan,
+            rollout_rate=rollout_rate, condense_path=condense_path, rollout_path=rollout_path, replan=replan,
             horizon_reference=horizon_reference)
-
-    def feedback(self, solver: ca.Function) -> ca.Function:
-        """``(w_lin, H, q, A, g, x_meas, s_off) -> (w, cost, primal_residual, dual_residual)``: the sparse QP
-        (``solver``) with its bounds from the measurement, and its KKT residuals, in one MX Function."""
-        problem, ms = self.problem, self.transcription
-        lay, nx = ms.layout, problem.nx
-        m_w = ca.MX.sym("w_lin", lay.nw)
-        m_H, m_A = ca.MX.sym("H", self.H_sp), ca.MX.sym("A", self.A_sp)
-        m_q, m_g = ca.MX.sym("q", lay.nw), ca.MX.sym("g", ms.lbg.size)
-        m_x, m_off = ca.MX.sym("x_meas", nx), ca.MX.sym("s_off", problem.nu)
-        # the input bounds move by the scaled disturbance (mpc.controller: offset-free tracking)
-        place = np.zeros((lay.nw, problem.nu))
-        for k in range(lay.N):
-            place[ms.si[k], np.arange(problem.nu)] = 1.0
-        moved = ca.mtimes(ca.DM(place), m_off)
-        lbw, ubw = ca.MX(ca.DM(ms.lbw)) + moved, ca.MX(ca.DM(ms.ubw)) + moved
-        lo = ca.vertcat(m_x - m_w[:nx], (lbw - m_w)[nx:])
-        hi = ca.vertcat(m_x - m_w[:nx], (ubw - m_w)[nx:])
-        lba, uba = ca.DM(ms.lbg) - m_g, ca.DM(ms.ubg) - m_g
-        # No dual warm start: qrqp embedded in a Function failed with shifted multipliers in
-        # tests (it succeeds with the same multipliers called directly); cold duals are robust.
-        sol = solver(h=m_H, g=m_q, a=m_A, lba=lba, uba=uba, lbx=lo, ubx=hi)
-        # The QP's own stats are not reachable from inside a Function: check its KKT conditions here.
-        dw, Adw = sol["x"], ca.mtimes(m_A, sol["x"])
-        primal = ca.mmax(ca.vertcat(ca.fmax(0, lba - Adw), ca.fmax(0, Adw - uba),
-                                    ca.fmax(0, lo - dw), ca.fmax(0, dw - hi)))
-        dual = ca.norm_inf(ca.mtimes(m_H, dw) + m_q + ca.mtimes(m_A.T, sol["lam_a"]) + sol["lam_x"])
-        return ca.Function("rti_feedback", [m_w, m_H, m_q, m_A, m_g, m_x, m_off],
-                           [m_w + dw, sol["cost"], primal, dual],
-                           ["w_lin", "H", "q", "A", "g", "x_meas", "s_off"],
-                           ["w", "cost", "primal_residual", "dual_residual"])
 
     def fused(self, variants: list, head: list, sweep: ca.Function, clamped: bool) -> dict[str, ca.Function]:
         """The fused steps (a step that was not prepared beforehand): preparation, angle alignment and sweep in

@@ -106,6 +106,9 @@ class RTIBackend(Backend):
         # the same with the torque-rate rows (a rate limit, no other path constraints)
         self._condense_rate = Buffered(fns.condense_rate) if fns.condense_rate is not None else None
         self._rollout_rate = Buffered(fns.rollout_rate) if fns.rollout_rate is not None else None
+        # the sparse QP condensed onto the inputs and slacks, all its path rows general rows (other path rows)
+        self._condense_path = Buffered(fns.condense_path) if fns.condense_path is not None else None
+        self._rollout_path = Buffered(fns.rollout_path) if fns.rollout_path is not None else None
         self._replan = Buffered(fns.replan)
         self._reference = Buffered(fns.horizon_reference)
         n = lay.N * lay.nu
@@ -294,7 +297,9 @@ class RTIBackend(Backend):
                            wbar, wbar, shift)
         condense, rollout = ((self._condense, self._rollout) if self._condense is not None else
                              (self._condense_rate, self._rollout_rate))
-        if condense is not None and rollout is not None:
+        if self._condense_path is not None and self._rollout_path is not None:
+            out = self._solve_path_qp(gains[:self._gains_size], x_al, wbar, H, q, A, g, f_lin, off, shift)
+        elif condense is not None and rollout is not None:
             out = self._solve_condensed(condense, rollout, gains[:self._gains_size], x_al, wbar, H, q, f_lin,
                                         shift, offset)
         else:
@@ -364,36 +369,64 @@ class RTIBackend(Backend):
             moved = np.tile(offset, self.transcription.layout.N)
             lo, hi = lo + moved, hi + moved
         n = gc.size
-        Hm = Hc.reshape(n, n)
-        C, sense = self._daqp_empty
+        C = None
         if rate_rows:  # rlo <= C du <= rhi after the bounds (C column-major in the buffer)
             C = np.ascontiguousarray(rate_rows[0].reshape(n, n).T)
             lo, hi = np.concatenate([lo, rate_rows[1]]), np.concatenate([hi, rate_rows[2]])
-            sense = np.zeros(2 * n, dtype=np.int32)
+        du, status, iterations, message = self._dense_qp(Hc.reshape(n, n), gc, C, lo, hi)
+        message = f"condensed QP{' with the rate rows' if rate_rows else ''} ({message})"
+        if du is None:
+            return Outcome(Status.FAILED_FALLBACK, iterations, message, np.nan, wbar, wbar, shift)
+        w, cost = rollout(gains, x_al, wbar, np.clip(du, lo[:n], hi[:n]), H, q, f_lin)
+        return Outcome(status, iterations, message, float(cost[0]), w, wbar, shift)
+
+    def _solve_path_qp(self, gains: np.ndarray, x_al: np.ndarray, wbar: np.ndarray, H: np.ndarray, q: np.ndarray,
+                       A: np.ndarray, g: np.ndarray, f_lin: np.ndarray, off: np.ndarray, shift: np.ndarray) -> Outcome:
+        """The sparse QP condensed onto the inputs and slacks z (:func:`.sparse_qp.sparse_qp_functions`, the
+        exported C step's QP): its bounds and its path rows C z <= d, solved by DAQP (warm), rolled out."""
+        assert self._condense_path is not None and self._rollout_path is not None  # (built for this step)
+        Hz, gz, C, d, lo, hi = self._condense_path(gains, H, q, x_al, wbar, A, g, off)
+        n, m = gz.size, d.size
+        # (C row-major in the buffer; the general rows one-sided: d above, nothing below)
+        z, status, iterations, message = self._dense_qp(Hz.reshape(n, n), gz, C.reshape(m, n), np.r_[lo, np.full(
+            m, -np.inf)], np.r_[hi, d])
+        message = f"sparse QP condensed with its path rows ({message})"
+        if z is None:  # (DAQP's infeasible is INFEASIBLE_FALLBACK, as the C step's dual method's)
+            return Outcome(status, iterations, message, np.nan, wbar, wbar, shift)
+        w, cost = self._rollout_path(gains, x_al, wbar, z, H, q, f_lin)
+        return Outcome(status, iterations, message, float(cost[0]), w, wbar, shift)
+
+    def _dense_qp(self, Hm: np.ndarray, f: np.ndarray, C: np.ndarray | None, lo: np.ndarray,
+                  hi: np.ndarray) -> tuple[np.ndarray | None, Status, int, str]:
+        """min 1/2 z' Hm z + f' z with lo <= (z, C z) <= hi by DAQP, warm started from its last working set (one
+        workspace: a controller condenses one kind of QP): (z or None on a failure, the status of DAQP's exit
+        flag, its iterations, a message)."""
+        n = f.size
+        rows = C is not None
+        if C is None:
+            C, sense = self._daqp_empty
+        else:
+            sense = np.zeros(n + C.shape[0], dtype=np.int32)
         try:
             if self._daqp is None:
                 import daqp
 
                 self._daqp = daqp.Model()
-                self._daqp.setup(Hm, gc, C, hi, lo, sense)
+                self._daqp.setup(Hm, f, C, hi, lo, sense)
                 self._daqp.settings = {"iter_limit": self.values["max_qp_iter"]}
             else:
-                self._daqp.update(H=Hm, f=gc, A=C if rate_rows else None, bupper=hi, blower=lo)
-            du, _, flag, info = self._daqp.solve()
+                self._daqp.update(H=Hm, f=f, A=C if rows else None, bupper=hi, blower=lo)
+            z, _, flag, info = self._daqp.solve()
         except Exception as err:  # a singular or non-finite Hessian
             self._daqp = None
-            return Outcome(Status.FAILED_FALLBACK, 1, f"DAQP raised {type(err).__name__}: {err}", np.nan,
-                           wbar, wbar, shift)
+            return None, Status.FAILED_FALLBACK, 1, f"DAQP raised {type(err).__name__}: {err}"
         iterations = int(info.get("iterations", 1))
-        word = DAQP_WORDS.get(int(flag), "unknown")
-        rows = " with the rate rows" if rate_rows else ""
-        message = f"condensed QP{rows} (DAQP exit flag {flag}: {word}, {iterations} iterations)"
+        message = f"DAQP exit flag {flag}: {DAQP_WORDS.get(int(flag), 'unknown')}, {iterations} iterations"
         status = DAQP_STATUS.get(int(flag), Status.FAILED_FALLBACK)
-        if not status.ok or not np.all(np.isfinite(du)):
+        if not status.ok or not np.all(np.isfinite(z)):
             self._daqp = None  # forget a working set that failed
-            return Outcome(Status.FAILED_FALLBACK, iterations, message, np.nan, wbar, wbar, shift)
-        w, cost = rollout(gains, x_al, wbar, np.clip(du, lo[:n], hi[:n]), H, q, f_lin)
-        return Outcome(status, iterations, message, float(cost[0]), w, wbar, shift)
+            return None, status if not status.ok else Status.FAILED_FALLBACK, iterations, message
+        return z, status, iterations, message
 
     def keep(self, plan: Any) -> None:
         """Store (a copy of) the plan to shift on the next step; plans of :meth:`solve` are buffer views.
