@@ -134,11 +134,12 @@ def test_the_path_table_carries_the_speed_target_in_its_one_lookup(route, rti):
 
 
 def test_the_car_follows_the_race_loop_near_its_least_time_and_its_sparse_qps_solve():
-    """car_route_follow (the full limits, offset start): the soft steering bound's rows keep the condensed QP out,
-    so the steps whose active set does not settle go to the sparse solver (hpipm, slack penalty 1e6); they solve
-    (hpipm run to its default complementarity 1e-8, out of reach at that scale, returned degraded iterates on 4
-    steps before main's 8a6d027: failures), the lap within 10 % of the least time at the same limits, the
-    contouring error within 5 mm, the steering within its bound."""
+    """car_route_follow (the full limits, offset start): the soft steering bound's rows keep the input-condensed
+    QP out, so the steps whose active set does not settle go to the sparse QP, condensed onto the inputs and
+    slacks with its path rows (DAQP; before, the sparse solver hpipm, slack penalty 1e6, run to its default
+    complementarity 1e-8, out of reach at that scale, returned degraded iterates on 4 steps before main's
+    8a6d027: failures); they solve, the lap within 10 % of the least time at the same limits, the contouring
+    error within 5 mm, the steering within its bound."""
     scenario = SCENARIOS["car_route_follow"]
     reference, model = scenario.path(), scenario.controller_model()
     controller = ControllerSpec("mpcc", "rti").build(model, reference, scenario.mpc_config())
@@ -152,7 +153,7 @@ def test_the_car_follows_the_race_loop_near_its_least_time_and_its_sparse_qps_so
     controller.step = recorded
     record = run_scenario(scenario, controller)
     metrics = compute_metrics(record)
-    assert sum("QP KKT residuals" in m for m in messages) >= 2  # the sparse QP ran (the path that failed)
+    assert sum("sparse QP condensed" in m for m in messages) >= 2  # the sparse QP ran (the path that failed)
     assert metrics.failures == 0 and metrics.bound_violations == 0
     optimum = reference.report.optimal_duration  # time_optimal at the same limits (tests/models: second method)
     assert 0.95 * optimum <= metrics.lap_time_s <= 1.10 * optimum

@@ -89,14 +89,14 @@ def test_prepared_steps_equal_fused_steps_with_bounds_active():
 @pytest.mark.parametrize("scenario, steps", [("car_saturation", 200), ("obstacle", 300)])
 def test_with_path_constraints_the_active_set_solution_is_taken_where_they_hold(scenario, steps):
     """Soft path rows (the car's steering bounds; a disc): the active-set solution when the linearised rows
-    hold with zero slack (then it is the QP's optimum), the sparse QP when they do not; the same inputs
-    as the sparse QP (DAQP) alone."""
+    hold with zero slack (then it is the QP's optimum), the sparse QP (condensed with its path rows, DAQP)
+    when they do not; the same inputs as the sparse QP (the daqp conic plugin) alone."""
     from experiments.scenarios import SCENARIOS
 
     sc = SCENARIOS[scenario]
     model, ref, config = sc.controller_model(), sc.path(), sc.mpc_config()
     fast = NonlinearMPC(model, ref, config, solver="rti")
-    sparse = NonlinearMPC(model, ref, config, solver="rti", options={"active_set_iter": 0})
+    sparse = NonlinearMPC(model, ref, config, solver="rti", options={"active_set_iter": 0, "bounded_qp": "sparse"})
     plant = Plant(model, sc.dt, method="rk4", steps=2)
     x, messages = start_state(model, ref, sc.initial_offset), []
     for k in range(steps):
@@ -108,4 +108,4 @@ def test_with_path_constraints_the_active_set_solution_is_taken_where_they_hold(
     settled = sum(m.startswith("active-set Riccati") for m in messages)
     assert settled >= 10
     if scenario == "obstacle":  # passing the disc the rows are active: the sparse QP, and the message says so
-        assert any("path constraints active; QP KKT" in m for m in messages)
+        assert any("path constraints active; sparse QP condensed with its path rows" in m for m in messages)

@@ -17,14 +17,14 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from experiments import start_state
 from experiments.scenarios import SCENARIOS
 from mpc import NonlinearMPC
-from mpc.backends.rti import PREP_OUTPUTS, RTI_KKT_TOL, build_functions
+from mpc.backends.rti import RTI_KKT_TOL, build_functions
 from mpc.casadi_tools import Buffered
 from mpc.export import build_export
 
 from .export_harness import assert_same_closed_loop
+from .rti_qp_harness import first_step_qp, sparse_qp_kkt
 
 HORIZON = 10
 SCENARIO = dataclasses.replace(SCENARIOS["rate_limit"], torque_limit=1e-3)
@@ -36,49 +36,12 @@ def _controller(**options) -> NonlinearMPC:
     return NonlinearMPC(SCENARIO.controller_model(), SCENARIO.path(), config, solver="rti", options=options)
 
 
-def _sparse_kkt(fns, qp: dict, x: np.ndarray, dw: np.ndarray, tol: float = 1e-9) -> tuple[float, float]:
-    """The stationarity residual of the sparse QP (min 1/2 dw' H dw + q' dw, the gaps and the measured state
-    as equalities, the input bounds and rate rows) at ``dw``, with least-squares multipliers of its equalities
-    and of the inequalities active at ``dw`` (within ``tol``), and the largest wrong-signed multiplier; inf
-    when ``dw`` violates a constraint by more than ``tol``."""
-    ms = fns.transcription
-    nx = ms.layout.nx
-    H = np.asarray(ca.DM(fns.H_sp, qp["H"]))
-    A = np.asarray(ca.DM(fns.A_sp, qp["A"]))
-    g, q, wl = qp["g"], qp["q"], qp["w_lin"]
-    lo, hi = np.r_[x - wl[:nx], (ms.lbw - wl)[nx:]], np.r_[x - wl[:nx], (ms.ubw - wl)[nx:]]
-    lba, uba, Adw = ms.lbg - g, ms.ubg - g, A @ dw
-    if (dw < lo - tol).any() or (dw > hi + tol).any() or (Adw < lba - tol).any() or (Adw > uba + tol).any():
-        return np.inf, np.inf
-    columns, signs = [], []  # sign +1: an upper side (multiplier >= 0), -1: a lower side, 0: an equality
-    for gradient, value, lower, upper in ((np.eye(dw.size), dw, lo, hi), (A, Adw, lba, uba)):
-        for i in range(value.size):
-            at_lo, at_hi = value[i] <= lower[i] + tol, value[i] >= upper[i] - tol
-            if at_lo or at_hi:
-                columns.append(gradient[i])
-                signs.append(0 if at_lo and at_hi else (1 if at_hi else -1))
-    J, s = np.array(columns).T, np.array(signs)
-    stationarity = H @ dw + q
-    lam = np.linalg.lstsq(J, -stationarity, rcond=None)[0]
-    wrong = np.r_[0.0, -lam[s > 0], lam[s < 0]].max()
-    return float(np.abs(stationarity + J @ lam).max()), float(wrong)
-
-
 @pytest.fixture(scope="module")
 def first_qp():
     """The controller, its state at the start, and the first step's QP data (the cold preparation at t = 0)."""
     ctrl = _controller()
-    model, reference = SCENARIO.controller_model(), SCENARIO.path()
-    robot = start_state(model, reference, SCENARIO.initial_offset, 0.0)
-    # the prediction state: the robot's and, on a cold start, the last command taken as the feedforward (scaled)
-    U_ff = np.asarray(ctrl.problem.horizon_reference(0.0)[1])
-    x = np.r_[robot, U_ff[:, 0] / ctrl.problem.u_scale]
-    backend = ctrl.backend
-    fns = build_functions(ctrl.problem, backend.values, backend.options)
-    lay = fns.transcription.layout
-    # (the Functions' outputs as their nonzeros, as the driver calls them)
-    ref_prev = Buffered(fns.horizon_reference)(-SCENARIO.dt)[0].copy()
-    qp = dict(zip(PREP_OUTPUTS, (v.copy() for v in Buffered(fns.prep)(np.zeros(lay.nw), 0.0, 1.0, ref_prev))))
+    fns = build_functions(ctrl.problem, ctrl.backend.values, ctrl.backend.options)
+    robot, x, qp = first_step_qp(ctrl.problem, fns, SCENARIO)
     return ctrl, robot, x, fns, qp
 
 
@@ -115,7 +78,7 @@ def test_the_condensed_rate_qp_satisfies_the_kkt_conditions_and_equals_qrqp(firs
 
     # the sparse QP's KKT conditions at the rolled-out solution, with multipliers of its own (least squares on
     # the gap rows and the active rows and bounds), whatever solved it
-    residual, wrong_sign = _sparse_kkt(fns, qp, x, w_c - qp["w_lin"])
+    residual, wrong_sign = sparse_qp_kkt(fns, qp, x, w_c - qp["w_lin"])
     assert residual <= 1e-9 * (1.0 + np.abs(qp["q"]).max()) and wrong_sign <= 1e-9
     # a second exact method on the condensed QP: CasADi's qrqp (on the sparse QP it fails: the last commands'
     # zero Hessian rows, as osqp's ADMM does)

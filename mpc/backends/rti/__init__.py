@@ -12,9 +12,11 @@ not change: the input-bounded QP's optimum (each pass O(N)), and the whole
 QP's when the linearised path constraints (soft state bounds, general rows)
 hold there with zero slack. Otherwise (path constraints active, or a set that
 has not settled after ``active_set_iter`` passes) the QP goes to DAQP on the
-condensed QP (no path constraints but a torque-rate limit's rows, general rows
-of the condensed QP) or to a CasADi ``conic`` plugin (qrqp, osqp, hpipm, daqp)
-on the sparse one. :meth:`RTIBackend.prepare` runs the
+condensed QP (onto the inputs, a torque-rate limit's rows general rows of the
+condensed QP; with other path rows onto the inputs and slacks, all path rows
+general rows, :mod:`.sparse_qp`) or to a CasADi ``conic`` plugin (qrqp, osqp,
+hpipm, daqp) on the sparse one (``bounded_qp="sparse"``, long horizons, many
+slacks). :meth:`RTIBackend.prepare` runs the
 preparation alone; a step that was not prepared runs preparation, angle
 alignment and sweep (or the first clamped pass) in one call.
 
@@ -37,7 +39,9 @@ QP's solution gets the QP's data from the preparation Function with the
 same inputs. The Riccati recursion takes B'PA as (PB)'A (A is sparse).
 
 The package: :mod:`.riccati` (the symbolic algebra of the QP's stage
-structure), :mod:`.build` (every CasADi Function of the step, built once),
+structure), :mod:`.sparse_qp` (the sparse QP condensed onto the inputs and
+slacks, and through a conic plugin), :mod:`.build` (every CasADi Function of
+the step, built once),
 :mod:`.driver` (:class:`RTIBackend`, the per-step logic).
 """
 

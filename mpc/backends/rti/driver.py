@@ -5,8 +5,9 @@ A step shifts the kept plan and linearises there (the preparation, or
 state runs, in order, until one solves the QP: the Riccati sweep (its
 inequalities inactive), the active-set Riccati passes (inputs clamped on their
 bounds, started from the kept plan's set shifted by one stage), the bounded QP
-(condensed by DAQP, a torque-rate limit's rows as general rows, or sparse by
-the conic plugin). A measurement or a plan far
+(condensed by DAQP: onto the inputs, a torque-rate limit's rows as general rows,
+or with other path rows onto the inputs and slacks, all path rows general rows;
+or sparse by the conic plugin). A measurement or a plan far
 from the shifted plan (``reinit_distance``) rebuilds the plan from the
 measurement first. :meth:`RTIBackend.keep` stores the accepted plan with its
 active set and, for a shifted next step, its Jacobians, reference and drift.
@@ -41,14 +42,16 @@ class RTIBackend(Backend):
     """Real-time iteration (see :mod:`mpc.backends.rti`)."""
 
     options = OptionTable(
-        bounded_qp=Option(str, "auto", "how a QP whose only inequalities are input bounds (and a torque-rate "
-                          "limit's rows) is solved when the active-set Riccati method has not settled "
-                          "(active_set_iter): 'condensed' (onto the N nu inputs, dense, the rate rows as general "
-                          "rows, by DAQP, warm started), 'sparse' (qp_solver), or 'auto' (condensed up to N = 30)",
+        bounded_qp=Option(str, "auto", "how the QP is solved when the active-set Riccati method has not settled "
+                          "(active_set_iter) or path constraints are active at its solution: 'condensed' (dense, "
+                          "by DAQP, warm started: onto the N nu inputs, a torque-rate limit's rows as general rows; "
+                          "with other path rows onto the inputs and slacks, all path rows as general rows, the "
+                          "exported C step's QP, when those are at most 200 variables), 'sparse' (the sparse QP by "
+                          "the conic plugin qp_solver), or 'auto' (condensed up to N = 30)",
                           choices=BOUNDED_QP_METHODS),
-        qp_solver=Option(str, "auto", "CasADi conic plugin for the sparse QP (path constraints active, or "
-                         "bounded_qp='sparse'); 'auto': osqp with a torque-rate limit (its QP not condensed), else "
-                         "daqp with soft state bounds, else hpipm",
+        qp_solver=Option(str, "auto", "CasADi conic plugin for the sparse QP (bounded_qp='sparse', or a QP not "
+                         "condensed: N > 30, more than 200 inputs and slacks); 'auto': osqp with a torque-rate "
+                         "limit, else daqp with soft state bounds, else hpipm",
                          choices=("auto", *RTI_QP_SOLVERS)),
         max_qp_iter=Option(int, 1000, "iteration cap of the QP solvers",
                            target={"qrqp": "max_iter", "osqp": "osqp.max_iter", "hpipm": "hpipm.iter_max",
