@@ -51,10 +51,10 @@ from ..backends.rti import (
     RTIBackend,
     build_functions,
 )
+from ..backends.rti.sparse_qp import sparse_qp_functions
 from ..backends.skeleton import WARM_START_JITTER
 from .c_text import c_array, c_double
 from .drive_c import DRIVE_C, drive_constants, drive_holds
-from ..backends.rti.sparse_qp import sparse_qp_functions
 
 #: Version of the folder's layout and of the C API (export.json's "format"; the binding refuses another).
 EXPORT_FORMAT = 1
