@@ -2,12 +2,13 @@
 the inputs and slacks with all its path rows as DAQP's general rows (mpc/backends/rti/sparse_qp.py, the exported
 C step's QP), exact where osqp's ADMM failed the KKT check (issue 23).
 
-The QP is the first step's of the car with a rate limit from the offset start at N = 20, on which osqp (the
-conic plugin "auto" takes under a rate limit) failed the step: its torques exceed a bound by 2.6e-10 N m, 100x
-the controller's tolerance. The condensed solution holds the sparse QP's KKT conditions (multipliers of their
-own, by least squares: the certificate of the optimum of a convex QP, whichever method gave it; CasADi's qrqp
-fails on the condensed QP) and the bounds to 1e-15. A short closed loop (N = 5, every bounded step to the QP) has
-no failure, where osqp on the sparse QP (``bounded_qp="sparse"``) fails steps.
+The QP is the first step's of the car with a rate limit from the offset start at N = 12, on which osqp (the
+conic plugin "auto" takes under a rate limit) failed the step: its KKT check (at N = 20 its torques exceed a
+bound by 2.6e-10 N m, 100x the controller's tolerance). The condensed solution holds the sparse QP's KKT
+conditions (multipliers of their own, by least squares: the certificate of the optimum of a convex QP,
+whichever method gave it; CasADi's qrqp fails on the condensed QP) and the bounds to 1e-15. A short closed
+loop (N = 5, every bounded step to the QP) has no failure, where osqp on the sparse QP
+(``bounded_qp="sparse"``) fails steps.
 """
 
 from __future__ import annotations
@@ -28,6 +29,8 @@ from .rti_qp_harness import first_step_qp, sparse_qp_kkt
 
 #: The car with torque bounds and a torque-rate limit (tests/mpc/test_export_rate.py's "car_rate").
 SCENARIO = dataclasses.replace(SCENARIOS["car_saturation"], torque_rate_limit=(0.02, 0.004))
+#: The first step's QP fails osqp from N = 12 (N = 10 does not).
+HORIZON = 12
 
 
 def _functions(horizon: int, **options):
@@ -39,7 +42,7 @@ def _functions(horizon: int, **options):
 
 @pytest.fixture(scope="module")
 def first_qp():
-    problem, fns = _functions(20)
+    problem, fns = _functions(HORIZON)
     return (problem, fns, *first_step_qp(problem, fns, SCENARIO))
 
 
@@ -85,12 +88,13 @@ def test_the_condensed_path_qp_is_optimal_and_within_the_bounds_where_osqp_was_n
     tolerance = 1e-8 * problem.torque_limit
     excess = np.abs(w[ms.si] * problem.u_scale) - problem.torque_limit
     assert (excess <= 1e-15).all() and np.abs(excess).min() <= 1e-15
-    # osqp on the sparse QP (the plugin of bounded_qp="sparse"): its solution passes the driver's KKT check,
-    # but its torques exceed a bound by more than that tolerance (ADMM's accuracy): the step failed
+    # osqp on the sparse QP (the plugin of bounded_qp="sparse"): its solution fails the driver's KKT check
+    # (here: primal residual 1.4e-5) or its torques exceed a bound by more than that tolerance (ADMM's accuracy;
+    # at N = 20: 2.6e-10 N m): the step failed
     w_o, _, primal, dual = (v.copy() for v in Buffered(fns.feedback)(qp["w_lin"], qp["H"], qp["q"], qp["A"],
                                                                       qp["g"], x, off))
-    assert primal[0] <= RTI_KKT_TOL and dual[0] <= RTI_KKT_TOL * (1.0 + np.abs(qp["q"]).max())
-    assert ((np.abs(w_o[ms.si] * problem.u_scale) - problem.torque_limit) > tolerance).any()
+    kkt = primal[0] <= RTI_KKT_TOL and dual[0] <= RTI_KKT_TOL * (1.0 + np.abs(qp["q"]).max())
+    assert not kkt or ((np.abs(w_o[ms.si] * problem.u_scale) - problem.torque_limit) > tolerance).any()
 
 
 def test_a_short_closed_loop_of_the_car_with_a_rate_limit_does_not_fail():
