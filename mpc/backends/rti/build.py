@@ -338,9 +338,9 @@ class _Builder:
         # Other path rows: the sparse QP condensed onto the inputs and slacks with all its path rows as general
         # rows (the exported C step's QP, the same Functions), by DAQP where osqp's ADMM failed the KKT check.
         condense_path = rollout_path = None
-        small = lay.N * (lay.nu + lay.nslack) <= DENSE_QP_MAX_VARIABLES
+        condensable = lay.N * (lay.nu + lay.nslack) <= DENSE_QP_MAX_VARIABLES
         finite = [i for i, eq in enumerate(ms.equality) if not eq and np.isfinite([ms.lbg[i], ms.ubg[i]]).any()]
-        if method == "condensed" and finite and not rate_rows_only and small:
+        if method == "condensed" and finite and not rate_rows_only and condensable:
             condense_path, rollout_path, _ = sparse_qp_functions(ms, problem.s_bound, self.H_sp, self.A_sp,
                                                                  self.gains_size, cse=False)
         # Active input bounds: the active-set Riccati method first (its solution is the QP's when the
@@ -365,8 +365,9 @@ class _Builder:
             rollout = compile_function(rollout) if rollout is not None else None
             condense_rate = compile_function(condense_rate) if condense_rate is not None else None
             rollout_rate = compile_function(rollout_rate) if rollout_rate is not None else None
-            condense_path = compile_function(condense_path) if condense_path is not None else None
-            rollout_path = compile_function(rollout_path) if rollout_path is not None else None
+            # (condense_path / rollout_path stay in CasADi's virtual machine: they run on the few steps that go
+            # to the QP, the car's at N = 20 in 0.34 ms, and compiling condense_path took 77 s, twice the
+            # largest common Function's 37 s)
         return RTIFunctions(
             transcription=ms, qp_solver=qp_name, solver=solver, solver_options=solver_options,
             H_sp=self.H_sp, A_sp=self.A_sp, reuse_map=reuse_map, drift_index=self.drift_index,

@@ -391,8 +391,8 @@ class RTIBackend(Backend):
         Hz, gz, C, d, lo, hi = self._condense_path(gains, H, q, x_al, wbar, A, g, off)
         n, m = gz.size, d.size
         # (C row-major in the buffer; the general rows one-sided: d above, nothing below)
-        z, status, iterations, message = self._dense_qp(Hz.reshape(n, n), gz, C.reshape(m, n), np.r_[lo, np.full(
-            m, -np.inf)], np.r_[hi, d])
+        lower, upper = np.concatenate([lo, np.full(m, -np.inf)]), np.concatenate([hi, d])
+        z, status, iterations, message = self._dense_qp(Hz.reshape(n, n), gz, C.reshape(m, n), lower, upper)
         message = f"sparse QP condensed with its path rows ({message})"
         if z is None:  # (DAQP's infeasible is INFEASIBLE_FALLBACK, as the C step's dual method's)
             return Outcome(status, iterations, message, np.nan, wbar, wbar, shift)
