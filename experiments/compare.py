@@ -94,6 +94,10 @@ BRIEF_COLUMNS = ("scenario", "controller", "rms_position_error_after_2s_m", "max
                  "failures")
 #: Which columns a table shows: every one, or :data:`BRIEF_COLUMNS`.
 COLUMN_SETS = ("brief", "all")
+#: The environment variables that size the thread pools of numpy's and scipy's BLAS (OpenBLAS, MKL,
+#: Accelerate) and of OpenMP, read once as a process loads them (the list of joblib's loky).
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "VECLIB_MAXIMUM_THREADS",
+                    "NUMEXPR_NUM_THREADS")
 #: Marker file in an output folder while :func:`write_outputs` writes it (removed when done).
 INCOMPLETE_MARKER = "INCOMPLETE"
 #: The list of files of the run in an output folder, written last by :func:`write_outputs`.
@@ -226,8 +230,9 @@ def run_comparison(
     workers: set[Any] = set()
     finished: set[int] = set()
     try:
-        futures = {pool.submit(_pair_run_list, scenario, name, settings, index): index
-                   for index, (scenario, name) in enumerate(pairs)}
+        with worker_threads(min(jobs, len(pairs))):  # the pool starts its processes as the first pairs go in
+            futures = {pool.submit(_pair_run_list, scenario, name, settings, index): index
+                       for index, (scenario, name) in enumerate(pairs)}
         workers = set(multiprocessing.active_children()) - before  # spawned when the first pair was submitted
         for future in as_completed(futures):
             index = futures[future]
@@ -410,7 +415,8 @@ def _draw_figures(figures: Sequence[tuple[Callable[..., Path | None], Path]], jo
                                initializer=_start_worker)
     drawn: list[Path | None] = []
     try:
-        futures = [pool.submit(_figure, plot, path) for plot, path in figures]
+        with worker_threads(min(jobs, len(figures))):
+            futures = [pool.submit(_figure, plot, path) for plot, path in figures]
         for future in futures:
             drawn.append(future.result())
     except BrokenProcessPool as err:  # a drawing process died: the runs are done, draw the rest here
@@ -423,6 +429,25 @@ def _draw_figures(figures: Sequence[tuple[Callable[..., Path | None], Path]], jo
         raise
     pool.shutdown()
     return drawn
+
+
+@contextmanager
+def worker_threads(workers: int) -> Iterator[None]:
+    """Within the block, the processes started get ``cpu_count // workers`` BLAS and OpenMP threads each (at
+    least 1; the :data:`THREAD_VARIABLES` the user has not set, restored after the block).
+
+    ``workers`` processes that each ran BLAS with a thread per core would oversubscribe the cores; on a
+    busy machine the threads' waits made a controller's build (a DARE per grid point of its terminal
+    table) several times slower. One thread per process is what the workers of joblib and Dask use.
+    """
+    threads = str(max(1, (os.cpu_count() or 1) // max(1, workers)))
+    unset = [name for name in THREAD_VARIABLES if name not in os.environ]
+    os.environ.update({name: threads for name in unset})
+    try:
+        yield
+    finally:
+        for name in unset:
+            os.environ.pop(name, None)
 
 
 @contextmanager

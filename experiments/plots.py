@@ -281,6 +281,9 @@ def _save(fig, path: Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
+    # tight_layout leaves a placeholder layout engine, for which savefig lays the figure out once more
+    # (a draw without rendering) before drawing it: without an engine it draws once, the same pixels
+    fig.set_layout_engine(None)
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
