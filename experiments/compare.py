@@ -29,7 +29,7 @@ against an interruption, not against a power cut (no fsync).
 
 from __future__ import annotations
 
-import csv
+import io
 import json
 import math
 import multiprocessing
@@ -37,14 +37,15 @@ import os
 import signal
 import time
 import warnings
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from collections import Counter, deque
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from functools import partial
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -53,23 +54,19 @@ from mpc.registry import ControllerSpec
 from .animate import animate_run
 from .controller_cache import ControllerCache, cache_key
 from .errors import RunError
-from .metrics import Metrics, compute_metrics, heading_error, position_error
+from .metrics import Metrics, compute_metrics
 from .plots import plot_estimates, plot_limited_states, plot_paths, plot_position_error, plot_solve_times, plot_torques
 from .report import render_table, write_comparison_report
+from .result_files import SUMMARY_KEYS as SUMMARY_KEYS
+from .result_files import TRAJECTORY_HEADER as TRAJECTORY_HEADER
+from .result_files import atomic_path as atomic_path
+from .result_files import trajectory_header as trajectory_header
+from .result_files import write_summary_csv as write_summary_csv
+from .result_files import write_summary_json as write_summary_json
+from .result_files import write_trajectory as write_trajectory
 from .runner import ClosedLoopRecord, ProgressCallback
 from .scenarios import UNCOMPENSATED, Scenario, run_scenario
 
-SUMMARY_KEYS = (
-    "controller", "scenario", "rms_position_error_m", "max_position_error_m", "final_position_error_m",
-    "rms_position_error_after_2s_m", "rms_heading_error_rad", "control_effort", "max_abs_torque_nm",
-    "bound_violations", "solve_time_median_ms", "solve_time_p95_ms", "solve_time_max_ms", "failures", "steps",
-)
-#: Columns of a trajectory CSV of the differential drive (:func:`trajectory_header` for any robot).
-TRAJECTORY_HEADER = (
-    "t", "x_ref", "y_ref", "phi_ref", "x", "y", "phi", "v", "omega", "position_error", "heading_error",
-    "x_meas", "y_meas", "phi_meas", "v_meas", "omega_meas", "tau_r_cmd", "tau_l_cmd", "tau_r", "tau_l",
-    "dist_tau_r", "dist_tau_l", "clipped", "status", "solve_time_ms", "iterations",
-)
 #: Columns of :func:`format_table`: title, summary key and format (``"milli"``: the value x 1e3, mm or mN m).
 SUMMARY_COLUMNS = (
     ("scenario", "scenario", "{}"), ("controller", "controller", "{}"),
@@ -102,28 +99,6 @@ THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"
 INCOMPLETE_MARKER = "INCOMPLETE"
 #: The list of files of the run in an output folder, written last by :func:`write_outputs`.
 MANIFEST = "manifest.json"
-
-
-def trajectory_header(record: ClosedLoopRecord) -> tuple[str, ...]:
-    """Columns of the trajectory CSV of ``record``, from its robot's labels.
-
-    Reference pose (x, y, heading of the output point), the output state, the
-    errors, the state given to the controller (``_meas``, controller
-    coordinates: the estimate when an estimator ran), commanded and applied
-    inputs, disturbances, the step's status, solve time and iterations; with
-    an estimator also the estimate of the output state (``_est``, comparable
-    with the output state), the disturbance estimate, whether the measurement
-    was skipped, and the estimator's time.
-    """
-    states, inputs = record.state_labels, record.input_labels
-    pose = [states[i] for i in (*record.position_indices, record.heading_index)]
-    estimated: tuple[str, ...] = ()
-    if record.estimate_output is not None:
-        estimated = (*[f"{s}_est" for s in states], *[f"dist_{u}_est" for u in inputs], "estimate_skipped",
-                     "estimator_time_ms")
-    return ("t", *[f"{s}_ref" for s in pose], *states, "position_error", "heading_error",
-            *[f"{s}_meas" for s in states], *[f"{u}_cmd" for u in inputs], *inputs,
-            *[f"dist_{u}" for u in inputs], "clipped", "status", "solve_time_ms", "iterations", *estimated)
 
 
 @dataclass(frozen=True)
@@ -179,6 +154,7 @@ def run_comparison(
     progress: Callable[[str], ProgressCallback | None] | None = None,
     on_run: Callable[[Run], None] | None = None,
     jobs: int = 1,
+    figures: dict[str, bytes | None] | None = None,
 ) -> list[Run]:
     """Run every controller on every scenario (the list in scenario-major order); a path-following
     controller (``mpcc``) only on the scenarios with ``path_following``.
@@ -203,6 +179,12 @@ def run_comparison(
         in its own process, the processes sharing the machine. In each process a controller is built
         once per setting (model, reference, config, solver and options) and reset for the next run that
         shares it (:mod:`experiments.controller_cache`; its ``build_time_s`` is then 0), for this call only.
+    figures : dict, optional
+        With ``jobs`` > 1, filled with the PNG figures of :func:`write_outputs` (file name -> the bytes,
+        None for a figure with nothing to draw) that the worker processes draw while the runs go on: a
+        scenario's as soon as its runs have finished (before the next pair starts), the solve times' at
+        the end. Give it to :func:`write_outputs` with the runs returned; nothing is written here.
+        Untouched with ``jobs`` = 1.
     """
     # a path-following controller runs on the scenarios made for it (Scenario.path_following) only
     pairs = [(scenario, name) for scenario in scenarios for name in controllers
@@ -229,18 +211,47 @@ def run_comparison(
                                initargs=(report_start,))
     workers: set[Any] = set()
     finished: set[int] = set()
+    count = min(jobs, len(pairs))
+    waiting = deque(enumerate(pairs))  # pairs not yet submitted, in order
+    drawings: deque[list[tuple[str, Callable[..., Any]]]] = deque()  # figures ready to draw, before the pairs
+    unfinished = Counter(scenario.name for scenario, _ in pairs)
+    running: dict[Future, int] = {}  # a worker's task: its pair index, or -1 for a drawing
+
+    def submit() -> None:
+        if drawings:
+            running[pool.submit(_draw_pngs, drawings.popleft())] = -1
+        else:
+            index, (scenario, name) = waiting.popleft()
+            running[pool.submit(_pair_run_list, scenario, name, settings, index)] = index
+
     try:
-        with worker_threads(min(jobs, len(pairs))):  # the pool starts its processes as the first pairs go in
-            futures = {pool.submit(_pair_run_list, scenario, name, settings, index): index
-                       for index, (scenario, name) in enumerate(pairs)}
-        workers = set(multiprocessing.active_children()) - before  # spawned when the first pair was submitted
-        for future in as_completed(futures):
-            index = futures[future]
-            results[index] = future.result()
-            finished.add(index)
-            for run in results[index]:
-                if on_run is not None:
-                    on_run(run)
+        with worker_threads(count):  # the pool starts a process for each of the first tasks
+            for _ in range(count):
+                submit()
+        workers = set(multiprocessing.active_children()) - before
+        while running:  # one task per worker: a drawing that becomes ready goes before the pairs waiting
+            done, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in done:
+                index = running.pop(future)
+                if index < 0:
+                    assert figures is not None
+                    figures.update(future.result())
+                    continue
+                results[index] = future.result()
+                finished.add(index)
+                for run in results[index]:
+                    if on_run is not None:
+                        on_run(run)
+                name = pairs[index][0].name
+                unfinished[name] -= 1
+                if figures is not None and unfinished[name] == 0:
+                    records = [run.record for i, (scenario, _) in enumerate(pairs) if scenario.name == name
+                               for run in results[i]]
+                    drawings.append(_scenario_plots(name, records))
+                if figures is not None and len(finished) == len(pairs):
+                    drawings.append(_summary_plots([run.record for pair_runs in results for run in pair_runs]))
+            while len(running) < count and (drawings or waiting):
+                submit()
     except BaseException as err:
         # Ctrl-C, an error in a run or in on_run: the other runs stop (the workers ignore SIGINT)
         pool.shutdown(wait=False, cancel_futures=True)
@@ -268,7 +279,7 @@ def _killed_worker(workers: set[Any], started: Any, finished: set[int],
     exited at start: a script without a main guard)."""
     for process in workers:
         process.join(5)  # terminated above; its exit code tells how it ended
-    running: dict[int, int] = {}  # pid -> the pair it started last
+    running: dict[int, int] = {}  # pid -> the pair it started last (-1: a drawing)
     while started.poll():
         index, pid = started.recv()
         running[pid] = index
@@ -287,9 +298,10 @@ def _killed_worker(workers: set[Any], started: Any, finished: set[int],
     except ValueError:
         how = f"killed by signal {-code}"
     index = running.get(pid)
-    what = "before it started a run" if index is None or index in finished else \
-        f"while running {pairs[index][0].name}/{pairs[index][1]}"
-    others = sorted(f"{pairs[i][0].name}/{pairs[i][1]}" for p, i in running.items() if p != pid and i not in finished)
+    what = "before it started a run" if index is None or index in finished else "while drawing figures" \
+        if index < 0 else f"while running {pairs[index][0].name}/{pairs[index][1]}"
+    others = sorted(f"{pairs[i][0].name}/{pairs[i][1]}" for p, i in running.items()
+                    if p != pid and i >= 0 and i not in finished)
     stopped = f"; stopped with it: {', '.join(others)}" if others else ""
     return f"a worker process (pid {pid}) ended abruptly ({how}) {what}{stopped}"
 
@@ -350,12 +362,15 @@ def _start_worker(started: Any = None) -> None:
     _started = started
 
 
-def write_outputs(runs: Sequence[Run], out_dir: Path, animate: bool = False, jobs: int = 1) -> list[Path]:
+def write_outputs(runs: Sequence[Run], out_dir: Path, animate: bool = False, jobs: int = 1,
+                  figures: Mapping[str, bytes | None] | None = None) -> list[Path]:
     """Write summaries, trajectories and figures of ``runs``, each file atomically (module docstring).
 
-    ``jobs`` > 1: the figures are drawn in that many spawned processes (a script calling this with
-    jobs > 1 needs ``if __name__ == "__main__":``). Returns the files of the run, summaries first (the
-    ones :data:`MANIFEST` lists; not the manifest), in the same order for any ``jobs``.
+    ``figures``: the figures already drawn, by file name (the ``figures`` of :func:`run_comparison`
+    for these runs), written as they are; the others are drawn here. ``jobs`` > 1: those are drawn in
+    that many spawned processes (a script calling this with jobs > 1 needs
+    ``if __name__ == "__main__":``). Returns the files of the run, summaries first (the ones
+    :data:`MANIFEST` lists; not the manifest), in the same order for any ``jobs``.
     """
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
         raise ValueError(f"jobs must be a positive number of processes; got {jobs!r}")
@@ -371,23 +386,21 @@ def write_outputs(runs: Sequence[Run], out_dir: Path, animate: bool = False, job
                        f"one (the summaries and {MANIFEST} are written last).\n")
     manifest.unlink(missing_ok=True)  # it lists the previous run's files, which are being replaced
     files: list[Path] = []
-    figures: list[tuple[Callable[..., Path | None], Path]] = []
     for run in runs:
         files.append(write_trajectory(run.record, out_dir / f"{run.record.scenario}_{run.record.controller}.csv"))
+    plots: list[tuple[str, Callable[..., Any]]] = []
     for scenario in dict.fromkeys(run.record.scenario for run in runs):
-        records = [run.record for run in runs if run.record.scenario == scenario]
-        point = records[0].output_name[:1].upper() + records[0].output_name[1:]
-        figures += [(partial(plot_paths, records, output_name=point), out_dir / f"{scenario}_paths.png"),
-                    (partial(plot_position_error, records, output_name=point),
-                     out_dir / f"{scenario}_position_error.png"),
-                    (partial(plot_torques, records), out_dir / f"{scenario}_torques.png"),
-                    (partial(plot_limited_states, records), out_dir / f"{scenario}_limited_states.png"),
-                    (partial(plot_estimates, records), out_dir / f"{scenario}_estimates.png")]
-    figures.append((partial(plot_solve_times, [run.record for run in runs]), out_dir / "solve_times.png"))
+        plots += _scenario_plots(scenario, [run.record for run in runs if run.record.scenario == scenario])
+    plots += _summary_plots([run.record for run in runs])
     if animate:
-        figures += [(partial(animate_run, run.record, run.scenario.controller_model()),
-                     out_dir / f"{run.record.scenario}_{run.record.controller}.gif") for run in runs]
-    files += [path for path in _draw_figures(figures, jobs) if path is not None]
+        plots += [(f"{run.record.scenario}_{run.record.controller}.gif",
+                   partial(animate_run, run.record, run.scenario.controller_model())) for run in runs]
+    drawn = {} if figures is None else figures
+    here = iter(_draw_figures([(plot, out_dir / name) for name, plot in plots if name not in drawn], jobs))
+    for name, _ in plots:
+        path = _write_bytes(drawn[name], out_dir / name) if name in drawn else next(here)
+        if path is not None:
+            files.append(path)
     rows = [run.summary() for run in runs]
     files.append(write_comparison_report(runs, out_dir, files, format_table(rows, "html")))
     summaries = [write_summary_csv(rows, out_dir / "summary.csv"), write_summary_json(rows, out_dir / "summary.json")]
@@ -397,6 +410,44 @@ def write_outputs(runs: Sequence[Run], out_dir: Path, animate: bool = False, job
                                   indent=2) + "\n")
     marker.unlink()
     return files
+
+
+def _scenario_plots(scenario: str, records: Sequence[ClosedLoopRecord]) -> list[tuple[str, Callable[..., Any]]]:
+    """The figures of one scenario's ``records``: (file name, the plot to call with ``path=``)."""
+    point = records[0].output_name[:1].upper() + records[0].output_name[1:]
+    return [(f"{scenario}_paths.png", partial(plot_paths, records, output_name=point)),
+            (f"{scenario}_position_error.png", partial(plot_position_error, records, output_name=point)),
+            (f"{scenario}_torques.png", partial(plot_torques, records)),
+            (f"{scenario}_limited_states.png", partial(plot_limited_states, records)),
+            (f"{scenario}_estimates.png", partial(plot_estimates, records))]
+
+
+def _summary_plots(records: Sequence[ClosedLoopRecord]) -> list[tuple[str, Callable[..., Any]]]:
+    """The figures of all runs (see :func:`_scenario_plots`)."""
+    return [("solve_times.png", partial(plot_solve_times, records))]
+
+
+def _draw_pngs(plots: Sequence[tuple[str, Callable[..., Any]]]) -> dict[str, bytes | None]:
+    """A worker process's task: each (file name, plot) drawn into memory (None: nothing to draw)."""
+    if _started is not None:
+        _started.send((-1, os.getpid()))  # (a drawing, not a pair)
+    import matplotlib
+
+    matplotlib.use("Agg")  # (the worker's own; it writes nothing to a screen)
+    drawn: dict[str, bytes | None] = {}
+    for name, plot in plots:
+        buffer = io.BytesIO()
+        drawn[name] = None if plot(path=buffer) is None else buffer.getvalue()
+    return drawn
+
+
+def _write_bytes(data: bytes | None, path: Path) -> Path | None:
+    """``data`` written atomically into ``path`` (None: nothing, as :func:`_figure` for an empty figure)."""
+    if data is None:
+        return None
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
+    return path
 
 
 def _figure(plot: Callable[..., Path | None], path: Path) -> Path | None:
@@ -450,81 +501,8 @@ def worker_threads(workers: int) -> Iterator[None]:
             os.environ.pop(name, None)
 
 
-@contextmanager
-def atomic_path(path: Path) -> Iterator[Path]:
-    """A temporary path beside ``path`` to write to; renamed onto ``path`` when the block ends without error.
-
-    The temporary name keeps the extension (matplotlib and Pillow choose the format by it) and is
-    removed if the block raises (also on KeyboardInterrupt) or writes nothing. The rename is
-    ``os.replace``: atomic, so ``path`` is either its old file or the new, complete one.
-    """
-    path = Path(path)
-    tmp = path.with_name(f".{path.stem}.partial-{os.getpid()}{path.suffix}")
-    try:
-        yield tmp
-        if tmp.exists():
-            os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 def _now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="seconds")
-
-
-def _json_value(value: object) -> object:
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
-def write_summary_json(rows: Sequence[dict[str, object]], path: Path) -> Path:
-    """``rows`` as a JSON list, written atomically; NaN and inf (e.g. "no torque limit") become null."""
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps([{k: _json_value(v) for k, v in row.items()} for row in rows], indent=2) + "\n")
-    return path
-
-
-def write_summary_csv(rows: Sequence[dict[str, object]], path: Path) -> Path:
-    """``rows`` as CSV, columns in the order of the first row (written atomically)."""
-    path = Path(path)
-    with atomic_path(path) as tmp, tmp.open("w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(rows[0]) if rows else list(SUMMARY_KEYS))
-        writer.writeheader()
-        writer.writerows(rows)
-    return path
-
-
-def write_trajectory(record: ClosedLoopRecord, path: Path) -> Path:
-    """The run sample by sample (:func:`trajectory_header`), written atomically; positions are the output point's."""
-    pos, head = position_error(record), heading_error(record)
-    header = trajectory_header(record)
-    pose = [*record.position_indices, record.heading_index]
-    path = Path(path)
-    with atomic_path(path) as tmp, tmp.open("w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(header)
-        for k in range(record.t.size):
-            row: list[str | int] = [f"{record.t[k]:.6f}", *_g(record.reference_output[k, pose]),
-                                    *_g(record.output[k]), f"{pos[k]:.9g}", f"{head[k]:.9g}"]
-            if k < record.steps:
-                row += [*_g(record.measured[k]), *_g(record.u_command[k]), *_g(record.u_applied[k]),
-                        *_g(record.disturbance[k]), int(record.clipped[k]), record.status[k].value,
-                        f"{1e3 * record.solve_time[k]:.6g}", int(record.iterations[k])]
-                if record.estimate_output is not None:
-                    assert record.disturbance_estimate is not None and record.estimate_skipped is not None \
-                        and record.estimator_time is not None  # set together
-                    row += [*_g(record.estimate_output[k]), *_g(record.disturbance_estimate[k]),
-                            int(record.estimate_skipped[k]), f"{1e3 * record.estimator_time[k]:.6g}"]
-            else:
-                row += [""] * (len(header) - len(row))
-            writer.writerow(row)
-    return path
-
-
-def _g(values: np.ndarray) -> list[str]:
-    return [f"{v:.12g}" for v in values]
 
 
 def _cell(value: Any, unit: str) -> str:

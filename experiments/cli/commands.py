@@ -166,10 +166,11 @@ def _run(args: argparse.Namespace, scenario_names: Sequence[str] | None,
             return Interrupted(what)
 
         start = time.perf_counter()
+        figures: dict[str, bytes | None] = {}  # drawn by the workers between the runs (jobs > 1)
         try:
             runs = run_comparison(scenarios, controllers, nmpc_solver=args.nmpc_solver, duration=args.duration,
                                   store_predictions=args.animate, estimator=args.estimator,
-                                  progress=progress, on_run=report, jobs=getattr(args, "jobs", 1))
+                                  progress=progress, on_run=report, jobs=getattr(args, "jobs", 1), figures=figures)
             watch.check()
         except BaseException as err:
             stop = interrupted(err, f"during the runs ({len(finished)} finished): nothing written, {out} "
@@ -182,7 +183,7 @@ def _run(args: argparse.Namespace, scenario_names: Sequence[str] | None,
         elapsed = time.perf_counter() - start
         try:
             # a swallowed Ctrl-C here: all written
-            files = write_outputs(runs, out, animate=args.animate, jobs=getattr(args, "jobs", 1))
+            files = write_outputs(runs, out, animate=args.animate, jobs=getattr(args, "jobs", 1), figures=figures)
         except BaseException as err:
             marked = (out / INCOMPLETE_MARKER).exists()
             stop = interrupted(err, f"while writing: the results in {out} are incomplete (marked by "
@@ -276,8 +277,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controllers", type=name_list, metavar="A,B",
                    help=f"comma-separated controllers (default: all): {', '.join(CONTROLLERS)}")
     p.add_argument("--jobs", type=positive_int, default=os.cpu_count() or 1, metavar="N",
-                   help="processes running the (scenario, controller) pairs at once, then drawing the figures "
-                        "(default: one per core, "
+                   help="processes running the (scenario, controller) pairs at once and drawing each scenario's "
+                        "figures once its runs are done (default: one per core, "
                         "here %(default)s; 1: one after another in this process, with progress bars)")
     _add_run_options(p)
     p.set_defaults(func=_compare, parser=p)
