@@ -60,6 +60,7 @@ from .report import render_table, write_comparison_report
 from .result_files import SUMMARY_KEYS as SUMMARY_KEYS
 from .result_files import TRAJECTORY_HEADER as TRAJECTORY_HEADER
 from .result_files import atomic_path as atomic_path
+from .result_files import trajectory_csv as trajectory_csv
 from .result_files import trajectory_header as trajectory_header
 from .result_files import write_summary_csv as write_summary_csv
 from .result_files import write_summary_json as write_summary_json
@@ -154,7 +155,7 @@ def run_comparison(
     progress: Callable[[str], ProgressCallback | None] | None = None,
     on_run: Callable[[Run], None] | None = None,
     jobs: int = 1,
-    figures: dict[str, bytes | None] | None = None,
+    prepared: dict[str, bytes | None] | None = None,
 ) -> list[Run]:
     """Run every controller on every scenario (the list in scenario-major order); a path-following
     controller (``mpcc``) only on the scenarios with ``path_following``.
@@ -179,12 +180,12 @@ def run_comparison(
         in its own process, the processes sharing the machine. In each process a controller is built
         once per setting (model, reference, config, solver and options) and reset for the next run that
         shares it (:mod:`experiments.controller_cache`; its ``build_time_s`` is then 0), for this call only.
-    figures : dict, optional
-        With ``jobs`` > 1, filled with the PNG figures of :func:`write_outputs` (file name -> the bytes,
-        None for a figure with nothing to draw) that the worker processes draw while the runs go on: a
-        scenario's as soon as its runs have finished (before the next pair starts), the solve times' at
-        the end. Give it to :func:`write_outputs` with the runs returned; nothing is written here.
-        Untouched with ``jobs`` = 1.
+    prepared : dict, optional
+        With ``jobs`` > 1, filled with the contents of the trajectory CSVs and PNG figures of
+        :func:`write_outputs` (file name -> the bytes, None for a figure with nothing to draw) that the
+        worker processes make while the runs go on: a scenario's as soon as its runs have finished
+        (before the next pair starts), the solve times' at the end. Give it to :func:`write_outputs`
+        with the runs returned; nothing is written here. Untouched with ``jobs`` = 1.
     """
     # a path-following controller runs on the scenarios made for it (Scenario.path_following) only
     pairs = [(scenario, name) for scenario in scenarios for name in controllers
@@ -213,13 +214,13 @@ def run_comparison(
     finished: set[int] = set()
     count = min(jobs, len(pairs))
     waiting = deque(enumerate(pairs))  # pairs not yet submitted, in order
-    drawings: deque[list[tuple[str, Callable[..., Any]]]] = deque()  # figures ready to draw, before the pairs
+    drawings: deque[list[tuple[str, Callable[[], bytes | None]]]] = deque()  # files to make, before the pairs
     unfinished = Counter(scenario.name for scenario, _ in pairs)
     running: dict[Future, int] = {}  # a worker's task: its pair index, or -1 for a drawing
 
     def submit() -> None:
         if drawings:
-            running[pool.submit(_draw_pngs, drawings.popleft())] = -1
+            running[pool.submit(_prepare, drawings.popleft())] = -1
         else:
             index, (scenario, name) = waiting.popleft()
             running[pool.submit(_pair_run_list, scenario, name, settings, index)] = index
@@ -234,8 +235,8 @@ def run_comparison(
             for future in done:
                 index = running.pop(future)
                 if index < 0:
-                    assert figures is not None
-                    figures.update(future.result())
+                    assert prepared is not None
+                    prepared.update(future.result())
                     continue
                 results[index] = future.result()
                 finished.add(index)
@@ -244,12 +245,14 @@ def run_comparison(
                         on_run(run)
                 name = pairs[index][0].name
                 unfinished[name] -= 1
-                if figures is not None and unfinished[name] == 0:
+                if prepared is not None and unfinished[name] == 0:
                     records = [run.record for i, (scenario, _) in enumerate(pairs) if scenario.name == name
                                for run in results[i]]
-                    drawings.append(_scenario_plots(name, records))
-                if figures is not None and len(finished) == len(pairs):
-                    drawings.append(_summary_plots([run.record for pair_runs in results for run in pair_runs]))
+                    drawings.append([(_trajectory_name(r), partial(trajectory_csv, r)) for r in records] +
+                                    [(f, partial(_png, plot)) for f, plot in _scenario_plots(name, records)])
+                if prepared is not None and len(finished) == len(pairs):
+                    everything = [run.record for pair_runs in results for run in pair_runs]
+                    drawings.append([(f, partial(_png, plot)) for f, plot in _summary_plots(everything)])
             while len(running) < count and (drawings or waiting):
                 submit()
     except BaseException as err:
@@ -363,12 +366,12 @@ def _start_worker(started: Any = None) -> None:
 
 
 def write_outputs(runs: Sequence[Run], out_dir: Path, animate: bool = False, jobs: int = 1,
-                  figures: Mapping[str, bytes | None] | None = None) -> list[Path]:
+                  prepared: Mapping[str, bytes | None] | None = None) -> list[Path]:
     """Write summaries, trajectories and figures of ``runs``, each file atomically (module docstring).
 
-    ``figures``: the figures already drawn, by file name (the ``figures`` of :func:`run_comparison`
-    for these runs), written as they are; the others are drawn here. ``jobs`` > 1: those are drawn in
-    that many spawned processes (a script calling this with jobs > 1 needs
+    ``prepared``: trajectories and figures already made, by file name (the ``prepared`` of
+    :func:`run_comparison` for these runs), written as they are; the others are made here. ``jobs`` > 1:
+    the figures are drawn in that many spawned processes (a script calling this with jobs > 1 needs
     ``if __name__ == "__main__":``). Returns the files of the run, summaries first (the ones
     :data:`MANIFEST` lists; not the manifest), in the same order for any ``jobs``.
     """
@@ -385,9 +388,12 @@ def write_outputs(runs: Sequence[Run], out_dir: Path, animate: bool = False, job
                        f"stays, the writing was interrupted: the files here may mix this run and an earlier "
                        f"one (the summaries and {MANIFEST} are written last).\n")
     manifest.unlink(missing_ok=True)  # it lists the previous run's files, which are being replaced
+    made = {} if prepared is None else prepared
     files: list[Path] = []
     for run in runs:
-        files.append(write_trajectory(run.record, out_dir / f"{run.record.scenario}_{run.record.controller}.csv"))
+        path = out_dir / _trajectory_name(run.record)
+        data = made.get(path.name)
+        files.append(write_trajectory(run.record, path) if data is None else _write_file(data, path))
     plots: list[tuple[str, Callable[..., Any]]] = []
     for scenario in dict.fromkeys(run.record.scenario for run in runs):
         plots += _scenario_plots(scenario, [run.record for run in runs if run.record.scenario == scenario])
@@ -395,12 +401,15 @@ def write_outputs(runs: Sequence[Run], out_dir: Path, animate: bool = False, job
     if animate:
         plots += [(f"{run.record.scenario}_{run.record.controller}.gif",
                    partial(animate_run, run.record, run.scenario.controller_model())) for run in runs]
-    drawn = {} if figures is None else figures
-    here = iter(_draw_figures([(plot, out_dir / name) for name, plot in plots if name not in drawn], jobs))
+    here = iter(_draw_figures([(plot, out_dir / name) for name, plot in plots if name not in made], jobs))
     for name, _ in plots:
-        path = _write_bytes(drawn[name], out_dir / name) if name in drawn else next(here)
-        if path is not None:
-            files.append(path)
+        if name not in made:
+            drawn = next(here)
+        else:  # None: nothing to draw
+            data = made[name]
+            drawn = None if data is None else _write_file(data, out_dir / name)
+        if drawn is not None:
+            files.append(drawn)
     rows = [run.summary() for run in runs]
     files.append(write_comparison_report(runs, out_dir, files, format_table(rows, "html")))
     summaries = [write_summary_csv(rows, out_dir / "summary.csv"), write_summary_json(rows, out_dir / "summary.json")]
@@ -427,24 +436,28 @@ def _summary_plots(records: Sequence[ClosedLoopRecord]) -> list[tuple[str, Calla
     return [("solve_times.png", partial(plot_solve_times, records))]
 
 
-def _draw_pngs(plots: Sequence[tuple[str, Callable[..., Any]]]) -> dict[str, bytes | None]:
-    """A worker process's task: each (file name, plot) drawn into memory (None: nothing to draw)."""
+def _trajectory_name(record: ClosedLoopRecord) -> str:
+    return f"{record.scenario}_{record.controller}.csv"
+
+
+def _prepare(files: Sequence[tuple[str, Callable[[], bytes | None]]]) -> dict[str, bytes | None]:
+    """A worker process's task: the contents of each (file name, maker) of :func:`write_outputs`."""
     if _started is not None:
         _started.send((-1, os.getpid()))  # (a drawing, not a pair)
     import matplotlib
 
     matplotlib.use("Agg")  # (the worker's own; it writes nothing to a screen)
-    drawn: dict[str, bytes | None] = {}
-    for name, plot in plots:
-        buffer = io.BytesIO()
-        drawn[name] = None if plot(path=buffer) is None else buffer.getvalue()
-    return drawn
+    return {name: make() for name, make in files}
 
 
-def _write_bytes(data: bytes | None, path: Path) -> Path | None:
-    """``data`` written atomically into ``path`` (None: nothing, as :func:`_figure` for an empty figure)."""
-    if data is None:
-        return None
+def _png(plot: Callable[..., Any]) -> bytes | None:
+    """The PNG ``plot(path=...)`` draws, in memory (None: nothing to draw)."""
+    buffer = io.BytesIO()
+    return None if plot(path=buffer) is None else buffer.getvalue()
+
+
+def _write_file(data: bytes, path: Path) -> Path:
+    """``data`` written atomically into ``path``."""
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
     return path

@@ -8,6 +8,7 @@ to a temporary name in the folder (``.<name>.partial-<pid>.<ext>``), then rename
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import os
@@ -99,12 +100,20 @@ def write_summary_csv(rows: Sequence[dict[str, object]], path: Path) -> Path:
 
 
 def write_trajectory(record: ClosedLoopRecord, path: Path) -> Path:
-    """The run sample by sample (:func:`trajectory_header`), written atomically; positions are the output point's."""
+    """The run sample by sample (:func:`trajectory_csv`), written atomically; positions are the output point's."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(trajectory_csv(record))
+    return path
+
+
+def trajectory_csv(record: ClosedLoopRecord) -> bytes:
+    """The file :func:`write_trajectory` writes: a row of :func:`trajectory_header`, then one per sample
+    (CSV, ``\\r\\n`` line ends, UTF-8)."""
     pos, head = position_error(record), heading_error(record)
     header = trajectory_header(record)
     pose = [*record.position_indices, record.heading_index]
-    path = Path(path)
-    with atomic_path(path) as tmp, tmp.open("w", newline="") as fh:
+    with io.StringIO(newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(header)
         for k in range(record.t.size):
@@ -122,7 +131,7 @@ def write_trajectory(record: ClosedLoopRecord, path: Path) -> Path:
             else:
                 row += [""] * (len(header) - len(row))
             writer.writerow(row)
-    return path
+        return fh.getvalue().encode("utf-8")
 
 
 def _g(values: np.ndarray) -> list[str]:

@@ -166,11 +166,11 @@ def _run(args: argparse.Namespace, scenario_names: Sequence[str] | None,
             return Interrupted(what)
 
         start = time.perf_counter()
-        figures: dict[str, bytes | None] = {}  # drawn by the workers between the runs (jobs > 1)
+        prepared: dict[str, bytes | None] = {}  # trajectories and figures the workers make between the runs
         try:
             runs = run_comparison(scenarios, controllers, nmpc_solver=args.nmpc_solver, duration=args.duration,
                                   store_predictions=args.animate, estimator=args.estimator,
-                                  progress=progress, on_run=report, jobs=getattr(args, "jobs", 1), figures=figures)
+                                  progress=progress, on_run=report, jobs=getattr(args, "jobs", 1), prepared=prepared)
             watch.check()
         except BaseException as err:
             stop = interrupted(err, f"during the runs ({len(finished)} finished): nothing written, {out} "
@@ -183,7 +183,7 @@ def _run(args: argparse.Namespace, scenario_names: Sequence[str] | None,
         elapsed = time.perf_counter() - start
         try:
             # a swallowed Ctrl-C here: all written
-            files = write_outputs(runs, out, animate=args.animate, jobs=getattr(args, "jobs", 1), figures=figures)
+            files = write_outputs(runs, out, animate=args.animate, jobs=getattr(args, "jobs", 1), prepared=prepared)
         except BaseException as err:
             marked = (out / INCOMPLETE_MARKER).exists()
             stop = interrupted(err, f"while writing: the results in {out} are incomplete (marked by "

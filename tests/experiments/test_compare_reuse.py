@@ -1,6 +1,6 @@
-"""A comparison builds each controller once per process and draws its figures in worker processes (after the
-runs, or between them): the results are those of building every run's controller afresh and drawing in this
-process."""
+"""A comparison builds each controller once per process and makes its files in worker processes (figures
+after the runs, or trajectories and figures between them): the results are those of building every run's
+controller afresh and writing in this process."""
 
 from __future__ import annotations
 
@@ -79,23 +79,27 @@ def test_figures_drawn_in_worker_processes_are_the_files_drawn_here(tmp_path):
         write_outputs(runs, tmp_path / "bad", jobs=0)
 
 
-def test_figures_drawn_between_the_runs_are_the_files_drawn_after_them(tmp_path):
-    """run_comparison(jobs=2, figures=...) has the workers draw each scenario's figures as its runs finish:
-    every figure of write_outputs (None where there is nothing to draw: no estimator, no limited state),
-    written as given, byte for byte the files drawn here."""
-    figures: dict[str, bytes | None] = {}
+def test_files_made_between_the_runs_are_the_files_made_after_them(tmp_path):
+    """run_comparison(jobs=2, prepared=...) has the workers make each scenario's trajectories and figures as
+    its runs finish: every one of write_outputs (None where a figure has nothing to draw: no estimator, no
+    limited state), written as given, byte for byte the files made here."""
+    prepared: dict[str, bytes | None] = {}
     runs = run_comparison([SCENARIOS["saturation"], SCENARIOS["mismatch"]], ["open_loop", "lmpc"], duration=1.0,
-                          jobs=2, figures=figures)
+                          jobs=2, prepared=prepared)
     kinds = ("paths", "position_error", "torques", "limited_states", "estimates")
-    assert set(figures) == {f"{s}_{k}.png" for s in ("saturation", "mismatch") for k in kinds} | {"solve_times.png"}
-    assert sorted(k for k, v in figures.items() if v is None) == [  # mismatch/lmpc+ekf: the only estimator
+    trajectories = {f"{r.record.scenario}_{r.record.controller}.csv" for r in runs}
+    assert len(trajectories) == 5  # (mismatch: lmpc and lmpc+ekf)
+    assert set(prepared) == {f"{s}_{k}.png" for s in ("saturation", "mismatch") for k in kinds} | \
+        {"solve_times.png"} | trajectories
+    assert sorted(k for k, v in prepared.items() if v is None) == [  # mismatch/lmpc+ekf: the only estimator
         "mismatch_limited_states.png", "saturation_estimates.png", "saturation_limited_states.png"]
     here = write_outputs(runs, tmp_path / "here")
-    there = write_outputs(runs, tmp_path / "there", figures=figures)
+    there = write_outputs(runs, tmp_path / "there", prepared=prepared)
     assert [f.name for f in here] == [f.name for f in there]
     for a, b in zip(here, there):
-        if a.suffix == ".png":
+        if a.suffix in (".png", ".csv") and a.name != "summary.csv":
             assert a.read_bytes() == b.read_bytes(), a.name
-    given = write_outputs(runs, tmp_path / "given", figures={**figures, "solve_times.png": b"given"})
-    assert (tmp_path / "given" / "solve_times.png").read_bytes() == b"given"  # written, not drawn again
-    assert [f.name for f in given] == [f.name for f in here]
+    given = {**prepared, "solve_times.png": b"given", "saturation_open_loop.csv": b"given too"}
+    assert [f.name for f in write_outputs(runs, tmp_path / "given", prepared=given)] == [f.name for f in here]
+    assert (tmp_path / "given" / "solve_times.png").read_bytes() == b"given"  # written, not made again
+    assert (tmp_path / "given" / "saturation_open_loop.csv").read_bytes() == b"given too"
