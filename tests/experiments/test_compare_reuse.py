@@ -103,3 +103,26 @@ def test_files_made_between_the_runs_are_the_files_made_after_them(tmp_path):
     assert [f.name for f in write_outputs(runs, tmp_path / "given", prepared=given)] == [f.name for f in here]
     assert (tmp_path / "given" / "solve_times.png").read_bytes() == b"given"  # written, not made again
     assert (tmp_path / "given" / "saturation_open_loop.csv").read_bytes() == b"given too"
+
+
+def test_worker_processes_get_a_share_of_the_cores_as_blas_threads_and_the_user_setting_wins(monkeypatch):
+    """worker_threads(n): a process spawned in the block sees cpu_count // n threads (at least 1) in each
+    variable the user has not set, the user's own where set; after the block the environment is as before."""
+    import multiprocessing
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
+    from experiments.compare import THREAD_VARIABLES, worker_threads
+
+    for name in THREAD_VARIABLES:
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("MKL_NUM_THREADS", "3")
+    monkeypatch.setattr(os, "cpu_count", lambda: 4)
+    with worker_threads(2):
+        with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+            seen = {name: pool.submit(os.getenv, name).result() for name in THREAD_VARIABLES}
+    assert seen == {name: "3" if name == "MKL_NUM_THREADS" else "2" for name in THREAD_VARIABLES}
+    assert {name: os.environ.get(name) for name in THREAD_VARIABLES} == \
+        {name: "3" if name == "MKL_NUM_THREADS" else None for name in THREAD_VARIABLES}
+    with worker_threads(8):  # more workers than cores: one thread each
+        assert os.environ["OPENBLAS_NUM_THREADS"] == "1"
