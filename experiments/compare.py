@@ -2,10 +2,10 @@
 
 Files written by :func:`write_outputs` into the output folder:
 
-- ``summary.json`` (a list of records, one per run, keys :data:`SUMMARY_KEYS`
+- ``summary.json`` (a list of records, one per run, keys :data:`~experiments.result_files.SUMMARY_KEYS`
   then extras) and ``summary.csv`` (the same rows);
 - ``<scenario>_<controller>.csv``: the trajectory of each run
-  (:data:`TRAJECTORY_HEADER`, one row per sample; inputs empty on the last);
+  (:data:`~experiments.result_files.TRAJECTORY_HEADER`, one row per sample; inputs empty on the last);
 - per scenario: ``<scenario>_paths.png``, ``<scenario>_position_error.png``,
   ``<scenario>_torques.png``, with estimators ``<scenario>_estimates.png`` (estimated against
   true state and disturbance); for all runs: ``solve_times.png``;
@@ -29,12 +29,12 @@ against an interruption, not against a power cut (no fsync).
 
 from __future__ import annotations
 
-import io
 import json
 import math
 import multiprocessing
 import os
 import signal
+import tempfile
 import time
 import warnings
 from collections import Counter, deque
@@ -125,7 +125,7 @@ class Run:
     run_time_s: float
 
     def summary(self) -> dict[str, object]:
-        """The summary row: :data:`SUMMARY_KEYS` first, then extras."""
+        """The summary row: :data:`~experiments.result_files.SUMMARY_KEYS` first, then extras."""
         m = self.metrics.as_dict()
         row: dict[str, object] = {"controller": self.record.controller, "scenario": self.record.scenario}
         row.update({k: m[k] for k in SUMMARY_KEYS[2:]})
@@ -451,9 +451,10 @@ def _prepare(files: Sequence[tuple[str, Callable[[], bytes | None]]]) -> dict[st
 
 
 def _png(plot: Callable[..., Any]) -> bytes | None:
-    """The PNG ``plot(path=...)`` draws, in memory (None: nothing to draw)."""
-    buffer = io.BytesIO()
-    return None if plot(path=buffer) is None else buffer.getvalue()
+    """The PNG ``plot(path=...)`` draws, read back from a private temporary folder (None: nothing to draw)."""
+    with tempfile.TemporaryDirectory(prefix="wmr-mpc-figure-") as folder:
+        path = Path(folder) / "figure.png"
+        return None if plot(path=path) is None else path.read_bytes()
 
 
 def _write_file(data: bytes, path: Path) -> Path:

@@ -1,15 +1,10 @@
-"""Figures of closed-loop runs (matplotlib, Agg backend; each function writes one PNG).
-
-Each writes to its ``path``: a file's path, or a binary file object (e.g. ``io.BytesIO``) that gets
-the same PNG bytes.
-"""
+"""Figures of closed-loop runs (matplotlib, Agg backend; each function writes one PNG)."""
 
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
-from typing import IO, Sequence, TypeVar
+from typing import Sequence
 
 import numpy as np
 
@@ -18,8 +13,6 @@ from .runner import ClosedLoopRecord
 
 _COLOURS = {"open_loop": "C7", "nmpc": "C0", "lmpc": "C1", "nmpc+ekf": "C2", "lmpc+ekf": "C3", "nmpc+mhe": "C4",
             "lmpc+mhe": "C5"}
-#: Where a figure goes: a file's path or a binary file object (what the plot returns).
-Target = TypeVar("Target", Path, IO[bytes])
 #: Floor of log-scale error plots in m (an exact start has zero error).
 ERROR_FLOOR = 1e-9
 
@@ -82,7 +75,7 @@ def draw_obstacles(ax, obstacles: Sequence, t: float | None = None, times: np.nd
     return artists
 
 
-def plot_paths(records: Sequence[ClosedLoopRecord], path: Target, output_name: str = "Axle-midpoint") -> Target:
+def plot_paths(records: Sequence[ClosedLoopRecord], path: Path, output_name: str = "Axle-midpoint") -> Path:
     """Output-point paths of ``records`` over the (dashed) reference of the first.
 
     ``output_name`` names the point in the title (the differential drive's axle midpoint by default).
@@ -120,8 +113,7 @@ def plot_paths(records: Sequence[ClosedLoopRecord], path: Target, output_name: s
     return _save(fig, path)
 
 
-def plot_position_error(records: Sequence[ClosedLoopRecord], path: Target,
-                        output_name: str = "Axle-midpoint") -> Target:
+def plot_position_error(records: Sequence[ClosedLoopRecord], path: Path, output_name: str = "Axle-midpoint") -> Path:
     """Output-point position error over time, log scale."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 3.8))
@@ -135,7 +127,7 @@ def plot_position_error(records: Sequence[ClosedLoopRecord], path: Target,
     return _save(fig, path)
 
 
-def plot_torques(records: Sequence[ClosedLoopRecord], path: Target) -> Target:
+def plot_torques(records: Sequence[ClosedLoopRecord], path: Path) -> Path:
     """Commanded inputs (held over each sample), one panel per input, with the feedforward and the bounds."""
     plt = _pyplot()
     labels = records[0].input_labels or tuple(f"u{i}" for i in range(records[0].u_command.shape[1]))
@@ -168,7 +160,7 @@ def _input_label(name: str) -> str:
     return f"{wheels.get(name, name)} [mN m]"
 
 
-def plot_limited_states(records: Sequence[ClosedLoopRecord], path: Target) -> Target | None:
+def plot_limited_states(records: Sequence[ClosedLoopRecord], path: Path) -> Path | None:
     """The states the robot limits itself (a car's steering angle) over time, with their limits (None: no limits)."""
     first = records[0]
     if first.state_lower is None and first.state_upper is None:
@@ -194,7 +186,7 @@ def plot_limited_states(records: Sequence[ClosedLoopRecord], path: Target) -> Ta
     return _save(fig, path)
 
 
-def plot_estimates(records: Sequence[ClosedLoopRecord], path: Target) -> Target | None:
+def plot_estimates(records: Sequence[ClosedLoopRecord], path: Path) -> Path | None:
     """Estimated against true state and input disturbance of the runs that had an estimator (None: none had).
 
     Panels: the estimate's output-point position error and heading error, each
@@ -205,12 +197,11 @@ def plot_estimates(records: Sequence[ClosedLoopRecord], path: Target) -> Target 
     runs = [r for r in records if r.estimate_output is not None]
     if not runs:
         return None
-    first: ClosedLoopRecord = runs[0]
-    nx: int = first.output.shape[1]
-    nu: int = first.u_command.shape[1]
+    first = runs[0]
+    nx, nu = first.output.shape[1], first.u_command.shape[1]
     labels = first.state_labels or tuple(f"x{i}" for i in range(nx))
     pose = [*first.position_indices, first.heading_index]
-    speeds: list[int] = [i for i in range(nx) if i not in pose and labels[i] in ("v", "omega")] or \
+    speeds = [i for i in range(nx) if i not in pose and labels[i] in ("v", "omega")] or \
         [i for i in range(nx) if i not in pose]
     cells = [("position", 0), ("heading", 0), *[("state", i) for i in speeds], *[("input", j) for j in range(nu)]]
     plt = _pyplot()
@@ -253,7 +244,7 @@ def plot_estimates(records: Sequence[ClosedLoopRecord], path: Target) -> Target 
     return _save(fig, path)
 
 
-def plot_solve_times(records: Sequence[ClosedLoopRecord], path: Target) -> Target:
+def plot_solve_times(records: Sequence[ClosedLoopRecord], path: Path) -> Path:
     """Distributions of per-step solve times (box: quartiles, whiskers: 5th-95th percentile)."""
     plt = _pyplot()
     scenarios = list(dict.fromkeys(r.scenario for r in records))
@@ -284,17 +275,15 @@ def plot_solve_times(records: Sequence[ClosedLoopRecord], path: Target) -> Targe
     return _save(fig, path)
 
 
-def _save(fig, path: Target) -> Target:
+def _save(fig, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
     # tight_layout leaves a placeholder layout engine, for which savefig lays the figure out once more
     # (a draw without rendering) before drawing it: without an engine it draws once, the same pixels
     fig.set_layout_engine(None)
-    if isinstance(path, (str, os.PathLike)):
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(path, dpi=110)
-    else:
-        fig.savefig(path, format="png", dpi=110)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
