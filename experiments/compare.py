@@ -301,7 +301,7 @@ def _killed_worker(workers: set[Any], started: Any, finished: set[int],
     except ValueError:
         how = f"killed by signal {-code}"
     index = running.get(pid)
-    what = "before it started a run" if index is None or index in finished else "while drawing figures" \
+    what = "before it started a run" if index is None or index in finished else "while making figures and trajectories" \
         if index < 0 else f"while running {pairs[index][0].name}/{pairs[index][1]}"
     others = sorted(f"{pairs[i][0].name}/{pairs[i][1]}" for p, i in running.items()
                     if p != pid and i >= 0 and i not in finished)
