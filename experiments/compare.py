@@ -301,8 +301,12 @@ def _killed_worker(workers: set[Any], started: Any, finished: set[int],
     except ValueError:
         how = f"killed by signal {-code}"
     index = running.get(pid)
-    what = "before it started a run" if index is None or index in finished else "while making figures and trajectories" \
-        if index < 0 else f"while running {pairs[index][0].name}/{pairs[index][1]}"
+    if index is None or index in finished:
+        what = "before it started a run"
+    elif index < 0:
+        what = "while making figures and trajectories"
+    else:
+        what = f"while running {pairs[index][0].name}/{pairs[index][1]}"
     others = sorted(f"{pairs[i][0].name}/{pairs[i][1]}" for p, i in running.items()
                     if p != pid and i >= 0 and i not in finished)
     stopped = f"; stopped with it: {', '.join(others)}" if others else ""
