@@ -1,5 +1,6 @@
-"""A comparison builds each controller once per process and draws its figures in worker processes: the
-results are those of building every run's controller afresh and drawing in this process."""
+"""A comparison builds each controller once per process and makes its files in worker processes (figures
+after the runs, or trajectories and figures between them): the results are those of building every run's
+controller afresh and writing in this process."""
 
 from __future__ import annotations
 
@@ -76,3 +77,52 @@ def test_figures_drawn_in_worker_processes_are_the_files_drawn_here(tmp_path):
     assert manifest["files"] == [f.name for f in there]
     with pytest.raises(ValueError, match="jobs"):
         write_outputs(runs, tmp_path / "bad", jobs=0)
+
+
+def test_files_made_between_the_runs_are_the_files_made_after_them(tmp_path):
+    """run_comparison(jobs=2, prepared=...) has the workers make each scenario's trajectories and figures as
+    its runs finish: every one of write_outputs (None where a figure has nothing to draw: no estimator, no
+    limited state), written as given, byte for byte the files made here."""
+    prepared: dict[str, bytes | None] = {}
+    runs = run_comparison([SCENARIOS["saturation"], SCENARIOS["mismatch"]], ["open_loop", "lmpc"], duration=1.0,
+                          jobs=2, prepared=prepared)
+    kinds = ("paths", "position_error", "torques", "limited_states", "estimates")
+    trajectories = {f"{r.record.scenario}_{r.record.controller}.csv" for r in runs}
+    assert len(trajectories) == 5  # (mismatch: lmpc and lmpc+ekf)
+    assert set(prepared) == {f"{s}_{k}.png" for s in ("saturation", "mismatch") for k in kinds} | \
+        {"solve_times.png"} | trajectories
+    assert sorted(k for k, v in prepared.items() if v is None) == [  # mismatch/lmpc+ekf: the only estimator
+        "mismatch_limited_states.png", "saturation_estimates.png", "saturation_limited_states.png"]
+    here = write_outputs(runs, tmp_path / "here")
+    there = write_outputs(runs, tmp_path / "there", prepared=prepared)
+    assert [f.name for f in here] == [f.name for f in there]
+    for a, b in zip(here, there):
+        if a.suffix in (".png", ".csv") and a.name != "summary.csv":
+            assert a.read_bytes() == b.read_bytes(), a.name
+    given = {**prepared, "solve_times.png": b"given", "saturation_open_loop.csv": b"given too"}
+    assert [f.name for f in write_outputs(runs, tmp_path / "given", prepared=given)] == [f.name for f in here]
+    assert (tmp_path / "given" / "solve_times.png").read_bytes() == b"given"  # written, not made again
+    assert (tmp_path / "given" / "saturation_open_loop.csv").read_bytes() == b"given too"
+
+
+def test_worker_processes_get_a_share_of_the_cores_as_blas_threads_and_the_user_setting_wins(monkeypatch):
+    """worker_threads(n): a process spawned in the block sees cpu_count // n threads (at least 1) in each
+    variable the user has not set, the user's own where set; after the block the environment is as before."""
+    import multiprocessing
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
+    from experiments.compare import THREAD_VARIABLES, worker_threads
+
+    for name in THREAD_VARIABLES:
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("MKL_NUM_THREADS", "3")
+    monkeypatch.setattr(os, "cpu_count", lambda: 4)
+    with worker_threads(2):
+        with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+            seen = {name: pool.submit(os.getenv, name).result() for name in THREAD_VARIABLES}
+    assert seen == {name: "3" if name == "MKL_NUM_THREADS" else "2" for name in THREAD_VARIABLES}
+    assert {name: os.environ.get(name) for name in THREAD_VARIABLES} == \
+        {name: "3" if name == "MKL_NUM_THREADS" else None for name in THREAD_VARIABLES}
+    with worker_threads(8):  # more workers than cores: one thread each
+        assert os.environ["OPENBLAS_NUM_THREADS"] == "1"
