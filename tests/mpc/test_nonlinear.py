@@ -282,7 +282,8 @@ def test_wheel_speed_and_soft_state_bounds():
         assert np.abs(speeds).max() <= wheel_limit + 1e-6
         assert np.abs(speeds).max() >= wheel_limit - 1e-3  # the limit is active
         assert r.x_pred[:, 3].max() <= v_limit + 1e-4  # soft bound nearly met (large penalty)
-    assert r.message.startswith("QP KKT")
+    # (the RTI's general QP: at N = 10 condensed onto the inputs and slacks with its path rows, DAQP)
+    assert r.message.startswith("sparse QP condensed with its path rows"), r.message
 
 
 def test_rti_takes_the_riccati_path_when_the_constraints_are_inactive():
@@ -295,7 +296,8 @@ def test_rti_takes_the_riccati_path_when_the_constraints_are_inactive():
     np.testing.assert_allclose(fast.u, plain.u, rtol=1e-9, atol=1e-15)
     # an active torque bound: the active-set Riccati method (the wheel rows hold), or the general QP
     tight = dataclasses.replace(CFG, wheel_speed_limit=1e3, torque_limit=1e-3)
-    qp = NonlinearMPC(MODEL, REF, tight, solver="rti", options={"qp_solver": "daqp", "active_set_iter": 0}).step(
+    qp = NonlinearMPC(MODEL, REF, tight, solver="rti", options={"qp_solver": "daqp", "active_set_iter": 0,
+                                                                  "bounded_qp": "sparse"}).step(
         x + OFFSET, 3.0)
     assert qp.message.startswith("QP KKT") and qp.status is Status.SOLVED, qp.message
     clamped = NonlinearMPC(MODEL, REF, tight, solver="rti").step(x + OFFSET, 3.0)
