@@ -2,10 +2,10 @@
 
 Files written by :func:`write_outputs` into the output folder:
 
-- ``summary.json`` (a list of records, one per run, keys :data:`SUMMARY_KEYS`
+- ``summary.json`` (a list of records, one per run, keys :data:`~experiments.result_files.SUMMARY_KEYS`
   then extras) and ``summary.csv`` (the same rows);
 - ``<scenario>_<controller>.csv``: the trajectory of each run
-  (:data:`TRAJECTORY_HEADER`, one row per sample; inputs empty on the last);
+  (:data:`~experiments.result_files.TRAJECTORY_HEADER`, one row per sample; inputs empty on the last);
 - per scenario: ``<scenario>_paths.png``, ``<scenario>_position_error.png``,
   ``<scenario>_torques.png``, with estimators ``<scenario>_estimates.png`` (estimated against
   true state and disturbance); for all runs: ``solve_times.png``;
@@ -29,22 +29,23 @@ against an interruption, not against a power cut (no fsync).
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import multiprocessing
 import os
 import signal
+import tempfile
 import time
 import warnings
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from collections import Counter, deque
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from functools import partial
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -53,23 +54,20 @@ from mpc.registry import ControllerSpec
 from .animate import animate_run
 from .controller_cache import ControllerCache, cache_key
 from .errors import RunError
-from .metrics import Metrics, compute_metrics, heading_error, position_error
+from .metrics import Metrics, compute_metrics
 from .plots import plot_estimates, plot_limited_states, plot_paths, plot_position_error, plot_solve_times, plot_torques
 from .report import render_table, write_comparison_report
+from .result_files import SUMMARY_KEYS as SUMMARY_KEYS
+from .result_files import TRAJECTORY_HEADER as TRAJECTORY_HEADER
+from .result_files import atomic_path as atomic_path
+from .result_files import trajectory_csv as trajectory_csv
+from .result_files import trajectory_header as trajectory_header
+from .result_files import write_summary_csv as write_summary_csv
+from .result_files import write_summary_json as write_summary_json
+from .result_files import write_trajectory as write_trajectory
 from .runner import ClosedLoopRecord, ProgressCallback
 from .scenarios import UNCOMPENSATED, Scenario, run_scenario
 
-SUMMARY_KEYS = (
-    "controller", "scenario", "rms_position_error_m", "max_position_error_m", "final_position_error_m",
-    "rms_position_error_after_2s_m", "rms_heading_error_rad", "control_effort", "max_abs_torque_nm",
-    "bound_violations", "solve_time_median_ms", "solve_time_p95_ms", "solve_time_max_ms", "failures", "steps",
-)
-#: Columns of a trajectory CSV of the differential drive (:func:`trajectory_header` for any robot).
-TRAJECTORY_HEADER = (
-    "t", "x_ref", "y_ref", "phi_ref", "x", "y", "phi", "v", "omega", "position_error", "heading_error",
-    "x_meas", "y_meas", "phi_meas", "v_meas", "omega_meas", "tau_r_cmd", "tau_l_cmd", "tau_r", "tau_l",
-    "dist_tau_r", "dist_tau_l", "clipped", "status", "solve_time_ms", "iterations",
-)
 #: Columns of :func:`format_table`: title, summary key and format (``"milli"``: the value x 1e3, mm or mN m).
 SUMMARY_COLUMNS = (
     ("scenario", "scenario", "{}"), ("controller", "controller", "{}"),
@@ -94,32 +92,14 @@ BRIEF_COLUMNS = ("scenario", "controller", "rms_position_error_after_2s_m", "max
                  "failures")
 #: Which columns a table shows: every one, or :data:`BRIEF_COLUMNS`.
 COLUMN_SETS = ("brief", "all")
+#: The environment variables that size the thread pools of numpy's and scipy's BLAS (OpenBLAS, MKL,
+#: Accelerate) and of OpenMP, read once as a process loads them (the list of joblib's loky).
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "VECLIB_MAXIMUM_THREADS",
+                    "NUMEXPR_NUM_THREADS")
 #: Marker file in an output folder while :func:`write_outputs` writes it (removed when done).
 INCOMPLETE_MARKER = "INCOMPLETE"
 #: The list of files of the run in an output folder, written last by :func:`write_outputs`.
 MANIFEST = "manifest.json"
-
-
-def trajectory_header(record: ClosedLoopRecord) -> tuple[str, ...]:
-    """Columns of the trajectory CSV of ``record``, from its robot's labels.
-
-    Reference pose (x, y, heading of the output point), the output state, the
-    errors, the state given to the controller (``_meas``, controller
-    coordinates: the estimate when an estimator ran), commanded and applied
-    inputs, disturbances, the step's status, solve time and iterations; with
-    an estimator also the estimate of the output state (``_est``, comparable
-    with the output state), the disturbance estimate, whether the measurement
-    was skipped, and the estimator's time.
-    """
-    states, inputs = record.state_labels, record.input_labels
-    pose = [states[i] for i in (*record.position_indices, record.heading_index)]
-    estimated: tuple[str, ...] = ()
-    if record.estimate_output is not None:
-        estimated = (*[f"{s}_est" for s in states], *[f"dist_{u}_est" for u in inputs], "estimate_skipped",
-                     "estimator_time_ms")
-    return ("t", *[f"{s}_ref" for s in pose], *states, "position_error", "heading_error",
-            *[f"{s}_meas" for s in states], *[f"{u}_cmd" for u in inputs], *inputs,
-            *[f"dist_{u}" for u in inputs], "clipped", "status", "solve_time_ms", "iterations", *estimated)
 
 
 @dataclass(frozen=True)
@@ -145,7 +125,7 @@ class Run:
     run_time_s: float
 
     def summary(self) -> dict[str, object]:
-        """The summary row: :data:`SUMMARY_KEYS` first, then extras."""
+        """The summary row: :data:`~experiments.result_files.SUMMARY_KEYS` first, then extras."""
         m = self.metrics.as_dict()
         row: dict[str, object] = {"controller": self.record.controller, "scenario": self.record.scenario}
         row.update({k: m[k] for k in SUMMARY_KEYS[2:]})
@@ -175,6 +155,7 @@ def run_comparison(
     progress: Callable[[str], ProgressCallback | None] | None = None,
     on_run: Callable[[Run], None] | None = None,
     jobs: int = 1,
+    prepared: dict[str, bytes | None] | None = None,
 ) -> list[Run]:
     """Run every controller on every scenario (the list in scenario-major order); a path-following
     controller (``mpcc``) only on the scenarios with ``path_following``.
@@ -199,6 +180,12 @@ def run_comparison(
         in its own process, the processes sharing the machine. In each process a controller is built
         once per setting (model, reference, config, solver and options) and reset for the next run that
         shares it (:mod:`experiments.controller_cache`; its ``build_time_s`` is then 0), for this call only.
+    prepared : dict, optional
+        With ``jobs`` > 1, filled with the contents of the trajectory CSVs and PNG figures of
+        :func:`write_outputs` (file name -> the bytes, None for a figure with nothing to draw) that the
+        worker processes make while the runs go on: a scenario's as soon as its runs have finished
+        (before the next pair starts), the solve times' at the end. Give it to :func:`write_outputs`
+        with the runs returned; nothing is written here. Untouched with ``jobs`` = 1.
     """
     # a path-following controller runs on the scenarios made for it (Scenario.path_following) only
     pairs = [(scenario, name) for scenario in scenarios for name in controllers
@@ -225,17 +212,49 @@ def run_comparison(
                                initargs=(report_start,))
     workers: set[Any] = set()
     finished: set[int] = set()
+    count = min(jobs, len(pairs))
+    waiting = deque(enumerate(pairs))  # pairs not yet submitted, in order
+    drawings: deque[list[tuple[str, Callable[[], bytes | None]]]] = deque()  # files to make, before the pairs
+    unfinished = Counter(scenario.name for scenario, _ in pairs)
+    running: dict[Future, int] = {}  # a worker's task: its pair index, or -1 for a drawing
+
+    def submit() -> None:
+        if drawings:
+            running[pool.submit(_prepare, drawings.popleft())] = -1
+        else:
+            index, (scenario, name) = waiting.popleft()
+            running[pool.submit(_pair_run_list, scenario, name, settings, index)] = index
+
     try:
-        futures = {pool.submit(_pair_run_list, scenario, name, settings, index): index
-                   for index, (scenario, name) in enumerate(pairs)}
-        workers = set(multiprocessing.active_children()) - before  # spawned when the first pair was submitted
-        for future in as_completed(futures):
-            index = futures[future]
-            results[index] = future.result()
-            finished.add(index)
-            for run in results[index]:
-                if on_run is not None:
-                    on_run(run)
+        with worker_threads(count):  # the pool starts a process for each of the first tasks
+            for _ in range(count):
+                submit()
+        workers = set(multiprocessing.active_children()) - before
+        while running:  # one task per worker: a drawing that becomes ready goes before the pairs waiting
+            done, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in done:
+                index = running.pop(future)
+                if index < 0:
+                    assert prepared is not None
+                    prepared.update(future.result())
+                    continue
+                results[index] = future.result()
+                finished.add(index)
+                for run in results[index]:
+                    if on_run is not None:
+                        on_run(run)
+                name = pairs[index][0].name
+                unfinished[name] -= 1
+                if prepared is not None and unfinished[name] == 0:
+                    records = [run.record for i, (scenario, _) in enumerate(pairs) if scenario.name == name
+                               for run in results[i]]
+                    drawings.append([(_trajectory_name(r), partial(trajectory_csv, r)) for r in records] +
+                                    [(f, partial(_png, plot)) for f, plot in _scenario_plots(name, records)])
+                if prepared is not None and len(finished) == len(pairs):
+                    everything = [run.record for pair_runs in results for run in pair_runs]
+                    drawings.append([(f, partial(_png, plot)) for f, plot in _summary_plots(everything)])
+            while len(running) < count and (drawings or waiting):
+                submit()
     except BaseException as err:
         # Ctrl-C, an error in a run or in on_run: the other runs stop (the workers ignore SIGINT)
         pool.shutdown(wait=False, cancel_futures=True)
@@ -263,7 +282,7 @@ def _killed_worker(workers: set[Any], started: Any, finished: set[int],
     exited at start: a script without a main guard)."""
     for process in workers:
         process.join(5)  # terminated above; its exit code tells how it ended
-    running: dict[int, int] = {}  # pid -> the pair it started last
+    running: dict[int, int] = {}  # pid -> the pair it started last (-1: a drawing)
     while started.poll():
         index, pid = started.recv()
         running[pid] = index
@@ -282,9 +301,14 @@ def _killed_worker(workers: set[Any], started: Any, finished: set[int],
     except ValueError:
         how = f"killed by signal {-code}"
     index = running.get(pid)
-    what = "before it started a run" if index is None or index in finished else \
-        f"while running {pairs[index][0].name}/{pairs[index][1]}"
-    others = sorted(f"{pairs[i][0].name}/{pairs[i][1]}" for p, i in running.items() if p != pid and i not in finished)
+    if index is None or index in finished:
+        what = "before it started a run"
+    elif index < 0:
+        what = "while making figures and trajectories"
+    else:
+        what = f"while running {pairs[index][0].name}/{pairs[index][1]}"
+    others = sorted(f"{pairs[i][0].name}/{pairs[i][1]}" for p, i in running.items()
+                    if p != pid and i >= 0 and i not in finished)
     stopped = f"; stopped with it: {', '.join(others)}" if others else ""
     return f"a worker process (pid {pid}) ended abruptly ({how}) {what}{stopped}"
 
@@ -345,12 +369,15 @@ def _start_worker(started: Any = None) -> None:
     _started = started
 
 
-def write_outputs(runs: Sequence[Run], out_dir: Path, animate: bool = False, jobs: int = 1) -> list[Path]:
+def write_outputs(runs: Sequence[Run], out_dir: Path, animate: bool = False, jobs: int = 1,
+                  prepared: Mapping[str, bytes | None] | None = None) -> list[Path]:
     """Write summaries, trajectories and figures of ``runs``, each file atomically (module docstring).
 
-    ``jobs`` > 1: the figures are drawn in that many spawned processes (a script calling this with
-    jobs > 1 needs ``if __name__ == "__main__":``). Returns the files of the run, summaries first (the
-    ones :data:`MANIFEST` lists; not the manifest), in the same order for any ``jobs``.
+    ``prepared``: trajectories and figures already made, by file name (the ``prepared`` of
+    :func:`run_comparison` for these runs), written as they are; the others are made here. ``jobs`` > 1:
+    the figures are drawn in that many spawned processes (a script calling this with jobs > 1 needs
+    ``if __name__ == "__main__":``). Returns the files of the run, summaries first (the ones
+    :data:`MANIFEST` lists; not the manifest), in the same order for any ``jobs``.
     """
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
         raise ValueError(f"jobs must be a positive number of processes; got {jobs!r}")
@@ -365,24 +392,28 @@ def write_outputs(runs: Sequence[Run], out_dir: Path, animate: bool = False, job
                        f"stays, the writing was interrupted: the files here may mix this run and an earlier "
                        f"one (the summaries and {MANIFEST} are written last).\n")
     manifest.unlink(missing_ok=True)  # it lists the previous run's files, which are being replaced
+    made = {} if prepared is None else prepared
     files: list[Path] = []
-    figures: list[tuple[Callable[..., Path | None], Path]] = []
     for run in runs:
-        files.append(write_trajectory(run.record, out_dir / f"{run.record.scenario}_{run.record.controller}.csv"))
+        path = out_dir / _trajectory_name(run.record)
+        data = made.get(path.name)
+        files.append(write_trajectory(run.record, path) if data is None else _write_file(data, path))
+    plots: list[tuple[str, Callable[..., Any]]] = []
     for scenario in dict.fromkeys(run.record.scenario for run in runs):
-        records = [run.record for run in runs if run.record.scenario == scenario]
-        point = records[0].output_name[:1].upper() + records[0].output_name[1:]
-        figures += [(partial(plot_paths, records, output_name=point), out_dir / f"{scenario}_paths.png"),
-                    (partial(plot_position_error, records, output_name=point),
-                     out_dir / f"{scenario}_position_error.png"),
-                    (partial(plot_torques, records), out_dir / f"{scenario}_torques.png"),
-                    (partial(plot_limited_states, records), out_dir / f"{scenario}_limited_states.png"),
-                    (partial(plot_estimates, records), out_dir / f"{scenario}_estimates.png")]
-    figures.append((partial(plot_solve_times, [run.record for run in runs]), out_dir / "solve_times.png"))
+        plots += _scenario_plots(scenario, [run.record for run in runs if run.record.scenario == scenario])
+    plots += _summary_plots([run.record for run in runs])
     if animate:
-        figures += [(partial(animate_run, run.record, run.scenario.controller_model()),
-                     out_dir / f"{run.record.scenario}_{run.record.controller}.gif") for run in runs]
-    files += [path for path in _draw_figures(figures, jobs) if path is not None]
+        plots += [(f"{run.record.scenario}_{run.record.controller}.gif",
+                   partial(animate_run, run.record, run.scenario.controller_model())) for run in runs]
+    here = iter(_draw_figures([(plot, out_dir / name) for name, plot in plots if name not in made], jobs))
+    for name, _ in plots:
+        if name not in made:
+            drawn = next(here)
+        else:  # None: nothing to draw
+            data = made[name]
+            drawn = None if data is None else _write_file(data, out_dir / name)
+        if drawn is not None:
+            files.append(drawn)
     rows = [run.summary() for run in runs]
     files.append(write_comparison_report(runs, out_dir, files, format_table(rows, "html")))
     summaries = [write_summary_csv(rows, out_dir / "summary.csv"), write_summary_json(rows, out_dir / "summary.json")]
@@ -392,6 +423,49 @@ def write_outputs(runs: Sequence[Run], out_dir: Path, animate: bool = False, job
                                   indent=2) + "\n")
     marker.unlink()
     return files
+
+
+def _scenario_plots(scenario: str, records: Sequence[ClosedLoopRecord]) -> list[tuple[str, Callable[..., Any]]]:
+    """The figures of one scenario's ``records``: (file name, the plot to call with ``path=``)."""
+    point = records[0].output_name[:1].upper() + records[0].output_name[1:]
+    return [(f"{scenario}_paths.png", partial(plot_paths, records, output_name=point)),
+            (f"{scenario}_position_error.png", partial(plot_position_error, records, output_name=point)),
+            (f"{scenario}_torques.png", partial(plot_torques, records)),
+            (f"{scenario}_limited_states.png", partial(plot_limited_states, records)),
+            (f"{scenario}_estimates.png", partial(plot_estimates, records))]
+
+
+def _summary_plots(records: Sequence[ClosedLoopRecord]) -> list[tuple[str, Callable[..., Any]]]:
+    """The figures of all runs (see :func:`_scenario_plots`)."""
+    return [("solve_times.png", partial(plot_solve_times, records))]
+
+
+def _trajectory_name(record: ClosedLoopRecord) -> str:
+    return f"{record.scenario}_{record.controller}.csv"
+
+
+def _prepare(files: Sequence[tuple[str, Callable[[], bytes | None]]]) -> dict[str, bytes | None]:
+    """A worker process's task: the contents of each (file name, maker) of :func:`write_outputs`."""
+    if _started is not None:
+        _started.send((-1, os.getpid()))  # (a drawing, not a pair)
+    import matplotlib
+
+    matplotlib.use("Agg")  # (the worker's own; it writes nothing to a screen)
+    return {name: make() for name, make in files}
+
+
+def _png(plot: Callable[..., Any]) -> bytes | None:
+    """The PNG ``plot(path=...)`` draws, read back from a private temporary folder (None: nothing to draw)."""
+    with tempfile.TemporaryDirectory(prefix="wmr-mpc-figure-") as folder:
+        path = Path(folder) / "figure.png"
+        return None if plot(path=path) is None else path.read_bytes()
+
+
+def _write_file(data: bytes, path: Path) -> Path:
+    """``data`` written atomically into ``path``."""
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
+    return path
 
 
 def _figure(plot: Callable[..., Path | None], path: Path) -> Path | None:
@@ -410,7 +484,8 @@ def _draw_figures(figures: Sequence[tuple[Callable[..., Path | None], Path]], jo
                                initializer=_start_worker)
     drawn: list[Path | None] = []
     try:
-        futures = [pool.submit(_figure, plot, path) for plot, path in figures]
+        with worker_threads(min(jobs, len(figures))):
+            futures = [pool.submit(_figure, plot, path) for plot, path in figures]
         for future in futures:
             drawn.append(future.result())
     except BrokenProcessPool as err:  # a drawing process died: the runs are done, draw the rest here
@@ -426,80 +501,26 @@ def _draw_figures(figures: Sequence[tuple[Callable[..., Path | None], Path]], jo
 
 
 @contextmanager
-def atomic_path(path: Path) -> Iterator[Path]:
-    """A temporary path beside ``path`` to write to; renamed onto ``path`` when the block ends without error.
+def worker_threads(workers: int) -> Iterator[None]:
+    """Within the block, the processes started get ``cpu_count // workers`` BLAS and OpenMP threads each (at
+    least 1; the :data:`THREAD_VARIABLES` the user has not set, restored after the block).
 
-    The temporary name keeps the extension (matplotlib and Pillow choose the format by it) and is
-    removed if the block raises (also on KeyboardInterrupt) or writes nothing. The rename is
-    ``os.replace``: atomic, so ``path`` is either its old file or the new, complete one.
+    ``workers`` processes that each ran BLAS with a thread per core would oversubscribe the cores; on a
+    busy machine the threads' waits made a controller's build (a DARE per grid point of its terminal
+    table) several times slower. One thread per process is what the workers of joblib and Dask use.
     """
-    path = Path(path)
-    tmp = path.with_name(f".{path.stem}.partial-{os.getpid()}{path.suffix}")
+    threads = str(max(1, (os.cpu_count() or 1) // max(1, workers)))
+    unset = [name for name in THREAD_VARIABLES if name not in os.environ]
+    os.environ.update({name: threads for name in unset})
     try:
-        yield tmp
-        if tmp.exists():
-            os.replace(tmp, path)
+        yield
     finally:
-        tmp.unlink(missing_ok=True)
+        for name in unset:
+            os.environ.pop(name, None)
 
 
 def _now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="seconds")
-
-
-def _json_value(value: object) -> object:
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
-def write_summary_json(rows: Sequence[dict[str, object]], path: Path) -> Path:
-    """``rows`` as a JSON list, written atomically; NaN and inf (e.g. "no torque limit") become null."""
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps([{k: _json_value(v) for k, v in row.items()} for row in rows], indent=2) + "\n")
-    return path
-
-
-def write_summary_csv(rows: Sequence[dict[str, object]], path: Path) -> Path:
-    """``rows`` as CSV, columns in the order of the first row (written atomically)."""
-    path = Path(path)
-    with atomic_path(path) as tmp, tmp.open("w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(rows[0]) if rows else list(SUMMARY_KEYS))
-        writer.writeheader()
-        writer.writerows(rows)
-    return path
-
-
-def write_trajectory(record: ClosedLoopRecord, path: Path) -> Path:
-    """The run sample by sample (:func:`trajectory_header`), written atomically; positions are the output point's."""
-    pos, head = position_error(record), heading_error(record)
-    header = trajectory_header(record)
-    pose = [*record.position_indices, record.heading_index]
-    path = Path(path)
-    with atomic_path(path) as tmp, tmp.open("w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(header)
-        for k in range(record.t.size):
-            row: list[str | int] = [f"{record.t[k]:.6f}", *_g(record.reference_output[k, pose]),
-                                    *_g(record.output[k]), f"{pos[k]:.9g}", f"{head[k]:.9g}"]
-            if k < record.steps:
-                row += [*_g(record.measured[k]), *_g(record.u_command[k]), *_g(record.u_applied[k]),
-                        *_g(record.disturbance[k]), int(record.clipped[k]), record.status[k].value,
-                        f"{1e3 * record.solve_time[k]:.6g}", int(record.iterations[k])]
-                if record.estimate_output is not None:
-                    assert record.disturbance_estimate is not None and record.estimate_skipped is not None \
-                        and record.estimator_time is not None  # set together
-                    row += [*_g(record.estimate_output[k]), *_g(record.disturbance_estimate[k]),
-                            int(record.estimate_skipped[k]), f"{1e3 * record.estimator_time[k]:.6g}"]
-            else:
-                row += [""] * (len(header) - len(row))
-            writer.writerow(row)
-    return path
-
-
-def _g(values: np.ndarray) -> list[str]:
-    return [f"{v:.12g}" for v in values]
 
 
 def _cell(value: Any, unit: str) -> str:
