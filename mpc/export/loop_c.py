@@ -45,8 +45,9 @@ from .c_text import c_array, c_double
 LOOP_KERNELS = ("loop_reference", "loop_branch", "loop_map", "loop_map_jacobian", "loop_stage_cost",
                 "loop_terminal_cost", "loop_backward", "loop_forward", "loop_clamp_bounds", "loop_backward_clamped",
                 "loop_forward_clamped")
-#: The RTI's Functions the loop form replaces in an export (its slots).
-LOOP_REPLACES = ("whole", "whole_shifted", "whole_clamped", "whole_clamped_shifted", "resolve")
+#: The RTI's Functions the loop form replaces in an export (its slots; the preparations' QP data too).
+LOOP_REPLACES = ("whole", "whole_shifted", "whole_clamped", "whole_clamped_shifted", "resolve", "prep",
+                 "prep_shifted")
 #: Common-subexpression elimination in the kernels.
 _CSE = {"cse": True}
 

@@ -24,10 +24,10 @@ The fused steps (``whole`` / ``whole_shifted``, most steps, and the clamped ``wh
 the active-set pass (``resolve``) are exported in loop form where :func:`mpc.export.loop_c.uncovered` allows (a
 tracking problem without a drive, path constraints or open model parameters; soft state bounds included): loops
 over stages calling small per-stage kernels (``loop_step.c.in``, included into the step at its loop mark)
-compute the same outputs in the same layouts, and those five Functions are not generated. Kept as CasADi
-Functions: the preparations, the bounded QPs, the replan, the reference, the drive's; and every fused step
-of a configuration the loop form does not cover (obstacles and other path constraints, wheel-speed rows, path
-following, a drive's states, a torque-rate limit).
+compute the same outputs in the same layouts (an unclamped step's QP data, the preparations' outputs, too), and
+those Functions and the preparations are not generated. Kept as CasADi Functions: the bounded QPs, the replan,
+the reference, the drive's; and every Function of a configuration the loop form does not cover (obstacles and
+other path constraints, wheel-speed rows, path following, a drive's states, a torque-rate limit).
 
 Where the Python RTI solves the sparse QP (path constraints active, or ``bounded_qp="sparse"``)
 through a CasADi conic plugin, the export condenses it onto the inputs and slacks
@@ -299,7 +299,7 @@ def _config_header(name: str, backend: RTIBackend, problem: Any, fns: Any, prese
              f"#define HORIZON {lay.N}", f"#define NW {lay.nw}",
              f"#define STAGE {lay.stage}", f"#define NG {ms.lbg.size}",
              f"#define NNZ_A {fns.A_sp.nnz()}", f"#define NNZ_H {fns.H_sp.nnz()}",
-             f"#define N_REF {present['prep'].nnz_out(PREP_OUTPUTS.index('reference'))}",
+             f"#define N_REF {fns.prep.nnz_out(PREP_OUTPUTS.index('reference'))}",
              f"#define N_ANGLES {len(angles)}",
              f"static const int ANGLE_INDEX[{max(len(angles), 1)}] = {c_array(angles, 'int')};",
              f"static const double U_SCALE[NU] = {c_array(problem.u_scale)};",
