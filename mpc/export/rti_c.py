@@ -20,6 +20,15 @@ The folder holds
   ``export.json`` (sizes, format version and the library's version string, read by
   :class:`mpc.export.CompiledController`).
 
+The fused steps (``whole`` / ``whole_shifted``, most steps, and the clamped ``whole_clamped[_shifted]``) and
+the active-set pass (``resolve``) are exported in loop form where :func:`mpc.export.loop_c.uncovered` allows (a
+tracking problem without a drive, path constraints or open model parameters; soft state bounds included): loops
+over stages calling small per-stage kernels (``loop_step.c.in``, included into the step at its loop mark)
+compute the same outputs in the same layouts (an unclamped step's QP data, the preparations' outputs, too), and
+those Functions and the preparations are not generated. Kept as CasADi Functions: the bounded QPs, the replan,
+the reference, the drive's; and every Function of a configuration the loop form does not cover (obstacles and
+other path constraints, wheel-speed rows, path following, a drive's states, a torque-rate limit).
+
 Where the Python RTI solves the sparse QP (path constraints active, or ``bounded_qp="sparse"``)
 through a CasADi conic plugin, the export condenses it onto the inputs and slacks
 (:mod:`.sparse_qp`); that QP and the input-bounded QP condensed onto the inputs (DAQP in Python)
@@ -55,6 +64,7 @@ from ..backends.rti.sparse_qp import sparse_qp_functions
 from ..backends.skeleton import WARM_START_JITTER
 from .c_text import c_array, c_double
 from .drive_c import DRIVE_C, drive_constants, drive_holds
+from .loop_c import LOOP_KERNELS, LOOP_REPLACES, loop_form, uncovered
 
 #: Version of the folder's layout and of the C API (export.json's "format"; the binding refuses another).
 EXPORT_FORMAT = 1
@@ -156,6 +166,12 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti", wrapp
     drive = drive_of(controller)
     if drive is not None:
         present.update(drive_functions(problem, drive))
+    loop_lines = ["#define HAS_LOOP 0"]
+    if uncovered(controller, drive) is None:  # the unclamped step in loop form, not the fused Functions
+        loop = loop_form(controller, fns)
+        present = {key: f for key, f in present.items() if key not in LOOP_REPLACES}
+        present.update(loop.kernels)
+        loop_lines = loop.config
     renamed = {key: renamed_function(f, f"{name}_{key}") for key, f in present.items()}
     sources = [f"{name}.c"]
     for key, f in renamed.items():  # one file per Function: a parallel build, and no 5 MB file for the compiler
@@ -169,15 +185,16 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti", wrapp
     lay = ms.layout
     texts = resources.files("mpc.export")
     template = (texts.joinpath("rti_step.c.in").read_text().replace("@qp@", texts.joinpath("qp_step.c.in").read_text())
-                .replace("@drive@", DRIVE_C))
+                .replace("@drive@", DRIVE_C).replace("@loop@", texts.joinpath("loop_step.c.in").read_text()))
     # the version: a digest of everything the library is built from (the Functions, the step, the constants)
     digest = hashlib.sha256()
     for key in sorted(renamed):
         digest.update(renamed[key].serialize().encode())
     digest.update(template.encode())
     digest.update(_config_header(name, backend, problem, fns, present, "", n_rows, drive).encode())
+    digest.update("\n".join(loop_lines).encode())
     version = f"wmr_mpc-rti-c format {EXPORT_FORMAT} {digest.hexdigest()[:16]}"
-    config = _config_header(name, backend, problem, fns, present, version, n_rows, drive)
+    config = _config_header(name, backend, problem, fns, present, version, n_rows, drive) + "\n".join(loop_lines) + "\n"
     (folder / f"{name}_config.h").write_text(config)
     (folder / f"{name}_slots.h").write_text(_slots_header(name, renamed))
     (folder / f"{name}.h").write_text(_api_header(name, problem.nx_robot, lay, version))
@@ -282,7 +299,7 @@ def _config_header(name: str, backend: RTIBackend, problem: Any, fns: Any, prese
              f"#define HORIZON {lay.N}", f"#define NW {lay.nw}",
              f"#define STAGE {lay.stage}", f"#define NG {ms.lbg.size}",
              f"#define NNZ_A {fns.A_sp.nnz()}", f"#define NNZ_H {fns.H_sp.nnz()}",
-             f"#define N_REF {present['prep'].nnz_out(PREP_OUTPUTS.index('reference'))}",
+             f"#define N_REF {fns.prep.nnz_out(PREP_OUTPUTS.index('reference'))}",
              f"#define N_ANGLES {len(angles)}",
              f"static const int ANGLE_INDEX[{max(len(angles), 1)}] = {c_array(angles, 'int')};",
              f"static const double U_SCALE[NU] = {c_array(problem.u_scale)};",
@@ -295,7 +312,8 @@ def _config_header(name: str, backend: RTIBackend, problem: Any, fns: Any, prese
              f"#define REUSE {int(bool(v['reuse_jacobians']))}",
              f"#define ACTIVE_SET_ITER {int(v['active_set_iter'])}", f"#define MAX_QP_ITER {int(v['max_qp_iter'])}",
              f"#define RTI_KKT_TOL {c_double(RTI_KKT_TOL)}",
-             f"#define HAS_CLAMPED {int('resolve' in present)}", f"#define HAS_CONDENSE {int('condense' in present)}",
+             f"#define HAS_CLAMPED {int(fns.resolve is not None)}",
+             f"#define HAS_CONDENSE {int('condense' in present)}",
              f"#define N_DRIFT_INDEX {drift.size}",
              f"static const int DRIFT_INDEX[{max(drift.size, 1)}] = {c_array(drift, 'int')};",
              f"#define DRIFT_MAXLEN {max(lay.N - 1, 1)}",
@@ -315,7 +333,7 @@ def _slots_header(name: str, renamed: dict[str, ca.Function]) -> str:
     lines = [f"/* {name}_slots.h: the generated Functions the step calls (written by mpc.export). */"]
     for i, key in enumerate(renamed):
         lines.append(f"#define SLOT_{key.upper()} {i}")
-    for key in _SLOTS:
+    for key in (*_SLOTS, *LOOP_KERNELS):
         if key not in renamed:
             lines.append(f"#define SLOT_{key.upper()} (-1)")
     lines.append(f"#define N_SLOTS {len(renamed)}")

@@ -125,6 +125,117 @@ def cmake_build(folder: Path, build: bool = True) -> bool:
     return True
 
 
+
+LOOP_PROBE = r"""
+#include "ctl.c"
+/* the loop form's outputs on given inputs (the fused Functions' arguments; sizes: their outputs' sizes),
+ * concatenated: a fused step's (clamped 0 / 1), resolve's (resolve 1) or an unclamped step's QP data (resolve 2,
+ * the preparation's outputs); 0 when the export has no loop form */
+int ctl_loop_probe(int shifted, int clamped, int resolve, const double *const *args, const int *sizes, int n_out,
+                   double *out)
+{
+#if HAS_LOOP && HAS_CLAMPED
+    ctl_mem *m = ctl_create();
+    double *const *outputs;
+    int k;
+    if (!m) return -1;
+    if (resolve == 2) {  /* an unclamped step's QP data (the preparation Function's outputs, PREP_OUTPUTS) */
+        loop_step(m, shifted, 0, args);
+        loop_qp_data(m);
+        m->lp_resolve_out[0] = m->lp_w_lin; m->lp_resolve_out[1] = m->lp_H; m->lp_resolve_out[2] = m->lp_q;
+        m->lp_resolve_out[3] = m->lp_A; m->lp_resolve_out[4] = m->lp_gfull;
+        outputs = m->lp_resolve_out;
+        for (k = 0; k < 5 && k < n_out; ++k) {
+            memcpy(out, outputs[k], sizeof(double) * sizes[k]);
+            out += sizes[k];
+        }
+        {
+            double *rest[4];
+            rest[0] = &m->lp_f; rest[1] = m->lp_ref_angles; rest[2] = m->lp_pgains[0]; rest[3] = m->lp_ref;
+            for (k = 5; k < n_out; ++k) {
+                memcpy(out, rest[k - 5], sizeof(double) * sizes[k]);
+                out += sizes[k];
+            }
+        }
+        ctl_free(m);
+        return 1;
+    }
+    if (resolve) {
+        outputs = resolve_pass(m, args);
+    } else {
+        loop_step(m, shifted, clamped, args);
+        outputs = m->lp_out;
+    }
+    for (k = 0; k < n_out; ++k) {
+        memcpy(out, outputs[k], sizeof(double) * sizes[k]);
+        out += sizes[k];
+    }
+    ctl_free(m);
+    return 1;
+#else
+    (void)shifted; (void)clamped; (void)resolve; (void)args; (void)sizes; (void)n_out; (void)out;
+    return 0;
+#endif
+}
+"""
+
+
+def loop_probe(folder: Path):
+    """A shared library of the export in ``folder`` (built, named ``ctl``) with ``ctl_loop_probe(shifted,
+    clamped, resolve, args, sizes, n_out, out)``: the step's loop form (``loop_step`` / ``resolve_pass`` of
+    ``ctl.c``) on the fused Function's arguments ``args``, its ``n_out`` outputs (of ``sizes``) concatenated
+    into ``out``. Returns the ctypes function."""
+    import ctypes
+
+    manifest = json.loads((folder / "export.json").read_text())
+    (folder / "probe.c").write_text(LOOP_PROBE)
+    objects = [f[:-2] + ".o" for f in manifest["sources"] if f != "ctl.c"]
+    lib = folder / "libprobe.so"
+    subprocess.run(["cc", "-std=c99", "-O0", "-Wall", "-Wextra", "-Werror", "-fPIC", "-shared", "-o", str(lib),
+                    "probe.c", *objects, "-lm"], cwd=folder, check=True)
+    probe = ctypes.CDLL(str(lib)).ctl_loop_probe
+    dbl = ctypes.POINTER(ctypes.c_double)
+    probe.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.POINTER(dbl), ctypes.POINTER(ctypes.c_int),
+                      ctypes.c_int, dbl]
+    probe.restype = ctypes.c_int
+    return probe
+
+
+#: Outputs the loop form computes with the fused Functions' operations in their order: the same bits (the
+#: others, the plan, its cost, drift and rows' excess, to LOOP_RTOL: the cost's sums run in another order).
+LOOP_BITWISE = {"w_lin", "A", "reference", "shift", "x_al", "next_active_set", "plan_jump", "H", "q", "g",
+                "reference_angles", "gains", "changes", "kkt_violation"}
+LOOP_RTOL = 1e-12
+
+
+def assert_loop_form_equals(probe, f, args: list, shifted: int, clamped: int, resolve: int,
+                            probe_args: list | None = None) -> None:
+    """The Function ``f``'s outputs on ``args`` (CasADi) against the loop form's (``probe`` of :func:`loop_probe`
+    on ``probe_args``, default ``args``): LOOP_BITWISE to the bit, the others to LOOP_RTOL."""
+    import ctypes
+
+    import casadi as ca
+    import numpy as np
+
+    def nonzeros(value):
+        return np.array(ca.DM(value).nonzeros())
+
+    arrays = [np.ascontiguousarray(np.atleast_1d(nonzeros(a) if isinstance(a, ca.DM) else np.asarray(a, float)))
+              for a in (args if probe_args is None else probe_args)]  # (a sparse matrix: its nonzeros)
+    dbl = ctypes.POINTER(ctypes.c_double)
+    pointers = (dbl * len(arrays))(*[a.ctypes.data_as(dbl) for a in arrays])
+    sizes = [f.nnz_out(i) for i in range(f.n_out())]
+    out = np.zeros(sum(sizes))
+    assert probe(shifted, clamped, resolve, pointers, (ctypes.c_int * len(sizes))(*sizes), len(sizes),
+                 out.ctypes.data_as(dbl)) == 1
+    for key, got, want in zip(f.name_out(), np.split(out, np.cumsum(sizes)[:-1]), f(*args)):
+        want = nonzeros(want)
+        if key in LOOP_BITWISE:
+            assert np.array_equal(got, want), (f.name(), key, np.max(np.abs(got - want)))
+        else:
+            assert np.allclose(got, want, rtol=LOOP_RTOL, atol=1e-15), (f.name(), key, np.max(np.abs(got - want)))
+
+
 def compile_with_step_included(folder: Path, level: str, obj: Path) -> subprocess.CompletedProcess:
     """Compile the export's ``main.c`` with ``ctl.c`` included in place of ``ctl.h`` (one translation unit, as a
     harness that sees the step's statics builds it) into ``obj`` at ``-std=c99 <level> -Wall -Wextra -Werror``;
