@@ -29,11 +29,11 @@ those Functions and the preparations are not generated. Kept as CasADi Functions
 the reference, the drive's; and every Function of a configuration the loop form does not cover (obstacles and
 other path constraints, wheel-speed rows, path following, a drive's states, a torque-rate limit).
 
-Where the Python RTI solves the sparse QP (path constraints active, or ``bounded_qp="sparse"``)
-through a CasADi conic plugin, the export condenses it onto the inputs and slacks
-(:mod:`.sparse_qp`); that QP and the input-bounded QP condensed onto the inputs (DAQP in Python)
-are solved in the step's C by primal active-set methods, the sparse one, where its primal method does not end
-optimal, by Goldfarb and Idnani's dual one (the same optima: the QPs are strictly convex).
+The sparse QP (path constraints active) is condensed onto the inputs and slacks
+(:mod:`mpc.backends.rti.sparse_qp`, which the Python RTI solves with DAQP where it is small; under
+``bounded_qp="sparse"`` Python takes a CasADi conic plugin); that QP and the input-bounded QP condensed onto the
+inputs (DAQP in Python) are solved in the step's C by primal active-set methods, the sparse one, where its
+primal method does not end optimal, by Goldfarb and Idnani's dual one (the same optima: the QPs are strictly convex).
 """
 
 from __future__ import annotations
