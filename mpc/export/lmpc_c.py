@@ -20,7 +20,7 @@ The folder holds
   step swaps the state of another instance out and its own in), so they are independent but not to
   be stepped from two threads at once;
 - ``<name>.c``: the hand-written step mirroring :mod:`mpc.backends.skeleton` and
-  :class:`mpc.backends.osqp.OSQPBackend` (:func:`_step_text`: ``lmpc_step.c.in``, the skeleton's step and
+  :class:`mpc.backends.osqp.OSQPBackend` (joined by ``_step_text``: ``lmpc_step.c.in``, the skeleton's step and
   the memory, with ``lmpc_solve.c.in``, OSQPBackend's solve, at its ``@solve@`` mark and
   ``lmpc_rollout.c.in``, the solve along the rollout, at that one's ``@rollout@``), with ``<name>_config.h``
   (the constants);
