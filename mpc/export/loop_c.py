@@ -67,13 +67,15 @@ def _expressions(f: ca.Function) -> tuple[list[ca.SX], list[ca.SX]]:
     return args, f.call(args)
 
 
-def uncovered(controller: Any, drive: Any) -> str | None:
+def uncovered(controller: Any) -> str | None:
     """Why the loop form does not cover ``controller``'s step (the fused Functions are exported instead), or
-    None. ``drive``: its drive (:func:`mpc.export.rti_c.drive_of`; None: none)."""
+    None."""
     problem = controller.problem
     if type(problem).__name__ != "TrackingProblem":
         return f"a {type(problem).__name__}"
-    if drive is not None or problem.actuator.augmented or problem.actuator.last_index is not None:
+    # (a delay or a lag is the export's drive, mpc.export.rti_c.drive_of; a rate limit adds the last command)
+    if (problem.config.input_delay > 0 or problem.actuator.augmented
+            or problem.actuator.last_index is not None):
         return "a drive (input delay, actuator lag or torque-rate limit)"
     if problem.model.forward.n_in() != 2:
         return "a model with open parameters"

@@ -167,7 +167,7 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti", wrapp
     if drive is not None:
         present.update(drive_functions(problem, drive))
     loop_lines = ["#define HAS_LOOP 0"]
-    if uncovered(controller, drive) is None:  # the unclamped step in loop form, not the fused Functions
+    if uncovered(controller) is None:  # the fused steps and the pass in loop form, not the fused Functions
         loop = loop_form(controller, fns)
         present = {key: f for key, f in present.items() if key not in LOOP_REPLACES}
         present.update(loop.kernels)

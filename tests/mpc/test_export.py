@@ -27,7 +27,6 @@ from mpc import CompiledController, NonlinearMPC, Status
 from mpc.backends.rti import FUSED_OUTPUTS, build_functions
 from mpc.export import build_export, export_rti
 from mpc.export.loop_c import uncovered
-from mpc.export.rti_c import drive_of
 
 from .export_harness import assert_loop_form_equals, assert_same_closed_loop, cmake_build, count_allocations, loop_probe
 
@@ -383,7 +382,8 @@ def test_the_loop_form_equals_the_fused_functions_it_replaces(exports, name):
 
 
 def test_the_configurations_the_loop_form_does_not_cover_keep_the_fused_functions(exports):
-    for name, covered in (("offset", True), ("car_saturation", True), ("obstacle", False), ("rate_limit", False)):
+    for name, covered in (("offset", True), ("car_saturation", True), ("obstacle", False), ("rate_limit", False),
+                          ("delay", False)):
         ctrl = exports[name][0] if name in exports else _controller(name)
-        reason = uncovered(ctrl, drive_of(ctrl))
+        reason = uncovered(ctrl)
         assert (reason is None) == covered, (name, reason)
