@@ -214,13 +214,18 @@ def run_comparison(
     finished: set[int] = set()
     count = min(jobs, len(pairs))
     waiting = deque(enumerate(pairs))  # pairs not yet submitted, in order
-    drawings: deque[list[tuple[str, Callable[[], bytes | None]]]] = deque()  # files to make, before the pairs
+    # files to make, before the pairs: (what of: a scenario, or all runs; the (file name, maker) pairs)
+    drawings: deque[tuple[str, list[tuple[str, Callable[[], bytes | None]]]]] = deque()
+    drawn_for: list[str] = []  # what each drawing submitted is of, in order
+    drawn: set[int] = set()  # the drawings finished (their indices)
     unfinished = Counter(scenario.name for scenario, _ in pairs)
-    running: dict[Future, int] = {}  # a worker's task: its pair index, or -1 for a drawing
+    running: dict[Future, int] = {}  # a worker's task: its pair index, or -1 - k for drawing k
 
     def submit() -> None:
         if drawings:
-            running[pool.submit(_prepare, drawings.popleft())] = -1
+            index, (what, files) = -1 - len(drawn_for), drawings.popleft()
+            drawn_for.append(what)
+            running[pool.submit(_prepare, files, index)] = index
         else:
             index, (scenario, name) = waiting.popleft()
             running[pool.submit(_pair_run_list, scenario, name, settings, index)] = index
@@ -237,6 +242,7 @@ def run_comparison(
                 if index < 0:
                     assert prepared is not None
                     prepared.update(future.result())
+                    drawn.add(index)
                     continue
                 results[index] = future.result()
                 finished.add(index)
@@ -248,11 +254,11 @@ def run_comparison(
                 if prepared is not None and unfinished[name] == 0:
                     records = [run.record for i, (scenario, _) in enumerate(pairs) if scenario.name == name
                                for run in results[i]]
-                    drawings.append([(_trajectory_name(r), partial(trajectory_csv, r)) for r in records] +
-                                    [(f, partial(_png, plot)) for f, plot in _scenario_plots(name, records)])
+                    drawings.append((name, [(_trajectory_name(r), partial(trajectory_csv, r)) for r in records] +
+                                     [(f, partial(_png, plot)) for f, plot in _scenario_plots(name, records)]))
                 if prepared is not None and len(finished) == len(pairs):
                     everything = [run.record for pair_runs in results for run in pair_runs]
-                    drawings.append([(f, partial(_png, plot)) for f, plot in _summary_plots(everything)])
+                    drawings.append(("all runs", [(f, partial(_png, plot)) for f, plot in _summary_plots(everything)]))
             while len(running) < count and (drawings or waiting):
                 submit()
     except BaseException as err:
@@ -261,7 +267,7 @@ def run_comparison(
         for process in set(multiprocessing.active_children()) - before:
             process.terminate()
         if isinstance(err, BrokenProcessPool):
-            killed = _killed_worker(workers, started, finished, pairs)
+            killed = _killed_worker(workers, started, finished | drawn, pairs, drawn_for)
             if killed is not None:
                 raise RunError(killed) from None
             raise RuntimeError(f"a worker process of run_comparison(jobs={jobs}) ended before its runs did "
@@ -276,13 +282,13 @@ def run_comparison(
     return [run for pair_runs in results for run in pair_runs]
 
 
-def _killed_worker(workers: set[Any], started: Any, finished: set[int],
-                   pairs: Sequence[tuple[Scenario, str]]) -> str | None:
+def _killed_worker(workers: set[Any], started: Any, finished: set[int], pairs: Sequence[tuple[Scenario, str]],
+                   drawn_for: Sequence[str]) -> str | None:
     """What a worker killed by a signal was running (a message), or None when no worker was (one that
-    exited at start: a script without a main guard)."""
+    exited at start: a script without a main guard). ``drawn_for[k]``: what drawing k (index -1 - k) was of."""
     for process in workers:
         process.join(5)  # terminated above; its exit code tells how it ended
-    running: dict[int, int] = {}  # pid -> the pair it started last (-1: a drawing)
+    running: dict[int, int] = {}  # pid -> the pair it started last (-1 - k: drawing k)
     while started.poll():
         index, pid = started.recv()
         running[pid] = index
@@ -304,7 +310,7 @@ def _killed_worker(workers: set[Any], started: Any, finished: set[int],
     if index is None or index in finished:
         what = "before it started a run"
     elif index < 0:
-        what = "while making figures and trajectories"
+        what = f"while making the figures and trajectories of {drawn_for[-1 - index]}"
     else:
         what = f"while running {pairs[index][0].name}/{pairs[index][1]}"
     others = sorted(f"{pairs[i][0].name}/{pairs[i][1]}" for p, i in running.items()
@@ -444,10 +450,11 @@ def _trajectory_name(record: ClosedLoopRecord) -> str:
     return f"{record.scenario}_{record.controller}.csv"
 
 
-def _prepare(files: Sequence[tuple[str, Callable[[], bytes | None]]]) -> dict[str, bytes | None]:
-    """A worker process's task: the contents of each (file name, maker) of :func:`write_outputs`."""
+def _prepare(files: Sequence[tuple[str, Callable[[], bytes | None]]], index: int = -1) -> dict[str, bytes | None]:
+    """A worker process's task: the contents of each (file name, maker) of :func:`write_outputs`; ``index``
+    (negative: a drawing, not a pair) is what the worker reports as it starts."""
     if _started is not None:
-        _started.send((-1, os.getpid()))  # (a drawing, not a pair)
+        _started.send((index, os.getpid()))
     import matplotlib
 
     matplotlib.use("Agg")  # (the worker's own; it writes nothing to a screen)

@@ -332,7 +332,10 @@ def test_compare_with_a_killed_worker_says_which_pair_in_one_line_exit_1(tmp_pat
         proc.kill()
     assert proc.returncode == 1
     line = _one_error_line(err)
-    assert "SIGKILL" in line and f"pid {victim.pid}" in line and ("offset/nmpc" in line or "nominal/nmpc" in line)
+    # the victim ran a pair, or (one pair done first on a busy machine) was making that scenario's files
+    what = ("running offset/nmpc", "running nominal/nmpc", "figures and trajectories of offset",
+            "figures and trajectories of nominal")
+    assert "SIGKILL" in line and f"pid {victim.pid}" in line and any(w in line for w in what), line
     assert len([x for x in err.splitlines() if x.strip()]) == 1, err
     assert not out.exists() or not (out / "manifest.json").exists()
 

@@ -174,7 +174,8 @@ DRIVER = textwrap.dedent("""
         real_draw = compare._draw_figures
         def draw_figures(*args, **kwargs):
             print("HERE", flush=True)
-            time.sleep(60)
+            for _ in range(600):  # short sleeps: a SIGINT that lands on another thread (a BLAS one)
+                time.sleep(0.1)   # does not end the main thread's sleep, only its next bytecode
             return real_draw(*args, **kwargs)
         compare._draw_figures = draw_figures
     sys.exit(main(sys.argv[2:]))
