@@ -9,10 +9,12 @@ The folder holds
   rollout or the sparse QP with its KKT check, the replan); the reference is evaluated inside them
   from the same expression as in Python; with a drive (``input_delay``, ``actuator_time_constant``,
   ``torque_rate_limit``) also the prediction over the delay and the cold start's commands in flight and last
-  command (:func:`drive_functions`);
-- ``<name>.c``: the hand-written step (``rti_step.c.in`` of this package) mirroring
-  :mod:`mpc.backends.skeleton` and :mod:`mpc.backends.rti.driver`, with ``<name>_config.h`` (the
-  constants of this controller) and ``<name>_slots.h`` (the table of the generated Functions);
+  command (:func:`.drive_c.dead_time_function`, :func:`.drive_c.cold_start_function`, the LMPC export's too);
+- ``<name>.c``: the hand-written step mirroring :mod:`mpc.backends.skeleton` and :mod:`mpc.backends.rti.driver`
+  (:func:`step_text`: ``rti_step.c.in`` of this package, the memory and the skeleton's step, with
+  ``rti_solve.c.in``, RTIBackend's solve and keep, ``qp_step.c.in``, the bounded QPs, and ``loop_step.c.in``,
+  the loop form, at their marks), with ``<name>_config.h`` (the constants of this controller) and
+  ``<name>_slots.h`` (the table of the generated Functions);
 - ``<name>.h``: the API (``<name>_create`` / ``_step`` / ``_step_disturbance`` / ``_reset`` / ``_free``);
 - ``<name>_plant.c`` / ``.h`` and ``main.c``: the closed loop against an RK4 plant of the same robot
   (the example, not part of the library);
@@ -63,7 +65,7 @@ from ..backends.rti import (
 from ..backends.rti.sparse_qp import sparse_qp_functions
 from ..backends.skeleton import WARM_START_JITTER
 from .c_text import c_array, c_double
-from .drive_c import DRIVE_C, drive_constants, drive_holds
+from .drive_c import DRIVE_C, cold_start_function, dead_time_function, drive_lines
 from .loop_c import LOOP_KERNELS, LOOP_REPLACES, loop_form, uncovered
 
 #: Version of the folder's layout and of the C API (export.json's "format"; the binding refuses another).
@@ -165,7 +167,7 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti", wrapp
             fns.transcription, problem.s_bound, fns.H_sp, fns.A_sp, fns.gains_size)
     drive = drive_of(controller)
     if drive is not None:
-        present.update(drive_functions(problem, drive))
+        present.update(dead_time=dead_time_function(problem, drive), cold_start=cold_start_function(problem))
     loop_lines = ["#define HAS_LOOP 0"]
     if uncovered(controller) is None:  # the fused steps and the pass in loop form, not the fused Functions
         loop = loop_form(controller, fns)
@@ -183,9 +185,7 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti", wrapp
 
     ms = fns.transcription
     lay = ms.layout
-    texts = resources.files("mpc.export")
-    template = (texts.joinpath("rti_step.c.in").read_text().replace("@qp@", texts.joinpath("qp_step.c.in").read_text())
-                .replace("@drive@", DRIVE_C).replace("@loop@", texts.joinpath("loop_step.c.in").read_text()))
+    template = step_text()
     # the version: a digest of everything the library is built from (the Functions, the step, the constants)
     digest = hashlib.sha256()
     for key in sorted(renamed):
@@ -219,6 +219,19 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti", wrapp
     return folder
 
 
+def step_text() -> str:
+    """The text of ``<name>.c`` before its names are put in: ``rti_step.c.in`` (the memory, the skeleton's step)
+    with the step's other C texts of this package at their marks: ``loop_step.c.in`` (the loop form) at
+    ``@loop@``, ``qp_step.c.in`` (the bounded QPs' solvers) at ``@qp@``, ``rti_solve.c.in`` (RTIBackend.solve
+    and keep) at ``@solve@``, and the drive's C (:data:`.drive_c.DRIVE_C`) at ``@drive@``."""
+    texts = resources.files("mpc.export")
+    return (texts.joinpath("rti_step.c.in").read_text()
+            .replace("@loop@", texts.joinpath("loop_step.c.in").read_text())
+            .replace("@qp@", texts.joinpath("qp_step.c.in").read_text())
+            .replace("@solve@", texts.joinpath("rti_solve.c.in").read_text())
+            .replace("@drive@", DRIVE_C))
+
+
 def drive_of(controller: Any) -> DeadTime | None:
     """The drive the controller's step models (a :class:`mpc.actuation.DeadTime` of its problem, built as the
     step skeleton builds it), or None without a delay and a lag."""
@@ -229,59 +242,19 @@ def drive_of(controller: Any) -> DeadTime | None:
     return DeadTime(problem.actuator, config)
 
 
-def drive_functions(problem: Any, drive: DeadTime) -> dict[str, ca.Function]:
-    """The C step's Functions of the drive: ``dead_time`` (x, a, U in flight, u_last, d) -> z0, the prediction
-    state at t + input_delay (the prediction model's discrete map over the delay: the oldest command over the
-    fraction f dt first, then one sample each; a the lag's torque, the plant feels u + d; with a torque-rate
-    limit the last command sent, (u_last + d) / u_scale, ends the state), and ``cold_start`` t -> (u_ff,
-    a_ref), the command feedforward and the lag's torque at t (the commands in flight and the last command
-    before the first one sent, mpc.backends.skeleton)."""
-    act, config = problem.actuator, problem.config
-    nxr, nu = act.nx_robot, act.nu
-    x, a, d, u_last = ca.SX.sym("x", nxr), ca.SX.sym("a", nu), ca.SX.sym("d", nu), ca.SX.sym("u_last", nu)
-    U = ca.SX.sym("U", nu, max(drive.in_flight_count, 1))
-    lag = act.lag_index is not None
-    durations = ([drive.fraction * drive.dt] if drive.fraction > 0 else []) + [drive.dt] * drive.samples
-    # (DeadTime.start's arithmetic: without a delay and a lag it multiplies by the inverse scale)
-    scaled = (lambda v: v * ca.DM(1.0 / act.u_scale)) if not durations and not lag else \
-        (lambda v: v / ca.DM(act.u_scale))
-    last = ca.vertcat() if act.last_index is None else scaled(u_last + d)
-    # (the discrete map moves the last command too: it is put back after the delay's holds)
-    y = ca.vertcat(x, a + d, last) if lag else ca.vertcat(x, last)
-    for j, h in enumerate(durations):
-        y = act.discrete_map(h, config.integrator, config.integrator_steps)(y, U[:, j] + d)
-    y = ca.vertcat(y[:y.shape[0] - last.shape[0]], last)
-    t = ca.SX.sym("t")
-    X_ref, U_ff = problem.horizon_reference(t)
-    applied = X_ref[act.lag_index, 0] if lag else U_ff[:, 0]
-    return {"dead_time": ca.Function("dead_time", [x, a, U, u_last, d], [y], ["x", "a", "U", "u_last", "d"],
-                                     ["z0"]),
-            "cold_start": ca.Function("cold_start", [t], [U_ff[:, 0], applied], ["t"], ["u_ff", "a_ref"])}
-
-
-def _drive_lines(problem: Any, drive: DeadTime | None, rate: Any) -> list[str]:
-    """The drive's constants of ``<name>_config.h`` (HAS_DRIVE 0 without one; ``rate`` the RTI's
-    :class:`mpc.backends.rti.riccati.RateClamp` or None: HAS_RATE 0)."""
+def _drive_lines(drive: DeadTime | None, problem: Any, rate: Any) -> list[str]:
+    """The drive's constants of ``<name>_config.h``: :func:`.drive_c.drive_lines` (the LMPC export's too), after
+    the RTI's rate constants (``rate`` the RTI's :class:`mpc.backends.rti.riccati.RateClamp`, or None): the last
+    command's place in the prediction state and the bound on a scaled input's change, which the active-set codes
+    use; without a drive (so without a rate limit) ``RATE_STEP``, which the step's message reads, is zero."""
     if rate is None:
-        lines = ["#define HAS_RATE 0", "#define LAST_INDEX 0", "static const double RATE_STEP[1] = {0.0};",
-                 "static const double RATE_BOUND[1] = {0.0};"]
-    else:  # the last command's place in the prediction state, the limit per sample (N m) and scaled
-        step = np.broadcast_to(np.asarray(problem.config.torque_rate_limit, dtype=float) * problem.config.dt,
-                               (problem.nu,))  # (the skeleton's clip of the first input, in N m)
-        lines = ["#define HAS_RATE 1", f"#define LAST_INDEX {int(rate.last[0])}",
-                 f"static const double RATE_STEP[NU] = {c_array(step)};",
+        lines = ["#define LAST_INDEX 0", "static const double RATE_BOUND[1] = {0.0};"]
+    else:
+        lines = [f"#define LAST_INDEX {int(rate.last[0])}",
                  f"static const double RATE_BOUND[NU] = {c_array(rate.bound)};"]
     if drive is None:
-        return [*lines, "#define HAS_DRIVE 0", "#define HAS_LAG 0", "#define N_FLIGHT 0", "#define DELAY 0.0"]
-    T = problem.actuator.time_constant
-    holds = drive_holds(drive)
-    decay = [np.exp(-h / T) for h, _ in holds] if T is not None else [np.zeros(drive.actuator.nu)]
-    return [*lines, "#define HAS_DRIVE 1", f"#define HAS_LAG {int(T is not None)}",
-            f"#define N_FLIGHT {drive.in_flight_count}", f"#define DELAY {c_double(drive.delay)}",
-            f"#define N_HOLDS {len(holds)}",
-            f"static const int HOLD_INDEX[N_HOLDS] = {c_array([j for _, j in holds], 'int')};",
-            f"static const double HOLD_DECAY[{len(decay)} * NU] = {c_array(np.concatenate(decay))};",
-            *drive_constants(problem, drive)]
+        lines.append("static const double RATE_STEP[1] = {0.0};")
+    return [*lines, *drive_lines(problem, drive)]
 
 
 def _config_header(name: str, backend: RTIBackend, problem: Any, fns: Any, present: dict, version: str,
@@ -295,7 +268,7 @@ def _config_header(name: str, backend: RTIBackend, problem: Any, fns: Any, prese
     drift = np.asarray(fns.drift_index, dtype=int)
     lines = [f"/* {name}_config.h: the constants of this export (written by mpc.export). */",
              f"#define {name.upper()}_VERSION {json.dumps(version)}",
-             f"#define NX {lay.nx}", f"#define NX_ROBOT {problem.nx_robot}", f"#define NU {lay.nu}",
+             f"#define NX {lay.nx}", f"#define NU {lay.nu}",
              f"#define HORIZON {lay.N}", f"#define NW {lay.nw}",
              f"#define STAGE {lay.stage}", f"#define NG {ms.lbg.size}",
              f"#define NNZ_A {fns.A_sp.nnz()}", f"#define NNZ_H {fns.H_sp.nnz()}",
@@ -318,7 +291,7 @@ def _config_header(name: str, backend: RTIBackend, problem: Any, fns: Any, prese
              f"static const int DRIFT_INDEX[{max(drift.size, 1)}] = {c_array(drift, 'int')};",
              f"#define DRIFT_MAXLEN {max(lay.N - 1, 1)}",
              f"#define SQ_N {lay.N * (lay.nu + lay.nslack)}", f"#define SQ_M {n_rows}",
-             *_drive_lines(problem, drive, fns.rate)]
+             *_drive_lines(drive, problem, fns.rate)]
     for i, out in enumerate(FUSED_OUTPUTS):
         lines.append(f"#define FO_{out.upper()} {i}")
     lines.append(f"#define FO_PATH_EXCESS {len(FUSED_OUTPUTS)}")
