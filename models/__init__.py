@@ -23,6 +23,7 @@ from .integrate import (
     discrete_map,
     discrete_map_jacobian,
     drive_segment_map,
+    scaled_discrete_map_jacobian,
     simulate_continuous,
 )
 from .lagrange import ReducedModel, null_space_from_constraints, reduce_lagrangian
@@ -120,6 +121,7 @@ __all__ = [
     "reduce_lagrangian",
     "reference_from_expression",
     "sample_reference",
+    "scaled_discrete_map_jacobian",
     "simulate_continuous",
     "straight_line",
     "tangent_kinematics",

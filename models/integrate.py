@@ -130,6 +130,33 @@ def discrete_map_jacobian(model: ReducedModel, dt: float, method: str = "rk4", s
     return ca.Function(f"{method}_{steps}_jacobian", [x, u], [J[:, :nx], J[:, nx:]], ["x", "u"], ["A", "B"])
 
 
+def scaled_discrete_map_jacobian(model: ReducedModel, dt: float, method: str, steps: int,
+                                 input_scale: ArrayLike) -> ca.Function:
+    """``(x, s) -> (A, B_s)``: :func:`discrete_map_jacobian` at the input u = input_scale s, with B_s the
+    Jacobian in the scaled input s, B's entries times their column's scale (B's sparsity). The stage Jacobians
+    of a controller whose decision variables are scaled inputs (the RTI's constraint Jacobian, its exported
+    step's loop form).
+
+    Parameters
+    ----------
+    model : ReducedModel
+        Without open parameters.
+    dt, method, steps
+        As in :func:`discrete_map`.
+    input_scale : array_like (nu,)
+        Positive (finite).
+    """
+    scale = check_vector("input_scale", input_scale, model.nu)
+    if not np.all(scale > 0):
+        raise ValueError(f"input_scale={scale.tolist()}: expected positive numbers")
+    x, s = ca.SX.sym("x", model.nx), ca.SX.sym("s", model.nu)
+    A, B = discrete_map_jacobian(model, dt, method, steps)(x, ca.DM(scale) * s)
+    B_s = ca.SX(model.nx, model.nu)
+    for i, j in zip(*B.sparsity().get_triplet()):  # entry by entry: structural zeros stay out
+        B_s[i, j] = B[i, j] * scale[j]
+    return ca.Function(f"{method}_{steps}_scaled_jacobian", [x, s], [A, B_s], ["x", "s"], ["A", "B_s"])
+
+
 def _open_forward(model: ReducedModel | ParametricRobot) -> tuple[Callable, list[ca.SX]]:
     """``model.forward`` as ``(x, u) -> xdot`` and the symbols of its open parameters (none, or ``[p]``)."""
     if model.forward.n_in() != 3:

@@ -7,9 +7,13 @@ Functions are built from, and the constant C arrays that place their outputs in 
 (the constraint Jacobian's nonzeros in ``A_sp`` order, the gains vector's stage blocks):
 
 - ``loop_reference`` (t, reference_prev) -> reference: :meth:`TrackingProblem.next_horizon_reference`;
+- ``loop_guess`` and ``loop_guess_cold`` (w_prev, X_ref, U_ff) -> w: the transcription's own guess
+  (:attr:`mpc.transcription.MultipleShooting.guess`, the fused steps' too) at cold 0 and 1, folded (a warm
+  guess does not evaluate the cold one's branch, nor the cold one the warm one's map of the last stage);
 - ``loop_branch`` (reference_angles, angles) -> the angles' 2 pi shifts (:meth:`TrackingProblem.branch_shift`);
-- ``loop_map`` (x, s) -> F(x, u_scale s) and ``loop_map_jacobian`` (x, s) -> F, A, B u_scale (the chain rule
-  of :func:`models.discrete_map_jacobian`, as the RTI's constraint Jacobian);
+- ``loop_map`` (x, s) -> F(x, u_scale s) and ``loop_map_jacobian`` (x, s) -> F, A, B u_scale
+  (:func:`models.integrate.scaled_discrete_map_jacobian`, the chain rule of the RTI's constraint Jacobian: its
+  gap rows' entries, to the bit, checked by the export's tests);
 - ``loop_stage_cost`` (x, s, x_ref, u_ff) -> q_x, q_u, |r|^2 and ``loop_terminal_cost`` (x, x_ref, t) -> H_N,
   q_N, |r_N|^2: the Gauss-Newton blocks of the stage and terminal residuals (the stage Hessian is constant
   and folded into the backward kernel);
@@ -36,13 +40,14 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from models.integrate import discrete_map_jacobian
+from models.integrate import scaled_discrete_map_jacobian
 
 from ..backends.rti import PREP_OUTPUTS, RiccatiAlgebra
 from .c_text import c_array, c_double
 
 #: The kernels' slot names (``SLOT_LOOP_...`` in the slots header).
-LOOP_KERNELS = ("loop_reference", "loop_branch", "loop_map", "loop_map_jacobian", "loop_stage_cost",
+LOOP_KERNELS = ("loop_reference", "loop_guess", "loop_guess_cold", "loop_branch", "loop_map", "loop_map_jacobian",
+                "loop_stage_cost",
                 "loop_terminal_cost", "loop_backward", "loop_forward", "loop_clamp_bounds", "loop_backward_clamped",
                 "loop_forward_clamped")
 #: The RTI's Functions the loop form replaces in an export (its slots; the preparations' QP data too).
@@ -149,13 +154,8 @@ def loop_form(controller: Any, fns: Any) -> LoopForm:
     x, s = ca.SX.sym("x", nx), ca.SX.sym("s", nu)
     x_ref, u_ff = ca.SX.sym("x_ref", nx), ca.SX.sym("u_ff", nu)
     F = problem.F(x, ca.DM(problem.u_scale) * s)
-    A_j, B_j = discrete_map_jacobian(problem.model, config.dt, config.integrator, config.integrator_steps)(
-        x, ca.DM(problem.u_scale) * s)
-    B_u = ca.SX(nx, nu)
-    for i in range(nx):  # B times the input scale, entry by entry (the RTI's constraint Jacobian)
-        for j in range(nu):
-            if B_j.sparsity().has_nz(i, j):
-                B_u[i, j] = B_j[i, j] * problem.u_scale[j]
+    A_j, B_u = scaled_discrete_map_jacobian(problem.model, config.dt, config.integrator, config.integrator_steps,
+                                            problem.u_scale)(x, s)
     r = problem.stage_residual(x, s, x_ref, u_ff)
     J = ca.jacobian(r, ca.vertcat(x, s))
     q = ca.densify(2 * ca.mtimes(J.T, r))
@@ -182,6 +182,7 @@ def loop_form(controller: Any, fns: Any) -> LoopForm:
     kernels = {
         "loop_reference": ca.Function("loop_reference", [t, ref_prev],
                                       [dense(ca.vertcat(ca.vec(X_next), ca.vec(U_next)))], _CSE),
+        **_guess_kernels(ms),
         "loop_branch": ca.Function("loop_branch", [ref_angles, angle],
                                    [dense(problem.branch_shift(ref_angles, angle)[angles])], _CSE),
         "loop_map": ca.Function("loop_map", [x, s], [dense(F)], _CSE),
@@ -204,6 +205,17 @@ def loop_form(controller: Any, fns: Any) -> LoopForm:
             [dense(du_c), dense(dx_c), dense(act_next), dense(mask)], _CSE),
     }
     return LoopForm(kernels, _index_maps(problem, fns, prep_out, H_stage, per))
+
+
+def _guess_kernels(ms: Any) -> dict[str, ca.Function]:
+    """``loop_guess`` / ``loop_guess_cold``: the transcription's guess Function at cold 0 and 1, evaluated on
+    symbols (the constant condition folds each branch away); dense, every entry written."""
+    w_prev, X_ref, U_ff, _ = ms.guess.sx_in()
+    kernels = {}
+    for key, cold in (("loop_guess", 0.0), ("loop_guess_cold", 1.0)):
+        w = ca.densify(ms.guess.call([w_prev, X_ref, U_ff, ca.SX(cold)])[0])
+        kernels[key] = ca.Function(key, [w_prev, X_ref, U_ff], [w], ["w_prev", "X_ref", "U_ff"], ["w"], _CSE)
+    return kernels
 
 
 def _index_maps(problem: Any, fns: Any, prep_out: list, H_stage: np.ndarray, per: int) -> list[str]:

@@ -163,8 +163,7 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti", wrapp
     present = {key: getattr(fns, key) for key in _SLOTS[:11] if getattr(fns, key) is not None}
     n_rows = 0
     if fns.condense is None:  # path constraints (or bounded_qp="sparse"): the sparse QP, condensed
-        present["sparse_condense"], present["sparse_rollout"], n_rows = sparse_qp_functions(
-            fns.transcription, problem.s_bound, fns.H_sp, fns.A_sp, fns.gains_size)
+        present["sparse_condense"], present["sparse_rollout"], n_rows = sparse_qp_of(fns, problem.s_bound)
     drive = drive_of(controller)
     if drive is not None:
         present.update(dead_time=dead_time_function(problem, drive), cold_start=cold_start_function(problem))
@@ -217,6 +216,24 @@ def export_rti(controller: Any, folder: str | Path, name: str = "wmr_rti", wrapp
                 [float(v) for v in problem.actuator.time_constant]}
     (folder / "export.json").write_text(json.dumps(manifest, indent=2) + "\n")
     return folder
+
+
+def sparse_qp_of(fns: Any, s_bound: np.ndarray) -> tuple[ca.Function, ca.Function, int]:
+    """The C step's sparse QP condensed onto the inputs and slacks: ``(condense, rollout, n_rows)`` of
+    :func:`mpc.backends.rti.sparse_qp.sparse_qp_functions`. The controller's own (``fns.condense_path`` /
+    ``rollout_path``, which the Python RTI solves with DAQP) where it has them, else built here; both without
+    common-subexpression elimination, which :func:`renamed_function` applies when it re-traces them (the same
+    Function as one built with it, in a third of the time)."""
+    if fns.condense_path is None or fns.rollout_path is None:
+        return sparse_qp_functions(fns.transcription, s_bound, fns.H_sp, fns.A_sp, fns.gains_size, cse=False)
+    lay = fns.transcription.layout
+    nz = lay.N * (lay.nu + lay.nslack)
+    # (the controller builds them where some path row has a finite side: C is n_rows x nz, n_rows >= 1)
+    n_rows, rest = divmod(fns.condense_path.numel_out(fns.condense_path.index_out("C")), nz)
+    if rest or n_rows != fns.condense_path.numel_out(fns.condense_path.index_out("d")):
+        raise AssertionError(f"sparse QP: C of {fns.condense_path.size_out('C')} is not the path rows' over "
+                             f"{nz} variables")
+    return fns.condense_path, fns.rollout_path, n_rows
 
 
 def step_text() -> str:
