@@ -135,16 +135,8 @@ def scaled_discrete_map_jacobian(model: ReducedModel, dt: float, method: str, st
     """``(x, s) -> (A, B_s)``: :func:`discrete_map_jacobian` at the input u = input_scale s, with B_s the
     Jacobian in the scaled input s, B's entries times their column's scale (B's sparsity). The stage Jacobians
     of a controller whose decision variables are scaled inputs (the RTI's constraint Jacobian, its exported
-    step's loop form).
-
-    Parameters
-    ----------
-    model : ReducedModel
-        Without open parameters.
-    dt, method, steps
-        As in :func:`discrete_map`.
-    input_scale : array_like (nu,)
-        Positive (finite).
+    step's loop form). ``model``, ``dt``, ``method`` and ``steps`` as in :func:`discrete_map_jacobian`;
+    ``input_scale`` (nu,) positive and finite.
     """
     scale = check_vector("input_scale", input_scale, model.nu)
     if not np.all(scale > 0):

@@ -8,7 +8,7 @@ Functions are built from, and the constant C arrays that place their outputs in 
 
 - ``loop_reference`` (t, reference_prev) -> reference: :meth:`TrackingProblem.next_horizon_reference`;
 - ``loop_guess`` and ``loop_guess_cold`` (w_prev, X_ref, U_ff) -> w: the transcription's own guess
-  (:attr:`mpc.transcription.MultipleShooting.guess`, the fused steps' too) at cold 0 and 1, folded (a warm
+  (``mpc.transcription.MultipleShooting.guess``, the fused steps' too) at cold 0 and 1, folded (a warm
   guess does not evaluate the cold one's branch, nor the cold one the warm one's map of the last stage);
 - ``loop_branch`` (reference_angles, angles) -> the angles' 2 pi shifts (:meth:`TrackingProblem.branch_shift`);
 - ``loop_map`` (x, s) -> F(x, u_scale s) and ``loop_map_jacobian`` (x, s) -> F, A, B u_scale
