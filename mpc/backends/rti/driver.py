@@ -27,7 +27,7 @@ from ...contract import Status
 from ...options import Option, OptionTable
 from ...problem import TrackingProblem
 from ..base import Backend, Outcome
-from ..daqp import DAQP_STATUS, DAQP_WORDS
+from ..daqp import DAQP_SOLVED, DAQP_STATUS, DAQP_WORDS
 from . import build
 from .build import BOUNDED_QP_METHODS, RTI_QP_SOLVERS, build_functions
 
@@ -379,9 +379,9 @@ class RTIBackend(Backend):
         du, status, iterations, message = self._dense_qp(Hc.reshape(n, n), gc, C, lo, hi)
         message = f"condensed QP{' with the rate rows' if rate_rows else ''} ({message})"
         if du is None:
-            return Outcome(Status.FAILED_FALLBACK, iterations, message, np.nan, wbar, wbar, shift)
+            return Outcome(status, iterations, message, np.nan, wbar, wbar, shift)
         w, cost = rollout(gains, x_al, wbar, np.clip(du, lo[:n], hi[:n]), H, q, f_lin)
-        return Outcome(status, iterations, message, float(cost[0]), w, wbar, shift)
+        return self._rolled_out(status, iterations, message, w, cost, wbar, shift)
 
     def _solve_path_qp(self, gains: np.ndarray, x_al: np.ndarray, wbar: np.ndarray, H: np.ndarray, q: np.ndarray,
                        A: np.ndarray, g: np.ndarray, f_lin: np.ndarray, off: np.ndarray, shift: np.ndarray) -> Outcome:
@@ -397,6 +397,16 @@ class RTIBackend(Backend):
         if z is None:  # (DAQP's infeasible is INFEASIBLE_FALLBACK, as the C step's dual method's)
             return Outcome(status, iterations, message, np.nan, wbar, wbar, shift)
         w, cost = self._rollout_path(gains, x_al, wbar, z, H, q, f_lin)
+        return self._rolled_out(status, iterations, message, w, cost, wbar, shift)
+
+    @staticmethod
+    def _rolled_out(status: Status, iterations: int, message: str, w: np.ndarray, cost: np.ndarray,
+                    wbar: np.ndarray, shift: np.ndarray) -> Outcome:
+        """The outcome of a condensed QP's solution rolled out: a failure where the plan or its cost is not
+        finite (numbers beyond double range; the C step's "non-finite solution")."""
+        if not (math.isfinite(cost[0]) and np.isfinite(w).all()):
+            return Outcome(Status.FAILED_FALLBACK, iterations, f"{message}; non-finite solution", np.nan, wbar,
+                           wbar, shift)
         return Outcome(status, iterations, message, float(cost[0]), w, wbar, shift)
 
     def _dense_qp(self, Hm: np.ndarray, f: np.ndarray, C: np.ndarray | None, lo: np.ndarray,
@@ -426,6 +436,11 @@ class RTIBackend(Backend):
         iterations = int(info.get("iterations", 1))
         message = f"DAQP exit flag {flag}: {DAQP_WORDS.get(int(flag), 'unknown')}, {iterations} iterations"
         status = DAQP_STATUS.get(int(flag), Status.FAILED_FALLBACK)
+        if status is Status.INFEASIBLE_FALLBACK and _has_feasible_point(C, lo, hi, sense):
+            # (DAQP's infeasible on data near double range, where the constraints do hold: the C step's QP
+            # methods solve it; not proven infeasible, a numerical failure)
+            status = Status.FAILED_FALLBACK
+            message = f"{message}, but the constraints hold at a point (a numerical failure)"
         if not status.ok or not np.all(np.isfinite(z)):
             self._daqp = None  # forget a working set that failed
             return None, status if not status.ok else Status.FAILED_FALLBACK, iterations, message
@@ -458,3 +473,13 @@ class RTIBackend(Backend):
     def unpack(self, plan: Any) -> tuple[np.ndarray, np.ndarray]:
         """Predicted states and inputs of a plan."""
         return self.transcription.unpack(plan)
+
+
+def _has_feasible_point(C: np.ndarray, lo: np.ndarray, hi: np.ndarray, sense: np.ndarray) -> bool:
+    """Whether lo <= (z, C z) <= hi holds at some z: DAQP on the projection of 0 onto that set (min 1/2 |z|^2,
+    well scaled whatever the QP's objective), which an infeasible set leaves infeasible."""
+    import daqp
+
+    n = C.shape[1]
+    _, _, flag, _ = daqp.solve(np.eye(n), np.zeros(n), C, hi, lo, sense.copy())
+    return int(flag) in DAQP_SOLVED
