@@ -476,10 +476,13 @@ class RTIBackend(Backend):
 
 
 def _has_feasible_point(C: np.ndarray, lo: np.ndarray, hi: np.ndarray, sense: np.ndarray) -> bool:
-    """Whether lo <= (z, C z) <= hi holds at some z: DAQP on the projection of 0 onto that set (min 1/2 |z|^2,
-    well scaled whatever the QP's objective), which an infeasible set leaves infeasible."""
+    """Whether lo <= (z, C z) <= hi holds at some z: DAQP on the projection of 0 onto that set with z = s y, s
+    the largest finite bound (min 1/2 |y|^2: well scaled whatever the QP's objective and its bounds' size; the
+    set scaled by s > 0 is empty when the set is)."""
     import daqp
 
+    finite = np.abs(np.concatenate([lo, hi]))
+    scale = max(1.0, float(finite[np.isfinite(finite)].max(initial=0.0)))
     n = C.shape[1]
-    _, _, flag, _ = daqp.solve(np.eye(n), np.zeros(n), C, hi, lo, sense.copy())
+    _, _, flag, _ = daqp.solve(np.eye(n), np.zeros(n), C, hi / scale, lo / scale, sense.copy())
     return int(flag) in DAQP_SOLVED
