@@ -321,8 +321,18 @@ def _config_header(name: str, backend: OSQPBackend, problem: Any, lay: dict[str,
              f"#define WARM_START {int(bool(v['warm_start']))}",
              *_general_rows_lines(lay), *drive_lines(problem, drive),
              f"#define LMPC_INFTY {c_double(OSQP_INFTY)}",
-             *(f"#define WORK_{k[3:].upper()} {max(n, 1)}" for k, n in work.items())]
+             *(f"#define WORK_{k[3:].upper()} {max(n, 1)}" for k, n in work.items()),
+             *_status_names_lines()]
     return "\n".join(lines) + "\n"
+
+
+def _status_names_lines() -> list[str]:
+    """OSQP's status names by value (osqp.SolverStatus's, which the Python LMPC's messages give), for the C
+    step's messages: ``OSQP_STATUS_NAMES[value]`` (NULL where no status has the value)."""
+    names = {int(s): s.name for s in osqp.SolverStatus}
+    table = ", ".join(json.dumps(names[k]) if k in names else "NULL" for k in range(max(names) + 1))
+    return [f"#define N_OSQP_STATUS {max(names) + 1}",
+            f"static const char *const OSQP_STATUS_NAMES[N_OSQP_STATUS] = {{{table}}};"]
 
 
 def _general_rows_lines(lay: dict[str, Any]) -> list[str]:

@@ -158,13 +158,17 @@ int main(void)
     char info[sizeof(((NAME_info *)0)->message)], small[16];
     static char what[400];
     memset(what, 'w', sizeof what - 1);
-    write_message(info, sizeof info, "OSQP", "the state is far", "", "; clipped", "");
+    write_message(info, sizeof info, "OSQP_SOLVED", "", "the state is far", "", "; clipped", "");
     printf("%s\n", info);
-    write_message(small, sizeof small, "OSQP", NULL, "", "", "");
+    write_message(info, sizeof info, "OSQP_SOLVED", "along the rollout", NULL, "", "", "; rate");
+    printf("%s\n", info);
+    write_message(info, sizeof info, NULL, "non-finite data", NULL, "", "", "");
+    printf("%s\n", info);
+    write_message(small, sizeof small, "OSQP_SOLVED", "", NULL, "", "", "");
     printf("%s\n", small);
-    write_message(small, sizeof small, "OSQP", "the state is far", "", "", "");
+    write_message(small, sizeof small, "OSQP_SOLVED", "", "the state is far", "", "", "");
     printf("%s\n", small);
-    write_message(info, sizeof info, what, "the state is far", "; over", "; clipped", "; rate");
+    write_message(info, sizeof info, NULL, what, "the state is far", "; over", "; clipped", "; rate");
     printf("%s\n", info);
     return 0;
 }
@@ -172,8 +176,8 @@ int main(void)
 
 
 def test_an_lmpc_message_longer_than_the_info_is_cut_and_marked(tmp_path):
-    """write_message (the C step's message) joins what was done, its reason and the notes as the Python
-    message does; a message the info cannot hold keeps its first 252 characters and ends '...'."""
+    """write_message (the C step's message) joins OSQP's status, what was done, its reason and the notes; a
+    message the info cannot hold keeps its first 252 characters and ends '...'."""
     _, compiled, _ = _pair("lmpc_capped")
     folder = compiled.folder
     manifest = json.loads((folder / "export.json").read_text())
@@ -185,8 +189,10 @@ def test_an_lmpc_message_longer_than_the_info_is_cut_and_marked(tmp_path):
     exe = tmp_path / "message_probe"
     subprocess.run(["cc", "-std=c99", "-O1", "-Wall", "-Wextra", "-Werror", *includes, "-o", str(exe), str(probe),
                     *objects, "-lm"], check=True)
-    fits, short, cut, long = subprocess.run([str(exe)], capture_output=True, text=True,
-                                            check=True).stdout.splitlines()
-    assert fits == "OSQP: the state is far; clipped" and short == "OSQP"
-    assert cut == "OSQP: the st..." and len(cut) == 15
+    fits, both, alone, short, cut, long = subprocess.run([str(exe)], capture_output=True, text=True,
+                                                         check=True).stdout.splitlines()
+    assert fits == "OSQP_SOLVED: the state is far; clipped"
+    assert both == "OSQP_SOLVED (along the rollout); rate" and alone == "non-finite data"
+    assert short == "OSQP_SOLVED"  # (11 characters: they fit in 16 bytes)
+    assert cut == "OSQP_SOLVED:..." and len(cut) == 15
     assert len(long) == 255 and long == "w" * 252 + "..."
