@@ -136,9 +136,10 @@ def test_nan_in_the_qp_data_fails_in_both(case, steps):
 
 @pytest.mark.parametrize("case", ["rti_capped", "lmpc_capped"])
 def test_an_iteration_cap_gives_the_same_statuses_failures_and_fallbacks(case):
-    """The QP solvers' iteration cap: the RTI's at one iteration (no QP with an inequality active is solved in
-    one by DAQP or by the C step's method: every bounded QP fails in both), the LMPC's ADMM at 25 iterations (the
-    same OSQP in both: some steps solved, some inexact, some beyond the bounds and failed)."""
+    """The QP solvers' iteration cap: the RTI's at one iteration (DAQP, cold after each failure, and the C step's
+    box method both need more for each of this loop's bounded QPs: every one fails in both; at a cap that one
+    method meets and the other does not the statuses differ, as the methods count differently), the LMPC's ADMM
+    at 25 iterations (the same OSQP in both: some steps solved, some inexact, some beyond the bounds and failed)."""
     ctrl, compiled, scenario = _pair(case)
     py = assert_same_closed_loop(ctrl, scenario, compiled, 2.0)
     counts = Counter(py.status)
