@@ -49,9 +49,10 @@ def colour(controller: str, index: int = 0) -> str:
 
     base = controller.replace(UNCOMPENSATED, "")
     if base in CONTROLLER_COLOURS:
-        rgb = np.asarray(to_rgb(CONTROLLER_COLOURS[base]))
+        rgb = to_rgb(CONTROLLER_COLOURS[base])
         if base != controller:
-            rgb = rgb + UNCOMPENSATED_LIGHTENING * (1.0 - rgb)
+            r, g, b = (c + UNCOMPENSATED_LIGHTENING * (1.0 - c) for c in rgb)
+            rgb = (r, g, b)
         return to_hex(rgb)
     return OTHER_COLOURS[index % len(OTHER_COLOURS)]
 
@@ -174,7 +175,7 @@ def plot_paths(records: Sequence[ClosedLoopRecord], path: Path, output_name: str
     legend = _legend_beside(ax)
     ax.grid(alpha=0.3)
     # the figure as wide as the equal-aspect axes (4.6 in high), their labels and the legend need
-    legend_width = legend.get_window_extent(fig.canvas.get_renderer()).width / fig.dpi
+    legend_width = legend.get_window_extent().width / fig.dpi
     fig.set_figwidth(1.0 + 4.6 * (hi[0] - lo[0]) / (hi[1] - lo[1]) + legend_width + 0.3)
     return _save(fig, path)
 
@@ -303,9 +304,10 @@ def plot_estimates(records: Sequence[ClosedLoopRecord], path: Path) -> Path | No
         _grid(ax)
     for ax in axes.ravel()[len(cells):]:
         ax.set_visible(False)
-    for ax in axes[-1]:
-        ax.set_xlabel("t [s]")
-        ax.xaxis.set_tick_params(labelbottom=True)
+    for column in axes.T:  # the lowest panel of each column shows the time
+        lowest = [ax for ax in column if ax.get_visible()][-1]
+        lowest.set_xlabel("t [s]")
+        lowest.xaxis.set_tick_params(labelbottom=True)
     fig.suptitle(_title(runs, f"Estimated against true state and disturbance ({first.sensor} sensor)"))
     return _save(fig, path, below=_legend_below(fig, axes.ravel()[:len(cells)]))
 
@@ -349,15 +351,33 @@ def plot_solve_times(records: Sequence[ClosedLoopRecord], path: Path) -> Path:
     return _save(fig, path)
 
 
+def _readable_log_ticks(ax) -> None:
+    """A log axis of ``ax`` spanning less than two decades labelled in plain numbers at 1, 2 and 5 of each decade.
+
+    (Over so few decades matplotlib labels the minor ticks 2..9 in scientific notation, which crowd into
+    each other near the top of each decade.)
+    """
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
+    for axis, scale, limits in ((ax.xaxis, ax.get_xscale(), ax.get_xlim()), (ax.yaxis, ax.get_yscale(), ax.get_ylim())):
+        lo, hi = sorted(limits)
+        if scale == "log" and lo > 0 and math.log10(hi / lo) < 2.0:
+            axis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+            axis.set_major_formatter(FuncFormatter(lambda value, _: f"{value:g}"))
+            axis.set_minor_formatter(NullFormatter())
+
+
 def _save(fig, path: Path, below: Any = None) -> Path:
     """Lay ``fig`` out (room kept for a legend ``below`` the panels), write it to ``path`` and close it."""
     import matplotlib.pyplot as plt
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    for ax in fig.axes:
+        _readable_log_ticks(ax)
     bottom = 0.0
     if below is not None:
-        bottom = below.get_window_extent(fig.canvas.get_renderer()).height / fig.bbox.height + 0.01
+        bottom = below.get_window_extent().height / fig.bbox.height + 0.01
     fig.tight_layout(rect=(0.0, bottom, 1.0, 1.0))
     # tight_layout leaves a placeholder layout engine, for which savefig lays the figure out once more
     # (a draw without rendering) before drawing it: without an engine it draws once, the same pixels
