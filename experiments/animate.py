@@ -47,6 +47,19 @@ def robot_size(model: Robot) -> tuple[float, float]:
     return float(size), float(getattr(params, "r", None) or 0.2 * size)
 
 
+def _extent(record: ClosedLoopRecord) -> tuple[np.ndarray, np.ndarray]:
+    """Lower-left and upper-right corners (m) of what the animation shows: the reference, the path and the
+    discs (grown by the robot's radius, along their whole track when they move)."""
+    points = [record.reference_positions, record.positions]
+    for ob in record.obstacles:
+        if hasattr(ob, "radius"):
+            centres = ob.center_at(record.t) if callable(ob.center) else ob.center_at([0.0])
+            reach = ob.radius + ob.robot_radius
+            points += [np.asarray(centres) - reach, np.asarray(centres) + reach]
+    stacked = np.vstack(points)
+    return stacked.min(axis=0), stacked.max(axis=0)
+
+
 def animate_run(record: ClosedLoopRecord, model: Robot, path: Path, frames: int = 60, fps: int = 10,
                 dpi: int = 64) -> Path:
     """Write a GIF of ``record`` to ``path`` (matplotlib PillowWriter).
@@ -78,14 +91,14 @@ def animate_run(record: ClosedLoopRecord, model: Robot, path: Path, frames: int 
     body, = ax.plot([], [], "-", color="k", lw=1.2)
     heading, = ax.plot([], [], "-", color="r", lw=1.5)
     wheels = [ax.plot([], [], "-", color="k", lw=4, solid_capstyle="butt")[0] for _ in range(2)]
+    lo, hi = _extent(record)
     pad = 0.15
-    ax.set(xlim=(min(ref[:, 0].min(), axle[:, 0].min()) - pad, max(ref[:, 0].max(), axle[:, 0].max()) + pad),
-           ylim=(min(ref[:, 1].min(), axle[:, 1].min()) - pad, max(ref[:, 1].max(), axle[:, 1].max()) + pad),
-           xlabel="x [m]", ylabel="y [m]", aspect="equal")
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.11), ncol=2, fontsize=7, frameon=False)
+    ax.set(xlim=(lo[0] - pad, hi[0] + pad), ylim=(lo[1] - pad, hi[1] + pad), xlabel="x [m]", ylabel="y [m]",
+           aspect="equal")
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.11), ncol=2, fontsize=8.5, frameon=False)
     ax.grid(alpha=0.3)
     fig.subplots_adjust(left=0.14, right=0.97, top=0.94, bottom=0.2)
-    title = ax.set_title("")
+    title = ax.set_title("", fontsize=10)
     static = [ob for ob in record.obstacles if not callable(getattr(ob, "center", None))]
     moving = [ob for ob in record.obstacles if callable(getattr(ob, "center", None))]
     draw_obstacles(ax, static)

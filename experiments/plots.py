@@ -322,8 +322,7 @@ def plot_solve_times(records: Sequence[ClosedLoopRecord], path: Path) -> Path:
     rows = [[r for r in records if r.scenario == scen] for scen in scenarios]
     controllers = list(dict.fromkeys(r.controller for r in records))
     height = 0.8 / max(len(row) for row in rows)
-    fig, ax = plt.subplots(figsize=(9.5, 1.4 + max(len(row) for row in rows) * 0.09 * len(scenarios)
-                                    + 0.3 * len(scenarios)))
+    fig, ax = plt.subplots(figsize=(9.5, max(2.8, 1.4 + (0.3 + 0.09 * max(len(row) for row in rows)) * len(rows))))
     data, positions, faces = [], [], []
     for i, row in enumerate(rows):
         for j, rec in enumerate(row):

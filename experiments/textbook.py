@@ -119,18 +119,18 @@ def write_openloop(run: OpenLoopRun, out_dir: Path) -> list[Path]:
            title=f"Open-loop path ({run.mode}): final error {1e3 * run.final_error:.3g} mm, "
                  f"max {1e3 * run.max_error:.3g} mm")
     ax.title.set_fontsize(9)
-    ax.legend(loc="upper right", fontsize=8)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=3, fontsize=8, frameon=False)  # off the path
     ax.grid(alpha=0.3)
     path_png = out_dir / f"openloop_{run.mode}_path.png"
     fig.tight_layout()
     fig.savefig(path_png, dpi=120)
     plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(7, 3.5))
-    ax.plot(run.t, 1e3 * run.torque[:, 0], label=r"$\tau_r$")
-    ax.plot(run.t, 1e3 * run.torque[:, 1], label=r"$\tau_l$")
+    fig, ax = plt.subplots(figsize=(8.5, 3.5))
+    ax.plot(run.t, 1e3 * run.torque[:, 0], label=r"right wheel $\tau_r$")
+    ax.plot(run.t, 1e3 * run.torque[:, 1], label=r"left wheel $\tau_l$")
     ax.set(xlabel="t [s]", ylabel="torque [mN m]", title=f"Wheel torques ({run.mode})")
-    ax.legend()
+    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0, fontsize=8)  # off the curves
     ax.grid(alpha=0.3)
     torque_png = out_dir / f"openloop_{run.mode}_torques.png"
     fig.tight_layout()
