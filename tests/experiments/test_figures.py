@@ -198,3 +198,19 @@ def test_solve_times_of_every_scenario_have_labels_apart(obstacle_run, saved, tm
         faces[patch.get_facecolor()[:3]] += 1
     counts = {name: sum(r.controller == name for r in records) for name in dict.fromkeys(r.controller for r in records)}
     assert sorted(faces.values()) == sorted(counts.values())  # one colour per controller, none shared
+
+
+def test_the_animation_shows_the_whole_disc_and_names_scenario_and_controller(obstacle_run, saved, tmp_path):
+    from experiments.animate import animate_run
+
+    record = replace(obstacle_run, controller="nmpc")  # 2 s: the disc (at t ~ 8 s) is off the path's extent
+    animate_run(record, SCENARIOS["obstacle"].controller_model(), tmp_path / "run.gif", frames=2)
+    fig, _ = saved[-1]
+    ax = fig.axes[0]
+    disc, = record.obstacles
+    reach = disc.radius + disc.robot_radius
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    cx, cy = disc.center_at([0.0])[0]
+    assert x0 <= cx - reach and cx + reach <= x1 and y0 <= cy - reach and cy + reach <= y1
+    assert ax.get_title().startswith("obstacle / nmpc: t =")
+    assert UNIT.search(ax.get_xlabel()) and UNIT.search(ax.get_ylabel())
