@@ -214,3 +214,13 @@ def test_the_animation_shows_the_whole_disc_and_names_scenario_and_controller(ob
     assert x0 <= cx - reach and cx + reach <= x1 and y0 <= cy - reach and cy + reach <= y1
     assert ax.get_title().startswith("obstacle / nmpc: t =")
     assert UNIT.search(ax.get_xlabel()) and UNIT.search(ax.get_ylabel())
+
+
+def test_many_rows_keep_each_panel_s_legend_beside_its_panel(car_run, saved, tmp_path):
+    names = [*ROWS, *(f"mine_{i}" for i in range(4))]  # 16 rows: two columns of entries
+    plots.plot_torques(_rows(car_run, names), tmp_path / "torques.png")
+    (fig, layout), = saved
+    _check_layout(fig, layout, "car_offset")
+    for ax in fig.axes:
+        drawn = _line_colours(ax, set(names))
+        assert len(set(drawn.values())) == len(names)
