@@ -87,11 +87,12 @@ def _title(records: Sequence[ClosedLoopRecord], what: str) -> str:
 
 
 def _legend_beside(ax, fontsize: float = 8) -> Any:
-    """``ax``'s legend outside it, on its right (top-aligned), where it hides no data (two columns
-    beyond 8 entries, so that a panel's legend stays about as high as the panel)."""
-    entries = len(ax.get_legend_handles_labels()[1])
+    """``ax``'s legend outside it, on its right (top-aligned), where it hides no data (in two columns
+    when one would be higher than the panel)."""
+    lines = sum(label.count("\n") + 1 for label in ax.get_legend_handles_labels()[1])
+    high = lines * 1.45 * fontsize / 72 > ax.get_position().height * ax.figure.get_figheight()  # (inches)
     return ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0, fontsize=fontsize,
-                     ncol=1 if entries <= 8 else 2)
+                     ncol=2 if high else 1)
 
 
 def _legend_below(fig, axes: Sequence) -> Any:
