@@ -187,7 +187,7 @@ def plot_paths(records: Sequence[ClosedLoopRecord], path: Path, output_name: str
 def plot_position_error(records: Sequence[ClosedLoopRecord], path: Path, output_name: str = "Axle-midpoint") -> Path:
     """Output-point position error over time, log scale."""
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(9.5, 3.8))
+    fig, ax = plt.subplots(figsize=(8.6, 3.8))
     for i, rec in enumerate(records):
         ax.semilogy(rec.t, np.maximum(position_error(rec), ERROR_FLOOR), color=colour(rec.controller, i),
                     lw=_width(i), label=rec.controller)
@@ -208,7 +208,7 @@ def plot_torques(records: Sequence[ClosedLoopRecord], path: Path) -> Path:
     """Commanded inputs (held over each sample), one panel per input, with the feedforward and the bounds."""
     plt = _pyplot()
     labels = records[0].input_labels or tuple(f"u{i}" for i in range(records[0].u_command.shape[1]))
-    fig, axes = plt.subplots(len(labels), 1, figsize=(10, 2.75 * len(labels) + 0.3), sharex=True, squeeze=False)
+    fig, axes = plt.subplots(len(labels), 1, figsize=(9, 2.75 * len(labels) + 0.3), sharex=True, squeeze=False)
     for j, ax in enumerate(axes[:, 0]):
         ff = records[0].u_feedforward[:, j]
         ax.step(records[0].t[:-1], 1e3 * ff, where="post", color="k", lw=0.8, ls=":", label="feedforward")
@@ -240,7 +240,7 @@ def plot_limited_states(records: Sequence[ClosedLoopRecord], path: Path) -> Path
     hi = np.full(first.state.shape[1], np.inf) if first.state_upper is None else np.asarray(first.state_upper)
     limited = [i for i in range(lo.size) if np.isfinite(lo[i]) or np.isfinite(hi[i])]
     plt = _pyplot()
-    fig, axes = plt.subplots(len(limited), 1, figsize=(10, 3.2 * len(limited)), sharex=True, squeeze=False)
+    fig, axes = plt.subplots(len(limited), 1, figsize=(9, 3.2 * len(limited)), sharex=True, squeeze=False)
     for ax, i in zip(axes[:, 0], limited):
         ax.plot(first.t, first.reference_state[:, i], "k:", lw=0.9, label="reference")
         for j, rec in enumerate(records):
