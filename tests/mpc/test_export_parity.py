@@ -116,7 +116,7 @@ def test_data_beyond_double_range_fail_in_both_and_are_not_called_infeasible(cas
     assert "QP" in steps[4].message  # (the bounded QP's failure, not the data check's)
 
 
-@pytest.mark.parametrize(("case", "steps"), [("rti_box", 8), ("rti_path", 5)])
+@pytest.mark.parametrize(("case", "steps"), [("rti_box", 8), ("rti_path", 8)])
 def test_nan_in_the_qp_data_fails_in_both(case, steps):
     """A speed of 1e300 m/s makes the linearisation NaN: both report FAILED_FALLBACK and hold the shifted plan;
     the diff drive's next steps rebuild the plan from the measurement in both. (The car's kept plan is NaN in

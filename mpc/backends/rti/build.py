@@ -22,7 +22,7 @@ from typing import Any, Mapping
 import casadi as ca
 import numpy as np
 
-from models.integrate import discrete_map_jacobian
+from models.integrate import scaled_discrete_map_jacobian
 
 from ...casadi_tools import compile_function
 from ...options import OptionTable, merge_options
@@ -202,7 +202,7 @@ class _Builder:
         c, model = pr.config, pr.model
         if isinstance(pr, PathFollowingProblem) or pr.actuator.augmented or model.forward.n_in() != 2:
             return ca.jacobian(g_l, wl)
-        stage_jacobian = discrete_map_jacobian(model, c.dt, c.integrator, c.integrator_steps)
+        stage_jacobian = scaled_discrete_map_jacobian(model, c.dt, c.integrator, c.integrator_steps, pr.u_scale)
         sp = ca.jacobian_sparsity(g_l, wl)
         entries: dict[tuple[int, int], ca.SX] = {}
         others = sorted(set(range(g_l.numel())) - {int(r) for r in self.gap_index})
@@ -210,9 +210,8 @@ class _Builder:
             J_rows = ca.jacobian(g_l[others], wl)
             for e, (r, col) in enumerate(zip(*J_rows.sparsity().get_triplet())):
                 entries[(others[r], col)] = J_rows.nz[e]
-        u_scale = ca.DM(pr.u_scale)
         for k in range(ms.layout.N):
-            A, B = stage_jacobian(wl[ms.xi[k]], u_scale * wl[ms.si[k]])
+            A, B = stage_jacobian(wl[ms.xi[k]], wl[ms.si[k]])
             for i, row in enumerate(ms.gap_rows[k]):
                 entries[(int(row), int(ms.xi[k + 1][i]))] = ca.SX(1.0)
                 for j, col in enumerate(ms.xi[k]):
@@ -220,7 +219,7 @@ class _Builder:
                         entries[(int(row), int(col))] = -A[i, j]
                 for j, col in enumerate(ms.si[k]):
                     if B.sparsity().has_nz(i, j):
-                        entries[(int(row), int(col))] = -(B[i, j] * pr.u_scale[j])
+                        entries[(int(row), int(col))] = -B[i, j]
         triplets = list(zip(*sp.get_triplet()))
         extra = set(entries) - set(triplets)
         if extra:  # a derivative the chain rule keeps that AD found structurally zero
