@@ -89,6 +89,20 @@ def reference_run(small, tmp_path_factory):
     return run_campaign(small, tmp_path_factory.mktemp("local1"), workers=1)
 
 
+def _scheduler_address(scheduler_file: Path, scheduler: subprocess.Popen, seconds: float = 120) -> str:
+    """The address in the file the scheduler writes once it listens. The file exists before its text is in
+    it (Dask opens it, then writes): read until it parses, not once it exists (a scheduler descheduled
+    between the two leaves it empty)."""
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline and scheduler.poll() is None:
+        try:
+            return str(json.loads(scheduler_file.read_text())["address"])
+        except (FileNotFoundError, json.JSONDecodeError, KeyError):
+            time.sleep(0.1)
+    raise AssertionError(f"the Dask scheduler wrote no address into {scheduler_file} within {seconds:g} s "
+                         f"(its exit code: {scheduler.poll()})")
+
+
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
     """A real scheduler and two real worker processes on localhost; yields (address, start_worker)."""
@@ -110,10 +124,7 @@ def cluster(tmp_path_factory):
         return proc
 
     try:
-        deadline = time.monotonic() + 30
-        while not scheduler_file.exists() and time.monotonic() < deadline:
-            time.sleep(0.1)
-        address = json.loads(scheduler_file.read_text())["address"]
+        address = _scheduler_address(scheduler_file, procs[0])
         start_worker("w1")
         start_worker("w2")
         yield address, start_worker
@@ -324,7 +335,7 @@ def test_killed_worker_loses_nothing(cluster, client, reference_run, small, tmp_
             victim.wait()
 
     result = run_campaign(small, tmp_path / "out", client=client, on_row=kill_when_busy, figures=False)
-    assert killed["tasks"], "the victim was killed while it ran a run of the campaign"
+    assert killed.get("tasks"), "the victim was killed while it ran a run of the campaign"
     assert all(r["status"] == "ok" for r in result.rows)
     assert _deterministic(result.rows) == _deterministic(reference_run.rows)
     assert _deterministic(read_results(tmp_path / "out")) == _deterministic(reference_run.rows)

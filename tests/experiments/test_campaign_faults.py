@@ -11,6 +11,7 @@ import signal
 import socket
 import subprocess
 import sys
+import textwrap
 import threading
 import time
 from pathlib import Path
@@ -263,17 +264,25 @@ class _Server:
             conn.close()
 
 
-@pytest.mark.parametrize("reply, message", [(b"", "no Dask handshake"),
-                                            (b"HTTP/1.0 400 Bad Request\r\n\r\n", "does not speak Dask")])
-def test_a_scheduler_address_that_is_not_dask_is_exit_2_after_the_timeout(tmp_path, capsys, reply, message):
+@pytest.mark.parametrize("reply, timeout, message", [
+    (b"", 1, "no Dask handshake"),
+    # the server's thread sends its reply once it has accepted: a timeout it cannot miss (at 1 s, a thread
+    # left unscheduled for a second on a loaded machine would make it "no Dask handshake"); the reply ends
+    # the wait at once, which the time bound below checks
+    (b"HTTP/1.0 400 Bad Request\r\n\r\n", 60, "does not speak Dask"),
+])
+def test_a_scheduler_address_that_is_not_dask_is_exit_2_after_the_timeout(tmp_path, capsys, reply, timeout,
+                                                                           message):
     server = _Server(reply)
     try:
         path = _campaign(tmp_path, 'scenario = { base = "offset", duration = 0.5 }\ncontrollers = ["open_loop"]\n'
                                    "samples = 1\n")
         start = time.monotonic()
         code, err = _cli(["campaign", str(path), "--out", str(tmp_path / "out"), "--quiet", "--scheduler",
-                          server.address, "--timeout", "1"], capsys)
+                          server.address, "--timeout", str(timeout)], capsys)
         assert code == 2 and message in _one_error_line(err)
+        # the probe's 1 s for silence, no wait after a reply (not Dask's client's longer wait, nor the
+        # 60 s); the margin is for a loaded machine
         assert time.monotonic() - start < 20
     finally:
         server.close()
@@ -341,7 +350,17 @@ def test_compare_with_a_killed_worker_says_which_pair_in_one_line_exit_1(tmp_pat
 
 
 #: A thread that the interpreter joins as it exits (as it joins a process pool's threads): a slow shutdown.
-SLOW_TO_END = "import threading, time\nthreading.Thread(target=time.sleep, args=(30,)).start()"
+#: It says when the shutdown has begun (the main thread has ended: the command has returned), then holds it
+#: open; the test sends SIGINT on that word, not after a guess of how long the command takes (a fixed 30 s
+#: sleep from the start ran out before a slow, loaded machine got to the shutdown).
+SLOW_TO_END = textwrap.dedent("""
+    import threading, time
+    def hold_the_shutdown():
+        threading.main_thread().join()  # returns once the interpreter has begun to shut down
+        print("SHUTTING DOWN", flush=True)
+        time.sleep(120)  # (ended by the test's SIGINT, or its kill)
+    threading.Thread(target=hold_the_shutdown).start()
+""")
 
 
 def test_ctrl_c_of_compare_while_it_shuts_down_is_exit_130_and_one_line(tmp_path):
@@ -353,10 +372,12 @@ def test_ctrl_c_of_compare_while_it_shuts_down_is_exit_130_and_one_line(tmp_path
                             script=SLOW_TO_END)
     try:
         assert proc.stdout is not None
+        lines = []
         for line in proc.stdout:
-            if line.startswith("1 run(s) in"):
+            lines.append(line)
+            if line == "SHUTTING DOWN\n":
                 break
-        time.sleep(0.5)
+        assert lines[-1:] == ["SHUTTING DOWN\n"] and any(x.startswith("1 run(s) in") for x in lines), lines
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=60)
     finally:

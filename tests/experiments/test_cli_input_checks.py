@@ -232,27 +232,38 @@ def test_ctrl_c_during_the_runs_exits_130_with_one_line_and_keeps_the_previous_r
     SystemError or a CVODES failure). Not the LMPC: OSQP takes SIGINT for itself during each solve, and a
     Ctrl-C that lands there may be lost (press it again), which would make this test flaky."""
     out, before = previous_results
+    # SIGINT after the 10th sample: the run's 18,000 samples (ten minutes) take far longer than this process
+    # may be descheduled before it sends it (at 20 s, 606 samples, the rest of the run took a few seconds of
+    # CPU: the run could end, and the writing begin, first); the run is stopped, so they cost nothing
     code, err = interrupt_cli("runs", ["compare", "--scenarios", "offset", "--controllers", "nmpc", "--duration",
-                                       "20", "--out", str(out), "--quiet"])
+                                       "600", "--out", str(out), "--quiet"])
     assert code == 130
     line = interrupted_line(err)
     assert line == f"interrupted: during the runs (0 finished): nothing written, {out} keeps its previous results"
     assert complete_folder(out) == before  # byte for byte
 
 
-def test_ctrl_c_during_runs_in_worker_processes_stops_them_and_writes_nothing(previous_results):
+#: Two scenarios for --jobs 2: a short one whose first run to end is the test's cue (a worker then starts
+#: long/open_loop), and a long one (an hour: 108,000 samples) whose runs take half a minute and more each:
+#: what a Ctrl-C that does not stop the workers would wait for.
+SHORT_THEN_LONG = '[short]\nbase = "offset"\nduration = 0.5\n\n[long]\nbase = "mismatch"\nduration = 3600\n'
+
+
+def test_ctrl_c_during_runs_in_worker_processes_stops_them_and_writes_nothing(previous_results, tmp_path):
     """--jobs 2: SIGINT to the command once the first run has finished (its line on stdout); the workers
     ignore SIGINT and are stopped by the command, which exits 130 with its one line, writes nothing, and
     takes seconds, not the remaining runs' time."""
     out, before = previous_results
+    config = tmp_path / "short_then_long.toml"
+    config.write_text(SHORT_THEN_LONG)
     command = f"{DEFAULT_SIGINT}; import runpy; runpy.run_module('experiments', run_name='__main__', alter_sys=True)"
-    proc = subprocess.Popen([sys.executable, "-c", command, "compare", "--scenarios", "offset,mismatch",
+    proc = subprocess.Popen([sys.executable, "-c", command, "compare", "--config", str(config),
                              "--controllers", "open_loop,nmpc", "--jobs", "2", "--out", str(out)], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert proc.stdout is not None
         line = proc.stdout.readline()
-        assert line.startswith(("offset/", "mismatch/")), (line, proc.stderr.read() if proc.stderr else "")
+        assert line.startswith("short/"), (line, proc.stderr.read() if proc.stderr else "")
         start = time.perf_counter()
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=60)
@@ -265,7 +276,10 @@ def test_ctrl_c_during_runs_in_worker_processes_stops_them_and_writes_nothing(pr
     finished = interrupted_line(err)
     assert finished.startswith("interrupted: during the runs (") and finished.endswith(
         f" finished): nothing written, {out} keeps its previous results")
-    assert took < 3.0  # (the remaining runs take 5-10 s)
+    # stopped, not waited for: a run under way, long/open_loop, takes 37 s of CPU (a quiet core's wall time),
+    # long's NMPC runs wait behind it; stopping took 0.1-0.2 s with 2 cores at a load of 7-9: the rest of
+    # the bound is for a process descheduled meanwhile
+    assert took < 10.0
     assert complete_folder(out) == before
 
 
