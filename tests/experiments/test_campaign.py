@@ -89,7 +89,12 @@ def reference_run(small, tmp_path_factory):
     return run_campaign(small, tmp_path_factory.mktemp("local1"), workers=1)
 
 
-def _scheduler_address(scheduler_file: Path, scheduler: subprocess.Popen, seconds: float = 120) -> str:
+#: Seconds a Dask scheduler or worker process may take to start and register on a loaded machine: a guard
+#: against a hang, not a wait (each wait ends as soon as the process is up, a few seconds on a quiet machine).
+STARTUP_S = 300
+
+
+def _scheduler_address(scheduler_file: Path, scheduler: subprocess.Popen, seconds: float = STARTUP_S) -> str:
     """The address in the file the scheduler writes once it listens. The file exists before its text is in
     it (Dask opens it, then writes): read until it parses, not once it exists (a scheduler descheduled
     between the two leaves it empty)."""
@@ -105,7 +110,11 @@ def _scheduler_address(scheduler_file: Path, scheduler: subprocess.Popen, second
 
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
-    """A real scheduler and two real worker processes on localhost; yields (address, start_worker)."""
+    """A real scheduler and two real worker processes on localhost, both registered with the scheduler (a test
+    that connects at once, as the CLI does with its 10 s --timeout, must find them up); yields (address,
+    start_worker)."""
+    from distributed import Client
+
     folder = tmp_path_factory.mktemp("dask")
     scheduler_file = folder / "scheduler.json"
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
@@ -127,6 +136,8 @@ def cluster(tmp_path_factory):
         address = _scheduler_address(scheduler_file, procs[0])
         start_worker("w1")
         start_worker("w2")
+        with Client(address, timeout=STARTUP_S, set_as_default=False) as starting:
+            starting.wait_for_workers(2, timeout=STARTUP_S)
         yield address, start_worker
     finally:
         for proc in reversed(procs):
@@ -142,8 +153,7 @@ def cluster(tmp_path_factory):
 def client(cluster):
     from distributed import Client
 
-    with Client(cluster[0], timeout=30, set_as_default=False) as c:
-        c.wait_for_workers(2, timeout=60)
+    with Client(cluster[0], timeout=STARTUP_S, set_as_default=False) as c:
         yield c
 
 
@@ -321,7 +331,7 @@ def test_campaign_through_a_remote_scheduler_equals_the_local_one_row_for_row(cl
 
 def test_killed_worker_loses_nothing(cluster, client, reference_run, small, tmp_path):
     victim = cluster[1]("victim", nanny=False)
-    client.wait_for_workers(3, timeout=60)
+    client.wait_for_workers(3, timeout=STARTUP_S)
     address = next(a for a, w in client.scheduler_info()["workers"].items() if w["name"] == "victim")
     killed = {}
 
