@@ -313,16 +313,20 @@ def _compare_process(tmp_path: Path, args: list[str], script: str = "") -> "subp
     """``python -c`` running the CLI as the program (``main()`` reads sys.argv), after ``script``."""
     code = (f"import sys\n{script}\nfrom experiments.cli.commands import main\n"
             f"sys.argv = ['experiments', *{args!r}]\nsys.exit(main())\n")
-    return subprocess.Popen([sys.executable, "-c", code], cwd=tmp_path, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    return subprocess.Popen([sys.executable, "-c", code], cwd=tmp_path, stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)})
 
 
 def test_compare_with_a_killed_worker_says_which_pair_in_one_line_exit_1(tmp_path):
     import psutil
 
     out = tmp_path / "out"
+    # 10 min runs (18,181 samples): the victim, chosen once it has used 2.5 s of CPU (the imports take
+    # about 1 s), is still running its pair even when this process is descheduled for many seconds before it
+    # looks (at 60 s, a pair ended first in CI); the kill stops both runs, so their length costs nothing
     proc = _compare_process(tmp_path, ["compare", "--scenarios", "offset,nominal", "--controllers", "nmpc",
-                                       "--duration", "60", "--jobs", "2", "--out", str(out), "--quiet"])
+                                       "--duration", "600", "--jobs", "2", "--out", str(out), "--quiet"])
     try:
         parent, victim, deadline = psutil.Process(proc.pid), None, time.monotonic() + 120
         while victim is None and time.monotonic() < deadline and proc.poll() is None:
@@ -341,7 +345,7 @@ def test_compare_with_a_killed_worker_says_which_pair_in_one_line_exit_1(tmp_pat
         proc.kill()
     assert proc.returncode == 1
     line = _one_error_line(err)
-    # the victim ran a pair, or (one pair done first on a busy machine) was making that scenario's files
+    # the victim ran a pair, or (one pair done first on a very busy machine) was making that scenario's files
     what = ("running offset/nmpc", "running nominal/nmpc", "figures and trajectories of offset",
             "figures and trajectories of nominal")
     assert "SIGKILL" in line and f"pid {victim.pid}" in line and any(w in line for w in what), line
@@ -351,14 +355,16 @@ def test_compare_with_a_killed_worker_says_which_pair_in_one_line_exit_1(tmp_pat
 
 #: A thread that the interpreter joins as it exits (as it joins a process pool's threads): a slow shutdown.
 #: It says when the shutdown has begun (the main thread has ended: the command has returned), then holds it
-#: open; the test sends SIGINT on that word, not after a guess of how long the command takes (a fixed 30 s
-#: sleep from the start ran out before a slow, loaded machine got to the shutdown).
+#: until the test, having sent SIGINT, writes a line to its stdin. (A fixed 30 s sleep from the start could
+#: run out before a loaded machine got to the shutdown; and the kernel may hand the SIGINT to this thread,
+#: whose wait it does not end, while the main thread stays blocked in the join and runs the handler only
+#: once the join returns.)
 SLOW_TO_END = textwrap.dedent("""
-    import threading, time
+    import threading
     def hold_the_shutdown():
         threading.main_thread().join()  # returns once the interpreter has begun to shut down
         print("SHUTTING DOWN", flush=True)
-        time.sleep(120)  # (ended by the test's SIGINT, or its kill)
+        sys.stdin.readline()
     threading.Thread(target=hold_the_shutdown).start()
 """)
 
@@ -371,7 +377,7 @@ def test_ctrl_c_of_compare_while_it_shuts_down_is_exit_130_and_one_line(tmp_path
                                        "--duration", "0.5", "--jobs", "1", "--out", str(out)],
                             script=SLOW_TO_END)
     try:
-        assert proc.stdout is not None
+        assert proc.stdout is not None and proc.stdin is not None
         lines = []
         for line in proc.stdout:
             lines.append(line)
@@ -379,6 +385,11 @@ def test_ctrl_c_of_compare_while_it_shuts_down_is_exit_130_and_one_line(tmp_path
                 break
         assert lines[-1:] == ["SHUTTING DOWN\n"] and any(x.startswith("1 run(s) in") for x in lines), lines
         proc.send_signal(signal.SIGINT)
+        try:  # ended at once when the main thread got the SIGINT; else another thread got it, by now
+            proc.wait(timeout=2)
+        except subprocess.TimeoutExpired:
+            proc.stdin.write("SIGINT sent\n")  # the thread ends: the join returns, the handler runs
+            proc.stdin.flush()
         _, err = proc.communicate(timeout=60)
     finally:
         proc.kill()

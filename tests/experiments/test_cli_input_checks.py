@@ -232,7 +232,7 @@ def test_ctrl_c_during_the_runs_exits_130_with_one_line_and_keeps_the_previous_r
     SystemError or a CVODES failure). Not the LMPC: OSQP takes SIGINT for itself during each solve, and a
     Ctrl-C that lands there may be lost (press it again), which would make this test flaky."""
     out, before = previous_results
-    # SIGINT after the 10th sample: the run's 18,000 samples (ten minutes) take far longer than this process
+    # SIGINT after the 10th sample: the run's 18,181 samples (ten minutes) take far longer than this process
     # may be descheduled before it sends it (at 20 s, 606 samples, the rest of the run took a few seconds of
     # CPU: the run could end, and the writing begin, first); the run is stopped, so they cost nothing
     code, err = interrupt_cli("runs", ["compare", "--scenarios", "offset", "--controllers", "nmpc", "--duration",
@@ -244,7 +244,7 @@ def test_ctrl_c_during_the_runs_exits_130_with_one_line_and_keeps_the_previous_r
 
 
 #: Two scenarios for --jobs 2: a short one whose first run to end is the test's cue (a worker then starts
-#: long/open_loop), and a long one (an hour: 108,000 samples) whose runs take half a minute and more each:
+#: long/open_loop), and a long one (an hour: 109,090 samples) whose runs take half a minute and more each:
 #: what a Ctrl-C that does not stop the workers would wait for.
 SHORT_THEN_LONG = '[short]\nbase = "offset"\nduration = 0.5\n\n[long]\nbase = "mismatch"\nduration = 3600\n'
 
