@@ -115,8 +115,9 @@ def test_the_largest_seed_is_drawn(tmp_path):
 
 
 # --------------------------------------------------------------- 22-25: files and sizes
-def _load_in_thread(path: Path, seconds: float = 10.0):
-    """load_campaign(path) in a thread: (exception or None, whether it finished within ``seconds``)."""
+def _load_in_thread(path: Path, seconds: float = 60.0):
+    """load_campaign(path) in a thread: (exception or None, whether it finished within ``seconds``): a guard
+    against a read that never returns, not a speed limit (the refusal takes milliseconds; the join ends then)."""
     outcome: list[BaseException | None] = []
 
     def target():
