@@ -89,9 +89,32 @@ def reference_run(small, tmp_path_factory):
     return run_campaign(small, tmp_path_factory.mktemp("local1"), workers=1)
 
 
+#: Seconds a Dask scheduler or worker process may take to start and register on a loaded machine: a guard
+#: against a hang, not a wait (each wait ends as soon as the process is up, a few seconds on a quiet machine).
+STARTUP_S = 300
+
+
+def _scheduler_address(scheduler_file: Path, scheduler: subprocess.Popen, seconds: float = STARTUP_S) -> str:
+    """The address in the file the scheduler writes once it listens. The file exists before its text is in
+    it (Dask opens it, then writes): read until it parses, not once it exists (a scheduler descheduled
+    between the two leaves it empty)."""
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline and scheduler.poll() is None:
+        try:
+            return str(json.loads(scheduler_file.read_text())["address"])
+        except (FileNotFoundError, json.JSONDecodeError, KeyError):
+            time.sleep(0.1)
+    raise AssertionError(f"the Dask scheduler wrote no address into {scheduler_file} within {seconds:g} s "
+                         f"(its exit code: {scheduler.poll()})")
+
+
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
-    """A real scheduler and two real worker processes on localhost; yields (address, start_worker)."""
+    """A real scheduler and two real worker processes on localhost, both registered with the scheduler (a test
+    that connects at once, as the CLI does with its 10 s --timeout, must find them up); yields (address,
+    start_worker)."""
+    from distributed import Client
+
     folder = tmp_path_factory.mktemp("dask")
     scheduler_file = folder / "scheduler.json"
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
@@ -110,12 +133,11 @@ def cluster(tmp_path_factory):
         return proc
 
     try:
-        deadline = time.monotonic() + 30
-        while not scheduler_file.exists() and time.monotonic() < deadline:
-            time.sleep(0.1)
-        address = json.loads(scheduler_file.read_text())["address"]
+        address = _scheduler_address(scheduler_file, procs[0])
         start_worker("w1")
         start_worker("w2")
+        with Client(address, timeout=STARTUP_S, set_as_default=False) as starting:
+            starting.wait_for_workers(2, timeout=STARTUP_S)
         yield address, start_worker
     finally:
         for proc in reversed(procs):
@@ -131,8 +153,7 @@ def cluster(tmp_path_factory):
 def client(cluster):
     from distributed import Client
 
-    with Client(cluster[0], timeout=30, set_as_default=False) as c:
-        c.wait_for_workers(2, timeout=60)
+    with Client(cluster[0], timeout=STARTUP_S, set_as_default=False) as c:
         yield c
 
 
@@ -310,7 +331,7 @@ def test_campaign_through_a_remote_scheduler_equals_the_local_one_row_for_row(cl
 
 def test_killed_worker_loses_nothing(cluster, client, reference_run, small, tmp_path):
     victim = cluster[1]("victim", nanny=False)
-    client.wait_for_workers(3, timeout=60)
+    client.wait_for_workers(3, timeout=STARTUP_S)
     address = next(a for a, w in client.scheduler_info()["workers"].items() if w["name"] == "victim")
     killed = {}
 
@@ -324,7 +345,7 @@ def test_killed_worker_loses_nothing(cluster, client, reference_run, small, tmp_
             victim.wait()
 
     result = run_campaign(small, tmp_path / "out", client=client, on_row=kill_when_busy, figures=False)
-    assert killed["tasks"], "the victim was killed while it ran a run of the campaign"
+    assert killed.get("tasks"), "the victim was killed while it ran a run of the campaign"
     assert all(r["status"] == "ok" for r in result.rows)
     assert _deterministic(result.rows) == _deterministic(reference_run.rows)
     assert _deterministic(read_results(tmp_path / "out")) == _deterministic(reference_run.rows)

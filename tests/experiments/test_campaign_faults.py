@@ -11,6 +11,7 @@ import signal
 import socket
 import subprocess
 import sys
+import textwrap
 import threading
 import time
 from pathlib import Path
@@ -114,8 +115,9 @@ def test_the_largest_seed_is_drawn(tmp_path):
 
 
 # --------------------------------------------------------------- 22-25: files and sizes
-def _load_in_thread(path: Path, seconds: float = 10.0):
-    """load_campaign(path) in a thread: (exception or None, whether it finished within ``seconds``)."""
+def _load_in_thread(path: Path, seconds: float = 60.0):
+    """load_campaign(path) in a thread: (exception or None, whether it finished within ``seconds``): a guard
+    against a read that never returns, not a speed limit (the refusal takes milliseconds; the join ends then)."""
     outcome: list[BaseException | None] = []
 
     def target():
@@ -263,17 +265,25 @@ class _Server:
             conn.close()
 
 
-@pytest.mark.parametrize("reply, message", [(b"", "no Dask handshake"),
-                                            (b"HTTP/1.0 400 Bad Request\r\n\r\n", "does not speak Dask")])
-def test_a_scheduler_address_that_is_not_dask_is_exit_2_after_the_timeout(tmp_path, capsys, reply, message):
+@pytest.mark.parametrize("reply, timeout, message", [
+    (b"", 1, "no Dask handshake"),
+    # the server's thread sends its reply once it has accepted: a timeout it cannot miss (at 1 s, a thread
+    # left unscheduled for a second on a loaded machine would make it "no Dask handshake"); the reply ends
+    # the wait at once, which the time bound below checks
+    (b"HTTP/1.0 400 Bad Request\r\n\r\n", 60, "does not speak Dask"),
+])
+def test_a_scheduler_address_that_is_not_dask_is_exit_2_after_the_timeout(tmp_path, capsys, reply, timeout,
+                                                                           message):
     server = _Server(reply)
     try:
         path = _campaign(tmp_path, 'scenario = { base = "offset", duration = 0.5 }\ncontrollers = ["open_loop"]\n'
                                    "samples = 1\n")
         start = time.monotonic()
         code, err = _cli(["campaign", str(path), "--out", str(tmp_path / "out"), "--quiet", "--scheduler",
-                          server.address, "--timeout", "1"], capsys)
+                          server.address, "--timeout", str(timeout)], capsys)
         assert code == 2 and message in _one_error_line(err)
+        # the probe's 1 s for silence, no wait after a reply (not Dask's client's longer wait, nor the
+        # 60 s); the margin is for a loaded machine
         assert time.monotonic() - start < 20
     finally:
         server.close()
@@ -304,16 +314,20 @@ def _compare_process(tmp_path: Path, args: list[str], script: str = "") -> "subp
     """``python -c`` running the CLI as the program (``main()`` reads sys.argv), after ``script``."""
     code = (f"import sys\n{script}\nfrom experiments.cli.commands import main\n"
             f"sys.argv = ['experiments', *{args!r}]\nsys.exit(main())\n")
-    return subprocess.Popen([sys.executable, "-c", code], cwd=tmp_path, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    return subprocess.Popen([sys.executable, "-c", code], cwd=tmp_path, stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)})
 
 
 def test_compare_with_a_killed_worker_says_which_pair_in_one_line_exit_1(tmp_path):
     import psutil
 
     out = tmp_path / "out"
+    # 10 min runs (18,181 samples): the victim, chosen once it has used 2.5 s of CPU (the imports take
+    # about 1 s), is still running its pair even when this process is descheduled for many seconds before it
+    # looks (at 60 s, a pair ended first in CI); the kill stops both runs, so their length costs nothing
     proc = _compare_process(tmp_path, ["compare", "--scenarios", "offset,nominal", "--controllers", "nmpc",
-                                       "--duration", "60", "--jobs", "2", "--out", str(out), "--quiet"])
+                                       "--duration", "600", "--jobs", "2", "--out", str(out), "--quiet"])
     try:
         parent, victim, deadline = psutil.Process(proc.pid), None, time.monotonic() + 120
         while victim is None and time.monotonic() < deadline and proc.poll() is None:
@@ -332,7 +346,7 @@ def test_compare_with_a_killed_worker_says_which_pair_in_one_line_exit_1(tmp_pat
         proc.kill()
     assert proc.returncode == 1
     line = _one_error_line(err)
-    # the victim ran a pair, or (one pair done first on a busy machine) was making that scenario's files
+    # the victim ran a pair, or (one pair done first on a very busy machine) was making that scenario's files
     what = ("running offset/nmpc", "running nominal/nmpc", "figures and trajectories of offset",
             "figures and trajectories of nominal")
     assert "SIGKILL" in line and f"pid {victim.pid}" in line and any(w in line for w in what), line
@@ -341,7 +355,19 @@ def test_compare_with_a_killed_worker_says_which_pair_in_one_line_exit_1(tmp_pat
 
 
 #: A thread that the interpreter joins as it exits (as it joins a process pool's threads): a slow shutdown.
-SLOW_TO_END = "import threading, time\nthreading.Thread(target=time.sleep, args=(30,)).start()"
+#: It says when the shutdown has begun (the main thread has ended: the command has returned), then holds it
+#: until the test, having sent SIGINT, writes a line to its stdin. (A fixed 30 s sleep from the start could
+#: run out before a loaded machine got to the shutdown; and the kernel may hand the SIGINT to this thread,
+#: whose wait it does not end, while the main thread stays blocked in the join and runs the handler only
+#: once the join returns.)
+SLOW_TO_END = textwrap.dedent("""
+    import threading
+    def hold_the_shutdown():
+        threading.main_thread().join()  # returns once the interpreter has begun to shut down
+        print("SHUTTING DOWN", flush=True)
+        sys.stdin.readline()
+    threading.Thread(target=hold_the_shutdown).start()
+""")
 
 
 def test_ctrl_c_of_compare_while_it_shuts_down_is_exit_130_and_one_line(tmp_path):
@@ -352,12 +378,19 @@ def test_ctrl_c_of_compare_while_it_shuts_down_is_exit_130_and_one_line(tmp_path
                                        "--duration", "0.5", "--jobs", "1", "--out", str(out)],
                             script=SLOW_TO_END)
     try:
-        assert proc.stdout is not None
+        assert proc.stdout is not None and proc.stdin is not None
+        lines = []
         for line in proc.stdout:
-            if line.startswith("1 run(s) in"):
+            lines.append(line)
+            if line == "SHUTTING DOWN\n":
                 break
-        time.sleep(0.5)
+        assert lines[-1:] == ["SHUTTING DOWN\n"] and any(x.startswith("1 run(s) in") for x in lines), lines
         proc.send_signal(signal.SIGINT)
+        try:  # ended at once when the main thread got the SIGINT; else another thread got it, by now
+            proc.wait(timeout=2)
+        except subprocess.TimeoutExpired:
+            proc.stdin.write("SIGINT sent\n")  # the thread ends: the join returns, the handler runs
+            proc.stdin.flush()
         _, err = proc.communicate(timeout=60)
     finally:
         proc.kill()
