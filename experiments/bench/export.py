@@ -14,7 +14,8 @@ is kept with its build), and, one scenario after another in this process:
   (``options={"codegen": True}``) and with :class:`mpc.CompiledController` on the export (the binding),
   times from ``StepResult.solve_time``;
 
-and prints the medians (us), their ratios and the largest torque difference of the two closed loops.
+and prints the C step's median, p95 and max, the other medians (us), their ratios and the largest torque
+difference of the two closed loops.
 Times come from one process on a machine that may be shared: quote medians and ratios.
 """
 
@@ -69,7 +70,7 @@ def _main_times(folder: Path, name: str, steps: int, evict_mb: float) -> dict[st
 
 def bench_export(names: list[str], out: Path, steps: int | None = None, controller: str = "rti",
                  evict_mb: float = 8.0, horizon: int | None = None) -> list[dict]:
-    """One row per scenario: the C step's median / p95 (main.c; and its median with ``evict_mb`` MB written
+    """One row per scenario: the C step's median / p95 / max (main.c; and its median with ``evict_mb`` MB written
     between steps), the binding's and the Python controller's
     (the RTI with codegen, or the LinearMPC: ``controller`` "rti" or "lmpc") medians in us, and the largest
     torque difference of the binding's and Python's loops; ``steps`` steps each (None: the scenario's), at the
@@ -106,7 +107,8 @@ def bench_export(names: list[str], out: Path, steps: int | None = None, controll
         binding = run_scenario(s, CompiledController(folder), duration=n * s.dt)
         py_us = 1e6 * float(np.median(py.solve_time))
         rows.append({"scenario": scenario_name, "c_median_us": c_step["tight"]["median"],
-                     "c_p95_us": c_step["tight"]["p95"], "c_evicted_median_us": c_step["evicted"]["median"],
+                     "c_p95_us": c_step["tight"]["p95"], "c_max_us": c_step["tight"]["max"],
+                     "c_evicted_median_us": c_step["evicted"]["median"],
                      "binding_median_us": 1e6 * float(np.median(binding.solve_time)), "python_codegen_median_us": py_us,
                      "max_torque_difference_nm": float(np.abs(np.asarray(py.u_command)
                                                               - np.asarray(binding.u_command)).max()),
@@ -141,15 +143,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.horizon is not None and args.horizon < 1:
         parser.error(f"--horizon {args.horizon}: expected a positive whole number")
     rows = bench_export(names, args.out, args.steps, args.controller, args.evict, args.horizon)
-    cells = [[r["scenario"], f"{r['c_median_us']:.1f}", f"{r['c_p95_us']:.1f}", f"{r['c_evicted_median_us']:.1f}",
+    cells = [[r["scenario"], f"{r['c_median_us']:.1f}", f"{r['c_p95_us']:.1f}", f"{r['c_max_us']:.1f}",
+              f"{r['c_evicted_median_us']:.1f}",
               f"{r['binding_median_us']:.1f}",
               f"{r['python_codegen_median_us']:.1f}", f"{r['c_median_us'] / r['python_codegen_median_us']:.2f}",
               f"{r['binding_median_us'] / r['python_codegen_median_us']:.2f}",
               f"{r['max_torque_difference_nm']:.1e}", "{} / {}".format(*r["failures"])] for r in rows]
     python = "Python codegen median us" if args.controller == "rti" else "Python LMPC median us"
-    print(render_table(["scenario", "C median us", "C p95 us", f"C evicted ({args.evict:g} MB) median us",
+    print(render_table(["scenario", "C median us", "C p95 us", "C max us", f"C evicted ({args.evict:g} MB) median us",
                         "binding median us", python, "C / Python", "binding / Python", "max |du| N m",
-                        "failures (Python / C)"], cells, "text", ["left"] + ["right"] * 9))
+                        "failures (Python / C)"], cells, "text", ["left"] + ["right"] * 10))
     return 0
 
 

@@ -49,16 +49,18 @@ def test_the_export_bench_of_the_lmpc_prints_its_table(tmp_path, capsys):
     assert export.main(["--controller", "lmpc", "--scenarios", "offset", "--out", str(tmp_path), "--evict", "1",
                         "--horizon", "5", "--steps", "30"]) == 0
     titles, rows = _text_table(capsys.readouterr().out, "scenario")
-    assert titles == ["scenario", "C median us", "C p95 us", "C evicted (1 MB) median us", "binding median us",
+    assert titles == ["scenario", "C median us", "C p95 us", "C max us", "C evicted (1 MB) median us",
+                      "binding median us",
                       "Python LMPC median us", "C / Python", "binding / Python", "max |du| N m",
                       "failures (Python / C)"]
     assert len(rows) == 1 and rows[0][0] == "offset"
-    c_median, c_p95, evicted, binding, python, c_ratio, binding_ratio, du = (float(v) for v in rows[0][1:9])
-    assert all(math.isfinite(v) and v > 0 for v in (c_median, c_p95, evicted, binding, python))
-    assert c_median <= c_p95
+    c_median, c_p95, c_max, evicted, binding, python, c_ratio, binding_ratio, du = (
+        float(v) for v in rows[0][1:10])
+    assert all(math.isfinite(v) and v > 0 for v in (c_median, c_p95, c_max, evicted, binding, python))
+    assert c_median <= c_p95 <= c_max
     assert _ratio_agrees(c_ratio, c_median, python, 0.05) and _ratio_agrees(binding_ratio, binding, python, 0.05)
     assert du <= 1e-9  # the compiled loop's torques are the Python LMPC's
-    assert rows[0][9] == "0 / 0"
+    assert rows[0][10] == "0 / 0"
     manifest = json.loads((tmp_path / "offset_lmpc" / "export.json").read_text())
     assert manifest["controller_name"] == "lmpc-c" and manifest["horizon"] == 5
 
