@@ -50,7 +50,7 @@ import osqp
 
 from ..actuation import DeadTime
 from ..backends.osqp import OSQPBackend
-from ..backends.osqp.backend import MAX_BOUND_EXCESS
+from ..backends.osqp.backend import MAX_BOUND_EXCESS, OSQP_STATUS_NAMES
 from ..backends.osqp.qp import OSQP_INFTY
 from ..backends.skeleton import WARM_START_JITTER
 from .drive_c import DRIVE_C, cold_start_function, dead_time_function, drive_lines
@@ -329,7 +329,7 @@ def _config_header(name: str, backend: OSQPBackend, problem: Any, lay: dict[str,
 def _status_names_lines() -> list[str]:
     """OSQP's status names by value (osqp.SolverStatus's, which the Python LMPC's messages give), for the C
     step's messages: ``OSQP_STATUS_NAMES[value]`` (NULL where no status has the value)."""
-    names = {int(s): s.name for s in osqp.SolverStatus}
+    names = OSQP_STATUS_NAMES
     table = ", ".join(json.dumps(names[k]) if k in names else "NULL" for k in range(max(names) + 1))
     return [f"#define N_OSQP_STATUS {max(names) + 1}",
             f"static const char *const OSQP_STATUS_NAMES[N_OSQP_STATUS] = {{{table}}};"]

@@ -116,16 +116,16 @@ def test_data_beyond_double_range_fail_in_both_and_are_not_called_infeasible(cas
     assert "QP" in steps[4].message  # (the bounded QP's failure, not the data check's)
 
 
-@pytest.mark.parametrize(("case", "steps"), [("rti_box", 8), ("rti_path", 8)])
-def test_nan_in_the_qp_data_fails_in_both(case, steps):
+@pytest.mark.parametrize("case", ["rti_box", "rti_path"])
+def test_nan_in_the_qp_data_fails_in_both(case):
     """A speed of 1e300 m/s makes the linearisation NaN: both report FAILED_FALLBACK and hold the shifted plan;
-    the diff drive's next steps rebuild the plan from the measurement in both. (The car's kept plan is NaN in
-    every state: the loop form's plan jump, a C99 fmax that drops NaN, reads -inf, and its C step does not
-    rebuild the plan as Python does; its steps after the NaN one are left out until that max keeps a NaN.)"""
+    the next steps rebuild the plan from the measurement in both. (The car's kept plan is NaN in every state,
+    the diff drive's in some: the plan jump is NaN in both, in the Python Functions, the driver's numpy max
+    and the exported loop's max_nan alike.)"""
     ctrl, _, _ = _pair(case)
     bad = np.zeros(ctrl.model.nx)
     bad[ctrl.model.state_labels.index("v")] = 1e300
-    steps = _run_with(case, {4: bad}, steps)
+    steps = _run_with(case, {4: bad}, 8)
     assert steps[4].status is Status.FAILED_FALLBACK and "non-finite QP data" in steps[4].message
     assert steps[4].failures == steps[3].failures + 1
     # the fallback holds the previous plan's next input (its plan shifted by one sample)
@@ -197,3 +197,20 @@ def test_an_lmpc_message_longer_than_the_info_is_cut_and_marked(tmp_path):
     assert short == "OSQP_SOLVED"  # (11 characters: they fit in 16 bytes)
     assert cut == "OSQP_SOLVED:..." and len(cut) == 15
     assert len(long) == 255 and long == "w" * 252 + "..."
+
+
+@pytest.mark.parametrize("far_bound", [10.0, 1e5, 1e8, 1e200])
+def test_a_feasibility_check_is_not_blurred_by_one_large_bound(far_bound):
+    """The check that takes back DAQP's "infeasible" (Python's FAILED_FALLBACK where the constraints hold at a
+    point) against the intersection of intervals: |z| <= 1 with rows a <= z <= b and z <= far_bound is feasible
+    exactly when [max(-1, a), min(1, b)] is not empty (gaps of 1e-3: the check holds to DAQP's tolerance, ~1e-6
+    of each row's bound), however large far_bound is beside the others (one common scale, the largest bound,
+    called 1.5 <= z <= 2 feasible once far_bound was 1e8)."""
+    from mpc.backends.rti.driver import _has_feasible_point
+
+    C = np.array([[1.0], [1.0]])
+    sense = np.zeros(3, dtype=np.int32)
+    for a, b in [(1.5, 2.0), (0.5, 2.0), (-3.0, -1.001), (-3.0, -0.999), (1.001, 1.1), (-0.2, 0.2)]:
+        expected = max(-1.0, a) <= min(1.0, b)
+        assert _has_feasible_point(C, np.array([-1.0, a, -np.inf]), np.array([1.0, b, far_bound]), sense) \
+            is expected, (a, b)

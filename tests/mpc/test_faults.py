@@ -59,7 +59,6 @@ def test_reset_after_the_cusp_restores_a_fresh_fatrop():
 def test_fatrop_cannot_hang_a_step():
     """dt = 5 s: fatrop loops inside its 12th iteration and never returned (360 s); now max_wall_time bounds it."""
     import threading
-    import time
 
     from experiments.runner import start_state
     from models import figure_eight
@@ -69,11 +68,9 @@ def test_fatrop_cannot_hang_a_step():
     x = start_state(MODEL, ref)
     results = []
     worker = threading.Thread(target=lambda: results.extend(ctrl.step(x, 0.0) for _ in range(2)), daemon=True)
-    start = time.perf_counter()
     worker.start()
     worker.join(90.0)  # (the hang was 360 s; two 1 s solves and a rebuild take 2-10 s, more on a loaded machine)
     assert not worker.is_alive(), "the step did not return"
-    assert time.perf_counter() - start < 90.0
     first = results[0]
     assert not first.status.ok and "max_wall_time" in first.message and "rebuilt" in first.message
     assert results[1].t == 0.0 and not results[1].status.ok  # the rebuilt solver answers the next call too

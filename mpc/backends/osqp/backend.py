@@ -58,7 +58,9 @@ OSQP_OPTIONS = OptionTable(
 # and OSQP repeats every pass on every step's matrix update, so more passes cost time on every step without
 # saving ADMM iterations.
 
-_STATUS_NAMES = {int(s): s.name for s in osqp.SolverStatus}
+#: OSQP's status names by value (osqp.SolverStatus's): the LMPC's messages name the status by them, in Python
+#: and in the exported C (mpc.export.lmpc_c writes this table).
+OSQP_STATUS_NAMES = {int(s): s.name for s in osqp.SolverStatus}
 #: Largest torque excess over a bound, as a fraction of it, that is taken as OSQP's round-off (clipped and
 #: reported); a larger one is a failure. (A tighter cap failed steps of a kidnapped robot whose excess lay
 #: within OSQP's own tolerance.)
@@ -203,7 +205,7 @@ class OSQPBackend(Backend, LTVQP):
         if self.values["warm_start"]:
             self._qp.warm_start(w0, y0)
         w, y, info = self._qp.solve()
-        message = _STATUS_NAMES.get(int(info.status_val), str(info.status))
+        message = OSQP_STATUS_NAMES.get(int(info.status_val), str(info.status))
         if message == "OSQP_SIGINT":  # OSQP caught a Ctrl-C during its solve: hand it back to the caller
             raise KeyboardInterrupt("interrupted inside OSQP's solve")
         status = self._classify(message, w)
@@ -292,7 +294,7 @@ class OSQPBackend(Backend, LTVQP):
         if self.values["warm_start"]:
             self._qp.warm_start(np.zeros_like(w_bar), y0)
         dw, y, info = self._qp.solve()
-        message = _STATUS_NAMES.get(int(info.status_val), str(info.status))
+        message = OSQP_STATUS_NAMES.get(int(info.status_val), str(info.status))
         w, y, iterations, objective = w_bar + dw, y.copy(), spent + int(info.iter), float(info.obj_val)
         self._qp.update_q(q)  # for the next step's QP (along the reference, or setting its own); resets OSQP's info
         if message == "OSQP_SIGINT":

@@ -400,7 +400,7 @@ class _Builder:
             w, s_max, cost, act = sweep(o["gains"], x_al, o["w_lin"], o["H"], o["q"], o["cost_lin"], o["A"],
                                         o["g"], s_off)
             gaps = o["g"][self.gap_index]  # the shifted plan's own gaps x_{k+1} - F(x_k, u_k)
-            jump = ca.mmax(ca.fabs(ca.vertcat(x_al - o["w_lin"][:pr.nx], gaps)))  # ... and the measurement's
+            jump = _nan_max(ca.fabs(ca.vertcat(x_al - o["w_lin"][:pr.nx], gaps)))  # ... and the measurement's
             shift = x_al[angles] - x_meas[angles]
             common = [o["w_lin"], o["A"], o["reference"], shift, x_al]
             options = self.cse if suffix else self.cold_options
@@ -471,7 +471,7 @@ class _Builder:
         """The plan's drift from its linearisation point: max |w - w_lin| over the states and scaled inputs of
         stages 1..N-1 (the points of the next step's reused Jacobians; see :meth:`RTIBackend.keep`)."""
         idx = [int(i) for i in self.drift_index]
-        return ca.mmax(ca.fabs(w[idx] - w_lin[idx])) if idx else ca.SX(0.0)
+        return _nan_max(ca.fabs(w[idx] - w_lin[idx])) if idx else ca.SX(0.0)
 
     def _qp_symbols(self) -> tuple[ca.SX, ...]:
         """Fresh symbols (gains, x_meas, w_lin, H, q, cost_lin, A, g, s_off) of a prepared QP's Function."""
@@ -563,7 +563,7 @@ class _Builder:
         s_abs = ca.fabs(s_moved)
         if not np.all(pr.s_bound == 1.0):  # per-input bounds in scaled units (1 / inf = 0: unbounded)
             s_abs = s_abs * ca.DM(np.tile(1.0 / pr.s_bound, N))
-        excess = ca.mmax(s_abs) - 1.0
+        excess = _nan_max(s_abs) - 1.0
         rows = self.algebra.row_excess(A_g, g_lin, dw_v)
         if rows is not None:  # path constraints (wheel speeds, soft state bounds) of the linearised QP
             excess = ca.if_else(rows < excess, excess, rows)  # (fmax would drop a NaN row excess)
@@ -571,3 +571,11 @@ class _Builder:
         return ca.Function("rti_sweep", [G, x_meas, wl, H, q, f_lin, A_g, g_lin, s_off], [w, excess, cost, act],
                            ["gains", "x_meas", "w_lin", "H", "q", "cost_lin", "A", "g", "s_off"],
                            ["w", "excess", "cost", "next_active_set"], self.cse)
+
+
+def _nan_max(v: ca.SX) -> ca.SX:
+    """The largest entry of ``v``, NaN when one is (``ca.mmax`` folds with C99 fmax, which drops a NaN unless
+    every entry is one): a plan, measurement or step with a NaN in it is far, drifted and in excess, as numpy's
+    max in the driver and the exported loop's ``max_nan`` take it. +inf stays +inf (the sum is NaN only with a
+    NaN in it)."""
+    return ca.if_else(ca.sum1(ca.fabs(v)) <= np.inf, ca.mmax(v), np.nan)

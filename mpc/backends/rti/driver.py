@@ -476,13 +476,18 @@ class RTIBackend(Backend):
 
 
 def _has_feasible_point(C: np.ndarray, lo: np.ndarray, hi: np.ndarray, sense: np.ndarray) -> bool:
-    """Whether lo <= (z, C z) <= hi holds at some z: DAQP on the projection of 0 onto that set with z = s y, s
-    the largest finite bound (min 1/2 |y|^2: well scaled whatever the QP's objective and its bounds' size; the
-    set scaled by s > 0 is empty when the set is)."""
+    """Whether lo <= (z, C z) <= hi holds at some z: DAQP on the projection of 0 onto that set, each bounded
+    variable and each row of C scaled by its largest finite bound (at least 1): z = d y, row j of C d over
+    r_j (min 1/2 |y|^2: well scaled whatever the QP's objective, and a bound of 1e8 beside one of 1 does not
+    blur the small one as one common scale would; the scaled set is empty when the set is)."""
     import daqp
 
-    finite = np.abs(np.concatenate([lo, hi]))
-    scale = max(1.0, float(finite[np.isfinite(finite)].max(initial=0.0)))
-    n = C.shape[1]
-    _, _, flag, _ = daqp.solve(np.eye(n), np.zeros(n), C, hi / scale, lo / scale, sense.copy())
+    m, n = C.shape
+    bounded = len(lo) - m  # DAQP's simple bounds on the first variables, then the rows of C
+    size = np.maximum(1.0, np.fmax(np.abs(np.where(np.isfinite(lo), lo, 0.0)),
+                                   np.abs(np.where(np.isfinite(hi), hi, 0.0))))
+    d = np.ones(n)
+    d[:bounded] = size[:bounded]
+    scaled = C * d[None, :] / size[bounded:, None]
+    _, _, flag, _ = daqp.solve(np.eye(n), np.zeros(n), scaled, hi / size, lo / size, sense.copy())
     return int(flag) in DAQP_SOLVED
