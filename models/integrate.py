@@ -49,7 +49,9 @@ def rk4_step(f: Callable, x, u, h: float):
     return x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
-_STEPS = {"euler": euler_step, "rk4": rk4_step}
+#: The step rule of each integrator name (``METHODS``): ``STEP_RULES[method](f, x, u, h)``; the one table the
+#: discrete maps here, the drive models (mpc.actuation) and the C export's drive use.
+STEP_RULES = {"euler": euler_step, "rk4": rk4_step}
 
 
 def discrete_map(model: ReducedModel | ParametricRobot, dt: float, method: str = "rk4", steps: int = 1) -> ca.Function:
@@ -76,7 +78,7 @@ def discrete_map(model: ReducedModel | ParametricRobot, dt: float, method: str =
     xn = x
     forward, extra = _open_forward(model)
     for _ in range(steps):
-        xn = _STEPS[method](forward, xn, u, h)
+        xn = STEP_RULES[method](forward, xn, u, h)
     return ca.Function(f"{method}_{steps}", [x, u, *extra], [xn], ["x", "u", *["p"] * len(extra)], ["x_next"])
 
 
@@ -125,7 +127,7 @@ def discrete_map_jacobian(model: ReducedModel, dt: float, method: str = "rk4", s
 
     xn = _Tangent(x, ca.horzcat(ca.SX.eye(nx), ca.SX(nx, nu)))
     for _ in range(steps):
-        xn = _STEPS[method](forward, xn, u, dt / steps)
+        xn = STEP_RULES[method](forward, xn, u, dt / steps)
     J = xn.jacobian
     return ca.Function(f"{method}_{steps}_jacobian", [x, u], [J[:, :nx], J[:, nx:]], ["x", "u"], ["A", "B"])
 

@@ -44,13 +44,11 @@ import casadi as ca
 import numpy as np
 
 from models.actuation import DELAY_TOLERANCE
-from models.integrate import discrete_map, euler_step, rk4_step
+from models.integrate import STEP_RULES, discrete_map
 from models.robot import Robot
 
 from .casadi_tools import Buffered
 from .config import MPCConfig
-
-_STEP_RULES = {"euler": euler_step, "rk4": rk4_step}
 
 #: With a lag: the weight of the command, as a fraction of R (which weighs the applied torque).
 COMMAND_WEIGHT = 0.01
@@ -126,7 +124,7 @@ class ActuatorModel:
         z, u = ca.SX.sym("z", self.nx), ca.SX.sym("u", self.nu)
         zn = z
         for _ in range(steps):
-            zn = _STEP_RULES[method](self.continuous, zn, u, dt / steps)
+            zn = STEP_RULES[method](self.continuous, zn, u, dt / steps)
         if self.last_index is not None:
             zn = ca.vertcat(zn[:self.last_index.start], u / ca.DM(self.u_scale))
         return ca.Function(f"{method}_{steps}_drive", [z, u], [zn], ["x", "u"], ["x_next"])
@@ -226,7 +224,7 @@ class DeadTime:
         y = x if T is None else ca.vertcat(x, a + d)
         rates = _RobotLag(actuator)
         durations = ([self.fraction * self.dt] if self.fraction > 0 else []) + [self.dt] * self.samples
-        steps, rule = config.integrator_steps, _STEP_RULES[config.integrator]
+        steps, rule = config.integrator_steps, STEP_RULES[config.integrator]
         for j, h in enumerate(durations):
             for _ in range(steps):
                 y = rule(rates, y, U[:, j] + d, h / steps)

@@ -23,7 +23,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from models.integrate import euler_step, rk4_step
+from models.integrate import STEP_RULES
 
 from ..actuation import DeadTime
 from .c_text import c_array, c_double
@@ -31,7 +31,6 @@ from .c_text import c_array, c_double
 __all__ = ["DRIVE_C", "cold_start_function", "dead_time_function", "drive_constants", "drive_holds",
            "drive_lines"]
 
-_STEP_RULES = {"euler": euler_step, "rk4": rk4_step}
 
 
 def cold_start_function(problem: Any) -> ca.Function:
@@ -63,7 +62,7 @@ def dead_time_function(problem: Any, drive: DeadTime) -> ca.Function:
         parts.append((u_last + d) / ca.DM(act.u_scale))
     z = ca.vertcat(*parts)
     durations = ([drive.fraction * drive.dt] if drive.fraction > 0 else []) + [drive.dt] * drive.samples
-    steps, rule = config.integrator_steps, _STEP_RULES[config.integrator]
+    steps, rule = config.integrator_steps, STEP_RULES[config.integrator]
     for j, h in enumerate(durations):
         for _ in range(steps):
             z = rule(act.continuous, z, U[:, j] + d, h / steps)
