@@ -53,7 +53,7 @@ def _extent(record: ClosedLoopRecord) -> tuple[np.ndarray, np.ndarray]:
     points = [record.reference_positions, record.positions]
     for ob in record.obstacles:
         if hasattr(ob, "radius"):
-            centres = ob.center_at(record.t) if callable(ob.center) else ob.center_at([0.0])
+            centres = ob.center_at(record.t)  # (a fixed disc's centre tiled over the samples)
             reach = ob.radius + ob.robot_radius
             points += [np.asarray(centres) - reach, np.asarray(centres) + reach]
     stacked = np.vstack(points)

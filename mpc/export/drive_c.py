@@ -9,7 +9,7 @@ t + input_delay, the advance on a sent command) and of the skeleton's torque-rat
 (:func:`dead_time_function`, :func:`cold_start_function`) are built from the same expressions as Python's.
 
 :data:`DRIVE_C` expects, before it: ``NX``, ``NX_ROBOT``, ``NU``, the constants of :func:`drive_lines` (the
-RTI's own lines with :func:`drive_constants`), ``TORQUE_LIMIT``/``BOUNDED``, a mem type ``@name@_mem`` with the
+RTI's rate constants before them), ``TORQUE_LIMIT``/``BOUNDED``, a mem type ``@name@_mem`` with the
 fields ``flight``, ``applied``, ``last``, ``has_sent``, ``z0`` and ``no_disturbance``, and each export's two
 calls of its generated Functions: ``drive_cold_start(m, t)`` (``m->last``, ``m->applied``: ``u_ff``, ``a_ref``
 of :func:`cold_start_function`) and ``drive_dead_time(m, x, d)`` (``m->z0`` of :func:`dead_time_function` at
@@ -29,8 +29,17 @@ from ..actuation import DeadTime
 from .c_text import c_array, c_double
 
 __all__ = ["DRIVE_C", "cold_start_function", "dead_time_function", "drive_constants", "drive_holds",
-           "drive_lines"]
+           "drive_lines", "drive_of"]
 
+
+def drive_of(controller: Any) -> DeadTime | None:
+    """The drive the controller's step models (a :class:`mpc.actuation.DeadTime` of its problem, built as the
+    step skeleton builds it), or None without a delay and a lag."""
+    problem = controller.problem
+    config = problem.config
+    if not (config.input_delay > 0 or problem.actuator.augmented):
+        return None
+    return DeadTime(problem.actuator, config)
 
 
 def cold_start_function(problem: Any) -> ca.Function:

@@ -53,7 +53,7 @@ from ..backends.osqp import OSQPBackend
 from ..backends.osqp.backend import MAX_BOUND_EXCESS, OSQP_STATUS_NAMES
 from ..backends.osqp.qp import OSQP_INFTY
 from ..backends.skeleton import WARM_START_JITTER
-from .drive_c import DRIVE_C, cold_start_function, dead_time_function, drive_lines
+from .drive_c import DRIVE_C, cold_start_function, dead_time_function, drive_lines, drive_of
 from .rti_c import (
     C_ERRORS,
     C_NAME,
@@ -62,7 +62,6 @@ from .rti_c import (
     api_declarations,
     c_array,
     c_double,
-    drive_of,
     generate_c,
     write_build_files,
     write_example,

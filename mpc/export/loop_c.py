@@ -44,6 +44,7 @@ from models.integrate import scaled_discrete_map_jacobian
 
 from ..backends.rti import PREP_OUTPUTS, RiccatiAlgebra
 from .c_text import c_array, c_double
+from .drive_c import drive_of
 
 #: The kernels' slot names (``SLOT_LOOP_...`` in the slots header).
 LOOP_KERNELS = ("loop_reference", "loop_guess", "loop_guess_cold", "loop_branch", "loop_map", "loop_map_jacobian",
@@ -78,9 +79,7 @@ def uncovered(controller: Any) -> str | None:
     problem = controller.problem
     if type(problem).__name__ != "TrackingProblem":
         return f"a {type(problem).__name__}"
-    # (a delay or a lag is the export's drive, mpc.export.rti_c.drive_of; a rate limit adds the last command)
-    if (problem.config.input_delay > 0 or problem.actuator.augmented
-            or problem.actuator.last_index is not None):
+    if drive_of(controller) is not None or problem.actuator.last_index is not None:  # (a rate limit: the last command)
         return "a drive (input delay, actuator lag or torque-rate limit)"
     if problem.model.forward.n_in() != 2:
         return "a model with open parameters"

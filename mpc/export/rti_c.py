@@ -65,7 +65,7 @@ from ..backends.rti import (
 from ..backends.rti.sparse_qp import sparse_qp_functions
 from ..backends.skeleton import WARM_START_JITTER
 from .c_text import c_array, c_double
-from .drive_c import DRIVE_C, cold_start_function, dead_time_function, drive_lines
+from .drive_c import DRIVE_C, cold_start_function, dead_time_function, drive_lines, drive_of
 from .loop_c import LOOP_KERNELS, LOOP_REPLACES, loop_form, uncovered
 
 #: Version of the folder's layout and of the C API (export.json's "format"; the binding refuses another).
@@ -247,16 +247,6 @@ def step_text() -> str:
             .replace("@qp@", texts.joinpath("qp_step.c.in").read_text())
             .replace("@solve@", texts.joinpath("rti_solve.c.in").read_text())
             .replace("@drive@", DRIVE_C))
-
-
-def drive_of(controller: Any) -> DeadTime | None:
-    """The drive the controller's step models (a :class:`mpc.actuation.DeadTime` of its problem, built as the
-    step skeleton builds it), or None without a delay and a lag."""
-    problem = controller.problem
-    config = problem.config
-    if not (config.input_delay > 0 or problem.actuator.augmented):
-        return None
-    return DeadTime(problem.actuator, config)
 
 
 def _drive_lines(drive: DeadTime | None, problem: Any, rate: Any) -> list[str]:

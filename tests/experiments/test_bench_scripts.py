@@ -56,8 +56,8 @@ def test_the_export_bench_of_the_lmpc_prints_its_table(tmp_path, capsys):
     assert len(rows) == 1 and rows[0][0] == "offset"
     c_median, c_p95, c_max, evicted, binding, python, c_ratio, binding_ratio, du = (
         float(v) for v in rows[0][1:10])
-    assert all(math.isfinite(v) and v > 0 for v in (c_median, c_p95, c_max, evicted, binding, python))
-    assert c_median <= c_p95 <= c_max
+    assert _ordered_times(c_median, c_p95, c_max)
+    assert all(math.isfinite(v) and v > 0 for v in (evicted, binding, python))
     assert _ratio_agrees(c_ratio, c_median, python, 0.05) and _ratio_agrees(binding_ratio, binding, python, 0.05)
     assert du <= 1e-9  # the compiled loop's torques are the Python LMPC's
     assert rows[0][10] == "0 / 0"

@@ -22,9 +22,9 @@ from mpc import NonlinearMPC
 from mpc.actuation import DeadTime
 from mpc.backends.rti import build_functions
 from mpc.backends.rti.sparse_qp import sparse_qp_functions
-from mpc.export.drive_c import cold_start_function, dead_time_function
+from mpc.export.drive_c import cold_start_function, dead_time_function, drive_of
 from mpc.export.loop_c import LOOP_KERNELS, loop_form
-from mpc.export.rti_c import drive_of, export_rti, sparse_qp_of
+from mpc.export.rti_c import export_rti, sparse_qp_of
 
 from .export_harness import compile_with_step_included
 

@@ -327,7 +327,7 @@ class _Builder:
         if method == "condensed" and not path_rows:
             condense, rollout = self.condensing()
         # With a torque-rate limit and no other path rows: condensed with the rate rows as general rows (the
-        # twin of the exported step's dense QP, mpc.export.sparse_qp), exact where osqp's ADMM failed the KKT
+        # twin of the exported step's dense QP, .sparse_qp), exact where osqp's ADMM failed the KKT
         # check on some of these QPs.
         condense_rate = rollout_rate = None
         rate_rows_only = (self.rate is not None and not lay.nslack and
